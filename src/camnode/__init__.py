@@ -1,0 +1,1 @@
+"""The camera side: space partition, im_overlap, cost rows, and the camnode process."""

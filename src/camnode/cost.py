@@ -1,0 +1,131 @@
+"""Cost rows of the association tree (SPEC §7), one row per camera.
+
+With I_jk the markers in both cameras' tables and θ_jk = arccos(u_zj · u_zk):
+- ``quantity``: c(j, k) = |sin θ_jk| · Σ_{i ∈ I_jk} p(i, j) p(i, k)
+- ``quality``:  c(j, k) = quantity(j, k) / |I_jk|   (0 when I_jk is empty)
+- ``static``:   c(j, k) = |sin θ_jk| · |V_j ∩ V_k|
+Rows are zero on the diagonal and for non-neighbours (the overlap graph bounds whom a camera
+talks to).
+
+Bit-exactness (the distributed nodes must agree with the in-process simulation, and c(j, k) from
+camera j must equal c(k, j) from camera k): every product p(i, j)·p(i, k) is commutative, the
+common-marker sum is the left-to-right float64 sum in ascending marker-id order
+(``np.bincount`` adds in input order), the sine row is :func:`camsel.geometry.axis_sines_row`
+(symmetric bit for bit), and the final products/quotients are the same two operations on both
+sides. Counts of voxels are exact integers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from camsel.geometry import axis_sines, axis_sines_row
+from camnode.partition import overlap_counts
+
+Table = tuple[np.ndarray, np.ndarray]
+"""(ids (n,) int64 ascending unique marker ids, p (n,) float64 confidences) of one camera."""
+
+DYNAMIC_COSTS = ("quantity", "quality")
+
+
+def _check_cost(cost: str) -> None:
+    if cost not in DYNAMIC_COSTS:
+        raise ValueError(f"cost must be one of {DYNAMIC_COSTS}, got {cost!r}")
+
+
+def cost_row(cost: str, j: int, own: Table, neighbours: Mapping[int, Table],
+             sines_row: np.ndarray) -> np.ndarray:
+    """(N,) float64 row j of the dynamic cost matrix (SPEC §7), N = ``sines_row.size``.
+
+    own : camera j's table (ids ascending, p). neighbours : {k: camera k's table} for the cameras
+    j talks to (an entry for j itself is ignored). sines_row : (N,) |sin θ_jk| =
+    ``axis_sines_row(axes, j)``. Entries for non-neighbours and the diagonal are 0.
+    """
+    _check_cost(cost)
+    sines_row = np.asarray(sines_row, dtype=np.float64)
+    n = sines_row.size
+    row = np.zeros(n, dtype=np.float64)
+    ks = [k for k in neighbours if k != j]
+    own_ids = np.asarray(own[0], dtype=np.int64)
+    own_p = np.asarray(own[1], dtype=np.float64)
+    if not ks or own_ids.size == 0:
+        return row
+    ks.sort()
+    ids_list = [np.asarray(neighbours[k][0], dtype=np.int64) for k in ks]
+    p_list = [np.asarray(neighbours[k][1], dtype=np.float64) for k in ks]
+    sizes = np.array([a.size for a in ids_list], dtype=np.int64)
+    ids = np.concatenate(ids_list)
+    p = np.concatenate(p_list)
+    owner = np.repeat(np.arange(len(ks)), sizes)
+    # Dense lookup of camera j's table by marker id (ids are small non-negative integers).
+    top = int(max(own_ids.max(), ids.max(initial=-1))) + 1
+    has = np.zeros(top, dtype=bool)
+    has[own_ids] = True
+    lut = np.zeros(top, dtype=np.float64)
+    lut[own_ids] = own_p
+    hit = has[ids]
+    ho = owner[hit]
+    prod = lut[ids[hit]] * p[hit]
+    # Within one neighbour the hits keep that neighbour's ascending id order: bincount then adds
+    # left to right in ascending common-marker id, the same sum camera k forms for c(k, j).
+    total = np.bincount(ho, weights=prod, minlength=len(ks))
+    count = np.bincount(ho, minlength=len(ks))
+    kk = np.array(ks, dtype=np.int64)
+    qty = sines_row[kk] * total
+    if cost == "quantity":
+        row[kk] = qty
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            row[kk] = np.where(count > 0, qty / count, 0.0)
+    return row
+
+
+def static_row(j: int, own_voxels: np.ndarray, neighbours: Mapping[int, np.ndarray],
+               sines_row: np.ndarray) -> np.ndarray:
+    """(N,) float64 static row j: |sin θ_jk| · |V_j ∩ V_k| for the neighbours k, 0 elsewhere.
+
+    own_voxels : (V,) bool V_j; neighbours : {k: (V,) bool V_k}; sines_row : (N,).
+    """
+    sines_row = np.asarray(sines_row, dtype=np.float64)
+    row = np.zeros(sines_row.size, dtype=np.float64)
+    ks = sorted(k for k in neighbours if k != j)
+    if not ks:
+        return row
+    own = np.asarray(own_voxels, dtype=bool)
+    stack = np.stack([np.asarray(neighbours[k], dtype=bool) for k in ks])
+    counts = np.count_nonzero(stack & own[None, :], axis=1).astype(np.float64)
+    kk = np.array(ks, dtype=np.int64)
+    row[kk] = sines_row[kk] * counts
+    return row
+
+
+def cost_matrix(cost: str, tables: list[Table], axes: np.ndarray,
+                adjacency: np.ndarray) -> np.ndarray:
+    """(N, N) dynamic cost matrix: row j is exactly ``cost_row(cost, j, tables[j], {k: tables[k]
+    for neighbours k}, axis_sines_row(axes, j))``. adjacency : (N, N) bool overlap graph."""
+    _check_cost(cost)
+    adj = np.asarray(adjacency, dtype=bool)
+    n = len(tables)
+    C = np.zeros((n, n), dtype=np.float64)
+    for j in range(n):  # one row per camera, exactly as each camnode computes it
+        nb = {int(k): tables[k] for k in np.flatnonzero(adj[j])}
+        C[j] = cost_row(cost, j, tables[j], nb, axis_sines_row(axes, j))
+    return C
+
+
+def static_matrix(partition: np.ndarray, axes: np.ndarray,
+                  adjacency: np.ndarray | None = None) -> np.ndarray:
+    """(N, N) static cost matrix |sin θ_jk|·|V_j ∩ V_k| (SPEC §7), zero diagonal.
+
+    partition : (N, V) bool; axes : (N, 3) optical axes; adjacency : optional (N, N) bool mask of
+    the pairs kept (default every pair; pairs with no common voxel are 0 anyway). Row j equals
+    :func:`static_row` bit for bit (exact integer counts, the same sine, one product).
+    """
+    counts = overlap_counts(partition).astype(np.float64)
+    C = axis_sines(axes) * counts
+    if adjacency is not None:
+        C = np.where(np.asarray(adjacency, dtype=bool), C, 0.0)
+    np.fill_diagonal(C, 0.0)
+    return C

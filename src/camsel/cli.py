@@ -1,0 +1,48 @@
+"""`camsel`: the command line of the project (one subcommand per module in camsel.commands).
+
+Each command module exports ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``.
+Every subcommand gets ``--seed`` and ``--json``; bad input ends with a one-line error and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from camsel.errors import InputError
+
+COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="camsel",
+        description="Camera association trees for optical motion capture: offline simulation, "
+                    "experiments, and the distributed run over Eclipse Zenoh.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        mod = importlib.import_module(f"camsel.commands.{name}")
+        p = sub.add_parser(name, help=mod.HELP, description=mod.__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+        p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        print(f"camsel {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"camsel {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the camsel CLI: thin shells around the roles pure functions."""

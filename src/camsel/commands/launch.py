@@ -1,0 +1,296 @@
+"""Run the distributed system on this host: an embedded Zenoh router, N camera nodes, the coordinator
+and the sim, each its own OS process (SPEC §10).
+
+It waits until every node is ready (liveliness tokens), lets the sim play the frames, prints the
+per-level reconstruction table and a latency summary, writes results.json, levels.csv and
+latency.csv to --out, and stops every process it started — also on Ctrl-C or when a child dies.
+For the same seed and parameters the trees and scores equal those of `camsel simulate`
+(with --pace lockstep, where no deadline can cut a frame short).
+
+Example:
+  camsel launch --cameras 20 --markers 300 --cost quantity --first-level greedy --rays 2 \\
+      --rate 120 --frames 600 --out results/demo
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from camsel import profiling, wire
+from camsel.commands._params import add_run_arguments, params_from_args
+from camsel.config import DEFAULT_RATE_HZ
+from camsel.errors import InputError
+from camsel.rigio import save_rig
+from camsel.runtime import Presence, parse_ids
+from camsel.zconf import EmbeddedRouter, check_endpoint
+from sim.simulate import format_levels_table, make_rig
+
+HELP = "run the distributed system: embedded Zenoh router, camera nodes, coordinator, sim"
+SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_comparisons",
+                 "group_comparisons", "all_pairs_group_comparisons", "frames")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_run_arguments(p)
+    g = p.add_argument_group("distributed run")
+    g.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 120)")
+    g.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime: frame t due at t0 + t/rate; lockstep: next frame when the tree "
+                        "is in (for runs larger than the machine plays in real time)")
+    g.add_argument("--per-process", type=int, default=1, metavar="K",
+                   help="camera nodes hosted per camnode process (default 1: one process each)")
+    g.add_argument("--deadline-ms", type=float, default=None,
+                   help="coordinator's per-frame deadline (default: half the frame period; "
+                        "lockstep: 2000)")
+    g.add_argument("--table-wait-ms", type=float, default=None,
+                   help="how long a camera waits for neighbour tables (default 0.6 × deadline)")
+    g.add_argument("--startup-timeout", type=float, default=180.0,
+                   help="seconds to wait for every node to be ready (default 180)")
+    g.add_argument("--tree-timeout", type=float, default=5.0,
+                   help="seconds the sim waits for a tree in lockstep and at the end (default 5)")
+    g.add_argument("--absent", default=None, metavar="IDS",
+                   help="camera ids NOT to start (a failed camera); the run goes on without them")
+    g.add_argument("--router", default=None, metavar="ENDPOINT",
+                   help="use this Zenoh router (e.g. a zenohd) instead of the embedded one")
+    g.add_argument("--run-id", default=None, help="run id of the keys camsel/<run>/ (default random)")
+    g.add_argument("--out", default=None, metavar="DIR",
+                   help="directory for results, logs and the rig (default results/launch-<run>)")
+    g.add_argument("--save-trees", action="store_true", help="keep every tree in results.json")
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Any
+
+
+class Processes:
+    """The children of one launch; each in its own process group so it can be stopped whole."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.children: list[Child] = []
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 — closed in stop_all
+        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True)
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def dead(self) -> list[Child]:
+        return [c for c in self.children if c.proc.poll() is not None]
+
+    def stop_all(self, grace_s: float = 5.0) -> None:
+        """Let children exit on their own (they got the stop command), then TERM, then KILL."""
+        deadline = time.monotonic() + grace_s
+        for sig in (None, signal.SIGTERM, signal.SIGKILL):
+            for c in self.children:
+                if c.proc.poll() is None and sig is not None:
+                    try:
+                        os.killpg(c.proc.pid, sig)
+                    except ProcessLookupError:
+                        pass
+            for c in self.children:
+                try:
+                    c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+            if all(c.proc.poll() is not None for c in self.children):
+                break
+            deadline = time.monotonic() + 2.0
+        for c in self.children:
+            c.log.close()
+
+
+def _node_argv(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", module, *args]
+
+
+def _write_csvs(out: Path, result: dict[str, Any]) -> None:
+    with open(out / "levels.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        keys = list(result["levels"][0]) if result["levels"] else []
+        w.writerow(keys)
+        for lv in result["levels"]:
+            w.writerow([lv[k] for k in keys])
+    with open(out / "latency.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["stage", "p50_us", "p95_us", "p99_us", "max_us", "n"])
+        lat = result["latency"]
+        for name, p in [*lat["stages"].items(), ("end_to_end", lat["end_to_end"])]:
+            w.writerow([name, p["p50_us"], p["p95_us"], p["p99_us"], p["max_us"], p["n"]])
+
+
+def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
+    """Run the distributed system for parsed ``args``; return the sim's full result."""
+    params = params_from_args(args)
+    if not args.rate > 0:
+        raise InputError(f"--rate must be > 0, got {args.rate}")
+    if args.per_process < 1:
+        raise InputError(f"--per-process must be >= 1, got {args.per_process}")
+    run = args.run_id or f"r{uuid.uuid4().hex[:10]}"
+    wire.check_run(run)
+    rig = make_rig(params)
+    n = rig.n_cameras
+    absent = set(parse_ids(args.absent, n)) if args.absent else set()
+    if len(absent) >= n:
+        raise InputError("--absent leaves no camera to start")
+    out = Path(args.out or f"results/launch-{run}")
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    rig_path = out / "rig.json"
+    save_rig(rig, rig_path)
+    lockstep = args.pace == "lockstep"
+    deadline_ms = args.deadline_ms or (2000.0 if lockstep else 500.0 / args.rate)
+    table_wait_ms = args.table_wait_ms or 0.6 * deadline_ms
+    common = ["--rig", str(rig_path), "--run", run, "--startup-timeout", str(args.startup_timeout)]
+    present = [j for j in range(n) if j not in absent]
+    t0 = time.monotonic()
+    with EmbeddedRouter() if args.router is None else _External(args.router) as router:
+        connect = ["--connect", router.endpoint]
+        procs = Processes(out / "logs")
+        try:
+            sim_out = out / "sim-result.json"
+            cam_args = ["--cost", params.cost, "--sigma", repr(params.sigma),
+                        "--table-wait-ms", repr(table_wait_ms)]
+            if params.cap is not None:
+                cam_args += ["--cap", str(params.cap)]
+            for i in range(0, len(present), args.per_process):
+                ids = present[i:i + args.per_process]
+                who = ["--id", str(ids[0])] if len(ids) == 1 else ["--ids", ",".join(map(str, ids))]
+                procs.start(f"camnode-{ids[0]}", _node_argv("camnode.node", *who, *connect, *common,
+                                                             *cam_args))
+            procs.start("coordinator", _node_argv(
+                "coordinator.node", *connect, *common, "--cost", params.cost,
+                "--first-level", params.first_level, "--rate", repr(args.rate),
+                "--deadline-ms", repr(deadline_ms)))
+            sim_argv = ["--markers", str(params.markers), "--frames", str(params.frames),
+                        "--rate", repr(args.rate), "--seed", str(params.seed), "--pace", args.pace,
+                        "--rays", str(params.rays), "--cost", params.cost,
+                        "--first-level", params.first_level, "--sigma", repr(params.sigma),
+                        "--dropout", repr(params.dropout), "--spurious", repr(params.spurious),
+                        "--occluders", str(params.occluders), "--pixel-noise", repr(params.pixel_noise),
+                        "--expect", ",".join(map(str, present)), "--tree-timeout", str(args.tree_timeout),
+                        "--out", str(sim_out)]
+            if params.cap is not None:
+                sim_argv += ["--cap", str(params.cap)]
+            if args.save_trees:
+                sim_argv.append("--save-trees")
+            sim = procs.start("sim", _node_argv("sim.node", *connect, *common, *sim_argv))
+            startup_s = _await_ready(router, run, present, procs, args.startup_timeout, echo)
+            while True:  # supervise: the sim ends the run; any other death aborts it
+                try:
+                    sim.proc.wait(timeout=0.5)
+                    break
+                except subprocess.TimeoutExpired:
+                    # Nodes exit 0 on the sim's stop command; any other exit is a death.
+                    dead = [c for c in procs.dead() if c is not sim and c.proc.returncode != 0]
+                    if dead:
+                        raise InputError(  # noqa: B904 — a child's death is the cause
+                            f"{dead[0].name} died (exit {dead[0].proc.returncode}); "
+                            f"see {out / 'logs' / (dead[0].name + '.log')}")
+            if sim.proc.returncode != 0:
+                raise InputError(f"sim failed (exit {sim.proc.returncode}); see {out / 'logs' / 'sim.log'}")
+        finally:
+            procs.stop_all()
+    result = json.loads(sim_out.read_text())
+    p = params.as_dict()
+    p["cameras"] = n
+    result["params"] = p
+    result["latency"]["launch_startup_s"] = round(startup_s, 3)
+    result["latency"]["launch_total_s"] = round(time.monotonic() - t0, 3)
+    result["latency"]["cpu_s"] = _cpu_by_role(result["processes"]["cpu_s"])
+    result["latency"]["camnode_rss_mb"] = _camnode_rss(result["processes"]["rss_mb"])
+    if absent:
+        result["drops"]["absent_cameras"] = sorted(absent)
+    (out / "results.json").write_text(json.dumps(result) + "\n")
+    _write_csvs(out, result)
+    return result
+
+
+class _External:
+    """An external router endpoint in the shape of :class:`EmbeddedRouter` (no session of its own)."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.endpoint = check_endpoint(endpoint)
+        self.session = None
+
+    def __enter__(self) -> _External:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeout: float,
+                 echo: bool) -> float:
+    """Block until every node's ready token is up (liveliness) or a child dies; return seconds."""
+    t0 = time.monotonic()
+    if router.session is None:
+        return 0.0  # external router: the sim does the waiting
+    presence = Presence(router.session, wire.ready_wildcard(run))
+    want = {wire.ready_key(run, "camnode", j) for j in cams} | {wire.ready_key(run, "coordinator", 0)}
+    try:
+        while True:
+            missing = presence.wait_for(want, 1.0)
+            if not missing:
+                break
+            if procs.dead():
+                d = procs.dead()[0]
+                raise InputError(f"{d.name} exited (code {d.proc.returncode}) during start-up; "
+                                 f"see its log in {procs.log_dir}")
+            if time.monotonic() - t0 > timeout:
+                raise InputError(f"{len(missing)} node(s) not ready after {timeout:.0f} s")
+    finally:
+        presence.undeclare()
+    elapsed = time.monotonic() - t0
+    if echo:
+        print(f"camsel launch: {len(cams)} camera nodes + coordinator ready in {elapsed:.1f} s",
+              file=sys.stderr)
+    return elapsed
+
+
+def _cpu_by_role(cpu: dict[str, float]) -> dict[str, float]:
+    roles: dict[str, float] = {}
+    for k, v in cpu.items():
+        role = k.split("/")[0]
+        roles[role] = round(roles.get(role, 0.0) + v, 3)
+    return roles
+
+
+def _camnode_rss(rss: dict[str, float]) -> float | None:
+    vals = [v for k, v in rss.items() if k.startswith("camnode/")]
+    return round(max(vals), 1) if vals else None
+
+
+def run(args: argparse.Namespace) -> int:
+    result = launch(args, echo=not args.json)
+    if args.json:
+        print(json.dumps({**{k: result[k] for k in SIMULATE_KEYS if k in result},
+                          "latency": {k: v for k, v in result["latency"].items()},
+                          "drops": result["drops"]}))
+        return 0
+    print(format_levels_table(result).replace("camsel simulate:", "camsel launch:", 1))
+    lat = result["latency"]
+    print()
+    print(f"latency ({lat['pace']}, {lat['rate_hz']:g} Hz requested, sustained "
+          f"{lat['sustained_rate_hz']} Hz, clock {lat['clock']}):")
+    print(profiling.format_latency(lat, lat["frames"]))
+    d = result["drops"]
+    print(f"drops: {d['total']} payloads, {d['trees_with_missing_cameras']} trees with missing "
+          f"cameras {d['missing_cameras'][:10]}, {d['row_disagreements']} row disagreements")
+    print(f"results: {args.out or 'results/launch-<run>'}")
+    return 0

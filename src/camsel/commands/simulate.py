@@ -1,0 +1,34 @@
+"""Run the whole pipeline offline (no bus) and score the association tree level by level.
+
+Per frame: render the cameras' blobs, im_overlap on every camera, cost rows over the overlap
+graph, assemble C, build the tree, and count the markers reconstructed at each level against the
+ground truth (SPEC §9). Prints a per-level table, or with --json the result object.
+
+Example:
+  camsel simulate --cameras 50 --markers 300 --cost quantity --first-level greedy --rays 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from camsel.commands._params import add_run_arguments, params_from_args
+
+HELP = "offline run: simulate frames, build trees, score reconstruction per level"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sim.simulate import format_levels_table, run_simulation
+
+    params = params_from_args(args)
+    result = run_simulation(params)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_levels_table(result))
+    return 0

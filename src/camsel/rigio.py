@@ -1,0 +1,144 @@
+"""Rig file I/O and validation (SPEC §3).
+
+The rig file is JSON in metres::
+
+    {"volume": [5.0, 5.0, 5.0], "voxel": 0.2,
+     "cameras": [{"id": 0, "K": [[f, 0, cx], [0, f, cy], [0, 0, 1]], "R_wc": [[...], [...], [...]],
+                  "T_wc": [x, y, z], "width": 1024, "height": 1024, "near": 1.0, "far": 5.0}, ...]}
+
+Camera ids are 0..N−1 in list order. Every problem is reported as one :class:`RigError` line that
+names the file, the camera and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from camsel.errors import InputError
+from camsel.geometry import Rig
+
+ORTHO_TOL = 1e-6
+_CAMERA_FIELDS = ("id", "K", "R_wc", "T_wc", "width", "height", "near", "far")
+
+
+class RigError(InputError):
+    """A rig that cannot be used; the message is one line."""
+
+
+def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise RigError(f"{where}: not a numeric array of shape {shape}") from None
+    if arr.shape != shape:
+        raise RigError(f"{where}: shape {arr.shape}, expected {shape}")
+    if not np.all(np.isfinite(arr)):
+        raise RigError(f"{where}: contains a non-finite number")
+    return arr
+
+
+def _number(value: Any, where: str, positive: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise RigError(f"{where}: expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise RigError(f"{where}: must be > 0, got {value!r}")
+    return float(value)
+
+
+def _integer(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise RigError(f"{where}: expected a positive integer, got {value!r}")
+    return int(value)
+
+
+def validate_camera_pose(K: np.ndarray, R: np.ndarray, where: str) -> None:
+    """Reject a bad K (not upper-triangular pinhole with f > 0) or a non-orthonormal, improper R."""
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise RigError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise RigError(f"{where}: K focal lengths must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+    err = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if err > ORTHO_TOL:
+        raise RigError(f"{where}: R_wc is not orthonormal (max |RᵀR − I| = {err:.3g})")
+    if np.linalg.det(R) < 0:
+        raise RigError(f"{where}: R_wc is a reflection (det = −1), not a rotation")
+
+
+def rig_from_dict(data: Any, source: str = "rig") -> Rig:
+    """Build and validate a :class:`Rig` from the parsed JSON of SPEC §3."""
+    if not isinstance(data, dict):
+        raise RigError(f"{source}: top level must be an object with volume, voxel, cameras")
+    for key in ("volume", "voxel", "cameras"):
+        if key not in data:
+            raise RigError(f"{source}: missing field '{key}'")
+    volume = _array(data["volume"], (3,), f"{source}: volume")
+    if np.any(volume <= 0):
+        raise RigError(f"{source}: volume sides must be > 0")
+    voxel = _number(data["voxel"], f"{source}: voxel")
+    cams = data["cameras"]
+    if not isinstance(cams, list) or not cams:
+        raise RigError(f"{source}: cameras must be a non-empty list")
+    K, R, T, W, H, near, far = [], [], [], [], [], [], []
+    for j, cam in enumerate(cams):
+        where = f"{source}: camera {j}"
+        if not isinstance(cam, dict):
+            raise RigError(f"{where}: must be an object")
+        missing = [f for f in _CAMERA_FIELDS if f not in cam]
+        if missing:
+            raise RigError(f"{where}: missing field '{missing[0]}'")
+        if cam["id"] != j or isinstance(cam["id"], bool):
+            raise RigError(f"{where}: id is {cam['id']!r}; ids must be 0..N-1 in list order")
+        k = _array(cam["K"], (3, 3), f"{where}: K")
+        r = _array(cam["R_wc"], (3, 3), f"{where}: R_wc")
+        validate_camera_pose(k, r, where)
+        n, f = _number(cam["near"], f"{where}: near", positive=False), _number(cam["far"], f"{where}: far")
+        if not 0 <= n < f:
+            raise RigError(f"{where}: need 0 <= near < far, got near={n}, far={f}")
+        K.append(k)
+        R.append(r)
+        T.append(_array(cam["T_wc"], (3,), f"{where}: T_wc"))
+        W.append(_integer(cam["width"], f"{where}: width"))
+        H.append(_integer(cam["height"], f"{where}: height"))
+        near.append(n)
+        far.append(f)
+    return Rig(volume=volume, voxel=voxel, K=np.array(K), R_wc=np.array(R), T_wc=np.array(T),
+               width=np.array(W, dtype=np.int64), height=np.array(H, dtype=np.int64),
+               near=np.array(near), far=np.array(far))
+
+
+def rig_to_dict(rig: Rig) -> dict:
+    """The SPEC §3 JSON object of ``rig`` (floats round-trip exactly through JSON)."""
+    return {
+        "volume": rig.volume.tolist(),
+        "voxel": float(rig.voxel),
+        "cameras": [
+            {"id": j, "K": rig.K[j].tolist(), "R_wc": rig.R_wc[j].tolist(), "T_wc": rig.T_wc[j].tolist(),
+             "width": int(rig.width[j]), "height": int(rig.height[j]),
+             "near": float(rig.near[j]), "far": float(rig.far[j])}
+            for j in range(rig.n_cameras)
+        ],
+    }
+
+
+def load_rig(path: str | Path) -> Rig:
+    """Read and validate a rig file; raises :class:`RigError` with a one-line message."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise RigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RigError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return rig_from_dict(data, str(path))
+
+
+def save_rig(rig: Rig, path: str | Path) -> None:
+    """Write ``rig`` as the SPEC §3 JSON file."""
+    Path(path).write_text(json.dumps(rig_to_dict(rig), indent=1) + "\n")

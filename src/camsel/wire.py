@@ -1,0 +1,776 @@
+"""The wire of the distributed system (SPEC §10, §11): key expressions, codec, messages, validation.
+
+Everything a process puts on or takes off Zenoh goes through this module, so the protocol lives in
+one place (documented for outside clients in ``docs/protocol.md``):
+
+* **Keys** — every key expression is built here from the prefix ``camsel`` and a run id, e.g.
+  ``camsel/<run>/row/<cam>``. Bad run ids / camera ids given to a key builder raise
+  :class:`camsel.errors.InputError` (they come from the user's command line).
+* **Codec** — msgpack; a numpy array travels as a map
+  ``{"__nd__": True, "dtype": "<f8", "shape": [..], "data": <bin>}`` (C order, little-endian, dtype
+  whitelist :data:`DTYPES`). :func:`decode` never raises anything but :class:`WireError`.
+* **Messages** — flat maps with the envelope ``v, kind, run, frame, cam, stamps`` plus the kind's
+  body; built by ``make_<kind>(...)`` and checked by :func:`validate` / :func:`decode_validated`.
+* **Stamps** — :func:`stamp` writes one clock read (monotonic or wall ns, :func:`set_clock`).
+* **Drops** — :class:`DropCounter` counts and logs rejected payloads; :func:`decode_or_drop`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from camsel.config import COSTS, FIRST_LEVELS
+from camsel.errors import InputError
+
+__all__ = [
+    "PREFIX", "SCHEMA_VERSION", "KINDS", "STAGES", "ROLES", "PACES", "COMMANDS", "DTYPES",
+    "WireError", "check_run",
+    "frame_key", "blobs_key", "table_key", "row_key", "voxels_key", "tree_key", "alive_key",
+    "ack_key", "control_key", "stats_key", "run_wildcard", "blobs_wildcard", "table_wildcard",
+    "row_wildcard", "voxels_wildcard", "ack_wildcard", "alive_wildcard", "stats_wildcard",
+    "parse_cam", "parse_role_id",
+    "encode", "decode", "set_clock", "get_clock", "now_ns", "stamp",
+    "make_frame", "make_blobs", "make_table", "make_voxels", "unpack_voxels", "make_row",
+    "make_tree", "make_ack", "make_control", "make_stats",
+    "validate", "decode_validated", "DropCounter", "decode_or_drop",
+]
+
+PREFIX = "camsel"
+SCHEMA_VERSION = 1
+
+#: Message kinds. Per-camera kinds carry a camera id ≥ 0 and have one key per camera.
+KINDS = ("frame", "blobs", "table", "voxels", "row", "tree", "ack", "control", "stats")
+PER_CAMERA_KINDS = ("blobs", "table", "voxels", "row", "ack")
+
+#: Stage names of SPEC §11, in pipeline order.
+STAGES = ("frame_pub", "frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "rows_in",
+          "tree_built", "tree_pub", "tree_rx")
+ROLES = ("camnode", "coordinator", "sim")
+PACES = ("realtime", "lockstep")
+COMMANDS = ("start", "stop")
+
+#: Array dtypes allowed on the wire, as numpy's canonical ``dtype.str`` (little-endian, or
+#: byte-order free for one-byte types, which numpy spells with "|"). Decode accepts "<u1" too.
+DTYPES = ("<f8", "<f4", "<i8", "<i4", "|u1", "|b1")
+_DTYPE_ALIASES = {"<u1": "|u1", "<b1": "|b1"}
+_ND_TAG = "__nd__"
+_MAX_NDIM = 4
+_INT64_MAX = 2**63 - 1
+#: Decoder refuses payloads above this size (a garbage length field must not allocate GBs).
+MAX_PAYLOAD = 64 * 1024 * 1024
+
+# One key chunk: no '/', no Zenoh wildcards or reserved characters ('*', '$', '?', '#').
+_CHUNK = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+_DIGITS = re.compile(r"0|[1-9][0-9]{0,8}")
+
+
+class WireError(ValueError):
+    """A payload or key that does not follow the protocol; the message is one line.
+
+    ``reason`` is a short category for drop counting: ``decode``, ``version``, ``kind``, ``run``,
+    ``field``, ``dtype``, ``shape``, ``range``, ``nonfinite``, ``key``, or ``internal`` (a
+    validator bug caught by the safety net; never expected).
+    """
+
+    def __init__(self, message: str, reason: str = "field") -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+# --------------------------------------------------------------------------------------------
+# Keys
+# --------------------------------------------------------------------------------------------
+
+def check_run(run: str) -> str:
+    """``run`` if it is a valid run id (1–64 chars of ``[A-Za-z0-9_.-]``), else InputError."""
+    if not isinstance(run, str) or not _CHUNK.fullmatch(run):
+        raise InputError(f"bad run id {run!r}: use 1-64 characters from [A-Za-z0-9_.-]")
+    return run
+
+
+def _cam_chunk(cam: int) -> str:
+    if isinstance(cam, bool) or not isinstance(cam, int | np.integer) or cam < 0:
+        raise InputError(f"bad camera id {cam!r}: need an int >= 0")
+    return str(int(cam))
+
+
+def _id_chunk(ident: int | str) -> str:
+    if isinstance(ident, int | np.integer) and not isinstance(ident, bool) and ident >= 0:
+        return str(int(ident))
+    if isinstance(ident, str) and _CHUNK.fullmatch(ident):
+        return ident
+    raise InputError(f"bad node id {ident!r}: need an int >= 0 or a name from [A-Za-z0-9_.-]")
+
+
+def _role_chunk(role: str) -> str:
+    if role not in ROLES:
+        raise InputError(f"bad role {role!r}: expected one of {', '.join(ROLES)}")
+    return role
+
+
+def _base(run: str) -> str:
+    return f"{PREFIX}/{check_run(run)}"
+
+
+def frame_key(run: str) -> str:
+    """``camsel/<run>/frame``: sim → all, the predictions of frame t."""
+    return f"{_base(run)}/frame"
+
+
+def blobs_key(run: str, cam: int) -> str:
+    """``camsel/<run>/blobs/<cam>``: sim → camnode ``cam``, its blob centroids."""
+    return f"{_base(run)}/blobs/{_cam_chunk(cam)}"
+
+
+def table_key(run: str, cam: int) -> str:
+    """``camsel/<run>/table/<cam>``: camnode ``cam`` → its neighbours, the im_overlap table."""
+    return f"{_base(run)}/table/{_cam_chunk(cam)}"
+
+
+def row_key(run: str, cam: int) -> str:
+    """``camsel/<run>/row/<cam>``: camnode ``cam`` → coordinator, its cost row."""
+    return f"{_base(run)}/row/{_cam_chunk(cam)}"
+
+
+def voxels_key(run: str, cam: int) -> str:
+    """``camsel/<run>/voxels/<cam>``: camnode ``cam`` → neighbours, its voxel set (static mode)."""
+    return f"{_base(run)}/voxels/{_cam_chunk(cam)}"
+
+
+def tree_key(run: str) -> str:
+    """``camsel/<run>/tree``: coordinator → all, the association tree."""
+    return f"{_base(run)}/tree"
+
+
+def alive_key(run: str, role: str, ident: int | str) -> str:
+    """``camsel/<run>/alive/<role>/<id>``: liveliness token key of one process."""
+    return f"{_base(run)}/alive/{_role_chunk(role)}/{_id_chunk(ident)}"
+
+
+def ready_key(run: str, role: str, ident: int | str) -> str:
+    """``camsel/<run>/ready/<role>/<id>``: liveliness token of a node that finished its start-up
+    (subscribed, neighbour graph known, static row ready): frames sent now are not lost on it."""
+    return f"{_base(run)}/ready/{_role_chunk(role)}/{_id_chunk(ident)}"
+
+
+def ack_key(run: str, cam: int) -> str:
+    """``camsel/<run>/ack/<cam>``: camnode ``cam`` → sim, tree received (carries its stamps)."""
+    return f"{_base(run)}/ack/{_cam_chunk(cam)}"
+
+
+def control_key(run: str) -> str:
+    """``camsel/<run>/control``: start/stop commands (any → all)."""
+    return f"{_base(run)}/control"
+
+
+def stats_key(run: str, role: str, ident: int | str) -> str:
+    """``camsel/<run>/stats/<role>/<id>``: end-of-run counters of one process."""
+    return f"{_base(run)}/stats/{_role_chunk(role)}/{_id_chunk(ident)}"
+
+
+def run_wildcard(run: str) -> str:
+    """``camsel/<run>/**``: every key of the run."""
+    return f"{_base(run)}/**"
+
+
+def blobs_wildcard(run: str) -> str:
+    """``camsel/<run>/blobs/*``."""
+    return f"{_base(run)}/blobs/*"
+
+
+def table_wildcard(run: str) -> str:
+    """``camsel/<run>/table/*``."""
+    return f"{_base(run)}/table/*"
+
+
+def row_wildcard(run: str) -> str:
+    """``camsel/<run>/row/*``."""
+    return f"{_base(run)}/row/*"
+
+
+def voxels_wildcard(run: str) -> str:
+    """``camsel/<run>/voxels/*``."""
+    return f"{_base(run)}/voxels/*"
+
+
+def ack_wildcard(run: str) -> str:
+    """``camsel/<run>/ack/*``."""
+    return f"{_base(run)}/ack/*"
+
+
+def alive_wildcard(run: str, role: str | None = None) -> str:
+    """``camsel/<run>/alive/**`` or, with a role, ``camsel/<run>/alive/<role>/*``."""
+    if role is None:
+        return f"{_base(run)}/alive/**"
+    return f"{_base(run)}/alive/{_role_chunk(role)}/*"
+
+
+def ready_wildcard(run: str, role: str | None = None) -> str:
+    """``camsel/<run>/ready/**`` or, with a role, ``camsel/<run>/ready/<role>/*``."""
+    if role is None:
+        return f"{_base(run)}/ready/**"
+    return f"{_base(run)}/ready/{_role_chunk(role)}/*"
+
+
+def stats_wildcard(run: str) -> str:
+    """``camsel/<run>/stats/**``."""
+    return f"{_base(run)}/stats/**"
+
+
+def parse_cam(key: Any) -> int:
+    """Camera id from a received per-camera key ``camsel/<run>/<kind>/<cam>``.
+
+    ``kind`` must be one of blobs, table, voxels, row, ack and ``cam`` a plain decimal (no sign, no
+    leading zero). Accepts ``str`` or a ``zenoh.KeyExpr`` (anything whose ``str()`` is the key).
+    Raises WireError (reason ``key``) otherwise.
+    """
+    parts = str(key).split("/")
+    if (len(parts) != 4 or parts[0] != PREFIX or not _CHUNK.fullmatch(parts[1])
+            or parts[2] not in PER_CAMERA_KINDS or not _DIGITS.fullmatch(parts[3])):
+        raise WireError(f"not a per-camera key: {str(key)[:120]!r}", "key")
+    return int(parts[3])
+
+
+def parse_role_id(key: Any) -> tuple[str, str]:
+    """``(role, id)`` from an alive, ready or stats key ``camsel/<run>/(alive|ready|stats)/<role>/<id>``.
+
+    The id is returned as the string chunk (``"3"`` for camnode 3). Raises WireError otherwise.
+    """
+    parts = str(key).split("/")
+    if (len(parts) != 5 or parts[0] != PREFIX or not _CHUNK.fullmatch(parts[1])
+            or parts[2] not in ("alive", "ready", "stats") or parts[3] not in ROLES
+            or not _CHUNK.fullmatch(parts[4])):
+        raise WireError(f"not an alive/stats key: {str(key)[:120]!r}", "key")
+    return parts[3], parts[4]
+
+
+# --------------------------------------------------------------------------------------------
+# Codec
+# --------------------------------------------------------------------------------------------
+
+def _default(obj: Any) -> Any:
+    """msgpack hook for the types msgpack does not know: numpy arrays and numpy scalars."""
+    if isinstance(obj, np.ndarray):
+        dt = obj.dtype.newbyteorder("<") if obj.dtype.byteorder == ">" else obj.dtype
+        if dt.str not in DTYPES:
+            raise WireError(f"dtype {obj.dtype.str} not allowed on the wire", "dtype")
+        if obj.ndim > _MAX_NDIM:
+            raise WireError(f"array with {obj.ndim} dimensions not allowed on the wire", "shape")
+        arr = np.asarray(obj, dtype=dt, order="C")  # not ascontiguousarray: it makes 0-d 1-d
+        return {_ND_TAG: True, "dtype": dt.str, "shape": list(arr.shape), "data": arr.tobytes()}
+    if isinstance(obj, np.generic):
+        return obj.item()  # numpy scalar → Python scalar (msgpack int/float/bool)
+    raise WireError(f"cannot encode {type(obj).__name__}", "field")
+
+
+def encode(msg: Mapping[str, Any]) -> bytes:
+    """msgpack bytes of ``msg``; numpy arrays become ``__nd__`` maps, numpy scalars plain scalars.
+
+    Raises WireError for a dtype outside :data:`DTYPES` or a type msgpack cannot carry.
+    """
+    try:
+        return msgpack.packb(msg, default=_default, use_bin_type=True)
+    except WireError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise WireError(f"cannot encode message: {exc}", "field") from None
+
+
+def _array_hook(obj: dict) -> Any:
+    """msgpack object hook: turn ``__nd__`` maps back into (writable, owned) numpy arrays."""
+    if _ND_TAG not in obj:
+        return obj
+    if set(obj) != {_ND_TAG, "dtype", "shape", "data"} or obj[_ND_TAG] is not True:
+        raise WireError("malformed array map", "decode")
+    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if isinstance(dtype, str):
+        dtype = _DTYPE_ALIASES.get(dtype, dtype)
+    if not isinstance(dtype, str) or dtype not in DTYPES:
+        raise WireError(f"array dtype {str(dtype)[:16]!r} not allowed", "dtype")
+    if (not isinstance(shape, list) or len(shape) > _MAX_NDIM
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_PAYLOAD
+                       for s in shape)):
+        raise WireError("malformed array shape", "decode")
+    if not isinstance(data, bytes):
+        raise WireError("array data is not binary", "decode")
+    dt = np.dtype(dtype)
+    if math.prod(shape) * dt.itemsize != len(data):
+        raise WireError(f"array data has {len(data)} bytes, shape {shape} of {dtype} needs "
+                        f"{math.prod(shape) * dt.itemsize}", "decode")
+    # copy: writable and owning its memory, not a view on the payload
+    arr = np.frombuffer(data, dtype=dt).reshape(tuple(shape)).copy()
+    if dtype == "|b1" and arr.size and arr.view(np.uint8).max() > 1:
+        raise WireError("bool array holds bytes other than 0/1", "decode")
+    return arr
+
+
+def decode(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """The message map of ``payload``; arrays come back as numpy arrays.
+
+    ``payload`` may also be a ``zenoh.ZBytes`` (``sample.payload``: it has ``len`` and ``bytes``).
+
+    Never raises anything but WireError (reason ``decode``, ``dtype``): not msgpack, trailing
+    bytes, a top level that is not a map with str keys, a bad array map, too large.
+    """
+    try:
+        if len(payload) > MAX_PAYLOAD:
+            raise WireError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}", "decode")
+        msg = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True,
+                              object_hook=_array_hook, use_list=True)
+    except WireError:
+        raise
+    except Exception as exc:  # noqa: BLE001 — garbage must never escape as anything else
+        raise WireError(f"not a msgpack payload: {type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0][:100] if str(exc) else ''}", "decode") from None
+    if not isinstance(msg, dict):
+        raise WireError(f"top level is {type(msg).__name__}, not a map", "decode")
+    return msg
+
+
+# --------------------------------------------------------------------------------------------
+# Stamps
+# --------------------------------------------------------------------------------------------
+
+_CLOCKS: dict[str, Callable[[], int]] = {"monotonic": time.monotonic_ns, "wall": time.time_ns}
+_clock_name = "monotonic"
+_clock: Callable[[], int] = time.monotonic_ns
+
+
+def set_clock(name: str) -> None:
+    """Choose the stamp clock for this process: ``"monotonic"`` (one host) or ``"wall"`` (hosts)."""
+    global _clock, _clock_name
+    if name not in _CLOCKS:
+        raise InputError(f"bad clock {name!r}: expected monotonic or wall")
+    _clock_name, _clock = name, _CLOCKS[name]
+
+
+def get_clock() -> str:
+    """The current stamp clock name."""
+    return _clock_name
+
+
+def now_ns() -> int:
+    """One read of the current stamp clock, in ns."""
+    return _clock()
+
+
+def stamp(msg: dict[str, Any], stage: str) -> int:
+    """Write ``msg["stamps"][stage]`` with one clock read and return it (ns)."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}")
+    t = _clock()
+    msg.setdefault("stamps", {})[stage] = t
+    return t
+
+
+# --------------------------------------------------------------------------------------------
+# Builders
+# --------------------------------------------------------------------------------------------
+
+def _envelope(kind: str, run: str, frame: int, cam: int,
+              stamps: Mapping[str, int] | None) -> dict[str, Any]:
+    return {"v": SCHEMA_VERSION, "kind": kind, "run": check_run(run), "frame": int(frame),
+            "cam": int(cam), "stamps": dict(stamps) if stamps else {}}
+
+
+def make_frame(run: str, frame: int, predictions: np.ndarray, due_ns: int,
+               pace: str = "lockstep", stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Frame message (sim → all): predictions (M,3) m, ``due_ns`` when the frame was due."""
+    pred = np.ascontiguousarray(predictions, dtype="<f8")
+    msg = _envelope("frame", run, frame, -1, stamps)
+    msg.update(predictions=pred, n_markers=int(pred.shape[0]), due_ns=int(due_ns), pace=pace)
+    return msg
+
+
+def make_blobs(run: str, frame: int, cam: int, centroids: np.ndarray,
+               stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Blobs message (sim → camnode ``cam``): centroids (B,2) px, in the (shuffled) sent order."""
+    msg = _envelope("blobs", run, frame, cam, stamps)
+    msg["centroids"] = np.ascontiguousarray(centroids, dtype="<f8").reshape(-1, 2)
+    return msg
+
+
+def make_table(run: str, frame: int, cam: int, ids: np.ndarray, p: np.ndarray, n_certain: int,
+               n_probable: int, stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Table message (camnode → neighbours): identified marker ids (ascending) and their p."""
+    msg = _envelope("table", run, frame, cam, stamps)
+    msg.update(ids=np.ascontiguousarray(ids, dtype="<i8"), p=np.ascontiguousarray(p, dtype="<f8"),
+               n_certain=int(n_certain), n_probable=int(n_probable))
+    return msg
+
+
+def make_voxels(run: str, cam: int, voxels: np.ndarray,
+                stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Voxels message (static mode, frame −1): V_j (V,) bool packed to |u1 bits, MSB first."""
+    vox = np.asarray(voxels, dtype=bool).reshape(-1)
+    msg = _envelope("voxels", run, -1, cam, stamps)
+    msg.update(voxels=np.packbits(vox, bitorder="big"), n_voxels=int(vox.size))
+    return msg
+
+
+def unpack_voxels(msg: Mapping[str, Any]) -> np.ndarray:
+    """The (n_voxels,) bool voxel set of a validated voxels message."""
+    return np.unpackbits(msg["voxels"], count=msg["n_voxels"], bitorder="big").astype(bool)
+
+
+def make_row(run: str, frame: int, cam: int, row: np.ndarray, cost: str,
+             stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Row message (camnode → coordinator): cost row (N,) of camera ``cam``; frame −1 if static."""
+    msg = _envelope("row", run, frame, cam, stamps)
+    msg.update(row=np.ascontiguousarray(row, dtype="<f8"), cost=cost)
+    return msg
+
+
+def make_tree(run: str, frame: int, tree: Mapping[str, Any], missing: Sequence[int] = (),
+              disagreements: int = 0, stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Tree message (coordinator → all): the SPEC §8 tree, cameras missing at the deadline."""
+    msg = _envelope("tree", run, frame, -1, stamps)
+    msg.update(tree=dict(tree), missing=sorted(int(c) for c in missing),
+               disagreements=int(disagreements))
+    return msg
+
+
+def make_ack(run: str, frame: int, cam: int,
+             stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Ack message (camnode → sim): tree of ``frame`` received; the body is the stamps only."""
+    return _envelope("ack", run, frame, cam, stamps)
+
+
+def make_control(run: str, cmd: str, args: Mapping[str, Any] | None = None,
+                 frame: int = -1) -> dict[str, Any]:
+    """Control message: ``cmd`` start/stop with free-form ``args`` (str keys)."""
+    msg = _envelope("control", run, frame, -1, None)
+    msg.update(cmd=cmd, args=dict(args) if args else {})
+    return msg
+
+
+def make_stats(run: str, counters: Mapping[str, int], cpu_s: float, cam: int = -1,
+               stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Stats message (end of run): counters str → int, process CPU s; cam −1 unless camnode."""
+    msg = _envelope("stats", run, -1, cam, stamps)
+    msg.update(counters={str(k): int(v) for k, v in counters.items()}, cpu_s=float(cpu_s))
+    return msg
+
+
+def make_report(run: str, role: str, ident: int | str, counters: Mapping[str, int], cpu_s: float,
+                rss_mb: float, stages: Sequence[str], frames: np.ndarray,
+                table: np.ndarray) -> dict[str, Any]:
+    """End-of-run report (a stats message): counters, CPU s, peak RSS MiB, and the per-frame stamps.
+
+    ``frames`` (F,) <i8 ascending frame ids; ``table`` (F, S) <i8 stamps (ns, 0 = not reached) of
+    ``stages`` (S names) at each frame. ``role``/``ident`` say which process it is.
+    """
+    cam = int(ident) if role == "camnode" else -1
+    msg = make_stats(run, counters, cpu_s, cam=cam)
+    frames = np.ascontiguousarray(frames, dtype="<i8").reshape(-1)
+    msg.update(role=_role_chunk(role), ident=str(ident), rss_mb=float(rss_mb),
+               stages=[str(x) for x in stages], frames=frames,
+               table=np.ascontiguousarray(table, dtype="<i8").reshape(frames.size, len(stages)))
+    return msg
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _int(msg: Mapping[str, Any], name: str, lo: int, hi: int = _INT64_MAX) -> int:
+    x = msg.get(name)
+    if not _is_int(x):
+        raise WireError(f"field {name!r} is {type(x).__name__}, expected int", "field")
+    if not lo <= x <= hi:
+        raise WireError(f"field {name!r} = {x} outside [{lo}, {hi}]", "range")
+    return x
+
+
+def _number(msg: Mapping[str, Any], name: str, lo: float) -> float:
+    x = msg.get(name)
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        raise WireError(f"field {name!r} is {type(x).__name__}, expected float", "field")
+    if not math.isfinite(x):
+        raise WireError(f"field {name!r} is not finite", "nonfinite")
+    if x < lo:
+        raise WireError(f"field {name!r} = {x} below {lo}", "range")
+    return float(x)
+
+
+def _choice(msg: Mapping[str, Any], name: str, allowed: Sequence[str]) -> str:
+    x = msg.get(name)
+    if not isinstance(x, str) or x not in allowed:
+        raise WireError(f"field {name!r} = {str(x)[:32]!r}, expected one of "
+                        f"{', '.join(allowed)}", "field")
+    return x
+
+
+def _array(msg: Mapping[str, Any], name: str, dtype: str,
+           shape: tuple[int | None, ...]) -> np.ndarray:
+    """Field ``name`` as an array of exactly ``dtype`` and ``shape`` (None = any length)."""
+    a = msg.get(name)
+    if not isinstance(a, np.ndarray):
+        raise WireError(f"field {name!r} is {type(a).__name__}, expected array", "field")
+    if a.dtype.str != dtype:
+        raise WireError(f"field {name!r} has dtype {a.dtype.str}, expected {dtype}", "dtype")
+    if a.ndim != len(shape) or any(s is not None and s != t for s, t in zip(shape, a.shape,
+                                                                            strict=True)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise WireError(f"field {name!r} has shape {tuple(a.shape)}, expected {want}", "shape")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise WireError(f"field {name!r} has NaN or inf", "nonfinite")
+    return a
+
+
+def _limit(name: str, x: int | None) -> int | None:
+    if x is not None and (not _is_int(x) or x < 0):
+        raise ValueError(f"limit {name} must be an int >= 0 or None, got {x!r}")
+    return x
+
+
+def _check_tree(tree: Any, n: int | None) -> int:
+    """Structural check of a SPEC §8 tree; returns its n_cameras."""
+    if not isinstance(tree, dict):
+        raise WireError(f"field 'tree' is {type(tree).__name__}, expected map", "field")
+    nc = _int(tree, "n_cameras", 1)
+    if n is not None and nc != n:
+        raise WireError(f"tree has n_cameras {nc}, expected {n}", "range")
+    _choice(tree, "first_level", FIRST_LEVELS)
+    _choice(tree, "cost", COSTS)
+    levels = tree.get("levels")
+    if not isinstance(levels, list) or not levels:
+        raise WireError("tree 'levels' is not a non-empty list", "field")
+    everyone = list(range(nc))
+    prev: list[list[int]] | None = None  # cameras of each group of the previous level
+    for li, level in enumerate(levels):
+        if not isinstance(level, list) or not level:
+            raise WireError(f"tree level {li} is not a non-empty list", "field")
+        cams_of: list[list[int]] = []
+        for gi, g in enumerate(level):
+            where = f"tree level {li} group {gi}"
+            if not isinstance(g, dict):
+                raise WireError(f"{where} is not a map", "field")
+            ch, cams, score = g.get("children"), g.get("cameras"), g.get("score")
+            if (not isinstance(ch, list) or not ch or not all(map(_is_int, ch))
+                    or not isinstance(cams, list) or not all(map(_is_int, cams))):
+                raise WireError(f"{where}: children/cameras are not int lists", "field")
+            if isinstance(score, bool) or not isinstance(score, int | float):
+                raise WireError(f"{where}: score is not a number", "field")
+            if not math.isfinite(score) or score < 0:
+                raise WireError(f"{where}: score {score} is not finite and >= 0", "range")
+            if prev is None:
+                expect = ch  # level 0: children are camera ids
+            else:
+                if not all(0 <= c < len(prev) for c in ch):
+                    raise WireError(f"{where}: child index outside level {li - 1}", "range")
+                expect = [cam for c in ch for cam in prev[c]]
+            if cams != expect:
+                raise WireError(f"{where}: cameras do not match its children", "field")
+            cams_of.append(cams)
+        if sorted(c for cams in cams_of for c in cams) != everyone:
+            raise WireError(f"tree level {li} does not partition cameras 0..{nc - 1}", "range")
+        prev = cams_of
+    if len(levels[-1]) != 1:
+        raise WireError("tree's last level has more than one group", "field")
+    return nc
+
+
+def validate(msg: Any, kind: str, n_cameras: int | None = None, n_markers: int | None = None,
+             n_voxels: int | None = None, *, run: str | None = None,
+             cam: int | None = None) -> dict[str, Any]:
+    """Check a decoded message of ``kind``, return it unchanged; else WireError (one line).
+
+    Checks the envelope (schema version, kind, run id — equal to ``run`` if given —, frame id,
+    camera id — equal to ``cam`` if given, e.g. from :func:`parse_cam`, and in 0..n_cameras−1 —,
+    stamps: known stage → int ns ≥ 0) and the kind's body: dtypes, shapes, ids in range (markers in
+    0..n_markers−1), finite numbers, value bounds. Limits left None are not checked. Unknown extra
+    fields are allowed and ignored (additive changes need no new schema version).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown message kind {kind!r}")
+    n_cameras = _limit("n_cameras", n_cameras)
+    n_markers = _limit("n_markers", n_markers)
+    n_voxels = _limit("n_voxels", n_voxels)
+    if not isinstance(msg, dict):
+        raise WireError(f"message is {type(msg).__name__}, not a map", "decode")
+    try:
+        return _validate(msg, kind, n_cameras, n_markers, n_voxels, run, cam)
+    except WireError:
+        raise
+    except Exception as exc:  # noqa: BLE001 — defence in depth: a payload must never crash a node
+        raise WireError(f"unexpected {type(exc).__name__} while validating {kind}", "internal"
+                        ) from None
+
+
+def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: int | None,
+              n_voxels: int | None, run: str | None, cam: int | None) -> dict[str, Any]:
+    v = msg.get("v")
+    # Type checks before comparisons: a decoded field may be an array, whose == is elementwise.
+    if not _is_int(v) or v != SCHEMA_VERSION:
+        raise WireError(f"schema version {str(v)[:16]!r}, expected {SCHEMA_VERSION}", "version")
+    k = msg.get("kind")
+    if not isinstance(k, str) or k != kind:
+        raise WireError(f"kind {str(k)[:16]!r}, expected {kind!r}", "kind")
+    r = msg.get("run")
+    if not isinstance(r, str) or not _CHUNK.fullmatch(r) or (run is not None and r != run):
+        raise WireError(f"run {str(r)[:70]!r}, expected {run or 'a run id'!r}", "run")
+
+    frame_lo = 0 if kind in ("frame", "blobs", "table") else -1
+    frame = _int(msg, "frame", frame_lo)
+    if kind == "voxels" and frame != -1:
+        raise WireError(f"voxels message has frame {frame}, expected -1", "range")
+    cam_hi = _INT64_MAX if n_cameras is None else n_cameras - 1
+    if kind in PER_CAMERA_KINDS:
+        c = _int(msg, "cam", 0, cam_hi)
+    elif kind == "stats":
+        c = _int(msg, "cam", -1, cam_hi)
+    else:
+        c = _int(msg, "cam", -1, -1)
+    if cam is not None and c != cam:
+        raise WireError(f"payload camera {c} does not match key camera {cam}", "range")
+
+    stamps = msg.get("stamps")
+    if not isinstance(stamps, dict):
+        raise WireError(f"field 'stamps' is {type(stamps).__name__}, expected map", "field")
+    for s, t in stamps.items():
+        if s not in STAGES:
+            raise WireError(f"unknown stamp stage {str(s)[:24]!r}", "field")
+        if not _is_int(t) or not 0 <= t <= _INT64_MAX:
+            raise WireError(f"stamp {s!r} is not an int ns >= 0", "field")
+
+    if kind == "frame":
+        pred = _array(msg, "predictions", "<f8", (n_markers, 3))
+        _int(msg, "n_markers", pred.shape[0], pred.shape[0])
+        _int(msg, "due_ns", 0)
+        _choice(msg, "pace", PACES)
+    elif kind == "blobs":
+        _array(msg, "centroids", "<f8", (None, 2))
+    elif kind == "table":
+        ids = _array(msg, "ids", "<i8", (None,))
+        _array(msg, "p", "<f8", (ids.shape[0],))
+        p = msg["p"]
+        if ids.size and (ids[0] < 0 or (n_markers is not None and ids[-1] >= n_markers)):
+            raise WireError(f"table marker id outside 0..{'M' if n_markers is None else n_markers}"
+                            "-1", "range")
+        if ids.size > 1 and not (np.diff(ids) > 0).all():
+            raise WireError("table ids are not strictly ascending", "field")
+        if p.size and not ((p > 0) & (p <= 1)).all():
+            raise WireError("table p outside (0, 1]", "range")
+        hi = _INT64_MAX if n_markers is None else n_markers
+        nc = _int(msg, "n_certain", 0, hi)
+        npb = _int(msg, "n_probable", 0, hi)
+        if n_markers is not None and ids.size + nc + npb > n_markers:
+            raise WireError(f"table accounts for {ids.size + nc + npb} markers of {n_markers}",
+                            "range")
+    elif kind == "voxels":
+        nv = _int(msg, "n_voxels", 0)
+        if n_voxels is not None and nv != n_voxels:
+            raise WireError(f"n_voxels {nv}, expected {n_voxels}", "range")
+        bits = _array(msg, "voxels", "|u1", (-(-nv // 8),))
+        if nv % 8 and bits[-1] & ((1 << (8 - nv % 8)) - 1):
+            raise WireError("voxels padding bits are not zero", "field")
+    elif kind == "row":
+        row = _array(msg, "row", "<f8", (n_cameras,))
+        if c >= row.shape[0]:
+            raise WireError(f"row of camera {c} has only {row.shape[0]} entries", "shape")
+        if (row < 0).any():
+            raise WireError("row has negative costs", "range")
+        if row[c] != 0:
+            raise WireError(f"row diagonal entry {c} is not zero", "range")
+        _choice(msg, "cost", COSTS)
+    elif kind == "tree":
+        nc = _check_tree(msg.get("tree"), n_cameras)
+        missing = msg.get("missing")
+        if (not isinstance(missing, list) or not all(map(_is_int, missing))
+                or any(b <= a for a, b in zip(missing, missing[1:], strict=False))
+                or (missing and not (0 <= missing[0] and missing[-1] < nc))):
+            raise WireError(f"field 'missing' is not an ascending list of ids in 0..{nc - 1}",
+                            "field")
+        _int(msg, "disagreements", 0)
+    elif kind == "control":
+        _choice(msg, "cmd", COMMANDS)
+        args = msg.get("args")
+        if not isinstance(args, dict):
+            raise WireError(f"field 'args' is {type(args).__name__}, expected map", "field")
+    elif kind == "stats":
+        counters = msg.get("counters")
+        if not isinstance(counters, dict) or not all(
+                isinstance(k, str) and _is_int(x) for k, x in counters.items()):
+            raise WireError("field 'counters' is not a map str -> int", "field")
+        _number(msg, "cpu_s", 0.0)
+        if "role" in msg:  # an end-of-run report (make_report)
+            _choice(msg, "role", ROLES)
+            if not isinstance(msg.get("ident"), str) or not _CHUNK.fullmatch(msg["ident"]):
+                raise WireError("report field 'ident' is not an id string", "field")
+            _number(msg, "rss_mb", 0.0)
+            stages = msg.get("stages")
+            if not isinstance(stages, list) or not all(isinstance(x, str) for x in stages):
+                raise WireError("report field 'stages' is not a list of str", "field")
+            frames = _array(msg, "frames", "<i8", (None,))
+            _array(msg, "table", "<i8", (frames.shape[0], len(stages)))
+    return msg
+
+
+def decode_validated(payload: bytes | bytearray | memoryview, kind: str,
+                     **limits: Any) -> dict[str, Any]:
+    """``validate(decode(payload), kind, **limits)``: the one call a subscriber needs."""
+    return validate(decode(payload), kind, **limits)
+
+
+# --------------------------------------------------------------------------------------------
+# Drops
+# --------------------------------------------------------------------------------------------
+
+class DropCounter:
+    """Counts dropped payloads by reason; logs the first ``log_first`` of each reason (WARNING)."""
+
+    def __init__(self, name: str = "camsel.wire", log_first: int = 3,
+                 logger: logging.Logger | None = None) -> None:
+        self.name = name
+        self.log_first = log_first
+        self.logger = logger or logging.getLogger(name)
+        self._counts: dict[str, int] = {}
+
+    def drop(self, reason: str, detail: str = "") -> None:
+        """Count one drop under ``reason``; log it if it is among the first few of that reason."""
+        n = self._counts.get(reason, 0) + 1
+        self._counts[reason] = n
+        if n <= self.log_first:
+            more = " (further drops of this reason are only counted)" if n == self.log_first else ""
+            self.logger.warning("%s: dropped payload [%s] %s%s", self.name, reason, detail, more)
+
+    def count(self, reason: str) -> int:
+        """Drops counted under ``reason``."""
+        return self._counts.get(reason, 0)
+
+    @property
+    def total(self) -> int:
+        """All drops."""
+        return sum(self._counts.values())
+
+    def as_dict(self) -> dict[str, int]:
+        """Reason → count (a copy, sorted by reason)."""
+        return dict(sorted(self._counts.items()))
+
+
+def decode_or_drop(payload: bytes | bytearray | memoryview, kind: str, drops: DropCounter,
+                   key: Any = None, **limits: Any) -> dict[str, Any] | None:
+    """Decode and validate, or count the drop under ``"<kind>/<reason>"`` and return None.
+
+    With a per-camera ``key`` given, its camera id must parse and match the payload's ``cam``.
+    """
+    try:
+        if key is not None and kind in PER_CAMERA_KINDS:
+            limits["cam"] = parse_cam(key)
+        return decode_validated(payload, kind, **limits)
+    except WireError as exc:
+        drops.drop(f"{kind}/{exc.reason}", f"{str(key)[:80] if key is not None else ''}: {exc}")
+        return None

@@ -1,0 +1,165 @@
+"""Zenoh configuration for camsel processes (SPEC §10): explicit endpoints, no scouting, ever.
+
+Every config built or loaded here has multicast and gossip scouting off, so a process only talks
+to the endpoints it was given. Default deployment: an :class:`EmbeddedRouter` (a zenoh session in
+router mode inside one process) on ``tcp/127.0.0.1:<port>`` and every other process a client of it;
+across hosts the same clients connect to a ``zenohd`` (``deploy/zenohd-multihost.json5``).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import re
+import socket
+from pathlib import Path
+from types import TracebackType
+
+import zenoh
+
+from camsel.errors import InputError
+
+__all__ = ["DEFAULT_ENDPOINT", "check_endpoint", "free_port", "router_config", "client_config",
+           "load_config", "EmbeddedRouter"]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+_ENDPOINT = re.compile(r"tcp/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(?P<port>[0-9]{1,5})")
+_HOSTNAME = re.compile(r"(?!-)[A-Za-z0-9\-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9\-]{1,63}(?<!-))*")
+
+
+def check_endpoint(s: str) -> str:
+    """Return ``s`` if it is ``tcp/HOST:PORT`` (IPv4, ``[IPv6]`` or host name; port 1–65535).
+
+    Raises InputError with a one-line message otherwise. Zenoh endpoint metadata (``#...``) and
+    other protocols are refused on purpose: camsel only deploys over plain TCP.
+    """
+    m = _ENDPOINT.fullmatch(s) if isinstance(s, str) else None
+    if m is None:
+        raise InputError(f"bad endpoint {str(s)[:80]!r}: expected tcp/HOST:PORT, "
+                         f"e.g. {DEFAULT_ENDPOINT}")
+    host, port = m["host"], int(m["port"])
+    if not 1 <= port <= 65535:
+        raise InputError(f"bad endpoint {s!r}: port {port} outside 1..65535")
+    try:
+        if host.startswith("["):
+            ipaddress.IPv6Address(host[1:-1])
+        elif host.replace(".", "").isdigit():
+            ipaddress.IPv4Address(host)
+        elif not _HOSTNAME.fullmatch(host):
+            raise ValueError(host)
+    except ValueError:
+        raise InputError(f"bad endpoint {s!r}: {host!r} is not an IP address or host name"
+                         ) from None
+    return s
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free right now on ``host`` (bind to port 0 and release it; racy by nature)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def _no_scouting(conf: zenoh.Config) -> zenoh.Config:
+    # SPEC §10: multicast scouting is always off; gossip off too, so peers are only ever learned
+    # from explicit endpoints (no surprise connections to non-loopback addresses).
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf
+
+
+def _base(mode: str) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    return _no_scouting(conf)
+
+
+def router_config(listen: list[str]) -> zenoh.Config:
+    """Router-mode config listening on the given ``tcp/HOST:PORT`` endpoints, connecting nowhere."""
+    if not listen:
+        raise InputError("a router needs at least one listen endpoint")
+    conf = _base("router")
+    conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
+    conf.insert_json5("connect/endpoints", "[]")
+    return conf
+
+
+def client_config(connect: list[str], timeout_ms: int | None = None) -> zenoh.Config:
+    """Client-mode config connecting to the given endpoints; listens nowhere.
+
+    By default ``zenoh.open`` fails at once if no endpoint answers; ``timeout_ms`` makes it retry
+    that long first (for a process started before its router).
+    """
+    if not connect:
+        raise InputError("a client needs at least one connect endpoint")
+    conf = _base("client")
+    conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
+    conf.insert_json5("listen/endpoints", "[]")
+    if timeout_ms is not None:
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(timeout_ms)))
+    return conf
+
+
+def load_config(path: str | Path) -> zenoh.Config:
+    """Config from a json5 file, with multicast and gossip scouting forced off (SPEC §10).
+
+    Raises InputError (one line) if the file is missing or not a valid zenoh config.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"zenoh config {str(p)!r} not found")
+    try:
+        conf = zenoh.Config.from_file(str(p))
+    except Exception as exc:  # noqa: BLE001 — zenoh raises ZError for every parse problem
+        first = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
+        raise InputError(f"bad zenoh config {str(p)!r}: {first}") from None
+    return _no_scouting(conf)
+
+
+class EmbeddedRouter:
+    """A zenoh router session inside this process, for one-host runs and tests.
+
+    ``with EmbeddedRouter() as r:`` listens on ``tcp/<host>:<port>`` (a free port unless given);
+    ``r.endpoint`` is what clients pass to :func:`client_config`; the session closes on exit.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int | None = None, attempts: int = 5) -> None:
+        self.host = host
+        self.port = port
+        self.attempts = attempts if port is None else 1
+        self.session: zenoh.Session | None = None
+
+    @property
+    def endpoint(self) -> str:
+        """``tcp/<host>:<port>`` of the listening router (valid once entered)."""
+        if self.port is None:
+            raise RuntimeError("EmbeddedRouter not started")
+        return f"tcp/{self.host}:{self.port}"
+
+    def __enter__(self) -> EmbeddedRouter:
+        last: Exception | None = None
+        fixed = self.port
+        for _ in range(self.attempts):
+            # free_port() can race with another process grabbing the port: retry a few times.
+            self.port = fixed if fixed is not None else free_port(self.host)
+            try:
+                self.session = zenoh.open(router_config([self.endpoint]))
+                return self
+            except zenoh.ZError as exc:
+                last = exc
+        self.port = fixed
+        first = str(last).splitlines()[0][:160] if last else "unknown error"
+        raise InputError(f"cannot start embedded zenoh router on {self.host}: {first}")
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the router session (idempotent)."""
+        if self.session is not None:
+            try:
+                self.session.close()
+            finally:
+                self.session = None

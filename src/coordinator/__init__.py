@@ -1,0 +1,1 @@
+"""The central side: cost matrix assembly, association tree algorithms, broadcast."""

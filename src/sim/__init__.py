@@ -1,0 +1,1 @@
+"""The world: rig generation, markers, rendering, evaluation, experiments, frame source."""

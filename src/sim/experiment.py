@@ -1,0 +1,418 @@
+"""The report's experiment grid (SPEC §9, its appendix): many offline runs, CSV, summary, plots.
+
+Grid ``paper``: markers {200, 300, 500} × cameras {20, 50, 100} × rays {2, 3} ×
+cost {quantity, quality, static} × first level {greedy, max}, each repeated over R seeds
+(repeat r uses seed = base seed + r). Grid ``small`` is a tiny version for tests.
+
+Efficiency: one *world* = (markers, cameras, repeat). It is built once (rig, frames, im_overlap
+tables, partition, overlap graph) and every cost × first level × rays variant is evaluated from it
+(:func:`sim.simulate.combo_frames`). Worlds are independent and deterministic, so they run in a
+process pool and their results are put back in grid order: the output is identical whatever the
+number of jobs.
+"""
+
+from __future__ import annotations
+
+import csv
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from camsel.config import COSTS, FIRST_LEVELS, RAYS
+from sim.evaluate import evaluate_tree
+from sim.simulate import RunParams, average_evaluations, combo_frames, make_rig, make_world
+
+GRIDS: dict[str, dict[str, tuple[int, ...]]] = {
+    "paper": {"markers": (200, 300, 500), "cameras": (20, 50, 100)},
+    "small": {"markers": (40, 80), "cameras": (6, 10)},
+}
+COMBOS: tuple[tuple[str, str], ...] = tuple((c, f) for c in COSTS for f in FIRST_LEVELS)
+CSV_FIELDS = ("markers", "cameras", "rays", "cost", "first_level", "repeat", "seed", "level",
+              "groups", "merges", "new", "rate", "unmatched", "cumulative_share",
+              "ray_comparisons", "reconstructable", "all_pairs_ray_comparisons")
+
+
+@dataclass(frozen=True)
+class WorldTask:
+    """One world of the grid: its runs are every cost × first level × rays on it."""
+
+    index: int
+    markers: int
+    cameras: int
+    repeat: int
+    seed: int
+    frames: int
+    sigma: float
+
+
+def grid_tasks(grid: str, repeats: int, frames: int, base_seed: int,
+               sigma: float = RunParams.sigma) -> list[WorldTask]:
+    """The worlds of ``grid`` in output order (markers, cameras, repeat)."""
+    g = GRIDS[grid]
+    tasks = []
+    for m in g["markers"]:
+        for n in g["cameras"]:
+            for r in range(repeats):
+                tasks.append(WorldTask(len(tasks), m, n, r, base_seed + r, frames, sigma))
+    return tasks
+
+
+def run_world(task: WorldTask) -> list[dict[str, Any]]:
+    """Every run of one world, in (rays, cost, first level) order, levels averaged over frames."""
+    params = RunParams(cameras=task.cameras, markers=task.markers, frames=task.frames,
+                       sigma=task.sigma, seed=task.seed)
+    world = make_world(make_rig(params), params.cap)
+    evals: dict[tuple[int, str, str], list[dict]] = {(r, c, f): [] for r in RAYS
+                                                     for c, f in COMBOS}
+    for frame, out in combo_frames(params, world, COMBOS):
+        for (c, f), (_, tree) in out.items():
+            for r in RAYS:
+                evals[(r, c, f)].append(evaluate_tree(tree, frame.images.observed, r))
+    runs = []
+    for (r, c, f), ev in evals.items():
+        zero, chances = zero_rate_levels(ev)
+        runs.append({"markers": task.markers, "cameras": task.cameras, "rays": r, "cost": c,
+                     "first_level": f, "repeat": task.repeat, "seed": task.seed,
+                     **average_evaluations(ev),
+                     "zero_rate_levels": zero, "zero_rate_chances": chances})
+    return runs
+
+
+def zero_rate_levels(evaluations: Sequence[dict[str, Any]]) -> tuple[int, int]:
+    """(levels ≥ 1 that reconstructed nothing although reconstructable markers were left,
+    levels ≥ 1 with reconstructable markers left), counted per frame before any averaging."""
+    zero = chances = 0
+    for e in evaluations:
+        left = e["reconstructable"]
+        for lv in e["levels"]:
+            if lv["level"] >= 1 and left > 0:
+                chances += 1
+                zero += lv["new"] == 0
+            left -= lv["new"]
+    return zero, chances
+
+
+class Progress:
+    """A text progress bar on stderr; off when stderr is not a TTY (then one final line)."""
+
+    def __init__(self, total: int, label: str, stream: Any = None) -> None:
+        self.total, self.label = total, label
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.t0 = time.perf_counter()
+        self.done = 0
+
+    def step(self) -> None:
+        self.done += 1
+        if self.tty:
+            width = 30
+            fill = int(width * self.done / max(self.total, 1))
+            el = time.perf_counter() - self.t0
+            eta = el / self.done * (self.total - self.done)
+            self.stream.write(f"\r{self.label} [{'#' * fill}{'-' * (width - fill)}] "
+                              f"{self.done}/{self.total}  {el:6.1f} s  eta {eta:6.1f} s")
+            self.stream.flush()
+
+    def close(self) -> float:
+        el = time.perf_counter() - self.t0
+        if self.tty:
+            self.stream.write("\n")
+        self.stream.write(f"{self.label}: {self.done}/{self.total} worlds in {el:.1f} s\n")
+        self.stream.flush()
+        return el
+
+
+def run_grid(tasks: Sequence[WorldTask], jobs: int,
+             on_done: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+    """All runs of ``tasks`` in task order; ``jobs`` > 1 uses a process pool."""
+    results: list[list[dict[str, Any]] | None] = [None] * len(tasks)
+    if jobs <= 1 or len(tasks) <= 1:
+        for t in tasks:
+            results[t.index] = run_world(t)
+            if on_done:
+                on_done()
+    else:
+        # spawn: no fork of a parent holding BLAS threads; one BLAS thread per worker so that
+        # J workers use J cores (the children read the environment when numpy loads).
+        saved = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                                                  "MKL_NUM_THREADS")}
+        os.environ.update({k: "1" for k in saved})
+        try:
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(min(jobs, len(tasks))) as pool:
+                for i, runs in pool.imap_unordered(_indexed, tasks):
+                    results[i] = runs
+                    if on_done:
+                        on_done()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    return [run for rs in results for run in rs]  # type: ignore[union-attr]
+
+
+def _indexed(task: WorldTask) -> tuple[int, list[dict[str, Any]]]:
+    return task.index, run_world(task)
+
+
+# --- outputs ----------------------------------------------------------------------------------
+
+def write_csv(runs: Sequence[dict[str, Any]], path: Path) -> int:
+    """DIR/runs.csv: one row per run per level; returns the number of rows."""
+    n = 0
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_FIELDS)
+        for run in runs:
+            for lv in run["levels"]:
+                row = {**run, **lv}
+                w.writerow([row[k] for k in CSV_FIELDS])
+                n += 1
+    return n
+
+
+def _cell_key(run: dict[str, Any]) -> tuple:
+    return (run["markers"], run["cameras"], run["rays"], run["cost"], run["first_level"])
+
+
+def cells(runs: Sequence[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
+    """Runs grouped by (markers, cameras, rays, cost, first_level), repeats in order."""
+    out: dict[tuple, list[dict[str, Any]]] = {}
+    for run in runs:
+        out.setdefault(_cell_key(run), []).append(run)
+    return out
+
+
+def _level_values(runs: Sequence[dict[str, Any]], key: str) -> np.ndarray:
+    """(repeats, levels) array of ``key``; every run of a cell has the same number of levels."""
+    return np.array([[lv[key] for lv in r["levels"]] for r in runs], dtype=float)
+
+
+def _share_at(runs: Sequence[dict[str, Any]], level: int) -> np.ndarray:
+    v = _level_values(runs, "cumulative_share")
+    return v[:, min(level, v.shape[1] - 1)]
+
+
+def _total_rays(runs: Sequence[dict[str, Any]]) -> np.ndarray:
+    return _level_values(runs, "ray_comparisons").sum(axis=1)
+
+
+def _msd(x: np.ndarray, fmt: str = ".3f") -> str:
+    sd = float(np.std(x, ddof=1)) if len(x) > 1 else 0.0
+    return f"{np.mean(x):{fmt}} ± {sd:{fmt}}"
+
+
+def findings(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Numbers behind the report's qualitative findings (SPEC §9 last paragraph).
+
+    The score of a run is its *area*: Σ over levels of unmatched markers (lower = reconstruction
+    earlier in the tree), compared between variants on the same world (paired by repeat).
+    """
+    cs = cells(runs)
+
+    def area(rs: Sequence[dict[str, Any]]) -> np.ndarray:
+        return _level_values(rs, "unmatched").sum(axis=1)
+
+    worlds = sorted({(k[0], k[1], k[2]) for k in cs})
+    # 1. greedy vs max, per (world cell, rays, cost): paired over repeats, by rays.
+    gm: dict[str, Any] = {}
+    for r in RAYS:
+        d_all = []
+        cnt = {"greedy_better": 0, "equal": 0, "max_better": 0}
+        for m, n, rr in worlds:
+            if rr != r:
+                continue
+            for c in COSTS:
+                d = float((area(cs[(m, n, r, c, "greedy")]) - area(cs[(m, n, r, c, "max")]))
+                          .mean())
+                d_all.append(d)
+                cnt["greedy_better" if d < 0 else "max_better" if d > 0 else "equal"] += 1
+        gm[f"rays{r}"] = {**cnt, "mean_area_greedy_minus_max": round(float(np.mean(d_all)), 2)}
+    # 2. with 3 rays, share reconstructed by level 1.
+    share3 = {f"{m}x{n}": float(_share_at(cs[(m, n, 3, "quantity", "greedy")], 1).mean())
+              for m, n, r in worlds if r == 3}
+    # 3/4. costs ranked by area, greedy first level.
+    best = dict.fromkeys(COSTS, 0)
+    rel: dict[str, list[float]] = {c: [] for c in COSTS}
+    for m, n, r in worlds:
+        a = {c: float(area(cs[(m, n, r, c, "greedy")]).mean()) for c in COSTS}
+        best[min(COSTS, key=lambda c: a[c])] += 1
+        for c in COSTS:
+            rel[c].append(a[c] / a["quantity"] - 1.0 if a["quantity"] else 0.0)
+    cost_rel = {c: float(np.mean(v)) for c, v in rel.items()}
+    # 5. a level ≥ 1 with rate 0 while reconstructable markers were still unmatched (per frame).
+    zero = sum(run["zero_rate_levels"] for run in runs)
+    chances = sum(run["zero_rate_chances"] for run in runs)
+    zero_by_n = {f"N{n}": int(sum(run["zero_rate_levels"] for run in runs
+                                  if run["cameras"] == n)) for n in sorted({k[1] for k in cs})}
+    # 6. ratio unmatched_ℓ / unmatched_{ℓ−1}, cameras 50 (or the middle count), greedy quantity.
+    ns = sorted({k[1] for k in cs})
+    ms = sorted({k[0] for k in cs})
+    nmid = 50 if 50 in ns else ns[len(ns) // 2]
+    ratios = {}
+    for r in RAYS:
+        for m in ms:
+            u = _level_values(cs[(m, nmid, r, "quantity", "greedy")], "unmatched").mean(axis=0)
+            prev = np.concatenate([[m], u[:-1]])
+            ratios[f"rays{r}_M{m}"] = [round(float(x), 3) for x in u / prev]
+    # 7. more cameras → more matched per level: share at level 0, 1, 2 vs N (M middle).
+    mmid = 300 if 300 in ms else ms[len(ms) // 2]
+    per_n = {}
+    for r in RAYS:
+        for n in ns:
+            rs = cs[(mmid, n, r, "quantity", "greedy")]
+            per_n[f"rays{r}_N{n}"] = {
+                "unmatched": [round(float(x), 1) for x in _level_values(rs, "unmatched")
+                              .mean(axis=0)],
+                "reconstructable": float(np.mean([x["reconstructable"] for x in rs]))}
+    # Compact: mean share after level 0, 1, 2 and area per (rays, cost, first) over all cells.
+    compact = {}
+    for r in RAYS:
+        for c, f in COMBOS:
+            rs = [x for k, v in cs.items() if k[2] == r and k[3] == c and k[4] == f for x in v]
+            compact[f"rays{r}_{c}_{f}"] = {
+                "share_L0": round(float(np.mean([_share_at([x], 0)[0] for x in rs])), 3),
+                "share_L1": round(float(np.mean([_share_at([x], 1)[0] for x in rs])), 3),
+                "share_L2": round(float(np.mean([_share_at([x], 2)[0] for x in rs])), 3),
+                "mean_area": round(float(np.mean([area([x])[0] for x in rs])), 1)}
+    return {"by_variant": compact, "greedy_vs_max": gm, "rays3_share_by_level1": share3,
+            "best_cost_count": best,
+            "cost_area_vs_quantity": cost_rel,
+            "zero_rate_levels": {"count": int(zero), "of": int(chances), "by_cameras": zero_by_n},
+            "ratio_contiguous_levels_N": nmid, "ratio_contiguous_levels": ratios,
+            "per_cameras_M": mmid, "per_cameras": per_n}
+
+
+def write_summary(runs: Sequence[dict[str, Any]], path: Path, header: str) -> None:
+    """DIR/summary.md: mean ± sd over repeats per cell, plus the findings numbers."""
+    cs = cells(runs)
+    lines = [f"# camsel experiment summary\n\n{header}\n",
+             "Per cell, mean ± sd over repeats. *unmatched per level*: means, level 0 first. "
+             "*share L1/L2*: cumulative share of the reconstructable markers after level 1 / 2. "
+             "*tree rays*: Σ ray-pair comparisons of the tree; *all-pairs*: Σ_{j<k}|O_j||O_k|.\n"]
+    for r in RAYS:
+        lines += [f"\n## {r} rays\n",
+                  "| markers | cameras | cost | first | reconstr. | unmatched per level | "
+                  "share L1 | share L2 | tree rays | all-pairs | tree/all |",
+                  "|---:|---:|---|---|---:|---|---|---|---|---:|---:|"]
+        for key, rs in cs.items():
+            if key[2] != r:
+                continue
+            m, n, _, c, f = key
+            unm = _level_values(rs, "unmatched").mean(axis=0)
+            tot = _total_rays(rs)
+            allp = np.array([x["all_pairs_ray_comparisons"] for x in rs], dtype=float)
+            rec = np.array([x["reconstructable"] for x in rs], dtype=float)
+            lines.append(
+                f"| {m} | {n} | {c} | {f} | {_msd(rec, '.1f')} | "
+                f"{' / '.join(f'{u:.1f}' for u in unm)} | {_msd(_share_at(rs, 1))} | "
+                f"{_msd(_share_at(rs, 2))} | {_msd(tot, '.0f')} | {allp.mean():.0f} | "
+                f"{(tot / np.maximum(allp, 1)).mean():.3f} |")
+    fnd = findings(runs)
+    lines += ["\n## Findings (numbers behind SPEC §9's last paragraph)\n", "```"]
+    for k, v in fnd.items():
+        lines.append(f"{k}: {v}")
+    lines.append("```\n")
+    path.write_text("\n".join(lines))
+
+
+_STYLE = {"greedy": "-", "max": "--"}
+_SYMBOL = {"cameras": "N", "markers": "M"}
+
+
+def _plot(runs: Sequence[dict[str, Any]], path: Path, vary: str, fixed: str, fixed_value: int,
+          title: str) -> None:
+    """Unmatched markers after each level: rows = rays, columns = cost, lines = ``vary`` values
+    (colour) × first level (solid greedy, dashed max), mean over repeats with ±sd band."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cs = cells(runs)
+    values = sorted({k[0 if vary == "markers" else 1] for k in cs})
+    colours = plt.get_cmap("viridis")(np.linspace(0.0, 0.85, max(len(values), 2)))
+    fig, axes = plt.subplots(len(RAYS), len(COSTS), figsize=(4.2 * len(COSTS), 3.6 * len(RAYS)),
+                             sharex=True, squeeze=False)
+    for i, r in enumerate(RAYS):
+        for j, c in enumerate(COSTS):
+            ax = axes[i][j]
+            for v, col in zip(values, colours, strict=False):
+                m, n = (v, fixed_value) if vary == "markers" else (fixed_value, v)
+                for f in FIRST_LEVELS:
+                    rs = cs.get((m, n, r, c, f))
+                    if not rs:
+                        continue
+                    u = _level_values(rs, "unmatched")
+                    x = np.arange(u.shape[1])
+                    mu = u.mean(axis=0)
+                    ax.plot(x, mu, _STYLE[f], color=col, marker="o", ms=3, lw=1.6,
+                            label=f"{_SYMBOL[vary]}={v} {f}")
+                    if f == "greedy" and u.shape[0] > 1:
+                        sd = u.std(axis=0, ddof=1)
+                        ax.fill_between(x, mu - sd, mu + sd, color=col, alpha=0.15, lw=0)
+            ax.set_title(f"{c}, {r} rays", fontsize=10)
+            ax.grid(alpha=0.3)
+            if i == len(RAYS) - 1:
+                ax.set_xlabel("tree level")
+            if j == 0:
+                ax.set_ylabel("unmatched markers after level")
+            ax.set_ylim(bottom=0)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=9,
+               frameon=False)
+    fig.suptitle(f"{title} ({fixed} = {fixed_value}; solid greedy, dashed max, band ±1 sd)",
+                 fontsize=11)
+    fig.tight_layout(rect=(0, 0.07, 1, 0.96))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_plots(runs: Sequence[dict[str, Any]], out: Path) -> list[Path]:
+    """fig8_cameras.png (markers fixed, cameras varied) and fig9_markers.png (the converse)."""
+    cs = cells(runs)
+    ms = sorted({k[0] for k in cs})
+    ns = sorted({k[1] for k in cs})
+    mfix = 300 if 300 in ms else ms[len(ms) // 2]
+    nfix = 50 if 50 in ns else ns[len(ns) // 2]
+    p8, p9 = out / "fig8_cameras.png", out / "fig9_markers.png"
+    _plot(runs, p8, "cameras", "markers", mfix, "Unmatched markers per level, cameras varied")
+    _plot(runs, p9, "markers", "cameras", nfix, "Unmatched markers per level, markers varied")
+    return [p8, p9]
+
+
+def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
+                   jobs: int | None = None, base_seed: int = 0,
+                   progress_stream: Any = None) -> dict[str, Any]:
+    """Run ``grid`` and write DIR/runs.csv, DIR/summary.md and the two figures.
+
+    Returns a JSON-able summary: the grid, counts, wall time, output paths and the findings.
+    """
+    if grid not in GRIDS:
+        raise ValueError(f"unknown grid {grid!r}")
+    jobs = jobs or os.cpu_count() or 1
+    outp = Path(out)
+    outp.mkdir(parents=True, exist_ok=True)
+    tasks = grid_tasks(grid, repeats, frames, base_seed)
+    bar = Progress(len(tasks), f"camsel experiment {grid}", progress_stream)
+    runs = run_grid(tasks, jobs, bar.step)
+    wall = bar.close()
+    rows = write_csv(runs, outp / "runs.csv")
+    header = (f"Grid `{grid}` ({GRIDS[grid]}), repeats {repeats} (seeds {base_seed}.."
+              f"{base_seed + repeats - 1}), frames {frames}, jobs {jobs}, wall {wall:.1f} s.")
+    write_summary(runs, outp / "summary.md", header)
+    plots = write_plots(runs, outp)
+    return {"grid": grid, "cells": GRIDS[grid], "repeats": repeats, "frames": frames,
+            "base_seed": base_seed, "jobs": jobs, "worlds": len(tasks), "runs": len(runs),
+            "csv_rows": rows, "wall_seconds": round(wall, 3),
+            "outputs": [str(outp / "runs.csv"), str(outp / "summary.md")] + [str(p) for p in plots],
+            "findings": findings(runs)}
+

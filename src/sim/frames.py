@@ -1,0 +1,98 @@
+"""The frame source of the simulated world (SPEC §5): predictions, images and truth per frame.
+
+Seed derivation (one user seed → independent streams, reproducible in any process):
+``root = np.random.SeedSequence(seed)`` and child i is ``SeedSequence(seed, spawn_key=(i,))``
+(≡ ``root.spawn(4)[i]``), each fed to ``np.random.default_rng``:
+
+* child 0 — the rig (:func:`rig_rng`, used by ``camsel rig`` and the simulations),
+* child 1 — markers (initial positions and the random walk),
+* child 2 — rendering (pixel noise, dropout, spurious blobs, shuffling),
+* child 3 — the occluders.
+
+So changing e.g. ``dropout`` or the occluder count never changes marker positions or the rig.
+(Beware: ``SeedSequence([seed, 0])`` is *not* a distinct stream — it equals ``SeedSequence(seed)``
+because the entropy pool pads with zeros; hence ``spawn_key``.)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from camsel.config import WorldConfig
+from camsel.errors import InputError
+from camsel.geometry import Rig
+from sim.markers import initial_markers, step
+from sim.render import Images, random_occluders, render_images
+
+RIG_STREAM, MARKER_STREAM, RENDER_STREAM, OCCLUDER_STREAM = 0, 1, 2, 3
+DEFAULT_WORLD = WorldConfig()  # frozen: safe as a shared default
+
+
+def stream_rng(seed: int, stream: int) -> np.random.Generator:
+    """Generator of child ``stream`` of the user's ``seed`` (see the module docstring)."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InputError(f"seed must be an integer >= 0, got {seed!r}")
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(stream),)))
+
+
+def rig_rng(seed: int) -> np.random.Generator:
+    """The generator that ``generate_rig`` gets for ``seed``: child 0 of ``SeedSequence(seed)``."""
+    return stream_rng(seed, RIG_STREAM)
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One frame of the world (SPEC §5).
+
+    frame : frame index t (0, 1, ...); predictions : (M, 3) x̂(t|t−1) in metres (what cameras get);
+    images : every camera's blobs; truth : (M, 3) true positions x(t) (simulator only).
+    """
+
+    frame: int
+    predictions: np.ndarray
+    images: Images
+    truth: np.ndarray
+
+
+class FrameSource:
+    """Iterator of :class:`Frame` 0, 1, 2, ... (endless; stop with ``itertools.islice``).
+
+    Frame 0 uses :func:`~sim.markers.initial_markers`, later frames :func:`~sim.markers.step`
+    with σ = ``config.sigma``. ``occluders`` spheres (default ``config.occluders``) of radius
+    ``config.occluder_radius`` are drawn once and stay put. Same arguments → same frames, bit for
+    bit.
+    """
+
+    def __init__(self, rig: Rig, n_markers: int, seed: int, config: WorldConfig = DEFAULT_WORLD,
+                 occluders: int | None = None) -> None:
+        self.rig = rig
+        self.n_markers = int(n_markers)
+        self.config = config
+        n_occ = config.occluders if occluders is None else occluders
+        if isinstance(n_occ, bool) or not isinstance(n_occ, int | np.integer) or n_occ < 0:
+            raise InputError(f"occluders must be an integer >= 0, got {n_occ!r}")
+        self._markers = stream_rng(seed, MARKER_STREAM)
+        self._render = stream_rng(seed, RENDER_STREAM)
+        self.occluders: np.ndarray | None = (
+            random_occluders(int(n_occ), stream_rng(seed, OCCLUDER_STREAM), config)
+            if n_occ > 0 else None)
+        self._t = 0
+        self._truth: np.ndarray | None = None
+
+    def __iter__(self) -> Iterator[Frame]:
+        return self
+
+    def __next__(self) -> Frame:
+        if self._truth is None:
+            pred, truth = initial_markers(self.n_markers, self._markers, self.config)
+        else:
+            pred, truth = step(self._truth, self._markers, self.config.sigma,
+                               self.config.volume)
+        self._truth = truth
+        images = render_images(self.rig, truth, self._render, self.config, self.occluders)
+        frame = Frame(frame=self._t, predictions=pred, images=images, truth=truth)
+        self._t += 1
+        return frame

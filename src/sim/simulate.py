@@ -1,0 +1,271 @@
+"""The offline run: the whole per-frame pipeline in one process, no bus (SPEC §5–§9).
+
+Per frame t (dynamic costs):
+
+1. the world gives predictions x̂(t) and each camera's blobs (:class:`sim.frames.FrameSource`);
+2. every camera j runs im_overlap on the markers predicted in its view → table (ids, p);
+3. every camera computes its cost row from its own and its neighbours' tables (overlap graph,
+   computed once from the space partition);
+4. the coordinator assembles C (every camera reported) and builds the association tree;
+5. the simulator scores the tree against the ground-truth observations.
+
+Static cost: the rows come from the voxel overlaps once, the tree is built once and scored on every
+frame's observations. The distributed run makes exactly these calls split across processes and
+must produce the same trees bit for bit, so this module is a straight composition of the pure
+functions of ``camnode``, ``coordinator`` and ``sim`` and adds nothing of its own.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from camnode.cost import cost_matrix, static_matrix
+from camnode.im_overlap import im_overlap, predicted_in_view
+from camnode.partition import overlap_counts, overlap_graph, space_partition
+from camsel.config import WorldConfig
+from camsel.geometry import Rig
+from camsel.rigio import load_rig
+from coordinator.assemble import assemble_cost_matrix
+from coordinator.tree import association_tree
+from sim.evaluate import evaluate_tree
+from sim.frames import Frame, FrameSource, rig_rng
+from sim.rig import generate_rig
+
+Table = tuple[np.ndarray, np.ndarray]
+_DEFAULTS = WorldConfig()
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """Everything that determines one offline run (and one distributed run, `camsel launch`)."""
+
+    cameras: int = 20
+    markers: int = 300
+    cost: str = "quantity"                 # quantity | quality | static
+    first_level: str = "greedy"            # greedy | max
+    rays: int = 2                          # r of SPEC §9
+    frames: int = 1
+    sigma: float = _DEFAULTS.sigma         # prediction error σ, m (world and im_overlap)
+    seed: int = 0
+    rig: str | None = None                 # rig file; None → generated from the seed
+    cap: int | None = None                 # neighbour cap K of the overlap graph; None → all
+    dropout: float = _DEFAULTS.dropout
+    spurious: float = _DEFAULTS.spurious
+    occluders: int = _DEFAULTS.occluders
+    pixel_noise: float = _DEFAULTS.pixel_noise
+
+    def world_config(self) -> WorldConfig:
+        """The :class:`WorldConfig` of this run (defaults for every field not a run parameter)."""
+        return WorldConfig(sigma=self.sigma, dropout=self.dropout, spurious=self.spurious,
+                           occluders=self.occluders, pixel_noise=self.pixel_noise)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """The per-run static part: rig, space partition and overlap graph (computed once)."""
+
+    rig: Rig
+    partition: np.ndarray   # (N, V) bool, V_j of SPEC §4
+    adjacency: np.ndarray   # (N, N) bool overlap graph, False diagonal
+    _static: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def static_cost(self) -> np.ndarray:
+        """C of the static cost (SPEC §7), assembled as the coordinator would; cached."""
+        if "C" not in self._static:
+            rows = static_matrix(self.partition, self.rig.optical_axes, self.adjacency)
+            self._static["C"] = assemble(rows)
+        return self._static["C"]
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """One scored frame of an offline run."""
+
+    frame: int
+    tree: dict[str, Any]
+    evaluation: dict[str, Any]
+    C: np.ndarray
+
+
+def make_rig(params: RunParams) -> Rig:
+    """The rig of the run: ``params.rig`` loaded from file, else generated from the seed."""
+    if params.rig is not None:
+        return load_rig(params.rig)
+    return generate_rig(params.cameras, rig_rng(params.seed), params.world_config())
+
+
+def make_world(rig: Rig, cap: int | None) -> World:
+    """Space partition and overlap graph of ``rig`` (SPEC §4, §7), once per run."""
+    partition = space_partition(rig)
+    return World(rig, partition, overlap_graph(overlap_counts(partition), cap))
+
+
+def frame_source(params: RunParams, rig: Rig) -> FrameSource:
+    """The frames of the run: world truth, predictions and images, from the seed."""
+    return FrameSource(rig, params.markers, params.seed, params.world_config())
+
+
+def frame_tables(rig: Rig, frame: Frame, sigma: float) -> list[Table]:
+    """im_overlap of every camera on one frame (SPEC §6) → [(ids, p)] indexed by camera."""
+    tables = []
+    for j in range(rig.n_cameras):
+        ids = predicted_in_view(rig, j, frame.predictions)
+        t = im_overlap(rig, j, ids, frame.predictions[ids], sigma, frame.images.blobs(j))
+        tables.append((t.ids, t.p))
+    return tables
+
+
+def assemble(rows: np.ndarray) -> np.ndarray:
+    """C from the cameras' rows when every camera reported (SPEC §10 step 4)."""
+    C, _ = assemble_cost_matrix(rows, np.ones(rows.shape[0], dtype=bool))
+    return C
+
+
+def dynamic_cost(cost: str, tables: list[Table], world: World) -> np.ndarray:
+    """C of a per-frame cost (quantity | quality) from the frame's tables."""
+    return assemble(cost_matrix(cost, tables, world.rig.optical_axes, world.adjacency))
+
+
+def combo_frames(params: RunParams, world: World, combos: Sequence[tuple[str, str]]
+                 ) -> Iterator[tuple[Frame, dict[tuple[str, str], tuple[np.ndarray, dict]]]]:
+    """Every frame with the cost matrix and tree of each (cost, first_level) in ``combos``.
+
+    One world drives all the combinations: im_overlap runs once per frame, each dynamic C once
+    per frame per cost, each static tree once per run. This is what lets the experiment grid
+    evaluate 12 variants for the price of one world.
+    """
+    static_trees = {(c, f): (world.static_cost(), association_tree(world.static_cost(), f, c))
+                    for c, f in combos if c == "static"}
+    dynamic = sorted({c for c, _ in combos if c != "static"})
+    source = frame_source(params, world.rig)
+    for _, frame in zip(range(params.frames), source, strict=False):
+        out: dict[tuple[str, str], tuple[np.ndarray, dict]] = {}
+        if dynamic:
+            tables = frame_tables(world.rig, frame, params.sigma)
+            Cs = {c: dynamic_cost(c, tables, world) for c in dynamic}
+        for c, f in combos:
+            if c == "static":
+                out[(c, f)] = static_trees[(c, f)]
+            else:
+                out[(c, f)] = (Cs[c], association_tree(Cs[c], f, c))
+        yield frame, out
+
+
+def simulate_frames(params: RunParams, rig: Rig) -> Iterator[FrameResult]:
+    """The offline run of ``params`` on ``rig``, one scored :class:`FrameResult` per frame."""
+    world = make_world(rig, params.cap)
+    key = (params.cost, params.first_level)
+    for frame, out in combo_frames(params, world, [key]):
+        C, tree = out[key]
+        yield FrameResult(frame.frame, tree, evaluate_tree(tree, frame.images.observed,
+                                                           params.rays), C)
+
+
+_LEVEL_INT = ("level", "groups", "merges")
+
+
+def average_evaluations(evals: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Mean over frames of per-frame evaluations (same tree shape, see below).
+
+    One frame: returned unchanged (ints stay ints). Several: every count becomes a float mean,
+    rate and share are means of the per-frame values; level, groups and merges are the same in
+    every frame (the number of groups per level depends only on N: each level halves, rounding
+    up) and stay ints. Raises ValueError if the frames' level structures differ.
+    """
+    if len(evals) == 1:
+        return dict(evals[0])
+    shapes = {tuple((lv["groups"], lv["merges"]) for lv in e["levels"]) for e in evals}
+    if len(shapes) != 1:
+        raise ValueError("frames have trees of different shapes; cannot average levels")
+    levels = []
+    for i, lv0 in enumerate(evals[0]["levels"]):
+        lv = {k: lv0[k] for k in _LEVEL_INT}
+        for k in lv0:
+            if k not in _LEVEL_INT:
+                lv[k] = float(np.mean([e["levels"][i][k] for e in evals]))
+        levels.append(lv)
+    out = {k: float(np.mean([e[k] for e in evals]))
+           for k in ("reconstructable", "all_pairs_ray_comparisons")}
+    out["levels"] = levels
+    out["group_comparisons"] = evals[0]["group_comparisons"]
+    out["all_pairs_group_comparisons"] = evals[0]["all_pairs_group_comparisons"]
+    return out
+
+
+def summarise_run(params: RunParams, n_cameras: int, evaluations: Sequence[dict[str, Any]],
+                  frame_ids: Sequence[int]) -> dict[str, Any]:
+    """The result object of a run from its per-frame evaluations (offline and distributed alike).
+
+    ``{"params", "reconstructable", "levels", "all_pairs_ray_comparisons", "group_comparisons",
+    "all_pairs_group_comparisons"}`` averaged over the scored frames (:func:`average_evaluations`),
+    plus ``"frames"`` = per-frame ``{"frame", **evaluation}`` when ``params.frames > 1``.
+    ``n_cameras`` overrides ``params.cameras`` (a loaded rig decides N). With no scored frame
+    (a distributed run that got no tree back) the levels are empty and the counts 0.
+    """
+    d = params.as_dict()
+    d["cameras"] = int(n_cameras)
+    if evaluations:
+        avg = average_evaluations(list(evaluations))
+    else:
+        avg = {"reconstructable": 0, "levels": [], "all_pairs_ray_comparisons": 0,
+               "group_comparisons": n_cameras - 1,
+               "all_pairs_group_comparisons": n_cameras * (n_cameras - 1) // 2}
+    out: dict[str, Any] = {"params": d,
+                           "reconstructable": avg["reconstructable"],
+                           "levels": avg["levels"],
+                           "all_pairs_ray_comparisons": avg["all_pairs_ray_comparisons"],
+                           "group_comparisons": avg["group_comparisons"],
+                           "all_pairs_group_comparisons": avg["all_pairs_group_comparisons"]}
+    if params.frames > 1:
+        out["frames"] = [{"frame": int(t), **e} for t, e in zip(frame_ids, evaluations,
+                                                                 strict=True)]
+    return out
+
+
+def run_simulation(params: RunParams) -> dict[str, Any]:
+    """One offline run → the :func:`summarise_run` object of its frames."""
+    rig = make_rig(params)
+    results = list(simulate_frames(params, rig))
+    return summarise_run(params, rig.n_cameras, [r.evaluation for r in results],
+                         [r.frame for r in results])
+
+
+def _num(x: float) -> str:
+    return f"{x:d}" if isinstance(x, int) else f"{x:.1f}"
+
+
+def format_levels_table(result: dict[str, Any]) -> str:
+    """Human-readable per-level table of a :func:`run_simulation` result plus the baselines."""
+    p = result["params"]
+    head = (f"camsel simulate: N={p['cameras']} M={p['markers']} cost={p['cost']} "
+            f"first-level={p['first_level']} rays={p['rays']} frames={p['frames']} "
+            f"seed={p['seed']}")
+    rows = [("level", "groups", "merges", "new", "rate", "unmatched", "cum.share", "ray comp.")]
+    for lv in result["levels"]:
+        rows.append((str(lv["level"]), str(lv["groups"]), str(lv["merges"]), _num(lv["new"]),
+                     f"{lv['rate']:.3f}", _num(lv["unmatched"]),
+                     f"{lv['cumulative_share']:.3f}", _num(lv["ray_comparisons"])))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = [head, ""]
+    for i, r in enumerate(rows):
+        lines.append("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)))
+        if i == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    tree_rays = sum(lv["ray_comparisons"] for lv in result["levels"])
+    allp = result["all_pairs_ray_comparisons"]
+    share = tree_rays / allp if allp else 0.0
+    lines += ["",
+              f"reconstructable markers (seen by >= {p['rays']} cameras): "
+              f"{_num(result['reconstructable'])} of {p['markers']}",
+              f"ray-pair comparisons: tree {_num(tree_rays)} vs all-pairs {_num(allp)} "
+              f"({100 * share:.1f}%)",
+              f"group comparisons: tree {result['group_comparisons']} vs all-pairs "
+              f"{result['all_pairs_group_comparisons']}"]
+    return "\n".join(lines)
