@@ -21,8 +21,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from camsel.geometry import axis_sines, axis_sines_row
 from camnode.partition import overlap_counts
+from camsel.geometry import axis_sines, axis_sines_row
 
 Table = tuple[np.ndarray, np.ndarray]
 """(ids (n,) int64 ascending unique marker ids, p (n,) float64 confidences) of one camera."""

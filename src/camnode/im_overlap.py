@@ -14,24 +14,23 @@ Numerical conventions (they make the result exactly reproducible, and the tests 
 - Σw is the left-to-right float64 sum of the present finite entries in ascending marker-id order.
 - The argmin compares the normalised values w/Σw (not the raw w), ties to the lowest marker id.
 
-Implementation. The sparse candidate list (blob, marker, w) is built vectorised: blobs are bucketed
-into horizontal bands and sorted by (band, u); each marker's circle queries the bands it spans with
-a ``searchsorted`` window (slightly widened, so a superset) and the exact test d ≤ r_m then filters.
-A dense B × M table is never built. The sequential column removal is resolved in two phases:
-1. vectorised "rounds": a blob whose still-present candidate columns are claimed by no earlier
-   unresolved blob cannot be affected by anything before it, so its row is final; all such blobs
-   are resolved at once and their columns removed. Measured on realistic scenes (500 markers ×
-   500 blobs, σ = 0.05 m) the first round settles most blobs; later rounds settle fewer and fewer
-   while costing the same fixed numpy overhead, so only ``_ROUNDS`` rounds are run;
-2. a tight loop over the remaining blobs in received order, on plain Python lists.
-Both phases are exact; the tests check the result against a literal dense row-by-row reading.
+Implementation (500 predictions × 500 blobs ≈ 0.8 ms on the reference machine):
+- candidates: blobs are bucketed in a row-major grid of cells (edge ≈ the mean radius); each
+  circle's bounding box spans contiguous runs of blobs, one slice per grid row, and the exact
+  test d ≤ r_m filters them. No dense B × M table is built (measured ~1 ms for 500 × 500 alone).
+- resolution: see :func:`_resolve`. The sequential loop only picks columns (first present
+  candidate in (w, id) order, C-level builtins); p is computed afterwards, vectorised, from which
+  columns were present when each row was read. Vectorised "rounds" (settle every blob none of
+  whose columns an earlier unresolved blob claims, repeat) were measured slower on realistic
+  frames: most blobs share a column with an earlier one, so tens of ~100 µs rounds are needed.
+The tests check the result, bit for bit, against a literal dense row-by-row reading.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import reduce
-from itertools import compress
+from itertools import filterfalse
 from operator import add
 
 import numpy as np
@@ -89,7 +88,7 @@ def _candidates(centres: np.ndarray, radius: np.ndarray, blobs: np.ndarray
     if k == 0 or B == 0:
         e = np.empty(0, np.int64)
         return e, e, np.empty(0)
-    u, v = blobs[:, 0], blobs[:, 1]
+    u, v = blobs[:, 0].copy(), blobs[:, 1].copy()  # contiguous for the gathers below
     umin, vmin = float(u.min()), float(v.min())
     # Cell edge ~ the typical radius, with the grid capped at 2**20 cells.
     g = max(float(radius.mean()), (float(u.max()) - umin) / 1024.0,
@@ -117,8 +116,8 @@ def _candidates(centres: np.ndarray, radius: np.ndarray, blobs: np.ndarray
     cnt = cell_off[qy * nx + x1[qm] + 1] - lo
     mi = np.repeat(qm, cnt)
     bi = order[np.arange(mi.size) + np.repeat(lo - (np.cumsum(cnt) - cnt), cnt)]
-    du = blobs[bi, 0] - cu[mi]
-    dv = blobs[bi, 1] - cv[mi]
+    du = u[bi] - cu[mi]
+    dv = v[bi] - cv[mi]
     d = np.sqrt(du * du + dv * dv)
     r = radius[mi]
     hit = d <= r
@@ -128,92 +127,86 @@ def _candidates(centres: np.ndarray, radius: np.ndarray, blobs: np.ndarray
     return bi[srt], mi[srt], w[srt]
 
 
-def _full_rows(bi: np.ndarray, mi: np.ndarray, w: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Each blob's row read with every column present, vectorised.
-
-    Returns (blobs (G,), starts (G,), ends (G,) into the entries, best marker (G,), p (G,)).
-    """
-    starts = np.flatnonzero(np.r_[True, bi[1:] != bi[:-1]])
-    ends = np.r_[starts[1:], bi.size]
-    cnt = ends - starts
-    grp = np.repeat(np.arange(starts.size), cnt)
-    # bincount adds left to right in input order = ascending marker id within a blob, the same
-    # sum the sequential loop forms.
-    tot = np.bincount(grp, weights=w, minlength=starts.size)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = np.where(tot[grp] == 0.0, 1.0 / cnt[grp], w / tot[grp])
-    qmin = np.minimum.reduceat(q, starts)
-    cand = np.flatnonzero(q == qmin[grp])
-    g = grp[cand]
-    best = mi[cand[np.r_[True, g[1:] != g[:-1]]]]  # first minimum = lowest marker id on ties
-    p = np.where(cnt == 1, 1.0, 1.0 - qmin)
-    return bi[starts], starts, ends, best, p
+def _exact_choice(cs: list[int], ws: list[float], tk: bytearray) -> int:
+    """Literal reading of one row (SPEC §6) → chosen column or −1; ``cs`` ascending marker order."""
+    pc = [c for c in cs if not tk[c]]
+    pw = [x for c, x in zip(cs, ws, strict=True) if not tk[c]]
+    if not pc:
+        return -1
+    tot = reduce(add, pw)
+    if tot == 0.0:
+        return pc[0]
+    q = [x / tot for x in pw]
+    return pc[q.index(min(q))]
 
 
-def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int
+def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The sequential reading of SPEC §6 over the sorted candidate entries → (marker, blob, p).
+    """The sequential reading of SPEC §6 over the candidate entries → (marker, blob, p).
 
-    Exact and cheap: (1) every row is first read vectorised as if all its columns were present;
-    (2) a blob that is the first claimant of each of its candidate columns ("free") cannot lose a
-    column to an earlier blob, so that reading is final — all free blobs are settled at once and
-    their columns removed (free blobs are pairwise column-disjoint); (3) the other blobs are read
-    in received order by a tight loop on Python lists, which reuses the vectorised reading when
-    none of the blob's columns has actually been taken and re-reads the row otherwise.
+    ``bi, mi, w`` (E,) are sorted by (blob, marker). Exact, in two phases:
+    1. the sequential part only decides *which* column each blob takes. Dividing by the positive
+       Σw preserves order, so the argmin of the normalised row is the present candidate with the
+       smallest raw w (ties: lowest id) — unless two different w of the row are within a few ulps
+       (the division could round them equal; such "near-tie" rows are re-read literally). So a
+       tight loop walks each row's candidates in (w, id) order and takes the first column still
+       present: C-level builtins, no arithmetic;
+    2. p is then computed vectorised: entry (b, c) was present when row b was read iff column c
+       was not taken by an earlier blob; Σw over those entries (bincount: left to right in
+       ascending marker id), p = 1 − w*/Σw (1 − 1/k if Σw = 0; 1 if one entry).
+    Measured against vectorised "rounds" (settle all blobs whose columns no earlier unresolved
+    blob claims, repeat): a realistic 500 × 500 frame needs tens of rounds at ~100 µs each, while
+    this loop costs ~0.3 µs per blob.
     """
     if bi.size == 0:
         e = np.empty(0, np.int64)
         return e, e, np.empty(0)
-    gb, starts, ends, best, p = _full_rows(bi, mi, w)
-    first = np.full(k, np.iinfo(np.int64).max, dtype=np.int64)
-    np.minimum.at(first, mi, bi)
-    shared = (first[mi] != bi).astype(np.int64)
-    free = np.add.reduceat(shared, starts) == 0
-    taken = np.zeros(k, dtype=bool)
-    taken[best[free]] = True
-    out_m, out_b, out_p = [best[free]], [gb[free]], [p[free]]
+    starts = np.flatnonzero(np.r_[True, bi[1:] != bi[:-1]])
+    ends = np.r_[starts[1:], bi.size]
+    grp = np.repeat(np.arange(starts.size), ends - starts)
+    # (blob, w, marker) order: key = blob + w/2 keeps blobs apart (w ∈ [0, 1]) and is monotone
+    # in w; a stable sort breaks equal keys by the input order, ascending marker id. Distinct w
+    # that collapse to one key, or differ by a few ulps, are flagged as near-ties below.
+    key = bi + 0.5 * w
+    ow = np.argsort(key, kind="stable")  # input is nearly sorted: cheap
+    wo, ko = w[ow], key[ow]
+    same = np.r_[False, bi[ow][1:] == bi[ow][:-1]]
+    gap = np.r_[0.0, wo[1:] - wo[:-1]]
+    near = same & (gap != 0.0) & ((gap <= wo * 2.0 ** -48) | (np.r_[0.0, np.diff(ko)] == 0.0))
+    near |= (wo > 0.0) & (wo < 2.0 ** -900)  # a quotient could underflow to a tie with 0
+    near_blob = np.zeros(starts.size, dtype=bool)
+    near_blob[grp[ow][near]] = True
 
-    dep = np.flatnonzero(~free)
-    if dep.size:
-        cols = mi.tolist()
-        ws = w.tolist()
-        tk = bytearray(taken.tobytes())  # 0/1 per column
-        get = tk.__getitem__
-        rm: list[int] = []
-        rb: list[int] = []
-        rp: list[float] = []
-        # C-level builtins (map, all, compress, reduce, min, index) do the per-candidate work.
-        for a, e, b, c, pb in zip(starts[dep].tolist(), ends[dep].tolist(), gb[dep].tolist(),
-                                  best[dep].tolist(), p[dep].tolist(), strict=True):
-            cs = cols[a:e]
-            present = [not f for f in map(get, cs)]
-            if not all(present):
-                pw = list(compress(ws[a:e], present))
-                n = len(pw)
-                if n == 0:
-                    continue  # unassigned
-                pc = list(compress(cs, present))
-                if n == 1:
-                    c, pb = pc[0], 1.0
-                else:
-                    # Left to right in ascending marker id, as bincount (w ≥ 0, so 0.0 + w0 = w0).
-                    tot = reduce(add, pw)
-                    if tot == 0.0:
-                        c, pb = pc[0], 1.0 - 1.0 / n  # all 1/n: the lowest id wins the tie
-                    else:
-                        q = [x / tot for x in pw]
-                        qb = min(q)
-                        c, pb = pc[q.index(qb)], 1.0 - qb  # index: first = lowest id
-            # else: no column of this row taken, the vectorised reading stands
+    colw = mi[ow].tolist()
+    tk = bytearray(k)
+    choice = [-1] * starts.size
+    special = near_blob.any()
+    if special:
+        cols, ws = mi.tolist(), w.tolist()
+        nb = near_blob.tolist()
+    for g, (a, e) in enumerate(zip(starts.tolist(), ends.tolist(), strict=True)):
+        if special and nb[g]:
+            c = _exact_choice(cols[a:e], ws[a:e], tk)
+        else:
+            c = next(filterfalse(tk.__getitem__, colw[a:e]), -1)  # first column not taken
+        if c >= 0:
             tk[c] = 1
-            rm.append(c)
-            rb.append(b)
-            rp.append(pb)
-        out_m.append(np.array(rm, dtype=np.int64))
-        out_b.append(np.array(rb, dtype=np.int64))
-        out_p.append(np.array(rp, dtype=np.float64))
-    return np.concatenate(out_m), np.concatenate(out_b), np.concatenate(out_p)
+            choice[g] = c
+    ch = np.array(choice, dtype=np.int64)
+    got = np.flatnonzero(ch >= 0)
+    taker = np.full(k, B, dtype=np.int64)
+    gb = bi[starts]
+    taker[ch[got]] = gb[got]
+    present = taker[mi] >= bi  # not taken by an earlier blob (taken by b itself counts)
+    n = np.bincount(grp, weights=present, minlength=starts.size)
+    # Adding +0.0 for absent entries leaves a non-negative running sum unchanged.
+    tot = np.bincount(grp, weights=np.where(present, w, 0.0), minlength=starts.size)
+    sel = np.flatnonzero(present & (mi == ch[grp]))  # the chosen entry of each assigned blob
+    sg = grp[sel]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(tot[sg] == 0.0, 1.0 / n[sg], w[sel] / tot[sg])
+    p = np.where(n[sg] == 1, 1.0, 1.0 - q)
+    return mi[sel], gb[sg], p
 
 
 def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sigma: float,
@@ -251,7 +244,7 @@ def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sig
     bi, mi, w = _candidates(centres[circ], radius[circ], blobs[fin])
     bi, mi = fin[bi], circ[mi]  # back to received-blob rows and sorted-marker indices
 
-    rm, rb, rp = _resolve(bi, mi, w, k)
+    rm, rb, rp = _resolve(bi, mi, w, k, B)
     o = np.argsort(rm)
     had = np.zeros(k, dtype=bool)
     had[mi] = True

@@ -76,12 +76,14 @@ class CamNodeProcess:
     """The I/O shell around the camera-side pure functions for the cameras ``ids``."""
 
     def __init__(self, rig: Rig, ids: list[int], run: str, cost: str, sigma: float,
-                 cap: int | None, table_wait_s: float, startup_timeout_s: float) -> None:
+                 cap: int | None, table_wait_s: float, startup_timeout_s: float,
+                 expect: list[int] | None = None) -> None:
         self.rig, self.run, self.cost, self.sigma, self.cap = rig, run, cost, sigma, cap
         self.table_wait_ns = int(table_wait_s * 1e9)
         self.startup_timeout_s = startup_timeout_s
         self.cams = {j: Camera(j, voxel_set(rig, j)) for j in ids}
         self.n = rig.n_cameras
+        self.expect = list(range(self.n)) if expect is None else expect
         self.inbox = Inbox()
         self.stop = threading.Event()
         self.drops = wire.DropCounter(f"camnode[{ids[0]}..{ids[-1]}]")
@@ -156,7 +158,7 @@ class CamNodeProcess:
         keep.append(presence)
         for j in self.cams:
             keep.append(session.liveliness().declare_token(wire.alive_key(self.run, "camnode", j)))
-        everyone = [wire.alive_key(self.run, "camnode", k) for k in range(self.n)]
+        everyone = [wire.alive_key(self.run, "camnode", k) for k in self.expect]
         missing = presence.wait_for(everyone, self.startup_timeout_s, self.stop)
         if missing:
             self.log.warning("start-up: %d camera(s) not alive after %.1f s: %s", len(missing),
@@ -226,6 +228,7 @@ class CamNodeProcess:
         waiting = [k for k in cam.neighbours if k not in slot.tables and k in self.alive_cams]
         if waiting and not expired:
             return
+        slot.row_sent = True  # first: a row that fails to compute is not retried forever
         st = slot.stamps
         st["tables_in"] = wire.now_ns()
         row = cost_row(self.cost, j, slot.table, slot.tables, cam.sines_row)
@@ -233,7 +236,6 @@ class CamNodeProcess:
                             stamps={"frame_pub": self.frame_pub.get(frame, 0), **st})
         st["row_pub"] = wire.stamp(msg, "row_pub")
         session.put(wire.row_key(self.run, j), wire.encode(msg))
-        slot.row_sent = True
         self.counters["rows"] += 1
         if waiting:
             self.counters["rows_partial"] += 1
@@ -315,29 +317,37 @@ class CamNodeProcess:
                     nxt = slot.deadline_ns if nxt is None else min(nxt, slot.deadline_ns)
         return None if nxt is None else max(0.0, (nxt - now) / 1e9)
 
+    def _handle(self, session: zenoh.Session, ev: tuple) -> bool:
+        """Dispatch one event; True when the run is over."""
+        tag, key, payload, rx = ev
+        if tag == "frame":
+            self._on_frame(session, payload, rx)
+        elif tag == "blobs":
+            self._on_blobs(session, key, payload)
+        elif tag == "table":
+            self._on_table(session, key, payload)
+        elif tag == "tree":
+            self._on_tree(payload, rx)
+        elif tag == "control":
+            msg = wire.decode_or_drop(payload, "control", self.drops)
+            return msg is not None and msg["cmd"] == "stop"
+        elif tag == "presence":
+            for j, cam in self.cams.items():  # a neighbour left: stop waiting for it
+                for t, slot in list(cam.slots.items()):
+                    self._try_row(session, j, t, slot)
+        return False
+
     def loop(self, session: zenoh.Session) -> None:
         timeout: float | None = 0.5
         while not self.stop.is_set():
             ev = self.inbox.get(timeout if timeout is not None else 0.5)
-            if ev is not None:
-                tag, key, payload, rx = ev
-                if tag == "frame":
-                    self._on_frame(session, payload, rx)
-                elif tag == "blobs":
-                    self._on_blobs(session, key, payload)
-                elif tag == "table":
-                    self._on_table(session, key, payload)
-                elif tag == "tree":
-                    self._on_tree(payload, rx)
-                elif tag == "control":
-                    msg = wire.decode_or_drop(payload, "control", self.drops)
-                    if msg is not None and msg["cmd"] == "stop":
-                        break
-                elif tag == "presence":
-                    for j, cam in self.cams.items():  # a neighbour left: stop waiting for it
-                        for t, slot in list(cam.slots.items()):
-                            self._try_row(session, j, t, slot)
-            timeout = self._expire(session, wire.now_ns())
+            try:
+                if ev is not None and self._handle(session, ev):
+                    break
+                timeout = self._expire(session, wire.now_ns())
+            except Exception as exc:  # noqa: BLE001 — one bad event must not take the camera down
+                self.drops.drop("internal", f"{type(exc).__name__}: {exc}")
+                timeout = 0.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -358,6 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how long after its frame a camera waits for neighbour tables (default 2.5)")
     p.add_argument("--startup-timeout", type=float, default=60.0,
                    help="seconds to wait for every camera of the rig at start-up (default 60)")
+    p.add_argument("--expect", default=None,
+                   help="camera ids to wait for at start-up (default: every camera of the rig)")
     p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
                    help="stamp clock: monotonic on one host, wall across hosts")
     return p
@@ -377,11 +389,12 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--sigma must be > 0, got {args.sigma}")
         if args.cap is not None and args.cap < 1:
             raise InputError(f"--cap must be >= 1, got {args.cap}")
+        expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
     except InputError as exc:
         print(f"camnode: error: {exc}", file=sys.stderr)
         return 2
     node = CamNodeProcess(rig, ids, args.run, args.cost, args.sigma, args.cap,
-                          args.table_wait_ms / 1e3, args.startup_timeout)
+                          args.table_wait_ms / 1e3, args.startup_timeout, expect)
     stop_on_signals(node.stop, node.inbox)
     with zenoh.open(client_config(endpoints)) as session:
         keep = node.setup(session)

@@ -12,7 +12,7 @@ import sys
 
 from camsel.errors import InputError
 
-COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch")
+COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router")
 
 
 def build_parser() -> argparse.ArgumentParser:

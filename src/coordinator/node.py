@@ -228,21 +228,29 @@ class CoordinatorProcess:
                 nxt = slot.deadline_ns if nxt is None else min(nxt, slot.deadline_ns)
         return None if nxt is None else max(0.0, (nxt - now) / 1e9)
 
+    def _handle(self, session: zenoh.Session, ev: tuple) -> bool:
+        """Dispatch one event; True when the run is over."""
+        tag, key, payload, rx = ev
+        if tag == "row":
+            self._on_row(session, key, payload, rx)
+        elif tag == "frame":
+            self._on_frame(session, payload, rx)
+        elif tag == "control":
+            msg = wire.decode_or_drop(payload, "control", self.drops)
+            return msg is not None and msg["cmd"] == "stop"
+        return False
+
     def loop(self, session: zenoh.Session) -> None:
         timeout: float | None = 0.5
         while not self.stop.is_set():
             ev = self.inbox.get(timeout if timeout is not None else 0.5)
-            if ev is not None:
-                tag, key, payload, rx = ev
-                if tag == "row":
-                    self._on_row(session, key, payload, rx)
-                elif tag == "frame":
-                    self._on_frame(session, payload, rx)
-                elif tag == "control":
-                    msg = wire.decode_or_drop(payload, "control", self.drops)
-                    if msg is not None and msg["cmd"] == "stop":
-                        break
-            timeout = self._expire(session, wire.now_ns())
+            try:
+                if ev is not None and self._handle(session, ev):
+                    break
+                timeout = self._expire(session, wire.now_ns())
+            except Exception as exc:  # noqa: BLE001 — one bad event must not take the tree down
+                self.drops.drop("internal", f"{type(exc).__name__}: {exc}")
+                timeout = 0.0
 
 
 def build_parser() -> argparse.ArgumentParser:

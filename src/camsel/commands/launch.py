@@ -27,13 +27,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import zenoh
+
 from camsel import profiling, wire
 from camsel.commands._params import add_run_arguments, params_from_args
 from camsel.config import DEFAULT_RATE_HZ
 from camsel.errors import InputError
 from camsel.rigio import save_rig
 from camsel.runtime import Presence, parse_ids
-from camsel.zconf import EmbeddedRouter, check_endpoint
+from camsel.zconf import EmbeddedRouter, check_endpoint, client_config
 from sim.simulate import format_levels_table, make_rig
 
 HELP = "run the distributed system: embedded Zenoh router, camera nodes, coordinator, sim"
@@ -89,6 +91,9 @@ class Processes:
                                 start_new_session=True)
         child = Child(name, proc, log)
         self.children.append(child)
+        # pids.json: so a user (or a test) can see exactly which processes this launch owns.
+        (self.log_dir.parent / "pids.json").write_text(json.dumps(
+            {c.name: c.proc.pid for c in self.children}, indent=1) + "\n")
         return child
 
     def dead(self) -> list[Child]:
@@ -165,7 +170,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
         try:
             sim_out = out / "sim-result.json"
             cam_args = ["--cost", params.cost, "--sigma", repr(params.sigma),
-                        "--table-wait-ms", repr(table_wait_ms)]
+                        "--table-wait-ms", repr(table_wait_ms), "--expect", ",".join(map(str, present))]
             if params.cap is not None:
                 cam_args += ["--cap", str(params.cap)]
             for i in range(0, len(present), args.per_process):
@@ -189,8 +194,13 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
                 sim_argv += ["--cap", str(params.cap)]
             if args.save_trees:
                 sim_argv.append("--save-trees")
-            sim = procs.start("sim", _node_argv("sim.node", *connect, *common, *sim_argv))
-            startup_s = _await_ready(router, run, present, procs, args.startup_timeout, echo)
+            # The sim outwaits the coordinator's own start-up wait (which may run to the full
+            # --startup-timeout when a camera is absent) before it gives up.
+            sim_common = [*common[:-1], str(args.startup_timeout + 60)]
+            sim = procs.start("sim", _node_argv("sim.node", *connect, *sim_common, *sim_argv))
+            # The coordinator is not told who is absent: it waits up to --startup-timeout for every
+            # camera of the rig, as it would for a camera that failed to start; allow for that.
+            startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo)
             while True:  # supervise: the sim ends the run; any other death aborts it
                 try:
                     sim.proc.wait(timeout=0.5)
@@ -222,25 +232,31 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
 
 
 class _External:
-    """An external router endpoint in the shape of :class:`EmbeddedRouter` (no session of its own)."""
+    """An external router (e.g. zenohd) in the shape of :class:`EmbeddedRouter`: ``.session`` is
+    a client session on it, used only to watch the nodes' liveliness tokens."""
 
     def __init__(self, endpoint: str) -> None:
         self.endpoint = check_endpoint(endpoint)
-        self.session = None
+        self.session: zenoh.Session | None = None
 
     def __enter__(self) -> _External:
+        try:
+            self.session = zenoh.open(client_config([self.endpoint], timeout_ms=5000))
+        except zenoh.ZError as exc:
+            raise InputError(f"cannot reach zenoh router {self.endpoint}: "
+                             f"{str(exc).splitlines()[0][:120]}") from None
         return self
 
     def __exit__(self, *exc: object) -> None:
-        return None
+        if self.session is not None:
+            self.session.close()
+            self.session = None
 
 
 def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeout: float,
                  echo: bool) -> float:
     """Block until every node's ready token is up (liveliness) or a child dies; return seconds."""
     t0 = time.monotonic()
-    if router.session is None:
-        return 0.0  # external router: the sim does the waiting
     presence = Presence(router.session, wire.ready_wildcard(run))
     want = {wire.ready_key(run, "camnode", j) for j in cams} | {wire.ready_key(run, "coordinator", 0)}
     try:
@@ -276,7 +292,12 @@ def _camnode_rss(rss: dict[str, float]) -> float | None:
     return round(max(vals), 1) if vals else None
 
 
+def _interrupt(signum: int, _frame: Any) -> None:
+    raise KeyboardInterrupt  # unwinds launch()'s finally: every child is stopped
+
+
 def run(args: argparse.Namespace) -> int:
+    signal.signal(signal.SIGTERM, _interrupt)
     result = launch(args, echo=not args.json)
     if args.json:
         print(json.dumps({**{k: result[k] for k in SIMULATE_KEYS if k in result},

@@ -1,0 +1,280 @@
+#!/usr/bin/env bash
+# camsel: start this host's share of a multi-host run against one Zenoh router (deploy/README.md).
+#
+#   deploy/run-host.sh --router tcp/HOST:7447 --rig rig.json --run RUN [--cameras 0-24]
+#       [--per-process K] [--coordinator] [--sim "SIM ARGS..."] [--cost C] [--first-level F]
+#       [--clock wall] [--logs DIR] [--dry-run] ...
+#
+# Starts the given camera ids (one camnode process per camera, or K per process with camnode
+# --ids), optionally the coordinator and/or the sim, every one a Zenoh client of --router. Each
+# child runs in its own process group, logs to DIR/<name>.log, and its pid is written to DIR/pids
+# ("name pid" per line). The script waits for every child; on SIGINT/SIGTERM it stops exactly its
+# own children (TERM to each process group, KILL after a grace period). Exit status: 0 if every
+# child exited 0, else the first non-zero child status (130/143 when interrupted), 2 on bad input.
+# Executables: <repo>/.venv/bin/{camnode,coordinator,sim} if present, else those on PATH.
+set -euo pipefail
+set -m # job control: every background child gets its own process group (pgid = pid)
+
+PROG="run-host.sh"
+HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+REPO="$(cd "$HERE/.." && pwd)"
+VENV_BIN="$REPO/.venv/bin"
+GRACE_S=5
+
+usage() {
+  cat <<'EOF'
+usage: deploy/run-host.sh --router tcp/HOST:PORT --rig FILE --run RUN [options]
+
+what to start on this host (at least one):
+  --cameras IDS         camera ids, e.g. 0-24 or 0-9,20,30-31 (one camnode process each)
+  --per-process K       host K cameras per camnode process (camnode --ids), default 1
+  --coordinator         start the coordinator
+  --sim "ARGS"          start the sim with these extra arguments (split on whitespace), e.g.
+                        --sim "--markers 300 --frames 600 --pace realtime --out results.json"
+
+run parameters (give the same values on every host):
+  --cost C              cost function for camnodes, coordinator and sim (node default: quantity)
+  --first-level F       first level of the tree, coordinator and sim (node default: greedy)
+  --sigma S             prediction error sigma in m, camnodes and sim
+  --cap K               neighbour cap, camnodes and sim
+  --rate HZ             frame rate, coordinator and sim
+  --deadline-ms MS      coordinator's per-frame deadline
+  --table-wait-ms MS    how long a camnode waits for its neighbours' tables
+  --startup-timeout S   seconds every node waits for the others at start-up
+  --clock wall|monotonic  stamp clock; use wall across hosts (clocks synchronised by NTP/PTP)
+
+other:
+  --logs DIR            logs and the pids file (default: camsel-logs/RUN-HOSTNAME)
+  --dry-run             print the commands, start nothing
+  -h, --help            this text
+EOF
+}
+
+die() {
+  printf '%s: error: %s\n' "$PROG" "$*" >&2
+  exit 2
+}
+
+need() { # option value-count check: need OPTION NUMBER-OF-ARGS-LEFT
+  if (($2 < 2)); then die "$1 needs a value"; fi
+}
+
+ROUTER=""
+RIG=""
+RUN=""
+CAMERAS=""
+PER_PROCESS=1
+COORDINATOR=0
+SIM=0
+SIM_STR=""
+COST=""
+FIRST_LEVEL=""
+SIGMA=""
+CAP=""
+RATE=""
+DEADLINE_MS=""
+TABLE_WAIT_MS=""
+STARTUP_TIMEOUT=""
+CLOCK=""
+LOGS=""
+DRY_RUN=0
+
+while (($# > 0)); do
+  case "$1" in
+    --router) need "$1" $#; ROUTER="$2"; shift 2 ;;
+    --rig) need "$1" $#; RIG="$2"; shift 2 ;;
+    --run) need "$1" $#; RUN="$2"; shift 2 ;;
+    --cameras) need "$1" $#; CAMERAS="$2"; shift 2 ;;
+    --per-process) need "$1" $#; PER_PROCESS="$2"; shift 2 ;;
+    --coordinator) COORDINATOR=1; shift ;;
+    --sim) need "$1" $#; SIM=1; SIM_STR="$2"; shift 2 ;;
+    --cost) need "$1" $#; COST="$2"; shift 2 ;;
+    --first-level) need "$1" $#; FIRST_LEVEL="$2"; shift 2 ;;
+    --sigma) need "$1" $#; SIGMA="$2"; shift 2 ;;
+    --cap) need "$1" $#; CAP="$2"; shift 2 ;;
+    --rate) need "$1" $#; RATE="$2"; shift 2 ;;
+    --deadline-ms) need "$1" $#; DEADLINE_MS="$2"; shift 2 ;;
+    --table-wait-ms) need "$1" $#; TABLE_WAIT_MS="$2"; shift 2 ;;
+    --startup-timeout) need "$1" $#; STARTUP_TIMEOUT="$2"; shift 2 ;;
+    --clock) need "$1" $#; CLOCK="$2"; shift 2 ;;
+    --logs) need "$1" $#; LOGS="$2"; shift 2 ;;
+    --dry-run) DRY_RUN=1; shift ;;
+    -h | --help) usage; exit 0 ;;
+    *) die "unknown argument '$1' (see --help)" ;;
+  esac
+done
+
+# ---- checks (the nodes validate everything again; these catch the common slips early) ----------
+[[ -n "$ROUTER" ]] || die "--router tcp/HOST:PORT is required"
+[[ "$ROUTER" =~ ^tcp/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):[0-9]{1,5}$ ]] ||
+  die "bad --router '$ROUTER': expected tcp/HOST:PORT, e.g. tcp/192.168.10.1:7447"
+[[ -n "$RIG" ]] || die "--rig FILE is required (the same rig file on every host)"
+[[ -f "$RIG" ]] || die "rig file '$RIG' not found"
+[[ -n "$RUN" ]] || die "--run RUN is required (the same run id on every host)"
+[[ "$RUN" =~ ^[A-Za-z0-9_.-]{1,64}$ ]] || die "bad --run '$RUN': use 1-64 characters from [A-Za-z0-9_.-]"
+if ! [[ "$PER_PROCESS" =~ ^[0-9]+$ ]] || ((10#$PER_PROCESS < 1)); then
+  die "--per-process must be an integer >= 1, got '$PER_PROCESS'"
+fi
+PER_PROCESS=$((10#$PER_PROCESS))
+if [[ -n "$CLOCK" && "$CLOCK" != wall && "$CLOCK" != monotonic ]]; then
+  die "--clock must be wall or monotonic, got '$CLOCK'"
+fi
+if [[ -z "$CAMERAS" && "$COORDINATOR" == 0 && "$SIM" == 0 ]]; then
+  die "nothing to start: give --cameras IDS, --coordinator and/or --sim ARGS"
+fi
+
+# Camera ids: "0-24" or "0-9,20,30-31" -> ascending unique list.
+IDS=()
+if [[ -n "$CAMERAS" ]]; then
+  [[ "$CAMERAS" =~ ^[0-9]+(-[0-9]+)?(,[0-9]+(-[0-9]+)?)*$ ]] ||
+    die "bad --cameras '$CAMERAS': expected e.g. 3, 0-24 or 0-9,20"
+  ALL_IDS=()
+  IFS=',' read -r -a PARTS <<<"$CAMERAS"
+  for part in "${PARTS[@]}"; do
+    lo=$((10#${part%-*}))
+    hi=$((10#${part#*-}))
+    ((hi >= lo)) || die "bad --cameras range '$part'"
+    for ((j = lo; j <= hi; j++)); do ALL_IDS+=("$j"); done
+  done
+  mapfile -t IDS < <(printf '%s\n' "${ALL_IDS[@]}" | sort -n -u)
+fi
+
+SIM_ARGS=()
+if [[ -n "$SIM_STR" ]]; then
+  read -r -a SIM_ARGS <<<"$SIM_STR"
+fi
+
+exe() { # the venv's console script if present, else the one on PATH
+  if [[ -x "$VENV_BIN/$1" ]]; then
+    printf '%s\n' "$VENV_BIN/$1"
+  elif command -v "$1" >/dev/null 2>&1; then
+    command -v "$1"
+  elif ((DRY_RUN)); then
+    printf '%s\n' "$1"
+  else
+    die "'$1' not found: neither $VENV_BIN/$1 nor on PATH (pip install -e . in a venv)"
+  fi
+}
+CAMNODE="$(exe camnode)"
+COORD="$(exe coordinator)"
+SIMEXE="$(exe sim)"
+
+COMMON=(--connect "$ROUTER" --rig "$RIG" --run "$RUN")
+[[ -z "$STARTUP_TIMEOUT" ]] || COMMON+=(--startup-timeout "$STARTUP_TIMEOUT")
+[[ -z "$CLOCK" ]] || COMMON+=(--clock "$CLOCK")
+
+CAM_ARGS=()
+[[ -z "$COST" ]] || CAM_ARGS+=(--cost "$COST")
+[[ -z "$SIGMA" ]] || CAM_ARGS+=(--sigma "$SIGMA")
+[[ -z "$CAP" ]] || CAM_ARGS+=(--cap "$CAP")
+[[ -z "$TABLE_WAIT_MS" ]] || CAM_ARGS+=(--table-wait-ms "$TABLE_WAIT_MS")
+
+COORD_ARGS=()
+[[ -z "$COST" ]] || COORD_ARGS+=(--cost "$COST")
+[[ -z "$FIRST_LEVEL" ]] || COORD_ARGS+=(--first-level "$FIRST_LEVEL")
+[[ -z "$RATE" ]] || COORD_ARGS+=(--rate "$RATE")
+[[ -z "$DEADLINE_MS" ]] || COORD_ARGS+=(--deadline-ms "$DEADLINE_MS")
+
+# The sim gets the run parameters first, so that the same option in --sim "ARGS" wins.
+SIM_PARAMS=()
+[[ -z "$COST" ]] || SIM_PARAMS+=(--cost "$COST")
+[[ -z "$FIRST_LEVEL" ]] || SIM_PARAMS+=(--first-level "$FIRST_LEVEL")
+[[ -z "$SIGMA" ]] || SIM_PARAMS+=(--sigma "$SIGMA")
+[[ -z "$CAP" ]] || SIM_PARAMS+=(--cap "$CAP")
+[[ -z "$RATE" ]] || SIM_PARAMS+=(--rate "$RATE")
+
+# ---- children ----------------------------------------------------------------------------------
+PIDS=()
+NAMES=()
+PIDFILE=""
+if ((DRY_RUN == 0)); then
+  LOGS="${LOGS:-camsel-logs/$RUN-$(hostname -s 2>/dev/null || echo host)}"
+  mkdir -p "$LOGS"
+  PIDFILE="$LOGS/pids"
+  : >"$PIDFILE"
+fi
+
+stop_all() { # TERM every child's process group, wait bounded, then KILL what is left
+  local pid deadline
+  local -a alive
+  ((${#PIDS[@]} > 0)) || return 0
+  for pid in "${PIDS[@]}"; do kill -TERM -- "-$pid" 2>/dev/null || true; done
+  deadline=$((SECONDS + GRACE_S))
+  while :; do
+    alive=()
+    for pid in "${PIDS[@]}"; do
+      if kill -0 -- "-$pid" 2>/dev/null; then alive+=("$pid"); fi
+    done
+    ((${#alive[@]} > 0)) || break
+    if ((SECONDS >= deadline)); then
+      printf '%s: killing process group(s) %s\n' "$PROG" "${alive[*]}" >&2
+      for pid in "${alive[@]}"; do kill -KILL -- "-$pid" 2>/dev/null || true; done
+      break
+    fi
+    sleep 0.1 # bounded poll of our own process groups (GRACE_S at most)
+  done
+  for pid in "${PIDS[@]}"; do wait "$pid" 2>/dev/null || true; done
+}
+
+on_signal() {
+  trap - INT TERM
+  printf '%s: %s: stopping %d child process(es)\n' "$PROG" "$1" "${#PIDS[@]}" >&2
+  stop_all
+  PIDS=()
+  if [[ "$1" == INT ]]; then exit 130; fi
+  exit 143
+}
+trap 'on_signal INT' INT
+trap 'on_signal TERM' TERM
+trap 'stop_all' EXIT # a failure half-way through start-up leaves nothing behind
+
+start() { # start NAME COMMAND...: background, own process group, log file, pid recorded
+  local name="$1" arg line=""
+  shift
+  if ((DRY_RUN)); then
+    for arg in "$@"; do # shell-quoted only where needed, so the line can be pasted
+      if [[ "$arg" =~ ^[A-Za-z0-9_./:=,@%+-]+$ ]]; then line+="$arg "; else line+="$(printf '%q' "$arg") "; fi
+    done
+    printf '%s\n' "${line% }"
+    return 0
+  fi
+  "$@" >"$LOGS/$name.log" 2>&1 </dev/null &
+  PIDS+=("$!")
+  NAMES+=("$name")
+  printf '%s %s\n' "$name" "$!" >>"$PIDFILE"
+  printf '%s: started %s (pid %s), log %s\n' "$PROG" "$name" "$!" "$LOGS/$name.log" >&2
+}
+
+for ((i = 0; i < ${#IDS[@]}; i += PER_PROCESS)); do
+  group=("${IDS[@]:i:PER_PROCESS}")
+  if ((${#group[@]} == 1)); then
+    who=(--id "${group[0]}")
+  else
+    who=(--ids "$(IFS=','; printf '%s' "${group[*]}")")
+  fi
+  start "camnode-${group[0]}" "$CAMNODE" "${who[@]}" "${COMMON[@]}" "${CAM_ARGS[@]}"
+done
+if ((COORDINATOR)); then
+  start coordinator "$COORD" "${COMMON[@]}" "${COORD_ARGS[@]}"
+fi
+if ((SIM)); then
+  start sim "$SIMEXE" "${COMMON[@]}" "${SIM_PARAMS[@]}" "${SIM_ARGS[@]}"
+fi
+if ((DRY_RUN)); then
+  trap - EXIT
+  exit 0
+fi
+
+# ---- wait ----------------------------------------------------------------------------------------
+# Nodes exit 0 on the sim's stop command at the end of the run; a failed child does not stop the
+# others (the run goes on without it, the coordinator reports it missing).
+rc=0
+for k in "${!PIDS[@]}"; do
+  status=0
+  wait "${PIDS[k]}" || status=$?
+  printf '%s: %s exited %d\n' "$PROG" "${NAMES[k]}" "$status" >&2
+  if ((status != 0 && rc == 0)); then rc=$status; fi
+done
+PIDS=()
+trap - EXIT
+exit "$rc"

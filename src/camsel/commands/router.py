@@ -1,0 +1,109 @@
+"""Run a standalone Zenoh router until SIGTERM or SIGINT: the router host of a multi-host run.
+
+A stand-in for eclipse `zenohd` where that binary is not available (it is not on PyPI nor in
+Debian): a zenoh-python session in router mode with multicast and gossip scouting off, listening
+only on the given endpoints. Every camsel node (camnode, coordinator, sim) is a client of it:
+`--connect tcp/<ROUTER_IP>:7447`. When it is up it prints one line, "router listening on
+<endpoint>", on stdout.
+
+Examples:
+  camsel router --listen tcp/192.168.10.1:7447
+  camsel router --config deploy/zenohd-multihost.json5     # with <ROUTER_IP> replaced
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from typing import Any
+
+import zenoh
+
+from camsel.errors import InputError
+from camsel.zconf import check_endpoint, load_config, router_config
+
+HELP = "run a standalone Zenoh router (a zenohd stand-in) for a run across hosts"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help="tcp/HOST:PORT to listen on, e.g. tcp/192.168.10.1:7447 (repeatable; "
+                             "overrides the config file's listen endpoints)")
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="zenoh json5 config (e.g. deploy/zenohd-multihost.json5); mode is "
+                             "forced to router and scouting off")
+
+
+def _config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
+    listen = [check_endpoint(e) for e in (args.listen or [])]
+    if args.config is None:
+        if not listen:
+            raise InputError("give --listen tcp/HOST:PORT (or --config FILE)")
+        return router_config(listen), listen
+    conf = load_config(args.config)
+    conf.insert_json5("mode", json.dumps("router"))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+        return conf, listen
+    try:
+        listen = list(json.loads(conf.get_json("listen/endpoints")))
+    except Exception:  # noqa: BLE001 — a config without listen endpoints
+        listen = []
+    if not listen:
+        raise InputError(f"{args.config}: no listen/endpoints; give --listen tcp/HOST:PORT")
+    for e in listen:
+        if "<" in str(e):
+            raise InputError(f"{args.config}: replace the placeholder in listen endpoint {e!r}")
+        check_endpoint(str(e).split("#", 1)[0])
+    return conf, [str(e) for e in listen]
+
+
+def run(args: argparse.Namespace) -> int:
+    conf, listen = _config(args)
+    stop = threading.Event()
+
+    def handle(_signum: int, _frame: Any) -> None:
+        stop.set()
+
+    # Handlers first: a TERM arriving while the router opens still ends it cleanly.
+    previous = {s: signal.signal(s, handle) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            first = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
+            raise InputError(f"cannot start the router on {', '.join(listen)}: {first}") from None
+        with session:
+            if args.json:
+                print(json.dumps({"router": "listening", "endpoints": listen}), flush=True)
+            else:
+                print(f"router listening on {', '.join(listen)}", flush=True)
+            while not stop.is_set():
+                stop.wait()
+        print("camsel router: stopped", file=sys.stderr)
+        return 0
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m camsel.commands.router ...``: the same as ``camsel router ...``."""
+    parser = argparse.ArgumentParser(prog="camsel router", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seed", type=int, default=0, help="unused; accepted like every subcommand")
+    parser.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except InputError as exc:
+        print(f"camsel router: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

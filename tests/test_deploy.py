@@ -1,0 +1,318 @@
+"""Multi-host deployment on loopback: `camsel router` and `deploy/run-host.sh` (issue: multi-host).
+
+Every process a test starts runs in its own process group and is stopped by group in a finally
+block; each test asserts that nothing it caused to start is left running. Synchronisation is on
+the router's "listening" line, liveliness tokens, Zenoh matching status and process exit, each with
+a bounded timeout. Only 127.0.0.1, only free ports, scouting off (camsel.zconf).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from camsel import cli, wire
+from camsel.zconf import client_config, free_port
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[1]
+RUN_HOST = REPO / "deploy" / "run-host.sh"
+VENV_BIN = REPO / ".venv" / "bin"
+LINE_TIMEOUT_S = 20.0
+RUN_TIMEOUT_S = 120.0
+LOCKSTEP = ["--deadline-ms", "2000", "--table-wait-ms", "1200", "--clock", "wall",
+            "--startup-timeout", "60"]
+
+
+def _router_argv(*args: str) -> list[str]:
+    """`camsel router ARGS` as a subprocess (this interpreter, so the venv's package)."""
+    return [sys.executable, "-m", "camsel.cli", "router", *args]
+
+
+def _command(name: str, argv: list[str]) -> int:
+    """`camsel NAME ARGV` in-process."""
+    return cli.main([name, *argv])
+
+
+def _group_alive(pgid: int) -> bool:
+    """True if a live (non-zombie) process is in process group ``pgid``."""
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(") ", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
+
+
+def _read_pids(logs: Path) -> dict[str, int]:
+    f = logs / "pids"
+    if not f.exists():
+        return {}
+    return {name: int(pid) for name, pid in (ln.split() for ln in f.read_text().splitlines() if ln)}
+
+
+class Procs:
+    """Processes of one test, each its own process group; ``stop_all`` ends every one."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+        self.extra_groups: set[int] = set()  # groups started by run-host.sh (read from its pids)
+        self.files: list = []
+
+    def start(self, argv: list[str], log: Path | None = None, pipe: bool = False,
+              cwd: Path | None = None) -> subprocess.Popen:
+        out = subprocess.PIPE if pipe else subprocess.DEVNULL
+        err = subprocess.DEVNULL
+        if log is not None:
+            f = open(log, "w")  # noqa: SIM115 — closed in stop_all
+            self.files.append(f)
+            err = f
+            if not pipe:
+                out = f
+        proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, text=True,
+                                start_new_session=True, cwd=cwd)
+        self.procs.append(proc)
+        return proc
+
+    def groups(self) -> set[int]:
+        return {p.pid for p in self.procs} | self.extra_groups
+
+    def stop_all(self, grace_s: float = 10.0) -> None:
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            for pgid in self.groups():
+                try:
+                    os.killpg(pgid, sig)
+                except (ProcessLookupError, PermissionError):
+                    pass
+            deadline = time.monotonic() + grace_s
+            for p in self.procs:
+                try:
+                    p.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+            while time.monotonic() < deadline and any(_group_alive(g) for g in self.extra_groups):
+                time.sleep(0.05)  # bounded: orphans of a killed run-host.sh are reaped by init
+            if not any(_group_alive(g) for g in self.groups()):
+                break
+        for f in self.files:
+            f.close()
+
+
+@pytest.fixture
+def procs():
+    ps = Procs()
+    try:
+        yield ps
+    finally:
+        ps.stop_all()
+        left = sorted(g for g in ps.groups() if _group_alive(g))
+        assert not left, f"process groups left running: {left}"
+
+
+def _first_line(proc: subprocess.Popen, timeout: float = LINE_TIMEOUT_S) -> str:
+    """The first stdout line of ``proc``, waited for at most ``timeout`` s ('' if it exited)."""
+    q: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: q.put(proc.stdout.readline()), daemon=True).start()
+    try:
+        return q.get(timeout=timeout).strip()
+    except queue.Empty:
+        pytest.fail(f"no line from {proc.args} within {timeout} s")
+
+
+def _start_router(procs: Procs, tmp_path: Path) -> str:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = procs.start(_router_argv("--listen", endpoint), log=tmp_path / "router.err", pipe=True)
+    assert _first_line(router) == f"router listening on {endpoint}"
+    return endpoint
+
+
+# ---- (a) camsel router -------------------------------------------------------------------------
+def test_router_routes_and_stops_on_sigterm(procs, tmp_path):
+    endpoint = _start_router(procs, tmp_path)
+    router = procs.procs[0]
+    got: queue.Queue[bytes] = queue.Queue()
+    matched = threading.Event()
+    with zenoh.open(client_config([endpoint])) as sub_s, zenoh.open(client_config([endpoint])) as pub_s:
+        sub = sub_s.declare_subscriber("camsel-test/deploy/x", lambda s: got.put(s.payload.to_bytes()))
+        pub = pub_s.declare_publisher("camsel-test/deploy/x")
+        listener = pub.declare_matching_listener(lambda st: st.matching and matched.set())
+        if pub.matching_status.matching:
+            matched.set()
+        assert matched.wait(10.0), "the router never routed the subscription to the publisher"
+        pub.put(b"through the router")
+        assert got.get(timeout=10.0) == b"through the router"
+        listener.undeclare()
+        pub.undeclare()
+        sub.undeclare()
+    router.send_signal(signal.SIGTERM)
+    assert router.wait(timeout=15.0) == 0
+
+
+@pytest.mark.parametrize("endpoint", ["udp/127.0.0.1:7447", "tcp/127.0.0.1", "tcp/127.0.0.1:0",
+                                      "tcp/127.0.0.1:70000", "127.0.0.1:7447", "tcp/bad host:1"])
+def test_router_bad_endpoint_exits_2(procs, endpoint):
+    p = procs.start(_router_argv("--listen", endpoint), pipe=True)
+    out, _ = p.communicate(timeout=30.0)
+    assert p.returncode == 2
+    assert "listening" not in out
+
+
+def test_router_refuses_placeholder_config(procs):
+    p = procs.start(_router_argv("--config", str(REPO / "deploy" / "zenohd-multihost.json5")))
+    assert p.wait(timeout=30.0) == 2
+
+
+def test_cli_router_in_process(capsys):
+    """`camsel router` is a CLI subcommand; bad input is one line on stderr and exit 2."""
+    assert "router" in cli.COMMANDS
+    assert cli.main(["router", "--listen", "udp/127.0.0.1:7447"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("camsel router: error: bad endpoint") and len(err.splitlines()) == 1
+
+
+def test_router_module_entry_point(procs):
+    """`python -m camsel.commands.router` behaves as `camsel router`."""
+    p = procs.start([sys.executable, "-m", "camsel.commands.router", "--listen", "tcp/127.0.0.1"])
+    assert p.wait(timeout=30.0) == 2
+
+
+# ---- (b) two "hosts" on loopback -------------------------------------------------------------
+def _run_host(procs: Procs, tmp_path: Path, name: str, *args: str) -> tuple[subprocess.Popen, Path]:
+    logs = tmp_path / f"logs-{name}"
+    p = procs.start(["bash", str(RUN_HOST), *args, "--logs", str(logs)],
+                    log=tmp_path / f"run-host-{name}.log", cwd=tmp_path)
+    return p, logs
+
+
+def _wait_all(hosts: list[subprocess.Popen], timeout: float) -> list[int]:
+    deadline = time.monotonic() + timeout
+    return [h.wait(timeout=max(0.1, deadline - time.monotonic())) for h in hosts]
+
+
+def test_two_hosts_on_loopback(procs, tmp_path):
+    endpoint = _start_router(procs, tmp_path)
+    rig = tmp_path / "rig.json"
+    assert _command("rig", ["--cameras", "6", "--out", str(rig)]) == 0
+    run = "deploy-test"
+    common = ["--router", endpoint, "--rig", str(rig), "--run", run, *LOCKSTEP]
+    host_a, logs_a = _run_host(procs, tmp_path, "a", *common, "--cameras", "0-2")
+    host_b, logs_b = _run_host(procs, tmp_path, "b", *common, "--cameras", "3-5", "--per-process", "3",
+                               "--coordinator")
+    res = tmp_path / "res.json"
+    host_c, logs_c = _run_host(procs, tmp_path, "c", *common, "--sim",
+                               f"--markers 50 --frames 10 --pace lockstep --out {res}")
+    hosts = [host_a, host_b, host_c]
+    try:
+        codes = _wait_all(hosts, RUN_TIMEOUT_S)
+    finally:
+        for logs in (logs_a, logs_b, logs_c):
+            procs.extra_groups |= set(_read_pids(logs).values())
+    logs_text = {h: (tmp_path / f"run-host-{h}.log").read_text() for h in "abc"}
+    assert codes == [0, 0, 0], logs_text
+    assert set(_read_pids(logs_a)) == {"camnode-0", "camnode-1", "camnode-2"}
+    assert set(_read_pids(logs_b)) == {"camnode-3", "coordinator"}
+    assert set(_read_pids(logs_c)) == {"sim"}
+    result = json.loads(res.read_text())
+    assert result["levels"], "no scored frames"
+    frames = result["latency"]["frames"]
+    assert frames["total"] == 10 and frames["dropped"] == 0, frames
+    assert result["latency"]["clock"] == "wall"
+    assert result["drops"]["trees_with_missing_cameras"] == 0, result["drops"]
+    assert result["drops"]["reports_received"] == 7  # 6 camnodes + coordinator
+    # Everything ended on the sim's stop command; nothing of theirs is left.
+    assert not [g for g in procs.extra_groups if _group_alive(g)]
+
+
+# ---- run-host.sh stops exactly its own children on SIGTERM -------------------------------------
+def test_run_host_sigterm_stops_its_children(procs, tmp_path):
+    endpoint = _start_router(procs, tmp_path)
+    rig = tmp_path / "rig.json"
+    assert _command("rig", ["--cameras", "6", "--out", str(rig)]) == 0
+    run = "deploy-sigterm"
+    # Two of six cameras: they come up and wait for the other four, which never start.
+    host, logs = _run_host(procs, tmp_path, "a", "--router", endpoint, "--rig", str(rig),
+                           "--run", run, "--cameras", "0-1", "--startup-timeout", "120")
+    want = {wire.alive_key(run, "camnode", j) for j in (0, 1)}
+    up: set[str] = set()
+    cond = threading.Condition()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        with cond:
+            (up.add if sample.kind == zenoh.SampleKind.PUT else up.discard)(str(sample.key_expr))
+            cond.notify_all()
+
+    with zenoh.open(client_config([endpoint])) as s:
+        sub = s.liveliness().declare_subscriber(wire.alive_wildcard(run), on_token, history=True)
+        with cond:
+            assert cond.wait_for(lambda: want <= up, timeout=60.0), f"alive: {sorted(up)}"
+        sub.undeclare()
+    pids = _read_pids(logs)
+    procs.extra_groups |= set(pids.values())
+    assert set(pids) == {"camnode-0", "camnode-1"}
+    assert all(_group_alive(g) for g in pids.values())
+    host.send_signal(signal.SIGTERM)
+    assert host.wait(timeout=30.0) == 143
+    assert not [n for n, g in pids.items() if _group_alive(g)]
+    assert procs.procs[0].poll() is None, "run-host.sh must not touch processes it did not start"
+
+
+# ---- (c) --dry-run --------------------------------------------------------------------------
+def test_run_host_dry_run(tmp_path):
+    rig = tmp_path / "rig.json"
+    rig.write_text("{}")  # --dry-run only checks that the file exists
+    r = "tcp/10.0.0.1:7447"  # printed, never contacted
+    out = subprocess.run(
+        ["bash", str(RUN_HOST), "--router", r, "--rig", str(rig), "--run", "r1",
+         "--cameras", "0-4,7", "--per-process", "2", "--coordinator", "--sim", "--markers 5 --frames 3",
+         "--cost", "static", "--first-level", "max", "--clock", "wall", "--dry-run"],
+        capture_output=True, text=True, timeout=30, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    bindir = f"{VENV_BIN}/" if (VENV_BIN / "camnode").exists() else ""
+    common = f"--connect {r} --rig {rig} --run r1 --clock wall"
+    assert out.stdout.splitlines() == [
+        f"{bindir}camnode --ids 0,1 {common} --cost static",
+        f"{bindir}camnode --ids 2,3 {common} --cost static",
+        f"{bindir}camnode --ids 4,7 {common} --cost static",
+        f"{bindir}coordinator {common} --cost static --first-level max",
+        f"{bindir}sim {common} --cost static --first-level max --markers 5 --frames 3",
+    ]
+    assert not (tmp_path / "camsel-logs").exists(), "--dry-run must not create anything"
+    one = subprocess.run(["bash", str(RUN_HOST), "--router", r, "--rig", str(rig), "--run", "r1",
+                          "--cameras", "3", "--dry-run"], capture_output=True, text=True, timeout=30)
+    assert one.stdout.splitlines() == [f"{bindir}camnode --id 3 --connect {r} --rig {rig} --run r1"]
+
+
+@pytest.mark.parametrize("args", [
+    ["--router", "udp/127.0.0.1:7447", "--coordinator"],
+    ["--router", "tcp/127.0.0.1:7447"],                      # nothing to start
+    ["--router", "tcp/127.0.0.1:7447", "--cameras", "5-2"],
+    ["--router", "tcp/127.0.0.1:7447", "--cameras", "x"],
+    ["--router", "tcp/127.0.0.1:7447", "--cameras", "1", "--per-process", "0"],
+    ["--router", "tcp/127.0.0.1:7447", "--coordinator", "--bogus"],
+])
+def test_run_host_bad_input_exits_2(tmp_path, args):
+    rig = tmp_path / "rig.json"
+    rig.write_text("{}")
+    out = subprocess.run(["bash", str(RUN_HOST), "--rig", str(rig), "--run", "r1", *args, "--dry-run"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2
+    assert out.stderr.startswith("run-host.sh: error:") and len(out.stderr.splitlines()) == 1
