@@ -75,8 +75,39 @@ def _cost_row_case():
     return lambda: cost_row("quantity", 0, tables[0], nb, sines)
 
 
+def _im_overlap_small_case():
+    # The typical camera of N = 20, M = 300: ~100 predictions in view, ~100 blobs.
+    rig = make_rig(4, seed=1)
+    ids, pos, blobs = camera_scene(rig, 0, 100, np.random.default_rng(4))
+    return lambda: im_overlap(rig, 0, ids, pos, 0.05, blobs)
+
+
+def _predicted_in_view_case():
+    rig = make_rig(4, seed=1)
+    pred = np.random.default_rng(5).uniform(0.0, 1.0, (300, 3)) * rig.volume
+    return lambda: predicted_in_view(rig, 0, pred)
+
+
+def _cost_row_small_case():
+    # 19 neighbours with tables of ~90 of M = 300 markers (the typical camera of N = 20).
+    rng = np.random.default_rng(6)
+    n, m = 20, 300
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    tables = []
+    for _ in range(n):
+        ids = np.flatnonzero(rng.random(m) < 0.3).astype(np.int64)
+        tables.append((ids, rng.random(ids.size)))
+    nb = {k: tables[k] for k in range(1, n)}
+    sines = axis_sines_row(axes, 0)
+    return lambda: cost_row("quantity", 0, tables[0], nb, sines)
+
+
 CASES = [
     ("space partition N=100, 15,625 voxels", _partition_case(), 50.0),
     ("im_overlap 500 markers × 500 blobs", _im_overlap_case(), 1.0),
+    ("im_overlap 100 markers × 100 blobs", _im_overlap_small_case(), 0.15),
+    ("predicted_in_view M=300", _predicted_in_view_case(), 0.03),
     ("cost row quantity N=100", _cost_row_case(), 1.0),
+    ("cost row quantity 19 neighbours", _cost_row_small_case(), 0.04),
 ]

@@ -481,3 +481,141 @@ def test_resolution_equals_literal_reading_on_near_ties(k, entries):
     rm, rb, rp = _resolve(bi, mi, w, k, 7)
     got = {int(m): (int(b), float(p)) for m, b, p in zip(rm, rb, rp, strict=True)}
     assert got == want
+
+
+# ------------------------------------------- fast paths (small-size im_overlap, cost_row)
+
+def _both_candidate_paths(rig: Rig, ids, pos, sigma, blobs):
+    """(sweep, grid) candidate entries of one scene, on the circle/blob arrays im_overlap uses."""
+    from camnode.im_overlap import _candidates, _sweep_candidates, camera_model
+    cam = camera_model(rig, 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        P = cam.to_camera(np.asarray(pos, float).reshape(-1, 3)[np.argsort(ids)])
+        uv = cam.project(P)
+        r = cam.f * (3.0 * sigma) / P[2]
+    ok = (P[2] > 0) & np.isfinite(uv).all(axis=0) & np.isfinite(r)
+    blobs = np.asarray(blobs, float).reshape(-1, 2)
+    fb = blobs[np.isfinite(blobs).all(axis=1)]
+    cu, cv, r = uv[0][ok], uv[1][ok], r[ok]
+    if r.size == 0 or fb.shape[0] == 0:
+        return None
+    return (_sweep_candidates(cu, cv, r, fb[:, 0].copy(), fb[:, 1].copy()),
+            _candidates(np.stack([cu, cv], axis=1), r, fb))
+
+
+def _assert_entries_equal(a, b) -> None:
+    for x, y in zip(a, b, strict=True):
+        assert x.dtype == y.dtype and np.array_equal(x.view(np.int64), y.view(np.int64))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenes())
+def test_sweep_and_grid_candidates_agree_bit_for_bit(scene):
+    rig, ids, pos, blobs = scene
+    got = _both_candidate_paths(rig, ids, pos, 0.05, blobs)
+    if got is not None:
+        _assert_entries_equal(*got)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenes())
+def test_im_overlap_grid_path_equals_literal_reference(scene):
+    import camnode.im_overlap as I
+    rig, ids, pos, blobs = scene
+    old = I._SWEEP_CELLS
+    I._SWEEP_CELLS = -1  # force the grid path
+    try:
+        t = im_overlap(rig, 0, ids, pos, 0.05, blobs)
+    finally:
+        I._SWEEP_CELLS = old
+    assert_same(t, reference_im_overlap(rig, 0, ids, pos, 0.05, blobs))
+
+
+def _old_predicted_in_view(rig: Rig, j: int, pred) -> np.ndarray:
+    """The definition: camsel.geometry.in_view on world_to_camera."""
+    from camsel.geometry import in_view
+    P = world_to_camera(np.asarray(pred, float).reshape(-1, 3), rig.R_wc[j], rig.T_wc[j])
+    return np.flatnonzero(in_view(P, rig.K[j], int(rig.width[j]), int(rig.height[j]),
+                                  float(rig.near[j]), float(rig.far[j])))
+
+
+def test_predicted_in_view_equals_geometry_view_test():
+    rig = make_rig(6, seed=7)
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-1.0, 6.0, (4000, 3))
+    pts[:10] = rig.T_wc[0]  # z = 0 at the camera centre
+    pts[10] = np.nan
+    for j in range(6):
+        # points on the image border and the near/far spheres of camera j
+        K, R, T = rig.K[j], rig.R_wc[j], rig.T_wc[j]
+        edge = np.array([[0.0, 300.0], [1024.0, 300.0], [300.0, 0.0], [300.0, 1024.0],
+                         [np.nextafter(1024.0, 0), 5.0]])
+        rays = np.c_[(edge - K[:2, 2]) / K[0, 0], np.ones(len(edge))]
+        border = T + (rays * 2.0) @ R.T
+        sphere = T + np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 5.0]]) @ R.T
+        P = np.concatenate([pts, border, sphere])
+        got = predicted_in_view(rig, j, P)
+        assert got.dtype == np.int64 and np.array_equal(got, _old_predicted_in_view(rig, j, P))
+
+
+def test_camera_model_argument_and_cache_per_rig_object():
+    from camnode.im_overlap import CameraModel, camera_model
+    rig_a, rig_b = make_rig(3, seed=8), make_rig(3, seed=9)
+    rng = np.random.default_rng(8)
+    ids, pred, blobs, _ = _realistic(rig_a, 0, 60, rng)
+    ref = reference_im_overlap(rig_a, 0, ids, pred, 0.05, blobs)
+    assert_same(im_overlap(rig_a, 0, ids, pred, 0.05, blobs), ref)
+    assert_same(im_overlap(rig_a, 0, ids, pred, 0.05, blobs, camera=CameraModel.of(rig_a, 0)), ref)
+    assert camera_model(rig_a, 0) is camera_model(rig_a, 0)
+    assert camera_model(rig_a, 0) is not camera_model(rig_b, 0)
+    for j in range(3):
+        pts = rng.uniform(0.0, 5.0, (500, 3))
+        for r in (rig_a, rig_b):
+            assert np.array_equal(predicted_in_view(r, j, pts), _old_predicted_in_view(r, j, pts))
+            assert np.array_equal(predicted_in_view(r, j, pts, camera=CameraModel.of(r, j)),
+                                  _old_predicted_in_view(r, j, pts))
+    # A new rig object (possibly at a recycled id) never sees a dead rig's constants.
+    del rig_a
+    for seed in range(10, 14):
+        r = make_rig(3, seed=seed)
+        pts = rng.uniform(0.0, 5.0, (500, 3))
+        assert np.array_equal(predicted_in_view(r, 1, pts), _old_predicted_in_view(r, 1, pts))
+
+
+@pytest.mark.parametrize("cameras, frames, every", [(20, 3, 1), (100, 2, 9)])
+def test_fast_paths_on_simulated_frames(cameras, frames, every):
+    """Realistic frames (sim.simulate): both candidate paths, the literal reading, cost rows."""
+    from itertools import islice
+
+    from sim.simulate import RunParams, frame_source, make_world
+    from sim.simulate import make_rig as sim_rig
+    p = RunParams(cameras=cameras, markers=300, seed=cameras)
+    rig = sim_rig(p)
+    world = make_world(rig, None)
+    for fr in islice(frame_source(p, rig), frames):
+        tables = []
+        for j in range(cameras):
+            ids = predicted_in_view(rig, j, fr.predictions)
+            assert np.array_equal(ids, _old_predicted_in_view(rig, j, fr.predictions))
+            blobs = fr.images.blobs(j)
+            t = im_overlap(rig, j, ids, fr.predictions[ids], p.sigma, blobs)
+            tables.append((t.ids, t.p))
+            if j % every == 0:
+                got = _both_candidate_paths(rig.subset([j]), ids, fr.predictions[ids], p.sigma, blobs)
+                if got is not None:
+                    _assert_entries_equal(*got)
+                assert_same(t, reference_im_overlap(rig, j, ids, fr.predictions[ids], p.sigma, blobs))
+        S = axis_sines(rig.optical_axes)
+        for cost in ("quantity", "quality"):
+            C = cost_matrix(cost, tables, rig.optical_axes, world.adjacency)
+            assert np.array_equal(C, C.T)
+            for j in range(0, cameras, every):
+                for k in np.flatnonzero(world.adjacency[j]).tolist():
+                    common = np.intersect1d(tables[j][0], tables[k][0])
+                    pj = tables[j][1][np.searchsorted(tables[j][0], common)]
+                    pk = tables[k][1][np.searchsorted(tables[k][0], common)]
+                    tot = 0.0
+                    for a, b in zip(pj.tolist(), pk.tolist(), strict=True):
+                        tot += a * b
+                    q = S[j, k] * tot
+                    assert C[j, k] == (q if cost == "quantity" else (q / common.size if common.size else 0.0))

@@ -242,8 +242,9 @@ def test_two_hosts_on_loopback(procs, tmp_path):
     assert not [g for g in procs.extra_groups if _group_alive(g)]
 
 
-# ---- run-host.sh stops exactly its own children on SIGTERM -------------------------------------
-def test_run_host_sigterm_stops_its_children(procs, tmp_path):
+# ---- run-host.sh stops exactly its own children on SIGTERM / SIGINT -------------------------------------
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_run_host_signal_stops_its_children(procs, tmp_path, sig, code):
     endpoint = _start_router(procs, tmp_path)
     rig = tmp_path / "rig.json"
     assert _command("rig", ["--cameras", "6", "--out", str(rig)]) == 0
@@ -269,8 +270,8 @@ def test_run_host_sigterm_stops_its_children(procs, tmp_path):
     procs.extra_groups |= set(pids.values())
     assert set(pids) == {"camnode-0", "camnode-1"}
     assert all(_group_alive(g) for g in pids.values())
-    host.send_signal(signal.SIGTERM)
-    assert host.wait(timeout=30.0) == 143
+    host.send_signal(sig)
+    assert host.wait(timeout=30.0) == code
     assert not [n for n, g in pids.items() if _group_alive(g)]
     assert procs.procs[0].poll() is None, "run-host.sh must not touch processes it did not start"
 

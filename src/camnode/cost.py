@@ -45,40 +45,45 @@ def cost_row(cost: str, j: int, own: Table, neighbours: Mapping[int, Table],
     """
     _check_cost(cost)
     sines_row = np.asarray(sines_row, dtype=np.float64)
-    n = sines_row.size
-    row = np.zeros(n, dtype=np.float64)
-    ks = [k for k in neighbours if k != j]
+    row = np.zeros(sines_row.size, dtype=np.float64)
+    ks = sorted(k for k in neighbours if k != j)
     own_ids = np.asarray(own[0], dtype=np.int64)
-    own_p = np.asarray(own[1], dtype=np.float64)
-    if not ks or own_ids.size == 0:
+    n_own = own_ids.size
+    if not ks or n_own == 0:
         return row
-    ks.sort()
-    ids_list = [np.asarray(neighbours[k][0], dtype=np.int64) for k in ks]
-    p_list = [np.asarray(neighbours[k][1], dtype=np.float64) for k in ks]
-    sizes = np.array([a.size for a in ids_list], dtype=np.int64)
-    ids = np.concatenate(ids_list)
-    p = np.concatenate(p_list)
-    owner = np.repeat(np.arange(len(ks)), sizes)
-    # Dense lookup of camera j's table by marker id (ids are small non-negative integers).
-    top = int(max(own_ids.max(), ids.max(initial=-1))) + 1
+    own_p = np.asarray(own[1], dtype=np.float64)
+    tabs = [neighbours[k] for k in ks]
+    # One join of every neighbour's ids against camera j's. The casts are those of
+    # np.asarray(·, dtype) per table (unsafe casting), applied by the concatenation.
+    ids = np.concatenate([t[0] for t in tabs], dtype=np.int64, casting="unsafe")
+    p = np.concatenate([t[1] for t in tabs], dtype=np.float64, casting="unsafe")
+    owner = np.arange(len(ks)).repeat([len(t[0]) for t in tabs])
+    # Dense lookup of camera j's table by marker id (ids are small non-negative integers); measured
+    # faster than a searchsorted join (~12 µs for 1,600 ids into 90).
+    top = int(own_ids.max()) + 1
+    if ids.size:
+        top = max(top, int(ids.max()) + 1)
     has = np.zeros(top, dtype=bool)
     has[own_ids] = True
     lut = np.zeros(top, dtype=np.float64)
     lut[own_ids] = own_p
-    hit = has[ids]
+    hit = has[ids].nonzero()[0]
     ho = owner[hit]
     prod = lut[ids[hit]] * p[hit]
     # Within one neighbour the hits keep that neighbour's ascending id order: bincount then adds
     # left to right in ascending common-marker id, the same sum camera k forms for c(k, j).
     total = np.bincount(ho, weights=prod, minlength=len(ks))
-    count = np.bincount(ho, minlength=len(ks))
     kk = np.array(ks, dtype=np.int64)
     qty = sines_row[kk] * total
     if cost == "quantity":
         row[kk] = qty
     else:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            row[kk] = np.where(count > 0, qty / count, 0.0)
+        count = np.bincount(ho, minlength=len(ks))
+        if count.all():
+            row[kk] = qty / count
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                row[kk] = np.where(count > 0, qty / count, 0.0)
     return row
 
 

@@ -14,20 +14,29 @@ Numerical conventions (they make the result exactly reproducible, and the tests 
 - Σw is the left-to-right float64 sum of the present finite entries in ascending marker-id order.
 - The argmin compares the normalised values w/Σw (not the raw w), ties to the lowest marker id.
 
-Implementation (500 predictions × 500 blobs ≈ 0.8 ms on the reference machine):
-- candidates: blobs are bucketed in a row-major grid of cells (edge ≈ the mean radius); each
-  circle's bounding box spans contiguous runs of blobs, one slice per grid row, and the exact
-  test d ≤ r_m filters them. No dense B × M table is built (measured ~1 ms for 500 × 500 alone).
-- resolution: see :func:`_resolve`. The sequential loop only picks columns (first present
-  candidate in (w, id) order, C-level builtins); p is computed afterwards, vectorised, from which
-  columns were present when each row was read. Vectorised "rounds" (settle every blob none of
-  whose columns an earlier unresolved blob claims, repeat) were measured slower on realistic
-  frames: most blobs share a column with an earlier one, so tens of ~100 µs rounds are needed.
+Implementation (measured on the 2-core reference machine: ~100 predictions × ~100 blobs, the
+typical camera of N = 20, M = 300, in ≲ 150 µs; 500 × 500 ≈ 0.8 ms). At these sizes the cost is
+the number of numpy calls (~1 µs each), not the arithmetic, so every step is written to make few:
+- per-camera constants (R, T, K, image size, depth range) are read once into a
+  :class:`CameraModel`, cached per rig object (weakly keyed, so never stale for a new rig);
+- camera coordinates: one broadcast product per row of R (same element-wise sums as
+  :func:`camsel.geometry.world_to_camera`), projection of both coordinates in one array;
+- candidates: small tables (k·B ≤ ``_SWEEP_CELLS``) sort the blobs by u and take, per circle,
+  the run of blobs whose u lies in its (widened) u-range (two ``searchsorted``); larger ones bucket
+  the blobs in a row-major grid of cells (edge ≈ the mean radius), each circle's bounding box
+  spanning one contiguous run per grid row. Either way the exact test d ≤ r_m decides, on the same
+  arithmetic, so both give the same entries. No dense B × M table is built (~1 ms at 500 × 500);
+- resolution: see :func:`_resolve`. A blob whose best candidate column appears in no earlier blob
+  takes it without the sequential loop; the loop (C-level builtins) only visits the others; p is
+  computed afterwards, vectorised, from which columns were present when each row was read.
+  Vectorised "rounds" (settle every blob none of whose columns an earlier unresolved blob claims,
+  repeat) were measured slower on realistic frames: tens of ~100 µs rounds at 500 × 500.
 The tests check the result, bit for bit, against a literal dense row-by-row reading.
 """
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from functools import reduce
 from itertools import filterfalse
@@ -35,7 +44,10 @@ from operator import add
 
 import numpy as np
 
-from camsel.geometry import Rig, in_view, project, world_to_camera
+from camsel.geometry import Rig
+
+# Candidate search: the u-sweep below this many (circle, blob) pairs, the 2-D grid above.
+_SWEEP_CELLS = 1 << 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,15 +74,160 @@ class OverlapTable:
         return self.ids, self.p
 
 
-def predicted_in_view(rig: Rig, j: int, predictions: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True, eq=False)
+class CameraModel:
+    """Per-camera constants of :func:`predicted_in_view` and :func:`im_overlap`, read once.
+
+    Values are those of the rig (same dtypes: float64 arrays and numpy float64 scalars), so the
+    arithmetic is the one of :mod:`camsel.geometry` bit for bit: camera coordinate c of a world
+    point is ``(d0·R[0, c] + d1·R[1, c]) + d2·R[2, c]`` with d = P_w − T_wc, u = (f·(x/z) +
+    K[0, 1]·(y/z)) + c_x, v = K[1, 1]·(y/z) + c_y, r = f·(3σ)/z. Arrays are coordinate-major
+    ((3, M) and (2, M)): numpy's inner loops then run over the points, not over 3 coordinates.
+    """
+
+    R0: np.ndarray     # (3, 1) row 0 of R_wc as a column: the d0 coefficient of (x, y, z)
+    R1: np.ndarray     # (3, 1) row 1
+    R2: np.ndarray     # (3, 1) row 2
+    T: np.ndarray      # (3, 1) T_wc
+    f: np.float64      # K[0, 0]
+    kdiag: np.ndarray  # (2, 1) (K[0, 0], K[1, 1])
+    k01: np.float64    # K[0, 1] (skew)
+    koff: np.ndarray   # (2, 1) (K[0, 2], K[1, 2])
+    size: np.ndarray   # (2, 1) (W, H) float64
+    near: float
+    far: float
+
+    @classmethod
+    def of(cls, rig: Rig, j: int) -> CameraModel:
+        """The model of camera ``j`` of ``rig`` (copies: later edits of the rig are not seen)."""
+        R = np.array(rig.R_wc[j], dtype=np.float64)
+        K = np.asarray(rig.K[j], dtype=np.float64)
+        col = np.array(rig.T_wc[j], dtype=np.float64).reshape(3, 1)
+        return cls(R[0].reshape(3, 1).copy(), R[1].reshape(3, 1).copy(), R[2].reshape(3, 1).copy(),
+                   col, K[0, 0], np.array([[K[0, 0]], [K[1, 1]]]), K[0, 1],
+                   np.array([[K[0, 2]], [K[1, 2]]]),
+                   np.array([[int(rig.width[j])], [int(rig.height[j])]], dtype=np.float64),
+                   float(rig.near[j]), float(rig.far[j]))
+
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """(M, 3) world points → (3, M) camera coordinates (x, y, z rows), equal bit for bit to
+        ``world_to_camera(points, R_wc, T_wc).T``."""
+        d = points.T - self.T
+        P = d[0] * self.R0
+        P += d[1] * self.R1
+        P += d[2] * self.R2
+        return P
+
+    def project(self, P: np.ndarray) -> np.ndarray:
+        """(3, M) camera coordinates → (2, M) pixels (u, v rows), = ``camsel.geometry.project``.
+
+        Call under ``np.errstate(divide="ignore", invalid="ignore")`` (z may be 0)."""
+        n = P[:2] / P[2]
+        uv = n * self.kdiag
+        uv[0] += self.k01 * n[1]
+        uv += self.koff
+        return uv
+
+
+_MODELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def camera_model(rig: Rig, j: int) -> CameraModel:
+    """The :class:`CameraModel` of camera ``j``, cached per rig object.
+
+    The cache is weakly keyed by the rig itself (not its ``id``): an entry dies with its rig, so a
+    new rig never sees another's constants. A :class:`Rig` is treated as an immutable value
+    (nothing edits its arrays in place); pass ``camera=CameraModel.of(rig, j)`` explicitly if it
+    may be.
+    """
+    try:
+        models = _MODELS[rig]
+    except KeyError:
+        models = {}
+        try:
+            _MODELS[rig] = models
+        except TypeError:  # not weak-referenceable: build every time
+            return CameraModel.of(rig, j)
+    except TypeError:
+        return CameraModel.of(rig, j)
+    cam = models.get(j)
+    if cam is None:
+        cam = models[j] = CameraModel.of(rig, j)
+    return cam
+
+
+def predicted_in_view(rig: Rig, j: int, predictions: np.ndarray,
+                      camera: CameraModel | None = None) -> np.ndarray:
     """(k,) int64 ascending ids of the predictions (M, 3) in view of camera ``j`` (SPEC §2 test).
 
-    Markers behind the camera, outside the image or outside [near, far] are excluded.
+    Markers behind the camera, outside the image or outside [near, far] are excluded. The test
+    is :func:`camsel.geometry.in_view` on :func:`camsel.geometry.world_to_camera`, bit for bit
+    (same element-wise operations, fewer numpy calls). ``camera``: optional precomputed model of
+    camera ``j`` (default: cached from ``rig``).
     """
-    P = world_to_camera(np.asarray(predictions, float).reshape(-1, 3), rig.R_wc[j], rig.T_wc[j])
-    ok = in_view(P, rig.K[j], int(rig.width[j]), int(rig.height[j]),
-                 float(rig.near[j]), float(rig.far[j]))
-    return np.flatnonzero(ok).astype(np.int64)
+    cam = camera if camera is not None else camera_model(rig, j)
+    P = cam.to_camera(np.asarray(predictions, dtype=float).reshape(-1, 3))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = cam.project(P)
+        s = P * P
+        dist = s[0] + s[1]
+        dist += s[2]
+        np.sqrt(dist, out=dist)
+        box = uv >= 0
+        box &= uv < cam.size
+        ok = box[0] & box[1]
+        ok &= P[2] > 0
+        ok &= dist >= cam.near
+        ok &= dist <= cam.far
+    return ok.nonzero()[0].astype(np.int64, copy=False)
+
+
+def _sweep_candidates(cu: np.ndarray, cv: np.ndarray, radius: np.ndarray, u: np.ndarray,
+                      v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_candidates` for small tables: the same entries, found by a sweep over u.
+
+    Blobs are sorted by u; each circle takes the run of blobs whose u lies in its widened u-range
+    (a superset, like the grid's boxes: d ≤ r implies |u_b − c_u| ≤ r up to a few ulps), then the
+    exact test d ≤ r_m, on the same arithmetic as the grid path, filters. (Array methods rather
+    than ``np.*`` wrappers throughout: at ~100 × 100 the Python-level wrapper cost is measurable.)
+    """
+    k = radius.size
+    ob = u.argsort(kind="stable")
+    su = u[ob]
+    pad = np.abs(cu)
+    pad += np.abs(cv)
+    pad += radius
+    pad += 1.0
+    pad *= 1e-6
+    pad += radius
+    lo = su.searchsorted(cu - pad)
+    cnt = su.searchsorted(cu + pad, "right")
+    cnt -= lo
+    np.maximum(cnt, 0, out=cnt)
+    end = cnt.cumsum()
+    E = int(end[-1])
+    if E == 0:
+        e = np.empty(0, np.int64)
+        return e, e, np.empty(0)
+    lo -= end
+    lo += cnt
+    mi = np.arange(k).repeat(cnt)
+    at = np.arange(E)
+    at += lo.repeat(cnt)
+    bi = ob[at]
+    du = su[at] - cu[mi]
+    dv = v[bi] - cv[mi]
+    du *= du
+    dv *= dv
+    du += dv
+    d = np.sqrt(du, out=du)
+    r = radius[mi]
+    hit = (d <= r).nonzero()[0]
+    b = bi[hit]
+    if u.size > 1:
+        hit = hit[b.argsort(kind="stable")]  # stable: keeps ascending marker order within a blob
+        b = bi[hit]
+    return b, mi[hit], d[hit] / r[hit]
 
 
 def _candidates(centres: np.ndarray, radius: np.ndarray, blobs: np.ndarray
@@ -144,79 +301,132 @@ def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The sequential reading of SPEC §6 over the candidate entries → (marker, blob, p).
 
-    ``bi, mi, w`` (E,) are sorted by (blob, marker). Exact, in two phases:
-    1. the sequential part only decides *which* column each blob takes. Dividing by the positive
-       Σw preserves order, so the argmin of the normalised row is the present candidate with the
-       smallest raw w (ties: lowest id) — unless two different w of the row are within a few ulps
-       (the division could round them equal; such "near-tie" rows are re-read literally). So a
-       tight loop walks each row's candidates in (w, id) order and takes the first column still
-       present: C-level builtins, no arithmetic;
+    ``bi, mi, w`` (E,) are sorted by (blob, marker); the result is in blob order. Exact, in
+    two phases:
+    1. decide *which* column each blob takes. Dividing by the positive Σw preserves order, so the
+       argmin of the normalised row is the present candidate with the smallest raw w (ties: lowest
+       id) — unless two different w of the row are within a few ulps (the division could round
+       them equal; such "near-tie" rows are re-read literally). So each row's candidates are put
+       in (w, id) order and the row takes the first column still present. A row whose first
+       column appears in no earlier row (and is no near-tie) takes it whatever came before — the
+       column cannot have been taken — and marking all those columns up front changes no other
+       row: a later row's column is not among an earlier row's candidates. Only the remaining
+       rows are read in a sequential loop (C-level builtins, no arithmetic);
     2. p is then computed vectorised: entry (b, c) was present when row b was read iff column c
        was not taken by an earlier blob; Σw over those entries (bincount: left to right in
        ascending marker id), p = 1 − w*/Σw (1 − 1/k if Σw = 0; 1 if one entry).
     Measured against vectorised "rounds" (settle all blobs whose columns no earlier unresolved
-    blob claims, repeat): a realistic 500 × 500 frame needs tens of rounds at ~100 µs each, while
-    this loop costs ~0.3 µs per blob.
+    blob claims, repeat): a realistic 500 × 500 frame needs tens of rounds at ~100 µs each.
     """
-    if bi.size == 0:
+    E = bi.size
+    if E == 0:
         e = np.empty(0, np.int64)
         return e, e, np.empty(0)
-    starts = np.flatnonzero(np.r_[True, bi[1:] != bi[:-1]])
-    ends = np.r_[starts[1:], bi.size]
-    grp = np.repeat(np.arange(starts.size), ends - starts)
-    # (blob, w, marker) order: key = blob + w/2 keeps blobs apart (w ∈ [0, 1]) and is monotone
-    # in w; a stable sort breaks equal keys by the input order, ascending marker id. Distinct w
-    # that collapse to one key, or differ by a few ulps, are flagged as near-ties below.
-    key = bi + 0.5 * w
-    ow = np.argsort(key, kind="stable")  # input is nearly sorted: cheap
-    wo, ko = w[ow], key[ow]
-    same = np.r_[False, bi[ow][1:] == bi[ow][:-1]]
-    gap = np.r_[0.0, wo[1:] - wo[:-1]]
-    near = same & (gap != 0.0) & ((gap <= wo * 2.0 ** -48) | (np.r_[0.0, np.diff(ko)] == 0.0))
-    near |= (wo > 0.0) & (wo < 2.0 ** -900)  # a quotient could underflow to a tie with 0
-    near_blob = np.zeros(starts.size, dtype=bool)
-    near_blob[grp[ow][near]] = True
-
-    colw = mi[ow].tolist()
-    tk = bytearray(k)
-    choice = [-1] * starts.size
-    special = near_blob.any()
-    if special:
-        cols, ws = mi.tolist(), w.tolist()
-        nb = near_blob.tolist()
-    for g, (a, e) in enumerate(zip(starts.tolist(), ends.tolist(), strict=True)):
-        if special and nb[g]:
-            c = _exact_choice(cols[a:e], ws[a:e], tk)
-        else:
-            c = next(filterfalse(tk.__getitem__, colw[a:e]), -1)  # first column not taken
-        if c >= 0:
-            tk[c] = 1
-            choice[g] = c
-    ch = np.array(choice, dtype=np.int64)
-    got = np.flatnonzero(ch >= 0)
-    taker = np.full(k, B, dtype=np.int64)
+    new = np.empty(E, dtype=bool)  # first entry of its blob
+    new[0] = True
+    np.not_equal(bi[1:], bi[:-1], out=new[1:])
+    starts = new.nonzero()[0]
+    grp = new.cumsum()
+    grp -= 1
+    G = starts.size
     gb = bi[starts]
-    taker[ch[got]] = gb[got]
+    # (blob, w, marker) order: key = blob + w/2 keeps blobs apart (w ∈ [0, 1]) and is monotone
+    # in w, so the blobs keep their positions; a stable sort breaks equal keys by the input order,
+    # ascending marker id. Near-ties (flagged, re-read literally): consecutive w of a blob that
+    # differ by ≤ 2^-48 relative, or by ≤ ``thr`` absolute — this covers distinct w whose keys
+    # collapse (|Δw| ≤ 2 ulp(B) ≤ thr), whose order the sort then does not see — and w so small
+    # that a quotient could underflow to a tie with 0.
+    ow = (bi + 0.5 * w).argsort(kind="stable")  # input is nearly sorted: cheap
+    wo, mo = w[ow], mi[ow]
+    thr = 2.0 ** (int(B).bit_length() - 50)
+    gap = wo[1:] - wo[:-1]
+    lim = wo[1:] * 2.0 ** -48
+    lim += thr
+    near = gap <= lim
+    near &= gap != 0.0
+    near &= ~new[1:]
+    tiny = wo < 2.0 ** -900
+    if tiny.any():
+        tiny &= wo > 0.0
+        near |= tiny[1:]
+        near_any = bool(near.any()) or bool(tiny[0])
+    else:
+        tiny = None
+        near_any = bool(near.any())
+    # Column c is uncontested for its first blob (the lowest that lists it).
+    first = np.empty(k, dtype=np.int64)
+    first.fill(B)
+    np.minimum.at(first, mi, bi)
+    fc = mo[starts]  # each blob's first column in (w, id) order
+    free = first[fc] == gb
+    if near_any:
+        near_blob = np.zeros(G, dtype=bool)
+        near_blob[grp[1:][near]] = True
+        if tiny is not None and tiny[0]:
+            near_blob[0] = True
+        free &= ~near_blob
+    else:
+        near_blob = None
+    ch = np.where(free, fc, -1)
+    rest = (~free).nonzero()[0]
+    if rest.size:
+        tka = np.zeros(k, dtype=np.uint8)
+        tka[fc[free]] = 1
+        tk = bytearray(tka)
+        colw = mo.tolist()
+        ends = np.empty(G, dtype=np.int64)
+        ends[:-1] = starts[1:]
+        ends[-1] = E
+        got = []
+        if near_blob is None:
+            for a, e in zip(starts[rest].tolist(), ends[rest].tolist(), strict=True):
+                c = next(filterfalse(tk.__getitem__, colw[a:e]), -1)  # first column not taken
+                if c >= 0:
+                    tk[c] = 1
+                got.append(c)
+        else:
+            cols, ws = mi.tolist(), w.tolist()
+            for a, e, nb in zip(starts[rest].tolist(), ends[rest].tolist(),
+                                near_blob[rest].tolist(), strict=True):
+                if nb:
+                    c = _exact_choice(cols[a:e], ws[a:e], tk)
+                else:
+                    c = next(filterfalse(tk.__getitem__, colw[a:e]), -1)
+                if c >= 0:
+                    tk[c] = 1
+                got.append(c)
+        ch[rest] = got
+    taker = first  # reused: B where a column is not taken
+    taker.fill(B)
+    ok = ch >= 0
+    taker[ch[ok]] = gb[ok]
     present = taker[mi] >= bi  # not taken by an earlier blob (taken by b itself counts)
-    n = np.bincount(grp, weights=present, minlength=starts.size)
+    n = np.bincount(grp, weights=present, minlength=G)
     # Adding +0.0 for absent entries leaves a non-negative running sum unchanged.
-    tot = np.bincount(grp, weights=np.where(present, w, 0.0), minlength=starts.size)
-    sel = np.flatnonzero(present & (mi == ch[grp]))  # the chosen entry of each assigned blob
+    tot = np.bincount(grp, weights=np.where(present, w, 0.0), minlength=G)
+    present &= mi == ch[grp]
+    sel = present.nonzero()[0]  # the chosen entry of each assigned blob
     sg = grp[sel]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = np.where(tot[sg] == 0.0, 1.0 / n[sg], w[sel] / tot[sg])
-    p = np.where(n[sg] == 1, 1.0, 1.0 - q)
+    ns, ts = n[sg], tot[sg]
+    zero = ts == 0.0
+    if zero.any():
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.where(zero, 1.0 / ns, w[sel] / ts)
+    else:
+        q = w[sel] / ts
+    p = np.where(ns == 1, 1.0, 1.0 - q)
     return mi[sel], gb[sg], p
 
 
 def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sigma: float,
-               blobs: np.ndarray) -> OverlapTable:
+               blobs: np.ndarray, camera: CameraModel | None = None) -> OverlapTable:
     """Identify camera ``j``'s blobs as predicted markers (SPEC §6).
 
     pred_ids : (k,) int64 unique marker ids (normally :func:`predicted_in_view`; any order).
     pred_pos : (k, 3) float64 predicted positions x̂_m, world metres, row-aligned with ``pred_ids``.
     sigma : prediction standard deviation σ, metres (> 0).
     blobs : (B, 2) float64 blob centroids (u, v) in pixels, in the order received.
+    camera : optional precomputed :class:`CameraModel` of camera ``j`` (default: cached from ``rig``).
 
     A predicted marker with non-positive depth (or a non-finite projection) has no circle: it is
     certainly occluded. A blob with a non-finite centroid matches nothing.
@@ -227,33 +437,56 @@ def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sig
     pos = np.asarray(pred_pos, dtype=float).reshape(-1, 3)
     if pid.size != pos.shape[0]:
         raise ValueError(f"pred_ids ({pid.size}) and pred_pos ({pos.shape[0]}) differ in length")
-    srt = np.argsort(pid, kind="stable")
-    pid, pos = pid[srt], pos[srt]
-    if pid.size > 1 and np.any(pid[1:] == pid[:-1]):
-        raise ValueError("pred_ids must be unique")
+    k = pid.size
+    if k > 1 and not (pid[1:] > pid[:-1]).all():  # not already strictly ascending
+        srt = np.argsort(pid, kind="stable")
+        pid, pos = pid[srt], pos[srt]
+        if np.any(pid[1:] == pid[:-1]):
+            raise ValueError("pred_ids must be unique")
     blobs = np.asarray(blobs, dtype=float).reshape(-1, 2)
-    k, B = pid.size, blobs.shape[0]
+    B = blobs.shape[0]
+    cam = camera if camera is not None else camera_model(rig, j)
 
-    P = world_to_camera(pos, rig.R_wc[j], rig.T_wc[j])
-    z = P[:, 2]
-    centres = project(P, rig.K[j])
     with np.errstate(divide="ignore", invalid="ignore"):
-        radius = rig.K[j, 0, 0] * (3.0 * sigma) / z
-    circ = np.flatnonzero((z > 0) & np.isfinite(centres).all(axis=1) & np.isfinite(radius))
-    fin = np.flatnonzero(np.isfinite(blobs).all(axis=1))
-    bi, mi, w = _candidates(centres[circ], radius[circ], blobs[fin])
-    bi, mi = fin[bi], circ[mi]  # back to received-blob rows and sorted-marker indices
+        P = cam.to_camera(pos)
+        z = P[2]
+        centres = cam.project(P)
+        radius = cam.f * (3.0 * sigma) / z
+        good = np.isfinite(centres)
+        ok = good[0] & good[1]
+        ok &= z > 0
+        ok &= np.isfinite(radius)
+    circ = None if ok.all() else np.flatnonzero(ok)
+    cu, cv = centres
+    if circ is not None:
+        cu, cv, radius = cu[circ], cv[circ], radius[circ]
+    good = np.isfinite(blobs)
+    fin = None if good.all() else np.flatnonzero(good[:, 0] & good[:, 1])
+    fb = blobs if fin is None else blobs[fin]
+    nk, nb = radius.size, fb.shape[0]
+    if nk == 0 or nb == 0:
+        e = np.empty(0, np.int64)
+        bi, mi, w = e, e, np.empty(0)
+    elif nk * nb <= _SWEEP_CELLS:
+        bi, mi, w = _sweep_candidates(cu, cv, radius, fb[:, 0], fb[:, 1])
+    else:
+        bi, mi, w = _candidates(np.stack([cu, cv], axis=1), radius, fb)
+    if fin is not None:
+        bi = fin[bi]  # back to received-blob rows
+    if circ is not None:
+        mi = circ[mi]  # back to sorted-marker indices
 
     rm, rb, rp = _resolve(bi, mi, w, k, B)
-    o = np.argsort(rm)
     had = np.zeros(k, dtype=bool)
     had[mi] = True
     taken = np.zeros(k, dtype=bool)
     taken[rm] = True
+    o = np.argsort(rm)
+    had &= ~taken
     return OverlapTable(
         ids=pid[rm[o]],
         p=rp[o],
         blob=rb[o],
-        certainly_occluded=pid[~had],
-        probably_occluded=pid[had & ~taken],
+        certainly_occluded=pid[~(had | taken)],
+        probably_occluded=pid[had],
     )

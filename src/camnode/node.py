@@ -34,12 +34,13 @@ from camsel.runtime import (
     Inbox,
     Presence,
     cpu_seconds,
+    open_client,
     parse_ids,
     rss_mb,
     setup_logging,
     stop_on_signals,
 )
-from camsel.zconf import check_endpoint, client_config
+from camsel.zconf import check_endpoint
 
 # Per-frame stages a camnode stamps, in order (SPEC §11).
 CAM_STAGES = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx")
@@ -53,6 +54,7 @@ class Slot:
     blobs: np.ndarray | None = None
     table: tuple[np.ndarray, np.ndarray] | None = None
     tables: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    pending: set[int] = field(default_factory=set)  # alive neighbours whose table is awaited
     deadline_ns: int | None = None
     row_sent: bool = False
     stamps: dict[str, int] = field(default_factory=dict)
@@ -66,6 +68,7 @@ class Camera:
     voxels: np.ndarray
     token: object = None
     neighbours: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    neighbour_set: frozenset[int] = frozenset()
     sines_row: np.ndarray | None = None
     static_row: np.ndarray | None = None
     slots: dict[int, Slot] = field(default_factory=dict)
@@ -77,9 +80,14 @@ class CamNodeProcess:
 
     def __init__(self, rig: Rig, ids: list[int], run: str, cost: str, sigma: float,
                  cap: int | None, table_wait_s: float, startup_timeout_s: float,
-                 expect: list[int] | None = None) -> None:
+                 expect: list[int] | None = None, max_lag_s: float | None = None,
+                 floor: bool = False) -> None:
         self.rig, self.run, self.cost, self.sigma, self.cap = rig, run, cost, sigma, cap
         self.table_wait_ns = int(table_wait_s * 1e9)
+        # Load shedding: a frame that waited longer than this in our queue is skipped (its row
+        # would miss the coordinator's deadline anyway); None never sheds (lockstep).
+        self.max_lag_ns = None if max_lag_s is None else int(max_lag_s * 1e9)
+        self.floor = floor
         self.startup_timeout_s = startup_timeout_s
         self.cams = {j: Camera(j, voxel_set(rig, j)) for j in ids}
         self.n = rig.n_cameras
@@ -88,11 +96,13 @@ class CamNodeProcess:
         self.stop = threading.Event()
         self.drops = wire.DropCounter(f"camnode[{ids[0]}..{ids[-1]}]")
         self.predictions: dict[int, np.ndarray] = {}
+        self.finished: set[int] = set()  # frames whose tree is in: late data for them is dropped
         self.frame_pub: dict[int, int] = {}
         self.alive_cams: set[int] = set()
         self.subscribers_of: dict[int, list[int]] = {}  # neighbour k → hosted cameras needing it
         self.newest = -1
-        self.counters = {"frames": 0, "tables": 0, "rows": 0, "rows_partial": 0, "trees": 0}
+        self.counters = {"frames": 0, "tables": 0, "rows": 0, "rows_partial": 0, "trees": 0,
+                         "shed": 0}
         self.log = setup_logging(f"camnode[{ids[0]}..{ids[-1]}]")
 
     # ---- start-up -------------------------------------------------------------------------
@@ -118,8 +128,15 @@ class CamNodeProcess:
             frames = np.array(sorted(records), dtype=np.int64)
             table = np.array([[records[f].get(s, 0) for s in CAM_STAGES] for f in frames],
                              dtype=np.int64).reshape(len(frames), len(CAM_STAGES))
-            counters = dict(self.counters, **{f"drop:{k}": v for k, v in self.drops.as_dict().items()})
-            msg = wire.make_report(self.run, "camnode", j, counters, cpu_seconds(), rss_mb(),
+            # Counters, drops, CPU and memory are the process's: only its first camera reports
+            # them, so sums over reports count each process once.
+            if j == min(self.cams):
+                counters = dict(self.counters, hosted=len(self.cams),
+                                **{f"drop:{k}": v for k, v in self.drops.as_dict().items()})
+                cpu, rss = cpu_seconds(), rss_mb()
+            else:
+                counters, cpu, rss = {"hosted": 0}, 0.0, 0.0
+            msg = wire.make_report(self.run, "camnode", j, counters, cpu, rss,
                                    CAM_STAGES, frames, table)
             query.reply(wire.stats_key(self.run, "camnode", j), wire.encode(msg))
         return reply
@@ -131,7 +148,8 @@ class CamNodeProcess:
         except (wire.WireError, ValueError):
             return
         (self.alive_cams.add if alive else self.alive_cams.discard)(j)
-        self.inbox.post("presence")
+        if not alive:
+            self.inbox.post("gone", str(j))
 
     def _gather_voxels(self, session: zenoh.Session) -> np.ndarray:
         """(N, V) voxel sets of every camera that answered; a silent camera's row stays empty."""
@@ -168,6 +186,7 @@ class CamNodeProcess:
         axes = self.rig.optical_axes
         for j, cam in self.cams.items():
             cam.neighbours = neighbours(adjacency, j)
+            cam.neighbour_set = frozenset(int(k) for k in cam.neighbours)
             cam.sines_row = axis_sines_row(axes, j)
             if self.cost == "static":
                 cam.static_row = static_row(j, cam.voxels, {int(k): partition[k] for k in cam.neighbours},
@@ -193,29 +212,41 @@ class CamNodeProcess:
 
     # ---- per frame ------------------------------------------------------------------------
     def _slot(self, j: int, frame: int) -> Slot | None:
-        if frame < self.newest - KEEP_FRAMES:
+        if frame < self.newest - KEEP_FRAMES or frame in self.finished:
             return None
         cam = self.cams[j]
         slot = cam.slots.get(frame)
         if slot is None:
-            slot = cam.slots[frame] = Slot()
+            slot = cam.slots[frame] = Slot(pending=set(cam.neighbour_set & self.alive_cams))
         return slot
 
     def _try_table(self, session: zenoh.Session, j: int, frame: int) -> None:
         slot = self.cams[j].slots.get(frame)
         pred = self.predictions.get(frame)
-        if slot is None or slot.table is not None or slot.blobs is None or pred is None:
+        if slot is None or slot.table is not None or slot.row_sent or slot.blobs is None \
+                or pred is None:
             return
-        ids = predicted_in_view(self.rig, j, pred)
-        result = im_overlap(self.rig, j, ids, pred[ids], self.sigma, slot.blobs)
         st = slot.stamps
+        if self.max_lag_ns is not None and wire.now_ns() - st.get("frame_rx", 0) > self.max_lag_ns:
+            slot.row_sent = True  # shed: skip the frame's table and row entirely
+            self.counters["shed"] += 1
+            return
+        if self.floor:
+            # Bus floor: a table of the size the real one has (about one entry per blob).
+            n = min(len(slot.blobs), len(pred))
+            table = (np.arange(n, dtype=np.int64), np.ones(n))
+            n_certain = n_probable = 0
+        else:
+            ids = predicted_in_view(self.rig, j, pred)
+            result = im_overlap(self.rig, j, ids, pred[ids], self.sigma, slot.blobs)
+            table = (result.ids, result.p)
+            n_certain, n_probable = result.certainly_occluded.size, result.probably_occluded.size
         st["overlap_done"] = wire.now_ns()
-        msg = wire.make_table(self.run, frame, j, result.ids, result.p,
-                              result.certainly_occluded.size, result.probably_occluded.size,
+        msg = wire.make_table(self.run, frame, j, table[0], table[1], n_certain, n_probable,
                               stamps={"frame_pub": self.frame_pub.get(frame, 0), **st})
         st["table_pub"] = wire.stamp(msg, "table_pub")
         session.put(wire.table_key(self.run, j), wire.encode(msg))
-        slot.table = (result.ids, result.p)
+        slot.table = table
         slot.deadline_ns = st["frame_rx"] + self.table_wait_ns
         self.counters["tables"] += 1
         self._try_row(session, j, frame, slot)
@@ -225,19 +256,20 @@ class CamNodeProcess:
         if slot.row_sent or slot.table is None:
             return
         cam = self.cams[j]
-        waiting = [k for k in cam.neighbours if k not in slot.tables and k in self.alive_cams]
-        if waiting and not expired:
+        partial = bool(slot.pending)
+        if partial and not expired:
             return
         slot.row_sent = True  # first: a row that fails to compute is not retried forever
         st = slot.stamps
         st["tables_in"] = wire.now_ns()
-        row = cost_row(self.cost, j, slot.table, slot.tables, cam.sines_row)
+        row = np.zeros(self.n) if self.floor else \
+            cost_row(self.cost, j, slot.table, slot.tables, cam.sines_row)
         msg = wire.make_row(self.run, frame, j, row, self.cost,
                             stamps={"frame_pub": self.frame_pub.get(frame, 0), **st})
         st["row_pub"] = wire.stamp(msg, "row_pub")
         session.put(wire.row_key(self.run, j), wire.encode(msg))
         self.counters["rows"] += 1
-        if waiting:
+        if partial:
             self.counters["rows_partial"] += 1
         cam.records[frame] = st
 
@@ -282,7 +314,9 @@ class CamNodeProcess:
                 self.drops.drop("table/late", f"table of camera {k} frame {t} for camera {j}")
                 continue
             slot.tables[k] = (msg["ids"], msg["p"])
-            self._try_row(session, j, t, slot)
+            slot.pending.discard(k)
+            if not slot.pending:
+                self._try_row(session, j, t, slot)
 
     def _on_tree(self, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "tree", self.drops, n_cameras=self.n)
@@ -290,6 +324,7 @@ class CamNodeProcess:
             return
         t = msg["frame"]
         self.counters["trees"] += 1
+        self.finished.add(t)
         for cam in self.cams.values():
             rec = cam.records.setdefault(t, {})
             rec.setdefault("tree_rx", rx)
@@ -300,6 +335,7 @@ class CamNodeProcess:
         for t in [t for t in self.predictions if t < old]:
             del self.predictions[t]
             self.frame_pub.pop(t, None)
+        self.finished = {t for t in self.finished if t >= old}
         for cam in self.cams.values():
             for t in [t for t in cam.slots if t < old]:
                 del cam.slots[t]
@@ -331,10 +367,13 @@ class CamNodeProcess:
         elif tag == "control":
             msg = wire.decode_or_drop(payload, "control", self.drops)
             return msg is not None and msg["cmd"] == "stop"
-        elif tag == "presence":
-            for j, cam in self.cams.items():  # a neighbour left: stop waiting for it
+        elif tag == "gone":  # a neighbour left: stop waiting for its tables
+            k = int(key)
+            for j, cam in self.cams.items():
                 for t, slot in list(cam.slots.items()):
-                    self._try_row(session, j, t, slot)
+                    if k in slot.pending:
+                        slot.pending.discard(k)
+                        self._try_row(session, j, t, slot)
         return False
 
     def loop(self, session: zenoh.Session) -> None:
@@ -370,6 +409,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for every camera of the rig at start-up (default 60)")
     p.add_argument("--expect", default=None,
                    help="camera ids to wait for at start-up (default: every camera of the rig)")
+    p.add_argument("--max-lag-ms", type=float, default=None,
+                   help="skip a frame that waited longer than this before its turn (load "
+                        "shedding under overload; default: never skip)")
+    p.add_argument("--floor", action="store_true",
+                   help="bus floor: forward same-size payloads at once, no compute (bench)")
     p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
                    help="stamp clock: monotonic on one host, wall across hosts")
     return p
@@ -394,9 +438,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"camnode: error: {exc}", file=sys.stderr)
         return 2
     node = CamNodeProcess(rig, ids, args.run, args.cost, args.sigma, args.cap,
-                          args.table_wait_ms / 1e3, args.startup_timeout, expect)
+                          args.table_wait_ms / 1e3, args.startup_timeout, expect,
+                          None if args.max_lag_ms is None else args.max_lag_ms / 1e3, args.floor)
     stop_on_signals(node.stop, node.inbox)
-    with zenoh.open(client_config(endpoints)) as session:
+    try:
+        session = open_client(endpoints)
+    except InputError as exc:
+        print(f"camnode: error: {exc}", file=sys.stderr)
+        return 2
+    with session:
         keep = node.setup(session)
         node.loop(session)
         for decl in keep:

@@ -12,7 +12,7 @@ import sys
 
 from camsel.errors import InputError
 
-COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router")
+COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router", "profile")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,6 +13,7 @@ import os
 import queue
 import resource
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -22,6 +23,7 @@ import zenoh
 
 from camsel import wire
 from camsel.errors import InputError
+from camsel.zconf import CONNECT_TIMEOUT_MS, client_config
 
 log = logging.getLogger("camsel.runtime")
 
@@ -34,15 +36,21 @@ class Inbox:
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[Event] = queue.SimpleQueue()
 
-    def handler(self, tag: str) -> Callable[[zenoh.Sample], None]:
-        """A subscriber callback that enqueues ``(tag, key, payload, rx_ns)``."""
+    def handler(self, tag: str) -> zenoh.handlers.Callback:
+        """A subscriber callback that enqueues ``(tag, key, payload, rx_ns)``.
+
+        It runs directly on Zenoh's network thread (``indirect=False``): zenoh-python's default
+        hands every sample to a Python thread of its own first, a hop that cost milliseconds a
+        frame with 20 camera nodes on 2 cores. The callback only stamps and enqueues, so holding
+        the network thread for it is cheap.
+        """
         put = self._q.put
         now = wire.now_ns
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, str(sample.key_expr), sample.payload.to_bytes(), now()))
 
-        return on_sample
+        return zenoh.handlers.Callback(on_sample, indirect=False)
 
     def post(self, tag: str, key: str = "", payload: bytes = b"") -> None:
         """Enqueue an event from the node itself (e.g. a presence change)."""
@@ -134,6 +142,17 @@ def parse_ids(text: str, n_cameras: int | None = None) -> list[int]:
     return sorted(ids)
 
 
+def open_client(endpoints: list[str]) -> zenoh.Session:
+    """A client session on the router(s) ``endpoints``, retried for ``CONNECT_TIMEOUT_MS``
+    (on a multi-host start the router may come up after this node); a one-line InputError if
+    none answers."""
+    try:
+        return zenoh.open(client_config(endpoints, timeout_ms=CONNECT_TIMEOUT_MS))
+    except zenoh.ZError as exc:
+        first = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
+        raise InputError(f"cannot reach zenoh router {', '.join(endpoints)}: {first}") from None
+
+
 def cpu_seconds() -> float:
     """User + system CPU seconds of this process so far."""
     r = resource.getrusage(resource.RUSAGE_SELF)
@@ -146,6 +165,10 @@ def rss_mb() -> float:
 
 
 def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
+    # Zenoh delivers samples on its own threads, which must take the GIL to enqueue them. With
+    # CPython's default 5 ms switch interval a busy node thread delays every arrival by up to
+    # 5 ms; 0.2 ms keeps hand-offs well under the 8.33 ms frame period.
+    sys.setswitchinterval(float(os.environ.get("CAMSEL_SWITCH_INTERVAL", "0.0002")))
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format=f"%(asctime)s {name}[{os.getpid()}] %(levelname)s %(message)s")
     return logging.getLogger(name)

@@ -28,6 +28,9 @@ _ENDPOINT = re.compile(r"tcp/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(?P<po
 _HOSTNAME = re.compile(r"(?!-)[A-Za-z0-9\-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9\-]{1,63}(?<!-))*")
 
 
+CONNECT_TIMEOUT_MS = 30_000  # how long a node keeps trying to reach its router at start-up
+
+
 def check_endpoint(s: str) -> str:
     """Return ``s`` if it is ``tcp/HOST:PORT`` (IPv4, ``[IPv6]`` or host name; port 1–65535).
 

@@ -24,8 +24,8 @@ from camsel import wire
 from camsel.config import COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS
 from camsel.errors import InputError
 from camsel.rigio import load_rig
-from camsel.runtime import Inbox, Presence, cpu_seconds, rss_mb, setup_logging, stop_on_signals
-from camsel.zconf import check_endpoint, client_config
+from camsel.runtime import Inbox, Presence, cpu_seconds, open_client, rss_mb, setup_logging, stop_on_signals
+from camsel.zconf import check_endpoint
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.tree import association_tree
 
@@ -39,6 +39,7 @@ class FrameRows:
     rows: np.ndarray
     reported: np.ndarray
     deadline_ns: int
+    awaiting: set[int] = field(default_factory=set)  # ready cameras whose row is not in yet
     stamps: dict[str, int] = field(default_factory=dict)
 
 
@@ -46,7 +47,7 @@ class CoordinatorProcess:
     """The I/O shell around assembly and the tree algorithms."""
 
     def __init__(self, n: int, run: str, cost: str, first_level: str, deadline_s: float,
-                 startup_timeout_s: float) -> None:
+                 startup_timeout_s: float, floor: bool = False) -> None:
         self.n, self.run, self.cost, self.first_level = n, run, cost, first_level
         self.deadline_ns = int(deadline_s * 1e9)
         self.startup_timeout_s = startup_timeout_s
@@ -64,6 +65,8 @@ class CoordinatorProcess:
         self.compute_ns: dict[int, tuple[int, int, int]] = {}  # frame → (assemble, tree, encode)
         self.counters = {"trees": 0, "trees_partial": 0, "rows": 0, "disagreements": 0}
         self.log = setup_logging("coordinator")
+        # Bus floor: one tree of the real shape and size, sent as is for every frame.
+        self.floor_tree = association_tree(np.zeros((n, n)), first_level, cost) if floor else None
 
     # ---- start-up -------------------------------------------------------------------------
     def _on_presence(self, key: str, alive: bool) -> None:
@@ -72,7 +75,8 @@ class CoordinatorProcess:
         except (wire.WireError, ValueError):
             return
         (self.ready_cams.add if alive else self.ready_cams.discard)(j)
-        self.inbox.post("presence")
+        if not alive:
+            self.inbox.post("gone", str(j))
 
     def _reply_report(self, query: zenoh.Query) -> None:
         records = dict(self.records)
@@ -132,7 +136,7 @@ class CoordinatorProcess:
             if t in self.built or t < self.oldest_kept:
                 return None
             slot = self.slots[t] = FrameRows(np.zeros((self.n, self.n)), np.zeros(self.n, bool),
-                                             now + self.deadline_ns)
+                                             now + self.deadline_ns, set(self.ready_cams))
         return slot
 
     def _publish(self, session: zenoh.Session, t: int, tree: dict, missing: list[int], dis: int,
@@ -157,9 +161,12 @@ class CoordinatorProcess:
         st = slot.stamps
         st["rows_in"] = wire.now_ns()
         t0 = time.perf_counter_ns()
-        C, dis = assemble_cost_matrix(slot.rows, slot.reported)
-        t1 = time.perf_counter_ns()
-        tree = association_tree(C, self.first_level, self.cost)
+        if self.floor_tree is None:
+            C, dis = assemble_cost_matrix(slot.rows, slot.reported)
+            t1 = time.perf_counter_ns()
+            tree = association_tree(C, self.first_level, self.cost)
+        else:
+            dis, t1, tree = 0, t0, self.floor_tree
         t2 = time.perf_counter_ns()
         self.counters["disagreements"] += dis
         missing = [int(j) for j in np.flatnonzero(~slot.reported)]
@@ -174,7 +181,7 @@ class CoordinatorProcess:
             self.oldest_kept = max(self.oldest_kept, cut)
 
     def _complete(self, slot: FrameRows) -> bool:
-        return all(slot.reported[j] for j in self.ready_cams)
+        return not slot.awaiting
 
     def _on_frame(self, session: zenoh.Session, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "frame", self.drops)
@@ -214,6 +221,7 @@ class CoordinatorProcess:
             return
         slot.rows[j] = msg["row"]
         slot.reported[j] = True
+        slot.awaiting.discard(j)
         self.counters["rows"] += 1
         if self._complete(slot):
             self._build(session, t)
@@ -238,6 +246,9 @@ class CoordinatorProcess:
         elif tag == "control":
             msg = wire.decode_or_drop(payload, "control", self.drops)
             return msg is not None and msg["cmd"] == "stop"
+        elif tag == "gone":  # a camera left: its rows are no longer awaited (_expire builds)
+            for slot in self.slots.values():
+                slot.awaiting.discard(int(key))
         return False
 
     def loop(self, session: zenoh.Session) -> None:
@@ -271,6 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for every camera to be ready (default 60)")
     p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
                    help="stamp clock: monotonic on one host, wall across hosts")
+    p.add_argument("--floor", action="store_true",
+                   help="bus floor: send a same-size tree at once, no assembly or tree (bench)")
     return p
 
 
@@ -290,9 +303,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"coordinator: error: {exc}", file=sys.stderr)
         return 2
     node = CoordinatorProcess(rig.n_cameras, args.run, args.cost, args.first_level,
-                              deadline_ms / 1e3, args.startup_timeout)
+                              deadline_ms / 1e3, args.startup_timeout, args.floor)
     stop_on_signals(node.stop, node.inbox)
-    with zenoh.open(client_config(endpoints)) as session:
+    try:
+        session = open_client(endpoints)
+    except InputError as exc:
+        print(f"coordinator: error: {exc}", file=sys.stderr)
+        return 2
+    with session:
         keep = node.setup(session)
         node.loop(session)
         for decl in keep:

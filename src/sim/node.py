@@ -32,12 +32,13 @@ from camsel.runtime import (
     Inbox,
     Presence,
     cpu_seconds,
+    open_client,
     parse_ids,
     rss_mb,
     setup_logging,
     stop_on_signals,
 )
-from camsel.zconf import check_endpoint, client_config
+from camsel.zconf import check_endpoint
 from sim.evaluate import evaluate_tree
 from sim.simulate import RunParams, frame_source, summarise_run
 
@@ -49,7 +50,8 @@ class SimProcess:
 
     def __init__(self, params: RunParams, rig_path: str, run: str, rate: float, pace: str,
                  expect: list[int], startup_timeout_s: float, tree_timeout_s: float,
-                 save_trees: bool) -> None:
+                 save_trees: bool, floor: bool = False) -> None:
+        self.floor = floor
         self.params, self.run, self.rate, self.pace = params, run, rate, pace
         self.rig = load_rig(rig_path)
         self.n = self.rig.n_cameras
@@ -82,7 +84,9 @@ class SimProcess:
             return False
         self.tree_rx[t] = rx
         tree = msg["tree"]
-        self.evaluations[t] = evaluate_tree(tree, self.observed.pop(t), self.params.rays)
+        observed = self.observed.pop(t)
+        if not self.floor:
+            self.evaluations[t] = evaluate_tree(tree, observed, self.params.rays)
         if msg["missing"]:
             self.missing[t] = msg["missing"]
         self.disagreements += msg["disagreements"]
@@ -122,10 +126,13 @@ class SimProcess:
         frame_pub = session.declare_publisher(frame_key)
         source = frame_source(self.params, self.rig)
         t0 = wire.now_ns() + 20_000_000  # first frame 20 ms out: room to render it
+        first = None
         for t in range(self.params.frames):
             if self.stop.is_set():
                 break
-            frame = next(source)
+            # Bus floor: frame 0's images and predictions again and again, no rendering.
+            frame = next(source) if first is None or not self.floor else first
+            first = first or frame
             images = frame.images
             self.observed[t] = images.observed
             if self.pace == "realtime":
@@ -242,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for a tree (lockstep, and the last frame) (default 5)")
     p.add_argument("--out", default=None, help="write the result JSON here (default: stdout)")
     p.add_argument("--save-trees", action="store_true", help="include every tree in the result")
+    p.add_argument("--floor", action="store_true",
+                   help="bus floor: replay frame 0 without rendering, do not score (bench)")
     p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
                    help="stamp clock: monotonic on one host, wall across hosts")
     return p
@@ -265,13 +274,18 @@ def main(argv: list[str] | None = None) -> int:
                            dropout=args.dropout, spurious=args.spurious, occluders=args.occluders,
                            pixel_noise=args.pixel_noise)
         node = SimProcess(params, args.rig, args.run, args.rate, args.pace, expect,
-                          args.startup_timeout, args.tree_timeout, args.save_trees)
+                          args.startup_timeout, args.tree_timeout, args.save_trees, args.floor)
     except InputError as exc:
         print(f"sim: error: {exc}", file=sys.stderr)
         return 2
     stop_on_signals(node.stop, node.inbox)
     t_start = time.monotonic()
-    with zenoh.open(client_config(endpoints)) as session:
+    try:
+        session = open_client(endpoints)
+    except InputError as exc:
+        print(f"sim: error: {exc}", file=sys.stderr)
+        return 2
+    with session:
         sub = session.declare_subscriber(wire.tree_key(args.run), node.inbox.handler("tree"))
         token = session.liveliness().declare_token(wire.alive_key(args.run, "sim", 0))
         try:

@@ -54,7 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="camera nodes hosted per camnode process (default 1: one process each)")
     g.add_argument("--deadline-ms", type=float, default=None,
                    help="coordinator's per-frame deadline (default: half the frame period; "
-                        "lockstep: 2000)")
+                        "lockstep: 20000, a safety net only)")
     g.add_argument("--table-wait-ms", type=float, default=None,
                    help="how long a camera waits for neighbour tables (default 0.6 × deadline)")
     g.add_argument("--startup-timeout", type=float, default=180.0,
@@ -69,6 +69,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--out", default=None, metavar="DIR",
                    help="directory for results, logs and the rig (default results/launch-<run>)")
     g.add_argument("--save-trees", action="store_true", help="keep every tree in results.json")
+    g.add_argument("--floor", action="store_true",
+                   help="bus floor: same processes, keys and message sizes, all compute removed")
 
 
 @dataclass
@@ -159,7 +161,9 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     rig_path = out / "rig.json"
     save_rig(rig, rig_path)
     lockstep = args.pace == "lockstep"
-    deadline_ms = args.deadline_ms or (2000.0 if lockstep else 500.0 / args.rate)
+    # Lockstep means every frame completes whatever the load; its deadlines are only a safety net.
+    deadline_ms = args.deadline_ms or (20000.0 if lockstep else 500.0 / args.rate)
+    tree_timeout = max(args.tree_timeout, deadline_ms / 1e3 + 5.0) if lockstep else args.tree_timeout
     table_wait_ms = args.table_wait_ms or 0.6 * deadline_ms
     common = ["--rig", str(rig_path), "--run", run, "--startup-timeout", str(args.startup_timeout)]
     present = [j for j in range(n) if j not in absent]
@@ -171,29 +175,33 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             sim_out = out / "sim-result.json"
             cam_args = ["--cost", params.cost, "--sigma", repr(params.sigma),
                         "--table-wait-ms", repr(table_wait_ms), "--expect", ",".join(map(str, present))]
+            if not lockstep:  # under overload, skip frames that would miss the deadline anyway
+                cam_args += ["--max-lag-ms", repr(deadline_ms)]
+            floor = ["--floor"] if args.floor else []
             if params.cap is not None:
                 cam_args += ["--cap", str(params.cap)]
             for i in range(0, len(present), args.per_process):
                 ids = present[i:i + args.per_process]
                 who = ["--id", str(ids[0])] if len(ids) == 1 else ["--ids", ",".join(map(str, ids))]
                 procs.start(f"camnode-{ids[0]}", _node_argv("camnode.node", *who, *connect, *common,
-                                                             *cam_args))
+                                                             *cam_args, *floor))
             procs.start("coordinator", _node_argv(
                 "coordinator.node", *connect, *common, "--cost", params.cost,
                 "--first-level", params.first_level, "--rate", repr(args.rate),
-                "--deadline-ms", repr(deadline_ms)))
+                "--deadline-ms", repr(deadline_ms), *floor))
             sim_argv = ["--markers", str(params.markers), "--frames", str(params.frames),
                         "--rate", repr(args.rate), "--seed", str(params.seed), "--pace", args.pace,
                         "--rays", str(params.rays), "--cost", params.cost,
                         "--first-level", params.first_level, "--sigma", repr(params.sigma),
                         "--dropout", repr(params.dropout), "--spurious", repr(params.spurious),
                         "--occluders", str(params.occluders), "--pixel-noise", repr(params.pixel_noise),
-                        "--expect", ",".join(map(str, present)), "--tree-timeout", str(args.tree_timeout),
+                        "--expect", ",".join(map(str, present)), "--tree-timeout", str(tree_timeout),
                         "--out", str(sim_out)]
             if params.cap is not None:
                 sim_argv += ["--cap", str(params.cap)]
             if args.save_trees:
                 sim_argv.append("--save-trees")
+            sim_argv += floor
             # The sim outwaits the coordinator's own start-up wait (which may run to the full
             # --startup-timeout when a camera is absent) before it gives up.
             sim_common = [*common[:-1], str(args.startup_timeout + 60)]
