@@ -44,7 +44,7 @@ def main() -> int:
     print(f"|{'-' * 54}|-----------|---------|-----------|-----|")
     for name, med, best, target in rows:
         met = "yes" if med < target else "NO"
-        print(f"| {name:<52} | {med:9.3f} | {best:7.3f} | {target:9.1f} | {met:>3} |")
+        print(f"| {name:<52} | {med:9.3f} | {best:7.3f} | {target:9.3f} | {met:>3} |")
     return 0
 
 

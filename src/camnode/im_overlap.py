@@ -112,7 +112,7 @@ class CameraModel:
     def to_camera(self, points: np.ndarray) -> np.ndarray:
         """(M, 3) world points → (3, M) camera coordinates (x, y, z rows), equal bit for bit to
         ``world_to_camera(points, R_wc, T_wc).T``."""
-        d = points.T - self.T
+        d = np.subtract(points.T, self.T, order="C")
         P = d[0] * self.R0
         P += d[1] * self.R1
         P += d[2] * self.R2
@@ -456,8 +456,8 @@ def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sig
         ok = good[0] & good[1]
         ok &= z > 0
         ok &= np.isfinite(radius)
-    circ = None if ok.all() else np.flatnonzero(ok)
-    cu, cv = centres
+    circ = None if ok.all() else ok.nonzero()[0]
+    cu, cv = centres[0], centres[1]
     if circ is not None:
         cu, cv, radius = cu[circ], cv[circ], radius[circ]
     good = np.isfinite(blobs)
@@ -481,7 +481,7 @@ def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sig
     had[mi] = True
     taken = np.zeros(k, dtype=bool)
     taken[rm] = True
-    o = np.argsort(rm)
+    o = rm.argsort()
     had &= ~taken
     return OverlapTable(
         ids=pid[rm[o]],
