@@ -245,3 +245,40 @@ def test_simulate_reference_is_deterministic() -> None:
     """The offline reference the equivalence tests compare against is itself reproducible."""
     p = RunParams(cameras=8, markers=100, frames=3, seed=3)
     assert canon(run_simulation(p)) == canon(run_simulation(p))
+
+
+async def test_camera_that_never_starts_times_out_and_is_listed(tmp_path: Path) -> None:
+    """No one is told camera 2 is absent: every node waits its start-up timeout for it, then runs
+    without it, and every tree lists it missing (the path of a camera that failed to start)."""
+    from camsel.rigio import save_rig
+    from sim.frames import rig_rng
+    from sim.rig import generate_rig
+    rig = tmp_path / "rig.json"
+    save_rig(generate_rig(3, rig_rng(1)), rig)
+    out = tmp_path / "sim.json"
+    procs: list[asyncio.subprocess.Process] = []
+    with EmbeddedRouter() as router:
+        common = ["--rig", str(rig), "--connect", router.endpoint, "--run", "nostart"]
+        argvs = [["camnode.node", "--ids", "0,1", "--startup-timeout", "2", *common],
+                 ["coordinator.node", "--startup-timeout", "2", "--deadline-ms", "20000", *common],
+                 ["sim.node", "--markers", "40", "--frames", "10", "--pace", "lockstep",
+                  "--startup-timeout", "6", "--out", str(out), *common]]
+        try:
+            for argv in argvs:
+                procs.append(await asyncio.create_subprocess_exec(
+                    sys.executable, "-m", *argv, stdout=asyncio.subprocess.DEVNULL,
+                    stderr=asyncio.subprocess.DEVNULL, start_new_session=True))
+            assert await asyncio.wait_for(procs[-1].wait(), 120) == 0
+            # The sim's stop command ends the other nodes.
+            for p in procs[:-1]:
+                assert await asyncio.wait_for(p.wait(), 30) == 0
+        finally:
+            for p in procs:
+                if p.returncode is None:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    await p.wait()
+    result = json.loads(out.read_text())
+    assert result["latency"]["frames"]["total"] == 10
+    assert result["latency"]["frames"]["dropped"] == 0
+    assert result["drops"]["trees_with_missing_cameras"] == 10
+    assert result["drops"]["missing_cameras"] == [2]

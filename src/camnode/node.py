@@ -45,6 +45,7 @@ from camsel.zconf import check_endpoint
 # Per-frame stages a camnode stamps, in order (SPEC §11).
 CAM_STAGES = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx")
 KEEP_FRAMES = 16  # frames of state kept behind the newest (late tables for older ones are dropped)
+_SHEDDABLE = frozenset({"frame", "blobs", "table"})  # per-frame inputs that go stale
 
 
 @dataclass
@@ -96,6 +97,7 @@ class CamNodeProcess:
         self.stop = threading.Event()
         self.drops = wire.DropCounter(f"camnode[{ids[0]}..{ids[-1]}]")
         self.predictions: dict[int, np.ndarray] = {}
+        self.n_markers: int | None = None  # M, known from the first frame
         self.finished: set[int] = set()  # frames whose tree is in: late data for them is dropped
         self.frame_pub: dict[int, int] = {}
         self.alive_cams: set[int] = set()
@@ -158,7 +160,7 @@ class CamNodeProcess:
         for reply in session.get(wire.voxels_wildcard(self.run), timeout=self.startup_timeout_s):
             if reply.ok is None:
                 continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "voxels", self.drops,
+            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "voxels", self.drops, run=self.run,
                                       key=str(reply.ok.key_expr), n_cameras=self.n, n_voxels=n_vox)
             if msg is not None:
                 partition[msg["cam"]] = wire.unpack_voxels(msg)
@@ -274,7 +276,7 @@ class CamNodeProcess:
         cam.records[frame] = st
 
     def _on_frame(self, session: zenoh.Session, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "frame", self.drops)
+        msg = wire.decode_or_drop(payload, "frame", self.drops, run=self.run)
         if msg is None:
             return
         t = msg["frame"]
@@ -282,6 +284,7 @@ class CamNodeProcess:
             self.drops.drop("frame/stale", f"frame {t}")
             return
         self.predictions[t] = msg["predictions"]
+        self.n_markers = msg["n_markers"]  # tables are checked against it from now on
         self.frame_pub[t] = msg["stamps"].get("frame_pub", 0)
         self.newest = max(self.newest, t)
         self.counters["frames"] += 1
@@ -292,7 +295,7 @@ class CamNodeProcess:
         self._prune()
 
     def _on_blobs(self, session: zenoh.Session, key: str, payload: bytes) -> None:
-        msg = wire.decode_or_drop(payload, "blobs", self.drops, key=key, n_cameras=self.n)
+        msg = wire.decode_or_drop(payload, "blobs", self.drops, run=self.run, key=key, n_cameras=self.n)
         if msg is None:
             return
         j, t = msg["cam"], msg["frame"]
@@ -304,7 +307,8 @@ class CamNodeProcess:
         self._try_table(session, j, t)
 
     def _on_table(self, session: zenoh.Session, key: str, payload: bytes) -> None:
-        msg = wire.decode_or_drop(payload, "table", self.drops, key=key, n_cameras=self.n)
+        msg = wire.decode_or_drop(payload, "table", self.drops, run=self.run, key=key,
+                                  n_cameras=self.n, n_markers=self.n_markers)
         if msg is None:
             return
         k, t = msg["cam"], msg["frame"]
@@ -319,7 +323,7 @@ class CamNodeProcess:
                 self._try_row(session, j, t, slot)
 
     def _on_tree(self, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "tree", self.drops, n_cameras=self.n)
+        msg = wire.decode_or_drop(payload, "tree", self.drops, run=self.run, n_cameras=self.n)
         if msg is None:
             return
         t = msg["frame"]
@@ -356,6 +360,12 @@ class CamNodeProcess:
     def _handle(self, session: zenoh.Session, ev: tuple) -> bool:
         """Dispatch one event; True when the run is over."""
         tag, key, payload, rx = ev
+        if self.max_lag_ns is not None and tag in _SHEDDABLE \
+                and wire.now_ns() - rx > self.max_lag_ns:
+            # Overload: this event waited past the frame's deadline in our queue; its work would
+            # be late anyway, so it is dropped (counted) without even decoding it.
+            self.drops.drop(f"{tag}/overload", f"waited {(wire.now_ns() - rx) / 1e6:.1f} ms")
+            return False
         if tag == "frame":
             self._on_frame(session, payload, rx)
         elif tag == "blobs":
@@ -365,7 +375,7 @@ class CamNodeProcess:
         elif tag == "tree":
             self._on_tree(payload, rx)
         elif tag == "control":
-            msg = wire.decode_or_drop(payload, "control", self.drops)
+            msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
             return msg is not None and msg["cmd"] == "stop"
         elif tag == "gone":  # a neighbour left: stop waiting for its tables
             k = int(key)

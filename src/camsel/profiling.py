@@ -9,16 +9,17 @@ stage               interval                                                   s
 ==================  =========================================================  ==========
 frame_transport     camnode frame_rx − sim frame_pub                           cam×frame
 im_overlap          overlap_done − frame_rx                                    cam×frame
-table_publish       table_pub − overlap_done (encode + put)                    cam×frame
+table_publish       table_pub − overlap_done (building the table message)       cam×frame
 table_exchange      tables_in − table_pub (waiting for the neighbours' tables)  cam×frame
-cost_row            row_pub − tables_in (row + encode + put)                   cam×frame
+cost_row            row_pub − tables_in (cost row + building the message)      cam×frame
 row_gather          coordinator rows_in − last camnode row_pub                 frame
 tree_build          tree_built − rows_in (assemble + tree)                     frame
-tree_publish        tree_pub − tree_built (encode + put)                       frame
+tree_publish        tree_pub − tree_built (encoding the tree message)          frame
 tree_transport      camnode tree_rx − coordinator tree_pub                     cam×frame
 ==================  =========================================================  ==========
 
 End to end: sim frame_pub → tree_rx of the last camnode (frames every camnode got a tree of).
+Encoding and the put of a table or row fall into the next stage's interval (the transport).
 """
 
 from __future__ import annotations

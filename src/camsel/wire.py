@@ -34,6 +34,7 @@ __all__ = [
     "PREFIX", "SCHEMA_VERSION", "KINDS", "STAGES", "ROLES", "PACES", "COMMANDS", "DTYPES",
     "WireError", "check_run",
     "frame_key", "blobs_key", "table_key", "row_key", "voxels_key", "tree_key", "alive_key",
+    "ready_key", "ready_wildcard", "make_report",
     "ack_key", "control_key", "stats_key", "run_wildcard", "blobs_wildcard", "table_wildcard",
     "row_wildcard", "voxels_wildcard", "ack_wildcard", "alive_wildcard", "stats_wildcard",
     "parse_cam", "parse_role_id",
@@ -56,11 +57,13 @@ STAGES = ("frame_pub", "frame_rx", "overlap_done", "table_pub", "tables_in", "ro
 ROLES = ("camnode", "coordinator", "sim")
 PACES = ("realtime", "lockstep")
 COMMANDS = ("start", "stop")
+_STAGE_SET = frozenset(STAGES)
 
 #: Array dtypes allowed on the wire, as numpy's canonical ``dtype.str`` (little-endian, or
 #: byte-order free for one-byte types, which numpy spells with "|"). Decode accepts "<u1" too.
 DTYPES = ("<f8", "<f4", "<i8", "<i4", "|u1", "|b1")
 _DTYPE_ALIASES = {"<u1": "|u1", "<b1": "|b1"}
+_ND_KEYS = frozenset({"__nd__", "dtype", "shape", "data"})
 _ND_TAG = "__nd__"
 _MAX_NDIM = 4
 _INT64_MAX = 2**63 - 1
@@ -288,7 +291,7 @@ def _array_hook(obj: dict) -> Any:
     """msgpack object hook: turn ``__nd__`` maps back into (writable, owned) numpy arrays."""
     if _ND_TAG not in obj:
         return obj
-    if set(obj) != {_ND_TAG, "dtype", "shape", "data"} or obj[_ND_TAG] is not True:
+    if len(obj) != 4 or not _ND_KEYS.issuperset(obj) or obj[_ND_TAG] is not True:
         raise WireError("malformed array map", "decode")
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if isinstance(dtype, str):
@@ -521,11 +524,19 @@ def _array(msg: Mapping[str, Any], name: str, dtype: str,
         raise WireError(f"field {name!r} is {type(a).__name__}, expected array", "field")
     if a.dtype.str != dtype:
         raise WireError(f"field {name!r} has dtype {a.dtype.str}, expected {dtype}", "dtype")
-    if a.ndim != len(shape) or any(s is not None and s != t for s, t in zip(shape, a.shape,
-                                                                            strict=True)):
+    ash = a.shape
+    ok = len(ash) == len(shape)
+    if ok:
+        for s, t in zip(shape, ash, strict=True):
+            if s is not None and s != t:
+                ok = False
+                break
+    if not ok:
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise WireError(f"field {name!r} has shape {tuple(a.shape)}, expected {want}", "shape")
-    if a.dtype.kind == "f" and not np.isfinite(a).all():
+    # One reduction on the hot path: a NaN or ±inf element makes the sum non-finite; only then
+    # (or on an overflowing sum of finite values) is every element looked at.
+    if a.dtype.kind == "f" and not math.isfinite(a.sum()) and not np.isfinite(a).all():
         raise WireError(f"field {name!r} has NaN or inf", "nonfinite")
     return a
 
@@ -640,11 +651,14 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
     stamps = msg.get("stamps")
     if not isinstance(stamps, dict):
         raise WireError(f"field 'stamps' is {type(stamps).__name__}, expected map", "field")
-    for s, t in stamps.items():
-        if s not in STAGES:
-            raise WireError(f"unknown stamp stage {str(s)[:24]!r}", "field")
-        if not _is_int(t) or not 0 <= t <= _INT64_MAX:
-            raise WireError(f"stamp {s!r} is not an int ns >= 0", "field")
+    # Fast path first (a handful of stamps on every message); the loop only names the culprit.
+    if not (_STAGE_SET.issuperset(stamps)
+            and all(type(t) is int and 0 <= t <= _INT64_MAX for t in stamps.values())):
+        for s, t in stamps.items():
+            if s not in _STAGE_SET:
+                raise WireError(f"unknown stamp stage {str(s)[:24]!r}", "field")
+            if not _is_int(t) or not 0 <= t <= _INT64_MAX:
+                raise WireError(f"stamp {s!r} is not an int ns >= 0", "field")
 
     if kind == "frame":
         pred = _array(msg, "predictions", "<f8", (n_markers, 3))
@@ -660,9 +674,9 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
         if ids.size and (ids[0] < 0 or (n_markers is not None and ids[-1] >= n_markers)):
             raise WireError(f"table marker id outside 0..{'M' if n_markers is None else n_markers}"
                             "-1", "range")
-        if ids.size > 1 and not (np.diff(ids) > 0).all():
+        if ids.size > 1 and not (ids[1:] > ids[:-1]).all():
             raise WireError("table ids are not strictly ascending", "field")
-        if p.size and not ((p > 0) & (p <= 1)).all():
+        if p.size and not (p.min() > 0 and p.max() <= 1):
             raise WireError("table p outside (0, 1]", "range")
         hi = _INT64_MAX if n_markers is None else n_markers
         nc = _int(msg, "n_certain", 0, hi)

@@ -24,7 +24,16 @@ from camsel import wire
 from camsel.config import COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS
 from camsel.errors import InputError
 from camsel.rigio import load_rig
-from camsel.runtime import Inbox, Presence, cpu_seconds, open_client, rss_mb, setup_logging, stop_on_signals
+from camsel.runtime import (
+    Inbox,
+    Presence,
+    cpu_seconds,
+    open_client,
+    parse_ids,
+    rss_mb,
+    setup_logging,
+    stop_on_signals,
+)
 from camsel.zconf import check_endpoint
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.tree import association_tree
@@ -47,7 +56,9 @@ class CoordinatorProcess:
     """The I/O shell around assembly and the tree algorithms."""
 
     def __init__(self, n: int, run: str, cost: str, first_level: str, deadline_s: float,
-                 startup_timeout_s: float, floor: bool = False) -> None:
+                 startup_timeout_s: float, floor: bool = False,
+                 expect: list[int] | None = None) -> None:
+        self.expect = list(range(n)) if expect is None else expect
         self.n, self.run, self.cost, self.first_level = n, run, cost, first_level
         self.deadline_ns = int(deadline_s * 1e9)
         self.startup_timeout_s = startup_timeout_s
@@ -96,7 +107,7 @@ class CoordinatorProcess:
         for reply in session.get(wire.row_wildcard(self.run), timeout=self.startup_timeout_s):
             if reply.ok is None:
                 continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "row", self.drops,
+            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "row", self.drops, run=self.run,
                                       key=str(reply.ok.key_expr), n_cameras=self.n)
             if msg is None or msg["frame"] != -1 or msg["cost"] != "static":
                 continue
@@ -118,7 +129,7 @@ class CoordinatorProcess:
         presence = Presence(session, wire.ready_wildcard(self.run, "camnode"), self._on_presence)
         keep.append(presence)
         keep.append(session.liveliness().declare_token(wire.alive_key(self.run, "coordinator", 0)))
-        everyone = [wire.ready_key(self.run, "camnode", j) for j in range(self.n)]
+        everyone = [wire.ready_key(self.run, "camnode", j) for j in self.expect]
         missing = presence.wait_for(everyone, self.startup_timeout_s, self.stop)
         if missing:
             self.log.warning("start-up: %d camera(s) not ready after %.1f s", len(missing),
@@ -184,7 +195,7 @@ class CoordinatorProcess:
         return not slot.awaiting
 
     def _on_frame(self, session: zenoh.Session, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "frame", self.drops)
+        msg = wire.decode_or_drop(payload, "frame", self.drops, run=self.run)
         if msg is None:
             return
         t = msg["frame"]
@@ -202,7 +213,7 @@ class CoordinatorProcess:
         slot.deadline_ns = rx + self.deadline_ns
 
     def _on_row(self, session: zenoh.Session, key: str, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "row", self.drops, key=key, n_cameras=self.n)
+        msg = wire.decode_or_drop(payload, "row", self.drops, run=self.run, key=key, n_cameras=self.n)
         if msg is None:
             return
         t, j = msg["frame"], msg["cam"]
@@ -244,7 +255,7 @@ class CoordinatorProcess:
         elif tag == "frame":
             self._on_frame(session, payload, rx)
         elif tag == "control":
-            msg = wire.decode_or_drop(payload, "control", self.drops)
+            msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
             return msg is not None and msg["cmd"] == "stop"
         elif tag == "gone":  # a camera left: its rows are no longer awaited (_expire builds)
             for slot in self.slots.values():
@@ -284,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stamp clock: monotonic on one host, wall across hosts")
     p.add_argument("--floor", action="store_true",
                    help="bus floor: send a same-size tree at once, no assembly or tree (bench)")
+    p.add_argument("--expect", default=None,
+                   help="camera ids to wait for at start-up (default: every camera of the rig)")
     return p
 
 
@@ -299,11 +312,12 @@ def main(argv: list[str] | None = None) -> int:
         deadline_ms = args.deadline_ms if args.deadline_ms is not None else 500.0 / args.rate
         if not deadline_ms > 0:
             raise InputError(f"--deadline-ms must be > 0, got {deadline_ms}")
+        expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
     except InputError as exc:
         print(f"coordinator: error: {exc}", file=sys.stderr)
         return 2
     node = CoordinatorProcess(rig.n_cameras, args.run, args.cost, args.first_level,
-                              deadline_ms / 1e3, args.startup_timeout, args.floor)
+                              deadline_ms / 1e3, args.startup_timeout, args.floor, expect)
     stop_on_signals(node.stop, node.inbox)
     try:
         session = open_client(endpoints)

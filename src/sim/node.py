@@ -75,7 +75,7 @@ class SimProcess:
 
     def _on_tree(self, payload: bytes, rx: int) -> bool:
         """Score a tree; True if it was the tree of a frame still awaited."""
-        msg = wire.decode_or_drop(payload, "tree", self.drops, n_cameras=self.n)
+        msg = wire.decode_or_drop(payload, "tree", self.drops, run=self.run, n_cameras=self.n)
         if msg is None:
             return False
         t = msg["frame"]
@@ -161,7 +161,7 @@ class SimProcess:
         for reply in session.get(wire.stats_wildcard(self.run), timeout=10.0):
             if reply.ok is None:
                 continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "stats", self.drops,
+            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "stats", self.drops, run=self.run,
                                       n_cameras=self.n)
             if msg is None or "role" not in msg:
                 continue

@@ -188,7 +188,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             procs.start("coordinator", _node_argv(
                 "coordinator.node", *connect, *common, "--cost", params.cost,
                 "--first-level", params.first_level, "--rate", repr(args.rate),
-                "--deadline-ms", repr(deadline_ms), *floor))
+                "--deadline-ms", repr(deadline_ms), "--expect", ",".join(map(str, present)), *floor))
             sim_argv = ["--markers", str(params.markers), "--frames", str(params.frames),
                         "--rate", repr(args.rate), "--seed", str(params.seed), "--pace", args.pace,
                         "--rays", str(params.rays), "--cost", params.cost,
@@ -206,8 +206,6 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             # --startup-timeout when a camera is absent) before it gives up.
             sim_common = [*common[:-1], str(args.startup_timeout + 60)]
             sim = procs.start("sim", _node_argv("sim.node", *connect, *sim_common, *sim_argv))
-            # The coordinator is not told who is absent: it waits up to --startup-timeout for every
-            # camera of the rig, as it would for a camera that failed to start; allow for that.
             startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo)
             while True:  # supervise: the sim ends the run; any other death aborts it
                 try:
