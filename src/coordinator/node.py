@@ -175,7 +175,7 @@ class CoordinatorProcess:
         if self.floor_tree is None:
             C, dis = assemble_cost_matrix(slot.rows, slot.reported)
             t1 = time.perf_counter_ns()
-            tree = association_tree(C, self.first_level, self.cost)
+            tree = association_tree(C, self.first_level, self.cost, trusted=True)
         else:
             dis, t1, tree = 0, t0, self.floor_tree
         t2 = time.perf_counter_ns()

@@ -256,19 +256,22 @@ def levels_association(C: Any, groups: list[Group]) -> list[list[Group]]:
     return _levels(A, groups)
 
 
-def association_tree(C: Any, first_level: str = "greedy", cost: str = "quantity") -> Tree:
+def association_tree(C: Any, first_level: str = "greedy", cost: str = "quantity", *,
+                     trusted: bool = False) -> Tree:
     """The full association tree of cost matrix C (N, N) as the SPEC §8 JSON object.
 
     `first_level` picks level 0 (`greedy` or `max`); `cost` is only a label recorded in the tree
     (which cost function produced C). N = 1 gives one level with one single-child group; N = 2 one
     level with one pair. Raises InputError for a bad matrix or an unknown option.
+    `trusted=True` skips the O(N²) matrix checks for a C that is valid by construction: float64,
+    exactly symmetric, finite, ≥ 0, zero diagonal (the coordinator's assembly of validated rows).
     """
     if first_level not in FIRST_LEVELS:
         raise InputError(f"first_level must be one of {', '.join(FIRST_LEVELS)}, "
                          f"got {first_level!r}")
     if cost not in COSTS:
         raise InputError(f"cost must be one of {', '.join(COSTS)}, got {cost!r}")
-    A = validate_cost_matrix(C)
+    A = C if trusted else validate_cost_matrix(C)
     level0 = _level0(_greedy_pass(A) if first_level == "greedy" else _max_pass(A))
     return {"n_cameras": int(A.shape[0]), "first_level": first_level, "cost": cost,
             "levels": [level0, *_levels(A, level0)]}
