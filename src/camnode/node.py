@@ -36,6 +36,7 @@ from camsel.runtime import (
     cpu_seconds,
     open_client,
     parse_ids,
+    publisher,
     rss_mb,
     setup_logging,
     stop_on_signals,
@@ -72,6 +73,8 @@ class Camera:
     neighbour_set: frozenset[int] = frozenset()
     sines_row: np.ndarray | None = None
     static_row: np.ndarray | None = None
+    table_pub: zenoh.Publisher | None = None
+    row_pub: zenoh.Publisher | None = None
     slots: dict[int, Slot] = field(default_factory=dict)
     records: dict[int, dict[str, int]] = field(default_factory=dict)
 
@@ -205,6 +208,10 @@ class CamNodeProcess:
             for k in sorted(self.subscribers_of):
                 keep.append(session.declare_subscriber(wire.table_key(self.run, k),
                                                        self.inbox.handler("table")))
+        for j, cam in self.cams.items():
+            cam.table_pub = publisher(session, wire.table_key(self.run, j))
+            cam.row_pub = publisher(session, wire.row_key(self.run, j))
+            keep += [cam.table_pub, cam.row_pub]
         for j in self.cams:
             keep.append(session.liveliness().declare_token(wire.ready_key(self.run, "camnode", j)))
         degrees = [len(c.neighbours) for c in self.cams.values()]
@@ -247,7 +254,7 @@ class CamNodeProcess:
         msg = wire.make_table(self.run, frame, j, table[0], table[1], n_certain, n_probable,
                               stamps={"frame_pub": self.frame_pub.get(frame, 0), **st})
         st["table_pub"] = wire.stamp(msg, "table_pub")
-        session.put(wire.table_key(self.run, j), wire.encode(msg))
+        self.cams[j].table_pub.put(wire.encode(msg))
         slot.table = table
         slot.deadline_ns = st["frame_rx"] + self.table_wait_ns
         self.counters["tables"] += 1
@@ -269,7 +276,7 @@ class CamNodeProcess:
         msg = wire.make_row(self.run, frame, j, row, self.cost,
                             stamps={"frame_pub": self.frame_pub.get(frame, 0), **st})
         st["row_pub"] = wire.stamp(msg, "row_pub")
-        session.put(wire.row_key(self.run, j), wire.encode(msg))
+        cam.row_pub.put(wire.encode(msg))
         self.counters["rows"] += 1
         if partial:
             self.counters["rows_partial"] += 1

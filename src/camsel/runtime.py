@@ -142,6 +142,18 @@ def parse_ids(text: str, n_cameras: int | None = None) -> list[int]:
     return sorted(ids)
 
 
+def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for one per-frame key with the run's QoS.
+
+    Congestion control BLOCK: Zenoh's default (DROP) silently discards messages when a transmit
+    queue is full — with 50 cameras fanning tables out to 49 neighbours each, that lost tables,
+    rows and trees and stalled lockstep runs. Blocking pushes back on the sender instead.
+    Batching stays on (express=False): measured here with 20 cameras, express cost 35–40 % of the
+    sustained lockstep rate and raised the end-to-end p50 (more syscalls and wake-ups per frame).
+    """
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def open_client(endpoints: list[str]) -> zenoh.Session:
     """A client session on the router(s) ``endpoints``, retried for ``CONNECT_TIMEOUT_MS``
     (on a multi-host start the router may come up after this node); a one-line InputError if

@@ -30,6 +30,7 @@ from camsel.runtime import (
     cpu_seconds,
     open_client,
     parse_ids,
+    publisher,
     rss_mb,
     setup_logging,
     stop_on_signals,
@@ -136,6 +137,8 @@ class CoordinatorProcess:
                              self.startup_timeout_s)
         if self.cost == "static":
             self._static_tree(session)
+        self.tree_pub = publisher(session, wire.tree_key(self.run))
+        keep.append(self.tree_pub)
         keep.append(session.liveliness().declare_token(wire.ready_key(self.run, "coordinator", 0)))
         self.log.info("ready: %d cameras, cost %s, first level %s", self.n, self.cost, self.first_level)
         return keep
@@ -159,7 +162,7 @@ class CoordinatorProcess:
         t_encode = time.perf_counter_ns() - t0
         # tree_pub is taken after encoding, so it lives in the coordinator's report, not the message.
         st["tree_pub"] = wire.now_ns()
-        session.put(wire.tree_key(self.run), payload)
+        self.tree_pub.put(payload)
         self.records[t] = st
         self.compute_ns[t] = (t_assemble, t_tree, t_encode)
         self.counters["trees"] += 1

@@ -34,6 +34,7 @@ from camsel.runtime import (
     cpu_seconds,
     open_client,
     parse_ids,
+    publisher,
     rss_mb,
     setup_logging,
     stop_on_signals,
@@ -122,8 +123,8 @@ class SimProcess:
     def play(self, session: zenoh.Session) -> None:
         period_ns = int(1e9 / self.rate)
         frame_key = wire.frame_key(self.run)
-        pubs = [session.declare_publisher(wire.blobs_key(self.run, j)) for j in range(self.n)]
-        frame_pub = session.declare_publisher(frame_key)
+        pubs = [publisher(session, wire.blobs_key(self.run, j)) for j in range(self.n)]
+        frame_pub = publisher(session, frame_key)
         source = frame_source(self.params, self.rig)
         t0 = wire.now_ns() + 20_000_000  # first frame 20 ms out: room to render it
         first = None
