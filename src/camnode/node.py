@@ -205,7 +205,9 @@ class CamNodeProcess:
             for j in self.cams:
                 keep.append(session.declare_subscriber(wire.blobs_key(self.run, j),
                                                        self.inbox.handler("blobs")))
-            for k in sorted(self.subscribers_of):
+            # Tables of co-hosted cameras are handed over in memory (_try_table); only the other
+            # processes' tables come over Zenoh, each decoded once for all the cameras that need it.
+            for k in sorted(set(self.subscribers_of) - set(self.cams)):
                 keep.append(session.declare_subscriber(wire.table_key(self.run, k),
                                                        self.inbox.handler("table")))
         for j, cam in self.cams.items():
@@ -259,6 +261,7 @@ class CamNodeProcess:
         slot.deadline_ns = st["frame_rx"] + self.table_wait_ns
         self.counters["tables"] += 1
         self._try_row(session, j, frame, slot)
+        self._deliver_table(session, j, frame, table)
 
     def _try_row(self, session: zenoh.Session, j: int, frame: int, slot: Slot,
                  expired: bool = False) -> None:
@@ -318,13 +321,17 @@ class CamNodeProcess:
                                   n_cameras=self.n, n_markers=self.n_markers)
         if msg is None:
             return
-        k, t = msg["cam"], msg["frame"]
+        self._deliver_table(session, msg["cam"], msg["frame"], (msg["ids"], msg["p"]))
+
+    def _deliver_table(self, session: zenoh.Session, k: int, t: int,
+                       table: tuple[np.ndarray, np.ndarray]) -> None:
+        """Give camera k's table of frame t to every hosted camera that has k as a neighbour."""
         for j in self.subscribers_of.get(k, ()):
             slot = self._slot(j, t)
             if slot is None or slot.row_sent:
                 self.drops.drop("table/late", f"table of camera {k} frame {t} for camera {j}")
                 continue
-            slot.tables[k] = (msg["ids"], msg["p"])
+            slot.tables[k] = table
             slot.pending.discard(k)
             if not slot.pending:
                 self._try_row(session, j, t, slot)
