@@ -214,7 +214,7 @@ async def test_realtime_run_reports_latency_and_frames(tmp_path: Path) -> None:
     assert full["latency"]["stages"]["im_overlap"]["n"] > 0
     for name in ("levels.csv", "latency.csv", "rig.json", "logs/coordinator.log"):
         assert (tmp_path / name).exists()
-    assert set(full["latency"]["cpu_s"]) == {"sim", "camnode", "coordinator"}
+    assert set(full["latency"]["cpu_s"]) == {"sim", "camnode", "coordinator", "router"}
 
 
 @pytest.mark.parametrize("argv", [

@@ -49,7 +49,8 @@ def synthetic_result(scale: float, frames: int = 50, cams: int = 3, seed: int = 
     rx[-1] = 0  # one frame without a tree
     lat.update(frames=profiling.frame_outcomes(due, rx, 8_333_333), pace="realtime", rate_hz=120.0,
                sustained_rate_hz=119.9, clock="monotonic",
-               cpu_s={"sim": 0.5 * scale, "camnode": 2.0 * scale, "coordinator": 0.4 * scale})
+               cpu_s={"sim": 0.5 * scale, "camnode": 2.0 * scale, "coordinator": 0.4 * scale},
+               cpu_run_s={"sim": 0.25 * scale, "camnode": 1.0 * scale, "coordinator": 0.2 * scale})
     return {"params": {"cameras": cams, "markers": 40, "cost": "quantity", "frames": frames},
             "latency": lat, "drops": {"total": 0}, "processes": {},
             "raw": {"samples_ns": {k: v.tolist() for k, v in raw.items()},
@@ -60,7 +61,7 @@ def test_helpers_on_synthetic_result(tmp_path: Path) -> None:
     real, floor = synthetic_result(2.0), synthetic_result(1.0, seed=1)
     args = argparse.Namespace(per_process=1)
     s = profile.summarise(real, floor, args)
-    assert set(s) == {"params", "stages", "end_to_end", "frames", "cpu_s", "floor"}
+    assert set(s) == {"params", "stages", "end_to_end", "frames", "cpu_s", "cpu_run_s", "floor"}
     assert list(s["stages"]) == list(profiling.STAGE_ORDER)
     assert all(set(p) == PCT_KEYS for p in s["stages"].values())
     assert set(s["end_to_end"]) == PCT_KEYS
@@ -72,8 +73,9 @@ def test_helpers_on_synthetic_result(tmp_path: Path) -> None:
 
     split = profile.cpu_split(real, floor)
     assert split["method"] == "floor"
-    assert split["total_ms"] == pytest.approx(1e3 * 5.8 / 50)
-    assert split["messaging_ms"] == pytest.approx(1e3 * 2.9 / 50)
+    # per frame from the run's own CPU (after ready), not the whole life with its start-up
+    assert split["total_ms"] == pytest.approx(1e3 * 2.9 / 50)
+    assert split["messaging_ms"] == pytest.approx(1e3 * 1.45 / 50)
     assert split["compute_ms"] == pytest.approx(split["total_ms"] - split["messaging_ms"])
     alone = profile.cpu_split(real, None)
     assert alone["method"] == "stages"
@@ -121,7 +123,7 @@ def test_profile_floor_json(tmp_path: Path) -> None:
     assert proc.returncode == 0, stderr.decode()
 
     got = json.loads(stdout)
-    assert set(got) == {"params", "stages", "end_to_end", "frames", "cpu_s", "floor"}
+    assert set(got) == {"params", "stages", "end_to_end", "frames", "cpu_s", "cpu_run_s", "floor"}
     assert list(got["stages"]) == list(profiling.STAGE_ORDER)
     for p in [*got["stages"].values(), got["end_to_end"], got["floor"]["end_to_end"]]:
         assert set(p) == PCT_KEYS
@@ -129,8 +131,10 @@ def test_profile_floor_json(tmp_path: Path) -> None:
     for fr in (got["frames"], got["floor"]["frames"]):
         assert set(fr) == FRAME_KEYS
         assert fr["total"] == 60 == fr["on_time"] + fr["late"] + fr["dropped"]
-    assert set(got["cpu_s"]) == {"sim", "camnode", "coordinator"}
+    assert set(got["cpu_s"]) == {"sim", "camnode", "coordinator", "router"}
     assert all(v > 0 for v in got["cpu_s"].values())
+    assert set(got["cpu_run_s"]) == set(got["cpu_s"])
+    assert all(0 < got["cpu_run_s"][r] < got["cpu_s"][r] for r in got["cpu_s"])  # start-up left out
     assert set(got["floor"]) == {"end_to_end", "frames"}
     assert got["params"]["cameras"] == 4 and got["params"]["floor"] is True
 

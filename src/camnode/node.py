@@ -104,6 +104,7 @@ class CamNodeProcess:
         self.finished: set[int] = set()  # frames whose tree is in: late data for them is dropped
         self.frame_pub: dict[int, int] = {}
         self.alive_cams: set[int] = set()
+        self.cpu_ready_s = 0.0
         self.subscribers_of: dict[int, list[int]] = {}  # neighbour k → hosted cameras needing it
         self.newest = -1
         self.counters = {"frames": 0, "tables": 0, "rows": 0, "rows_partial": 0, "trees": 0,
@@ -138,11 +139,11 @@ class CamNodeProcess:
             if j == min(self.cams):
                 counters = dict(self.counters, hosted=len(self.cams),
                                 **{f"drop:{k}": v for k, v in self.drops.as_dict().items()})
-                cpu, rss = cpu_seconds(), rss_mb()
+                cpu, rss, cpu_ready = cpu_seconds(), rss_mb(), self.cpu_ready_s
             else:
-                counters, cpu, rss = {"hosted": 0}, 0.0, 0.0
+                counters, cpu, rss, cpu_ready = {"hosted": 0}, 0.0, 0.0, 0.0
             msg = wire.make_report(self.run, "camnode", j, counters, cpu, rss,
-                                   CAM_STAGES, frames, table)
+                                   CAM_STAGES, frames, table, cpu_ready_s=cpu_ready)
             query.reply(wire.stats_key(self.run, "camnode", j), wire.encode(msg))
         return reply
 
@@ -214,6 +215,7 @@ class CamNodeProcess:
             cam.table_pub = publisher(session, wire.table_key(self.run, j))
             cam.row_pub = publisher(session, wire.row_key(self.run, j))
             keep += [cam.table_pub, cam.row_pub]
+        self.cpu_ready_s = cpu_seconds()  # start-up's CPU: imports, session, voxel sets
         for j in self.cams:
             keep.append(session.liveliness().declare_token(wire.ready_key(self.run, "camnode", j)))
         degrees = [len(c.neighbours) for c in self.cams.values()]

@@ -465,16 +465,17 @@ def make_stats(run: str, counters: Mapping[str, int], cpu_s: float, cam: int = -
 
 def make_report(run: str, role: str, ident: int | str, counters: Mapping[str, int], cpu_s: float,
                 rss_mb: float, stages: Sequence[str], frames: np.ndarray,
-                table: np.ndarray) -> dict[str, Any]:
+                table: np.ndarray, cpu_ready_s: float = 0.0) -> dict[str, Any]:
     """End-of-run report (a stats message): counters, CPU s, peak RSS MiB, and the per-frame stamps.
 
     ``frames`` (F,) <i8 ascending frame ids; ``table`` (F, S) <i8 stamps (ns, 0 = not reached) of
-    ``stages`` (S names) at each frame. ``role``/``ident`` say which process it is.
+    ``stages`` (S names) at each frame. ``role``/``ident`` say which process it is. ``cpu_ready_s``
+    is the process's CPU s when it became ready, so ``cpu_s − cpu_ready_s`` is the run's own CPU.
     """
     cam = int(ident) if role == "camnode" else -1
     msg = make_stats(run, counters, cpu_s, cam=cam)
     frames = np.ascontiguousarray(frames, dtype="<i8").reshape(-1)
-    msg.update(role=_role_chunk(role), ident=str(ident), rss_mb=float(rss_mb),
+    msg.update(role=_role_chunk(role), ident=str(ident), rss_mb=float(rss_mb), cpu_ready_s=float(cpu_ready_s),
                stages=[str(x) for x in stages], frames=frames,
                table=np.ascontiguousarray(table, dtype="<i8").reshape(frames.size, len(stages)))
     return msg
@@ -725,6 +726,8 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
             if not isinstance(msg.get("ident"), str) or not _CHUNK.fullmatch(msg["ident"]):
                 raise WireError("report field 'ident' is not an id string", "field")
             _number(msg, "rss_mb", 0.0)
+            if "cpu_ready_s" in msg:  # optional (default 0): CPU s at ready
+                _number(msg, "cpu_ready_s", 0.0)
             stages = msg.get("stages")
             if not isinstance(stages, list) or not all(isinstance(x, str) for x in stages):
                 raise WireError("report field 'stages' is not a list of str", "field")

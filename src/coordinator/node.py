@@ -71,6 +71,7 @@ class CoordinatorProcess:
         self.newest = -1
         self.oldest_kept = 0
         self.ready_cams: set[int] = set()
+        self.cpu_ready_s = 0.0
         self.static_tree: dict | None = None
         self.static_missing: list[int] = []
         self.records: dict[int, dict[str, int]] = {}
@@ -99,7 +100,7 @@ class CoordinatorProcess:
                          dtype=np.int64).reshape(len(frames), len(stages))
         counters = dict(self.counters, **{f"drop:{k}": v for k, v in self.drops.as_dict().items()})
         msg = wire.make_report(self.run, "coordinator", 0, counters, cpu_seconds(), rss_mb(),
-                               stages, frames, table)
+                               stages, frames, table, cpu_ready_s=self.cpu_ready_s)
         query.reply(wire.stats_key(self.run, "coordinator", 0), wire.encode(msg))
 
     def _static_tree(self, session: zenoh.Session) -> None:
@@ -139,6 +140,7 @@ class CoordinatorProcess:
             self._static_tree(session)
         self.tree_pub = publisher(session, wire.tree_key(self.run))
         keep.append(self.tree_pub)
+        self.cpu_ready_s = cpu_seconds()
         keep.append(session.liveliness().declare_token(wire.ready_key(self.run, "coordinator", 0)))
         self.log.info("ready: %d cameras, cost %s, first level %s", self.n, self.cost, self.first_level)
         return keep

@@ -73,6 +73,7 @@ class SimProcess:
         self.missing: dict[int, list[int]] = {}
         self.disagreements = 0
         self.startup_s = 0.0
+        self.cpu_ready_s = 0.0
 
     def _on_tree(self, payload: bytes, rx: int) -> bool:
         """Score a tree; True if it was the tree of a frame still awaited."""
@@ -114,6 +115,7 @@ class SimProcess:
         want += [wire.ready_key(self.run, "camnode", j) for j in self.expect]
         missing = presence.wait_for(want, self.startup_timeout_s, self.stop)
         self.startup_s = time.monotonic() - t0
+        self.cpu_ready_s = cpu_seconds()
         if wire.ready_key(self.run, "coordinator", 0) in missing:
             raise InputError(f"no coordinator ready after {self.startup_timeout_s:.0f} s")
         if missing:
@@ -188,10 +190,12 @@ class SimProcess:
             if (self.pub > 0).sum() > 1 else 0.0
         drops = {"sim": self.drops.as_dict()}
         cpu = {"sim": cpu_seconds()}
+        cpu_run = {"sim": cpu["sim"] - self.cpu_ready_s}  # after start-up: the frames' own CPU
         rss = {"sim": rss_mb()}
         for k, r in sorted(reports.items()):
             drops[k] = {c[5:]: v for c, v in r["counters"].items() if c.startswith("drop:")}
             cpu[k] = r["cpu_s"]
+            cpu_run[k] = max(0.0, r["cpu_s"] - r.get("cpu_ready_s", 0.0))
             rss[k] = r.get("rss_mb", 0.0)
         out["latency"] = {
             **latency, "frames": outcome, "pace": self.pace, "rate_hz": self.rate,
@@ -207,7 +211,7 @@ class SimProcess:
             "row_disagreements": self.disagreements,
             "reports_received": len(reports),
         }
-        out["processes"] = {"cpu_s": cpu, "rss_mb": rss,
+        out["processes"] = {"cpu_s": cpu, "cpu_run_s": cpu_run, "rss_mb": rss,
                             "counters": {k: {c: v for c, v in r["counters"].items()
                                              if not c.startswith("drop:")}
                                          for k, r in sorted(reports.items())}}

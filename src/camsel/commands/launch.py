@@ -168,6 +168,9 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     common = ["--rig", str(rig_path), "--run", run, "--startup-timeout", str(args.startup_timeout)]
     present = [j for j in range(n) if j not in absent]
     t0 = time.monotonic()
+    # The embedded router lives in this process, which otherwise only waits: its CPU over the run
+    # is the router's relaying (role "router"; not measurable for an external router).
+    cpu0 = time.process_time()
     with EmbeddedRouter() if args.router is None else _External(args.router) as router:
         connect = ["--connect", router.endpoint]
         procs = Processes(out / "logs")
@@ -207,6 +210,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             sim_common = [*common[:-1], str(args.startup_timeout + 60)]
             sim = procs.start("sim", _node_argv("sim.node", *connect, *sim_common, *sim_argv))
             startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo)
+            cpu_ready = time.process_time()
             while True:  # supervise: the sim ends the run; any other death aborts it
                 try:
                     sim.proc.wait(timeout=0.5)
@@ -222,6 +226,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
                 raise InputError(f"sim failed (exit {sim.proc.returncode}); see {out / 'logs' / 'sim.log'}")
         finally:
             procs.stop_all()
+        router_cpu_s, router_run_s = time.process_time() - cpu0, time.process_time() - cpu_ready
     result = json.loads(sim_out.read_text())
     p = params.as_dict()
     p["cameras"] = n
@@ -229,6 +234,10 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     result["latency"]["launch_startup_s"] = round(startup_s, 3)
     result["latency"]["launch_total_s"] = round(time.monotonic() - t0, 3)
     result["latency"]["cpu_s"] = _cpu_by_role(result["processes"]["cpu_s"])
+    result["latency"]["cpu_run_s"] = _cpu_by_role(result["processes"]["cpu_run_s"])
+    if args.router is None:
+        result["latency"]["cpu_s"]["router"] = round(router_cpu_s, 3)
+        result["latency"]["cpu_run_s"]["router"] = round(router_run_s, 3)
     result["latency"]["camnode_rss_mb"] = _camnode_rss(result["processes"]["rss_mb"])
     if absent:
         result["drops"]["absent_cameras"] = sorted(absent)

@@ -2,7 +2,8 @@
 
 It runs `camsel launch` (every launch option works) and reports, per stage and end to end
 (frame published → tree received by the last camnode), p50/p95/p99/max in µs; frames on time,
-late and dropped against the frame period; CPU seconds per process role.
+late and dropped against the frame period; CPU seconds per process role (sim, camnode, coordinator,
+and the embedded router, which runs in the launching process).
 
 With --floor it first runs the bus floor — the same processes, keys and message sizes with all
 compute removed — into DIR/floor, then the real system into DIR/real, and compares the two: on a
@@ -30,7 +31,7 @@ from camsel.commands import launch as launch_cmd
 
 HELP = "profile the distributed system: per-stage latency, frames on time, CPU (against the bus floor)"
 PCTS = ("p50_us", "p95_us", "p99_us", "max_us")
-ROLES = ("sim", "camnode", "coordinator")
+ROLES = ("sim", "camnode", "coordinator", "router")  # router: the embedded one
 # Stages whose time is the system's own computation; the rest is messaging and waiting.
 COMPUTE_STAGES = ("im_overlap", "cost_row", "tree_build")
 
@@ -90,6 +91,7 @@ def summarise(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         "end_to_end": _pcts(lat["end_to_end"]),
         "frames": {k: int(lat["frames"][k]) for k in ("total", "on_time", "late", "dropped")},
         "cpu_s": {r: float(lat.get("cpu_s", {}).get(r, 0.0)) for r in ROLES},
+        "cpu_run_s": {r: float(lat.get("cpu_run_s", {}).get(r, 0.0)) for r in ROLES},
     }
     if floor is not None:
         fl = floor["latency"]
@@ -121,13 +123,16 @@ def write_profile_json(path: Path, summary: Mapping[str, Any], real: Mapping[str
 def cpu_split(real: Mapping[str, Any], floor: Mapping[str, Any] | None) -> dict[str, Any]:
     """CPU ms per frame: total, and split into compute and messaging.
 
-    With a floor run: compute = (real CPU − floor CPU) / frame, messaging = floor CPU / frame
-    (the floor is the same messaging with the compute removed). Without: compute ≈ the summed
-    time of the compute stages (im_overlap, cost_row, tree_build), messaging = the rest.
+    CPU is the run's own (``cpu_run_s``: each process's CPU after it became ready, so start-up
+    is left out), or the whole life (``cpu_s``) for results without it. With a floor run:
+    compute = (real CPU − floor CPU) / frame, messaging = floor CPU / frame (the floor is the same
+    messaging with the compute removed). Without: compute ≈ the summed time of the compute stages
+    (im_overlap, cost_row, tree_build), messaging = the rest.
     """
     def per_frame(res: Mapping[str, Any]) -> float:
         frames = max(1, int(res["latency"]["frames"]["total"]))
-        return 1e3 * sum(res["latency"].get("cpu_s", {}).values()) / frames
+        lat = res["latency"]
+        return 1e3 * sum(lat.get("cpu_run_s", lat.get("cpu_s", {})).values()) / frames
 
     total = per_frame(real)
     frames = max(1, int(real["latency"]["frames"]["total"]))
@@ -196,19 +201,22 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         lines.append(frames_line("floor", floor))
     lines.append("")
     nf = max(1, int(lat["frames"]["total"]))
-    head = f"{'CPU':<12} {'real s':>8} {'ms/frame':>9}"
+    # Whole life (start-up included) in s; per frame from the run's own CPU (after ready).
+    head = f"{'CPU':<12} {'life s':>8} {'run ms/frame':>12}"
     if floor is not None:
-        head += f"  │ {'floor s':>8} {'ms/frame':>9} │ {'compute ms/frame':>16}"
+        head += f"  │ {'floor life s':>12} {'run ms/frame':>12} │ {'compute ms/frame':>16}"
     lines.append(head)
     cpu = lat.get("cpu_s", {})
+    run = lat.get("cpu_run_s", cpu)
     fcpu = floor["latency"].get("cpu_s", {}) if floor is not None else {}
+    frun = floor["latency"].get("cpu_run_s", fcpu) if floor is not None else {}
     for role in [*ROLES, *sorted(set(cpu) - set(ROLES))]:
-        c = float(cpu.get(role, 0.0))
-        row = f"{role:<12} {c:>8.3f} {1e3 * c / nf:>9.3f}"
+        c, r = float(cpu.get(role, 0.0)), float(run.get(role, 0.0))
+        row = f"{role:<12} {c:>8.3f} {1e3 * r / nf:>12.3f}"
         if floor is not None:
             nff = max(1, int(floor["latency"]["frames"]["total"]))
-            fc = float(fcpu.get(role, 0.0))
-            row += f"  │ {fc:>8.3f} {1e3 * fc / nff:>9.3f} │ {1e3 * c / nf - 1e3 * fc / nff:>16.3f}"
+            fc, fr = float(fcpu.get(role, 0.0)), float(frun.get(role, 0.0))
+            row += f"  │ {fc:>12.3f} {1e3 * fr / nff:>12.3f} │ {1e3 * r / nf - 1e3 * fr / nff:>16.3f}"
         lines.append(row)
     split = cpu_split(real, floor)
     lines.append("")
