@@ -46,12 +46,12 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def machine_header() -> str:
+def machine_header(title: str = "latency") -> str:
     try:
         zv = importlib.metadata.version("eclipse-zenoh")
     except importlib.metadata.PackageNotFoundError:
         zv = "?"
-    return (f"# camsel latency — {os.cpu_count()} cores, {cpu_model()}, Python {sys.version.split()[0]}, "
+    return (f"# camsel {title} — {os.cpu_count()} cores, {cpu_model()}, Python {sys.version.split()[0]}, "
             f"zenoh {zv}")
 
 
@@ -116,7 +116,9 @@ def format_table(rows: list[list[str]], frames: int, rt_frames: int, wall_s: flo
              f"real-time runs of {rt_frames} frames at {REALTIME_HZ:g} Hz for N <= {REALTIME_MAX_N}. "
              "e2e: frame published → tree at the last camnode. ×: real / floor of the same run. "
              "CPU per frame, all processes: compute = real − floor, messaging = floor "
-             f"(start-up amortised over the frames). Matrix took {wall_s / 60:.1f} min.", "",
+             "(each process's CPU after it was ready: start-up left out). "
+             f"Matrix took {wall_s / 60:.1f} min.",
+             "",
              "| " + " | ".join(COLUMNS) + " |",
              "|" + "|".join("---:" for _ in COLUMNS) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]

@@ -74,9 +74,13 @@ def run_one(n: int, m: int, cap: int | None, k: int, frames: int, out: Path,
             "--frames", str(frames), "--per-process", str(k), "--seed", str(seed), "--json",
             "--out", str(out)] + (["--cap", str(cap)] if cap else [])
     peak: dict[int, tuple[int, int]] = {}
-    with open(out.with_suffix(".log"), "w") as log:
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=log, start_new_session=True)
+    json_path = out.with_suffix(".json")
+    # stdout to a file, not a pipe: the JSON is larger than a pipe's buffer, and this loop only
+    # reads when the run is over.
+    with open(out.with_suffix(".log"), "w") as log, open(json_path, "wb") as stdout:
+        proc = subprocess.Popen(argv, stdout=stdout, stderr=log, start_new_session=True)
         try:
+            # Polling is the measurement here (a memory sample every 0.5 s), not a wait for an event.
             while proc.poll() is None:
                 for c in _children(proc.pid):
                     mem = _memory_kb(c)
@@ -84,14 +88,13 @@ def run_one(n: int, m: int, cap: int | None, k: int, frames: int, out: Path,
                         old = peak.get(c, (0, 0))
                         peak[c] = (max(old[0], mem[0]), max(old[1], mem[1]))
                 time.sleep(0.5)
-            stdout = proc.stdout.read() if proc.stdout else b""
         finally:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGTERM)  # launch stops its own children on TERM
                 proc.wait(60)
     if proc.returncode != 0:
         raise RuntimeError(f"launch exited {proc.returncode}; see {out.with_suffix('.log')}")
-    res = json.loads(stdout)
+    res = json.loads(json_path.read_text())
     rss = [v[0] for v in peak.values()]
     pss = [v[1] for v in peak.values()]
     res["sampled"] = {"camnode_procs": len(peak),
@@ -129,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = a.frames or (50 if a.quick else 100)
     out = Path(a.out or time.strftime("results/bench-scale-%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
-    print(machine_header(), file=sys.stderr)
+    print(machine_header("scale"), file=sys.stderr)
     rows = []
     t0 = time.monotonic()
     for n, m, cap, k in configs:
@@ -141,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         except (RuntimeError, ValueError) as exc:
             rows.append([str(n), str(m), str(cap or "-"), str(k), f"failed: {exc}"] + [""] * 8)
         print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
-    text = "\n".join([machine_header(), "",
+    text = "\n".join([machine_header("scale"), "",
                       f"Lockstep launches of {frames} frames, one seed ({a.seed}); frames late are against "
                       f"the nominal 120 Hz period. Took {(time.monotonic() - t0) / 60:.1f} min.", "",
                       "| " + " | ".join(COLUMNS) + " |", "|" + "|".join("---:" for _ in COLUMNS) + "|"]

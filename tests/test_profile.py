@@ -146,3 +146,27 @@ def test_profile_floor_json(tmp_path: Path) -> None:
         for values in samples.values():
             assert isinstance(values, list) and all(type(v) is int for v in values)
     assert (out / "profile.png").read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_stage_samples_by_hand() -> None:
+    """Two cameras, two frames, stamps chosen by hand (ns); frame 1's camera-1 row came after the
+    coordinator's deadline (rows_in), so row_gather measures to camera 0's row only."""
+    cam_stages = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx")
+    frames = np.array([0, 1])
+    pub = np.array([1000, 2000])
+    cam0 = profiling.Report(cam_stages, frames, [[1100, 1300, 1310, 1400, 1420, 1900],
+                                                 [2100, 2300, 2310, 2400, 2420, 2900]])
+    cam1 = profiling.Report(cam_stages, frames, [[1150, 1350, 1360, 1450, 1470, 1950],
+                                                 [2150, 2350, 2360, 2450, 2800, 2950]])
+    coord = profiling.Report(("rows_in", "tree_built", "tree_pub"), frames,
+                             [[1500, 1600, 1650], [2500, 2600, 2650]])
+    got = profiling.stage_samples(frames, pub, [cam0, cam1], coord)
+    assert sorted(got["frame_transport"]) == [100, 100, 150, 150]
+    assert sorted(got["im_overlap"]) == [200] * 4
+    assert sorted(got["table_exchange"]) == [90] * 4
+    assert sorted(got["cost_row"]) == [20, 20, 20, 350]
+    assert list(got["row_gather"]) == [1500 - 1470, 2500 - 2420]
+    assert list(got["tree_build"]) == [100, 100]
+    assert list(got["tree_publish"]) == [50, 50]
+    assert sorted(got["tree_transport"]) == [250, 250, 300, 300]
+    assert list(got["end_to_end"]) == [1950 - 1000, 2950 - 2000]

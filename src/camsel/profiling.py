@@ -12,13 +12,15 @@ im_overlap          overlap_done − frame_rx                                   
 table_publish       table_pub − overlap_done (building the table message)       cam×frame
 table_exchange      tables_in − table_pub (waiting for the neighbours' tables)  cam×frame
 cost_row            row_pub − tables_in (cost row + building the message)      cam×frame
-row_gather          coordinator rows_in − last camnode row_pub                 frame
+row_gather          coordinator rows_in − last row_pub before it (see below)   frame
 tree_build          tree_built − rows_in (assemble + tree)                     frame
 tree_publish        tree_pub − tree_built (encoding the tree message)          frame
 tree_transport      camnode tree_rx − coordinator tree_pub                     cam×frame
 ==================  =========================================================  ==========
 
 End to end: sim frame_pub → tree_rx of the last camnode (frames every camnode got a tree of).
+row_gather counts only the rows published before the coordinator stopped gathering (rows_in): a row
+past the deadline is not in the tree, and measuring to it would make the interval negative.
 Encoding and the put of a table or row fall into the next stage's interval (the transport).
 """
 
@@ -85,7 +87,8 @@ def stage_samples(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[Repo
     co = {s: coordinator.column(s, frames) if coordinator else np.zeros(F, np.int64)
           for s in ("rows_in", "tree_built", "tree_pub")}
     pub = np.broadcast_to(frame_pub, col["frame_rx"].shape)
-    last_row = col["row_pub"].max(axis=0) if cams else np.zeros(F, np.int64)
+    in_time = col["row_pub"] <= co["rows_in"][None, :]  # rows that made it into the tree
+    last_row = np.where(in_time, col["row_pub"], 0).max(axis=0) if cams else np.zeros(F, np.int64)
     tree_pub = np.broadcast_to(co["tree_pub"], col["tree_rx"].shape)
     out = {
         "frame_transport": _delta(pub, col["frame_rx"]),

@@ -174,6 +174,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     with EmbeddedRouter() if args.router is None else _External(args.router) as router:
         connect = ["--connect", router.endpoint]
         procs = Processes(out / "logs")
+        t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         try:
             sim_out = out / "sim-result.json"
             cam_args = ["--cost", params.cost, "--sigma", repr(params.sigma),
@@ -209,7 +210,8 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             # --startup-timeout when a camera is absent) before it gives up.
             sim_common = [*common[:-1], str(args.startup_timeout + 60)]
             sim = procs.start("sim", _node_argv("sim.node", *connect, *sim_common, *sim_argv))
-            startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo)
+            _await_ready(router, run, present, procs, args.startup_timeout + 60, echo, t_spawn)
+            startup_s = time.monotonic() - t_spawn
             cpu_ready = time.process_time()
             while True:  # supervise: the sim ends the run; any other death aborts it
                 try:
@@ -269,8 +271,8 @@ class _External:
 
 
 def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeout: float,
-                 echo: bool) -> float:
-    """Block until every node's ready token is up (liveliness) or a child dies; return seconds."""
+                 echo: bool, t_spawn: float) -> None:
+    """Block until every node's ready token is up (liveliness) or a child dies."""
     t0 = time.monotonic()
     presence = Presence(router.session, wire.ready_wildcard(run))
     want = {wire.ready_key(run, "camnode", j) for j in cams} | {wire.ready_key(run, "coordinator", 0)}
@@ -287,11 +289,9 @@ def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeo
                 raise InputError(f"{len(missing)} node(s) not ready after {timeout:.0f} s")
     finally:
         presence.undeclare()
-    elapsed = time.monotonic() - t0
     if echo:
-        print(f"camsel launch: {len(cams)} camera nodes + coordinator ready in {elapsed:.1f} s",
-              file=sys.stderr)
-    return elapsed
+        print(f"camsel launch: {len(cams)} camera nodes + coordinator ready in "
+              f"{time.monotonic() - t_spawn:.1f} s (since the first process started)", file=sys.stderr)
 
 
 def _cpu_by_role(cpu: dict[str, float]) -> dict[str, float]:
