@@ -97,6 +97,7 @@ def canon(x) -> str:
 
 @pytest.mark.parametrize("cost,extra,hosting", [
     ("quantity", [], ["--per-process", "3"]),   # several camera nodes in one process
+    ("quantity", ["--cap", "2"], ["--per-process", "2"]),  # neighbour cap: the same pruned graph
     ("quality", ["--rays", "3"], []),
     ("static", ["--first-level", "max"], []),
 ])
