@@ -170,3 +170,18 @@ def test_stage_samples_by_hand() -> None:
     assert list(got["tree_publish"]) == [50, 50]
     assert sorted(got["tree_transport"]) == [250, 250, 300, 300]
     assert list(got["end_to_end"]) == [1950 - 1000, 2950 - 2000]
+
+
+def test_overload_warning_only_when_realtime_misses() -> None:
+    from camsel.commands.launch import overload_warning
+
+    def lat(pace: str, late: int, dropped: int) -> dict:
+        return {"pace": pace, "rate_hz": 120.0, "sustained_rate_hz": 40.0,
+                "frames": {"total": 1000, "on_time": 1000 - late - dropped, "late": late,
+                           "dropped": dropped}}
+
+    assert overload_warning(lat("realtime", 5, 5)) is None      # 1 %: within tolerance
+    assert overload_warning(lat("lockstep", 1000, 0)) is None   # late by design in lock-step
+    w = overload_warning(lat("realtime", 300, 20))
+    assert w is not None and "did not keep 120 Hz" in w and "300 of 1000" in w and "20 without" in w
+    assert "--pace lockstep" in w and "\n" not in w

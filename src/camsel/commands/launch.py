@@ -157,6 +157,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     if len(absent) >= n:
         raise InputError("--absent leaves no camera to start")
     out = Path(args.out or f"results/launch-{run}")
+    args.out = str(out)  # the summary names where the results went
     (out / "logs").mkdir(parents=True, exist_ok=True)
     rig_path = out / "rig.json"
     save_rig(rig, rig_path)
@@ -328,5 +329,21 @@ def run(args: argparse.Namespace) -> int:
     d = result["drops"]
     print(f"drops: {d['total']} payloads, {d['trees_with_missing_cameras']} trees with missing "
           f"cameras {d['missing_cameras'][:10]}, {d['row_disagreements']} row disagreements")
-    print(f"results: {args.out or 'results/launch-<run>'}")
+    warning = overload_warning(lat)
+    if warning:
+        print(warning)
+    print(f"results: {args.out}")
     return 0
+
+
+def overload_warning(lat: dict[str, Any]) -> str | None:
+    """One line when a real-time run did not keep its rate (more than 1 % of frames late or
+    without a tree), saying what to do about it; None otherwise."""
+    fr = lat["frames"]
+    missed = fr["late"] + fr["dropped"]
+    if lat.get("pace") != "realtime" or fr["total"] == 0 or missed <= 0.01 * fr["total"]:
+        return None
+    return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz: {fr['late']} of {fr['total']} "
+            f"frames late, {fr['dropped']} without a tree (sustained {lat['sustained_rate_hz']} Hz). "
+            "--pace lockstep gives whole trees at the rate it can sustain; --per-process K "
+            "(fewer processes) or --cap K (fewer tables) lower the load.")

@@ -199,6 +199,9 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
     lines.append(frames_line("real", real))
     if floor is not None:
         lines.append(frames_line("floor", floor))
+    warning = launch_cmd.overload_warning(lat)
+    if warning:
+        lines.append(warning)
     lines.append("")
     nf = max(1, int(lat["frames"]["total"]))
     # Whole life (start-up included) in s; per frame from the run's own CPU (after ready).
