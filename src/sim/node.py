@@ -18,6 +18,7 @@ import json
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -130,16 +131,26 @@ class SimProcess:
         source = frame_source(self.params, self.rig)
         t0 = wire.now_ns() + 20_000_000  # first frame 20 ms out: room to render it
         first = None
+        render_ns: deque[int] = deque(maxlen=32)
         for t in range(self.params.frames):
             if self.stop.is_set():
                 break
+            if self.pace == "realtime":
+                self.due[t] = t0 + t * period_ns
+                if t > 0 and render_ns:
+                    # Render in the gap after the previous frame's tree, not while the camera
+                    # nodes work on it (they share these cores), but early enough to be ready
+                    # at the due time: 1.5 × the slowest recent render + 0.5 ms ahead.
+                    lead = min(period_ns, int(1.5 * max(render_ns)) + 500_000)
+                    self._drain(int(self.due[t]) - lead, want=t - 1)
+            r0 = wire.now_ns()
             # Bus floor: frame 0's images and predictions again and again, no rendering.
             frame = next(source) if first is None or not self.floor else first
             first = first or frame
+            render_ns.append(wire.now_ns() - r0)
             images = frame.images
             self.observed[t] = images.observed
             if self.pace == "realtime":
-                self.due[t] = t0 + t * period_ns
                 self._drain(int(self.due[t]))
             else:
                 if t > 0:
