@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from latency import machine_header  # noqa: E402
+from latency import _f, machine_header  # noqa: E402
 
 FULL = [(20, 300, None, 1), (50, 500, None, 1), (50, 500, 8, 1), (50, 500, 4, 1),
         (100, 500, None, 1), (100, 500, 8, 1), (100, 500, None, 10)]
@@ -111,14 +111,11 @@ def table_row(n: int, m: int, cap: int | None, k: int, res: dict[str, Any]) -> l
     lat, s = res["latency"], res["sampled"]
     e2e = lat["end_to_end"]
     fr = lat["frames"]
-
-    def f(x: float | None, fmt: str) -> str:
-        return "-" if x is None else format(x, fmt)
-
     return [str(n), str(m), str(cap or "-"), str(k), str(s["camnode_procs"]),
-            f(lat["sustained_rate_hz"], ".1f"), f(e2e["p50_us"] / 1e3, ".1f"), f(e2e["p99_us"] / 1e3, ".1f"),
-            f"{fr['late']}/{fr['total']}", f(lat["launch_startup_s"], ".1f"), f(s["rss_mb"], ".0f"),
-            f(s["pss_mb"], ".0f"), f(res["levels"][0]["cumulative_share"], ".4f")]
+            _f(lat["sustained_rate_hz"], ".1f"), _f(e2e["p50_us"] / 1e3, ".1f"),
+            _f(e2e["p99_us"] / 1e3, ".1f"), f"{fr['late']}/{fr['total']}",
+            _f(lat["launch_startup_s"], ".1f"), _f(s["rss_mb"], ".0f"), _f(s["pss_mb"], ".0f"),
+            _f(res["levels"][0]["cumulative_share"], ".4f")]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -142,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             rows.append(table_row(n, m, cap, k, run_one(n, m, cap, k, frames, out / tag, a.seed)))
         except (RuntimeError, ValueError) as exc:
-            rows.append([str(n), str(m), str(cap or "-"), str(k), f"failed: {exc}"] + [""] * 8)
+            head = [str(n), str(m), str(cap or "-"), str(k), f"failed: {exc}"]
+            rows.append(head + [""] * (len(COLUMNS) - len(head)))
         print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
     text = "\n".join([machine_header("scale"), "",
                       f"Lockstep launches of {frames} frames, one seed ({a.seed}); frames late are against "

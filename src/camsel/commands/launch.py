@@ -211,8 +211,8 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             # --startup-timeout when a camera is absent) before it gives up.
             sim_common = [*common[:-1], str(args.startup_timeout + 60)]
             sim = procs.start("sim", _node_argv("sim.node", *connect, *sim_common, *sim_argv))
-            _await_ready(router, run, present, procs, args.startup_timeout + 60, echo, t_spawn)
-            startup_s = time.monotonic() - t_spawn
+            startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo,
+                                     t_spawn)
             cpu_ready = time.process_time()
             while True:  # supervise: the sim ends the run; any other death aborts it
                 try:
@@ -272,8 +272,9 @@ class _External:
 
 
 def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeout: float,
-                 echo: bool, t_spawn: float) -> None:
-    """Block until every node's ready token is up (liveliness) or a child dies."""
+                 echo: bool, t_spawn: float) -> float:
+    """Block until every node's ready token is up (liveliness) or a child dies; return the
+    seconds since ``t_spawn`` (the first process started)."""
     t0 = time.monotonic()
     presence = Presence(router.session, wire.ready_wildcard(run))
     want = {wire.ready_key(run, "camnode", j) for j in cams} | {wire.ready_key(run, "coordinator", 0)}
@@ -290,9 +291,11 @@ def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeo
                 raise InputError(f"{len(missing)} node(s) not ready after {timeout:.0f} s")
     finally:
         presence.undeclare()
+    elapsed = time.monotonic() - t_spawn
     if echo:
         print(f"camsel launch: {len(cams)} camera nodes + coordinator ready in "
-              f"{time.monotonic() - t_spawn:.1f} s (since the first process started)", file=sys.stderr)
+              f"{elapsed:.1f} s (since the first process started)", file=sys.stderr)
+    return elapsed
 
 
 def _cpu_by_role(cpu: dict[str, float]) -> dict[str, float]:

@@ -120,6 +120,11 @@ def write_profile_json(path: Path, summary: Mapping[str, Any], real: Mapping[str
 
 
 # ---- CPU split --------------------------------------------------------------------------------------
+def _run_cpu(lat: Mapping[str, Any]) -> Mapping[str, float]:
+    """CPU s per role after ready (``cpu_run_s``); the whole life (``cpu_s``) for results without it."""
+    return lat.get("cpu_run_s", lat.get("cpu_s", {}))
+
+
 def cpu_split(real: Mapping[str, Any], floor: Mapping[str, Any] | None) -> dict[str, Any]:
     """CPU ms per frame: total, and split into compute and messaging.
 
@@ -131,8 +136,7 @@ def cpu_split(real: Mapping[str, Any], floor: Mapping[str, Any] | None) -> dict[
     """
     def per_frame(res: Mapping[str, Any]) -> float:
         frames = max(1, int(res["latency"]["frames"]["total"]))
-        lat = res["latency"]
-        return 1e3 * sum(lat.get("cpu_run_s", lat.get("cpu_s", {})).values()) / frames
+        return 1e3 * sum(_run_cpu(res["latency"]).values()) / frames
 
     total = per_frame(real)
     frames = max(1, int(real["latency"]["frames"]["total"]))
@@ -210,9 +214,9 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         head += f"  │ {'floor life s':>12} {'run ms/frame':>12} │ {'compute ms/frame':>16}"
     lines.append(head)
     cpu = lat.get("cpu_s", {})
-    run = lat.get("cpu_run_s", cpu)
+    run = _run_cpu(lat)
     fcpu = floor["latency"].get("cpu_s", {}) if floor is not None else {}
-    frun = floor["latency"].get("cpu_run_s", fcpu) if floor is not None else {}
+    frun = _run_cpu(floor["latency"]) if floor is not None else {}
     for role in [*ROLES, *sorted(set(cpu) - set(ROLES))]:
         c, r = float(cpu.get(role, 0.0)), float(run.get(role, 0.0))
         row = f"{role:<12} {c:>8.3f} {1e3 * r / nf:>12.3f}"
