@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import sys
 
-from camsel.cli import main
+from app.cli import main
 
 if __name__ == "__main__":
     argv = sys.argv[1:]

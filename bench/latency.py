@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from camsel.cli import build_parser
-from camsel.commands import profile
+from app.cli import build_parser
+from app.commands import profile
 from camsel.errors import InputError
 
 FULL = ([10, 20, 50, 100], [200, 500])

@@ -21,7 +21,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from camsel import cli, wire
+from app import cli
+from camsel import wire
 from camsel.zconf import client_config, free_port
 
 pytestmark = pytest.mark.integration
@@ -37,7 +38,7 @@ LOCKSTEP = ["--deadline-ms", "2000", "--table-wait-ms", "1200", "--clock", "wall
 
 def _router_argv(*args: str) -> list[str]:
     """`camsel router ARGS` as a subprocess (this interpreter, so the venv's package)."""
-    return [sys.executable, "-m", "camsel.cli", "router", *args]
+    return [sys.executable, "-m", "app.cli", "router", *args]
 
 
 def _command(name: str, argv: list[str]) -> int:
@@ -190,8 +191,8 @@ def test_cli_router_in_process(capsys):
 
 
 def test_router_module_entry_point(procs):
-    """`python -m camsel.commands.router` behaves as `camsel router`."""
-    p = procs.start([sys.executable, "-m", "camsel.commands.router", "--listen", "tcp/127.0.0.1"])
+    """`python -m app.commands.router` behaves as `camsel router`."""
+    p = procs.start([sys.executable, "-m", "app.commands.router", "--listen", "tcp/127.0.0.1"])
     assert p.wait(timeout=30.0) == 2
 
 

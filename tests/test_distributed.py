@@ -46,7 +46,7 @@ async def launch(out: Path, *args: str, timeout: float = LAUNCH_TIMEOUT_S,
                  on_ready=None) -> tuple[int, str, str]:
     """Run `camsel launch ... --out OUT`; return (exit code, stdout, stderr)."""
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "camsel.cli", "launch", *args, "--out", str(out),
+        sys.executable, "-m", "app.cli", "launch", *args, "--out", str(out),
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, start_new_session=True)
     try:
         if on_ready is None:
@@ -84,7 +84,7 @@ def simulate_json(args: list[str]) -> dict:
     import contextlib
     import io
 
-    from camsel.cli import main
+    from app.cli import main
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert main(["simulate", "--json", *args]) == 0

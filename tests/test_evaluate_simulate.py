@@ -258,13 +258,13 @@ def test_simulate_with_rig_file(tmp_path):
 @pytest.fixture(autouse=True)
 def _only_our_commands(monkeypatch):
     """Build the CLI with just the subcommands under test (the others are tested elsewhere)."""
-    import camsel.cli
+    import app.cli
 
-    monkeypatch.setattr(camsel.cli, "COMMANDS", ("simulate", "experiment"))
+    monkeypatch.setattr(app.cli, "COMMANDS", ("simulate", "experiment"))
 
 
 def test_cli_simulate_table_and_json(capsys):
-    from camsel.cli import main
+    from app.cli import main
 
     assert main(["simulate", "--cameras", "10", "--markers", "50", "--rays", "3",
                  "--cost", "static", "--first-level", "max"]) == 0
@@ -281,7 +281,7 @@ def test_cli_simulate_table_and_json(capsys):
     ["--sigma", "0"], ["--sigma", "nan"], ["--dropout", "1.5"], ["--spurious", "-1"],
     ["--cost", "nope"], ["--rays", "4"], ["--rig", "/nonexistent/rig.json"]])
 def test_cli_simulate_bad_args_exit_2(argv, capsys):
-    from camsel.cli import main
+    from app.cli import main
 
     try:
         code = main(["simulate", "--markers", "10", "--cameras", "4"] + argv)
@@ -295,7 +295,7 @@ def test_cli_simulate_bad_args_exit_2(argv, capsys):
 # --- experiment ------------------------------------------------------------------------------
 
 def test_experiment_small_end_to_end(tmp_path, capsys):
-    from camsel.cli import main
+    from app.cli import main
     from sim.experiment import GRIDS
 
     out = tmp_path / "exp"
@@ -325,7 +325,7 @@ def test_experiment_small_end_to_end(tmp_path, capsys):
 
 
 def test_experiment_bad_args(capsys):
-    from camsel.cli import main
+    from app.cli import main
 
     assert main(["experiment", "--grid", "small", "--repeats", "0"]) == 2
     assert "repeats" in capsys.readouterr().err

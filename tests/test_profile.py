@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.commands import profile
 from camsel import profiling
-from camsel.commands import profile
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PROFILE_TIMEOUT_S = 180.0
@@ -101,7 +101,7 @@ def test_helpers_on_synthetic_result(tmp_path: Path) -> None:
 def test_profile_floor_json(tmp_path: Path) -> None:
     out = tmp_path / "prof"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "camsel.cli", "profile", "--cameras", "4", "--markers", "50",
+        [sys.executable, "-m", "app.cli", "profile", "--cameras", "4", "--markers", "50",
          "--frames", "60", "--rate", "60", "--floor", "--json", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
@@ -173,7 +173,7 @@ def test_stage_samples_by_hand() -> None:
 
 
 def test_overload_warning_only_when_realtime_misses() -> None:
-    from camsel.commands.launch import overload_warning
+    from app.commands.launch import overload_warning
 
     def lat(pace: str, late: int, dropped: int) -> dict:
         return {"pace": pace, "rate_hz": 120.0, "sustained_rate_hz": 40.0,

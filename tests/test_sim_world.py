@@ -8,7 +8,7 @@ from itertools import islice
 import numpy as np
 import pytest
 
-from camsel import cli
+from app import cli
 from camsel.config import WorldConfig
 from camsel.errors import InputError
 from camsel.geometry import (

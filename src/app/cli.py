@@ -1,4 +1,4 @@
-"""`camsel`: the command line of the project (one subcommand per module in camsel.commands).
+"""`camsel`: the command line of the project (one subcommand per module in app.commands).
 
 Each command module exports ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``.
 Every subcommand gets ``--seed`` and ``--json``; bad input ends with a one-line error and exit 2.
@@ -22,7 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "experiments, and the distributed run over Eclipse Zenoh.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        mod = importlib.import_module(f"camsel.commands.{name}")
+        mod = importlib.import_module(f"app.commands.{name}")
         p = sub.add_parser(name, help=mod.HELP, description=mod.__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")

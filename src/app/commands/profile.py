@@ -26,8 +26,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from app.commands import launch as launch_cmd
 from camsel import profiling
-from camsel.commands import launch as launch_cmd
 
 HELP = "profile the distributed system: per-stage latency, frames on time, CPU (against the bus floor)"
 PCTS = ("p50_us", "p95_us", "p99_us", "max_us")

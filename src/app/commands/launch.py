@@ -29,8 +29,8 @@ from typing import Any
 
 import zenoh
 
+from app.commands._params import add_run_arguments, params_from_args
 from camsel import profiling, wire
-from camsel.commands._params import add_run_arguments, params_from_args
 from camsel.config import DEFAULT_RATE_HZ
 from camsel.errors import InputError
 from camsel.rigio import save_rig

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from camsel.commands._params import add_run_arguments, params_from_args
+from app.commands._params import add_run_arguments, params_from_args
 
 HELP = "offline run: simulate frames, build trees, score reconstruction per level"
 
