@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import signal
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -65,21 +66,13 @@ def test_helpers_on_synthetic_result(tmp_path: Path) -> None:
     assert list(s["stages"]) == list(profiling.STAGE_ORDER)
     assert all(set(p) == PCT_KEYS for p in s["stages"].values())
     assert set(s["end_to_end"]) == PCT_KEYS
-    assert s["frames"] == {"total": 50, "on_time": s["frames"]["on_time"],
-                           "late": s["frames"]["late"], "dropped": 1}
-    assert sum(s["frames"][k] for k in ("on_time", "late", "dropped")) == 50
+    # Expected outcomes straight from the generated latencies: rx = due + e2e, the last rx is 0.
+    e2e = np.asarray(real["raw"]["samples_ns"]["end_to_end"][:-1])
+    assert s["frames"] == {"total": 50, "on_time": int((e2e <= 8_333_333).sum()),
+                           "late": int((e2e > 8_333_333).sum()), "dropped": 1}
+    assert 0 < s["frames"]["late"] < 49  # the seed gives both outcomes, so both branches count
     assert set(s["floor"]) == {"end_to_end", "frames"}
     assert "floor" not in profile.summarise(real, None, args)
-
-    split = profile.cpu_split(real, floor)
-    assert split["method"] == "floor"
-    # per frame from the run's own CPU (after ready), not the whole life with its start-up
-    assert split["total_ms"] == pytest.approx(1e3 * 2.9 / 50)
-    assert split["messaging_ms"] == pytest.approx(1e3 * 1.45 / 50)
-    assert split["compute_ms"] == pytest.approx(split["total_ms"] - split["messaging_ms"])
-    alone = profile.cpu_split(real, None)
-    assert alone["method"] == "stages"
-    assert alone["compute_ms"] + alone["messaging_ms"] == pytest.approx(alone["total_ms"])
 
     text = profile.format_profile(real, floor, 1)
     for name in (*profiling.STAGE_ORDER, "end_to_end", "floor p50", "p99 ×", "sustained", "compute"):
@@ -94,6 +87,113 @@ def test_helpers_on_synthetic_result(tmp_path: Path) -> None:
     for png, fl in (("both.png", floor), ("real.png", None)):
         profile.plot_profile(tmp_path / png, real, fl)
         assert (tmp_path / png).read_bytes()[:8] == PNG_SIGNATURE
+
+
+# ---- pure functions on hand-worked inputs -------------------------------------------------------------
+def test_frame_outcomes_by_hand() -> None:
+    # period 100: on time iff rx <= due + 100; rx 0 means the tree never came.
+    due = np.array([0, 100, 200, 300, 400])
+    rx = np.array([50, 200, 301, 0, 1000])  # on time, on time (at the bound), late, dropped, late
+    assert profiling.frame_outcomes(due, rx, 100) == {"total": 5, "on_time": 2, "late": 2, "dropped": 1}
+    assert profiling.frame_outcomes(np.zeros(0), np.zeros(0), 100) == {
+        "total": 0, "on_time": 0, "late": 0, "dropped": 0}
+
+
+def test_percentiles_us_by_hand() -> None:
+    # 100..500 µs, shuffled; linear interpolation at rank q/100·(n−1): p95 at 3.8, p99 at 3.96.
+    got = profiling.percentiles_us(np.array([500_000, 100_000, 400_000, 200_000, 300_000]))
+    assert got == {"p50_us": 300.0, "p95_us": 480.0, "p99_us": 496.0, "max_us": 500.0, "n": 5}
+    # one sample: every figure is it, rounded to 0.1 µs
+    assert profiling.percentiles_us(np.array([1_234_567])) == {
+        "p50_us": 1234.6, "p95_us": 1234.6, "p99_us": 1234.6, "max_us": 1234.6, "n": 1}
+    assert profiling.percentiles_us(np.zeros(0)) == {
+        "p50_us": None, "p95_us": None, "p99_us": None, "max_us": None, "n": 0}
+
+
+def test_percentiles_us_are_order_statistics_for_101_samples() -> None:
+    # With n = 101 the rank q/100·(n−1) is exactly q: each percentile is the q-th smallest sample.
+    s = np.random.default_rng(3).integers(1_000, 10_000_000, 101)
+    ranked = sorted(int(v) for v in s)
+    got = profiling.percentiles_us(s)
+    for key, q in (("p50_us", 50), ("p95_us", 95), ("p99_us", 99), ("max_us", 100)):
+        assert got[key] == round(ranked[q] / 1e3, 1), key
+
+
+def test_report_column_by_hand() -> None:
+    rep = profiling.Report(("a", "b"), np.array([2, 5, 7]), [[21, 22], [51, 52], [71, 72]])
+    # 1 lies before the first frame and 9 after the last: both absent, so 0
+    assert rep.column("b", np.array([5, 1, 7, 9, 2])).tolist() == [52, 0, 72, 0, 22]
+    assert rep.column("a", np.array([7, 2])).tolist() == [71, 21]
+    assert rep.column("c", np.array([2, 5])).tolist() == [0, 0]  # stage not in the report
+    empty = profiling.Report(("a",), np.zeros(0), np.zeros((0, 1)))
+    assert empty.column("a", np.array([1, 2])).tolist() == [0, 0]
+
+
+def test_profiling_summarise_by_hand() -> None:
+    got = profiling.summarise({"tree_build": np.array([1_000, 3_000]), "frame_transport": np.array([2_000]),
+                               "not_a_stage": np.array([5])})
+    # stages in pipeline order (not the dict's), unknown names left out, no end_to_end → no figures
+    assert list(got["stages"]) == ["frame_transport", "tree_build"]
+    assert got["stages"]["tree_build"] == {"p50_us": 2.0, "p95_us": 2.9, "p99_us": 3.0, "max_us": 3.0,
+                                           "n": 2}
+    assert got["stages"]["frame_transport"]["p50_us"] == 2.0
+    assert got["end_to_end"]["n"] == 0 and got["end_to_end"]["p50_us"] is None
+
+
+def _hand_result(frames: dict, cpu_run_s: dict | None, cpu_s: dict, samples_ns: dict | None = None) -> dict:
+    pct = {"p50_us": 1.0, "p95_us": 2.0, "p99_us": 3.0, "max_us": 4.0, "n": 10}
+    lat = {"stages": {"tree_build": pct, "bogus": pct}, "end_to_end": pct, "frames": frames,
+           "rate_hz": 120.0, "pace": "realtime", "cpu_s": cpu_s}
+    if cpu_run_s is not None:
+        lat["cpu_run_s"] = cpu_run_s
+    return {"params": {"cameras": 2, "frames": 10}, "latency": lat,
+            "raw": {"samples_ns": samples_ns or {}}}
+
+
+def test_profile_summarise_by_hand() -> None:
+    real = _hand_result({"total": 10, "on_time": 7, "late": 2, "dropped": 1}, {"sim": 0.5},
+                        {"sim": 1.0, "camnode": 2.0})
+    floor = _hand_result({"total": 10, "on_time": 10, "late": 0, "dropped": 0}, None, {})
+    got = profile.summarise(real, floor, argparse.Namespace(per_process=3))
+    pcts = {"p50_us": 1.0, "p95_us": 2.0, "p99_us": 3.0, "max_us": 4.0}  # "n" is not in the summary
+    assert got == {
+        "params": {"cameras": 2, "frames": 10, "rate_hz": 120.0, "pace": "realtime", "per_process": 3,
+                   "floor": True},
+        "stages": {"tree_build": pcts},  # "bogus" is no stage of the pipeline
+        "end_to_end": pcts,
+        "frames": {"total": 10, "on_time": 7, "late": 2, "dropped": 1},
+        "cpu_s": {"sim": 1.0, "camnode": 2.0, "coordinator": 0.0, "router": 0.0},  # missing roles: 0
+        "cpu_run_s": {"sim": 0.5, "camnode": 0.0, "coordinator": 0.0, "router": 0.0},
+        "floor": {"end_to_end": pcts, "frames": {"total": 10, "on_time": 10, "late": 0, "dropped": 0}},
+    }
+    assert real["params"] == {"cameras": 2, "frames": 10}  # the launch result is not modified
+    assert "floor" not in profile.summarise(real, None)
+
+
+def test_cpu_split_by_hand() -> None:
+    frames = {"total": 10, "on_time": 10, "late": 0, "dropped": 0}
+    # run CPU 0.5 s over 10 frames = 50 ms/frame; the whole-life cpu_s (start-up) must not be used
+    run = {"sim": 0.1, "camnode": 0.3, "coordinator": 0.05, "router": 0.05}
+    # compute stages 2 + 3 + 1 + 4 = 10 ms over 10 frames = 1 ms/frame; frame_transport is messaging
+    samples = {"im_overlap": [2_000_000, 3_000_000], "cost_row": [1_000_000], "tree_build": [4_000_000],
+               "frame_transport": [50_000_000]}
+    real = _hand_result(frames, run, {"sim": 9.0, "camnode": 9.0}, samples)
+    assert profile.cpu_split(real, None) == pytest.approx(
+        {"method": "stages", "total_ms": 50.0, "compute_stages_ms": 1.0, "compute_ms": 1.0,
+         "messaging_ms": 49.0})
+    # floor: 0.1 s over its own 5 frames = 20 ms/frame of messaging; compute = 50 − 20
+    floor = _hand_result({"total": 5, "on_time": 5, "late": 0, "dropped": 0}, {"camnode": 0.1}, {})
+    assert profile.cpu_split(real, floor) == pytest.approx(
+        {"method": "floor", "total_ms": 50.0, "compute_stages_ms": 1.0, "floor_total_ms": 20.0,
+         "compute_ms": 30.0, "messaging_ms": 20.0})
+    # stages' time beyond the CPU (waiting inside a stage): compute capped at the total
+    busy = _hand_result(frames, run, {}, {"tree_build": [600_000_000]})
+    assert profile.cpu_split(busy, None) == pytest.approx(
+        {"method": "stages", "total_ms": 50.0, "compute_stages_ms": 60.0, "compute_ms": 50.0,
+         "messaging_ms": 0.0})
+    # a result without cpu_run_s falls back to the whole life: 1.5 s / 10 frames
+    old = _hand_result(frames, None, {"sim": 0.5, "camnode": 1.0})
+    assert profile.cpu_split(old, None)["total_ms"] == pytest.approx(150.0)
 
 
 # ---- one real profile ------------------------------------------------------------------------------------
@@ -125,26 +225,39 @@ def test_profile_floor_json(tmp_path: Path) -> None:
     got = json.loads(stdout)
     assert set(got) == {"params", "stages", "end_to_end", "frames", "cpu_s", "cpu_run_s", "floor"}
     assert list(got["stages"]) == list(profiling.STAGE_ORDER)
+    assert got["params"]["cameras"] == 4 and got["params"]["frames"] == 60
+    assert got["params"]["floor"] is True
     for p in [*got["stages"].values(), got["end_to_end"], got["floor"]["end_to_end"]]:
         assert set(p) == PCT_KEYS
-    assert got["end_to_end"]["p50_us"] > 0
-    for fr in (got["frames"], got["floor"]["frames"]):
-        assert set(fr) == FRAME_KEYS
-        assert fr["total"] == 60 == fr["on_time"] + fr["late"] + fr["dropped"]
+        assert 0 < p["p50_us"] <= p["p95_us"] <= p["p99_us"] <= p["max_us"], p
     assert set(got["cpu_s"]) == {"sim", "camnode", "coordinator", "router"}
     assert all(v > 0 for v in got["cpu_s"].values())
     assert set(got["cpu_run_s"]) == set(got["cpu_s"])
     assert all(0 < got["cpu_run_s"][r] < got["cpu_s"][r] for r in got["cpu_s"])  # start-up left out
-    assert set(got["floor"]) == {"end_to_end", "frames"}
-    assert got["params"]["cameras"] == 4 and got["params"]["floor"] is True
 
     doc = json.loads((out / "profile.json").read_text())
-    for run in ("real", "floor"):
-        samples = doc["raw"][run]["samples_ns"]
-        assert set(profiling.STAGE_ORDER) | {"end_to_end"} <= set(samples)
-        assert len(samples["end_to_end"]) > 0
+    period_ns = int(1e9 / 60)
+    for run, summary in (("real", got), ("floor", got["floor"])):
+        raw = doc["raw"][run]
+        samples = raw["samples_ns"]
         for values in samples.values():
             assert isinstance(values, list) and all(type(v) is int for v in values)
+        # Every stage measured, the floor's compute stages included (they run, with no compute).
+        stages = doc["runs"][run]["latency"]["stages"]
+        assert list(stages) == list(profiling.STAGE_ORDER)
+        assert all(stages[s]["n"] == len(samples[s]) > 0 for s in profiling.STAGE_ORDER), run
+        # The end-to-end figures agree with the raw samples, recomputed here.
+        e2e = sorted(samples["end_to_end"])
+        assert 0 < len(e2e) <= 60
+        assert summary["end_to_end"]["max_us"] == round(e2e[-1] / 1e3, 1)
+        assert summary["end_to_end"]["p50_us"] == pytest.approx(statistics.median(e2e) / 1e3, abs=0.051)
+        # Frame outcomes recounted from the raw due / tree-received stamps, 60 frames requested.
+        due, rx = raw["due_ns"], raw["tree_rx_ns"]
+        assert len(due) == len(rx) == 60
+        on_time = sum(1 for d, r in zip(due, rx, strict=True) if 0 < r <= d + period_ns)
+        late = sum(1 for d, r in zip(due, rx, strict=True) if r > d + period_ns)
+        dropped = sum(1 for r in rx if r == 0)
+        assert summary["frames"] == {"total": 60, "on_time": on_time, "late": late, "dropped": dropped}
     assert (out / "profile.png").read_bytes()[:8] == PNG_SIGNATURE
 
 
@@ -163,6 +276,7 @@ def test_stage_samples_by_hand() -> None:
     got = profiling.stage_samples(frames, pub, [cam0, cam1], coord)
     assert sorted(got["frame_transport"]) == [100, 100, 150, 150]
     assert sorted(got["im_overlap"]) == [200] * 4
+    assert sorted(got["table_publish"]) == [10] * 4
     assert sorted(got["table_exchange"]) == [90] * 4
     assert sorted(got["cost_row"]) == [20, 20, 20, 350]
     assert list(got["row_gather"]) == [1500 - 1470, 2500 - 2420]
@@ -170,6 +284,34 @@ def test_stage_samples_by_hand() -> None:
     assert list(got["tree_publish"]) == [50, 50]
     assert sorted(got["tree_transport"]) == [250, 250, 300, 300]
     assert list(got["end_to_end"]) == [1950 - 1000, 2950 - 2000]
+
+
+def test_stage_samples_with_missing_stamps() -> None:
+    """Camera 1 never reported frame 1 and camera 0 got no tree for it: absent stamps (0) give no
+    sample, and frame 1 has no end to end (not every camnode got its tree)."""
+    cam_stages = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx")
+    frames = np.array([0, 1])
+    pub = np.array([1000, 2000])
+    cam0 = profiling.Report(cam_stages, frames, [[1100, 1300, 1310, 1400, 1420, 1900],
+                                                 [2100, 2300, 2310, 2400, 2420, 0]])
+    cam1 = profiling.Report(cam_stages, np.array([0]), [[1120, 1330, 1345, 1450, 1480, 1960]])
+    coord = profiling.Report(("rows_in", "tree_built", "tree_pub"), frames,
+                             [[1500, 1600, 1650], [2500, 2600, 2650]])
+    got = profiling.stage_samples(frames, pub, [cam0, cam1], coord)
+    assert sorted(got["frame_transport"]) == [100, 100, 120]
+    assert sorted(got["im_overlap"]) == [200, 200, 210]
+    assert sorted(got["table_publish"]) == [10, 10, 15]
+    assert sorted(got["table_exchange"]) == [90, 90, 105]
+    assert sorted(got["cost_row"]) == [20, 20, 30]
+    assert list(got["row_gather"]) == [1500 - 1480, 2500 - 2420]  # frame 1: camera 0's row only
+    assert sorted(got["tree_transport"]) == [1900 - 1650, 1960 - 1650]
+    assert list(got["end_to_end"]) == [1960 - 1000]
+
+    # Without a coordinator report the coordinator's stages (and the tree's transport) are empty.
+    alone = profiling.stage_samples(frames, pub, [cam0, cam1], None)
+    assert sorted(alone["im_overlap"]) == [200, 200, 210]
+    for s in ("row_gather", "tree_build", "tree_publish", "tree_transport"):
+        assert alone[s].size == 0, s
 
 
 def test_overload_warning_only_when_realtime_misses() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import time
 from pathlib import Path
@@ -432,6 +433,10 @@ def test_load_config_errors(tmp_path: Path) -> None:
 def test_free_port_is_bindable() -> None:
     port = zconf.free_port()
     assert 1024 <= port <= 65535
+    # Bind it for real (no SO_REUSEADDR): this raises OSError if the port is in use.
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", port))
+        assert sock.getsockname() == ("127.0.0.1", port)
 
 
 # ------------------------------------------------------------------ real zenoh
