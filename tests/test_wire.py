@@ -1,4 +1,9 @@
-"""The wire (camsel.wire) and the Zenoh configs (camsel.zconf), including one real-zenoh round."""
+"""The wire (camsel.wire, schema v2) and the Zenoh configs (camsel.zconf), including one real-zenoh
+round.
+
+Expected values are written out by hand (or computed independently), never read back from the
+message under test.
+"""
 
 from __future__ import annotations
 
@@ -21,35 +26,99 @@ from camsel.errors import InputError
 from camsel.wire import WireError
 
 RUN = "t1"
+N, M, V = 4, 6, 13  # cameras, markers, voxels of the test rig
+LIMITS = {"n_cameras": N, "n_markers": M, "n_voxels": V, "run": RUN}
 REPO = Path(__file__).resolve().parents[1]
+
+
+def f8(*x) -> np.ndarray:
+    return np.array(x, dtype="<f8")
+
+
+def i8(*x) -> np.ndarray:
+    return np.array(x, dtype="<i8")
 
 
 # ------------------------------------------------------------------ valid messages of every kind
 
-def small_tree() -> dict:
-    return {"n_cameras": 3, "first_level": "greedy", "cost": "quantity", "levels": [
+def tree4() -> dict:
+    """N=4: {0,2} and lone {1}, {3} at level 0, then {0,2,1} + lone {3}, then everyone."""
+    return {"n_cameras": 4, "first_level": "greedy", "cost": "quantity", "levels": [
         [{"children": [0, 2], "cameras": [0, 2], "score": 1.5},
-         {"children": [1], "cameras": [1], "score": 0.0}],
-        [{"children": [0, 1], "cameras": [0, 2, 1], "score": 0.25}]]}
+         {"children": [1], "cameras": [1], "score": 0.0},
+         {"children": [3], "cameras": [3], "score": 0}],
+        [{"children": [0, 1], "cameras": [0, 2, 1], "score": 0.25},
+         {"children": [2], "cameras": [3], "score": 0.0}],
+        [{"children": [0, 1], "cameras": [0, 2, 1, 3], "score": 3.0}]]}
 
 
-def valid_messages() -> dict[str, dict]:
-    """One valid message per kind for N=3 cameras, M=5 markers, V=13 voxels."""
+ROWS = f8([0.0, 0.0, 2.5, 1.0], [4.0, 0.5, 0.0, 0.0])  # cams 1 and 3: zero at [0,1] and [1,3]
+
+
+def cases() -> dict[str, tuple[str, dict, dict]]:
+    """name → (kind, message from its builder, hand-written fields it must decode to)."""
+    preds = np.arange(18.0).reshape(6, 3)
+    xy = f8([1.0, 2.0], [3.0, 4.0], [5.5, 6.5])
     return {
-        "frame": wire.make_frame(RUN, 4, np.arange(15.0).reshape(5, 3), due_ns=10, pace="realtime",
-                                 stamps={"frame_pub": 7}),
-        "blobs": wire.make_blobs(RUN, 4, 1, np.array([[1.0, 2.0], [3.0, 4.0]])),
-        "table": wire.make_table(RUN, 4, 1, np.array([0, 3]), np.array([1.0, 0.5]), 1, 1),
-        "voxels": wire.make_voxels(RUN, 2, np.arange(13) % 3 == 0),
-        "row": wire.make_row(RUN, 4, 1, np.array([0.5, 0.0, 2.0]), "quality"),
-        "tree": wire.make_tree(RUN, 4, small_tree(), missing=[2], disagreements=1),
-        "ack": wire.make_ack(RUN, 4, 2, stamps={"tree_rx": 99}),
-        "control": wire.make_control(RUN, "start", {"frames": 10}),
-        "stats": wire.make_stats(RUN, {"drops": 0, "frames": 10}, cpu_s=1.25, cam=0),
+        "frame": ("frame", wire.make_frame(RUN, 4, 6, due_ns=10, budget_ns=20, pace="lockstep",
+                                           stamps={"frame_pub": 7}),
+                  {"frame": 4, "cam": -1, "n_markers": 6, "due_ns": 10, "budget_ns": 20,
+                   "pace": "lockstep", "stamps": {"frame_pub": 7}}),
+        # host 1 runs cameras 1 and 3: camera 1 has blobs 0..1, camera 3 blob 2
+        "input": ("input", wire.make_input(RUN, 4, [1, 3], preds, [0, 2, 3], xy, 10, 20),
+                  {"frame": 4, "cam": 1, "cams": [1, 3], "offsets": [0, 2, 3],
+                   "predictions": np.arange(18.0).reshape(6, 3),
+                   "centroids": f8([1.0, 2.0], [3.0, 4.0], [5.5, 6.5]), "pace": "realtime",
+                   "due_ns": 10, "budget_ns": 20, "stamps": {}}),
+        # camera 3's segment starts lower (2) than camera 1's ends (4): allowed
+        "tables": ("tables", wire.make_tables(
+            RUN, 4, [1, 3], [(np.array([0, 4]), np.array([1.0, 0.5])), (np.array([2]), [0.25])],
+            [1, 0], [1, 2], 10, 20, stamps={"table_pub": 9}),
+            {"frame": 4, "cam": 1, "cams": [1, 3], "offsets": [0, 2, 3], "ids": i8(0, 4, 2),
+             "p": f8(1.0, 0.5, 0.25), "n_certain": [1, 0], "n_probable": [1, 2],
+             "due_ns": 10, "budget_ns": 20, "stamps": {"table_pub": 9}}),
+        # to host 1, tables of cameras 0, 2, 3 (the middle one empty): cams do not start at 1
+        "bundle": ("bundle", wire.make_bundle(
+            RUN, 4, 1, [0, 2, 3], [(i8(1, 5), f8(0.5, 1.0)), (i8(), f8()), (i8(0), f8(0.125))],
+            [0, 2, 1], [1, 0, 0], [100, 200, 300], 10, 20),
+            {"frame": 4, "cam": 1, "cams": [0, 2, 3], "offsets": [0, 2, 2, 3], "ids": i8(1, 5, 0),
+             "p": f8(0.5, 1.0, 0.125), "n_certain": [0, 2, 1], "n_probable": [1, 0, 0],
+             "table_pub": [100, 200, 300], "due_ns": 10, "budget_ns": 20}),
+        "rows": ("rows", wire.make_rows(RUN, 4, [1, 3], ROWS, "quality", 10, 20),
+                 {"frame": 4, "cam": 1, "cams": [1, 3], "rows": ROWS.copy(), "cost": "quality",
+                  "due_ns": 10, "budget_ns": 20}),
+        "static_rows": ("rows", wire.make_rows(RUN, -1, [2], f8([1.0, 2.0, 0.0, 3.0]), "static"),
+                        {"frame": -1, "cam": 2, "cams": [2], "rows": f8([1.0, 2.0, 0.0, 3.0]),
+                         "cost": "static", "due_ns": 0, "budget_ns": 1}),
+        "host": ("host", wire.make_host(RUN, [1, 3], [0, 2]),
+                 {"frame": -1, "cam": 1, "cams": [1, 3], "needs": [0, 2], "stamps": {}}),
+        # bits 0, 3, 6 | 9, 12 set, MSB first: 1001 0010, 0100 1000
+        "voxels": ("voxels", wire.make_voxels(RUN, 2, np.arange(13) % 3 == 0),
+                   {"frame": -1, "cam": 2, "n_voxels": 13,
+                    "voxels": np.array([0x92, 0x48], dtype=np.uint8)}),
+        "tree": ("tree", wire.make_tree(RUN, 4, tree4(), missing=[2], disagreements=1,
+                                        due_ns=10, budget_ns=20),
+                 {"frame": 4, "cam": -1, "tree": tree4(), "missing": [2], "disagreements": 1,
+                  "due_ns": 10, "budget_ns": 20}),
+        "control": ("control", wire.make_control(RUN, "start", {"frames": 10}),
+                    {"frame": -1, "cam": -1, "cmd": "start", "args": {"frames": 10}}),
+        "stats": ("stats", wire.make_stats(RUN, {"drops": 0, "frames": 10}, cpu_s=1.25, cam=0),
+                  {"frame": -1, "cam": 0, "counters": {"drops": 0, "frames": 10}, "cpu_s": 1.25}),
+        "report": ("stats", wire.make_report(
+            RUN, "camnode", 3, {"frames": 3}, 1.5, 20.0, ["frame_rx", "tree_rx"], [0, 1, 2],
+            [[5, 6], [7, 0], [8, 9]], cpu_ready_s=0.5),
+            {"cam": 3, "role": "camnode", "ident": "3", "counters": {"frames": 3}, "cpu_s": 1.5,
+             "rss_mb": 20.0, "cpu_ready_s": 0.5, "stages": ["frame_rx", "tree_rx"],
+             "frames": i8(0, 1, 2), "table": np.array([[5, 6], [7, 0], [8, 9]], dtype="<i8")}),
     }
 
 
-LIMITS = {"n_cameras": 3, "n_markers": 5, "n_voxels": 13, "run": RUN}
+def valid(name: str) -> dict:
+    return cases()[name][1]
+
+
+def kind_of(name: str) -> str:
+    return cases()[name][0]
 
 
 def check(msg: dict, kind: str, **limits) -> dict:
@@ -65,24 +134,350 @@ def rejects(msg: dict, kind: str, **limits) -> WireError:
     return info.value
 
 
-@pytest.mark.parametrize("kind", wire.KINDS)
-def test_every_kind_round_trips_and_validates(kind: str) -> None:
-    msg = valid_messages()[kind]
+def assert_field(got, want, name: str) -> None:
+    if isinstance(want, np.ndarray):
+        assert isinstance(got, np.ndarray), name
+        assert got.dtype == want.dtype and got.shape == want.shape, name
+        assert np.array_equal(got, want), name
+        assert got.flags.writeable, name
+    else:
+        assert type(got) is type(want) and got == want, name
+        if isinstance(want, list):  # small int lists stay plain ints, not numpy scalars
+            assert all(type(a) is type(b) for a, b in zip(got, want, strict=True)), name
+
+
+@pytest.mark.parametrize("name", sorted(cases()))
+def test_every_kind_round_trips_unchanged(name: str) -> None:
+    kind, msg, want = cases()[name]
     out = check(msg, kind)
-    assert out["v"] == wire.SCHEMA_VERSION and out["kind"] == kind and out["run"] == RUN
-    for name, value in msg.items():
-        if isinstance(value, np.ndarray):
-            assert out[name].dtype == value.dtype and np.array_equal(out[name], value)
-            assert out[name].flags.writeable
-        else:
-            assert out[name] == value
+    assert out["v"] == 2 and out["kind"] == kind and out["run"] == RUN
+    for field, value in want.items():
+        assert_field(out[field], value, field)
 
 
-def test_voxels_are_packed_bits() -> None:
-    vox = np.arange(13) % 3 == 0
-    msg = check(wire.make_voxels(RUN, 2, vox), "voxels")
-    assert msg["voxels"].dtype.str == "|u1" and msg["voxels"].shape == (2,)
-    assert np.array_equal(wire.unpack_voxels(msg), vox)
+def test_every_kind_has_a_case() -> None:
+    assert {k for k, _, _ in cases().values()} == set(wire.KINDS)
+
+
+@pytest.mark.parametrize("kind", ["frame", "input", "tables", "bundle", "rows", "tree"])
+def test_timed_kinds_carry_due_and_budget(kind: str) -> None:
+    assert kind in wire.TIMED_KINDS
+    for field in ("due_ns", "budget_ns"):
+        msg = valid(kind)
+        del msg[field]
+        assert rejects(msg, kind).reason == "field"
+
+
+def test_untimed_kinds_need_no_due_or_budget() -> None:
+    for name in ("host", "voxels", "control", "stats", "report"):
+        msg = valid(name)
+        assert "due_ns" not in msg and "budget_ns" not in msg
+        check(msg, kind_of(name))
+
+
+def test_split_tables_hands_back_each_cameras_table() -> None:
+    got = wire.split_tables(check(valid("bundle"), "bundle"))
+    assert list(got) == [0, 2, 3]
+    want = {0: ([1, 5], [0.5, 1.0]), 2: ([], []), 3: ([0], [0.125])}
+    for cam, (ids, p) in want.items():
+        assert np.array_equal(got[cam][0], ids) and np.array_equal(got[cam][1], p)
+
+
+def test_voxels_unpack_to_the_input_set() -> None:
+    msg = check(valid("voxels"), "voxels")
+    assert np.array_equal(wire.unpack_voxels(msg), [i % 3 == 0 for i in range(13)])
+
+
+def test_empty_bundle_is_valid() -> None:
+    msg = wire.make_bundle(RUN, 4, 2, [], [], [], [], [], 10, 20)
+    out = check(msg, "bundle")
+    assert out["cams"] == [] and out["offsets"] == [0] and out["ids"].shape == (0,)
+    assert wire.split_tables(out) == {}
+
+
+def test_n_one_tree_is_valid() -> None:
+    tree = {"n_cameras": 1, "first_level": "max", "cost": "static",
+            "levels": [[{"children": [0], "cameras": [0], "score": 0}]]}
+    check(wire.make_tree(RUN, 0, tree), "tree", n_cameras=1)
+
+
+def test_limits_are_optional() -> None:
+    for kind, msg, _ in cases().values():
+        wire.decode_validated(wire.encode(msg), kind)
+
+
+def test_extra_fields_are_ignored() -> None:
+    msg = valid("host")
+    msg["future_field"] = [1, 2]
+    check(msg, "host")
+
+
+def test_validate_refuses_programming_errors_with_value_error() -> None:
+    with pytest.raises(ValueError):
+        wire.validate(valid("host"), "blobs")  # a v1 kind
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ValueError):
+            wire.validate(valid("host"), "host", n_cameras=bad)
+
+
+# ------------------------------------------------------------------ targeted corruptions
+
+def with_(name: str, /, **fields) -> dict:
+    msg = valid(name)
+    msg.update(fields)
+    return msg
+
+
+def without(name: str, field: str) -> dict:
+    msg = valid(name)
+    del msg[field]
+    return msg
+
+
+def tree_with(**fields) -> dict:
+    return with_("tree", tree={**tree4(), **fields})
+
+
+def levels_with(li: int, gi: int, **group) -> dict:
+    levels = tree4()["levels"]
+    levels[li][gi] = {**levels[li][gi], **group}
+    return tree_with(levels=levels)
+
+
+BAD = [
+    # envelope
+    ("rows", with_("rows", v=1), "version"),
+    ("rows", with_("rows", v=True), "version"),
+    ("rows", with_("rows", v="2"), "version"),
+    ("rows", without("rows", "v"), "version"),
+    ("rows", with_("rows", kind="tables"), "kind"),
+    ("rows", with_("rows", kind=None), "kind"),
+    ("rows", with_("rows", run="other"), "run"),
+    ("rows", with_("rows", run="a/b"), "run"),
+    ("rows", with_("rows", cam=4), "range"),  # host id beyond N = 4
+    ("rows", with_("rows", cam=-1), "range"),
+    ("rows", with_("rows", cam=1.0), "field"),
+    ("rows", with_("rows", frame=-2), "range"),
+    ("rows", with_("rows", frame="4"), "field"),
+    ("rows", with_("rows", stamps={"bogus": 1}), "field"),
+    ("rows", with_("rows", stamps={"row_pub": -5}), "field"),
+    ("rows", with_("rows", stamps={"row_pub": 1.5}), "field"),
+    ("rows", with_("rows", stamps=[]), "field"),
+    ("rows", with_("rows", due_ns=-1), "range"),
+    ("rows", with_("rows", budget_ns=0), "range"),
+    ("rows", with_("rows", due_ns=1.0), "field"),
+    # frame
+    ("frame", with_("frame", cam=0), "range"),
+    ("frame", with_("frame", frame=-1), "range"),
+    ("frame", with_("frame", n_markers=5), "range"),  # M = 6 expected
+    ("frame", with_("frame", n_markers=0), "range"),
+    ("frame", with_("frame", pace="fast"), "field"),
+    # input
+    ("input", with_("input", frame=-1), "range"),
+    ("input", with_("input", cams=[3, 1]), "field"),  # first cam is not the host id 1
+    ("input", with_("input", cams=[1, 1]), "field"),
+    ("input", with_("input", cams=[1, 4]), "range"),
+    ("input", with_("input", cams=[]), "field"),
+    ("input", with_("input", cams=np.array([1, 3])), "field"),  # a list of ints, not an array
+    ("input", with_("input", cams=[1, True]), "field"),
+    ("input", with_("input", predictions=np.zeros((5, 3))), "shape"),
+    ("input", with_("input", predictions=np.zeros(18)), "shape"),
+    ("input", with_("input", predictions=np.zeros((6, 3), dtype="<f4")), "dtype"),
+    ("input", with_("input", centroids=np.zeros((3, 3))), "shape"),
+    ("input", with_("input", offsets=[0, 2]), "shape"),
+    ("input", with_("input", offsets=[0, 2, 2]), "field"),  # does not end at the 3 blobs
+    ("input", with_("input", offsets=[1, 2, 3]), "field"),
+    ("input", with_("input", offsets=[0, 2, 4]), "range"),
+    ("input", with_("input", pace="slow"), "field"),
+    # tables
+    ("tables", with_("tables", cams=[3]), "field"),
+    ("tables", with_("tables", ids=i8(0, 6, 2)), "range"),  # marker 6 of M = 6
+    ("tables", with_("tables", ids=i8(-1, 4, 2)), "range"),
+    ("tables", with_("tables", ids=i8(4, 0, 2)), "field"),  # descending within camera 1
+    ("tables", with_("tables", ids=i8(4, 4, 2)), "field"),
+    ("tables", with_("tables", ids=np.array([0, 4, 2], dtype="<i4")), "dtype"),
+    ("tables", with_("tables", ids=i8(0, 4, 2).reshape(3, 1)), "shape"),
+    ("tables", with_("tables", p=f8(1.0, 0.5)), "shape"),
+    ("tables", with_("tables", p=f8(1.0, 0.0, 0.5)), "range"),
+    ("tables", with_("tables", p=f8(1.0, 1.5, 0.5)), "range"),
+    ("tables", with_("tables", p=f8(1.0, -0.5, 0.5)), "range"),
+    ("tables", with_("tables", offsets=[0, 3, 3]), "field"),  # camera 1's segment [0 4 2]
+    ("tables", with_("tables", offsets=[0, 2, 2]), "field"),
+    ("tables", with_("tables", offsets=[0, 2, 3, 3]), "shape"),
+    ("tables", with_("tables", n_certain=[1]), "shape"),
+    ("tables", with_("tables", n_certain=[1, -1]), "range"),
+    ("tables", with_("tables", n_probable=[True, 2]), "field"),
+    ("tables", with_("tables", n_certain=[4, 0]), "range"),  # 2 ids + 4 + 1 > 6 markers
+    # bundle
+    ("bundle", with_("bundle", table_pub=[100, 200]), "shape"),
+    ("bundle", with_("bundle", table_pub=[100, -1, 300]), "range"),
+    ("bundle", with_("bundle", cams=[0, 3, 2]), "field"),
+    ("bundle", with_("bundle", cams=[0, 2, 4]), "range"),
+    ("bundle", with_("bundle", offsets=[0, 2, 1, 3]), "field"),  # not non-decreasing
+    ("bundle", with_("bundle", ids=i8(5, 1, 0)), "field"),
+    ("bundle", with_("bundle", cam=4), "range"),
+    # rows
+    ("rows", with_("rows", cams=[1]), "shape"),  # 2 rows for 1 camera
+    ("rows", with_("rows", rows=ROWS[:, :3]), "shape"),
+    ("rows", with_("rows", rows=ROWS[:1]), "shape"),
+    ("rows", with_("rows", rows=f8([0.0, 0.0, 2.5, 1.0], [4.0, 0.5, 0.0, -1.0])), "range"),
+    ("rows", with_("rows", rows=f8([0.0, 0.0, 2.5, 1.0], [4.0, 0.5, 0.0, 7.0])), "range"),  # [1,3]
+    ("rows", with_("rows", rows=f8([0.0, 2.0, 2.5, 1.0], [4.0, 0.5, 0.0, 0.0])), "range"),  # [0,1]
+    ("rows", with_("rows", rows=ROWS.astype("<i8")), "dtype"),
+    ("rows", with_("rows", rows=ROWS.tolist()), "field"),
+    ("rows", with_("rows", cost="cheap"), "field"),
+    # host
+    ("host", with_("host", needs=[0, 3]), "field"),  # 3 is one of its own cameras
+    ("host", with_("host", needs=[2, 0]), "field"),
+    ("host", with_("host", needs=[0, 4]), "range"),
+    ("host", with_("host", cams=[3, 1]), "field"),
+    ("host", with_("host", frame=0), "range"),
+    # voxels
+    ("voxels", with_("voxels", n_voxels=12), "range"),
+    ("voxels", with_("voxels", voxels=np.zeros(3, dtype=np.uint8)), "shape"),
+    ("voxels", with_("voxels", voxels=np.array([0x92, 0x49], dtype=np.uint8)), "field"),  # padding
+    ("voxels", with_("voxels", voxels=np.zeros(13, dtype=bool)), "dtype"),
+    ("voxels", with_("voxels", frame=3), "range"),
+    # tree
+    ("tree", with_("tree", frame=-1), "range"),
+    ("tree", with_("tree", missing=[4]), "field"),
+    ("tree", with_("tree", missing=[2, 1]), "field"),
+    ("tree", with_("tree", missing=[2, 2]), "field"),
+    ("tree", with_("tree", missing=[-1]), "field"),
+    ("tree", with_("tree", disagreements=-1), "range"),
+    ("tree", with_("tree", tree="tree"), "field"),
+    ("tree", tree_with(n_cameras=5), "range"),
+    ("tree", tree_with(cost="x"), "field"),
+    ("tree", tree_with(first_level="x"), "field"),
+    ("tree", tree_with(levels=[]), "field"),
+    ("tree", tree_with(levels=tree4()["levels"][:2]), "field"),  # last level has two groups
+    # otherwise valid trees: only the child count is wrong
+    ("tree", tree_with(levels=[[{"children": [0, 1, 2], "cameras": [0, 1, 2], "score": 1.0},
+                                {"children": [3], "cameras": [3], "score": 0.0}],
+                               [{"children": [0, 1], "cameras": [0, 1, 2, 3], "score": 2.0}]]),
+     "field"),
+    ("tree", tree_with(levels=[tree4()["levels"][0] + [{"children": [], "cameras": [], "score": 0}],
+                               *tree4()["levels"][1:]]), "field"),
+    ("tree", levels_with(0, 1, score=0.5), "range"),  # a lone child scores 0
+    ("tree", levels_with(0, 0, score=-1.0), "range"),
+    ("tree", levels_with(0, 0, score=float("nan")), "range"),
+    ("tree", levels_with(0, 0, score=float("inf")), "range"),
+    ("tree", levels_with(0, 0, score=True), "range"),
+    ("tree", levels_with(0, 1, children=[2], cameras=[2]), "range"),  # 2 twice, 1 never
+    ("tree", levels_with(0, 1, children=[1.0], cameras=[1.0]), "range"),
+    ("tree", levels_with(1, 0, cameras=[0, 1, 2]), "field"),  # not its children's cameras
+    ("tree", levels_with(1, 0, children=[0, 3]), "range"),  # level 0 has groups 0..2
+    # control, stats, report
+    ("control", with_("control", cmd="reboot"), "field"),
+    ("control", with_("control", args=[1]), "field"),
+    ("stats", with_("stats", counters={"a": 1.5}), "field"),
+    ("stats", with_("stats", cpu_s=-1.0), "range"),
+    ("stats", with_("stats", cam=-2), "range"),
+    ("stats", with_("report", role="router"), "field"),
+    ("stats", with_("report", ident="a/b"), "field"),
+    ("stats", with_("report", stages=["frame_rx", 3]), "field"),
+    ("stats", with_("report", frames=np.array([0, 1, 2], dtype="<i4")), "dtype"),
+    ("stats", with_("report", table=np.zeros((2, 2), dtype="<i8")), "shape"),
+]
+
+
+@pytest.mark.parametrize(("kind", "msg", "reason"), BAD)
+def test_bad_messages_are_rejected_with_a_reason(kind: str, msg: dict, reason: str) -> None:
+    assert rejects(msg, kind).reason == reason
+
+
+# every float that must be finite, with where it sits and the reason a NaN/inf gets
+FINITE = [
+    ("input", "predictions", (2, 1), "nonfinite"),
+    ("input", "centroids", (1, 0), "nonfinite"),
+    ("rows", "rows", (0, 2), "nonfinite"),
+    ("tables", "p", (1,), "range"),  # p's (0, 1] check is what NaN fails
+    ("bundle", "p", (2,), "range"),
+]
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize(("name", "field", "where", "reason"), FINITE)
+def test_non_finite_floats_are_rejected(name, field, where, reason, bad) -> None:
+    msg = valid(name)
+    msg[field] = msg[field].copy()
+    msg[field][where] = bad
+    assert rejects(msg, kind_of(name)).reason == reason
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize(("name", "field"), [("stats", "cpu_s"), ("report", "rss_mb"),
+                                             ("report", "cpu_ready_s")])
+def test_non_finite_scalars_are_rejected(name, field, bad) -> None:
+    assert rejects(with_(name, **{field: bad}), "stats").reason == "nonfinite"
+
+
+def test_second_cameras_segment_may_start_lower_but_each_must_ascend() -> None:
+    def tables(*segments):
+        return wire.make_tables(RUN, 0, [0, 1, 3], [(i8(*s), f8(*[1.0] * len(s))) for s in segments],
+                                [0, 0, 0], [0, 0, 0], 0, 1)
+    check(tables([3, 5], [0, 1, 2], [4]), "tables")  # 5 → 0 and 2 → 4 are camera boundaries
+    check(tables([5], [], [1, 2]), "tables")  # boundary across an empty segment
+    check(tables([], [], [0, 5]), "tables")
+    assert rejects(tables([3, 5], [1, 0], [4]), "tables").reason == "field"
+    assert rejects(tables([3, 5], [0, 1], [4, 4]), "tables").reason == "field"
+    assert rejects(tables([5, 3], [], [0]), "tables").reason == "field"
+
+
+def test_key_id_must_match_payload_id() -> None:
+    err = rejects(valid("rows"), "rows", cam=2)
+    assert err.reason == "range" and "key id" in str(err)
+
+
+@pytest.mark.xfail(strict=True, reason="src bug: array children in a tree group reach the "
+                   "'internal' safety net (ambiguous array truth value) instead of a field error")
+def test_tree_with_array_children_is_a_field_error() -> None:
+    levels = [[{"children": [np.array([0, 1])], "cameras": [np.array([0, 1])], "score": 0}]]
+    assert rejects(tree_with(n_cameras=2, levels=levels), "tree", n_cameras=2).reason != "internal"
+
+
+# ------------------------------------------------------------------ hypothesis: tables
+
+NC, NM = 8, 10  # a larger rig for the property
+
+
+@st.composite
+def tables_layout(draw):
+    cams = sorted(draw(st.sets(st.integers(0, NC - 1), min_size=1, max_size=5)))
+    tables, nc, npb = [], [], []
+    for _ in cams:
+        ids = sorted(draw(st.sets(st.integers(0, NM - 1), max_size=NM)))
+        p = [draw(st.floats(0.0, 1.0, exclude_min=True)) for _ in ids]
+        left = NM - len(ids)
+        c = draw(st.integers(0, left))
+        tables.append((ids, p))
+        nc.append(c)
+        npb.append(draw(st.integers(0, left - c)))
+    return cams, tables, nc, npb
+
+
+@settings(max_examples=150, deadline=None)
+@given(tables_layout(), st.integers(0, 10**6), st.booleans())
+def test_random_tables_round_trip_and_split(layout, frame: int, as_bundle: bool) -> None:
+    cams, tables, nc, npb = layout
+    arrays = [(np.array(ids, dtype=np.int64), np.array(p)) for ids, p in tables]
+    if as_bundle:  # the same body addressed to some host, with per-table stamps
+        pubs = [7 * i for i in range(len(cams))]
+        msg = wire.make_bundle(RUN, frame, NC - 1, cams, arrays, nc, npb, pubs, 5, 6)
+    else:
+        msg = wire.make_tables(RUN, frame, cams, arrays, nc, npb, 5, 6)
+    kind = "bundle" if as_bundle else "tables"
+    out = wire.decode_validated(wire.encode(msg), kind, n_cameras=NC, n_markers=NM, run=RUN)
+    assert out["frame"] == frame and out["cams"] == cams
+    assert out["n_certain"] == nc and out["n_probable"] == npb
+    if as_bundle:
+        assert out["table_pub"] == pubs
+    split = wire.split_tables(out)
+    assert list(split) == cams
+    for cam, (ids, p) in zip(cams, tables, strict=True):
+        got_ids, got_p = split[cam]
+        assert got_ids.dtype == np.int64 and got_ids.tolist() == ids
+        assert got_p.dtype == np.float64 and got_p.tolist() == p
 
 
 # ------------------------------------------------------------------ codec
@@ -101,51 +496,128 @@ def test_array_round_trip(a: np.ndarray) -> None:
     assert out["n"] == 3 and out["x"] == 1.5 and out["s"] == "y"
 
 
+@pytest.mark.parametrize("dtype", wire.DTYPES)
+def test_zero_d_and_empty_arrays_of_every_dtype(dtype: str) -> None:
+    scalar = np.array(1, dtype=dtype)
+    out = wire.decode(wire.encode({"s": scalar, "e": np.zeros((0,), dtype), "z": np.zeros((2, 0, 3), dtype)}))
+    assert out["s"].shape == () and out["s"].dtype.str == dtype and out["s"].item() == 1
+    assert out["e"].shape == (0,) and out["e"].dtype.str == dtype
+    assert out["z"].shape == (2, 0, 3) and out["z"].dtype.str == dtype
+
+
+def test_array_extension_layout_is_the_documented_form() -> None:
+    raw = msgpack.unpackb(wire.encode({"a": np.array([[1, 2, 3], [4, 5, 6]], dtype="<i4"),
+                                       "s": np.array(0.5)}), raw=False)
+    want = (b"<i4" + b"\x02" + b"\x02\x00\x00\x00" + b"\x03\x00\x00\x00"
+            + b"".join(bytes([v, 0, 0, 0]) for v in range(1, 7)))
+    assert raw["a"] == msgpack.ExtType(1, want)
+    assert raw["s"] == msgpack.ExtType(1, b"<f8\x00" + b"\x00\x00\x00\x00\x00\x00\xe0\x3f")
+
+
 def test_encode_normalises_byte_order_numpy_scalars_and_views() -> None:
     a = np.arange(6, dtype=">f8").reshape(2, 3)[:, ::2]  # big-endian, non-contiguous
-    out = wire.decode(wire.encode({"a": a, "i": np.int64(3), "b": np.bool_(True)}))
-    assert out["a"].dtype.str == "<f8" and np.array_equal(out["a"], a)
+    fortran = np.asfortranarray(np.array([[1, 2], [3, 4]], dtype="<i8"))
+    out = wire.decode(wire.encode({"a": a, "f": fortran, "i": np.int64(3), "b": np.bool_(True)}))
+    assert out["a"].dtype.str == "<f8" and out["a"].tolist() == [[0.0, 2.0], [3.0, 5.0]]
+    assert out["f"].tolist() == [[1, 2], [3, 4]]
     assert out["i"] == 3 and type(out["i"]) is int and out["b"] is True
 
 
-def test_array_map_layout_is_documented_form() -> None:
-    raw = msgpack.unpackb(wire.encode({"a": np.array([1, 2], dtype="<i4")}), raw=False)
-    assert raw["a"] == {"__nd__": True, "dtype": "<i4", "shape": [2],
-                        "data": np.array([1, 2], dtype="<i4").tobytes()}
+def test_decode_accepts_little_endian_spelling_of_one_byte_dtypes() -> None:
+    def ext(dt: bytes, data: bytes) -> bytes:
+        return msgpack.packb({"a": msgpack.ExtType(1, dt + b"\x01\x02\x00\x00\x00" + data)})
+    u = wire.decode(ext(b"<u1", b"\x07\xff"))["a"]
+    b = wire.decode(ext(b"<b1", b"\x01\x00"))["a"]
+    assert u.dtype.str == "|u1" and u.tolist() == [7, 255]
+    assert b.dtype.str == "|b1" and b.tolist() == [True, False]
 
 
-@pytest.mark.parametrize("bad", [np.array([1, 2], dtype=np.int16), np.array(["x"]),
-                                 np.array([1 + 2j]), np.zeros((1,) * 5), object()])
-def test_encode_refuses_what_the_wire_cannot_carry(bad) -> None:
-    with pytest.raises(WireError):
+@pytest.mark.parametrize(("bad", "reason"), [
+    (np.array([1, 2], dtype=np.int16), "dtype"), (np.array(["x"]), "dtype"),
+    (np.array([1 + 2j]), "dtype"), (np.array([1.0], dtype="<f2"), "dtype"),
+    (np.array([1], dtype="<u8"), "dtype"), (np.array(["2020-01-01"], dtype="datetime64[D]"), "dtype"),
+    (np.array([None]), "dtype"), (np.zeros((1,) * 5), "shape"), (object(), "field"),
+    (2**70, "field"),
+])
+def test_encode_refuses_what_the_wire_cannot_carry(bad, reason: str) -> None:
+    with pytest.raises(WireError) as info:
         wire.encode({"a": bad})
+    assert info.value.reason == reason
 
 
-def nd(dtype="<f8", shape=(2,), data=None) -> bytes:
-    data = bytes(8 * 2) if data is None else data
-    return msgpack.packb({"a": {"__nd__": True, "dtype": dtype, "shape": shape, "data": data}})
+def ext(data: bytes, code: int = 1) -> bytes:
+    return msgpack.packb({"a": msgpack.ExtType(code, data)})
+
+
+def head(dt: bytes, *dims: int) -> bytes:
+    return dt + bytes([len(dims)]) + np.array(dims, dtype="<u4").tobytes()
+
+
+@pytest.mark.parametrize(("payload", "reason"), [
+    (ext(head(b">f8", 1) + bytes(8)), "dtype"),
+    (ext(head(b"<f2", 1) + bytes(2)), "dtype"),
+    (ext(head(b"|O8", 1) + bytes(8)), "dtype"),
+    (ext(b"xyz\x00"), "dtype"),
+    (ext(b""), "dtype"),
+    (ext(b"<f8"), "decode"),  # no ndim byte
+    (ext(b"<f8\x02\x01\x00\x00\x00"), "decode"),  # second dimension cut off
+    (ext(head(b"<f8", 1, 1, 1, 1, 1) + bytes(8)), "decode"),  # 5 dimensions
+    (ext(head(b"<f8", 2) + bytes(8)), "decode"),  # 8 bytes for 2 elements
+    (ext(head(b"<f8", 1) + bytes(9)), "decode"),
+    (ext(head(b"<i4") + bytes(8)), "decode"),  # 0-d needs exactly 4 bytes
+    (ext(head(b"<f8", 2**32 - 1, 2**32 - 1)), "decode"),  # huge shape, no data
+    (ext(head(b"|b1", 2) + b"\x00\x02"), "decode"),
+    (ext(head(b"|b1", 1) + b"\xff"), "decode"),
+    (ext(head(b"<f8", 1) + bytes(8), code=2), "decode"),
+    (ext(b"", code=127), "decode"),
+    (b"\x81\xa1a\xd4\xfe\x00", "decode"),  # fixext1 with the negative code -2
+])
+def test_malformed_array_extensions(payload: bytes, reason: str) -> None:
+    with pytest.raises(WireError) as info:
+        wire.decode(payload)
+    assert info.value.reason == reason and "\n" not in str(info.value)
+
+
+def test_payload_size_limit() -> None:
+    at_limit = msgpack.packb({"a": bytes(wire.MAX_PAYLOAD - 8)})  # 1 + 2 + 5 header bytes
+    assert len(at_limit) == wire.MAX_PAYLOAD
+    assert len(wire.decode(at_limit)["a"]) == wire.MAX_PAYLOAD - 8
+    over = at_limit[:3] + b"\xc6" + (wire.MAX_PAYLOAD - 7).to_bytes(4, "big") + bytes(wire.MAX_PAYLOAD - 7)
+    assert len(over) == wire.MAX_PAYLOAD + 1
+    for payload in (over, bytearray(over), memoryview(over)):
+        with pytest.raises(WireError) as info:
+            wire.decode(payload)
+        assert info.value.reason == "decode" and "exceeds" in str(info.value)
 
 
 @pytest.mark.parametrize("payload", [
     b"", b"\xc1", b"\x91\x01", msgpack.packb([1, 2]), msgpack.packb(3), msgpack.packb({1: 2}),
     msgpack.packb({"a": 1}) + b"\x00",  # trailing bytes
-    nd(dtype=">f8"), nd(dtype="<f2"), nd(dtype="|O"), nd(dtype=5), nd(shape=(3,)),
-    nd(shape=(-1,)), nd(shape="2"), nd(shape=[2.0]), nd(shape=[1] * 5), nd(data="text"),
-    nd(dtype="|b1", shape=(2,), data=b"\x00\x02"),
-    msgpack.packb({"a": {"__nd__": True, "dtype": "<f8"}}),
-    msgpack.packb({"a": {"__nd__": 1, "dtype": "<f8", "shape": [0], "data": b""}}),
+    msgpack.packb({"a": {"__nd__": True, "dtype": "<f8", "shape": [0], "data": b""}})[:-1],
     b"\xdb\xff\xff\xff\xff",  # str32 with a 4 GB length
+    b"\xc9\xff\xff\xff\xff\x01",  # ext32 with a 4 GB length
     b"\x91" * 5000,  # nesting deeper than msgpack's stack
 ])
 def test_decode_garbage_raises_wire_error(payload: bytes) -> None:
     with pytest.raises(WireError) as info:
         wire.decode(payload)
-    assert str(info.value) and "\n" not in str(info.value)
+    assert info.value.reason == "decode" and str(info.value) and "\n" not in str(info.value)
+
+
+def test_v1_array_map_is_no_array() -> None:
+    # A v1 sender's {"__nd__": ...} map decodes as a plain map, which validation refuses.
+    v1 = valid("rows")
+    v1["rows"] = {"__nd__": True, "dtype": "<f8", "shape": [2, 4], "data": ROWS.tobytes()}
+    assert rejects(v1, "rows").reason == "field"
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=200), st.sampled_from(wire.KINDS))
 def test_random_bytes_never_raise_anything_but_wire_error(payload: bytes, kind: str) -> None:
+    try:
+        wire.decode(payload)
+    except WireError as exc:
+        assert exc.reason in ("decode", "dtype"), exc
     try:
         wire.decode_validated(payload, kind, **LIMITS)
     except WireError as exc:
@@ -153,16 +625,16 @@ def test_random_bytes_never_raise_anything_but_wire_error(payload: bytes, kind: 
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.sampled_from(wire.KINDS), st.data())
-def test_mutated_payloads_never_raise_anything_but_wire_error(kind: str, data) -> None:
-    buf = bytearray(wire.encode(valid_messages()[kind]))
+@given(st.sampled_from(sorted(cases())), st.data())
+def test_mutated_payloads_never_raise_anything_but_wire_error(name: str, data) -> None:
+    buf = bytearray(wire.encode(valid(name)))
     for _ in range(data.draw(st.integers(1, 4))):
         i = data.draw(st.integers(0, len(buf) - 1))
         buf[i] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(buf)))
     for payload in (bytes(buf), bytes(buf[:cut])):
         try:
-            wire.decode_validated(payload, kind, **LIMITS)
+            wire.decode_validated(payload, kind_of(name), **LIMITS)
         except WireError as exc:
             assert exc.reason != "internal", exc
 
@@ -178,210 +650,172 @@ JUNK = st.recursive(
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.sampled_from(wire.KINDS), st.data(), JUNK)
-def test_any_field_replaced_by_junk_gives_wire_error_or_valid(kind: str, data, junk) -> None:
-    msg = valid_messages()[kind]
+@given(st.sampled_from(sorted(cases())), st.data(), JUNK)
+def test_any_field_replaced_by_junk_gives_wire_error_or_valid(name: str, data, junk) -> None:
+    msg = valid(name)
     field = data.draw(st.sampled_from(sorted(msg)))
     msg[field] = junk
     try:
-        check(msg, kind)
+        check(msg, kind_of(name))
     except WireError as exc:
         assert exc.reason != "internal", exc  # the safety net must not be what catches it
 
 
-def with_(which: str, /, **fields) -> dict:
-    msg = valid_messages()[which]
-    msg.update(fields)
-    return msg
-
-
-def without(kind: str, field: str) -> dict:
-    msg = valid_messages()[kind]
-    del msg[field]
-    return msg
-
-
-@pytest.mark.parametrize(("kind", "msg", "reason"), [
-    ("row", with_("row", v=2), "version"),
-    ("row", with_("row", v=True), "version"),
-    ("row", without("row", "v"), "version"),
-    ("row", with_("row", kind="table"), "kind"),
-    ("row", with_("row", run="other"), "run"),
-    ("row", with_("row", run="a/b"), "run"),
-    ("row", with_("row", cam=3), "range"),  # unknown camera id for N = 3
-    ("row", with_("row", cam=-1), "range"),
-    ("row", with_("row", cam=1.0), "field"),
-    ("row", with_("row", frame=-2), "range"),
-    ("row", with_("row", frame="4"), "field"),
-    ("row", with_("row", row=np.array([0.5, 0.0])), "shape"),
-    ("row", with_("row", row=np.array([[0.5, 0.0, 1.0]])), "shape"),
-    ("row", with_("row", row=np.array([0.5, 0.0, np.nan])), "nonfinite"),
-    ("row", with_("row", row=np.array([np.inf, 0.0, 1.0])), "nonfinite"),
-    ("row", with_("row", row=np.array([-1.0, 0.0, 1.0])), "range"),
-    ("row", with_("row", row=np.array([1.0, 0.5, 1.0])), "range"),  # diagonal not zero
-    ("row", with_("row", row=np.array([1, 0, 1], dtype="<i8")), "dtype"),
-    ("row", with_("row", row=[1.0, 0.0, 1.0]), "field"),  # a list of floats is not typed binary
-    ("row", with_("row", cost="cheap"), "field"),
-    ("row", with_("row", stamps={"bogus": 1}), "field"),
-    ("row", with_("row", stamps={"row_pub": -5}), "field"),
-    ("row", with_("row", stamps={"row_pub": 1.5}), "field"),
-    ("row", with_("row", stamps=[]), "field"),
-    ("frame", with_("frame", predictions=np.zeros((4, 3))), "shape"),  # M = 5 expected
-    ("frame", with_("frame", predictions=np.full((5, 3), np.nan)), "nonfinite"),
-    ("frame", with_("frame", predictions=np.zeros((5, 3), dtype="<f4")), "dtype"),
-    ("frame", with_("frame", n_markers=4), "range"),
-    ("frame", with_("frame", pace="fast"), "field"),
-    ("frame", with_("frame", frame=-1), "range"),
-    ("frame", with_("frame", cam=0), "range"),
-    ("frame", without("frame", "due_ns"), "field"),
-    ("blobs", with_("blobs", centroids=np.zeros((2, 3))), "shape"),
-    ("blobs", with_("blobs", centroids=np.array([[np.inf, 0.0]])), "nonfinite"),
-    ("table", with_("table", ids=np.array([0, 5])), "range"),  # unknown marker id for M = 5
-    ("table", with_("table", ids=np.array([-1, 3])), "range"),
-    ("table", with_("table", ids=np.array([3, 0])), "field"),
-    ("table", with_("table", ids=np.array([3, 3])), "field"),
-    ("table", with_("table", p=np.array([1.0])), "shape"),
-    ("table", with_("table", p=np.array([1.0, 0.0])), "range"),
-    ("table", with_("table", p=np.array([1.5, 0.5])), "range"),
-    ("table", with_("table", p=np.array([1.0, np.nan])), "nonfinite"),
-    ("table", with_("table", n_certain=4), "range"),  # 2 + 4 + 1 > 5 markers
-    ("table", with_("table", n_probable=True), "field"),
-    ("voxels", with_("voxels", n_voxels=12), "range"),
-    ("voxels", with_("voxels", voxels=np.zeros(3, dtype=np.uint8)), "shape"),
-    ("voxels", with_("voxels", voxels=np.array([0, 1], dtype=np.uint8)), "field"),  # padding
-    ("voxels", with_("voxels", voxels=np.zeros(13, dtype=bool)), "dtype"),
-    ("voxels", with_("voxels", frame=3), "range"),
-    ("tree", with_("tree", missing=[3]), "field"),
-    ("tree", with_("tree", missing=[2, 1]), "field"),
-    ("tree", with_("tree", disagreements=-1), "range"),
-    ("tree", with_("tree", tree={**small_tree(), "n_cameras": 4}), "range"),
-    ("tree", with_("tree", tree={**small_tree(), "cost": "x"}), "field"),
-    ("tree", with_("tree", tree={**small_tree(), "levels": []}), "field"),
-    ("tree", with_("tree", tree={**small_tree(), "levels": small_tree()["levels"][:1]}), "field"),
-    ("tree", with_("tree", tree={**small_tree(), "levels": [[
-        {"children": [0, 1], "cameras": [0, 1], "score": 1.0},
-        {"children": [1], "cameras": [1], "score": 0.0}]]}), "range"),  # not a partition
-    ("tree", with_("tree", tree={**small_tree(), "levels": [[
-        {"children": [0, 1, 2], "cameras": [0, 1, 2], "score": float("nan")}]]}), "range"),
-    ("tree", with_("tree", tree="tree"), "field"),
-    ("control", with_("control", cmd="reboot"), "field"),
-    ("control", with_("control", args=[1]), "field"),
-    ("stats", with_("stats", counters={"a": 1.5}), "field"),
-    ("stats", with_("stats", cpu_s=float("inf")), "nonfinite"),
-    ("stats", with_("stats", cpu_s=-1.0), "range"),
-    ("ack", with_("ack", cam=-1), "range"),
-])
-def test_bad_messages_are_rejected_with_a_reason(kind: str, msg: dict, reason: str) -> None:
-    assert rejects(msg, kind).reason == reason
-
-
-def test_key_camera_must_match_payload_camera() -> None:
-    err = rejects(valid_messages()["row"], "row", cam=2)
-    assert "key camera" in str(err)
-
-
-def test_limits_are_optional() -> None:
-    for kind, msg in valid_messages().items():
-        wire.decode_validated(wire.encode(msg), kind)
-
-
-def test_extra_fields_are_ignored() -> None:
-    check(with_("ack", future_field=[1, 2]), "ack")
-
-
-def test_n_one_tree_is_valid() -> None:
-    tree = {"n_cameras": 1, "first_level": "max", "cost": "static",
-            "levels": [[{"children": [0], "cameras": [0], "score": 0}]]}
-    check(wire.make_tree(RUN, -1, tree), "tree", n_cameras=1)
-
-
-# ------------------------------------------------------------------ keys, stamps, drops
+# ------------------------------------------------------------------ keys
 
 def test_keys() -> None:
     assert wire.frame_key(RUN) == "camsel/t1/frame"
-    assert wire.blobs_key(RUN, 3) == "camsel/t1/blobs/3"
-    assert wire.table_key(RUN, 0) == "camsel/t1/table/0"
-    assert wire.row_key(RUN, np.int64(12)) == "camsel/t1/row/12"
+    assert wire.input_key(RUN, 3) == "camsel/t1/input/3"
+    assert wire.tables_key(RUN, 0) == "camsel/t1/tables/0"
+    assert wire.bundle_key(RUN, 5) == "camsel/t1/bundle/5"
+    assert wire.rows_key(RUN, np.int64(12)) == "camsel/t1/rows/12"
+    assert wire.host_key(RUN, 7) == "camsel/t1/host/7"
     assert wire.voxels_key(RUN, 4) == "camsel/t1/voxels/4"
     assert wire.tree_key(RUN) == "camsel/t1/tree"
-    assert wire.alive_key(RUN, "camnode", 7) == "camsel/t1/alive/camnode/7"
-    assert wire.ack_key(RUN, 7) == "camsel/t1/ack/7"
     assert wire.control_key(RUN) == "camsel/t1/control"
+    assert wire.alive_key(RUN, "camnode", 7) == "camsel/t1/alive/camnode/7"
+    assert wire.alive_key(RUN, "sim", "main") == "camsel/t1/alive/sim/main"
+    assert wire.ready_key(RUN, "coordinator", 0) == "camsel/t1/ready/coordinator/0"
     assert wire.stats_key(RUN, "sim", 0) == "camsel/t1/stats/sim/0"
     assert wire.run_wildcard(RUN) == "camsel/t1/**"
-    assert wire.table_wildcard(RUN) == "camsel/t1/table/*"
-    assert wire.row_wildcard(RUN) == "camsel/t1/row/*"
-    assert wire.blobs_wildcard(RUN) == "camsel/t1/blobs/*"
-    assert wire.voxels_wildcard(RUN) == "camsel/t1/voxels/*"
-    assert wire.ack_wildcard(RUN) == "camsel/t1/ack/*"
     assert wire.alive_wildcard(RUN) == "camsel/t1/alive/**"
     assert wire.alive_wildcard(RUN, "camnode") == "camsel/t1/alive/camnode/*"
+    assert wire.ready_wildcard(RUN) == "camsel/t1/ready/**"
+    assert wire.ready_wildcard(RUN, "sim") == "camsel/t1/ready/sim/*"
     assert wire.stats_wildcard(RUN) == "camsel/t1/stats/**"
-    for bad in ("", "a/b", "a*", "$x", "a b", "x" * 65, 3):
+    for kind in ("input", "tables", "bundle", "rows", "host", "voxels"):
+        assert wire.kind_wildcard(RUN, kind) == f"camsel/t1/{kind}/*"
+    for kind in ("frame", "tree", "control", "stats", "blobs", "table"):
+        with pytest.raises(ValueError):
+            wire.kind_wildcard(RUN, kind)
+
+
+def test_key_builders_refuse_bad_input() -> None:
+    for bad in ("", "a/b", "a*", "$x", "a b", "x?", "x" * 65, 3, None):
         with pytest.raises(InputError):
             wire.frame_key(bad)
-    for bad_cam in (-1, True, 1.0, "3"):
         with pytest.raises(InputError):
-            wire.row_key(RUN, bad_cam)
+            wire.kind_wildcard(bad, "rows")
+    for builder in (wire.input_key, wire.tables_key, wire.bundle_key, wire.rows_key, wire.host_key,
+                    wire.voxels_key):
+        for bad_id in (-1, True, 1.0, "3", np.int64(-1), None):
+            with pytest.raises(InputError):
+                builder(RUN, bad_id)
+    for bad_id in (-1, True, "a/b", "*", 1.5):
+        with pytest.raises(InputError):
+            wire.alive_key(RUN, "camnode", bad_id)
+    for builder in (wire.alive_key, wire.ready_key, wire.stats_key):
+        with pytest.raises(InputError):
+            builder(RUN, "router", 0)
     with pytest.raises(InputError):
-        wire.alive_key(RUN, "router", 0)
+        wire.alive_wildcard(RUN, "router")
 
 
-def test_parse_cam_and_role_id() -> None:
-    for cam in (0, 9, 499):
-        for key in (wire.blobs_key(RUN, cam), wire.table_key(RUN, cam), wire.row_key(RUN, cam),
-                    wire.voxels_key(RUN, cam), wire.ack_key(RUN, cam)):
-            assert wire.parse_cam(key) == cam
-            assert wire.parse_cam(zenoh.KeyExpr(key)) == cam
-    for bad in ("camsel/t1/row/-1", "camsel/t1/row/01", "camsel/t1/row/x", "camsel/t1/row/1/2",
-                "other/t1/row/1", "camsel/t1/tree", "camsel/t1/frame/1", "camsel/t1/row/",
-                "camsel/t1/row/99999999999", ""):
-        with pytest.raises(WireError):
-            wire.parse_cam(bad)
+PER_ID_KEYS = {"input": wire.input_key, "tables": wire.tables_key, "bundle": wire.bundle_key,
+               "rows": wire.rows_key, "host": wire.host_key, "voxels": wire.voxels_key}
+
+
+@pytest.mark.parametrize("kind", sorted(PER_ID_KEYS))
+def test_parse_id_of_every_per_id_kind(kind: str) -> None:
+    for ident in (0, 9, 499, 999_999_999):
+        key = PER_ID_KEYS[kind](RUN, ident)
+        assert wire.parse_id(key, kind) == ident
+        assert wire.parse_id(key) == ident
+        assert wire.parse_id(zenoh.KeyExpr(key), kind) == ident
+    other = "rows" if kind != "rows" else "tables"
+    with pytest.raises(WireError) as info:
+        wire.parse_id(PER_ID_KEYS[kind](RUN, 1), other)
+    assert info.value.reason == "key"
+
+
+@pytest.mark.parametrize("bad", [
+    "camsel/t1/rows/-1", "camsel/t1/rows/01", "camsel/t1/rows/x", "camsel/t1/rows/1/2",
+    "camsel/t1/rows/", "camsel/t1/rows/1234567890", "camsel/t1/rows/+1", "camsel/t1/rows/ 1",
+    "other/t1/rows/1", "camsel/a*b/rows/1", "camsel//rows/1", "camsel/t1/tree", "camsel/t1/frame/1",
+    "camsel/t1/row/1", "camsel/t1/table/1", "camsel/t1/blobs/1", "camsel/t1/control/1", "",
+])
+def test_parse_id_refuses_bad_keys(bad: str) -> None:
+    with pytest.raises(WireError) as info:
+        wire.parse_id(bad)
+    assert info.value.reason == "key"
+
+
+def test_parse_role_id() -> None:
     assert wire.parse_role_id(wire.alive_key(RUN, "camnode", 5)) == ("camnode", "5")
-    assert wire.parse_role_id(wire.stats_key(RUN, "coordinator", 0)) == ("coordinator", "0")
-    with pytest.raises(WireError):
-        wire.parse_role_id("camsel/t1/alive/router/0")
+    assert wire.parse_role_id(wire.ready_key(RUN, "sim", "s0")) == ("sim", "s0")
+    assert wire.parse_role_id(zenoh.KeyExpr(wire.stats_key(RUN, "coordinator", 0))) == (
+        "coordinator", "0")
+    for bad in ("camsel/t1/alive/router/0", "camsel/t1/alive/camnode", "camsel/t1/alive/camnode/1/2",
+                "camsel/t1/host/camnode/1", "other/t1/alive/camnode/1", "camsel/t1/alive/camnode/*",
+                "camsel/t*/ready/sim/0", ""):
+        with pytest.raises(WireError) as info:
+            wire.parse_role_id(bad)
+        assert info.value.reason == "key"
 
+
+# ------------------------------------------------------------------ stamps, drops
 
 def test_stamp_uses_the_chosen_clock() -> None:
-    msg = wire.make_ack(RUN, 0, 0)
+    msg = valid("tables")
     try:
         wire.set_clock("wall")
-        t = wire.stamp(msg, "tree_rx")
-        assert msg["stamps"]["tree_rx"] == t and abs(t - time.time_ns()) < 10**9
+        assert wire.get_clock() == "wall"
+        t = wire.stamp(msg, "tables_in")
+        assert msg["stamps"]["tables_in"] == t and abs(t - time.time_ns()) < 10**9
         wire.set_clock("monotonic")
         assert wire.get_clock() == "monotonic"
-        t = wire.stamp(msg, "tree_rx")
-        assert abs(t - time.monotonic_ns()) < 10**9
+        t = wire.stamp(msg, "tables_in")
+        assert abs(t - time.monotonic_ns()) < 10**9 and abs(wire.now_ns() - time.monotonic_ns()) < 10**9
     finally:
         wire.set_clock("monotonic")
+    assert msg["stamps"]["table_pub"] == 9  # the builder's stamp is kept
     with pytest.raises(ValueError):
         wire.stamp(msg, "nope")
     with pytest.raises(InputError):
         wire.set_clock("gps")
-    check(msg, "ack")
+    check(msg, "tables")
+    fresh = wire.make_host(RUN, [0], [])
+    wire.stamp(fresh, "frame_rx")  # creates the stamps map when the builder left none
+    assert set(fresh["stamps"]) == {"frame_rx"}
 
 
 def test_drop_counter_counts_and_logs_first_few(caplog: pytest.LogCaptureFixture) -> None:
     drops = wire.DropCounter("test", log_first=2)
     with caplog.at_level(logging.WARNING, logger="test"):
         for _ in range(5):
-            drops.drop("row/shape", "detail")
+            drops.drop("rows/shape", "detail")
         drops.drop("tree/run")
-    assert drops.as_dict() == {"row/shape": 5, "tree/run": 1}
-    assert drops.count("row/shape") == 5 and drops.count("x") == 0 and drops.total == 6
+    assert drops.as_dict() == {"rows/shape": 5, "tree/run": 1}
+    assert drops.count("rows/shape") == 5 and drops.count("x") == 0 and drops.total == 6
     assert len(caplog.records) == 3
 
 
 def test_decode_or_drop() -> None:
     drops = wire.DropCounter("test")
-    good = wire.encode(valid_messages()["row"])
-    assert wire.decode_or_drop(good, "row", drops, key=wire.row_key(RUN, 1), **LIMITS) is not None
-    assert wire.decode_or_drop(good, "row", drops, key=wire.row_key(RUN, 2), **LIMITS) is None
-    assert wire.decode_or_drop(good, "row", drops, key="camsel/t1/row/x", **LIMITS) is None
-    assert wire.decode_or_drop(b"junk", "row", drops) is None
-    assert drops.as_dict() == {"row/range": 1, "row/key": 1, "row/decode": 1}
+    good = wire.encode(valid("rows"))  # host 1
+    out = wire.decode_or_drop(good, "rows", drops, key=wire.rows_key(RUN, 1), **LIMITS)
+    assert out is not None and out["cams"] == [1, 3]
+    assert wire.decode_or_drop(good, "rows", drops, **LIMITS) is not None  # no key: no id check
+    assert wire.decode_or_drop(good, "rows", drops, key=wire.rows_key(RUN, 3), **LIMITS) is None
+    assert wire.decode_or_drop(good, "rows", drops, key="camsel/t1/rows/x", **LIMITS) is None
+    assert wire.decode_or_drop(good, "rows", drops, key=wire.tables_key(RUN, 1), **LIMITS) is None
+    assert wire.decode_or_drop(b"junk", "rows", drops) is None
+    frame = wire.encode(valid("frame"))  # not a per-id kind: the key's id is not looked at
+    assert wire.decode_or_drop(frame, "frame", drops, key=wire.frame_key(RUN), **LIMITS) is not None
+    assert drops.as_dict() == {"rows/decode": 1, "rows/key": 2, "rows/range": 1}
+
+
+@pytest.mark.parametrize("name", ["input", "tables", "bundle", "rows", "host", "voxels"])
+def test_decode_or_drop_matches_key_id_of_every_per_id_kind(name: str) -> None:
+    kind, msg, want = cases()[name]
+    payload = wire.encode(msg)
+    drops = wire.DropCounter("test")
+    ident = want["cam"]
+    assert wire.decode_or_drop(payload, kind, drops, key=PER_ID_KEYS[kind](RUN, ident),
+                               **LIMITS) is not None
+    assert wire.decode_or_drop(payload, kind, drops, key=PER_ID_KEYS[kind](RUN, ident + 1),
+                               **LIMITS) is None
+    assert drops.as_dict() == {f"{kind}/range": 1}
 
 
 # ------------------------------------------------------------------ zenoh configs
@@ -459,20 +893,20 @@ def test_put_and_liveliness_through_embedded_router() -> None:
             got: list[tuple[str, dict]] = []
             received = threading.Event()
 
-            def on_row(sample: zenoh.Sample) -> None:
-                msg = wire.decode_or_drop(sample.payload.to_bytes(), "row", drops,
+            def on_rows(sample: zenoh.Sample) -> None:
+                msg = wire.decode_or_drop(sample.payload.to_bytes(), "rows", drops,
                                           key=sample.key_expr, **LIMITS)
                 if msg is not None:
                     got.append((str(sample.key_expr), msg))
                     received.set()
 
             drops = wire.DropCounter("test")
-            sub = b.declare_subscriber(wire.row_wildcard(RUN), on_row)
-            payload = wire.encode(valid_messages()["row"])
-            assert wait_until(received, lambda: a.put(wire.row_key(RUN, 1), payload))
+            sub = b.declare_subscriber(wire.kind_wildcard(RUN, "rows"), on_rows)
+            payload = wire.encode(valid("rows"))
+            assert wait_until(received, lambda: a.put(wire.rows_key(RUN, 1), payload))
             key, msg = got[0]
-            assert wire.parse_cam(key) == 1 and np.array_equal(msg["row"], [0.5, 0.0, 2.0])
-            a.put(wire.row_key(RUN, 1), b"garbage")  # dropped and counted, the callback survives
+            assert wire.parse_id(key, "rows") == 1 and np.array_equal(msg["rows"], ROWS)
+            a.put(wire.rows_key(RUN, 1), b"garbage")  # dropped and counted, the callback survives
             sub.undeclare()
 
             # Liveliness: a token declared by a, seen by b by query and by a history subscriber.
