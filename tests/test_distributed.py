@@ -22,7 +22,7 @@ import zenoh
 from camsel import wire
 from camsel.rigio import load_rig
 from camsel.zconf import EmbeddedRouter, client_config
-from sim.simulate import RunParams, run_simulation, simulate_frames
+from sim.simulate import RunParams, simulate_frames
 
 pytestmark = pytest.mark.integration
 
@@ -95,71 +95,109 @@ def canon(x) -> str:
     return json.dumps(x, sort_keys=True)
 
 
-@pytest.mark.parametrize("cost,extra,hosting", [
-    ("quantity", [], ["--per-process", "3"]),   # several camera nodes in one process
-    ("quantity", ["--cap", "2"], ["--per-process", "2"]),  # neighbour cap: the same pruned graph
-    ("quality", ["--rays", "3"], []),
-    ("static", ["--first-level", "max"], []),
-])
-async def test_launch_equals_simulate(tmp_path: Path, cost: str, extra: list[str],
-                                      hosting: list[str]) -> None:
-    run_args = ["--cameras", "8", "--markers", "100", "--frames", "100", "--cost", cost,
-                "--seed", "3", *extra]
-    code, out, err = await launch(tmp_path, *run_args, *hosting, "--pace", "lockstep",
-                                  "--save-trees", "--json")
-    assert code == 0, err
+def check_equal_to_simulate(tmp_path: Path, out: str, run_args: list[str], frames: int) -> dict:
+    """The launch's --json object equals simulate's, and its trees equal the offline trees bit
+    for bit; returns the full results.json."""
     got = json.loads(out)
     want = simulate_json(run_args)
     for key in want:  # the same object as simulate --json ...
         assert canon(got[key]) == canon(want[key]), key
-    assert "latency" in got and "drops" in got  # ... plus the two sections
-    assert got["latency"]["frames"]["total"] == 100 and got["latency"]["frames"]["dropped"] == 0
-    # Tree by tree, bit for bit.
+    assert {"latency", "drops", "deliveries", "run"} <= set(got)  # ... plus the run's own sections
+    take = got["latency"]["take"]
+    assert take["kept"] == frames, take  # every tree whole and within the budget
     full = json.loads((tmp_path / "results.json").read_text())
     params = RunParams(**full["params"])
     rig = load_rig(tmp_path / "rig.json")
     trees = [r.tree for r in simulate_frames(params, rig)]
-    assert len(trees) == 100
+    assert len(trees) == frames
     assert [canon(t) for t in full["trees"]] == [canon(t) for t in trees]
-    if cost == "static":  # one tree built once, broadcast with every frame
-        assert len({canon(t) for t in full["trees"]}) == 1
     assert full["drops"]["row_disagreements"] == 0
     assert full["drops"]["trees_with_missing_cameras"] == 0
+    return full
+
+
+@pytest.mark.parametrize("cost,extra,hosting", [
+    ("quantity", ["--exchange", "mesh"], ["--per-process", "3"]),  # several cameras a process
+    ("quantity", ["--exchange", "forward", "--cap", "2"], ["--per-process", "2"]),  # pruned graph
+    ("quality", ["--exchange", "forward", "--rays", "3"], []),
+    ("quality", ["--exchange", "mesh"], []),
+    ("static", ["--first-level", "max"], []),
+])
+async def test_launch_equals_simulate_lockstep(tmp_path: Path, cost: str, extra: list[str],
+                                               hosting: list[str]) -> None:
+    sim_args = [a for a in extra if a not in ("--exchange", "mesh", "forward")]
+    run_args = ["--cameras", "8", "--markers", "100", "--frames", "100", "--cost", cost,
+                "--seed", "3", *sim_args]
+    code, out, err = await launch(tmp_path, *run_args, *extra, *hosting, "--pace", "lockstep",
+                                  "--save-trees", "--json")
+    assert code == 0, err
+    full = check_equal_to_simulate(tmp_path, out, run_args, 100)
+    if cost == "static":  # one tree built once, sent with every frame
+        assert len({canon(t) for t in full["trees"]}) == 1
+
+
+@pytest.mark.parametrize("exchange", ["mesh", "forward"])
+async def test_launch_equals_simulate_realtime(tmp_path: Path, exchange: str) -> None:
+    """A real-time take the box keeps easily (8 cameras, 30 Hz) gives the offline trees.
+
+    The budget is generous (0.5 s, against ~15 ms typical here) because the first two frames of a
+    take cost several times more than the rest and a shared CI machine may stall for tens of ms:
+    this test is about equality while frames overlap, not about speed."""
+    run_args = ["--cameras", "8", "--markers", "100", "--frames", "60", "--seed", "4"]
+    code, out, err = await launch(tmp_path, *run_args, "--exchange", exchange, "--rate", "30",
+                                  "--budget-ms", "500", "--pace", "realtime", "--save-trees",
+                                  "--json")
+    assert code == 0, err
+    full = check_equal_to_simulate(tmp_path, out, run_args, 60)
+    lat = full["latency"]
+    assert lat["pace"] == "realtime" and lat["take"]["skipped"] == 0
+    # Paced by the clock: frame t was due 1/30 s after frame t-1, whatever the trees did.
+    due = np.array(full["raw"]["due_ns"])
+    assert np.all(np.diff(due) == int(1e9 / 30))
 
 
 async def test_missing_camnode_is_listed(tmp_path: Path) -> None:
     code, out, err = await launch(tmp_path, "--cameras", "8", "--markers", "80", "--frames", "20",
                                   "--cost", "quantity", "--absent", "3", "--pace", "lockstep",
-                                  "--startup-timeout", "3", "--json")
+                                  "--startup-timeout", "3", "--save-trees", "--json")
     assert code == 0, err
     got = json.loads(out)
     assert got["latency"]["frames"]["total"] == 20
     assert got["latency"]["frames"]["dropped"] == 0
+    assert got["latency"]["take"]["partial"] == 20
     assert got["drops"]["trees_with_missing_cameras"] == 20
     assert got["drops"]["missing_cameras"] == [3]
-    # The trees still hold every camera (zero costs for the missing one).
-    assert got["levels"][-1]["groups"] == 1
+    # The missing camera scores zero with everyone: the level-0 group that holds it scores 0.
+    trees = json.loads((tmp_path / "results.json").read_text())["trees"]
+    for tree in trees:
+        (group,) = [g for g in tree["levels"][0] if 3 in g["cameras"]]
+        assert group["score"] == 0.0
 
 
-async def test_bad_payloads_are_dropped_not_fatal(tmp_path: Path) -> None:
+@pytest.mark.parametrize("exchange", ["mesh", "forward"])
+async def test_bad_payloads_are_dropped_not_fatal(tmp_path: Path, exchange: str) -> None:
     """Garbage on every key of a live run is counted and dropped; the run's trees are unaffected."""
-    run = "badinput"
+    run = f"badinput-{exchange}"
     args = ["--cameras", "6", "--markers", "60", "--frames", "60", "--cost", "quantity",
             "--seed", "5"]
     stop = threading.Event()
     with EmbeddedRouter() as router:
         def inject() -> None:
-            good_row = wire.make_row(run, 0, 2, np.zeros(6), "quantity")
+            good = wire.make_rows(run, 0, [2], np.zeros((1, 6)), "quantity", 0, 10**9)
+            tables = wire.make_tables(run, 0, [1], [(np.array([0, 1]), np.array([0.5, 1.0]))],
+                                      [0], [0], 0, 10**9)
             bad = [
-                (wire.row_key(run, 2), b"\x00garbage"),
-                (wire.row_key(run, 2), wire.encode({**good_row, "row": np.full(6, np.nan)})),
-                (wire.row_key(run, 2), wire.encode({**good_row, "row": np.zeros(5)})),
-                (wire.row_key(run, 4), wire.encode(good_row)),  # key says 4, payload says 2
-                (wire.row_key(run, 2), wire.encode({**good_row, "frame": 10 ** 9})),
-                (wire.table_key(run, 1), wire.encode({"v": 1, "kind": "table"})),
-                (wire.blobs_key(run, 0), b"\xc1"),
+                (wire.rows_key(run, 2), b"\x00garbage"),
+                (wire.rows_key(run, 2), wire.encode({**good, "rows": np.full((1, 6), np.nan)})),
+                (wire.rows_key(run, 2), wire.encode({**good, "rows": np.zeros((1, 5))})),
+                (wire.rows_key(run, 4), wire.encode(good)),  # key says 4, payload says 2
+                (wire.rows_key(run, 2), wire.encode({**good, "frame": 10 ** 9})),
+                (wire.tables_key(run, 1), wire.encode({**tables, "ids": np.array([1, 0])})),
+                (wire.tables_key(run, 1), wire.encode({"v": 2, "kind": "tables"})),
+                (wire.bundle_key(run, 0), wire.encode({**tables, "kind": "bundle"})),
+                (wire.input_key(run, 0), b"\xc1"),
                 (wire.frame_key(run), wire.encode({"v": 99})),
-                (wire.tree_key(run), wire.encode({"v": 1, "kind": "tree", "run": run})),
+                (wire.tree_key(run), wire.encode({"v": 2, "kind": "tree", "run": run})),
                 (wire.control_key(run), b"not msgpack"),
             ]
             with zenoh.open(client_config([router.endpoint])) as s:
@@ -173,22 +211,93 @@ async def test_bad_payloads_are_dropped_not_fatal(tmp_path: Path) -> None:
         injector.start()
         try:
             code, out, err = await launch(tmp_path, *args, "--pace", "lockstep", "--run-id", run,
-                                          "--router", router.endpoint, "--json")
+                                          "--exchange", exchange, "--router", router.endpoint,
+                                          "--json")
         finally:
             stop.set()
             injector.join(10)
     assert code == 0, err
     got = json.loads(out)
     drops = got["drops"]["by_process"]
-    assert drops["coordinator/0"].get("row/decode", 0) > 0
-    assert drops["coordinator/0"].get("row/nonfinite", 0) > 0
-    assert drops["coordinator/0"].get("row/shape", 0) > 0
-    assert drops["coordinator/0"].get("row/range", 0) > 0  # key/payload camera mismatch
-    assert any("table/" in r for k, d in drops.items() if k.startswith("camnode") for r in d)
-    assert got["drops"]["total"] > 0
+    coord = drops["coordinator/0"]
+    for reason in ("rows/decode", "rows/nonfinite", "rows/shape", "rows/range", "frame/version"):
+        assert coord.get(reason, 0) > 0, (reason, coord)
+    cams = {r for k, d in drops.items() if k.startswith("camnode") for r in d}
+    assert "input/decode" in cams and "tree/field" in cams, cams
+    kind = "tables/" if exchange == "mesh" else "bundle/"
+    assert any(r.startswith(kind) for r in cams), cams
+    if exchange == "forward":  # the relay validates what it forwards
+        assert coord.get("tables/field", 0) > 0, coord
     # Nothing got through: the scores equal the offline run's.
     want = simulate_json(args)
     assert canon(got["levels"]) == canon(want["levels"])
+
+
+@pytest.mark.parametrize("exchange,per_process", [("mesh", 1), ("forward", 1), ("mesh", 3),
+                                                  ("forward", 3)])
+async def test_deliveries_per_frame_follow_the_topology(tmp_path: Path, exchange: str,
+                                                        per_process: int) -> None:
+    """Messages counted by every process equal what the topology implies, worked out here from
+    the rig's overlap graph: one input per camnode process and a frame message per frame from the
+    sim; one tables and one rows message per process; tables from each neighbour process (mesh)
+    or one bundle (forward); one tree to everyone."""
+    from camnode.partition import overlap_counts, overlap_graph, space_partition
+    frames, n = 30, 8
+    code, out, err = await launch(tmp_path, "--cameras", str(n), "--markers", "60", "--frames",
+                                  str(frames), "--pace", "lockstep", "--exchange", exchange,
+                                  "--per-process", str(per_process), "--json")
+    assert code == 0, err
+    got = json.loads(out)
+    rig = load_rig(tmp_path / "rig.json")
+    adj = overlap_graph(overlap_counts(space_partition(rig)))
+    hosts = [list(range(i, min(n, i + per_process))) for i in range(0, n, per_process)]
+    host_of = {c: h for h, cams in enumerate(hosts) for c in cams}
+    needs = [{k for c in cams for k in np.flatnonzero(adj[c]) if host_of[k] != h}
+             for h, cams in enumerate(hosts)]
+    P = len(hosts)
+    tables_in = sum(len({host_of[k] for k in nd}) for nd in needs)  # mesh: one per needed process
+    bundles = sum(1 for nd in needs if nd)  # forward: one per process that needs anyone
+    d = got["deliveries"]["by_role"]
+    assert d["sim"]["by_kind"] == {"tx:input": P * frames, "tx:frame": frames,
+                                   "rx:tree": frames, "tx:control": 1,
+                                   "rx:control": 1}  # the sim hears its own stop
+    want_cam = {"rx:input": P * frames, "tx:tables": P * frames, "tx:rows": P * frames,
+                "rx:tree": P * frames}
+    want_coord = {"rx:frame": frames, "rx:rows": P * frames, "tx:tree": frames}
+    if exchange == "mesh":
+        want_cam["rx:tables"] = tables_in * frames
+    else:
+        want_cam["rx:bundle"] = bundles * frames
+        want_coord.update({"rx:tables": P * frames, "tx:bundle": bundles * frames})
+    assert d["camnode"]["by_kind"] == want_cam
+    assert d["coordinator"]["by_kind"] == want_coord
+    assert d["camnode"]["processes"] == P
+
+
+async def test_overload_skips_frames_instead_of_queueing(tmp_path: Path) -> None:
+    """Far more frames per second than the box can play: frames are skipped at the source and
+    counted, the trees that come back stay within a bounded latency (no queue builds up over the
+    take), and every frame is accounted for."""
+    frames, rate = 600, 300.0
+    code, out, err = await launch(tmp_path, "--cameras", "8", "--markers", "100", "--frames",
+                                  str(frames), "--rate", str(rate), "--json")
+    assert code == 0, err
+    got = json.loads(out)
+    take = got["latency"]["take"]
+    assert take["skipped_by_reason"]["in_flight"] + take["skipped_by_reason"]["behind"] \
+        == take["skipped"] > 0, take
+    full = json.loads((tmp_path / "results.json").read_text())
+    pub = np.array(full["raw"]["frame_pub_ns"])
+    rx = np.array(full["raw"]["tree_rx_ns"])
+    assert (pub == 0).sum() == take["skipped"]  # skipped frames were never sent
+    produced = (rx - pub)[(rx > 0) & (pub > 0)]
+    assert produced.size > 0.05 * frames
+    # A queue would hold ~2 s of frames by the end (600 frames at 300 Hz on a box that plays a
+    # few tens a second); skipping keeps the produced trees far below that, at the end as at the
+    # start (bounds generous for a shared machine, whose stalls reach hundreds of ms).
+    assert produced.max() < 1.5e9, produced.max() / 1e6
+    tenth = max(1, produced.size // 10)
+    assert np.median(produced[-tenth:]) < 0.2e9, np.median(produced[-tenth:]) / 1e6
 
 
 async def test_killed_camnode_stops_the_whole_launch(tmp_path: Path) -> None:
@@ -209,8 +318,22 @@ async def test_realtime_run_reports_latency_and_frames(tmp_path: Path) -> None:
     assert code == 0, err
     assert "level" in out and "end_to_end" in out and "frames: 120 total" in out
     full = json.loads((tmp_path / "results.json").read_text())
-    f = full["latency"]["frames"]
-    assert f["on_time"] + f["late"] + f["dropped"] == 120
+    # The take's outcome, recounted frame by frame from the raw stamps.
+    raw, lat = full["raw"], full["latency"]
+    budget = int(lat["budget_ms"] * 1e6)
+    count = {"kept": 0, "partial": 0, "late": 0, "no_tree": 0, "skipped": 0}
+    for pub, due, rx, part in zip(raw["frame_pub_ns"], raw["due_ns"], raw["tree_rx_ns"],
+                                  raw["partial"], strict=True):
+        if pub == 0:
+            count["skipped"] += 1
+        elif rx == 0:
+            count["no_tree"] += 1
+        elif rx > due + budget:
+            count["late"] += 1
+        else:
+            count["partial" if part else "kept"] += 1
+    assert {k: lat["take"][k] for k in count} == count
+    assert lat["budget_ms"] == pytest.approx(3e3 / 60)
     assert full["latency"]["end_to_end"]["n"] > 0
     assert full["latency"]["stages"]["im_overlap"]["n"] > 0
     for name in ("levels.csv", "latency.csv", "rig.json", "logs/coordinator.log"):
@@ -222,7 +345,10 @@ async def test_realtime_run_reports_latency_and_frames(tmp_path: Path) -> None:
     ["camnode.node", "--id", "99", "--rig", "RIG", "--connect", "tcp/127.0.0.1:7447"],
     ["camnode.node", "--id", "0", "--rig", "RIG", "--connect", "udp/1.2.3.4"],
     ["camnode.node", "--id", "0", "--rig", "missing.json", "--connect", "tcp/127.0.0.1:7447"],
-    ["coordinator.node", "--rig", "RIG", "--connect", "tcp/127.0.0.1:7447", "--rate", "0"],
+    ["coordinator.node", "--rig", "RIG", "--connect", "tcp/127.0.0.1:7447", "--deadline-ms", "-1"],
+    ["coordinator.node", "--rig", "RIG", "--connect", "tcp/127.0.0.1:7447", "--run", "a/b"],
+    ["sim.node", "--rig", "RIG", "--markers", "5", "--frames", "1", "--budget-ms", "nan",
+     "--connect", "tcp/127.0.0.1:7447"],
     ["sim.node", "--rig", "RIG", "--markers", "0", "--frames", "1",
      "--connect", "tcp/127.0.0.1:7447"],
 ])
@@ -242,10 +368,15 @@ async def test_node_bad_arguments_exit_2(tmp_path: Path, argv: list[str]) -> Non
     assert len(lines) == 1 and "error:" in lines[0]
 
 
-def test_simulate_reference_is_deterministic() -> None:
-    """The offline reference the equivalence tests compare against is itself reproducible."""
-    p = RunParams(cameras=8, markers=100, frames=3, seed=3)
-    assert canon(run_simulation(p)) == canon(run_simulation(p))
+def test_simulate_reference_is_reproducible_across_processes() -> None:
+    """The offline reference the equivalence tests compare against is the same in a fresh
+    interpreter (no state of this process leaks into it), and another seed gives another run."""
+    import subprocess
+    args = ["--cameras", "8", "--markers", "100", "--frames", "3", "--seed", "3"]
+    fresh = subprocess.run([sys.executable, "-m", "app.cli", "simulate", "--json", *args],
+                           capture_output=True, text=True, timeout=120, check=True)
+    assert canon(json.loads(fresh.stdout)) == canon(simulate_json(args))
+    assert canon(simulate_json(args[:-1] + ["4"])["levels"]) != canon(simulate_json(args)["levels"])
 
 
 async def test_camera_that_never_starts_times_out_and_is_listed(tmp_path: Path) -> None:

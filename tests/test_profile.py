@@ -48,7 +48,9 @@ def synthetic_result(scale: float, frames: int = 50, cams: int = 3, seed: int = 
     due = np.arange(frames, dtype=np.int64) * 8_333_333
     rx = due + raw["end_to_end"]
     rx[-1] = 0  # one frame without a tree
-    lat.update(frames=profiling.frame_outcomes(due, rx, 8_333_333), pace="realtime", rate_hz=120.0,
+    lat.update(frames=profiling.frame_outcomes(due, rx, 8_333_333),
+               take=profiling.take_outcomes(due + 1, due, rx, np.zeros(frames, bool), 25_000_000),
+               budget_ms=25.0, pace="realtime", rate_hz=120.0,
                sustained_rate_hz=119.9, clock="monotonic",
                cpu_s={"sim": 0.5 * scale, "camnode": 2.0 * scale, "coordinator": 0.4 * scale},
                cpu_run_s={"sim": 0.25 * scale, "camnode": 1.0 * scale, "coordinator": 0.2 * scale})
@@ -62,7 +64,10 @@ def test_helpers_on_synthetic_result(tmp_path: Path) -> None:
     real, floor = synthetic_result(2.0), synthetic_result(1.0, seed=1)
     args = argparse.Namespace(per_process=1)
     s = profile.summarise(real, floor, args)
-    assert set(s) == {"params", "stages", "end_to_end", "frames", "cpu_s", "cpu_run_s", "floor"}
+    assert set(s) == {"params", "stages", "end_to_end", "frames", "take", "budget_ms", "growth",
+                      "cpu_s", "cpu_run_s", "cpu_ms_per_frame", "deliveries", "box", "floor"}
+    # CPU per frame by role: the run's CPU over the 50 frames (no deliveries: all were sent).
+    assert s["cpu_ms_per_frame"]["camnode"] == pytest.approx(1e3 * 2.0 / 50)
     assert list(s["stages"]) == list(profiling.STAGE_ORDER)
     assert all(set(p) == PCT_KEYS for p in s["stages"].values())
     assert set(s["end_to_end"]) == PCT_KEYS
@@ -90,6 +95,81 @@ def test_helpers_on_synthetic_result(tmp_path: Path) -> None:
 
 
 # ---- pure functions on hand-worked inputs -------------------------------------------------------------
+def test_take_outcomes_by_hand() -> None:
+    # budget 100; frame 0 skipped (never sent), 1 kept, 2 partial, 3 late (whole but past the
+    # budget), 4 sent without a tree, 5 partial at exactly the budget.
+    pub = np.array([0, 10, 210, 310, 410, 510])
+    due = np.array([0, 100, 200, 300, 400, 500])
+    rx = np.array([0, 150, 250, 401, 0, 600])
+    partial = np.array([False, False, True, False, False, True])
+    assert profiling.take_outcomes(pub, due, rx, partial, 100) == {
+        "total": 6, "kept": 1, "partial": 2, "late": 1, "no_tree": 1, "skipped": 1}
+
+
+def test_growth_compares_the_first_and_last_tenth() -> None:
+    # 20 trees: round trips 1 ms for the first 18, then 5 ms: the last tenth (2 trees) is 5×.
+    pub = np.arange(1, 21) * 10_000_000
+    rt = np.r_[np.full(18, 1_000_000), np.full(2, 5_000_000)]
+    g = profiling.growth(np.arange(20), pub, pub + rt)
+    assert g["window"] == 2 and g["first"]["p99_us"] == 1000.0 and g["last"]["p99_us"] == 5000.0
+    assert g["p99_ratio"] == 5.0
+    assert profiling.growth(np.arange(3), np.zeros(3), np.zeros(3))["p99_ratio"] is None
+
+
+def test_deliveries_sum_by_role_and_divide_by_frames() -> None:
+    counters = {"sim/0": {"tx:input": 20, "txb:input": 2000, "rx:tree": 10, "rxb:tree": 500},
+                "camnode/0": {"rx:input": 10, "tx:rows": 10, "frames": 10, "hosted": 2},
+                "camnode/1": {"hosted": 0},  # a co-hosted camera's report: no counters of its own
+                "camnode/2": {"rx:input": 10, "tx:rows": 10, "rxb:input": 1000}}
+    d = profiling.deliveries(counters, 10)
+    cam = d["by_role"]["camnode"]
+    assert cam["processes"] == 2 and cam["rx"] == 20 and cam["tx"] == 20
+    assert cam["rx_per_frame"] == 2.0 and cam["rx_bytes"] == 1000
+    assert cam["by_kind"] == {"rx:input": 20, "tx:rows": 20}
+    assert d["by_role"]["sim"]["tx_per_frame"] == 2.0 and d["by_role"]["sim"]["rx_bytes"] == 500
+    assert d["total"]["rx"] == 30 and d["total"]["tx"] == 40
+    assert d["total"]["bytes_per_frame"] == (2000 + 500 + 1000) / 10
+
+
+def test_split_and_project_by_hand() -> None:
+    """Two cameras, two frames, every stamp chosen by hand (µs → ns), the projection worked out."""
+    us = 1000
+    cam_stages = ["frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx",
+                  "input_cpu_ns", "row_cpu_ns", "table_wire_ns"]
+    frames = np.array([0, 1])
+    pub = np.array([1000, 2000]) * us
+    # camera 0: frame 0 arrives 100 µs after pub, table out at +300 (CPU 150), tables in at +900,
+    # row out at +1000 (CPU 80), tree at +2000; table wire 400 then 300.
+    c0 = np.array([[1100, 1200, 1400, 2000, 2100, 3100, 150, 80, 400],
+                   [2150, 2250, 2450, 2900, 3000, 4000, 200, 90, 300]]) * us
+    c1 = np.array([[1300, 1400, 1500, 2000, 2050, 3200, 100, 60, 500],
+                   [2100, 2200, 2300, 2900, 2950, 3900, 120, 70, 350]]) * us
+    co_stages = ["frame_rx", "rows_in", "tree_built", "tree_pub", "assemble_ns", "tree_ns",
+                 "encode_ns", "build_cpu_ns", "relay_cpu_ns", "bundle_pub"]
+    co = np.array([[1050, 2300, 2500, 2600, 0, 0, 0, 250, 0, 0],
+                   [2050, 3200, 3350, 3400, 0, 0, 0, 200, 0, 0]]) * us
+    sp = profiling.split_and_project(frames, pub, [profiling.Report(cam_stages, frames, c0),
+                                                   profiling.Report(cam_stages, frames, c1)],
+                                     profiling.Report(co_stages, frames, co))
+    assert sp["frames"] == 2
+    parts = sp["parts"]
+    # Fastest hops: frame 100 µs (cam 1 frame 1), tables 300, rows 2300 − 2100 = 200 and
+    # 3200 − 3000 = 200, tree 3100 − 2600 = 500 and 3900 − 3400 = 500.
+    assert (parts["wire_frame_us"], parts["wire_tables_us"], parts["wire_row_us"],
+            parts["wire_tree_us"]) == (100.0, 300.0, 200.0, 500.0)
+    # Frame 0: A = 100 + (150, 100) = (250, 200); tables at 250 + 300 = 550; rows (550 + 80,
+    # 550 + 60) → 630; tree at the last camera 630 + 200 + 250 + 500 = 1580 µs.
+    # Frame 1: A = (300, 220); tables 600; rows (690, 670); 690 + 200 + 200 + 500 = 1590 µs.
+    proj = sp["projected_end_to_end"]
+    assert proj["n"] == 2 and proj["max_us"] == 1590.0 and proj["p50_us"] == 1585.0
+    # Measured end to end: last tree_rx − pub = 3200 − 1000 = 2200 and 4000 − 2000 = 2000 µs.
+    assert sp["measured_end_to_end"]["max_us"] == 2200.0
+    # The table handler's waiting is its wall time less its CPU: cam 0 frame 0 300 − 150 µs.
+    th = sp["stages"]["table_handler"]
+    assert th["computing_p50_us"] == np.percentile([150, 100, 200, 120], 50)
+    assert th["waiting_p50_us"] == np.percentile([300 - 150, 200 - 100, 300 - 200, 200 - 120], 50)
+
+
 def test_frame_outcomes_by_hand() -> None:
     # period 100: on time iff rx <= due + 100; rx 0 means the tree never came.
     due = np.array([0, 100, 200, 300, 400])
@@ -162,8 +242,12 @@ def test_profile_summarise_by_hand() -> None:
         "stages": {"tree_build": pcts},  # "bogus" is no stage of the pipeline
         "end_to_end": pcts,
         "frames": {"total": 10, "on_time": 7, "late": 2, "dropped": 1},
+        "take": None, "budget_ms": None, "growth": None,  # a result from before takes: none
         "cpu_s": {"sim": 1.0, "camnode": 2.0, "coordinator": 0.0, "router": 0.0},  # missing roles: 0
         "cpu_run_s": {"sim": 0.5, "camnode": 0.0, "coordinator": 0.0, "router": 0.0},
+        # the run's CPU per frame over the 10 frames (cpu_run_s: sim's 0.5 s)
+        "cpu_ms_per_frame": {"sim": 50.0, "camnode": 0.0, "coordinator": 0.0, "router": 0.0},
+        "deliveries": None, "box": None,
         "floor": {"end_to_end": pcts, "frames": {"total": 10, "on_time": 10, "late": 0, "dropped": 0}},
     }
     assert real["params"] == {"cameras": 2, "frames": 10}  # the launch result is not modified
@@ -223,7 +307,18 @@ def test_profile_floor_json(tmp_path: Path) -> None:
     assert proc.returncode == 0, stderr.decode()
 
     got = json.loads(stdout)
-    assert set(got) == {"params", "stages", "end_to_end", "frames", "cpu_s", "cpu_run_s", "floor"}
+    assert set(got) == {"params", "stages", "end_to_end", "frames", "take", "budget_ms", "growth",
+                        "cpu_s", "cpu_run_s", "cpu_ms_per_frame", "deliveries", "box", "floor"}
+    # Deliveries by role: 4 camera processes; the sim sends each an input and the coordinator a
+    # frame message per frame sent (at least one), and hears one tree per frame at most.
+    dv = got["deliveries"]
+    assert dv["by_role"]["camnode"]["processes"] == 4
+    assert dv["by_role"]["sim"]["tx_per_frame"] >= 5.0
+    assert 0 < dv["by_role"]["sim"]["rx_per_frame"] <= 1.0 + 1.0 / dv["frames"] + 1e-3  # + its stop
+    # The projection is built from the take's own parts: never slower than what was measured.
+    box = got["box"]
+    assert box["frames"] > 0
+    assert box["projected_end_to_end"]["p50_us"] <= box["measured_end_to_end"]["p50_us"]
     assert list(got["stages"]) == list(profiling.STAGE_ORDER)
     assert got["params"]["cameras"] == 4 and got["params"]["frames"] == 60
     assert got["params"]["floor"] is True
@@ -317,13 +412,14 @@ def test_stage_samples_with_missing_stamps() -> None:
 def test_overload_warning_only_when_realtime_misses() -> None:
     from app.commands.launch import overload_warning
 
-    def lat(pace: str, late: int, dropped: int) -> dict:
-        return {"pace": pace, "rate_hz": 120.0, "sustained_rate_hz": 40.0,
-                "frames": {"total": 1000, "on_time": 1000 - late - dropped, "late": late,
-                           "dropped": dropped}}
+    def lat(pace: str, kept: int, skipped: int, partial: int, late: int) -> dict:
+        take = {"total": 1000, "kept": kept, "skipped": skipped, "partial": partial, "late": late,
+                "no_tree": 1000 - kept - skipped - partial - late}
+        return {"pace": pace, "rate_hz": 120.0, "budget_ms": 25.0, "take": take}
 
-    assert overload_warning(lat("realtime", 5, 5)) is None      # 1 %: within tolerance
-    assert overload_warning(lat("lockstep", 1000, 0)) is None   # late by design in lock-step
-    w = overload_warning(lat("realtime", 300, 20))
-    assert w is not None and "did not keep 120 Hz" in w and "300 of 1000" in w and "20 without" in w
+    assert overload_warning(lat("realtime", 990, 5, 5, 0)) is None   # 1 % missed: tolerated
+    assert overload_warning(lat("lockstep", 0, 0, 0, 1000)) is None  # lock-step has no rate to keep
+    w = overload_warning(lat("realtime", 600, 300, 50, 30))
+    assert w is not None and "did not keep 120 Hz within 25 ms" in w and "600 of 1000" in w
+    assert "300 skipped" in w and "20 without a tree" in w
     assert "--pace lockstep" in w and "\n" not in w

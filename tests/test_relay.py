@@ -3,7 +3,6 @@ brute-force property over random layouts and arrival orders."""
 
 from __future__ import annotations
 
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -129,8 +128,6 @@ def test_forget_before_drops_old_state() -> None:
     assert not r.pending(13)
 
 
-@pytest.mark.xfail(strict=True, reason="src bug: a host whose every source left before a frame's "
-                   "first table gets its bundle only at expire, not when the frame starts")
 def test_a_host_with_every_source_gone_is_served_without_waiting_for_expire() -> None:
     r = TableRelay({0: ([0], [1]), 1: ([1], []), 2: ([2], [0])})
     alive = {0, 2}  # host 1 left before frame 0: host 0 has nothing to wait for
@@ -138,8 +135,6 @@ def test_a_host_with_every_source_gone_is_served_without_waiting_for_expire() ->
     assert sorted(d for d, _, _ in out) == [0, 2]
 
 
-@pytest.mark.xfail(strict=True, reason="src bug: a need listed twice puts its camera twice in "
-                   "the bundle, which the bundle validator then refuses (cams not ascending)")
 def test_a_need_listed_twice_is_bundled_once() -> None:
     r = TableRelay({0: ([0], []), 1: ([1], [0, 0])})
     assert r.add(0, 0, {0: "T0"}, {0, 1}) == [(1, [0], ["T0"])]
@@ -177,9 +172,7 @@ def test_relay_matches_brute_force(case) -> None:
     srcs = {h: {owner[k] for k in want[h]} for h in dests}
     r = TableRelay(hosts)
     alive = set(hosts)
-    left_at: dict[int, int] = {}  # host → step it left
     arrived: dict[int, set[int]] = {}  # frame → hosts whose tables came
-    first: dict[int, int] = {}  # frame → step of its first table
     served: dict[int, list[int]] = {}  # frame → destinations served, in order
 
     def take(t: int, bundles, final: bool) -> None:
@@ -192,29 +185,25 @@ def test_relay_matches_brute_force(case) -> None:
             assert entries == [f"T{k}" for k in cams]
             served.setdefault(t, []).append(d)
 
-    for step, ev in enumerate(events):
+    for ev in events:
         if ev[0] == "send":
             _, t, h = ev
             if h not in alive:
                 continue
             arrived.setdefault(t, set()).add(h)
-            first.setdefault(t, step)
             take(t, r.add(t, h, {c: f"T{c}" for c in hosts[h][0]}, set(alive)), False)
         else:
             h = ev[1]
             if h not in alive:
                 continue
             alive.discard(h)
-            left_at[h] = step
             for t in list(r.frames):  # what the coordinator does when a host leaves
                 take(t, r.recheck(t, set(alive)), False)
-        # nobody who has nothing left to wait for is still waiting (once the frame has started;
-        # the known gap of the xfail test above excepted)
+        # nobody who has nothing left to wait for is still waiting, once the frame has started
         for t in arrived:
             for d in dests - set(served.get(t, [])):
-                gap = all(left_at.get(s, len(events)) < first[t] for s in srcs[d])
                 ready = all(s in arrived[t] or s not in alive for s in srcs[d])
-                assert gap or not ready, (t, d)
+                assert not ready, (t, d)
 
     for t in (0, 1, 2):
         take(t, r.expire(t), True)

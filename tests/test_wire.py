@@ -364,7 +364,7 @@ BAD = [
     ("tree", levels_with(0, 0, score=float("inf")), "range"),
     ("tree", levels_with(0, 0, score=True), "range"),
     ("tree", levels_with(0, 1, children=[2], cameras=[2]), "range"),  # 2 twice, 1 never
-    ("tree", levels_with(0, 1, children=[1.0], cameras=[1.0]), "range"),
+    ("tree", levels_with(0, 1, children=[1.0], cameras=[1.0]), "field"),  # not a camera id
     ("tree", levels_with(1, 0, cameras=[0, 1, 2]), "field"),  # not its children's cameras
     ("tree", levels_with(1, 0, children=[0, 3]), "range"),  # level 0 has groups 0..2
     # control, stats, report
@@ -429,11 +429,9 @@ def test_key_id_must_match_payload_id() -> None:
     assert err.reason == "range" and "key id" in str(err)
 
 
-@pytest.mark.xfail(strict=True, reason="src bug: array children in a tree group reach the "
-                   "'internal' safety net (ambiguous array truth value) instead of a field error")
 def test_tree_with_array_children_is_a_field_error() -> None:
     levels = [[{"children": [np.array([0, 1])], "cameras": [np.array([0, 1])], "score": 0}]]
-    assert rejects(tree_with(n_cameras=2, levels=levels), "tree", n_cameras=2).reason != "internal"
+    assert rejects(tree_with(n_cameras=2, levels=levels), "tree", n_cameras=2).reason == "field"
 
 
 # ------------------------------------------------------------------ hypothesis: tables

@@ -1,26 +1,33 @@
-"""`camnode`: one smart camera (or several, each its own node on the wire) over Zenoh (SPEC §10).
+"""`camnode`: one smart camera, or several each its own node on the wire, over Zenoh (SPEC §10).
 
 Start-up:
-  1. compute V_j (SPEC §4); answer queries for it on ``voxels/<j>``; declare ``alive/camnode/<j>``;
-  2. wait for every camera of the rig to be alive (or the start-up timeout), query all voxel sets,
+  1. compute V_j (SPEC §4); answer queries for it (``voxels/<j>``) and for what this process hosts
+     (``host/<h>``); subscribe to its inputs and the trees; declare ``alive/camnode/<j>``;
+  2. wait for every camera of the rig to be alive (or the start-up timeout), fetch every voxel set
      and derive the overlap graph (SPEC §7) exactly as the offline run does;
-  3. static cost: compute the static row and answer the coordinator's query for it;
-     dynamic cost: subscribe to the neighbours' tables;
+  3. dynamic cost: subscribe to the tables the hosted cameras need — each neighbour process's
+     ``tables/<h>`` (``--exchange mesh``) or this process's ``bundle/<h>`` from the coordinator's
+     relay (``--exchange forward``); static cost: compute the static rows and answer the
+     coordinator's query for them;
   4. declare ``ready/camnode/<j>``.
-Per frame (dynamic): predictions + own blobs → im_overlap (SPEC §6) → publish the table; gather the
-alive neighbours' tables (or the table deadline) → publish the cost row (SPEC §7); receive the tree.
-Every received payload is validated; a bad one is counted and logged, never fatal.
+
+Per frame (dynamic), a handler per message, run on Zenoh's thread:
+  input (predictions + the hosted cameras' blobs) → im_overlap per camera (SPEC §6) → one
+  ``tables`` message; the needed tables in (or the table deadline, or the relay's bundle) → cost
+  rows (SPEC §7) → one ``rows`` message; the tree in → the frame is done. Frames overlap: frame
+  t+1's input is handled while t waits for tables. An input that arrives past its table deadline
+  is skipped, not queued (counted as ``skip:expired``). Every received payload is validated; a bad
+  one is counted and logged, never fatal.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import zenoh
 
 from camnode.cost import cost_row, static_row
 from camnode.im_overlap import im_overlap, predicted_in_view
@@ -31,137 +38,118 @@ from camsel.errors import InputError
 from camsel.geometry import Rig, axis_sines_row
 from camsel.rigio import load_rig
 from camsel.runtime import (
-    Inbox,
-    Presence,
+    Node,
+    add_node_arguments,
+    check_node_arguments,
     cpu_seconds,
-    open_client,
     parse_ids,
-    publisher,
     rss_mb,
-    setup_logging,
-    stop_on_signals,
 )
-from camsel.zconf import check_endpoint
 
-# Per-frame stages a camnode stamps, in order (SPEC §11).
-CAM_STAGES = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx")
-KEEP_FRAMES = 16  # frames of state kept behind the newest (late tables for older ones are dropped)
-_SHEDDABLE = frozenset({"frame", "blobs", "table"})  # per-frame inputs that go stale
+# Per-frame stamps a camnode reports for each camera (SPEC §11), then the CPU time (ns) of its
+# handlers' thread for the frame, and the slowest neighbour table's time on the wire.
+CAM_STAGES = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx",
+              "input_cpu_ns", "row_cpu_ns", "table_wire_ns")
+KEEP_FRAMES = 16  # frames of state kept behind the newest; tables for older ones are dropped
+TABLE_WAIT_FRACTION = 0.5  # default table deadline: due + this share of the frame's budget
 
 
 @dataclass
 class Slot:
-    """What camera j has of one frame."""
+    """What this process has of one frame."""
 
-    blobs: np.ndarray | None = None
-    table: tuple[np.ndarray, np.ndarray] | None = None
+    due: int
+    budget: int
     tables: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
-    pending: set[int] = field(default_factory=set)  # alive neighbours whose table is awaited
-    deadline_ns: int | None = None
-    row_sent: bool = False
-    stamps: dict[str, int] = field(default_factory=dict)
+    waiting: set[int] = field(default_factory=set)  # needed, alive cameras whose table is not in
+    own_done: bool = False
+    rows_sent: bool = False
+    bundle_in: bool = False
+    wait_until: int = 0
+    frame_pub: int = 0
+    rec: dict[str, int] = field(default_factory=dict)
+    overlap_done: dict[int, int] = field(default_factory=dict)
 
 
-@dataclass
-class Camera:
-    """One hosted camera node: its calibration-derived state and its frames in flight."""
+class CamNode(Node):
+    """The I/O shell around the camera-side pure functions for the hosted cameras ``ids``."""
 
-    j: int
-    voxels: np.ndarray
-    token: object = None
-    neighbours: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    neighbour_set: frozenset[int] = frozenset()
-    sines_row: np.ndarray | None = None
-    static_row: np.ndarray | None = None
-    table_pub: zenoh.Publisher | None = None
-    row_pub: zenoh.Publisher | None = None
-    slots: dict[int, Slot] = field(default_factory=dict)
-    records: dict[int, dict[str, int]] = field(default_factory=dict)
-
-
-class CamNodeProcess:
-    """The I/O shell around the camera-side pure functions for the cameras ``ids``."""
+    role = "camnode"
 
     def __init__(self, rig: Rig, ids: list[int], run: str, cost: str, sigma: float,
-                 cap: int | None, table_wait_s: float, startup_timeout_s: float,
-                 expect: list[int] | None = None, max_lag_s: float | None = None,
+                 cap: int | None, exchange: str, table_wait_ms: float | None,
+                 startup_timeout_s: float, expect: list[int] | None = None,
                  floor: bool = False) -> None:
-        self.rig, self.run, self.cost, self.sigma, self.cap = rig, run, cost, sigma, cap
-        self.table_wait_ns = int(table_wait_s * 1e9)
-        # Load shedding: a frame that waited longer than this in our queue is skipped (its row
-        # would miss the coordinator's deadline anyway); None never sheds (lockstep).
-        self.max_lag_ns = None if max_lag_s is None else int(max_lag_s * 1e9)
+        super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run)
+        self.rig, self.cost, self.sigma, self.cap, self.exchange = rig, cost, sigma, cap, exchange
+        self.ids = list(ids)
+        self.host = self.ids[0]
+        self.table_wait_ns = None if table_wait_ms is None else int(table_wait_ms * 1e6)
         self.floor = floor
         self.startup_timeout_s = startup_timeout_s
-        self.cams = {j: Camera(j, voxel_set(rig, j)) for j in ids}
         self.n = rig.n_cameras
         self.expect = list(range(self.n)) if expect is None else expect
-        self.inbox = Inbox()
-        self.stop = threading.Event()
-        self.drops = wire.DropCounter(f"camnode[{ids[0]}..{ids[-1]}]")
-        self.predictions: dict[int, np.ndarray] = {}
-        self.n_markers: int | None = None  # M, known from the first frame
-        self.finished: set[int] = set()  # frames whose tree is in: late data for them is dropped
-        self.frame_pub: dict[int, int] = {}
-        self.alive_cams: set[int] = set()
-        self.cpu_ready_s = 0.0
-        self.subscribers_of: dict[int, list[int]] = {}  # neighbour k → hosted cameras needing it
+        self.voxels = {j: voxel_set(rig, j) for j in ids}
+        self.nbrs: dict[int, np.ndarray] = {}
+        self.sines: dict[int, np.ndarray] = {}
+        self.static_rows: np.ndarray | None = None
+        self.needs: frozenset[int] = frozenset()  # other processes' cameras whose tables we need
+        self.alive: set[int] = set()
+        self.slots: dict[int, Slot] = {}
         self.newest = -1
-        self.counters = {"frames": 0, "tables": 0, "rows": 0, "rows_partial": 0, "trees": 0,
-                         "shed": 0}
-        self.log = setup_logging(f"camnode[{ids[0]}..{ids[-1]}]")
+        self.n_markers: int | None = None
+        self.records: dict[int, list[int]] = {}  # frame → CAM_STAGES values (overlap_done: first cam)
+        self.overlap: dict[int, dict[int, int]] = {}  # frame → camera → overlap_done
+        self.stats = {"frames": 0, "tables": 0, "rows": 0, "rows_partial": 0, "trees": 0,
+                      "skip:expired": 0, "skip:stale": 0}
 
     # ---- start-up -------------------------------------------------------------------------
-    def _reply_voxels(self, j: int):
-        payload = wire.encode(wire.make_voxels(self.run, j, self.cams[j].voxels))
+    def _host_reply(self) -> bytes:
+        return wire.encode(wire.make_host(self.run, self.ids, sorted(self.needs)))
 
-        def reply(query: zenoh.Query) -> None:
-            query.reply(wire.voxels_key(self.run, j), payload)
-        return reply
+    def _static_reply(self) -> bytes | None:
+        if self.static_rows is None:
+            return None
+        return wire.encode(wire.make_rows(self.run, -1, self.ids, self.static_rows, "static"))
 
-    def _reply_static_row(self, j: int):
-        def reply(query: zenoh.Query) -> None:
-            cam = self.cams[j]
-            if cam.static_row is not None:
-                msg = wire.make_row(self.run, -1, j, cam.static_row, "static")
-                query.reply(wire.row_key(self.run, j), wire.encode(msg))
-        return reply
-
-    def _reply_report(self, j: int):
-        def reply(query: zenoh.Query) -> None:
-            cam = self.cams[j]
-            records = dict(cam.records)  # snapshot: the loop thread keeps writing
-            frames = np.array(sorted(records), dtype=np.int64)
-            table = np.array([[records[f].get(s, 0) for s in CAM_STAGES] for f in frames],
-                             dtype=np.int64).reshape(len(frames), len(CAM_STAGES))
-            # Counters, drops, CPU and memory are the process's: only its first camera reports
-            # them, so sums over reports count each process once.
-            if j == min(self.cams):
-                counters = dict(self.counters, hosted=len(self.cams),
-                                **{f"drop:{k}": v for k, v in self.drops.as_dict().items()})
-                cpu, rss, cpu_ready = cpu_seconds(), rss_mb(), self.cpu_ready_s
-            else:
-                counters, cpu, rss, cpu_ready = {"hosted": 0}, 0.0, 0.0, 0.0
-            msg = wire.make_report(self.run, "camnode", j, counters, cpu, rss,
-                                   CAM_STAGES, frames, table, cpu_ready_s=cpu_ready)
-            query.reply(wire.stats_key(self.run, "camnode", j), wire.encode(msg))
-        return reply
+    def report(self, j: int) -> bytes:
+        """Camera j's end-of-run report: its stamps per frame; the process's counters, CPU and
+        memory ride on the first camera's report only, so sums over reports count each process once."""
+        frames = np.array(sorted(self.records), dtype=np.int64)
+        rows = []
+        for f in frames.tolist():
+            r = list(self.records[f])
+            r[1] = self.overlap.get(f, {}).get(j, 0)
+            rows.append(r)
+        table = np.array(rows, dtype=np.int64).reshape(len(frames), len(CAM_STAGES))
+        if j == self.host:
+            counters = {**self.stats, **self.counters(), "hosted": len(self.ids)}
+            cpu, rss, cpu_ready = cpu_seconds(), rss_mb(), self.cpu_ready_s
+        else:
+            counters, cpu, rss, cpu_ready = {"hosted": 0}, 0.0, 0.0, 0.0
+        return wire.encode(wire.make_report(self.run, "camnode", j, counters, cpu, rss, CAM_STAGES,
+                                            frames, table, cpu_ready_s=cpu_ready))
 
     def _on_presence(self, key: str, alive: bool) -> None:
         try:
-            _, ident = wire.parse_role_id(key)
-            j = int(ident)
+            k = int(wire.parse_role_id(key)[1])
         except (wire.WireError, ValueError):
             return
-        (self.alive_cams.add if alive else self.alive_cams.discard)(j)
-        if not alive:
-            self.inbox.post("gone", str(j))
+        if alive:
+            self.alive.add(k)
+            return
+        self.alive.discard(k)
+        for t, slot in list(self.slots.items()):  # stop waiting for a camera that left
+            if k in slot.waiting:
+                slot.waiting.discard(k)
+                self._try_rows(t, slot)
 
-    def _gather_voxels(self, session: zenoh.Session) -> np.ndarray:
+    def _gather_voxels(self) -> np.ndarray:
         """(N, V) voxel sets of every camera that answered; a silent camera's row stays empty."""
-        n_vox = self.cams[next(iter(self.cams))].voxels.size
+        n_vox = next(iter(self.voxels.values())).size
         partition = np.zeros((self.n, n_vox), dtype=bool)
-        for reply in session.get(wire.voxels_wildcard(self.run), timeout=self.startup_timeout_s):
+        for reply in self.session.get(wire.kind_wildcard(self.run, "voxels"),
+                                      timeout=self.startup_timeout_s):
             if reply.ok is None:
                 continue
             msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "voxels", self.drops, run=self.run,
@@ -170,249 +158,259 @@ class CamNodeProcess:
                 partition[msg["cam"]] = wire.unpack_voxels(msg)
         return partition
 
-    def setup(self, session: zenoh.Session) -> list:
-        """Steps 1–4 of the module docstring; returns the Zenoh declarations to keep alive."""
-        keep = []
-        for j in self.cams:
-            keep.append(session.declare_queryable(wire.voxels_key(self.run, j), self._reply_voxels(j)))
-            keep.append(session.declare_queryable(wire.stats_key(self.run, "camnode", j),
-                                                  self._reply_report(j)))
-        keep.append(session.declare_subscriber(wire.control_key(self.run), self.inbox.handler("control")))
-        presence = Presence(session, wire.alive_wildcard(self.run, "camnode"), self._on_presence)
-        keep.append(presence)
-        for j in self.cams:
-            keep.append(session.liveliness().declare_token(wire.alive_key(self.run, "camnode", j)))
-        everyone = [wire.alive_key(self.run, "camnode", k) for k in self.expect]
+    def _hosts_of(self, cams: frozenset[int]) -> list[int]:
+        """Host ids of the processes hosting ``cams`` (from their ``host/<h>`` queryables)."""
+        hosts = set()
+        for reply in self.session.get(wire.kind_wildcard(self.run, "host"),
+                                      timeout=self.startup_timeout_s):
+            if reply.ok is None:
+                continue
+            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "host", self.drops, run=self.run,
+                                      key=str(reply.ok.key_expr), n_cameras=self.n)
+            if msg is not None and cams.intersection(msg["cams"]):
+                hosts.add(msg["cam"])
+        return sorted(hosts - {self.host})
+
+    def setup(self) -> None:
+        """Steps 1–4 of the module docstring."""
+        run = self.run
+        for j in self.ids:
+            payload = wire.encode(wire.make_voxels(run, j, self.voxels[j]))
+            self.queryable(wire.voxels_key(run, j), lambda p=payload: p)
+            self.queryable(wire.stats_key(run, "camnode", j), lambda j=j: self.report(j))
+        self.queryable(wire.host_key(run, self.host), self._host_reply)
+        self.subscribe("control", wire.control_key(run), self._on_control)
+        self.subscribe("tree", wire.tree_key(run), self._on_tree)
+        if self.cost != "static":
+            self.subscribe("input", wire.input_key(run, self.host), self._on_input)
+            self.tables_pub = self.publisher("tables", wire.tables_key(run, self.host))
+            self.rows_pub = self.publisher("rows", wire.rows_key(run, self.host))
+        presence = self.presence(wire.alive_wildcard(run, "camnode"), self._on_presence)
+        for j in self.ids:
+            self.token(wire.alive_key(run, "camnode", j))
+        everyone = [wire.alive_key(run, "camnode", k) for k in self.expect]
         missing = presence.wait_for(everyone, self.startup_timeout_s, self.stop)
         if missing:
             self.log.warning("start-up: %d camera(s) not alive after %.1f s: %s", len(missing),
                              self.startup_timeout_s, sorted(wire.parse_role_id(k)[1] for k in missing))
-        partition = self._gather_voxels(session)
+        partition = self._gather_voxels()
         adjacency = overlap_graph(overlap_counts(partition), self.cap)
         axes = self.rig.optical_axes
-        for j, cam in self.cams.items():
-            cam.neighbours = neighbours(adjacency, j)
-            cam.neighbour_set = frozenset(int(k) for k in cam.neighbours)
-            cam.sines_row = axis_sines_row(axes, j)
+        with self.lock:
+            for j in self.ids:
+                self.nbrs[j] = neighbours(adjacency, j)
+                self.sines[j] = axis_sines_row(axes, j)
+            self.needs = frozenset(int(k) for j in self.ids for k in self.nbrs[j]) - set(self.ids)
             if self.cost == "static":
-                cam.static_row = static_row(j, cam.voxels, {int(k): partition[k] for k in cam.neighbours},
-                                            cam.sines_row)
-                keep.append(session.declare_queryable(wire.row_key(self.run, j), self._reply_static_row(j)))
-            for k in cam.neighbours:
-                self.subscribers_of.setdefault(int(k), []).append(j)
-        keep.append(session.declare_subscriber(wire.tree_key(self.run), self.inbox.handler("tree")))
-        if self.cost != "static":
-            keep.append(session.declare_subscriber(wire.frame_key(self.run), self.inbox.handler("frame")))
-            for j in self.cams:
-                keep.append(session.declare_subscriber(wire.blobs_key(self.run, j),
-                                                       self.inbox.handler("blobs")))
-            # Tables of co-hosted cameras are handed over in memory (_try_table); only the other
-            # processes' tables come over Zenoh, each decoded once for all the cameras that need it.
-            for k in sorted(set(self.subscribers_of) - set(self.cams)):
-                keep.append(session.declare_subscriber(wire.table_key(self.run, k),
-                                                       self.inbox.handler("table")))
-        for j, cam in self.cams.items():
-            cam.table_pub = publisher(session, wire.table_key(self.run, j))
-            cam.row_pub = publisher(session, wire.row_key(self.run, j))
-            keep += [cam.table_pub, cam.row_pub]
+                self.static_rows = np.stack([
+                    static_row(j, self.voxels[j], {int(k): partition[k] for k in self.nbrs[j]},
+                               self.sines[j]) for j in self.ids])
+        if self.cost == "static":
+            self.queryable(wire.rows_key(run, self.host), self._static_reply)
+        elif self.exchange == "forward":
+            self.subscribe("bundle", wire.bundle_key(run, self.host), self._on_bundle)
+        else:
+            for h in self._hosts_of(self.needs):
+                self.subscribe("tables", wire.tables_key(run, h), self._on_tables)
+        self._warm_up()
         self.cpu_ready_s = cpu_seconds()  # start-up's CPU: imports, session, voxel sets
-        for j in self.cams:
-            keep.append(session.liveliness().declare_token(wire.ready_key(self.run, "camnode", j)))
-        degrees = [len(c.neighbours) for c in self.cams.values()]
-        self.log.info("ready: cameras %s, neighbours %d..%d, cost %s", list(self.cams)[:8],
-                      min(degrees), max(degrees), self.cost)
-        return keep
+        for j in self.ids:
+            self.token(wire.ready_key(run, "camnode", j))
+        degrees = [len(self.nbrs[j]) for j in self.ids]
+        self.log.info("ready: cameras %s, neighbours %d..%d, needs %d other cameras' tables, "
+                      "cost %s, exchange %s", self.ids[:8], min(degrees), max(degrees),
+                      len(self.needs), self.cost, self.exchange)
+
+    def _warm_up(self) -> None:
+        """Run the frame path once on a made-up frame, so the first real frame does not pay for
+        first calls (lazy imports, numpy's first use of each routine) inside its budget."""
+        if self.cost == "static" or self.floor:
+            return
+        j = self.ids[0]
+        centre = self.rig.T_wc[j] + 2.0 * self.rig.optical_axes[j]
+        pred = centre + np.linspace(-0.2, 0.2, 12).reshape(4, 3)
+        ids = predicted_in_view(self.rig, j, pred)
+        res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, np.full((3, 2), 512.0))
+        table = (res.ids, res.p)
+        cost_row(self.cost, j, table, {int(k): table for k in self.nbrs[j][:2]}, self.sines[j])
+        msg = wire.make_tables(self.run, 0, self.ids[:1], [table], [0], [0], 0, 1)
+        wire.validate(wire.decode(wire.encode(msg)), "tables", n_cameras=self.n)
 
     # ---- per frame ------------------------------------------------------------------------
-    def _slot(self, j: int, frame: int) -> Slot | None:
-        if frame < self.newest - KEEP_FRAMES or frame in self.finished:
-            return None
-        cam = self.cams[j]
-        slot = cam.slots.get(frame)
+    def _slot(self, t: int, due: int, budget: int) -> Slot | None:
+        """The frame's slot, made on first sight; None for a frame already done or forgotten."""
+        slot = self.slots.get(t)
         if slot is None:
-            slot = cam.slots[frame] = Slot(pending=set(cam.neighbour_set & self.alive_cams))
+            if t <= self.newest - KEEP_FRAMES or t in self.records:
+                return None
+            wait = self.table_wait_ns if self.table_wait_ns is not None \
+                else int(TABLE_WAIT_FRACTION * budget)
+            slot = self.slots[t] = Slot(due, budget, waiting=set(self.needs & self.alive),
+                                        wait_until=due + wait)
+            if t > self.newest:
+                self.newest = t
+                self._prune()
         return slot
 
-    def _try_table(self, session: zenoh.Session, j: int, frame: int) -> None:
-        slot = self.cams[j].slots.get(frame)
-        pred = self.predictions.get(frame)
-        if slot is None or slot.table is not None or slot.row_sent or slot.blobs is None \
-                or pred is None:
-            return
-        st = slot.stamps
-        if self.max_lag_ns is not None and wire.now_ns() - st.get("frame_rx", 0) > self.max_lag_ns:
-            slot.row_sent = True  # shed: skip the frame's table and row entirely
-            self.counters["shed"] += 1
-            return
-        if self.floor:
-            # Bus floor: a table of the size the real one has (about one entry per blob).
-            n = min(len(slot.blobs), len(pred))
-            table = (np.arange(n, dtype=np.int64), np.ones(n))
-            n_certain = n_probable = 0
-        else:
-            ids = predicted_in_view(self.rig, j, pred)
-            result = im_overlap(self.rig, j, ids, pred[ids], self.sigma, slot.blobs)
-            table = (result.ids, result.p)
-            n_certain, n_probable = result.certainly_occluded.size, result.probably_occluded.size
-        st["overlap_done"] = wire.now_ns()
-        msg = wire.make_table(self.run, frame, j, table[0], table[1], n_certain, n_probable,
-                              stamps={"frame_pub": self.frame_pub.get(frame, 0), **st})
-        st["table_pub"] = wire.stamp(msg, "table_pub")
-        self.cams[j].table_pub.put(wire.encode(msg))
-        slot.table = table
-        slot.deadline_ns = st["frame_rx"] + self.table_wait_ns
-        self.counters["tables"] += 1
-        self._try_row(session, j, frame, slot)
-        self._deliver_table(session, j, frame, table)
+    def _prune(self) -> None:
+        old = self.newest - KEEP_FRAMES
+        for t in [t for t in self.slots if t < old]:
+            slot = self.slots.pop(t)
+            if slot.own_done:
+                self._record(t, slot)
 
-    def _try_row(self, session: zenoh.Session, j: int, frame: int, slot: Slot,
-                 expired: bool = False) -> None:
-        if slot.row_sent or slot.table is None:
-            return
-        cam = self.cams[j]
-        partial = bool(slot.pending)
-        if partial and not expired:
-            return
-        slot.row_sent = True  # first: a row that fails to compute is not retried forever
-        st = slot.stamps
-        st["tables_in"] = wire.now_ns()
-        row = np.zeros(self.n) if self.floor else \
-            cost_row(self.cost, j, slot.table, slot.tables, cam.sines_row)
-        msg = wire.make_row(self.run, frame, j, row, self.cost,
-                            stamps={"frame_pub": self.frame_pub.get(frame, 0), **st})
-        st["row_pub"] = wire.stamp(msg, "row_pub")
-        cam.row_pub.put(wire.encode(msg))
-        self.counters["rows"] += 1
-        if partial:
-            self.counters["rows_partial"] += 1
-        cam.records[frame] = st
-
-    def _on_frame(self, session: zenoh.Session, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "frame", self.drops, run=self.run)
+    def _on_input(self, key: str, payload: bytes, rx: int) -> None:
+        cpu0 = time.thread_time_ns()
+        msg = wire.decode_or_drop(payload, "input", self.drops, key=key, run=self.run,
+                                  n_cameras=self.n)
         if msg is None:
             return
-        t = msg["frame"]
-        if t <= self.newest - KEEP_FRAMES or t in self.predictions:
-            self.drops.drop("frame/stale", f"frame {t}")
+        t, due, budget = msg["frame"], msg["due_ns"], msg["budget_ns"]
+        if msg["cams"] != self.ids:
+            self.drops.drop("input/cams", f"frame {t} carries cameras {msg['cams'][:8]}")
             return
-        self.predictions[t] = msg["predictions"]
-        self.n_markers = msg["n_markers"]  # tables are checked against it from now on
-        self.frame_pub[t] = msg["stamps"].get("frame_pub", 0)
-        self.newest = max(self.newest, t)
-        self.counters["frames"] += 1
-        for j in self.cams:
-            slot = self._slot(j, t)
-            slot.stamps["frame_rx"] = rx
-            self._try_table(session, j, t)
-        self._prune()
+        slot = self._slot(t, due, budget)
+        if slot is None or slot.own_done:
+            self.stats["skip:stale"] += 1
+            return
+        self.stats["frames"] += 1
+        if rx > slot.wait_until:
+            # Too late to make the frame's budget: skip it rather than queue behind it.
+            self.stats["skip:expired"] += 1
+            slot.own_done = slot.rows_sent = True
+            return
+        pred, offsets, xy = msg["predictions"], msg["offsets"], msg["centroids"]
+        self.n_markers = pred.shape[0]
+        slot.frame_pub = msg["stamps"].get("frame_pub", 0)
+        slot.rec["frame_rx"] = rx
+        tables, n_certain, n_probable = [], [], []
+        for i, j in enumerate(self.ids):
+            blobs = xy[offsets[i]:offsets[i + 1]]
+            if self.floor:  # bus floor: a table of the size the real one has, no compute
+                n = min(len(blobs), len(pred))
+                table = (np.arange(n, dtype=np.int64), np.ones(n))
+                nc = npb = 0
+            else:
+                ids = predicted_in_view(self.rig, j, pred)
+                res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, blobs)
+                table, nc, npb = (res.ids, res.p), res.certainly_occluded.size, res.probably_occluded.size
+            slot.tables[j] = table
+            slot.overlap_done[j] = wire.now_ns()
+            tables.append(table)
+            n_certain.append(nc)
+            n_probable.append(npb)
+        out = wire.make_tables(self.run, t, self.ids, tables, n_certain, n_probable, due, budget,
+                               stamps={"frame_pub": slot.frame_pub})
+        slot.rec["table_pub"] = wire.stamp(out, "table_pub")
+        self.tables_pub.put(wire.encode(out))
+        self.stats["tables"] += len(self.ids)
+        slot.own_done = True
+        slot.rec["input_cpu_ns"] = time.thread_time_ns() - cpu0
+        if not self._try_rows(t, slot):
+            self.wake_at(slot.wait_until)
 
-    def _on_blobs(self, session: zenoh.Session, key: str, payload: bytes) -> None:
-        msg = wire.decode_or_drop(payload, "blobs", self.drops, run=self.run, key=key, n_cameras=self.n)
-        if msg is None:
-            return
-        j, t = msg["cam"], msg["frame"]
-        slot = self._slot(j, t) if j in self.cams else None
-        if slot is None or slot.blobs is not None:
-            self.drops.drop("blobs/stale", f"camera {j} frame {t}")
-            return
-        slot.blobs = msg["centroids"]
-        self._try_table(session, j, t)
+    def _take_tables(self, slot: Slot, msg: dict, rx: int) -> None:
+        for k, table in wire.split_tables(msg).items():
+            if k in self.needs:
+                slot.tables[k] = table
+                slot.waiting.discard(k)
+        pubs = msg.get("table_pub") or [msg["stamps"].get("table_pub", rx)]
+        slot.rec["table_wire_ns"] = max(slot.rec.get("table_wire_ns", 0), rx - min(pubs))
 
-    def _on_table(self, session: zenoh.Session, key: str, payload: bytes) -> None:
-        msg = wire.decode_or_drop(payload, "table", self.drops, run=self.run, key=key,
+    def _on_tables(self, key: str, payload: bytes, rx: int) -> None:
+        msg = wire.decode_or_drop(payload, "tables", self.drops, key=key, run=self.run,
                                   n_cameras=self.n, n_markers=self.n_markers)
         if msg is None:
             return
-        self._deliver_table(session, msg["cam"], msg["frame"], (msg["ids"], msg["p"]))
+        t = msg["frame"]
+        slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
+        if slot is None or slot.rows_sent:
+            self.drops.drop("tables/late", f"tables of host {msg['cam']} frame {t}")
+            return
+        self._take_tables(slot, msg, rx)
+        self._try_rows(t, slot)
 
-    def _deliver_table(self, session: zenoh.Session, k: int, t: int,
-                       table: tuple[np.ndarray, np.ndarray]) -> None:
-        """Give camera k's table of frame t to every hosted camera that has k as a neighbour."""
-        for j in self.subscribers_of.get(k, ()):
-            slot = self._slot(j, t)
-            if slot is None or slot.row_sent:
-                self.drops.drop("table/late", f"table of camera {k} frame {t} for camera {j}")
-                continue
-            slot.tables[k] = table
-            slot.pending.discard(k)
-            if not slot.pending:
-                self._try_row(session, j, t, slot)
+    def _on_bundle(self, key: str, payload: bytes, rx: int) -> None:
+        msg = wire.decode_or_drop(payload, "bundle", self.drops, key=key, run=self.run,
+                                  n_cameras=self.n, n_markers=self.n_markers)
+        if msg is None:
+            return
+        t = msg["frame"]
+        slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
+        if slot is None or slot.rows_sent:
+            self.drops.drop("bundle/late", f"frame {t}")
+            return
+        self._take_tables(slot, msg, rx)
+        slot.bundle_in = True  # the relay's one word on this frame: what it lacks is not coming
+        self._try_rows(t, slot)
 
-    def _on_tree(self, payload: bytes, rx: int) -> None:
+    def _try_rows(self, t: int, slot: Slot, expired: bool = False) -> bool:
+        """Send the hosted cameras' rows if their tables are in (or the wait is over)."""
+        if slot.rows_sent or not slot.own_done:
+            return slot.rows_sent
+        partial = bool(slot.waiting)
+        if partial and not (expired or slot.bundle_in):
+            return False
+        cpu0 = time.thread_time_ns()
+        slot.rows_sent = True  # first: rows that fail to compute are not retried forever
+        slot.rec["tables_in"] = wire.now_ns()
+        rows = np.zeros((len(self.ids), self.n))
+        if not self.floor:
+            for i, j in enumerate(self.ids):
+                nb = {int(k): slot.tables[int(k)] for k in self.nbrs[j] if int(k) in slot.tables}
+                rows[i] = cost_row(self.cost, j, slot.tables[j], nb, self.sines[j])
+        msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, slot.due, slot.budget,
+                             stamps={"frame_pub": slot.frame_pub})
+        slot.rec["row_pub"] = wire.stamp(msg, "row_pub")
+        self.rows_pub.put(wire.encode(msg))
+        self.stats["rows"] += len(self.ids)
+        if partial:
+            self.stats["rows_partial"] += len(self.ids)
+        slot.rec["row_cpu_ns"] = time.thread_time_ns() - cpu0
+        return True
+
+    def _record(self, t: int, slot: Slot, tree_rx: int = 0) -> None:
+        rec = slot.rec
+        self.records[t] = [rec.get("frame_rx", 0), 0, rec.get("table_pub", 0),
+                           rec.get("tables_in", 0), rec.get("row_pub", 0), tree_rx,
+                           rec.get("input_cpu_ns", 0), rec.get("row_cpu_ns", 0),
+                           rec.get("table_wire_ns", 0)]
+        self.overlap[t] = slot.overlap_done
+
+    def _on_tree(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "tree", self.drops, run=self.run, n_cameras=self.n)
         if msg is None:
             return
         t = msg["frame"]
-        self.counters["trees"] += 1
-        self.finished.add(t)
-        for cam in self.cams.values():
-            rec = cam.records.setdefault(t, {})
-            rec.setdefault("tree_rx", rx)
-            cam.slots.pop(t, None)
+        self.stats["trees"] += 1
+        slot = self.slots.pop(t, None)
+        if slot is not None:
+            self._record(t, slot, rx)
+        elif self.cost == "static":
+            self.records.setdefault(t, [0, 0, 0, 0, 0, rx, 0, 0, 0])
 
-    def _prune(self) -> None:
-        old = self.newest - KEEP_FRAMES
-        for t in [t for t in self.predictions if t < old]:
-            del self.predictions[t]
-            self.frame_pub.pop(t, None)
-        self.finished = {t for t in self.finished if t >= old}
-        for cam in self.cams.values():
-            for t in [t for t in cam.slots if t < old]:
-                del cam.slots[t]
+    def _on_control(self, key: str, payload: bytes, rx: int) -> None:
+        msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
+        if msg is not None and msg["cmd"] == "stop":
+            self.request_stop()
 
-    def _expire(self, session: zenoh.Session, now: int) -> float | None:
-        """Send rows whose table deadline passed; return seconds to the next deadline."""
+    def on_deadline(self, now: int) -> int | None:
+        """Send the rows of every frame whose table deadline passed; return the next deadline."""
         nxt = None
-        for j, cam in self.cams.items():
-            for t, slot in list(cam.slots.items()):
-                if slot.row_sent or slot.deadline_ns is None:
-                    continue
-                if slot.deadline_ns <= now:
-                    self._try_row(session, j, t, slot, expired=True)
-                else:
-                    nxt = slot.deadline_ns if nxt is None else min(nxt, slot.deadline_ns)
-        return None if nxt is None else max(0.0, (nxt - now) / 1e9)
+        for t, slot in list(self.slots.items()):
+            if slot.rows_sent or not slot.own_done:
+                continue
+            if slot.wait_until <= now:
+                self._try_rows(t, slot, expired=True)
+            elif nxt is None or slot.wait_until < nxt:
+                nxt = slot.wait_until
+        return nxt
 
-    def _handle(self, session: zenoh.Session, ev: tuple) -> bool:
-        """Dispatch one event; True when the run is over."""
-        tag, key, payload, rx = ev
-        if self.max_lag_ns is not None and tag in _SHEDDABLE \
-                and wire.now_ns() - rx > self.max_lag_ns:
-            # Overload: this event waited past the frame's deadline in our queue; its work would
-            # be late anyway, so it is dropped (counted) without even decoding it.
-            self.drops.drop(f"{tag}/overload", f"waited {(wire.now_ns() - rx) / 1e6:.1f} ms")
-            return False
-        if tag == "frame":
-            self._on_frame(session, payload, rx)
-        elif tag == "blobs":
-            self._on_blobs(session, key, payload)
-        elif tag == "table":
-            self._on_table(session, key, payload)
-        elif tag == "tree":
-            self._on_tree(payload, rx)
-        elif tag == "control":
-            msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
-            return msg is not None and msg["cmd"] == "stop"
-        elif tag == "gone":  # a neighbour left: stop waiting for its tables
-            k = int(key)
-            for j, cam in self.cams.items():
-                for t, slot in list(cam.slots.items()):
-                    if k in slot.pending:
-                        slot.pending.discard(k)
-                        self._try_row(session, j, t, slot)
-        return False
-
-    def loop(self, session: zenoh.Session) -> None:
-        timeout: float | None = 0.5
-        while not self.stop.is_set():
-            ev = self.inbox.get(timeout if timeout is not None else 0.5)
-            try:
-                if ev is not None and self._handle(session, ev):
-                    break
-                timeout = self._expire(session, wire.now_ns())
-            except Exception as exc:  # noqa: BLE001 — one bad event must not take the camera down
-                self.drops.drop("internal", f"{type(exc).__name__}: {exc}")
-                timeout = 0.0
+    def final_reports(self) -> None:
+        """Put every hosted camera's report on its stats key: it outlives the queryables."""
+        with self.lock:
+            for j in self.ids:
+                self.put("stats", wire.stats_key(self.run, "camnode", j), self.report(j))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -422,62 +420,52 @@ def build_parser() -> argparse.ArgumentParser:
     who.add_argument("--id", type=int, help="camera id J of this node")
     who.add_argument("--ids", help="host several camera nodes in this process, e.g. 0-24 or 0-9,20")
     p.add_argument("--rig", required=True, help="rig file (SPEC §3 JSON)")
-    p.add_argument("--connect", required=True, action="append",
-                   help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--run", default="run0", help="run id: the key prefix camsel/<run>/ (default run0)")
+    add_node_arguments(p)
     p.add_argument("--cost", choices=COSTS, default="quantity", help="cost function (SPEC §7)")
+    p.add_argument("--exchange", choices=wire.EXCHANGES, default="forward",
+                   help="how neighbour tables arrive: mesh (each neighbour process's tables "
+                        "directly) or forward (one bundle per frame from the coordinator's relay)")
     p.add_argument("--sigma", type=float, default=0.05, help="prediction error σ in m (SPEC §6)")
     p.add_argument("--cap", type=int, default=None,
                    help="keep only each camera's K strongest static overlaps as neighbours")
-    p.add_argument("--table-wait-ms", type=float, default=2.5,
-                   help="how long after its frame a camera waits for neighbour tables (default 2.5)")
-    p.add_argument("--startup-timeout", type=float, default=60.0,
-                   help="seconds to wait for every camera of the rig at start-up (default 60)")
+    p.add_argument("--table-wait-ms", type=float, default=None,
+                   help="how long after a frame's due time to wait for neighbour tables before "
+                        f"sending partial rows (default {TABLE_WAIT_FRACTION:g} × the frame's budget)")
     p.add_argument("--expect", default=None,
                    help="camera ids to wait for at start-up (default: every camera of the rig)")
-    p.add_argument("--max-lag-ms", type=float, default=None,
-                   help="skip a frame that waited longer than this before its turn (load "
-                        "shedding under overload; default: never skip)")
     p.add_argument("--floor", action="store_true",
                    help="bus floor: forward same-size payloads at once, no compute (bench)")
-    p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
-                   help="stamp clock: monotonic on one host, wall across hosts")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        endpoints = check_node_arguments(args)
         rig = load_rig(args.rig)
         ids = [args.id] if args.id is not None else parse_ids(args.ids, rig.n_cameras)
         if ids[0] < 0 or ids[-1] >= rig.n_cameras:
             raise InputError(f"camera id {ids[-1]} is not in the rig (ids 0..{rig.n_cameras - 1})")
-        endpoints = [check_endpoint(e) for e in args.connect]
-        wire.check_run(args.run)
-        wire.set_clock(args.clock)
-        if not args.sigma > 0:
-            raise InputError(f"--sigma must be > 0, got {args.sigma}")
+        if not args.sigma > 0 or not np.isfinite(args.sigma):
+            raise InputError(f"--sigma must be a finite number > 0, got {args.sigma}")
         if args.cap is not None and args.cap < 1:
             raise InputError(f"--cap must be >= 1, got {args.cap}")
+        if args.table_wait_ms is not None and not (0 <= args.table_wait_ms < 1e9):
+            raise InputError(f"--table-wait-ms must be a number of ms >= 0, got {args.table_wait_ms}")
         expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
+        node = CamNode(rig, ids, args.run, args.cost, args.sigma, args.cap, args.exchange,
+                       args.table_wait_ms, args.startup_timeout, expect, args.floor)
+        node.start(endpoints)
     except InputError as exc:
         print(f"camnode: error: {exc}", file=sys.stderr)
         return 2
-    node = CamNodeProcess(rig, ids, args.run, args.cost, args.sigma, args.cap,
-                          args.table_wait_ms / 1e3, args.startup_timeout, expect,
-                          None if args.max_lag_ms is None else args.max_lag_ms / 1e3, args.floor)
-    stop_on_signals(node.stop, node.inbox)
     try:
-        session = open_client(endpoints)
-    except InputError as exc:
-        print(f"camnode: error: {exc}", file=sys.stderr)
-        return 2
-    with session:
-        keep = node.setup(session)
-        node.loop(session)
-        for decl in keep:
-            decl.undeclare()
-    node.log.info("stopped: %s drops %s", node.counters, node.drops.as_dict())
+        node.setup()
+        node.run_until_stopped()
+        node.final_reports()
+    finally:
+        node.close()
+    node.log.info("stopped: %s drops %s", node.stats, node.drops.as_dict())
     return 0
 
 

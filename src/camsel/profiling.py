@@ -145,3 +145,188 @@ def format_latency(summary: Mapping[str, Any], frames: Mapping[str, int] | None 
         lines.append(f"frames: {frames['total']} total, {frames['on_time']} on time, "
                      f"{frames['late']} late, {frames['dropped']} dropped")
     return "\n".join(lines)
+
+
+def take_outcomes(pub_ns: np.ndarray, due_ns: np.ndarray, tree_rx_ns: np.ndarray,
+                  partial: np.ndarray, budget_ns: int) -> dict[str, int]:
+    """What became of each frame of a take, against its latency budget (mutually exclusive).
+
+    pub_ns (F,) when the sim sent the frame (0: skipped, never sent); due_ns (F,) when it was due;
+    tree_rx_ns (F,) when its tree reached the sim (0: never); partial (F,) the tree listed missing
+    cameras. ``kept``: a whole tree by due + budget; ``partial``: a tree by then with cameras
+    missing; ``late``: a tree after it; ``no_tree``: sent, no tree came; ``skipped``: never sent.
+    """
+    pub = np.asarray(pub_ns, dtype=np.int64)
+    rx = np.asarray(tree_rx_ns, dtype=np.int64)
+    sent, got = pub > 0, rx > 0
+    within = got & (rx <= np.asarray(due_ns, dtype=np.int64) + int(budget_ns))
+    part = np.asarray(partial, dtype=bool)
+    return {"total": int(pub.size), "kept": int((within & ~part).sum()),
+            "partial": int((within & part).sum()), "late": int((got & ~within).sum()),
+            "no_tree": int((sent & ~got).sum()), "skipped": int((~sent).sum())}
+
+
+def growth(frames: np.ndarray, pub_ns: np.ndarray, tree_rx_ns: np.ndarray,
+           share: float = 0.1) -> dict[str, Any]:
+    """Does latency grow over the take? p50/p99 (µs) of the sim's round trip (frame sent → tree
+    in) over the first and the last ``share`` of the frames that got a tree, and last/first p99."""
+    pub = np.asarray(pub_ns, dtype=np.int64)
+    rx = np.asarray(tree_rx_ns, dtype=np.int64)
+    ok = (pub > 0) & (rx > 0)
+    rt = (rx - pub)[ok]
+    if rt.size == 0:
+        return {"window": 0, "first": percentiles_us(rt), "last": percentiles_us(rt),
+                "p99_ratio": None}
+    w = max(1, int(round(share * rt.size)))
+    first, last = percentiles_us(rt[:w]), percentiles_us(rt[-w:])
+    ratio = last["p99_us"] / first["p99_us"] if first["p99_us"] else None
+    return {"window": w, "first": first, "last": last,
+            "p99_ratio": None if ratio is None else round(ratio, 3)}
+
+
+def deliveries(counters: Mapping[str, Mapping[str, int]], frames: int) -> dict[str, Any]:
+    """Messages (and bytes) received and sent, by role, in total and per frame sent.
+
+    counters: process name ``role/id`` → its counters, of which ``rx:<kind>``, ``tx:<kind>``
+    (messages) and ``rxb:<kind>``, ``txb:<kind>`` (bytes) are read; ``frames`` the frames sent.
+    Returns {"frames", "by_role": {role: {"processes", "rx", "tx", "rx_bytes", "tx_bytes",
+    "rx_per_frame", "tx_per_frame", "by_kind": {"rx:<kind>": n, ...}}}, "total": {...}}.
+    """
+    by_role: dict[str, dict[str, Any]] = {}
+    for name, c in counters.items():
+        role = name.split("/")[0]
+        r = by_role.setdefault(role, {"processes": 0, "rx": 0, "tx": 0, "rx_bytes": 0,
+                                      "tx_bytes": 0, "by_kind": {}})
+        msgs = {k: v for k, v in c.items() if k.startswith(("rx:", "tx:"))}
+        if not msgs and not any(k.startswith(("rxb:", "txb:")) for k in c):
+            continue  # a report with no counters of its own (a co-hosted camera)
+        r["processes"] += 1
+        for k, v in c.items():
+            d, _, kind = k.partition(":")
+            if d in ("rx", "tx"):
+                r[d] += v
+                r["by_kind"][k] = r["by_kind"].get(k, 0) + v
+            elif d in ("rxb", "txb"):
+                r[f"{d[:2]}_bytes"] += v
+    n = max(1, int(frames))
+    total = {"rx": 0, "tx": 0, "rx_bytes": 0, "tx_bytes": 0}
+    for r in by_role.values():
+        r["rx_per_frame"] = round(r["rx"] / n, 3)
+        r["tx_per_frame"] = round(r["tx"] / n, 3)
+        for k in total:
+            total[k] += r[k]
+    total.update(rx_per_frame=round(total["rx"] / n, 3), tx_per_frame=round(total["tx"] / n, 3),
+                 bytes_per_frame=round((total["rx_bytes"] + total["tx_bytes"]) / n, 1))
+    return {"frames": int(frames), "by_role": by_role, "total": total}
+
+
+def format_take(take: Mapping[str, Any], budget_ms: float) -> str:
+    """One line: what became of the take's frames against the budget (:func:`take_outcomes`)."""
+    line = (f"take: {take['total']} frames, {take['kept']} kept (whole tree within {budget_ms:g} ms), "
+            f"{take['partial']} partial, {take['late']} late, {take['no_tree']} without a tree, "
+            f"{take['skipped']} skipped")
+    reasons = {k: v for k, v in take.get("skipped_by_reason", {}).items() if v}
+    return line + (f" {reasons}" if reasons else "")
+
+
+def _pct(x: np.ndarray, q: float) -> float | None:
+    return None if x.size == 0 else round(float(np.percentile(x, q)) / 1e3, 1)
+
+
+def split_and_project(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[Report],
+                      coordinator: Report | None) -> dict[str, Any]:
+    """What the box adds: each stage split into wire / waiting / computing, and the end-to-end
+    latency projected with one CPU per camnode process (docs/latency.md has the method).
+
+    Per hop, *wire* is the fastest that hop was anywhere in the take (the message found its
+    receiver idle: transport, router and wake-up, no queue). Per handler, *computing* is the CPU
+    time of the handler's thread (``input_cpu_ns``, ``row_cpu_ns``, ``build_cpu_ns``); the rest of
+    a stage's measured time is *waiting*: for a CPU, or for the slowest neighbour. The projection
+    replays every frame's critical path from its own computing times and the wire times:
+    A_j = w_in + cpu_in(j); tables at j = max_k A_k + w_tab; row of j = max(A_j, tables) +
+    cpu_row(j); tree at the last camera = max_j row_j + w_row + cpu_tree + w_tree. (Every camera
+    is taken to wait for the slowest table, as in a dense rig; with K cameras per process a
+    process's CPU covers all K.) Frames every camnode reported whole are used.
+    """
+    frames = np.asarray(frames, dtype=np.int64)
+    F = frames.size
+    need = ("frame_rx", "table_pub", "tables_in", "row_pub", "tree_rx", "input_cpu_ns",
+            "row_cpu_ns", "table_wire_ns")
+    if not cams or coordinator is None or F == 0:
+        return {"stages": {}, "projected_end_to_end": percentiles_us(np.zeros(0)), "parts": {}}
+    col = {s: np.stack([c.column(s, frames) for c in cams]) for s in need}
+    co = {s: coordinator.column(s, frames) for s in ("rows_in", "tree_pub", "build_cpu_ns")}
+    pub = np.asarray(frame_pub, dtype=np.int64)
+    whole = (pub > 0) & (co["tree_pub"] > 0) & (col["tree_rx"] > 0).all(0) \
+        & (col["row_pub"] > 0).all(0) & (col["frame_rx"] > 0).all(0)
+    if not whole.any():
+        return {"stages": {}, "projected_end_to_end": percentiles_us(np.zeros(0)), "parts": {}}
+    c = {s: v[:, whole] for s, v in col.items()}
+    o = {s: v[whole] for s, v in co.items()}
+    p = pub[whole]
+    frame_tr = c["frame_rx"] - p
+    handler_in = c["table_pub"] - c["frame_rx"]
+    exchange = c["tables_in"] - c["table_pub"]
+    handler_row = c["row_pub"] - c["tables_in"]
+    gather = o["rows_in"] - c["row_pub"].max(0)
+    build = o["tree_pub"] - o["rows_in"]
+    tree_tr = c["tree_rx"] - o["tree_pub"]
+    # One-hop wire times: the fastest each hop ever was in this take.
+    w_in = int(frame_tr.min())
+    tw = c["table_wire_ns"][c["table_wire_ns"] > 0]
+    w_tab = int(tw.min()) if tw.size else 0
+    w_row = int(max(0, gather.min()))
+    w_tree = int(tree_tr.min())
+    a = w_in + c["input_cpu_ns"]
+    tables = a.max(0) + w_tab
+    rows = np.maximum(a, tables[None, :]) + c["row_cpu_ns"]
+    projected = rows.max(0) + w_row + o["build_cpu_ns"] + w_tree
+
+    def split(measured: np.ndarray, wire_ns: int = 0, cpu: np.ndarray | None = None) -> dict:
+        cpu = np.zeros_like(measured) if cpu is None else np.minimum(cpu, measured)
+        waiting = np.maximum(0, measured - cpu - wire_ns)
+        return {"measured_p50_us": _pct(measured, 50), "wire_us": round(wire_ns / 1e3, 1),
+                "computing_p50_us": _pct(cpu, 50), "waiting_p50_us": _pct(waiting, 50),
+                "measured_p99_us": _pct(measured, 99)}
+
+    stages = {
+        "frame_transport": split(frame_tr, w_in),
+        "table_handler": split(handler_in, 0, c["input_cpu_ns"]),
+        "table_exchange": split(exchange, w_tab),
+        "row_handler": split(handler_row, 0, c["row_cpu_ns"]),
+        "row_gather": split(gather, w_row),
+        "tree_handler": split(build, 0, o["build_cpu_ns"]),
+        "tree_transport": split(tree_tr, w_tree),
+    }
+    measured = c["tree_rx"].max(0) - p
+    return {
+        "frames": int(whole.sum()),
+        "stages": stages,
+        "measured_end_to_end": percentiles_us(measured),
+        "projected_end_to_end": percentiles_us(projected),
+        "parts": {"wire_frame_us": round(w_in / 1e3, 1), "wire_tables_us": round(w_tab / 1e3, 1),
+                  "wire_row_us": round(w_row / 1e3, 1), "wire_tree_us": round(w_tree / 1e3, 1),
+                  "cpu_table_p50_us": _pct(c["input_cpu_ns"], 50),
+                  "cpu_row_p50_us": _pct(c["row_cpu_ns"], 50),
+                  "cpu_tree_p50_us": _pct(o["build_cpu_ns"], 50)},
+    }
+
+
+def format_split(sp: Mapping[str, Any]) -> str:
+    """The :func:`split_and_project` table, µs."""
+    if not sp.get("stages"):
+        return "what the box adds: no frame with every stamp"
+    lines = ["what the box adds (p50 µs; wire = the fastest that hop was in the take):",
+             f"{'stage':<16} {'measured':>9} {'wire':>8} {'computing':>10} {'waiting':>9}"]
+    for name, s in sp["stages"].items():
+        lines.append(f"{name:<16} {_fmt(s['measured_p50_us']):>9} {_fmt(s['wire_us']):>8} "
+                     f"{_fmt(s['computing_p50_us']):>10} {_fmt(s['waiting_p50_us']):>9}")
+    m, pr = sp["measured_end_to_end"], sp["projected_end_to_end"]
+    lines.append(f"end to end: measured here p50 {_fmt(m['p50_us'])} p99 {_fmt(m['p99_us'])}; "
+                 f"projected with one CPU per camera p50 {_fmt(pr['p50_us'])} "
+                 f"p99 {_fmt(pr['p99_us'])} ({sp['frames']} frames)")
+    return "\n".join(lines)
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f}"

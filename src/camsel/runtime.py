@@ -1,16 +1,19 @@
-"""The thin I/O shell every process shares: an event inbox, presence via liveliness, stop signals.
+"""The node runtime every camsel process shares: a Zenoh session, counted publishers and
+subscribers, presence via liveliness, deadlines, stop.
 
-A node is a loop over incoming events (the dora-rs shape): Zenoh callbacks only stamp the arrival
-time and enqueue ``(tag, key, payload, rx_ns)``; the node's own thread takes events off the
-:class:`Inbox` and does the work. That keeps Zenoh's threads free and keeps asyncio off the
-per-frame path (issue 3: bridging into asyncio cost ~1.5 ms a hop).
+A node is a state machine driven by events (the dora-rs shape), but with no queue in between:
+each Zenoh callback runs the node's handler directly on Zenoh's thread, under the node's lock, so
+a message costs one wake of the receiving process and no hop to another thread. The main thread
+only keeps time: it sleeps until the earliest deadline a handler asked for (:meth:`Node.wake_at`)
+and then calls :meth:`Node.on_deadline`. Every message in and out is counted by kind (count and
+bytes), and every handler's exception is a counted drop, never a dead node.
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
-import queue
 import resource
 import signal
 import sys
@@ -23,46 +26,203 @@ import zenoh
 
 from camsel import wire
 from camsel.errors import InputError
-from camsel.zconf import CONNECT_TIMEOUT_MS, client_config
+from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
 
 log = logging.getLogger("camsel.runtime")
 
-Event = tuple[str, str, bytes, int]  # (tag, key expression, payload bytes, receive stamp ns)
+Handler = Callable[[str, bytes, int], None]  # (key expression, payload, receive stamp ns)
+_ENCODING = zenoh.Encoding(wire.ENCODING)
 
 
-class Inbox:
-    """A multi-producer queue of events fed by Zenoh callbacks."""
+def add_node_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every node takes: router endpoint(s), run id, stamp clock, start-up wait."""
+    p.add_argument("--connect", required=True, action="append",
+                   help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--run", default="run0", help="run id: the key prefix camsel/<run>/ (default run0)")
+    p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
+                   help="stamp clock: monotonic on one host, wall across hosts")
+    p.add_argument("--startup-timeout", type=float, default=60.0,
+                   help="seconds to wait for the other nodes at start-up (default 60)")
 
-    def __init__(self) -> None:
-        self._q: queue.SimpleQueue[Event] = queue.SimpleQueue()
 
-    def handler(self, tag: str) -> zenoh.handlers.Callback:
-        """A subscriber callback that enqueues ``(tag, key, payload, rx_ns)``.
+def check_node_arguments(args: argparse.Namespace) -> list[str]:
+    """Validate the :func:`add_node_arguments` options (InputError); set the clock; return the
+    endpoints."""
+    endpoints = [check_endpoint(e) for e in args.connect]
+    wire.check_run(args.run)
+    wire.set_clock(args.clock)
+    if not (args.startup_timeout > 0 and args.startup_timeout < 1e6):
+        raise InputError(f"--startup-timeout must be a number of seconds > 0, got {args.startup_timeout}")
+    return endpoints
 
-        It runs directly on Zenoh's network thread (``indirect=False``): zenoh-python's default
-        hands every sample to a Python thread of its own first, a hop that cost milliseconds a
-        frame with 20 camera nodes on 2 cores. The callback only stamps and enqueues, so holding
-        the network thread for it is cheap.
-        """
-        put = self._q.put
-        now = wire.now_ns
 
+class Publisher:
+    """A declared Zenoh publisher that counts what it sends (``tx:<kind>``, ``txb:<kind>``)."""
+
+    def __init__(self, node: Node, kind: str, key: str) -> None:
+        self.kind, self.key = kind, key
+        self._node = node
+        # Congestion control BLOCK: Zenoh's default (DROP) silently discards messages when a
+        # transmit queue is full (it lost tables under fan-out at N = 50); blocking pushes back.
+        # Batching stays on (express=False): express cost a third of the lock-step rate here.
+        self._pub = node.session.declare_publisher(
+            key, encoding=_ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(payload)
+        self._node.count("tx", self.kind, len(payload))
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Node:
+    """One camsel process on the bus; roles subclass it and implement their handlers.
+
+    ``with Node.open(...)``-style use: :meth:`start` opens the client session, the role declares
+    what it needs (:meth:`subscribe`, :meth:`publisher`, :meth:`queryable`, :meth:`token`),
+    :meth:`run_until_stopped` keeps time until :meth:`request_stop`, :meth:`close` undeclares everything and
+    closes the session.
+    """
+
+    role = "node"
+
+    def __init__(self, name: str, run: str) -> None:
+        self.name, self.run = name, run
+        self.lock = threading.RLock()
+        self._cond = threading.Condition(self.lock)
+        self.stop = threading.Event()
+        self.drops = wire.DropCounter(name)
+        self.counts: dict[str, int] = {}
+        self.session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+        self._wake_ns: int | None = None
+        self.cpu_ready_s = 0.0
+        self.log = setup_logging(name)
+
+    # ---- session and declarations --------------------------------------------------------
+    def start(self, endpoints: list[str]) -> None:
+        """Open the client session (InputError if no router answers) and handle TERM / INT."""
+        self.session = open_client(endpoints)
+
+        def on_signal(_signum: int, _frame: Any) -> None:
+            self.request_stop()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+
+    def count(self, direction: str, kind: str, nbytes: int) -> None:
+        """Count one message in (``rx``) or out (``tx``) of ``kind``, and its bytes."""
+        c = self.counts
+        k = f"{direction}:{kind}"
+        c[k] = c.get(k, 0) + 1
+        kb = f"{direction}b:{kind}"
+        c[kb] = c.get(kb, 0) + nbytes
+
+    def subscribe(self, kind: str, key: str, handler: Handler) -> None:
+        """Call ``handler(key, payload, rx_ns)`` for every sample on ``key``, on Zenoh's thread
+        (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock."""
+        lock, now, count, drops = self.lock, wire.now_ns, self.count, self.drops
         def on_sample(sample: zenoh.Sample) -> None:
-            put((tag, str(sample.key_expr), sample.payload.to_bytes(), now()))
+            rx = now()
+            payload = sample.payload.to_bytes()
+            with lock:
+                count("rx", kind, len(payload))
+                try:
+                    handler(str(sample.key_expr), payload, rx)
+                except Exception as exc:  # noqa: BLE001 — one bad event must not take the node down
+                    drops.drop("internal", f"{kind}: {type(exc).__name__}: {exc}")
 
-        return zenoh.handlers.Callback(on_sample, indirect=False)
+        self._decls.append(self.session.declare_subscriber(
+            key, zenoh.handlers.Callback(on_sample, indirect=False)))
 
-    def post(self, tag: str, key: str = "", payload: bytes = b"") -> None:
-        """Enqueue an event from the node itself (e.g. a presence change)."""
-        self._q.put((tag, key, payload, wire.now_ns()))
+    def publisher(self, kind: str, key: str) -> Publisher:
+        pub = Publisher(self, kind, key)
+        self._decls.append(pub)
+        return pub
 
-    def get(self, timeout: float | None) -> Event | None:
-        """The next event, or None after ``timeout`` seconds (None: wait forever)."""
-        try:
-            return self._q.get(timeout=timeout) if timeout is None or timeout > 0 \
-                else self._q.get_nowait()
-        except queue.Empty:
-            return None
+    def put(self, kind: str, key: str, payload: bytes) -> None:
+        """A one-off put (control, final reports), counted like a publisher's."""
+        self.session.put(key, payload, encoding=_ENCODING)
+        self.count("tx", kind, len(payload))
+
+    def queryable(self, key: str, reply: Callable[[], bytes | None]) -> None:
+        """Answer every query on ``key`` with ``reply()`` (called under the lock; None: no answer)."""
+        def on_query(query: zenoh.Query) -> None:
+            with self.lock:
+                try:
+                    payload = reply()
+                except Exception as exc:  # noqa: BLE001
+                    self.drops.drop("internal", f"query {key}: {type(exc).__name__}: {exc}")
+                    return
+            if payload is not None:
+                query.reply(key, payload, encoding=_ENCODING)
+
+        self._decls.append(self.session.declare_queryable(key, on_query))
+
+    def token(self, key: str) -> None:
+        self._decls.append(self.session.liveliness().declare_token(key))
+
+    def presence(self, wildcard: str, on_change: Callable[[str, bool], None] | None = None) -> Presence:
+        """A :class:`Presence` on ``wildcard`` whose ``on_change`` runs under the node's lock."""
+        def locked(key: str, alive: bool) -> None:
+            with self.lock:
+                try:
+                    on_change(key, alive)
+                except Exception as exc:  # noqa: BLE001
+                    self.drops.drop("internal", f"presence: {type(exc).__name__}: {exc}")
+
+        p = Presence(self.session, wildcard, locked if on_change is not None else None)
+        self._decls.append(p)
+        return p
+
+    def close(self) -> None:
+        """Undeclare everything (newest first) and close the session."""
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001 — best effort at shutdown
+                pass
+        self._decls.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    # ---- time -----------------------------------------------------------------------------
+    def wake_at(self, t_ns: int | None) -> None:
+        """Ask for :meth:`on_deadline` at ``t_ns`` (stamp clock) or earlier; call under the lock.
+        The main thread is only woken when this is earlier than what it already waits for."""
+        if t_ns is not None and (self._wake_ns is None or t_ns < self._wake_ns):
+            self._wake_ns = t_ns
+            self._cond.notify()
+
+    def on_deadline(self, now_ns: int) -> int | None:
+        """Handle every deadline that passed; return the next one (or None). Roles override."""
+        return None
+
+    def request_stop(self) -> None:
+        self.stop.set()
+        with self.lock:
+            self._cond.notify()
+
+    def run_until_stopped(self) -> None:
+        """Keep time until stopped: sleep to the earliest deadline, then :meth:`on_deadline`."""
+        with self._cond:
+            while not self.stop.is_set():
+                now = wire.now_ns()
+                if self._wake_ns is not None and self._wake_ns <= now:
+                    self._wake_ns = None
+                    try:
+                        self.wake_at(self.on_deadline(now))
+                    except Exception as exc:  # noqa: BLE001
+                        self.drops.drop("internal", f"deadline: {type(exc).__name__}: {exc}")
+                    continue
+                # Bounded: a stop from a signal handler is noticed even if its notify is missed.
+                self._cond.wait(1.0 if self._wake_ns is None else min(1.0, (self._wake_ns - now) / 1e9))
+
+    def counters(self) -> dict[str, int]:
+        """Message counts by direction and kind, and drops by reason (``drop:<reason>``)."""
+        return {**self.counts, **{f"drop:{k}": v for k, v in self.drops.as_dict().items()}}
 
 
 class Presence:
@@ -109,17 +269,6 @@ class Presence:
         self._sub.undeclare()
 
 
-def stop_on_signals(stop: threading.Event, inbox: Inbox | None = None) -> None:
-    """SIGTERM / SIGINT set ``stop`` (and wake the node's loop) instead of killing mid-frame."""
-    def handle(signum: int, _frame: Any) -> None:
-        stop.set()
-        if inbox is not None:
-            inbox.post("signal")
-
-    signal.signal(signal.SIGTERM, handle)
-    signal.signal(signal.SIGINT, handle)
-
-
 def parse_ids(text: str, n_cameras: int | None = None) -> list[int]:
     """Camera ids from ``"3"``, ``"0-24"`` or ``"0-9,20,30-31"`` (ascending, unique)."""
     ids: set[int] = set()
@@ -140,18 +289,6 @@ def parse_ids(text: str, n_cameras: int | None = None) -> list[int]:
     if n_cameras is not None and max(ids) >= n_cameras:
         raise InputError(f"camera id {max(ids)} is not in the rig (ids 0..{n_cameras - 1})")
     return sorted(ids)
-
-
-def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for one per-frame key with the run's QoS.
-
-    Congestion control BLOCK: Zenoh's default (DROP) silently discards messages when a transmit
-    queue is full — with 50 cameras fanning tables out to 49 neighbours each, that lost tables,
-    rows and trees and stalled lockstep runs. Blocking pushes back on the sender instead.
-    Batching stays on (express=False): measured here with 20 cameras, express cost 35–40 % of the
-    sustained lockstep rate and raised the end-to-end p50 (more syscalls and wake-ups per frame).
-    """
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def open_client(endpoints: list[str]) -> zenoh.Session:

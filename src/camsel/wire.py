@@ -4,11 +4,11 @@ Everything a process puts on or takes off Zenoh goes through this module, so the
 one place (documented for outside clients in ``docs/protocol.md``):
 
 * **Keys** — every key expression is built here from the prefix ``camsel`` and a run id, e.g.
-  ``camsel/<run>/row/<cam>``. Bad run ids / camera ids given to a key builder raise
+  ``camsel/<run>/rows/<host>``. Bad run ids / camera ids given to a key builder raise
   :class:`camsel.errors.InputError` (they come from the user's command line).
-* **Codec** — msgpack; a numpy array travels as a map
-  ``{"__nd__": True, "dtype": "<f8", "shape": [..], "data": <bin>}`` (C order, little-endian, dtype
-  whitelist :data:`DTYPES`). :func:`decode` never raises anything but :class:`WireError`.
+* **Codec** — msgpack; a numpy array travels as msgpack extension type 1 (dtype, shape, C-order
+  little-endian data; dtype whitelist :data:`DTYPES`; see :func:`encode`). :func:`decode` never
+  raises anything but :class:`WireError`.
 * **Messages** — flat maps with the envelope ``v, kind, run, frame, cam, stamps`` plus the kind's
   body; built by ``make_<kind>(...)`` and checked by :func:`validate` / :func:`decode_validated`.
 * **Stamps** — :func:`stamp` writes one clock read (monotonic or wall ns, :func:`set_clock`).
@@ -31,31 +31,37 @@ from camsel.config import COSTS, FIRST_LEVELS
 from camsel.errors import InputError
 
 __all__ = [
-    "PREFIX", "SCHEMA_VERSION", "KINDS", "STAGES", "ROLES", "PACES", "COMMANDS", "DTYPES",
+    "PREFIX", "SCHEMA_VERSION", "KINDS", "PER_HOST_KINDS", "PER_CAMERA_KINDS", "TIMED_KINDS",
+    "ENCODING", "STAGES", "ROLES", "PACES", "EXCHANGES", "COMMANDS", "DTYPES", "MAX_PAYLOAD",
     "WireError", "check_run",
-    "frame_key", "blobs_key", "table_key", "row_key", "voxels_key", "tree_key", "alive_key",
-    "ready_key", "ready_wildcard", "make_report",
-    "ack_key", "control_key", "stats_key", "run_wildcard", "blobs_wildcard", "table_wildcard",
-    "row_wildcard", "voxels_wildcard", "ack_wildcard", "alive_wildcard", "stats_wildcard",
-    "parse_cam", "parse_role_id",
-    "encode", "decode", "set_clock", "get_clock", "now_ns", "stamp",
-    "make_frame", "make_blobs", "make_table", "make_voxels", "unpack_voxels", "make_row",
-    "make_tree", "make_ack", "make_control", "make_stats",
-    "validate", "decode_validated", "DropCounter", "decode_or_drop",
+    "frame_key", "input_key", "tables_key", "bundle_key", "rows_key", "host_key", "voxels_key",
+    "tree_key", "alive_key", "ready_key", "control_key", "stats_key", "run_wildcard",
+    "kind_wildcard", "alive_wildcard", "ready_wildcard", "stats_wildcard", "parse_id",
+    "parse_role_id", "encode", "decode", "set_clock", "get_clock", "now_ns", "stamp",
+    "make_frame", "make_input", "make_tables", "split_tables", "make_bundle", "make_rows",
+    "make_host", "make_voxels", "unpack_voxels", "make_tree", "make_control", "make_stats",
+    "make_report", "validate", "decode_validated", "DropCounter", "decode_or_drop",
 ]
 
 PREFIX = "camsel"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
-#: Message kinds. Per-camera kinds carry a camera id ≥ 0 and have one key per camera.
-KINDS = ("frame", "blobs", "table", "voxels", "row", "tree", "ack", "control", "stats")
-PER_CAMERA_KINDS = ("blobs", "table", "voxels", "row", "ack")
+#: Message kinds. Per-host kinds have one key per camnode process, named by its host id (the
+#: lowest camera id it hosts; a process with one camera is named by that camera's id).
+KINDS = ("frame", "input", "tables", "bundle", "rows", "host", "voxels", "tree", "control", "stats")
+PER_HOST_KINDS = ("input", "tables", "bundle", "rows", "host")
+PER_CAMERA_KINDS = ("voxels",)
+#: Per-frame kinds that carry the frame's due time and latency budget.
+TIMED_KINDS = ("frame", "input", "tables", "bundle", "rows", "tree")
+#: Zenoh encoding declared on every put, so generic Zenoh tools can tell the payload format.
+ENCODING = "application/msgpack"
 
 #: Stage names of SPEC §11, in pipeline order.
 STAGES = ("frame_pub", "frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "rows_in",
           "tree_built", "tree_pub", "tree_rx")
 ROLES = ("camnode", "coordinator", "sim")
 PACES = ("realtime", "lockstep")
+EXCHANGES = ("mesh", "forward")
 COMMANDS = ("start", "stop")
 _STAGE_SET = frozenset(STAGES)
 
@@ -63,8 +69,6 @@ _STAGE_SET = frozenset(STAGES)
 #: byte-order free for one-byte types, which numpy spells with "|"). Decode accepts "<u1" too.
 DTYPES = ("<f8", "<f4", "<i8", "<i4", "|u1", "|b1")
 _DTYPE_ALIASES = {"<u1": "|u1", "<b1": "|b1"}
-_ND_KEYS = frozenset({"__nd__", "dtype", "shape", "data"})
-_ND_TAG = "__nd__"
 _MAX_NDIM = 4
 _INT64_MAX = 2**63 - 1
 #: Decoder refuses payloads above this size (a garbage length field must not allocate GBs).
@@ -124,27 +128,39 @@ def _base(run: str) -> str:
 
 
 def frame_key(run: str) -> str:
-    """``camsel/<run>/frame``: sim → all, the predictions of frame t."""
+    """``camsel/<run>/frame``: sim → coordinator, frame t is out (id, due time, budget)."""
     return f"{_base(run)}/frame"
 
 
-def blobs_key(run: str, cam: int) -> str:
-    """``camsel/<run>/blobs/<cam>``: sim → camnode ``cam``, its blob centroids."""
-    return f"{_base(run)}/blobs/{_cam_chunk(cam)}"
+def input_key(run: str, host: int) -> str:
+    """``camsel/<run>/input/<host>``: sim → camnode process ``host``, predictions + its blobs."""
+    return f"{_base(run)}/input/{_cam_chunk(host)}"
 
 
-def table_key(run: str, cam: int) -> str:
-    """``camsel/<run>/table/<cam>``: camnode ``cam`` → its neighbours, the im_overlap table."""
-    return f"{_base(run)}/table/{_cam_chunk(cam)}"
+def tables_key(run: str, host: int) -> str:
+    """``camsel/<run>/tables/<host>``: camnode process → neighbours (mesh) or the relay (forward),
+    the im_overlap tables of the cameras it hosts."""
+    return f"{_base(run)}/tables/{_cam_chunk(host)}"
 
 
-def row_key(run: str, cam: int) -> str:
-    """``camsel/<run>/row/<cam>``: camnode ``cam`` → coordinator, its cost row."""
-    return f"{_base(run)}/row/{_cam_chunk(cam)}"
+def bundle_key(run: str, host: int) -> str:
+    """``camsel/<run>/bundle/<host>``: relay → camnode process, the tables its cameras need."""
+    return f"{_base(run)}/bundle/{_cam_chunk(host)}"
+
+
+def rows_key(run: str, host: int) -> str:
+    """``camsel/<run>/rows/<host>``: camnode process → coordinator, its cameras' cost rows."""
+    return f"{_base(run)}/rows/{_cam_chunk(host)}"
+
+
+def host_key(run: str, host: int) -> str:
+    """``camsel/<run>/host/<host>``: queryable of a camnode process, which cameras it hosts and
+    whose tables they need."""
+    return f"{_base(run)}/host/{_cam_chunk(host)}"
 
 
 def voxels_key(run: str, cam: int) -> str:
-    """``camsel/<run>/voxels/<cam>``: camnode ``cam`` → neighbours, its voxel set (static mode)."""
+    """``camsel/<run>/voxels/<cam>``: queryable, camera ``cam``'s voxel set (start-up)."""
     return f"{_base(run)}/voxels/{_cam_chunk(cam)}"
 
 
@@ -154,7 +170,7 @@ def tree_key(run: str) -> str:
 
 
 def alive_key(run: str, role: str, ident: int | str) -> str:
-    """``camsel/<run>/alive/<role>/<id>``: liveliness token key of one process."""
+    """``camsel/<run>/alive/<role>/<id>``: liveliness token key of one node."""
     return f"{_base(run)}/alive/{_role_chunk(role)}/{_id_chunk(ident)}"
 
 
@@ -164,18 +180,14 @@ def ready_key(run: str, role: str, ident: int | str) -> str:
     return f"{_base(run)}/ready/{_role_chunk(role)}/{_id_chunk(ident)}"
 
 
-def ack_key(run: str, cam: int) -> str:
-    """``camsel/<run>/ack/<cam>``: camnode ``cam`` → sim, tree received (carries its stamps)."""
-    return f"{_base(run)}/ack/{_cam_chunk(cam)}"
-
-
 def control_key(run: str) -> str:
-    """``camsel/<run>/control``: start/stop commands (any → all)."""
+    """``camsel/<run>/control``: start/stop commands (operator → all)."""
     return f"{_base(run)}/control"
 
 
 def stats_key(run: str, role: str, ident: int | str) -> str:
-    """``camsel/<run>/stats/<role>/<id>``: end-of-run counters of one process."""
+    """``camsel/<run>/stats/<role>/<id>``: a node's report (queryable while it runs, and put once
+    when it stops)."""
     return f"{_base(run)}/stats/{_role_chunk(role)}/{_id_chunk(ident)}"
 
 
@@ -184,29 +196,12 @@ def run_wildcard(run: str) -> str:
     return f"{_base(run)}/**"
 
 
-def blobs_wildcard(run: str) -> str:
-    """``camsel/<run>/blobs/*``."""
-    return f"{_base(run)}/blobs/*"
-
-
-def table_wildcard(run: str) -> str:
-    """``camsel/<run>/table/*``."""
-    return f"{_base(run)}/table/*"
-
-
-def row_wildcard(run: str) -> str:
-    """``camsel/<run>/row/*``."""
-    return f"{_base(run)}/row/*"
-
-
-def voxels_wildcard(run: str) -> str:
-    """``camsel/<run>/voxels/*``."""
-    return f"{_base(run)}/voxels/*"
-
-
-def ack_wildcard(run: str) -> str:
-    """``camsel/<run>/ack/*``."""
-    return f"{_base(run)}/ack/*"
+def kind_wildcard(run: str, kind: str) -> str:
+    """``camsel/<run>/<kind>/*`` for a per-host or per-camera kind (input, tables, bundle, rows,
+    host, voxels)."""
+    if kind not in PER_HOST_KINDS + PER_CAMERA_KINDS:
+        raise ValueError(f"{kind!r} has no per-id keys")
+    return f"{_base(run)}/{kind}/*"
 
 
 def alive_wildcard(run: str, role: str | None = None) -> str:
@@ -228,17 +223,18 @@ def stats_wildcard(run: str) -> str:
     return f"{_base(run)}/stats/**"
 
 
-def parse_cam(key: Any) -> int:
-    """Camera id from a received per-camera key ``camsel/<run>/<kind>/<cam>``.
+def parse_id(key: Any, kind: str | None = None) -> int:
+    """Host or camera id from a received key ``camsel/<run>/<kind>/<id>``.
 
-    ``kind`` must be one of blobs, table, voxels, row, ack and ``cam`` a plain decimal (no sign, no
-    leading zero). Accepts ``str`` or a ``zenoh.KeyExpr`` (anything whose ``str()`` is the key).
-    Raises WireError (reason ``key``) otherwise.
+    ``kind`` (if given, else any per-host or per-camera kind) must match and ``id`` be a plain
+    decimal (no sign, no leading zero). Accepts ``str`` or a ``zenoh.KeyExpr``. Raises WireError
+    (reason ``key``) otherwise.
     """
     parts = str(key).split("/")
+    kinds = (kind,) if kind is not None else PER_HOST_KINDS + PER_CAMERA_KINDS
     if (len(parts) != 4 or parts[0] != PREFIX or not _CHUNK.fullmatch(parts[1])
-            or parts[2] not in PER_CAMERA_KINDS or not _DIGITS.fullmatch(parts[3])):
-        raise WireError(f"not a per-camera key: {str(key)[:120]!r}", "key")
+            or parts[2] not in kinds or not _DIGITS.fullmatch(parts[3])):
+        raise WireError(f"not a {kind or 'per-host'} key: {str(key)[:120]!r}", "key")
     return int(parts[3])
 
 
@@ -255,9 +251,16 @@ def parse_role_id(key: Any) -> tuple[str, str]:
     return parts[3], parts[4]
 
 
+
 # --------------------------------------------------------------------------------------------
 # Codec
 # --------------------------------------------------------------------------------------------
+
+#: msgpack extension type code of a numpy array (see :func:`encode`).
+ND_EXT = 1
+_DT = {d: np.dtype(d) for d in DTYPES}
+_DT_BYTES = {d.encode(): d for d in DTYPES} | {k.encode(): v for k, v in _DTYPE_ALIASES.items()}
+
 
 def _default(obj: Any) -> Any:
     """msgpack hook for the types msgpack does not know: numpy arrays and numpy scalars."""
@@ -268,16 +271,21 @@ def _default(obj: Any) -> Any:
         if obj.ndim > _MAX_NDIM:
             raise WireError(f"array with {obj.ndim} dimensions not allowed on the wire", "shape")
         arr = np.asarray(obj, dtype=dt, order="C")  # not ascontiguousarray: it makes 0-d 1-d
-        return {_ND_TAG: True, "dtype": dt.str, "shape": list(arr.shape), "data": arr.tobytes()}
+        head = dt.str.encode() + bytes([arr.ndim]) + np.asarray(arr.shape, "<u4").tobytes()
+        return msgpack.ExtType(ND_EXT, head + arr.tobytes())
     if isinstance(obj, np.generic):
         return obj.item()  # numpy scalar → Python scalar (msgpack int/float/bool)
     raise WireError(f"cannot encode {type(obj).__name__}", "field")
 
 
 def encode(msg: Mapping[str, Any]) -> bytes:
-    """msgpack bytes of ``msg``; numpy arrays become ``__nd__`` maps, numpy scalars plain scalars.
+    """msgpack bytes of ``msg``; numpy arrays become extension type :data:`ND_EXT`, numpy
+    scalars plain scalars.
 
-    Raises WireError for a dtype outside :data:`DTYPES` or a type msgpack cannot carry.
+    An array's extension data is: its dtype as 3 ASCII bytes (``<f8``, ``<i8``, ``|u1``, …, one
+    of :data:`DTYPES`), the number of dimensions d (1 byte, ≤ 4), d dimensions as little-endian
+    uint32, then the elements in C order. Raises WireError for a dtype outside :data:`DTYPES` or
+    a type msgpack cannot carry.
     """
     try:
         return msgpack.packb(msg, default=_default, use_bin_type=True)
@@ -287,29 +295,24 @@ def encode(msg: Mapping[str, Any]) -> bytes:
         raise WireError(f"cannot encode message: {exc}", "field") from None
 
 
-def _array_hook(obj: dict) -> Any:
-    """msgpack object hook: turn ``__nd__`` maps back into (writable, owned) numpy arrays."""
-    if _ND_TAG not in obj:
-        return obj
-    if len(obj) != 4 or not _ND_KEYS.issuperset(obj) or obj[_ND_TAG] is not True:
-        raise WireError("malformed array map", "decode")
-    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    if isinstance(dtype, str):
-        dtype = _DTYPE_ALIASES.get(dtype, dtype)
-    if not isinstance(dtype, str) or dtype not in DTYPES:
-        raise WireError(f"array dtype {str(dtype)[:16]!r} not allowed", "dtype")
-    if (not isinstance(shape, list) or len(shape) > _MAX_NDIM
-            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_PAYLOAD
-                       for s in shape)):
-        raise WireError("malformed array shape", "decode")
-    if not isinstance(data, bytes):
-        raise WireError("array data is not binary", "decode")
-    dt = np.dtype(dtype)
-    if math.prod(shape) * dt.itemsize != len(data):
-        raise WireError(f"array data has {len(data)} bytes, shape {shape} of {dtype} needs "
+def _ext_hook(code: int, data: bytes) -> Any:
+    """msgpack extension hook: extension :data:`ND_EXT` → a (writable, owned) numpy array."""
+    if code != ND_EXT:
+        raise WireError(f"unknown msgpack extension type {code}", "decode")
+    dtype = _DT_BYTES.get(data[:3])
+    if dtype is None:
+        raise WireError(f"array dtype {data[:3]!r} not allowed", "dtype")
+    if len(data) < 4 or data[3] > _MAX_NDIM or len(data) < 4 + 4 * data[3]:
+        raise WireError("malformed array header", "decode")
+    nd = data[3]
+    shape = tuple(int(x) for x in np.frombuffer(data, "<u4", nd, 4)) if nd else ()
+    dt = _DT[dtype]
+    body = len(data) - 4 - 4 * nd
+    if math.prod(shape) * dt.itemsize != body:
+        raise WireError(f"array data has {body} bytes, shape {list(shape)} of {dtype} needs "
                         f"{math.prod(shape) * dt.itemsize}", "decode")
     # copy: writable and owning its memory, not a view on the payload
-    arr = np.frombuffer(data, dtype=dt).reshape(tuple(shape)).copy()
+    arr = np.frombuffer(data, dt, offset=4 + 4 * nd).reshape(shape).copy()
     if dtype == "|b1" and arr.size and arr.view(np.uint8).max() > 1:
         raise WireError("bool array holds bytes other than 0/1", "decode")
     return arr
@@ -327,7 +330,7 @@ def decode(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
         if len(payload) > MAX_PAYLOAD:
             raise WireError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}", "decode")
         msg = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True,
-                              object_hook=_array_hook, use_list=True)
+                              ext_hook=_ext_hook, use_list=True)
     except WireError:
         raise
     except Exception as exc:  # noqa: BLE001 — garbage must never escape as anything else
@@ -384,35 +387,112 @@ def _envelope(kind: str, run: str, frame: int, cam: int,
             "cam": int(cam), "stamps": dict(stamps) if stamps else {}}
 
 
-def make_frame(run: str, frame: int, predictions: np.ndarray, due_ns: int,
-               pace: str = "lockstep", stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """Frame message (sim → all): predictions (M,3) m, ``due_ns`` when the frame was due."""
-    pred = np.ascontiguousarray(predictions, dtype="<f8")
-    msg = _envelope("frame", run, frame, -1, stamps)
-    msg.update(predictions=pred, n_markers=int(pred.shape[0]), due_ns=int(due_ns), pace=pace)
+def _timing(msg: dict[str, Any], due_ns: int, budget_ns: int) -> dict[str, Any]:
+    msg["due_ns"] = int(due_ns)
+    msg["budget_ns"] = int(budget_ns)
     return msg
 
 
-def make_blobs(run: str, frame: int, cam: int, centroids: np.ndarray,
-               stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """Blobs message (sim → camnode ``cam``): centroids (B,2) px, in the (shuffled) sent order."""
-    msg = _envelope("blobs", run, frame, cam, stamps)
-    msg["centroids"] = np.ascontiguousarray(centroids, dtype="<f8").reshape(-1, 2)
+def _ids(a: Any) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype="<i8").reshape(-1)
+
+
+def _ints(a: Any) -> list[int]:
+    """A short list of ints (camera ids, offsets, counts): msgpack decodes these in C, with no
+    array to build, which is what a per-frame message with one or a few cameras wants."""
+    return [int(x) for x in np.asarray(a, dtype=np.int64).reshape(-1)]
+
+
+def make_frame(run: str, frame: int, n_markers: int, due_ns: int, budget_ns: int,
+               pace: str = "realtime", stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Frame message (sim → coordinator): frame ``frame`` is out, due at ``due_ns``; its tree is
+    wanted within ``budget_ns`` of that."""
+    msg = _timing(_envelope("frame", run, frame, -1, stamps), due_ns, budget_ns)
+    msg.update(n_markers=int(n_markers), pace=pace)
     return msg
 
 
-def make_table(run: str, frame: int, cam: int, ids: np.ndarray, p: np.ndarray, n_certain: int,
-               n_probable: int, stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """Table message (camnode → neighbours): identified marker ids (ascending) and their p."""
-    msg = _envelope("table", run, frame, cam, stamps)
-    msg.update(ids=np.ascontiguousarray(ids, dtype="<i8"), p=np.ascontiguousarray(p, dtype="<f8"),
-               n_certain=int(n_certain), n_probable=int(n_probable))
+def make_input(run: str, frame: int, cams: Sequence[int] | np.ndarray, predictions: np.ndarray,
+               offsets: np.ndarray, centroids: np.ndarray, due_ns: int, budget_ns: int,
+               pace: str = "realtime", stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Input message (sim → one camnode process): the predictions (M,3) m, and the blob
+    centroids (B,2) px of the hosted cameras ``cams`` (K,) ascending: camera ``cams[i]``'s blobs
+    are rows ``offsets[i]:offsets[i+1]`` (offsets (K+1,)), in the (shuffled) order sent."""
+    c = _ints(cams)
+    msg = _timing(_envelope("input", run, frame, c[0], stamps), due_ns, budget_ns)
+    msg.update(cams=c, predictions=np.ascontiguousarray(predictions, dtype="<f8"),
+               offsets=_ints(offsets),
+               centroids=np.ascontiguousarray(centroids, dtype="<f8").reshape(-1, 2), pace=pace)
+    return msg
+
+
+def make_tables(run: str, frame: int, cams: Sequence[int] | np.ndarray,
+                tables: Sequence[tuple[np.ndarray, np.ndarray]], n_certain: Sequence[int],
+                n_probable: Sequence[int], due_ns: int, budget_ns: int,
+                stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Tables message (camnode process → neighbours or relay): camera ``cams[i]``'s identified
+    marker ids (ascending) and their p are ``ids/p[offsets[i]:offsets[i+1]]``; ``n_certain`` /
+    ``n_probable`` (K,) count its certainly / probably occluded predicted markers (SPEC §6)."""
+    c = _ints(cams)
+    msg = _timing(_envelope("tables", run, frame, c[0], stamps), due_ns, budget_ns)
+    return _table_body(msg, c, tables, n_certain, n_probable)
+
+
+def _table_body(msg: dict[str, Any], cams: list[int], tables: Sequence[tuple[np.ndarray, np.ndarray]],
+                n_certain: Sequence[int], n_probable: Sequence[int]) -> dict[str, Any]:
+    offsets = [0]
+    for t in tables:
+        offsets.append(offsets[-1] + len(t[0]))
+    msg.update(cams=cams, offsets=offsets,
+               ids=_ids(np.concatenate([t[0] for t in tables]) if tables else []),
+               p=np.ascontiguousarray(np.concatenate([t[1] for t in tables]) if tables else [],
+                                      dtype="<f8"),
+               n_certain=_ints(n_certain), n_probable=_ints(n_probable))
+    return msg
+
+
+def split_tables(msg: Mapping[str, Any]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Camera id → (ids, p) of a validated tables or bundle message (views into its arrays)."""
+    o, ids, p = msg["offsets"], msg["ids"], msg["p"]
+    return {c: (ids[o[i]:o[i + 1]], p[o[i]:o[i + 1]]) for i, c in enumerate(msg["cams"])}
+
+
+def make_bundle(run: str, frame: int, host: int, cams: Sequence[int],
+                tables: Sequence[tuple[np.ndarray, np.ndarray]], n_certain: Sequence[int],
+                n_probable: Sequence[int], table_pub: Sequence[int], due_ns: int, budget_ns: int,
+                stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Bundle message (relay → camnode process ``host``): the tables of the other cameras
+    ``cams`` (ascending) that its cameras need, in the body of a tables message, plus each
+    table's ``table_pub`` stamp (ns, when its camera published it)."""
+    msg = _timing(_envelope("bundle", run, frame, host, stamps), due_ns, budget_ns)
+    msg["table_pub"] = _ints(table_pub)
+    return _table_body(msg, _ints(cams), tables, n_certain, n_probable)
+
+
+def make_rows(run: str, frame: int, cams: Sequence[int] | np.ndarray, rows: np.ndarray, cost: str,
+              due_ns: int = 0, budget_ns: int = 1,
+              stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Rows message (camnode process → coordinator): cost rows (K,N) of cameras ``cams``;
+    frame −1 for the static rows (start-up)."""
+    c = _ints(cams)
+    msg = _timing(_envelope("rows", run, frame, c[0], stamps), due_ns, budget_ns)
+    msg.update(cams=c, rows=np.ascontiguousarray(rows, dtype="<f8").reshape(len(c), -1), cost=cost)
+    return msg
+
+
+def make_host(run: str, cams: Sequence[int] | np.ndarray, needs: Sequence[int] | np.ndarray
+              ) -> dict[str, Any]:
+    """Host message (a camnode process's queryable): the cameras it hosts (ascending; the first is
+    its host id) and the other cameras whose tables they need (their overlap-graph neighbours)."""
+    c = _ints(cams)
+    msg = _envelope("host", run, -1, c[0], None)
+    msg.update(cams=c, needs=_ints(needs))
     return msg
 
 
 def make_voxels(run: str, cam: int, voxels: np.ndarray,
                 stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """Voxels message (static mode, frame −1): V_j (V,) bool packed to |u1 bits, MSB first."""
+    """Voxels message (start-up, frame −1): V_j (V,) bool packed to |u1 bits, MSB first."""
     vox = np.asarray(voxels, dtype=bool).reshape(-1)
     msg = _envelope("voxels", run, -1, cam, stamps)
     msg.update(voxels=np.packbits(vox, bitorder="big"), n_voxels=int(vox.size))
@@ -424,27 +504,14 @@ def unpack_voxels(msg: Mapping[str, Any]) -> np.ndarray:
     return np.unpackbits(msg["voxels"], count=msg["n_voxels"], bitorder="big").astype(bool)
 
 
-def make_row(run: str, frame: int, cam: int, row: np.ndarray, cost: str,
-             stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """Row message (camnode → coordinator): cost row (N,) of camera ``cam``; frame −1 if static."""
-    msg = _envelope("row", run, frame, cam, stamps)
-    msg.update(row=np.ascontiguousarray(row, dtype="<f8"), cost=cost)
-    return msg
-
-
 def make_tree(run: str, frame: int, tree: Mapping[str, Any], missing: Sequence[int] = (),
-              disagreements: int = 0, stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+              disagreements: int = 0, due_ns: int = 0, budget_ns: int = 1,
+              stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
     """Tree message (coordinator → all): the SPEC §8 tree, cameras missing at the deadline."""
-    msg = _envelope("tree", run, frame, -1, stamps)
+    msg = _timing(_envelope("tree", run, frame, -1, stamps), due_ns, budget_ns)
     msg.update(tree=dict(tree), missing=sorted(int(c) for c in missing),
                disagreements=int(disagreements))
     return msg
-
-
-def make_ack(run: str, frame: int, cam: int,
-             stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """Ack message (camnode → sim): tree of ``frame`` received; the body is the stamps only."""
-    return _envelope("ack", run, frame, cam, stamps)
 
 
 def make_control(run: str, cmd: str, args: Mapping[str, Any] | None = None,
@@ -479,6 +546,7 @@ def make_report(run: str, role: str, ident: int | str, counters: Mapping[str, in
                stages=[str(x) for x in stages], frames=frames,
                table=np.ascontiguousarray(table, dtype="<i8").reshape(frames.size, len(stages)))
     return msg
+
 
 
 # --------------------------------------------------------------------------------------------
@@ -518,8 +586,9 @@ def _choice(msg: Mapping[str, Any], name: str, allowed: Sequence[str]) -> str:
 
 
 def _array(msg: Mapping[str, Any], name: str, dtype: str,
-           shape: tuple[int | None, ...]) -> np.ndarray:
-    """Field ``name`` as an array of exactly ``dtype`` and ``shape`` (None = any length)."""
+           shape: tuple[int | None, ...], finite: bool = True) -> np.ndarray:
+    """Field ``name`` as an array of exactly ``dtype`` and ``shape`` (None = any length); float
+    elements must be finite unless ``finite`` is False (the caller checks a range that NaN fails)."""
     a = msg.get(name)
     if not isinstance(a, np.ndarray):
         raise WireError(f"field {name!r} is {type(a).__name__}, expected array", "field")
@@ -537,7 +606,7 @@ def _array(msg: Mapping[str, Any], name: str, dtype: str,
         raise WireError(f"field {name!r} has shape {tuple(a.shape)}, expected {want}", "shape")
     # One reduction on the hot path: a NaN or ±inf element makes the sum non-finite; only then
     # (or on an overflowing sum of finite values) is every element looked at.
-    if a.dtype.kind == "f" and not math.isfinite(a.sum()) and not np.isfinite(a).all():
+    if finite and a.dtype.kind == "f" and not math.isfinite(a.sum()) and not np.isfinite(a).all():
         raise WireError(f"field {name!r} has NaN or inf", "nonfinite")
     return a
 
@@ -549,7 +618,12 @@ def _limit(name: str, x: int | None) -> int | None:
 
 
 def _check_tree(tree: Any, n: int | None) -> int:
-    """Structural check of a SPEC §8 tree; returns its n_cameras."""
+    """Structural check of a SPEC §8 tree; returns its n_cameras.
+
+    Groups have one or two children (a lone child scores 0), scores are finite and ≥ 0, level-0
+    children are camera ids and every level partitions the cameras, a group's cameras are its
+    children's in order, and the last level is one group.
+    """
     if not isinstance(tree, dict):
         raise WireError(f"field 'tree' is {type(tree).__name__}, expected map", "field")
     nc = _int(tree, "n_cameras", 1)
@@ -558,36 +632,43 @@ def _check_tree(tree: Any, n: int | None) -> int:
     _choice(tree, "first_level", FIRST_LEVELS)
     _choice(tree, "cost", COSTS)
     levels = tree.get("levels")
-    if not isinstance(levels, list) or not levels:
+    if type(levels) is not list or not levels:
         raise WireError("tree 'levels' is not a non-empty list", "field")
     everyone = list(range(nc))
     prev: list[list[int]] | None = None  # cameras of each group of the previous level
     for li, level in enumerate(levels):
-        if not isinstance(level, list) or not level:
+        if type(level) is not list or not level:
             raise WireError(f"tree level {li} is not a non-empty list", "field")
         cams_of: list[list[int]] = []
         for gi, g in enumerate(level):
-            where = f"tree level {li} group {gi}"
-            if not isinstance(g, dict):
-                raise WireError(f"{where} is not a map", "field")
-            ch, cams, score = g.get("children"), g.get("cameras"), g.get("score")
-            if (not isinstance(ch, list) or not ch or not all(map(_is_int, ch))
-                    or not isinstance(cams, list) or not all(map(_is_int, cams))):
-                raise WireError(f"{where}: children/cameras are not int lists", "field")
-            if isinstance(score, bool) or not isinstance(score, int | float):
-                raise WireError(f"{where}: score is not a number", "field")
-            if not math.isfinite(score) or score < 0:
-                raise WireError(f"{where}: score {score} is not finite and >= 0", "range")
+            ch = g.get("children") if type(g) is dict else None
+            cams = g.get("cameras") if type(g) is dict else None
+            score = g.get("score") if type(g) is dict else None
+            if type(ch) is not list or type(cams) is not list or not 1 <= len(ch) <= 2:
+                raise WireError(f"tree level {li} group {gi}: not a group of 1 or 2 children",
+                                "field")
+            ts = type(score)
+            if (ts is not float and ts is not int) or not 0 <= score < math.inf:
+                raise WireError(f"tree level {li} group {gi}: score {str(score)[:24]} is not a "
+                                "finite number >= 0", "range")
+            if len(ch) == 1 and score != 0:
+                raise WireError(f"tree level {li} group {gi}: a lone child must score 0", "range")
             if prev is None:
-                expect = ch  # level 0: children are camera ids
+                if not all(type(c) is int for c in ch):
+                    raise WireError(f"tree level 0 group {gi}: children are not camera ids",
+                                    "field")
+                expect = ch  # level 0: children are camera ids (checked with the partition)
             else:
-                if not all(0 <= c < len(prev) for c in ch):
-                    raise WireError(f"{where}: child index outside level {li - 1}", "range")
-                expect = [cam for c in ch for cam in prev[c]]
+                if not all(type(c) is int and 0 <= c < len(prev) for c in ch):
+                    raise WireError(f"tree level {li} group {gi}: child outside level {li - 1}",
+                                    "range")
+                expect = prev[ch[0]] + prev[ch[1]] if len(ch) == 2 else prev[ch[0]]
             if cams != expect:
-                raise WireError(f"{where}: cameras do not match its children", "field")
+                raise WireError(f"tree level {li} group {gi}: cameras do not match its children",
+                                "field")
             cams_of.append(cams)
-        if sorted(c for cams in cams_of for c in cams) != everyone:
+        flat = [c for cams in cams_of for c in cams]
+        if sorted(flat) != everyone:
             raise WireError(f"tree level {li} does not partition cameras 0..{nc - 1}", "range")
         prev = cams_of
     if len(levels[-1]) != 1:
@@ -601,10 +682,10 @@ def validate(msg: Any, kind: str, n_cameras: int | None = None, n_markers: int |
     """Check a decoded message of ``kind``, return it unchanged; else WireError (one line).
 
     Checks the envelope (schema version, kind, run id — equal to ``run`` if given —, frame id,
-    camera id — equal to ``cam`` if given, e.g. from :func:`parse_cam`, and in 0..n_cameras−1 —,
-    stamps: known stage → int ns ≥ 0) and the kind's body: dtypes, shapes, ids in range (markers in
-    0..n_markers−1), finite numbers, value bounds. Limits left None are not checked. Unknown extra
-    fields are allowed and ignored (additive changes need no new schema version).
+    camera / host id — equal to ``cam`` if given, e.g. from :func:`parse_id`, and in
+    0..n_cameras−1 —, stamps: known stage → int ns ≥ 0) and the kind's body: dtypes, shapes, ids in
+    range (markers in 0..n_markers−1), finite numbers, value bounds. Limits left None are not
+    checked. Unknown extra fields are allowed and ignored (additive changes need no new version).
     """
     if kind not in KINDS:
         raise ValueError(f"unknown message kind {kind!r}")
@@ -622,6 +703,41 @@ def validate(msg: Any, kind: str, n_cameras: int | None = None, n_markers: int |
                         ) from None
 
 
+def _int_list(msg: Mapping[str, Any], name: str, n: int | None = None, lo: int = 0,
+              hi: int = _INT64_MAX) -> list[int]:
+    """Field ``name`` as a list of ints in [lo, hi] (of length ``n`` if given)."""
+    x = msg.get(name)
+    if not isinstance(x, list) or not all(type(v) is int for v in x):
+        raise WireError(f"field {name!r} is not a list of ints", "field")
+    if n is not None and len(x) != n:
+        raise WireError(f"field {name!r} has {len(x)} entries, expected {n}", "shape")
+    if x and (min(x) < lo or max(x) > hi):
+        raise WireError(f"field {name!r} has an entry outside [{lo}, {hi}]", "range")
+    return x
+
+
+def _ascending(x: list[int]) -> bool:
+    return all(a < b for a, b in zip(x, x[1:], strict=False))
+
+
+def _cams(msg: Mapping[str, Any], host: int, n_cameras: int | None) -> list[int]:
+    """Field ``cams``: K ≥ 1 strictly ascending camera ids, the first one ``host``."""
+    c = _int_list(msg, "cams", None, 0, _INT64_MAX if n_cameras is None else n_cameras - 1)
+    if not c or c[0] != host:
+        raise WireError(f"field 'cams' must start with the host id {host}", "field")
+    if len(c) > 1 and not _ascending(c):
+        raise WireError("field 'cams' is not strictly ascending", "field")
+    return c
+
+
+def _offsets(msg: Mapping[str, Any], k: int, total: int) -> list[int]:
+    """Field ``offsets``: k+1 ints from 0, non-decreasing, ending at ``total``."""
+    o = _int_list(msg, "offsets", k + 1, 0, total)
+    if o[0] != 0 or o[-1] != total or not all(a <= b for a, b in zip(o, o[1:], strict=False)):
+        raise WireError(f"field 'offsets' is not 0 <= ... <= {total} non-decreasing", "field")
+    return o
+
+
 def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: int | None,
               n_voxels: int | None, run: str | None, cam: int | None) -> dict[str, Any]:
     v = msg.get("v")
@@ -632,22 +748,22 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
     if not isinstance(k, str) or k != kind:
         raise WireError(f"kind {str(k)[:16]!r}, expected {kind!r}", "kind")
     r = msg.get("run")
-    if not isinstance(r, str) or not _CHUNK.fullmatch(r) or (run is not None and r != run):
+    if not isinstance(r, str) or (r != run if run is not None else not _CHUNK.fullmatch(r)):
         raise WireError(f"run {str(r)[:70]!r}, expected {run or 'a run id'!r}", "run")
 
-    frame_lo = 0 if kind in ("frame", "blobs", "table") else -1
+    frame_lo = -1 if kind in ("rows", "voxels", "host", "control", "stats") else 0
     frame = _int(msg, "frame", frame_lo)
-    if kind == "voxels" and frame != -1:
-        raise WireError(f"voxels message has frame {frame}, expected -1", "range")
+    if kind in ("voxels", "host") and frame != -1:
+        raise WireError(f"{kind} message has frame {frame}, expected -1", "range")
     cam_hi = _INT64_MAX if n_cameras is None else n_cameras - 1
-    if kind in PER_CAMERA_KINDS:
+    if kind in PER_CAMERA_KINDS or kind in PER_HOST_KINDS:
         c = _int(msg, "cam", 0, cam_hi)
     elif kind == "stats":
         c = _int(msg, "cam", -1, cam_hi)
     else:
         c = _int(msg, "cam", -1, -1)
     if cam is not None and c != cam:
-        raise WireError(f"payload camera {c} does not match key camera {cam}", "range")
+        raise WireError(f"payload id {c} does not match key id {cam}", "range")
 
     stamps = msg.get("stamps")
     if not isinstance(stamps, dict):
@@ -660,31 +776,69 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
                 raise WireError(f"unknown stamp stage {str(s)[:24]!r}", "field")
             if not _is_int(t) or not 0 <= t <= _INT64_MAX:
                 raise WireError(f"stamp {s!r} is not an int ns >= 0", "field")
+    if kind in TIMED_KINDS:
+        _int(msg, "due_ns", 0)
+        _int(msg, "budget_ns", 1)
 
     if kind == "frame":
-        pred = _array(msg, "predictions", "<f8", (n_markers, 3))
-        _int(msg, "n_markers", pred.shape[0], pred.shape[0])
-        _int(msg, "due_ns", 0)
+        _int(msg, "n_markers", 1, _INT64_MAX if n_markers is None else n_markers)
+        if n_markers is not None and msg["n_markers"] != n_markers:
+            raise WireError(f"frame has {msg['n_markers']} markers, expected {n_markers}", "range")
         _choice(msg, "pace", PACES)
-    elif kind == "blobs":
-        _array(msg, "centroids", "<f8", (None, 2))
-    elif kind == "table":
+    elif kind == "input":
+        cams = _cams(msg, c, n_cameras)
+        _array(msg, "predictions", "<f8", (n_markers, 3))
+        xy = _array(msg, "centroids", "<f8", (None, 2))
+        _offsets(msg, len(cams), xy.shape[0])
+        _choice(msg, "pace", PACES)
+    elif kind in ("tables", "bundle"):
+        if kind == "tables":
+            cams = _cams(msg, c, n_cameras)
+        else:  # a bundle's cameras are others'; may be none
+            cams = _int_list(msg, "cams", None, 0,
+                             _INT64_MAX if n_cameras is None else n_cameras - 1)
+            if not _ascending(cams):
+                raise WireError("field 'cams' is not strictly ascending", "field")
+            _int_list(msg, "table_pub", len(cams))
         ids = _array(msg, "ids", "<i8", (None,))
-        _array(msg, "p", "<f8", (ids.shape[0],))
-        p = msg["p"]
-        if ids.size and (ids[0] < 0 or (n_markers is not None and ids[-1] >= n_markers)):
+        p = _array(msg, "p", "<f8", (ids.shape[0],), finite=False)
+        k = len(cams)
+        o = _offsets(msg, k, ids.shape[0])
+        if ids.size > 1:
+            up = ids[1:] > ids[:-1]
+            if k > 1:
+                starts = [x - 1 for x in o[1:-1] if 0 < x < ids.size]
+                up[starts] = True  # a new camera's segment may start lower
+            if not up.all():
+                raise WireError("table ids are not strictly ascending per camera", "field")
+        # Ascending per camera: each segment's first and last ids bound it.
+        lo = min((int(ids[o[i]]) for i in range(k) if o[i + 1] > o[i]), default=0)
+        hi = max((int(ids[o[i + 1] - 1]) for i in range(k) if o[i + 1] > o[i]), default=0)
+        if lo < 0 or (n_markers is not None and ids.size and hi >= n_markers):
             raise WireError(f"table marker id outside 0..{'M' if n_markers is None else n_markers}"
                             "-1", "range")
-        if ids.size > 1 and not (ids[1:] > ids[:-1]).all():
-            raise WireError("table ids are not strictly ascending", "field")
-        if p.size and not (p.min() > 0 and p.max() <= 1):
-            raise WireError("table p outside (0, 1]", "range")
-        hi = _INT64_MAX if n_markers is None else n_markers
-        nc = _int(msg, "n_certain", 0, hi)
-        npb = _int(msg, "n_probable", 0, hi)
-        if n_markers is not None and ids.size + nc + npb > n_markers:
-            raise WireError(f"table accounts for {ids.size + nc + npb} markers of {n_markers}",
-                            "range")
+        if p.size and not ((p > 0) & (p <= 1)).all():  # NaN fails both comparisons
+            raise WireError("table p outside (0, 1] or not finite", "range")
+        nc = _int_list(msg, "n_certain", k)
+        npb = _int_list(msg, "n_probable", k)
+        if n_markers is not None and any(o[i + 1] - o[i] + nc[i] + npb[i] > n_markers
+                                         for i in range(k)):
+            raise WireError(f"a table accounts for more than {n_markers} markers", "range")
+    elif kind == "rows":
+        cams = _cams(msg, c, n_cameras)
+        rows = _array(msg, "rows", "<f8", (len(cams), n_cameras))
+        if rows.shape[1] <= cams[-1]:
+            raise WireError(f"rows of {rows.shape[1]} entries for camera {cams[-1]}", "shape")
+        if rows.size and rows.min() < 0:
+            raise WireError("rows have negative costs", "range")
+        if (rows[np.arange(len(cams)), cams] != 0).any():
+            raise WireError("a row's diagonal entry is not zero", "range")
+        _choice(msg, "cost", COSTS)
+    elif kind == "host":
+        cams = _cams(msg, c, n_cameras)
+        needs = _int_list(msg, "needs", None, 0, _INT64_MAX if n_cameras is None else n_cameras - 1)
+        if not _ascending(needs) or set(needs) & set(cams):
+            raise WireError("field 'needs' is not ascending ids of other cameras", "field")
     elif kind == "voxels":
         nv = _int(msg, "n_voxels", 0)
         if n_voxels is not None and nv != n_voxels:
@@ -692,15 +846,6 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
         bits = _array(msg, "voxels", "|u1", (-(-nv // 8),))
         if nv % 8 and bits[-1] & ((1 << (8 - nv % 8)) - 1):
             raise WireError("voxels padding bits are not zero", "field")
-    elif kind == "row":
-        row = _array(msg, "row", "<f8", (n_cameras,))
-        if c >= row.shape[0]:
-            raise WireError(f"row of camera {c} has only {row.shape[0]} entries", "shape")
-        if (row < 0).any():
-            raise WireError("row has negative costs", "range")
-        if row[c] != 0:
-            raise WireError(f"row diagonal entry {c} is not zero", "range")
-        _choice(msg, "cost", COSTS)
     elif kind == "tree":
         nc = _check_tree(msg.get("tree"), n_cameras)
         missing = msg.get("missing")
@@ -740,6 +885,7 @@ def decode_validated(payload: bytes | bytearray | memoryview, kind: str,
                      **limits: Any) -> dict[str, Any]:
     """``validate(decode(payload), kind, **limits)``: the one call a subscriber needs."""
     return validate(decode(payload), kind, **limits)
+
 
 
 # --------------------------------------------------------------------------------------------
@@ -782,11 +928,11 @@ def decode_or_drop(payload: bytes | bytearray | memoryview, kind: str, drops: Dr
                    key: Any = None, **limits: Any) -> dict[str, Any] | None:
     """Decode and validate, or count the drop under ``"<kind>/<reason>"`` and return None.
 
-    With a per-camera ``key`` given, its camera id must parse and match the payload's ``cam``.
+    With a per-host or per-camera ``key`` given, its id must parse and match the payload's ``cam``.
     """
     try:
-        if key is not None and kind in PER_CAMERA_KINDS:
-            limits["cam"] = parse_cam(key)
+        if key is not None and (kind in PER_CAMERA_KINDS or kind in PER_HOST_KINDS):
+            limits["cam"] = parse_id(key, kind)
         return decode_validated(payload, kind, **limits)
     except WireError as exc:
         drops.drop(f"{kind}/{exc.reason}", f"{str(key)[:80] if key is not None else ''}: {exc}")

@@ -1,83 +1,96 @@
 """`coordinator`: assembles the cost matrix per frame, builds the association tree, broadcasts it.
 
-Per frame (SPEC §10 step 4): rows ``row/<j>`` are collected by frame id; the tree is built as soon as
-every ready camera has reported, or at the per-frame deadline (default half the frame period after
-the frame message arrived) from what is there, zero for the missing, which the tree message lists.
-Rows of a frame already built, of a forgotten frame or of a frame far ahead are dropped and counted.
-The symmetry of the rows (c(j,k) from j against c(k,j) from k) is checked and disagreements counted.
+Per frame (SPEC §10 step 4): the rows messages (``rows/<h>``, one per camnode process) are
+collected by frame id; the tree is built as soon as every ready camera has reported, or at the
+frame's deadline (its due time + ``--deadline-ms``, by default 0.85 × the frame's latency budget)
+from what is there, zero for the missing, which the tree message lists. Frames overlap: rows of
+frame t+1 are taken while t still waits. Rows of a frame already built, forgotten or far ahead are
+dropped and counted. The symmetry of the rows (c(j,k) from j against c(k,j) from k) is checked and
+disagreements counted.
+
+``--exchange forward``: the coordinator also relays the tables (``coordinator.relay``): it
+subscribes to every ``tables/<h>`` and sends each camnode process one ``bundle/<h>`` per frame with
+the tables its cameras need, as soon as they are in (or at 0.4 × the budget).
+
 Static cost: the static rows are fetched once at start-up, one tree is built and kept, and it is
-re-broadcast with each frame id.
+sent with each frame id.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import zenoh
 
 from camsel import wire
-from camsel.config import COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS
+from camsel.config import COSTS, FIRST_LEVELS
 from camsel.errors import InputError
 from camsel.rigio import load_rig
 from camsel.runtime import (
-    Inbox,
-    Presence,
+    Node,
+    add_node_arguments,
+    check_node_arguments,
     cpu_seconds,
-    open_client,
     parse_ids,
-    publisher,
     rss_mb,
-    setup_logging,
-    stop_on_signals,
 )
-from camsel.zconf import check_endpoint
 from coordinator.assemble import assemble_cost_matrix
+from coordinator.relay import TableRelay
 from coordinator.tree import association_tree
 
-# Per-frame stages the coordinator stamps (SPEC §11), plus its own compute split in ns.
-COORD_STAGES = ("frame_rx", "rows_in", "tree_built", "tree_pub")
+# Per-frame stamps the coordinator reports (SPEC §11), then its compute split (ns) and the CPU
+# time of its thread for the frame's rows/tree (build_cpu_ns) and relaying (relay_cpu_ns).
+COORD_STAGES = ("frame_rx", "rows_in", "tree_built", "tree_pub", "assemble_ns", "tree_ns",
+                "encode_ns", "build_cpu_ns", "relay_cpu_ns", "bundle_pub")
 AHEAD = 64  # a row this many frames past the newest known frame is treated as bogus
+KEEP_BUILT = 256  # frames remembered as built, to refuse their late rows
+DEADLINE_FRACTION = 0.85  # default tree deadline: due + this share of the frame's budget
+RELAY_FRACTION = 0.4  # forward exchange: bundles go out by due + this share of the budget
 
 
 @dataclass
 class FrameRows:
     rows: np.ndarray
     reported: np.ndarray
-    deadline_ns: int
+    due: int
+    budget: int
+    deadline: int
     awaiting: set[int] = field(default_factory=set)  # ready cameras whose row is not in yet
-    stamps: dict[str, int] = field(default_factory=dict)
+    rec: dict[str, int] = field(default_factory=dict)
 
 
-class CoordinatorProcess:
-    """The I/O shell around assembly and the tree algorithms."""
+class Coordinator(Node):
+    """The I/O shell around assembly, the tree algorithms and the table relay."""
 
-    def __init__(self, n: int, run: str, cost: str, first_level: str, deadline_s: float,
-                 startup_timeout_s: float, floor: bool = False,
+    role = "coordinator"
+
+    def __init__(self, n: int, run: str, cost: str, first_level: str, exchange: str,
+                 deadline_ms: float | None, startup_timeout_s: float, floor: bool = False,
                  expect: list[int] | None = None) -> None:
+        super().__init__("coordinator", run)
         self.expect = list(range(n)) if expect is None else expect
-        self.n, self.run, self.cost, self.first_level = n, run, cost, first_level
-        self.deadline_ns = int(deadline_s * 1e9)
+        self.n, self.cost, self.first_level, self.exchange = n, cost, first_level, exchange
+        self.deadline_ns = None if deadline_ms is None else int(deadline_ms * 1e6)
         self.startup_timeout_s = startup_timeout_s
-        self.inbox = Inbox()
-        self.stop = threading.Event()
-        self.drops = wire.DropCounter("coordinator")
         self.slots: dict[int, FrameRows] = {}
         self.built: set[int] = set()
         self.newest = -1
         self.oldest_kept = 0
-        self.ready_cams: set[int] = set()
-        self.cpu_ready_s = 0.0
+        self.ready: set[int] = set()
         self.static_tree: dict | None = None
         self.static_missing: list[int] = []
-        self.records: dict[int, dict[str, int]] = {}
-        self.compute_ns: dict[int, tuple[int, int, int]] = {}  # frame → (assemble, tree, encode)
-        self.counters = {"trees": 0, "trees_partial": 0, "rows": 0, "disagreements": 0}
-        self.log = setup_logging("coordinator")
+        self.relay: TableRelay | None = None
+        self.host_of: dict[int, int] = {}  # camera → host id (forward exchange)
+        self.bundle_pubs: dict[int, object] = {}
+        self.relay_due: dict[int, tuple[int, int]] = {}  # frame → (due, budget) while relaying
+        self.records: dict[int, list[int]] = {}
+        self.relay_cpu: dict[int, int] = {}
+        self.bundle_pub_ns: dict[int, int] = {}
+        self.stats = {"trees": 0, "trees_partial": 0, "rows": 0, "disagreements": 0,
+                      "bundles": 0, "bundles_partial": 0}
         # Bus floor: one tree of the real shape and size, sent as is for every frame.
         self.floor_tree = association_tree(np.zeros((n, n)), first_level, cost) if floor else None
 
@@ -87,95 +100,131 @@ class CoordinatorProcess:
             j = int(wire.parse_role_id(key)[1])
         except (wire.WireError, ValueError):
             return
-        (self.ready_cams.add if alive else self.ready_cams.discard)(j)
-        if not alive:
-            self.inbox.post("gone", str(j))
+        if alive:
+            self.ready.add(j)
+            return
+        self.ready.discard(j)
+        for t, slot in list(self.slots.items()):  # its rows are no longer awaited
+            slot.awaiting.discard(j)
+            if not slot.awaiting:
+                self._build(t)
+        if self.relay is not None:
+            alive_hosts = {self.host_of[c] for c in self.ready if c in self.host_of}
+            for t in list(self.relay.frames):
+                self._send_bundles(t, self.relay.recheck(t, alive_hosts))
 
-    def _reply_report(self, query: zenoh.Query) -> None:
-        records = dict(self.records)
-        frames = np.array(sorted(records), dtype=np.int64)
-        stages = COORD_STAGES + ("assemble_ns", "tree_ns", "encode_ns")
-        table = np.array([[records[f].get(s, 0) for s in COORD_STAGES]
-                          + list(self.compute_ns.get(f, (0, 0, 0))) for f in frames],
-                         dtype=np.int64).reshape(len(frames), len(stages))
-        counters = dict(self.counters, **{f"drop:{k}": v for k, v in self.drops.as_dict().items()})
-        msg = wire.make_report(self.run, "coordinator", 0, counters, cpu_seconds(), rss_mb(),
-                               stages, frames, table, cpu_ready_s=self.cpu_ready_s)
-        query.reply(wire.stats_key(self.run, "coordinator", 0), wire.encode(msg))
+    def report(self) -> bytes:
+        frames = np.array(sorted(self.records), dtype=np.int64)
+        table = np.array([self.records[f][:-2] + [self.relay_cpu.get(f, 0),
+                                                  self.bundle_pub_ns.get(f, 0)] for f in frames],
+                         dtype=np.int64).reshape(len(frames), len(COORD_STAGES))
+        counters = {**self.stats, **self.counters()}
+        return wire.encode(wire.make_report(self.run, "coordinator", 0, counters, cpu_seconds(),
+                                            rss_mb(), COORD_STAGES, frames, table,
+                                            cpu_ready_s=self.cpu_ready_s))
 
-    def _static_tree(self, session: zenoh.Session) -> None:
+    def _static_tree(self) -> None:
         rows = np.zeros((self.n, self.n))
         reported = np.zeros(self.n, dtype=bool)
-        for reply in session.get(wire.row_wildcard(self.run), timeout=self.startup_timeout_s):
+        for reply in self.session.get(wire.kind_wildcard(self.run, "rows"),
+                                      timeout=self.startup_timeout_s):
             if reply.ok is None:
                 continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "row", self.drops, run=self.run,
+            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "rows", self.drops, run=self.run,
                                       key=str(reply.ok.key_expr), n_cameras=self.n)
             if msg is None or msg["frame"] != -1 or msg["cost"] != "static":
                 continue
-            rows[msg["cam"]] = msg["row"]
-            reported[msg["cam"]] = True
+            rows[msg["cams"]] = msg["rows"]
+            reported[msg["cams"]] = True
         C, dis = assemble_cost_matrix(rows, reported)
-        self.counters["disagreements"] += dis
+        self.stats["disagreements"] += dis
         self.static_tree = association_tree(C, self.first_level, self.cost)
         self.static_missing = [int(j) for j in np.flatnonzero(~reported)]
         self.log.info("static tree built from %d/%d rows, %d disagreements",
                       int(reported.sum()), self.n, dis)
 
-    def setup(self, session: zenoh.Session) -> list:
-        keep = [session.declare_queryable(wire.stats_key(self.run, "coordinator", 0), self._reply_report),
-                session.declare_subscriber(wire.control_key(self.run), self.inbox.handler("control")),
-                session.declare_subscriber(wire.frame_key(self.run), self.inbox.handler("frame"))]
+    def _setup_relay(self) -> None:
+        hosts: dict[int, tuple[list[int], list[int]]] = {}
+        for reply in self.session.get(wire.kind_wildcard(self.run, "host"),
+                                      timeout=self.startup_timeout_s):
+            if reply.ok is None:
+                continue
+            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "host", self.drops, run=self.run,
+                                      key=str(reply.ok.key_expr), n_cameras=self.n)
+            if msg is not None:
+                hosts[msg["cam"]] = (msg["cams"], msg["needs"])
+        self.host_of = {c: h for h, (cams, _) in hosts.items() for c in cams}
+        relay = TableRelay(hosts)
+        self.bundle_pubs = {h: self.publisher("bundle", wire.bundle_key(self.run, h))
+                            for h in sorted(relay.sources)}
+        self.relay = relay
+        self.subscribe("tables", wire.kind_wildcard(self.run, "tables"), self._on_tables)
+        self.log.info("relay: %d camnode processes, %d get bundles", len(hosts), len(relay.sources))
+
+    def setup(self) -> None:
+        run = self.run
+        self.queryable(wire.stats_key(run, "coordinator", 0), self.report)
+        self.subscribe("control", wire.control_key(run), self._on_control)
+        self.subscribe("frame", wire.frame_key(run), self._on_frame)
         if self.cost != "static":
-            keep.append(session.declare_subscriber(wire.row_wildcard(self.run), self.inbox.handler("row")))
-        presence = Presence(session, wire.ready_wildcard(self.run, "camnode"), self._on_presence)
-        keep.append(presence)
-        keep.append(session.liveliness().declare_token(wire.alive_key(self.run, "coordinator", 0)))
-        everyone = [wire.ready_key(self.run, "camnode", j) for j in self.expect]
+            self.subscribe("rows", wire.kind_wildcard(run, "rows"), self._on_rows)
+        presence = self.presence(wire.ready_wildcard(run, "camnode"), self._on_presence)
+        self.token(wire.alive_key(run, "coordinator", 0))
+        everyone = [wire.ready_key(run, "camnode", j) for j in self.expect]
         missing = presence.wait_for(everyone, self.startup_timeout_s, self.stop)
         if missing:
             self.log.warning("start-up: %d camera(s) not ready after %.1f s", len(missing),
                              self.startup_timeout_s)
         if self.cost == "static":
-            self._static_tree(session)
-        self.tree_pub = publisher(session, wire.tree_key(self.run))
-        keep.append(self.tree_pub)
+            self._static_tree()
+        elif self.exchange == "forward":
+            self._setup_relay()
+        self.tree_pub = self.publisher("tree", wire.tree_key(run))
+        # Warm up the frame path (first calls of numpy routines) outside any frame's budget.
+        C, _ = assemble_cost_matrix(np.zeros((self.n, self.n)), np.ones(self.n, bool))
+        wire.encode(wire.make_tree(run, 0, association_tree(C, self.first_level, self.cost)))
         self.cpu_ready_s = cpu_seconds()
-        keep.append(session.liveliness().declare_token(wire.ready_key(self.run, "coordinator", 0)))
-        self.log.info("ready: %d cameras, cost %s, first level %s", self.n, self.cost, self.first_level)
-        return keep
+        self.token(wire.ready_key(run, "coordinator", 0))
+        self.log.info("ready: %d cameras, cost %s, first level %s, exchange %s", self.n, self.cost,
+                      self.first_level, self.exchange)
 
     # ---- per frame ------------------------------------------------------------------------
-    def _slot(self, t: int, now: int) -> FrameRows | None:
+    def _slot(self, t: int, due: int, budget: int) -> FrameRows | None:
         slot = self.slots.get(t)
         if slot is None:
             if t in self.built or t < self.oldest_kept:
                 return None
+            wait = self.deadline_ns if self.deadline_ns is not None \
+                else int(DEADLINE_FRACTION * budget)
             slot = self.slots[t] = FrameRows(np.zeros((self.n, self.n)), np.zeros(self.n, bool),
-                                             now + self.deadline_ns, set(self.ready_cams))
+                                             due, budget, due + wait, set(self.ready))
+            self.newest = max(self.newest, t)
+            self.wake_at(slot.deadline)
         return slot
 
-    def _publish(self, session: zenoh.Session, t: int, tree: dict, missing: list[int], dis: int,
-                 st: dict[str, int], t_assemble: int, t_tree: int) -> None:
-        st["tree_built"] = wire.now_ns()
-        msg = wire.make_tree(self.run, t, tree, missing, dis, stamps=st)
+    def _publish(self, t: int, tree: dict, missing: list[int], dis: int, rec: dict[str, int],
+                 due: int, budget: int, t_assemble: int, t_tree: int, cpu0: int) -> None:
+        rec["tree_built"] = wire.now_ns()
+        msg = wire.make_tree(self.run, t, tree, missing, dis, due, budget,
+                             stamps={k: v for k, v in rec.items() if k in wire.STAGES})
         t0 = time.perf_counter_ns()
         payload = wire.encode(msg)
         t_encode = time.perf_counter_ns() - t0
-        # tree_pub is taken after encoding, so it lives in the coordinator's report, not the message.
-        st["tree_pub"] = wire.now_ns()
+        rec["tree_pub"] = wire.now_ns()  # after encoding: it lives in the report, not the message
         self.tree_pub.put(payload)
-        self.records[t] = st
-        self.compute_ns[t] = (t_assemble, t_tree, t_encode)
-        self.counters["trees"] += 1
+        self.records[t] = [rec.get("frame_rx", 0), rec.get("rows_in", 0), rec["tree_built"],
+                           rec["tree_pub"], t_assemble, t_tree, t_encode,
+                           time.thread_time_ns() - cpu0, 0, 0]
+        self.stats["trees"] += 1
         if missing:
-            self.counters["trees_partial"] += 1
+            self.stats["trees_partial"] += 1
 
-    def _build(self, session: zenoh.Session, t: int) -> None:
+    def _build(self, t: int) -> None:
+        cpu0 = time.thread_time_ns()
         slot = self.slots.pop(t)
         self.built.add(t)
-        st = slot.stamps
-        st["rows_in"] = wire.now_ns()
+        rec = slot.rec
+        rec["rows_in"] = wire.now_ns()
         t0 = time.perf_counter_ns()
         if self.floor_tree is None:
             C, dis = assemble_cost_matrix(slot.rows, slot.reported)
@@ -184,120 +233,141 @@ class CoordinatorProcess:
         else:
             dis, t1, tree = 0, t0, self.floor_tree
         t2 = time.perf_counter_ns()
-        self.counters["disagreements"] += dis
+        self.stats["disagreements"] += dis
         missing = [int(j) for j in np.flatnonzero(~slot.reported)]
-        self._publish(session, t, tree, missing, dis, st, t1 - t0, t2 - t1)
-        self._forget(t)
-
-    def _forget(self, t: int) -> None:
-        # Frames are built in order almost always; keep the built set bounded.
-        if len(self.built) > 4 * AHEAD:
-            cut = max(self.built) - 2 * AHEAD
+        self._publish(t, tree, missing, dis, rec, slot.due, slot.budget, t1 - t0, t2 - t1, cpu0)
+        if len(self.built) > 2 * KEEP_BUILT:
+            cut = max(self.built) - KEEP_BUILT
             self.built = {f for f in self.built if f >= cut}
             self.oldest_kept = max(self.oldest_kept, cut)
+            if self.relay is not None:
+                self.relay.forget_before(cut)
 
-    def _complete(self, slot: FrameRows) -> bool:
-        return not slot.awaiting
-
-    def _on_frame(self, session: zenoh.Session, payload: bytes, rx: int) -> None:
+    def _on_frame(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "frame", self.drops, run=self.run)
         if msg is None:
             return
-        t = msg["frame"]
-        self.newest = max(self.newest, t)
+        t, due, budget = msg["frame"], msg["due_ns"], msg["budget_ns"]
         if self.static_tree is not None:
-            st = {"frame_pub": msg["stamps"].get("frame_pub", 0), "frame_rx": rx, "rows_in": rx}
-            self._publish(session, t, self.static_tree, self.static_missing, 0, st, 0, 0)
+            if t in self.built:
+                self.drops.drop("frame/duplicate", f"frame {t}")
+                return
+            self.built.add(t)
+            rec = {"frame_pub": msg["stamps"].get("frame_pub", 0), "frame_rx": rx, "rows_in": rx}
+            self._publish(t, self.static_tree, self.static_missing, 0, rec, due, budget, 0, 0,
+                          time.thread_time_ns())
             return
-        slot = self._slot(t, rx)
+        slot = self._slot(t, due, budget)
         if slot is None:
             self.drops.drop("frame/stale", f"frame {t}")
             return
-        slot.stamps["frame_pub"] = msg["stamps"].get("frame_pub", 0)
-        slot.stamps["frame_rx"] = rx
-        slot.deadline_ns = rx + self.deadline_ns
+        slot.rec["frame_pub"] = msg["stamps"].get("frame_pub", 0)
+        slot.rec["frame_rx"] = rx
+        if self.relay is not None and self.relay.pending(t):
+            self.relay_due[t] = (due, budget)
+            self.wake_at(due + int(RELAY_FRACTION * budget))
 
-    def _on_row(self, session: zenoh.Session, key: str, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "row", self.drops, run=self.run, key=key, n_cameras=self.n)
+    def _on_rows(self, key: str, payload: bytes, rx: int) -> None:
+        msg = wire.decode_or_drop(payload, "rows", self.drops, run=self.run, key=key, n_cameras=self.n)
         if msg is None:
             return
-        t, j = msg["frame"], msg["cam"]
+        t, cams = msg["frame"], msg["cams"]
         if msg["cost"] != self.cost:
-            self.drops.drop("row/cost", f"camera {j} sent a {msg['cost']} row, run uses {self.cost}")
+            self.drops.drop("rows/cost", f"host {msg['cam']} sent {msg['cost']} rows, run uses {self.cost}")
             return
-        if t > self.newest + AHEAD:
-            self.drops.drop("row/unknown-frame", f"camera {j} frame {t}, newest {self.newest}")
+        if t > self.newest + AHEAD and self.newest >= 0:
+            self.drops.drop("rows/unknown-frame", f"host {msg['cam']} frame {t}, newest {self.newest}")
             return
-        slot = self._slot(t, rx)
+        slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
         if slot is None:
-            self.drops.drop("row/late", f"camera {j} frame {t} (tree already built)")
+            self.drops.drop("rows/late", f"host {msg['cam']} frame {t} (tree already built)")
             return
-        if slot.reported[j]:
-            self.drops.drop("row/duplicate", f"camera {j} frame {t}")
+        if slot.reported[cams].any():
+            self.drops.drop("rows/duplicate", f"host {msg['cam']} frame {t}")
             return
-        slot.rows[j] = msg["row"]
-        slot.reported[j] = True
-        slot.awaiting.discard(j)
-        self.counters["rows"] += 1
-        if self._complete(slot):
-            self._build(session, t)
+        slot.rows[cams] = msg["rows"]
+        slot.reported[cams] = True
+        slot.awaiting.difference_update(cams)
+        self.stats["rows"] += len(cams)
+        if not slot.awaiting:
+            self._build(t)
 
-    def _expire(self, session: zenoh.Session, now: int) -> float | None:
+    # ---- relay (forward exchange) -----------------------------------------------------------
+    def _send_bundles(self, t: int, bundles: list, partial: bool = False) -> None:
+        due, budget = self.relay_due.get(t, (0, 1))
+        for dest, cams, entries in bundles:
+            msg = wire.make_bundle(self.run, t, dest, cams, [e[0] for e in entries],
+                                   [e[1] for e in entries], [e[2] for e in entries],
+                                   [e[3] for e in entries], due, budget)
+            self.bundle_pubs[dest].put(wire.encode(msg))
+            self.stats["bundles"] += 1
+            self.stats["bundles_partial"] += partial
+        if bundles:
+            self.bundle_pub_ns[t] = wire.now_ns()
+        if not self.relay.pending(t):
+            self.relay_due.pop(t, None)
+
+    def _on_tables(self, key: str, payload: bytes, rx: int) -> None:
+        cpu0 = time.thread_time_ns()
+        msg = wire.decode_or_drop(payload, "tables", self.drops, run=self.run, key=key,
+                                  n_cameras=self.n)
+        if msg is None:
+            return
+        t = msg["frame"]
+        if t in self.built or t < self.oldest_kept:
+            self.drops.drop("tables/late", f"host {msg['cam']} frame {t}")
+            return
+        self.relay_due.setdefault(t, (msg["due_ns"], msg["budget_ns"]))
+        if self.relay.pending(t):
+            self.wake_at(msg["due_ns"] + int(RELAY_FRACTION * msg["budget_ns"]))
+        pub = msg["stamps"].get("table_pub", 0)
+        entries = {c: (table, nc, npb, pub) for (c, table), nc, npb in zip(
+            wire.split_tables(msg).items(), msg["n_certain"], msg["n_probable"], strict=True)}
+        alive_hosts = {self.host_of[c] for c in self.ready if c in self.host_of}
+        self._send_bundles(t, self.relay.add(t, msg["cam"], entries, alive_hosts))
+        self.relay_cpu[t] = self.relay_cpu.get(t, 0) + time.thread_time_ns() - cpu0
+
+    def _on_control(self, key: str, payload: bytes, rx: int) -> None:
+        msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
+        if msg is not None and msg["cmd"] == "stop":
+            self.request_stop()
+
+    def on_deadline(self, now: int) -> int | None:
+        """Build every tree whose deadline passed, release overdue bundles; the next deadline."""
         nxt = None
+        for t, (due, budget) in list(self.relay_due.items()):
+            at = due + int(RELAY_FRACTION * budget)
+            if at <= now:
+                self._send_bundles(t, self.relay.expire(t), partial=True)
+                self.relay_due.pop(t, None)
+            elif nxt is None or at < nxt:
+                nxt = at
         for t in sorted(self.slots):
             slot = self.slots[t]
-            if slot.deadline_ns <= now or self._complete(slot) and slot.reported.any():
-                self._build(session, t)
-            else:
-                nxt = slot.deadline_ns if nxt is None else min(nxt, slot.deadline_ns)
-        return None if nxt is None else max(0.0, (nxt - now) / 1e9)
+            if slot.deadline <= now:
+                self._build(t)
+            elif nxt is None or slot.deadline < nxt:
+                nxt = slot.deadline
+        return nxt
 
-    def _handle(self, session: zenoh.Session, ev: tuple) -> bool:
-        """Dispatch one event; True when the run is over."""
-        tag, key, payload, rx = ev
-        if tag == "row":
-            self._on_row(session, key, payload, rx)
-        elif tag == "frame":
-            self._on_frame(session, payload, rx)
-        elif tag == "control":
-            msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
-            return msg is not None and msg["cmd"] == "stop"
-        elif tag == "gone":  # a camera left: its rows are no longer awaited (_expire builds)
-            for slot in self.slots.values():
-                slot.awaiting.discard(int(key))
-        return False
-
-    def loop(self, session: zenoh.Session) -> None:
-        timeout: float | None = 0.5
-        while not self.stop.is_set():
-            ev = self.inbox.get(timeout if timeout is not None else 0.5)
-            try:
-                if ev is not None and self._handle(session, ev):
-                    break
-                timeout = self._expire(session, wire.now_ns())
-            except Exception as exc:  # noqa: BLE001 — one bad event must not take the tree down
-                self.drops.drop("internal", f"{type(exc).__name__}: {exc}")
-                timeout = 0.0
+    def final_report(self) -> None:
+        with self.lock:
+            self.put("stats", wire.stats_key(self.run, "coordinator", 0), self.report())
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coordinator", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rig", required=True, help="rig file (SPEC §3 JSON)")
-    p.add_argument("--connect", required=True, action="append",
-                   help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--run", default="run0", help="run id: the key prefix camsel/<run>/ (default run0)")
+    add_node_arguments(p)
     p.add_argument("--cost", choices=COSTS, default="quantity", help="cost function (SPEC §7)")
     p.add_argument("--first-level", choices=FIRST_LEVELS, default="greedy",
                    help="first level of the tree (SPEC §8)")
-    p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
-                   help="frame rate in Hz; the default deadline is half its period")
+    p.add_argument("--exchange", choices=wire.EXCHANGES, default="forward",
+                   help="forward: also relay the tables, one bundle per camnode process per frame")
     p.add_argument("--deadline-ms", type=float, default=None,
-                   help="per-frame deadline after the frame message (default: half the frame period)")
-    p.add_argument("--startup-timeout", type=float, default=60.0,
-                   help="seconds to wait for every camera to be ready (default 60)")
-    p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
-                   help="stamp clock: monotonic on one host, wall across hosts")
+                   help="build the tree this long after the frame's due time with the rows in by "
+                        f"then (default {DEADLINE_FRACTION:g} × the frame's latency budget)")
     p.add_argument("--floor", action="store_true",
                    help="bus floor: send a same-size tree at once, no assembly or tree (bench)")
     p.add_argument("--expect", default=None,
@@ -308,33 +378,24 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        endpoints = check_node_arguments(args)
         rig = load_rig(args.rig)
-        endpoints = [check_endpoint(e) for e in args.connect]
-        wire.check_run(args.run)
-        wire.set_clock(args.clock)
-        if not args.rate > 0:
-            raise InputError(f"--rate must be > 0, got {args.rate}")
-        deadline_ms = args.deadline_ms if args.deadline_ms is not None else 500.0 / args.rate
-        if not deadline_ms > 0:
-            raise InputError(f"--deadline-ms must be > 0, got {deadline_ms}")
+        if args.deadline_ms is not None and not (0 < args.deadline_ms < 1e9):
+            raise InputError(f"--deadline-ms must be a number of ms > 0, got {args.deadline_ms}")
         expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
+        node = Coordinator(rig.n_cameras, args.run, args.cost, args.first_level, args.exchange,
+                           args.deadline_ms, args.startup_timeout, args.floor, expect)
+        node.start(endpoints)
     except InputError as exc:
         print(f"coordinator: error: {exc}", file=sys.stderr)
         return 2
-    node = CoordinatorProcess(rig.n_cameras, args.run, args.cost, args.first_level,
-                              deadline_ms / 1e3, args.startup_timeout, args.floor, expect)
-    stop_on_signals(node.stop, node.inbox)
     try:
-        session = open_client(endpoints)
-    except InputError as exc:
-        print(f"coordinator: error: {exc}", file=sys.stderr)
-        return 2
-    with session:
-        keep = node.setup(session)
-        node.loop(session)
-        for decl in keep:
-            decl.undeclare()
-    node.log.info("stopped: %s drops %s", node.counters, node.drops.as_dict())
+        node.setup()
+        node.run_until_stopped()
+        node.final_report()
+    finally:
+        node.close()
+    node.log.info("stopped: %s drops %s", node.stats, node.drops.as_dict())
     return 0
 
 

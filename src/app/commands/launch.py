@@ -52,15 +52,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "is in (for runs larger than the machine plays in real time)")
     g.add_argument("--per-process", type=int, default=1, metavar="K",
                    help="camera nodes hosted per camnode process (default 1: one process each)")
+    g.add_argument("--budget-ms", type=float, default=None,
+                   help="latency budget: a frame's tree is kept if whole within this long of the "
+                        "frame's due time (default 3 frame periods; lockstep: the tree timeout)")
+    g.add_argument("--exchange", choices=("mesh", "forward"), default="forward",
+                   help="how neighbour tables reach a camera: mesh (from each neighbour process "
+                        "directly) or forward (the coordinator relays one bundle per process per "
+                        "frame; the default: fewer wake-ups per frame, see bench/README.md); both "
+                        "give the same trees")
     g.add_argument("--deadline-ms", type=float, default=None,
-                   help="coordinator's per-frame deadline (default: half the frame period; "
-                        "lockstep: 20000, a safety net only)")
+                   help="coordinator builds the tree this long after the frame's due time with "
+                        "the rows in by then (default 0.85 × the budget)")
     g.add_argument("--table-wait-ms", type=float, default=None,
-                   help="how long a camera waits for neighbour tables (default 0.6 × deadline)")
+                   help="a camera sends partial rows this long after the frame's due time "
+                        "(default 0.5 × the budget)")
     g.add_argument("--startup-timeout", type=float, default=180.0,
                    help="seconds to wait for every node to be ready (default 180)")
-    g.add_argument("--tree-timeout", type=float, default=5.0,
-                   help="seconds the sim waits for a tree in lockstep and at the end (default 5)")
+    g.add_argument("--tree-timeout", type=float, default=25.0,
+                   help="lockstep: seconds the sim waits for a tree before it sends the next "
+                        "frame; it is the lockstep budget (default 25)")
     g.add_argument("--absent", default=None, metavar="IDS",
                    help="camera ids NOT to start (a failed camera); the run goes on without them")
     g.add_argument("--router", default=None, metavar="ENDPOINT",
@@ -162,10 +172,15 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     rig_path = out / "rig.json"
     save_rig(rig, rig_path)
     lockstep = args.pace == "lockstep"
-    # Lockstep means every frame completes whatever the load; its deadlines are only a safety net.
-    deadline_ms = args.deadline_ms or (20000.0 if lockstep else 500.0 / args.rate)
-    tree_timeout = max(args.tree_timeout, deadline_ms / 1e3 + 5.0) if lockstep else args.tree_timeout
-    table_wait_ms = args.table_wait_ms or 0.6 * deadline_ms
+    budget_ms = args.budget_ms if args.budget_ms is not None else \
+        (args.tree_timeout * 1e3 if lockstep else 3e3 / args.rate)
+    for name, v in (("budget-ms", budget_ms), ("tree-timeout", args.tree_timeout),
+                    ("startup-timeout", args.startup_timeout)):
+        if not (0 < v < 1e9):
+            raise InputError(f"--{name} must be a positive number, got {v}")
+    for name, v in (("deadline-ms", args.deadline_ms), ("table-wait-ms", args.table_wait_ms)):
+        if v is not None and not (0 < v < 1e9):
+            raise InputError(f"--{name} must be a positive number of ms, got {v}")
     common = ["--rig", str(rig_path), "--run", run, "--startup-timeout", str(args.startup_timeout)]
     present = [j for j in range(n) if j not in absent]
     t0 = time.monotonic()
@@ -174,14 +189,20 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     cpu0 = time.process_time()
     with EmbeddedRouter() if args.router is None else _External(args.router) as router:
         connect = ["--connect", router.endpoint]
+        (out / "router.json").write_text(json.dumps(
+            {"endpoint": router.endpoint, "run": run, "embedded": args.router is None}) + "\n")
+        if echo:
+            print(f"camsel launch: run {run} on zenoh router {router.endpoint} "
+                  f"({'embedded' if args.router is None else 'external'}), {params.frames} frames, "
+                  f"exchange {args.exchange}, budget {budget_ms:g} ms", file=sys.stderr)
         procs = Processes(out / "logs")
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         try:
             sim_out = out / "sim-result.json"
             cam_args = ["--cost", params.cost, "--sigma", repr(params.sigma),
-                        "--table-wait-ms", repr(table_wait_ms), "--expect", ",".join(map(str, present))]
-            if not lockstep:  # under overload, skip frames that would miss the deadline anyway
-                cam_args += ["--max-lag-ms", repr(deadline_ms)]
+                        "--exchange", args.exchange, "--expect", ",".join(map(str, present))]
+            if args.table_wait_ms is not None:
+                cam_args += ["--table-wait-ms", repr(args.table_wait_ms)]
             floor = ["--floor"] if args.floor else []
             if params.cap is not None:
                 cam_args += ["--cap", str(params.cap)]
@@ -190,17 +211,19 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
                 who = ["--id", str(ids[0])] if len(ids) == 1 else ["--ids", ",".join(map(str, ids))]
                 procs.start(f"camnode-{ids[0]}", _node_argv("camnode.node", *who, *connect, *common,
                                                              *cam_args, *floor))
+            coord_args = ["--deadline-ms", repr(args.deadline_ms)] if args.deadline_ms else []
             procs.start("coordinator", _node_argv(
                 "coordinator.node", *connect, *common, "--cost", params.cost,
-                "--first-level", params.first_level, "--rate", repr(args.rate),
-                "--deadline-ms", repr(deadline_ms), "--expect", ",".join(map(str, present)), *floor))
+                "--first-level", params.first_level, "--exchange", args.exchange, *coord_args,
+                "--expect", ",".join(map(str, present)), *floor))
             sim_argv = ["--markers", str(params.markers), "--frames", str(params.frames),
                         "--rate", repr(args.rate), "--seed", str(params.seed), "--pace", args.pace,
+                        "--budget-ms", repr(budget_ms),
                         "--rays", str(params.rays), "--cost", params.cost,
                         "--first-level", params.first_level, "--sigma", repr(params.sigma),
                         "--dropout", repr(params.dropout), "--spurious", repr(params.spurious),
                         "--occluders", str(params.occluders), "--pixel-noise", repr(params.pixel_noise),
-                        "--expect", ",".join(map(str, present)), "--tree-timeout", str(tree_timeout),
+                        "--expect", ",".join(map(str, present)), "--tree-timeout", repr(args.tree_timeout),
                         "--out", str(sim_out)]
             if params.cap is not None:
                 sim_argv += ["--cap", str(params.cap)]
@@ -234,6 +257,9 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     p = params.as_dict()
     p["cameras"] = n
     result["params"] = p
+    result["run"] = {"id": run, "router": router.endpoint, "embedded_router": args.router is None,
+                     "exchange": args.exchange, "per_process": args.per_process,
+                     "pace": args.pace, "frames": params.frames, "out": str(out)}
     result["latency"]["launch_startup_s"] = round(startup_s, 3)
     result["latency"]["launch_total_s"] = round(time.monotonic() - t0, 3)
     result["latency"]["cpu_s"] = _cpu_by_role(result["processes"]["cpu_s"])
@@ -320,8 +346,8 @@ def run(args: argparse.Namespace) -> int:
     result = launch(args, echo=not args.json)
     if args.json:
         print(json.dumps({**{k: result[k] for k in SIMULATE_KEYS if k in result},
-                          "latency": {k: v for k, v in result["latency"].items()},
-                          "drops": result["drops"]}))
+                          "run": result["run"], "latency": dict(result["latency"]),
+                          "deliveries": result["deliveries"], "drops": result["drops"]}))
         return 0
     print(format_levels_table(result).replace("camsel simulate:", "camsel launch:", 1))
     lat = result["latency"]
@@ -329,6 +355,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"latency ({lat['pace']}, {lat['rate_hz']:g} Hz requested, sustained "
           f"{lat['sustained_rate_hz']} Hz, clock {lat['clock']}):")
     print(profiling.format_latency(lat, lat["frames"]))
+    print(profiling.format_take(lat["take"], lat["budget_ms"]))
+    print(profiling.format_split(lat["box"]))
+    dv = result["deliveries"]
+    print("deliveries per frame: " + ", ".join(
+        f"{role} rx {r['rx_per_frame']:g} tx {r['tx_per_frame']:g}"
+        for role, r in sorted(dv["by_role"].items()))
+        + f"; {dv['total']['bytes_per_frame'] / 1e3:.1f} kB in + out per frame")
     d = result["drops"]
     print(f"drops: {d['total']} payloads, {d['trees_with_missing_cameras']} trees with missing "
           f"cameras {d['missing_cameras'][:10]}, {d['row_disagreements']} row disagreements")
@@ -340,13 +373,14 @@ def run(args: argparse.Namespace) -> int:
 
 
 def overload_warning(lat: dict[str, Any]) -> str | None:
-    """One line when a real-time run did not keep its rate (more than 1 % of frames late or
-    without a tree), saying what to do about it; None otherwise."""
-    fr = lat["frames"]
-    missed = fr["late"] + fr["dropped"]
-    if lat.get("pace") != "realtime" or fr["total"] == 0 or missed <= 0.01 * fr["total"]:
+    """One line when a real-time take did not keep its frames (more than 1 % of them without a
+    whole tree within the budget), saying what to do about it; None otherwise."""
+    take = lat["take"]
+    missed = take["total"] - take["kept"]
+    if lat.get("pace") != "realtime" or take["total"] == 0 or missed <= 0.01 * take["total"]:
         return None
-    return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz: {fr['late']} of {fr['total']} "
-            f"frames late, {fr['dropped']} without a tree (sustained {lat['sustained_rate_hz']} Hz). "
-            "--pace lockstep gives whole trees at the rate it can sustain; --per-process K "
-            "(fewer processes) or --cap K (fewer tables) lower the load.")
+    return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz within {lat['budget_ms']:g} ms: "
+            f"{take['kept']} of {take['total']} frames kept ({take['skipped']} skipped, "
+            f"{take['partial']} partial, {take['late']} late, {take['no_tree']} without a tree). "
+            "A lower --rate, --per-process K (fewer processes), --cap K (fewer tables) or a larger "
+            "--budget-ms lower the load; --pace lockstep gives whole trees at the rate it can sustain.")

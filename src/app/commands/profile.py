@@ -90,14 +90,37 @@ def summarise(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         "stages": {s: _pcts(stages[s]) for s in profiling.STAGE_ORDER if s in stages},
         "end_to_end": _pcts(lat["end_to_end"]),
         "frames": {k: int(lat["frames"][k]) for k in ("total", "on_time", "late", "dropped")},
+        "take": lat.get("take"),
+        "budget_ms": lat.get("budget_ms"),
+        "growth": lat.get("growth"),
         "cpu_s": {r: float(lat.get("cpu_s", {}).get(r, 0.0)) for r in ROLES},
         "cpu_run_s": {r: float(lat.get("cpu_run_s", {}).get(r, 0.0)) for r in ROLES},
+        "cpu_ms_per_frame": {r: round(1e3 * float(_run_cpu(lat).get(r, 0.0)) / _played(real), 3)
+                             for r in ROLES},
+        "deliveries": _deliveries_summary(real.get("deliveries")),
+        "box": lat.get("box"),
     }
     if floor is not None:
         fl = floor["latency"]
         out["floor"] = {"end_to_end": _pcts(fl["end_to_end"]),
                         "frames": {k: int(fl["frames"][k]) for k in ("total", "on_time", "late", "dropped")}}
     return out
+
+
+def _played(res: Mapping[str, Any]) -> int:
+    """Frames the sim sent (skipped ones cost nothing); the take's length if not recorded."""
+    d = res.get("deliveries") or {}
+    return max(1, int(d.get("frames") or res["latency"]["frames"]["total"]))
+
+
+def _deliveries_summary(d: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """Messages and bytes per frame by role, and in total (``deliveries`` of a launch result)."""
+    if not d:
+        return None
+    return {"frames": d["frames"], "total": d["total"],
+            "by_role": {role: {k: r[k] for k in ("processes", "rx_per_frame", "tx_per_frame",
+                                                 "rx_bytes", "tx_bytes")}
+                        for role, r in d["by_role"].items()}}
 
 
 def _run_detail(result: Mapping[str, Any]) -> dict[str, Any]:
@@ -135,11 +158,10 @@ def cpu_split(real: Mapping[str, Any], floor: Mapping[str, Any] | None) -> dict[
     (im_overlap, cost_row, tree_build), messaging = the rest.
     """
     def per_frame(res: Mapping[str, Any]) -> float:
-        frames = max(1, int(res["latency"]["frames"]["total"]))
-        return 1e3 * sum(_run_cpu(res["latency"]).values()) / frames
+        return 1e3 * sum(_run_cpu(res["latency"]).values()) / _played(res)
 
     total = per_frame(real)
-    frames = max(1, int(real["latency"]["frames"]["total"]))
+    frames = _played(real)
     samples = real.get("raw", {}).get("samples_ns", {})
     stage_ms = sum(sum(samples.get(s, ())) for s in COMPUTE_STAGES) / 1e6 / frames
     out = {"total_ms": total, "compute_stages_ms": stage_ms, "method": "stages",
@@ -203,11 +225,29 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
     lines.append(frames_line("real", real))
     if floor is not None:
         lines.append(frames_line("floor", floor))
+    if "take" in lat:
+        lines.append(profiling.format_take(lat["take"], lat["budget_ms"]))
+        g = lat.get("growth") or {}
+        if g.get("window"):
+            lines.append(f"growth: round-trip p99 {_num(g['first']['p99_us'])} µs over the first "
+                         f"{g['window']} trees, {_num(g['last']['p99_us'])} µs over the last "
+                         f"{g['window']} (× {g['p99_ratio']})")
     warning = launch_cmd.overload_warning(lat)
     if warning:
         lines.append(warning)
+    if lat.get("box"):
+        lines += ["", profiling.format_split(lat["box"])]
+    dv = real.get("deliveries")
+    if dv:
+        lines += ["", f"{'deliveries':<12} {'procs':>5} {'rx/frame':>9} {'tx/frame':>9} "
+                      f"{'kB in/frame':>11} {'kB out/frame':>12}"]
+        n = max(1, dv["frames"])
+        for role, r in sorted(dv["by_role"].items()):
+            lines.append(f"{role:<12} {r['processes']:>5} {r['rx_per_frame']:>9.2f} "
+                         f"{r['tx_per_frame']:>9.2f} {r['rx_bytes'] / n / 1e3:>11.1f} "
+                         f"{r['tx_bytes'] / n / 1e3:>12.1f}")
     lines.append("")
-    nf = max(1, int(lat["frames"]["total"]))
+    nf = _played(real)
     # Whole life (start-up included) in s; per frame from the run's own CPU (after ready).
     head = f"{'CPU':<12} {'life s':>8} {'run ms/frame':>12}"
     if floor is not None:
@@ -221,7 +261,7 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         c, r = float(cpu.get(role, 0.0)), float(run.get(role, 0.0))
         row = f"{role:<12} {c:>8.3f} {1e3 * r / nf:>12.3f}"
         if floor is not None:
-            nff = max(1, int(floor["latency"]["frames"]["total"]))
+            nff = _played(floor)
             fc, fr = float(fcpu.get(role, 0.0)), float(frun.get(role, 0.0))
             row += f"  │ {fc:>12.3f} {1e3 * fr / nff:>12.3f} │ {1e3 * r / nf - 1e3 * fr / nff:>16.3f}"
         lines.append(row)
