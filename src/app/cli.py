@@ -12,7 +12,8 @@ import sys
 
 from camsel.errors import InputError
 
-COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router", "profile")
+COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router", "profile",
+            "topology")
 
 
 def build_parser() -> argparse.ArgumentParser:

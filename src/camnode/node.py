@@ -80,7 +80,7 @@ class CamNode(Node):
                  cap: int | None, exchange: str, table_wait_ms: float | None,
                  startup_timeout_s: float, expect: list[int] | None = None,
                  floor: bool = False) -> None:
-        super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run)
+        super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run, exchange)
         self.rig, self.cost, self.sigma, self.cap, self.exchange = rig, cost, sigma, cap, exchange
         self.ids = list(ids)
         self.host = self.ids[0]
@@ -148,26 +148,17 @@ class CamNode(Node):
         """(N, V) voxel sets of every camera that answered; a silent camera's row stays empty."""
         n_vox = next(iter(self.voxels.values())).size
         partition = np.zeros((self.n, n_vox), dtype=bool)
-        for reply in self.session.get(wire.kind_wildcard(self.run, "voxels"),
-                                      timeout=self.startup_timeout_s):
-            if reply.ok is None:
-                continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "voxels", self.drops, run=self.run,
-                                      key=str(reply.ok.key_expr), n_cameras=self.n, n_voxels=n_vox)
-            if msg is not None:
-                partition[msg["cam"]] = wire.unpack_voxels(msg)
+        for msg in self.query("voxels", wire.kind_wildcard(self.run, "voxels"),
+                              self.startup_timeout_s, n_cameras=self.n, n_voxels=n_vox):
+            partition[msg["cam"]] = wire.unpack_voxels(msg)
         return partition
 
     def _hosts_of(self, cams: frozenset[int]) -> list[int]:
         """Host ids of the processes hosting ``cams`` (from their ``host/<h>`` queryables)."""
         hosts = set()
-        for reply in self.session.get(wire.kind_wildcard(self.run, "host"),
-                                      timeout=self.startup_timeout_s):
-            if reply.ok is None:
-                continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "host", self.drops, run=self.run,
-                                      key=str(reply.ok.key_expr), n_cameras=self.n)
-            if msg is not None and cams.intersection(msg["cams"]):
+        for msg in self.query("host", wire.kind_wildcard(self.run, "host"), self.startup_timeout_s,
+                              n_cameras=self.n):
+            if cams.intersection(msg["cams"]):
                 hosts.add(msg["cam"])
         return sorted(hosts - {self.host})
 
@@ -176,18 +167,18 @@ class CamNode(Node):
         run = self.run
         for j in self.ids:
             payload = wire.encode(wire.make_voxels(run, j, self.voxels[j]))
-            self.queryable(wire.voxels_key(run, j), lambda p=payload: p)
-            self.queryable(wire.stats_key(run, "camnode", j), lambda j=j: self.report(j))
-        self.queryable(wire.host_key(run, self.host), self._host_reply)
+            self.queryable("voxels", wire.voxels_key(run, j), lambda p=payload: p)
+            self.queryable("stats", wire.stats_key(run, "camnode", j), lambda j=j: self.report(j))
+        self.queryable("host", wire.host_key(run, self.host), self._host_reply)
         self.subscribe("control", wire.control_key(run), self._on_control)
         self.subscribe("tree", wire.tree_key(run), self._on_tree)
         if self.cost != "static":
             self.subscribe("input", wire.input_key(run, self.host), self._on_input)
             self.tables_pub = self.publisher("tables", wire.tables_key(run, self.host))
             self.rows_pub = self.publisher("rows", wire.rows_key(run, self.host))
-        presence = self.presence(wire.alive_wildcard(run, "camnode"), self._on_presence)
+        presence = self.presence("alive", wire.alive_wildcard(run, "camnode"), self._on_presence)
         for j in self.ids:
-            self.token(wire.alive_key(run, "camnode", j))
+            self.token("alive", wire.alive_key(run, "camnode", j))
         everyone = [wire.alive_key(run, "camnode", k) for k in self.expect]
         missing = presence.wait_for(everyone, self.startup_timeout_s, self.stop)
         if missing:
@@ -206,7 +197,7 @@ class CamNode(Node):
                     static_row(j, self.voxels[j], {int(k): partition[k] for k in self.nbrs[j]},
                                self.sines[j]) for j in self.ids])
         if self.cost == "static":
-            self.queryable(wire.rows_key(run, self.host), self._static_reply)
+            self.queryable("rows", wire.rows_key(run, self.host), self._static_reply)
         elif self.exchange == "forward":
             self.subscribe("bundle", wire.bundle_key(run, self.host), self._on_bundle)
         else:
@@ -215,7 +206,7 @@ class CamNode(Node):
         self._warm_up()
         self.cpu_ready_s = cpu_seconds()  # start-up's CPU: imports, session, voxel sets
         for j in self.ids:
-            self.token(wire.ready_key(run, "camnode", j))
+            self.token("ready", wire.ready_key(run, "camnode", j))
         degrees = [len(self.nbrs[j]) for j in self.ids]
         self.log.info("ready: cameras %s, neighbours %d..%d, needs %d other cameras' tables, "
                       "cost %s, exchange %s", self.ids[:8], min(degrees), max(degrees),

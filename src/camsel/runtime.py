@@ -24,7 +24,7 @@ from typing import Any
 
 import zenoh
 
-from camsel import wire
+from camsel import topology, wire
 from camsel.errors import InputError
 from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
 
@@ -87,8 +87,8 @@ class Node:
 
     role = "node"
 
-    def __init__(self, name: str, run: str) -> None:
-        self.name, self.run = name, run
+    def __init__(self, name: str, run: str, exchange: str | None = None) -> None:
+        self.name, self.run, self.exchange = name, run, exchange
         self.lock = threading.RLock()
         self._cond = threading.Condition(self.lock)
         self.stop = threading.Event()
@@ -119,9 +119,15 @@ class Node:
         kb = f"{direction}b:{kind}"
         c[kb] = c.get(kb, 0) + nbytes
 
+    def _route(self, direction: str, kind: str, how: str) -> None:
+        if not topology.allows(self.role, direction, kind, how, self.exchange):
+            raise ValueError(f"{self.role} may not {direction} {kind} by {how} "
+                             f"(exchange {self.exchange}): not in camsel.topology")
+
     def subscribe(self, kind: str, key: str, handler: Handler) -> None:
         """Call ``handler(key, payload, rx_ns)`` for every sample on ``key``, on Zenoh's thread
         (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock."""
+        self._route("receive", kind, "put")
         lock, now, count, drops = self.lock, wire.now_ns, self.count, self.drops
         def on_sample(sample: zenoh.Sample) -> None:
             rx = now()
@@ -137,17 +143,21 @@ class Node:
             key, zenoh.handlers.Callback(on_sample, indirect=False)))
 
     def publisher(self, kind: str, key: str) -> Publisher:
+        self._route("send", kind, "put")
         pub = Publisher(self, kind, key)
         self._decls.append(pub)
         return pub
 
     def put(self, kind: str, key: str, payload: bytes) -> None:
         """A one-off put (control, final reports), counted like a publisher's."""
+        self._route("send", kind, "put")
         self.session.put(key, payload, encoding=_ENCODING)
         self.count("tx", kind, len(payload))
 
-    def queryable(self, key: str, reply: Callable[[], bytes | None]) -> None:
+    def queryable(self, kind: str, key: str, reply: Callable[[], bytes | None]) -> None:
         """Answer every query on ``key`` with ``reply()`` (called under the lock; None: no answer)."""
+        self._route("send", kind, "query")
+
         def on_query(query: zenoh.Query) -> None:
             with self.lock:
                 try:
@@ -160,11 +170,29 @@ class Node:
 
         self._decls.append(self.session.declare_queryable(key, on_query))
 
-    def token(self, key: str) -> None:
+    def query(self, kind: str, key: str, timeout_s: float, **limits: Any) -> list[dict[str, Any]]:
+        """Every valid reply of kind ``kind`` to a get on ``key`` (bad ones are counted drops)."""
+        self._route("receive", kind, "query")
+        out = []
+        for reply in self.session.get(key, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            # Not counted as deliveries: those are the per-frame puts; queries are start-up and end.
+            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), kind, self.drops, run=self.run,
+                                      key=str(reply.ok.key_expr), **limits)
+            if msg is not None:
+                out.append(msg)
+        return out
+
+    def token(self, kind: str, key: str) -> None:
+        """Declare a liveliness token (``kind`` alive or ready)."""
+        self._route("send", kind, "token")
         self._decls.append(self.session.liveliness().declare_token(key))
 
-    def presence(self, wildcard: str, on_change: Callable[[str, bool], None] | None = None) -> Presence:
+    def presence(self, kind: str, wildcard: str,
+                 on_change: Callable[[str, bool], None] | None = None) -> Presence:
         """A :class:`Presence` on ``wildcard`` whose ``on_change`` runs under the node's lock."""
+        self._route("receive", kind, "token")
         def locked(key: str, alive: bool) -> None:
             with self.lock:
                 try:

@@ -70,7 +70,7 @@ class Coordinator(Node):
     def __init__(self, n: int, run: str, cost: str, first_level: str, exchange: str,
                  deadline_ms: float | None, startup_timeout_s: float, floor: bool = False,
                  expect: list[int] | None = None) -> None:
-        super().__init__("coordinator", run)
+        super().__init__("coordinator", run, exchange)
         self.expect = list(range(n)) if expect is None else expect
         self.n, self.cost, self.first_level, self.exchange = n, cost, first_level, exchange
         self.deadline_ns = None if deadline_ms is None else int(deadline_ms * 1e6)
@@ -126,13 +126,10 @@ class Coordinator(Node):
     def _static_tree(self) -> None:
         rows = np.zeros((self.n, self.n))
         reported = np.zeros(self.n, dtype=bool)
-        for reply in self.session.get(wire.kind_wildcard(self.run, "rows"),
-                                      timeout=self.startup_timeout_s):
-            if reply.ok is None:
-                continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "rows", self.drops, run=self.run,
-                                      key=str(reply.ok.key_expr), n_cameras=self.n)
-            if msg is None or msg["frame"] != -1 or msg["cost"] != "static":
+        for msg in self.query("rows", wire.kind_wildcard(self.run, "rows"), self.startup_timeout_s,
+                              n_cameras=self.n):
+            if msg["frame"] != -1 or msg["cost"] != "static":
+                self.drops.drop("rows/not-static", f"host {msg['cam']} frame {msg['frame']}")
                 continue
             rows[msg["cams"]] = msg["rows"]
             reported[msg["cams"]] = True
@@ -145,14 +142,9 @@ class Coordinator(Node):
 
     def _setup_relay(self) -> None:
         hosts: dict[int, tuple[list[int], list[int]]] = {}
-        for reply in self.session.get(wire.kind_wildcard(self.run, "host"),
-                                      timeout=self.startup_timeout_s):
-            if reply.ok is None:
-                continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "host", self.drops, run=self.run,
-                                      key=str(reply.ok.key_expr), n_cameras=self.n)
-            if msg is not None:
-                hosts[msg["cam"]] = (msg["cams"], msg["needs"])
+        for msg in self.query("host", wire.kind_wildcard(self.run, "host"), self.startup_timeout_s,
+                              n_cameras=self.n):
+            hosts[msg["cam"]] = (msg["cams"], msg["needs"])
         self.host_of = {c: h for h, (cams, _) in hosts.items() for c in cams}
         relay = TableRelay(hosts)
         self.bundle_pubs = {h: self.publisher("bundle", wire.bundle_key(self.run, h))
@@ -163,13 +155,13 @@ class Coordinator(Node):
 
     def setup(self) -> None:
         run = self.run
-        self.queryable(wire.stats_key(run, "coordinator", 0), self.report)
+        self.queryable("stats", wire.stats_key(run, "coordinator", 0), self.report)
         self.subscribe("control", wire.control_key(run), self._on_control)
         self.subscribe("frame", wire.frame_key(run), self._on_frame)
         if self.cost != "static":
             self.subscribe("rows", wire.kind_wildcard(run, "rows"), self._on_rows)
-        presence = self.presence(wire.ready_wildcard(run, "camnode"), self._on_presence)
-        self.token(wire.alive_key(run, "coordinator", 0))
+        presence = self.presence("ready", wire.ready_wildcard(run, "camnode"), self._on_presence)
+        self.token("alive", wire.alive_key(run, "coordinator", 0))
         everyone = [wire.ready_key(run, "camnode", j) for j in self.expect]
         missing = presence.wait_for(everyone, self.startup_timeout_s, self.stop)
         if missing:
@@ -184,7 +176,7 @@ class Coordinator(Node):
         C, _ = assemble_cost_matrix(np.zeros((self.n, self.n)), np.ones(self.n, bool))
         wire.encode(wire.make_tree(run, 0, association_tree(C, self.first_level, self.cost)))
         self.cpu_ready_s = cpu_seconds()
-        self.token(wire.ready_key(run, "coordinator", 0))
+        self.token("ready", wire.ready_key(run, "coordinator", 0))
         self.log.info("ready: %d cameras, cost %s, first level %s, exchange %s", self.n, self.cost,
                       self.first_level, self.exchange)
 

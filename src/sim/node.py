@@ -10,8 +10,8 @@ Pacing: ``realtime`` — frame t is due at t0 + t/rate, by the clock, whatever t
 overlap (t+1 goes out before tree t is in). Every frame carries its latency budget (``--budget-ms``):
 a tree within it is *kept* if whole, *partial* if it lists missing cameras, and *late* past it.
 Work is skipped, never queued: a frame is not sent (``skipped``, by reason) while as many frames as
-fit in the budget are still in flight (``in_flight``), or when the sim itself is more than a period
-behind (``behind``). ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs
+fit in the budget still wait for their trees (``in_flight``), or when the sim itself is more than a
+period behind (``behind``). ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs
 larger than the machine plays in real time; the sustained rate is reported). At the end it collects
 every node's report (stamps, counters, CPU), tells all nodes to stop and writes the scores,
 latency, deliveries and drops as one JSON file.
@@ -110,8 +110,8 @@ class Sim(Node):
         run = self.run
         self.subscribe("tree", wire.tree_key(run), self._on_tree)
         self.subscribe("control", wire.control_key(run), self._on_control)
-        self.token(wire.alive_key(run, "sim", 0))
-        presence = self.presence(wire.ready_wildcard(run))
+        self.token("alive", wire.alive_key(run, "sim", 0))
+        presence = self.presence("ready", wire.ready_wildcard(run))
         t0 = time.monotonic()
         want = [wire.ready_key(run, "coordinator", 0)]
         want += [wire.ready_key(run, "camnode", j) for j in self.expect]
@@ -122,14 +122,9 @@ class Sim(Node):
         if missing:
             self.log.warning("starting without %d expected camera(s)", len(missing))
         if self.params.cost != "static":
-            for reply in self.session.get(wire.kind_wildcard(run, "host"),
-                                          timeout=self.startup_timeout_s):
-                if reply.ok is None:
-                    continue
-                msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "host", self.drops, run=run,
-                                          key=str(reply.ok.key_expr), n_cameras=self.n)
-                if msg is not None:
-                    self.hosts.append(np.array(msg["cams"], dtype=np.int64))
+            for msg in self.query("host", wire.kind_wildcard(run, "host"), self.startup_timeout_s,
+                                  n_cameras=self.n):
+                self.hosts.append(np.array(msg["cams"], dtype=np.int64))
             self.hosts.sort(key=lambda c: int(c[0]))
         self.input_pubs = [self.publisher("input", wire.input_key(run, int(c[0]))) for c in self.hosts]
         self.frame_pub = self.publisher("frame", wire.frame_key(run))
@@ -162,6 +157,7 @@ class Sim(Node):
     def play(self) -> None:
         period = int(1e9 / self.rate)
         max_in_flight = max(1, self.budget_ns // period)
+        horizon = max(10 * self.budget_ns, 1_000_000_000)
         source = frame_source(self.params, self.rig)
         first = next(source)  # rendered before the clock starts: the first render is the slowest
         t0 = wire.now_ns() + 2 * period
@@ -176,7 +172,10 @@ class Sim(Node):
                     due = t0 + t * period
                     self._wait(due)
                     now = wire.now_ns()
-                    self.in_flight = {f for f in self.in_flight if self.due[f] + self.budget_ns > now}
+                    # A frame is in flight until its tree is in, late or not: counting only those
+                    # within their budget would let a backlog build behind a slow coordinator.
+                    # Past the horizon a tree is given up on (a coordinator that died).
+                    self.in_flight = {f for f in self.in_flight if self.due[f] + horizon > now}
                     if now > due + period:  # the sim itself fell behind: latest frame wins
                         self.skipped["behind"] += 1
                         continue
@@ -201,14 +200,9 @@ class Sim(Node):
     def collect_reports(self) -> dict[str, Any]:
         """Every node's report (queryables ``stats/<role>/<id>``), keyed by ``role/id``."""
         reports: dict[str, Any] = {}
-        for reply in self.session.get(wire.stats_wildcard(self.run), timeout=10.0):
-            if reply.ok is None:
-                continue
-            msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "stats", self.drops, run=self.run,
-                                      n_cameras=self.n)
-            if msg is None or "role" not in msg:
-                continue
-            reports[f"{msg['role']}/{msg['ident']}"] = msg
+        for msg in self.query("stats", wire.stats_wildcard(self.run), 10.0, n_cameras=self.n):
+            if "role" in msg:
+                reports[f"{msg['role']}/{msg['ident']}"] = msg
         return reports
 
     def stop_everyone(self) -> None:
