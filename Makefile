@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo realtime simulate test lint bench experiment clean
+.PHONY: setup demo lockstep realtime simulate test lint bench experiment clean
 
 setup: $(VENV)/.installed
 
@@ -12,18 +12,23 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	touch $@
 
-# The main job: 20 camera processes, a coordinator and a sim on an embedded Zenoh router.
-# Lock-step pacing: 20 Python processes on 2 cores cannot keep 120 Hz (bench/README.md), so each
-# frame goes out when the previous tree is in; the trees equal `camsel simulate`'s, and the sustained
-# rate and the frames late against 120 Hz are reported.
+# The main job: a real-time take, 20 camera processes (one per camera), a coordinator and a sim on
+# an embedded Zenoh router. 20 Hz is what a 2-core machine keeps with 20 Python camera processes
+# (README, bench/README.md); frames overlap and a frame that cannot make its budget is skipped.
 demo: setup
 	$(BIN)/camsel launch --cameras 20 --markers 300 --cost quantity --first-level greedy --rays 2 \
-		--rate 120 --pace lockstep --frames 600 --out results/demo
+		--rate 20 --pace realtime --frames 600 --out results/demo
 
-# The same world played in real time at 120 Hz, 10 camera nodes per process (2 camnode processes).
+# The same world frame after frame: each frame goes out when the previous tree is in; the trees
+# equal `camsel simulate`'s and the sustained rate is reported.
+lockstep: setup
+	$(BIN)/camsel launch --cameras 20 --markers 300 --cost quantity --first-level greedy --rays 2 \
+		--pace lockstep --frames 600 --out results/lockstep
+
+# 120 Hz in real time, 10 camera nodes per process (2 camnode processes).
 realtime: setup
 	$(BIN)/camsel launch --cameras 20 --markers 300 --cost quantity --first-level greedy --rays 2 \
-		--rate 120 --pace realtime --per-process 10 --frames 600 --out results/realtime
+		--rate 120 --pace realtime --per-process 10 --frames 1200 --out results/realtime
 
 # One offline run, no bus.
 simulate: setup

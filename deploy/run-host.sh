@@ -37,9 +37,13 @@ run parameters (give the same values on every host):
   --first-level F       first level of the tree, coordinator and sim (node default: greedy)
   --sigma S             prediction error sigma in m, camnodes and sim
   --cap K               neighbour cap, camnodes and sim
-  --rate HZ             frame rate, coordinator and sim
-  --deadline-ms MS      coordinator's per-frame deadline
-  --table-wait-ms MS    how long a camnode waits for its neighbours' tables
+  --exchange X          forward (default: the coordinator relays the tables) or mesh (camnodes
+                        send them to each other), camnodes and coordinator
+  --rate HZ             frame rate, sim
+  --budget-ms MS        latency budget of a frame after its due time, sim (default 3 periods;
+                        lockstep: the tree timeout); the deadlines below default to shares of it
+  --deadline-ms MS      coordinator builds a frame's tree this long after its due time
+  --table-wait-ms MS    a camnode sends partial rows this long after a frame's due time
   --startup-timeout S   seconds every node waits for the others at start-up
   --clock wall|monotonic  stamp clock; use wall across hosts (clocks synchronised by NTP/PTP)
 
@@ -73,6 +77,8 @@ SIGMA=""
 CAP=""
 RATE=""
 DEADLINE_MS=""
+EXCHANGE=""
+BUDGET_MS=""
 TABLE_WAIT_MS=""
 STARTUP_TIMEOUT=""
 CLOCK=""
@@ -94,6 +100,8 @@ while (($# > 0)); do
     --cap) need "$1" $#; CAP="$2"; shift 2 ;;
     --rate) need "$1" $#; RATE="$2"; shift 2 ;;
     --deadline-ms) need "$1" $#; DEADLINE_MS="$2"; shift 2 ;;
+    --exchange) need "$1" $#; EXCHANGE="$2"; shift 2 ;;
+    --budget-ms) need "$1" $#; BUDGET_MS="$2"; shift 2 ;;
     --table-wait-ms) need "$1" $#; TABLE_WAIT_MS="$2"; shift 2 ;;
     --startup-timeout) need "$1" $#; STARTUP_TIMEOUT="$2"; shift 2 ;;
     --clock) need "$1" $#; CLOCK="$2"; shift 2 ;;
@@ -168,12 +176,13 @@ CAM_ARGS=()
 [[ -z "$SIGMA" ]] || CAM_ARGS+=(--sigma "$SIGMA")
 [[ -z "$CAP" ]] || CAM_ARGS+=(--cap "$CAP")
 [[ -z "$TABLE_WAIT_MS" ]] || CAM_ARGS+=(--table-wait-ms "$TABLE_WAIT_MS")
+[[ -z "$EXCHANGE" ]] || CAM_ARGS+=(--exchange "$EXCHANGE")
 
 COORD_ARGS=()
 [[ -z "$COST" ]] || COORD_ARGS+=(--cost "$COST")
 [[ -z "$FIRST_LEVEL" ]] || COORD_ARGS+=(--first-level "$FIRST_LEVEL")
-[[ -z "$RATE" ]] || COORD_ARGS+=(--rate "$RATE")
 [[ -z "$DEADLINE_MS" ]] || COORD_ARGS+=(--deadline-ms "$DEADLINE_MS")
+[[ -z "$EXCHANGE" ]] || COORD_ARGS+=(--exchange "$EXCHANGE")
 
 # The sim gets the run parameters first, so that the same option in --sim "ARGS" wins.
 SIM_PARAMS=()
@@ -182,6 +191,7 @@ SIM_PARAMS=()
 [[ -z "$SIGMA" ]] || SIM_PARAMS+=(--sigma "$SIGMA")
 [[ -z "$CAP" ]] || SIM_PARAMS+=(--cap "$CAP")
 [[ -z "$RATE" ]] || SIM_PARAMS+=(--rate "$RATE")
+[[ -z "$BUDGET_MS" ]] || SIM_PARAMS+=(--budget-ms "$BUDGET_MS")
 
 # ---- children ----------------------------------------------------------------------------------
 PIDS=()

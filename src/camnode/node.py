@@ -305,8 +305,13 @@ class CamNode(Node):
             if k in self.needs:
                 slot.tables[k] = table
                 slot.waiting.discard(k)
-        pubs = msg.get("table_pub") or [msg["stamps"].get("table_pub", rx)]
-        slot.rec["table_wire_ns"] = max(slot.rec.get("table_wire_ns", 0), rx - min(pubs))
+        # The fastest table hop of the frame (the last table of a bundle, the only one of a
+        # tables message): what the projection of split_and_project takes as the wire time.
+        pubs = msg.get("table_pub") or [msg["stamps"].get("table_pub", 0)]
+        if pubs and max(pubs) > 0:
+            hop = rx - max(pubs)
+            prev = slot.rec.get("table_wire_ns")
+            slot.rec["table_wire_ns"] = hop if prev is None else min(prev, hop)
 
     def _on_tables(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "tables", self.drops, key=key, run=self.run,
@@ -398,7 +403,8 @@ class CamNode(Node):
         return nxt
 
     def final_reports(self) -> None:
-        """Put every hosted camera's report on its stats key: it outlives the queryables."""
+        """Put every hosted camera's report on its stats key once, on stop: a subscriber that
+        listens then gets it after the queryables are gone (a put, not stored: best effort)."""
         with self.lock:
             for j in self.ids:
                 self.put("stats", wire.stats_key(self.run, "camnode", j), self.report(j))
@@ -415,7 +421,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cost", choices=COSTS, default="quantity", help="cost function (SPEC §7)")
     p.add_argument("--exchange", choices=wire.EXCHANGES, default="forward",
                    help="how neighbour tables arrive: mesh (each neighbour process's tables "
-                        "directly) or forward (one bundle per frame from the coordinator's relay)")
+                        "directly) or forward (one bundle per frame from the coordinator's relay; "
+                        "the default)")
     p.add_argument("--sigma", type=float, default=0.05, help="prediction error σ in m (SPEC §6)")
     p.add_argument("--cap", type=int, default=None,
                    help="keep only each camera's K strongest static overlaps as neighbours")

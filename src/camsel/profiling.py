@@ -246,7 +246,7 @@ def split_and_project(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[
     A_j = w_in + cpu_in(j); tables at j = max_k A_k + w_tab; row of j = max(A_j, tables) +
     cpu_row(j); tree at the last camera = max_j row_j + w_row + cpu_tree + w_tree. (Every camera
     is taken to wait for the slowest table, as in a dense rig; with K cameras per process a
-    process's CPU covers all K.) Frames every camnode reported whole are used.
+    process's CPU covers all K.) Only whole frames are used: every row in before the tree.
     """
     frames = np.asarray(frames, dtype=np.int64)
     F = frames.size
@@ -257,8 +257,10 @@ def split_and_project(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[
     col = {s: np.stack([c.column(s, frames) for c in cams]) for s in need}
     co = {s: coordinator.column(s, frames) for s in ("rows_in", "tree_pub", "build_cpu_ns")}
     pub = np.asarray(frame_pub, dtype=np.int64)
+    # Whole frames only: every camera's row in before the coordinator built the tree.
     whole = (pub > 0) & (co["tree_pub"] > 0) & (col["tree_rx"] > 0).all(0) \
-        & (col["row_pub"] > 0).all(0) & (col["frame_rx"] > 0).all(0)
+        & (col["row_pub"] > 0).all(0) & (col["frame_rx"] > 0).all(0) \
+        & (col["row_pub"] <= co["rows_in"][None, :]).all(0)
     if not whole.any():
         return {"stages": {}, "projected_end_to_end": percentiles_us(np.zeros(0)), "parts": {}}
     c = {s: v[:, whole] for s, v in col.items()}

@@ -79,10 +79,10 @@ class Publisher:
 class Node:
     """One camsel process on the bus; roles subclass it and implement their handlers.
 
-    ``with Node.open(...)``-style use: :meth:`start` opens the client session, the role declares
-    what it needs (:meth:`subscribe`, :meth:`publisher`, :meth:`queryable`, :meth:`token`),
-    :meth:`run_until_stopped` keeps time until :meth:`request_stop`, :meth:`close` undeclares everything and
-    closes the session.
+    Use: :meth:`start` opens the client session; the role declares what it needs
+    (:meth:`subscribe`, :meth:`publisher`, :meth:`queryable`, :meth:`token`, :meth:`presence`),
+    each checked against :mod:`camsel.topology`; :meth:`run_until_stopped` keeps time until
+    :meth:`request_stop`; :meth:`close` undeclares everything and closes the session.
     """
 
     role = "node"

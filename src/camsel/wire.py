@@ -247,7 +247,7 @@ def parse_role_id(key: Any) -> tuple[str, str]:
     if (len(parts) != 5 or parts[0] != PREFIX or not _CHUNK.fullmatch(parts[1])
             or parts[2] not in ("alive", "ready", "stats") or parts[3] not in ROLES
             or not _CHUNK.fullmatch(parts[4])):
-        raise WireError(f"not an alive/stats key: {str(key)[:120]!r}", "key")
+        raise WireError(f"not an alive, ready or stats key: {str(key)[:120]!r}", "key")
     return parts[3], parts[4]
 
 
@@ -324,7 +324,7 @@ def decode(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     ``payload`` may also be a ``zenoh.ZBytes`` (``sample.payload``: it has ``len`` and ``bytes``).
 
     Never raises anything but WireError (reason ``decode``, ``dtype``): not msgpack, trailing
-    bytes, a top level that is not a map with str keys, a bad array map, too large.
+    bytes, a top level that is not a map with str keys, a bad array extension, too large.
     """
     try:
         if len(payload) > MAX_PAYLOAD:
@@ -336,8 +336,8 @@ def decode(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 — garbage must never escape as anything else
         raise WireError(f"not a msgpack payload: {type(exc).__name__}: "
                         f"{str(exc).splitlines()[0][:100] if str(exc) else ''}", "decode") from None
-    if not isinstance(msg, dict):
-        raise WireError(f"top level is {type(msg).__name__}, not a map", "decode")
+    if not isinstance(msg, dict) or not all(type(k) is str for k in msg):
+        raise WireError(f"top level is {type(msg).__name__}, not a map with str keys", "decode")
     return msg
 
 

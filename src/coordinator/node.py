@@ -9,8 +9,9 @@ dropped and counted. The symmetry of the rows (c(j,k) from j against c(k,j) from
 disagreements counted.
 
 ``--exchange forward``: the coordinator also relays the tables (``coordinator.relay``): it
-subscribes to every ``tables/<h>`` and sends each camnode process one ``bundle/<h>`` per frame with
-the tables its cameras need, as soon as they are in (or at 0.4 × the budget).
+subscribes to every ``tables/<h>`` and sends each camnode process whose cameras need tables of
+other processes one ``bundle/<h>`` per frame with those tables, as soon as they are in (or at
+0.4 × the budget).
 
 Static cost: the static rows are fetched once at start-up, one tree is built and kept, and it is
 sent with each frame id.

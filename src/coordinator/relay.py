@@ -65,7 +65,7 @@ class TableRelay:
 
     def add(self, t: int, source: int, tables: Mapping[int, Any], alive: set[int]) -> list[Bundle]:
         """Take host ``source``'s tables of frame ``t`` (camera → entry); the bundles now
-        complete. ``alive``: the hosts still alive (a host that left is not waited for)."""
+        complete. ``alive``: the hosts still ready (a host that left is not waited for)."""
         if t in self.done:
             return []
         f = self.frames.get(t)

@@ -1,20 +1,21 @@
 """`sim`: plays the world over Zenoh and scores the trees it gets back (SPEC §10).
 
 It waits until the coordinator and the expected camera nodes are ready (liveliness tokens), asks
-every camnode process which cameras it hosts (``host/<h>``), then per frame t sends each process
-one ``input/<h>`` message (the predictions and its cameras' blobs, shuffled order) and the
-coordinator one small ``frame`` message, keeps the ground truth, and scores each tree that comes
-back on ``tree`` (SPEC §9).
+every camnode process which cameras it hosts (``host/<h>``; dynamic cost only), then per frame t
+sends each process one ``input/<h>`` message (the predictions and its cameras' blobs, in shuffled
+order) and the coordinator one small ``frame`` message, keeps the ground truth, and scores each
+tree that comes back on ``tree`` (SPEC §9).
 
 Pacing: ``realtime`` — frame t is due at t0 + t/rate, by the clock, whatever the trees do; frames
-overlap (t+1 goes out before tree t is in). Every frame carries its latency budget (``--budget-ms``):
-a tree within it is *kept* if whole, *partial* if it lists missing cameras, and *late* past it.
-Work is skipped, never queued: a frame is not sent (``skipped``, by reason) while as many frames as
-fit in the budget still wait for their trees (``in_flight``), or when the sim itself is more than a
-period behind (``behind``). ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs
-larger than the machine plays in real time; the sustained rate is reported). At the end it collects
-every node's report (stamps, counters, CPU), tells all nodes to stop and writes the scores,
-latency, deliveries and drops as one JSON file.
+overlap (t+1 goes out before tree t is in). Every frame carries its latency budget
+(``--budget-ms``): a tree within it is *kept* if whole, *partial* if it lists missing cameras, and
+*late* past it. Work is skipped, never queued: a frame is not sent (``skipped``, by reason) while
+as many frames as fit in the budget still wait for their trees (``in_flight``), or when the sim
+itself is more than a period behind (``behind``); frames an operator's stop cut off are
+``stopped``. ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs larger
+than the machine plays in real time; the sustained rate is reported). At the end it collects every
+node's report (stamps, counters, CPU), tells all nodes to stop and writes the scores, latency,
+deliveries and drops as one JSON file.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from sim.evaluate import evaluate_tree
 from sim.simulate import RunParams, frame_source, summarise_run
 
 PACES = wire.PACES
-SKIP_REASONS = ("in_flight", "behind")
+SKIP_REASONS = ("in_flight", "behind", "stopped")
 
 
 class Sim(Node):
@@ -162,7 +163,8 @@ class Sim(Node):
         first = next(source)  # rendered before the clock starts: the first render is the slowest
         t0 = wire.now_ns() + 2 * period
         for t in range(self.params.frames):
-            if self.stop.is_set():
+            if self.stop.is_set():  # an operator's stop: the frames not played are counted
+                self.skipped["stopped"] += self.params.frames - t
                 break
             # The world moves on every frame, played or skipped: same seed, same world.
             # Bus floor: frame 0's images and predictions again and again, no rendering.

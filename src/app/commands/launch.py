@@ -57,8 +57,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "frame's due time (default 3 frame periods; lockstep: the tree timeout)")
     g.add_argument("--exchange", choices=("mesh", "forward"), default="forward",
                    help="how neighbour tables reach a camera: mesh (from each neighbour process "
-                        "directly) or forward (the coordinator relays one bundle per process per "
-                        "frame; the default: fewer wake-ups per frame, see bench/README.md); both "
+                        "directly) or forward (the coordinator relays one bundle per frame to each "
+                        "process that needs other processes' tables; the default: fewer wake-ups "
+                        "per frame, see bench/README.md); both "
                         "give the same trees")
     g.add_argument("--deadline-ms", type=float, default=None,
                    help="coordinator builds the tree this long after the frame's due time with "
