@@ -72,3 +72,11 @@ def test_topology_command_prints_the_table() -> None:
     assert len(rows) == len(topology.routes("mesh"))
     assert {"key": "camsel/take7/input/<host>", "sender": "sim"}.items() <= rows[1].items()
     assert all(r["key"].startswith("camsel/take7/") for r in rows)
+
+
+def test_the_protocol_doc_lists_every_key_of_the_topology() -> None:
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    assert f"schema version {wire.SCHEMA_VERSION}" in doc.lower()
+    for r in topology.ROUTES:
+        assert f"camsel/<run>/{r.key}" in doc or f"`{r.key}`" in doc, r.key
