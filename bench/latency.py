@@ -1,41 +1,118 @@
-"""Distributed-system latency benchmark (SPEC §11).
+"""Real-time targets of the distributed system (SPEC §11): is real time kept, and at what cost.
 
-  python bench/latency.py [--quick] [--frames F] [--out DIR]
+  python bench/latency.py [--quick] [--only SECTION] [--frames F] [--out DIR] [section flags]
 
-For every (N cameras, M markers) it runs the bus floor (same processes, keys and message sizes, no
-compute) and the real system back to back (`camsel profile --floor`), with lockstep pacing so the
-sustained rate is the most this machine can do, and — for N <= 20 — again at 120 Hz real time for the
-share of frames on time. Prints one markdown table headed by the machine (cores, CPU, Python, zenoh)
-and writes it to DIR/latency.md; each run's profile (JSON, PNG, logs) is kept under DIR.
+Every run is one `camsel launch` (its Python API, in this process: the embedded Zenoh router runs
+here) writing results.json, CSVs and logs under DIR/<section>/<tag>/. The tables, headed by the
+machine (cores, CPU model, Python, zenoh) and the git commit, are printed and written to
+DIR/latency.md (rewritten after every row, so an interrupted matrix keeps what it measured).
+Progress goes to stderr. A run that fails prints "failed: reason" in its row; the matrix goes on.
+Nothing is asserted: it only measures.
 
-Matrix: N in {10, 20, 50, 100} x M in {200, 500}; --quick: N in {10, 20}, M = 200, 100 frames.
-Hosting: K = ceil(N / 10) cameras per camnode process, so no run has more than ~10 camnode processes.
+Shared definitions (every section):
+  take            what became of each frame against its latency budget (`latency.take`): kept =
+                  a whole tree within budget of the frame's due time; partial = within budget,
+                  cameras missing; late = past the budget; no_tree = sent, no tree; skipped =
+                  never sent (the sim sheds frames it cannot make in time). kept % = kept / total.
+  budget ms       `latency.budget_ms`: launch's default is 3 frame periods (--budget-ms to fix it).
+  e2e p50/p99     `latency.end_to_end`: frame published by the sim → tree at the *last* camnode, ms.
+  growth ×        `latency.growth.p99_ratio`: round-trip p99 over the last tenth of the trees /
+                  over the first tenth (> 1: latency grows over the take, i.e. work queues).
+  verdict         "kept" if kept % ≥ 99 and growth × ≤ 1.2, else "not kept".
+  CPU ms/frame    `latency.cpu_run_s` (each process's CPU after it was ready, start-up left out;
+                  router = the embedded router, i.e. this process) / frames sent
+                  (`deliveries.frames`); "total" sums sim, camnode, coordinator and router. The
+                  sim renders skipped frames too (the world moves on), charged to the frames sent.
+  rx/tx per frame `deliveries.by_role.camnode`: messages received / sent by all camnode processes
+                  together, per frame sent.
+  projected e2e   `latency.box.projected_end_to_end`: each frame's critical path replayed from its
+                  own handler CPU times and the fastest wire time of each hop, as if every camnode
+                  process had a CPU of its own (see camsel.profiling.split_and_project).
+  K, procs        cameras per camnode process (--per-process K), camnode processes = ceil(N / K).
+
+Sections (all run by default; --only SECTION runs one):
+
+1. kept — real time kept? Rows N:K:Hz (--kept, default 10:1:60, 20:1:30, 20:10:120), M = 300,
+   --kept-frames F (default 1200: 10 s at 120 Hz). Columns: N, M, K, procs, Hz, budget ms,
+   frames, kept %, partial, late, skipped (by reason, `take.skipped_by_reason`: in_flight = as
+   many frames in flight as fit in the budget, the pipeline is behind; behind = the sim itself was
+   more than a period late, its own rendering did not keep up; any other reason the sim records
+   is listed too), no_tree, e2e p50/p99 ms,
+   growth ×, CPU ms/frame (total, sim, camnode, coordinator, router), camnode rx/tx per frame,
+   projected e2e p50/p99 ms, verdict.
+2. max-rate — the highest rate kept, per N (--rate-n, default 10,20,50,100) × K (--rate-k,
+   default 1,10; K > 1 only where N ≥ 2K), M = 300, short takes (--rate-frames, default 360).
+   Rates are probed on a ladder (--ladder, default 240,120,90,60,45,30,20,15,10,5 Hz) by bisection
+   on it: start in the middle, go up if kept, down if not (so it assumes "kept" is monotone in the
+   rate; a noisy machine can break that, read the probes column). Columns: N, M, K, procs,
+   frames/take, highest kept Hz ("< lowest" if none), first not kept above it ("-" if the top of
+   the ladder was kept), e2e p50/p99 ms and kept % at the kept rate, probes (Hz ✓/✗ with
+   kept % and growth ×, in probe order). A failed probe ends its row's search ("failed", with
+   the probes so far).
+3. lockstep — the sustained rate: the sim sends frame t+1 when the tree of t is in. N from
+   --lockstep-n (default 20,100), K = 1 and K = 10 where N ≥ 100 (--lockstep-k), M = 300 for
+   N < 50 else 500, --lockstep-frames (default 300). Columns: N, M, K, procs, frames, sustained
+   Hz (`latency.sustained_rate_hz`), e2e p50/p99 ms, CPU ms/frame total, camnode CPU ms/frame per
+   camera (camnode CPU / frames / N), and by role (sim, camnode, coordinator, router).
+4. overload — sustained overload: N = 50 (--overload-n), K = 1, M = 300, 120 Hz
+   (--overload-rate), --overload-frames (default 10,000; --quick 1200). First a bus-floor run
+   (`--floor`, lockstep, --floor-frames, default 300) of the same N, M, K for the floor's p99.
+   Columns: frames, kept, skipped (by reason, as in kept), partial, late,
+   no_tree; tree age p99 ms = p99 of (tree in at the sim − frame due) over the trees produced;
+   floor p99 ms = the floor run's round trip at the sim (`latency.sim_round_trip`, lockstep: sent
+   = due); bound ms = budget + floor p99; within = tree age p99 ≤ bound; growth: p99 of the round
+   trips (tree in − frame sent, from results.json raw frame_pub_ns / tree_rx_ns) over the first
+   and the last W trees (--window W, default 1000; W = trees / 2 if fewer than 2W trees) and
+   last/first; RSS: the results hold only each camnode's *peak* RSS (ru_maxrss at the end,
+   `processes.rss_mb`): the column gives their max; so this bench also samples every camnode's
+   VmRSS from /proc during the run (every 0.1–1 s: ~50 samples over the take) and compares the
+   mean over camnodes in the first and the last tenth of the take: "flat" if it grew by at most
+   max(2 MB, 2 %).
+5. exchange — forward against mesh: N = 20, K = 1, M = 300, lockstep, --exchange-frames
+   (default 300), run alternately forward, mesh, forward, mesh … (--pairs, default 3) so slow
+   drifts of a shared machine hit both. One row per run: pair, exchange, sustained Hz, e2e p50
+   ms, CPU ms/frame total, camnode CPU ms/frame per camera, camnode rx/tx per frame, kB per frame
+   (`deliveries.total.bytes_per_frame`, in + out of every process). Then the median of each
+   exchange, forward/mesh per pair, and the median of those ratios.
+
+--frames F sets the frames of every section's main runs (not the overload floor run); a
+section's own flag wins over it. --n N,... sets the N list of max-rate and lockstep; --markers M
+the M of every section; --budget-ms the budget of every real-time run. --quick: kept 240 frames;
+max-rate N = 10, 20 and 120 frames; lockstep N = 20 and 100 frames; overload 1200 frames, floor
+100; exchange 1 pair of 100 frames.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import json
 import math
 import os
 import platform
 import signal
+import statistics
+import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from app.cli import build_parser
+from app.commands import launch as launch_cmd
 from app.commands import profile
-from camsel.errors import InputError
 
-FULL = ([10, 20, 50, 100], [200, 500])
-QUICK = ([10, 20], [200])
-REALTIME_HZ = 120.0
-REALTIME_MAX_N = 20
-MAX_PROCS = 10
+SECTIONS = ("kept", "max-rate", "lockstep", "overload", "exchange")
+ROLES = ("sim", "camnode", "coordinator", "router")
+LADDER = (240.0, 120.0, 90.0, 60.0, 45.0, 30.0, 20.0, 15.0, 10.0, 5.0)
+KEPT_SHARE, GROWTH_MAX = 0.99, 1.2
 
 
+# ---- machine ----------------------------------------------------------------------------------------
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -55,117 +132,556 @@ def machine_header(title: str = "latency") -> str:
             f"zenoh {zv}")
 
 
-def per_process(n: int) -> int:
-    return max(1, math.ceil(n / MAX_PROCS))
+def git_state() -> str:
+    """The commit measured, and whether src/ had uncommitted changes."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "src"], cwd=root, capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "commit ?"
+    return f"commit {rev or '?'}" + (" + uncommitted changes in src/" if dirty else "")
 
 
-def run_pair(n: int, m: int, frames: int, pace: str, out: Path, seed: int) -> dict[str, Any]:
-    """`camsel profile --floor` for one configuration; the floor and real launch results."""
-    argv = ["profile", "--cameras", str(n), "--markers", str(m), "--frames", str(frames),
-            "--pace", pace, "--rate", repr(REALTIME_HZ), "--per-process", str(per_process(n)),
-            "--floor", "--seed", str(seed), "--out", str(out)]
-    args = build_parser().parse_args(argv)
-    return profile.run_profile(args)
-
-
-def _ms(p: dict[str, Any], key: str) -> float | None:
-    v = p.get(key)
-    return None if v is None else v / 1e3
-
-
+# ---- formatting -------------------------------------------------------------------------------------
 def _f(x: float | None, fmt: str = ".2f") -> str:
     return "-" if x is None else format(x, fmt)
+
+
+def _ms(us: float | None) -> float | None:
+    return None if us is None else us / 1e3
 
 
 def _ratio(a: float | None, b: float | None) -> str:
     return f"{a / b:.2f}" if a is not None and b else "-"
 
 
-def _on_time(res: dict[str, Any] | None) -> str:
-    if res is None:
-        return "-"
-    fr = res["latency"]["frames"]
-    return f"{100.0 * fr['on_time'] / fr['total']:.0f} %" if fr["total"] else "-"
+def md_table(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    return "\n".join(["| " + " | ".join(columns) + " |", "|" + "|".join("---:" for _ in columns) + "|"]
+                     + ["| " + " | ".join(r) + " |" for r in rows])
 
 
-COLUMNS = ("N", "M", "K cams/proc", "camnode procs", "e2e p50 floor ms", "e2e p50 real ms", "p50 ×",
-           "e2e p99 floor ms", "e2e p99 real ms", "p99 ×", "max rate floor Hz", "max rate real Hz",
-           f"{REALTIME_HZ:g} Hz on time floor", f"{REALTIME_HZ:g} Hz on time real",
-           "CPU ms/frame compute", "CPU ms/frame messaging")
+def failed_row(head: Sequence[str], n_columns: int, error: str) -> list[str]:
+    return [*head, f"failed: {error}"] + [""] * (n_columns - len(head) - 1)
 
 
-def table_row(n: int, m: int, lock: dict[str, Any] | None, rt: dict[str, Any] | None,
-              error: str | None = None) -> list[str]:
-    k = per_process(n)
-    head = [str(n), str(m), str(k), str(math.ceil(n / k))]
-    if lock is None:
-        return head + [f"failed: {error}"] + [""] * (len(COLUMNS) - len(head) - 1)
-    real, floor = lock["real"]["latency"], lock["floor"]["latency"]
-    fp50, rp50 = _ms(floor["end_to_end"], "p50_us"), _ms(real["end_to_end"], "p50_us")
-    fp99, rp99 = _ms(floor["end_to_end"], "p99_us"), _ms(real["end_to_end"], "p99_us")
-    split = profile.cpu_split(lock["real"], lock["floor"])
-    return head + [_f(fp50), _f(rp50), _ratio(rp50, fp50), _f(fp99), _f(rp99), _ratio(rp99, fp99),
-                   _f(floor.get("sustained_rate_hz"), ".1f"), _f(real.get("sustained_rate_hz"), ".1f"),
-                   _on_time(rt["floor"]) if rt else "-", _on_time(rt["real"]) if rt else "-",
-                   _f(split["compute_ms"], ".1f"), _f(split["messaging_ms"], ".1f")]
+def _why(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return text.replace("|", "/")[:160]
 
 
-def format_table(rows: list[list[str]], frames: int, rt_frames: int, wall_s: float) -> str:
-    lines = [machine_header(), "",
-             f"Lockstep runs of {frames} frames (floor then real, same processes and message sizes); "
-             f"real-time runs of {rt_frames} frames at {REALTIME_HZ:g} Hz for N <= {REALTIME_MAX_N}. "
-             "e2e: frame published → tree at the last camnode. ×: real / floor of the same run. "
-             "CPU per frame, all processes: compute = real − floor, messaging = floor "
-             "(each process's CPU after it was ready: start-up left out). "
-             f"Matrix took {wall_s / 60:.1f} min.",
-             "",
-             "| " + " | ".join(COLUMNS) + " |",
-             "|" + "|".join("---:" for _ in COLUMNS) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
+def progress(t0: float, msg: str) -> None:
+    print(f"[{time.monotonic() - t0:6.0f} s] {msg}", file=sys.stderr, flush=True)
+
+
+# ---- one run ----------------------------------------------------------------------------------------
+def run_launch(out: Path, n: int, m: int, k: int, frames: int, pace: str, seed: int,
+               rate: float | None = None, exchange: str = "forward", floor: bool = False,
+               budget_ms: float | None = None) -> dict[str, Any]:
+    """One `camsel launch` into ``out``; its result (without the raw samples, which stay in
+    out/results.json). Raises on failure (InputError from launch, or anything else)."""
+    argv = ["launch", "--cameras", str(n), "--markers", str(m), "--frames", str(frames),
+            "--pace", pace, "--per-process", str(k), "--exchange", exchange, "--seed", str(seed),
+            "--out", str(out)]
+    if rate is not None:
+        argv += ["--rate", repr(rate)]
+    if budget_ms is not None:
+        argv += ["--budget-ms", repr(budget_ms)]
+    if floor:
+        argv.append("--floor")
+    res = launch_cmd.launch(build_parser().parse_args(argv), echo=False)
+    res.pop("raw", None)
+    res.pop("trees", None)
+    return res
+
+
+def stats(res: dict[str, Any], n: int) -> dict[str, Any]:
+    """The figures the tables use, from one launch result."""
+    lat = res["latency"]
+    dv = res.get("deliveries") or {}
+    sent = max(1, int(dv.get("frames") or 0) or int(lat["take"]["total"] - lat["take"]["skipped"]))
+    cpu = {r: 1e3 * float(lat.get("cpu_run_s", {}).get(r, 0.0)) / sent for r in ROLES}
+    cam = (dv.get("by_role") or {}).get("camnode", {})
+    take = lat["take"]
+    growth = (lat.get("growth") or {}).get("p99_ratio")
+    kept_share = take["kept"] / take["total"] if take["total"] else 0.0
+    box = lat.get("box") or {}
+    proj = box.get("projected_end_to_end") or {}
+    return {
+        "take": take, "budget_ms": lat.get("budget_ms"), "sent": sent,
+        "kept_pct": 100.0 * kept_share, "growth": growth,
+        "ok": kept_share >= KEPT_SHARE and growth is not None and growth <= GROWTH_MAX,
+        "p50": _ms(lat["end_to_end"].get("p50_us")), "p99": _ms(lat["end_to_end"].get("p99_us")),
+        "sustained": lat.get("sustained_rate_hz"),
+        "cpu": cpu, "cpu_total": sum(cpu.values()), "cpu_cam_per_camera": cpu["camnode"] / n,
+        "cam_rx": cam.get("rx_per_frame"), "cam_tx": cam.get("tx_per_frame"),
+        "kb_per_frame": ((dv.get("total") or {}).get("bytes_per_frame") or 0) / 1e3 if dv else None,
+        "proj_p50": _ms(proj.get("p50_us")), "proj_p99": _ms(proj.get("p99_us")),
+        "sim_rt_p99": _ms((lat.get("sim_round_trip") or {}).get("p99_us")),
+    }
+
+
+def skipped(take: dict[str, Any]) -> str:
+    """Skipped frames and their non-zero reasons, e.g. "547 (in_flight 3, behind 544)"."""
+    why = ", ".join(f"{r} {v}" for r, v in (take.get("skipped_by_reason") or {}).items() if v)
+    return f"{take['skipped']}" + (f" ({why})" if why else "")
+
+
+def procs(n: int, k: int) -> int:
+    return math.ceil(n / k)
+
+
+# ---- report -----------------------------------------------------------------------------------------
+class Report:
+    """The markdown document: header, then one block per section, rewritten to disk as it grows."""
+
+    def __init__(self, path: Path, head: list[str]) -> None:
+        self.path, self.head = path, head
+        self.blocks: dict[str, list[str]] = {}
+
+    def set(self, section: str, lines: list[str]) -> None:
+        self.blocks[section] = lines
+        self.write()
+
+    def text(self, footer: str = "") -> str:
+        parts = ["\n".join(self.head)] + ["\n".join(b) for b in self.blocks.values()]
+        return "\n\n".join(parts) + (f"\n\n{footer}" if footer else "") + "\n"
+
+    def write(self, footer: str = "") -> None:
+        self.path.write_text(self.text(footer))
+
+
+class Ctx:
+    """What every section needs: parsed flags, output root, report, clock."""
+
+    def __init__(self, a: argparse.Namespace, out: Path, report: Report) -> None:
+        self.a, self.out, self.report = a, out, report
+        self.t0 = time.monotonic()
+
+    def frames(self, own: int | None, quick: int, full: int) -> int:
+        if own is not None:
+            return own
+        if self.a.frames is not None:
+            return self.a.frames
+        return quick if self.a.quick else full
+
+    def markers(self, default: int) -> int:
+        return self.a.markers if self.a.markers is not None else default
+
+
+def _section(ctx: Ctx, name: str, title: str, note: str, columns: Sequence[str],
+             rows: list[list[str]], extra: Sequence[str] = ()) -> None:
+    ctx.report.set(name, [f"## {name} — {title}", "", note, "", md_table(columns, rows), *extra])
+
+
+# ---- 1. kept ----------------------------------------------------------------------------------------
+KEPT_COLUMNS = ("N", "M", "K", "procs", "Hz", "budget ms", "frames", "kept %", "partial", "late",
+                "skipped (by reason)", "no_tree", "e2e p50 ms", "e2e p99 ms", "growth ×",
+                "CPU ms/frame total", "sim", "camnode", "coordinator", "router", "camnode rx/frame",
+                "camnode tx/frame", "projected p50 ms", "projected p99 ms", "verdict")
+
+
+def section_kept(ctx: Ctx) -> None:
+    a = ctx.a
+    frames = ctx.frames(a.kept_frames, 240, 1200)
+    m = ctx.markers(300)
+    rows: list[list[str]] = []
+    note = (f"Real-time takes of {frames} frames (--pace realtime). kept: a whole tree within the "
+            f"budget of the frame's due time; verdict \"kept\" if kept % ≥ {100 * KEPT_SHARE:g} and "
+            f"growth × ≤ {GROWTH_MAX:g}. CPU per frame sent, after ready.")
+    for n, k, hz in a.kept:
+        tag = f"N{n}-K{k}-{hz:g}Hz"
+        head = [str(n), str(m), str(k), str(procs(n, k)), f"{hz:g}"]
+        progress(ctx.t0, f"kept {tag}: {frames} frames realtime")
+        try:
+            s = stats(run_launch(ctx.out / "kept" / tag, n, m, k, frames, "realtime", a.seed, rate=hz,
+                                 budget_ms=a.budget_ms), n)
+        except Exception as exc:  # one failed row; the matrix goes on
+            rows.append(failed_row(head, len(KEPT_COLUMNS), _why(exc)))
+        else:
+            t = s["take"]
+            rows.append(head + [
+                _f(s["budget_ms"], "g"), str(t["total"]), _f(s["kept_pct"], ".1f"), str(t["partial"]),
+                str(t["late"]), skipped(t), str(t["no_tree"]), _f(s["p50"]), _f(s["p99"]),
+                _f(s["growth"]), _f(s["cpu_total"]), *(_f(s["cpu"][r]) for r in ROLES),
+                _f(s["cam_rx"], ".1f"), _f(s["cam_tx"], ".1f"), _f(s["proj_p50"]), _f(s["proj_p99"]),
+                "kept" if s["ok"] else "not kept"])
+        print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
+        _section(ctx, "kept", "real time kept", note, KEPT_COLUMNS, rows)
+
+
+# ---- 2. max-rate ------------------------------------------------------------------------------------
+RATE_COLUMNS = ("N", "M", "K", "procs", "frames/take", "highest kept Hz", "first not kept Hz",
+                "e2e p50 ms", "e2e p99 ms", "kept %", "probes (Hz ✓/✗ kept % growth ×)")
+
+
+def bisect_ladder(ladder: Sequence[float], probe: Callable[[float], bool]) -> tuple[int | None, int | None]:
+    """Bisect a descending ladder of rates for the highest one ``probe`` keeps, assuming kept is
+    monotone (kept at r ⇒ kept below r). Returns (index of the highest kept rate or None, index of
+    the lowest rate found not kept or None)."""
+    lo, hi = 0, len(ladder) - 1  # indices still unknown
+    best = worst = None
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        if probe(ladder[mid]):
+            best, hi = mid, mid - 1  # kept: try faster
+        else:
+            worst, lo = mid, mid + 1  # not kept: try slower
+    return best, worst
+
+
+def section_max_rate(ctx: Ctx) -> None:
+    a = ctx.a
+    frames = ctx.frames(a.rate_frames, 120, 360)
+    m = ctx.markers(300)
+    ns = a.rate_n or a.n or ([10, 20] if a.quick else [10, 20, 50, 100])
+    ladder = sorted(a.ladder, reverse=True)
+    configs = [(n, k) for n in ns for k in a.rate_k if k == 1 or n >= 2 * k]
+    rows: list[list[str]] = []
+    rates = ", ".join(f"{r:g}" for r in ladder)
+    note = (f"Real-time takes of {frames} frames at rates of the ladder {rates} Hz, "
+            "bisected (start in the middle, up if kept, down if not). kept as in `kept` "
+            f"(kept % ≥ {100 * KEPT_SHARE:g}, growth × ≤ {GROWTH_MAX:g}); figures at the highest kept rate.")
+    for n, k in configs:
+        head = [str(n), str(m), str(k), str(procs(n, k)), str(frames)]
+        probes: list[str] = []
+        at: dict[float, dict[str, Any]] = {}
+
+        def probe(hz: float, n: int = n, k: int = k, probes: list[str] = probes,
+                  at: dict[float, dict[str, Any]] = at) -> bool:
+            tag = f"N{n}-K{k}-{hz:g}Hz"
+            progress(ctx.t0, f"max-rate {tag}: {frames} frames realtime")
+            s = stats(run_launch(ctx.out / "max-rate" / tag, n, m, k, frames, "realtime", a.seed,
+                                 rate=hz, budget_ms=a.budget_ms), n)
+            at[hz] = s
+            probes.append(f"{hz:g} {'✓' if s['ok'] else '✗'} {s['kept_pct']:.0f} % {_f(s['growth'])}")
+            return bool(s["ok"])
+
+        try:
+            best, worst = bisect_ladder(ladder, probe)
+        except Exception as exc:
+            probes.append(f"failed: {_why(exc)}")
+            rows.append(head + ["failed", "", "", "", "", ", ".join(probes)])
+        else:
+            if best is None:
+                s = None
+                cells = [f"< {ladder[-1]:g}", f"{ladder[-1]:g}"]
+            else:
+                s = at[ladder[best]]
+                cells = [f"{ladder[best]:g}", f"{ladder[best - 1]:g}" if best > 0 else "-"]
+            rows.append(head + cells + ([_f(s["p50"]), _f(s["p99"]), _f(s["kept_pct"], ".1f")]
+                                        if s else ["-", "-", "-"]) + [", ".join(probes)])
+        print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
+        _section(ctx, "max-rate", "highest rate kept", note, RATE_COLUMNS, rows)
+
+
+# ---- 3. lockstep ------------------------------------------------------------------------------------
+LOCK_COLUMNS = ("N", "M", "K", "procs", "frames", "sustained Hz", "e2e p50 ms", "e2e p99 ms",
+                "CPU ms/frame total", "camnode CPU ms/frame per camera", "sim", "camnode",
+                "coordinator", "router")
+
+
+def section_lockstep(ctx: Ctx) -> None:
+    a = ctx.a
+    frames = ctx.frames(a.lockstep_frames, 100, 300)
+    ns = a.lockstep_n or a.n or ([20] if a.quick else [20, 100])
+    configs = [(n, k) for n in ns for k in a.lockstep_k if k == 1 or n >= 10 * k]
+    rows: list[list[str]] = []
+    note = (f"Lockstep takes of {frames} frames: frame t+1 goes out when the tree of t is in, so the "
+            "sustained rate is the most this machine does. CPU ms per frame after ready, by role; "
+            "per camera = camnode CPU / frames / N.")
+    for n, k in configs:
+        m = ctx.markers(300 if n < 50 else 500)
+        tag = f"N{n}-K{k}-M{m}"
+        head = [str(n), str(m), str(k), str(procs(n, k)), str(frames)]
+        progress(ctx.t0, f"lockstep {tag}: {frames} frames")
+        try:
+            s = stats(run_launch(ctx.out / "lockstep" / tag, n, m, k, frames, "lockstep", a.seed), n)
+        except Exception as exc:
+            rows.append(failed_row(head, len(LOCK_COLUMNS), _why(exc)))
+        else:
+            rows.append(head + [_f(s["sustained"], ".1f"), _f(s["p50"]), _f(s["p99"]),
+                                _f(s["cpu_total"]), _f(s["cpu_cam_per_camera"]),
+                                *(_f(s["cpu"][r]) for r in ROLES)])
+        print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
+        _section(ctx, "lockstep", "sustained lockstep rate", note, LOCK_COLUMNS, rows)
+
+
+# ---- 4. overload ------------------------------------------------------------------------------------
+class RssSampler:
+    """Samples VmRSS (MB) of every camnode process of a launch once a second, from /proc; the
+    processes are read from the launch's pids.json (rewritten as each child starts)."""
+
+    def __init__(self, pids_json: Path, period_s: float = 1.0) -> None:
+        self.pids_json, self.period_s = pids_json, period_s
+        self.samples: list[tuple[int, list[float]]] = []  # (monotonic ns, RSS MB per camnode)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="rss-sampler", daemon=True)
+
+    def __enter__(self) -> RssSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period_s):
+            try:
+                pids = [p for name, p in json.loads(self.pids_json.read_text()).items()
+                        if name.startswith("camnode")]
+            except (OSError, ValueError):
+                continue
+            rss = []
+            for pid in pids:
+                try:
+                    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                        if line.startswith("VmRSS:"):
+                            rss.append(int(line.split()[1]) / 1024)
+                except (OSError, ValueError, IndexError):
+                    pass
+            if rss:
+                self.samples.append((time.monotonic_ns(), rss))
+
+    def flatness(self, start_ns: int, end_ns: int) -> tuple[float | None, float | None, int]:
+        """Mean camnode RSS (MB) over the first and the last tenth of [start, end], and the
+        samples in each (same clock as the sim's stamps: monotonic, one host)."""
+        tenth = (end_ns - start_ns) / 10
+        first = [float(np.mean(r)) for t, r in self.samples if start_ns <= t <= start_ns + tenth]
+        last = [float(np.mean(r)) for t, r in self.samples if end_ns - tenth <= t <= end_ns]
+        if not first or not last:
+            return None, None, 0
+        return float(np.mean(first)), float(np.mean(last)), min(len(first), len(last))
+
+
+def round_trip_growth(results_json: Path, window: int) -> dict[str, Any]:
+    """p99 (ms) of the sim's round trips (tree in − frame sent) over the first and the last
+    ``window`` frames that got a tree (W = trees / 2 if fewer than 2W), from the raw stamps."""
+    raw = json.loads(results_json.read_text())["raw"]
+    pub = np.asarray(raw["frame_pub_ns"], dtype=np.int64)
+    rx = np.asarray(raw["tree_rx_ns"], dtype=np.int64)
+    due = np.asarray(raw["due_ns"], dtype=np.int64)
+    got = (pub > 0) & (rx > 0)
+    rt = (rx - pub)[got]
+    w = min(window, rt.size // 2)
+    age = (rx - due)[got]
+    if w == 0:
+        return {"window": 0, "first": None, "last": None, "ratio": None, "age_p99": None,
+                "start_ns": 0, "end_ns": 0}
+    first, last = np.percentile(rt[:w], 99) / 1e6, np.percentile(rt[-w:], 99) / 1e6
+    sent = pub[pub > 0]
+    return {"window": w, "first": float(first), "last": float(last),
+            "ratio": float(last / first) if first else None,
+            "age_p99": float(np.percentile(age, 99) / 1e6),
+            "start_ns": int(sent.min()), "end_ns": int(rx.max())}
+
+
+OVER_COLUMNS = ("N", "M", "K", "Hz", "budget ms", "frames", "kept", "skipped (by reason)", "partial",
+                "late", "no_tree", "tree age p99 ms", "floor p99 ms",
+                "bound ms", "within", "window", "round-trip p99 first / last ms", "growth ×",
+                "camnode peak RSS MB (max)", "camnode RSS first / last tenth MB (sampled)", "RSS")
+
+
+def section_overload(ctx: Ctx) -> None:
+    a = ctx.a
+    frames = ctx.frames(a.overload_frames, 1200, 10000)
+    floor_frames = a.floor_frames or (100 if a.quick else 300)
+    m, k, hz = ctx.markers(300), 1, a.overload_rate
+    rows: list[list[str]] = []
+    note = (f"{frames} frames at {hz:g} Hz, after a bus-floor lockstep run of {floor_frames} frames of "
+            "the same N, M, K. tree age: tree in at the sim − frame due; bound: budget + the floor's "
+            "round-trip p99. Growth from the raw stamps in results.json. Peak RSS is all a result "
+            "holds; the sampled columns are VmRSS read from /proc during the take (~50 samples), "
+            "mean over camnodes; \"flat\": grew ≤ max(2 MB, 2 %).")
+    for n in a.overload_n:
+        head = [str(n), str(m), str(k), f"{hz:g}"]
+        base = ctx.out / "overload"
+        try:
+            progress(ctx.t0, f"overload N{n}: bus floor, {floor_frames} frames lockstep")
+            fl = stats(run_launch(base / f"N{n}-floor", n, m, k, floor_frames, "lockstep", a.seed,
+                                  floor=True), n)
+            tag = f"N{n}-K{k}-{hz:g}Hz"
+            progress(ctx.t0, f"overload {tag}: {frames} frames realtime")
+            # About 50 samples over the take's nominal length, 0.1..1 s apart.
+            period = max(0.1, min(1.0, frames / hz / 50))
+            with RssSampler(base / tag / "pids.json", period) as rss:
+                res = run_launch(base / tag, n, m, k, frames, "realtime", a.seed, rate=hz,
+                                 budget_ms=a.budget_ms)
+            s = stats(res, n)
+            g = round_trip_growth(base / tag / "results.json", a.window)
+        except Exception as exc:
+            rows.append(failed_row(head, len(OVER_COLUMNS), _why(exc)))
+        else:
+            t = s["take"]
+            bound = s["budget_ms"] + fl["sim_rt_p99"] if fl["sim_rt_p99"] is not None else None
+            within = "-" if bound is None or g["age_p99"] is None else \
+                ("yes" if g["age_p99"] <= bound else "no")
+            peaks = [v for p, v in res["processes"]["rss_mb"].items() if p.startswith("camnode/")]
+            r0, r1, nsamp = rss.flatness(g["start_ns"], g["end_ns"]) if g["window"] else (None, None, 0)
+            if r0 is None or r1 is None:
+                flat = "too few samples"
+            else:
+                grew = r1 - r0
+                flat = "flat" if grew <= max(2.0, 0.02 * r0) else "grew"
+                flat += f" ({grew:+.1f} MB, {nsamp} samples)"
+            rows.append(head + [
+                _f(s["budget_ms"], "g"), str(t["total"]), str(t["kept"]), skipped(t), str(t["partial"]),
+                str(t["late"]), str(t["no_tree"]),
+                _f(g["age_p99"]), _f(fl["sim_rt_p99"]), _f(bound), within, str(g["window"]),
+                f"{_f(g['first'])} / {_f(g['last'])}", _f(g["ratio"]),
+                _f(max(peaks) if peaks else None, ".0f"), f"{_f(r0, '.1f')} / {_f(r1, '.1f')}", flat])
+        print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
+        _section(ctx, "overload", "sustained overload", note, OVER_COLUMNS, rows)
+
+
+# ---- 5. exchange ------------------------------------------------------------------------------------
+EXCH_COLUMNS = ("pair", "exchange", "sustained Hz", "e2e p50 ms", "CPU ms/frame total",
+                "camnode CPU ms/frame per camera", "camnode rx/frame", "camnode tx/frame", "kB/frame")
+EXCH_KEYS = ("sustained", "p50", "cpu_total", "cpu_cam_per_camera", "cam_rx", "cam_tx", "kb_per_frame")
+EXCHANGES = ("forward", "mesh")
+
+
+def section_exchange(ctx: Ctx) -> None:
+    a = ctx.a
+    frames = ctx.frames(a.exchange_frames, 100, 300)
+    pairs = a.pairs if a.pairs is not None else (1 if a.quick else 3)
+    n, k, m = 20, 1, ctx.markers(300)
+    runs: dict[tuple[int, str], dict[str, Any] | None] = {}
+    rows: list[list[str]] = []
+    note = (f"N = {n}, K = {k}, M = {m}, lockstep takes of {frames} frames, run forward, mesh, forward, "
+            f"mesh … ({pairs} pair(s)). Both exchanges give the same trees; this compares their cost.")
+
+    def cells(s: dict[str, Any]) -> list[str]:
+        return [_f(s["sustained"], ".1f"), _f(s["p50"]), _f(s["cpu_total"]), _f(s["cpu_cam_per_camera"]),
+                _f(s["cam_rx"], ".1f"), _f(s["cam_tx"], ".1f"), _f(s["kb_per_frame"], ".1f")]
+
+    def summary_rows() -> list[list[str]]:
+        out = []
+        for ex in EXCHANGES:
+            got = [s for (_, e), s in runs.items() if e == ex and s]
+            if got:
+                med = {key: statistics.median(s[key] for s in got if s[key] is not None)
+                       if any(s[key] is not None for s in got) else None for key in EXCH_KEYS}
+                out.append([f"median ({len(got)})", ex, *cells(med)])
+        ratios: dict[str, list[float]] = {key: [] for key in EXCH_KEYS}
+        for p in range(1, pairs + 1):
+            fw, me = runs.get((p, "forward")), runs.get((p, "mesh"))
+            if fw and me:
+                out.append([str(p), "forward / mesh", *(_ratio(fw[key], me[key]) for key in EXCH_KEYS)])
+                for key in EXCH_KEYS:
+                    if fw[key] is not None and me[key]:
+                        ratios[key].append(fw[key] / me[key])
+        if any(ratios.values()):
+            out.append(["median", "forward / mesh",
+                        *(f"{statistics.median(v):.2f}" if v else "-" for v in ratios.values())])
+        return out
+
+    for p in range(1, pairs + 1):
+        for ex in EXCHANGES:
+            tag = f"pair{p}-{ex}"
+            progress(ctx.t0, f"exchange {tag}: N{n} {frames} frames lockstep")
+            try:
+                s = stats(run_launch(ctx.out / "exchange" / tag, n, m, k, frames, "lockstep", a.seed,
+                                     exchange=ex), n)
+            except Exception as exc:
+                runs[(p, ex)] = None
+                rows.append(failed_row([str(p), ex], len(EXCH_COLUMNS), _why(exc)))
+            else:
+                runs[(p, ex)] = s
+                rows.append([str(p), ex, *cells(s)])
+            print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
+            _section(ctx, "exchange", "forward against mesh", note, EXCH_COLUMNS, rows + summary_rows())
+
+
+RUNNERS: dict[str, Callable[[Ctx], None]] = {
+    "kept": section_kept, "max-rate": section_max_rate, "lockstep": section_lockstep,
+    "overload": section_overload, "exchange": section_exchange}
+
+
+# ---- command line -----------------------------------------------------------------------------------
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def _floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def _kept_rows(text: str) -> list[tuple[int, int, float]]:
+    """N:K:Hz,N:K:Hz,…"""
+    out = []
+    for item in text.split(","):
+        n, k, hz = item.split(":")
+        out.append((int(n), int(k), float(hz)))
+    return out
+
+
+def build_args() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", choices=SECTIONS, default=None, help="run this section only")
+    ap.add_argument("--quick", action="store_true", help="short takes, fewer N (see above)")
+    ap.add_argument("--frames", type=int, default=None,
+                    help="frames of every section's main runs (a section's own flag wins)")
+    ap.add_argument("--markers", type=int, default=None, help="M for every section (default: its own)")
+    ap.add_argument("--n", type=_ints, default=None, metavar="N,...",
+                    help="N list of max-rate and lockstep, e.g. 10,20")
+    ap.add_argument("--budget-ms", type=float, default=None,
+                    help="latency budget of every real-time run (default: launch's, 3 frame periods)")
+    ap.add_argument("--out", default=None, help="output directory (default results/bench-latency-<time>)")
+    ap.add_argument("--seed", type=int, default=0)
+    g = ap.add_argument_group("kept")
+    g.add_argument("--kept", type=_kept_rows, default=[(10, 1, 60.0), (20, 1, 30.0), (20, 10, 120.0)],
+                   metavar="N:K:HZ,...", help="rows (default 10:1:60,20:1:30,20:10:120)")
+    g.add_argument("--kept-frames", type=int, default=None, help="frames per take (default 1200)")
+    g = ap.add_argument_group("max-rate")
+    g.add_argument("--rate-n", type=_ints, default=None, help="N list (default 10,20,50,100)")
+    g.add_argument("--rate-k", type=_ints, default=[1, 10], help="K list (default 1,10; K > 1 where N ≥ 2K)")
+    g.add_argument("--ladder", type=_floats, default=list(LADDER), metavar="HZ,...",
+                   help="rates, Hz (default " + ",".join(f"{r:g}" for r in LADDER) + ")")
+    g.add_argument("--rate-frames", type=int, default=None, help="frames per probe (default 360)")
+    g = ap.add_argument_group("lockstep")
+    g.add_argument("--lockstep-n", type=_ints, default=None, help="N list (default 20,100)")
+    g.add_argument("--lockstep-k", type=_ints, default=[1, 10],
+                   help="K list (default 1,10; K > 1 where N ≥ 10K)")
+    g.add_argument("--lockstep-frames", type=int, default=None, help="frames per take (default 300)")
+    g = ap.add_argument_group("overload")
+    g.add_argument("--overload-n", type=_ints, default=[50], help="N list (default 50)")
+    g.add_argument("--overload-rate", type=float, default=120.0, help="Hz (default 120)")
+    g.add_argument("--overload-frames", type=int, default=None, help="frames (default 10000; --quick 1200)")
+    g.add_argument("--floor-frames", type=int, default=None, help="frames of the floor run (default 300)")
+    g.add_argument("--window", type=int, default=1000, help="growth window, trees (default 1000)")
+    g = ap.add_argument_group("exchange")
+    g.add_argument("--pairs", type=int, default=None, help="forward/mesh pairs (default 3; --quick 1)")
+    g.add_argument("--exchange-frames", type=int, default=None, help="frames per take (default 300)")
+    return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="N in {10, 20}, M = 200, 100 frames")
-    ap.add_argument("--frames", type=int, default=None,
-                    help="frames per run (default 300; --quick 100)")
-    ap.add_argument("--out", default=None, help="output directory (default results/bench-latency-<time>)")
-    ap.add_argument("--seed", type=int, default=0)
-    a = ap.parse_args(argv)
+    a = build_args().parse_args(argv)
     signal.signal(signal.SIGTERM, profile._interrupt)  # a TERM unwinds launch: its children stop
-    ns, ms = QUICK if a.quick else FULL
-    frames = a.frames or (100 if a.quick else 300)
-    rt_frames = frames
     out = Path(a.out or time.strftime("results/bench-latency-%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
+    sections = [a.only] if a.only else list(SECTIONS)
+    head = [machine_header(), "",
+            f"{time.strftime('%Y-%m-%d %H:%M')}, {git_state()}, seed {a.seed}"
+            + (", --quick" if a.quick else "") + f"; sections: {', '.join(sections)}. "
+            "CPU: each process's CPU after it was ready, per frame sent. Runs under " + str(out) + "."]
+    report = Report(out / "latency.md", head)
+    ctx = Ctx(a, out, report)
     print(machine_header(), file=sys.stderr)
-    rows: list[list[str]] = []
-    t0 = time.monotonic()
-    for n in ns:
-        for m in ms:
-            tag = f"N{n}-M{m}"
-            lock = rt = None
-            error = None
-            try:
-                print(f"[{time.monotonic() - t0:6.0f} s] {tag}: lockstep floor + real, {frames} frames",
-                      file=sys.stderr, flush=True)
-                lock = run_pair(n, m, frames, "lockstep", out / f"{tag}-lockstep", a.seed)
-            except InputError as exc:
-                error = str(exc)
-                print(f"{tag}: lockstep failed: {exc}", file=sys.stderr)
-            if n <= REALTIME_MAX_N:
-                try:
-                    print(f"[{time.monotonic() - t0:6.0f} s] {tag}: {REALTIME_HZ:g} Hz floor + real, "
-                          f"{rt_frames} frames", file=sys.stderr, flush=True)
-                    rt = run_pair(n, m, rt_frames, "realtime", out / f"{tag}-realtime", a.seed)
-                except InputError as exc:
-                    print(f"{tag}: realtime failed: {exc}", file=sys.stderr)
-            rows.append(table_row(n, m, lock, rt, error))
-            print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
-    text = format_table(rows, frames, rt_frames, time.monotonic() - t0)
-    (out / "latency.md").write_text(text + "\n")
-    print(text)
+    try:
+        for name in sections:
+            RUNNERS[name](ctx)
+    except KeyboardInterrupt:  # launch has stopped its children; keep what was measured
+        report.write(footer="**Interrupted**: the tables above are what was measured before it.")
+        print(report.text(), end="")
+        print(f"\ninterrupted; written: {out / 'latency.md'}", file=sys.stderr)
+        return 130
+    report.write(footer=f"Took {(time.monotonic() - ctx.t0) / 60:.1f} min.")
+    print(report.text(), end="")
     print(f"\nwritten: {out / 'latency.md'}", file=sys.stderr)
     return 0
 
