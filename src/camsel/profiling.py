@@ -167,13 +167,18 @@ def take_outcomes(pub_ns: np.ndarray, due_ns: np.ndarray, tree_rx_ns: np.ndarray
 
 
 def growth(frames: np.ndarray, pub_ns: np.ndarray, tree_rx_ns: np.ndarray,
-           share: float = 0.1) -> dict[str, Any]:
+           share: float = 0.1, warmup: int = 20) -> dict[str, Any]:
     """Does latency grow over the take? p50/p99 (µs) of the sim's round trip (frame sent → tree
-    in) over the first and the last ``share`` of the frames that got a tree, and last/first p99."""
+    in) over the first and the last ``share`` of the trees, and last/first p99.
+
+    The first ``min(warmup, n // 10)`` trees are left out: the first frames of a take pay for
+    first calls in every process and would make the start look slow and hide a growth.
+    """
     pub = np.asarray(pub_ns, dtype=np.int64)
     rx = np.asarray(tree_rx_ns, dtype=np.int64)
     ok = (pub > 0) & (rx > 0)
     rt = (rx - pub)[ok]
+    rt = rt[min(warmup, rt.size // 10):]
     if rt.size == 0:
         return {"window": 0, "first": percentiles_us(rt), "last": percentiles_us(rt),
                 "p99_ratio": None}
