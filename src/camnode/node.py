@@ -234,14 +234,16 @@ class CamNode(Node):
         if slot is None:
             if t <= self.newest - KEEP_FRAMES or t in self.records:
                 return None
-            wait = self.table_wait_ns if self.table_wait_ns is not None \
-                else int(TABLE_WAIT_FRACTION * budget)
             slot = self.slots[t] = Slot(due, budget, waiting=set(self.needs & self.alive),
-                                        wait_until=due + wait)
+                                        wait_until=due + self._wait_ns(budget))
             if t > self.newest:
                 self.newest = t
                 self._prune()
         return slot
+
+    def _wait_ns(self, budget: int) -> int:
+        return self.table_wait_ns if self.table_wait_ns is not None \
+            else int(TABLE_WAIT_FRACTION * budget)
 
     def _prune(self) -> None:
         old = self.newest - KEEP_FRAMES
@@ -265,6 +267,8 @@ class CamNode(Node):
             self.stats["skip:stale"] += 1
             return
         self.stats["frames"] += 1
+        # The sim's timing wins over whatever a neighbour's early table said.
+        slot.due, slot.budget, slot.wait_until = due, budget, due + self._wait_ns(budget)
         if rx > slot.wait_until:
             # Too late to make the frame's budget: skip it rather than queue behind it.
             self.stats["skip:expired"] += 1

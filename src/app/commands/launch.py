@@ -156,11 +156,11 @@ def _write_csvs(out: Path, result: dict[str, Any]) -> None:
 def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     """Run the distributed system for parsed ``args``; return the sim's full result."""
     params = params_from_args(args)
-    if not args.rate > 0:
-        raise InputError(f"--rate must be > 0, got {args.rate}")
+    if not 0 < args.rate < 1e6:  # also refuses nan and inf
+        raise InputError(f"--rate must be a number of Hz > 0, got {args.rate}")
     if args.per_process < 1:
         raise InputError(f"--per-process must be >= 1, got {args.per_process}")
-    run = args.run_id or f"r{uuid.uuid4().hex[:10]}"
+    run = f"r{uuid.uuid4().hex[:10]}" if args.run_id is None else args.run_id
     wire.check_run(run)
     rig = make_rig(params)
     n = rig.n_cameras
