@@ -1,0 +1,200 @@
+"""The per-frame state machines of the camnode and the coordinator, driven by events without a bus.
+
+Each node is built as its start-up would leave it (neighbour graph, hosts, ready cameras), its
+publishers replaced by recorders, and fed encoded messages through its own handlers; what it
+sends is decoded and checked against the offline computation (sim.simulate) of the same frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from camnode.cost import cost_row
+from camnode.node import CamNode
+from camnode.partition import neighbours, overlap_counts, overlap_graph, space_partition
+from camsel import wire
+from camsel.geometry import axis_sines_row
+from coordinator.node import Coordinator
+from coordinator.relay import TableRelay
+from sim.simulate import RunParams, frame_source, frame_tables, make_rig
+
+RUN = "state"
+MS = 1_000_000
+
+
+class Recorder:
+    """Stands in for a Publisher: keeps what was put."""
+
+    def __init__(self) -> None:
+        self.sent: list[dict] = []
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append(wire.decode(payload))
+
+
+@pytest.fixture(scope="module")
+def world():
+    params = RunParams(cameras=5, markers=60, seed=2)
+    rig = make_rig(params)
+    adj = overlap_graph(overlap_counts(space_partition(rig)))
+    frame = next(frame_source(params, rig))
+    return rig, adj, frame
+
+
+def camnode(world, ids: list[int], exchange: str = "forward") -> CamNode:
+    rig, adj, _ = world
+    node = CamNode(rig, ids, RUN, "quantity", 0.05, None, exchange, None, 1.0)
+    for j in ids:  # what setup() derives from the voxel exchange
+        node.nbrs[j] = neighbours(adj, j)
+        node.sines[j] = axis_sines_row(rig.optical_axes, j)
+    node.needs = frozenset(int(k) for j in ids for k in node.nbrs[j]) - set(ids)
+    node.alive = set(range(rig.n_cameras))
+    node.tables_pub, node.rows_pub = Recorder(), Recorder()
+    node.wake_at = lambda t: None  # no timer thread: deadlines are driven by hand
+    return node
+
+
+def input_of(frame, t: int, cams: list[int], due: int, budget: int) -> bytes:
+    im = frame.images
+    xy = np.concatenate([im.blobs(j) for j in cams])
+    offsets = np.cumsum([0] + [len(im.blobs(j)) for j in cams])
+    return wire.encode(wire.make_input(RUN, t, cams, frame.predictions, offsets, xy, due, budget))
+
+
+def bundle_of(tables, t: int, host: int, cams: list[int], due: int, budget: int) -> bytes:
+    return wire.encode(wire.make_bundle(RUN, t, host, cams, [tables[k] for k in cams],
+                                        [0] * len(cams), [0] * len(cams), [1] * len(cams),
+                                        due, budget))
+
+
+def test_rows_wait_for_the_bundle_and_equal_the_offline_rows(world) -> None:
+    rig, adj, frame = world
+    node = camnode(world, [0, 1])
+    offline = frame_tables(rig, frame, 0.05)
+    now = wire.now_ns()
+    node._on_input(wire.input_key(RUN, 0), input_of(frame, 0, [0, 1], now, 100 * MS), now)
+    sent = node.tables_pub.sent
+    assert len(sent) == 1 and sent[0]["cams"] == [0, 1]
+    for j, (ids, p) in wire.split_tables(sent[0]).items():  # the offline im_overlap tables
+        assert np.array_equal(ids, offline[j][0]) and np.array_equal(p, offline[j][1])
+    assert node.rows_pub.sent == []  # other processes' tables are still awaited
+    others = sorted(node.needs)
+    node._on_bundle(wire.bundle_key(RUN, 0), bundle_of(offline, 0, 0, others, now, 100 * MS),
+                    now)
+    (rows,) = node.rows_pub.sent
+    assert rows["cams"] == [0, 1] and rows["frame"] == 0
+    for i, j in enumerate([0, 1]):
+        nb = {int(k): offline[int(k)] for k in neighbours(adj, j)}
+        want = cost_row("quantity", j, offline[j], nb, axis_sines_row(rig.optical_axes, j))
+        assert np.array_equal(rows["rows"][i], want)
+    assert node.stats["rows_partial"] == 0
+
+
+def test_table_deadline_sends_partial_rows_and_late_tables_are_dropped(world) -> None:
+    rig, _, frame = world
+    node = camnode(world, [2], exchange="mesh")
+    offline = frame_tables(rig, frame, 0.05)
+    now = wire.now_ns()
+    node._on_input(wire.input_key(RUN, 2), input_of(frame, 5, [2], now, 10 * MS), now)
+    assert node.rows_pub.sent == []
+    assert node.on_deadline(now + 4 * MS) == now + 5 * MS  # table wait: 0.5 × budget
+    node.on_deadline(now + 5 * MS)
+    (rows,) = node.rows_pub.sent
+    assert node.stats["rows_partial"] == 1
+    assert not rows["rows"].any()  # no neighbour table came: every cost is 0
+    k = sorted(node.needs)[0]
+    late = wire.make_tables(RUN, 5, [k], [offline[k]], [0], [0], now, 10 * MS)
+    node._on_tables(wire.tables_key(RUN, k), wire.encode(late), now + 6 * MS)
+    assert node.drops.count("tables/late") == 1 and len(node.rows_pub.sent) == 1
+
+
+def test_an_input_past_its_table_deadline_is_skipped_not_computed(world) -> None:
+    _, _, frame = world
+    node = camnode(world, [3])
+    due = wire.now_ns()
+    node._on_input(wire.input_key(RUN, 3), input_of(frame, 7, [3], due, 10 * MS), due + 6 * MS)
+    assert node.stats["skip:expired"] == 1
+    assert node.tables_pub.sent == [] and node.rows_pub.sent == []
+    # The same frame again is stale, and a frame older than what is kept is refused.
+    node._on_input(wire.input_key(RUN, 3), input_of(frame, 7, [3], due, 10 * MS), due)
+    assert node.stats["skip:stale"] == 1
+
+
+def test_a_neighbour_leaving_releases_the_rows_waiting_for_it(world) -> None:
+    rig, _, frame = world
+    node = camnode(world, [0], exchange="mesh")
+    offline = frame_tables(rig, frame, 0.05)
+    now = wire.now_ns()
+    node._on_input(wire.input_key(RUN, 0), input_of(frame, 1, [0], now, 100 * MS), now)
+    needed = sorted(node.needs)
+    for k in needed[:-1]:
+        msg = wire.make_tables(RUN, 1, [k], [offline[k]], [0], [0], now, 100 * MS,
+                               stamps={"table_pub": now})
+        node._on_tables(wire.tables_key(RUN, k), wire.encode(msg), now + MS)
+    assert node.rows_pub.sent == []
+    node._on_presence(wire.alive_key(RUN, "camnode", needed[-1]), False)
+    (rows,) = node.rows_pub.sent
+    assert rows["rows"][0][needed[-1]] == 0 and node.stats["rows_partial"] == 0
+
+
+def coordinator(n: int, hosts: dict[int, tuple[list[int], list[int]]] | None = None) -> Coordinator:
+    node = Coordinator(n, RUN, "quantity", "greedy", "forward" if hosts else "mesh", None, 1.0)
+    node.ready = set(range(n))
+    node.tree_pub = Recorder()
+    node.wake_at = lambda t: None
+    if hosts:
+        node.relay = TableRelay(hosts)
+        node.host_of = {c: h for h, (cams, _) in hosts.items() for c in cams}
+        node.bundle_pubs = {h: Recorder() for h in node.relay.sources}
+    return node
+
+
+def rows_msg(t: int, cams: list[int], rows: np.ndarray, due: int, budget: int) -> bytes:
+    return wire.encode(wire.make_rows(RUN, t, cams, rows, "quantity", due, budget))
+
+
+def test_coordinator_builds_when_all_rows_are_in_or_at_the_deadline() -> None:
+    n, now = 4, wire.now_ns()
+    c = np.array([[0, 3, 1, 0], [3, 0, 0, 2], [1, 0, 0, 5], [0, 2, 5, 0]], dtype=float)
+    node = coordinator(n)
+    node._on_rows(wire.rows_key(RUN, 0), rows_msg(0, [0, 1], c[:2], now, 10 * MS), now)
+    assert node.tree_pub.sent == []
+    node._on_rows(wire.rows_key(RUN, 2), rows_msg(0, [2, 3], c[2:], now, 10 * MS), now)
+    (tree,) = node.tree_pub.sent
+    # greedy by hand: 0 takes its best k > 0, camera 1 (3); then 2 pairs with 3 (5).
+    assert [g["cameras"] for g in tree["tree"]["levels"][0]] == [[0, 1], [2, 3]]
+    assert tree["missing"] == []
+    # Frame 1: only host 0's rows; the deadline (0.85 × budget) builds with 2 and 3 missing.
+    node._on_rows(wire.rows_key(RUN, 0), rows_msg(1, [0, 1], c[:2], now, 10 * MS), now)
+    assert node.on_deadline(now + 8 * MS) == now + int(8.5 * MS)
+    node.on_deadline(now + 9 * MS)
+    assert node.tree_pub.sent[-1]["missing"] == [2, 3] and node.tree_pub.sent[-1]["frame"] == 1
+    # A row for a frame already built is late, not a second tree.
+    node._on_rows(wire.rows_key(RUN, 2), rows_msg(1, [2, 3], c[2:], now, 10 * MS), now)
+    assert node.drops.count("rows/late") == 1 and len(node.tree_pub.sent) == 2
+
+
+def test_relay_in_the_coordinator_bundles_and_expires() -> None:
+    now = wire.now_ns()
+    hosts = {0: ([0], [1, 2]), 1: ([1], [0]), 2: ([2], [])}
+    node = coordinator(3, hosts)
+
+    def tables(cam: int, t: int) -> bytes:
+        return wire.encode(wire.make_tables(RUN, t, [cam], [(np.array([cam]), np.array([1.0]))],
+                                            [0], [0], now, 10 * MS, stamps={"table_pub": now}))
+
+    node._on_tables(wire.tables_key(RUN, 1), tables(1, 0), now)
+    assert node.bundle_pubs[0].sent == []  # host 0 still waits for camera 2
+    assert node.bundle_pubs[1].sent == []  # host 1 needs camera 0: not in yet
+    node._on_tables(wire.tables_key(RUN, 2), tables(2, 0), now)
+    (b0,) = node.bundle_pubs[0].sent
+    assert b0["cams"] == [1, 2] and b0["cam"] == 0
+    # Frame 1: nobody sends; the relay deadline (0.4 × budget) releases empty bundles.
+    node._on_frame(wire.frame_key(RUN), wire.encode(wire.make_frame(RUN, 1, 5, now, 10 * MS)),
+                   now)
+    node.on_deadline(now + 4 * MS + 1)
+    assert node.bundle_pubs[0].sent[-1]["frame"] == 1 and node.bundle_pubs[0].sent[-1]["cams"] == []
+    # Expired: frame 0 for host 1 (camera 0 never came), frame 1 for hosts 0 and 1.
+    assert node.stats["bundles_partial"] == 3
+    assert node.bundle_pubs[1].sent[0]["frame"] == 0 and node.bundle_pubs[1].sent[0]["cams"] == []
