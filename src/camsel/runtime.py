@@ -337,7 +337,18 @@ def cpu_seconds() -> float:
 
 
 def rss_mb() -> float:
-    """Peak resident memory of this process, MiB."""
+    """Peak resident memory of this process, MiB.
+
+    Read from ``VmHWM`` in /proc/self/status where there is one: ``ru_maxrss`` survives fork and
+    exec on Linux, so a node started by a large launcher would report the launcher's peak.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
