@@ -103,6 +103,11 @@ class Node:
     # ---- session and declarations --------------------------------------------------------
     def start(self, endpoints: list[str]) -> None:
         """Open the client session (InputError if no router answers) and handle TERM / INT."""
+        # One Zenoh receive thread: every handler takes the node's lock anyway, and a second
+        # thread only adds GIL and lock hand-offs (measured at N = 20, lock-step: 2–16 % less
+        # CPU per frame, 7 pairs side by side). Set before the session opens Zenoh's runtime; a user's own
+        # ZENOH_RUNTIME wins.
+        os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 1))")
         self.session = open_client(endpoints)
 
         def on_signal(_signum: int, _frame: Any) -> None:
