@@ -72,6 +72,7 @@ class Sim(Node):
         self.hosts: list[np.ndarray] = []
         self.disagreements = 0
         self.startup_s = 0.0
+        self._want_tree = False
 
     def _on_tree(self, key: str, payload: bytes, rx: int) -> None:
         """Score a tree of a frame still awaited (runs on Zenoh's thread, under the lock)."""
@@ -94,18 +95,23 @@ class Sim(Node):
         self.disagreements += msg["disagreements"]
         if self.save_trees:
             self.trees[t] = tree
-        self._cond.notify_all()
+        if self._want_tree:  # only a wait for a tree needs the player woken (lockstep, the end)
+            self._cond.notify_all()
 
     def _wait(self, until_ns: int, want: int | None = None) -> None:
         """Sleep (trees keep arriving) until the clock reaches ``until_ns`` or, with ``want``, the
         tree of that frame is in. Call under the lock."""
-        while not self.stop.is_set():
-            if want is not None and self.tree_rx[want]:
-                return
-            left = until_ns - wire.now_ns()
-            if left <= 0:
-                return
-            self._cond.wait(left / 1e9)
+        self._want_tree = want is not None
+        try:
+            while not self.stop.is_set():
+                if want is not None and self.tree_rx[want]:
+                    return
+                left = until_ns - wire.now_ns()
+                if left <= 0:
+                    return
+                self._cond.wait(left / 1e9)
+        finally:
+            self._want_tree = False
 
     def setup(self) -> None:
         run = self.run
