@@ -50,6 +50,8 @@ run parameters (give the same values on every host):
 other:
   --logs DIR            logs and the pids file (default: camsel-logs/RUN-HOSTNAME)
   --dry-run             print the commands, start nothing
+  --topology            print the keys this host's processes send and receive (camsel topology
+                        for their roles), start nothing: what a router's access rules must allow
   -h, --help            this text
 EOF
 }
@@ -84,6 +86,7 @@ STARTUP_TIMEOUT=""
 CLOCK=""
 LOGS=""
 DRY_RUN=0
+TOPOLOGY=0
 
 while (($# > 0)); do
   case "$1" in
@@ -107,6 +110,7 @@ while (($# > 0)); do
     --clock) need "$1" $#; CLOCK="$2"; shift 2 ;;
     --logs) need "$1" $#; LOGS="$2"; shift 2 ;;
     --dry-run) DRY_RUN=1; shift ;;
+    --topology) TOPOLOGY=1; shift ;;
     -h | --help) usage; exit 0 ;;
     *) die "unknown argument '$1' (see --help)" ;;
   esac
@@ -166,6 +170,16 @@ exe() { # the venv's console script if present, else the one on PATH
 CAMNODE="$(exe camnode)"
 COORD="$(exe coordinator)"
 SIMEXE="$(exe sim)"
+
+if ((TOPOLOGY)); then # the routes of this host's roles, from the one table the nodes keep
+  ROLES=()
+  ((${#IDS[@]} == 0)) || ROLES+=(--role camnode)
+  ((COORDINATOR == 0)) || ROLES+=(--role coordinator)
+  [[ -z "$SIM_STR" ]] || ROLES+=(--role sim)
+  TOPO=(--run "$RUN")
+  [[ -z "$EXCHANGE" ]] || TOPO+=(--exchange "$EXCHANGE")
+  exec "$(exe camsel)" topology "${TOPO[@]}" "${ROLES[@]}"
+fi
 
 COMMON=(--connect "$ROUTER" --rig "$RIG" --run "$RUN")
 [[ -z "$STARTUP_TIMEOUT" ]] || COMMON+=(--startup-timeout "$STARTUP_TIMEOUT")

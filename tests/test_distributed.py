@@ -272,6 +272,12 @@ async def test_deliveries_per_frame_follow_the_topology(tmp_path: Path, exchange
     assert d["camnode"]["by_kind"] == want_cam
     assert d["coordinator"]["by_kind"] == want_coord
     assert d["camnode"]["processes"] == P
+    # The run's topology.json names every key a process used, with this run's id.
+    run = got["run"]["id"]
+    keys = {r["key"] for r in json.loads((tmp_path / "topology.json").read_text())}
+    used = {k.split(":")[1] for role in d.values() for k in role["by_kind"]}
+    for kind in used:
+        assert any(k.startswith(f"camsel/{run}/{kind}") for k in keys), kind
 
 
 async def test_overload_skips_frames_instead_of_queueing(tmp_path: Path) -> None:

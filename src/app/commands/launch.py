@@ -30,7 +30,7 @@ from typing import Any
 import zenoh
 
 from app.commands._params import add_run_arguments, params_from_args
-from camsel import profiling, wire
+from camsel import profiling, topology, wire
 from camsel.config import DEFAULT_RATE_HZ
 from camsel.errors import InputError
 from camsel.rigio import save_rig
@@ -192,6 +192,11 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
         connect = ["--connect", router.endpoint]
         (out / "router.json").write_text(json.dumps(
             {"endpoint": router.endpoint, "run": run, "embedded": args.router is None}) + "\n")
+        # The keys of this run, who sends and who receives them (camsel.topology).
+        routes = topology.as_dicts(args.exchange)
+        for r in routes:
+            r["key"] = f"{wire.PREFIX}/{run}/{r['key']}"
+        (out / "topology.json").write_text(json.dumps(routes, indent=1) + "\n")
         if echo:
             print(f"camsel launch: run {run} on zenoh router {router.endpoint} "
                   f"({'embedded' if args.router is None else 'external'}), {params.frames} frames, "

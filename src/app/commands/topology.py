@@ -7,6 +7,7 @@ what a process of a role will subscribe to before starting it on a host.
 Examples:
   camsel topology                      # both exchanges
   camsel topology --exchange forward --run take7 --json
+  camsel topology --role camnode       # what a camera process sends and receives
 """
 
 from __future__ import annotations
@@ -23,12 +24,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--exchange", choices=wire.EXCHANGES, default=None,
                    help="only the routes in force with this exchange (default: both)")
     p.add_argument("--run", default="<run>", help="run id to put in the keys (default <run>)")
+    p.add_argument("--role", action="append", choices=wire.ROLES, default=None,
+                   help="only the routes this role sends or receives (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.run != "<run>":
         wire.check_run(args.run)
     rows = topology.as_dicts(args.exchange)
+    if args.role:
+        rows = [r for r in rows if r["sender"] in args.role or set(r["receivers"]) & set(args.role)]
     for r in rows:
         r["key"] = f"{wire.PREFIX}/{args.run}/{r['key']}"
     if args.json:
