@@ -256,7 +256,12 @@ async def test_deliveries_per_frame_follow_the_topology(tmp_path: Path, exchange
              for h, cams in enumerate(hosts)]
     P = len(hosts)
     tables_in = sum(len({host_of[k] for k in nd}) for nd in needs)  # mesh: one per needed process
-    bundles = sum(1 for nd in needs if nd)  # forward: one per process that needs anyone
+    # forward: a process that needs every other camera shares one bundle with the others that
+    # do (the router fans it out); any other process that needs someone gets its own.
+    dense = [bool(nd) and nd == set(range(n)) - set(cams) for cams, nd in zip(hosts, needs,
+                                                                           strict=True)]
+    bundles_in = sum(1 for nd in needs if nd)  # every process that needs anyone hears one
+    bundles_out = sum(1 for nd, d in zip(needs, dense, strict=True) if nd and not d) + any(dense)
     d = got["deliveries"]["by_role"]
     assert d["sim"]["by_kind"] == {"tx:input": P * frames, "tx:frame": frames,
                                    "rx:tree": frames, "tx:control": 1,
@@ -267,8 +272,8 @@ async def test_deliveries_per_frame_follow_the_topology(tmp_path: Path, exchange
     if exchange == "mesh":
         want_cam["rx:tables"] = tables_in * frames
     else:
-        want_cam["rx:bundle"] = bundles * frames
-        want_coord.update({"rx:tables": P * frames, "tx:bundle": bundles * frames})
+        want_cam["rx:bundle"] = bundles_in * frames
+        want_coord.update({"rx:tables": P * frames, "tx:bundle": bundles_out * frames})
     assert d["camnode"]["by_kind"] == want_cam
     assert d["coordinator"]["by_kind"] == want_coord
     assert d["camnode"]["processes"] == P

@@ -211,3 +211,33 @@ def test_relay_matches_brute_force(case) -> None:
         assert not r.pending(t) and r.expire(t) == []
         for h in hosts:
             assert r.add(t, h, {}, set(hosts)) == []
+
+
+# ------------------------------------------------------------------ shared bundle (dense rigs)
+
+def test_dense_hosts_are_those_needing_every_other_camera() -> None:
+    from coordinator.relay import dense_hosts
+    # 0 needs 1, 2, 3 (all others): dense; 1 needs 0 only; 2 needs 0, 1, 3: dense (3 is hosted
+    # with 2? no: 2 hosts 2 and 3, so its others are 0 and 1); a lone host needs nobody.
+    hosts = {0: ([0], [1, 2, 3]), 1: ([1], [0]), 2: ([2, 3], [0, 1])}
+    assert dense_hosts(hosts) == {0, 2}
+    assert dense_hosts({0: ([0, 1], [])}) == set()
+
+
+def test_one_shared_bundle_serves_the_dense_hosts() -> None:
+    from coordinator.relay import SHARED
+    hosts = {0: ([0], [1, 2, 3]), 1: ([1], [0]), 2: ([2, 3], [0, 1])}
+    r = TableRelay(hosts, shared=True)
+    assert set(r.sources) == {1, SHARED}  # host 1 its own bundle, 0 and 2 the shared one
+    alive = {0, 1, 2}
+    assert r.add(0, 1, {1: "T1"}, alive) == []  # host 1 waits for 0; the shared one for 0 and 2
+    assert r.add(0, 0, {0: "T0"}, alive) == [(1, [0], ["T0"])]
+    # The shared bundle: every camera's table, once every host's are in.
+    assert r.add(0, 2, {2: "T2", 3: "T3"}, alive) == [(SHARED, [0, 1, 2, 3],
+                                                        ["T0", "T1", "T2", "T3"])]
+    assert not r.pending(0)
+    # Frame 1: host 0's table completes host 1's bundle at once; expiry then serves the shared
+    # destination once, with what came.
+    assert r.add(1, 0, {0: "T0"}, alive) == [(1, [0], ["T0"])]
+    assert r.expire(1) == [(SHARED, [0], ["T0"])]
+    assert r.expire(1) == []

@@ -17,6 +17,7 @@ from camsel.runtime import Node
 BUILT = {
     "frame": wire.frame_key("r"), "input/<host>": wire.input_key("r", 3),
     "tables/<host>": wire.tables_key("r", 3), "bundle/<host>": wire.bundle_key("r", 3),
+    "bundle/all": wire.bundle_all_key("r"),
     "rows/<host>": wire.rows_key("r", 3), "host/<host>": wire.host_key("r", 3),
     "voxels/<cam>": wire.voxels_key("r", 3), "tree": wire.tree_key("r"),
     "control": wire.control_key("r"), "stats/<role>/<id>": wire.stats_key("r", "camnode", 3),

@@ -153,14 +153,10 @@ class CamNode(Node):
             partition[msg["cam"]] = wire.unpack_voxels(msg)
         return partition
 
-    def _hosts_of(self, cams: frozenset[int]) -> list[int]:
-        """Host ids of the processes hosting ``cams`` (from their ``host/<h>`` queryables)."""
-        hosts = set()
-        for msg in self.query("host", wire.kind_wildcard(self.run, "host"), self.startup_timeout_s,
-                              n_cameras=self.n):
-            if cams.intersection(msg["cams"]):
-                hosts.add(msg["cam"])
-        return sorted(hosts - {self.host})
+    def _hosts(self) -> dict[int, list[int]]:
+        """Host id → cameras, of every camnode process (from their ``host/<h>`` queryables)."""
+        return {msg["cam"]: msg["cams"] for msg in self.query(
+            "host", wire.kind_wildcard(self.run, "host"), self.startup_timeout_s, n_cameras=self.n)}
 
     def setup(self) -> None:
         """Steps 1–4 of the module docstring."""
@@ -199,9 +195,16 @@ class CamNode(Node):
         if self.cost == "static":
             self.queryable("rows", wire.rows_key(run, self.host), self._static_reply)
         elif self.exchange == "forward":
+            # The relay sends a process that needs every other camera's table the shared bundle
+            # (coordinator.relay.dense_hosts, from the same host replies), any other its own.
             self.subscribe("bundle", wire.bundle_key(run, self.host), self._on_bundle)
+            others = {c for cams in self._hosts().values() for c in cams} - set(self.ids)
+            if others and others <= self.needs:
+                self.subscribe("bundle", wire.bundle_all_key(run), self._on_bundle)
         else:
-            for h in self._hosts_of(self.needs):
+            hosts = self._hosts()
+            for h in sorted(h for h, cams in hosts.items()
+                            if h != self.host and self.needs.intersection(cams)):
                 self.subscribe("tables", wire.tables_key(run, h), self._on_tables)
         self._warm_up()
         self.cpu_ready_s = cpu_seconds()  # start-up's CPU: imports, session, voxel sets

@@ -42,6 +42,8 @@ ROUTES: tuple[Route, ...] = (
           "the process's cameras' im_overlap tables, to the relay"),
     Route("bundle", "bundle/<host>", "put", "coordinator", ("camnode",), "forward",
           "the tables of the other cameras the process's cameras need, one message a frame"),
+    Route("bundle", "bundle/all", "put", "coordinator", ("camnode",), "forward",
+          "every camera's table, one message a frame shared by the processes that need them all"),
     Route("rows", "rows/<host>", "put", "camnode", ("coordinator",), None,
           "the process's cameras' cost rows"),
     Route("rows", "rows/<host>", "query", "camnode", ("coordinator",), None,

@@ -34,7 +34,8 @@ __all__ = [
     "PREFIX", "SCHEMA_VERSION", "KINDS", "PER_HOST_KINDS", "PER_CAMERA_KINDS", "TIMED_KINDS",
     "ENCODING", "STAGES", "ROLES", "PACES", "EXCHANGES", "COMMANDS", "DTYPES", "MAX_PAYLOAD",
     "WireError", "check_run",
-    "frame_key", "input_key", "tables_key", "bundle_key", "rows_key", "host_key", "voxels_key",
+    "frame_key", "input_key", "tables_key", "bundle_key", "bundle_all_key", "ALL_HOSTS",
+    "rows_key", "host_key", "voxels_key",
     "tree_key", "alive_key", "ready_key", "control_key", "stats_key", "run_wildcard",
     "kind_wildcard", "alive_wildcard", "ready_wildcard", "stats_wildcard", "parse_id",
     "parse_role_id", "encode", "decode", "set_clock", "get_clock", "now_ns", "stamp",
@@ -148,6 +149,17 @@ def bundle_key(run: str, host: int) -> str:
     return f"{_base(run)}/bundle/{_cam_chunk(host)}"
 
 
+#: Host id of the shared bundle: one message for every process whose cameras need every other
+#: camera's table (a dense rig), on ``bundle/all``.
+ALL_HOSTS = -1
+
+
+def bundle_all_key(run: str) -> str:
+    """``camsel/<run>/bundle/all``: relay → every camnode process whose cameras need every other
+    camera's table, one shared bundle per frame (host id :data:`ALL_HOSTS`)."""
+    return f"{_base(run)}/bundle/all"
+
+
 def rows_key(run: str, host: int) -> str:
     """``camsel/<run>/rows/<host>``: camnode process → coordinator, its cameras' cost rows."""
     return f"{_base(run)}/rows/{_cam_chunk(host)}"
@@ -232,6 +244,9 @@ def parse_id(key: Any, kind: str | None = None) -> int:
     """
     parts = str(key).split("/")
     kinds = (kind,) if kind is not None else PER_HOST_KINDS + PER_CAMERA_KINDS
+    if (len(parts) == 4 and parts[0] == PREFIX and _CHUNK.fullmatch(parts[1])
+            and parts[2] == "bundle" and "bundle" in kinds and parts[3] == "all"):
+        return ALL_HOSTS  # the shared bundle
     if (len(parts) != 4 or parts[0] != PREFIX or not _CHUNK.fullmatch(parts[1])
             or parts[2] not in kinds or not _DIGITS.fullmatch(parts[3])):
         raise WireError(f"not a {kind or 'per-host'} key: {str(key)[:120]!r}", "key")
@@ -756,7 +771,9 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
     if kind in ("voxels", "host") and frame != -1:
         raise WireError(f"{kind} message has frame {frame}, expected -1", "range")
     cam_hi = _INT64_MAX if n_cameras is None else n_cameras - 1
-    if kind in PER_CAMERA_KINDS or kind in PER_HOST_KINDS:
+    if kind == "bundle":
+        c = _int(msg, "cam", ALL_HOSTS, cam_hi)  # -1: the shared bundle
+    elif kind in PER_CAMERA_KINDS or kind in PER_HOST_KINDS:
         c = _int(msg, "cam", 0, cam_hi)
     elif kind == "stats":
         c = _int(msg, "cam", -1, cam_hi)

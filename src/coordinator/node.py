@@ -10,8 +10,9 @@ disagreements counted.
 
 ``--exchange forward``: the coordinator also relays the tables (``coordinator.relay``): it
 subscribes to every ``tables/<h>`` and sends each camnode process whose cameras need tables of
-other processes one ``bundle/<h>`` per frame with those tables, as soon as they are in (or at
-0.4 × the budget).
+other processes one bundle per frame with those tables, as soon as they are in (or at 0.4 × the
+budget): on ``bundle/<h>``, or, for the processes that need every other camera's table (a dense
+rig), one shared ``bundle/all`` that the router fans out.
 
 Static cost: the static rows are fetched once at start-up, one tree is built and kept, and it is
 sent with each frame id.
@@ -39,7 +40,7 @@ from camsel.runtime import (
     rss_mb,
 )
 from coordinator.assemble import assemble_cost_matrix
-from coordinator.relay import TableRelay
+from coordinator.relay import SHARED, TableRelay
 from coordinator.tree import association_tree
 
 # Per-frame stamps the coordinator reports (SPEC §11), then its compute split (ns) and the CPU
@@ -147,12 +148,14 @@ class Coordinator(Node):
                               n_cameras=self.n):
             hosts[msg["cam"]] = (msg["cams"], msg["needs"])
         self.host_of = {c: h for h, (cams, _) in hosts.items() for c in cams}
-        relay = TableRelay(hosts)
-        self.bundle_pubs = {h: self.publisher("bundle", wire.bundle_key(self.run, h))
+        relay = TableRelay(hosts, shared=True)
+        self.bundle_pubs = {h: self.publisher("bundle", wire.bundle_all_key(self.run)
+                                              if h == SHARED else wire.bundle_key(self.run, h))
                             for h in sorted(relay.sources)}
         self.relay = relay
         self.subscribe("tables", wire.kind_wildcard(self.run, "tables"), self._on_tables)
-        self.log.info("relay: %d camnode processes, %d get bundles", len(hosts), len(relay.sources))
+        self.log.info("relay: %d camnode processes, %d get a bundle of their own, %d share one",
+                      len(hosts), len(relay.sources) - (SHARED in relay.sources), len(relay.dense))
 
     def setup(self) -> None:
         run = self.run

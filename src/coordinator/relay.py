@@ -22,19 +22,44 @@ class _Frame:
     sent: set[int] = field(default_factory=set)  # destinations already served
 
 
-class TableRelay:
-    """``hosts``: host id → (cameras it hosts, cameras whose tables it needs)."""
+SHARED = -1  # destination id of the shared bundle (wire.ALL_HOSTS)
 
-    def __init__(self, hosts: Mapping[int, tuple[Iterable[int], Iterable[int]]]) -> None:
+
+def dense_hosts(hosts: Mapping[int, tuple[Iterable[int], Iterable[int]]]) -> set[int]:
+    """The hosts whose cameras need the table of every camera the other hosts host: in a dense
+    rig, all of them. One shared bundle serves them all."""
+    everyone = {int(c) for cams, _ in hosts.values() for c in cams}
+    out = set()
+    for h, (cams, needs) in hosts.items():
+        others = everyone - {int(c) for c in cams}
+        if others and others <= {int(k) for k in needs}:
+            out.add(h)
+    return out
+
+
+class TableRelay:
+    """``hosts``: host id → (cameras it hosts, cameras whose tables it needs).
+
+    With ``shared``, the hosts of :func:`dense_hosts` get one bundle between them (destination
+    :data:`SHARED`, every camera's table), released when every alive host's tables are in: one
+    message for the router to fan out instead of one each.
+    """
+
+    def __init__(self, hosts: Mapping[int, tuple[Iterable[int], Iterable[int]]],
+                 shared: bool = False) -> None:
         owner = {int(c): h for h, (cams, _) in hosts.items() for c in cams}
+        self.dense = dense_hosts(hosts) if shared else set()
         # A need nobody hosts is dropped: that camera is absent and no table of it will come.
         self.needs: dict[int, list[int]] = {}
         self.sources: dict[int, frozenset[int]] = {}
         for h, (_, needs) in hosts.items():
             mine = sorted({int(k) for k in needs if int(k) in owner and owner[int(k)] != h})
-            if mine:
+            if mine and h not in self.dense:
                 self.needs[h] = mine
                 self.sources[h] = frozenset(owner[k] for k in mine)
+        if self.dense:
+            self.needs[SHARED] = sorted(owner)
+            self.sources[SHARED] = frozenset(hosts)
         self.readers: dict[int, list[int]] = {}  # source → destinations that need it
         for d, srcs in sorted(self.sources.items()):
             for s in srcs:
