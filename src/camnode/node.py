@@ -321,30 +321,25 @@ class CamNode(Node):
             slot.rec["table_wire_ns"] = hop if prev is None else min(prev, hop)
 
     def _on_tables(self, key: str, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "tables", self.drops, key=key, run=self.run,
-                                  n_cameras=self.n, n_markers=self.n_markers)
-        if msg is None:
-            return
-        t = msg["frame"]
-        slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
-        if slot is None or slot.rows_sent:
-            self.drops.drop("tables/late", f"tables of host {msg['cam']} frame {t}")
-            return
-        self._take_tables(slot, msg, rx)
-        self._try_rows(t, slot)
+        self._on_neighbour_tables("tables", key, payload, rx)
 
     def _on_bundle(self, key: str, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "bundle", self.drops, key=key, run=self.run,
+        self._on_neighbour_tables("bundle", key, payload, rx)
+
+    def _on_neighbour_tables(self, kind: str, key: str, payload: bytes, rx: int) -> None:
+        """A neighbour process's tables (mesh) or the relay's bundle (forward) of one frame."""
+        msg = wire.decode_or_drop(payload, kind, self.drops, key=key, run=self.run,
                                   n_cameras=self.n, n_markers=self.n_markers)
         if msg is None:
             return
         t = msg["frame"]
         slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
         if slot is None or slot.rows_sent:
-            self.drops.drop("bundle/late", f"frame {t}")
+            self.drops.drop(f"{kind}/late", f"{kind} of host {msg['cam']} frame {t}")
             return
         self._take_tables(slot, msg, rx)
-        slot.bundle_in = True  # the relay's one word on this frame: what it lacks is not coming
+        if kind == "bundle":  # the relay's one word on this frame: what it lacks is not coming
+            slot.bundle_in = True
         self._try_rows(t, slot)
 
     def _try_rows(self, t: int, slot: Slot, expired: bool = False) -> bool:

@@ -348,8 +348,7 @@ def plot_profile(path: Path, real: Mapping[str, Any], floor: Mapping[str, Any] |
 
 
 # ---- command -----------------------------------------------------------------------------------------
-def _interrupt(signum: int, _frame: Any) -> None:
-    raise KeyboardInterrupt  # unwinds launch()'s finally: every child is stopped
+_interrupt = launch_cmd._interrupt  # a TERM unwinds launch()'s finally: every child is stopped
 
 
 def run(args: argparse.Namespace) -> int:
