@@ -1,15 +1,18 @@
 """Run the distributed system on this host: an embedded Zenoh router, N camera nodes, the coordinator
 and the sim, each its own OS process (SPEC §10).
 
-It waits until every node is ready (liveliness tokens), lets the sim play the frames, prints the
-per-level reconstruction table and a latency summary, writes results.json, levels.csv and
-latency.csv to --out, and stops every process it started — also on Ctrl-C or when a child dies.
-For the same seed and parameters the trees and scores equal those of `camsel simulate`
-(with --pace lockstep, where no deadline can cut a frame short).
+It prints the router endpoint and run id (also in DIR/router.json), waits until every node is
+ready (liveliness tokens), lets the sim play the take, prints the per-level reconstruction table,
+the take (frames kept / partial / late / skipped against the latency budget), the latency per
+stage, what the box adds and the projection to one CPU per camera, and the messages per frame by
+role; writes results.json, levels.csv, latency.csv and topology.json to --out, and stops every
+process it started — also on Ctrl-C or when a child dies. For the same seed and parameters the
+trees and scores equal those of `camsel simulate` whenever every frame is kept (always with
+--pace lockstep, where the budget is the tree timeout).
 
-Example:
-  camsel launch --cameras 20 --markers 300 --cost quantity --first-level greedy --rays 2 \\
-      --rate 120 --frames 600 --out results/demo
+Examples:
+  camsel launch --cameras 20 --markers 300 --rate 20 --frames 600 --out results/demo
+  camsel launch --cameras 20 --markers 300 --pace lockstep --frames 600 --exchange mesh
 """
 
 from __future__ import annotations
