@@ -116,7 +116,7 @@ def test_an_input_past_its_table_deadline_is_skipped_not_computed(world) -> None
     node._on_input(wire.input_key(RUN, 3), input_of(frame, 7, [3], due, 10 * MS), due + 6 * MS)
     assert node.stats["skip:expired"] == 1
     assert node.tables_pub.sent == [] and node.rows_pub.sent == []
-    # The same frame again is stale, and a frame older than what is kept is refused.
+    # The same frame again is stale: it is not computed a second time.
     node._on_input(wire.input_key(RUN, 3), input_of(frame, 7, [3], due, 10 * MS), due)
     assert node.stats["skip:stale"] == 1
 

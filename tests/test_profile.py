@@ -111,10 +111,10 @@ def test_growth_compares_the_first_and_last_tenth() -> None:
     # 1 ms and 2 at 5 ms: the last tenth of the 20 (2 trees) is 5× the first tenth.
     pub = np.arange(1, 23) * 10_000_000
     rt = np.r_[np.full(2, 9_000_000), np.full(18, 1_000_000), np.full(2, 5_000_000)]
-    g = profiling.growth(np.arange(22), pub, pub + rt)
+    g = profiling.growth(pub, pub + rt)
     assert g["window"] == 2 and g["first"]["p99_us"] == 1000.0 and g["last"]["p99_us"] == 5000.0
     assert g["p99_ratio"] == 5.0
-    assert profiling.growth(np.arange(3), np.zeros(3), np.zeros(3))["p99_ratio"] is None
+    assert profiling.growth(np.zeros(3), np.zeros(3))["p99_ratio"] is None
 
 
 def test_deliveries_sum_by_role_and_divide_by_frames() -> None:

@@ -166,8 +166,8 @@ def take_outcomes(pub_ns: np.ndarray, due_ns: np.ndarray, tree_rx_ns: np.ndarray
             "no_tree": int((sent & ~got).sum()), "skipped": int((~sent).sum())}
 
 
-def growth(frames: np.ndarray, pub_ns: np.ndarray, tree_rx_ns: np.ndarray,
-           share: float = 0.1, warmup: int = 20) -> dict[str, Any]:
+def growth(pub_ns: np.ndarray, tree_rx_ns: np.ndarray, share: float = 0.1,
+           warmup: int = 20) -> dict[str, Any]:
     """Does latency grow over the take? p50/p99 (µs) of the sim's round trip (frame sent → tree
     in) over the first and the last ``share`` of the trees, and last/first p99.
 
@@ -202,12 +202,11 @@ def deliveries(counters: Mapping[str, Mapping[str, int]], frames: int) -> dict[s
         role = name.split("/")[0]
         r = by_role.setdefault(role, {"processes": 0, "rx": 0, "tx": 0, "rx_bytes": 0,
                                       "tx_bytes": 0, "by_kind": {}})
-        msgs = {k: v for k, v in c.items() if k.startswith(("rx:", "tx:"))}
-        if not msgs and not any(k.startswith(("rxb:", "txb:")) for k in c):
+        if not any(k.startswith(("rx:", "tx:", "rxb:", "txb:")) for k in c):
             continue  # a report with no counters of its own (a co-hosted camera)
         r["processes"] += 1
         for k, v in c.items():
-            d, _, kind = k.partition(":")
+            d = k.partition(":")[0]
             if d in ("rx", "tx"):
                 r[d] += v
                 r["by_kind"][k] = r["by_kind"].get(k, 0) + v
@@ -257,8 +256,9 @@ def split_and_project(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[
     F = frames.size
     need = ("frame_rx", "table_pub", "tables_in", "row_pub", "tree_rx", "input_cpu_ns",
             "row_cpu_ns", "table_wire_ns")
+    nothing = {"stages": {}, "projected_end_to_end": percentiles_us(np.zeros(0)), "parts": {}}
     if not cams or coordinator is None or F == 0:
-        return {"stages": {}, "projected_end_to_end": percentiles_us(np.zeros(0)), "parts": {}}
+        return nothing
     col = {s: np.stack([c.column(s, frames) for c in cams]) for s in need}
     co = {s: coordinator.column(s, frames) for s in ("rows_in", "tree_pub", "build_cpu_ns")}
     pub = np.asarray(frame_pub, dtype=np.int64)
@@ -267,7 +267,7 @@ def split_and_project(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[
         & (col["row_pub"] > 0).all(0) & (col["frame_rx"] > 0).all(0) \
         & (col["row_pub"] <= co["rows_in"][None, :]).all(0)
     if not whole.any():
-        return {"stages": {}, "projected_end_to_end": percentiles_us(np.zeros(0)), "parts": {}}
+        return nothing
     c = {s: v[:, whole] for s, v in col.items()}
     o = {s: v[whole] for s, v in co.items()}
     p = pub[whole]

@@ -105,8 +105,8 @@ class Node:
         """Open the client session (InputError if no router answers) and handle TERM / INT."""
         # One Zenoh receive thread: every handler takes the node's lock anyway, and a second
         # thread only adds GIL and lock hand-offs (measured at N = 20, lock-step: 2–16 % less
-        # CPU per frame, 7 pairs side by side). Set before the session opens Zenoh's runtime; a user's own
-        # ZENOH_RUNTIME wins.
+        # CPU per frame, 7 pairs side by side). Set before the session opens Zenoh's runtime;
+        # a user's own ZENOH_RUNTIME wins.
         os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 1))")
         self.session = open_client(endpoints)
 
@@ -134,6 +134,7 @@ class Node:
         (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock."""
         self._route("receive", kind, "put")
         lock, now, count, drops = self.lock, wire.now_ns, self.count, self.drops
+
         def on_sample(sample: zenoh.Sample) -> None:
             rx = now()
             payload = sample.payload.to_bytes()
@@ -198,6 +199,7 @@ class Node:
                  on_change: Callable[[str, bool], None] | None = None) -> Presence:
         """A :class:`Presence` on ``wildcard`` whose ``on_change`` runs under the node's lock."""
         self._route("receive", kind, "token")
+
         def locked(key: str, alive: bool) -> None:
             with self.lock:
                 try:

@@ -117,8 +117,8 @@ class Coordinator(Node):
 
     def report(self) -> bytes:
         frames = np.array(sorted(self.records), dtype=np.int64)
-        table = np.array([self.records[f][:-2] + [self.relay_cpu.get(f, 0),
-                                                  self.bundle_pub_ns.get(f, 0)] for f in frames],
+        table = np.array([self.records[f] + [self.relay_cpu.get(f, 0),
+                                             self.bundle_pub_ns.get(f, 0)] for f in frames],
                          dtype=np.int64).reshape(len(frames), len(COORD_STAGES))
         counters = {**self.stats, **self.counters()}
         return wire.encode(wire.make_report(self.run, "coordinator", 0, counters, cpu_seconds(),
@@ -210,7 +210,7 @@ class Coordinator(Node):
         self.tree_pub.put(payload)
         self.records[t] = [rec.get("frame_rx", 0), rec.get("rows_in", 0), rec["tree_built"],
                            rec["tree_pub"], t_assemble, t_tree, t_encode,
-                           time.thread_time_ns() - cpu0, 0, 0]
+                           time.thread_time_ns() - cpu0]  # the relay's two columns: report()
         self.stats["trees"] += 1
         if missing:
             self.stats["trees_partial"] += 1

@@ -235,7 +235,7 @@ class Sim(Node):
         sim_e2e = (self.tree_rx - self.pub)[(self.tree_rx > 0) & (self.pub > 0)]
         latency = profiling.summarise(samples)
         latency["sim_round_trip"] = profiling.percentiles_us(sim_e2e)
-        latency["growth"] = profiling.growth(frames, self.pub, self.tree_rx)
+        latency["growth"] = profiling.growth(self.pub, self.tree_rx)
         latency["box"] = profiling.split_and_project(frames, self.pub, cams, coord_rep)
         span = (self.pub[self.pub > 0].max() - self.pub[self.pub > 0].min()) / 1e9 \
             if (self.pub > 0).sum() > 1 else 0.0

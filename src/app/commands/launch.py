@@ -220,7 +220,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
                 who = ["--id", str(ids[0])] if len(ids) == 1 else ["--ids", ",".join(map(str, ids))]
                 procs.start(f"camnode-{ids[0]}", _node_argv("camnode.node", *who, *connect, *common,
                                                              *cam_args, *floor))
-            coord_args = ["--deadline-ms", repr(args.deadline_ms)] if args.deadline_ms else []
+            coord_args = [] if args.deadline_ms is None else ["--deadline-ms", repr(args.deadline_ms)]
             procs.start("coordinator", _node_argv(
                 "coordinator.node", *connect, *common, "--cost", params.cost,
                 "--first-level", params.first_level, "--exchange", args.exchange, *coord_args,
