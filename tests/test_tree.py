@@ -518,3 +518,154 @@ def test_cli_missing_file(cli, tmp_path):
     code, out, err = cli("--costs", str(tmp_path / "nope.json"), "--first-level", "max")
     assert code == 2 and out == ""
     assert err.startswith("camsel tree: error: cannot read") and err.count("\n") == 1
+
+
+# --------------------------------------------------------------------------------------------
+# one validator: the coordinator's validate_tree and every receiver's wire check agree with a
+# slow, literal reading of SPEC §8 on mutated trees
+
+def spec_valid(tree, n=None) -> bool:
+    """SPEC §8's tree rules, written out element by element (the reference)."""
+    if type(tree) is not dict:
+        return False
+    nc = tree.get("n_cameras")
+    if type(nc) is not int or nc < 1 or (n is not None and nc != n):
+        return False
+    if tree.get("first_level") not in ("greedy", "max") or type(tree["first_level"]) is not str:
+        return False
+    if tree.get("cost") not in ("quantity", "quality", "static") or type(tree["cost"]) is not str:
+        return False
+    levels = tree.get("levels")
+    if type(levels) is not list or not levels:
+        return False
+    below = [[c] for c in range(nc)]  # "level −1": every camera on its own
+    for li, level in enumerate(levels):
+        if type(level) is not list or not level:
+            return False
+        if (li > 0 and len(level) >= len(below)) or (len(level) == 1 and li != len(levels) - 1):
+            return False
+        used, here = [], []
+        for g in level:
+            if type(g) is not dict or set(g) != {"children", "cameras", "score"}:
+                return False
+            ch, cams, s = g["children"], g["cameras"], g["score"]
+            if type(ch) is not list or not 1 <= len(ch) <= 2 or any(type(c) is not int for c in ch):
+                return False
+            if type(cams) is not list or any(type(c) is not int for c in cams):
+                return False
+            if type(s) not in (int, float) or not 0 <= s < float("inf") or (len(ch) == 1 and s != 0):
+                return False
+            if any(not 0 <= c < len(below) for c in ch):
+                return False
+            used += ch
+            if cams != (ch if li == 0 else [a for c in ch for a in below[c]]):
+                return False
+            here.append(cams)
+        if sorted(used) != list(range(len(below))):
+            return False
+        below = here
+    return len(levels[-1]) == 1
+
+
+JUNK = [-1, 0, 1, 2, 7, 10**6, True, 1.0, 0.5, float("nan"), float("inf"), "x", None, [], {},
+        [0], [0, 1], [1, 0], [0, 1, 2], [0.0, 1]]
+
+
+@st.composite
+def mutated_trees(draw):
+    C = draw(cost_matrices())
+    t = association_tree(C, draw(st.sampled_from(["greedy", "max"])))
+    for _ in range(draw(st.integers(1, 3))):
+        levels = t["levels"]
+        what = draw(st.sampled_from(["top", "group", "drop_key", "add_key", "dup_group",
+                                     "drop_group", "swap_groups", "add_level", "drop_level",
+                                     "level_junk"]))
+        li = draw(st.integers(0, len(levels) - 1)) if levels else 0
+        lvl = levels[li] if levels and type(levels[li]) is list else None
+        gi = draw(st.integers(0, len(lvl) - 1)) if lvl else 0
+        g = lvl[gi] if lvl and type(lvl[gi]) is dict else None
+        if what == "top":
+            t[draw(st.sampled_from(["n_cameras", "first_level", "cost", "levels"]))] = \
+                draw(st.sampled_from(JUNK))
+        elif what == "group" and g is not None:
+            g[draw(st.sampled_from(["children", "cameras", "score"]))] = draw(st.sampled_from(JUNK))
+        elif what == "drop_key" and g is not None:
+            g.pop(draw(st.sampled_from(["children", "cameras", "score"])), None)
+        elif what == "add_key" and g is not None:
+            g["extra"] = 1
+        elif what == "dup_group" and lvl:
+            lvl.append(copy.deepcopy(lvl[gi]))
+        elif what == "drop_group" and lvl:
+            lvl.pop(gi)
+        elif what == "swap_groups" and lvl and len(lvl) > 1:
+            lvl[0], lvl[-1] = lvl[-1], lvl[0]
+        elif what == "add_level" and type(levels) is list:
+            levels.append(copy.deepcopy(levels[-1]) if levels else [])
+        elif what == "drop_level" and type(levels) is list and levels:
+            levels.pop(li)
+        elif what == "level_junk" and type(levels) is list and levels:
+            levels[li] = draw(st.sampled_from(JUNK))
+        if type(t.get("levels")) is not list:
+            break
+    return t
+
+
+@settings(max_examples=400, deadline=None)
+@given(tree=mutated_trees(), pass_n=st.booleans())
+def test_validators_agree_with_the_spec(tree, pass_n):
+    from camsel import wire
+    n = tree.get("n_cameras") if pass_n and type(tree.get("n_cameras")) is int else None
+    want = spec_valid(tree, n)
+    try:
+        wire.check_tree(tree, n)
+        got = True
+    except wire.WireError as exc:
+        assert "\n" not in str(exc) and exc.reason in ("field", "range")
+        got = False
+    assert got == want
+    try:
+        validate_tree(tree, n)
+        assert want
+    except InputError:
+        assert not want
+    # and a tree message carrying it (through the codec) is taken by a receiver iff it is valid
+    if type(tree.get("n_cameras")) is int and tree["n_cameras"] >= 1:
+        msg = wire.make_tree("t1", 3, tree)
+        try:
+            payload = wire.encode(msg)
+        except wire.WireError:
+            return
+        drops = wire.DropCounter("test")
+        out = wire.decode_or_drop(payload, "tree", drops, run="t1")
+        assert (out is not None) == spec_valid(wire.decode(payload)["tree"])
+        assert drops.total == (out is None)
+
+
+def test_trees_the_old_receivers_took_are_refused_everywhere():
+    """A 3-child group and a lone child with a non-zero score (once taken by receivers), a
+    level with one group below the last and one that merges nothing."""
+    from camsel import wire
+    t = association_tree(C5)
+    bad = []
+    b = copy.deepcopy(t)
+    b["levels"][0] = [grp([0, 1, 2], [0, 1, 2], 1.0), grp([3, 4], [3, 4], 1.0)]
+    b["levels"][1:] = [[grp([0, 1], [0, 1, 2, 3, 4], 1.0)]]
+    bad.append(b)
+    b = copy.deepcopy(t)
+    lone = next(g for g in b["levels"][0] if len(g["children"]) == 1)
+    lone["score"] = 0.5
+    bad.append(b)
+    b = copy.deepcopy(t)
+    b["levels"].append([grp([0], list(t["levels"][-1][0]["cameras"]), 0)])
+    bad.append(b)
+    b = copy.deepcopy(t)
+    b["levels"].insert(1, [grp([i], list(g["cameras"]), 0) for i, g in enumerate(t["levels"][0])])
+    bad.append(b)
+    for b in bad:
+        assert not spec_valid(b)
+        with pytest.raises(InputError):
+            validate_tree(b, 5)
+        drops = wire.DropCounter("test")
+        assert wire.decode_or_drop(wire.encode(wire.make_tree("t1", 0, b)), "tree", drops,
+                                   run="t1", n_cameras=5) is None
+        assert drops.total == 1

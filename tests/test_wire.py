@@ -367,6 +367,18 @@ BAD = [
     ("tree", levels_with(0, 1, children=[1.0], cameras=[1.0]), "field"),  # not a camera id
     ("tree", levels_with(1, 0, cameras=[0, 1, 2]), "field"),  # not its children's cameras
     ("tree", levels_with(1, 0, children=[0, 3]), "range"),  # level 0 has groups 0..2
+    ("tree", levels_with(0, 0, extra=1), "field"),  # a group is exactly children, cameras, score
+    ("tree", levels_with(1, 0, children=[True, 1]), "field"),
+    ("tree", levels_with(0, 0, cameras=[0.0, 2]), "field"),  # equal to the children, not ints
+    # a level that merges nothing (every group passes up alone) above level 1
+    ("tree", tree_with(levels=[*tree4()["levels"][:2],
+                               [{"children": [0], "cameras": [0, 2, 1], "score": 0.0},
+                                {"children": [1], "cameras": [3], "score": 0.0}],
+                               tree4()["levels"][2]]), "field"),
+    # one group below the last level: a whole tree, then a lone pass-up of it
+    ("tree", tree_with(levels=[*tree4()["levels"],
+                               [{"children": [0], "cameras": [0, 2, 1, 3], "score": 0.0}]]),
+     "field"),
     # control, stats, report
     ("control", with_("control", cmd="reboot"), "field"),
     ("control", with_("control", args=[1]), "field"),

@@ -60,12 +60,15 @@ ROUTES: tuple[Route, ...] = (
     Route("stats", "stats/<role>/<id>", "put", "camnode", (), None, "final report, on stop"),
     Route("stats", "stats/<role>/<id>", "put", "coordinator", (), None, "final report, on stop"),
     Route("alive", "alive/<role>/<id>", "token", "camnode", ("camnode",), None, "camera is up"),
-    Route("alive", "alive/<role>/<id>", "token", "coordinator", (), None, "coordinator is up"),
-    Route("alive", "alive/<role>/<id>", "token", "sim", (), None, "sim is up"),
-    Route("ready", "ready/<role>/<id>", "token", "camnode", ("coordinator", "sim"), None,
-          "camera finished its start-up: frames sent now are not lost on it"),
+    Route("alive", "alive/<role>/<id>", "token", "coordinator", ("coordinator",), None,
+          "coordinator is up (a second one of the run sees it and refuses to start)"),
+    Route("alive", "alive/<role>/<id>", "token", "sim", ("sim",), None,
+          "sim is up (a second one of the run sees it and refuses to start)"),
+    Route("ready", "ready/<role>/<id>", "token", "camnode", ("camnode", "coordinator", "sim"),
+          None, "camera finished its start-up: frames sent now are not lost on it, and its "
+          "table is awaited"),
     Route("ready", "ready/<role>/<id>", "token", "coordinator", ("sim",), None,
-          "coordinator finished its start-up"),
+          "coordinator finished its start-up; the sim watches it for the whole take"),
 )
 
 

@@ -22,6 +22,7 @@ import math
 import re
 import time
 from collections.abc import Callable, Mapping, Sequence
+from itertools import chain
 from typing import Any
 
 import msgpack
@@ -33,6 +34,7 @@ from camsel.errors import InputError
 __all__ = [
     "PREFIX", "SCHEMA_VERSION", "KINDS", "PER_HOST_KINDS", "PER_CAMERA_KINDS", "TIMED_KINDS",
     "ENCODING", "STAGES", "ROLES", "PACES", "EXCHANGES", "COMMANDS", "DTYPES", "MAX_PAYLOAD",
+    "MAX_CAMERAS", "MAX_MARKERS", "MAX_BLOBS", "MAX_VOXELS", "max_payload",
     "WireError", "check_run",
     "frame_key", "input_key", "tables_key", "bundle_key", "bundle_all_key", "ALL_HOSTS",
     "rows_key", "host_key", "voxels_key",
@@ -41,7 +43,7 @@ __all__ = [
     "parse_role_id", "encode", "decode", "set_clock", "get_clock", "now_ns", "stamp",
     "make_frame", "make_input", "make_tables", "split_tables", "make_bundle", "make_rows",
     "make_host", "make_voxels", "unpack_voxels", "make_tree", "make_control", "make_stats",
-    "make_report", "validate", "decode_validated", "DropCounter", "decode_or_drop",
+    "make_report", "check_tree", "validate", "decode_validated", "DropCounter", "decode_or_drop",
 ]
 
 PREFIX = "camsel"
@@ -74,6 +76,14 @@ _MAX_NDIM = 4
 _INT64_MAX = 2**63 - 1
 #: Decoder refuses payloads above this size (a garbage length field must not allocate GBs).
 MAX_PAYLOAD = 64 * 1024 * 1024
+#: The largest rig and world the per-kind payload limits (:func:`max_payload`) are sized for:
+#: cameras, markers, blobs per camera (every marker and as many spurious ones), voxels per camera.
+MAX_CAMERAS = 500
+MAX_MARKERS = 10_000
+MAX_BLOBS = 2 * MAX_MARKERS
+MAX_VOXELS = 2**24
+_HEAD = 4096  # envelope, stamps, names and scalars of any kind, with room to spare
+_INT = 9  # the largest msgpack int
 
 # One key chunk: no '/', no Zenoh wildcards or reserved characters ('*', '$', '?', '#').
 _CHUNK = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
@@ -84,8 +94,9 @@ class WireError(ValueError):
     """A payload or key that does not follow the protocol; the message is one line.
 
     ``reason`` is a short category for drop counting: ``decode``, ``version``, ``kind``, ``run``,
-    ``field``, ``dtype``, ``shape``, ``range``, ``nonfinite``, ``key``, or ``internal`` (a
-    validator bug caught by the safety net; never expected).
+    ``field``, ``dtype``, ``shape``, ``range``, ``nonfinite``, ``key``, ``oversize`` (above
+    :func:`max_payload`), or ``internal`` (a validator bug caught by the safety net; never
+    expected).
     """
 
     def __init__(self, message: str, reason: str = "field") -> None:
@@ -333,6 +344,36 @@ def _ext_hook(code: int, data: bytes) -> Any:
     return arr
 
 
+def max_payload(kind: str, n_cameras: int | None = None) -> int:
+    """The largest payload of ``kind`` a receiver takes (bytes; docs/protocol.md §3).
+
+    The size of the largest legitimate message of that kind in a rig of ``n_cameras`` (default
+    :data:`MAX_CAMERAS`) with :data:`MAX_MARKERS` markers, :data:`MAX_BLOBS` blobs per camera and
+    :data:`MAX_VOXELS` voxels, assuming one process hosts every camera; at most
+    :data:`MAX_PAYLOAD`. Larger payloads are dropped unread as ``<kind>/oversize``.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown message kind {kind!r}")
+    n = MAX_CAMERAS if n_cameras is None else max(1, min(int(n_cameras), MAX_CAMERAS))
+    m = MAX_MARKERS
+    lists = 5 * _INT * (n + 1)  # cams, offsets, n_certain, n_probable, table_pub / needs
+    body = {
+        "frame": 0,
+        "control": 60 * 1024,  # free-form args
+        "input": 24 * m + 16 * n * MAX_BLOBS + lists,  # predictions (M,3), centroids (B,2)
+        "tables": 16 * n * m + lists,  # ids and p, at most M entries per camera
+        "bundle": 16 * n * m + lists,
+        "rows": 8 * n * n + lists,  # (K, N) float64
+        "host": lists,
+        "voxels": MAX_VOXELS // 8,
+        # groups of ≤ 2 children (≤ 64 bytes each with their keys), every camera id once per
+        # level, ⌈log2 N⌉ + 1 levels; the missing / absent lists
+        "tree": (math.ceil(math.log2(n)) + 1) * n * (64 + _INT) + lists,
+        "stats": MAX_PAYLOAD,  # end-of-run reports: per-frame stamp tables
+    }[kind]
+    return min(MAX_PAYLOAD, _HEAD + body)
+
+
 def decode(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     """The message map of ``payload``; arrays come back as numpy arrays.
 
@@ -486,12 +527,14 @@ def make_bundle(run: str, frame: int, host: int, cams: Sequence[int],
 
 def make_rows(run: str, frame: int, cams: Sequence[int] | np.ndarray, rows: np.ndarray, cost: str,
               due_ns: int = 0, budget_ns: int = 1,
-              stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
+              stamps: Mapping[str, int] | None = None, partial: bool = False) -> dict[str, Any]:
     """Rows message (camnode process → coordinator): cost rows (K,N) of cameras ``cams``;
-    frame −1 for the static rows (start-up)."""
+    frame −1 for the static rows (start-up). ``partial``: computed without some neighbour's
+    table (its table wait ran out)."""
     c = _ints(cams)
     msg = _timing(_envelope("rows", run, frame, c[0], stamps), due_ns, budget_ns)
-    msg.update(cams=c, rows=np.ascontiguousarray(rows, dtype="<f8").reshape(len(c), -1), cost=cost)
+    msg.update(cams=c, rows=np.ascontiguousarray(rows, dtype="<f8").reshape(len(c), -1), cost=cost,
+               partial=bool(partial))
     return msg
 
 
@@ -521,11 +564,15 @@ def unpack_voxels(msg: Mapping[str, Any]) -> np.ndarray:
 
 def make_tree(run: str, frame: int, tree: Mapping[str, Any], missing: Sequence[int] = (),
               disagreements: int = 0, due_ns: int = 0, budget_ns: int = 1,
-              stamps: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """Tree message (coordinator → all): the SPEC §8 tree, cameras missing at the deadline."""
+              stamps: Mapping[str, int] | None = None, absent: Sequence[int] = (),
+              partial_rows: Sequence[int] = ()) -> dict[str, Any]:
+    """Tree message (coordinator → all): the SPEC §8 tree, the cameras whose rows are missing
+    from it, which of those were ``absent`` (no ready token: down or restarting) rather than
+    late, and the cameras whose rows came computed without some neighbour's table."""
     msg = _timing(_envelope("tree", run, frame, -1, stamps), due_ns, budget_ns)
     msg.update(tree=dict(tree), missing=sorted(int(c) for c in missing),
-               disagreements=int(disagreements))
+               absent=sorted(int(c) for c in absent),
+               partial_rows=sorted(int(c) for c in partial_rows), disagreements=int(disagreements))
     return msg
 
 
@@ -632,63 +679,106 @@ def _limit(name: str, x: int | None) -> int | None:
     return x
 
 
-def _check_tree(tree: Any, n: int | None) -> int:
-    """Structural check of a SPEC §8 tree; returns its n_cameras.
+def check_tree(tree: Any, n_cameras: int | None = None) -> int:
+    """Check a SPEC §8 association tree; return its n_cameras, else WireError (one line).
 
-    Groups have one or two children (a lone child scores 0), scores are finite and ≥ 0, level-0
-    children are camera ids and every level partitions the cameras, a group's cameras are its
-    children's in order, and the last level is one group.
+    The one tree validator: the receivers of ``tree`` messages use it through :func:`validate`,
+    the coordinator's ``validate_tree`` (JSON trees) through this. Rules: ``n_cameras`` an int
+    ≥ 1 (equal to ``n_cameras`` if given), ``first_level`` and ``cost`` known names, ``levels`` a
+    non-empty list of non-empty lists; every group a map of exactly ``children``, ``cameras``,
+    ``score``; 1 or 2 children, ints; ``score`` an int or float, finite, ≥ 0, and 0 for a lone
+    child; level 0: children are camera ids, each once, and ``cameras == children``; level ℓ > 0:
+    children index level ℓ−1, each once, and ``cameras`` are the children's cameras in order;
+    every level ℓ > 0 has fewer groups than ℓ−1; only the last level has one group. Extra
+    top-level keys are allowed. Reasons: ``field`` (type, structure), ``range`` (a value out of
+    bounds, a camera or index not used exactly once).
     """
-    if not isinstance(tree, dict):
+    if type(tree) is not dict:
         raise WireError(f"field 'tree' is {type(tree).__name__}, expected map", "field")
     nc = _int(tree, "n_cameras", 1)
-    if n is not None and nc != n:
-        raise WireError(f"tree has n_cameras {nc}, expected {n}", "range")
+    if n_cameras is not None and nc != n_cameras:
+        raise WireError(f"tree has n_cameras {nc}, expected {n_cameras}", "range")
     _choice(tree, "first_level", FIRST_LEVELS)
     _choice(tree, "cost", COSTS)
     levels = tree.get("levels")
     if type(levels) is not list or not levels:
         raise WireError("tree 'levels' is not a non-empty list", "field")
-    everyone = list(range(nc))
-    prev: list[list[int]] | None = None  # cameras of each group of the previous level
+    last = len(levels) - 1
+    inf = math.inf
+    prev: list[list[int]] | None = None  # cameras of each group of the level below
     for li, level in enumerate(levels):
         if type(level) is not list or not level:
             raise WireError(f"tree level {li} is not a non-empty list", "field")
+        if len(level) == 1 and li != last:
+            raise WireError(f"tree level {li} has one group but is not the last level", "field")
+        width = nc if prev is None else len(prev)
+        if prev is not None and len(level) >= width:
+            raise WireError(f"tree level {li} merges nothing ({len(level)} groups above {width})",
+                            "field")
+        chs: list[list[int]] = []
         cams_of: list[list[int]] = []
-        for gi, g in enumerate(level):
-            ch = g.get("children") if type(g) is dict else None
-            cams = g.get("cameras") if type(g) is dict else None
-            score = g.get("score") if type(g) is dict else None
-            if type(ch) is not list or type(cams) is not list or not 1 <= len(ch) <= 2:
-                raise WireError(f"tree level {li} group {gi}: not a group of 1 or 2 children",
-                                "field")
-            ts = type(score)
-            if (ts is not float and ts is not int) or not 0 <= score < math.inf:
-                raise WireError(f"tree level {li} group {gi}: score {str(score)[:24]} is not a "
-                                "finite number >= 0", "range")
-            if len(ch) == 1 and score != 0:
-                raise WireError(f"tree level {li} group {gi}: a lone child must score 0", "range")
-            if prev is None:
-                if not all(type(c) is int for c in ch):
-                    raise WireError(f"tree level 0 group {gi}: children are not camera ids",
+        # One pass per group with only constant-time checks and one list comparison; the
+        # per-element type and "each exactly once" checks run after it over the whole level, in C
+        # (set/map/min/max). Indexing the level below with a child that is out of range, or
+        # comparing with a non-int element, raises inside the pass and is reported here.
+        try:
+            for gi, g in enumerate(level):
+                if type(g) is not dict or len(g) != 3:  # 3 entries, all 3 keys found: exactly
+                    raise WireError(f"tree level {li} group {gi}: not a map of children, cameras, "
+                                    "score", "field")
+                ch, cams, score = g["children"], g["cameras"], g["score"]
+                if type(ch) is not list or type(cams) is not list or not 1 <= len(ch) <= 2:
+                    raise WireError(f"tree level {li} group {gi}: not a group of 1 or 2 children",
                                     "field")
-                expect = ch  # level 0: children are camera ids (checked with the partition)
-            else:
-                if not all(type(c) is int and 0 <= c < len(prev) for c in ch):
-                    raise WireError(f"tree level {li} group {gi}: child outside level {li - 1}",
-                                    "range")
-                expect = prev[ch[0]] + prev[ch[1]] if len(ch) == 2 else prev[ch[0]]
-            if cams != expect:
-                raise WireError(f"tree level {li} group {gi}: cameras do not match its children",
-                                "field")
-            cams_of.append(cams)
-        flat = [c for cams in cams_of for c in cams]
-        if sorted(flat) != everyone:
-            raise WireError(f"tree level {li} does not partition cameras 0..{nc - 1}", "range")
+                ts = type(score)
+                if (ts is not float and ts is not int) or not 0 <= score < inf:
+                    raise WireError(f"tree level {li} group {gi}: score {str(score)[:24]} is not "
+                                    "a finite number >= 0", "range")
+                if len(ch) == 1:
+                    if score != 0:
+                        raise WireError(f"tree level {li} group {gi}: a lone child must score 0",
+                                        "range")
+                    a = ch[0]
+                    if type(a) is not int:
+                        raise WireError(f"tree level {li} group {gi}: a child is not an int",
+                                        "field")
+                    expect = ch if prev is None else prev[a]
+                else:
+                    a, b = ch
+                    if type(a) is not int or type(b) is not int:
+                        raise WireError(f"tree level {li} group {gi}: a child is not an int",
+                                        "field")
+                    expect = ch if prev is None else prev[a] + prev[b]
+                if cams != expect:
+                    raise WireError(f"tree level {li} group {gi}: cameras do not match its "
+                                    "children", "field")
+                chs.append(ch)
+                cams_of.append(cams)
+        except WireError:
+            raise
+        except KeyError:
+            raise WireError(f"tree level {li}: a group is not a map of children, cameras, score",
+                            "field") from None
+        except IndexError:
+            raise WireError(f"tree level {li}: a child outside level {li - 1}", "range") from None
+        except (TypeError, ValueError):
+            raise WireError(f"tree level {li}: a group holds something other than ints",
+                            "field") from None
+        flat = list(chain.from_iterable(chs))
+        # ints (checked above) of which `width` are distinct within 0..width-1: a permutation
+        if len(flat) != width or len(set(flat)) != width or min(flat) != 0 or max(flat) != width - 1:
+            what = "camera ids" if prev is None else f"indices into level {li - 1}"
+            raise WireError(f"tree level {li}: children are not the {what} 0..{width - 1}, each "
+                            "once", "range")
+        if not set(map(type, chain.from_iterable(cams_of))) <= _INT_TYPE:
+            raise WireError(f"tree level {li}: cameras are not ints", "field")
         prev = cams_of
     if len(levels[-1]) != 1:
-        raise WireError("tree's last level has more than one group", "field")
+        raise WireError(f"tree's last level has {len(levels[-1])} groups, expected 1", "field")
     return nc
+
+
+_INT_TYPE = frozenset((int,))
 
 
 def validate(msg: Any, kind: str, n_cameras: int | None = None, n_markers: int | None = None,
@@ -851,6 +941,8 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
         if (rows[np.arange(len(cams)), cams] != 0).any():
             raise WireError("a row's diagonal entry is not zero", "range")
         _choice(msg, "cost", COSTS)
+        if not isinstance(msg.setdefault("partial", False), bool):  # optional: v2 may omit it
+            raise WireError("field 'partial' is not a bool", "field")
     elif kind == "host":
         cams = _cams(msg, c, n_cameras)
         needs = _int_list(msg, "needs", None, 0, _INT64_MAX if n_cameras is None else n_cameras - 1)
@@ -864,13 +956,21 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
         if nv % 8 and bits[-1] & ((1 << (8 - nv % 8)) - 1):
             raise WireError("voxels padding bits are not zero", "field")
     elif kind == "tree":
-        nc = _check_tree(msg.get("tree"), n_cameras)
+        nc = check_tree(msg.get("tree"), n_cameras)
         missing = msg.get("missing")
         if (not isinstance(missing, list) or not all(map(_is_int, missing))
                 or any(b <= a for a, b in zip(missing, missing[1:], strict=False))
                 or (missing and not (0 <= missing[0] and missing[-1] < nc))):
             raise WireError(f"field 'missing' is not an ascending list of ids in 0..{nc - 1}",
                             "field")
+        absent = msg.setdefault("absent", [])  # optional: a v2 peer may leave it out
+        if (not isinstance(absent, list) or not all(map(_is_int, absent))
+                or not set(absent) <= set(missing)):
+            raise WireError("field 'absent' is not a list of ids in 'missing'", "field")
+        partial_rows = msg.setdefault("partial_rows", [])
+        if (not isinstance(partial_rows, list) or not all(map(_is_int, partial_rows))
+                or (partial_rows and not 0 <= min(partial_rows) <= max(partial_rows) < nc)):
+            raise WireError(f"field 'partial_rows' is not a list of ids in 0..{nc - 1}", "field")
         _int(msg, "disagreements", 0)
     elif kind == "control":
         _choice(msg, "cmd", COMMANDS)
@@ -948,6 +1048,10 @@ def decode_or_drop(payload: bytes | bytearray | memoryview, kind: str, drops: Dr
     With a per-host or per-camera ``key`` given, its id must parse and match the payload's ``cam``.
     """
     try:
+        limit = max_payload(kind, limits.get("n_cameras"))
+        if len(payload) > limit:
+            raise WireError(f"payload of {len(payload)} bytes exceeds the {kind} limit {limit}",
+                            "oversize")
         if key is not None and (kind in PER_CAMERA_KINDS or kind in PER_HOST_KINDS):
             limits["cam"] = parse_id(key, kind)
         return decode_validated(payload, kind, **limits)

@@ -19,15 +19,14 @@ score (C ≥ 0).
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
-from numbers import Integral, Real
 from typing import Any
 
 import numpy as np
 
 from camsel.config import COSTS, FIRST_LEVELS
 from camsel.errors import InputError
+from camsel.wire import WireError, check_tree
 
 Group = dict[str, Any]
 Tree = dict[str, Any]
@@ -277,85 +276,20 @@ def association_tree(C: Any, first_level: str = "greedy", cost: str = "quantity"
             "levels": [level0, *_levels(A, level0)]}
 
 
-def _is_int(x: Any) -> bool:
-    return isinstance(x, Integral) and not isinstance(x, bool)
-
-
 def validate_tree(tree: Any, n_cameras: int | None = None) -> None:
     """Check the structure of a (received) association tree; raise InputError (one line) if bad.
 
-    Checks: the keys n_cameras (int ≥ 1, equal to `n_cameras` when given), first_level, cost
-    (known names) and levels (non-empty list of non-empty lists); every group has exactly the keys
-    children, cameras, score; score is a finite real ≥ 0 and 0 for single-child groups; groups have
-    1 or 2 children; at level 0 children are camera ids and cameras == children; at level ℓ > 0
-    children index level ℓ − 1 and cameras is the concatenation of the children's cameras; each
-    camera (level 0) or index (higher levels) is used exactly once per level; every level ℓ > 0
-    merges something (fewer groups than level ℓ − 1); only the last level has one group.
-    Extra top-level keys (e.g. frame id, missing cameras) are allowed.
+    The rules are :func:`camsel.wire.check_tree`'s, the one validator every receiver of a tree
+    applies: known n_cameras (equal to `n_cameras` when given), first_level, cost; groups of
+    exactly children, cameras, score with 1 or 2 children, a finite score ≥ 0 (0 for a single
+    child); each level's children use every camera (level 0) or group of the level below exactly
+    once, cameras follow the children; every level ℓ > 0 merges something; only the last level
+    has one group. Extra top-level keys (e.g. frame id, missing cameras) are allowed.
     """
-    if not isinstance(tree, dict):
-        raise InputError(f"tree must be an object, got {type(tree).__name__}")
-    for key in ("n_cameras", "first_level", "cost", "levels"):
-        if key not in tree:
-            raise InputError(f"tree has no {key!r}")
-    n = tree["n_cameras"]
-    if not _is_int(n) or n < 1:
-        raise InputError(f"tree n_cameras must be an integer ≥ 1, got {n!r}")
-    if n_cameras is not None and n != n_cameras:
-        raise InputError(f"tree has n_cameras = {n}, expected {n_cameras}")
-    if tree["first_level"] not in FIRST_LEVELS:
-        raise InputError(f"tree first_level must be one of {', '.join(FIRST_LEVELS)}, "
-                         f"got {tree['first_level']!r}")
-    if tree["cost"] not in COSTS:
-        raise InputError(f"tree cost must be one of {', '.join(COSTS)}, got {tree['cost']!r}")
-    levels = tree["levels"]
-    if not isinstance(levels, list) or not levels:
-        raise InputError("tree levels must be a non-empty list")
-    below: list[list[int]] | None = None  # cameras of each group of the level below
-    for ell, level in enumerate(levels):
-        if not isinstance(level, list) or not level:
-            raise InputError(f"tree level {ell} must be a non-empty list of groups")
-        if len(level) == 1 and ell != len(levels) - 1:
-            raise InputError(f"tree level {ell} has one group but is not the last level")
-        if below is not None and len(level) >= len(below):
-            raise InputError(f"tree level {ell} merges nothing ({len(level)} groups above "
-                             f"{len(below)})")
-        width = n if below is None else len(below)
-        used = [False] * width
-        cams_here: list[list[int]] = []
-        for gi, grp in enumerate(level):
-            where = f"tree level {ell} group {gi}"
-            if not isinstance(grp, dict) or set(grp) != {"children", "cameras", "score"}:
-                raise InputError(f"{where} must be an object with children, cameras, score")
-            ch, cams, score = grp["children"], grp["cameras"], grp["score"]
-            if not isinstance(ch, list) or len(ch) not in (1, 2) or not all(map(_is_int, ch)):
-                raise InputError(f"{where}: children must be a list of 1 or 2 integers")
-            if not isinstance(cams, list) or not all(map(_is_int, cams)):
-                raise InputError(f"{where}: cameras must be a list of integers")
-            if (not isinstance(score, Real) or isinstance(score, bool) or not math.isfinite(score)
-                    or score < 0):
-                raise InputError(f"{where}: score must be a finite number ≥ 0, got {score!r}")
-            if len(ch) == 1 and score != 0:
-                raise InputError(f"{where}: a single-child group must have score 0, got {score!r}")
-            for c in ch:
-                if not 0 <= c < width:
-                    what = "camera id" if below is None else f"index into level {ell - 1}"
-                    raise InputError(f"{where}: child {c} is not a valid {what}")
-                if used[c]:
-                    raise InputError(f"{where}: child {c} is used twice in the level")
-                used[c] = True
-            expected = list(ch) if below is None else [a for c in ch for a in below[c]]
-            if list(cams) != expected:
-                raise InputError(f"{where}: cameras {cams} do not match its children "
-                                 f"(expected {expected})")
-            cams_here.append(list(cams))
-        if not all(used):
-            missing = used.index(False)
-            what = "camera" if below is None else f"group of level {ell - 1}"
-            raise InputError(f"tree level {ell} leaves out {what} {missing}")
-        below = cams_here
-    if len(levels[-1]) != 1:
-        raise InputError(f"tree last level has {len(levels[-1])} groups, expected 1")
+    try:
+        check_tree(tree, n_cameras)
+    except WireError as exc:
+        raise InputError(str(exc)) from None
 
 
 def tree_to_json(tree: Tree, indent: int | None = None) -> str:
