@@ -94,13 +94,13 @@ import signal
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from soak import Sampler  # bench/ is on sys.path: these run as scripts
 
 from app.cli import build_parser
 from app.commands import launch as launch_cmd
@@ -410,51 +410,25 @@ def section_lockstep(ctx: Ctx) -> None:
 
 
 # ---- 4. overload ------------------------------------------------------------------------------------
-class RssSampler:
-    """Samples VmRSS (MB) of every camnode process of a launch once a second, from /proc; the
-    processes are read from the launch's pids.json (rewritten as each child starts)."""
+class RssSampler(Sampler):
+    """VmRSS of every process of a launch once a second (bench/soak.py's sampler), read for the
+    camnode processes."""
 
     def __init__(self, pids_json: Path, period_s: float = 1.0) -> None:
-        self.pids_json, self.period_s = pids_json, period_s
-        self.samples: list[tuple[int, list[float]]] = []  # (monotonic ns, RSS MB per camnode)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="rss-sampler", daemon=True)
-
-    def __enter__(self) -> RssSampler:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(5.0)
-
-    def _loop(self) -> None:
-        while not self._stop.wait(self.period_s):
-            try:
-                pids = [p for name, p in json.loads(self.pids_json.read_text()).items()
-                        if name.startswith("camnode")]
-            except (OSError, ValueError):
-                continue
-            rss = []
-            for pid in pids:
-                try:
-                    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                        if line.startswith("VmRSS:"):
-                            rss.append(int(line.split()[1]) / 1024)
-                except (OSError, ValueError, IndexError):
-                    pass
-            if rss:
-                self.samples.append((time.monotonic_ns(), rss))
+        super().__init__(pids_json, period_s)
 
     def flatness(self, start_ns: int, end_ns: int) -> tuple[float | None, float | None, int]:
         """Mean camnode RSS (MB) over the first and the last tenth of [start, end], and the
         samples in each (same clock as the sim's stamps: monotonic, one host)."""
-        tenth = (end_ns - start_ns) / 10
-        first = [float(np.mean(r)) for t, r in self.samples if start_ns <= t <= start_ns + tenth]
-        last = [float(np.mean(r)) for t, r in self.samples if end_ns - tenth <= t <= end_ns]
+        t0, t1 = start_ns / 1e9, end_ns / 1e9
+        tenth = (t1 - t0) / 10
+        cams = [s for name, s in self.samples.items() if name.startswith("camnode")]
+        first = [r for s in cams for t, r in s if t0 <= t <= t0 + tenth]
+        last = [r for s in cams for t, r in s if t1 - tenth <= t <= t1]
         if not first or not last:
             return None, None, 0
-        return float(np.mean(first)), float(np.mean(last)), min(len(first), len(last))
+        n = max(1, len(cams))
+        return float(np.mean(first)), float(np.mean(last)), min(len(first), len(last)) // n
 
 
 def round_trip_growth(results_json: Path, window: int) -> dict[str, Any]:

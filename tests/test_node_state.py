@@ -50,6 +50,7 @@ def camnode(world, ids: list[int], exchange: str = "forward") -> CamNode:
         node.sines[j] = axis_sines_row(rig.optical_axes, j)
     node.needs = frozenset(int(k) for j in ids for k in node.nbrs[j]) - set(ids)
     node.alive = set(range(rig.n_cameras))
+    node.is_ready = True
     node.tables_pub, node.rows_pub = Recorder(), Recorder()
     node.wake_at = lambda t: None  # no timer thread: deadlines are driven by hand
     return node
@@ -198,3 +199,111 @@ def test_relay_in_the_coordinator_bundles_and_expires() -> None:
     # Expired: frame 0 for host 1 (camera 0 never came), frame 1 for hosts 0 and 1.
     assert node.stats["bundles_partial"] == 3
     assert node.bundle_pubs[1].sent[0]["frame"] == 0 and node.bundle_pubs[1].sent[0]["cams"] == []
+
+
+def test_partial_rows_are_flagged_and_the_tree_says_so(world) -> None:
+    rig, _, frame = world
+    node = camnode(world, [2], exchange="mesh")
+    now = wire.now_ns()
+    node._on_input(wire.input_key(RUN, 2), input_of(frame, 5, [2], now, 10 * MS), now)
+    node.on_deadline(now + 5 * MS)
+    (rows,) = node.rows_pub.sent
+    assert rows["partial"] is True
+    # The coordinator passes it on: a tree whole in cameras but built on a partial row.
+    coord = coordinator(3)
+    full = wire.make_rows(RUN, 5, [0, 1], np.zeros((2, 3)), "quantity", now, 10 * MS)
+    part = wire.make_rows(RUN, 5, [2], np.zeros((1, 3)), "quantity", now, 10 * MS, partial=True)
+    coord._on_rows(wire.rows_key(RUN, 0), wire.encode(full), now)
+    coord._on_rows(wire.rows_key(RUN, 2), wire.encode(part), now)
+    (tree,) = coord.tree_pub.sent
+    assert tree["missing"] == [] and tree["partial_rows"] == [2]
+
+
+def test_a_camera_down_is_not_awaited_until_its_ready_token_is_back(world) -> None:
+    rig, _, frame = world
+    node = camnode(world, [0], exchange="mesh")
+    offline = frame_tables(rig, frame, 0.05)
+    needed = sorted(node.needs)
+    gone = needed[-1]
+    node._on_presence(wire.ready_key(RUN, "camnode", gone), False)  # it died ...
+    node._on_presence(wire.alive_key(RUN, "camnode", gone), False)
+    node._on_presence(wire.alive_key(RUN, "camnode", gone), True)  # ... and is starting again
+    now = wire.now_ns()
+
+    def play(t: int, senders: list[int]) -> list[dict]:
+        node._on_input(wire.input_key(RUN, 0), input_of(frame, t, [0], now, 100 * MS), now)
+        for k in senders:
+            msg = wire.make_tables(RUN, t, [k], [offline[k]], [0], [0], now, 100 * MS)
+            node._on_tables(wire.tables_key(RUN, k), wire.encode(msg), now)
+        return [r for r in node.rows_pub.sent if r["frame"] == t]
+
+    # Alive again but not ready: its table is not waited for; the rows go without it, whole.
+    (rows,) = play(1, needed[:-1])
+    assert rows["partial"] is False and rows["rows"][0][gone] == 0
+    node._on_presence(wire.ready_key(RUN, "camnode", gone), True)  # ready: awaited again
+    assert play(2, needed[:-1]) == []
+    msg = wire.make_tables(RUN, 2, [gone], [offline[gone]], [0], [0], now, 100 * MS)
+    node._on_tables(wire.tables_key(RUN, gone), wire.encode(msg), now)
+    (rows,) = [r for r in node.rows_pub.sent if r["frame"] == 2]
+    nb = {int(k): offline[int(k)] for k in node.nbrs[0]}
+    want = cost_row("quantity", 0, offline[0], nb, node.sines[0])
+    np.testing.assert_array_equal(rows["rows"][0], want)
+
+
+def test_an_input_before_the_camera_is_ready_is_skipped(world) -> None:
+    _, _, frame = world
+    node = camnode(world, [1])
+    node.is_ready = False
+    now = wire.now_ns()
+    node._on_input(wire.input_key(RUN, 1), input_of(frame, 0, [1], now, 10 * MS), now)
+    assert node.stats["skip:starting"] == 1 and node.tables_pub.sent == []
+
+
+def test_old_frames_are_pruned_and_their_tables_refused(world) -> None:
+    from camnode.node import KEEP_FRAMES
+
+    rig, _, frame = world
+    node = camnode(world, [0], exchange="mesh")
+    offline = frame_tables(rig, frame, 0.05)
+    now = wire.now_ns()
+    for t in range(KEEP_FRAMES + 3):  # no neighbour table ever comes: every slot stays open
+        node._on_input(wire.input_key(RUN, 0), input_of(frame, t, [0], now, 10**12), now)
+    assert min(node.slots) >= 2 and len(node.slots) <= KEEP_FRAMES + 1
+    k = sorted(node.needs)[0]
+    old = wire.make_tables(RUN, 0, [k], [offline[k]], [0], [0], now, 10**12)
+    node._on_tables(wire.tables_key(RUN, k), wire.encode(old), now)
+    assert node.drops.count("tables/late") == 1
+
+
+def test_coordinator_absent_versus_late_cameras() -> None:
+    n, now = 4, wire.now_ns()
+    node = coordinator(n)
+    node.ready = {0, 1, 2}  # camera 3 is down when frame 0 starts
+    node._on_rows(wire.rows_key(RUN, 0), rows_msg(0, [0], np.zeros((1, n)), now, 10 * MS), now)
+    node._on_rows(wire.rows_key(RUN, 1), rows_msg(0, [1], np.zeros((1, n)), now, 10 * MS), now)
+    assert node.tree_pub.sent == []  # camera 2 is ready: its row is awaited
+    node.on_deadline(now + 9 * MS)  # it never comes: late
+    (tree,) = node.tree_pub.sent
+    assert tree["missing"] == [2, 3] and tree["absent"] == [3]
+    # Frame 1: camera 2's token goes mid-frame: built at once, 2 absent too.
+    node._on_rows(wire.rows_key(RUN, 0), rows_msg(1, [0, 1], np.zeros((2, n)), now, 10 * MS), now)
+    node._on_presence(wire.ready_key(RUN, "camnode", 2), False)
+    assert node.tree_pub.sent[-1]["frame"] == 1
+    assert node.tree_pub.sent[-1]["missing"] == [2, 3] == node.tree_pub.sent[-1]["absent"]
+    # Rows far ahead of every frame seen are refused, not given a slot.
+    node._on_rows(wire.rows_key(RUN, 0), rows_msg(10**6, [0], np.zeros((1, n)), now, 10 * MS), now)
+    assert node.drops.count("rows/unknown-frame") == 1 and 10**6 not in node.slots
+
+
+def test_camera_gaps_are_runs_of_frames() -> None:
+    from sim.node import CameraGaps
+
+    g = CameraGaps()
+    for t in (5, 6, 8, 7, 20):  # 8 before 7: trees come in any order
+        g.add(t, [2], [2] if t != 20 else [])
+    g.add(6, [4], [4])
+    assert g.as_list() == [
+        {"camera": 2, "first": 5, "last": 8, "frames": 4, "absent": 4},
+        {"camera": 2, "first": 20, "last": 20, "frames": 1, "absent": 0},
+        {"camera": 4, "first": 6, "last": 6, "frames": 1, "absent": 1},
+    ]

@@ -11,6 +11,10 @@ Start-up:
      coordinator's query for them;
   4. declare ``ready/camnode/<j>``.
 
+A neighbour's table is awaited only while its ready token is up: a camera that is down, or
+restarting and not ready yet, costs its neighbours no wait; one whose token vanishes mid-frame
+stops being waited for at once.
+
 Per frame (dynamic), a handler per message, run on Zenoh's thread:
   input (predictions + the hosted cameras' blobs) → im_overlap per camera (SPEC §6) → one
   ``tables`` message; the needed tables in (or the table deadline, or the relay's bundle) → cost
@@ -32,7 +36,7 @@ import numpy as np
 from camnode.cost import cost_row, static_row
 from camnode.im_overlap import im_overlap, predicted_in_view
 from camnode.partition import neighbours, overlap_counts, overlap_graph, voxel_set
-from camsel import wire
+from camsel import profiling, wire
 from camsel.config import COSTS
 from camsel.errors import InputError
 from camsel.geometry import Rig, axis_sines_row
@@ -51,6 +55,8 @@ from camsel.runtime import (
 CAM_STAGES = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx",
               "input_cpu_ns", "row_cpu_ns", "table_wire_ns")
 KEEP_FRAMES = 16  # frames of state kept behind the newest; tables for older ones are dropped
+AHEAD_FRAMES = 64  # a neighbour's table this far past the newest frame is bogus: it would
+# move the newest frame and prune every real one (the sim's inputs set the frame clock)
 TABLE_WAIT_FRACTION = 0.5  # default table deadline: due + this share of the frame's budget
 
 
@@ -79,7 +85,7 @@ class CamNode(Node):
     def __init__(self, rig: Rig, ids: list[int], run: str, cost: str, sigma: float,
                  cap: int | None, exchange: str, table_wait_ms: float | None,
                  startup_timeout_s: float, expect: list[int] | None = None,
-                 floor: bool = False) -> None:
+                 floor: bool = False, history: int = profiling.DEFAULT_HISTORY) -> None:
         super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run, exchange)
         self.rig, self.cost, self.sigma, self.cap, self.exchange = rig, cost, sigma, cap, exchange
         self.ids = list(ids)
@@ -94,14 +100,19 @@ class CamNode(Node):
         self.sines: dict[int, np.ndarray] = {}
         self.static_rows: np.ndarray | None = None
         self.needs: frozenset[int] = frozenset()  # other processes' cameras whose tables we need
-        self.alive: set[int] = set()
+        self.alive: set[int] = set()  # cameras whose alive token is up
+        self.down: set[int] = set()  # cameras whose ready token went away and is not back
         self.slots: dict[int, Slot] = {}
         self.newest = -1
         self.n_markers: int | None = None
-        self.records: dict[int, list[int]] = {}  # frame → CAM_STAGES values (overlap_done: first cam)
-        self.overlap: dict[int, dict[int, int]] = {}  # frame → camera → overlap_done
+        # The last `history` frames' CAM_STAGES stamps (column 1 unused), then overlap_done of
+        # each hosted camera: fixed memory however long the take.
+        self.records = profiling.StampRing(history, len(CAM_STAGES) + len(self.ids))
+        self.rss_ready_mb = 0.0
+        self.rss_trace = profiling.RssTrace()
         self.stats = {"frames": 0, "tables": 0, "rows": 0, "rows_partial": 0, "trees": 0,
-                      "skip:expired": 0, "skip:stale": 0}
+                      "skip:expired": 0, "skip:stale": 0, "skip:starting": 0}
+        self.is_ready = False
 
     # ---- start-up -------------------------------------------------------------------------
     def _host_reply(self) -> bytes:
@@ -113,32 +124,43 @@ class CamNode(Node):
         return wire.encode(wire.make_rows(self.run, -1, self.ids, self.static_rows, "static"))
 
     def report(self, j: int) -> bytes:
-        """Camera j's end-of-run report: its stamps per frame; the process's counters, CPU and
-        memory ride on the first camera's report only, so sums over reports count each process once."""
-        frames = np.array(sorted(self.records), dtype=np.int64)
-        rows = []
-        for f in frames.tolist():
-            r = list(self.records[f])
-            r[1] = self.overlap.get(f, {}).get(j, 0)
-            rows.append(r)
-        table = np.array(rows, dtype=np.int64).reshape(len(frames), len(CAM_STAGES))
+        """Camera j's end-of-run report: its stamps for the last ``history`` frames it did; the
+        process's counters, CPU and memory (peak, and VmRSS at ready and now) ride on the first
+        camera's report only, so sums over reports count each process once."""
+        frames, rows = self.records.window()
+        table = rows[:, :len(CAM_STAGES)]
+        table[:, 1] = rows[:, len(CAM_STAGES) + self.ids.index(j)]
         if j == self.host:
             counters = {**self.stats, **self.counters(), "hosted": len(self.ids)}
             cpu, rss, cpu_ready = cpu_seconds(), rss_mb(), self.cpu_ready_s
+            memory = {"rss_ready_mb": self.rss_ready_mb, "rss_end_mb": profiling.vmrss_mb(),
+                      "rss_trace": self.rss_trace.points()}
         else:
-            counters, cpu, rss, cpu_ready = {"hosted": 0}, 0.0, 0.0, 0.0
-        return wire.encode(wire.make_report(self.run, "camnode", j, counters, cpu, rss, CAM_STAGES,
-                                            frames, table, cpu_ready_s=cpu_ready))
+            counters, cpu, rss, cpu_ready, memory = {"hosted": 0}, 0.0, 0.0, 0.0, {}
+        msg = wire.make_report(self.run, "camnode", j, counters, cpu, rss, CAM_STAGES, frames,
+                               table, cpu_ready_s=cpu_ready)
+        return wire.encode({**msg, **memory, "history": self.records.capacity})
 
-    def _on_presence(self, key: str, alive: bool) -> None:
+    def _on_presence(self, key: str, up: bool) -> None:
+        """A camera's alive or ready token came or went (SPEC §10 presence).
+
+        Awaited tables: those of alive cameras, except a camera whose ready token went away and
+        has not come back (down, or restarted and still in its start-up). At start-up a camera
+        is awaited from its alive token on, so a frame sent right after the last ready token
+        cannot miss a table whose token is still on its way.
+        """
         try:
-            k = int(wire.parse_role_id(key)[1])
-        except (wire.WireError, ValueError):
+            token, (_, ident) = key.rsplit("/", 3)[-3], wire.parse_role_id(key)
+            k = int(ident)
+        except (wire.WireError, ValueError, IndexError):
             return
-        if alive:
-            self.alive.add(k)
+        if up:
+            (self.alive.add if token == "alive" else self.down.discard)(k)
             return
-        self.alive.discard(k)
+        if token == "alive":
+            self.alive.discard(k)
+        else:
+            self.down.add(k)
         for t, slot in list(self.slots.items()):  # stop waiting for a camera that left
             if k in slot.waiting:
                 slot.waiting.discard(k)
@@ -173,6 +195,7 @@ class CamNode(Node):
             self.tables_pub = self.publisher("tables", wire.tables_key(run, self.host))
             self.rows_pub = self.publisher("rows", wire.rows_key(run, self.host))
         presence = self.presence("alive", wire.alive_wildcard(run, "camnode"), self._on_presence)
+        self.presence("ready", wire.ready_wildcard(run, "camnode"), self._on_presence)
         for j in self.ids:
             self.token("alive", wire.alive_key(run, "camnode", j))
         everyone = [wire.alive_key(run, "camnode", k) for k in self.expect]
@@ -208,6 +231,9 @@ class CamNode(Node):
                 self.subscribe("tables", wire.tables_key(run, h), self._on_tables)
         self._warm_up()
         self.cpu_ready_s = cpu_seconds()  # start-up's CPU: imports, session, voxel sets
+        self.rss_ready_mb = profiling.vmrss_mb()
+        with self.lock:
+            self.is_ready = True
         for j in self.ids:
             self.token("ready", wire.ready_key(run, "camnode", j))
         degrees = [len(self.nbrs[j]) for j in self.ids]
@@ -235,9 +261,9 @@ class CamNode(Node):
         """The frame's slot, made on first sight; None for a frame already done or forgotten."""
         slot = self.slots.get(t)
         if slot is None:
-            if t <= self.newest - KEEP_FRAMES or t in self.records:
+            if t <= self.newest - KEEP_FRAMES or self.records.has(t):
                 return None
-            slot = self.slots[t] = Slot(due, budget, waiting=set(self.needs & self.alive),
+            slot = self.slots[t] = Slot(due, budget, waiting=set(self.needs & self.alive) - self.down,
                                         wait_until=due + self._wait_ns(budget))
             if t > self.newest:
                 self.newest = t
@@ -264,6 +290,9 @@ class CamNode(Node):
         t, due, budget = msg["frame"], msg["due_ns"], msg["budget_ns"]
         if msg["cams"] != self.ids:
             self.drops.drop("input/cams", f"frame {t} carries cameras {msg['cams'][:8]}")
+            return
+        if not self.is_ready:  # still starting: nobody awaits this camera's table yet
+            self.stats["skip:starting"] += 1
             return
         slot = self._slot(t, due, budget)
         if slot is None or slot.own_done:
@@ -333,6 +362,10 @@ class CamNode(Node):
         if msg is None:
             return
         t = msg["frame"]
+        if self.newest >= 0 and t > self.newest + AHEAD_FRAMES:
+            self.drops.drop(f"{kind}/future", f"{kind} of host {msg['cam']} frame {t}, newest "
+                            f"{self.newest}")
+            return
         slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
         if slot is None or slot.rows_sent:
             self.drops.drop(f"{kind}/late", f"{kind} of host {msg['cam']} frame {t}")
@@ -358,7 +391,7 @@ class CamNode(Node):
                 nb = {int(k): slot.tables[int(k)] for k in self.nbrs[j] if int(k) in slot.tables}
                 rows[i] = cost_row(self.cost, j, slot.tables[j], nb, self.sines[j])
         msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, slot.due, slot.budget,
-                             stamps={"frame_pub": slot.frame_pub})
+                             stamps={"frame_pub": slot.frame_pub}, partial=partial)
         slot.rec["row_pub"] = wire.stamp(msg, "row_pub")
         self.rows_pub.put(wire.encode(msg))
         self.stats["rows"] += len(self.ids)
@@ -368,12 +401,16 @@ class CamNode(Node):
         return True
 
     def _record(self, t: int, slot: Slot, tree_rx: int = 0) -> None:
+        row = self.records.row(t)
+        if row is None:  # older than the frames kept
+            return
         rec = slot.rec
-        self.records[t] = [rec.get("frame_rx", 0), 0, rec.get("table_pub", 0),
-                           rec.get("tables_in", 0), rec.get("row_pub", 0), tree_rx,
-                           rec.get("input_cpu_ns", 0), rec.get("row_cpu_ns", 0),
-                           rec.get("table_wire_ns", 0)]
-        self.overlap[t] = slot.overlap_done
+        row[:len(CAM_STAGES)] = [rec.get("frame_rx", 0), 0, rec.get("table_pub", 0),
+                                 rec.get("tables_in", 0), rec.get("row_pub", 0), tree_rx,
+                                 rec.get("input_cpu_ns", 0), rec.get("row_cpu_ns", 0),
+                                 rec.get("table_wire_ns", 0)]
+        row[len(CAM_STAGES):] = [slot.overlap_done.get(j, 0) for j in self.ids]
+        self.rss_trace.tick(t)
 
     def _on_tree(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "tree", self.drops, run=self.run, n_cameras=self.n)
@@ -385,7 +422,8 @@ class CamNode(Node):
         if slot is not None:
             self._record(t, slot, rx)
         elif self.cost == "static":
-            self.records.setdefault(t, [0, 0, 0, 0, 0, rx, 0, 0, 0])
+            if not self.records.has(t) and (row := self.records.row(t)) is not None:
+                row[CAM_STAGES.index("tree_rx")] = rx
 
     def _on_control(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
@@ -435,6 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="camera ids to wait for at start-up (default: every camera of the rig)")
     p.add_argument("--floor", action="store_true",
                    help="bus floor: forward same-size payloads at once, no compute (bench)")
+    profiling.add_history_argument(p)
     return p
 
 
@@ -453,9 +492,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.table_wait_ms is not None and not (0 <= args.table_wait_ms < 1e9):
             raise InputError(f"--table-wait-ms must be a number of ms >= 0, got {args.table_wait_ms}")
         expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
+        profiling.check_history(args.history)
         node = CamNode(rig, ids, args.run, args.cost, args.sigma, args.cap, args.exchange,
-                       args.table_wait_ms, args.startup_timeout, expect, args.floor)
+                       args.table_wait_ms, args.startup_timeout, expect, args.floor, args.history)
         node.start(endpoints)
+        node.refuse_if_running(node.ids)  # a second run with this run id
     except InputError as exc:
         print(f"camnode: error: {exc}", file=sys.stderr)
         return 2

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from camsel.errors import InputError
+
 STAGE_ORDER = ("frame_transport", "im_overlap", "table_publish", "table_exchange", "cost_row",
                "row_gather", "tree_build", "tree_publish", "tree_transport")
 
@@ -337,3 +339,212 @@ def format_split(sp: Mapping[str, Any]) -> str:
 
 def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.1f}"
+
+
+# ---- bounded per-frame storage ------------------------------------------------------------------
+
+#: Frames of full per-frame detail a node keeps (the last H): what its report carries.
+DEFAULT_HISTORY = 16384
+#: Frames at the start of a take whose memory growth is not counted (first calls, buffers).
+RSS_WARMUP_FRAMES = 500
+#: Frames per window of the take's windowed latency summary (``latency.windows``).
+WINDOW_FRAMES = 10_000
+
+
+def proc_status_mb(field: str) -> float | None:
+    """A memory field of /proc/self/status (``VmRSS``, ``VmHWM``, ...), MiB; None where there
+    is none."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(f"{field}:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def vmrss_mb() -> float:
+    """Current resident memory of this process (VmRSS), MiB; 0.0 where /proc has none."""
+    mb = proc_status_mb("VmRSS")
+    return 0.0 if mb is None else mb
+
+
+def _touched(shape: int | tuple[int, ...], dtype: Any, value: int = 0) -> np.ndarray:
+    """An array written once now: its pages are resident from the start, so filling it during
+    the take does not show as growth (np.zeros alone maps pages lazily)."""
+    a = np.empty(shape, dtype=dtype)
+    a.fill(value)
+    return a
+
+
+class StampRing:
+    """Per-frame rows of ``width`` int64 values for the last ``capacity`` frames, preallocated.
+
+    Frame t lives in row ``t % capacity``; a row is claimed (zeroed) by the newer frame that
+    needs it, so memory is fixed however long the take. ``frames[i]`` is the frame row i holds
+    (-1: none yet).
+    """
+
+    def __init__(self, capacity: int, width: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"history must be >= 1 frame, got {capacity}")
+        self.capacity = int(capacity)
+        self.frames = _touched(self.capacity, np.int64, -1)
+        self.table = _touched((self.capacity, width), np.int64)
+
+    def has(self, t: int) -> bool:
+        return bool(self.frames[t % self.capacity] == t)
+
+    def row(self, t: int) -> np.ndarray | None:
+        """Frame t's row (a view to write into), claimed if a row of an older frame holds its
+        place; None if t is older than the frames kept."""
+        i = t % self.capacity
+        held = int(self.frames[i])
+        if held != t:
+            if held > t:
+                return None
+            self.frames[i] = t
+            self.table[i] = 0
+        return self.table[i]
+
+    def window(self, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(frames ascending, their rows) of the frames held; ``keep`` (capacity,) bool selects."""
+        ok = self.frames >= 0 if keep is None else (self.frames >= 0) & keep
+        idx = np.flatnonzero(ok)
+        idx = idx[np.argsort(self.frames[idx], kind="stable")]
+        return self.frames[idx].copy(), self.table[idx].copy()
+
+
+class RingColumn:
+    """One column of per-frame values of the last ``capacity`` frames, indexed by frame id."""
+
+    def __init__(self, data: np.ndarray) -> None:
+        self.data = data
+        self.capacity = len(data)
+
+    def __getitem__(self, t: int) -> Any:
+        return self.data[t % self.capacity]
+
+    def __setitem__(self, t: int, value: Any) -> None:
+        self.data[t % self.capacity] = value
+
+
+class TakeTally:
+    """What became of every frame of a take, accumulated frame by frame in order (t = 0, 1, …),
+    so a take of any length costs fixed memory.
+
+    ``add`` takes a frame's final stamps (pub 0: never sent; rx 0: no tree) and classifies it as
+    :func:`take_outcomes` and :func:`frame_outcomes` do; per window of ``window`` frames it keeps
+    the counts and the sim's round trips (tree in − frame sent), summarised when the window
+    closes (:meth:`windows`).
+    """
+
+    KINDS = ("kept", "partial", "late", "no_tree", "skipped")
+
+    def __init__(self, budget_ns: int, period_ns: int, window: int = WINDOW_FRAMES) -> None:
+        self.budget_ns, self.period_ns, self.window = int(budget_ns), int(period_ns), int(window)
+        self.next = 0  # the next frame to add
+        self.take = dict.fromkeys(("total", *self.KINDS), 0)
+        self.frames = {"total": 0, "on_time": 0, "late": 0, "dropped": 0}
+        self.sent, self.first_pub, self.last_pub = 0, 0, 0
+        self._closed: list[dict[str, Any]] = []
+        self._rt = _touched(self.window, np.int64)
+        self._open()
+
+    def _open(self) -> None:
+        self._w = {"first": self.next, **dict.fromkeys(self.KINDS, 0)}
+        self._n_rt = 0
+
+    def _close(self) -> None:
+        self._closed.append(self._current())
+
+    def add(self, t: int, pub: int, due: int, rx: int, partial: bool) -> None:
+        if t != self.next:
+            raise ValueError(f"frame {t} added out of order (expected {self.next})")
+        if pub > 0 and rx > 0:
+            kind = ("partial" if partial else "kept") if rx <= due + self.budget_ns else "late"
+            self._rt[self._n_rt] = rx - pub
+            self._n_rt += 1
+        else:
+            kind = "no_tree" if pub > 0 else "skipped"
+        self.take["total"] += 1
+        self.take[kind] += 1
+        self._w[kind] += 1
+        self.frames["total"] += 1
+        if rx > 0:
+            self.frames["on_time" if rx <= due + self.period_ns else "late"] += 1
+        else:
+            self.frames["dropped"] += 1
+        if pub > 0:
+            self.sent += 1
+            self.first_pub = pub if self.first_pub == 0 else min(self.first_pub, pub)
+            self.last_pub = max(self.last_pub, pub)
+        self.next += 1
+        if self.next - self._w["first"] == self.window:
+            self._close()
+            self._open()
+
+    def windows(self) -> list[dict[str, Any]]:
+        """One entry per window of the take (the last one possibly shorter): ``{"first", "last",
+        "frames", "kept", "partial", "late", "no_tree", "skipped", "round_trip":
+        percentiles_us}``."""
+        if self.next > self._w["first"]:
+            return [*self._closed, self._current()]
+        return list(self._closed)
+
+    def _current(self) -> dict[str, Any]:
+        w = self._w
+        return {"first": w["first"], "last": self.next - 1, "frames": self.next - w["first"],
+                **{k: w[k] for k in self.KINDS},
+                "round_trip": percentiles_us(self._rt[:self._n_rt])}
+
+
+def add_history_argument(p: Any) -> None:
+    """``--history H`` of every node (an argparse parser)."""
+    p.add_argument("--history", type=int, default=DEFAULT_HISTORY, metavar="H",
+                   help="frames of per-frame stamps kept for the end report, the last H "
+                        f"(fixed memory; default {DEFAULT_HISTORY})")
+
+
+def check_history(h: int) -> None:
+    """InputError unless ``--history`` is a usable ring size."""
+    if not 1 <= h <= 10_000_000:
+        raise InputError(f"--history must be a number of frames in 1..10000000, got {h}")
+
+
+class RssTrace:
+    """VmRSS of this process at frame 0 and every ``every`` frames after, in fixed memory: when
+    ``capacity`` points are taken, every other one is dropped and the spacing doubles, so the
+    trace spans any take. ``points()``: [[frame, MiB], ...] ascending."""
+
+    def __init__(self, every: int = 250, capacity: int = 128) -> None:
+        self.every, self.capacity = int(every), int(capacity)
+        self.next = 0
+        self._points: list[list[float]] = []
+
+    def tick(self, frame: int) -> None:
+        """Call once per frame handled (cheap unless a point is due)."""
+        if frame < self.next:
+            return
+        self._points.append([int(frame), round(vmrss_mb(), 3)])
+        if len(self._points) >= self.capacity:
+            self._points = self._points[::2]
+            self.every *= 2
+        self.next = (frame // self.every + 1) * self.every
+
+    def points(self) -> list[list[float]]:
+        return [list(p) for p in self._points]
+
+
+def rss_growth(trace: Sequence[Sequence[float]], warmup: int) -> dict[str, Any] | None:
+    """Growth of VmRSS over the take after its first ``warmup`` frames (start-up's and the
+    first frames' allocations left out): from the first point of ``trace`` (:class:`RssTrace`)
+    at a frame >= ``warmup`` to its last point, in MiB and MiB per 10,000 frames; None if the
+    take is too short to have two such points."""
+    after = [p for p in trace if p[0] >= warmup]
+    if len(after) < 2:
+        return None
+    (f0, mb0), (f1, mb1) = after[0], after[-1]
+    return {"from_frame": int(f0), "to_frame": int(f1), "mb": round(mb1 - mb0, 3),
+            "mb_per_10k_frames": round((mb1 - mb0) / (f1 - f0) * 1e4, 3)}

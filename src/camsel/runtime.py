@@ -24,7 +24,7 @@ from typing import Any
 
 import zenoh
 
-from camsel import topology, wire
+from camsel import profiling, topology, wire
 from camsel.errors import InputError
 from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
 
@@ -43,16 +43,24 @@ def add_node_arguments(p: argparse.ArgumentParser) -> None:
                    help="stamp clock: monotonic on one host, wall across hosts")
     p.add_argument("--startup-timeout", type=float, default=60.0,
                    help="seconds to wait for the other nodes at start-up (default 60)")
+    p.add_argument("--auth", default=None, metavar="FILE",
+                   help="credentials file of this node's user on a secured router (camsel secure); "
+                        "passwords are only ever read from files, never from the command line")
 
 
 def check_node_arguments(args: argparse.Namespace) -> list[str]:
-    """Validate the :func:`add_node_arguments` options (InputError); set the clock; return the
-    endpoints."""
+    """Validate the :func:`add_node_arguments` options (InputError); set the clock and the
+    credentials :func:`open_client` uses; return the endpoints."""
+    global _AUTH_FILE
     endpoints = [check_endpoint(e) for e in args.connect]
     wire.check_run(args.run)
     wire.set_clock(args.clock)
     if not (args.startup_timeout > 0 and args.startup_timeout < 1e6):
         raise InputError(f"--startup-timeout must be a number of seconds > 0, got {args.startup_timeout}")
+    auth = getattr(args, "auth", None)
+    if auth is not None:
+        client_config(endpoints, auth_file=auth)  # a bad file is a one-line error now, not later
+    _AUTH_FILE = auth
     return endpoints
 
 
@@ -86,6 +94,7 @@ class Node:
     """
 
     role = "node"
+    n: int | None = None  # cameras in the rig, set by the role: sizes the payload limits
 
     def __init__(self, name: str, run: str, exchange: str | None = None) -> None:
         self.name, self.run, self.exchange = name, run, exchange
@@ -108,13 +117,39 @@ class Node:
         # CPU per frame, 7 pairs side by side). Set before the session opens Zenoh's runtime;
         # a user's own ZENOH_RUNTIME wins.
         os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 1))")
-        self.session = open_client(endpoints)
 
         def on_signal(_signum: int, _frame: Any) -> None:
             self.request_stop()
+            if orphaned():  # the launcher is gone: do not linger if a clean stop hangs
+                threading.Timer(ORPHAN_GRACE_S, os._exit, (1,)).start()
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
+        die_with_parent()
+        self.session = open_client(endpoints)
+
+    def refuse_if_running(self, idents: Iterable[int | str], grace_s: float = 2.0) -> None:
+        """Refuse to start (close the session, raise InputError) if a node of this role with one
+        of ``idents`` already has its alive token in this run on this router: a second run with
+        the same run id. Call after :meth:`start`, before declaring anything. A token seen is
+        looked for again for ``grace_s``: the router drops a dead predecessor's token (a node
+        restarted after a crash) as soon as it notices the connection gone."""
+        mine = {wire.alive_key(self.run, self.role, i): i for i in idents}
+        deadline = time.monotonic() + grace_s
+        while True:
+            replies = self.session.liveliness().get(wire.alive_wildcard(self.run, self.role),
+                                                    timeout=5.0)
+            taken = sorted((mine[k] for r in replies if r.ok is not None
+                            and (k := str(r.ok.key_expr)) in mine), key=str)
+            if not taken or time.monotonic() >= deadline:
+                break
+            time.sleep(0.25)  # a get with a deadline: only a token already there waits here
+        if taken:
+            self.close()
+            who = "camera" if self.role == "camnode" else self.role
+            more = f" (and {len(taken) - 1} more)" if len(taken) > 1 else ""
+            raise InputError(f"{who} {taken[0]}{more} of run {self.run} is already running on "
+                             "this router")
 
     def count(self, direction: str, kind: str, nbytes: int) -> None:
         """Count one message in (``rx``) or out (``tx``) of ``kind``, and its bytes."""
@@ -131,12 +166,21 @@ class Node:
 
     def subscribe(self, kind: str, key: str, handler: Handler) -> None:
         """Call ``handler(key, payload, rx_ns)`` for every sample on ``key``, on Zenoh's thread
-        (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock."""
+        (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock.
+        A payload above :func:`camsel.wire.max_payload` is a drop ``<kind>/oversize``, unread."""
         self._route("receive", kind, "put")
         lock, now, count, drops = self.lock, wire.now_ns, self.count, self.drops
+        limit = wire.max_payload(kind, self.n)
 
         def on_sample(sample: zenoh.Sample) -> None:
             rx = now()
+            size = len(sample.payload)
+            if size > limit:  # dropped unread: no copy, no decode of a flood of huge payloads
+                with lock:
+                    count("rx", kind, size)
+                    drops.drop(f"{kind}/oversize", f"{str(sample.key_expr)[:80]}: {size} bytes, "
+                               f"limit {limit}")
+                return
             payload = sample.payload.to_bytes()
             with lock:
                 count("rx", kind, len(payload))
@@ -180,7 +224,10 @@ class Node:
         """Every valid reply of kind ``kind`` to a get on ``key`` (bad ones are counted drops)."""
         self._route("receive", kind, "query")
         out = []
-        for reply in self.session.get(key, timeout=timeout_s):
+        # No consolidation: Zenoh's default keeps one reply per key, so any client answering on
+        # a node's key (garbage included) could displace the real reply; every reply is judged.
+        for reply in self.session.get(key, timeout=timeout_s,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
                 continue
             # Not counted as deliveries: those are the per-frame puts; queries are start-up and end.
@@ -304,6 +351,32 @@ class Presence:
         self._sub.undeclare()
 
 
+PARENT_ENV = "CAMSEL_PARENT_PID"  # set by `camsel launch` for its children
+ORPHAN_GRACE_S = 3.0
+_PR_SET_PDEATHSIG = 1
+
+
+def orphaned() -> bool:
+    """Whether this process was started by a launcher (``CAMSEL_PARENT_PID``) that is gone."""
+    parent = os.environ.get(PARENT_ENV)
+    return parent is not None and os.getppid() != int(parent)
+
+
+def die_with_parent() -> None:
+    """When started by `camsel launch`, get SIGTERM the moment the launcher dies, even by
+    SIGKILL (Linux ``PR_SET_PDEATHSIG``), so that no node outlives it; if it is already gone,
+    stop now. No effect for a node started by hand or by deploy/run-host.sh."""
+    if os.environ.get(PARENT_ENV) is None:
+        return
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if orphaned():  # the launcher died before the line above: nobody will signal us
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def parse_ids(text: str, n_cameras: int | None = None) -> list[int]:
     """Camera ids from ``"3"``, ``"0-24"`` or ``"0-9,20,30-31"`` (ascending, unique)."""
     ids: set[int] = set()
@@ -326,15 +399,21 @@ def parse_ids(text: str, n_cameras: int | None = None) -> list[int]:
     return sorted(ids)
 
 
-def open_client(endpoints: list[str]) -> zenoh.Session:
+# Credentials file set by check_node_arguments (--auth): one node per process.
+_AUTH_FILE: str | None = None
+
+
+def open_client(endpoints: list[str], auth_file: str | None = None) -> zenoh.Session:
     """A client session on the router(s) ``endpoints``, retried for ``CONNECT_TIMEOUT_MS``
     (on a multi-host start the router may come up after this node); a one-line InputError if
-    none answers."""
+    none answers. Authenticates with ``auth_file`` (default: the node's ``--auth``)."""
+    auth = auth_file if auth_file is not None else _AUTH_FILE
     try:
-        return zenoh.open(client_config(endpoints, timeout_ms=CONNECT_TIMEOUT_MS))
+        return zenoh.open(client_config(endpoints, timeout_ms=CONNECT_TIMEOUT_MS, auth_file=auth))
     except zenoh.ZError as exc:
         first = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
-        raise InputError(f"cannot reach zenoh router {', '.join(endpoints)}: {first}") from None
+        why = " (or it refused the credentials of --auth)" if auth is not None else ""
+        raise InputError(f"cannot reach zenoh router {', '.join(endpoints)}{why}: {first}") from None
 
 
 def cpu_seconds() -> float:
@@ -349,14 +428,8 @@ def rss_mb() -> float:
     Read from ``VmHWM`` in /proc/self/status where there is one: ``ru_maxrss`` survives fork and
     exec on Linux, so a node started by a large launcher would report the launcher's peak.
     """
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    mb = profiling.proc_status_mb("VmHWM")
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 if mb is None else mb
 
 
 def setup_logging(name: str, verbose: bool = False) -> logging.Logger:

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from camsel import wire
+from camsel import profiling, wire
 from camsel.config import COSTS, FIRST_LEVELS
 from camsel.errors import InputError
 from camsel.rigio import load_rig
@@ -47,6 +47,8 @@ from coordinator.tree import association_tree
 # time of its thread for the frame's rows/tree (build_cpu_ns) and relaying (relay_cpu_ns).
 COORD_STAGES = ("frame_rx", "rows_in", "tree_built", "tree_pub", "assemble_ns", "tree_ns",
                 "encode_ns", "build_cpu_ns", "relay_cpu_ns", "bundle_pub")
+_TREE_PUB, _RELAY_CPU, _BUNDLE_PUB = (COORD_STAGES.index(s)
+                                      for s in ("tree_pub", "relay_cpu_ns", "bundle_pub"))
 AHEAD = 64  # a row this many frames past the newest known frame is treated as bogus
 KEEP_BUILT = 256  # frames remembered as built, to refuse their late rows
 DEADLINE_FRACTION = 0.85  # default tree deadline: due + this share of the frame's budget
@@ -61,6 +63,8 @@ class FrameRows:
     budget: int
     deadline: int
     awaiting: set[int] = field(default_factory=set)  # ready cameras whose row is not in yet
+    expected: frozenset[int] = frozenset()  # the cameras ready when the frame was first seen
+    partial_rows: list[int] = field(default_factory=list)  # rows made without some table
     rec: dict[str, int] = field(default_factory=dict)
 
 
@@ -71,7 +75,8 @@ class Coordinator(Node):
 
     def __init__(self, n: int, run: str, cost: str, first_level: str, exchange: str,
                  deadline_ms: float | None, startup_timeout_s: float, floor: bool = False,
-                 expect: list[int] | None = None) -> None:
+                 expect: list[int] | None = None,
+                 history: int = profiling.DEFAULT_HISTORY) -> None:
         super().__init__("coordinator", run, exchange)
         self.expect = list(range(n)) if expect is None else expect
         self.n, self.cost, self.first_level, self.exchange = n, cost, first_level, exchange
@@ -88,9 +93,11 @@ class Coordinator(Node):
         self.host_of: dict[int, int] = {}  # camera → host id (forward exchange)
         self.bundle_pubs: dict[int, object] = {}
         self.relay_due: dict[int, tuple[int, int]] = {}  # frame → (due, budget) while relaying
-        self.records: dict[int, list[int]] = {}
-        self.relay_cpu: dict[int, int] = {}
-        self.bundle_pub_ns: dict[int, int] = {}
+        # The last `history` frames' COORD_STAGES values (the relay's two columns are written
+        # as it relays, the others when the tree goes out): fixed memory however long the take.
+        self.records = profiling.StampRing(history, len(COORD_STAGES))
+        self.rss_ready_mb = 0.0
+        self.rss_trace = profiling.RssTrace()
         self.stats = {"trees": 0, "trees_partial": 0, "rows": 0, "disagreements": 0,
                       "bundles": 0, "bundles_partial": 0}
         # Bus floor: one tree of the real shape and size, sent as is for every frame.
@@ -116,14 +123,16 @@ class Coordinator(Node):
                 self._send_bundles(t, self.relay.recheck(t, alive_hosts))
 
     def report(self) -> bytes:
-        frames = np.array(sorted(self.records), dtype=np.int64)
-        table = np.array([self.records[f] + [self.relay_cpu.get(f, 0),
-                                             self.bundle_pub_ns.get(f, 0)] for f in frames],
-                         dtype=np.int64).reshape(len(frames), len(COORD_STAGES))
+        """Counters, CPU, memory (peak, VmRSS at ready and now) and the stamps of the last
+        ``history`` trees built."""
+        frames, table = self.records.window(self.records.table[:, _TREE_PUB] > 0)
         counters = {**self.stats, **self.counters()}
-        return wire.encode(wire.make_report(self.run, "coordinator", 0, counters, cpu_seconds(),
-                                            rss_mb(), COORD_STAGES, frames, table,
-                                            cpu_ready_s=self.cpu_ready_s))
+        msg = wire.make_report(self.run, "coordinator", 0, counters, cpu_seconds(), rss_mb(),
+                               COORD_STAGES, frames, table, cpu_ready_s=self.cpu_ready_s)
+        return wire.encode({**msg, "rss_ready_mb": self.rss_ready_mb,
+                            "rss_end_mb": profiling.vmrss_mb(),
+                            "rss_trace": self.rss_trace.points(),
+                            "history": self.records.capacity})
 
     def _static_tree(self) -> None:
         rows = np.zeros((self.n, self.n))
@@ -180,6 +189,7 @@ class Coordinator(Node):
         C, _ = assemble_cost_matrix(np.zeros((self.n, self.n)), np.ones(self.n, bool))
         wire.encode(wire.make_tree(run, 0, association_tree(C, self.first_level, self.cost)))
         self.cpu_ready_s = cpu_seconds()
+        self.rss_ready_mb = profiling.vmrss_mb()
         self.token("ready", wire.ready_key(run, "coordinator", 0))
         self.log.info("ready: %d cameras, cost %s, first level %s, exchange %s", self.n, self.cost,
                       self.first_level, self.exchange)
@@ -193,24 +203,34 @@ class Coordinator(Node):
             wait = self.deadline_ns if self.deadline_ns is not None \
                 else int(DEADLINE_FRACTION * budget)
             slot = self.slots[t] = FrameRows(np.zeros((self.n, self.n)), np.zeros(self.n, bool),
-                                             due, budget, due + wait, set(self.ready))
+                                             due, budget, due + wait, set(self.ready),
+                                             frozenset(self.ready))
             self.newest = max(self.newest, t)
             self.wake_at(slot.deadline)
         return slot
 
     def _publish(self, t: int, tree: dict, missing: list[int], dis: int, rec: dict[str, int],
-                 due: int, budget: int, t_assemble: int, t_tree: int, cpu0: int) -> None:
+                 due: int, budget: int, t_assemble: int, t_tree: int, cpu0: int,
+                 expected: frozenset[int] | None = None, partial_rows: list[int] = ()) -> None:
         rec["tree_built"] = wire.now_ns()
+        # Absent: not ready for the whole frame (down, restarting, or gone mid-frame); the
+        # others missing were late.
+        ready = self.ready if expected is None else self.ready & expected
+        absent = [j for j in missing if j not in ready]
         msg = wire.make_tree(self.run, t, tree, missing, dis, due, budget,
-                             stamps={k: v for k, v in rec.items() if k in wire.STAGES})
+                             stamps={k: v for k, v in rec.items() if k in wire.STAGES},
+                             absent=absent, partial_rows=partial_rows)
         t0 = time.perf_counter_ns()
         payload = wire.encode(msg)
         t_encode = time.perf_counter_ns() - t0
         rec["tree_pub"] = wire.now_ns()  # after encoding: it lives in the report, not the message
         self.tree_pub.put(payload)
-        self.records[t] = [rec.get("frame_rx", 0), rec.get("rows_in", 0), rec["tree_built"],
-                           rec["tree_pub"], t_assemble, t_tree, t_encode,
-                           time.thread_time_ns() - cpu0]  # the relay's two columns: report()
+        row = self.records.row(t)
+        if row is not None:
+            row[:_RELAY_CPU] = [rec.get("frame_rx", 0), rec.get("rows_in", 0),
+                                rec["tree_built"], rec["tree_pub"], t_assemble, t_tree, t_encode,
+                                time.thread_time_ns() - cpu0]  # the relay's columns: as it relays
+        self.rss_trace.tick(t)
         self.stats["trees"] += 1
         if missing:
             self.stats["trees_partial"] += 1
@@ -231,7 +251,8 @@ class Coordinator(Node):
         t2 = time.perf_counter_ns()
         self.stats["disagreements"] += dis
         missing = [int(j) for j in np.flatnonzero(~slot.reported)]
-        self._publish(t, tree, missing, dis, rec, slot.due, slot.budget, t1 - t0, t2 - t1, cpu0)
+        self._publish(t, tree, missing, dis, rec, slot.due, slot.budget, t1 - t0, t2 - t1, cpu0,
+                      slot.expected, slot.partial_rows)
         if len(self.built) > 2 * KEEP_BUILT:
             cut = max(self.built) - KEEP_BUILT
             self.built = {f for f in self.built if f >= cut}
@@ -283,6 +304,8 @@ class Coordinator(Node):
             return
         slot.rows[cams] = msg["rows"]
         slot.reported[cams] = True
+        if msg["partial"]:
+            slot.partial_rows.extend(cams)
         slot.awaiting.difference_update(cams)
         self.stats["rows"] += len(cams)
         if not slot.awaiting:
@@ -299,7 +322,9 @@ class Coordinator(Node):
             self.stats["bundles"] += 1
             self.stats["bundles_partial"] += partial
         if bundles:
-            self.bundle_pub_ns[t] = wire.now_ns()
+            row = self.records.row(t)
+            if row is not None:
+                row[_BUNDLE_PUB] = wire.now_ns()
         if not self.relay.pending(t):
             self.relay_due.pop(t, None)
 
@@ -313,6 +338,9 @@ class Coordinator(Node):
         if t in self.built or t < self.oldest_kept:
             self.drops.drop("tables/late", f"host {msg['cam']} frame {t}")
             return
+        if t > self.newest + AHEAD and self.newest >= 0:  # bogus: relay state for no frame
+            self.drops.drop("tables/future", f"host {msg['cam']} frame {t}, newest {self.newest}")
+            return
         self.relay_due.setdefault(t, (msg["due_ns"], msg["budget_ns"]))
         if self.relay.pending(t):
             self.wake_at(msg["due_ns"] + int(RELAY_FRACTION * msg["budget_ns"]))
@@ -321,7 +349,9 @@ class Coordinator(Node):
             wire.split_tables(msg).items(), msg["n_certain"], msg["n_probable"], strict=True)}
         alive_hosts = {self.host_of[c] for c in self.ready if c in self.host_of}
         self._send_bundles(t, self.relay.add(t, msg["cam"], entries, alive_hosts))
-        self.relay_cpu[t] = self.relay_cpu.get(t, 0) + time.thread_time_ns() - cpu0
+        row = self.records.row(t)
+        if row is not None:
+            row[_RELAY_CPU] += time.thread_time_ns() - cpu0
 
     def _on_control(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
@@ -368,6 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bus floor: send a same-size tree at once, no assembly or tree (bench)")
     p.add_argument("--expect", default=None,
                    help="camera ids to wait for at start-up (default: every camera of the rig)")
+    profiling.add_history_argument(p)
     return p
 
 
@@ -379,9 +410,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.deadline_ms is not None and not (0 < args.deadline_ms < 1e9):
             raise InputError(f"--deadline-ms must be a number of ms > 0, got {args.deadline_ms}")
         expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
+        profiling.check_history(args.history)
         node = Coordinator(rig.n_cameras, args.run, args.cost, args.first_level, args.exchange,
-                           args.deadline_ms, args.startup_timeout, args.floor, expect)
+                           args.deadline_ms, args.startup_timeout, args.floor, expect,
+                           args.history)
         node.start(endpoints)
+        node.refuse_if_running([0])  # a second run with this run id
     except InputError as exc:
         print(f"coordinator: error: {exc}", file=sys.stderr)
         return 2

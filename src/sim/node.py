@@ -15,7 +15,14 @@ itself is more than a period behind (``behind``); frames an operator's stop cut 
 ``stopped``. ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs larger
 than the machine plays in real time; the sustained rate is reported). At the end it collects every
 node's report (stamps, counters, CPU), tells all nodes to stop and writes the scores, latency,
-deliveries and drops as one JSON file.
+deliveries, drops and faults as one JSON file.
+
+Faults: the sim watches the coordinator's ready token for the whole take. While it is down no
+frame is sent (real time: skipped as ``no_coordinator``; lock-step: the take waits for it, up to
+the start-up timeout, then up to 5 s for the cameras to be ready again, as after a router
+restart), and the frames in flight when it went are given up (no tree). Cameras
+missing from trees are reported per camera as frame ranges, ``absent`` (its ready token was down)
+or ``late`` (its rows missed the coordinator's deadline), with every token change on a timeline.
 """
 
 from __future__ import annotations
@@ -35,10 +42,64 @@ from camsel.errors import InputError
 from camsel.rigio import load_rig
 from camsel.runtime import Node, add_node_arguments, check_node_arguments, cpu_seconds, parse_ids, rss_mb
 from sim.evaluate import evaluate_tree
-from sim.simulate import RunParams, frame_source, summarise_run
+from sim.limits import check_sim_params
+from sim.simulate import EvaluationMean, RunParams, frame_source, summarise_run
 
 PACES = wire.PACES
-SKIP_REASONS = ("in_flight", "behind", "stopped")
+REJOIN_S = 5.0  # lock-step, coordinator back: how long to wait for the cameras to be ready again
+SKIP_REASONS = ("in_flight", "behind", "no_coordinator", "stopped")
+# Frames awaiting a tree whose ground truth the sim keeps; a tree of an older one is not scored.
+OBSERVED_MAX = 1024
+
+
+class CameraGaps:
+    """Which frames each camera was missing from, as runs of consecutive frames.
+
+    ``add(t, missing, absent)`` takes one tree's lists (trees may come in any order); memory
+    grows with the number of gaps, not frames. ``as_list()`` gives one entry per run:
+    ``{"camera", "first", "last", "frames", "absent"}`` where ``absent`` counts the frames of the
+    run in which the camera's ready token was down (the rest were late rows).
+    """
+
+    def __init__(self) -> None:
+        self._runs: dict[int, list[list[int]]] = {}  # camera → [first, last, frames, absent]
+
+    def add(self, t: int, missing: list[int], absent: list[int]) -> None:
+        gone = set(absent)
+        for j in missing:
+            runs = self._runs.setdefault(int(j), [])
+            a = int(j in gone)
+            near = [r for r in runs if r[0] - 1 <= t <= r[1] + 1]  # runs the frame extends
+            if not near:
+                runs.append([t, t, 1, a])
+                continue
+            # It may join two runs (7 between 5..6 and 8..8): merge them into one.
+            merged = [min(t, *(r[0] for r in near)), max(t, *(r[1] for r in near)),
+                      1 + sum(r[2] for r in near), a + sum(r[3] for r in near)]
+            runs[:] = [r for r in runs if r not in near] + [merged]
+
+    def as_list(self) -> list[dict[str, int]]:
+        return [{"camera": j, "first": r[0], "last": r[1], "frames": r[2], "absent": r[3]}
+                for j in sorted(self._runs) for r in sorted(self._runs[j])]
+
+
+def _trace(x: Any) -> list[list[float]]:
+    """A report's RSS trace ([[frame, MiB], ...]) if it is one, else []."""
+    if not isinstance(x, list) or len(x) > 4096:
+        return []
+    ok = all(isinstance(p, (list, tuple)) and len(p) == 2 and isinstance(p[0], int)
+             and isinstance(p[1], (int, float)) and np.isfinite(p[1]) for p in x)
+    return [[int(p[0]), float(p[1])] for p in x] if ok else []
+
+
+def _open_out(path: str | None, option: str) -> Any:
+    """A text file to stream JSON lines to (None for no path); InputError if it cannot be."""
+    if path is None:
+        return None
+    try:
+        return open(path, "w")  # noqa: SIM115 — closed by Sim.result
+    except OSError as exc:
+        raise InputError(f"{option} {path}: {exc.strerror or exc}") from None
 
 
 class Sim(Node):
@@ -48,7 +109,9 @@ class Sim(Node):
 
     def __init__(self, params: RunParams, rig_path: str, run: str, rate: float, pace: str,
                  budget_ms: float, expect: list[int], startup_timeout_s: float,
-                 tree_timeout_s: float, save_trees: bool, floor: bool = False) -> None:
+                 tree_timeout_s: float, save_trees: bool, floor: bool = False,
+                 history: int = profiling.DEFAULT_HISTORY, trees_out: str | None = None,
+                 frames_out: str | None = None) -> None:
         super().__init__("sim", run)
         self.floor = floor
         self.params, self.rate, self.pace = params, rate, pace
@@ -58,17 +121,31 @@ class Sim(Node):
         self.budget_ns = int(budget_ms * 1e6)
         self.startup_timeout_s, self.tree_timeout_s = startup_timeout_s, tree_timeout_s
         self.save_trees = save_trees
-        F = params.frames
-        self.due = np.zeros(F, np.int64)
-        self.pub = np.zeros(F, np.int64)
-        self.tree_rx = np.zeros(F, np.int64)
-        self.partial = np.zeros(F, bool)
+        # Full per-frame detail of the last `history` frames, indexed by frame id; every frame
+        # is tallied (take, windows) as it leaves them: fixed memory however long the take.
+        self.ring = profiling.StampRing(min(params.frames, history), 4)
+        self.due, self.pub, self.tree_rx, self.partial = (
+            profiling.RingColumn(self.ring.table[:, k]) for k in range(4))
+        self.tally = profiling.TakeTally(self.budget_ns, int(1e9 / rate))
+        self.scores = EvaluationMean()
+        # Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM.
+        self.frames_file = _open_out(frames_out, "--frames-out")
+        self.trees_file = _open_out(trees_out if save_trees else None, "--trees-out")
+        self.trees_with_missing = 0
+        self.missing_cameras: set[int] = set()
+        self.trees_with_partial_rows = 0
+        self.rss_ready_mb = self.rss_end_mb = 0.0
+        self.rss_trace = profiling.RssTrace()
         self.skipped: dict[str, int] = dict.fromkeys(SKIP_REASONS, 0)
         self.in_flight: set[int] = set()
         self.observed: dict[int, np.ndarray] = {}
-        self.evaluations: dict[int, dict] = {}
-        self.trees: dict[int, dict] = {}
-        self.missing: dict[int, list[int]] = {}
+        self.gaps = CameraGaps()
+        self.events: list[dict[str, Any]] = []  # token changes during the take, in order
+        self.coordinator_up = False
+        self.ready_cams: set[int] = set()  # camnodes whose ready token is up
+        self.coordinator_lost = False  # it went and did not come back within the start-up timeout
+        self.playing = False
+        self.next_frame = 0
         self.hosts: list[np.ndarray] = []
         self.disagreements = 0
         self.startup_s = 0.0
@@ -88,13 +165,18 @@ class Sim(Node):
         tree = msg["tree"]
         observed = self.observed.pop(t)
         if not self.floor:
-            self.evaluations[t] = evaluate_tree(tree, observed, self.params.rays)
+            self._scored(t, evaluate_tree(tree, observed, self.params.rays))
         if msg["missing"]:
-            self.missing[t] = msg["missing"]
+            self.trees_with_missing += 1
+            self.missing_cameras.update(msg["missing"])
+            self.gaps.add(t, msg["missing"], msg["absent"])
+            self.partial[t] = True
+        if msg["partial_rows"]:  # whole in cameras, but some rows lacked a neighbour's table
+            self.trees_with_partial_rows += 1
             self.partial[t] = True
         self.disagreements += msg["disagreements"]
-        if self.save_trees:
-            self.trees[t] = tree
+        if self.trees_file is not None:
+            self.trees_file.write(json.dumps({"frame": t, "tree": tree}) + "\n")
         if self._want_tree:  # only a wait for a tree needs the player woken (lockstep, the end)
             self._cond.notify_all()
 
@@ -104,7 +186,7 @@ class Sim(Node):
         self._want_tree = want is not None
         try:
             while not self.stop.is_set():
-                if want is not None and self.tree_rx[want]:
+                if want is not None and (self.tree_rx[want] or not self.coordinator_up):
                     return
                 left = until_ns - wire.now_ns()
                 if left <= 0:
@@ -118,7 +200,7 @@ class Sim(Node):
         self.subscribe("tree", wire.tree_key(run), self._on_tree)
         self.subscribe("control", wire.control_key(run), self._on_control)
         self.token("alive", wire.alive_key(run, "sim", 0))
-        presence = self.presence("ready", wire.ready_wildcard(run))
+        presence = self.presence("ready", wire.ready_wildcard(run), self._on_ready)
         t0 = time.monotonic()
         want = [wire.ready_key(run, "coordinator", 0)]
         want += [wire.ready_key(run, "camnode", j) for j in self.expect]
@@ -136,6 +218,7 @@ class Sim(Node):
         self.input_pubs = [self.publisher("input", wire.input_key(run, int(c[0]))) for c in self.hosts]
         self.frame_pub = self.publisher("frame", wire.frame_key(run))
         self.cpu_ready_s = cpu_seconds()
+        self.rss_ready_mb = profiling.vmrss_mb()
         self.log.info("ready: %d camnode processes host %d cameras", len(self.hosts),
                       sum(c.size for c in self.hosts))
 
@@ -144,11 +227,42 @@ class Sim(Node):
         if msg is not None and msg["cmd"] == "stop":
             self.request_stop()
 
+    def _on_ready(self, key: str, up: bool) -> None:
+        """A ready token came or went (under the lock): the coordinator's gates the frames."""
+        try:
+            role, ident = wire.parse_role_id(key)
+        except wire.WireError:
+            return
+        if role == "camnode":
+            (self.ready_cams.add if up else self.ready_cams.discard)(int(ident))
+        if role == "coordinator":
+            self.coordinator_up = up
+            if not up:  # frames in flight are given up: a tree for one later is not scored
+                for f in self.in_flight:
+                    self.observed.pop(f, None)
+                self.in_flight.clear()
+        if not self.playing:
+            return
+        self.events.append({"frame": self.next_frame, "t_s": round(
+            (wire.now_ns() - self.t_play_ns) / 1e9, 3), "node": f"{role}/{ident}",
+            "ready": up})
+        if role == "coordinator":
+            self.log.warning("coordinator %s at frame %d", "back" if up else "gone",
+                             self.next_frame)
+        self._cond.notify_all()
+
     def _send(self, t: int, frame: Any, due: int) -> None:
         """Frame t's inputs (one per camnode process) and its frame message (coordinator)."""
         images, pred = frame.images, frame.predictions
+        self._tally_until(t - self.ring.capacity)  # the frame whose place t takes leaves
+        self.ring.row(t)
+        self.rss_trace.tick(t)
         self.due[t] = due
         self.observed[t] = images.observed
+        if len(self.observed) > OBSERVED_MAX:  # fixed memory: the oldest awaited frame is given up
+            oldest = next(iter(self.observed))  # (insertion order = frame order)
+            del self.observed[oldest]
+            self.in_flight.discard(oldest)
         self.in_flight.add(t)
         stamps = {"frame_pub": wire.now_ns()}
         self.pub[t] = stamps["frame_pub"]
@@ -168,7 +282,10 @@ class Sim(Node):
         source = frame_source(self.params, self.rig)
         first = next(source)  # rendered before the clock starts: the first render is the slowest
         t0 = wire.now_ns() + 2 * period
+        with self.lock:
+            self.playing, self.t_play_ns = True, wire.now_ns()
         for t in range(self.params.frames):
+            self.next_frame = t
             if self.stop.is_set():  # an operator's stop: the frames not played are counted
                 self.skipped["stopped"] += self.params.frames - t
                 break
@@ -187,16 +304,26 @@ class Sim(Node):
                     if now > due + period:  # the sim itself fell behind: latest frame wins
                         self.skipped["behind"] += 1
                         continue
+                    if not self.coordinator_up:  # no tree could come back
+                        self.skipped["no_coordinator"] += 1
+                        continue
                     if len(self.in_flight) >= max_in_flight:
                         self.skipped["in_flight"] += 1
                         continue
                 else:
                     if t > 0:
                         self._wait(wire.now_ns() + int(self.tree_timeout_s * 1e9), want=t - 1)
+                    if not self.coordinator_up and not self._await_coordinator(t):
+                        self.skipped["no_coordinator"] += self.params.frames - t
+                        break
+                    if self.stop.is_set():
+                        self.skipped["stopped"] += self.params.frames - t
+                        break
                     due = wire.now_ns()
                 self._send(t, frame, due)
         # The last trees: wait for every frame still in flight, bounded by its budget.
         with self.lock:
+            self.playing = False  # token changes from here on are the take's own end
             if self.in_flight:
                 last = max(self.in_flight)
                 limit = self.due[last] + self.budget_ns + 2 * period
@@ -204,6 +331,58 @@ class Sim(Node):
                     limit = wire.now_ns() + int(self.tree_timeout_s * 1e9)
                 self._wait(int(limit), want=last)
                 self._wait(wire.now_ns() + 2 * period)  # stragglers of earlier frames
+
+    def _await_coordinator(self, t: int) -> bool:
+        """Lock-step with the coordinator down: wait for its ready token (up to the start-up
+        timeout). False if it did not come back: the rest of the take is not played."""
+        self.log.warning("frame %d: waiting up to %.0f s for the coordinator", t,
+                         self.startup_timeout_s)
+        deadline = time.monotonic() + self.startup_timeout_s
+        with self.lock:
+            while not (self.coordinator_up or self.stop.is_set()) and time.monotonic() < deadline:
+                self._cond.wait(max(0.01, min(1.0, deadline - time.monotonic())))
+            if self.coordinator_up or self.stop.is_set():
+                # After a router restart every node re-declares itself; a frame sent before a
+                # camera's subscriptions are back would wait out the tree deadline for its rows.
+                rejoin = time.monotonic() + REJOIN_S
+                while not (set(self.expect) <= self.ready_cams or self.stop.is_set()) and \
+                        time.monotonic() < rejoin:
+                    self._cond.wait(max(0.01, rejoin - time.monotonic()))
+                return True
+        self.log.error("no coordinator for %.0f s: the take ends at frame %d",
+                       self.startup_timeout_s, t)
+        self.coordinator_lost = True
+        return False
+
+    def _scored(self, t: int, evaluation: dict[str, Any]) -> None:
+        self.scores.add(evaluation)
+        if self.frames_file is not None:
+            self.frames_file.write(json.dumps({"frame": t, **evaluation}) + "\n")
+
+    def _tally_until(self, last: int) -> None:
+        """Tally every frame up to ``last`` (in order) and forget what the sim held of it: a
+        tree that comes after this is not awaited any more."""
+        for f in range(self.tally.next, min(last, self.params.frames - 1) + 1):
+            if self.ring.has(f):
+                self.observed.pop(f, None)
+                self.in_flight.discard(f)
+                self.tally.add(f, int(self.pub[f]), int(self.due[f]), int(self.tree_rx[f]),
+                               bool(self.partial[f]))
+            else:  # never sent
+                self.tally.add(f, 0, 0, 0, False)
+
+    def _window(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The frames of full detail (the last ``history`` of the take) and their due, pub,
+        tree_rx and partial (0 for a frame not sent)."""
+        F = self.params.frames
+        frames = np.arange(max(0, F - self.ring.capacity), F, dtype=np.int64)
+        i = frames % self.ring.capacity
+        held = self.ring.frames[i] == frames
+        cols = {}
+        for k, name in enumerate(("due", "pub", "tree_rx", "partial")):
+            cols[name] = np.where(held, self.ring.table[i, k], 0)
+        cols["partial"] = cols["partial"].astype(bool)
+        return frames, cols
 
     def collect_reports(self) -> dict[str, Any]:
         """Every node's report (queryables ``stats/<role>/<id>``), keyed by ``role/id``."""
@@ -218,41 +397,56 @@ class Sim(Node):
                  wire.encode(wire.make_control(self.run, "stop")))
 
     def result(self, reports: dict[str, Any], wall_s: float) -> dict[str, Any]:
-        F = self.params.frames
-        scored = sorted(self.evaluations)
-        out = summarise_run(self.params, self.n, [self.evaluations[t] for t in scored], scored)
+        with self.lock:  # every frame tallied; a tree that comes after this is not counted
+            self._tally_until(self.params.frames - 1)
+            for f in (self.frames_file, self.trees_file):
+                if f is not None:
+                    f.close()
+            self.frames_file = self.trees_file = None
+        tally = self.tally
+        out = summarise_run(self.params, self.n, self.scores)
         cams = [profiling.Report(r["stages"], r["frames"], r["table"]) for k, r in
                 sorted(reports.items()) if k.startswith("camnode/")]
         coord = reports.get("coordinator/0")
         coord_rep = profiling.Report(coord["stages"], coord["frames"], coord["table"]) if coord else None
-        frames = np.arange(F, dtype=np.int64)
-        samples = profiling.stage_samples(frames, self.pub, cams, coord_rep)
-        period_ns = int(1e9 / self.rate)
-        outcome = profiling.frame_outcomes(self.due, self.tree_rx, period_ns)
-        take = profiling.take_outcomes(self.pub, self.due, self.tree_rx, self.partial,
-                                       self.budget_ns)
-        take["skipped_by_reason"] = dict(self.skipped)
-        sim_e2e = (self.tree_rx - self.pub)[(self.tree_rx > 0) & (self.pub > 0)]
+        # Stage figures: over the window of full detail (the last `history` frames).
+        frames, w = self._window()
+        samples = profiling.stage_samples(frames, w["pub"], cams, coord_rep)
+        take = {**tally.take, "skipped_by_reason": dict(self.skipped)}
+        sim_e2e = (w["tree_rx"] - w["pub"])[(w["tree_rx"] > 0) & (w["pub"] > 0)]
         latency = profiling.summarise(samples)
         latency["sim_round_trip"] = profiling.percentiles_us(sim_e2e)
-        latency["growth"] = profiling.growth(self.pub, self.tree_rx)
-        latency["box"] = profiling.split_and_project(frames, self.pub, cams, coord_rep)
-        span = (self.pub[self.pub > 0].max() - self.pub[self.pub > 0].min()) / 1e9 \
-            if (self.pub > 0).sum() > 1 else 0.0
+        latency["growth"] = profiling.growth(w["pub"], w["tree_rx"])
+        latency["box"] = profiling.split_and_project(frames, w["pub"], cams, coord_rep)
+        latency["window"] = {"first": int(frames[0]) if frames.size else 0,
+                             "last": int(frames[-1]) if frames.size else -1,
+                             "frames": int(frames.size), "history": self.ring.capacity,
+                             "whole_take": int(frames.size) == self.params.frames}
+        latency["windows"] = tally.windows()
+        span = (tally.last_pub - tally.first_pub) / 1e9 if tally.sent > 1 else 0.0
         drops = {"sim": self.drops.as_dict()}
         cpu = {"sim": cpu_seconds()}
         cpu_run = {"sim": cpu["sim"] - self.cpu_ready_s}  # after start-up: the frames' own CPU
         rss = {"sim": rss_mb()}
+        rss_ready, rss_end = {"sim": self.rss_ready_mb}, {"sim": self.rss_end_mb}
+        traces = {"sim": self.rss_trace.points()}
         counters = {"sim/0": dict(self.counts)}
         for k, r in sorted(reports.items()):
             drops[k] = {c[5:]: v for c, v in r["counters"].items() if c.startswith("drop:")}
             cpu[k] = r["cpu_s"]
             cpu_run[k] = max(0.0, r["cpu_s"] - r.get("cpu_ready_s", 0.0))
             rss[k] = r.get("rss_mb", 0.0)
+            for into, field in ((rss_ready, "rss_ready_mb"), (rss_end, "rss_end_mb")):
+                v = r.get(field)
+                if isinstance(v, (int, float)) and np.isfinite(v) and v > 0:
+                    into[k] = float(v)
+            trace = _trace(r.get("rss_trace"))
+            if trace:
+                traces[k] = trace
             counters[k] = {c: v for c, v in r["counters"].items() if not c.startswith("drop:")}
-        published = int((self.pub > 0).sum())
+        published = tally.sent
         out["latency"] = {
-            **latency, "frames": outcome, "take": take, "pace": self.pace, "rate_hz": self.rate,
+            **latency, "frames": dict(tally.frames), "take": take, "pace": self.pace, "rate_hz": self.rate,
             "budget_ms": round(self.budget_ns / 1e6, 3),
             "sustained_rate_hz": round((published - 1) / span, 2) if span > 0 else None,
             "startup_s": round(self.startup_s, 3), "wall_s": round(wall_s, 3),
@@ -262,17 +456,29 @@ class Sim(Node):
         out["drops"] = {
             "total": int(sum(sum(d.values()) for d in drops.values())),
             "by_process": {k: d for k, d in drops.items() if d},
-            "trees_with_missing_cameras": len(self.missing),
-            "missing_cameras": sorted({j for m in self.missing.values() for j in m}),
+            "trees_with_missing_cameras": self.trees_with_missing,
+            "trees_with_partial_rows": self.trees_with_partial_rows,
+            "missing_cameras": sorted(self.missing_cameras),
             "row_disagreements": self.disagreements,
             "reports_received": len(reports),
         }
-        out["processes"] = {"cpu_s": cpu, "cpu_run_s": cpu_run, "rss_mb": rss, "counters": counters}
+        out["faults"] = {"cameras_missing": self.gaps.as_list(), "events": self.events,
+                         "coordinator_lost": self.coordinator_lost,
+                         "frames_without_coordinator": self.skipped["no_coordinator"]}
+        # Memory: peak (rss_mb), VmRSS at ready and at the take's end, a trace by frame, and
+        # the growth after the first tenth of the take (start-up's allocations left out).
+        warmup = max(profiling.RSS_WARMUP_FRAMES, self.params.frames // 10)
+        growth = {k: g for k, tr in traces.items()
+                  if (g := profiling.rss_growth(tr, warmup)) is not None}
+        out["processes"] = {"cpu_s": cpu, "cpu_run_s": cpu_run, "rss_mb": rss,
+                            "rss_ready_mb": rss_ready, "rss_end_mb": rss_end,
+                            "rss_trace_mb": traces, "rss_growth": growth,
+                            "counters": counters}
+        # Per frame of the window (latency.window): frame ids from its "first".
         out["raw"] = {"samples_ns": {k: v.tolist() for k, v in samples.items()},
-                      "frame_pub_ns": self.pub.tolist(), "tree_rx_ns": self.tree_rx.tolist(),
-                      "due_ns": self.due.tolist(), "partial": self.partial.tolist()}
-        if self.save_trees:
-            out["trees"] = [self.trees.get(t) for t in range(F)]
+                      "first_frame": int(frames[0]) if frames.size else 0,
+                      "frame_pub_ns": w["pub"].tolist(), "tree_rx_ns": w["tree_rx"].tolist(),
+                      "due_ns": w["due"].tolist(), "partial": w["partial"].tolist()}
         return out
 
 
@@ -306,7 +512,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tree-timeout", type=float, default=5.0,
                    help="seconds to wait for a tree in lockstep, and for the last one (default 5)")
     p.add_argument("--out", default=None, help="write the result JSON here (default: stdout)")
-    p.add_argument("--save-trees", action="store_true", help="include every tree in the result")
+    p.add_argument("--save-trees", action="store_true",
+                   help="write every tree to --trees-out (default trees.jsonl beside --out)")
+    p.add_argument("--trees-out", default=None, metavar="PATH",
+                   help="JSONL file of the trees, one {\"frame\", \"tree\"} a line, as they come")
+    p.add_argument("--frames-out", default=None, metavar="PATH",
+                   help="JSONL file of each frame's scores, one {\"frame\", ...evaluation} a line")
+    profiling.add_history_argument(p)
     p.add_argument("--floor", action="store_true",
                    help="bus floor: replay frame 0 without rendering, do not score (bench)")
     return p
@@ -334,10 +546,19 @@ def main(argv: list[str] | None = None) -> int:
                            sigma=args.sigma, seed=args.seed, rig=None, cap=args.cap,
                            dropout=args.dropout, spurious=args.spurious, occluders=args.occluders,
                            pixel_noise=args.pixel_noise)
+        check_sim_params(params)
+        profiling.check_history(args.history)
+        trees_out = args.trees_out
+        if args.save_trees and trees_out is None:
+            if args.out is None:
+                raise InputError("--save-trees needs --trees-out or --out (trees go to a file)")
+            trees_out = str(Path(args.out).parent / "trees.jsonl")
         node = Sim(params, args.rig, args.run, args.rate, args.pace, budget, expect,
-                   args.startup_timeout, args.tree_timeout, args.save_trees, args.floor)
+                   args.startup_timeout, args.tree_timeout, args.save_trees, args.floor,
+                   args.history, trees_out, args.frames_out)
         t_start = time.monotonic()
         node.start(endpoints)
+        node.refuse_if_running([0])  # a second run with this run id: before any stop is sent
     except InputError as exc:
         print(f"sim: error: {exc}", file=sys.stderr)
         return 2
@@ -351,6 +572,7 @@ def main(argv: list[str] | None = None) -> int:
         t_play = time.monotonic()
         node.play()
         wall = time.monotonic() - t_play
+        node.rss_end_mb = profiling.vmrss_mb()  # the take's end, before the reports come in
         reports = node.collect_reports()
         node.stop_everyone()
         result = node.result(reports, wall)
@@ -363,7 +585,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(text)
     take = result["latency"]["take"]
-    node.log.info("done: %d/%d trees, e2e p50 %s µs, take %s", len(node.evaluations), args.frames,
+    node.log.info("done: %d/%d trees, e2e p50 %s µs, take %s", node.scores.n, args.frames,
                   result["latency"]["end_to_end"].get("p50_us"), take)
     return 0
 

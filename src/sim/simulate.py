@@ -17,6 +17,7 @@ functions of ``camnode``, ``coordinator`` and ``sim`` and adds nothing of its ow
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -169,6 +170,85 @@ def simulate_frames(params: RunParams, rig: Rig) -> Iterator[FrameResult]:
 
 
 _LEVEL_INT = ("level", "groups", "merges")
+_TOP_MEAN = ("reconstructable", "all_pairs_ray_comparisons")
+
+
+def _add_exact(partials: list[float], x: float) -> None:
+    """Add x to the exact sum held as non-overlapping ``partials`` (Shewchuk; math.fsum of the
+    partials is the correctly rounded total, whatever the order the values came in)."""
+    i = 0
+    for y in partials:
+        if abs(x) < abs(y):
+            x, y = y, x
+        hi = x + y
+        lo = y - (hi - x)
+        if lo:
+            partials[i] = lo
+            i += 1
+        x = hi
+    partials[i:] = [x]
+
+
+class EvaluationMean:
+    """The mean of per-frame evaluations, accumulated one frame at a time in fixed memory.
+
+    Ints are summed exactly, floats as exact sums (correctly rounded at the end), so the mean
+    does not depend on the order frames are added in: the distributed sim, which scores trees
+    as they arrive, and the offline run, which scores them in order, give the same bits.
+    """
+
+    def __init__(self) -> None:
+        self.n = 0
+        self._first: dict[str, Any] | None = None
+        self._shape: tuple[tuple[int, int], ...] = ()
+        self._top: dict[str, list[float] | int] = {}
+        self._levels: list[dict[str, list[float] | int]] = []
+
+    @staticmethod
+    def _add(sums: dict[str, list[float] | int], k: str, v: Any) -> None:
+        if isinstance(v, int) and not isinstance(v, bool):
+            sums[k] = sums.get(k, 0) + v
+        else:
+            _add_exact(sums.setdefault(k, []), float(v))
+
+    def add(self, e: dict[str, Any]) -> None:
+        """One frame's :func:`sim.evaluate.evaluate_tree` result. Raises ValueError if its level
+        structure differs from the frames added before."""
+        shape = tuple((lv["groups"], lv["merges"]) for lv in e["levels"])
+        if self._first is None:
+            self._first, self._shape = e, shape
+            self._levels = [{} for _ in e["levels"]]
+        elif shape != self._shape:
+            raise ValueError("frames have trees of different shapes; cannot average levels")
+        self.n += 1
+        for k in _TOP_MEAN:
+            self._add(self._top, k, e[k])
+        for sums, lv in zip(self._levels, e["levels"], strict=True):
+            for k, v in lv.items():
+                if k not in _LEVEL_INT:
+                    self._add(sums, k, v)
+
+    def _mean(self, s: list[float] | int) -> float:
+        return s / self.n if isinstance(s, int) else math.fsum(s) / self.n
+
+    def mean(self) -> dict[str, Any]:
+        """The averaged evaluation (see :func:`average_evaluations`)."""
+        if self._first is None:
+            raise ValueError("no evaluation to average")
+        if self.n == 1:
+            return dict(self._first)
+        levels = []
+        for lv0, sums in zip(self._first["levels"], self._levels, strict=True):
+            lv = {k: lv0[k] for k in _LEVEL_INT}
+            for k in lv0:
+                if k not in _LEVEL_INT:
+                    lv[k] = self._mean(sums[k])
+            levels.append(lv)
+        out: dict[str, Any] = {k: self._mean(self._top[k]) for k in _TOP_MEAN}
+        out["levels"] = levels
+        out["group_comparisons"] = self._first["group_comparisons"]
+        out["all_pairs_group_comparisons"] = self._first["all_pairs_group_comparisons"]
+        return out
 
 
 def average_evaluations(evals: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -177,41 +257,34 @@ def average_evaluations(evals: Sequence[dict[str, Any]]) -> dict[str, Any]:
     One frame: returned unchanged (ints stay ints). Several: every count becomes a float mean,
     rate and share are means of the per-frame values; level, groups and merges are the same in
     every frame (the number of groups per level depends only on N: each level halves, rounding
-    up) and stay ints. Raises ValueError if the frames' level structures differ.
+    up) and stay ints. Raises ValueError if the frames' level structures differ. The sums are
+    exact (:class:`EvaluationMean`).
     """
-    if len(evals) == 1:
-        return dict(evals[0])
-    shapes = {tuple((lv["groups"], lv["merges"]) for lv in e["levels"]) for e in evals}
-    if len(shapes) != 1:
-        raise ValueError("frames have trees of different shapes; cannot average levels")
-    levels = []
-    for i, lv0 in enumerate(evals[0]["levels"]):
-        lv = {k: lv0[k] for k in _LEVEL_INT}
-        for k in lv0:
-            if k not in _LEVEL_INT:
-                lv[k] = float(np.mean([e["levels"][i][k] for e in evals]))
-        levels.append(lv)
-    out = {k: float(np.mean([e[k] for e in evals]))
-           for k in ("reconstructable", "all_pairs_ray_comparisons")}
-    out["levels"] = levels
-    out["group_comparisons"] = evals[0]["group_comparisons"]
-    out["all_pairs_group_comparisons"] = evals[0]["all_pairs_group_comparisons"]
-    return out
+    acc = EvaluationMean()
+    for e in evals:
+        acc.add(e)
+    return acc.mean()
 
 
-def summarise_run(params: RunParams, n_cameras: int, evaluations: Sequence[dict[str, Any]],
-                  frame_ids: Sequence[int]) -> dict[str, Any]:
+def summarise_run(params: RunParams, n_cameras: int,
+                  evaluations: Sequence[dict[str, Any]] | EvaluationMean,
+                  frame_ids: Sequence[int] = ()) -> dict[str, Any]:
     """The result object of a run from its per-frame evaluations (offline and distributed alike).
 
     ``{"params", "reconstructable", "levels", "all_pairs_ray_comparisons", "group_comparisons",
     "all_pairs_group_comparisons"}`` averaged over the scored frames (:func:`average_evaluations`),
-    plus ``"frames"`` = per-frame ``{"frame", **evaluation}`` when ``params.frames > 1``.
-    ``n_cameras`` overrides ``params.cameras`` (a loaded rig decides N). With no scored frame
-    (a distributed run that got no tree back) the levels are empty and the counts 0.
+    plus ``"frames"`` = per-frame ``{"frame", **evaluation}`` when ``params.frames > 1`` and the
+    evaluations are a list (an :class:`EvaluationMean`, the distributed sim's, has only the mean:
+    its per-frame evaluations went to a file). ``n_cameras`` overrides ``params.cameras`` (a
+    loaded rig decides N). With no scored frame (a distributed run that got no tree back) the
+    levels are empty and the counts 0.
     """
     d = params.as_dict()
     d["cameras"] = int(n_cameras)
-    if evaluations:
+    streamed = isinstance(evaluations, EvaluationMean)
+    if streamed and evaluations.n:
+        avg = evaluations.mean()
+    elif not streamed and evaluations:
         avg = average_evaluations(list(evaluations))
     else:
         avg = {"reconstructable": 0, "levels": [], "all_pairs_ray_comparisons": 0,
@@ -223,7 +296,7 @@ def summarise_run(params: RunParams, n_cameras: int, evaluations: Sequence[dict[
                            "all_pairs_ray_comparisons": avg["all_pairs_ray_comparisons"],
                            "group_comparisons": avg["group_comparisons"],
                            "all_pairs_group_comparisons": avg["all_pairs_group_comparisons"]}
-    if params.frames > 1:
+    if params.frames > 1 and not streamed:
         out["frames"] = [{"frame": int(t), **e} for t, e in zip(frame_ids, evaluations,
                                                                  strict=True)]
     return out
