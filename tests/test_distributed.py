@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from _procs import alive
 
 from camsel import wire
 from camsel.rigio import load_rig
@@ -28,18 +29,6 @@ pytestmark = pytest.mark.integration
 
 LAUNCH_TIMEOUT_S = 240.0
 
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # A zombie (exited, not yet reaped by launch) counts as gone.
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ", 1)[1][0] != "Z"
-    except OSError:
-        return False
 
 
 async def launch(out: Path, *args: str, timeout: float = LAUNCH_TIMEOUT_S,
@@ -71,9 +60,9 @@ async def launch(out: Path, *args: str, timeout: float = LAUNCH_TIMEOUT_S,
     finally:
         pids = out / "pids.json"
         if pids.exists():
-            left = [n for n, pid in json.loads(pids.read_text()).items() if _alive(pid)]
+            left = [n for n, pid in json.loads(pids.read_text()).items() if alive(pid)]
             for pid in json.loads(pids.read_text()).values():
-                if _alive(pid):
+                if alive(pid):
                     os.killpg(pid, signal.SIGKILL)
             assert not left, f"processes left running after launch: {left}"
     return proc.returncode, stdout.decode(), stderr.decode()
@@ -309,18 +298,6 @@ async def test_overload_skips_frames_instead_of_queueing(tmp_path: Path) -> None
     assert produced.max() < 1.5e9, produced.max() / 1e6
     tenth = max(1, produced.size // 10)
     assert np.median(produced[-tenth:]) < 0.2e9, np.median(produced[-tenth:]) / 1e6
-
-
-async def test_killed_camnode_stops_the_whole_launch(tmp_path: Path) -> None:
-    async def kill_camnode() -> None:
-        pids = json.loads((tmp_path / "pids.json").read_text())
-        os.killpg(pids["camnode-2"], signal.SIGKILL)
-
-    code, out, err = await launch(tmp_path, "--cameras", "5", "--markers", "50", "--frames",
-                                  "100000", "--rate", "60", on_ready=kill_camnode)
-    assert code == 2
-    last = err.strip().splitlines()[-1]
-    assert "camnode-2 died" in last and last.startswith("camsel launch: error:")
 
 
 async def test_realtime_run_reports_latency_and_frames(tmp_path: Path) -> None:

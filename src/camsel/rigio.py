@@ -7,22 +7,31 @@ The rig file is JSON in metres::
                   "T_wc": [x, y, z], "width": 1024, "height": 1024, "near": 1.0, "far": 5.0}, ...]}
 
 Camera ids are 0..N−1 in list order. Every problem is reported as one :class:`RigError` line that
-names the file, the camera and the field.
+names the file, the camera and the field. A voxel larger than the volume (an empty grid) and a grid
+whose space partition would not fit in this machine's memory are refused; a camera whose centre is
+farther from the volume than its far plane (it can see no voxel) only gets a warning on stderr.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from camsel.errors import InputError
-from camsel.geometry import Rig
+from camsel.geometry import Rig, grid_shape
 
 ORTHO_TOL = 1e-6
+GIB = float(1 << 30)
+# Peak bytes per voxel of one camnode process at set-up: computing a voxel set (centroids, camera
+# coordinates and the view test's temporaries, measured 96–105 B), plus per camera of the rig its
+# row of the gathered partition (1 B) and of the float32 copy behind the overlap counts (4 B).
+VOXEL_SET_BYTES = 104
+PARTITION_BYTES_PER_CAMERA = 5
 _CAMERA_FIELDS = ("id", "K", "R_wc", "T_wc", "width", "height", "near", "far")
 
 
@@ -69,6 +78,55 @@ def validate_camera_pose(K: np.ndarray, R: np.ndarray, where: str) -> None:
         raise RigError(f"{where}: R_wc is a reflection (det = −1), not a rotation")
 
 
+def available_memory() -> int | None:
+    """Bytes of memory available to new processes (MemAvailable of /proc/meminfo); None where
+    the kernel does not say."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def grid_bytes(n_cameras: int, n_voxels: int) -> int:
+    """Peak bytes one camnode process needs for the space partition of ``n_cameras`` cameras
+    over ``n_voxels`` voxels (SPEC §4): its voxel-set computation and the gathered partition."""
+    return int(n_voxels) * (VOXEL_SET_BYTES + PARTITION_BYTES_PER_CAMERA * int(n_cameras))
+
+
+def check_grid(volume: np.ndarray, voxel: float, n_cameras: int, where: str) -> int:
+    """Number of voxels V of the grid; RigError if it is empty (the voxel is larger than a side
+    of the volume) or if its partition cannot fit in the memory available now."""
+    shape = grid_shape(volume, voxel)
+    if min(shape) < 1:
+        raise RigError(f"{where}: voxel {voxel:g} m is larger than the volume's smallest side "
+                       f"{float(np.min(volume)):g} m: the grid has no voxel")
+    n_vox = math.prod(shape)
+    need, avail = grid_bytes(n_cameras, n_vox), available_memory()
+    if avail is not None and need > avail:
+        raise RigError(f"{where}: voxel {voxel:g} m makes a grid of {n_vox:.3g} voxels; its space "
+                       f"partition for {n_cameras} cameras needs ~{need / GIB:.3g} GiB per camnode "
+                       f"process, {avail / GIB:.1f} GiB available (use a larger voxel)")
+    return n_vox
+
+
+def camera_warnings(rig: Rig, source: str = "rig") -> list[str]:
+    """One-line warnings about ``rig`` that do not make it unusable: cameras whose centre is
+    farther from the volume than their far plane, so that they can see no voxel."""
+    lo, hi = np.zeros(3), np.asarray(rig.volume, float)
+    out = np.linalg.norm(np.maximum(0.0, np.maximum(lo - rig.T_wc, rig.T_wc - hi)), axis=1)
+    far = np.flatnonzero(out > rig.far)
+    if far.size == 0:
+        return []
+    ids = ", ".join(map(str, far[:10])) + (", ..." if far.size > 10 else "")
+    return [f"warning: {source}: {far.size} camera centre(s) farther from the volume than their "
+            f"far plane, up to {float(out[far].max()):.3g} m outside (camera {ids}): they see no "
+            "voxel"]
+
+
 def rig_from_dict(data: Any, source: str = "rig") -> Rig:
     """Build and validate a :class:`Rig` from the parsed JSON of SPEC §3."""
     if not isinstance(data, dict):
@@ -83,6 +141,7 @@ def rig_from_dict(data: Any, source: str = "rig") -> Rig:
     cams = data["cameras"]
     if not isinstance(cams, list) or not cams:
         raise RigError(f"{source}: cameras must be a non-empty list")
+    check_grid(volume, voxel, len(cams), source)
     K, R, T, W, H, near, far = [], [], [], [], [], [], []
     for j, cam in enumerate(cams):
         where = f"{source}: camera {j}"
@@ -125,8 +184,12 @@ def rig_to_dict(rig: Rig) -> dict:
     }
 
 
+_warned: set[str] = set()  # rig files whose warnings this process already printed
+
+
 def load_rig(path: str | Path) -> Rig:
-    """Read and validate a rig file; raises :class:`RigError` with a one-line message."""
+    """Read and validate a rig file; raises :class:`RigError` with a one-line message. Its
+    :func:`camera_warnings` go to stderr, once per file and process."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -136,7 +199,12 @@ def load_rig(path: str | Path) -> Rig:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise RigError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    return rig_from_dict(data, str(path))
+    rig = rig_from_dict(data, str(path))
+    if str(path) not in _warned:
+        _warned.add(str(path))
+        for line in camera_warnings(rig, str(path)):
+            print(line, file=sys.stderr)
+    return rig
 
 
 def save_rig(rig: Rig, path: str | Path) -> None:

@@ -38,8 +38,9 @@ from camsel.geometry import (
     world_to_camera,
     world_to_cameras,
 )
+from camsel.rigio import check_grid
+from camsel.wire import MAX_CAMERAS
 
-MAX_CAMERAS = 500
 SURFACES = ("ceiling", "wall_x0", "wall_x1", "wall_y0", "wall_y1")
 _G = 1.32471795724474602596  # plastic number: R2 sequence step (1/g, 1/g²)
 _R2 = np.array([1.0 / _G, 1.0 / _G ** 2])
@@ -60,6 +61,7 @@ def _validate(n_cameras: int, config: WorldConfig) -> None:
         raise InputError(f"volume must be > 0 m, got {c.volume}")
     if not (np.isfinite(c.voxel) and 0 < c.voxel <= c.volume):
         raise InputError(f"voxel must be in (0, volume], got {c.voxel}")
+    check_grid(np.full(3, float(c.volume)), float(c.voxel), int(n_cameras), "rig")
     if not (0 <= c.near < c.far and np.isfinite(c.far)):
         raise InputError(f"need 0 <= near < far, got near={c.near}, far={c.far}")
     if not (0 < c.half_angle < np.pi / 2):

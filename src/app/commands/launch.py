@@ -6,7 +6,13 @@ ready (liveliness tokens), lets the sim play the take, prints the per-level reco
 the take (frames kept / partial / late / skipped against the latency budget), the latency per
 stage, what the box adds and the projection to one CPU per camera, and the messages per frame by
 role; writes results.json, levels.csv, latency.csv and topology.json to --out, and stops every
-process it started — also on Ctrl-C or when a child dies. For the same seed and parameters the
+process it started.
+
+It supervises the take: a camnode or the coordinator that fails is restarted (``--restart``,
+``--max-restarts``) while the take goes on without it, and results.json says which frames had
+which cameras missing and why (``faults``). Its children die with it, even on SIGKILL. A first
+Ctrl-C or SIGTERM stops the take cleanly: the sim reports what was played, and results.json says
+the take was cut short (``status``; exit 128 + the signal). For the same seed and parameters the
 trees and scores equal those of `camsel simulate` whenever every frame is kept (always with
 --pace lockstep, where the budget is the tree timeout).
 
@@ -25,23 +31,26 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from app.commands._params import add_run_arguments, params_from_args
-from camsel import profiling, topology, wire
+from app.commands._checks import check_launch, prepare_out
+from app.commands._params import add_run_arguments
+from camsel import profiling, security, topology, wire
 from camsel.config import DEFAULT_RATE_HZ
 from camsel.errors import InputError
 from camsel.rigio import save_rig
-from camsel.runtime import Presence, parse_ids
+from camsel.runtime import PARENT_ENV, Presence
 from camsel.zconf import EmbeddedRouter, check_endpoint, client_config
-from sim.simulate import format_levels_table, make_rig
+from sim.simulate import format_levels_table
 
 HELP = "run the distributed system: embedded Zenoh router, camera nodes, coordinator, sim"
+SIM_REPORT_S = 30.0  # after a stop signal, how long the sim may take to collect and write results
+STREAMS = {"frames": "frames.jsonl", "trees": "trees.jsonl"}  # the sim's per-frame files
+INLINE_FRAMES = 10_000  # takes up to this long get them copied into results.json
 SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_comparisons",
                  "group_comparisons", "all_pairs_group_comparisons", "frames")
 
@@ -49,15 +58,16 @@ SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_compariso
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
     g = p.add_argument_group("distributed run")
-    g.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 120)")
+    g.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="frame rate in Hz, > 0 (default 120)")
     g.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime: frame t due at t0 + t/rate; lockstep: next frame when the tree "
                         "is in (for runs larger than the machine plays in real time)")
     g.add_argument("--per-process", type=int, default=1, metavar="K",
-                   help="camera nodes hosted per camnode process (default 1: one process each)")
+                   help="camera nodes hosted per camnode process, >= 1 (default 1: one process each; "
+                        "a router here accepts about 340 processes, launch says which K fits)")
     g.add_argument("--budget-ms", type=float, default=None,
                    help="latency budget: a frame's tree is kept if whole within this long of the "
-                        "frame's due time (default 3 frame periods; lockstep: the tree timeout)")
+                        "frame's due time, > 0 (default 3 frame periods; lockstep: the tree timeout)")
     g.add_argument("--exchange", choices=("mesh", "forward"), default="forward",
                    help="how neighbour tables reach a camera: mesh (from each neighbour process "
                         "directly) or forward (the coordinator relays one bundle per frame to each "
@@ -66,65 +76,108 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "give the same trees")
     g.add_argument("--deadline-ms", type=float, default=None,
                    help="coordinator builds the tree this long after the frame's due time with "
-                        "the rows in by then (default 0.85 × the budget)")
+                        "the rows in by then, > 0 and at most the budget (default 0.85 × the budget)")
     g.add_argument("--table-wait-ms", type=float, default=None,
-                   help="a camera sends partial rows this long after the frame's due time "
-                        "(default 0.5 × the budget)")
+                   help="a camera sends partial rows this long after the frame's due time, >= 0 and "
+                        "below the deadline (default 0.5 × the budget)")
     g.add_argument("--startup-timeout", type=float, default=180.0,
-                   help="seconds to wait for every node to be ready (default 180)")
+                   help="seconds to wait for every node to be ready, > 0 (default 180)")
     g.add_argument("--tree-timeout", type=float, default=25.0,
                    help="lockstep: seconds the sim waits for a tree before it sends the next "
-                        "frame; it is the lockstep budget (default 25)")
+                        "frame; it is the lockstep budget; > 0 (default 25)")
     g.add_argument("--absent", default=None, metavar="IDS",
                    help="camera ids NOT to start (a failed camera); the run goes on without them")
+    g.add_argument("--restart", choices=("never", "on-failure"), default="on-failure",
+                   help="restart a camnode or the coordinator that fails during the take "
+                        "(default on-failure); the take goes on without it meanwhile")
+    g.add_argument("--max-restarts", type=int, default=3, metavar="K",
+                   help="restarts per process at most, 0..1000 (default 3)")
     g.add_argument("--router", default=None, metavar="ENDPOINT",
                    help="use this Zenoh router (e.g. a zenohd) instead of the embedded one")
     g.add_argument("--run-id", default=None, help="run id of the keys camsel/<run>/ (default random)")
     g.add_argument("--out", default=None, metavar="DIR",
-                   help="directory for results, logs and the rig (default results/launch-<run>)")
-    g.add_argument("--save-trees", action="store_true", help="keep every tree in results.json")
+                   help="directory for results, logs and the rig (default results/launch-<run>); "
+                        "a previous run's outputs in it move to DIR/previous/ before the start")
+    g.add_argument("--save-trees", action="store_true",
+                   help="write every tree to DIR/trees.jsonl (and into results.json for "
+                        f"takes of up to {INLINE_FRAMES} frames)")
+    profiling.add_history_argument(g)
     g.add_argument("--floor", action="store_true",
                    help="bus floor: same processes, keys and message sizes, all compute removed")
+    g.add_argument("--secure", action="store_true",
+                   help="authenticate every node to the embedded router (fresh per-role passwords "
+                        "in DIR/auth/, mode 0600) and enforce access-control rules from the "
+                        "topology: each node may publish only its own keys (deploy/README.md)")
+    g.add_argument("--tls", action="store_true",
+                   help="with --secure: TLS links too (tls/127.0.0.1, a certificate made for the "
+                        "run with openssl): the traffic is encrypted")
 
 
 @dataclass
 class Child:
     name: str
+    argv: list[str]
     proc: subprocess.Popen
     log: Any
+    restarts: int = 0
+    handled: bool = False  # its exit has been seen by the supervisor
 
 
 class Processes:
-    """The children of one launch; each in its own process group so it can be stopped whole."""
+    """The children of one launch; each in its own process group so it can be stopped whole.
+
+    Every child gets ``CAMSEL_PARENT_PID`` so that it dies with this process, even if this one
+    is killed with SIGKILL (camsel.runtime.die_with_parent).
+    """
 
     def __init__(self, log_dir: Path) -> None:
         self.log_dir = log_dir
         self.children: list[Child] = []
+        self.env = {**os.environ, PARENT_ENV: str(os.getpid())}
 
-    def start(self, name: str, argv: list[str]) -> Child:
-        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 — closed in stop_all
-        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True)
-        child = Child(name, proc, log)
-        self.children.append(child)
+    def _spawn(self, argv: list[str], log: Any) -> subprocess.Popen:
+        return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, env=self.env)
+
+    def _write_pids(self) -> None:
         # pids.json: so a user (or a test) can see exactly which processes this launch owns.
         (self.log_dir.parent / "pids.json").write_text(json.dumps(
             {c.name: c.proc.pid for c in self.children}, indent=1) + "\n")
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 — closed in stop_all
+        child = Child(name, argv, self._spawn(argv, log), log)
+        self.children.append(child)
+        self._write_pids()
         return child
+
+    def restart(self, child: Child) -> None:
+        """Start ``child`` again with the same arguments, its log continued."""
+        child.log.write(f"--- camsel launch: exited with {child.proc.returncode}; restart "
+                        f"{child.restarts + 1} ---\n")
+        child.log.flush()
+        child.proc = self._spawn(child.argv, child.log)
+        child.restarts += 1
+        child.handled = False
+        self._write_pids()
 
     def dead(self) -> list[Child]:
         return [c for c in self.children if c.proc.poll() is not None]
+
+    def signal(self, child: Child, sig: int) -> None:
+        if child.proc.poll() is None:
+            try:
+                os.killpg(child.proc.pid, sig)
+            except ProcessLookupError:
+                pass
 
     def stop_all(self, grace_s: float = 5.0) -> None:
         """Let children exit on their own (they got the stop command), then TERM, then KILL."""
         deadline = time.monotonic() + grace_s
         for sig in (None, signal.SIGTERM, signal.SIGKILL):
             for c in self.children:
-                if c.proc.poll() is None and sig is not None:
-                    try:
-                        os.killpg(c.proc.pid, sig)
-                    except ProcessLookupError:
-                        pass
+                if sig is not None:
+                    self.signal(c, sig)
             for c in self.children:
                 try:
                     c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
@@ -135,6 +188,33 @@ class Processes:
             deadline = time.monotonic() + 2.0
         for c in self.children:
             c.log.close()
+
+
+def _exit_text(code: int) -> str:
+    return f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit {code}"
+
+
+def _inline_streams(out: Path, result: dict[str, Any], frames: int) -> None:
+    """Per-frame scores and trees, which the sim streams to DIR/frames.jsonl and trees.jsonl:
+    into the result (``frames`` sorted by frame, as simulate gives them; ``trees`` one per frame,
+    None where none came) for takes of up to INLINE_FRAMES frames; for longer ones the result
+    names the files instead (``frames_file``, ``trees_file``)."""
+    for key, name in STREAMS.items():
+        path = out / name
+        if not path.is_file():
+            continue
+        if frames > INLINE_FRAMES:
+            result[f"{key}_file"] = name
+            continue
+        lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        if key == "frames":
+            if frames > 1:  # simulate's rule: per-frame scores of takes of several frames
+                result["frames"] = sorted(lines, key=lambda e: e["frame"])
+        else:
+            trees: list[Any] = [None] * frames
+            for e in lines:
+                trees[e["frame"]] = e["tree"]
+            result["trees"] = trees
 
 
 def _node_argv(module: str, *args: str) -> list[str]:
@@ -158,41 +238,42 @@ def _write_csvs(out: Path, result: dict[str, Any]) -> None:
 
 def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     """Run the distributed system for parsed ``args``; return the sim's full result."""
-    params = params_from_args(args)
-    if not 0 < args.rate < 1e6:  # also refuses nan and inf
-        raise InputError(f"--rate must be a number of Hz > 0, got {args.rate}")
-    if args.per_process < 1:
-        raise InputError(f"--per-process must be >= 1, got {args.per_process}")
-    run = f"r{uuid.uuid4().hex[:10]}" if args.run_id is None else args.run_id
-    wire.check_run(run)
-    rig = make_rig(params)
-    n = rig.n_cameras
-    absent = set(parse_ids(args.absent, n)) if args.absent else set()
-    if len(absent) >= n:
-        raise InputError("--absent leaves no camera to start")
-    out = Path(args.out or f"results/launch-{run}")
+    # Every input, the rig, --out, the process count and the memory, before anything is
+    # started or written (app.commands._checks); then a reused --out's old outputs move aside.
+    plan = check_launch(args)
+    params, rig, run, out, present = plan.params, plan.rig, plan.run, plan.out, plan.present
+    n, absent, budget_ms = rig.n_cameras, set(plan.absent), plan.budget_ms
+    prepare_out(out)
     args.out = str(out)  # the summary names where the results went
     (out / "logs").mkdir(parents=True, exist_ok=True)
     rig_path = out / "rig.json"
     save_rig(rig, rig_path)
-    lockstep = args.pace == "lockstep"
-    budget_ms = args.budget_ms if args.budget_ms is not None else \
-        (args.tree_timeout * 1e3 if lockstep else 3e3 / args.rate)
-    for name, v in (("budget-ms", budget_ms), ("tree-timeout", args.tree_timeout),
-                    ("startup-timeout", args.startup_timeout)):
-        if not (0 < v < 1e9):
-            raise InputError(f"--{name} must be a positive number, got {v}")
-    for name, v in (("deadline-ms", args.deadline_ms), ("table-wait-ms", args.table_wait_ms)):
-        if v is not None and not (0 < v < 1e9):
-            raise InputError(f"--{name} must be a positive number of ms, got {v}")
-    common = ["--rig", str(rig_path), "--run", run, "--startup-timeout", str(args.startup_timeout)]
-    present = [j for j in range(n) if j not in absent]
+    common = ["--rig", str(rig_path), "--run", run, "--history", str(args.history),
+              "--startup-timeout", str(args.startup_timeout)]
     t0 = time.monotonic()
     # The embedded router lives in this process, which otherwise only waits: its CPU over the run
     # is the router's relaying (role "router"; not measurable for an external router).
-    cpu0 = time.process_time()
-    with EmbeddedRouter() if args.router is None else _External(args.router) as router:
+    cpu0 = cpu_ready = time.process_time()
+    exits: list[dict[str, Any]] = []  # children that failed during the take, and what was done
+    interrupt = Interrupt()
+    if args.secure and args.router is not None:
+        raise InputError("--secure works with the embedded router; for an external one generate "
+                         "credentials with camsel secure and run camsel router --auth-dir")
+    if args.tls and not args.secure:
+        raise InputError("--tls needs --secure")
+    # Per-role credentials and ACL of this run (camsel.security); None: an open router.
+    auth = security.generate(out / "auth", run, security.group_cameras(present, args.per_process),
+                             args.exchange, ["127.0.0.1"] if args.tls else None) \
+        if args.secure else None
+
+    def auth_arg(user: str) -> list[str]:
+        return [] if auth is None else ["--auth", str(auth[user])]
+
+    with EmbeddedRouter(auth_dir=out / "auth" if auth else None, tls=args.tls) if args.router is None \
+            else _External(args.router) as router:
         connect = ["--connect", router.endpoint]
+        if args.router is not None:
+            _refuse_run_in_use(router.session, run, router.endpoint)
         (out / "router.json").write_text(json.dumps(
             {"endpoint": router.endpoint, "run": run, "embedded": args.router is None}) + "\n")
         # The keys of this run, who sends and who receives them (camsel.topology).
@@ -208,6 +289,9 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         try:
             sim_out = out / "sim-result.json"
+            sim_out.unlink(missing_ok=True)
+            for name in STREAMS.values():  # a reused --out: no earlier run's lines
+                (out / name).unlink(missing_ok=True)
             cam_args = ["--cost", params.cost, "--sigma", repr(params.sigma),
                         "--exchange", args.exchange, "--expect", ",".join(map(str, present))]
             if args.table_wait_ms is not None:
@@ -219,12 +303,13 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
                 ids = present[i:i + args.per_process]
                 who = ["--id", str(ids[0])] if len(ids) == 1 else ["--ids", ",".join(map(str, ids))]
                 procs.start(f"camnode-{ids[0]}", _node_argv("camnode.node", *who, *connect, *common,
-                                                             *cam_args, *floor))
+                                                             *cam_args, *floor,
+                                                             *auth_arg(security.camnode_user(ids[0]))))
             coord_args = [] if args.deadline_ms is None else ["--deadline-ms", repr(args.deadline_ms)]
             procs.start("coordinator", _node_argv(
                 "coordinator.node", *connect, *common, "--cost", params.cost,
                 "--first-level", params.first_level, "--exchange", args.exchange, *coord_args,
-                "--expect", ",".join(map(str, present)), *floor))
+                "--expect", ",".join(map(str, present)), *floor, *auth_arg("coordinator")))
             sim_argv = ["--markers", str(params.markers), "--frames", str(params.frames),
                         "--rate", repr(args.rate), "--seed", str(params.seed), "--pace", args.pace,
                         "--budget-ms", repr(budget_ms),
@@ -236,39 +321,47 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
                         "--out", str(sim_out)]
             if params.cap is not None:
                 sim_argv += ["--cap", str(params.cap)]
+            sim_argv += ["--frames-out", str(out / STREAMS["frames"])]
             if args.save_trees:
-                sim_argv.append("--save-trees")
+                sim_argv += ["--save-trees", "--trees-out", str(out / STREAMS["trees"])]
             sim_argv += floor
             # The sim outwaits the coordinator's own start-up wait (which may run to the full
             # --startup-timeout when a camera is absent) before it gives up.
             sim_common = [*common[:-1], str(args.startup_timeout + 60)]
-            sim = procs.start("sim", _node_argv("sim.node", *connect, *sim_common, *sim_argv))
+            sim = procs.start("sim", _node_argv("sim.node", *connect, *sim_common, *sim_argv,
+                                                *auth_arg("sim")))
             startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo,
-                                     t_spawn)
+                                     t_spawn, interrupt)
             cpu_ready = time.process_time()
-            while True:  # supervise: the sim ends the run; any other death aborts it
-                try:
-                    sim.proc.wait(timeout=0.5)
-                    break
-                except subprocess.TimeoutExpired:
-                    # Nodes exit 0 on the sim's stop command; any other exit is a death.
-                    dead = [c for c in procs.dead() if c is not sim and c.proc.returncode != 0]
-                    if dead:
-                        raise InputError(  # noqa: B904 — a child's death is the cause
-                            f"{dead[0].name} died (exit {dead[0].proc.returncode}); "
-                            f"see {out / 'logs' / (dead[0].name + '.log')}")
-            if sim.proc.returncode != 0:
-                raise InputError(f"sim failed (exit {sim.proc.returncode}); see {out / 'logs' / 'sim.log'}")
+            status, reason = _supervise(procs, sim, args, exits, interrupt, echo)
+        except _CutShort:
+            status, reason = "cut_short", f"interrupted by {interrupt.name} during start-up"
         finally:
             procs.stop_all()
+            interrupt.restore()
         router_cpu_s, router_run_s = time.process_time() - cpu0, time.process_time() - cpu_ready
+    p = params.as_dict()
+    p["cameras"] = n
+    run_info = {"id": run, "router": router.endpoint, "embedded_router": args.router is None,
+                "exchange": args.exchange, "per_process": args.per_process,
+                "pace": args.pace, "frames": params.frames, "out": str(out)}
+    restarts = {c.name: c.restarts for c in procs.children if c.restarts}
+    if status == "failed" or not sim_out.is_file():
+        # No take to report: say so in results.json, so nothing older looks current.
+        (out / "results.json").write_text(json.dumps(
+            {"status": status if status != "complete" else "failed", "reason": reason,
+             "params": p, "run": run_info, "faults": {"exits": exits, "restarts": restarts}}) + "\n")
+        if status == "cut_short":
+            raise CutShort(interrupt.signum, reason)
+        raise InputError(f"{reason}; see {out / 'logs'}")
     result = json.loads(sim_out.read_text())
+    _inline_streams(out, result, params.frames)
+    result["status"], result["reason"] = status, reason
+    result["faults"] = {**result.get("faults", {}), "exits": exits, "restarts": restarts}
     p = params.as_dict()
     p["cameras"] = n
     result["params"] = p
-    result["run"] = {"id": run, "router": router.endpoint, "embedded_router": args.router is None,
-                     "exchange": args.exchange, "per_process": args.per_process,
-                     "pace": args.pace, "frames": params.frames, "out": str(out)}
+    result["run"] = run_info
     result["latency"]["launch_startup_s"] = round(startup_s, 3)
     result["latency"]["launch_total_s"] = round(time.monotonic() - t0, 3)
     result["latency"]["cpu_s"] = _cpu_by_role(result["processes"]["cpu_s"])
@@ -281,7 +374,98 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
         result["drops"]["absent_cameras"] = sorted(absent)
     (out / "results.json").write_text(json.dumps(result) + "\n")
     _write_csvs(out, result)
+    if status == "cut_short":
+        raise CutShort(interrupt.signum, reason, result)
     return result
+
+
+class CutShort(KeyboardInterrupt):
+    """The take was stopped by a signal; results.json says so (``result``: what was played)."""
+
+    def __init__(self, signum: int, reason: str | None, result: dict[str, Any] | None = None
+                 ) -> None:
+        super().__init__(reason)
+        self.signum, self.reason, self.result = signum, reason, result
+
+
+class _CutShort(Exception):
+    """A signal arrived during start-up (internal to launch())."""
+
+
+class Interrupt:
+    """SIGTERM / SIGINT while a take runs: the first asks for a clean stop (the sim stops
+    playing, collects the reports and writes what was played); a second one stops at once."""
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum else "nothing"
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        if self.signum:
+            raise KeyboardInterrupt  # a second signal: unwind now (every child is still stopped)
+        self.signum = signum
+
+    def restore(self) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+
+
+def _supervise(procs: Processes, sim: Child, args: argparse.Namespace, exits: list[dict],
+               interrupt: Interrupt, echo: bool) -> tuple[str, str | None]:
+    """Watch the children until the sim ends the take; restart a camnode or the coordinator
+    that fails (``--restart``); on a signal, have the sim stop and write what it has. Returns the
+    take's status ("complete", "cut_short" or "failed") and why."""
+    t0 = time.monotonic()
+    sim_deadline = None
+    while True:
+        if interrupt.signum and sim_deadline is None:
+            procs.signal(sim, signal.SIGTERM)  # the sim stops playing and reports what it played
+            sim_deadline = time.monotonic() + SIM_REPORT_S
+        try:
+            sim.proc.wait(timeout=0.2)
+            break
+        except subprocess.TimeoutExpired:
+            if sim_deadline is not None and time.monotonic() > sim_deadline:
+                procs.signal(sim, signal.SIGKILL)
+                sim.proc.wait()
+                break
+        for c in procs.children:
+            if c is sim or c.handled or c.proc.poll() is None:
+                continue
+            c.handled = True
+            code = c.proc.returncode
+            if code == 0:  # a node stops with 0 only when told to (control stop)
+                continue
+            restart = (args.restart == "on-failure" and c.restarts < args.max_restarts
+                       and not interrupt.signum)
+            exits.append({"node": c.name, "exit": code, "t_s": round(time.monotonic() - t0, 3),
+                          "restarted": restart})
+            if echo:
+                print(f"camsel launch: {c.name} {_exit_text(code)}; " + (
+                    f"restarting it ({c.restarts + 1} of {args.max_restarts})" if restart else
+                    "not restarted (--restart never)" if args.restart == "never" else
+                    f"not restarted (--max-restarts {args.max_restarts} reached)"),
+                    file=sys.stderr)
+            if restart:
+                procs.restart(c)
+    if interrupt.signum:
+        return "cut_short", f"interrupted by {interrupt.name}"
+    if sim.proc.returncode != 0:
+        return "failed", f"sim failed ({_exit_text(sim.proc.returncode)})"
+    return "complete", None
+
+
+def _refuse_run_in_use(session: zenoh.Session, run: str, endpoint: str) -> None:
+    """InputError if any node of run ``run`` is already on this router (its liveliness tokens):
+    two takes with one run id would read each other's frames."""
+    for reply in session.liveliness().get(wire.run_wildcard(run), timeout=2.0):
+        if reply.ok is not None:
+            raise InputError(f"run id {run!r} is in use on {endpoint} ({reply.ok.key_expr} is "
+                             "up): give another --run-id")
 
 
 class _External:
@@ -307,7 +491,7 @@ class _External:
 
 
 def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeout: float,
-                 echo: bool, t_spawn: float) -> float:
+                 echo: bool, t_spawn: float, interrupt: Interrupt) -> float:
     """Block until every node's ready token is up (liveliness) or a child dies; return the
     seconds since ``t_spawn`` (the first process started)."""
     t0 = time.monotonic()
@@ -318,6 +502,8 @@ def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeo
             missing = presence.wait_for(want, 1.0)
             if not missing:
                 break
+            if interrupt.signum:
+                raise _CutShort
             if procs.dead():
                 d = procs.dead()[0]
                 raise InputError(f"{d.name} exited (code {d.proc.returncode}) during start-up; "
@@ -352,12 +538,20 @@ def _interrupt(signum: int, _frame: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
-    result = launch(args, echo=not args.json)
+    code = 0
+    try:
+        result = launch(args, echo=not args.json)
+    except CutShort as cut:
+        print(f"camsel launch: take cut short ({cut.reason}); results: {args.out}", file=sys.stderr)
+        if cut.result is None:
+            return 128 + cut.signum
+        result, code = cut.result, 128 + cut.signum
     if args.json:
         print(json.dumps({**{k: result[k] for k in SIMULATE_KEYS if k in result},
-                          "run": result["run"], "latency": dict(result["latency"]),
-                          "deliveries": result["deliveries"], "drops": result["drops"]}))
-        return 0
+                          "status": result["status"], "run": result["run"],
+                          "latency": dict(result["latency"]), "deliveries": result["deliveries"],
+                          "drops": result["drops"], "faults": result["faults"]}))
+        return code
     print(format_levels_table(result).replace("camsel simulate:", "camsel launch:", 1))
     lat = result["latency"]
     print()
@@ -374,11 +568,33 @@ def run(args: argparse.Namespace) -> int:
     d = result["drops"]
     print(f"drops: {d['total']} payloads, {d['trees_with_missing_cameras']} trees with missing "
           f"cameras {d['missing_cameras'][:10]}, {d['row_disagreements']} row disagreements")
+    faults = format_faults(result["faults"])
+    if faults:
+        print(faults)
     warning = overload_warning(lat)
     if warning:
         print(warning)
     print(f"results: {args.out}")
-    return 0
+    return code
+
+
+def format_faults(faults: dict[str, Any]) -> str | None:
+    """Lines on what went wrong during the take (exits, restarts, cameras missing); None if
+    nothing did."""
+    lines = [f"fault: {e['node']} {_exit_text(e['exit'])} at {e['t_s']:g} s"
+             + (", restarted" if e["restarted"] else ", not restarted") for e in faults["exits"]]
+    for g in faults.get("cameras_missing", []):
+        why = "absent" if g["absent"] == g["frames"] else \
+            "late rows" if g["absent"] == 0 else f"{g['absent']} absent, rest late rows"
+        lines.append(f"fault: camera {g['camera']} missing from {g['frames']} tree(s) of frames "
+                     f"{g['first']}..{g['last']} ({why})")
+    if faults.get("frames_without_coordinator"):
+        lines.append(f"fault: {faults['frames_without_coordinator']} frame(s) not played while "
+                     "the coordinator was down" + (" (it never came back)"
+                                                   if faults.get("coordinator_lost") else ""))
+    if len(lines) > 12:
+        lines = [*lines[:12], f"fault: ... {len(lines) - 12} more in results.json (faults)"]
+    return "\n".join(lines) or None
 
 
 def overload_warning(lat: dict[str, Any]) -> str | None:

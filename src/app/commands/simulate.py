@@ -14,6 +14,7 @@ import argparse
 import json
 
 from app.commands._params import add_run_arguments, params_from_args
+from sim.limits import check_simulate
 
 HELP = "offline run: simulate frames, build trees, score reconstruction per level"
 
@@ -26,6 +27,7 @@ def run(args: argparse.Namespace) -> int:
     from sim.simulate import format_levels_table, run_simulation
 
     params = params_from_args(args)
+    check_simulate(params)
     result = run_simulation(params)
     if args.json:
         print(json.dumps(result))

@@ -1,0 +1,259 @@
+"""Every input of `camsel launch` checked before any child starts (:func:`check_launch`), and the
+output directory made ready for a new run (:func:`prepare_out`).
+
+A refused run exits 2 with one line, has started no process and written nothing: not the output
+directory, not a file in it. The checks, in order: each option's range (finite numbers only);
+the run id, router endpoint and output directory; the run parameters and the rig (a rig file is
+loaded and validated, see camsel.rigio); the relations between the timing options; the number
+of processes a router accepts; and the memory the run needs against what is available now.
+
+A reused output directory: once every check has passed, :func:`prepare_out` moves the previous
+run's outputs (:data:`RUN_OUTPUTS`) into ``DIR/previous/`` (replacing an older ``previous/``) before
+any child starts, so a run that then fails never leaves an earlier results.json looking like its
+own. A refused run leaves the directory exactly as it was: its results are still the latest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import tempfile
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from app.commands._params import params_from_args
+from camnode.node import TABLE_WAIT_FRACTION
+from camsel import profiling, wire
+from camsel.errors import InputError
+from camsel.geometry import Rig, grid_shape
+from camsel.rigio import available_memory
+from camsel.runtime import parse_ids
+from camsel.zconf import check_endpoint
+from coordinator.node import DEADLINE_FRACTION
+from sim.limits import check_memory, launch_needs
+from sim.simulate import RunParams, make_rig
+
+# Client sessions one zenoh 1.10 router process accepts: the 352nd handshake finds "No available
+# SHM counters" (shared memory is on by default) and that client's connect times out. Measured
+# with bare client sessions on an EmbeddedRouter, spread over 1, 4 or 12 processes: 351 each
+# time; 344 connect and close cleanly; two routers on one host take 250 each. The margin covers
+# the launcher's own session (external router) and a restarted node's overlap.
+MAX_SESSIONS = 340
+MAX_MS = 1e9        # upper bound of every duration in ms (≈ 11.6 days)
+MAX_S = 1e6         # of every duration in s, as the node CLIs check them
+MAX_RATE_HZ = 1e6
+MAX_RESTARTS = 1000
+# What a launch writes into its output directory; a reused directory has these moved aside.
+RUN_OUTPUTS = ("results.json", "levels.csv", "latency.csv", "sim-result.json", "frames.jsonl",
+               "trees.jsonl", "router.json", "topology.json", "pids.json", "rig.json", "logs",
+               "auth")
+PREVIOUS = "previous"
+
+
+@dataclass(frozen=True)
+class LaunchPlan:
+    """What a checked launch runs: parameters, rig, ids, output directory and effective timings
+    (defaults resolved), and the memory estimate."""
+
+    params: RunParams
+    rig: Rig
+    run: str
+    out: Path
+    absent: frozenset[int]
+    present: list[int]
+    groups: list[list[int]]    # camera ids of each camnode process
+    budget_ms: float
+    deadline_ms: float         # the coordinator's tree deadline after the due time
+    table_wait_ms: float       # a camera's wait for neighbour tables after the due time
+    memory_bytes: float
+
+
+def _number(name: str, value: float, lo: float, hi: float, unit: str, lo_open: bool = True) -> float:
+    """``value`` if finite and in (lo, hi) (or [lo, hi) with ``lo_open`` False), else InputError."""
+    ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and value < hi
+    if not ok:
+        rel = ">" if lo_open else ">="
+        raise InputError(f"--{name} must be a finite number of {unit} {rel} {lo:g} and < {hi:g}, "
+                         f"got {value}")
+    return value
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    _number("rate", args.rate, 0, MAX_RATE_HZ, "Hz")
+    if args.per_process < 1:
+        raise InputError(f"--per-process must be >= 1, got {args.per_process}")
+    # The sim gets 60 s more than the others (launch outwaits the coordinator's own wait).
+    _number("startup-timeout", args.startup_timeout, 0, MAX_S - 60, "seconds")
+    _number("tree-timeout", args.tree_timeout, 0, MAX_S, "seconds")
+    if args.budget_ms is not None:
+        _number("budget-ms", args.budget_ms, 0, MAX_MS, "ms")
+    if args.deadline_ms is not None:
+        _number("deadline-ms", args.deadline_ms, 0, MAX_MS, "ms")
+    if args.table_wait_ms is not None:
+        _number("table-wait-ms", args.table_wait_ms, 0, MAX_MS, "ms", lo_open=False)
+    restarts = getattr(args, "max_restarts", None)
+    if restarts is not None and not 0 <= restarts <= MAX_RESTARTS:
+        raise InputError(f"--max-restarts must be in 0..{MAX_RESTARTS}, got {restarts}")
+    if getattr(args, "history", None) is not None:
+        profiling.check_history(args.history)
+    if getattr(args, "tls", False) and not getattr(args, "secure", False):
+        raise InputError("--tls needs --secure")
+    if args.router is not None:
+        try:
+            check_endpoint(args.router)
+        except InputError as exc:
+            raise InputError(f"--router: {exc}") from None
+        if getattr(args, "secure", False):
+            raise InputError("--secure works with the embedded router; for an external one "
+                             "generate credentials with camsel secure and run camsel router "
+                             "--auth-dir")
+
+
+def _check_run_id(run_id: str | None) -> str:
+    if run_id is None:
+        return f"r{uuid.uuid4().hex[:10]}"
+    try:
+        return wire.check_run(run_id)
+    except InputError as exc:
+        raise InputError(f"--run-id: {exc}") from None
+
+
+def check_out(out: Path) -> None:
+    """InputError unless ``out`` is a directory, or can be made one, that this user may write.
+    Writes nothing (:func:`prepare_out` finds what only trying shows, e.g. a read-only file
+    system)."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a directory")
+    parent = out
+    while not parent.exists():
+        if parent.is_symlink():
+            raise InputError(f"--out {out}: {parent} is a dangling symbolic link")
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"--out {out}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"--out {out}: {parent} is not writable by this user")
+
+
+def _timings(args: argparse.Namespace) -> tuple[float, float, float]:
+    """(budget, deadline, table wait) in ms with the defaults resolved; InputError if a tree
+    could never be kept or a camera's partial rows would always come after the tree."""
+    lockstep = args.pace == "lockstep"
+    if args.budget_ms is not None:
+        budget, how = args.budget_ms, "--budget-ms"
+    elif lockstep:
+        budget, how = args.tree_timeout * 1e3, "the lockstep budget, --tree-timeout"
+    else:
+        budget, how = 3e3 / args.rate, "the budget, 3 periods of --rate"
+    if not budget < MAX_MS:
+        raise InputError(f"the latency budget ({how}) must be < {MAX_MS:g} ms, got {budget:g} ms")
+    deadline = args.deadline_ms if args.deadline_ms is not None else DEADLINE_FRACTION * budget
+    if deadline > budget:
+        raise InputError(f"--deadline-ms ({deadline:g}) must not exceed the latency budget "
+                         f"({how}: {budget:g} ms): a tree built after it is never kept")
+    wait = args.table_wait_ms if args.table_wait_ms is not None else TABLE_WAIT_FRACTION * budget
+    if wait >= deadline:
+        w = f"{wait:g}" if args.table_wait_ms is not None else \
+            f"default {TABLE_WAIT_FRACTION:g} × budget = {wait:g}"
+        d = f"{deadline:g}" if args.deadline_ms is not None else \
+            f"default {DEADLINE_FRACTION:g} × budget = {deadline:g}"
+        raise InputError(f"--table-wait-ms ({w} ms) must be below --deadline-ms ({d} ms): rows "
+                         "sent after the tree is built are never used")
+    return budget, deadline, wait
+
+
+def _check_processes(n_camnodes: int, n_present: int, per_process: int, external: bool) -> None:
+    sessions = n_camnodes + 2 + (1 if external else 0)  # + coordinator, sim (+ launch's own)
+    if sessions <= MAX_SESSIONS:
+        return
+    k = math.ceil(n_present / (MAX_SESSIONS - 2 - (1 if external else 0)))
+    raise InputError(
+        f"{n_camnodes} camnode processes ({per_process} camera(s) each) + coordinator + sim need "
+        f"{sessions} zenoh sessions, more than the {MAX_SESSIONS} one router accepts here: use "
+        f"--per-process {k} ({math.ceil(n_present / k)} camnode processes)")
+
+
+def check_launch(args: argparse.Namespace) -> LaunchPlan:
+    """Check every option of `camsel launch` (parsed ``args``) before anything is started or
+    written; InputError (one line) on the first bad one. Loads or generates the rig."""
+    _check_options(args)
+    run = _check_run_id(args.run_id)
+    if args.out is not None and not args.out.strip():
+        raise InputError("--out must name a directory, got an empty string")
+    out = Path(args.out if args.out is not None else f"results/launch-{run}")
+    check_out(out)
+    params = params_from_args(args)
+    rig = make_rig(params)
+    n = rig.n_cameras
+    try:
+        absent = frozenset(parse_ids(args.absent, n)) if args.absent is not None else frozenset()
+    except InputError as exc:
+        raise InputError(f"--absent: {exc}") from None
+    if len(absent) >= n:
+        raise InputError("--absent leaves no camera to start")
+    budget, deadline, wait = _timings(args)
+    present = [j for j in range(n) if j not in absent]
+    k = args.per_process
+    groups = [present[i:i + k] for i in range(0, len(present), k)]
+    _check_processes(len(groups), len(present), k, args.router is not None)
+    n_vox = math.prod(grid_shape(rig.volume, rig.voxel))
+    history = getattr(args, "history", profiling.DEFAULT_HISTORY)
+    need = _check_launch_memory(params, n, n_vox, present, k, history)
+    return LaunchPlan(params, rig, run, out, absent, present, groups, budget, deadline, wait, need)
+
+
+def _sizes(n_present: int, k: int) -> list[int]:
+    return [min(k, n_present - i) for i in range(0, n_present, k)]
+
+
+def _check_launch_memory(params: RunParams, n: int, n_vox: int, present: list[int], k: int,
+                         history: int) -> float:
+    """The launch's estimated bytes; InputError with the estimate if it does not fit, naming
+    the --per-process K that would (every camnode process holds the whole partition once)."""
+    avail = available_memory()
+    needs = launch_needs(params, n, n_vox, _sizes(len(present), k), history)
+    hint = None
+    if avail is not None and sum(needs.values()) > avail:
+        fits = [kk for kk in range(k + 1, len(present) + 1) if sum(launch_needs(
+            params, n, n_vox, _sizes(len(present), kk), history).values()) <= avail]
+        if fits and max(needs, key=needs.__getitem__) == "camnode processes":
+            hint = f"--per-process {fits[0]} (fewer processes, each holding the partition once)"
+    return check_memory(needs, "this launch", hint, avail)
+
+
+def prepare_out(out: Path) -> Path | None:
+    """Create ``out`` and move an earlier run's outputs (:data:`RUN_OUTPUTS`) into
+    ``out/previous/``, replacing an older one; return that directory, or None if there was
+    nothing to move. InputError (one line, nothing left behind) if ``out`` cannot be written."""
+    top = None  # the highest directory this call creates: removed again if out is unusable
+    for d in (out, *out.parents):
+        if d.exists():
+            break
+        top = d
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        if top is not None and top.is_dir():
+            shutil.rmtree(top, ignore_errors=True)
+        raise InputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    old = [out / name for name in RUN_OUTPUTS if (out / name).exists() or (out / name).is_symlink()]
+    if not old:
+        return None
+    prev = out / PREVIOUS
+    try:
+        if prev.is_dir() and not prev.is_symlink():
+            shutil.rmtree(prev)
+        elif prev.exists() or prev.is_symlink():
+            prev.unlink()
+        prev.mkdir()
+        for path in old:
+            path.rename(prev / path.name)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot move the previous run's outputs to {prev} "
+                         f"({exc.strerror or exc})") from None
+    return prev
