@@ -3,7 +3,7 @@
 #
 #   deploy/run-host.sh --router tcp/HOST:7447 --rig rig.json --run RUN [--cameras 0-24]
 #       [--per-process K] [--coordinator] [--sim "SIM ARGS..."] [--cost C] [--first-level F]
-#       [--clock wall] [--logs DIR] [--dry-run] ...
+#       [--clock wall] [--auth-dir DIR] [--logs DIR] [--dry-run] ...
 #
 # Starts the given camera ids (one camnode process per camera, or K per process with camnode
 # --ids), optionally the coordinator and/or the sim, every one a Zenoh client of --router. Each
@@ -46,6 +46,8 @@ run parameters (give the same values on every host):
   --table-wait-ms MS    a camnode sends partial rows this long after a frame's due time
   --startup-timeout S   seconds every node waits for the others at start-up
   --clock wall|monotonic  stamp clock; use wall across hosts (clocks synchronised by NTP/PTP)
+  --auth-dir DIR        secured router (camsel secure): each child authenticates with its own
+                        credentials file DIR/<name>.json (camnode-<lowest id>, coordinator, sim)
 
 other:
   --logs DIR            logs and the pids file (default: camsel-logs/RUN-HOSTNAME)
@@ -85,6 +87,7 @@ TABLE_WAIT_MS=""
 STARTUP_TIMEOUT=""
 CLOCK=""
 LOGS=""
+AUTH_DIR=""
 DRY_RUN=0
 TOPOLOGY=0
 
@@ -109,6 +112,7 @@ while (($# > 0)); do
     --startup-timeout) need "$1" $#; STARTUP_TIMEOUT="$2"; shift 2 ;;
     --clock) need "$1" $#; CLOCK="$2"; shift 2 ;;
     --logs) need "$1" $#; LOGS="$2"; shift 2 ;;
+    --auth-dir) need "$1" $#; AUTH_DIR="$2"; shift 2 ;;
     --dry-run) DRY_RUN=1; shift ;;
     --topology) TOPOLOGY=1; shift ;;
     -h | --help) usage; exit 0 ;;
@@ -118,8 +122,8 @@ done
 
 # ---- checks (the nodes validate everything again; these catch the common slips early) ----------
 [[ -n "$ROUTER" ]] || die "--router tcp/HOST:PORT is required"
-[[ "$ROUTER" =~ ^tcp/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):[0-9]{1,5}$ ]] ||
-  die "bad --router '$ROUTER': expected tcp/HOST:PORT, e.g. tcp/192.168.10.1:7447"
+[[ "$ROUTER" =~ ^(tcp|tls)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):[0-9]{1,5}$ ]] ||
+  die "bad --router '$ROUTER': expected tcp/HOST:PORT, e.g. tcp/192.168.10.1:7447 (tls/ with --auth-dir)"
 [[ -n "$RIG" ]] || die "--rig FILE is required (the same rig file on every host)"
 [[ -f "$RIG" ]] || die "rig file '$RIG' not found"
 [[ -n "$RUN" ]] || die "--run RUN is required (the same run id on every host)"
@@ -131,6 +135,7 @@ PER_PROCESS=$((10#$PER_PROCESS))
 if [[ -n "$CLOCK" && "$CLOCK" != wall && "$CLOCK" != monotonic ]]; then
   die "--clock must be wall or monotonic, got '$CLOCK'"
 fi
+[[ -z "$AUTH_DIR" || -d "$AUTH_DIR" ]] || die "--auth-dir '$AUTH_DIR' is not a directory"
 if [[ -z "$CAMERAS" && "$COORDINATOR" == 0 && "$SIM" == 0 ]]; then
   die "nothing to start: give --cameras IDS, --coordinator and/or --sim ARGS"
 fi
@@ -207,6 +212,18 @@ SIM_PARAMS=()
 [[ -z "$RATE" ]] || SIM_PARAMS+=(--rate "$RATE")
 [[ -z "$BUDGET_MS" ]] || SIM_PARAMS+=(--budget-ms "$BUDGET_MS")
 
+# Every child's credentials file must be there before the first child starts.
+if [[ -n "$AUTH_DIR" ]]; then
+  NEED=()
+  for ((i = 0; i < ${#IDS[@]}; i += PER_PROCESS)); do NEED+=("camnode-${IDS[i]}"); done
+  ((COORDINATOR == 0)) || NEED+=(coordinator)
+  ((SIM == 0)) || NEED+=(sim)
+  for name in "${NEED[@]}"; do
+    [[ -f "$AUTH_DIR/$name.json" ]] ||
+      die "no credentials for $name: '$AUTH_DIR/$name.json' not found (generate them with camsel secure)"
+  done
+fi
+
 # ---- children ----------------------------------------------------------------------------------
 PIDS=()
 NAMES=()
@@ -252,6 +269,10 @@ trap 'on_signal INT' INT
 trap 'on_signal TERM' TERM
 trap 'stop_all' EXIT # a failure half-way through start-up leaves nothing behind
 
+auth() { # auth NAME: the --auth option of child NAME, one word a line (none without --auth-dir)
+  [[ -z "$AUTH_DIR" ]] || printf '%s\n' --auth "$AUTH_DIR/$1.json"
+}
+
 start() { # start NAME COMMAND...: background, own process group, log file, pid recorded
   local name="$1" arg line=""
   shift
@@ -276,13 +297,16 @@ for ((i = 0; i < ${#IDS[@]}; i += PER_PROCESS)); do
   else
     who=(--ids "$(IFS=','; printf '%s' "${group[*]}")")
   fi
-  start "camnode-${group[0]}" "$CAMNODE" "${who[@]}" "${COMMON[@]}" "${CAM_ARGS[@]}"
+  mapfile -t AUTH < <(auth "camnode-${group[0]}")
+  start "camnode-${group[0]}" "$CAMNODE" "${who[@]}" "${COMMON[@]}" "${CAM_ARGS[@]}" "${AUTH[@]}"
 done
 if ((COORDINATOR)); then
-  start coordinator "$COORD" "${COMMON[@]}" "${COORD_ARGS[@]}"
+  mapfile -t AUTH < <(auth coordinator)
+  start coordinator "$COORD" "${COMMON[@]}" "${COORD_ARGS[@]}" "${AUTH[@]}"
 fi
 if ((SIM)); then
-  start sim "$SIMEXE" "${COMMON[@]}" "${SIM_PARAMS[@]}" "${SIM_ARGS[@]}"
+  mapfile -t AUTH < <(auth sim)
+  start sim "$SIMEXE" "${COMMON[@]}" "${SIM_PARAMS[@]}" "${SIM_ARGS[@]}" "${AUTH[@]}"
 fi
 if ((DRY_RUN)); then
   trap - EXIT

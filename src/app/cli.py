@@ -13,7 +13,7 @@ import sys
 from camsel.errors import InputError
 
 COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router", "profile",
-            "topology")
+            "topology", "secure")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -18,13 +18,14 @@ from types import TracebackType
 import zenoh
 
 from camsel.errors import InputError
+from camsel.security import load_credentials, load_root_ca, load_router_settings, load_tls
 
 __all__ = ["DEFAULT_ENDPOINT", "check_endpoint", "free_port", "router_config", "client_config",
-           "load_config", "EmbeddedRouter"]
+           "secure_router", "load_config", "EmbeddedRouter"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
-_ENDPOINT = re.compile(r"tcp/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(?P<port>[0-9]{1,5})")
+_ENDPOINT = re.compile(r"(?:tcp|tls)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(?P<port>[0-9]{1,5})")
 _HOSTNAME = re.compile(r"(?!-)[A-Za-z0-9\-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9\-]{1,63}(?<!-))*")
 
 
@@ -32,10 +33,12 @@ CONNECT_TIMEOUT_MS = 30_000  # how long a node keeps trying to reach its router 
 
 
 def check_endpoint(s: str) -> str:
-    """Return ``s`` if it is ``tcp/HOST:PORT`` (IPv4, ``[IPv6]`` or host name; port 1–65535).
+    """Return ``s`` if it is ``tcp/HOST:PORT`` or ``tls/HOST:PORT`` (IPv4, ``[IPv6]`` or host
+    name; port 1–65535).
 
     Raises InputError with a one-line message otherwise. Zenoh endpoint metadata (``#...``) and
-    other protocols are refused on purpose: camsel only deploys over plain TCP.
+    other protocols are refused on purpose: camsel deploys over TCP, or TLS over TCP (a secured
+    run, :mod:`camsel.security`).
     """
     m = _ENDPOINT.fullmatch(s) if isinstance(s, str) else None
     if m is None:
@@ -78,29 +81,79 @@ def _base(mode: str) -> zenoh.Config:
     return _no_scouting(conf)
 
 
-def router_config(listen: list[str]) -> zenoh.Config:
-    """Router-mode config listening on the given ``tcp/HOST:PORT`` endpoints, connecting nowhere."""
+def secure_router(conf: zenoh.Config, auth_dir: str | Path) -> zenoh.Config:
+    """Add user/password authentication and the access-control list of ``auth_dir`` (written by
+    :func:`camsel.security.generate`) to a router config: every link must then authenticate
+    against the dictionary, and every message is checked against the rules (default deny)."""
+    dictionary, acl = load_router_settings(auth_dir)
+    conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(dictionary)))
+    conf.insert_json5("access_control", json.dumps(acl))
+    tls = load_tls(auth_dir)  # the router's key and certificate, if the run has TLS
+    for k, v in (tls or {}).items():
+        conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
+    return conf
+
+
+# Each side of a zenoh link declares the other dead after the *other's* lease without a packet
+# (so the router drops a cut camera's tokens after the camera's lease, and the camera notices a
+# dead router after the router's). 2 s (zenoh: 10 s) notices a cut link in 1.5-2 s; keep-alives
+# every lease/4 = 0.5 s come from Rust threads, not the GIL, so a busy node still sends them.
+LEASE_MS = 2_000
+KEEP_ALIVE = 4
+# A client whose router went away reconnects by itself forever and re-declares everything;
+# zenoh retries after 1, 2, 4, 4 ... s; this caps it at 1 s, so a restarted router is rejoined
+# within a second.
+RECONNECT_RETRY = "{period_init_ms: 250, period_max_ms: 1000, period_increase_factor: 2}"
+
+
+def _liveness(conf: zenoh.Config) -> None:
+    conf.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+    conf.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVE))
+    conf.insert_json5("connect/retry", RECONNECT_RETRY)
+
+
+def router_config(listen: list[str], auth_dir: str | Path | None = None) -> zenoh.Config:
+    """Router-mode config listening on the given ``tcp/HOST:PORT`` endpoints, connecting nowhere;
+    with ``auth_dir``, authenticated and access-controlled (:func:`secure_router`)."""
     if not listen:
         raise InputError("a router needs at least one listen endpoint")
     conf = _base("router")
     conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
     conf.insert_json5("connect/endpoints", "[]")
-    return conf
+    _liveness(conf)
+    return conf if auth_dir is None else secure_router(conf, auth_dir)
 
 
-def client_config(connect: list[str], timeout_ms: int | None = None) -> zenoh.Config:
+def client_config(connect: list[str], timeout_ms: int | None = None, user: str | None = None,
+                  password: str | None = None, auth_file: str | Path | None = None) -> zenoh.Config:
     """Client-mode config connecting to the given endpoints; listens nowhere.
 
     By default ``zenoh.open`` fails at once if no endpoint answers; ``timeout_ms`` makes it retry
-    that long first (for a process started before its router).
+    that long first (for a process started before its router). ``user``/``password``, or a
+    credentials file ``auth_file`` (:func:`camsel.security.load_credentials`), authenticate the
+    session to a secured router.
     """
     if not connect:
         raise InputError("a client needs at least one connect endpoint")
+    root_ca = None
+    if auth_file is not None:
+        if user is not None or password is not None:
+            raise InputError("give a credentials file or user/password, not both")
+        user, password = load_credentials(auth_file)
+        root_ca = load_root_ca(auth_file)
+    if (user is None) != (password is None):
+        raise InputError("user/password authentication needs both a user and a password")
     conf = _base("client")
     conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     conf.insert_json5("listen/endpoints", "[]")
+    _liveness(conf)
     if timeout_ms is not None:
         conf.insert_json5("connect/timeout_ms", json.dumps(int(timeout_ms)))
+    if user is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if root_ca is not None:  # tls/ endpoints: the router's certificate must be signed by it
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(root_ca)))
     return conf
 
 
@@ -125,20 +178,28 @@ class EmbeddedRouter:
 
     ``with EmbeddedRouter() as r:`` listens on ``tcp/<host>:<port>`` (a free port unless given);
     ``r.endpoint`` is what clients pass to :func:`client_config`; the session closes on exit.
+    With ``auth_dir`` the router is secured (:func:`secure_router`), with ``tls`` it listens on
+    ``tls/`` with the directory's certificate; its own session, inside the router, is not subject
+    to the access-control list.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int | None = None, attempts: int = 5) -> None:
+    def __init__(self, host: str = "127.0.0.1", port: int | None = None, attempts: int = 5,
+                 auth_dir: str | Path | None = None, tls: bool = False) -> None:
         self.host = host
+        self.auth_dir = auth_dir
+        if tls and (auth_dir is None or load_tls(auth_dir) is None):
+            raise InputError("a TLS router needs an auth directory with its key and certificate")
+        self.protocol = "tls" if tls else "tcp"
         self.port = port
         self.attempts = attempts if port is None else 1
         self.session: zenoh.Session | None = None
 
     @property
     def endpoint(self) -> str:
-        """``tcp/<host>:<port>`` of the listening router (valid once entered)."""
+        """``tcp/<host>:<port>`` (``tls/`` with TLS) of the listening router (once entered)."""
         if self.port is None:
             raise RuntimeError("EmbeddedRouter not started")
-        return f"tcp/{self.host}:{self.port}"
+        return f"{self.protocol}/{self.host}:{self.port}"
 
     def __enter__(self) -> EmbeddedRouter:
         last: Exception | None = None
@@ -147,7 +208,7 @@ class EmbeddedRouter:
             # free_port() can race with another process grabbing the port: retry a few times.
             self.port = fixed if fixed is not None else free_port(self.host)
             try:
-                self.session = zenoh.open(router_config([self.endpoint]))
+                self.session = zenoh.open(router_config([self.endpoint], self.auth_dir))
                 return self
             except zenoh.ZError as exc:
                 last = exc

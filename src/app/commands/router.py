@@ -6,8 +6,12 @@ only on the given endpoints. Every camsel node (camnode, coordinator, sim) is a 
 `--connect tcp/<ROUTER_IP>:7447`. When it is up it prints one line, "router listening on
 <endpoint>", on stdout.
 
+With ``--auth-dir DIR`` (written by `camsel secure`) every client must authenticate with one of
+the run's credentials and may only send and receive what its role's access rules allow.
+
 Examples:
   camsel router --listen tcp/192.168.10.1:7447
+  camsel router --listen tcp/192.168.10.1:7447 --auth-dir auth/   # secured (camsel secure)
   camsel router --config deploy/zenohd-multihost.json5     # with <ROUTER_IP> replaced
 """
 
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -23,9 +28,13 @@ from typing import Any
 import zenoh
 
 from camsel.errors import InputError
-from camsel.zconf import check_endpoint, load_config, router_config
+from camsel.zconf import check_endpoint, load_config, router_config, secure_router
 
 HELP = "run a standalone Zenoh router (a zenohd stand-in) for a run across hosts"
+# A client whose cable is cut ties up router receive workers until its TCP socket fails (zenoh
+# issues #1876, #2709): with zenoh's 2 the whole router stalled for the rest of the cut (up to
+# 10 s) once the client's lease expired; with 4 no stall was seen (tests/test_multihost.py).
+ROUTER_RUNTIME = "(rx: (worker_threads: 4))"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,9 +44,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, metavar="FILE",
                         help="zenoh json5 config (e.g. deploy/zenohd-multihost.json5); mode is "
                              "forced to router and scouting off")
+    parser.add_argument("--auth-dir", default=None, metavar="DIR",
+                        help="require user/password authentication and enforce the access-control "
+                             "rules of DIR/router.json5 and DIR/passwords.txt (camsel secure)")
 
 
 def _config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
+    conf, listen = _plain_config(args)
+    if getattr(args, "auth_dir", None) is not None:
+        secure_router(conf, args.auth_dir)
+    return conf, listen
+
+
+def _plain_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
     listen = [check_endpoint(e) for e in (args.listen or [])]
     if args.config is None:
         if not listen:
@@ -72,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, handle) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         try:
+            os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME)  # read once, at the first open
             session = zenoh.open(conf)
         except zenoh.ZError as exc:
             first = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
