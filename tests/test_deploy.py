@@ -9,7 +9,6 @@ a bounded timeout. Only 127.0.0.1, only free ports, scouting off (camsel.zconf).
 from __future__ import annotations
 
 import json
-import os
 import queue
 import signal
 import subprocess
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from _procs import Procs, first_line, group_alive
 
 from app import cli
 from camsel import wire
@@ -46,24 +46,6 @@ def _command(name: str, argv: list[str]) -> int:
     return cli.main([name, *argv])
 
 
-def _group_alive(pgid: int) -> bool:
-    """True if a live (non-zombie) process is in process group ``pgid``."""
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(") ", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            return True
-    return False
-
-
 def _read_pids(logs: Path) -> dict[str, int]:
     f = logs / "pids"
     if not f.exists():
@@ -71,78 +53,13 @@ def _read_pids(logs: Path) -> dict[str, int]:
     return {name: int(pid) for name, pid in (ln.split() for ln in f.read_text().splitlines() if ln)}
 
 
-class Procs:
-    """Processes of one test, each its own process group; ``stop_all`` ends every one."""
 
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
-        self.extra_groups: set[int] = set()  # groups started by run-host.sh (read from its pids)
-        self.files: list = []
-
-    def start(self, argv: list[str], log: Path | None = None, pipe: bool = False,
-              cwd: Path | None = None) -> subprocess.Popen:
-        out = subprocess.PIPE if pipe else subprocess.DEVNULL
-        err = subprocess.DEVNULL
-        if log is not None:
-            f = open(log, "w")  # noqa: SIM115 — closed in stop_all
-            self.files.append(f)
-            err = f
-            if not pipe:
-                out = f
-        proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, text=True,
-                                start_new_session=True, cwd=cwd)
-        self.procs.append(proc)
-        return proc
-
-    def groups(self) -> set[int]:
-        return {p.pid for p in self.procs} | self.extra_groups
-
-    def stop_all(self, grace_s: float = 10.0) -> None:
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            for pgid in self.groups():
-                try:
-                    os.killpg(pgid, sig)
-                except (ProcessLookupError, PermissionError):
-                    pass
-            deadline = time.monotonic() + grace_s
-            for p in self.procs:
-                try:
-                    p.wait(timeout=max(0.1, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
-            while time.monotonic() < deadline and any(_group_alive(g) for g in self.extra_groups):
-                time.sleep(0.05)  # bounded: orphans of a killed run-host.sh are reaped by init
-            if not any(_group_alive(g) for g in self.groups()):
-                break
-        for f in self.files:
-            f.close()
-
-
-@pytest.fixture
-def procs():
-    ps = Procs()
-    try:
-        yield ps
-    finally:
-        ps.stop_all()
-        left = sorted(g for g in ps.groups() if _group_alive(g))
-        assert not left, f"process groups left running: {left}"
-
-
-def _first_line(proc: subprocess.Popen, timeout: float = LINE_TIMEOUT_S) -> str:
-    """The first stdout line of ``proc``, waited for at most ``timeout`` s ('' if it exited)."""
-    q: queue.Queue[str] = queue.Queue()
-    threading.Thread(target=lambda: q.put(proc.stdout.readline()), daemon=True).start()
-    try:
-        return q.get(timeout=timeout).strip()
-    except queue.Empty:
-        pytest.fail(f"no line from {proc.args} within {timeout} s")
 
 
 def _start_router(procs: Procs, tmp_path: Path) -> str:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = procs.start(_router_argv("--listen", endpoint), log=tmp_path / "router.err", pipe=True)
-    assert _first_line(router) == f"router listening on {endpoint}"
+    assert first_line(router, LINE_TIMEOUT_S) == f"router listening on {endpoint}"
     return endpoint
 
 
@@ -240,7 +157,7 @@ def test_two_hosts_on_loopback(procs, tmp_path):
     assert result["drops"]["trees_with_missing_cameras"] == 0, result["drops"]
     assert result["drops"]["reports_received"] == 7  # 6 camnodes + coordinator
     # Everything ended on the sim's stop command; nothing of theirs is left.
-    assert not [g for g in procs.extra_groups if _group_alive(g)]
+    assert not [g for g in procs.extra_groups if group_alive(g)]
 
 
 # ---- run-host.sh stops exactly its own children on SIGTERM / SIGINT -------------------------------------
@@ -270,10 +187,10 @@ def test_run_host_signal_stops_its_children(procs, tmp_path, sig, code):
     pids = _read_pids(logs)
     procs.extra_groups |= set(pids.values())
     assert set(pids) == {"camnode-0", "camnode-1"}
-    assert all(_group_alive(g) for g in pids.values())
+    assert all(group_alive(g) for g in pids.values())
     host.send_signal(sig)
     assert host.wait(timeout=30.0) == code
-    assert not [n for n, g in pids.items() if _group_alive(g)]
+    assert not [n for n, g in pids.items() if group_alive(g)]
     assert procs.procs[0].poll() is None, "run-host.sh must not touch processes it did not start"
 
 

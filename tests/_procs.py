@@ -1,0 +1,103 @@
+"""Process helpers shared by the tests that start real processes."""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+
+def alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, exited but not yet reaped, counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1][0] != "Z"
+    except OSError:
+        return False
+
+
+def first_line(proc: subprocess.Popen, timeout: float) -> str:
+    """The first stdout line of ``proc``, waited for at most ``timeout`` s ('' if it exited)."""
+    q: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: q.put(proc.stdout.readline()), daemon=True).start()
+    try:
+        return q.get(timeout=timeout).strip()
+    except queue.Empty:
+        pytest.fail(f"no line from {proc.args} within {timeout} s")
+
+
+def group_alive(pgid: int) -> bool:
+    """True if a live (non-zombie) process is in process group ``pgid``."""
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(") ", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
+
+
+class Procs:
+    """Processes of one test, each its own process group; ``stop_all`` ends every one."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+        self.extra_groups: set[int] = set()  # groups started by run-host.sh (read from its pids)
+        self.files: list = []
+
+    def start(self, argv: list[str], log: Path | None = None, pipe: bool = False,
+              cwd: Path | None = None) -> subprocess.Popen:
+        out = subprocess.PIPE if pipe else subprocess.DEVNULL
+        err = subprocess.DEVNULL
+        if log is not None:
+            f = open(log, "w")  # noqa: SIM115 — closed in stop_all
+            self.files.append(f)
+            err = f
+            if not pipe:
+                out = f
+        proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, text=True,
+                                start_new_session=True, cwd=cwd)
+        self.procs.append(proc)
+        return proc
+
+    def groups(self) -> set[int]:
+        return {p.pid for p in self.procs} | self.extra_groups
+
+    def stop_all(self, grace_s: float = 10.0) -> list[int]:
+        """TERM, then KILL, every group; the groups still alive after that (none, normally)."""
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            for pgid in self.groups():
+                try:
+                    os.killpg(pgid, sig)
+                except (ProcessLookupError, PermissionError):
+                    pass
+            deadline = time.monotonic() + grace_s
+            for p in self.procs:
+                try:
+                    p.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+            while time.monotonic() < deadline and any(group_alive(g) for g in self.extra_groups):
+                time.sleep(0.05)  # bounded: orphans of a killed run-host.sh are reaped by init
+            if not any(group_alive(g) for g in self.groups()):
+                break
+        for f in self.files:
+            f.close()
+        return sorted(g for g in self.groups() if group_alive(g))
