@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from camsel.geometry import Rig, grid_shape, in_view, voxel_centroids, world_to_camera
+from camsel.geometry import Rig, in_view, voxel_axes, voxel_centroids, world_to_camera
 
 # Camera-chunk size bound: cameras × voxels per chunk. Small enough to stay in cache-friendly
 # temporaries (~a few MB each), large enough that numpy call overhead is negligible.
@@ -23,15 +23,10 @@ _CHUNK_POINTS = 1 << 15
 
 def voxel_set(rig: Rig, j: int) -> np.ndarray:
     """(V,) bool — voxels whose centroid is in view of camera ``j`` (SPEC §4, general test of §2)."""
-    cent = voxel_centroids(rig.volume, rig.voxel)
+    cent = voxel_centroids(rig.volume, rig.voxel, rig.origin)
     P = world_to_camera(cent, rig.R_wc[j], rig.T_wc[j])
     return in_view(P, rig.K[j], int(rig.width[j]), int(rig.height[j]),
                    float(rig.near[j]), float(rig.far[j]))
-
-
-def _axis_values(volume: np.ndarray, voxel: float) -> list[np.ndarray]:
-    """Per-axis centroid coordinates, bit-identical to the columns of ``voxel_centroids``."""
-    return [(np.arange(k) + 0.5) * voxel for k in grid_shape(volume, voxel)]
 
 
 def _chunk_in_view(axes: list[np.ndarray], rig: Rig, s: slice) -> np.ndarray:
@@ -86,7 +81,7 @@ def space_partition(rig: Rig) -> np.ndarray:
     pairs per chunk), so memory stays bounded and far larger volumes work: when one camera's
     voxels alone exceed the bound, the grid is also cut into slabs along its first axis.
     """
-    axes = _axis_values(rig.volume, rig.voxel)
+    axes = voxel_axes(rig.volume, rig.voxel, rig.origin)
     na, nb, nc = (a.size for a in axes)
     n, V = rig.n_cameras, na * nb * nc
     out = np.empty((n, V), dtype=bool)

@@ -12,7 +12,7 @@ in-process simulation and the distributed camera nodes must agree exactly (SPEC 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,13 +25,15 @@ class Rig:
 
     Attributes
     ----------
-    volume : (3,) float64, metres — extent of the capture volume from the world origin.
+    volume : (3,) float64, metres — extent of the capture volume from its min corner ``origin``.
     voxel : float — voxel edge d in metres (SPEC §2).
     K : (N, 3, 3) float64 — intrinsics, pixels.
     R_wc : (N, 3, 3) float64 — camera axes in world (columns x, y, z).
     T_wc : (N, 3) float64 — camera centres in world, metres.
     width, height : (N,) int64 — image size in pixels.
     near, far : (N,) float64 — depth range of the view test, metres (distance ‖P_c‖).
+    origin : (3,) float64, metres — the volume's min corner in world (default 0: SPEC §2's world
+    frame at a corner of the volume; a real calibration's world frame need not be).
     Camera ids are 0..N−1 in array order.
     """
 
@@ -44,6 +46,12 @@ class Rig:
     height: np.ndarray
     near: np.ndarray
     far: np.ndarray
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) (3,) corners of the capture volume in world, metres."""
+        return self.origin, self.origin + self.volume
 
     @property
     def n_cameras(self) -> int:
@@ -63,12 +71,12 @@ class Rig:
         """The rig restricted to cameras ``ids`` (renumbered 0..len(ids)−1)."""
         ids = np.asarray(ids, dtype=np.int64)
         return Rig(self.volume, self.voxel, self.K[ids], self.R_wc[ids], self.T_wc[ids],
-                   self.width[ids], self.height[ids], self.near[ids], self.far[ids])
+                   self.width[ids], self.height[ids], self.near[ids], self.far[ids], self.origin)
 
     def same_as(self, other: Rig) -> bool:
         """Bit-exact equality of every field."""
         return all(np.array_equal(getattr(self, f), getattr(other, f)) for f in
-                   ("volume", "K", "R_wc", "T_wc", "width", "height", "near", "far")) \
+                   ("volume", "K", "R_wc", "T_wc", "width", "height", "near", "far", "origin")) \
             and self.voxel == other.voxel
 
 
@@ -171,16 +179,25 @@ def in_fov_angles(P_c: np.ndarray, half_angle: float, near: float, far: float) -
     return (z > 0) & (txz <= half_angle) & (tyz <= half_angle) & (dist >= near) & (dist <= far)
 
 
-def voxel_centroids(volume: np.ndarray, voxel: float) -> np.ndarray:
-    """(V, 3) centroids ((a+½)d, (b+½)d, (c+½)d) of the voxel grid, C order over (a, b, c) (SPEC §2).
+def voxel_centroids(volume: np.ndarray, voxel: float, origin: np.ndarray | None = None
+                    ) -> np.ndarray:
+    """(V, 3) centroids o + ((a+½)d, (b+½)d, (c+½)d) of the voxel grid, C order over (a, b, c)
+    (SPEC §2), o = ``origin`` (default 0: the volume's min corner at the world origin).
 
     The grid has floor(volume/d + 1e-9) voxels per axis; voxel (a, b, c) has flat index
     (a·nb + b)·nc + c.
     """
-    n = grid_shape(volume, voxel)
-    axes = [(np.arange(k) + 0.5) * voxel for k in n]
+    axes = voxel_axes(volume, voxel, origin)
     a, b, c = np.meshgrid(*axes, indexing="ij")
     return np.stack([a.ravel(), b.ravel(), c.ravel()], axis=1)
+
+
+def voxel_axes(volume: np.ndarray, voxel: float, origin: np.ndarray | None = None
+               ) -> list[np.ndarray]:
+    """Per-axis centroid coordinates o_k + (i+½)d of the voxel grid (the columns of
+    :func:`voxel_centroids`); with o = 0 the same bits as without an origin."""
+    o = np.zeros(3) if origin is None else np.asarray(origin, float)
+    return [o[i] + (np.arange(k) + 0.5) * voxel for i, k in enumerate(grid_shape(volume, voxel))]
 
 
 def grid_shape(volume: np.ndarray, voxel: float) -> tuple[int, int, int]:

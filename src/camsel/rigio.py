@@ -2,14 +2,16 @@
 
 The rig file is JSON in metres::
 
-    {"volume": [5.0, 5.0, 5.0], "voxel": 0.2,
+    {"volume": [5.0, 5.0, 5.0], "voxel": 0.2, "origin": [0.0, 0.0, 0.0],
      "cameras": [{"id": 0, "K": [[f, 0, cx], [0, f, cy], [0, 0, 1]], "R_wc": [[...], [...], [...]],
                   "T_wc": [x, y, z], "width": 1024, "height": 1024, "near": 1.0, "far": 5.0}, ...]}
 
-Camera ids are 0..N−1 in list order. Every problem is reported as one :class:`RigError` line that
-names the file, the camera and the field. A voxel larger than the volume (an empty grid) and a grid
-whose space partition would not fit in this machine's memory are refused; a camera whose centre is
-farther from the volume than its far plane (it can see no voxel) only gets a warning on stderr.
+``origin`` (optional, default 0) is the volume's min corner in world: the volume is the box [origin,
+origin + volume]. Camera ids are 0..N−1 in list order. Every problem is reported as one
+:class:`RigError` line that names the file, the camera and the field. A voxel larger than the volume
+(an empty grid) and a grid whose space partition would not fit in this machine's memory are refused;
+a camera whose centre is farther from the volume than its far plane (it can see no voxel) only gets
+a warning on stderr.
 """
 
 from __future__ import annotations
@@ -116,7 +118,7 @@ def check_grid(volume: np.ndarray, voxel: float, n_cameras: int, where: str) -> 
 def camera_warnings(rig: Rig, source: str = "rig") -> list[str]:
     """One-line warnings about ``rig`` that do not make it unusable: cameras whose centre is
     farther from the volume than their far plane, so that they can see no voxel."""
-    lo, hi = np.zeros(3), np.asarray(rig.volume, float)
+    lo, hi = rig.bounds
     out = np.linalg.norm(np.maximum(0.0, np.maximum(lo - rig.T_wc, rig.T_wc - hi)), axis=1)
     far = np.flatnonzero(out > rig.far)
     if far.size == 0:
@@ -138,6 +140,7 @@ def rig_from_dict(data: Any, source: str = "rig") -> Rig:
     if np.any(volume <= 0):
         raise RigError(f"{source}: volume sides must be > 0")
     voxel = _number(data["voxel"], f"{source}: voxel")
+    origin = _array(data.get("origin", [0.0, 0.0, 0.0]), (3,), f"{source}: origin")
     cams = data["cameras"]
     if not isinstance(cams, list) or not cams:
         raise RigError(f"{source}: cameras must be a non-empty list")
@@ -167,12 +170,12 @@ def rig_from_dict(data: Any, source: str = "rig") -> Rig:
         far.append(f)
     return Rig(volume=volume, voxel=voxel, K=np.array(K), R_wc=np.array(R), T_wc=np.array(T),
                width=np.array(W, dtype=np.int64), height=np.array(H, dtype=np.int64),
-               near=np.array(near), far=np.array(far))
+               near=np.array(near), far=np.array(far), origin=origin)
 
 
 def rig_to_dict(rig: Rig) -> dict:
     """The SPEC §3 JSON object of ``rig`` (floats round-trip exactly through JSON)."""
-    return {
+    out: dict = {
         "volume": rig.volume.tolist(),
         "voxel": float(rig.voxel),
         "cameras": [
@@ -182,6 +185,9 @@ def rig_to_dict(rig: Rig) -> dict:
             for j in range(rig.n_cameras)
         ],
     }
+    if np.any(rig.origin != 0):  # files of volumes at the world origin stay as they were
+        out["origin"] = rig.origin.tolist()
+    return out
 
 
 _warned: set[str] = set()  # rig files whose warnings this process already printed

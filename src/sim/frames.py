@@ -60,10 +60,10 @@ class Frame:
 class FrameSource:
     """Iterator of :class:`Frame` 0, 1, 2, ... (endless; stop with ``itertools.islice``).
 
-    Frame 0 uses :func:`~sim.markers.initial_markers`, later frames :func:`~sim.markers.step`
-    with σ = ``config.sigma``. ``occluders`` spheres (default ``config.occluders``) of radius
-    ``config.occluder_radius`` are drawn once and stay put. Same arguments → same frames, bit for
-    bit.
+    Frame 0 uses :func:`~sim.markers.initial_markers`, later frames :func:`~sim.markers.step` with σ
+    = ``config.sigma``, both in the rig's volume (its ``origin`` and ``volume``). ``occluders``
+    spheres (default ``config.occluders``) of radius ``config.occluder_radius`` are drawn once and
+    stay put. Same arguments → same frames, bit for bit.
     """
 
     def __init__(self, rig: Rig, n_markers: int, seed: int, config: WorldConfig = DEFAULT_WORLD,
@@ -77,7 +77,8 @@ class FrameSource:
         self._markers = stream_rng(seed, MARKER_STREAM)
         self._render = stream_rng(seed, RENDER_STREAM)
         self.occluders: np.ndarray | None = (
-            random_occluders(int(n_occ), stream_rng(seed, OCCLUDER_STREAM), config)
+            random_occluders(int(n_occ), stream_rng(seed, OCCLUDER_STREAM), config,
+                             (rig.origin, rig.volume))
             if n_occ > 0 else None)
         self._t = 0
         self._truth: np.ndarray | None = None
@@ -87,10 +88,11 @@ class FrameSource:
 
     def __next__(self) -> Frame:
         if self._truth is None:
-            pred, truth = initial_markers(self.n_markers, self._markers, self.config)
+            pred, truth = initial_markers(self.n_markers, self._markers, self.config,
+                                          (self.rig.origin, self.rig.volume))
         else:
-            pred, truth = step(self._truth, self._markers, self.config.sigma,
-                               self.config.volume)
+            pred, truth = step(self._truth, self._markers, self.config.sigma, self.rig.volume,
+                               self.rig.origin)
         self._truth = truth
         images = render_images(self.rig, truth, self._render, self.config, self.occluders)
         frame = Frame(frame=self._t, predictions=pred, images=images, truth=truth)

@@ -72,13 +72,18 @@ class Images:
                    for f in ("centroids", "offsets", "truth", "observed"))
 
 
-def random_occluders(k: int, rng: np.random.Generator,
-                     config: WorldConfig = DEFAULT_WORLD) -> np.ndarray:
+def random_occluders(k: int, rng: np.random.Generator, config: WorldConfig = DEFAULT_WORLD,
+                     box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(K, 4) opaque spheres ``[x, y, z, r]``, r = ``config.occluder_radius``, centres uniform
-    in the volume shrunk by r on each side (whole cube if it is smaller than 2r). One draw (K, 3).
+    in the volume shrunk by r on each side (an axis shorter than 2r: its whole extent). One draw
+    (K, 3). box : ``(lo, size)`` of the volume (a rig's origin and volume); default the cube
+    [0, ``config.volume``).
     """
-    L, r = float(config.volume), float(config.occluder_radius)
-    lo, hi = (r, L - r) if L > 2 * r else (0.0, L)
+    r = float(config.occluder_radius)
+    o, L = (np.zeros(3), np.full(3, float(config.volume))) if box is None else \
+        (np.asarray(box[0], float), np.asarray(box[1], float))
+    room = L > 2 * r
+    lo, hi = np.where(room, o + r, o), np.where(room, o + L - r, o + L)
     centres = rng.uniform(lo, hi, (int(k), 3))
     return np.concatenate([centres, np.full((int(k), 1), r)], axis=1)
 

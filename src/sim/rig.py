@@ -199,7 +199,7 @@ def camera_surfaces(rig: Rig) -> list[str]:
 
 def voxel_set_sizes(rig: Rig, chunk: int = 32) -> np.ndarray:
     """(N,) int64 |V_j|: voxel centroids in view of each camera (SPEC §4), computed in chunks."""
-    centroids = voxel_centroids(rig.volume, rig.voxel)
+    centroids = voxel_centroids(rig.volume, rig.voxel, rig.origin)
     sizes = np.empty(rig.n_cameras, dtype=np.int64)
     for s in range(0, rig.n_cameras, chunk):
         P = world_to_cameras(centroids, rig.R_wc[s:s + chunk], rig.T_wc[s:s + chunk])
