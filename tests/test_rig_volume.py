@@ -81,3 +81,46 @@ def test_an_old_rig_file_without_origin_loads_at_the_world_origin(tmp_path: Path
     data = rig_to_dict(rig)
     (tmp_path / "old.json").write_text(json.dumps(data))
     np.testing.assert_array_equal(load_rig(tmp_path / "old.json").origin, np.zeros(3))
+
+
+def _run(*args: str) -> tuple[int, str]:
+    """`camsel ARGS` in-process: (exit code, stderr)."""
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = cli.main(list(args))
+    return code, err.getvalue()
+
+
+def test_a_rig_left_in_centimetres_or_with_transposed_rotations_is_warned(tmp_path: Path):
+    rig = generate_rig(8, rig_rng(2))
+    cm = dataclasses.replace(rig, T_wc=rig.T_wc * 100.0)  # translations in cm, the rest in m
+    tr = dataclasses.replace(rig, R_wc=np.ascontiguousarray(np.transpose(rig.R_wc, (0, 2, 1))))
+    seen_tr = space_partition(tr).any(axis=1)  # the independent count of blind cameras
+    assert not seen_tr.all()
+    for name, bad, blind in (("cm", cm, 8), ("transposed", tr, int((~seen_tr).sum()))):
+        path = tmp_path / f"{name}.json"
+        save_rig(bad, path)
+        run = ["--rig", str(path), "--markers", "20", "--frames", "2"]
+        code, err = _run("simulate", *run)
+        assert code == 0
+        assert f"{blind} of 8 camera(s) see no voxel" in err, err
+        code, err = _run("simulate", *run, "--strict")
+        assert code == 2 and len(err.strip().splitlines()) == 1 and "(--strict)" in err, err
+        code, err = _run("costs", "--rig", str(path), "--strict")
+        assert code == 2, err
+    # A good rig prints nothing and passes --strict.
+    save_rig(rig, tmp_path / "good.json")
+    assert _run("simulate", "--rig", str(tmp_path / "good.json"), "--markers", "20", "--frames",
+                "2", "--strict") == (0, "")
+
+
+def test_a_volume_no_camera_pair_overlaps_is_warned(tmp_path: Path):
+    # One camera twice, one seeing only the near half of its depth range, the other only the far.
+    pair = generate_rig(4, rig_rng(0)).subset([0, 0])
+    pair = dataclasses.replace(pair, near=np.array([0.5, 2.6]), far=np.array([2.4, 6.0]))
+    part = space_partition(pair)
+    assert part.any(axis=1).all() and not (part[0] & part[1]).any()
+    save_rig(pair, tmp_path / "pair.json")
+    code, err = _run("simulate", "--rig", str(tmp_path / "pair.json"), "--markers", "20",
+                     "--frames", "2")
+    assert code == 0 and "no voxel of the volume is seen by two cameras" in err, err

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from camnode.partition import space_partition
 from camsel.config import WorldConfig
 from camsel.errors import InputError
 from camsel.geometry import (
@@ -208,3 +209,25 @@ def voxel_set_sizes(rig: Rig, chunk: int = 32) -> np.ndarray:
             sizes[j] = int(np.count_nonzero(in_view(P[i], rig.K[j], int(rig.width[j]),
                                                     int(rig.height[j]), rig.near[j], rig.far[j])))
     return sizes
+
+
+def rig_warnings(rig: Rig, source: str = "rig") -> list[str]:
+    """One-line warnings about a rig that runs but cannot do what a rig is for, from its space
+    partition (SPEC §4): cameras whose voxel set is empty (wrong units, transposed rotations,
+    near/far off), and a volume no camera pair overlaps (nothing can be reconstructed). The
+    cheaper check of camera centres far outside the volume is
+    :func:`camsel.rigio.camera_warnings`, which every load of a rig file prints."""
+    part = space_partition(rig)
+    n = rig.n_cameras
+    lines = []
+    empty = np.flatnonzero(~part.any(axis=1))
+    if empty.size:
+        ids = ", ".join(map(str, empty[:10])) + (", ..." if empty.size > 10 else "")
+        lines.append(f"warning: {source}: {empty.size} of {n} camera(s) see no voxel of the volume "
+                     f"(camera {ids}): check the units (metres), the rotations (R_wc's columns are "
+                     "the camera axes in world), near/far and the volume")
+    seen = np.count_nonzero(part, axis=0)
+    if n >= 2 and part.size and not (seen >= 2).any():
+        lines.append(f"warning: {source}: no voxel of the volume is seen by two cameras: no camera "
+                     "pair overlaps, so no marker can be reconstructed")
+    return lines

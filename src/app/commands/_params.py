@@ -5,9 +5,14 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
+from camsel.errors import InputError
+from camsel.geometry import Rig
+from camsel.rigio import camera_warnings
 from sim.limits import MAX_CAMERAS, check_params
+from sim.rig import rig_warnings
 from sim.simulate import RunParams
 
 _D = RunParams()
@@ -26,6 +31,24 @@ def _count(text: str) -> int:
     if not math.isfinite(value) or value != int(value):
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
     return int(value)
+
+
+def add_strict_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    parser.add_argument("--strict", action="store_true",
+                        help="refuse a rig that gets a warning (cameras that see no voxel or sit "
+                             "far outside the volume, a volume no camera pair overlaps)")
+
+
+def check_rig(rig: Rig, source: str, strict: bool) -> None:
+    """Print the rig's warnings (sim.rig.rig_warnings) on stderr, one line each; with
+    ``strict`` the first warning, or a camera far outside the volume, is an InputError."""
+    lines = rig_warnings(rig, source)
+    if strict:
+        first = (camera_warnings(rig, source) + lines)[:1]
+        if first:
+            raise InputError(first[0].removeprefix("warning: ") + " (--strict)")
+    for line in lines:
+        print(line, file=sys.stderr)
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,6 +72,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"prediction error sigma in metres, > 0 (default {_D.sigma})")
     g.add_argument("--rig", default=None, metavar="FILE",
                    help="rig file (SPEC §3 JSON) instead of a generated rig")
+    add_strict_argument(g)
     g.add_argument("--cap", type=_count, default=None, metavar="K",
                    help="keep each camera's K strongest overlaps in the neighbour graph "
                         "(default: all)")

@@ -15,6 +15,7 @@ import sys
 
 import numpy as np
 
+from app.commands._params import add_strict_argument, check_rig
 from camsel.errors import InputError
 from camsel.rigio import load_rig
 
@@ -28,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="FILE", help="file to write (default: stdout)")
     parser.add_argument("--cap", type=int, metavar="K",
                         help="keep only each camera's K strongest overlaps (overlap graph cap)")
+    add_strict_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     if args.cap is not None and args.cap < 0:
         raise InputError(f"--cap must be >= 0, got {args.cap}")
     rig = load_rig(args.rig)  # RigError is an InputError: one line, exit 2
+    check_rig(rig, args.rig, args.strict)
     part = space_partition(rig)
     adj = overlap_graph(overlap_counts(part), cap=args.cap) if args.cap is not None else None
     C = static_matrix(part, rig.optical_axes, adj)

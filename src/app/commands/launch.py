@@ -38,7 +38,7 @@ from typing import Any
 import zenoh
 
 from app.commands._checks import check_launch, prepare_out
-from app.commands._params import add_run_arguments
+from app.commands._params import add_run_arguments, check_rig
 from camsel import profiling, security, topology, wire
 from camsel.config import DEFAULT_RATE_HZ
 from camsel.errors import InputError
@@ -243,6 +243,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     plan = check_launch(args)
     params, rig, run, out, present = plan.params, plan.rig, plan.run, plan.out, plan.present
     n, absent, budget_ms = rig.n_cameras, set(plan.absent), plan.budget_ms
+    check_rig(rig, params.rig or "the generated rig", args.strict)
     prepare_out(out)
     args.out = str(out)  # the summary names where the results went
     (out / "logs").mkdir(parents=True, exist_ok=True)

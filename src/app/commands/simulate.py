@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from app.commands._params import add_run_arguments, params_from_args
+from app.commands._params import add_run_arguments, check_rig, params_from_args
 from sim.limits import check_simulate
 
 HELP = "offline run: simulate frames, build trees, score reconstruction per level"
@@ -24,10 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.simulate import format_levels_table, run_simulation
+    from sim.simulate import format_levels_table, make_rig, run_simulation
 
     params = params_from_args(args)
     check_simulate(params)
+    check_rig(make_rig(params), params.rig or "the generated rig", args.strict)
     result = run_simulation(params)
     if args.json:
         print(json.dumps(result))
