@@ -33,7 +33,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _glue_negative_axes(argv: list[str]) -> list[str]:
+    """`--up -y` → `--up=-y`: argparse would read a value starting with '-' as an option."""
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1] == "--up" and arg in ("-x", "-y", "-z"):
+            out[-1] = f"--up={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = _glue_negative_axes(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     try:
         return int(args._run(args) or 0)
