@@ -182,8 +182,10 @@ def test_camera_far_outside_the_volume_warned(tmp_path: Path, rig_dict: dict):
     r = _camsel("simulate", "--rig", str(rig), "--markers", "5", "--frames", "1", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     lines = r.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("warning:") and "camera 1" in lines[0], r.stderr
-    assert "100 m outside" in lines[0]
+    # Far outside (from the rig load), and so blind (from the space partition): one line each.
+    assert len(lines) == 2 and all(ln.startswith("warning:") for ln in lines), r.stderr
+    assert "100 m outside" in lines[0] and "camera 1" in lines[0]
+    assert "1 of" in lines[1] and "see no voxel" in lines[1] and "camera 1" in lines[1]
     # An ordinary rig: no warning.
     r = _camsel("simulate", "--rig", str(_rig_file(tmp_path, rig_dict, "ok.json")), "--markers",
                 "5", "--frames", "1", cwd=tmp_path)

@@ -55,6 +55,19 @@ def test_two_rays_by_hand():
     assert ev["group_comparisons"] == 3 and ev["all_pairs_group_comparisons"] == 6
 
 
+def test_an_absent_marker_counts_nowhere():
+    # The same frame, but marker 4 is absent (a gap of a recorded take), not merely unseen.
+    obs = _obs([{0, 1, 2}, {0, 1}, {2, 3}, {3}], 5)
+    ev = evaluate_tree(_tree4(), obs, 2, n_present=4)
+    # level 0: 3 new of 4 present; level 1: m2, 1 new of the 1 left, nothing unmatched.
+    assert _strip(ev["levels"], *KEYS) == [
+        (0, 2, 2, 3, 0.75, 1, 0.75, 8),
+        (1, 1, 1, 1, 1.0, 0, 1.0, 1)]
+    assert ev["reconstructable"] == 4
+    with pytest.raises(ValueError, match="n_present"):  # a marker observed cannot be absent
+        evaluate_tree(_tree4(), obs, 2, n_present=3)
+
+
 def test_three_rays_by_hand_level0_reconstructs_nothing():
     # cam0 {0,1,3}, cam1 {0,1}, cam2 {0,2}, cam3 {1,2}: m0, m1 seen by 3 cameras.
     obs = _obs([{0, 1, 3}, {0, 1}, {0, 2}, {1, 2}], 4)

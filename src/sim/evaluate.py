@@ -8,14 +8,16 @@ ray of A with every still-unmatched ray of B.
 
 Conventions fixed here (SPEC §9 leaves them open):
 
-- ``rate`` = new_ℓ / unmatched after ℓ−1 (unmatched before level 0 is M). When that denominator
+- ``rate`` = new_ℓ / unmatched after ℓ−1 (unmatched before level 0 is the number of markers
+  present in the frame: M, less the markers a recorded take lacks in that frame). When that denominator
   is 0 (every marker already reconstructed) the rate is defined as 0.0: the level added nothing.
 - ``cumulative_share`` = reconstructed up to ℓ / reconstructable. When nothing is reconstructable
   (no marker seen by ≥ r cameras) the share is defined as 1.0: all there was to do is done, so the
   share of a complete tree always ends at 1.0.
 - A group's *unmatched rays* at level ℓ = Σ over its cameras of the number of markers the camera
   observes that were not reconstructed below ℓ. At level 0 the children are single cameras.
-- ``unmatched`` counts every marker not yet reconstructed, including those no r cameras see.
+- ``unmatched`` counts every present marker not yet reconstructed, including those no r cameras
+  see; a marker absent from the frame (a gap of a recorded take) counts nowhere.
 """
 
 from __future__ import annotations
@@ -52,7 +54,14 @@ def all_pairs_ray_comparisons(observed: np.ndarray) -> int:
     return int((int(s.sum()) ** 2 - int((s * s).sum())) // 2)
 
 
-def evaluate_tree(tree: dict[str, Any], observed: np.ndarray, rays: int) -> dict[str, Any]:
+def present_markers(truth: np.ndarray) -> int:
+    """Markers present in a frame: rows of ``truth`` (M, 3) without NaN (a recorded take's gaps
+    are NaN rows)."""
+    return int(np.count_nonzero(~np.isnan(np.asarray(truth, float)).any(axis=1)))
+
+
+def evaluate_tree(tree: dict[str, Any], observed: np.ndarray, rays: int,
+                  n_present: int | None = None) -> dict[str, Any]:
     """Per-level reconstruction and work of ``tree`` against ground truth ``observed`` (SPEC §9).
 
     Parameters
@@ -61,6 +70,7 @@ def evaluate_tree(tree: dict[str, Any], observed: np.ndarray, rays: int) -> dict
         and ``cameras``).
     observed : (N, M) bool, ``observed[j, m]`` = camera j truly has a blob of marker m.
     rays : r, the number of observing cameras a group needs to reconstruct a marker (2 or 3).
+    n_present : markers present in the frame (default M); the absent ones must observe nowhere.
 
     Returns
     -------
@@ -82,7 +92,10 @@ def evaluate_tree(tree: dict[str, Any], observed: np.ndarray, rays: int) -> dict
     reconstructable = int((obs.sum(axis=0) >= rays).sum())
     done = np.zeros(m, dtype=bool)           # reconstructed at a lower level
     prev_member: np.ndarray | None = None    # membership of level ℓ−1 (None: children are cameras)
-    unmatched = m
+    unmatched = m if n_present is None else int(n_present)
+    if not 0 <= unmatched <= m or obs.any(axis=0).sum() > unmatched:
+        raise ValueError(f"n_present {n_present} is not the markers present among {m}")
+    present = unmatched
     levels = []
     for ell, groups in enumerate(tree["levels"]):
         member = membership(groups, n)
@@ -99,7 +112,7 @@ def evaluate_tree(tree: dict[str, Any], observed: np.ndarray, rays: int) -> dict
         rate = new / unmatched if unmatched > 0 else 0.0
         done |= hit
         unmatched -= new
-        cum = m - unmatched
+        cum = present - unmatched
         share = cum / reconstructable if reconstructable > 0 else 1.0
         levels.append({"level": ell, "groups": len(groups), "merges": int(a.size), "new": new,
                        "rate": float(rate), "unmatched": unmatched,

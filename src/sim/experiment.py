@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
-from sim.evaluate import evaluate_tree
+from sim.evaluate import evaluate_tree, present_markers
 from sim.simulate import RunParams, average_evaluations, combo_frames, make_rig, make_world
 
 GRIDS: dict[str, dict[str, tuple[int, ...]]] = {
@@ -50,31 +50,44 @@ class WorldTask:
     seed: int
     frames: int
     sigma: float
+    markers_from: str | None = None      # a take (sim.motion): markers is its M
+    markers_transform: str | None = None
+    markers_loop: bool = False
+    markers_rate: float | None = None
 
 
 def grid_tasks(grid: str, repeats: int, frames: int, base_seed: int,
-               sigma: float = RunParams.sigma) -> list[WorldTask]:
-    """The worlds of ``grid`` in output order (markers, cameras, repeat)."""
+               sigma: float = RunParams.sigma, motion: dict[str, Any] | None = None
+               ) -> list[WorldTask]:
+    """The worlds of ``grid`` in output order (markers, cameras, repeat). ``motion``: the
+    RunParams fields of a take (``markers`` and ``sigma`` included), replacing the grid's marker
+    counts by the take's M."""
     g = GRIDS[grid]
+    motion = dict(motion or {})
+    markers = (motion.pop("markers"),) if motion else g["markers"]
+    sigma = motion.pop("sigma", sigma)
     tasks = []
-    for m in g["markers"]:
+    for m in markers:
         for n in g["cameras"]:
             for r in range(repeats):
-                tasks.append(WorldTask(len(tasks), m, n, r, base_seed + r, frames, sigma))
+                tasks.append(WorldTask(len(tasks), m, n, r, base_seed + r, frames, sigma, **motion))
     return tasks
 
 
 def run_world(task: WorldTask) -> list[dict[str, Any]]:
     """Every run of one world, in (rays, cost, first level) order, levels averaged over frames."""
     params = RunParams(cameras=task.cameras, markers=task.markers, frames=task.frames,
-                       sigma=task.sigma, seed=task.seed)
+                       sigma=task.sigma, seed=task.seed, markers_from=task.markers_from,
+                       markers_transform=task.markers_transform, markers_loop=task.markers_loop,
+                       markers_rate=task.markers_rate)
     world = make_world(make_rig(params), params.cap)
     evals: dict[tuple[int, str, str], list[dict]] = {(r, c, f): [] for r in RAYS
                                                      for c, f in COMBOS}
     for frame, out in combo_frames(params, world, COMBOS):
+        present = present_markers(frame.truth)
         for (c, f), (_, tree) in out.items():
             for r in RAYS:
-                evals[(r, c, f)].append(evaluate_tree(tree, frame.images.observed, r))
+                evals[(r, c, f)].append(evaluate_tree(tree, frame.images.observed, r, present))
     runs = []
     for (r, c, f), ev in evals.items():
         zero, chances = zero_rate_levels(ev)
@@ -391,7 +404,8 @@ def write_plots(runs: Sequence[dict[str, Any]], out: Path) -> list[Path]:
 
 def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
                    jobs: int | None = None, base_seed: int = 0,
-                   progress_stream: Any = None) -> dict[str, Any]:
+                   progress_stream: Any = None, motion: dict[str, Any] | None = None
+                   ) -> dict[str, Any]:
     """Run ``grid`` and write DIR/runs.csv, DIR/summary.md and the two figures.
 
     Returns a JSON-able summary: the grid, counts, wall time, output paths and the findings.
@@ -401,7 +415,7 @@ def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
     jobs = jobs or os.cpu_count() or 1
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
-    tasks = grid_tasks(grid, repeats, frames, base_seed)
+    tasks = grid_tasks(grid, repeats, frames, base_seed, motion=motion)
     bar = Progress(len(tasks), f"camsel experiment {grid}", progress_stream)
     runs = run_grid(tasks, jobs, bar.step)
     wall = bar.close()
@@ -411,7 +425,8 @@ def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
     write_summary(runs, outp / "summary.md", header)
     plots = write_plots(runs, outp)
     return {"grid": grid, "cells": GRIDS[grid], "repeats": repeats, "frames": frames,
-            "base_seed": base_seed, "jobs": jobs, "worlds": len(tasks), "runs": len(runs),
+            **({"motion": motion} if motion else {}), "base_seed": base_seed, "jobs": jobs,
+            "worlds": len(tasks), "runs": len(runs),
             "csv_rows": rows, "wall_seconds": round(wall, 3),
             "outputs": [str(outp / "runs.csv"), str(outp / "summary.md")] + [str(p) for p in plots],
             "findings": findings(runs)}

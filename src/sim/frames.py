@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -64,10 +65,14 @@ class FrameSource:
     = ``config.sigma``, both in the rig's volume (its ``origin`` and ``volume``). ``occluders``
     spheres (default ``config.occluders``) of radius ``config.occluder_radius`` are drawn once and
     stay put. Same arguments → same frames, bit for bit.
+
+    ``motion`` (a :class:`sim.motion.Motion`) replaces the random walk: frame t's truth and
+    predictions are the take's (absent markers: NaN truth rows, rendered nowhere).
     """
 
     def __init__(self, rig: Rig, n_markers: int, seed: int, config: WorldConfig = DEFAULT_WORLD,
-                 occluders: int | None = None) -> None:
+                 occluders: int | None = None, motion: Any = None) -> None:
+        self.motion = motion
         self.rig = rig
         self.n_markers = int(n_markers)
         self.config = config
@@ -87,6 +92,13 @@ class FrameSource:
         return self
 
     def __next__(self) -> Frame:
+        if self.motion is not None:
+            from sim.motion import render_present
+            pred, truth = self.motion.frame(self._t)
+            images = render_present(self.rig, truth, self._render, self.config, self.occluders)
+            frame = Frame(frame=self._t, predictions=pred, images=images, truth=truth)
+            self._t += 1
+            return frame
         if self._truth is None:
             pred, truth = initial_markers(self.n_markers, self._markers, self.config,
                                           (self.rig.origin, self.rig.volume))

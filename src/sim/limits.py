@@ -69,6 +69,14 @@ def _render_bytes(p: RunParams, n: int) -> float:
     return RENDER_BYTES * n * m + MERGE_BYTES * n * m * m + BLOB_BYTES * n * p.spurious
 
 
+def _take_bytes(p: RunParams) -> float:
+    """A played take (``p.markers_from``): its samples, truth, predictions and errors; 0 without."""
+    if p.markers_from is None:
+        return 0.0
+    from sim.motion import motion_bytes
+    return motion_bytes(p.markers_from, p.markers_rate, p.markers)
+
+
 def launch_needs(p: RunParams, n: int, n_voxels: int, groups: list[int],
                  history: int) -> dict[str, float]:
     """Estimated peak bytes of a launch, by part: ``groups`` are the cameras hosted by each
@@ -80,14 +88,15 @@ def launch_needs(p: RunParams, n: int, n_voxels: int, groups: list[int],
     reports = STAMP_BYTES * h * (CAM_STAMPS * len(groups) + n + COORD_STAMPS)
     return {"camnode processes": sum(cam),
             "coordinator": PROCESS_BYTES + 128 * n * n + STAMP_BYTES * h * COORD_STAMPS,
-            "sim": PROCESS_BYTES + _render_bytes(p, n) + STAMP_BYTES * h * SIM_STAMPS + reports,
+            "sim": PROCESS_BYTES + _render_bytes(p, n) + _take_bytes(p) + STAMP_BYTES * h * SIM_STAMPS
+            + reports,
             "launch": PROCESS_BYTES}
 
 
 def simulate_needs(p: RunParams, n: int, n_voxels: int) -> dict[str, float]:
     """Estimated peak bytes of `camsel simulate` (one process), by part."""
     return {"space partition": grid_bytes(n, n_voxels),
-            "rendering": _render_bytes(p, n) + MARKER_BYTES * p.markers,
+            "rendering": _render_bytes(p, n) + MARKER_BYTES * p.markers + _take_bytes(p),
             "process": PROCESS_BYTES + 1024 * p.frames}
 
 
@@ -125,4 +134,4 @@ def check_sim_params(p: RunParams) -> None:
     """The sim node's own check of its run parameters and of its memory (its camera count comes
     from its rig file, so the generated-rig bound on --cameras does not apply)."""
     check_params(dataclasses.replace(p, cameras=1, rig=None))
-    check_memory({"sim": PROCESS_BYTES + _render_bytes(p, p.cameras)}, "the sim")
+    check_memory({"sim": PROCESS_BYTES + _render_bytes(p, p.cameras) + _take_bytes(p)}, "the sim")

@@ -41,8 +41,9 @@ from camsel.config import COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.rigio import load_rig
 from camsel.runtime import Node, add_node_arguments, check_node_arguments, cpu_seconds, parse_ids, rss_mb
-from sim.evaluate import evaluate_tree
+from sim.evaluate import evaluate_tree, present_markers
 from sim.limits import check_sim_params
+from sim.motion import add_motion_arguments, sim_motion_params
 from sim.simulate import EvaluationMean, RunParams, frame_source, summarise_run
 
 PACES = wire.PACES
@@ -163,9 +164,9 @@ class Sim(Node):
         self.tree_rx[t] = rx
         self.in_flight.discard(t)
         tree = msg["tree"]
-        observed = self.observed.pop(t)
+        observed, present = self.observed.pop(t)
         if not self.floor:
-            self._scored(t, evaluate_tree(tree, observed, self.params.rays))
+            self._scored(t, evaluate_tree(tree, observed, self.params.rays, present))
         if msg["missing"]:
             self.trees_with_missing += 1
             self.missing_cameras.update(msg["missing"])
@@ -258,7 +259,7 @@ class Sim(Node):
         self.ring.row(t)
         self.rss_trace.tick(t)
         self.due[t] = due
-        self.observed[t] = images.observed
+        self.observed[t] = (images.observed, present_markers(frame.truth))
         if len(self.observed) > OBSERVED_MAX:  # fixed memory: the oldest awaited frame is given up
             oldest = next(iter(self.observed))  # (insertion order = frame order)
             del self.observed[oldest]
@@ -404,7 +405,7 @@ class Sim(Node):
                     f.close()
             self.frames_file = self.trees_file = None
         tally = self.tally
-        out = summarise_run(self.params, self.n, self.scores)
+        out = summarise_run(self.params, self.n, self.scores, rig=self.rig)
         cams = [profiling.Report(r["stages"], r["frames"], r["table"]) for k, r in
                 sorted(reports.items()) if k.startswith("camnode/")]
         coord = reports.get("coordinator/0")
@@ -507,6 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spurious", type=float, default=0.0, help="mean spurious blobs per camera")
     p.add_argument("--occluders", type=int, default=0, help="opaque spheres in the volume")
     p.add_argument("--pixel-noise", type=float, default=0.3, help="centroid noise, px")
+    add_motion_arguments(p)  # the take is resampled to --rate
     p.add_argument("--expect", default=None,
                    help="camera ids to wait for at start-up (default: every camera of the rig)")
     p.add_argument("--tree-timeout", type=float, default=5.0,
@@ -546,6 +548,8 @@ def main(argv: list[str] | None = None) -> int:
                            sigma=args.sigma, seed=args.seed, rig=None, cap=args.cap,
                            dropout=args.dropout, spurious=args.spurious, occluders=args.occluders,
                            pixel_noise=args.pixel_noise)
+        if args.markers_from is not None:  # a take: the same file and placement as the launcher's
+            params = sim_motion_params(params, args, rig)
         check_sim_params(params)
         profiling.check_history(args.history)
         trees_out = args.trees_out

@@ -32,7 +32,7 @@ from camsel.geometry import Rig
 from camsel.rigio import load_rig
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.tree import association_tree
-from sim.evaluate import evaluate_tree
+from sim.evaluate import evaluate_tree, present_markers
 from sim.frames import Frame, FrameSource, rig_rng
 from sim.rig import generate_rig
 
@@ -58,6 +58,11 @@ class RunParams:
     spurious: float = _DEFAULTS.spurious
     occluders: int = _DEFAULTS.occluders
     pixel_noise: float = _DEFAULTS.pixel_noise
+    # Real motion (sim.motion): a take's file; then markers is the take's M.
+    markers_from: str | None = None
+    markers_transform: str | None = None   # None → the default placement
+    markers_loop: bool = False             # loop the take (else the run may not outlast it)
+    markers_rate: float | None = None      # Hz the take is resampled to; None → its own
 
     def world_config(self) -> WorldConfig:
         """The :class:`WorldConfig` of this run (defaults for every field not a run parameter)."""
@@ -65,7 +70,14 @@ class RunParams:
                            occluders=self.occluders, pixel_noise=self.pixel_noise)
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if self.markers_from is None:  # a synthetic run's params stay as they always were
+            for k in _MOTION_FIELDS:
+                del d[k]
+        return d
+
+
+_MOTION_FIELDS = ("markers_from", "markers_transform", "markers_loop", "markers_rate")
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,8 +121,14 @@ def make_world(rig: Rig, cap: int | None) -> World:
 
 
 def frame_source(params: RunParams, rig: Rig) -> FrameSource:
-    """The frames of the run: world truth, predictions and images, from the seed."""
-    return FrameSource(rig, params.markers, params.seed, params.world_config())
+    """The frames of the run: world truth, predictions and images, from the seed (and the
+    take of ``params.markers_from``, see :mod:`sim.motion`)."""
+    if params.markers_from is None:
+        return FrameSource(rig, params.markers, params.seed, params.world_config())
+    from sim.motion import motion_for
+    motion = motion_for(params, rig)
+    motion.check_frames(params.frames)
+    return FrameSource(rig, motion.n_markers, params.seed, params.world_config(), motion=motion)
 
 
 def frame_tables(rig: Rig, frame: Frame, sigma: float) -> list[Table]:
@@ -165,8 +183,8 @@ def simulate_frames(params: RunParams, rig: Rig) -> Iterator[FrameResult]:
     key = (params.cost, params.first_level)
     for frame, out in combo_frames(params, world, [key]):
         C, tree = out[key]
-        yield FrameResult(frame.frame, tree, evaluate_tree(tree, frame.images.observed,
-                                                           params.rays), C)
+        yield FrameResult(frame.frame, tree, evaluate_tree(
+            tree, frame.images.observed, params.rays, present_markers(frame.truth)), C)
 
 
 _LEVEL_INT = ("level", "groups", "merges")
@@ -268,7 +286,7 @@ def average_evaluations(evals: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def summarise_run(params: RunParams, n_cameras: int,
                   evaluations: Sequence[dict[str, Any]] | EvaluationMean,
-                  frame_ids: Sequence[int] = ()) -> dict[str, Any]:
+                  frame_ids: Sequence[int] = (), rig: Rig | None = None) -> dict[str, Any]:
     """The result object of a run from its per-frame evaluations (offline and distributed alike).
 
     ``{"params", "reconstructable", "levels", "all_pairs_ray_comparisons", "group_comparisons",
@@ -276,8 +294,9 @@ def summarise_run(params: RunParams, n_cameras: int,
     plus ``"frames"`` = per-frame ``{"frame", **evaluation}`` when ``params.frames > 1`` and the
     evaluations are a list (an :class:`EvaluationMean`, the distributed sim's, has only the mean:
     its per-frame evaluations went to a file). ``n_cameras`` overrides ``params.cameras`` (a
-    loaded rig decides N). With no scored frame (a distributed run that got no tree back) the
-    levels are empty and the counts 0.
+    loaded rig decides N). A run of a take (``params.markers_from``, with its ``rig``) adds
+    ``"motion"``: :meth:`sim.motion.Motion.summary`. With no scored frame (a distributed run
+    that got no tree back) the levels are empty and the counts 0.
     """
     d = params.as_dict()
     d["cameras"] = int(n_cameras)
@@ -296,6 +315,9 @@ def summarise_run(params: RunParams, n_cameras: int,
                            "all_pairs_ray_comparisons": avg["all_pairs_ray_comparisons"],
                            "group_comparisons": avg["group_comparisons"],
                            "all_pairs_group_comparisons": avg["all_pairs_group_comparisons"]}
+    if params.markers_from is not None and rig is not None:
+        from sim.motion import motion_for
+        out["motion"] = motion_for(params, rig).summary(params.frames, params.sigma)
     if params.frames > 1 and not streamed:
         out["frames"] = [{"frame": int(t), **e} for t, e in zip(frame_ids, evaluations,
                                                                  strict=True)]
@@ -307,7 +329,7 @@ def run_simulation(params: RunParams) -> dict[str, Any]:
     rig = make_rig(params)
     results = list(simulate_frames(params, rig))
     return summarise_run(params, rig.n_cameras, [r.evaluation for r in results],
-                         [r.frame for r in results])
+                         [r.frame for r in results], rig)
 
 
 def _num(x: float) -> str:
@@ -341,4 +363,12 @@ def format_levels_table(result: dict[str, Any]) -> str:
               f"({100 * share:.1f}%)",
               f"group comparisons: tree {result['group_comparisons']} vs all-pairs "
               f"{result['all_pairs_group_comparisons']}"]
+    mo = result.get("motion")
+    if mo:
+        def mm(x: float | None) -> str:
+            return "-" if x is None else f"{1e3 * x:.2f}"
+        lines.append(f"take {mo['file']}: {mo['markers']} markers, {mo['frames_per_pass']} frames "
+                     f"a pass at {mo['rate_hz']:g} Hz, {mo['gaps']} gap samples; prediction error "
+                     f"p50 {mm(mo['prediction_error_p50_m'])} mm, p99 "
+                     f"{mm(mo['prediction_error_p99_m'])} mm; sigma used {mm(mo['sigma_used'])} mm")
     return "\n".join(lines)

@@ -24,7 +24,7 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from app.commands._params import params_from_args
+from app.commands._params import params_from_args, resolve_rate
 from camnode.node import TABLE_WAIT_FRACTION
 from camsel import profiling, wire
 from camsel.errors import InputError
@@ -179,6 +179,7 @@ def _check_processes(n_camnodes: int, n_present: int, per_process: int, external
 def check_launch(args: argparse.Namespace) -> LaunchPlan:
     """Check every option of `camsel launch` (parsed ``args``) before anything is started or
     written; InputError (one line) on the first bad one. Loads or generates the rig."""
+    resolve_rate(args)  # --rate's default: the take's own rate with --markers-from
     _check_options(args)
     run = _check_run_id(args.run_id)
     if args.out is not None and not args.out.strip():

@@ -17,6 +17,7 @@ import json
 import os
 
 from camsel.errors import InputError
+from sim.motion import add_motion_arguments
 
 HELP = "run the report's experiment grid: CSV, summary and figures"
 
@@ -32,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames per world, levels averaged over them (default 1)")
     parser.add_argument("--jobs", type=int, default=None,
                         help=f"worker processes (default the core count, {os.cpu_count()})")
+    add_motion_arguments(parser)  # a take replaces the grid's marker counts by its M
+    parser.add_argument("--rate", type=float, default=None,
+                        help="with --markers-from: Hz the take is resampled to (default its own)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,11 +45,15 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--frames must be >= 1, got {args.frames}")
     if args.jobs is not None and args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
+    from app.commands._params import motion_params
     from sim.experiment import run_experiment
 
+    motion = motion_params(args) if args.markers_from is not None else None
+    if motion is None and (args.markers_transform or args.markers_loop or args.rate is not None):
+        raise InputError("--markers-transform, --markers-loop and --rate need --markers-from")
     try:
         summary = run_experiment(args.grid, args.repeats, args.out, frames=args.frames,
-                                 jobs=args.jobs, base_seed=args.seed)
+                                 jobs=args.jobs, base_seed=args.seed, motion=motion)
     except OSError as exc:
         raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
     if args.json:

@@ -40,7 +40,6 @@ import zenoh
 from app.commands._checks import check_launch, prepare_out
 from app.commands._params import add_run_arguments, check_rig
 from camsel import profiling, security, topology, wire
-from camsel.config import DEFAULT_RATE_HZ
 from camsel.errors import InputError
 from camsel.rigio import save_rig
 from camsel.runtime import PARENT_ENV, Presence
@@ -52,13 +51,12 @@ SIM_REPORT_S = 30.0  # after a stop signal, how long the sim may take to collect
 STREAMS = {"frames": "frames.jsonl", "trees": "trees.jsonl"}  # the sim's per-frame files
 INLINE_FRAMES = 10_000  # takes up to this long get them copied into results.json
 SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_comparisons",
-                 "group_comparisons", "all_pairs_group_comparisons", "frames")
+                 "group_comparisons", "all_pairs_group_comparisons", "frames", "motion")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
     g = p.add_argument_group("distributed run")
-    g.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="frame rate in Hz, > 0 (default 120)")
     g.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime: frame t due at t0 + t/rate; lockstep: next frame when the tree "
                         "is in (for runs larger than the machine plays in real time)")
@@ -322,6 +320,11 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
                         "--out", str(sim_out)]
             if params.cap is not None:
                 sim_argv += ["--cap", str(params.cap)]
+            if params.markers_from is not None:  # the sim plays the same take (sim.motion)
+                sim_argv += ["--markers-from", params.markers_from]
+                if params.markers_transform is not None:
+                    sim_argv += ["--markers-transform", params.markers_transform]
+                sim_argv += ["--markers-loop"] if params.markers_loop else []
             sim_argv += ["--frames-out", str(out / STREAMS["frames"])]
             if args.save_trees:
                 sim_argv += ["--save-trees", "--trees-out", str(out / STREAMS["trees"])]
