@@ -35,10 +35,7 @@ from sim.render import render_images
 from sim.rig import generate_rig
 from sim.simulate import RunParams, combo_frames, make_world
 
-C3D = Path(__file__).resolve().parents[2] / "shared" / "data" / "vicon-nexus-51markers-100hz.c3d"
-if not C3D.exists():  # CI lays shared/ beside the clone
-    C3D = Path("/work/shared/data/vicon-nexus-51markers-100hz.c3d")
-needs_c3d = pytest.mark.skipif(not C3D.exists(), reason="shared Vicon C3D not present")
+C3D = Path(__file__).resolve().parent / "data" / "vicon-nexus-51markers-100hz.c3d"
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +61,6 @@ def _raw_gaps(path: Path) -> np.ndarray:
 
 # ---- reading -----------------------------------------------------------------------------------
 
-@needs_c3d
 def test_c3d_reader_counts_units_and_gaps():
     take = read_take(str(C3D))
     assert take.n_markers == 51 and take.n_frames == 580 and take.rate == 100.0
@@ -112,7 +108,6 @@ def test_json_reader_both_forms_and_bad_input(tmp_path: Path):
 
 # ---- placement ---------------------------------------------------------------------------------
 
-@needs_c3d
 def test_default_placement_puts_the_take_on_the_volume_floor_centre(rig5):
     take = read_take(str(C3D))
     mo = Motion(take, rig5, take.rate)
@@ -153,7 +148,6 @@ def test_a_y_up_take_is_turned_z_up(tmp_path: Path, rig5):
     np.testing.assert_allclose(w[1] - w[0], [0, 0, 1], atol=1e-15)   # +Y became +z
 
 
-@needs_c3d
 def test_a_take_larger_than_a_small_rig_is_kept_and_warned(capsys):
     small = generate_rig(8, rig_rng(1), WorldConfig(volume=0.6, voxel=0.1, near=0.1, far=2.0))
     params = RunParams(markers=51, frames=5, markers_from=str(C3D), markers_rate=100.0)
@@ -164,7 +158,6 @@ def test_a_take_larger_than_a_small_rig_is_kept_and_warned(capsys):
     assert f"{mo.outside} of {mo.samples} marker samples" in err and "outside" in err
 
 
-@needs_c3d
 def test_a_scale_alone_fits_a_human_take_into_a_small_rig():
     small = generate_rig(8, rig_rng(1), WorldConfig(volume=0.6, voxel=0.1, near=0.1, far=2.0))
     take = read_take(str(C3D))
@@ -181,7 +174,6 @@ def test_a_scale_alone_fits_a_human_take_into_a_small_rig():
 
 # ---- timing ------------------------------------------------------------------------------------
 
-@needs_c3d
 def test_resampling_to_half_the_rate_picks_every_other_sample_exactly():
     take = read_take(str(C3D))
     half = resample(take.positions, 100.0, 50.0)
@@ -202,7 +194,6 @@ def test_resampling_interpolates_linearly_and_gaps_spread():
     assert np.isnan(out[1, 1]).all() and np.isnan(out[2, 1]).all()
 
 
-@needs_c3d
 def test_a_run_longer_than_the_take_is_refused_unless_it_loops(rig5):
     take = read_take(str(C3D))
     mo = Motion(take, rig5, 100.0)
@@ -234,7 +225,6 @@ def _independent_predictions(truth: np.ndarray) -> np.ndarray:
     return out
 
 
-@needs_c3d
 def test_prediction_is_the_previous_frame_and_gaps_keep_the_last_known(rig5):
     take = read_take(str(C3D))
     mo = Motion(take, rig5, 100.0)
@@ -253,7 +243,6 @@ def test_prediction_is_the_previous_frame_and_gaps_keep_the_last_known(rig5):
         np.testing.assert_array_equal(fr.truth, truth[t])
 
 
-@needs_c3d
 def test_prediction_error_statistics_match_numpy(rig5):
     take = read_take(str(C3D))
     mo = Motion(take, rig5, 100.0)
@@ -281,7 +270,6 @@ def test_prediction_error_statistics_match_numpy(rig5):
 
 # ---- gaps in the world -------------------------------------------------------------------------
 
-@needs_c3d
 def test_absent_markers_are_seen_by_no_camera_and_not_reconstructable(rig5):
     params = RunParams(cameras=20, markers=51, frames=580, sigma=0.01, markers_from=str(C3D),
                        markers_rate=100.0)
@@ -307,7 +295,6 @@ def test_absent_markers_are_seen_by_no_camera_and_not_reconstructable(rig5):
     assert target is not None, "the take has no gap in a reconstructable marker"
 
 
-@needs_c3d
 def test_render_present_is_the_subset_rendered_with_the_takes_ids(rig5):
     mo = Motion(read_take(str(C3D)), rig5, 100.0)
     t = int(np.flatnonzero(np.isnan(mo.truth).any(axis=2).any(axis=1))[0])
@@ -344,7 +331,6 @@ def test_a_json_take_runs_through_the_tree(tmp_path: Path, rig5):
 
 # ---- the CLI -----------------------------------------------------------------------------------
 
-@needs_c3d
 def test_simulate_markers_from_reports_the_motion_block():
     code, out, err = _cli("simulate", "--cameras", "8", "--markers-from", str(C3D), "--frames",
                           "50", "--json")
@@ -364,7 +350,6 @@ def test_simulate_markers_from_reports_the_motion_block():
     assert m["sigma_used"] == 0.05 and m["frames_per_pass"] == 290 and m["rate_hz"] == 50.0
 
 
-@needs_c3d
 @pytest.mark.parametrize("argv,why", [
     (["--frames", "600"], "--frames 600 is longer than the take (580 frames at 100 Hz"),
     (["--markers", "10"], "--markers 10 conflicts with --markers-from"),
@@ -378,7 +363,6 @@ def test_simulate_markers_from_bad_input_is_one_line_exit_2(argv, why):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-@needs_c3d
 def test_experiment_plays_the_take_in_every_world(tmp_path: Path):
     code, out, err = _cli("experiment", "--grid", "small", "--repeats", "1", "--frames", "2",
                           "--jobs", "1", "--markers-from", str(C3D), "--out", str(tmp_path),
@@ -405,7 +389,6 @@ def test_synthetic_params_are_unchanged():
     assert dataclasses.replace(RunParams(), markers_from="x").as_dict()["markers_from"] == "x"
 
 
-@needs_c3d
 @pytest.mark.integration
 async def test_launch_markers_from_equals_simulate(tmp_path: Path):
     from test_distributed import check_equal_to_simulate, launch

@@ -19,7 +19,7 @@ from camsel.calib import build_rig, read_calibration
 from camsel.geometry import Rig, look_at, project, world_to_camera
 from camsel.rigio import load_rig, rig_to_dict
 
-ANIPOSE = Path(__file__).resolve().parents[2] / "shared" / "data" / "anipose-12cam-calibration.toml"
+ANIPOSE = Path(__file__).resolve().parent / "data" / "anipose-12cam-calibration.toml"
 SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 # Source world (Panoptic) with y down: X_src = M X for a z-up world X.
 Z_UP_TO_Y_DOWN = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
