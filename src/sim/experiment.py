@@ -404,9 +404,12 @@ def write_plots(runs: Sequence[dict[str, Any]], out: Path) -> list[Path]:
 
 def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
                    jobs: int | None = None, base_seed: int = 0,
-                   progress_stream: Any = None, motion: dict[str, Any] | None = None
-                   ) -> dict[str, Any]:
+                   progress_stream: Any = None, motion: dict[str, Any] | None = None,
+                   on_task: Callable[[], None] | None = None) -> dict[str, Any]:
     """Run ``grid`` and write DIR/runs.csv, DIR/summary.md and the two figures.
+
+    ``on_task()`` is called as each world finishes (in any order with jobs > 1); given, it
+    replaces the built-in :class:`Progress` line on ``progress_stream``.
 
     Returns a JSON-able summary: the grid, counts, wall time, output paths and the findings.
     """
@@ -416,9 +419,10 @@ def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
     tasks = grid_tasks(grid, repeats, frames, base_seed, motion=motion)
-    bar = Progress(len(tasks), f"camsel experiment {grid}", progress_stream)
-    runs = run_grid(tasks, jobs, bar.step)
-    wall = bar.close()
+    t0 = time.perf_counter()
+    bar = None if on_task else Progress(len(tasks), f"camsel experiment {grid}", progress_stream)
+    runs = run_grid(tasks, jobs, on_task or bar.step)  # type: ignore[union-attr]
+    wall = bar.close() if bar else time.perf_counter() - t0
     rows = write_csv(runs, outp / "runs.csv")
     header = (f"Grid `{grid}` ({GRIDS[grid]}), repeats {repeats} (seeds {base_seed}.."
               f"{base_seed + repeats - 1}), frames {frames}, jobs {jobs}, wall {wall:.1f} s.")

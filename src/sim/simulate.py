@@ -18,7 +18,7 @@ functions of ``camnode``, ``coordinator`` and ``sim`` and adds nothing of its ow
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -324,10 +324,16 @@ def summarise_run(params: RunParams, n_cameras: int,
     return out
 
 
-def run_simulation(params: RunParams) -> dict[str, Any]:
-    """One offline run → the :func:`summarise_run` object of its frames."""
+def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = None
+                   ) -> dict[str, Any]:
+    """One offline run → the :func:`summarise_run` object of its frames; ``on_frame(t)`` is
+    called after each frame t is scored (a progress bar)."""
     rig = make_rig(params)
-    results = list(simulate_frames(params, rig))
+    results = []
+    for r in simulate_frames(params, rig):
+        results.append(r)
+        if on_frame is not None:
+            on_frame(r.frame)
     return summarise_run(params, rig.n_cameras, [r.evaluation for r in results],
                          [r.frame for r in results], rig)
 

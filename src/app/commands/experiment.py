@@ -51,9 +51,15 @@ def run(args: argparse.Namespace) -> int:
     motion = motion_params(args) if args.markers_from is not None else None
     if motion is None and (args.markers_transform or args.markers_loop or args.rate is not None):
         raise InputError("--markers-transform, --markers-loop and --rate need --markers-from")
+    from app.progress import enabled, progress
+    from sim.experiment import grid_tasks
+
+    worlds = len(grid_tasks(args.grid, args.repeats, args.frames, args.seed, motion=motion))
     try:
-        summary = run_experiment(args.grid, args.repeats, args.out, frames=args.frames,
-                                 jobs=args.jobs, base_seed=args.seed, motion=motion)
+        with progress(worlds, f"camsel experiment {args.grid}", enabled(args), "world") as bar:
+            summary = run_experiment(args.grid, args.repeats, args.out, frames=args.frames,
+                                     jobs=args.jobs, base_seed=args.seed, motion=motion,
+                                     on_task=bar.update)
     except OSError as exc:
         raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
     if args.json:

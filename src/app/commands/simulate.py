@@ -14,6 +14,8 @@ import argparse
 import json
 
 from app.commands._params import add_run_arguments, check_rig, params_from_args
+from app.progress import enabled as progress_enabled
+from app.progress import progress
 from sim.limits import check_simulate
 
 HELP = "offline run: simulate frames, build trees, score reconstruction per level"
@@ -29,7 +31,8 @@ def run(args: argparse.Namespace) -> int:
     params = params_from_args(args)
     check_simulate(params)
     check_rig(make_rig(params), params.rig or "the generated rig", args.strict)
-    result = run_simulation(params)
+    with progress(params.frames, "camsel simulate", progress_enabled(args)) as bar:
+        result = run_simulation(params, on_frame=lambda _t: bar.update())
     if args.json:
         print(json.dumps(result))
     else:
