@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
+from typing import Any
+
 import pytest
 from _procs import Procs
+
+CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 
 
 @pytest.fixture
@@ -16,3 +23,37 @@ def procs():
     finally:
         left = ps.stop_all()
         assert not left, f"process groups left running: {left}"
+
+
+@pytest.fixture(scope="session")
+def chromium() -> tuple[str, str]:
+    """Debian's chromium and chromedriver, installed once if missing (as root, with apt); the
+    test skips with the reason where they cannot be installed."""
+    if not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)):
+        if os.geteuid() != 0 or shutil.which("apt-get") is None:
+            pytest.skip("chromium/chromium-driver missing and cannot be installed (not root or no apt)")
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        for cmd in (["apt-get", "update"], ["apt-get", "install", "-y", "chromium", "chromium-driver"]):
+            try:
+                r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+            except subprocess.TimeoutExpired:
+                pytest.skip(f"{' '.join(cmd)} timed out")
+            if r.returncode != 0:
+                pytest.skip(f"{' '.join(cmd)} failed: {r.stderr.strip()[-300:]}")
+    pytest.importorskip("selenium", reason="selenium is in the test extras")
+    return CHROMIUM, CHROMEDRIVER
+
+
+def headless_chrome(chromium: tuple[str, str], size: str, *args: str) -> Any:
+    """A headless Chrome driver on the system chromium and chromedriver (given both paths,
+    Selenium Manager fetches nothing), keeping the browser console's log."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium[0]
+    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", f"--window-size={size}",
+              *args):
+        opts.add_argument(a)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    return webdriver.Chrome(service=Service(chromium[1]), options=opts)

@@ -1,7 +1,8 @@
 """`camsel`: the command line of the project (one subcommand per module in app.commands).
 
 Each command module exports ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``.
-Every subcommand gets ``--seed`` and ``--json``; bad input ends with a one-line error and exit 2.
+Every subcommand gets ``--seed``, ``--json`` and ``--no-progress`` (the long ones draw a progress
+bar on a terminal's stderr, app.progress); bad input ends with a one-line error and exit 2.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import sys
 from camsel.errors import InputError
 
 COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router", "profile",
-            "topology", "secure")
+            "topology", "secure", "report", "view")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
         p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
+        p.add_argument("--no-progress", action="store_true",
+                       help="no progress bar on stderr (there is none with --json or off a terminal)")
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return parser

@@ -16,6 +16,10 @@ the take was cut short (``status``; exit 128 + the signal). For the same seed an
 trees and scores equal those of `camsel simulate` whenever every frame is kept (always with
 --pace lockstep, where the budget is the tree timeout).
 
+On a terminal a bar on stderr shows the frames played, the rate and the ETA: launch subscribes to
+the run's `frame` key for it, one more delivery per frame for the router; none with --json,
+--no-progress or when stderr is not a terminal.
+
 Examples:
   camsel launch --cameras 20 --markers 300 --rate 20 --frames 600 --out results/demo
   camsel launch --cameras 20 --markers 300 --pace lockstep --frames 600 --exchange mesh
@@ -39,6 +43,8 @@ import zenoh
 
 from app.commands._checks import check_launch, prepare_out
 from app.commands._params import add_run_arguments, check_rig
+from app.progress import TakeProgress
+from app.progress import enabled as progress_enabled
 from camsel import profiling, security, topology, wire
 from camsel.errors import InputError
 from camsel.rigio import save_rig
@@ -109,6 +115,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--tls", action="store_true",
                    help="with --secure: TLS links too (tls/127.0.0.1, a certificate made for the "
                         "run with openssl): the traffic is encrypted")
+    g.add_argument("--view", action="store_true",
+                   help="serve the live view of the take (camsel view) from this process on "
+                        "127.0.0.1, its address on stderr; not with --secure")
+    g.add_argument("--view-port", type=int, default=0, metavar="P",
+                   help="port of --view (default: a free one)")
 
 
 @dataclass
@@ -284,6 +295,7 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             print(f"camsel launch: run {run} on zenoh router {router.endpoint} "
                   f"({'embedded' if args.router is None else 'external'}), {params.frames} frames, "
                   f"exchange {args.exchange}, budget {budget_ms:g} ms", file=sys.stderr)
+        view = _start_view(args, router.endpoint, run, out)
         procs = Processes(out / "logs")
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         try:
@@ -337,11 +349,15 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo,
                                      t_spawn, interrupt)
             cpu_ready = time.process_time()
-            status, reason = _supervise(procs, sim, args, exits, interrupt, echo)
+            with TakeProgress(router.session, run, params.frames, progress_enabled(args),
+                              f"camsel launch {run}"):
+                status, reason = _supervise(procs, sim, args, exits, interrupt, echo)
         except _CutShort:
             status, reason = "cut_short", f"interrupted by {interrupt.name} during start-up"
         finally:
             procs.stop_all()
+            if view is not None:
+                view.close()
             interrupt.restore()
         router_cpu_s, router_run_s = time.process_time() - cpu0, time.process_time() - cpu_ready
     p = params.as_dict()
@@ -378,9 +394,27 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
         result["drops"]["absent_cameras"] = sorted(absent)
     (out / "results.json").write_text(json.dumps(result) + "\n")
     _write_csvs(out, result)
+    try:  # the report is a view of the take: its failure must not fail the take
+        from app.commands.report import write_report
+        write_report(out)
+    except Exception as exc:  # noqa: BLE001
+        print(f"camsel launch: warning: no report.html ({exc})", file=sys.stderr)
     if status == "cut_short":
         raise CutShort(interrupt.signum, reason, result)
     return result
+
+
+def _start_view(args: argparse.Namespace, endpoint: str, run: str, out: Path) -> Any:
+    """With --view: the live view of this take served from a thread here (app.view.InProcess)."""
+    if not args.view:
+        return None
+    if args.secure:
+        raise InputError("--view does not work with --secure (the view has no credentials)")
+    from app.view import InProcess  # starlette and uvicorn only when asked for
+
+    view = InProcess(endpoint, run, args.view_port, out / "takes")
+    print(f"camsel launch: live view {view.url}", file=sys.stderr, flush=True)
+    return view
 
 
 class CutShort(KeyboardInterrupt):

@@ -1,0 +1,90 @@
+"""A live web page of a running take, on this host only (127.0.0.1).
+
+It subscribes to the take's tree and ready tokens over Zenoh and shows the latest frame: the
+association tree, each level's groups and scores, the cameras missing, the latency per stage from
+the tree's stamps, the frame counter and the nodes up, updated a few times a second whatever the
+frame rate. A form on the page starts a new take (`camsel launch` as a child process on its own
+embedded router, results in --out/<run>) and shows it; a button stops it; the child is stopped
+when the view exits (Ctrl-C, SIGTERM, or even SIGKILL).
+
+Examples:
+  camsel view --connect tcp/127.0.0.1:41937 --run r7c6acf4705     (from a take's router.json)
+  camsel view --port 8080                                         (start takes from the page)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+
+import uvicorn
+
+from app.view import HOST, Hub, bind_local, server_config
+from camsel import wire
+from camsel.errors import InputError
+
+HELP = "live web page of a running take (127.0.0.1), and a form to start one"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="Zenoh router of the take to show, e.g. tcp/127.0.0.1:7447 (router.json)")
+    p.add_argument("--run", default=None, help="run id of that take (router.json)")
+    p.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--hz", type=float, default=4.0,
+                   help="page updates per second at most, 0.2..30 (default 4)")
+    p.add_argument("--out", default="results/view", metavar="DIR",
+                   help="where takes started from the page write their results, DIR/<run> "
+                        "(default results/view)")
+    p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
+                   help="the take's stamp clock, for the delay to this view (default monotonic)")
+
+
+class _Server(uvicorn.Server):
+    """uvicorn, which also tells the event streams to end when it is asked to exit."""
+
+    def __init__(self, config: uvicorn.Config, hub: Hub) -> None:
+        super().__init__(config)
+        self.hub = hub
+
+    def handle_exit(self, sig: int, frame: object) -> None:
+        self.hub.closing.set()
+        super().handle_exit(sig, frame)
+
+
+def _interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def run(args: argparse.Namespace) -> int:
+    if (args.connect is None) != (args.run is None):
+        raise InputError("give --connect and --run together (or neither, to start takes from the page)")
+    if not 0.2 <= args.hz <= 30:
+        raise InputError(f"--hz must be in 0.2..30, not {args.hz:g}")
+    if args.run is not None:
+        wire.check_run(args.run)
+    wire.set_clock(args.clock)
+    hub = Hub(Path(args.out), args.hz)
+    sock = bind_local(args.port)
+    try:
+        if args.connect is not None:
+            hub.watch(args.connect, args.run)
+        url = f"http://{HOST}:{sock.getsockname()[1]}/"
+        if args.json:
+            print(json.dumps({"url": url, "port": sock.getsockname()[1], "run": args.run,
+                              "endpoint": args.connect}), flush=True)
+        else:
+            print(f"camsel view: {url}" + (f" (run {args.run} on {args.connect})" if args.run else ""),
+                  flush=True)
+        # uvicorn re-raises the signal that stopped it: as KeyboardInterrupt, so that the
+        # finally below still stops the child take and closes the session.
+        signal.signal(signal.SIGTERM, _interrupt)
+        _Server(server_config(hub), hub).run(sockets=[sock])
+    finally:
+        hub.close()
+        sock.close()
+    print("camsel view: stopped", file=sys.stderr)
+    return 0
