@@ -208,3 +208,22 @@ def test_bad_results_give_one_line_errors(run_dir: Path, tmp_path: Path, text: s
     assert main(["report", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("camsel report: error:"), err
+
+
+def test_simulate_out_writes_a_run_with_its_report(tmp_path: Path) -> None:
+    from camsel import wire
+
+    out = tmp_path / "sim"
+    args = ["simulate", "--cameras", "5", "--markers", "40", "--frames", "4", "--seed", "2"]
+    assert main([*args, "--out", str(out)]) == 0
+    results, rig = load_run(out)
+    assert len(results["trees"]) == 4 and len(rig["cameras"]) == 5
+    for tree in results["trees"]:
+        wire.check_tree(tree, 5)
+    page = (out / "report.html").read_text()
+    assert not re.search(r"""<(script|link|img|iframe)\b[^>]*\b(src|href)\s*=\s*["']?(https?:)?//""",
+                         page)  # nothing fetched when the page opens
+    # A second run into the same folder moves the first one's outputs aside, report included.
+    assert main([*args, "--out", str(out)]) == 0
+    assert {p.name for p in (out / "previous").iterdir()} >= {"results.json", "rig.json",
+                                                              "report.html"}

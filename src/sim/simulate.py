@@ -324,9 +324,10 @@ def summarise_run(params: RunParams, n_cameras: int,
     return out
 
 
-def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = None
-                   ) -> dict[str, Any]:
-    """One offline run → the :func:`summarise_run` object of its frames; ``on_frame(t)`` is
+def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = None,
+                   save_trees: bool = False) -> dict[str, Any]:
+    """One offline run → the :func:`summarise_run` object of its frames (with ``save_trees``,
+    also ``trees``: every frame's tree, as `launch --save-trees` gives them); ``on_frame(t)`` is
     called after each frame t is scored (a progress bar)."""
     rig = make_rig(params)
     results = []
@@ -334,8 +335,11 @@ def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = N
         results.append(r)
         if on_frame is not None:
             on_frame(r.frame)
-    return summarise_run(params, rig.n_cameras, [r.evaluation for r in results],
-                         [r.frame for r in results], rig)
+    out = summarise_run(params, rig.n_cameras, [r.evaluation for r in results],
+                        [r.frame for r in results], rig)
+    if save_trees:
+        out["trees"] = [r.tree for r in results]
+    return out
 
 
 def _num(x: float) -> str:

@@ -49,7 +49,7 @@ MAX_RESTARTS = 1000
 # What a launch writes into its output directory; a reused directory has these moved aside.
 RUN_OUTPUTS = ("results.json", "levels.csv", "latency.csv", "sim-result.json", "frames.jsonl",
                "trees.jsonl", "router.json", "topology.json", "pids.json", "rig.json", "logs",
-               "auth")
+               "auth", "report.html")
 PREVIOUS = "previous"
 
 

@@ -2,20 +2,28 @@
 
 Per frame: render the cameras' blobs, im_overlap on every camera, cost rows over the overlap
 graph, assemble C, build the tree, and count the markers reconstructed at each level against the
-ground truth (SPEC §9). Prints a per-level table, or with --json the result object.
+ground truth (SPEC §9). Prints a per-level table, or with --json the result object. With
+--out DIR it also writes DIR/results.json, DIR/rig.json and DIR/report.html (`camsel report`).
 
 Example:
   camsel simulate --cameras 50 --markers 300 --cost quantity --first-level greedy --rays 3
+  camsel simulate --cameras 20 --markers 300 --frames 50 --save-trees --out results/sim
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
+from app.commands._checks import check_out, prepare_out
 from app.commands._params import add_run_arguments, check_rig, params_from_args
 from app.progress import enabled as progress_enabled
 from app.progress import progress
+from camsel.errors import InputError
+from camsel.geometry import Rig
+from camsel.rigio import save_rig
 from sim.limits import check_simulate
 
 HELP = "offline run: simulate frames, build trees, score reconstruction per level"
@@ -23,6 +31,11 @@ HELP = "offline run: simulate frames, build trees, score reconstruction per leve
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help="also write results.json, rig.json and report.html to DIR (an "
+                             "earlier run's outputs there move to DIR/previous/)")
+    parser.add_argument("--save-trees", action="store_true",
+                        help="keep every frame's tree in the results (for the report's tree)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -30,11 +43,34 @@ def run(args: argparse.Namespace) -> int:
 
     params = params_from_args(args)
     check_simulate(params)
-    check_rig(make_rig(params), params.rig or "the generated rig", args.strict)
+    rig = make_rig(params)
+    check_rig(rig, params.rig or "the generated rig", args.strict)
+    if args.out is not None:
+        if not args.out.strip():
+            raise InputError("--out must name a directory, got an empty string")
+        check_out(Path(args.out))
     with progress(params.frames, "camsel simulate", progress_enabled(args)) as bar:
-        result = run_simulation(params, on_frame=lambda _t: bar.update())
+        result = run_simulation(params, on_frame=lambda _t: bar.update(),
+                                save_trees=args.save_trees or args.out is not None)
+    if args.out is not None:
+        _write_run(Path(args.out), result, rig)
+        if not args.save_trees:
+            result.pop("trees", None)
     if args.json:
         print(json.dumps(result))
     else:
         print(format_levels_table(result))
     return 0
+
+
+def _write_run(out: Path, result: dict, rig: Rig) -> None:
+    """results.json (with the trees, for the report), rig.json and report.html in ``out``."""
+    from app.commands.report import write_report
+
+    prepare_out(out)
+    save_rig(rig, out / "rig.json")
+    (out / "results.json").write_text(json.dumps(result) + "\n")
+    try:
+        write_report(out)
+    except Exception as exc:  # noqa: BLE001 — the run's results are written; the page is extra
+        print(f"camsel simulate: warning: no report.html ({exc})", file=sys.stderr)
