@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -57,3 +58,16 @@ def headless_chrome(chromium: tuple[str, str], size: str, *args: str) -> Any:
         opts.add_argument(a)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     return webdriver.Chrome(service=Service(chromium[1]), options=opts)
+
+
+def finish_page(driver: Any, tmp_path: Path, name: str) -> list[dict]:
+    """The browser console's SEVERE entries so far; a screenshot of the page saved as
+    ``tmp_path/<name>.png`` (and kept in results/screenshots/ for the README)."""
+    severe = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+    shot = tmp_path / f"{name}.png"
+    driver.save_screenshot(str(shot))
+    assert shot.stat().st_size > 10_000
+    keep = Path(__file__).resolve().parents[1] / "results" / "screenshots"
+    keep.mkdir(parents=True, exist_ok=True)
+    shutil.copy(shot, keep / f"{name}.png")
+    return severe

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from _procs import Procs
-from conftest import headless_chrome
+from conftest import finish_page, headless_chrome
 
 from app.cli import main
 from app.report import build_html, camera_pairs, frame_view, load_run, plotly_js, tree_svg
@@ -146,13 +146,7 @@ def test_report_renders_in_headless_chromium(run_dir: Path, chromium: tuple[str,
             if counts["gl"] and counts["plots"] >= 5:
                 break
             time.sleep(0.2)
-        severe = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
-        shot = tmp_path / "report.png"
-        driver.save_screenshot(str(shot))
-        assert shot.stat().st_size > 10_000
-        keep = ROOT / "results" / "screenshots"
-        keep.mkdir(parents=True, exist_ok=True)
-        shutil.copy(shot, keep / "report.png")
+        severe = finish_page(driver, tmp_path, "report")
     finally:
         driver.quit()
     assert not severe, severe

@@ -5,7 +5,6 @@ and stopped from its form; every process started is gone at the end."""
 from __future__ import annotations
 
 import json
-import shutil
 import signal
 import sys
 import time
@@ -16,14 +15,13 @@ from pathlib import Path
 import pytest
 import zenoh
 from _procs import Procs, alive, first_line, group_alive
-from conftest import headless_chrome
+from conftest import finish_page, headless_chrome
 
 from camsel import wire
 from camsel.zconf import client_config, free_port
 
 pytestmark = pytest.mark.integration
 
-ROOT = Path(__file__).resolve().parents[1]
 RUN, N_CAMERAS, HZ = "viewtest", 4, 4.0
 CAMSEL = [sys.executable, "-m", "app.cli"]
 
@@ -198,13 +196,7 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
             " leaves: document.querySelectorAll('#tree rect[data-cam]').length,"
             " groups: document.querySelectorAll('#tree circle').length,"
             " bars: document.querySelectorAll('#latency rect').length}")
-        severe = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
-        shot = tmp_path / "view.png"
-        driver.save_screenshot(str(shot))
-        assert shot.stat().st_size > 10_000
-        keep = ROOT / "results" / "screenshots"
-        keep.mkdir(parents=True, exist_ok=True)
-        shutil.copy(shot, keep / "view.png")
+        severe = finish_page(driver, tmp_path, "view")
     finally:
         driver.quit()
     assert not severe, severe

@@ -29,7 +29,7 @@ from starlette.routing import Route
 from camsel import wire
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
-from camsel.runtime import Presence
+from camsel.runtime import Presence, parent_death_signal
 from camsel.zconf import client_config
 
 HOST = "127.0.0.1"  # never another address: the page can start processes
@@ -188,14 +188,6 @@ def launch_argv(opts: dict[str, Any], run: str, out: Path) -> list[str]:
             "--run-id", run, "--out", str(out)]
 
 
-def _die_with_view() -> None:
-    # The take gets SIGTERM (a clean stop) if the view dies, even by SIGKILL.
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
-
-
 class Take:
     """One `camsel launch` child started from the page, in its own process group."""
 
@@ -205,7 +197,9 @@ class Take:
         self.log = open(out.parent / f"{run}.launch.log", "w")  # noqa: SIM115 — closed in stop
         self.proc = subprocess.Popen(launch_argv(opts, run, out), stdin=subprocess.DEVNULL,
                                      stdout=self.log, stderr=subprocess.STDOUT,
-                                     start_new_session=True, preexec_fn=_die_with_view)
+                                     start_new_session=True,
+                                     # the take stops (SIGTERM) if the view dies, even by SIGKILL
+                                     preexec_fn=parent_death_signal)
 
     async def endpoint(self, timeout_s: float = 60.0) -> str:
         """The router endpoint once launch has written DIR/router.json; InputError if the child

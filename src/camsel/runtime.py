@@ -362,17 +362,22 @@ def orphaned() -> bool:
     return parent is not None and os.getppid() != int(parent)
 
 
-def die_with_parent() -> None:
-    """When started by `camsel launch`, get SIGTERM the moment the launcher dies, even by
-    SIGKILL (Linux ``PR_SET_PDEATHSIG``), so that no node outlives it; if it is already gone,
-    stop now. No effect for a node started by hand or by deploy/run-host.sh."""
-    if os.environ.get(PARENT_ENV) is None:
-        return
+def parent_death_signal() -> None:
+    """Have the kernel send this process SIGTERM when its parent dies, even by SIGKILL (Linux
+    ``PR_SET_PDEATHSIG``; elsewhere nothing)."""
     if sys.platform.startswith("linux"):
         import ctypes
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+
+def die_with_parent() -> None:
+    """When started by `camsel launch`, get SIGTERM the moment the launcher dies
+    (:func:`parent_death_signal`), so that no node outlives it; if it is already gone, stop now.
+    No effect for a node started by hand or by deploy/run-host.sh."""
+    if os.environ.get(PARENT_ENV) is None:
+        return
+    parent_death_signal()
     if orphaned():  # the launcher died before the line above: nobody will signal us
         os.kill(os.getpid(), signal.SIGTERM)
 
