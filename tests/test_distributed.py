@@ -23,7 +23,7 @@ from _procs import alive
 from camsel import wire
 from camsel.rigio import load_rig
 from camsel.zconf import EmbeddedRouter, client_config
-from sim.simulate import RunParams, simulate_frames
+from sim.simulate import OFFLINE_ONLY, RunParams, simulate_frames
 
 pytestmark = pytest.mark.integration
 
@@ -89,7 +89,7 @@ def check_equal_to_simulate(tmp_path: Path, out: str, run_args: list[str], frame
     for bit; returns the full results.json."""
     got = json.loads(out)
     want = simulate_json(run_args)
-    for key in want:  # the same object as simulate --json ...
+    for key in (k for k in want if k not in OFFLINE_ONLY):  # the same object as simulate --json ...
         assert canon(got[key]) == canon(want[key]), key
     assert {"latency", "drops", "deliveries", "run"} <= set(got)  # ... plus the run's own sections
     take = got["latency"]["take"]

@@ -221,7 +221,7 @@ def test_simulate_json_shape():
 
     one = run_simulation(_params())
     assert set(one) == {"params", "reconstructable", "levels", "all_pairs_ray_comparisons",
-                        "group_comparisons", "all_pairs_group_comparisons"}
+                        "group_comparisons", "all_pairs_group_comparisons", "identification"}
     assert one["params"]["cameras"] == 12 and one["params"]["rig"] is None
     # 12 cameras: 6, 3, 2, 1 groups.
     assert [lv["groups"] for lv in one["levels"]] == [6, 3, 2, 1]

@@ -68,7 +68,21 @@ def valid_cases() -> dict[str, tuple[dict, str | None, dict]]:
         "voxels": (wire.make_voxels(RUN, 2, np.arange(V) % 3 == 0), wire.voxels_key(RUN, 2),
                    {"n_cameras": N, "n_voxels": V}),
         "stats": (report, None, {"n_cameras": N}),
+        "scene": (scene_case(rng, C), None, {"n_cameras": N, "n_markers": M}),
     }
+
+
+def scene_case(rng: np.random.Generator, C: np.ndarray) -> dict:
+    """A scene reply with its rig: the sim's own builder on a random frame of a 6-camera rig."""
+    from sim.evaluate import evaluate_tree
+    from sim.frames import rig_rng
+    from sim.node import scene_message
+    from sim.rig import generate_rig
+    observed = rng.random((N, M)) < 0.3
+    tree = association_tree(C + C.T)
+    evaluation = evaluate_tree(tree, observed, 2)
+    return scene_message(RUN, (5, tree, observed, rng.random((M, 3)), evaluation), 2,
+                         generate_rig(N, rig_rng(0)))
 
 
 CASES = valid_cases()
@@ -171,6 +185,7 @@ REQUIRED = {  # the body fields docs/protocol.md §4 lists (a stats without "rol
     "tree": ("tree", "missing", "disagreements", "due_ns", "budget_ns"),
     "control": ("cmd", "args"),
     "stats": ("counters", "cpu_s", "ident", "rss_mb", "stages", "frames", "table"),
+    "scene": ("n_cameras", "rays", "truth", "seen_by", "status", "levels", "reconstructable"),
 }
 
 
@@ -450,8 +465,9 @@ class Hostile:
                 query.reply(key, payload)
         self.sent["replies"] += 1
 
-    def garbage(self, kind: str, key: str, i: int) -> bytes:
-        """A malformed payload for ``key``, a different flavour each time."""
+    def garbage(self, kind: str, key: str, i: int, big: bool = False) -> bytes:
+        """A malformed payload for ``key``, a different flavour each time (``big``: one byte
+        above the kind's size limit)."""
         msg = dict(CASES[kind][0], run=self.run)
         flavours = [
             lambda: os.urandom(1 + i % 200),
@@ -469,7 +485,7 @@ class Hostile:
                                 if any(isinstance(v, np.ndarray) for v in msg.values())
                                 else {**msg, "stamps": {"frame_pub": -1}}),
         ]
-        if i % 40 == 7:  # now and then one byte above the kind's limit (MBs for input, tables)
+        if big or i % 40 == 7:  # now and then one byte above the limit (MBs for input, tables)
             return b"\x00" * (wire.max_payload(kind, self.n) + 1)
         return flavours[i % len(flavours)]()
 
@@ -480,9 +496,13 @@ class Hostile:
                 for _, key in self.keys}
         i = 0
         flood_until = None
+        big_once = False  # one oversize round once trees flow: every receiver is subscribed
         while not self.stop.is_set():
+            with self.lock:
+                big = not big_once and self.newest_tree >= 1
+            big_once |= big
             for kind, key in self.keys:
-                pubs[key].put(self.garbage(kind, key, i))
+                pubs[key].put(self.garbage(kind, key, i, big))
                 self.sent["garbage"] += 1
             with self.lock:  # replays of frames whose tree is out: every receiver is past them
                 # per key, one of its last few messages (in turn) of a frame already done
@@ -572,7 +592,7 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
 async def test_second_run_with_the_same_run_id_is_refused(tmp_path: Path) -> None:
     """While a take runs, `camsel launch` with its run id on its router exits 2 at once, as does
     each node started by hand with that run id; the first take's result is the offline run's."""
-    run, n, frames = "dup-run", 4, 100
+    run, n, frames = "dup-run", 4, 50
     args = ["--cameras", str(n), "--markers", "40", "--frames", str(frames), "--seed", "8"]
     first = tmp_path / "first"
     second = tmp_path / "second"

@@ -221,3 +221,293 @@ def test_simulate_out_writes_a_run_with_its_report(tmp_path: Path) -> None:
     assert main([*args, "--out", str(out)]) == 0
     assert {p.name for p in (out / "previous").iterdir()} >= {"results.json", "rig.json",
                                                               "report.html"}
+
+
+# ---- an experiment folder ----------------------------------------------------------------------
+
+EXP_LEVEL_KEYS = ("markers", "cameras", "rays", "cost", "first_level", "repeat")
+
+
+@pytest.fixture(scope="module")
+def experiment_dir(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """`camsel experiment --grid small --repeats 1` (its --json summary beside it)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("exp") / "grid"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["experiment", "--grid", "small", "--repeats", "1", "--jobs", "1", "--json",
+                     "--out", str(out)]) == 0
+    return out, json.loads(buf.getvalue())
+
+
+def _embedded(page: str, element_id: str) -> dict:
+    m = re.search(rf'<script type="application/json" id="{element_id}">(.*?)</script>', page, re.S)
+    assert m, f"no embedded {element_id}"
+    return json.loads(m.group(1).replace("<\\/", "</"))
+
+
+def _csv_runs(path: Path) -> dict[tuple, list[dict]]:
+    """runs.csv read plainly: (markers, cameras, rays, cost, first_level, repeat) → level rows."""
+    import csv
+
+    runs: dict[tuple, list[dict]] = {}
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            runs.setdefault(tuple(row[k] for k in EXP_LEVEL_KEYS), []).append(row)
+    return runs
+
+
+def _assert_self_contained(page: str) -> None:
+    assert not re.search(r"""<(script|link|img|iframe)\b[^>]*\b(src|href)\s*=\s*["']?(https?:)?//""",
+                         page, re.I)
+    assert not re.search(r"<script\b[^>]*\bsrc\s*=", _outside_scripts(page), re.I)
+    assert plotly_js() in page
+
+
+def test_experiment_writes_a_self_contained_report(experiment_dir: tuple[Path, dict]) -> None:
+    out, summary = experiment_dir
+    assert str(out / "report.html") in summary["outputs"]
+    _assert_self_contained((out / "report.html").read_text())
+
+
+def test_experiment_report_data_equal_runs_csv(experiment_dir: tuple[Path, dict]) -> None:
+    """The page's numbers against a plain re-reading of runs.csv, and against the experiment's
+    own findings (computed by sim.experiment from its runs, not from the CSV)."""
+    out, summary = experiment_dir
+    data = _embedded((out / "report.html").read_text(), "camsel-experiment")
+    runs = _csv_runs(out / "runs.csv")
+    assert data["dims"] == ["markers", "cameras", "rays", "cost", "first_level"]
+    assert data["variant_dims"] == ["rays", "cost", "first_level"] and data["runs"] == len(runs)
+    table = {(v["key"]["rays"], v["key"]["cost"], v["key"]["first_level"]): v
+             for v in data["variants"]}
+    assert len(table) == 12
+    for (rays, cost, first), v in table.items():
+        rs = [lv for k, lv in runs.items() if k[2:5] == (str(rays), cost, first)]
+        assert v["runs"] == len(rs) == 4  # 2 marker counts × 2 camera counts × 1 repeat
+        share1 = sum(float(r[min(1, len(r) - 1)]["cumulative_share"]) for r in rs) / len(rs)
+        area = sum(sum(float(x["unmatched"]) for x in r) for r in rs) / len(rs)
+        assert v["share_L1"] == pytest.approx(share1, abs=1e-12)
+        assert v["area"] == pytest.approx(area, abs=1e-9)
+        mine = summary["findings"]["by_variant"][f"rays{rays}_{cost}_{first}"]
+        assert round(v["share_L2"], 3) == pytest.approx(mine["share_L2"], abs=1e-3)
+        assert round(v["area"], 1) == pytest.approx(mine["mean_area"], abs=0.05)
+    # One frame per world: the zero-rate levels from runs.csv are the experiment's own count.
+    zero = summary["findings"]["zero_rate_levels"]
+    assert sum(v["zero_rate_levels"] for v in table.values()) == zero["count"]
+    assert sum(v["zero_rate_chances"] for v in table.values()) == zero["of"]
+    # Figures 8/9's cells: one repeat, so the mean per level is the CSV's value and sd is 0.
+    for cell in data["cells"]:
+        k = cell["key"]
+        rows = runs[(str(k["markers"]), str(k["cameras"]), str(k["rays"]), k["cost"],
+                     k["first_level"], "0")]
+        assert cell["levels"]["unmatched"]["mean"] == [float(r["unmatched"]) for r in rows]
+        assert cell["levels"]["rate"]["mean"] == pytest.approx([float(r["rate"]) for r in rows])
+        assert cell["levels"]["unmatched"]["sd"] == [0.0] * len(rows)
+
+
+def test_extra_runs_csv_columns_become_variants(experiment_dir: tuple[Path, dict],
+                                                tmp_path: Path) -> None:
+    """Columns the page has never heard of: an integer or text column set per run in every
+    world is a variant dimension, a float per run a metric, a per-world text a label."""
+    import csv
+
+    from app.report import experiment_data, read_runs_csv
+
+    out, _ = experiment_dir
+    with open(out / "runs.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cols = list(rows[0])
+    extended = []
+    for memory in ("off", "on"):
+        for r in rows:
+            extended.append({**r, "world": f"M{r['markers']}xN{r['cameras']}", "memory": memory,
+                             "rebuild_every": "1" if memory == "off" else "5",
+                             "unmatched": str(float(r["unmatched"]) + (memory == "on")),
+                             "precision": f"{0.5 + len(r['cost']) / 100:.3f}"})
+    path = tmp_path / "runs.csv"
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, ["world", *cols[:5], "memory", "rebuild_every", *cols[5:],
+                                "precision"])
+        w.writeheader()
+        w.writerows(extended)
+    data = experiment_data(*read_runs_csv(path))
+    assert data["variant_dims"] == ["rays", "cost", "first_level", "memory", "rebuild_every"]
+    assert "world" not in data["dims"] and "precision" in data["run_metrics"]
+    table = {tuple(v["key"].values()): v for v in data["variants"]}
+    assert len(table) == 24
+    for (rays, cost, first, memory, rebuild), v in table.items():
+        assert (memory, rebuild) in (("off", 1), ("on", 5))
+        if memory == "on":
+            off = table[(rays, cost, first, "off", 1)]
+            depth = sum(len(lv) for k, lv in _csv_runs(out / "runs.csv").items()
+                        if k[2:5] == (str(rays), cost, first)) / off["runs"]
+            assert v["area"] == pytest.approx(off["area"] + depth)  # one more unmatched a level
+        assert v["precision"] == pytest.approx(0.5 + len(cost) / 100)
+
+
+def test_experiment_report_renders_in_headless_chromium(experiment_dir: tuple[Path, dict],
+                                                        chromium: tuple[str, str],
+                                                        tmp_path: Path) -> None:
+    out, _ = experiment_dir
+    data = _embedded((out / "report.html").read_text(), "camsel-experiment")
+    driver = headless_chrome(chromium, "1400,2400")
+    try:
+        driver.set_page_load_timeout(60)
+        driver.get((out / "report.html").as_uri())
+        count_js = ("return {plots: document.querySelectorAll('.js-plotly-plot .main-svg').length,"
+                    " traces: document.querySelectorAll('.js-plotly-plot .scatterlayer .trace').length,"
+                    " rows: document.querySelectorAll('#variant-table tr.variant').length}")
+        deadline = time.monotonic() + 30
+        counts: dict = {}
+        while time.monotonic() < deadline:
+            counts = driver.execute_script(count_js)
+            if counts["plots"] >= 4 and counts["traces"]:
+                break
+            time.sleep(0.2)
+        # The metric selector redraws figure 8 with the per-level rate of the chosen cells.
+        drawn = driver.execute_script("""
+            const s = document.querySelector('#fig8 select[data-control="metric"]');
+            s.value = 'rate'; s.dispatchEvent(new Event('change'));
+            const gd = document.querySelector('#fig8 .js-plotly-plot');
+            return gd.data.filter((t) => t.mode === 'lines+markers')
+                          .map((t) => ({name: t.name, x: t.xaxis, y: Array.from(t.y)}));""")
+        sel = driver.execute_script("""
+            const s = document.querySelector('#variants select[data-control="cost"]');
+            s.value = 'static'; s.dispatchEvent(new Event('change'));
+            return document.querySelectorAll('#variant-table tr.variant').length;""")
+        severe = finish_page(driver, tmp_path, "experiment")
+    finally:
+        driver.quit()
+    assert not severe, severe
+    assert counts["plots"] >= 4 and counts["traces"] > 0, counts  # two figures' SVG layers
+    assert counts["rows"] == 12 and sel == 4, (counts, sel)
+    # Panel 1 of figure 8: 2 rays × first panel's cost, markers fixed, cameras varied.
+    fixed = data["fixed"]["markers"]
+    first = [t for t in drawn if t["x"] == "x"]
+    assert {t["name"] for t in first} == {f"N={n} {f}" for n in data["values"]["cameras"]
+                                          for f in data["values"]["first_level"]}
+    for t in first:
+        n, f = int(t["name"].split()[0][2:]), t["name"].split()[1]
+        cell = next(c for c in data["cells"] if c["key"] == {
+            "markers": fixed, "cameras": n, "rays": 2, "cost": data["values"]["cost"][0],
+            "first_level": f})
+        assert t["y"] == pytest.approx(cell["levels"]["rate"]["mean"])
+
+
+def test_a_failing_experiment_report_does_not_fail_the_grid(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch,
+                                                             capsys: pytest.CaptureFixture) -> None:
+    import app.report
+
+    def broken(*_a: object, **_k: object) -> Path:
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(app.report, "write_experiment_report", broken)
+    assert main(["experiment", "--grid", "small", "--repeats", "1", "--jobs", "1",
+                 "--out", str(tmp_path)]) == 0
+    assert "warning: no report.html (disk on fire)" in capsys.readouterr().err
+    assert (tmp_path / "runs.csv").is_file() and not (tmp_path / "report.html").exists()
+
+
+# ---- a profile folder --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def profile_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short `camsel profile --floor` (floor and real run, 4 cameras, 20 frames)."""
+    out = tmp_path_factory.mktemp("prof") / "p"
+    procs = Procs()
+    try:
+        proc = procs.start([sys.executable, "-m", "app.cli", "profile", "--cameras", "4",
+                            "--markers", "30", "--frames", "20", "--rate", "60", "--floor",
+                            "--out", str(out)], log=out.parent / "profile.log", cwd=ROOT)
+        rc = proc.wait(timeout=240)
+    finally:
+        left = procs.stop_all()
+    assert not left, f"process groups left running: {left}"
+    assert rc == 0, (out.parent / "profile.log").read_text()[-2000:]
+    return out
+
+
+def test_profile_writes_its_report(profile_dir: Path) -> None:
+    page = (profile_dir / "report.html").read_text()
+    assert "report.html" in (profile_dir.parent / "profile.log").read_text()  # printed
+    _assert_self_contained(page)
+    doc = json.loads((profile_dir / "profile.json").read_text())
+    figs = _figures(page)
+    for tag in ("real", "floor"):
+        stages = doc["runs"][tag]["latency"]["stages"]
+        for q in ("p50", "p95", "p99"):
+            i = figs["stages"]["data"][0]["x"].index(f"{q} {tag}")
+            got = {t["name"]: t["y"][i] for t in figs["stages"]["data"] if t["type"] == "bar"}
+            assert got == {s: round(v[f"{q}_us"] / 1000, 3) for s, v in stages.items()}
+        e2e = doc["raw"][tag]["samples_ns"]["end_to_end"]
+        cdf = next(t for t in figs["cdf"]["data"] if t["name"].startswith(tag))
+        assert len(cdf["x"]) == len(e2e) and max(cdf["x"]) == pytest.approx(max(e2e) / 1e6)
+        cpu = next(t for t in figs["cpu"]["data"] if t["name"] == tag)
+        assert dict(zip(cpu["x"], cpu["y"], strict=True)) == doc["runs"][tag]["latency"]["cpu_run_s"]
+    assert 'href="real/report.html"' in page and (profile_dir / "real" / "report.html").is_file()
+
+
+def test_profile_report_renders_in_headless_chromium(profile_dir: Path, chromium: tuple[str, str],
+                                                     tmp_path: Path) -> None:
+    driver = headless_chrome(chromium, "1400,1500")
+    try:
+        driver.set_page_load_timeout(60)
+        driver.get((profile_dir / "report.html").as_uri())
+        deadline = time.monotonic() + 30
+        counts: dict = {}
+        while time.monotonic() < deadline:
+            counts = driver.execute_script(
+                "return {plots: document.querySelectorAll('.js-plotly-plot').length,"
+                " bars: document.querySelectorAll('.js-plotly-plot .barlayer .trace').length,"
+                " lines: document.querySelectorAll('#fig-cdf .scatterlayer .trace').length}")
+            if counts["plots"] == 3 and counts["bars"] and counts["lines"] >= 2:
+                break
+            time.sleep(0.2)
+        severe = finish_page(driver, tmp_path, "profile")
+    finally:
+        driver.quit()
+    assert not severe, severe
+    assert counts["plots"] == 3 and counts["bars"] > 0 and counts["lines"] >= 2, counts
+
+
+# ---- camsel report DIR on each kind of folder --------------------------------------------------
+
+def test_report_command_tells_the_folder_kind(experiment_dir: tuple[Path, dict], profile_dir: Path,
+                                              tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    for folder, kind in ((experiment_dir[0], "experiment"), (profile_dir, "profile")):
+        out = tmp_path / f"{kind}.html"
+        assert main(["report", str(folder), "--out", str(out), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out) == {"report": str(out), "kind": kind}
+        assert f"camsel {kind} report" in out.read_text()
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "notes.txt").write_text("hello")
+    assert main(["report", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"camsel report: error: {bad} is not a run, experiment or profile folder "
+                   "(no results.json, runs.csv or profile.json)"]
+
+
+@pytest.mark.parametrize("name,text", [
+    ("runs.csv", ""),
+    ("runs.csv", "markers,cameras,level\n40,6,0\n"),
+    ("runs.csv", "markers,cameras,level,unmatched,cumulative_share\n40,6,0,3,0.5\n40,6,2,3,0.5\n"),
+    ("runs.csv", "markers,cameras,level,unmatched,cumulative_share\n40,6,x,3,0.5\n"),
+    ("runs.csv", "markers,cameras,level,unmatched,cumulative_share\n40,6,0,3\n"),
+    ("runs.csv", "markers,cameras,level,unmatched,cumulative_share\n"),
+    ("runs.csv", b"\xff\xfe\x00"),
+    ("profile.json", "{"),
+    ("profile.json", "[]"),
+    ("profile.json", '{"runs": {"real": {"latency": {"stages": {"a": 5}}}}}'),
+    ("profile.json", '{"runs": {"real": {"latency": {"stages": {}}}, "floor": 3}}'),
+])
+def test_bad_experiment_or_profile_folders_give_one_line_errors(
+        tmp_path: Path, name: str, text: str | bytes, capsys: pytest.CaptureFixture) -> None:
+    f = tmp_path / name
+    f.write_bytes(text) if isinstance(text, bytes) else f.write_text(text)
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("camsel report: error:"), err

@@ -20,6 +20,7 @@ BUILT = {
     "bundle/all": wire.bundle_all_key("r"),
     "rows/<host>": wire.rows_key("r", 3), "host/<host>": wire.host_key("r", 3),
     "voxels/<cam>": wire.voxels_key("r", 3), "tree": wire.tree_key("r"),
+    "scene": wire.scene_key("r"), "scene/rig": wire.scene_key("r", rig=True),
     "control": wire.control_key("r"), "stats/<role>/<id>": wire.stats_key("r", "camnode", 3),
     "alive/<role>/<id>": wire.alive_key("r", "camnode", 3),
     "ready/<role>/<id>": wire.ready_key("r", "camnode", 3),
@@ -37,7 +38,7 @@ def test_each_exchange_has_its_own_table_route() -> None:
     # forward: tables go to the coordinator (relay) and bundles back; mesh: camnode to camnode.
     fwd = {(r.kind, r.sender, r.receivers) for r in topology.routes("forward")}
     mesh = {(r.kind, r.sender, r.receivers) for r in topology.routes("mesh")}
-    assert ("tables", "camnode", ("coordinator",)) in fwd - mesh
+    assert ("tables", "camnode", ("coordinator",)) in fwd  # in mesh too, for --memory only
     assert ("bundle", "coordinator", ("camnode",)) in fwd - mesh
     assert ("tables", "camnode", ("camnode",)) in mesh - fwd
     assert not any(k == "bundle" for k, _, _ in mesh)

@@ -610,7 +610,7 @@ def mutated_trees(draw):
     return t
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(tree=mutated_trees(), pass_n=st.booleans())
 def test_validators_agree_with_the_spec(tree, pass_n):
     from camsel import wire

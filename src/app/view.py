@@ -1,4 +1,5 @@
-"""The live view of a running take: a Zenoh client that keeps the latest tree of a run, a child
+"""The live view of a running take: a Zenoh client that keeps the latest tree of a run and asks
+the sim for its latest scored frame (the ``scene`` queryable) at the view's own rate, a child
 `camsel launch` started from the page, and the starlette app that serves both to a browser
 (server-sent events at a fixed rate, the latest state winning whatever the frame rate)."""
 
@@ -14,18 +15,20 @@ import subprocess
 import sys
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import uvicorn
 import zenoh
 from starlette.applications import Starlette
 from starlette.requests import Request
-from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
+from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Route
 
+from app.report import camera_pairs, level_figures, scene_figure
 from camsel import wire
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
@@ -34,9 +37,12 @@ from camsel.zconf import client_config
 
 HOST = "127.0.0.1"  # never another address: the page can start processes
 PAGE = Path(__file__).parent / "static" / "view.html"
+PLOTLY = Path(__file__).parent / "static" / "plotly.min.js"
 WINDOW = 200  # trees kept for the per-stage medians
-NOT_LIVE = ("The per-level reconstruction rate and the unmatched markers need the ground truth, "
-            "which only the sim has: they are in the take's results.json (and its report) once it ends.")
+TREES_KEPT = 64  # recent trees by frame: the scene's cameras are coloured by its own frame's tree
+SCENE_TIMEOUT_S = 2.0  # one scene query's wait for the sim's reply
+LIVE_NOTE = ("Markers are drawn as circles: whether a camera identified one with p < 1 is in the "
+            "camnodes' tables, which the sim does not keep (the take's report shows it).")
 # (stage shown, start stamp, end stamp); "view_rx" is this process's receive time.
 STAGES = (("sim → coordinator (frame)", "frame_pub", "frame_rx"),
           ("frame → all rows in", "frame_pub", "rows_in"),
@@ -74,6 +80,47 @@ def tree_summary(msg: dict[str, Any]) -> dict[str, Any]:
             "built_after_due_ms": None if built is None else _ms(built - msg["due_ns"])}
 
 
+def rig_of_scene(msg: dict[str, Any]) -> dict[str, Any]:
+    """The rig of a scene message with its rig, as the rig.json dict the report draws."""
+    cams = [{"id": j, "T_wc": msg["rig_T"][j].tolist(), "R_wc": msg["rig_R"][j].tolist(),
+             "K": msg["rig_K"][j].tolist(), "width": int(msg["rig_size"][j, 0]),
+             "height": int(msg["rig_size"][j, 1])} for j in range(msg["n_cameras"])]
+    return {"cameras": cams, "volume": msg["volume"].tolist(), "origin": msg["origin"].tolist()}
+
+
+#: Traces of the report's scene figure that depend on the rig alone (volume, optical axes, view
+#: pyramids): the page loads them once per rig (/scene/base), each scene carries the others.
+BASE_TRACES = (0, 2, 3)
+
+
+def scene_view(msg: dict[str, Any], rig: dict[str, Any], tree: dict[str, Any] | None,
+               run: str) -> dict[str, Any]:
+    """What the page draws of one scene message: the report's 3D figure (cameras coloured by
+    ``tree``'s level-0 pairs, markers by status; ``base`` holds its BASE_TRACES, ``fig`` the
+    others) and its per-level rate and unmatched plots."""
+    status = msg["status"]
+    truth = np.round(msg["truth"], 4)  # 0.1 mm: what a page can show, a third of the JSON
+    present = ~np.isnan(truth).any(axis=1)
+    levels = [None if s < 0 else int(s) for s in status.tolist()]
+    view = {"frame": msg["frame"], "truth": truth.tolist(), "seen_by": msg["seen_by"].tolist(),
+            "p_min": [None] * truth.shape[0], "levels": levels, "tree": tree}
+    fig = scene_figure(rig, tree, view, msg["rays"])
+    fig["layout"].update(height=560, uirevision=run)  # a new frame keeps the user's camera
+    base = [fig["data"][i] for i in BASE_TRACES]
+    fig["data"] = [t for i, t in enumerate(fig["data"]) if i not in BASE_TRACES]
+    rates = level_figures({}, {"levels": msg["levels"]})
+    for f in rates:
+        for trace in f["data"]:
+            trace["name"] = f"frame {msg['frame']}"
+        f["layout"].update(height=300, uirevision=run)
+    pairs = camera_pairs(tree, msg["n_cameras"])
+    return {"frame": msg["frame"], "tree_frame": None if tree is None else tree.get("frame"),
+            "markers": int(truth.shape[0]), "present": int(present.sum()),
+            "reconstructable": msg["reconstructable"], "levels": msg["levels"],
+            "level0_groups": len({g for g in pairs if g is not None}),
+            "fig": fig, "base": base, "rates": rates}
+
+
 class LiveState:
     """The latest tree of one run and what has been counted about the trees; written on Zenoh's
     threads, read by the event streams."""
@@ -89,6 +136,54 @@ class LiveState:
         self._stages: dict[str, deque[float]] = {name: deque(maxlen=WINDOW) for name, _, _ in STAGES}
         self._now: dict[str, float] = {}
         self._nodes: set[str] = set()
+        self._tree_of: OrderedDict[int, dict[str, Any]] = OrderedDict()  # frame → tree
+        self._rig: dict[str, Any] | None = None
+        self._scene: dict[str, Any] | None = None
+        self._scenes = 0
+        self._rigs = 0  # rigs received: the base traces' revision
+        self._base: dict[str, Any] | None = None
+
+    def base(self) -> dict[str, Any] | None:
+        """The rig's own traces of the scene drawn, with their revision (``base_rev``)."""
+        with self._lock:
+            return self._base
+
+    def needs_rig(self) -> bool:
+        with self._lock:
+            return self._rig is None
+
+    def on_scene(self, payload: bytes) -> None:
+        """One reply of the sim's scene queryable: kept if newer than the scene shown (or the
+        first with the rig); a bad one is a counted drop."""
+        with self._lock:
+            n = None if self._latest is None else self._latest["n_cameras"]
+        msg = wire.decode_or_drop(payload, "scene", self.drops, run=self.run, n_cameras=n)
+        if msg is None:
+            return
+        with self._lock:
+            if "rig_T" in msg:
+                self._rig = rig_of_scene(msg)
+                self._rigs += 1
+            rig, rev = self._rig, f"{self.run}:{self._rigs}"
+            if rig is None or (self._scene is not None and msg["frame"] <= self._scene["frame"]):
+                return
+            if len(rig["cameras"]) != msg["n_cameras"]:  # another rig: ask for it again
+                self._rig = None
+                self.drops.drop("scene/rig", f"{msg['n_cameras']} cameras, the rig has "
+                                f"{len(rig['cameras'])}")
+                return
+            tree = self._tree_of.get(msg["frame"])
+            if tree is None and self._latest is not None:
+                tree = dict(self._latest)
+        shown = scene_view(msg, rig, tree, self.run)  # outside the lock: trees keep coming
+        base = shown.pop("base")
+        shown["base_rev"] = rev
+        with self._lock:
+            if self._scene is None or shown["frame"] > self._scene["frame"]:
+                self._scene = shown
+                self._scenes += 1
+                if self._base is None or self._base["rev"] != rev:
+                    self._base = {"rev": rev, "data": base}
 
     def on_tree(self, sample: zenoh.Sample) -> None:
         rx_ns = wire.now_ns()
@@ -98,6 +193,9 @@ class LiveState:
         lat = stage_latencies(msg, rx_ns)
         with self._lock:
             self._latest = tree_summary(msg)
+            self._tree_of[msg["frame"]] = {**msg["tree"], "frame": msg["frame"]}
+            while len(self._tree_of) > TREES_KEPT:
+                self._tree_of.popitem(last=False)
             self._trees += 1
             self._with_missing += bool(msg["missing"])
             self._rx.append(time.monotonic())
@@ -129,24 +227,49 @@ class LiveState:
                       for name, v in self._stages.items()]
             return {"run": self.run, "tree": self._latest, "trees": self._trees,
                     "trees_with_missing": self._with_missing, "trees_per_s": self._rate(),
-                    "stages": stages, "nodes": self._nodes_up(), "drops": self.drops.as_dict()}
+                    "stages": stages, "nodes": self._nodes_up(), "drops": self.drops.as_dict(),
+                    "scene": self._scene, "scenes": self._scenes}
 
 
 class Feed:
-    """A client session on one router watching one run: the tree and the ready tokens."""
+    """A client session on one router watching one run: the tree and the ready tokens, and the
+    sim's scene asked for every ``period_s`` (one query at a time: the latest frame wins).
+    ``auth_file``: credentials for a secured router (the operator's, which may read the run)."""
 
-    def __init__(self, endpoint: str, run: str) -> None:
+    def __init__(self, endpoint: str, run: str, period_s: float = 0.25,
+                 auth_file: str | Path | None = None) -> None:
         self.endpoint = endpoint
+        self.run = run
+        self.period_s = period_s
         self.state = LiveState(wire.check_run(run))
         try:
-            self.session = zenoh.open(client_config([endpoint], timeout_ms=5_000))
+            self.session = zenoh.open(client_config([endpoint], timeout_ms=5_000,
+                                                    auth_file=auth_file))
         except zenoh.ZError as exc:
             raise InputError(f"cannot reach zenoh router {endpoint}: "
                              f"{str(exc).splitlines()[0][:120] if str(exc) else 'no answer'}") from None
         self._sub = self.session.declare_subscriber(wire.tree_key(run), self.state.on_tree)
         self._presence = Presence(self.session, wire.ready_wildcard(run), self.state.on_node)
+        self._stop = threading.Event()
+        self._poller = threading.Thread(target=self._poll, name="camsel-view-scene", daemon=True)
+        self._poller.start()
+
+    def _poll(self) -> None:
+        while not self._stop.wait(self.period_s):
+            key = wire.scene_key(self.run, rig=self.state.needs_rig())
+            try:
+                # No consolidation: every reply is judged, so another client answering on the
+                # key (garbage included) cannot displace the sim's.
+                for reply in self.session.get(key, timeout=SCENE_TIMEOUT_S,
+                                              consolidation=zenoh.ConsolidationMode.NONE):
+                    if reply.ok is not None:
+                        self.state.on_scene(reply.ok.payload.to_bytes())
+            except zenoh.ZError:  # the session is closing
+                return
 
     def close(self) -> None:
+        self._stop.set()
+        self._poller.join(timeout=SCENE_TIMEOUT_S + 5)
         self._sub.undeclare()
         self._presence.undeclare()
         self.session.close()
@@ -256,9 +379,9 @@ class Hub:
         self.closing = threading.Event()
         self.lock = asyncio.Lock()  # one start / stop at a time
 
-    def watch(self, endpoint: str, run: str) -> None:
+    def watch(self, endpoint: str, run: str, auth_file: str | Path | None = None) -> None:
         """Follow ``run`` on ``endpoint`` from now on (closing the previous feed)."""
-        feed = Feed(endpoint, run)
+        feed = Feed(endpoint, run, self.period_s, auth_file)
         old, self.feed = self.feed, feed
         if old is not None:
             old.close()
@@ -266,7 +389,7 @@ class Hub:
     def snapshot(self) -> dict[str, Any]:
         live = self.feed.state.snapshot() if self.feed is not None else None
         return {"endpoint": None if self.feed is None else self.feed.endpoint, "live": live,
-                "take": None if self.take is None else self.take.status(), "not_live": NOT_LIVE}
+                "take": None if self.take is None else self.take.status(), "note": LIVE_NOTE}
 
     async def start_take(self, opts: dict[str, Any]) -> dict[str, Any]:
         await self.stop_take()
@@ -305,12 +428,13 @@ async def _events(hub: Hub, request: Request) -> AsyncIterator[str]:
 
 
 def _page() -> str:
-    config = {"defaults": FORM_DEFAULTS, "choices": FORM_CHOICES, "not_live": NOT_LIVE}
+    config = {"defaults": FORM_DEFAULTS, "choices": FORM_CHOICES, "note": LIVE_NOTE}
     return PAGE.read_text().replace("__CONFIG__", json.dumps(config))
 
 
 def make_app(hub: Hub) -> Starlette:
-    """The view's routes: the page, its event stream, the state as JSON, start and stop a take."""
+    """The view's routes: the page, its event stream, the state as JSON, the rig's traces of the
+    scene, the vendored plotly.js, start and stop a take."""
 
     async def page(_: Request) -> Response:
         return HTMLResponse(_page())
@@ -321,6 +445,13 @@ def make_app(hub: Hub) -> Starlette:
 
     async def state(_: Request) -> Response:
         return JSONResponse(hub.snapshot())
+
+    async def scene_base(_: Request) -> Response:
+        base = hub.feed.state.base() if hub.feed is not None else None
+        return JSONResponse(base or {"rev": None, "data": []})
+
+    async def plotly(_: Request) -> Response:
+        return FileResponse(PLOTLY, media_type="text/javascript")
 
     async def start(request: Request) -> Response:
         try:
@@ -343,6 +474,7 @@ def make_app(hub: Hub) -> Starlette:
         return JSONResponse({"take": None if hub.take is None else hub.take.status()})
 
     return Starlette(routes=[Route("/", page), Route("/events", events), Route("/state", state),
+                             Route("/plotly.min.js", plotly), Route("/scene/base", scene_base),
                              Route("/take", start, methods=["POST"]),
                              Route("/take/stop", stop, methods=["POST"])])
 
@@ -372,11 +504,12 @@ class InProcess:
     """The view served from a thread of another process (`camsel launch --view`), watching
     ``run`` on ``endpoint``; ``close()`` stops it, any take started from it, and its session."""
 
-    def __init__(self, endpoint: str, run: str, port: int, takes_dir: Path, hz: float = 4.0) -> None:
+    def __init__(self, endpoint: str, run: str, port: int, takes_dir: Path, hz: float = 4.0,
+                 auth_file: str | Path | None = None) -> None:
         self.hub = Hub(takes_dir, hz)
         self.sock = bind_local(port)
         try:
-            self.hub.watch(endpoint, run)
+            self.hub.watch(endpoint, run, auth_file)
         except InputError:
             self.sock.close()
             raise

@@ -32,6 +32,11 @@ the number of numpy calls (~1 µs each), not the arithmetic, so every step is wr
   Vectorised "rounds" (settle every blob none of whose columns an earlier unresolved blob claims,
   repeat) were measured slower on realistic frames: tens of ~100 µs rounds at 500 × 500.
 The tests check the result, bit for bit, against a literal dense row-by-row reading.
+
+Variant ``assign="global"`` (not the report's): instead of reading rows in order, a minimum-cost
+assignment of blobs to markers on the same w_im = d_im / r_m — as many blobs identified as any
+one-to-one choice allows, and among those the least Σ w (see :func:`_assign_global`, which also
+defines its p and its ties). The candidates, the table and the occlusion split are the same.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from operator import add
 
 import numpy as np
 
+from camsel.config import ASSIGNS
 from camsel.geometry import Rig
 
 # Candidate search: the u-sweep below this many (circle, blob) pairs, the 2-D grid above.
@@ -418,8 +424,106 @@ def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
     return mi[sel], gb[sg], p
 
 
+# The global solver: dense below this many (contested blob, contested marker) cells, sparse above.
+_DENSE_CELLS = 1 << 16
+
+
+def load_solver() -> None:
+    """Import (and run once) both solvers of ``assign="global"``: their first use costs about a
+    second, which a camera node spends at start-up, not inside the first contested frame's
+    budget (a frame without contested blobs never reaches the solver)."""
+    e = np.arange(2)
+    _solve(e, e, e, np.ones(2))  # dense
+    big = np.arange(int(_DENSE_CELLS ** 0.5) + 1)
+    _solve(big, big, big, np.ones(big.size))  # sparse: R·C = 257² > the dense limit
+
+
+def _solve(idx: np.ndarray, rb: np.ndarray, rm: np.ndarray, rw: np.ndarray) -> np.ndarray:
+    """The chosen entries (values of ``idx``) of the most pairs with the least Σ w among entries
+    (``rb``, ``rm``, ``rw``), sorted by (blob, marker); see :func:`_assign_global`.
+
+    Rows are the distinct blobs (ascending), columns the distinct markers (ascending). Dense
+    (:func:`scipy.optimize.linear_sum_assignment`): non-entries cost L = n + 1, n = min(R, C).
+    Sparse, for large crowded tables (:func:`scipy.sparse.csgraph.min_weight_full_bipartite_matching`,
+    which needs every row matchable): entry cost 1 + w, plus one private dummy column per row
+    of cost L = 2(n + 1); a row matched to its dummy is unassigned. Either way each extra pair
+    lowers the solver's cost by more than n (by L dense, by L − 1 sparse), more than Σ w (≤ n)
+    can differ between two assignments: the minimum of the solver's cost is the objective's.
+    """
+    from scipy.optimize import linear_sum_assignment  # lazy: only this variant needs scipy
+
+    ub, ib = np.unique(rb, return_inverse=True)
+    um, im = np.unique(rm, return_inverse=True)
+    R, C = ub.size, um.size
+    n = min(R, C)
+    if R * C <= _DENSE_CELLS:
+        cost = np.full((R, C), float(n + 1))
+        cand = np.full((R, C), -1, dtype=np.int64)
+        cost[ib, im] = rw
+        cand[ib, im] = idx
+        r, c = linear_sum_assignment(cost)
+        got = cand[r, c]
+        return got[got >= 0]
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import min_weight_full_bipartite_matching
+
+    dummy = np.arange(R)
+    A = csr_matrix((np.concatenate([rw + 1.0, np.full(R, 2.0 * (n + 1))]),
+                    (np.concatenate([ib, dummy]), np.concatenate([im, dummy + C]))),
+                   shape=(R, C + R))
+    r, c = min_weight_full_bipartite_matching(A)
+    real = c < C
+    # (row, column) keys of the entries ascend (entries sorted by blob, then marker).
+    return idx[(ib * C + im).searchsorted(r[real] * C + c[real])]
+
+
+def _assign_global(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The global reading over the candidate entries → (marker, blob, p), in no fixed order.
+
+    ``bi, mi, w`` (E,) are sorted by (blob, marker), w = d/r ∈ [0, 1]. Objective: among all
+    one-to-one sets of candidate pairs, those with the most pairs, and among them the least
+    Σ w. Solved by :func:`scipy.optimize.linear_sum_assignment` on a dense cost matrix whose
+    non-candidate entries cost L = n + 1 (n = min of its two sizes): an assignment with one more
+    such entry costs more than any difference in Σ w (≤ n) can repay, so the solver's minimum is
+    the objective's, and the L entries it is forced to take are dropped afterwards (a sparse
+    solver above ``_DENSE_CELLS`` cells, same objective: :func:`_solve`).
+
+    A pair that is its blob's only candidate and its marker's only candidate (an isolated edge:
+    most of a realistic frame) is in every optimum and never reaches the solver; the matrix holds
+    only the other blobs (rows, ascending received index) and markers (columns, ascending id).
+    Exact ties between optimal assignments are broken by the solver's deterministic order on
+    that matrix (no rule beyond it): the same inputs always give the same table.
+
+    p of the pair (b, m): the normalisation of the greedy reading over *all* of row b's finite
+    entries (no column is ever removed here): Σw is the left-to-right float64 sum of row b's
+    entries in ascending marker id (bincount), p = 1 − w_bm/Σw; p = 1 − 1/k_b if Σw = 0 and the
+    row has k_b ≥ 2 entries; p = 1 if it has one.
+    """
+    if bi.size == 0:
+        e = np.empty(0, np.int64)
+        return e, e, np.empty(0)
+    nb = np.bincount(bi, minlength=B)
+    nm = np.bincount(mi, minlength=k)
+    alone = nb[bi] == 1
+    alone &= nm[mi] == 1
+    sel = alone.nonzero()[0]
+    rest = (~alone).nonzero()[0]
+    if rest.size:
+        sel = np.concatenate([sel, _solve(rest, bi[rest], mi[rest], w[rest])])
+    # p from each chosen blob's whole row (sums in ascending marker order, as bincount adds).
+    tot = np.bincount(bi, weights=w, minlength=B)
+    sb = bi[sel]
+    ns, ts, ws = nb[sb], tot[sb], w[sel]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(ts == 0.0, 1.0 / ns, ws / ts)
+    p = np.where(ns == 1, 1.0, 1.0 - q)
+    return mi[sel], sb, p
+
+
 def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sigma: float,
-               blobs: np.ndarray, camera: CameraModel | None = None) -> OverlapTable:
+               blobs: np.ndarray, camera: CameraModel | None = None, assign: str = "greedy"
+               ) -> OverlapTable:
     """Identify camera ``j``'s blobs as predicted markers (SPEC §6).
 
     pred_ids : (k,) int64 unique marker ids (normally :func:`predicted_in_view`; any order).
@@ -427,12 +531,20 @@ def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sig
     sigma : prediction standard deviation σ, metres (> 0).
     blobs : (B, 2) float64 blob centroids (u, v) in pixels, in the order received.
     camera : optional precomputed :class:`CameraModel` of camera ``j`` (default: cached from ``rig``).
+    assign : ``"greedy"`` — SPEC §6's row-by-row reading (the report's; module docstring);
+        ``"global"`` — a minimum-cost assignment on the same w_im = d_im / r_m: the most blobs
+        identified, then the least total w (details, p and ties: :func:`_assign_global`). The
+        table has the same meaning either way; the occlusion split is unchanged (under global a
+        marker left without a blob but with candidates has them all taken: else the assignment
+        could grow).
 
     A predicted marker with non-positive depth (or a non-finite projection) has no circle: it is
     certainly occluded. A blob with a non-finite centroid matches nothing.
     """
     if not sigma > 0:
         raise ValueError(f"sigma must be > 0, got {sigma}")
+    if assign not in ASSIGNS:
+        raise ValueError(f"assign must be one of {', '.join(ASSIGNS)}, got {assign!r}")
     pid = np.asarray(pred_ids, dtype=np.int64).ravel()
     pos = np.asarray(pred_pos, dtype=float).reshape(-1, 3)
     if pid.size != pos.shape[0]:
@@ -476,7 +588,7 @@ def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sig
     if circ is not None:
         mi = circ[mi]  # back to sorted-marker indices
 
-    rm, rb, rp = _resolve(bi, mi, w, k, B)
+    rm, rb, rp = (_resolve if assign == "greedy" else _assign_global)(bi, mi, w, k, B)
     had = np.zeros(k, dtype=bool)
     had[mi] = True
     taken = np.zeros(k, dtype=bool)

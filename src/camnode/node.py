@@ -34,10 +34,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from camnode.cost import cost_row, static_row
-from camnode.im_overlap import im_overlap, predicted_in_view
+from camnode.im_overlap import im_overlap, load_solver, predicted_in_view
 from camnode.partition import neighbours, overlap_counts, overlap_graph, voxel_set
 from camsel import profiling, wire
-from camsel.config import COSTS
+from camsel.config import ASSIGNS, COSTS
 from camsel.errors import InputError
 from camsel.geometry import Rig, axis_sines_row
 from camsel.rigio import load_rig
@@ -85,8 +85,10 @@ class CamNode(Node):
     def __init__(self, rig: Rig, ids: list[int], run: str, cost: str, sigma: float,
                  cap: int | None, exchange: str, table_wait_ms: float | None,
                  startup_timeout_s: float, expect: list[int] | None = None,
-                 floor: bool = False, history: int = profiling.DEFAULT_HISTORY) -> None:
+                 floor: bool = False, history: int = profiling.DEFAULT_HISTORY, *,
+                 assign: str = "greedy") -> None:
         super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run, exchange)
+        self.assign = assign
         self.rig, self.cost, self.sigma, self.cap, self.exchange = rig, cost, sigma, cap, exchange
         self.ids = list(ids)
         self.host = self.ids[0]
@@ -246,11 +248,14 @@ class CamNode(Node):
         first calls (lazy imports, numpy's first use of each routine) inside its budget."""
         if self.cost == "static" or self.floor:
             return
+        if self.assign == "global":
+            load_solver()
         j = self.ids[0]
         centre = self.rig.T_wc[j] + 2.0 * self.rig.optical_axes[j]
         pred = centre + np.linspace(-0.2, 0.2, 12).reshape(4, 3)
         ids = predicted_in_view(self.rig, j, pred)
-        res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, np.full((3, 2), 512.0))
+        res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, np.full((3, 2), 512.0),
+                         assign=self.assign)
         table = (res.ids, res.p)
         cost_row(self.cost, j, table, {int(k): table for k in self.nbrs[j][:2]}, self.sines[j])
         msg = wire.make_tables(self.run, 0, self.ids[:1], [table], [0], [0], 0, 1)
@@ -319,7 +324,8 @@ class CamNode(Node):
                 nc = npb = 0
             else:
                 ids = predicted_in_view(self.rig, j, pred)
-                res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, blobs)
+                res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, blobs,
+                                 assign=self.assign)
                 table, nc, npb = (res.ids, res.p), res.certainly_occluded.size, res.probably_occluded.size
             slot.tables[j] = table
             slot.overlap_done[j] = wire.now_ns()
@@ -464,6 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "directly) or forward (one bundle per frame from the coordinator's relay; "
                         "the default)")
     p.add_argument("--sigma", type=float, default=0.05, help="prediction error σ in m (SPEC §6)")
+    p.add_argument("--assign", choices=ASSIGNS, default="greedy",
+                   help="im_overlap: greedy (the report's row-by-row reading, SPEC §6) or global "
+                        "(a minimum-cost assignment of blobs to predicted markers)")
     p.add_argument("--cap", type=int, default=None,
                    help="keep only each camera's K strongest static overlaps as neighbours")
     p.add_argument("--table-wait-ms", type=float, default=None,
@@ -494,7 +503,8 @@ def main(argv: list[str] | None = None) -> int:
         expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
         profiling.check_history(args.history)
         node = CamNode(rig, ids, args.run, args.cost, args.sigma, args.cap, args.exchange,
-                       args.table_wait_ms, args.startup_timeout, expect, args.floor, args.history)
+                       args.table_wait_ms, args.startup_timeout, expect, args.floor, args.history,
+                       assign=args.assign)
         node.start(endpoints)
         node.refuse_if_running(node.ids)  # a second run with this run id
     except InputError as exc:

@@ -7,8 +7,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 COSTS = ("quantity", "quality", "static")
-FIRST_LEVELS = ("greedy", "max")
+FIRST_LEVELS = ("greedy", "max", "matching")  # matching: maximum-weight level 0
 RAYS = (2, 3)
+ASSIGNS = ("greedy", "global")  # im_overlap: the report's row-greedy reading, or optimal
+REPORT_FIRST_LEVELS = ("greedy", "max")  # the report's own (its experiment grid)
 
 
 @dataclass(frozen=True)

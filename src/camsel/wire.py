@@ -37,13 +37,14 @@ __all__ = [
     "MAX_CAMERAS", "MAX_MARKERS", "MAX_BLOBS", "MAX_VOXELS", "max_payload",
     "WireError", "check_run",
     "frame_key", "input_key", "tables_key", "bundle_key", "bundle_all_key", "ALL_HOSTS",
-    "rows_key", "host_key", "voxels_key",
+    "rows_key", "host_key", "voxels_key", "scene_key",
     "tree_key", "alive_key", "ready_key", "control_key", "stats_key", "run_wildcard",
     "kind_wildcard", "alive_wildcard", "ready_wildcard", "stats_wildcard", "parse_id",
     "parse_role_id", "encode", "decode", "set_clock", "get_clock", "now_ns", "stamp",
     "make_frame", "make_input", "make_tables", "split_tables", "make_bundle", "make_rows",
     "make_host", "make_voxels", "unpack_voxels", "make_tree", "make_control", "make_stats",
-    "make_report", "check_tree", "validate", "decode_validated", "DropCounter", "decode_or_drop",
+    "make_report", "make_scene", "SCENE_ABSENT", "SCENE_FEW_RAYS",
+    "check_tree", "validate", "decode_validated", "DropCounter", "decode_or_drop",
 ]
 
 PREFIX = "camsel"
@@ -51,7 +52,8 @@ SCHEMA_VERSION = 2
 
 #: Message kinds. Per-host kinds have one key per camnode process, named by its host id (the
 #: lowest camera id it hosts; a process with one camera is named by that camera's id).
-KINDS = ("frame", "input", "tables", "bundle", "rows", "host", "voxels", "tree", "control", "stats")
+KINDS = ("frame", "input", "tables", "bundle", "rows", "host", "voxels", "tree", "control", "stats",
+         "scene")
 PER_HOST_KINDS = ("input", "tables", "bundle", "rows", "host")
 PER_CAMERA_KINDS = ("voxels",)
 #: Per-frame kinds that carry the frame's due time and latency budget.
@@ -190,6 +192,12 @@ def voxels_key(run: str, cam: int) -> str:
 def tree_key(run: str) -> str:
     """``camsel/<run>/tree``: coordinator → all, the association tree."""
     return f"{_base(run)}/tree"
+
+
+def scene_key(run: str, rig: bool = False) -> str:
+    """``camsel/<run>/scene``: the sim's queryable of its latest scored frame (markers, their
+    status, the frame's per-level evaluation); ``camsel/<run>/scene/rig`` adds the rig."""
+    return f"{_base(run)}/scene" + ("/rig" if rig else "")
 
 
 def alive_key(run: str, role: str, ident: int | str) -> str:
@@ -370,6 +378,9 @@ def max_payload(kind: str, n_cameras: int | None = None) -> int:
         # level, ⌈log2 N⌉ + 1 levels; the missing / absent lists
         "tree": (math.ceil(math.log2(n)) + 1) * n * (64 + _INT) + lists,
         "stats": MAX_PAYLOAD,  # end-of-run reports: per-frame stamp tables
+        # truth (M,3) <f8, seen_by and status (M,) <i4; per level 5 numbers with their keys;
+        # the rig: T (N,3), R and K (N,3,3) <f8, size (N,2) <i8, volume and origin
+        "scene": 32 * m + (math.ceil(math.log2(n)) + 1) * 128 + n * 200 + 128,
     }[kind]
     return min(MAX_PAYLOAD, _HEAD + body)
 
@@ -565,14 +576,19 @@ def unpack_voxels(msg: Mapping[str, Any]) -> np.ndarray:
 def make_tree(run: str, frame: int, tree: Mapping[str, Any], missing: Sequence[int] = (),
               disagreements: int = 0, due_ns: int = 0, budget_ns: int = 1,
               stamps: Mapping[str, int] | None = None, absent: Sequence[int] = (),
-              partial_rows: Sequence[int] = ()) -> dict[str, Any]:
+              partial_rows: Sequence[int] = (), reused_from: int | None = None
+              ) -> dict[str, Any]:
     """Tree message (coordinator → all): the SPEC §8 tree, the cameras whose rows are missing
     from it, which of those were ``absent`` (no ready token: down or restarting) rather than
-    late, and the cameras whose rows came computed without some neighbour's table."""
+    late, and the cameras whose rows came computed without some neighbour's table.
+    ``reused_from``: the earlier frame whose rows built the tree (``--rebuild-every``); left
+    out of the message when None (built from this frame's rows)."""
     msg = _timing(_envelope("tree", run, frame, -1, stamps), due_ns, budget_ns)
     msg.update(tree=dict(tree), missing=sorted(int(c) for c in missing),
                absent=sorted(int(c) for c in absent),
                partial_rows=sorted(int(c) for c in partial_rows), disagreements=int(disagreements))
+    if reused_from is not None:
+        msg["reused_from"] = int(reused_from)
     return msg
 
 
@@ -590,6 +606,97 @@ def make_stats(run: str, counters: Mapping[str, int], cpu_s: float, cam: int = -
     msg = _envelope("stats", run, -1, cam, stamps)
     msg.update(counters={str(k): int(v) for k, v in counters.items()}, cpu_s=float(cpu_s))
     return msg
+
+
+#: Status of a marker in a scene message that is not a level: absent from the frame (a gap of
+#: a recorded take), or seen by fewer than ``rays`` cameras (never reconstructed).
+SCENE_ABSENT, SCENE_FEW_RAYS = -2, -1
+_SCENE_LEVEL = ("level", "new", "rate", "unmatched", "cumulative_share")
+_SCENE_RIG = ("rig_T", "rig_R", "rig_K", "rig_size", "volume", "origin")
+
+
+def make_scene(run: str, frame: int, n_cameras: int, rays: int, truth: np.ndarray,
+               seen_by: np.ndarray, status: np.ndarray, levels: Sequence[Mapping[str, Any]],
+               reconstructable: int, rig: Any = None) -> dict[str, Any]:
+    """Scene message (the sim's ``scene`` queryable): frame ``frame``'s marker positions
+    ``truth`` (M, 3), NaN rows for absent markers; per marker the cameras that truly see it and
+    its status (the tree level that reconstructs it, or :data:`SCENE_FEW_RAYS`,
+    :data:`SCENE_ABSENT`); the frame's per-level evaluation (``levels`` as sim.evaluate gives them,
+    trimmed to level, new, rate, unmatched, cumulative_share). With ``rig`` (a camsel.rigio.Rig):
+    every camera's pose, intrinsics and image size, and the volume."""
+    msg = _envelope("scene", run, frame, -1, None)
+    msg.update(n_cameras=int(n_cameras), rays=int(rays), reconstructable=int(reconstructable),
+               truth=np.ascontiguousarray(truth, dtype="<f8").reshape(-1, 3),
+               seen_by=np.ascontiguousarray(seen_by, dtype="<i4").reshape(-1),
+               status=np.ascontiguousarray(status, dtype="<i4").reshape(-1),
+               levels=[{k: (float(e[k]) if k in ("rate", "cumulative_share") else int(e[k]))
+                        for k in _SCENE_LEVEL} for e in levels])
+    if rig is not None:
+        n = int(n_cameras)
+        size = np.stack([np.asarray(rig.width), np.asarray(rig.height)], axis=1)
+        msg.update(rig_T=np.ascontiguousarray(rig.T_wc, dtype="<f8").reshape(n, 3),
+                   rig_R=np.ascontiguousarray(rig.R_wc, dtype="<f8").reshape(n, 3, 3),
+                   rig_K=np.ascontiguousarray(rig.K, dtype="<f8").reshape(n, 3, 3),
+                   rig_size=np.ascontiguousarray(size, dtype="<i8").reshape(n, 2),
+                   volume=np.ascontiguousarray(rig.volume, dtype="<f8").reshape(3),
+                   origin=np.ascontiguousarray(rig.origin, dtype="<f8").reshape(3))
+    return msg
+
+
+def _check_scene(msg: dict[str, Any], n_cameras: int | None, n_markers: int | None) -> None:
+    nc = _int(msg, "n_cameras", 1, MAX_CAMERAS if n_cameras is None else n_cameras)
+    if n_cameras is not None and nc != n_cameras:
+        raise WireError(f"scene has n_cameras {nc}, expected {n_cameras}", "range")
+    rays = _int(msg, "rays", 1, 3)
+    truth = _array(msg, "truth", "<f8", (None, 3), finite=False)
+    m = truth.shape[0]
+    if n_markers is not None and m > n_markers:
+        raise WireError(f"scene has {m} markers, expected at most {n_markers}", "range")
+    nan = np.isnan(truth)
+    absent = nan.all(axis=1)
+    if (nan.any(axis=1) != absent).any() or np.isinf(truth).any():
+        raise WireError("field 'truth' has inf or a partly NaN row", "nonfinite")
+    seen = _array(msg, "seen_by", "<i4", (m,))
+    status = _array(msg, "status", "<i4", (m,))
+    levels = msg.get("levels")
+    if not isinstance(levels, list) or not levels or not all(
+            type(e) is dict and set(e) == set(_SCENE_LEVEL) for e in levels):
+        raise WireError(f"field 'levels' is not a non-empty list of maps of "
+                        f"{', '.join(_SCENE_LEVEL)}", "field")
+    for ell, e in enumerate(levels):
+        if _int(e, "level", 0) != ell:
+            raise WireError(f"scene level {ell} is numbered {e['level']}", "range")
+        _int(e, "new", 0, m)
+        _int(e, "unmatched", 0, m)
+        if _number(e, "rate", 0.0) > 1 or _number(e, "cumulative_share", 0.0) > 1:
+            raise WireError("scene rate or cumulative_share above 1", "range")
+    _int(msg, "reconstructable", 0, m)
+    if m and (seen.min() < 0 or seen.max() > nc):
+        raise WireError(f"field 'seen_by' outside 0..{nc}", "range")
+    if m and (status.min() < SCENE_ABSENT or status.max() >= len(levels)):
+        raise WireError(f"field 'status' outside {SCENE_ABSENT}..{len(levels) - 1}", "range")
+    # The statuses are the levels' counts: absent exactly where truth is NaN, too few rays exactly
+    # where fewer than `rays` cameras see a present marker, and each level's `new` markers.
+    few = ~absent & (seen < rays)
+    if ((status == SCENE_ABSENT) != absent).any() or ((status == SCENE_FEW_RAYS) != few).any() \
+            or (seen[absent] != 0).any():
+        raise WireError("field 'status' does not match 'truth' and 'seen_by'", "field")
+    got = np.bincount(status[status >= 0], minlength=len(levels))
+    if got.tolist() != [e["new"] for e in levels]:
+        raise WireError("field 'status' does not match the levels' 'new' counts", "field")
+    has = [k in msg for k in _SCENE_RIG]
+    if any(has):
+        if not all(has):
+            raise WireError(f"a scene's rig needs all of {', '.join(_SCENE_RIG)}", "field")
+        _array(msg, "rig_T", "<f8", (nc, 3))
+        _array(msg, "rig_R", "<f8", (nc, 3, 3))
+        _array(msg, "rig_K", "<f8", (nc, 3, 3))
+        size = _array(msg, "rig_size", "<i8", (nc, 2))
+        if size.min() < 1:
+            raise WireError("field 'rig_size' has an image size below 1 px", "range")
+        if (_array(msg, "volume", "<f8", (3,)) <= 0).any():
+            raise WireError("field 'volume' is not > 0", "range")
+        _array(msg, "origin", "<f8", (3,))
 
 
 def make_report(run: str, role: str, ident: int | str, counters: Mapping[str, int], cpu_s: float,
@@ -972,11 +1079,15 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
                 or (partial_rows and not 0 <= min(partial_rows) <= max(partial_rows) < nc)):
             raise WireError(f"field 'partial_rows' is not a list of ids in 0..{nc - 1}", "field")
         _int(msg, "disagreements", 0)
+        if "reused_from" in msg:  # optional: the tree of an earlier frame, sent again
+            _int(msg, "reused_from", 0, frame)
     elif kind == "control":
         _choice(msg, "cmd", COMMANDS)
         args = msg.get("args")
         if not isinstance(args, dict):
             raise WireError(f"field 'args' is {type(args).__name__}, expected map", "field")
+    elif kind == "scene":
+        _check_scene(msg, n_cameras, n_markers)
     elif kind == "stats":
         counters = msg.get("counters")
         if not isinstance(counters, dict) or not all(

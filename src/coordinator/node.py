@@ -14,6 +14,11 @@ other processes one bundle per frame with those tables, as soon as they are in (
 budget): on ``bundle/<h>``, or, for the processes that need every other camera's table (a dense
 rig), one shared ``bundle/all`` that the router fans out.
 
+``--memory``: the levels above 0 are scored by :mod:`coordinator.memory` from every camera's table
+of the frame, kept in the frame's slot until its tree is built (the relay's ``tables/*`` with
+forward; a subscription of its own to ``tables/*`` with mesh); a table that never came counts as
+empty (drop ``tables/missing``).
+
 Static cost: the static rows are fetched once at start-up, one tree is built and kept, and it is
 sent with each frame id.
 """
@@ -28,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from camsel import profiling, wire
-from camsel.config import COSTS, FIRST_LEVELS
+from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.rigio import load_rig
 from camsel.runtime import (
@@ -40,6 +45,7 @@ from camsel.runtime import (
     rss_mb,
 )
 from coordinator.assemble import assemble_cost_matrix
+from coordinator.memory import MatchMemory
 from coordinator.relay import SHARED, TableRelay
 from coordinator.tree import association_tree
 
@@ -66,6 +72,7 @@ class FrameRows:
     expected: frozenset[int] = frozenset()  # the cameras ready when the frame was first seen
     partial_rows: list[int] = field(default_factory=list)  # rows made without some table
     rec: dict[str, int] = field(default_factory=dict)
+    tables: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # --memory
 
 
 class Coordinator(Node):
@@ -76,8 +83,13 @@ class Coordinator(Node):
     def __init__(self, n: int, run: str, cost: str, first_level: str, exchange: str,
                  deadline_ms: float | None, startup_timeout_s: float, floor: bool = False,
                  expect: list[int] | None = None,
-                 history: int = profiling.DEFAULT_HISTORY) -> None:
+                 history: int = profiling.DEFAULT_HISTORY, *, memory: bool = False,
+                 rays: int = 2, rebuild_every: int = 1, axes: np.ndarray | None = None) -> None:
         super().__init__("coordinator", run, exchange)
+        self.memory, self.rays, self.rebuild_every = memory, rays, rebuild_every
+        if memory and cost != "static" and axes is None:
+            raise InputError("--memory needs the rig's optical axes")
+        self.axes = axes
         self.expect = list(range(n)) if expect is None else expect
         self.n, self.cost, self.first_level, self.exchange = n, cost, first_level, exchange
         self.deadline_ns = None if deadline_ms is None else int(deadline_ms * 1e6)
@@ -98,7 +110,12 @@ class Coordinator(Node):
         self.records = profiling.StampRing(history, len(COORD_STAGES))
         self.rss_ready_mb = 0.0
         self.rss_trace = profiling.RssTrace()
+        # --rebuild-every K: the trees of the latest base frames (t % K == 0) as built, and the
+        # frames between that wait for their base frame's tree (base → [(t, rec, due, budget)]).
+        self.base_trees: dict[int, tuple[dict, list[int], list[int]]] = {}
+        self.held: dict[int, list[tuple[int, dict[str, int], int, int]]] = {}
         self.stats = {"trees": 0, "trees_partial": 0, "rows": 0, "disagreements": 0,
+                      "trees_reused": 0, "trees_reused_fallback": 0,
                       "bundles": 0, "bundles_partial": 0}
         # Bus floor: one tree of the real shape and size, sent as is for every frame.
         self.floor_tree = association_tree(np.zeros((n, n)), first_level, cost) if floor else None
@@ -184,10 +201,16 @@ class Coordinator(Node):
             self._static_tree()
         elif self.exchange == "forward":
             self._setup_relay()
+        elif self.memory:  # mesh: the tree's memory needs every camera's table too
+            self.subscribe("tables", wire.kind_wildcard(run, "tables"), self._on_tables)
         self.tree_pub = self.publisher("tree", wire.tree_key(run))
         # Warm up the frame path (first calls of numpy routines) outside any frame's budget.
         C, _ = assemble_cost_matrix(np.zeros((self.n, self.n)), np.ones(self.n, bool))
         wire.encode(wire.make_tree(run, 0, association_tree(C, self.first_level, self.cost)))
+        if self.memory and self.cost != "static":
+            fake = [(np.array([j]), np.ones(1)) for j in range(self.n)]  # nothing reconstructed
+            association_tree(C + 1.0 - np.eye(self.n), self.first_level, self.cost, trusted=True,
+                             memory=MatchMemory(fake, self.axes, self.cost, self.rays))
         self.cpu_ready_s = cpu_seconds()
         self.rss_ready_mb = profiling.vmrss_mb()
         self.token("ready", wire.ready_key(run, "coordinator", 0))
@@ -211,7 +234,8 @@ class Coordinator(Node):
 
     def _publish(self, t: int, tree: dict, missing: list[int], dis: int, rec: dict[str, int],
                  due: int, budget: int, t_assemble: int, t_tree: int, cpu0: int,
-                 expected: frozenset[int] | None = None, partial_rows: list[int] = ()) -> None:
+                 expected: frozenset[int] | None = None, partial_rows: list[int] = (),
+                 reused_from: int | None = None) -> None:
         rec["tree_built"] = wire.now_ns()
         # Absent: not ready for the whole frame (down, restarting, or gone mid-frame); the
         # others missing were late.
@@ -219,7 +243,7 @@ class Coordinator(Node):
         absent = [j for j in missing if j not in ready]
         msg = wire.make_tree(self.run, t, tree, missing, dis, due, budget,
                              stamps={k: v for k, v in rec.items() if k in wire.STAGES},
-                             absent=absent, partial_rows=partial_rows)
+                             absent=absent, partial_rows=partial_rows, reused_from=reused_from)
         t0 = time.perf_counter_ns()
         payload = wire.encode(msg)
         t_encode = time.perf_counter_ns() - t0
@@ -245,7 +269,8 @@ class Coordinator(Node):
         if self.floor_tree is None:
             C, dis = assemble_cost_matrix(slot.rows, slot.reported)
             t1 = time.perf_counter_ns()
-            tree = association_tree(C, self.first_level, self.cost, trusted=True)
+            tree = association_tree(C, self.first_level, self.cost, trusted=True,
+                                    memory=self._memory(t, slot))
         else:
             dis, t1, tree = 0, t0, self.floor_tree
         t2 = time.perf_counter_ns()
@@ -253,6 +278,8 @@ class Coordinator(Node):
         missing = [int(j) for j in np.flatnonzero(~slot.reported)]
         self._publish(t, tree, missing, dis, rec, slot.due, slot.budget, t1 - t0, t2 - t1, cpu0,
                       slot.expected, slot.partial_rows)
+        if self.rebuild_every > 1 and t % self.rebuild_every == 0:
+            self._base_built(t, tree, missing, slot.partial_rows)
         if len(self.built) > 2 * KEEP_BUILT:
             cut = max(self.built) - KEEP_BUILT
             self.built = {f for f in self.built if f >= cut}
@@ -274,6 +301,9 @@ class Coordinator(Node):
             self._publish(t, self.static_tree, self.static_missing, 0, rec, due, budget, 0, 0,
                           time.thread_time_ns())
             return
+        if self.rebuild_every > 1 and t % self.rebuild_every:
+            self._reuse(t, msg["stamps"].get("frame_pub", 0), rx, due, budget)
+            return
         slot = self._slot(t, due, budget)
         if slot is None:
             self.drops.drop("frame/stale", f"frame {t}")
@@ -283,6 +313,48 @@ class Coordinator(Node):
         if self.relay is not None and self.relay.pending(t):
             self.relay_due[t] = (due, budget)
             self.wake_at(due + int(RELAY_FRACTION * budget))
+
+    # ---- reuse (--rebuild-every K) -----------------------------------------------------------
+    def _reuse(self, t: int, frame_pub: int, rx: int, due: int, budget: int) -> None:
+        """A frame between two builds: the tree of frame t − t % K, at once or, while that one
+        is still being built, right after it."""
+        if t in self.built or t < self.oldest_kept:
+            self.drops.drop("frame/duplicate", f"frame {t}")
+            return
+        self.built.add(t)  # no rows for it are awaited: any that come are late
+        self.newest = max(self.newest, t)
+        base = t - t % self.rebuild_every
+        rec = {"frame_pub": frame_pub, "frame_rx": rx}
+        if base in self.slots:
+            self.held.setdefault(base, []).append((t, rec, due, budget))
+        else:
+            self._send_reused(t, base, rec, due, budget)
+
+    def _send_reused(self, t: int, base: int, rec: dict[str, int], due: int, budget: int) -> None:
+        cpu0 = time.thread_time_ns()
+        rec.setdefault("rows_in", wire.now_ns())
+        if base not in self.base_trees:
+            # The base frame will not be built (the sim skipped it, or it is long gone): the
+            # newest tree there is, which reused_from names; none yet: a tree of no rows.
+            self.stats["trees_reused_fallback"] += 1
+            if self.base_trees:
+                base = max(self.base_trees)
+            else:
+                tree = association_tree(np.zeros((self.n, self.n)), self.first_level, self.cost)
+                self._publish(t, tree, list(range(self.n)), 0, rec, due, budget, 0, 0, cpu0)
+                return
+        tree, missing, partial_rows = self.base_trees[base]
+        self._publish(t, tree, missing, 0, rec, due, budget, 0, 0, cpu0,
+                      partial_rows=partial_rows, reused_from=base)
+        self.stats["trees_reused"] += 1
+
+    def _base_built(self, t: int, tree: dict, missing: list[int], partial_rows: list[int]) -> None:
+        """Keep a base frame's tree and send it for the frames that waited on it."""
+        self.base_trees[t] = (tree, missing, list(partial_rows))
+        for b in sorted(self.base_trees)[:-4]:  # a few, for frames that come late
+            del self.base_trees[b]
+        for f, rec, due, budget in self.held.pop(t, []):
+            self._send_reused(f, t, rec, due, budget)
 
     def _on_rows(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "rows", self.drops, run=self.run, key=key, n_cameras=self.n)
@@ -310,6 +382,30 @@ class Coordinator(Node):
         self.stats["rows"] += len(cams)
         if not slot.awaiting:
             self._build(t)
+
+    # ---- memory of matches (--memory) ---------------------------------------------------------
+    def _keep_tables(self, t: int, msg: dict) -> None:
+        """Keep a process's tables of frame t in its slot until the tree is built. They come
+        before its rows over the same session, so they are in when the rows complete the frame."""
+        if self.rebuild_every > 1 and t % self.rebuild_every:
+            return  # a frame that reuses its base frame's tree builds nothing
+        slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
+        if slot is None:
+            return
+        tables = wire.split_tables(msg)
+        if any(c in slot.tables for c in tables):  # the first copy of a frame's table stands
+            self.drops.drop("tables/duplicate", f"host {msg['cam']} frame {t}")
+            return
+        slot.tables.update(tables)
+
+    def _memory(self, t: int, slot: FrameRows) -> MatchMemory | None:
+        if not self.memory:
+            return None
+        lost = [j for j in range(self.n) if j not in slot.tables]
+        if lost:  # scored as empty tables: those cameras identify nothing
+            self.drops.drop("tables/missing", f"frame {t}: no table of camera(s) {lost}")
+        return MatchMemory([slot.tables.get(j) for j in range(self.n)], self.axes, self.cost,
+                           self.rays)
 
     # ---- relay (forward exchange) -----------------------------------------------------------
     def _send_bundles(self, t: int, bundles: list, partial: bool = False) -> None:
@@ -340,6 +436,10 @@ class Coordinator(Node):
             return
         if t > self.newest + AHEAD and self.newest >= 0:  # bogus: relay state for no frame
             self.drops.drop("tables/future", f"host {msg['cam']} frame {t}, newest {self.newest}")
+            return
+        if self.memory:
+            self._keep_tables(t, msg)
+        if self.relay is None:
             return
         self.relay_due.setdefault(t, (msg["due_ns"], msg["budget_ns"]))
         if self.relay.pending(t):
@@ -398,6 +498,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bus floor: send a same-size tree at once, no assembly or tree (bench)")
     p.add_argument("--expect", default=None,
                    help="camera ids to wait for at start-up (default: every camera of the rig)")
+    p.add_argument("--memory", action="store_true",
+                   help="higher levels score a group pair only by the markers not yet "
+                        "reconstructed below (needs every camera's table)")
+    p.add_argument("--rays", type=int, choices=RAYS, default=2,
+                   help="rays that reconstruct a marker (SPEC §9), for --memory")
+    p.add_argument("--rebuild-every", type=int, default=1, metavar="K",
+                   help="build the tree every K frames and send it again in between")
     profiling.add_history_argument(p)
     return p
 
@@ -411,9 +518,12 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--deadline-ms must be a number of ms > 0, got {args.deadline_ms}")
         expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
         profiling.check_history(args.history)
+        if args.rebuild_every < 1:
+            raise InputError(f"--rebuild-every must be >= 1, got {args.rebuild_every}")
         node = Coordinator(rig.n_cameras, args.run, args.cost, args.first_level, args.exchange,
                            args.deadline_ms, args.startup_timeout, args.floor, expect,
-                           args.history)
+                           args.history, memory=args.memory, rays=args.rays,
+                           rebuild_every=args.rebuild_every, axes=rig.optical_axes)
         node.start(endpoints)
         node.refuse_if_running([0])  # a second run with this run id
     except InputError as exc:

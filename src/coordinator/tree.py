@@ -8,7 +8,7 @@ A group has one child (it passed up alone, score 0.0) or two (a merge, score = t
 groups the largest c over their cross pairs). Scores are Python floats copied exactly from C.
 
 The tree is the SPEC §8 JSON object
-``{"n_cameras": N, "first_level": "greedy"|"max", "cost": "quantity"|"quality"|"static",
+``{"n_cameras": N, "first_level": "greedy"|"max"|"matching", "cost": "quantity"|"quality"|"static",
 "levels": [[group, ...], ...]}`` whose last level has exactly one group.
 
 Speed: every pass is a Python loop over groups (≤ N iterations) of vectorised row operations;
@@ -171,6 +171,79 @@ def _max_pass(M: np.ndarray) -> Pairing:
     return out
 
 
+# Exact integer weights for the matching engines: a double c > 0 is mant · 2^(e − 53) with a 53-bit
+# integer mant, so c · 2^(53 − e_min) is an integer and sums of them compare exactly. rustworkx keeps
+# weights and blossom duals in i128: past this many bits the exact (slower) networkx path runs.
+_RX_BITS = 120
+
+
+def _integer_weights(w: np.ndarray) -> tuple[list[int], int]:
+    """Exact integers proportional to the positive doubles `w`, and their largest bit length."""
+    frac, exp = np.frexp(w)
+    mant = np.ldexp(frac, 53).astype(np.int64)  # frac ∈ [0.5, 1): exact
+    shift = exp - exp.min()
+    top = 53 + int(shift.max())
+    if top <= 62:
+        return (mant << shift).tolist(), top
+    return [m << s for m, s in zip(mant.tolist(), shift.tolist(), strict=True)], top
+
+
+def _max_weight_matching(n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray,
+                         engine: str | None = None) -> list[tuple[int, int]]:
+    """A maximum-weight matching of the graph on 0..n−1 with edges (rows[e], cols[e]) of weight
+    w[e] > 0, as pairs (i, k), i < k, sorted.
+
+    Weights go in as exact integers, so the optimum is exact (no rounding in the duals). The
+    engine is rustworkx (Rust; 25–340× networkx in bench/first_level.py) when the integers fit its
+    i128, else networkx on Python integers (`engine` forces one, for tests). Both are deterministic
+    for a given edge list (no hash-order dependence), and the edge list is built in row-major order.
+    """
+    if w.size == 0:
+        return []
+    ints, top = _integer_weights(w)
+    if engine is None:
+        engine = "rustworkx" if top + n.bit_length() + 4 <= _RX_BITS else "networkx"
+    edges = list(zip(rows.tolist(), cols.tolist(), ints, strict=True))
+    if engine == "rustworkx":
+        import rustworkx as rx
+        g = rx.PyGraph(multigraph=False)
+        g.add_nodes_from(range(n))
+        g.add_edges_from(edges)
+        mate = rx.max_weight_matching(g, weight_fn=int)
+    else:
+        import networkx as nx
+        h = nx.Graph()
+        h.add_nodes_from(range(n))
+        h.add_weighted_edges_from(edges)
+        mate = nx.max_weight_matching(h)
+    return sorted((min(a, b), max(a, b)) for a, b in mate)
+
+
+def _matching_pass(M: np.ndarray) -> Pairing:
+    """Level 0 by a maximum-weight matching over the pairs with M[i, k] > 0, i < k.
+
+    Shaped like the other first levels: the cameras the matching leaves free are paired among
+    themselves in index order (their M is 0: two free cameras with M > 0 would contradict the
+    matching's maximality), so every camera but the odd one of an odd N is paired and the total
+    score is the matching's. Order: pairs by their smaller camera id; the odd camera (the last free
+    one) last, alone, score 0.0.
+    """
+    n = M.shape[0]
+    rows, cols = np.nonzero(np.triu(M, 1) > 0)  # row-major: a deterministic edge order
+    pairs = _max_weight_matching(n, rows, cols, M[rows, cols])
+    matched = np.zeros(n, dtype=bool)
+    for i, k in pairs:
+        matched[i] = matched[k] = True
+    free = np.flatnonzero(~matched).tolist()
+    rest = list(zip(free[0:len(free) - 1:2], free[1::2], strict=True))
+    if any(M[a, b] > 0 for a, b in rest):
+        raise RuntimeError("maximum-weight matching left two cameras with c > 0 unpaired")
+    out: Pairing = [(i, k, float(M[i, k])) for i, k in sorted(pairs + rest)]
+    if len(free) % 2:
+        out.append((free[-1], None, 0.0))
+    return out
+
+
 def _group_scores(M: np.ndarray, members: Sequence[Sequence[int]]) -> np.ndarray:
     """G[g, h] = max over a ∈ members[g], b ∈ members[h] of M[a, b] (the diagonal is meaningless).
 
@@ -195,12 +268,14 @@ def _level0(pairing: Pairing) -> list[Group]:
              "score": s} for i, k, s in pairing]
 
 
-def _levels(C: np.ndarray, groups: list[Group]) -> list[list[Group]]:
-    """Higher levels from level-0 `groups` over validated C (no checks)."""
+def _levels(C: np.ndarray, groups: list[Group], memory: Any = None) -> list[list[Group]]:
+    """Higher levels from level-0 `groups` over validated C (no checks). `memory` (a
+    :class:`coordinator.memory.MatchMemory`) scores each level's groups instead of C."""
     levels: list[list[Group]] = []
     # G: score matrix between the groups of the current top level; max over a union of children is
     # the max of their maxima, so each level's G is reduced from the one below, not from C.
-    G = _group_scores(C, [g["cameras"] for g in groups])
+    G = _group_scores(C, [g["cameras"] for g in groups]) if memory is None \
+        else memory.group_scores(C, [g["cameras"] for g in groups])
     prev = groups
     while len(prev) > 1:
         pairing = _greedy_pass(G)
@@ -214,7 +289,8 @@ def _levels(C: np.ndarray, groups: list[Group]) -> list[list[Group]]:
         levels.append(level)
         prev = level
         if len(level) > 1:
-            G = _group_scores(G, [grp["children"] for grp in level])
+            G = _group_scores(G, [grp["children"] for grp in level]) if memory is None \
+                else memory.group_scores(C, [grp["cameras"] for grp in level])
     return levels
 
 
@@ -239,6 +315,19 @@ def first_level_max(C: Any) -> list[Group]:
     return _level0(_max_pass(validate_cost_matrix(C)))
 
 
+def first_level_matching(C: Any) -> list[Group]:
+    """Level 0 by a maximum-weight matching on C: the pairing of largest total score.
+
+    The matching runs over the pairs with c(i, k) > 0 (exact, on integer-scaled weights); the
+    cameras it leaves free are paired among themselves in index order with their c, which is 0.
+    So the shape is the other first levels' (⌊N/2⌋ pairs, the odd camera of an odd N alone) and the
+    total score is never below greedy's or max's. Group order: pairs by their smaller camera id,
+    the odd camera (the last one left free) last, alone, score 0.0. The same C gives the same
+    groups in every process.
+    """
+    return _level0(_matching_pass(validate_cost_matrix(C)))
+
+
 def levels_association(C: Any, groups: list[Group]) -> list[list[Group]]:
     """The higher levels above level-0 `groups` (the report's `levels_association`/`element_scan`).
 
@@ -255,15 +344,20 @@ def levels_association(C: Any, groups: list[Group]) -> list[list[Group]]:
     return _levels(A, groups)
 
 
+_FIRST_PASS = {"greedy": _greedy_pass, "max": _max_pass, "matching": _matching_pass}
+
+
 def association_tree(C: Any, first_level: str = "greedy", cost: str = "quantity", *,
-                     trusted: bool = False) -> Tree:
+                     trusted: bool = False, memory: Any = None) -> Tree:
     """The full association tree of cost matrix C (N, N) as the SPEC §8 JSON object.
 
-    `first_level` picks level 0 (`greedy` or `max`); `cost` is only a label recorded in the tree
+    `first_level` picks level 0 (`greedy`, `max` or `matching`); `cost` is only a label recorded in the tree
     (which cost function produced C). N = 1 gives one level with one single-child group; N = 2 one
     level with one pair. Raises InputError for a bad matrix or an unknown option.
     `trusted=True` skips the O(N²) matrix checks for a C that is valid by construction: float64,
     exactly symmetric, finite, ≥ 0, zero diagonal (the coordinator's assembly of validated rows).
+    `memory`: a fresh :class:`coordinator.memory.MatchMemory` of the frame (``--memory``) scores
+    the levels above 0; the tree then carries ``"memory": true``.
     """
     if first_level not in FIRST_LEVELS:
         raise InputError(f"first_level must be one of {', '.join(FIRST_LEVELS)}, "
@@ -271,9 +365,12 @@ def association_tree(C: Any, first_level: str = "greedy", cost: str = "quantity"
     if cost not in COSTS:
         raise InputError(f"cost must be one of {', '.join(COSTS)}, got {cost!r}")
     A = C if trusted else validate_cost_matrix(C)
-    level0 = _level0(_greedy_pass(A) if first_level == "greedy" else _max_pass(A))
-    return {"n_cameras": int(A.shape[0]), "first_level": first_level, "cost": cost,
-            "levels": [level0, *_levels(A, level0)]}
+    level0 = _level0(_FIRST_PASS[first_level](A))
+    tree = {"n_cameras": int(A.shape[0]), "first_level": first_level, "cost": cost,
+            "levels": [level0, *_levels(A, level0, memory)]}
+    if memory is not None:
+        tree["memory"] = True
+    return tree
 
 
 def validate_tree(tree: Any, n_cameras: int | None = None) -> None:

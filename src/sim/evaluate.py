@@ -22,6 +22,7 @@ Conventions fixed here (SPEC §9 leaves them open):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -121,3 +122,104 @@ def evaluate_tree(tree: dict[str, Any], observed: np.ndarray, rays: int,
     return {"reconstructable": reconstructable, "levels": levels,
             "all_pairs_ray_comparisons": all_pairs_ray_comparisons(obs),
             "group_comparisons": n - 1, "all_pairs_group_comparisons": n * (n - 1) // 2}
+
+
+# ---------------------------------------------------------------- identification (SPEC §5–§6)
+#
+# How well im_overlap names the blobs, against the truth of the images (a camera never sees it).
+# For camera j in one frame, with T_j its im_overlap table and P_j the markers predicted in its
+# view (T_j's identified ∪ certainly ∪ probably occluded ids):
+# - identified_j = the (marker, blob) pairs of T_j;
+# - correct_j = those whose blob's truth is that marker;
+# - relevant_j = camera j's blobs whose truth is a marker of P_j (spurious blobs, truth −1, and
+#   blobs of markers not predicted in view can never be identified correctly; a dropped-out or
+#   merged-away marker has no blob and counts nowhere).
+# precision = correct / identified (1.0 when nothing is identified: nothing claimed is wrong);
+# recall = correct / relevant (1.0 when nothing is relevant). correct ≤ relevant always.
+
+_ID_FIELDS = ("identified", "correct", "relevant")
+
+
+def identification_counts(tables: Sequence[Any], images: Any) -> np.ndarray:
+    """(N, 3) int64 per camera: identified, correct, relevant (definitions above) of one frame.
+
+    ``tables[j]``: camera j's :class:`camnode.im_overlap.OverlapTable` (``ids``, ``blob``,
+    ``certainly_occluded``, ``probably_occluded``); ``images``: the frame's
+    :class:`sim.render.Images` (blob order as the cameras received it).
+    """
+    n = images.n_cameras
+    if len(tables) != n:
+        raise ValueError(f"{len(tables)} tables for {n} cameras")
+    out = np.zeros((n, 3), dtype=np.int64)
+    for j, t in enumerate(tables):
+        truth = images.truth_of(j)
+        ids = np.asarray(t.ids, dtype=np.int64)
+        blob = np.asarray(t.blob, dtype=np.int64)
+        predicted = np.concatenate([ids, np.asarray(t.certainly_occluded, dtype=np.int64),
+                                    np.asarray(t.probably_occluded, dtype=np.int64)])
+        out[j] = (ids.size, int(np.count_nonzero(truth[blob] == ids)),
+                  int(np.count_nonzero(np.isin(truth, predicted))))
+    return out
+
+
+def _ratios(c: np.ndarray) -> tuple[float, float]:
+    """(precision, recall) of summed counts (identified, correct, relevant)."""
+    ident, corr, rel = (int(x) for x in c)
+    return (corr / ident if ident else 1.0), (corr / rel if rel else 1.0)
+
+
+def identification_summary(sums: np.ndarray, frames: int) -> dict[str, Any]:
+    """The identification object of ``frames`` frames from their summed (N, 3) counts.
+
+    ``{"precision", "recall", "identified", "correct", "relevant", "per_camera": [{"camera",
+    "precision", "recall", "identified", "correct", "relevant"}, ...]}``: counts are per-frame
+    means (float; ints for one frame), precision and recall the ratios of the sums over frames
+    (= ratios of the means; pooled over cameras for the overall figures). Integer sums make the
+    result independent of the order frames were added in.
+    """
+    s = np.asarray(sums, dtype=np.int64).reshape(-1, 3)
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+
+    def row(c: np.ndarray) -> dict[str, Any]:
+        pr, rc = _ratios(c)
+        counts = {k: (int(v) if frames == 1 else int(v) / frames) for k, v in zip(_ID_FIELDS, c,
+                                                                                    strict=True)}
+        return {"precision": pr, "recall": rc, **counts}
+
+    return {**row(s.sum(axis=0)),
+            "per_camera": [{"camera": j, **row(s[j])} for j in range(s.shape[0])]}
+
+
+def identification(tables: Sequence[Any], images: Any) -> dict[str, Any]:
+    """Identification precision and recall of one frame, overall and per camera (see
+    :func:`identification_counts`, :func:`identification_summary`)."""
+    return identification_summary(identification_counts(tables, images), 1)
+
+
+class IdentificationMean:
+    """Identification over many frames, accumulated one frame at a time (exact integer sums)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self._sums: np.ndarray | None = None
+
+    def add_counts(self, counts: np.ndarray) -> None:
+        """One frame's :func:`identification_counts`. Raises ValueError on a different N."""
+        c = np.asarray(counts, dtype=np.int64)
+        if self._sums is None:
+            self._sums = np.zeros_like(c)
+        elif c.shape != self._sums.shape:
+            raise ValueError(f"counts of shape {c.shape}, expected {self._sums.shape}")
+        self._sums += c
+        self.n += 1
+
+    def add(self, tables: Sequence[Any], images: Any) -> None:
+        """One frame's im_overlap tables and images."""
+        self.add_counts(identification_counts(tables, images))
+
+    def mean(self) -> dict[str, Any]:
+        """:func:`identification_summary` of the frames added."""
+        if self._sums is None:
+            raise ValueError("no frame to average")
+        return identification_summary(self._sums, self.n)

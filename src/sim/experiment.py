@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from camsel.config import COSTS, FIRST_LEVELS, RAYS
+from camsel.config import COSTS, RAYS, REPORT_FIRST_LEVELS
 from sim.evaluate import evaluate_tree, present_markers
 from sim.simulate import RunParams, average_evaluations, combo_frames, make_rig, make_world
 
@@ -33,7 +33,8 @@ GRIDS: dict[str, dict[str, tuple[int, ...]]] = {
     "paper": {"markers": (200, 300, 500), "cameras": (20, 50, 100)},
     "small": {"markers": (40, 80), "cameras": (6, 10)},
 }
-COMBOS: tuple[tuple[str, str], ...] = tuple((c, f) for c in COSTS for f in FIRST_LEVELS)
+COMBOS: tuple[tuple[str, str], ...] = tuple((c, f) for c in COSTS
+                                                   for f in REPORT_FIRST_LEVELS)
 CSV_FIELDS = ("markers", "cameras", "rays", "cost", "first_level", "repeat", "seed", "level",
               "groups", "merges", "new", "rate", "unmatched", "cumulative_share",
               "ray_comparisons", "reconstructable", "all_pairs_ray_comparisons")
@@ -145,10 +146,19 @@ class Progress:
 def run_grid(tasks: Sequence[WorldTask], jobs: int,
              on_done: Callable[[], None] | None = None) -> list[dict[str, Any]]:
     """All runs of ``tasks`` in task order; ``jobs`` > 1 uses a process pool."""
-    results: list[list[dict[str, Any]] | None] = [None] * len(tasks)
+    return [run for rs in pool_map(_indexed, tasks, jobs, on_done) for run in rs]
+
+
+def pool_map(worker: Callable[[Any], tuple[int, Any]], tasks: Sequence[Any], jobs: int,
+             on_done: Callable[[], None] | None = None) -> list[Any]:
+    """``worker(task)`` → ``(task.index, result)`` for every task, results in index order
+    (tasks are indexed 0..len−1); ``jobs`` > 1 runs them in a spawn pool, ``on_done()`` after
+    each. ``worker`` is a module-level function (it is pickled to the workers)."""
+    results: list[Any] = [None] * len(tasks)
     if jobs <= 1 or len(tasks) <= 1:
         for t in tasks:
-            results[t.index] = run_world(t)
+            i, res = worker(t)
+            results[i] = res
             if on_done:
                 on_done()
     else:
@@ -160,8 +170,8 @@ def run_grid(tasks: Sequence[WorldTask], jobs: int,
         try:
             ctx = multiprocessing.get_context("spawn")
             with ctx.Pool(min(jobs, len(tasks))) as pool:
-                for i, runs in pool.imap_unordered(_indexed, tasks):
-                    results[i] = runs
+                for i, res in pool.imap_unordered(worker, tasks):
+                    results[i] = res
                     if on_done:
                         on_done()
         finally:
@@ -170,7 +180,7 @@ def run_grid(tasks: Sequence[WorldTask], jobs: int,
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
-    return [run for rs in results for run in rs]  # type: ignore[union-attr]
+    return results
 
 
 def _indexed(task: WorldTask) -> tuple[int, list[dict[str, Any]]]:
@@ -179,16 +189,18 @@ def _indexed(task: WorldTask) -> tuple[int, list[dict[str, Any]]]:
 
 # --- outputs ----------------------------------------------------------------------------------
 
-def write_csv(runs: Sequence[dict[str, Any]], path: Path) -> int:
-    """DIR/runs.csv: one row per run per level; returns the number of rows."""
+def write_csv(runs: Sequence[dict[str, Any]], path: Path,
+              fields: Sequence[str] = CSV_FIELDS) -> int:
+    """DIR/runs.csv: one row per run per level (the run's ``fields`` repeated, None as an empty
+    cell); returns the number of rows."""
     n = 0
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(CSV_FIELDS)
+        w.writerow(fields)
         for run in runs:
             for lv in run["levels"]:
                 row = {**run, **lv}
-                w.writerow([row[k] for k in CSV_FIELDS])
+                w.writerow(["" if row[k] is None else row[k] for k in fields])
                 n += 1
     return n
 
@@ -360,7 +372,7 @@ def _plot(runs: Sequence[dict[str, Any]], path: Path, vary: str, fixed: str, fix
             ax = axes[i][j]
             for v, col in zip(values, colours, strict=False):
                 m, n = (v, fixed_value) if vary == "markers" else (fixed_value, v)
-                for f in FIRST_LEVELS:
+                for f in REPORT_FIRST_LEVELS:
                     rs = cs.get((m, n, r, c, f))
                     if not rs:
                         continue

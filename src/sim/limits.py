@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from camsel.config import ASSIGNS
 from camsel.errors import InputError
 from camsel.geometry import grid_shape
 from camsel.rigio import GIB, available_memory, grid_bytes
@@ -60,6 +61,13 @@ def check_params(p: RunParams) -> RunParams:
         raise InputError(f"--occluders must be >= 0, got {p.occluders}")
     if not _finite("pixel-noise", p.pixel_noise) >= 0:
         raise InputError(f"--pixel-noise must be >= 0, got {p.pixel_noise}")
+    if p.rebuild_every < 1:
+        raise InputError(f"--rebuild-every must be >= 1, got {p.rebuild_every}")
+    if p.assign not in ASSIGNS:
+        raise InputError(f"--assign must be one of {', '.join(ASSIGNS)}, got {p.assign!r}")
+    if p.cost == "static" and (p.memory or p.rebuild_every > 1):
+        raise InputError("--memory and --rebuild-every need a per-frame cost (quantity or "
+                         "quality): the static tree is built once")
     return p
 
 

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from camsel import profiling, wire
-from camsel.config import COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS, RAYS
+from camsel.config import ASSIGNS, COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.rigio import load_rig
 from camsel.runtime import Node, add_node_arguments, check_node_arguments, cpu_seconds, parse_ids, rss_mb
@@ -103,6 +103,29 @@ def _open_out(path: str | None, option: str) -> Any:
         raise InputError(f"{option} {path}: {exc.strerror or exc}") from None
 
 
+def scene_message(run: str, scene: tuple[int, dict[str, Any], np.ndarray, np.ndarray,
+                                         dict[str, Any]],
+                  rays: int, rig: Any = None) -> dict[str, Any]:
+    """The scene message of a scored frame ``(t, tree, observed, truth, evaluation)``: each
+    marker's status is the first level with a group of ``rays`` cameras that see it (SPEC §9,
+    the rule of sim.evaluate and of the offline report's marker_levels)."""
+    t, tree, observed, truth, evaluation = scene
+    obs = np.asarray(observed, dtype=bool)
+    n, m = obs.shape
+    cams, marks = np.nonzero(obs)  # one entry per ray: O(rays · levels), not a (G, N) @ (N, M)
+    status = np.full(m, wire.SCENE_FEW_RAYS, dtype=np.int32)
+    for ell in range(len(tree["levels"]) - 1, -1, -1):  # downwards: the lowest level wins
+        groups = tree["levels"][ell]
+        group_of = np.empty(n, dtype=np.int64)
+        for g, group in enumerate(groups):
+            group_of[group["cameras"]] = g
+        pairs, rays_in = np.unique(group_of[cams] * m + marks, return_counts=True)
+        status[pairs[rays_in >= rays] % m] = ell
+    status[np.isnan(truth).any(axis=1)] = wire.SCENE_ABSENT
+    return wire.make_scene(run, t, obs.shape[0], rays, truth, obs.sum(axis=0), status,
+                           evaluation["levels"], evaluation["reconstructable"], rig)
+
+
 class Sim(Node):
     """The I/O shell around the world (frame source) and the evaluation."""
 
@@ -149,8 +172,13 @@ class Sim(Node):
         self.next_frame = 0
         self.hosts: list[np.ndarray] = []
         self.disagreements = 0
+        # --rebuild-every K: trees built from their own frame's rows, sent again from their base
+        # frame t − t % K, and sent again from another frame (the base was never built).
+        self.rebuild = {"every": params.rebuild_every, "built": 0, "reused": 0, "reused_other": 0}
         self.startup_s = 0.0
         self._want_tree = False
+        # The latest scored frame, for the scene queryable: references kept, nothing computed.
+        self.scene: tuple[int, dict[str, Any], np.ndarray, np.ndarray, dict[str, Any]] | None = None
 
     def _on_tree(self, key: str, payload: bytes, rx: int) -> None:
         """Score a tree of a frame still awaited (runs on Zenoh's thread, under the lock)."""
@@ -164,9 +192,12 @@ class Sim(Node):
         self.tree_rx[t] = rx
         self.in_flight.discard(t)
         tree = msg["tree"]
-        observed, present = self.observed.pop(t)
+        observed, present, truth = self.observed.pop(t)
         if not self.floor:
-            self._scored(t, evaluate_tree(tree, observed, self.params.rays, present))
+            evaluation = evaluate_tree(tree, observed, self.params.rays, present)
+            self._scored(t, evaluation)
+            if self.scene is None or t > self.scene[0]:
+                self.scene = (t, tree, observed, truth, evaluation)
         if msg["missing"]:
             self.trees_with_missing += 1
             self.missing_cameras.update(msg["missing"])
@@ -176,6 +207,9 @@ class Sim(Node):
             self.trees_with_partial_rows += 1
             self.partial[t] = True
         self.disagreements += msg["disagreements"]
+        base = msg.get("reused_from", t)
+        self.rebuild["built" if base == t else "reused"] += 1
+        self.rebuild["reused_other"] += base not in (t, t - t % self.params.rebuild_every)
         if self.trees_file is not None:
             self.trees_file.write(json.dumps({"frame": t, "tree": tree}) + "\n")
         if self._want_tree:  # only a wait for a tree needs the player woken (lockstep, the end)
@@ -200,6 +234,8 @@ class Sim(Node):
         run = self.run
         self.subscribe("tree", wire.tree_key(run), self._on_tree)
         self.subscribe("control", wire.control_key(run), self._on_control)
+        for rig in (False, True):  # a view's live scene: built only when asked, from self.scene
+            self.queryable("scene", wire.scene_key(run, rig), lambda rig=rig: self._scene_reply(rig))
         self.token("alive", wire.alive_key(run, "sim", 0))
         presence = self.presence("ready", wire.ready_wildcard(run), self._on_ready)
         t0 = time.monotonic()
@@ -222,6 +258,12 @@ class Sim(Node):
         self.rss_ready_mb = profiling.vmrss_mb()
         self.log.info("ready: %d camnode processes host %d cameras", len(self.hosts),
                       sum(c.size for c in self.hosts))
+
+    def _scene_reply(self, with_rig: bool) -> bytes | None:
+        if self.scene is None:
+            return None
+        return wire.encode(scene_message(self.run, self.scene, self.params.rays,
+                                         self.rig if with_rig else None))
 
     def _on_control(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
@@ -259,7 +301,7 @@ class Sim(Node):
         self.ring.row(t)
         self.rss_trace.tick(t)
         self.due[t] = due
-        self.observed[t] = (images.observed, present_markers(frame.truth))
+        self.observed[t] = (images.observed, present_markers(frame.truth), frame.truth)
         if len(self.observed) > OBSERVED_MAX:  # fixed memory: the oldest awaited frame is given up
             oldest = next(iter(self.observed))  # (insertion order = frame order)
             del self.observed[oldest]
@@ -267,7 +309,10 @@ class Sim(Node):
         self.in_flight.add(t)
         stamps = {"frame_pub": wire.now_ns()}
         self.pub[t] = stamps["frame_pub"]
-        for cams, pub in zip(self.hosts, self.input_pubs, strict=True):
+        # Between two builds (--rebuild-every) the camnodes get nothing: the coordinator sends
+        # the base frame's tree again on the frame message alone.
+        rebuild = t % self.params.rebuild_every == 0
+        for cams, pub in zip(self.hosts, self.input_pubs, strict=True) if rebuild else ():
             starts, ends = images.offsets[cams], images.offsets[cams + 1]
             xy = np.concatenate([images.centroids[a:b] for a, b in zip(starts, ends, strict=True)])
             offsets = np.concatenate([[0], np.cumsum(ends - starts)])
@@ -463,6 +508,7 @@ class Sim(Node):
             "row_disagreements": self.disagreements,
             "reports_received": len(reports),
         }
+        out["rebuild"] = dict(self.rebuild)
         out["faults"] = {"cameras_missing": self.gaps.as_list(), "events": self.events,
                          "coordinator_lost": self.coordinator_lost,
                          "frames_without_coordinator": self.skipped["no_coordinator"]}
@@ -503,6 +549,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first-level", choices=FIRST_LEVELS, default="greedy",
                    help="recorded in the results")
     p.add_argument("--cap", type=int, default=None, help="neighbour cap, recorded in the results")
+    p.add_argument("--memory", action="store_true", help="memory of matches, recorded")
+    p.add_argument("--rebuild-every", type=int, default=1, metavar="K",
+                   help="the tree is rebuilt every K frames")
+    p.add_argument("--assign", choices=ASSIGNS, default="greedy", help="im_overlap, recorded")
     p.add_argument("--sigma", type=float, default=0.05, help="prediction error σ, m")
     p.add_argument("--dropout", type=float, default=0.0, help="blob dropout probability")
     p.add_argument("--spurious", type=float, default=0.0, help="mean spurious blobs per camera")
@@ -547,7 +597,8 @@ def main(argv: list[str] | None = None) -> int:
                            first_level=args.first_level, rays=args.rays, frames=args.frames,
                            sigma=args.sigma, seed=args.seed, rig=None, cap=args.cap,
                            dropout=args.dropout, spurious=args.spurious, occluders=args.occluders,
-                           pixel_noise=args.pixel_noise)
+                           pixel_noise=args.pixel_noise, memory=args.memory,
+                           rebuild_every=args.rebuild_every, assign=args.assign)
         if args.markers_from is not None:  # a take: the same file and placement as the launcher's
             params = sim_motion_params(params, args, rig)
         check_sim_params(params)

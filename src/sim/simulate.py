@@ -18,6 +18,7 @@ functions of ``camnode``, ``coordinator`` and ``sim`` and adds nothing of its ow
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -25,18 +26,21 @@ from typing import Any
 import numpy as np
 
 from camnode.cost import cost_matrix, static_matrix
-from camnode.im_overlap import im_overlap, predicted_in_view
+from camnode.im_overlap import OverlapTable, im_overlap, predicted_in_view
 from camnode.partition import overlap_counts, overlap_graph, space_partition
 from camsel.config import WorldConfig
 from camsel.geometry import Rig
 from camsel.rigio import load_rig
 from coordinator.assemble import assemble_cost_matrix
+from coordinator.memory import MatchMemory
 from coordinator.tree import association_tree
-from sim.evaluate import evaluate_tree, present_markers
+from sim.evaluate import IdentificationMean, evaluate_tree, identification_counts, present_markers
 from sim.frames import Frame, FrameSource, rig_rng
 from sim.rig import generate_rig
 
 Table = tuple[np.ndarray, np.ndarray]
+# Keys of run_simulation's result that a distributed run does not have.
+OFFLINE_ONLY = ("identification",)
 _DEFAULTS = WorldConfig()
 
 
@@ -47,7 +51,7 @@ class RunParams:
     cameras: int = 20
     markers: int = 300
     cost: str = "quantity"                 # quantity | quality | static
-    first_level: str = "greedy"            # greedy | max
+    first_level: str = "greedy"            # greedy | max | matching
     rays: int = 2                          # r of SPEC §9
     frames: int = 1
     sigma: float = _DEFAULTS.sigma         # prediction error σ, m (world and im_overlap)
@@ -63,6 +67,10 @@ class RunParams:
     markers_transform: str | None = None   # None → the default placement
     markers_loop: bool = False             # loop the take (else the run may not outlast it)
     markers_rate: float | None = None      # Hz the take is resampled to; None → its own
+    # Variants beyond the report (its behaviour is the default of each).
+    memory: bool = False                   # higher levels score only markers not yet reconstructed
+    rebuild_every: int = 1                 # build the tree every K frames, reuse it in between
+    assign: str = "greedy"                 # im_overlap: greedy (the report) | global
 
     def world_config(self) -> WorldConfig:
         """The :class:`WorldConfig` of this run (defaults for every field not a run parameter)."""
@@ -105,6 +113,7 @@ class FrameResult:
     tree: dict[str, Any]
     evaluation: dict[str, Any]
     C: np.ndarray
+    identification: np.ndarray | None = None  # (N, 3) sim.evaluate.identification_counts
 
 
 def make_rig(params: RunParams) -> Rig:
@@ -131,14 +140,20 @@ def frame_source(params: RunParams, rig: Rig) -> FrameSource:
     return FrameSource(rig, motion.n_markers, params.seed, params.world_config(), motion=motion)
 
 
-def frame_tables(rig: Rig, frame: Frame, sigma: float) -> list[Table]:
-    """im_overlap of every camera on one frame (SPEC §6) → [(ids, p)] indexed by camera."""
-    tables = []
+def frame_overlaps(rig: Rig, frame: Frame, sigma: float, assign: str = "greedy"
+                   ) -> list[OverlapTable]:
+    """im_overlap of every camera on one frame (SPEC §6) → full tables indexed by camera."""
+    out = []
     for j in range(rig.n_cameras):
         ids = predicted_in_view(rig, j, frame.predictions)
-        t = im_overlap(rig, j, ids, frame.predictions[ids], sigma, frame.images.blobs(j))
-        tables.append((t.ids, t.p))
-    return tables
+        out.append(im_overlap(rig, j, ids, frame.predictions[ids], sigma, frame.images.blobs(j),
+                              assign=assign))
+    return out
+
+
+def frame_tables(rig: Rig, frame: Frame, sigma: float, assign: str = "greedy") -> list[Table]:
+    """im_overlap of every camera on one frame (SPEC §6) → [(ids, p)] indexed by camera."""
+    return [t.table for t in frame_overlaps(rig, frame, sigma, assign)]
 
 
 def assemble(rows: np.ndarray) -> np.ndarray:
@@ -152,39 +167,68 @@ def dynamic_cost(cost: str, tables: list[Table], world: World) -> np.ndarray:
     return assemble(cost_matrix(cost, tables, world.rig.optical_axes, world.adjacency))
 
 
-def combo_frames(params: RunParams, world: World, combos: Sequence[tuple[str, str]]
+def combo_frames(params: RunParams, world: World, combos: Sequence[tuple[str, str]],
+                 compute_ns: dict[str, int] | None = None, scratch: dict[str, Any] | None = None
                  ) -> Iterator[tuple[Frame, dict[tuple[str, str], tuple[np.ndarray, dict]]]]:
     """Every frame with the cost matrix and tree of each (cost, first_level) in ``combos``.
 
     One world drives all the combinations: im_overlap runs once per frame, each dynamic C once
     per frame per cost, each static tree once per run. This is what lets the experiment grid
-    evaluate 12 variants for the price of one world.
+    evaluate 12 variants for the price of one world. ``compute_ns["total"]``, given, adds up
+    the wall time of the camera and coordinator work (im_overlap, costs, trees) of the frames.
+    ``scratch["overlaps"]``, given, is set to the frame's im_overlap results when it ran them
+    (None when it did not), for a caller that scores them.
     """
     static_trees = {(c, f): (world.static_cost(), association_tree(world.static_cost(), f, c))
                     for c, f in combos if c == "static"}
     dynamic = sorted({c for c, _ in combos if c != "static"})
     source = frame_source(params, world.rig)
-    for _, frame in zip(range(params.frames), source, strict=False):
+    last: dict[tuple[str, str], tuple[np.ndarray, dict]] = {}
+    for t, frame in zip(range(params.frames), source, strict=False):
         out: dict[tuple[str, str], tuple[np.ndarray, dict]] = {}
-        if dynamic:
-            tables = frame_tables(world.rig, frame, params.sigma)
+        # --rebuild-every K: frames between two builds reuse C and the tree of frame t − t % K
+        # and skip im_overlap and the costs (the compute the variant saves).
+        rebuild = t % params.rebuild_every == 0
+        t0 = time.perf_counter_ns()
+        overlaps = None
+        if dynamic and rebuild:
+            overlaps = frame_overlaps(world.rig, frame, params.sigma, params.assign)
+            tables = [o.table for o in overlaps]
             Cs = {c: dynamic_cost(c, tables, world) for c in dynamic}
         for c, f in combos:
             if c == "static":
                 out[(c, f)] = static_trees[(c, f)]
+            elif not rebuild:
+                out[(c, f)] = last[(c, f)]
             else:
-                out[(c, f)] = (Cs[c], association_tree(Cs[c], f, c))
+                memory = MatchMemory(tables, world.rig.optical_axes, c, params.rays) \
+                    if params.memory else None  # --memory: the frame's tables score levels ≥ 1
+                out[(c, f)] = (Cs[c], association_tree(Cs[c], f, c, memory=memory))
+        if compute_ns is not None:
+            compute_ns["total"] = compute_ns.get("total", 0) + time.perf_counter_ns() - t0
+        if scratch is not None:
+            scratch["overlaps"] = overlaps
+        last = out
         yield frame, out
 
 
-def simulate_frames(params: RunParams, rig: Rig) -> Iterator[FrameResult]:
-    """The offline run of ``params`` on ``rig``, one scored :class:`FrameResult` per frame."""
+def simulate_frames(params: RunParams, rig: Rig, compute_ns: dict[str, int] | None = None
+                    ) -> Iterator[FrameResult]:
+    """The offline run of ``params`` on ``rig``, one scored :class:`FrameResult` per frame
+    (``compute_ns``: see :func:`combo_frames`)."""
     world = make_world(rig, params.cap)
     key = (params.cost, params.first_level)
-    for frame, out in combo_frames(params, world, [key]):
+    scratch: dict[str, Any] = {}
+    for frame, out in combo_frames(params, world, [key], compute_ns, scratch):
         C, tree = out[key]
+        # Every frame's blob identities are scored: a frame whose tree was reused (or static)
+        # ran no im_overlap, so it runs here, outside the timed pipeline.
+        overlaps = scratch["overlaps"]
+        if overlaps is None:
+            overlaps = frame_overlaps(rig, frame, params.sigma, params.assign)
+        ident = identification_counts(overlaps, frame.images)
         yield FrameResult(frame.frame, tree, evaluate_tree(
-            tree, frame.images.observed, params.rays, present_markers(frame.truth)), C)
+            tree, frame.images.observed, params.rays, present_markers(frame.truth)), C, ident)
 
 
 _LEVEL_INT = ("level", "groups", "merges")
@@ -325,18 +369,26 @@ def summarise_run(params: RunParams, n_cameras: int,
 
 
 def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = None,
-                   save_trees: bool = False) -> dict[str, Any]:
+                   save_trees: bool = False, compute_ns: dict[str, int] | None = None
+                   ) -> dict[str, Any]:
     """One offline run → the :func:`summarise_run` object of its frames (with ``save_trees``,
     also ``trees``: every frame's tree, as `launch --save-trees` gives them); ``on_frame(t)`` is
-    called after each frame t is scored (a progress bar)."""
+    called after each frame t is scored (a progress bar); ``compute_ns``: see
+    :func:`combo_frames`. Adds ``identification``: blob → marker precision and recall against the
+    truth, overall and per camera (:func:`sim.evaluate.identification_summary`)."""
     rig = make_rig(params)
     results = []
-    for r in simulate_frames(params, rig):
+    for r in simulate_frames(params, rig, compute_ns):
         results.append(r)
         if on_frame is not None:
             on_frame(r.frame)
     out = summarise_run(params, rig.n_cameras, [r.evaluation for r in results],
                         [r.frame for r in results], rig)
+    if results:  # offline only (OFFLINE_ONLY): the cameras' blob choices are not on the wire
+        ident = IdentificationMean()
+        for r in results:
+            ident.add_counts(r.identification)
+        out["identification"] = ident.mean()
     if save_trees:
         out["trees"] = [r.tree for r in results]
     return out

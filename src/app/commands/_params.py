@@ -7,7 +7,7 @@ import argparse
 import math
 import sys
 
-from camsel.config import COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS, RAYS
+from camsel.config import ASSIGNS, COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.rigio import camera_warnings
@@ -92,6 +92,16 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"frame rate in Hz, > 0 (default: the take's own with --markers-from, "
                         f"else {DEFAULT_RATE_HZ:g}); launch plays frames at it, and a take is "
                         "resampled to it (simulate has no clock: only the take's timing uses it)")
+    v = parser.add_argument_group("variants beyond the report (its behaviour is each default)")
+    v.add_argument("--memory", action="store_true",
+                   help="higher levels score a group pair only by the markers not yet "
+                        "reconstructed below (needs a per-frame cost)")
+    v.add_argument("--rebuild-every", type=_count, default=_D.rebuild_every, metavar="K",
+                   help="build the tree every K frames and reuse it in between "
+                        f"(default {_D.rebuild_every}: every frame; needs a per-frame cost)")
+    v.add_argument("--assign", choices=ASSIGNS, default=_D.assign,
+                   help="im_overlap: greedy, the report's row-by-row reading, or global, a "
+                        f"minimum-cost assignment of blobs to markers (default {_D.assign})")
 
 
 def resolve_rate(args: argparse.Namespace) -> float:
@@ -148,4 +158,5 @@ def params_from_args(args: argparse.Namespace) -> RunParams:
         cameras=args.cameras, cost=args.cost, first_level=args.first_level,
         rays=args.rays, frames=args.frames, seed=args.seed, rig=args.rig,
         cap=args.cap, dropout=args.dropout, spurious=args.spurious, occluders=args.occluders,
-        pixel_noise=args.pixel_noise, **motion_params(args)))
+        pixel_noise=args.pixel_noise, memory=args.memory, rebuild_every=args.rebuild_every,
+        assign=args.assign, **motion_params(args)))

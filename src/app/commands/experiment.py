@@ -23,26 +23,51 @@ HELP = "run the report's experiment grid: CSV, summary and figures"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--grid", choices=("paper", "small"), default="paper",
-                        help="which grid (default paper)")
+    parser.add_argument("--grid", choices=("paper", "small", "variants"), default="paper",
+                        help="which grid (default paper; variants: every variant beyond the "
+                             "report against it, offline and distributed)")
     parser.add_argument("--repeats", type=int, default=5,
                         help="seeds per cell, >= 1 (default 5)")
     parser.add_argument("--out", default="experiment-out", metavar="DIR",
                         help="output directory (default ./experiment-out)")
-    parser.add_argument("--frames", type=int, default=1,
-                        help="frames per world, levels averaged over them (default 1)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames per world, levels averaged over them (default 1; 20 with "
+                             "--grid variants)")
     parser.add_argument("--jobs", type=int, default=None,
                         help=f"worker processes (default the core count, {os.cpu_count()})")
     add_motion_arguments(parser)  # a take replaces the grid's marker counts by its M
     parser.add_argument("--rate", type=float, default=None,
                         help="with --markers-from: Hz the take is resampled to (default its own)")
+    v = parser.add_argument_group("--grid variants")
+    v.add_argument("--variants", default=None, metavar="LIST",
+                   help="comma-separated variants (default all: "
+                        f"{', '.join(_variant_names())})")
+    v.add_argument("--rig", default=None, metavar="FILE",
+                   help="one real rig instead of the report's grid (with --markers-from: a real "
+                        "take on it)")
+    v.add_argument("--latency-frames", type=int, default=300, metavar="F",
+                   help="frames of each variant's distributed run (20 cameras, 300 markers, "
+                        "lock-step) for the latency; 0 skips it (default 300)")
+    v.add_argument("--small", action="store_true", help="a tiny grid (tests)")
+
+
+def _variant_names() -> list[str]:
+    from sim.variants import VARIANTS
+    return list(VARIANTS)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise InputError(f"--repeats must be >= 1, got {args.repeats}")
-    if args.frames < 1:
+    if args.frames is not None and args.frames < 1:
         raise InputError(f"--frames must be >= 1, got {args.frames}")
+    if args.latency_frames < 0:
+        raise InputError(f"--latency-frames must be >= 0, got {args.latency_frames}")
+    if args.grid == "variants":
+        return _run_variants(args)
+    if args.rig is not None or args.variants is not None:
+        raise InputError("--rig and --variants are options of --grid variants")
+    args.frames = args.frames or 1
     if args.jobs is not None and args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
     from app.commands._params import motion_params
@@ -62,10 +87,66 @@ def run(args: argparse.Namespace) -> int:
                                      on_task=bar.update)
     except OSError as exc:
         raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
+    _write_report(args.out, summary)
     if args.json:
         print(json.dumps(summary))
     else:
         print(f"wrote {', '.join(summary['outputs'])}")
         print(f"{summary['worlds']} worlds, {summary['runs']} runs, "
               f"{summary['wall_seconds']:.1f} s")
+    return 0
+
+
+def _write_report(out: str, summary: dict) -> None:
+    """DIR/report.html of runs.csv, added to the outputs; a view: its failure is a warning."""
+    import sys
+
+    from app.report import write_experiment_report
+    try:
+        summary["outputs"].append(str(write_experiment_report(out)))
+    except Exception as exc:  # noqa: BLE001 - the grid's results are written whatever the page does
+        print(f"camsel experiment: warning: no report.html ({exc})", file=sys.stderr)
+
+
+def _run_variants(args: argparse.Namespace) -> int:
+    import sys
+
+    from app import variants
+    from app.commands._params import check_rig, motion_params
+    from app.progress import enabled, progress
+    from sim.simulate import RunParams, make_rig
+    from sim.variants import variant_worlds
+
+    base = None
+    if args.rig is not None or args.markers_from is not None:
+        args.frames = args.frames or 20
+        fields = motion_params(args) if args.markers_from is not None else {}
+        base = RunParams(rig=args.rig, frames=args.frames, seed=args.seed, **fields)
+        if args.rig is not None:
+            check_rig(make_rig(base), args.rig, False)
+    names = args.variants.split(",") if args.variants else None
+    try:
+        n = len(variant_worlds(args.repeats, args.frames or 20, args.seed, args.small, base,
+                               names))
+    except ValueError as exc:
+        raise InputError(f"--variants: {exc}") from None
+
+    def echo(line: str) -> None:
+        if not args.json:
+            print(line, file=sys.stderr)
+
+    try:
+        with progress(n, "camsel experiment variants", enabled(args), "world") as bar:
+            summary = variants.run(args, base, bar.update, echo)
+    except OSError as exc:
+        raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
+    _write_report(args.out, summary)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        from sim.variants import format_table
+        print(format_table(summary["table"]))
+        print(f"wrote {', '.join(summary['outputs'])}")
+        print(f"{summary['worlds']} worlds, {summary['runs']} runs, "
+              f"{summary['wall_seconds']:.1f} s offline")
     return 0

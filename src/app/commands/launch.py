@@ -295,7 +295,8 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             print(f"camsel launch: run {run} on zenoh router {router.endpoint} "
                   f"({'embedded' if args.router is None else 'external'}), {params.frames} frames, "
                   f"exchange {args.exchange}, budget {budget_ms:g} ms", file=sys.stderr)
-        view = _start_view(args, router.endpoint, run, out)
+        view = _start_view(args, router.endpoint, run, out,
+                           None if auth is None else auth[security.OPERATOR])
         procs = Processes(out / "logs")
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         try:
@@ -304,7 +305,8 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             for name in STREAMS.values():  # a reused --out: no earlier run's lines
                 (out / name).unlink(missing_ok=True)
             cam_args = ["--cost", params.cost, "--sigma", repr(params.sigma),
-                        "--exchange", args.exchange, "--expect", ",".join(map(str, present))]
+                        "--exchange", args.exchange, "--expect", ",".join(map(str, present)),
+                        "--assign", params.assign]
             if args.table_wait_ms is not None:
                 cam_args += ["--table-wait-ms", repr(args.table_wait_ms)]
             floor = ["--floor"] if args.floor else []
@@ -320,6 +322,8 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
             procs.start("coordinator", _node_argv(
                 "coordinator.node", *connect, *common, "--cost", params.cost,
                 "--first-level", params.first_level, "--exchange", args.exchange, *coord_args,
+                "--rays", str(params.rays), "--rebuild-every", str(params.rebuild_every),
+                *(["--memory"] if params.memory else []),
                 "--expect", ",".join(map(str, present)), *floor, *auth_arg("coordinator")))
             sim_argv = ["--markers", str(params.markers), "--frames", str(params.frames),
                         "--rate", repr(args.rate), "--seed", str(params.seed), "--pace", args.pace,
@@ -329,7 +333,9 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
                         "--dropout", repr(params.dropout), "--spurious", repr(params.spurious),
                         "--occluders", str(params.occluders), "--pixel-noise", repr(params.pixel_noise),
                         "--expect", ",".join(map(str, present)), "--tree-timeout", repr(args.tree_timeout),
-                        "--out", str(sim_out)]
+                        "--out", str(sim_out), "--assign", params.assign,
+                        "--rebuild-every", str(params.rebuild_every),
+                        *(["--memory"] if params.memory else [])]
             if params.cap is not None:
                 sim_argv += ["--cap", str(params.cap)]
             if params.markers_from is not None:  # the sim plays the same take (sim.motion)
@@ -404,15 +410,15 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     return result
 
 
-def _start_view(args: argparse.Namespace, endpoint: str, run: str, out: Path) -> Any:
-    """With --view: the live view of this take served from a thread here (app.view.InProcess)."""
+def _start_view(args: argparse.Namespace, endpoint: str, run: str, out: Path,
+                auth_file: Path | None) -> Any:
+    """With --view: the live view of this take served from a thread here (app.view.InProcess);
+    on a secured router it reads the run as the operator (``auth_file``)."""
     if not args.view:
         return None
-    if args.secure:
-        raise InputError("--view does not work with --secure (the view has no credentials)")
     from app.view import InProcess  # starlette and uvicorn only when asked for
 
-    view = InProcess(endpoint, run, args.view_port, out / "takes")
+    view = InProcess(endpoint, run, args.view_port, out / "takes", auth_file=auth_file)
     print(f"camsel launch: live view {view.url}", file=sys.stderr, flush=True)
     return view
 
@@ -588,7 +594,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({**{k: result[k] for k in SIMULATE_KEYS if k in result},
                           "status": result["status"], "run": result["run"],
                           "latency": dict(result["latency"]), "deliveries": result["deliveries"],
-                          "drops": result["drops"], "faults": result["faults"]}))
+                          "drops": result["drops"], "faults": result["faults"],
+                          **({"rebuild": result["rebuild"]} if "rebuild" in result else {})}))
         return code
     print(format_levels_table(result).replace("camsel simulate:", "camsel launch:", 1))
     lat = result["latency"]
@@ -606,6 +613,10 @@ def run(args: argparse.Namespace) -> int:
     d = result["drops"]
     print(f"drops: {d['total']} payloads, {d['trees_with_missing_cameras']} trees with missing "
           f"cameras {d['missing_cameras'][:10]}, {d['row_disagreements']} row disagreements")
+    rb = result.get("rebuild")
+    if rb and rb.get("every", 1) > 1:
+        print(f"trees: built every {rb['every']} frames: {rb['built']} built, {rb['reused']} "
+              f"reused ({rb['reused_other']} from an older frame: their base was not played)")
     faults = format_faults(result["faults"])
     if faults:
         print(faults)

@@ -8,8 +8,9 @@ and the embedded router, which runs in the launching process).
 With --floor it first runs the bus floor — the same processes, keys and message sizes with all
 compute removed — into DIR/floor, then the real system into DIR/real, and compares the two: on a
 shared, noisy machine a tail means something only next to the floor measured in the same run.
-Writes DIR/profile.json (the summary plus every raw latency sample, ns, per stage, of each run)
-and DIR/profile.png (stacked stages per percentile, end-to-end CDF).
+Writes DIR/profile.json (the summary plus every raw latency sample, ns, per stage, of each run),
+DIR/profile.png (stacked stages per percentile, end-to-end CDF) and DIR/report.html (the same,
+interactive, with the CPU per role: `camsel report DIR`).
 
 Example:
   camsel profile --cameras 20 --markers 300 --rate 120 --frames 600 --floor --out results/prof
@@ -21,6 +22,7 @@ import argparse
 import copy
 import json
 import signal
+import sys
 import uuid
 from collections.abc import Mapping
 from pathlib import Path
@@ -69,6 +71,11 @@ def run_profile(args: argparse.Namespace, echo: bool = False) -> dict[str, Any]:
     summary = summarise(real, floor, args)
     write_profile_json(out / "profile.json", summary, real, floor)
     plot_profile(out / "profile.png", real, floor)
+    try:  # the page is a view of the profile: its failure must not fail the profile
+        from app.report import write_profile_report
+        write_profile_report(out)
+    except Exception as exc:  # noqa: BLE001
+        print(f"camsel profile: warning: no report.html ({exc})", file=sys.stderr)
     return {"summary": summary, "real": real, "floor": floor, "out": out}
 
 
@@ -358,5 +365,6 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(done["summary"]))
         return 0
     print(format_profile(done["real"], done["floor"], args.per_process))
-    print(f"\nwritten: {done['out'] / 'profile.json'}, {done['out'] / 'profile.png'}")
+    print(f"\nwritten: {done['out'] / 'profile.json'}, {done['out'] / 'profile.png'}"
+          + (f", {done['out'] / 'report.html'}" if (done["out"] / "report.html").is_file() else ""))
     return 0

@@ -1,15 +1,25 @@
-"""Write a self-contained HTML report of a run directory (one file; opens with no network).
+"""Write a self-contained HTML report of a run, experiment or profile folder (one file; opens with
+no network).
 
-The run directory is one written by `camsel launch` (results.json, rig.json, and trees.jsonl with
---save-trees). The page holds the run's parameters, a 3D view of the volume, the cameras (optical
-axes, view pyramids on a toggle, coloured by the tree's level-0 groups) and the markers of one
-frame (re-generated offline from the params: same seed, same world) coloured by status, the
-association tree of that frame, the per-level reconstruction rate and unmatched markers, the
-latency per stage and the end-to-end CDF, and the drops, skips and faults.
+The kind of folder is told by what it holds: results.json (a run of `camsel launch` or `simulate
+--out`), runs.csv (`camsel experiment`) or profile.json (`camsel profile`).
+
+A run directory holds results.json, rig.json, and trees.jsonl with --save-trees. Its page holds
+the run's parameters, a 3D view of the volume, the cameras (optical axes, view pyramids on a
+toggle, coloured by the tree's level-0 groups) and the markers of one frame (re-generated offline
+from the params: same seed, same world) coloured by status, the association tree of that frame,
+the per-level reconstruction rate and unmatched markers, the latency per stage and the end-to-end
+CDF, and the drops, skips and faults.
+
+An experiment's page holds the grid, a per-variant table (cumulative share after levels 0/1/2,
+area, zero-rate levels; a selector per variant column of runs.csv) and figures 8 and 9 (any level
+metric per level, cameras or markers varied). A profile's page holds the stages per percentile,
+the end-to-end CDF (real against the bus floor) and the CPU per role.
 
 Examples:
   camsel report results/launch-r1234
   camsel report results/demo --frame 5 --out /tmp/demo.html
+  camsel report results/paper          # an experiment folder
 """
 
 from __future__ import annotations
@@ -20,15 +30,42 @@ from pathlib import Path
 
 from camsel.errors import InputError
 
-HELP = "write a self-contained HTML report (3D scene, tree, levels, latency) of a run directory"
+HELP = "write a self-contained HTML report of a run, experiment or profile folder"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run_dir", metavar="RUN_DIR", help="directory written by camsel launch")
+    p.add_argument("run_dir", metavar="DIR",
+                   help="folder written by camsel launch, simulate --out, experiment or profile")
     p.add_argument("--out", default=None, metavar="FILE",
-                   help="HTML file to write (default RUN_DIR/report.html)")
+                   help="HTML file to write (default DIR/report.html)")
     p.add_argument("--frame", type=int, default=0, metavar="T",
-                   help="frame whose markers and tree are shown, >= 0 (default 0)")
+                   help="a run's frame whose markers and tree are shown, >= 0 (default 0)")
+
+
+def folder_kind(folder: str | Path) -> str:
+    """"run", "experiment" or "profile", from the file that makes the folder one; InputError
+    when it is none of them."""
+    d = Path(folder)
+    if not d.is_dir():
+        raise InputError(f"{d} is not a directory")
+    for name, kind in (("results.json", "run"), ("runs.csv", "experiment"),
+                       ("profile.json", "profile")):
+        if (d / name).is_file():
+            return kind
+    raise InputError(f"{d} is not a run, experiment or profile folder "
+                     "(no results.json, runs.csv or profile.json)")
+
+
+def write_any_report(folder: str | Path, out: str | Path | None = None, frame: int = 0) -> Path:
+    """The report of ``folder``, whichever kind it is (see :func:`folder_kind`)."""
+    from app.report import write_experiment_report, write_profile_report
+
+    kind = folder_kind(folder)
+    if kind == "experiment":
+        return write_experiment_report(folder, out)
+    if kind == "profile":
+        return write_profile_report(folder, out)
+    return write_report(folder, out, frame)
 
 
 def write_report(run_dir: str | Path, out: str | Path | None = None, frame: int = 0) -> Path:
@@ -60,9 +97,10 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, frame: int 
 
 
 def run(args: argparse.Namespace) -> int:
-    path = write_report(args.run_dir, args.out, args.frame)
+    kind = folder_kind(args.run_dir)
+    path = write_any_report(args.run_dir, args.out, args.frame)
     if args.json:
-        print(json.dumps({"report": str(path)}))
+        print(json.dumps({"report": str(path), "kind": kind}))
     else:
         print(f"report: {path}")
     return 0

@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Zenoh router of the take to show, e.g. tcp/127.0.0.1:7447 (router.json)")
     p.add_argument("--run", default=None, help="run id of that take (router.json)")
     p.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--auth", default=None, metavar="FILE",
+                   help="credentials file for a secured router (a take's DIR/auth/operator.json, "
+                        "or `camsel secure`'s operator file): the operator may read the run")
     p.add_argument("--hz", type=float, default=4.0,
                    help="page updates per second at most, 0.2..30 (default 4)")
     p.add_argument("--out", default="results/view", metavar="DIR",
@@ -66,12 +69,15 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--hz must be in 0.2..30, not {args.hz:g}")
     if args.run is not None:
         wire.check_run(args.run)
+    if args.auth is not None and args.connect is None:
+        raise InputError("--auth needs --connect and --run (a take started from the page is "
+                         "not secured)")
     wire.set_clock(args.clock)
     hub = Hub(Path(args.out), args.hz)
     sock = bind_local(args.port)
     try:
         if args.connect is not None:
-            hub.watch(args.connect, args.run)
+            hub.watch(args.connect, args.run, args.auth)
         url = f"http://{HOST}:{sock.getsockname()[1]}/"
         if args.json:
             print(json.dumps({"url": url, "port": sock.getsockname()[1], "run": args.run,
