@@ -63,7 +63,7 @@ class Procs:
         self.files: list = []
 
     def start(self, argv: list[str], log: Path | None = None, pipe: bool = False,
-              cwd: Path | None = None) -> subprocess.Popen:
+              cwd: Path | None = None, default_signals: bool = False) -> subprocess.Popen:
         out = subprocess.PIPE if pipe else subprocess.DEVNULL
         err = subprocess.DEVNULL
         if log is not None:
@@ -72,8 +72,15 @@ class Procs:
             err = f
             if not pipe:
                 out = f
+        # default_signals: a shell script traps SIGINT as a user's terminal delivers it, even when
+        # the test runner was itself started in the background (which ignores SIGINT and SIGQUIT,
+        # dispositions every child inherits, and a signal ignored at a shell's start cannot be
+        # trapped)
+        reset = (lambda: [signal.signal(s, signal.SIG_DFL)
+                          for s in (signal.SIGINT, signal.SIGQUIT, signal.SIGHUP)]) \
+            if default_signals else None
         proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, text=True,
-                                start_new_session=True, cwd=cwd)
+                                start_new_session=True, cwd=cwd, preexec_fn=reset)
         self.procs.append(proc)
         return proc
 

@@ -117,7 +117,7 @@ def test_router_module_entry_point(procs):
 def _run_host(procs: Procs, tmp_path: Path, name: str, *args: str) -> tuple[subprocess.Popen, Path]:
     logs = tmp_path / f"logs-{name}"
     p = procs.start(["bash", str(RUN_HOST), *args, "--logs", str(logs)],
-                    log=tmp_path / f"run-host-{name}.log", cwd=tmp_path)
+                    log=tmp_path / f"run-host-{name}.log", cwd=tmp_path, default_signals=True)
     return p, logs
 
 
@@ -189,7 +189,17 @@ def test_run_host_signal_stops_its_children(procs, tmp_path, sig, code):
     assert set(pids) == {"camnode-0", "camnode-1"}
     assert all(group_alive(g) for g in pids.values())
     host.send_signal(sig)
-    assert host.wait(timeout=30.0) == code
+    try:
+        rc = host.wait(timeout=30.0)
+    except subprocess.TimeoutExpired:
+        # which signals bash ignores (one ignored at its start cannot be trapped) and its log
+        status = Path(f"/proc/{host.pid}/status").read_text().splitlines()
+        masks = [x for x in status if x.startswith(("SigBlk", "SigIgn", "SigCgt"))]
+        mine = [x for x in Path("/proc/self/status").read_text().splitlines()
+                if x.startswith(("SigBlk", "SigIgn"))]
+        log = (tmp_path / "run-host-a.log").read_text()[-1500:]
+        raise AssertionError(f"run-host.sh did not exit: bash {masks}, pytest {mine}\n{log}") from None
+    assert rc == code
     assert not [n for n, g in pids.items() if group_alive(g)]
     assert procs.procs[0].poll() is None, "run-host.sh must not touch processes it did not start"
 
