@@ -98,7 +98,7 @@ class CamNode(Node):
         self.n = rig.n_cameras
         self.expect = list(range(self.n)) if expect is None else expect
         self.voxels = {j: voxel_set(rig, j) for j in ids}
-        self.nbrs: dict[int, np.ndarray] = {}
+        self.nbrs: dict[int, list[int]] = {}  # Python ints: looked up per frame
         self.sines: dict[int, np.ndarray] = {}
         self.static_rows: np.ndarray | None = None
         self.needs: frozenset[int] = frozenset()  # other processes' cameras whose tables we need
@@ -210,12 +210,12 @@ class CamNode(Node):
         axes = self.rig.optical_axes
         with self.lock:
             for j in self.ids:
-                self.nbrs[j] = neighbours(adjacency, j)
+                self.nbrs[j] = [int(k) for k in neighbours(adjacency, j)]
                 self.sines[j] = axis_sines_row(axes, j)
-            self.needs = frozenset(int(k) for j in self.ids for k in self.nbrs[j]) - set(self.ids)
+            self.needs = frozenset(k for j in self.ids for k in self.nbrs[j]) - set(self.ids)
             if self.cost == "static":
                 self.static_rows = np.stack([
-                    static_row(j, self.voxels[j], {int(k): partition[k] for k in self.nbrs[j]},
+                    static_row(j, self.voxels[j], {k: partition[k] for k in self.nbrs[j]},
                                self.sines[j]) for j in self.ids])
         if self.cost == "static":
             self.queryable("rows", wire.rows_key(run, self.host), self._static_reply)
@@ -257,7 +257,7 @@ class CamNode(Node):
         res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, np.full((3, 2), 512.0),
                          assign=self.assign)
         table = (res.ids, res.p)
-        cost_row(self.cost, j, table, {int(k): table for k in self.nbrs[j][:2]}, self.sines[j])
+        cost_row(self.cost, j, table, {k: table for k in self.nbrs[j][:2]}, self.sines[j])
         msg = wire.make_tables(self.run, 0, self.ids[:1], [table], [0], [0], 0, 1)
         wire.validate(wire.decode(wire.encode(msg)), "tables", n_cameras=self.n)
 
@@ -394,7 +394,8 @@ class CamNode(Node):
         rows = np.zeros((len(self.ids), self.n))
         if not self.floor:
             for i, j in enumerate(self.ids):
-                nb = {int(k): slot.tables[int(k)] for k in self.nbrs[j] if int(k) in slot.tables}
+                tables = slot.tables
+                nb = {k: tables[k] for k in self.nbrs[j] if k in tables}
                 rows[i] = cost_row(self.cost, j, slot.tables[j], nb, self.sines[j])
         msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, slot.due, slot.budget,
                              stamps={"frame_pub": slot.frame_pub}, partial=partial)

@@ -70,6 +70,7 @@ class Publisher:
     def __init__(self, node: Node, kind: str, key: str) -> None:
         self.kind, self.key = kind, key
         self._node = node
+        self._tally = node.counter("tx", kind)
         # Congestion control BLOCK: Zenoh's default (DROP) silently discards messages when a
         # transmit queue is full (it lost tables under fan-out at N = 50); blocking pushes back.
         # Batching stays on (express=False): express cost a third of the lock-step rate here.
@@ -78,7 +79,7 @@ class Publisher:
 
     def put(self, payload: bytes) -> None:
         self._pub.put(payload)
-        self._node.count("tx", self.kind, len(payload))
+        self._tally(len(payload))
 
     def undeclare(self) -> None:
         self._pub.undeclare()
@@ -159,6 +160,18 @@ class Node:
         kb = f"{direction}b:{kind}"
         c[kb] = c.get(kb, 0) + nbytes
 
+    def counter(self, direction: str, kind: str) -> Callable[[int], None]:
+        """``count(direction, kind, ·)`` with the two counter names made once: a handler's
+        messages are counted per message."""
+        c = self.counts
+        k, kb = f"{direction}:{kind}", f"{direction}b:{kind}"
+
+        def tally(nbytes: int) -> None:
+            c[k] = c.get(k, 0) + 1
+            c[kb] = c.get(kb, 0) + nbytes
+
+        return tally
+
     def _route(self, direction: str, kind: str, how: str) -> None:
         if not topology.allows(self.role, direction, kind, how, self.exchange):
             raise ValueError(f"{self.role} may not {direction} {kind} by {how} "
@@ -169,7 +182,8 @@ class Node:
         (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock.
         A payload above :func:`camsel.wire.max_payload` is a drop ``<kind>/oversize``, unread."""
         self._route("receive", kind, "put")
-        lock, now, count, drops = self.lock, wire.now_ns, self.count, self.drops
+        lock, now, drops = self.lock, wire.now_ns, self.drops
+        tally = self.counter("rx", kind)
         limit = wire.max_payload(kind, self.n)
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -177,13 +191,13 @@ class Node:
             size = len(sample.payload)
             if size > limit:  # dropped unread: no copy, no decode of a flood of huge payloads
                 with lock:
-                    count("rx", kind, size)
+                    tally(size)
                     drops.drop(f"{kind}/oversize", f"{str(sample.key_expr)[:80]}: {size} bytes, "
                                f"limit {limit}")
                 return
             payload = sample.payload.to_bytes()
             with lock:
-                count("rx", kind, len(payload))
+                tally(len(payload))
                 try:
                     handler(str(sample.key_expr), payload, rx)
                 except Exception as exc:  # noqa: BLE001 — one bad event must not take the node down

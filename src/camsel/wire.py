@@ -17,9 +17,12 @@ one place (documented for outside clients in ``docs/protocol.md``):
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
+import operator
 import re
+import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
 from itertools import chain
@@ -294,6 +297,11 @@ def parse_role_id(key: Any) -> tuple[str, str]:
 ND_EXT = 1
 _DT = {d: np.dtype(d) for d in DTYPES}
 _DT_BYTES = {d.encode(): d for d in DTYPES} | {k.encode(): v for k, v in _DTYPE_ALIASES.items()}
+_DT_HEAD = {d: d.encode() for d in DTYPES}
+# An array header's d (1 byte) and its d dimensions (little-endian uint32), per d ≤ _MAX_NDIM.
+_SHAPE = [struct.Struct(f"<B{d}I") for d in range(_MAX_NDIM + 1)]
+_DIMS = [struct.Struct(f"<{d}I") for d in range(_MAX_NDIM + 1)]
+_U4_MAX = 2**32 - 1
 
 
 def _default(obj: Any) -> Any:
@@ -305,7 +313,9 @@ def _default(obj: Any) -> Any:
         if obj.ndim > _MAX_NDIM:
             raise WireError(f"array with {obj.ndim} dimensions not allowed on the wire", "shape")
         arr = np.asarray(obj, dtype=dt, order="C")  # not ascontiguousarray: it makes 0-d 1-d
-        head = dt.str.encode() + bytes([arr.ndim]) + np.asarray(arr.shape, "<u4").tobytes()
+        if max(arr.shape, default=0) > _U4_MAX:
+            raise WireError(f"array dimension {max(arr.shape)} too large for the wire", "shape")
+        head = _DT_HEAD[dt.str] + _SHAPE[arr.ndim].pack(arr.ndim, *arr.shape)
         return msgpack.ExtType(ND_EXT, head + arr.tobytes())
     if isinstance(obj, np.generic):
         return obj.item()  # numpy scalar → Python scalar (msgpack int/float/bool)
@@ -339,7 +349,7 @@ def _ext_hook(code: int, data: bytes) -> Any:
     if len(data) < 4 or data[3] > _MAX_NDIM or len(data) < 4 + 4 * data[3]:
         raise WireError("malformed array header", "decode")
     nd = data[3]
-    shape = tuple(int(x) for x in np.frombuffer(data, "<u4", nd, 4)) if nd else ()
+    shape = _DIMS[nd].unpack_from(data, 4)
     dt = _DT[dtype]
     body = len(data) - 4 - 4 * nd
     if math.prod(shape) * dt.itemsize != body:
@@ -362,7 +372,12 @@ def max_payload(kind: str, n_cameras: int | None = None) -> int:
     """
     if kind not in KINDS:
         raise ValueError(f"unknown message kind {kind!r}")
-    n = MAX_CAMERAS if n_cameras is None else max(1, min(int(n_cameras), MAX_CAMERAS))
+    return _max_payload(kind, MAX_CAMERAS if n_cameras is None
+                        else max(1, min(int(n_cameras), MAX_CAMERAS)))
+
+
+@functools.lru_cache(maxsize=256)  # asked for on every message received; a pure function
+def _max_payload(kind: str, n: int) -> int:
     m = MAX_MARKERS
     lists = 5 * _INT * (n + 1)  # cams, offsets, n_certain, n_probable, table_pub / needs
     body = {
@@ -403,7 +418,7 @@ def decode(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 — garbage must never escape as anything else
         raise WireError(f"not a msgpack payload: {type(exc).__name__}: "
                         f"{str(exc).splitlines()[0][:100] if str(exc) else ''}", "decode") from None
-    if not isinstance(msg, dict) or not all(type(k) is str for k in msg):
+    if not isinstance(msg, dict) or not _STR_TYPE.issuperset(map(type, msg)):
         raise WireError(f"top level is {type(msg).__name__}, not a map with str keys", "decode")
     return msg
 
@@ -467,7 +482,7 @@ def _ids(a: Any) -> np.ndarray:
 def _ints(a: Any) -> list[int]:
     """A short list of ints (camera ids, offsets, counts): msgpack decodes these in C, with no
     array to build, which is what a per-frame message with one or a few cameras wants."""
-    return [int(x) for x in np.asarray(a, dtype=np.int64).reshape(-1)]
+    return np.asarray(a, dtype=np.int64).reshape(-1).tolist()
 
 
 def make_frame(run: str, frame: int, n_markers: int, due_ns: int, budget_ns: int,
@@ -886,6 +901,7 @@ def check_tree(tree: Any, n_cameras: int | None = None) -> int:
 
 
 _INT_TYPE = frozenset((int,))
+_STR_TYPE = frozenset((str,))
 
 
 def validate(msg: Any, kind: str, n_cameras: int | None = None, n_markers: int | None = None,
@@ -919,7 +935,8 @@ def _int_list(msg: Mapping[str, Any], name: str, n: int | None = None, lo: int =
               hi: int = _INT64_MAX) -> list[int]:
     """Field ``name`` as a list of ints in [lo, hi] (of length ``n`` if given)."""
     x = msg.get(name)
-    if not isinstance(x, list) or not all(type(v) is int for v in x):
+    # type() in C, not a generator: bools (type bool) are refused as before
+    if not isinstance(x, list) or not _INT_TYPE.issuperset(map(type, x)):
         raise WireError(f"field {name!r} is not a list of ints", "field")
     if n is not None and len(x) != n:
         raise WireError(f"field {name!r} has {len(x)} entries, expected {n}", "shape")
@@ -929,7 +946,8 @@ def _int_list(msg: Mapping[str, Any], name: str, n: int | None = None, lo: int =
 
 
 def _ascending(x: list[int]) -> bool:
-    return all(a < b for a, b in zip(x, x[1:], strict=False))
+    """Whether the ints ``x`` are strictly ascending (compared in C: no generator per entry)."""
+    return all(map(operator.lt, x, x[1:]))
 
 
 def _cams(msg: Mapping[str, Any], host: int, n_cameras: int | None) -> list[int]:
@@ -945,7 +963,7 @@ def _cams(msg: Mapping[str, Any], host: int, n_cameras: int | None) -> list[int]
 def _offsets(msg: Mapping[str, Any], k: int, total: int) -> list[int]:
     """Field ``offsets``: k+1 ints from 0, non-decreasing, ending at ``total``."""
     o = _int_list(msg, "offsets", k + 1, 0, total)
-    if o[0] != 0 or o[-1] != total or not all(a <= b for a, b in zip(o, o[1:], strict=False)):
+    if o[0] != 0 or o[-1] != total or not all(map(operator.le, o, o[1:])):
         raise WireError(f"field 'offsets' is not 0 <= ... <= {total} non-decreasing", "field")
     return o
 
@@ -1025,9 +1043,8 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
                 up[starts] = True  # a new camera's segment may start lower
             if not up.all():
                 raise WireError("table ids are not strictly ascending per camera", "field")
-        # Ascending per camera: each segment's first and last ids bound it.
-        lo = min((int(ids[o[i]]) for i in range(k) if o[i + 1] > o[i]), default=0)
-        hi = max((int(ids[o[i + 1] - 1]) for i in range(k) if o[i + 1] > o[i]), default=0)
+        # The offsets cover every id, so the array's extremes are the segments' extremes.
+        lo, hi = (int(ids.min()), int(ids.max())) if ids.size else (0, 0)
         if lo < 0 or (n_markers is not None and ids.size and hi >= n_markers):
             raise WireError(f"table marker id outside 0..{'M' if n_markers is None else n_markers}"
                             "-1", "range")
@@ -1035,8 +1052,9 @@ def _validate(msg: dict[str, Any], kind: str, n_cameras: int | None, n_markers: 
             raise WireError("table p outside (0, 1] or not finite", "range")
         nc = _int_list(msg, "n_certain", k)
         npb = _int_list(msg, "n_probable", k)
-        if n_markers is not None and any(o[i + 1] - o[i] + nc[i] + npb[i] > n_markers
-                                         for i in range(k)):
+        # Per camera: its table's entries + certainly + probably occluded markers (in C).
+        if n_markers is not None and k and max(map(operator.add, map(operator.sub, o[1:], o),
+                                                   map(operator.add, nc, npb))) > n_markers:
             raise WireError(f"a table accounts for more than {n_markers} markers", "range")
     elif kind == "rows":
         cams = _cams(msg, c, n_cameras)
