@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_tree import sym
+from test_tree import ref_levels, sym
 
 from camsel import wire
 from camsel.config import FIRST_LEVELS
@@ -50,33 +50,6 @@ def brute_max(C: np.ndarray) -> Fraction:
         return out
 
     return best(frozenset(range(n)))
-
-
-def ref_levels(C: np.ndarray, level0: list[dict]) -> list[list[dict]]:
-    """Higher levels (SPEC §8 element_scan), written out cell by cell: independent of tree.py."""
-    levels = [level0]
-    while len(levels[-1]) > 1:
-        prev, level, merged = levels[-1], [], set()
-        for g in range(len(prev)):
-            if g in merged:
-                continue
-            merged.add(g)
-            best, best_s = None, None
-            for h in range(g + 1, len(prev)):
-                if h in merged:
-                    continue
-                s = max(float(C[a, b]) for a in prev[g]["cameras"] for b in prev[h]["cameras"])
-                if best is None or s > best_s:
-                    best, best_s = h, s
-            if best is None:
-                level.append({"children": [g], "cameras": list(prev[g]["cameras"]), "score": 0.0})
-            else:
-                merged.add(best)
-                level.append({"children": [g, best],
-                              "cameras": prev[g]["cameras"] + prev[best]["cameras"],
-                              "score": best_s})
-        levels.append(level)
-    return levels[1:]
 
 
 def check_level0_shape(C: np.ndarray, groups: list[dict]) -> None:

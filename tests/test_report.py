@@ -23,22 +23,27 @@ N_CAMERAS, N_MARKERS, N_FRAMES, FRAME = 4, 30, 10, 3
 pytestmark = pytest.mark.integration
 
 
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A finished lockstep take (trees saved); launch writes report.html at its end."""
-    out = tmp_path_factory.mktemp("take") / "run"
+def _camsel_into(out: Path, command: str, *args: str) -> Path:
+    """`camsel COMMAND ARGS --out OUT` to its end (log: OUT's parent / COMMAND.log); OUT."""
+    log = out.parent / f"{command}.log"
     procs = Procs()
     try:
-        proc = procs.start([sys.executable, "-m", "app.cli", "launch", "--pace", "lockstep",
-                            "--cameras", str(N_CAMERAS), "--markers", str(N_MARKERS),
-                            "--frames", str(N_FRAMES), "--save-trees", "--out", str(out)],
-                           log=out.parent / "launch.log", cwd=ROOT)
+        proc = procs.start([sys.executable, "-m", "app.cli", command, *args, "--out", str(out)],
+                           log=log, cwd=ROOT)
         rc = proc.wait(timeout=240)
     finally:
         left = procs.stop_all()
     assert not left, f"process groups left running: {left}"
-    assert rc == 0, (out.parent / "launch.log").read_text()[-2000:]
+    assert rc == 0, log.read_text()[-2000:]
     return out
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished lockstep take (trees saved); launch writes report.html at its end."""
+    return _camsel_into(tmp_path_factory.mktemp("take") / "run", "launch", "--pace", "lockstep",
+                        "--cameras", str(N_CAMERAS), "--markers", str(N_MARKERS),
+                        "--frames", str(N_FRAMES), "--save-trees")
 
 
 def _figures(page: str) -> dict:
@@ -416,18 +421,8 @@ def test_a_failing_experiment_report_does_not_fail_the_grid(tmp_path: Path,
 @pytest.fixture(scope="module")
 def profile_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A short `camsel profile --floor` (floor and real run, 4 cameras, 20 frames)."""
-    out = tmp_path_factory.mktemp("prof") / "p"
-    procs = Procs()
-    try:
-        proc = procs.start([sys.executable, "-m", "app.cli", "profile", "--cameras", "4",
-                            "--markers", "30", "--frames", "20", "--rate", "60", "--floor",
-                            "--out", str(out)], log=out.parent / "profile.log", cwd=ROOT)
-        rc = proc.wait(timeout=240)
-    finally:
-        left = procs.stop_all()
-    assert not left, f"process groups left running: {left}"
-    assert rc == 0, (out.parent / "profile.log").read_text()[-2000:]
-    return out
+    return _camsel_into(tmp_path_factory.mktemp("prof") / "p", "profile", "--cameras", "4",
+                        "--markers", "30", "--frames", "20", "--rate", "60", "--floor")
 
 
 def test_profile_writes_its_report(profile_dir: Path) -> None:

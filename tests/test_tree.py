@@ -281,6 +281,14 @@ def ref_tree(C, first_level):
             free.remove(k)
         if free:
             level0.append(grp([free[0]], [free[0]], 0))
+    return {"n_cameras": n, "first_level": first_level, "cost": "quantity",
+            "levels": [level0, *ref_levels(C, level0)]}
+
+
+def ref_levels(C, level0):
+    """The levels above ``level0`` (SPEC §8 element_scan), read word for word, cell by cell."""
+    n = len(C)
+    c = [[float(C[i][k]) for k in range(n)] for i in range(n)]
     levels = [level0]
     while len(levels[-1]) > 1:
         prev, level, merged = levels[-1], [], set()
@@ -301,7 +309,7 @@ def ref_tree(C, first_level):
                 merged.add(best)
                 level.append(grp([g, best], prev[g]["cameras"] + prev[best]["cameras"], best_s))
         levels.append(level)
-    return {"n_cameras": n, "first_level": first_level, "cost": "quantity", "levels": levels}
+    return levels[1:]
 
 
 @st.composite

@@ -7,15 +7,14 @@ machine cannot keep 20 camera processes at 120 Hz in real time)."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import platform
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from camsel.errors import InputError
 from sim.simulate import RunParams
-from sim.variants import VARIANTS, run_variants, variant_worlds, write_table
+from sim.variants import VARIANTS, VariantWorld, run_variants, write_table
 
 # The distributed run of each variant: the brief's size, in lock-step.
 LATENCY_RUN = {"cameras": 20, "markers": 300, "rate": 120.0, "pace": "lockstep"}
@@ -74,20 +73,12 @@ def distributed_latency(variants: list[str], out: Path, frames: int, base: RunPa
     return lat
 
 
-def run(args: argparse.Namespace, base: RunParams | None, on_task: Any, echo: Any
-        ) -> dict[str, Any]:
-    """The variants grid of ``args`` (``base``: a rig file and/or a take instead of the
-    report's grid); writes runs.csv, variants.md, variants.json under --out."""
-    names = args.variants.split(",") if args.variants else list(VARIANTS)
-    unknown = [v for v in names if v not in VARIANTS]
-    if unknown:
-        raise InputError(f"--variants: unknown {', '.join(unknown)} (known: {', '.join(VARIANTS)})")
-    if base is not None:
-        from sim.limits import check_params
-        check_params(dataclasses.replace(base, frames=args.frames or 20))
-    frames = args.frames or 20
-    worlds = variant_worlds(args.repeats, frames, args.seed, small=args.small, base=base,
-                            variants=names)
+def run(args: argparse.Namespace, base: RunParams | None, worlds: Sequence[VariantWorld],
+        names: list[str], on_task: Any, echo: Any) -> dict[str, Any]:
+    """Run ``worlds`` (:func:`sim.variants.variant_worlds` of ``args``; ``base``: a rig file
+    and/or a take instead of the report's grid) and each of ``names`` distributed; writes
+    runs.csv, variants.md, variants.json under --out."""
+    frames = args.frames
     out = Path(args.out)
     res = run_variants(worlds, out, args.jobs, on_task)
     latency = None

@@ -36,11 +36,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import sparse
 
 from camsel.geometry import axis_sines
+
+if TYPE_CHECKING:
+    from scipy import sparse
 
 Table = tuple[np.ndarray, np.ndarray]
 MEMORY_COSTS = ("quantity", "quality")
@@ -78,6 +81,10 @@ def _gram(cam: np.ndarray, col: np.ndarray, w: np.ndarray, n: int, m: int) -> sp
     """Σ_i W[a, i] W[b, i] (n, n) of the sparse W given by its entries, as a sparse product
     (single threaded, deterministic, and its work follows the entries left, which shrink fast
     level by level; a threaded BLAS product of the dense matrices is slower on a busy machine)."""
+    # scipy only when memory is on: every coordinator and sim imports this module, and
+    # scipy.sparse adds about 0.1 s to a start-up (a memory coordinator's warm-up loads it).
+    from scipy import sparse
+
     # The entries come by camera, each camera's columns ascending: CSR as they are.
     indptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(np.bincount(cam, minlength=n), out=indptr[1:])

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from camsel.config import RAYS
+from sim.experiment import GRIDS, pool_map, write_csv, zero_rate_levels
 from sim.simulate import RunParams, run_simulation
 
 # name → (RunParams overrides, what it is). The report's algorithm first; "combined" is the
@@ -43,7 +44,7 @@ VARIANTS: dict[str, tuple[dict[str, Any], str]] = {
     "combined": ({"first_level": "matching", "memory": True, "assign": "global"},
                  "matching + memory + global"),
 }
-GRID = {"markers": (200, 300, 500), "cameras": (20, 50, 100)}
+GRID = GRIDS["paper"]
 SMALL = {"markers": (40,), "cameras": (6, 10)}
 CSV_FIELDS = ("world", "markers", "cameras", "repeat", "seed", "rays", "variant", "cost",
               "first_level", "memory", "rebuild_every", "assign", "level", "groups", "merges",
@@ -87,11 +88,6 @@ def variant_worlds(repeats: int, frames: int, base_seed: int = 0, small: bool = 
     return out
 
 
-def _zero_rate(frames: Sequence[dict[str, Any]]) -> tuple[int, int]:
-    from sim.experiment import zero_rate_levels
-    return zero_rate_levels(frames)
-
-
 def run_variant_world(world: VariantWorld) -> list[dict[str, Any]]:
     """Every (rays, variant) run of one world, rays outer, variants in ``world.variants`` order."""
     runs = []
@@ -101,7 +97,7 @@ def run_variant_world(world: VariantWorld) -> list[dict[str, Any]]:
             compute: dict[str, int] = {}
             res = run_simulation(p, compute_ns=compute)
             frames = res.get("frames") or [res]
-            zero, chances = _zero_rate(frames)
+            zero, chances = zero_rate_levels(frames)
             ident = res.get("identification") or {}
             runs.append({
                 "world": world.name, "markers": p.markers, "cameras": res["params"]["cameras"],
@@ -124,7 +120,6 @@ def run_variant_grid(worlds: Sequence[VariantWorld], jobs: int,
                      on_done: Callable[[], None] | None = None) -> list[dict[str, Any]]:
     """Every run of ``worlds`` in world order; ``jobs`` > 1 uses a spawn pool (one BLAS thread
     per worker). The output does not depend on ``jobs`` (but for the measured compute_ms)."""
-    from sim.experiment import pool_map
     return [r for rs in pool_map(_indexed, worlds, jobs, on_done) for r in rs]
 
 
@@ -201,15 +196,13 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
 
 def run_variants(worlds: Sequence[VariantWorld], out: str | Path, jobs: int | None = None,
                  on_task: Callable[[], None] | None = None) -> dict[str, Any]:
-    """Run ``worlds`` and write DIR/runs.csv and DIR/variants.json (the runs without levels'
-    per-frame detail, and the pooled table); returns {"runs", "table", "wall_seconds",
-    "outputs"}. The distributed latency is added by the caller (:func:`write_table`)."""
+    """Run ``worlds`` and write DIR/runs.csv; returns {"runs", "wall_seconds", "csv_rows",
+    "outputs"}. The table, with the distributed latency, is the caller's (:func:`write_table`)."""
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     runs = run_variant_grid(worlds, jobs or os.cpu_count() or 1, on_task)
     wall = time.perf_counter() - t0
-    from sim.experiment import write_csv
     rows = write_csv(runs, outp / "runs.csv", CSV_FIELDS)
     return {"runs": runs, "wall_seconds": round(wall, 3), "csv_rows": rows,
             "outputs": [str(outp / "runs.csv")]}

@@ -87,13 +87,21 @@ def run(args: argparse.Namespace) -> int:
                                      on_task=bar.update)
     except OSError as exc:
         raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
+    return _finish(args, summary)
+
+
+def _finish(args: argparse.Namespace, summary: dict, table: str | None = None,
+            wall: str = "") -> int:
+    """Write the report page, then print the summary (JSON, or ``table`` and the outputs)."""
     _write_report(args.out, summary)
     if args.json:
         print(json.dumps(summary))
-    else:
-        print(f"wrote {', '.join(summary['outputs'])}")
-        print(f"{summary['worlds']} worlds, {summary['runs']} runs, "
-              f"{summary['wall_seconds']:.1f} s")
+        return 0
+    if table is not None:
+        print(table)
+    print(f"wrote {', '.join(summary['outputs'])}")
+    print(f"{summary['worlds']} worlds, {summary['runs']} runs, "
+          f"{summary['wall_seconds']:.1f} s{wall}")
     return 0
 
 
@@ -114,39 +122,30 @@ def _run_variants(args: argparse.Namespace) -> int:
     from app import variants
     from app.commands._params import check_rig, motion_params
     from app.progress import enabled, progress
+    from sim.limits import check_params
     from sim.simulate import RunParams, make_rig
-    from sim.variants import variant_worlds
+    from sim.variants import VARIANTS, format_table, variant_worlds
 
+    args.frames = args.frames or 20
     base = None
     if args.rig is not None or args.markers_from is not None:
-        args.frames = args.frames or 20
         fields = motion_params(args) if args.markers_from is not None else {}
-        base = RunParams(rig=args.rig, frames=args.frames, seed=args.seed, **fields)
+        base = check_params(RunParams(rig=args.rig, frames=args.frames, seed=args.seed, **fields))
         if args.rig is not None:
             check_rig(make_rig(base), args.rig, False)
-    names = args.variants.split(",") if args.variants else None
+    names = args.variants.split(",") if args.variants else list(VARIANTS)
     try:
-        n = len(variant_worlds(args.repeats, args.frames or 20, args.seed, args.small, base,
-                               names))
+        worlds = variant_worlds(args.repeats, args.frames, args.seed, args.small, base, names)
     except ValueError as exc:
-        raise InputError(f"--variants: {exc}") from None
+        raise InputError(f"--variants: {exc} (known: {', '.join(VARIANTS)})") from None
 
     def echo(line: str) -> None:
         if not args.json:
             print(line, file=sys.stderr)
 
     try:
-        with progress(n, "camsel experiment variants", enabled(args), "world") as bar:
-            summary = variants.run(args, base, bar.update, echo)
+        with progress(len(worlds), "camsel experiment variants", enabled(args), "world") as bar:
+            summary = variants.run(args, base, worlds, names, bar.update, echo)
     except OSError as exc:
         raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
-    _write_report(args.out, summary)
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        from sim.variants import format_table
-        print(format_table(summary["table"]))
-        print(f"wrote {', '.join(summary['outputs'])}")
-        print(f"{summary['worlds']} worlds, {summary['runs']} runs, "
-              f"{summary['wall_seconds']:.1f} s offline")
-    return 0
+    return _finish(args, summary, format_table(summary["table"]), " offline")
