@@ -53,7 +53,9 @@ Sections (all run by default; --only SECTION runs one):
    --lockstep-n (default 20,100), K = 1 and K = 10 where N ≥ 100 (--lockstep-k), M = 300 for
    N < 50 else 500, --lockstep-frames (default 300). Columns: N, M, K, procs, frames, sustained
    Hz (`latency.sustained_rate_hz`), e2e p50/p99 ms, CPU ms/frame total, camnode CPU ms/frame per
-   camera (camnode CPU / frames / N), and by role (sim, camnode, coordinator, router).
+   camera (camnode CPU / frames / N), and by role (sim, camnode, coordinator, router). Each
+   configuration is followed by its bus floor (run = floor: `--floor`, the same processes and
+   messages without computing; --no-lockstep-floor skips it): what no faster compute can beat.
 4. overload — sustained overload: N = 50 (--overload-n), K = 1, M = 300, 120 Hz
    (--overload-rate), --overload-frames (default 10,000; --quick 1200). First a bus-floor run
    (`--floor`, lockstep, --floor-frames, default 300) of the same N, M, K for the floor's p99.
@@ -378,7 +380,7 @@ def section_max_rate(ctx: Ctx) -> None:
 
 
 # ---- 3. lockstep ------------------------------------------------------------------------------------
-LOCK_COLUMNS = ("N", "M", "K", "procs", "frames", "sustained Hz", "e2e p50 ms", "e2e p99 ms",
+LOCK_COLUMNS = ("N", "M", "K", "procs", "frames", "run", "sustained Hz", "e2e p50 ms", "e2e p99 ms",
                 "CPU ms/frame total", "camnode CPU ms/frame per camera", "sim", "camnode",
                 "coordinator", "router")
 
@@ -389,24 +391,32 @@ def section_lockstep(ctx: Ctx) -> None:
     ns = a.lockstep_n or a.n or ([20] if a.quick else [20, 100])
     configs = [(n, k) for n in ns for k in a.lockstep_k if k == 1 or n >= 10 * k]
     rows: list[list[str]] = []
+    runs = ("real", "floor") if a.lockstep_floor else ("real",)
     note = (f"Lockstep takes of {frames} frames: frame t+1 goes out when the tree of t is in, so the "
             "sustained rate is the most this machine does. CPU ms per frame after ready, by role; "
-            "per camera = camnode CPU / frames / N.")
+            "per camera = camnode CPU / frames / N."
+            + (" Each configuration runs twice, back to back: run = real, then its bus floor "
+               "(`--floor`: the same processes, messages and sizes with every computation "
+               "removed). A rate above the floor's, or a CPU per frame below it, cannot be reached "
+               "by faster computing on this machine, only by fewer or cheaper messages."
+               if a.lockstep_floor else ""))
     for n, k in configs:
         m = ctx.markers(300 if n < 50 else 500)
-        tag = f"N{n}-K{k}-M{m}"
-        head = [str(n), str(m), str(k), str(procs(n, k)), str(frames)]
-        progress(ctx.t0, f"lockstep {tag}: {frames} frames")
-        try:
-            s = stats(run_launch(ctx.out / "lockstep" / tag, n, m, k, frames, "lockstep", a.seed), n)
-        except Exception as exc:
-            rows.append(failed_row(head, len(LOCK_COLUMNS), _why(exc)))
-        else:
-            rows.append(head + [_f(s["sustained"], ".1f"), _f(s["p50"]), _f(s["p99"]),
-                                _f(s["cpu_total"]), _f(s["cpu_cam_per_camera"]),
-                                *(_f(s["cpu"][r]) for r in ROLES)])
-        print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
-        _section(ctx, "lockstep", "sustained lockstep rate", note, LOCK_COLUMNS, rows)
+        for run in runs:
+            tag = f"N{n}-K{k}-M{m}" + ("-floor" if run == "floor" else "")
+            head = [str(n), str(m), str(k), str(procs(n, k)), str(frames), run]
+            progress(ctx.t0, f"lockstep {tag}: {frames} frames")
+            try:
+                s = stats(run_launch(ctx.out / "lockstep" / tag, n, m, k, frames, "lockstep", a.seed,
+                                     floor=run == "floor"), n)
+            except Exception as exc:
+                rows.append(failed_row(head, len(LOCK_COLUMNS), _why(exc)))
+            else:
+                rows.append(head + [_f(s["sustained"], ".1f"), _f(s["p50"]), _f(s["p99"]),
+                                    _f(s["cpu_total"]), _f(s["cpu_cam_per_camera"]),
+                                    *(_f(s["cpu"][r]) for r in ROLES)])
+            print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
+            _section(ctx, "lockstep", "sustained lockstep rate", note, LOCK_COLUMNS, rows)
 
 
 # ---- 4. overload ------------------------------------------------------------------------------------
@@ -621,6 +631,8 @@ def build_args() -> argparse.ArgumentParser:
     g.add_argument("--lockstep-k", type=_ints, default=[1, 10],
                    help="K list (default 1,10; K > 1 where N ≥ 10K)")
     g.add_argument("--lockstep-frames", type=int, default=None, help="frames per take (default 300)")
+    g.add_argument("--no-lockstep-floor", dest="lockstep_floor", action="store_false",
+                   help="skip the bus-floor run after each lockstep configuration")
     g = ap.add_argument_group("overload")
     g.add_argument("--overload-n", type=_ints, default=[50], help="N list (default 50)")
     g.add_argument("--overload-rate", type=float, default=120.0, help="Hz (default 120)")
