@@ -4,8 +4,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
+from contextlib import ExitStack
 
 import pytest
+import zenoh
+
+from camsel import wire
+from camsel.runtime import Node, Presence
+from camsel.zconf import EmbeddedRouter, client_config
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="VmHWM is Linux's")
@@ -23,3 +30,73 @@ def test_peak_rss_is_the_process_own_not_its_launcher() -> None:
     assert inherited > 150  # the launcher's peak, as the kernel reports it to the child
     assert own < 100, own
     del held
+
+
+
+class _Host(Node):
+    role = "camnode"
+
+
+class _Asker(Node):
+    role = "coordinator"
+
+
+RUN = "rq"
+
+
+@pytest.fixture
+def pair():
+    """A camnode-role node answering ``host/0`` (cameras [0]) and a coordinator-role node that
+    asks, on their own sessions of one router; the host's declarations are in (its token seen)
+    before the test's first get, as in a start-up."""
+    with EmbeddedRouter() as r, ExitStack() as stack:
+        nodes = []
+        for cls, name in ((_Host, "camnode[0..2]"), (_Asker, "coordinator")):
+            node = cls(name, RUN, "forward")
+            node.session, node.n = stack.enter_context(zenoh.open(client_config([r.endpoint]))), 3
+            stack.callback(node.close)
+            nodes.append(node)
+        host, asker = nodes
+        host.queryable("host", wire.host_key(RUN, 0),
+                       lambda: wire.encode(wire.make_host(RUN, [0], [1, 2])))
+        yield host, asker
+
+
+def _await_token(host: Node, asker: Node) -> None:
+    host.token("alive", wire.alive_key(RUN, "camnode", 0))
+    p = Presence(asker.session, wire.alive_wildcard(RUN, "camnode"))
+    assert not p.wait_for([wire.alive_key(RUN, "camnode", 0)], 10.0, threading.Event())
+    p.undeclare()
+
+
+def test_query_covering_asks_again_until_every_awaited_id_has_answered(pair) -> None:
+    """A declared queryable that gives no reply to the first get (what a busy start-up did at
+    N = 100) is asked again; the result has each host once, and the repeat is counted."""
+    host, asker = pair
+    calls: list[int] = []
+
+    def second() -> bytes | None:  # the process hosting cameras 1 and 2: silent the first time
+        calls.append(1)
+        return None if len(calls) == 1 else wire.encode(wire.make_host(RUN, [1, 2], [0]))
+
+    host.queryable("host", wire.host_key(RUN, 1), second)
+    _await_token(host, asker)
+    got = asker.query_covering("host", wire.kind_wildcard(RUN, "host"), 10.0,
+                               lambda m: m["cams"], lambda: {0, 1, 2}, n_cameras=3)
+    assert sorted(m["cams"] for m in got) == [[0], [1, 2]]
+    assert len(calls) == 2
+    assert asker.counts["retry:host"] == 1
+
+
+def test_query_covering_stops_waiting_for_an_id_that_left(pair) -> None:
+    """An id no longer wanted (its node went away) ends the asking at once, well before the
+    timeout, with the replies there are."""
+    host, asker = pair
+    wanted = [{0, 1, 2}, {0}]  # cameras 1 and 2 are gone after the first get
+    _await_token(host, asker)
+    got = asker.query_covering("host", wire.kind_wildcard(RUN, "host"), 600.0,
+                               lambda m: m["cams"],
+                               lambda: wanted.pop(0) if len(wanted) > 1 else wanted[0],
+                               n_cameras=3)
+    assert [m["cams"] for m in got] == [[0]]
+    assert asker.counts["retry:host"] == 1

@@ -251,6 +251,38 @@ class Node:
                 out.append(msg)
         return out
 
+    def query_covering(self, kind: str, key: str, timeout_s: float,
+                       covers: Callable[[dict[str, Any]], Iterable[int]],
+                       wanted: Callable[[], set[int]], **limits: Any) -> list[dict[str, Any]]:
+        """:meth:`query` on ``key``, asked again until the replies cover every id of
+        ``wanted()`` (re-read each time: a node that left is no longer waited for) or
+        ``timeout_s`` has passed; one reply per id of ``covers(reply)`` (the newest).
+
+        A get on a wildcard made while many nodes are starting has come back without the replies
+        of queryables that were declared (N = 100, two camnodes of 100 saw no other process's
+        ``host`` reply): asking once would leave those ids out of the result for the whole take.
+        Each repeat is counted (``retry:<kind>``) and logged; a short back-off between tries
+        keeps a get that returns at once from spinning.
+        """
+        deadline = time.monotonic() + timeout_s
+        got: dict[int, dict[str, Any]] = {}
+        tries = 0
+        while True:
+            tries += 1
+            for msg in self.query(kind, key, max(0.1, deadline - time.monotonic()), **limits):
+                for i in covers(msg):
+                    got[int(i)] = msg
+            lacking = wanted() - got.keys()
+            if not lacking or time.monotonic() >= deadline or self.stop.is_set():
+                break
+            self.counts[f"retry:{kind}"] = self.counts.get(f"retry:{kind}", 0) + 1
+            self.log.info("%s: no reply yet for %d of the ids awaited (%s), asking again",
+                          key, len(lacking), sorted(lacking)[:8])
+            self.stop.wait(min(0.05 * 2 ** tries, 1.0))
+        if lacking:
+            self.log.warning("%s: no reply for %s after %d tries", key, sorted(lacking)[:8], tries)
+        return list({id(m): m for m in got.values()}.values())  # a message covering several ids once
+
     def token(self, kind: str, key: str) -> None:
         """Declare a liveliness token (``kind`` alive or ready)."""
         self._route("send", kind, "token")

@@ -248,8 +248,9 @@ class Sim(Node):
         if missing:
             self.log.warning("starting without %d expected camera(s)", len(missing))
         if self.params.cost != "static":
-            for msg in self.query("host", wire.kind_wildcard(run, "host"), self.startup_timeout_s,
-                                  n_cameras=self.n):
+            for msg in self.query_covering("host", wire.kind_wildcard(run, "host"),
+                                           self.startup_timeout_s, lambda m: m["cams"],
+                                           self._ready_now, n_cameras=self.n):
                 self.hosts.append(np.array(msg["cams"], dtype=np.int64))
             self.hosts.sort(key=lambda c: int(c[0]))
         self.input_pubs = [self.publisher("input", wire.input_key(run, int(c[0]))) for c in self.hosts]
@@ -269,6 +270,10 @@ class Sim(Node):
         msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
         if msg is not None and msg["cmd"] == "stop":
             self.request_stop()
+
+    def _ready_now(self) -> set[int]:
+        with self.lock:
+            return set(self.ready_cams)
 
     def _on_ready(self, key: str, up: bool) -> None:
         """A ready token came or went (under the lock): the coordinator's gates the frames."""
