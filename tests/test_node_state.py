@@ -201,6 +201,37 @@ def test_relay_in_the_coordinator_bundles_and_expires() -> None:
     assert node.bundle_pubs[1].sent[0]["frame"] == 0 and node.bundle_pubs[1].sent[0]["cams"] == []
 
 
+def test_relay_does_not_wait_for_a_camera_that_became_ready_mid_frame() -> None:
+    """Camera 2 comes back (its ready token) after frame 0 was seen: the sim sent it no input of
+    frame 0, so host 0's bundle goes out with camera 1's table alone, not at the relay deadline;
+    from frame 1 on, camera 2's table is waited for again."""
+    now = wire.now_ns()
+    hosts = {0: ([0], [1, 2]), 1: ([1], [0]), 2: ([2], [0])}
+    node = coordinator(3, hosts)
+    node.ready = {0, 1}  # camera 2 restarting
+
+    def tables(cam: int, t: int) -> bytes:
+        return wire.encode(wire.make_tables(RUN, t, [cam], [(np.array([cam]), np.array([1.0]))],
+                                            [0], [0], now, 10 * MS, stamps={"table_pub": now}))
+
+    def frame(t: int) -> None:
+        node._on_frame(wire.frame_key(RUN), wire.encode(wire.make_frame(RUN, t, 5, now, 10 * MS)),
+                       now)
+
+    frame(0)
+    node._on_presence(wire.ready_key(RUN, "camnode", 2), True)  # back, mid-frame
+    frame(1)
+    node._on_tables(wire.tables_key(RUN, 1), tables(1, 0), now)
+    node._on_tables(wire.tables_key(RUN, 0), tables(0, 0), now)
+    (b0,) = node.bundle_pubs[0].sent
+    assert (b0["frame"], b0["cams"]) == (0, [1])
+    assert node.stats["bundles_partial"] == 0  # served in full: nothing of frame 0 was missing
+    node._on_tables(wire.tables_key(RUN, 1), tables(1, 1), now)
+    assert [b["frame"] for b in node.bundle_pubs[0].sent] == [0]  # frame 1 waits for camera 2
+    node._on_tables(wire.tables_key(RUN, 2), tables(2, 1), now)
+    assert (node.bundle_pubs[0].sent[-1]["frame"], node.bundle_pubs[0].sent[-1]["cams"]) == (1, [1, 2])
+
+
 def test_partial_rows_are_flagged_and_the_tree_says_so(world) -> None:
     rig, _, frame = world
     node = camnode(world, [2], exchange="mesh")

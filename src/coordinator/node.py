@@ -135,9 +135,8 @@ class Coordinator(Node):
             if not slot.awaiting:
                 self._build(t)
         if self.relay is not None:
-            alive_hosts = {self.host_of[c] for c in self.ready if c in self.host_of}
             for t in list(self.relay.frames):
-                self._send_bundles(t, self.relay.recheck(t, alive_hosts))
+                self._send_bundles(t, self.relay.recheck(t, self._relay_hosts(t)))
 
     def report(self) -> bytes:
         """Counters, CPU, memory (peak, VmRSS at ready and now) and the stamps of the last
@@ -429,6 +428,14 @@ class Coordinator(Node):
         if not self.relay.pending(t):
             self.relay_due.pop(t, None)
 
+    def _relay_hosts(self, t: int) -> set[int]:
+        """The camnode processes whose tables frame t's bundles wait for: those with a camera
+        ready when the frame was first seen here and still ready. A camera that became ready
+        later got no input of that frame from the sim and sends no table for it."""
+        slot = self.slots.get(t)
+        cams = self.ready if slot is None else slot.expected & self.ready
+        return {self.host_of[c] for c in cams if c in self.host_of}
+
     def _on_tables(self, key: str, payload: bytes, rx: int) -> None:
         cpu0 = time.thread_time_ns()
         msg = wire.decode_or_drop(payload, "tables", self.drops, run=self.run, key=key,
@@ -452,8 +459,7 @@ class Coordinator(Node):
         pub = msg["stamps"].get("table_pub", 0)
         entries = {c: (table, nc, npb, pub) for (c, table), nc, npb in zip(
             wire.split_tables(msg).items(), msg["n_certain"], msg["n_probable"], strict=True)}
-        alive_hosts = {self.host_of[c] for c in self.ready if c in self.host_of}
-        self._send_bundles(t, self.relay.add(t, msg["cam"], entries, alive_hosts))
+        self._send_bundles(t, self.relay.add(t, msg["cam"], entries, self._relay_hosts(t)))
         row = self.records.row(t)
         if row is not None:
             row[_RELAY_CPU] += time.thread_time_ns() - cpu0
