@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import threading
@@ -9,6 +11,7 @@ from contextlib import ExitStack
 
 import pytest
 import zenoh
+from _procs import Procs, first_line
 
 from camsel import wire
 from camsel.runtime import Node, Presence
@@ -100,3 +103,43 @@ def test_query_covering_stops_waiting_for_an_id_that_left(pair) -> None:
                                n_cameras=3)
     assert [m["cams"] for m in got] == [[0]]
     assert asker.counts["retry:host"] == 1
+
+
+NODE_SCRIPT = """
+import sys
+from camsel.runtime import Node
+
+class Coordinator(Node):
+    role = "coordinator"
+
+node = Coordinator("coordinator", "rs", None)
+node.start([sys.argv[1]])
+print("up", flush=True)
+node.run_until_stopped()
+node.close()
+print("stopped", flush=True)
+"""
+
+
+def test_a_burst_of_terms_stops_a_node_cleanly(tmp_path) -> None:
+    """Many TERMs in a row (the launcher's and the kernel's parent-death signal can both come):
+    the node stops cleanly and exits 0. (The deadlock this guards against, a handler that
+    interrupts its own Event.set() and then waits on that Event's lock, needs a signal to land
+    inside that window; Python coalesces pending signals, so a burst does not force it. It was
+    seen once in the full suite, and is excluded by construction: the handler takes no lock.)"""
+    procs = Procs()
+    try:
+        with EmbeddedRouter() as r:
+            proc = procs.start([sys.executable, "-c", NODE_SCRIPT, r.endpoint], pipe=True,
+                               log=tmp_path / "node.log")
+            assert first_line(proc, 30) == "up"
+            for _ in range(300):
+                try:
+                    os.kill(proc.pid, signal.SIGTERM)
+                except ProcessLookupError:  # already gone: it stopped on an early one
+                    break
+            out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == 0, (proc.returncode, (tmp_path / "node.log").read_text()[-800:])
+        assert out.strip() == "stopped"
+    finally:
+        assert procs.stop_all() == []

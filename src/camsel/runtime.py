@@ -119,10 +119,20 @@ class Node:
         # a user's own ZENOH_RUNTIME wins.
         os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 1))")
 
+        # The handler only writes a byte; a thread of its own does the stopping. A handler runs
+        # in the main thread between two bytecodes, possibly inside Event.set() or a Condition
+        # that the stop needs too: a second TERM there (the launcher's and the kernel's
+        # parent-death signal) deadlocked a sim on the Event's own lock.
+        wake_r, wake_w = os.pipe()
+        os.set_blocking(wake_w, False)
+        threading.Thread(target=self._stop_on_signal, args=(wake_r,), name="camsel-stop",
+                         daemon=True).start()
+
         def on_signal(_signum: int, _frame: Any) -> None:
-            self.request_stop()
-            if orphaned():  # the launcher is gone: do not linger if a clean stop hangs
-                threading.Timer(ORPHAN_GRACE_S, os._exit, (1,)).start()
+            try:
+                os.write(wake_w, b"\0")
+            except BlockingIOError:  # a full pipe already holds a pending stop
+                pass
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
@@ -327,6 +337,17 @@ class Node:
     def on_deadline(self, now_ns: int) -> int | None:
         """Handle every deadline that passed; return the next one (or None). Roles override."""
         return None
+
+    def _stop_on_signal(self, wake_r: int) -> None:
+        """Stop at each TERM / INT (``on_signal`` in :meth:`start`); once the launcher is gone,
+        exit after :data:`ORPHAN_GRACE_S` even if the clean stop hangs."""
+        timer = None
+        while os.read(wake_r, 64):
+            self.request_stop()
+            if timer is None and orphaned():
+                # Not a daemon: interpreter exit waits for it, so a hang at exit ends too.
+                timer = threading.Timer(ORPHAN_GRACE_S, os._exit, (1,))
+                timer.start()
 
     def request_stop(self) -> None:
         self.stop.set()
