@@ -2,7 +2,7 @@
 processes' tables and release to each process one bundle with the tables its cameras need.
 
 Pure bookkeeping, no I/O: the coordinator's shell feeds it decoded tables and sends what it
-returns. A process's bundle goes out as soon as every alive process it needs has sent its tables,
+returns. A process's bundle goes out as soon as every ready process it needs has sent its tables,
 or at the frame's relay deadline with what is there (:meth:`TableRelay.expire`); each process gets
 at most one bundle per frame, so a camnode treats a bundle as final.
 """
