@@ -436,12 +436,19 @@ class Sim(Node):
         return frames, cols
 
     def collect_reports(self) -> dict[str, Any]:
-        """Every node's report (queryables ``stats/<role>/<id>``), keyed by ``role/id``."""
-        reports: dict[str, Any] = {}
-        for msg in self.query("stats", wire.stats_wildcard(self.run), 10.0, n_cameras=self.n):
-            if "role" in msg:
-                reports[f"{msg['role']}/{msg['ident']}"] = msg
-        return reports
+        """Every node's report (queryables ``stats/<role>/<id>``), keyed by ``role/id``: asked
+        again, for at most 10 s, until every ready camera and the coordinator (if up) have
+        answered, so a reply missing from one get is not a report lost."""
+        def covers(msg: dict[str, Any]) -> list[int]:  # camera j, or −1 for the coordinator
+            role = msg.get("role")
+            return [int(msg["ident"])] if role == "camnode" else [-1] if role == "coordinator" else []
+
+        def wanted() -> set[int]:
+            with self.lock:
+                return set(self.ready_cams) | ({-1} if self.coordinator_up else set())
+
+        return {f"{msg['role']}/{msg['ident']}": msg for msg in self.query_covering(
+            "stats", wire.stats_wildcard(self.run), 10.0, covers, wanted, n_cameras=self.n)}
 
     def stop_everyone(self) -> None:
         self.put("control", wire.control_key(self.run),
