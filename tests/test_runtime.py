@@ -35,7 +35,6 @@ def test_peak_rss_is_the_process_own_not_its_launcher() -> None:
     del held
 
 
-
 class _Host(Node):
     role = "camnode"
 

@@ -174,19 +174,15 @@ class CamNode(Node):
         partition = np.zeros((self.n, n_vox), dtype=bool)
         for msg in self.query_covering("voxels", wire.kind_wildcard(self.run, "voxels"),
                                        self.startup_timeout_s, lambda m: [m["cam"]],
-                                       self._alive_now, n_cameras=self.n, n_voxels=n_vox):
+                                       lambda: self.alive, n_cameras=self.n, n_voxels=n_vox):
             partition[msg["cam"]] = wire.unpack_voxels(msg)
         return partition
-
-    def _alive_now(self) -> set[int]:
-        with self.lock:
-            return set(self.alive)
 
     def _hosts(self) -> dict[int, list[int]]:
         """Host id → cameras, of every camnode process (from their ``host/<h>`` queryables)."""
         return {msg["cam"]: msg["cams"] for msg in self.query_covering(
             "host", wire.kind_wildcard(self.run, "host"), self.startup_timeout_s,
-            lambda m: m["cams"], self._alive_now, n_cameras=self.n)}
+            lambda m: m["cams"], lambda: self.alive, n_cameras=self.n)}
 
     def setup(self) -> None:
         """Steps 1–4 of the module docstring."""

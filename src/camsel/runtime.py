@@ -265,8 +265,9 @@ class Node:
                        covers: Callable[[dict[str, Any]], Iterable[int]],
                        wanted: Callable[[], set[int]], **limits: Any) -> list[dict[str, Any]]:
         """:meth:`query` on ``key``, asked again until the replies cover every id of
-        ``wanted()`` (re-read each time: a node that left is no longer waited for) or
-        ``timeout_s`` has passed; one reply per id of ``covers(reply)`` (the newest).
+        ``wanted()`` (called under the node's lock after each get: a node that left is no longer
+        waited for) or ``timeout_s`` has passed; one reply per id of ``covers(reply)`` (the
+        newest).
 
         A get on a wildcard made while many nodes are starting has come back without the replies
         of queryables that were declared (N = 100, two camnodes of 100 saw no other process's
@@ -282,7 +283,8 @@ class Node:
             for msg in self.query(kind, key, max(0.1, deadline - time.monotonic()), **limits):
                 for i in covers(msg):
                     got[int(i)] = msg
-            lacking = wanted() - got.keys()
+            with self.lock:
+                lacking = wanted() - got.keys()
             if not lacking or time.monotonic() >= deadline or self.stop.is_set():
                 break
             self.counts[f"retry:{kind}"] = self.counts.get(f"retry:{kind}", 0) + 1

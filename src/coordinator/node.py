@@ -167,15 +167,11 @@ class Coordinator(Node):
         self.log.info("static tree built from %d/%d rows, %d disagreements",
                       int(reported.sum()), self.n, dis)
 
-    def _ready_now(self) -> set[int]:
-        with self.lock:
-            return set(self.ready)
-
     def _setup_relay(self) -> None:
         hosts: dict[int, tuple[list[int], list[int]]] = {}
         for msg in self.query_covering("host", wire.kind_wildcard(self.run, "host"),
                                        self.startup_timeout_s, lambda m: m["cams"],
-                                       self._ready_now, n_cameras=self.n):
+                                       lambda: self.ready, n_cameras=self.n):
             hosts[msg["cam"]] = (msg["cams"], msg["needs"])
         self.host_of = {c: h for h, (cams, _) in hosts.items() for c in cams}
         relay = TableRelay(hosts, shared=True)

@@ -250,7 +250,7 @@ class Sim(Node):
         if self.params.cost != "static":
             for msg in self.query_covering("host", wire.kind_wildcard(run, "host"),
                                            self.startup_timeout_s, lambda m: m["cams"],
-                                           self._ready_now, n_cameras=self.n):
+                                           lambda: self.ready_cams, n_cameras=self.n):
                 self.hosts.append(np.array(msg["cams"], dtype=np.int64))
             self.hosts.sort(key=lambda c: int(c[0]))
         self.input_pubs = [self.publisher("input", wire.input_key(run, int(c[0]))) for c in self.hosts]
@@ -270,10 +270,6 @@ class Sim(Node):
         msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
         if msg is not None and msg["cmd"] == "stop":
             self.request_stop()
-
-    def _ready_now(self) -> set[int]:
-        with self.lock:
-            return set(self.ready_cams)
 
     def _on_ready(self, key: str, up: bool) -> None:
         """A ready token came or went (under the lock): the coordinator's gates the frames."""
@@ -443,12 +439,9 @@ class Sim(Node):
             role = msg.get("role")
             return [int(msg["ident"])] if role == "camnode" else [-1] if role == "coordinator" else []
 
-        def wanted() -> set[int]:
-            with self.lock:
-                return set(self.ready_cams) | ({-1} if self.coordinator_up else set())
-
         return {f"{msg['role']}/{msg['ident']}": msg for msg in self.query_covering(
-            "stats", wire.stats_wildcard(self.run), 10.0, covers, wanted, n_cameras=self.n)}
+            "stats", wire.stats_wildcard(self.run), 10.0, covers,
+            lambda: self.ready_cams | ({-1} if self.coordinator_up else set()), n_cameras=self.n)}
 
     def stop_everyone(self) -> None:
         self.put("control", wire.control_key(self.run),
