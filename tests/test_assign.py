@@ -288,13 +288,10 @@ def test_simulate_result_has_identification():
 
 @pytest.mark.integration
 async def test_launch_global_equals_simulate_global(tmp_path: Path) -> None:
-    from test_distributed import check_equal_to_simulate, launch
+    from test_distributed import launch_lockstep_equals_simulate
     run_args = ["--cameras", "4", "--markers", "80", "--frames", "10", "--seed", "5",
                 "--assign", "global", "--spurious", "3"]
-    code, out, err = await launch(tmp_path, *run_args, "--pace", "lockstep", "--save-trees",
-                                  "--json")
-    assert code == 0, err
-    full = check_equal_to_simulate(tmp_path, out, run_args, 10)
+    full = await launch_lockstep_equals_simulate(tmp_path, run_args, 10)
     assert full["params"]["assign"] == "global"
     # The variant changed something: the greedy trees are not all the same as the global ones.
     params = RunParams(**{**full["params"], "assign": "greedy"})

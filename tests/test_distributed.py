@@ -105,6 +105,18 @@ def check_equal_to_simulate(tmp_path: Path, out: str, run_args: list[str], frame
     return full
 
 
+async def launch_lockstep_equals_simulate(tmp_path: Path, run_args: list[str], frames: int,
+                                         *launch_only: str,
+                                         timeout: float = LAUNCH_TIMEOUT_S) -> dict:
+    """A lock-step `camsel launch` of ``run_args`` (plus ``launch_only``, options simulate does not
+    take) that must exit 0 and equal `camsel simulate` of ``run_args`` (check_equal_to_simulate);
+    returns the full results.json."""
+    code, out, err = await launch(tmp_path, *run_args, *launch_only, "--pace", "lockstep",
+                                  "--save-trees", "--json", timeout=timeout)
+    assert code == 0, err
+    return check_equal_to_simulate(tmp_path, out, run_args, frames)
+
+
 @pytest.mark.parametrize("cost,extra,hosting", [
     ("quantity", ["--exchange", "mesh"], ["--per-process", "3"]),  # several cameras a process
     ("quantity", ["--exchange", "forward", "--cap", "2"], ["--per-process", "2"]),  # pruned graph
@@ -117,10 +129,7 @@ async def test_launch_equals_simulate_lockstep(tmp_path: Path, cost: str, extra:
     sim_args = [a for a in extra if a not in ("--exchange", "mesh", "forward")]
     run_args = ["--cameras", "8", "--markers", "100", "--frames", "100", "--cost", cost,
                 "--seed", "3", *sim_args]
-    code, out, err = await launch(tmp_path, *run_args, *extra, *hosting, "--pace", "lockstep",
-                                  "--save-trees", "--json")
-    assert code == 0, err
-    full = check_equal_to_simulate(tmp_path, out, run_args, 100)
+    full = await launch_lockstep_equals_simulate(tmp_path, run_args, 100, *extra, *hosting)
     if cost == "static":  # one tree built once, sent with every frame
         assert len({canon(t) for t in full["trees"]}) == 1
 

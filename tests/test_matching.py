@@ -236,11 +236,8 @@ def test_same_tree_in_every_process():
 @pytest.mark.integration
 async def test_launch_equals_simulate_with_matching(tmp_path):
     # The coordinator's matching trees equal the offline run's bit for bit (real processes).
-    from test_distributed import check_equal_to_simulate, launch
+    from test_distributed import launch_lockstep_equals_simulate
     run_args = ["--cameras", "8", "--markers", "100", "--frames", "30", "--cost", "quality",
                 "--first-level", "matching", "--seed", "3"]
-    code, out, err = await launch(tmp_path, *run_args, "--pace", "lockstep", "--save-trees",
-                                  "--json")
-    assert code == 0, err
-    full = check_equal_to_simulate(tmp_path, out, run_args, 30)
+    full = await launch_lockstep_equals_simulate(tmp_path, run_args, 30)
     assert all(t["first_level"] == "matching" for t in full["trees"])

@@ -298,11 +298,9 @@ def test_the_distributed_case_exercises_memory() -> None:
                                               ("mesh", [])])
 async def test_launch_memory_equals_simulate_lockstep(tmp_path: Path, exchange: str,
                                                       hosting: list[str]) -> None:
-    from test_distributed import check_equal_to_simulate, launch
-    code, out, err = await launch(tmp_path, *RUN_ARGS, "--exchange", exchange, *hosting,
-                                  "--pace", "lockstep", "--save-trees", "--json")
-    assert code == 0, err
-    full = check_equal_to_simulate(tmp_path, out, RUN_ARGS, 20)
+    from test_distributed import launch_lockstep_equals_simulate
+    full = await launch_lockstep_equals_simulate(tmp_path, RUN_ARGS, 20, "--exchange", exchange,
+                                                 *hosting)
     assert all(t.get("memory") is True for t in full["trees"])
     # Every table was in when its tree was built (a frame message overtaken by its own tree,
     # `frame/stale`, happens with or without memory and is not this test's business).

@@ -391,10 +391,7 @@ def test_synthetic_params_are_unchanged():
 
 @pytest.mark.integration
 async def test_launch_markers_from_equals_simulate(tmp_path: Path):
-    from test_distributed import check_equal_to_simulate, launch
+    from test_distributed import launch_lockstep_equals_simulate
     run_args = ["--cameras", "6", "--markers-from", str(C3D), "--frames", "20", "--seed", "1"]
-    code, out, err = await launch(tmp_path, *run_args, "--pace", "lockstep", "--save-trees",
-                                  "--json", timeout=120)
-    assert code == 0, err
-    full = check_equal_to_simulate(tmp_path, out, run_args, 20)
+    full = await launch_lockstep_equals_simulate(tmp_path, run_args, 20, timeout=120)
     assert full["motion"]["markers"] == 51 and full["params"]["markers_from"] == str(C3D)
