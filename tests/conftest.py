@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +60,20 @@ def headless_chrome(chromium: tuple[str, str], size: str, *args: str) -> Any:
         opts.add_argument(a)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     return webdriver.Chrome(service=Service(chromium[1]), options=opts)
+
+
+def page_counts(driver: Any, script: str, done: Callable[[dict], bool],
+                timeout: float = 30.0) -> dict:
+    """Run ``script`` (JavaScript returning an object of counts) every 0.2 s until
+    ``done(counts)`` or ``timeout`` s; the last counts, for the caller to assert on."""
+    deadline = time.monotonic() + timeout
+    counts: dict = {}
+    while time.monotonic() < deadline:
+        counts = driver.execute_script(script)
+        if done(counts):
+            break
+        time.sleep(0.2)
+    return counts
 
 
 def finish_page(driver: Any, tmp_path: Path, name: str) -> list[dict]:

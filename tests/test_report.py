@@ -7,12 +7,11 @@ import json
 import re
 import shutil
 import sys
-import time
 from pathlib import Path
 
 import pytest
 from _procs import Procs
-from conftest import finish_page, headless_chrome
+from conftest import finish_page, headless_chrome, page_counts
 
 from app.cli import main
 from app.report import build_html, camera_pairs, frame_view, load_run, plotly_js, tree_svg
@@ -140,17 +139,13 @@ def test_report_renders_in_headless_chromium(run_dir: Path, chromium: tuple[str,
     try:
         driver.set_page_load_timeout(60)
         driver.get((run_dir / "report.html").as_uri())
-        deadline = time.monotonic() + 30
-        counts: dict = {}
-        while time.monotonic() < deadline:
-            counts = driver.execute_script(
-                "return {gl: document.querySelectorAll('#fig-scene canvas').length,"
-                " plots: document.querySelectorAll('.js-plotly-plot').length,"
-                " groups: document.querySelectorAll('#tree-svg g.group').length,"
-                " leaves: document.querySelectorAll('#tree-svg g.camera').length}")
-            if counts["gl"] and counts["plots"] >= 5:
-                break
-            time.sleep(0.2)
+        counts = page_counts(
+            driver,
+            "return {gl: document.querySelectorAll('#fig-scene canvas').length,"
+            " plots: document.querySelectorAll('.js-plotly-plot').length,"
+            " groups: document.querySelectorAll('#tree-svg g.group').length,"
+            " leaves: document.querySelectorAll('#tree-svg g.camera').length}",
+            lambda c: c["gl"] and c["plots"] >= 5)
         severe = finish_page(driver, tmp_path, "report")
     finally:
         driver.quit()
@@ -364,13 +359,7 @@ def test_experiment_report_renders_in_headless_chromium(experiment_dir: tuple[Pa
         count_js = ("return {plots: document.querySelectorAll('.js-plotly-plot .main-svg').length,"
                     " traces: document.querySelectorAll('.js-plotly-plot .scatterlayer .trace').length,"
                     " rows: document.querySelectorAll('#variant-table tr.variant').length}")
-        deadline = time.monotonic() + 30
-        counts: dict = {}
-        while time.monotonic() < deadline:
-            counts = driver.execute_script(count_js)
-            if counts["plots"] >= 4 and counts["traces"]:
-                break
-            time.sleep(0.2)
+        counts = page_counts(driver, count_js, lambda c: c["plots"] >= 4 and c["traces"])
         # The metric selector redraws figure 8 with the per-level rate of the chosen cells.
         drawn = driver.execute_script("""
             const s = document.querySelector('#fig8 select[data-control="metric"]');
@@ -451,16 +440,12 @@ def test_profile_report_renders_in_headless_chromium(profile_dir: Path, chromium
     try:
         driver.set_page_load_timeout(60)
         driver.get((profile_dir / "report.html").as_uri())
-        deadline = time.monotonic() + 30
-        counts: dict = {}
-        while time.monotonic() < deadline:
-            counts = driver.execute_script(
-                "return {plots: document.querySelectorAll('.js-plotly-plot').length,"
-                " bars: document.querySelectorAll('.js-plotly-plot .barlayer .trace').length,"
-                " lines: document.querySelectorAll('#fig-cdf .scatterlayer .trace').length}")
-            if counts["plots"] == 3 and counts["bars"] and counts["lines"] >= 2:
-                break
-            time.sleep(0.2)
+        counts = page_counts(
+            driver,
+            "return {plots: document.querySelectorAll('.js-plotly-plot').length,"
+            " bars: document.querySelectorAll('.js-plotly-plot .barlayer .trace').length,"
+            " lines: document.querySelectorAll('#fig-cdf .scatterlayer .trace').length}",
+            lambda c: c["plots"] == 3 and c["bars"] and c["lines"] >= 2)
         severe = finish_page(driver, tmp_path, "profile")
     finally:
         driver.quit()
