@@ -11,14 +11,15 @@ import argparse
 import importlib
 import sys
 
+from camsel.argparsing import Parser
 from camsel.errors import InputError
 
 COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router", "profile",
             "topology", "secure", "report", "view")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+def build_parser() -> Parser:
+    parser = Parser(
         prog="camsel",
         description="Camera association trees for optical motion capture: offline simulation, "
                     "experiments, and the distributed run over Eclipse Zenoh.")
