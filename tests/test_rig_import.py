@@ -375,11 +375,49 @@ def test_bad_options_exit_2(rig_cli, tmp_path, capsys, extra):
     assert not out.exists()
 
 
-def test_wrong_units_warn(rig_cli, capsys):
-    """The mouse rig read as metres instead of millimetres: a ~900 m volume, flagged."""
-    assert rig_cli(["rig", "--import", str(ANIPOSE), "--format", "anipose", "--units", "m"]) == 0
-    err = capsys.readouterr().err
-    assert "are the units right" in err and "--units m" in err
+def test_wrong_units_refused_unless_forced(rig_cli, tmp_path, capsys):
+    """The mouse rig read as metres instead of millimetres: a ~900 m volume, refused with the
+    units it would have in mm (0.892 m: the 0.892 m side the mm import gives), nothing written."""
+    out = tmp_path / "r.json"
+    argv = ["rig", "--import", str(ANIPOSE), "--format", "anipose", "--units", "m", "--out", str(out)]
+    assert rig_cli(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "892 m read as --units m" in err, err
+    assert "mm (--units mm: 0.892 m)" in err and "--force" in err
+    assert not out.exists()
+    assert rig_cli([*argv, "--force"]) == 0
+    assert "warning:" in capsys.readouterr().err and out.exists()
+
+
+def test_likely_units_lists_the_plausible_ones_most_usual_first():
+    from camsel.calib import likely_units
+
+    assert likely_units(892.0, "m") == ["cm", "mm"]  # 8.92 m is nearer a usual 5 m than 0.892 m
+    assert likely_units(40000.0, "m") == ["mm"]       # 400 m in cm is no volume either
+    assert likely_units(0.005, "mm") == ["m", "cm"]   # 5 m read as mm; 5 cm is a volume too
+
+
+def test_no_camera_pair_overlaps_is_refused_unless_forced(rig_cli, tmp_path, capsys):
+    """A near plane beyond the volume (cameras ~2 m away, near 10 m): no voxel is seen at all."""
+    path, out = tmp_path / "c.json", tmp_path / "r.json"
+    write_opencv_json(path, _cameras())
+    argv = ["rig", "--import", str(path), "--format", "opencv", "--near", "10", "--far", "20",
+            "--out", str(out)]
+    assert rig_cli(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "no voxel of the volume is seen by two cameras" in err, err
+    assert not out.exists()
+    assert rig_cli([*argv, "--force"]) == 0 and out.exists()
+
+
+def test_camera_names_are_kept_in_the_rig_file(rig_cli, tmp_path):
+    out = tmp_path / "r.json"
+    assert rig_cli(["rig", "--import", str(ANIPOSE), "--format", "anipose", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["cameras"][0]["name"] == "cam088" and data["cameras"][11]["name"] == "cam899"
+    rig = load_rig(out)
+    assert rig.camera_name(0) == "cam088" and rig.camera_label(2) == "2 (cam574)"
+    assert rig.subset([11, 0]).names == ("cam899", "cam088")
 
 
 def test_unknown_choice_is_an_argparse_error(rig_cli, tmp_path, capsys):
@@ -395,3 +433,26 @@ def test_import_needs_format_and_missing_file(rig_cli, tmp_path, capsys):
     assert rig_cli(["rig", "--import", str(ANIPOSE)]) == 2
     assert "--format" in capsys.readouterr().err
     assert rig_cli(["rig", "--out", str(tmp_path / "r.json")]) == 2  # neither --cameras nor --import
+
+
+@pytest.mark.parametrize(("names", "expect"), [
+    (["a", None], "camera 1: no name, while other cameras have one"),
+    (["a", "a"], "camera 1: name 'a' is camera 0's too"),
+    (["a", ""], "camera 1: name must be a non-empty string"),
+    (["a", 7], "camera 1: name must be a non-empty string"),
+    (["a", "x" * 65], "at most 64 characters"),
+])
+def test_bad_camera_names_are_one_line_errors(names, expect):
+    from camsel.rigio import RigError, rig_from_dict
+
+    data = rig_to_dict(load_rig_from_anipose().subset([0, 1]))
+    for cam, name in zip(data["cameras"], names, strict=True):
+        cam.pop("name")
+        if name is not None:
+            cam["name"] = name
+    with pytest.raises(RigError, match=expect):
+        rig_from_dict(data, "r.json")
+
+
+def load_rig_from_anipose() -> Rig:
+    return build_rig(read_calibration(ANIPOSE, "anipose"), str(ANIPOSE), units="mm").rig

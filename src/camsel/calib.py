@@ -258,8 +258,8 @@ def read_panoptic(path: Path) -> list[Calib]:
 def read_camsel(path: Path) -> list[Calib]:
     """Cameras of a camsel rig file (validated by :func:`camsel.rigio.rig_from_dict`)."""
     rig = rig_from_dict(_load_structured(path), str(path))
-    return [Calib(str(j), rig.K[j], rig.R_wc[j], rig.T_wc[j], int(rig.width[j]), int(rig.height[j]))
-            for j in range(rig.n_cameras)]
+    return [Calib(rig.camera_name(j), rig.K[j], rig.R_wc[j], rig.T_wc[j], int(rig.width[j]),
+                  int(rig.height[j])) for j in range(rig.n_cameras)]
 
 
 READERS = {"anipose": read_anipose, "opencv": read_opencv, "panoptic": read_panoptic,
@@ -282,6 +282,45 @@ def read_calibration(path: str | Path, fmt: str) -> list[Calib]:
     if not cams:
         raise RigError(f"{path}: no camera found (is --format {fmt} right?)")
     return cams
+
+
+#: Keys under which calibration tools store a reprojection error in pixels (aniposelib's
+#: ``metadata.error``; OpenCV-style files' per-camera ``rms`` / ``reprojection_error`` / ``error``).
+ERROR_KEYS = ("reprojection_error", "rms", "error")
+
+
+def calibration_quality(path: str | Path, fmt: str) -> dict[str, Any]:
+    """What the calibration file says of its own quality, where it says anything:
+    ``{"reprojection_error_px": float}`` for the whole calibration and ``{"per_camera_px": {name:
+    float}}`` for cameras that carry their own; ``{}`` when it says nothing (the file has been read
+    by :func:`read_calibration` already, so it parses)."""
+    path = Path(path)
+    out: dict[str, Any] = {}
+
+    def error_of(obj: Any) -> float | None:
+        for key in ERROR_KEYS if isinstance(obj, dict) else ():
+            value = obj.get(key)
+            if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+                return float(value)
+        return None
+
+    if fmt == "anipose":
+        data = tomllib.loads(path.read_text())
+        whole = error_of(data.get("metadata"))
+        cams = [(str(c.get("name", k)), c) for k, c in data.items()
+                if k != "metadata" and isinstance(c, dict)]
+    elif fmt in ("opencv", "panoptic"):
+        data = _load_structured(path)
+        whole = error_of(data) if isinstance(data, dict) else None
+        cams = _camera_list(data, path)
+    else:
+        return out
+    if whole is not None:
+        out["reprojection_error_px"] = whole
+    per = {name: e for name, c in cams if (e := error_of(c)) is not None}
+    if per:
+        out["per_camera_px"] = per
+    return out
 
 
 # --- conversion -----------------------------------------------------------------------------------
@@ -388,15 +427,41 @@ def derived_ranges(T_wc: np.ndarray, lo: np.ndarray, hi: np.ndarray
     return near, far, voxel
 
 
+TYPICAL_SIDE = 5.0  # m: the side of a usual capture volume, to guess a file's units by
+
+
+def likely_units(side: float, units: str) -> list[str]:
+    """The other units under which a volume of longest side ``side`` metres (read as ``units``)
+    falls in ``PLAUSIBLE_SIDE``, the one most like a usual capture volume first."""
+    sides = {u: side * UNITS[u] / UNITS[units] for u in UNITS if u != units}
+    fits = [u for u, x in sides.items() if PLAUSIBLE_SIDE[0] <= x <= PLAUSIBLE_SIDE[1]]
+    return sorted(fits, key=lambda u: abs(math.log(sides[u] / TYPICAL_SIDE)))
+
+
+def check_volume_side(side: float, units: str, source: str, force: bool, warnings: list[str]) -> None:
+    """Refuse (or with ``force`` warn of) a volume side no capture volume has: wrong units."""
+    if PLAUSIBLE_SIDE[0] <= side <= PLAUSIBLE_SIDE[1]:
+        return
+    guess = likely_units(side, units)
+    hint = ("; the file is likely in " + " or ".join(
+        f"{u} (--units {u}: {side * UNITS[u] / UNITS[units]:.3g} m)" for u in guess)) if guess else ""
+    text = (f"{source}: the volume's longest side is {side:.3g} m read as --units {units}, outside "
+            f"{PLAUSIBLE_SIDE[0]:g}–{PLAUSIBLE_SIDE[1]:g} m{hint}")
+    if not force:
+        raise RigError(text + "; --force to import it anyway")
+    warnings.append(f"warning: {text}")
+
+
 def build_rig(cams: list[Calib], source: str, units: str = "m", select: str | None = None,
               up: str = "z", volume: str | tuple[float, float, float] = "auto",
               near: float | None = None, far: float | None = None,
-              voxel: float | None = None) -> Imported:
+              voxel: float | None = None, force: bool = False) -> Imported:
     """The validated camsel rig of ``cams`` (see the module docstring); RigError on bad input.
 
     ``volume`` is "auto" (:func:`auto_volume`) or (X, Y, Z) metres centred where auto would centre
     it; the rig's origin is the box's min corner. near / far / voxel default to
-    :func:`derived_ranges`.
+    :func:`derived_ranges`. A volume whose longest side is outside ``PLAUSIBLE_SIDE`` is refused
+    (almost certainly the wrong ``units``) unless ``force``, which makes it a warning.
     """
     if units not in UNITS:
         raise RigError(f"unknown units {units!r}; expected mm, cm or m")
@@ -430,6 +495,7 @@ def build_rig(cams: list[Calib], source: str, units: str = "m", select: str | No
             raise RigError(f"--volume must be 'auto' or three positive sides X,Y,Z, got {volume!r}")
         centre = (lo + hi) / 2
         lo, hi = centre - size / 2, centre + size / 2
+    check_volume_side(float(np.max(hi - lo)), units, source, force, warnings)
     T = np.array([c.T_wc for c in cams])
     d_near, d_far, d_voxel = derived_ranges(T, lo, hi)
     n_arr = d_near if near is None else np.full(len(cams), float(near))
@@ -445,11 +511,8 @@ def build_rig(cams: list[Calib], source: str, units: str = "m", select: str | No
               R_wc=np.array([c.R_wc for c in cams]), T_wc=T,
               width=np.array([c.width for c in cams], dtype=np.int64),
               height=np.array([c.height for c in cams], dtype=np.int64),
-              near=np.asarray(n_arr, float), far=np.asarray(f_arr, float), origin=lo)
-    side = float(np.max(hi - lo))
-    if side > PLAUSIBLE_SIDE[1] or side < PLAUSIBLE_SIDE[0]:
-        warnings.append(f"warning: {source}: the volume's longest side is {side:.3g} m: are the "
-                        f"units right (--units {units} read)?")
+              near=np.asarray(n_arr, float), far=np.asarray(f_arr, float), origin=lo,
+              names=tuple(names))
     rig_from_dict(rig_to_dict(rig), source)  # the saved file must pass load_rig's validation
     dist = [c.dist for c in cams]
     nz = [c.name for c in cams if c.dist.size and np.any(c.dist != 0)]

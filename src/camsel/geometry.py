@@ -19,6 +19,11 @@ import numpy as np
 HALF_ANGLE = np.pi / 6  # θ*, half of the full field of view π/3 (SPEC §2)
 
 
+def default_camera_name(j: int) -> str:
+    """The name of camera ``j`` in a rig whose cameras have none."""
+    return f"cam{j}"
+
+
 @dataclass(frozen=True, eq=False)
 class Rig:
     """A calibrated camera rig inside a box-shaped capture volume (SPEC §3).
@@ -34,6 +39,8 @@ class Rig:
     near, far : (N,) float64 — depth range of the view test, metres (distance ‖P_c‖).
     origin : (3,) float64, metres — the volume's min corner in world (default 0: SPEC §2's world
     frame at a corner of the volume; a real calibration's world frame need not be).
+    names : () or (N,) str — each camera's name or serial, as a calibration gives it; () when it
+    has none (a generated rig), and then camera j is called ``cam<j>`` (:meth:`camera_name`).
     Camera ids are 0..N−1 in array order.
     """
 
@@ -47,6 +54,27 @@ class Rig:
     near: np.ndarray
     far: np.ndarray
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    names: tuple[str, ...] = ()
+
+    def camera_name(self, j: int) -> str:
+        """Camera ``j``'s name: the calibration's, or ``cam<j>``."""
+        return self.names[j] if self.names else default_camera_name(j)
+
+    def camera_label(self, j: int) -> str:
+        """``3 (cam088)``: id and calibration name for output, or the id alone when unnamed."""
+        return f"{j} ({self.names[j]})" if self.names else str(j)
+
+    def camera_labels(self, ids: np.ndarray | list[int], most: int = 10) -> str:
+        """``ids`` as a comma-separated list of :meth:`camera_label`, at most ``most`` of them and
+        then how many more."""
+        ids = [int(j) for j in ids]
+        text = ", ".join(self.camera_label(j) for j in ids[:most])
+        return text + (f" and {len(ids) - most} more" if len(ids) > most else "")
+
+    @property
+    def camera_names(self) -> list[str]:
+        """(N,) every camera's :meth:`camera_name`."""
+        return [self.camera_name(j) for j in range(self.n_cameras)]
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -71,13 +99,14 @@ class Rig:
         """The rig restricted to cameras ``ids`` (renumbered 0..len(ids)−1)."""
         ids = np.asarray(ids, dtype=np.int64)
         return Rig(self.volume, self.voxel, self.K[ids], self.R_wc[ids], self.T_wc[ids],
-                   self.width[ids], self.height[ids], self.near[ids], self.far[ids], self.origin)
+                   self.width[ids], self.height[ids], self.near[ids], self.far[ids], self.origin,
+                   tuple(self.names[i] for i in ids) if self.names else ())
 
     def same_as(self, other: Rig) -> bool:
         """Bit-exact equality of every field."""
         return all(np.array_equal(getattr(self, f), getattr(other, f)) for f in
                    ("volume", "K", "R_wc", "T_wc", "width", "height", "near", "far", "origin")) \
-            and self.voxel == other.voxel
+            and self.voxel == other.voxel and self.camera_names == other.camera_names
 
 
 def focal_for(width: float, half_angle: float = HALF_ANGLE) -> float:

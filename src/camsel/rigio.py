@@ -7,11 +7,13 @@ The rig file is JSON in metres::
                   "T_wc": [x, y, z], "width": 1024, "height": 1024, "near": 1.0, "far": 5.0}, ...]}
 
 ``origin`` (optional, default 0) is the volume's min corner in world: the volume is the box [origin,
-origin + volume]. Camera ids are 0..N−1 in list order. Every problem is reported as one
-:class:`RigError` line that names the file, the camera and the field. A voxel larger than the volume
-(an empty grid) and a grid whose space partition would not fit in this machine's memory are refused;
-a camera whose centre is farther from the volume than its far plane (it can see no voxel) only gets
-a warning on stderr.
+origin + volume]. Camera ids are 0..N−1 in list order. A camera may carry a ``name`` (its name or
+serial in the calibration it came from: a non-empty string of at most 64 characters, unique in the
+rig); cameras without one are called ``cam<id>``. Either every camera has a name or none has.
+Every problem is reported as one :class:`RigError` line that names the file, the camera and the
+field. A voxel larger than the volume (an empty grid) and a grid whose space partition would not
+fit in this machine's memory are refused; a camera whose centre is farther from the volume than its
+far plane (it can see no voxel) only gets a warning on stderr.
 """
 
 from __future__ import annotations
@@ -123,10 +125,9 @@ def camera_warnings(rig: Rig, source: str = "rig") -> list[str]:
     far = np.flatnonzero(out > rig.far)
     if far.size == 0:
         return []
-    ids = ", ".join(map(str, far[:10])) + (", ..." if far.size > 10 else "")
     return [f"warning: {source}: {far.size} camera centre(s) farther from the volume than their "
-            f"far plane, up to {float(out[far].max()):.3g} m outside (camera {ids}): they see no "
-            "voxel"]
+            f"far plane, up to {float(out[far].max()):.3g} m outside (camera {rig.camera_labels(far)}): "
+            "they see no voxel"]
 
 
 def rig_from_dict(data: Any, source: str = "rig") -> Rig:
@@ -146,6 +147,7 @@ def rig_from_dict(data: Any, source: str = "rig") -> Rig:
         raise RigError(f"{source}: cameras must be a non-empty list")
     check_grid(volume, voxel, len(cams), source)
     K, R, T, W, H, near, far = [], [], [], [], [], [], []
+    names = _camera_names(cams, source)
     for j, cam in enumerate(cams):
         where = f"{source}: camera {j}"
         if not isinstance(cam, dict):
@@ -170,7 +172,31 @@ def rig_from_dict(data: Any, source: str = "rig") -> Rig:
         far.append(f)
     return Rig(volume=volume, voxel=voxel, K=np.array(K), R_wc=np.array(R), T_wc=np.array(T),
                width=np.array(W, dtype=np.int64), height=np.array(H, dtype=np.int64),
-               near=np.array(near), far=np.array(far), origin=origin)
+               near=np.array(near), far=np.array(far), origin=origin, names=names)
+
+
+NAME_MAX = 64
+
+
+def _camera_names(cams: list, source: str) -> tuple[str, ...]:
+    """The cameras' optional names: () when none has one; RigError when only some have."""
+    given = [isinstance(c, dict) and "name" in c for c in cams]
+    if not any(given):
+        return ()
+    if not all(given):
+        j = given.index(False)
+        raise RigError(f"{source}: camera {j}: no name, while other cameras have one "
+                       "(name every camera or none)")
+    names = []
+    for j, cam in enumerate(cams):
+        name = cam["name"]
+        if not isinstance(name, str) or not name.strip() or len(name) > NAME_MAX:
+            raise RigError(f"{source}: camera {j}: name must be a non-empty string of at most "
+                           f"{NAME_MAX} characters, got {name!r}")
+        if name in names:
+            raise RigError(f"{source}: camera {j}: name {name!r} is camera {names.index(name)}'s too")
+        names.append(name)
+    return tuple(names)
 
 
 def rig_to_dict(rig: Rig) -> dict:
@@ -179,7 +205,8 @@ def rig_to_dict(rig: Rig) -> dict:
         "volume": rig.volume.tolist(),
         "voxel": float(rig.voxel),
         "cameras": [
-            {"id": j, "K": rig.K[j].tolist(), "R_wc": rig.R_wc[j].tolist(), "T_wc": rig.T_wc[j].tolist(),
+            {"id": j, **({"name": rig.names[j]} if rig.names else {}),
+             "K": rig.K[j].tolist(), "R_wc": rig.R_wc[j].tolist(), "T_wc": rig.T_wc[j].tolist(),
              "width": int(rig.width[j]), "height": int(rig.height[j]),
              "near": float(rig.near[j]), "far": float(rig.far[j])}
             for j in range(rig.n_cameras)

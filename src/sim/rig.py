@@ -222,10 +222,9 @@ def rig_warnings(rig: Rig, source: str = "rig") -> list[str]:
     lines = []
     empty = np.flatnonzero(~part.any(axis=1))
     if empty.size:
-        ids = ", ".join(map(str, empty[:10])) + (", ..." if empty.size > 10 else "")
         lines.append(f"warning: {source}: {empty.size} of {n} camera(s) see no voxel of the volume "
-                     f"(camera {ids}): check the units (metres), the rotations (R_wc's columns are "
-                     "the camera axes in world), near/far and the volume")
+                     f"(camera {rig.camera_labels(empty)}): check the units (metres), the rotations "
+                     "(R_wc's columns are the camera axes in world), near/far and the volume")
     seen = np.count_nonzero(part, axis=0)
     if n >= 2 and part.size and not (seen >= 2).any():
         lines.append(f"warning: {source}: no voxel of the volume is seen by two cameras: no camera "

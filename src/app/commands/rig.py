@@ -76,6 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="import only cameras whose name matches REGEX (re.search)")
     parser.add_argument("--up", choices=UP_AXES, default="z",
                         help="the --import file's up axis, turned to +z (default z; Panoptic: -y)")
+    parser.add_argument("--force", action="store_true",
+                        help="import a calibration that is almost certainly wrong (a volume side "
+                             "over 100 m or under 2 cm: wrong --units; no voxel seen by two "
+                             "cameras) with a warning instead of refusing it")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -151,7 +155,7 @@ def _stats(values: np.ndarray) -> dict:
 
 def _run_import(args: argparse.Namespace) -> int:
     from camnode.partition import overlap_counts, overlap_graph, space_partition
-    from camsel.calib import DEFAULT_UNITS, build_rig, fov_degrees, read_calibration
+    from camsel.calib import DEFAULT_UNITS, build_rig, calibration_quality, fov_degrees, read_calibration
 
     if args.format is None:
         raise InputError("--import needs --format anipose|opencv|panoptic|camsel")
@@ -161,12 +165,20 @@ def _run_import(args: argparse.Namespace) -> int:
     cams = read_calibration(args.import_file, args.format)
     imp = build_rig(cams, str(args.import_file), units=units, select=args.select, up=args.up,
                     volume=_parse_volume(args.volume), near=args.near, far=args.far,
-                    voxel=args.voxel)
+                    voxel=args.voxel, force=args.force)
     rig = imp.rig
-    if args.out is not None:
-        _save(rig, args.out)
     part = space_partition(rig)
     per_voxel = part.sum(axis=0)
+    warnings = list(imp.warnings)
+    if rig.n_cameras >= 2 and not (per_voxel >= 2).any():
+        text = (f"{args.import_file}: no voxel of the volume is seen by two cameras, so no marker "
+                "can be reconstructed (units, rotations, --up or --volume wrong?)")
+        if not args.force:
+            raise InputError(text + "; --force to import it anyway")
+        warnings.append(f"warning: {text}")
+    if args.out is not None:
+        _save(rig, args.out)
+    quality = calibration_quality(args.import_file, args.format)
     degree = overlap_graph(overlap_counts(part)).sum(axis=1)
     cameras = []
     for j, name in enumerate(imp.names):
@@ -177,10 +189,9 @@ def _run_import(args: argparse.Namespace) -> int:
                             rig.T_wc[j] - (rig.origin + rig.volume / 2))),
                         "voxels_seen": int(part[j].sum()), "dist_ignored": imp.dist[j].tolist(),
                         "near": float(rig.near[j]), "far": float(rig.far[j])})
-    empty = [imp.names[j] for j in np.flatnonzero(part.sum(axis=1) == 0)]
-    warnings = list(imp.warnings)
-    if empty:
-        warnings.append(f"warning: {len(empty)} camera(s) see no voxel: {', '.join(empty[:10])}")
+    empty = np.flatnonzero(part.sum(axis=1) == 0)
+    if empty.size:
+        warnings.append(f"warning: {empty.size} camera(s) see no voxel: {rig.camera_labels(empty)}")
     summary = {"source": str(args.import_file), "format": args.format, "units": units, "up": args.up,
                "n_cameras": rig.n_cameras, "names": imp.names, "out": args.out,
                "origin": rig.origin.tolist(), "volume": rig.volume.tolist(), "voxel": rig.voxel,
@@ -189,7 +200,8 @@ def _run_import(args: argparse.Namespace) -> int:
                "far": {"min": float(rig.far.min()), "max": float(rig.far.max())},
                "cameras_per_voxel": _stats(per_voxel),
                "voxels_seen_by_2": float(np.mean(per_voxel >= 2)),
-               "overlap_degree": _stats(degree), "cameras": cameras, "warnings": warnings}
+               "overlap_degree": _stats(degree), "cameras": cameras, "quality": quality,
+               "warnings": warnings}
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -201,6 +213,16 @@ def _run_import(args: argparse.Namespace) -> int:
         print(f"  {c['id']:>3} {c['name']:<12} {c['width']}x{c['height']}  FOV "
               f"{c['fov_deg'][0]:.1f}° x {c['fov_deg'][1]:.1f}°  {c['distance_to_centre']:.3f} m from "
               f"the centre  sees {c['voxels_seen']} voxels  near {c['near']:g} far {c['far']:g}")
+    per_cam = quality.get("per_camera_px", {})
+    if "reprojection_error_px" in quality or per_cam:
+        whole = quality.get("reprojection_error_px")
+        worst = max(per_cam.items(), key=lambda kv: kv[1]) if per_cam else None
+        print("calibration quality (as the file states it): " + "; ".join(filter(None, [
+            f"reprojection error {whole:.3g} px" if whole is not None else "",
+            f"per camera {min(per_cam.values()):.3g}–{worst[1]:.3g} px (worst {worst[0]})"
+            if worst else ""])))
+    else:
+        print("calibration quality: the file states none (no reprojection error)")
     lo, size = rig.origin, rig.volume
     cpv, deg = summary["cameras_per_voxel"], summary["overlap_degree"]
     print(f"volume: origin ({lo[0]:.3f}, {lo[1]:.3f}, {lo[2]:.3f}) m, size {size[0]:.3f} x "
