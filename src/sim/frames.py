@@ -6,10 +6,16 @@ Seed derivation (one user seed → independent streams, reproducible in any proc
 
 * child 0 — the rig (:func:`rig_rng`, used by ``camsel rig`` and the simulations),
 * child 1 — markers (initial positions and the random walk),
-* child 2 — rendering (pixel noise, dropout, spurious blobs, shuffling),
+* child 2 — rendering (pixel noise, dropout, spurious blobs, shuffling): frame t draws from its
+  own grandchild ``SeedSequence(seed, spawn_key=(2, t))`` (≡ ``root.spawn(4)[2].spawn(t + 1)[t]``,
+  :func:`render_rng`), so frame t's images depend on (seed, t) alone, never on which earlier
+  frames were rendered,
 * child 3 — the occluders.
 
-So changing e.g. ``dropout`` or the occluder count never changes marker positions or the rig.
+So changing e.g. ``dropout`` or the occluder count never changes marker positions or the rig, and
+a real-time sim that skips a frame's render (:meth:`FrameSource.advance` without
+:meth:`FrameSource.render`) still plays the same world, bit for bit, in every frame it sends.
+The markers' random walk is one sequential stream: the world moves on every frame, rendered or not.
 (Beware: ``SeedSequence([seed, 0])`` is *not* a distinct stream — it equals ``SeedSequence(seed)``
 because the entropy pool pads with zeros; hence ``spawn_key``.)
 """
@@ -32,11 +38,23 @@ RIG_STREAM, MARKER_STREAM, RENDER_STREAM, OCCLUDER_STREAM = 0, 1, 2, 3
 DEFAULT_WORLD = WorldConfig()  # frozen: safe as a shared default
 
 
-def stream_rng(seed: int, stream: int) -> np.random.Generator:
-    """Generator of child ``stream`` of the user's ``seed`` (see the module docstring)."""
+def _check_seed(seed: int) -> int:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise InputError(f"seed must be an integer >= 0, got {seed!r}")
-    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(stream),)))
+    return int(seed)
+
+
+def stream_rng(seed: int, stream: int) -> np.random.Generator:
+    """Generator of child ``stream`` of the user's ``seed`` (see the module docstring)."""
+    return np.random.default_rng(np.random.SeedSequence(_check_seed(seed), spawn_key=(int(stream),)))
+
+
+def render_rng(seed: int, t: int) -> np.random.Generator:
+    """Generator of frame ``t``'s render: ``SeedSequence(seed, spawn_key=(RENDER_STREAM, t))``."""
+    if isinstance(t, bool) or not isinstance(t, int | np.integer) or t < 0:
+        raise InputError(f"frame must be an integer >= 0, got {t!r}")
+    return np.random.default_rng(
+        np.random.SeedSequence(_check_seed(seed), spawn_key=(RENDER_STREAM, int(t))))
 
 
 def rig_rng(seed: int) -> np.random.Generator:
@@ -66,6 +84,11 @@ class FrameSource:
     spheres (default ``config.occluders``) of radius ``config.occluder_radius`` are drawn once and
     stay put. Same arguments → same frames, bit for bit.
 
+    ``next(source)`` is :meth:`advance` then :meth:`render`. A player that sends only some frames
+    calls :meth:`advance` for every frame (the world moves on) and :meth:`render` only for the frames
+    it sends: their images equal the full iteration's, since frame t's render draws only from
+    :func:`render_rng` (seed, t).
+
     ``motion`` (a :class:`sim.motion.Motion`) replaces the random walk: frame t's truth and
     predictions are the take's (absent markers: NaN truth rows, rendered nowhere).
     """
@@ -79,8 +102,8 @@ class FrameSource:
         n_occ = config.occluders if occluders is None else occluders
         if isinstance(n_occ, bool) or not isinstance(n_occ, int | np.integer) or n_occ < 0:
             raise InputError(f"occluders must be an integer >= 0, got {n_occ!r}")
+        self.seed = _check_seed(seed)
         self._markers = stream_rng(seed, MARKER_STREAM)
-        self._render = stream_rng(seed, RENDER_STREAM)
         self.occluders: np.ndarray | None = (
             random_occluders(int(n_occ), stream_rng(seed, OCCLUDER_STREAM), config,
                              (rig.origin, rig.volume))
@@ -91,22 +114,32 @@ class FrameSource:
     def __iter__(self) -> Iterator[Frame]:
         return self
 
-    def __next__(self) -> Frame:
+    def advance(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """Move the world to its next frame without rendering it: ``(t, predictions (M, 3),
+        truth (M, 3))``, metres (SPEC §5: x̂(t|t−1) and x(t))."""
+        t = self._t
         if self.motion is not None:
-            from sim.motion import render_present
-            pred, truth = self.motion.frame(self._t)
-            images = render_present(self.rig, truth, self._render, self.config, self.occluders)
-            frame = Frame(frame=self._t, predictions=pred, images=images, truth=truth)
-            self._t += 1
-            return frame
-        if self._truth is None:
+            pred, truth = self.motion.frame(t)
+        elif self._truth is None:
             pred, truth = initial_markers(self.n_markers, self._markers, self.config,
                                           (self.rig.origin, self.rig.volume))
         else:
             pred, truth = step(self._truth, self._markers, self.config.sigma, self.rig.volume,
                                self.rig.origin)
         self._truth = truth
-        images = render_images(self.rig, truth, self._render, self.config, self.occluders)
-        frame = Frame(frame=self._t, predictions=pred, images=images, truth=truth)
         self._t += 1
-        return frame
+        return t, pred, truth
+
+    def render(self, t: int, truth: np.ndarray) -> Images:
+        """Every camera's blobs of frame ``t`` whose true positions are ``truth`` (M, 3), from
+        frame t's own generator (:func:`render_rng`): the same images whichever frames were
+        rendered before."""
+        rng = render_rng(self.seed, t)
+        if self.motion is not None:
+            from sim.motion import render_present
+            return render_present(self.rig, truth, rng, self.config, self.occluders)
+        return render_images(self.rig, truth, rng, self.config, self.occluders)
+
+    def __next__(self) -> Frame:
+        t, pred, truth = self.advance()
+        return Frame(frame=t, predictions=pred, images=self.render(t, truth), truth=truth)
