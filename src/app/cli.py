@@ -14,8 +14,8 @@ import sys
 from camsel.argparsing import Parser
 from camsel.errors import InputError
 
-COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "router", "profile",
-            "topology", "secure", "report", "view")
+COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "capacity", "router",
+            "profile", "topology", "secure", "report", "view", "record")
 
 
 def build_parser() -> Parser:

@@ -1,0 +1,150 @@
+"""A finished run as a Rerun recording (``.rrd``), for the viewer users already have (``rerun FILE``).
+
+The recording is made from a run directory (``camsel simulate --out``, ``camsel launch``): its
+rig, its results and per-frame lines, and the world of every frame made again from the run's seed
+(one seed gives one world, so the blobs and markers are the ones the cameras had). On the
+``frame`` timeline (one step per frame of the take; ``time`` in seconds at the take's rate):
+
+* ``world/volume`` — the capture volume (a box), static;
+* ``world/cameras/<name>`` — each camera's pose (``R_wc``, ``T_wc``) and, below it, ``image``: a
+  pinhole with the camera's ``K`` and image size (OpenCV axes: x right, y down, z forward), static;
+* ``world/cameras/<name>/image/blobs`` — the camera's 2D blobs of each frame, in pixels;
+* ``world/markers/truth`` — the true marker positions of each frame (absent markers left out);
+* ``world/markers/reconstructed`` — the 3D points the tree rebuilt, where the run has them;
+* ``world/tree/level_<ℓ>`` — each merge of level ℓ as a 3D line between the camera centres of
+  its two groups (their means);
+* ``metrics/kept`` — frames kept so far (tree within the budget; every frame offline);
+  ``metrics/latency_ms`` — the frame's latency in ms, where the run measured it;
+  ``metrics/reconstructed/level_<ℓ>`` — the share of the reconstructable markers rebuilt by level ℓ.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from camsel.errors import InputError
+from camsel.geometry import Rig
+
+APP_ID = "camsel"
+KEPT = ("kept", None)  # outcomes that count as kept (None: an offline frame, which always is)
+
+
+def _frame_lines(run_dir: Path, results: dict[str, Any]) -> dict[int, dict[str, Any]]:
+    """The per-frame lines by frame: DIR/frames.jsonl's (a take's; a torn last line is skipped),
+    else results.json's ``frames`` (an offline run's)."""
+    path = run_dir / "frames.jsonl"
+    out: dict[int, dict[str, Any]] = {}
+    if not path.is_file():
+        return {int(e["frame"]): e for e in results.get("frames") or []
+                if isinstance(e, dict) and isinstance(e.get("frame"), int)}
+    for line in path.read_text().splitlines():
+        try:
+            e = json.loads(line)
+            out[int(e["frame"])] = e
+        except (ValueError, KeyError, TypeError):
+            continue
+    return out
+
+
+def _merge_lines(rig: Rig, tree: dict[str, Any]) -> Iterator[tuple[int, np.ndarray]]:
+    """(level, (P, 2, 3) line ends) of every merge of two groups in ``tree`` (SPEC §8 JSON)."""
+    below: list[list[int]] = [[j] for j in range(rig.n_cameras)]
+    for ell, groups in enumerate(tree.get("levels", [])):
+        ends = [(below[a], below[b]) for g in groups
+                if len(ch := g.get("children", [])) == 2 for a, b in [ch]]
+        if ends:
+            yield ell, np.array([[rig.T_wc[a].mean(axis=0), rig.T_wc[b].mean(axis=0)]
+                                 for a, b in ends])
+        below = [list(g["cameras"]) for g in groups]
+
+
+def _world_frames(params: dict[str, Any], rig: Rig) -> Iterator[Any]:
+    from sim.simulate import RunParams, frame_source
+
+    return frame_source(RunParams(**params), rig)
+
+
+def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool = False) -> dict[str, Any]:
+    """Write the Rerun recording of the run in ``run_dir`` to ``path``; returns what it holds
+    (``{"frames", "cameras", "path"}``). InputError for a directory that is not a run, or
+    without the rerun-sdk package. ``show_progress``: a bar of the frames on stderr."""
+    try:
+        import rerun as rr
+    except ImportError:
+        raise InputError("recordings need the rerun-sdk package: pip install 'camsel[record]'") from None
+
+    from app.progress import progress
+    from app.report import load_run
+    from camsel.rigio import rig_from_dict
+
+    run_dir = Path(run_dir)
+    results, rig_dict = load_run(run_dir)
+    rig = rig_from_dict(rig_dict, str(run_dir / "rig.json"))
+    params = results.get("params")
+    if not isinstance(params, dict):
+        raise InputError(f"{run_dir}: results.json has no run parameters")
+    rate = float(results.get("run", {}).get("rate") or params.get("markers_rate") or 120.0)
+    lines = _frame_lines(run_dir, results)
+    trees = results.get("trees") or []
+    frames = int(params.get("frames", 0))
+    names = rig.camera_names
+    rec = rr.RecordingStream(APP_ID, recording_id=f"{APP_ID}-{run_dir.resolve().name}")
+    try:
+        rec.save(str(path))
+    except Exception as exc:  # noqa: BLE001 — rerun's own error types vary by version
+        raise InputError(f"cannot write {path} ({exc})") from None
+    try:
+        _log_static(rec, rr, rig, names)
+        kept = 0
+        world = _world_frames(params, rig)
+        bar = progress(frames, "camsel record", show_progress)
+        for t in range(frames):
+            frame = next(world)
+            line = lines.get(t, {})
+            rec.set_time("frame", sequence=t)
+            rec.set_time("time", duration=t / rate)
+            _log_frame(rec, rr, rig, names, frame, trees[t] if t < len(trees) else None, line)
+            kept += line.get("outcome") in KEPT and (not lines or t in lines)
+            rec.log("metrics/kept", rr.Scalars(float(kept)))
+            bar.update()
+        bar.close()
+    finally:
+        rec.flush()
+        rec.disconnect()
+    return {"frames": frames, "cameras": rig.n_cameras, "path": str(path)}
+
+
+def _log_static(rec: Any, rr: Any, rig: Rig, names: list[str]) -> None:
+    lo, hi = rig.bounds
+    rec.log("world/volume", rr.Boxes3D(mins=[lo], sizes=[hi - lo]), static=True)
+    for j, name in enumerate(names):
+        rec.log(f"world/cameras/{name}", rr.Transform3D(translation=rig.T_wc[j],
+                                                        mat3x3=rig.R_wc[j]), static=True)
+        rec.log(f"world/cameras/{name}/image", rr.Pinhole(
+            image_from_camera=rig.K[j], width=int(rig.width[j]), height=int(rig.height[j]),
+            camera_xyz=rr.ViewCoordinates.RDF), static=True)
+
+
+def _log_frame(rec: Any, rr: Any, rig: Rig, names: list[str], frame: Any,
+               tree: dict[str, Any] | None, line: dict[str, Any]) -> None:
+    truth = frame.truth[~np.isnan(frame.truth).any(axis=1)]
+    rec.log("world/markers/truth", rr.Points3D(truth, radii=0.01, colors=[[90, 90, 90]]))
+    for j, name in enumerate(names):
+        rec.log(f"world/cameras/{name}/image/blobs", rr.Points2D(frame.images.blobs(j), radii=2.0))
+    points = line.get("points")  # the reconstruction's 3D points of this frame, where logged
+    if points:
+        rec.log("world/markers/reconstructed",
+                rr.Points3D(np.asarray(points, float).reshape(-1, 3), radii=0.012,
+                            colors=[[30, 160, 60]]))
+    for ell, ends in _merge_lines(rig, tree) if tree else ():
+        rec.log(f"world/tree/level_{ell}", rr.LineStrips3D(ends))
+    if line.get("latency_ms") is not None:
+        rec.log("metrics/latency_ms", rr.Scalars(float(line["latency_ms"])))
+    for lv in line.get("levels", []):
+        rec.log(f"metrics/reconstructed/level_{lv['level']}",
+                rr.Scalars(float(lv.get("cumulative_share", 0.0))))

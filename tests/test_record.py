@@ -1,0 +1,94 @@
+"""`camsel record`: a run as a Rerun recording, read back with Rerun's own reader."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+
+rr_chunk = pytest.importorskip("rerun.chunk")
+
+
+def read_back(path: Path) -> dict[str, dict[int | None, list]]:
+    """entity → frame (None for static rows) → the rows' component values, from the .rrd."""
+    out: dict[str, dict[int | None, list]] = defaultdict(lambda: defaultdict(list))
+    for chunk in rr_chunk.RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        values = [n for n in names if ":" in n]
+        frames = batch.column("frame").to_pylist() if "frame" in names else [None] * batch.num_rows
+        for i, t in enumerate(frames):
+            out[str(chunk.entity_path)][t].append({n: batch.column(n)[i].as_py() for n in values})
+    return out
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    assert main(["simulate", "--cameras", "6", "--markers", "30", "--frames", "4", "--seed", "3",
+                 "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_the_recording_holds_the_run(sim_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from sim.simulate import RunParams, frame_source
+
+    capsys.readouterr()
+    assert main(["record", str(sim_run), "--json"]) == 0
+    held = json.loads(capsys.readouterr().out)
+    assert held == {"frames": 4, "cameras": 6, "path": str(sim_run / "take.rrd")}
+    data = read_back(sim_run / "take.rrd")
+    rig = json.loads((sim_run / "rig.json").read_text())
+    results = json.loads((sim_run / "results.json").read_text())
+    names = [f"cam{j}" for j in range(6)]  # a generated rig: cameras named by id
+    for name in names:
+        assert list(data[f"/world/cameras/{name}"]) == [None]  # static pose
+        assert set(data[f"/world/cameras/{name}/image/blobs"]) == {0, 1, 2, 3}
+    # Each camera's pose and pinhole are the rig file's.
+    pose = data["/world/cameras/cam2"][None][0]
+    assert np.allclose(pose["Transform3D:translation"], rig["cameras"][2]["T_wc"])
+    pinhole = data["/world/cameras/cam2/image"][None][0]
+    K = np.asarray(pinhole["Pinhole:image_from_camera"]).reshape(3, 3).T  # stored column-major
+    assert np.allclose(K, rig["cameras"][2]["K"])
+    # The markers and blobs are the run's world: the same seed's frames, made again here.
+    world = frame_source(RunParams(**results["params"]), _load(sim_run))
+    for t in range(4):
+        frame = next(world)
+        truth = np.asarray(data["/world/markers/truth"][t][0]["Points3D:positions"])
+        assert truth.shape == (30, 3) and np.allclose(truth, frame.truth, atol=1e-6)
+        blobs = np.asarray(data["/world/cameras/cam4/image/blobs"][t][0]["Points2D:positions"])
+        assert np.allclose(blobs.reshape(-1, 2), frame.images.blobs(4), atol=1e-3)
+    # One line per merge of two groups: level 0's pairs join camera centres.
+    tree0 = results["trees"][0]["levels"][0]
+    pairs = [g["cameras"] for g in tree0 if len(g["children"]) == 2]
+    strips = data["/world/tree/level_0"][0][0]["LineStrips3D:strips"]
+    centres = np.asarray([c["T_wc"] for c in rig["cameras"]])
+    assert len(strips) == len(pairs)
+    for strip, (a, b) in zip(strips, pairs, strict=True):
+        assert np.allclose(strip, [centres[a], centres[b]], atol=1e-6)
+    # Offline every frame is kept; the per-level shares are results.json's.
+    kept = [data["/metrics/kept"][t][0]["Scalars:scalars"] for t in range(4)]
+    assert np.allclose(np.ravel(kept), [1, 2, 3, 4])
+    share = results["frames"][3]["levels"][0]["cumulative_share"]
+    assert np.isclose(np.ravel(data["/metrics/reconstructed/level_0"][3][0]["Scalars:scalars"])[0], share)
+
+
+def _load(run: Path):
+    from camsel.rigio import load_rig
+
+    return load_rig(run / "rig.json")
+
+
+def test_bad_inputs_are_one_line_errors(sim_run: Path, tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["record", str(tmp_path / "none")]) == 2
+    assert main(["record", str(tmp_path)]) == 2  # a folder that is no run
+    assert main(["record", str(sim_run), "--out", str(tmp_path / "x.txt")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 3 and all(line.startswith("camsel record: error:") for line in err)
+    assert not (tmp_path / "x.txt").exists()
