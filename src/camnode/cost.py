@@ -17,7 +17,7 @@ sides. Counts of voxels are exact integers.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -28,6 +28,8 @@ Table = tuple[np.ndarray, np.ndarray]
 """(ids (n,) int64 ascending unique marker ids, p (n,) float64 confidences) of one camera."""
 
 DYNAMIC_COSTS = ("quantity", "quality")
+# cost_rows: (hosted camera, table entry) pairs per chunk.
+_PAIR_CHUNK = 1 << 20
 
 
 def _check_cost(cost: str) -> None:
@@ -87,6 +89,84 @@ def cost_row(cost: str, j: int, own: Table, neighbours: Mapping[int, Table],
     return row
 
 
+def cost_rows(cost: str, cams: Sequence[int], tables: Mapping[int, Table], mask: np.ndarray,
+              sines: np.ndarray) -> np.ndarray:
+    """(K, N) float64 rows of the cameras ``cams`` (K,) of one process, in one pass.
+
+    tables : {camera: table} holding every camera of ``cams`` and whichever neighbour tables are
+    in (a camera absent from ``tables`` counts as no neighbour, as when a :func:`cost_row` caller
+    leaves it out). mask : (K, N) bool, row i = camera ``cams[i]``'s neighbours (the overlap graph's
+    row). sines : (K, N) row i = ``axis_sines_row(axes, cams[i])``.
+    Row i equals ``cost_row(cost, cams[i], tables[cams[i]], {k: tables[k] for k in neighbours
+    in tables}, sines[i])`` bit for bit: the same products, each (camera, neighbour) sum formed by
+    one ``np.bincount`` over that neighbour's common ids in its table's order (left to right),
+    the same final product and quotient.
+
+    How: every table concerned is joined once; a (K, top) lookup of the hosted cameras' own
+    tables by marker id finds, for every (hosted camera, neighbour entry), whether the id is
+    common. Work ~ K × (entries of all tables concerned), chunked over the hosted cameras.
+    """
+    _check_cost(cost)
+    cams = [int(j) for j in cams]
+    sines = np.asarray(sines, dtype=np.float64)
+    mask = np.asarray(mask, dtype=bool)
+    K, n = sines.shape
+    out = np.zeros((K, n), dtype=np.float64)
+    if K == 0:
+        return out
+    use = mask.copy()
+    use[np.arange(K), cams] = False  # an entry for j itself is ignored
+    has_table = np.zeros(n, dtype=bool)
+    has_table[[k for k in tables if 0 <= k < n]] = True
+    use &= has_table
+    own = [tables[j] for j in cams]
+    own_ids = [np.asarray(t[0], dtype=np.int64) for t in own]
+    empty = np.array([x.size == 0 for x in own_ids])
+    use[empty] = False
+    ks = use.any(axis=0).nonzero()[0].tolist()
+    if not ks:
+        return out
+    tabs = [tables[k] for k in ks]
+    ids = np.concatenate([t[0] for t in tabs], dtype=np.int64, casting="unsafe")
+    p = np.concatenate([t[1] for t in tabs], dtype=np.float64, casting="unsafe")
+    owner = np.array(ks, dtype=np.int64).repeat([len(t[0]) for t in tabs])
+    all_own = np.concatenate(own_ids)
+    top = int(all_own.max()) + 1
+    if ids.size:
+        top = max(top, int(ids.max()) + 1)
+    sizes = [x.size for x in own_ids]
+    rows_of = np.arange(K).repeat(sizes)
+    flat = rows_of * top + all_own
+    has = np.zeros(K * top, dtype=bool)
+    has[flat] = True
+    lut = np.zeros(K * top, dtype=np.float64)
+    lut[flat] = np.concatenate([t[1] for t in own], dtype=np.float64, casting="unsafe")
+    use_flat = use.ravel()
+    E = ids.size
+    step = max(1, _PAIR_CHUNK // max(1, E))
+    for a in range(0, K, step):  # one chunk unless the tables are huge
+        b = min(K, a + step)
+        at = np.arange(a, b)
+        idx = (at * top)[:, None] + ids  # (b − a, E): each entry's id in each own lookup
+        grp = (at * n)[:, None] + owner  # and its (hosted camera, neighbour) cell
+        hit = has[idx]
+        hit &= use_flat[grp]
+        f = hit.ravel().nonzero()[0]  # row-major: per hosted camera, in the joined (table) order
+        he = f % E
+        prod = lut[idx.ravel()[f]] * p[he]
+        g = grp.ravel()[f]
+        g -= a * n
+        span = (b - a) * n
+        total = np.bincount(g, weights=prod, minlength=span).reshape(b - a, n)
+        qty = sines[a:b] * total
+        if cost == "quality":
+            count = np.bincount(g, minlength=span).reshape(b - a, n)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                qty = np.where(count > 0, qty / count, 0.0)
+        out[a:b] = np.where(use[a:b], qty, 0.0)
+    return out
+
+
 def static_row(j: int, own_voxels: np.ndarray, neighbours: Mapping[int, np.ndarray],
                sines_row: np.ndarray) -> np.ndarray:
     """(N,) float64 static row j: |sin θ_jk| · |V_j ∩ V_k| for the neighbours k, 0 elsewhere.
@@ -111,13 +191,11 @@ def cost_matrix(cost: str, tables: list[Table], axes: np.ndarray,
     """(N, N) dynamic cost matrix: row j is exactly ``cost_row(cost, j, tables[j], {k: tables[k]
     for neighbours k}, axis_sines_row(axes, j))``. adjacency : (N, N) bool overlap graph."""
     _check_cost(cost)
-    adj = np.asarray(adjacency, dtype=bool)
     n = len(tables)
-    C = np.zeros((n, n), dtype=np.float64)
-    for j in range(n):  # one row per camera, exactly as each camnode computes it
-        nb = {int(k): tables[k] for k in np.flatnonzero(adj[j])}
-        C[j] = cost_row(cost, j, tables[j], nb, axis_sines_row(axes, j))
-    return C
+    # One pass over every camera (cost_rows equals cost_row per row, on the sine rows each
+    # camnode computes), so C is exactly what the camnodes send.
+    sines = np.stack([axis_sines_row(axes, j) for j in range(n)]) if n else np.zeros((0, 0))
+    return cost_rows(cost, range(n), dict(enumerate(tables)), adjacency, sines)
 
 
 def static_matrix(partition: np.ndarray, axes: np.ndarray,

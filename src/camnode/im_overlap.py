@@ -33,6 +33,10 @@ the number of numpy calls (~1 µs each), not the arithmetic, so every step is wr
   repeat) were measured slower on realistic frames: tens of ~100 µs rounds at 500 × 500.
 The tests check the result, bit for bit, against a literal dense row-by-row reading.
 
+A camnode process runs all its hosted cameras in one pass, :func:`hosted_overlaps`: the same
+element-wise operations broadcast over the cameras, one sweep and one reading for all of them
+(equal, camera by camera, to :func:`predicted_in_view` + :func:`im_overlap`).
+
 Variant ``assign="global"`` (not the report's): instead of reading rows in order, a minimum-cost
 assignment of blobs to markers on the same w_im = d_im / r_m — as many blobs identified as any
 one-to-one choice allows, and among those the least Σ w (see :func:`_assign_global`, which also
@@ -41,6 +45,7 @@ defines its p and its ties). The candidates, the table and the occlusion split a
 
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass
 from functools import reduce
@@ -194,46 +199,10 @@ def _sweep_candidates(cu: np.ndarray, cv: np.ndarray, radius: np.ndarray, u: np.
 
     Blobs are sorted by u; each circle takes the run of blobs whose u lies in its widened u-range
     (a superset, like the grid's boxes: d ≤ r implies |u_b − c_u| ≤ r up to a few ulps), then the
-    exact test d ≤ r_m, on the same arithmetic as the grid path, filters. (Array methods rather
-    than ``np.*`` wrappers throughout: at ~100 × 100 the Python-level wrapper cost is measurable.)
+    exact test d ≤ r_m, on the same arithmetic as the grid path, filters. One camera's case of
+    :func:`_sweep_cameras`.
     """
-    k = radius.size
-    ob = u.argsort(kind="stable")
-    su = u[ob]
-    pad = np.abs(cu)
-    pad += np.abs(cv)
-    pad += radius
-    pad += 1.0
-    pad *= 1e-6
-    pad += radius
-    lo = su.searchsorted(cu - pad)
-    cnt = su.searchsorted(cu + pad, "right")
-    cnt -= lo
-    np.maximum(cnt, 0, out=cnt)
-    end = cnt.cumsum()
-    E = int(end[-1])
-    if E == 0:
-        e = np.empty(0, np.int64)
-        return e, e, np.empty(0)
-    lo -= end
-    lo += cnt
-    mi = np.arange(k).repeat(cnt)
-    at = np.arange(E)
-    at += lo.repeat(cnt)
-    bi = ob[at]
-    du = su[at] - cu[mi]
-    dv = v[bi] - cv[mi]
-    du *= du
-    dv *= dv
-    du += dv
-    d = np.sqrt(du, out=du)
-    r = radius[mi]
-    hit = (d <= r).nonzero()[0]
-    b = bi[hit]
-    if u.size > 1:
-        hit = hit[b.argsort(kind="stable")]  # stable: keeps ascending marker order within a blob
-        b = bi[hit]
-    return b, mi[hit], d[hit] / r[hit]
+    return _sweep_cameras(None, cu, cv, radius, None, u, v, 0.0)
 
 
 def _candidates(centres: np.ndarray, radius: np.ndarray, blobs: np.ndarray
@@ -602,3 +571,284 @@ def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sig
         certainly_occluded=pid[~(had | taken)],
         probably_occluded=pid[had],
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Every hosted camera of a process in one pass
+
+
+@dataclass(frozen=True, eq=False)
+class CameraStack:
+    """The :class:`CameraModel` constants of cameras ``cams`` stacked on a leading axis (K, …).
+
+    Same values and dtypes as the per-camera models, so every element-wise operation of
+    :func:`hosted_overlaps` is the one of :func:`predicted_in_view` and :func:`im_overlap`.
+    """
+
+    cams: tuple[int, ...]
+    R0: np.ndarray     # (K, 3, 1) row 0 of each R_wc as a column
+    R1: np.ndarray     # (K, 3, 1)
+    R2: np.ndarray     # (K, 3, 1)
+    T: np.ndarray      # (K, 3, 1) T_wc
+    f: np.ndarray      # (K, 1) K[0, 0]
+    kdiag: np.ndarray  # (K, 2, 1) (K[0, 0], K[1, 1])
+    k01: np.ndarray    # (K, 1) K[0, 1]
+    koff: np.ndarray   # (K, 2, 1) (K[0, 2], K[1, 2])
+    size: np.ndarray   # (K, 2, 1) (W, H) float64
+    near: np.ndarray   # (K, 1)
+    far: np.ndarray    # (K, 1)
+    stride: float      # power of two > 2 · the widest image: the sweep key's camera spacing
+
+    @classmethod
+    def of(cls, rig: Rig, cams: tuple[int, ...]) -> CameraStack:
+        ms = [CameraModel.of(rig, j) for j in cams]
+
+        def st(name: str) -> np.ndarray:
+            return np.stack([getattr(m, name) for m in ms])
+
+        col = [np.array([getattr(m, n) for m in ms], dtype=np.float64).reshape(-1, 1)
+               for n in ("f", "k01", "near", "far")]
+        wmax = float(max((m.size[0, 0] for m in ms), default=1.0))
+        return cls(tuple(cams), st("R0"), st("R1"), st("R2"), st("T"), col[0], st("kdiag"),
+                   col[1], st("koff"), st("size"), col[2], col[3],
+                   float(2.0 ** math.ceil(math.log2(2.0 * wmax + 2.0))))
+
+
+_STACKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def camera_stack(rig: Rig, cams: tuple[int, ...]) -> CameraStack:
+    """The :class:`CameraStack` of ``cams``, cached per rig object (as :func:`camera_model`)."""
+    try:
+        stacks = _STACKS.setdefault(rig, {})
+    except TypeError:  # not weak-referenceable: build every time
+        return CameraStack.of(rig, cams)
+    st = stacks.get(cams)
+    if st is None:
+        st = stacks[cams] = CameraStack.of(rig, cams)
+    return st
+
+
+def _sweep_cameras(cc: np.ndarray | None, cu: np.ndarray, cv: np.ndarray, radius: np.ndarray,
+                   cb: np.ndarray | None, u: np.ndarray, v: np.ndarray, stride: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The u-sweep candidates of several cameras at once → (blob, circle, w) sorted by blob.
+
+    ``cc`` (k,) camera of each circle, ``cb`` (B,) camera of each blob (both non-decreasing
+    integers; both None: one camera, the key is u itself). The sweep key is ``camera · stride +
+    u``: each circle takes the run of keys in its widened u-range (widened again by a few ulps of
+    the largest key, which covers the rounding of the key itself), entries of another camera are
+    dropped (a blob's u far outside its image can land in a neighbour's range), and the exact
+    test d ≤ r_m, the same arithmetic as the grid path, decides. Entries come out circle-major,
+    then stably by blob: within a blob (one camera) in ascending circle order. (Array methods
+    rather than ``np.*`` wrappers throughout: at ~100 × 100 the Python-level wrapper cost is
+    measurable.)
+    """
+    k = radius.size
+    one = cc is None
+    if one:
+        key, q = u, cu
+    else:
+        key = cb * stride
+        key += u
+        q = cc * stride
+        q += cu
+    ob = key.argsort(kind="stable")
+    sk = key[ob]
+    pad = np.abs(cu)
+    pad += np.abs(cv)
+    pad += radius
+    pad += 1.0
+    pad *= 1e-6
+    pad += radius
+    if not one:
+        pad += 4.0 * float(np.spacing(float(np.abs(q).max()) + float(pad.max())))
+    lo = sk.searchsorted(q - pad)
+    cnt = sk.searchsorted(q + pad, "right")
+    cnt -= lo
+    np.maximum(cnt, 0, out=cnt)
+    end = cnt.cumsum()
+    E = int(end[-1])
+    if E == 0:
+        e = np.empty(0, np.int64)
+        return e, e, np.empty(0)
+    lo -= end
+    lo += cnt
+    mi = np.arange(k).repeat(cnt)
+    at = np.arange(E)
+    at += lo.repeat(cnt)
+    bi = ob[at]
+    du = u[bi] - cu[mi]
+    dv = v[bi] - cv[mi]
+    du *= du
+    dv *= dv
+    du += dv
+    d = np.sqrt(du, out=du)
+    r = radius[mi]
+    ok = d <= r
+    if not one:
+        ok &= cb[bi] == cc[mi]
+    hit = ok.nonzero()[0]
+    b = bi[hit]
+    if u.size > 1:
+        hit = hit[b.argsort(kind="stable")]  # stable: keeps ascending circle order within a blob
+    return bi[hit], mi[hit], d[hit] / r[hit]
+
+
+def hosted_overlaps(rig: Rig, cams: list[int] | tuple[int, ...], predictions: np.ndarray,
+                    sigma: float, centroids: np.ndarray, offsets: np.ndarray,
+                    assign: str = "greedy") -> list[OverlapTable]:
+    """:func:`predicted_in_view` then :func:`im_overlap` of every camera of ``cams``, in one pass.
+
+    predictions : (M, 3) float64 x̂, world metres (NaN rows — absent markers — are in no view).
+    centroids : (B, 2) float64 blob centroids, px; camera ``cams[i]``'s are rows
+        ``offsets[i]:offsets[i + 1]`` (offsets (K+1,) non-decreasing, from 0 to B), in the order
+        received. sigma, assign : as :func:`im_overlap`.
+    Returns one :class:`OverlapTable` per camera of ``cams``, equal bit for bit (values and
+    dtypes) to ``im_overlap(rig, j, ids, predictions[ids], sigma, blobs_j, assign=assign)`` with
+    ``ids = predicted_in_view(rig, j, predictions)``.
+
+    How: the K cameras' coordinates, projections and view tests are one (K, 3, M) broadcast of the
+    same element-wise operations; the candidates are one sweep over all cameras' circles and blobs
+    (:func:`_sweep_cameras`; a camera whose table exceeds ``_SWEEP_CELLS`` takes the grid, as
+    alone); the greedy reading is one :func:`_resolve` over every camera's rows in camera order.
+    That reading is exact per camera: a camera's columns appear only in its own rows, and a larger
+    blob count only flags more rows as near-ties, which are then read literally. ``"global"`` runs
+    its solver per camera (its tie order is the solver's on one camera's matrix).
+    """
+    if not sigma > 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+    if assign not in ASSIGNS:
+        raise ValueError(f"assign must be one of {', '.join(ASSIGNS)}, got {assign!r}")
+    cams = tuple(int(j) for j in cams)
+    K = len(cams)
+    pts = np.asarray(predictions, dtype=float).reshape(-1, 3)
+    xy = np.asarray(centroids, dtype=float).reshape(-1, 2)
+    off = np.asarray(offsets, dtype=np.int64).ravel()
+    if off.size != K + 1 or (K and (off[0] != 0 or off[-1] != xy.shape[0] or (np.diff(off) < 0).any())):
+        raise ValueError(f"offsets must be {K + 1} non-decreasing row bounds from 0 to {xy.shape[0]}")
+    if K == 0:
+        return []
+    st = camera_stack(rig, cams)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        # (K, 3, M): the element-wise sums of CameraModel.to_camera, per camera.
+        d = np.subtract(pts.T[None], st.T)
+        P = d[:, 0:1] * st.R0
+        P += d[:, 1:2] * st.R1
+        P += d[:, 2:3] * st.R2
+        z = P[:, 2]
+        n = P[:, :2] / P[:, 2:3]
+        uv = n * st.kdiag
+        uv[:, 0] += st.k01 * n[:, 1]
+        uv += st.koff
+        s = P * P
+        dist = s[:, 0] + s[:, 1]
+        dist += s[:, 2]
+        np.sqrt(dist, out=dist)
+        box = uv >= 0
+        box &= uv < st.size
+        ok = box[:, 0] & box[:, 1]
+        ok &= z > 0
+        ok &= dist >= st.near
+        ok &= dist <= st.far
+        ci, mk = ok.nonzero()  # the predicted ids of each camera: camera-major, ascending
+        zc = z[ci, mk]
+        cu, cv = uv[ci, 0, mk], uv[ci, 1, mk]
+        radius = st.f[ci, 0] * (3.0 * sigma) / zc
+        good = np.isfinite(cu)
+        good &= np.isfinite(cv)
+        good &= zc > 0
+        good &= np.isfinite(radius)
+    ncol = np.bincount(ci, minlength=K)
+    col_off = np.zeros(K + 1, dtype=np.int64)
+    np.cumsum(ncol, out=col_off[1:])
+    S, B = mk.size, xy.shape[0]
+    circ = None if good.all() else good.nonzero()[0]
+    cc = ci
+    if circ is not None:
+        cc, cu, cv, radius = ci[circ], cu[circ], cv[circ], radius[circ]
+    fine = np.isfinite(xy)
+    fin = None if fine.all() else np.flatnonzero(fine[:, 0] & fine[:, 1])
+    nb_cam = np.diff(off)
+    cb = np.arange(K).repeat(nb_cam)
+    fb = xy if fin is None else xy[fin]
+    if fin is not None:
+        cb = cb[fin]
+    bi, mi, w = _camera_candidates(st.stride, cc, cu, cv, radius, cb, fb)
+    if fin is not None:
+        bi = fin[bi]
+    if circ is not None:
+        mi = circ[mi]
+
+    if assign == "greedy":
+        rm, rb, rp = _resolve(bi, mi, w, S, B)
+    else:
+        parts = []
+        ends = bi.searchsorted(off)
+        for i in range(K):  # the solver's tie order is per camera: one matrix each
+            a, e = int(ends[i]), int(ends[i + 1])
+            m_, b_, p_ = _assign_global(bi[a:e] - off[i], mi[a:e] - col_off[i], w[a:e],
+                                        int(ncol[i]), int(nb_cam[i]))
+            parts.append((m_ + col_off[i], b_ + off[i], p_))
+        rm, rb, rp = (np.concatenate(x) for x in zip(*parts, strict=True))
+    had = np.zeros(S, dtype=bool)
+    had[mi] = True
+    taken = np.zeros(S, dtype=bool)
+    taken[rm] = True
+    o = rm.argsort()
+    col = rm[o]
+    ccam = ci[col]
+    ids, p, blob = mk[col], rp[o], rb[o] - off[ccam]
+    had &= ~taken
+    certain = (~(had | taken)).nonzero()[0]
+    probable = had.nonzero()[0]
+    bounds = [np.searchsorted(ccam, np.arange(K + 1)).tolist(),
+              np.searchsorted(ci[certain], np.arange(K + 1)).tolist(),
+              np.searchsorted(ci[probable], np.arange(K + 1)).tolist()]
+    mc, mp = mk[certain], mk[probable]
+    out = []
+    for i in range(K):
+        a, e = bounds[0][i], bounds[0][i + 1]
+        out.append(OverlapTable(ids=ids[a:e], p=p[a:e], blob=blob[a:e],
+                                certainly_occluded=mc[bounds[1][i]:bounds[1][i + 1]],
+                                probably_occluded=mp[bounds[2][i]:bounds[2][i + 1]]))
+    return out
+
+
+def _camera_candidates(stride: float, cc: np.ndarray, cu: np.ndarray, cv: np.ndarray,
+                       radius: np.ndarray, cb: np.ndarray, blobs: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (blob, circle) entry of every camera with d ≤ r_m, sorted by (blob, circle).
+
+    Cameras whose table (circles × blobs) is at most ``_SWEEP_CELLS`` share one
+    :func:`_sweep_cameras`; a larger one takes :func:`_candidates` alone (the grid: far fewer
+    candidate pairs on crowded images). Each blob's entries come from one camera, so a stable
+    sort of the joined lists by blob keeps every blob's ascending circle order.
+    """
+    e = np.empty(0, np.int64)
+    if radius.size == 0 or cb.size == 0:
+        return e, e, np.empty(0)
+    K = int(max(cc[-1], cb[-1])) + 1
+    nk = np.bincount(cc, minlength=K)
+    nb = np.bincount(cb, minlength=K)
+    big = (nk * nb > _SWEEP_CELLS).nonzero()[0]
+    if big.size == 0:
+        return _sweep_cameras(cc, cu, cv, radius, cb, blobs[:, 0].copy(), blobs[:, 1].copy(), stride)
+    kofs = np.concatenate([[0], nk.cumsum()])
+    bofs = np.concatenate([[0], nb.cumsum()])
+    small_c = ~np.isin(cc, big)
+    small_b = ~np.isin(cb, big)
+    parts = []
+    if small_c.any() and small_b.any():
+        sc, sb = small_c.nonzero()[0], small_b.nonzero()[0]
+        b_, m_, w_ = _sweep_cameras(cc[sc], cu[sc], cv[sc], radius[sc], cb[sb], blobs[sb, 0],
+                                    blobs[sb, 1], stride)
+        parts.append((sb[b_], sc[m_], w_))
+    for c in big.tolist():
+        k0, b0 = int(kofs[c]), int(bofs[c])
+        sl, bl = slice(k0, int(kofs[c + 1])), slice(b0, int(bofs[c + 1]))
+        b_, m_, w_ = _candidates(np.stack([cu[sl], cv[sl]], axis=1), radius[sl], blobs[bl])
+        parts.append((b_ + b0, m_ + k0, w_))
+    bi, mi, w = (np.concatenate(x) for x in zip(*parts, strict=True))
+    srt = bi.argsort(kind="stable")
+    return bi[srt], mi[srt], w[srt]

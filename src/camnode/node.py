@@ -16,9 +16,10 @@ restarting and not ready yet, costs its neighbours no wait; one whose token vani
 stops being waited for at once.
 
 Per frame (dynamic), a handler per message, run on Zenoh's thread:
-  input (predictions + the hosted cameras' blobs) → im_overlap per camera (SPEC §6) → one
-  ``tables`` message; the needed tables in (or the table deadline, or the relay's bundle) → cost
-  rows (SPEC §7) → one ``rows`` message; the tree in → the frame is done. Frames overlap: frame
+  input (predictions + the hosted cameras' blobs) → im_overlap of every hosted camera in one
+  vectorised pass (SPEC §6 per camera) → one ``tables`` message; the needed tables in (or the
+  table deadline, or the relay's bundle) → the hosted cameras' cost rows in one pass (SPEC §7) →
+  one ``rows`` message; the tree in → the frame is done. Frames overlap: frame
   t+1's input is handled while t waits for tables. An input that arrives past its table deadline
   is skipped, not queued (counted as ``skip:expired``). Every received payload is validated; a bad
   one is counted and logged, never fatal.
@@ -33,8 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from camnode.cost import cost_row, static_row
-from camnode.im_overlap import im_overlap, load_solver, predicted_in_view
+from camnode.cost import cost_rows, static_row
+from camnode.im_overlap import hosted_overlaps, load_solver
 from camnode.partition import neighbours, overlap_counts, overlap_graph, voxel_set
 from camsel import profiling, wire
 from camsel.config import ASSIGNS, COSTS
@@ -100,6 +101,7 @@ class CamNode(Node):
         self.voxels = {j: voxel_set(rig, j) for j in ids}
         self.nbrs: dict[int, list[int]] = {}  # Python ints: looked up per frame
         self.sines: dict[int, np.ndarray] = {}
+        self._row_inputs: tuple[np.ndarray, np.ndarray] | None = None  # see _rows_inputs
         self.static_rows: np.ndarray | None = None
         self.needs: frozenset[int] = frozenset()  # other processes' cameras whose tables we need
         self.alive: set[int] = set()  # cameras whose alive token is up
@@ -255,13 +257,24 @@ class CamNode(Node):
         j = self.ids[0]
         centre = self.rig.T_wc[j] + 2.0 * self.rig.optical_axes[j]
         pred = centre + np.linspace(-0.2, 0.2, 12).reshape(4, 3)
-        ids = predicted_in_view(self.rig, j, pred)
-        res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, np.full((3, 2), 512.0),
-                         assign=self.assign)
-        table = (res.ids, res.p)
-        cost_row(self.cost, j, table, {k: table for k in self.nbrs[j][:2]}, self.sines[j])
+        k = len(self.ids)
+        res = hosted_overlaps(self.rig, self.ids, pred, self.sigma, np.full((3 * k, 2), 512.0),
+                              np.arange(0, 3 * k + 1, 3), assign=self.assign)
+        table = (res[0].ids, res[0].p)
+        cost_rows(self.cost, self.ids, {c: (r.ids, r.p) for c, r in zip(self.ids, res, strict=True)},
+                  *self._rows_inputs())
         msg = wire.make_tables(self.run, 0, self.ids[:1], [table], [0], [0], 0, 1)
         wire.validate(wire.decode(wire.encode(msg)), "tables", n_cameras=self.n)
+
+    def _rows_inputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K, N) bool neighbour mask and (K, N) sine rows of the hosted cameras, made once from
+        ``nbrs`` and ``sines`` (fixed after start-up) for :func:`camnode.cost.cost_rows`."""
+        if self._row_inputs is None:
+            mask = np.zeros((len(self.ids), self.n), dtype=bool)
+            for i, j in enumerate(self.ids):
+                mask[i, self.nbrs[j]] = True
+            self._row_inputs = (mask, np.stack([self.sines[j] for j in self.ids]))
+        return self._row_inputs
 
     # ---- per frame ------------------------------------------------------------------------
     def _slot(self, t: int, due: int, budget: int) -> Slot | None:
@@ -317,23 +330,20 @@ class CamNode(Node):
         self.n_markers = pred.shape[0]
         slot.frame_pub = msg["stamps"].get("frame_pub", 0)
         slot.rec["frame_rx"] = rx
-        tables, n_certain, n_probable = [], [], []
-        for i, j in enumerate(self.ids):
-            blobs = xy[offsets[i]:offsets[i + 1]]
-            if self.floor:  # bus floor: a table of the size the real one has, no compute
-                n = min(len(blobs), len(pred))
-                table = (np.arange(n, dtype=np.int64), np.ones(n))
-                nc = npb = 0
-            else:
-                ids = predicted_in_view(self.rig, j, pred)
-                res = im_overlap(self.rig, j, ids, pred[ids], self.sigma, blobs,
-                                 assign=self.assign)
-                table, nc, npb = (res.ids, res.p), res.certainly_occluded.size, res.probably_occluded.size
+        if self.floor:  # bus floor: tables of the size the real ones have, no compute
+            tables = [(np.arange(n, dtype=np.int64), np.ones(n)) for n in
+                      (min(offsets[i + 1] - offsets[i], len(pred)) for i in range(len(self.ids)))]
+            n_certain = n_probable = [0] * len(self.ids)
+        else:  # every hosted camera in one pass (SPEC §6 per camera)
+            res = hosted_overlaps(self.rig, self.ids, pred, self.sigma, xy, offsets,
+                                  assign=self.assign)
+            tables = [(r.ids, r.p) for r in res]
+            n_certain = [r.certainly_occluded.size for r in res]
+            n_probable = [r.probably_occluded.size for r in res]
+        done = wire.now_ns()
+        for j, table in zip(self.ids, tables, strict=True):
             slot.tables[j] = table
-            slot.overlap_done[j] = wire.now_ns()
-            tables.append(table)
-            n_certain.append(nc)
-            n_probable.append(npb)
+            slot.overlap_done[j] = done
         out = wire.make_tables(self.run, t, self.ids, tables, n_certain, n_probable, due, budget,
                                stamps={"frame_pub": slot.frame_pub})
         slot.rec["table_pub"] = wire.stamp(out, "table_pub")
@@ -393,12 +403,10 @@ class CamNode(Node):
         cpu0 = time.thread_time_ns()
         slot.rows_sent = True  # first: rows that fail to compute are not retried forever
         slot.rec["tables_in"] = wire.now_ns()
-        rows = np.zeros((len(self.ids), self.n))
-        if not self.floor:
-            for i, j in enumerate(self.ids):
-                tables = slot.tables
-                nb = {k: tables[k] for k in self.nbrs[j] if k in tables}
-                rows[i] = cost_row(self.cost, j, slot.tables[j], nb, self.sines[j])
+        if self.floor:
+            rows = np.zeros((len(self.ids), self.n))
+        else:  # every hosted camera's row in one pass (SPEC §7 per camera)
+            rows = cost_rows(self.cost, self.ids, slot.tables, *self._rows_inputs())
         msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, slot.due, slot.budget,
                              stamps={"frame_pub": slot.frame_pub}, partial=partial)
         slot.rec["row_pub"] = wire.stamp(msg, "row_pub")
