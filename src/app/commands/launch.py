@@ -16,12 +16,17 @@ the take was cut short (``status``; exit 128 + the signal). For the same seed an
 trees and scores equal those of `camsel simulate` whenever every frame is kept (always with
 --pace lockstep, where the budget is the tree timeout).
 
+With --rate auto it first finds the highest rate this machine keeps for the configuration (the
+search of `camsel capacity`, at most 120 Hz, in --capacity-s seconds; probes in DIR/capacity/),
+says on one line which rate it chose and why (also in results.json, run.rate_auto), and plays the
+take at it.
+
 On a terminal a bar on stderr shows the frames played, the rate and the ETA: launch subscribes to
 the run's `frame` key for it, one more delivery per frame for the router; none with --json,
 --no-progress or when stderr is not a terminal.
 
 Examples:
-  camsel launch --cameras 20 --markers 300 --rate 20 --frames 600 --out results/demo
+  camsel launch --cameras 20 --markers 300 --rate auto --frames 600 --out results/demo
   camsel launch --cameras 20 --markers 300 --pace lockstep --frames 600 --exchange mesh
 """
 
@@ -58,10 +63,28 @@ STREAMS = {"frames": "frames.jsonl", "trees": "trees.jsonl"}  # the sim's per-fr
 INLINE_FRAMES = 10_000  # takes up to this long get them copied into results.json
 SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_comparisons",
                  "group_comparisons", "all_pairs_group_comparisons", "frames", "motion")
+AUTO = "auto"  # --rate auto: the capacity search's rate (app.commands.capacity.choose_rate)
+
+
+def _rate_or_auto(text: str) -> float | str:
+    """argparse type of launch's --rate: a number of Hz, or ``auto``."""
+    if text.strip().lower() == AUTO:
+        return AUTO
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of Hz or 'auto', got {text!r}") from None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p)
+    for action in p._actions:  # launch's --rate also takes auto
+        if action.dest == "rate":
+            action.type = _rate_or_auto
+            action.help = ("frame rate in Hz, > 0, or auto: first find the highest rate this "
+                           "machine keeps for this configuration (camsel capacity, at most 120 Hz, "
+                           "--capacity-s) and play at it (default: the take's own with "
+                           "--markers-from, else 120)")
     g = p.add_argument_group("distributed run")
     g.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime: frame t due at t0 + t/rate; lockstep: next frame when the tree "
@@ -105,6 +128,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--save-trees", action="store_true",
                    help="write every tree to DIR/trees.jsonl (and into results.json for "
                         f"takes of up to {INLINE_FRAMES} frames)")
+    g.add_argument("--capacity-s", type=float, default=90.0, metavar="S",
+                   help="seconds the capacity search may take (with --rate auto; default 90)")
     profiling.add_history_argument(g)
     g.add_argument("--floor", action="store_true",
                    help="bus floor: same processes, keys and message sizes, all compute removed")
@@ -245,8 +270,14 @@ def _write_csvs(out: Path, result: dict[str, Any]) -> None:
             w.writerow([name, p["p50_us"], p["p95_us"], p["p99_us"], p["max_us"], p["n"]])
 
 
-def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
-    """Run the distributed system for parsed ``args``; return the sim's full result."""
+def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> dict[str, Any]:
+    """Run the distributed system for parsed ``args``; return the sim's full result. With
+    --rate auto, the capacity search runs first and ``args.rate`` becomes its rate; ``report``
+    False: no report.html (the capacity's probes)."""
+    auto = None
+    if args.rate == AUTO:
+        from app.commands.capacity import choose_rate
+        auto = choose_rate(args, echo)
     # Every input, the rig, --out, the process count and the memory, before anything is
     # started or written (app.commands._checks); then a reused --out's old outputs move aside.
     plan = check_launch(args)
@@ -370,7 +401,8 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     p["cameras"] = n
     run_info = {"id": run, "router": router.endpoint, "embedded_router": args.router is None,
                 "exchange": args.exchange, "per_process": args.per_process,
-                "pace": args.pace, "frames": params.frames, "out": str(out)}
+                "pace": args.pace, "frames": params.frames, "out": str(out),
+                **({"rate_auto": auto} if auto else {})}
     restarts = {c.name: c.restarts for c in procs.children if c.restarts}
     if status == "failed" or not sim_out.is_file():
         # No take to report: say so in results.json, so nothing older looks current.
@@ -401,8 +433,9 @@ def launch(args: argparse.Namespace, echo: bool = True) -> dict[str, Any]:
     (out / "results.json").write_text(json.dumps(result) + "\n")
     _write_csvs(out, result)
     try:  # the report is a view of the take: its failure must not fail the take
-        from app.commands.report import write_report
-        write_report(out)
+        if report:
+            from app.commands.report import write_report
+            write_report(out)
     except Exception as exc:  # noqa: BLE001
         print(f"camsel launch: warning: no report.html ({exc})", file=sys.stderr)
     if status == "cut_short":

@@ -1,0 +1,257 @@
+"""`camsel capacity` and `camsel launch --rate auto`: the bisection over rates against fake probes
+with a known threshold (pure), a probe that fails, the probe length and ladder by hand, the one-line
+refusals, and two short real searches: the rate capacity reports is kept by a take launched right
+after it, and `launch --rate auto` plays at the rate its search found.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from _procs import alive
+
+from app.commands import capacity
+from app.commands.capacity import Probe, bisect_rates, ladder, probe_frames
+
+CAMSEL = str(Path(sys.executable).with_name("camsel"))
+RATES = [float(r) for r in capacity.LADDER]
+SEARCH_TIMEOUT_S = 150.0
+
+
+class Fake:
+    """A machine that keeps every rate <= ``threshold`` (Hz); ``misses``: (rate, nth probe at it)
+    pairs where it misses once all the same, a noisy moment."""
+
+    def __init__(self, threshold: float, misses: tuple[tuple[float, int], ...] = (),
+                 estimate: float | None = None) -> None:
+        self.threshold, self.misses, self.estimate = threshold, set(misses), estimate
+        self.calls: list[tuple[float, str]] = []
+
+    def __call__(self, rate: float, kind: str) -> Probe:
+        self.calls.append((rate, kind))
+        nth = sum(1 for r, _ in self.calls if r == rate)
+        ok = rate <= self.threshold and (rate, nth) not in self.misses
+        return Probe(rate, kind, ok=ok, estimate_hz=self.estimate if len(self.calls) == 1 else None)
+
+
+def _always(_rate: float) -> bool:
+    return True
+
+
+@pytest.mark.parametrize("threshold", [0.5, 1.0, 7.5, 29.0, 30.0, 31.0, 119.0, 240.0, 1000.0])
+def test_bisection_finds_the_highest_kept_rate(threshold: float) -> None:
+    fake = Fake(threshold)
+    found = bisect_rates(RATES, fake, _always)
+    kept = [r for r in RATES if r <= threshold]  # brute force: every rate of the ladder
+    want = max(kept) if kept else None
+    assert found.rate_hz == want
+    above = [r for r in RATES if r > threshold]
+    assert found.first_not_kept_hz == (min(above) if above else None)
+    assert found.stopped == ("none" if want is None else "top" if not above else "converged")
+    # Kept twice: the last probe confirms the rate reported; no rate above the threshold reported.
+    assert found.confirmed == (want is not None)
+    if want is not None:
+        assert fake.calls[-1] == (want, "confirm")
+        assert sum(1 for r, _ in fake.calls if r == want) == 2
+    # Bisection: about log2 of the ladder's length, plus the confirmation.
+    assert len(fake.calls) <= math.ceil(math.log2(len(RATES) + 1)) + 1
+
+
+def test_a_missed_confirmation_goes_on_below() -> None:
+    # 30 Hz is kept by the search, then missed once when confirmed: 27 Hz is what is proven.
+    fake = Fake(30.0, misses=((30.0, 2),))
+    found = bisect_rates(RATES, fake, _always)
+    assert found.rate_hz == 27.0 and found.confirmed
+    assert found.first_not_kept_hz == 30.0
+    assert (30.0, "confirm") in fake.calls and fake.calls[-1] == (27.0, "confirm")
+
+
+def test_the_first_probe_estimate_is_where_the_second_goes() -> None:
+    fake = Fake(55.0, estimate=57.0)
+    found = bisect_rates(RATES, fake, _always, first=20.0)
+    assert fake.calls[0] == (20.0, "search")
+    assert fake.calls[1] == (55.0, "search")  # the highest ladder rate at or below 57 Hz
+    assert found.rate_hz == 55.0 and found.confirmed
+
+
+def test_the_time_budget_stops_the_search_with_the_best_proven() -> None:
+    fake = Fake(45.0)
+    budget = [3]  # three probes fit
+
+    def affordable(_rate: float) -> bool:
+        budget[0] -= 1
+        return budget[0] >= 0
+
+    found = bisect_rates(RATES, fake, affordable)
+    assert len(fake.calls) == 3 and found.stopped == "time"
+    kept = [r for r, _ in fake.calls if r <= 45.0]
+    assert found.rate_hz == (max(kept) if kept else None)
+    assert not found.confirmed  # each rate probed once
+    none = bisect_rates(RATES, Fake(45.0), lambda _r: False)
+    assert (none.rate_hz, none.stopped, none.probes) == (None, "time", [])
+
+
+def test_probe_length_and_ladder_by_hand() -> None:
+    # 2.5 s of frames, at least 150, at most 10 s of them.
+    assert probe_frames(120.0, 2.5, 150) == 300
+    assert probe_frames(30.0, 2.5, 150) == 150
+    assert probe_frames(10.0, 2.5, 150) == 100
+    assert probe_frames(1.0, 2.5, 150) == 10
+    assert ladder(1.0, 120.0)[:4] == [1.0, 2.0, 3.0, 4.0] and ladder(1.0, 120.0)[-2:] == [110.0, 120.0]
+    assert ladder(25.0, 35.0) == [25.0, 27.0, 30.0, 33.0, 35.0]
+    assert capacity.estimate_rate(10.0, 2, 0.5) == pytest.approx(100.0)
+    assert capacity.estimate_rate(0.0, 2) is None
+
+
+def test_a_failed_probe_is_a_probe_not_kept(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    def fail(*_a: object, **_k: object) -> dict:
+        raise RuntimeError("coordinator exited (code 1) during start-up\nmore")
+
+    monkeypatch.setattr(capacity.launch_cmd, "launch", fail)
+    args = capacity.argparse.Namespace(run_id=None, markers_from=None)
+    p = capacity.run_probe(args, 30.0, "search", 150, tmp_path / "p", 1, 10.0)
+    assert not p.ok and p.kept is None and p.take is None
+    assert p.error == "coordinator exited (code 1) during start-up"
+
+
+def test_suggestions_by_hand() -> None:
+    doc = {"config": {"cameras": 20, "per_process": 1, "processes": 20, "cap": None},
+           "cpu_ms_per_frame": {"sim": 3.0, "camnode": 10.0, "coordinator": 2.0, "router": 1.0},
+           "rate_hz": 30.0, "stopped": "converged", "search": {"max_hz": 240.0}, "probes": []}
+    got = capacity.suggestions(doc, degree=12.0)
+    assert got[0].startswith("--per-process 10: the 20 camnode processes use 10.0 of 16.0 ms")
+    assert "(2 process(es) instead of 20)" in got[0]
+    assert got[1].startswith("--cap 4: a camera has 12.0 neighbours")
+    # Half the cameras: 16 − 10 × 10/20 = 11 ms per frame; 30 Hz × 16 / 11 ≈ 44 Hz.
+    assert "10 cameras would need about 11.0 ms per frame, about 44 Hz" in got[2]
+
+
+# ---- refusals -----------------------------------------------------------------------------------------
+def _camsel(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([CAMSEL, *argv], cwd=cwd, capture_output=True, text=True, timeout=60,
+                          stdin=subprocess.DEVNULL)
+
+
+SMALL = ["--cameras", "3", "--markers", "5"]
+BAD = [
+    (["capacity", "--pace", "lockstep"], "--pace lockstep"),
+    (["capacity", "--bogus"], "--bogus"),
+    (["capacity", "--min-rate", "50", "--max-rate", "10"], "--min-rate"),
+    (["capacity", "--capacity-s", "0"], "--capacity-s"),
+    (["capacity", "--probe-s", "nan"], "--probe-s"),
+    (["capacity", "--rate", "500"], "--rate"),
+    (["capacity", "--view"], "--view"),
+    (["capacity", "--per-process", "0"], "--per-process"),
+    (["launch", "--rate", "auto", "--pace", "lockstep"], "--pace lockstep"),
+    (["launch", "--rate", "auto", "--floor"], "--floor"),
+    (["launch", "--rate", "auto", "--per-process", "0"], "--per-process"),
+    (["launch", "--rate", "fast"], "--rate"),
+    (["simulate", "--rate", "auto"], "--rate"),
+]
+
+
+@pytest.mark.parametrize(("argv", "option"), BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_one_line_exit_2(tmp_path: Path, argv: list[str], option: str) -> None:
+    r = _camsel(*argv, *SMALL, "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1 and "error:" in lines[0] and "Traceback" not in r.stderr, r.stderr
+    assert option in lines[0], lines[0]
+    assert list(tmp_path.iterdir()) == []  # refused before any probe: nothing started or written
+
+
+# ---- real searches ------------------------------------------------------------------------------------
+def _run(argv: list[str], timeout: float) -> subprocess.CompletedProcess:
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, stdin=subprocess.DEVNULL)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except BaseException:
+        proc.send_signal(signal.SIGTERM)  # a TERM unwinds the probe: its children stop
+        proc.communicate(timeout=30)
+        raise
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+def _no_strays(root: Path) -> None:
+    """Every process any launch under ``root`` started (its pids.json) is gone."""
+    left = []
+    for pids in root.rglob("pids.json"):
+        for name, pid in json.loads(pids.read_text()).items():
+            if alive(pid):
+                left.append(f"{pids.parent.name}/{name}")
+                os.killpg(pid, signal.SIGKILL)
+    assert not left, f"processes left running: {left}"
+
+
+CONFIG = ["--cameras", "4", "--markers", "60"]
+
+
+@pytest.mark.integration
+def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
+    try:
+        r = _run([CAMSEL, "capacity", *CONFIG, "--min-rate", "5", "--max-rate", "120",
+                  "--capacity-s", "50", "--probe-s", "2", "--json", "--out", str(tmp_path / "cap")],
+                 SEARCH_TIMEOUT_S)
+        assert r.returncode == 0, r.stderr
+        got = json.loads(r.stdout)
+        probes = got["probes"]
+        assert got["search"]["elapsed_s"] <= 50.0 + 10.0  # the budget, less than a probe over
+        assert got["rate_hz"] is not None, r.stdout
+        # The answer agrees with the probes: the rate was kept by every probe played at it, and
+        # the first rate above it not kept was missed; the share is recounted from the probes.
+        at = [p for p in probes if p["rate_hz"] == got["rate_hz"]]
+        assert at and all(p["ok"] and p["kept"] >= 0.99 for p in at)
+        kept = sum(p["take"]["kept"] for p in at) / sum(p["take"]["total"] for p in at)
+        assert got["kept"] == pytest.approx(kept, abs=1e-4)
+        assert all(p["take"]["kept"] / p["take"]["total"] == pytest.approx(p["kept"])
+                   for p in probes if p["take"])
+        if got["first_not_kept_hz"] is not None:
+            assert not [p for p in probes if p["rate_hz"] == got["first_not_kept_hz"]][-1]["ok"]
+        assert all(p["rate_hz"] > got["rate_hz"] for p in probes if not p["ok"]
+                   and p["rate_hz"] == got["first_not_kept_hz"])
+        assert set(got["cpu_ms_per_frame"]) == {"sim", "camnode", "coordinator", "router"}
+        assert all(v > 0 for v in got["cpu_ms_per_frame"].values())
+        assert all(p["frames"] >= 150 for p in probes)  # at least --frames, 2 s at most rates
+
+        # A take right after it at the reported rate, as long as a probe: kept >= 99 %.
+        rate = got["rate_hz"]
+        take = tmp_path / "take"
+        t = _run([CAMSEL, "launch", *CONFIG, "--rate", f"{rate:g}", "--frames",
+                  str(probe_frames(rate, 2.0, 150)), "--json", "--no-progress", "--out", str(take)],
+                 SEARCH_TIMEOUT_S)
+        assert t.returncode == 0, t.stderr
+        lat = json.loads(t.stdout)["latency"]
+        assert lat["rate_hz"] == rate
+        assert lat["take"]["kept"] >= 0.99 * lat["take"]["total"], lat["take"]
+    finally:
+        _no_strays(tmp_path)
+
+
+@pytest.mark.integration
+def test_launch_rate_auto_plays_at_the_rate_found(tmp_path: Path) -> None:
+    out = tmp_path / "auto"
+    try:
+        r = _run([CAMSEL, "launch", "--cameras", "3", "--markers", "30", "--rate", "auto",
+                  "--capacity-s", "25", "--frames", "60", "--no-progress", "--out", str(out)],
+                 SEARCH_TIMEOUT_S)
+        assert r.returncode == 0, r.stderr
+        res = json.loads((out / "results.json").read_text())
+        doc = json.loads((out / "capacity" / "capacity.json").read_text())
+        auto = res["run"]["rate_auto"]
+        assert doc["rate_hz"] is not None and doc["rate_hz"] <= 120.0
+        assert auto["rate_hz"] == doc["rate_hz"] == res["latency"]["rate_hz"]
+        assert doc["search"]["max_hz"] == 120.0
+        # One line says what was chosen and why.
+        chose = [line for line in r.stderr.splitlines() if "--rate auto:" in line]
+        assert len(chose) == 1 and f"{doc['rate_hz']:g} Hz" in chose[0], r.stderr
+        assert ("the most --rate auto plays" in chose[0]) == (doc["stopped"] == "top")
+    finally:
+        _no_strays(tmp_path)
