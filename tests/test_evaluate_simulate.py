@@ -326,7 +326,10 @@ def test_experiment_small_end_to_end(tmp_path, capsys):
         levels[n] * 12 * 2 * len(g["markers"]) for n in g["cameras"])
     assert {r["cost"] for r in rows} == {"quantity", "quality", "static"}
     assert {r["seed"] for r in rows} == {"0", "1"}
-    assert "mean ± sd" in (out / "summary.md").read_text()
+    summary = (out / "summary.md").read_text()
+    assert "mean ± sd" in summary
+    # The grid in words, not a Python dict
+    assert "markers 40, 80 × cameras 6, 10 × rays 2, 3" in summary and "{'" not in summary
     for png in ("fig8_cameras.png", "fig9_markers.png"):
         data = (out / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000

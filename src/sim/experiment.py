@@ -33,6 +33,15 @@ GRIDS: dict[str, dict[str, tuple[int, ...]]] = {
     "paper": {"markers": (200, 300, 500), "cameras": (20, 50, 100)},
     "small": {"markers": (40, 80), "cameras": (6, 10)},
 }
+
+
+def describe_grid(grid: str) -> str:
+    """``markers 40, 80 × cameras 6, 10 × rays 2, 3 × every cost and first level``, for people."""
+    axes = [f"{k} {', '.join(map(str, v))}" for k, v in GRIDS[grid].items()]
+    return " × ".join([*axes, "rays " + ", ".join(map(str, RAYS)),
+                       "every cost and first level of the report"])
+
+
 COMBOS: tuple[tuple[str, str], ...] = tuple((c, f) for c in COSTS
                                                    for f in REPORT_FIRST_LEVELS)
 CSV_FIELDS = ("markers", "cameras", "rays", "cost", "first_level", "repeat", "seed", "level",
@@ -342,12 +351,57 @@ def write_summary(runs: Sequence[dict[str, Any]], path: Path, header: str) -> No
                 f"{' / '.join(f'{u:.1f}' for u in unm)} | {_msd(_share_at(rs, 1))} | "
                 f"{_msd(_share_at(rs, 2))} | {_msd(tot, '.0f')} | {allp.mean():.0f} | "
                 f"{(tot / np.maximum(allp, 1)).mean():.3f} |")
-    fnd = findings(runs)
-    lines += ["\n## Findings (numbers behind SPEC §9's last paragraph)\n", "```"]
-    for k, v in fnd.items():
-        lines.append(f"{k}: {v}")
-    lines.append("```\n")
+    lines += ["\n## Findings (numbers behind SPEC §9's last paragraph)\n",
+              *findings_markdown(findings(runs)), ""]
     path.write_text("\n".join(lines))
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
+            *("| " + " | ".join(map(str, r)) + " |" for r in rows)]
+
+
+def findings_markdown(fnd: dict[str, Any]) -> list[str]:
+    """:func:`findings` as Markdown a person reads: each finding in a sentence or a table.
+
+    *area* is Σ over levels of the markers still unmatched (lower: reconstructed earlier)."""
+    out = ["Mean cumulative share of the reconstructable markers after levels 0, 1 and 2, and the "
+           "mean area (Σ over levels of markers still unmatched; lower is earlier), over every cell:",
+           "", *_table(["rays", "cost", "first level", "share L0", "share L1", "share L2", "area"],
+                       [[*k.removeprefix("rays").split("_"), v["share_L0"], v["share_L1"],
+                         v["share_L2"], v["mean_area"]] for k, v in fnd["by_variant"].items()]), ""]
+    for r, g in fnd["greedy_vs_max"].items():
+        out.append(f"- **greedy against max, {r.removeprefix('rays')} rays:** greedy has the lower "
+                   f"area in {g['greedy_better']} cells (world × cost), the same in {g['equal']}, "
+                   f"a higher one in {g['max_better']}; mean area greedy − max "
+                   f"{g['mean_area_greedy_minus_max']:+g}.")
+    share3 = fnd["rays3_share_by_level1"]
+    out.append("- **3 rays, share reconstructed by level 1** (quantity, greedy): " + ", ".join(
+        f"{k.replace('x', ' markers × ')} cameras {v:.3f}" for k, v in share3.items()) + ".")
+    out.append("- **lowest area by cost** (greedy first level): " + ", ".join(
+        f"{c} in {n} world(s)" for c, n in fnd["best_cost_count"].items()) + "; mean area against "
+        "quantity: " + ", ".join(f"{c} {v:+.2%}" for c, v in fnd["cost_area_vs_quantity"].items()
+                                 if c != "quantity") + ".")
+    z = fnd["zero_rate_levels"]
+    out.append(f"- **levels that reconstruct nothing:** {z['count']} of {z['of']} levels ≥ 1 that "
+               "still had reconstructable markers unmatched had a rate of 0 (" + ", ".join(
+                   f"{k.removeprefix('N')} cameras: {v}" for k, v in z["by_cameras"].items()) + ").")
+    ratios = fnd["ratio_contiguous_levels"]
+    width = max(len(v) for v in ratios.values())
+    out += ["", f"Unmatched after level ℓ over unmatched before it, {fnd['ratio_contiguous_levels_N']} "
+            "cameras (quantity, greedy):", "",
+            *_table(["rays", "markers", *(f"ℓ = {i}" for i in range(width))],
+                    [[*k.removeprefix("rays").split("_M"), *v, *[""] * (width - len(v))]
+                     for k, v in ratios.items()])]
+    per = fnd["per_cameras"]
+    width = max(len(v["unmatched"]) for v in per.values())
+    out += ["", f"Markers still unmatched after each level, {fnd['per_cameras_M']} markers "
+            "(quantity, greedy), against the reconstructable ones:", "",
+            *_table(["rays", "cameras", "reconstructable", *(f"after ℓ = {i}" for i in range(width))],
+                    [[*k.removeprefix("rays").split("_N"), f"{v['reconstructable']:.1f}",
+                      *v["unmatched"], *[""] * (width - len(v["unmatched"]))]
+                     for k, v in per.items()])]
+    return out
 
 
 _STYLE = {"greedy": "-", "max": "--"}
@@ -436,7 +490,7 @@ def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
     runs = run_grid(tasks, jobs, on_task or bar.step)  # type: ignore[union-attr]
     wall = bar.close() if bar else time.perf_counter() - t0
     rows = write_csv(runs, outp / "runs.csv")
-    header = (f"Grid `{grid}` ({GRIDS[grid]}), repeats {repeats} (seeds {base_seed}.."
+    header = (f"Grid `{grid}` ({describe_grid(grid)}), repeats {repeats} (seeds {base_seed}.."
               f"{base_seed + repeats - 1}), frames {frames}, jobs {jobs}, wall {wall:.1f} s.")
     write_summary(runs, outp / "summary.md", header)
     plots = write_plots(runs, outp)

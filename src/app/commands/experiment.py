@@ -100,8 +100,8 @@ def _finish(args: argparse.Namespace, summary: dict, table: str | None = None,
     if table is not None:
         print(table)
     print(f"wrote {', '.join(summary['outputs'])}")
-    print(f"{summary['worlds']} worlds, {summary['runs']} runs, "
-          f"{summary['wall_seconds']:.1f} s{wall}")
+    print(f"{summary['worlds']} worlds (a rig and its markers each), {summary['runs']} runs "
+          f"(each world under every cost, first level and rays) in {summary['wall_seconds']:.1f} s{wall}")
     return 0
 
 
