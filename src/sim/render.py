@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from camsel.config import WorldConfig
-from camsel.geometry import Rig, in_view, world_to_cameras
+from camsel.geometry import Rig
 
 DEFAULT_WORLD = WorldConfig()  # frozen: safe as a shared default
 
@@ -156,6 +156,27 @@ def _merge(cam: np.ndarray, u: np.ndarray, v: np.ndarray, rho: np.ndarray,
     return _components(n, a[edge], b[edge])
 
 
+def _project_all(rig: Rig, truth: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Every camera's view of every marker, one broadcast: (x, y, z, u, v, dist), each (N, M).
+
+    The element-wise operations of :func:`camsel.geometry.world_to_cameras`, ``project`` and
+    ``in_view`` in their order (x = (d0·R00 + d1·R10) + d2·R20 with d = x_m − T_wc;
+    u = (K00·x/z + K01·y/z) + K02; v = K11·y/z + K12; dist = √((x² + y²) + z²)), so the values
+    are theirs bit for bit, without a call per camera.
+    """
+    R, T, K = rig.R_wc, rig.T_wc, rig.K
+    d = [truth[:, c] - T[:, c, None] for c in range(3)]  # the three coordinates, not data
+    x, y, z = (d[0] * R[:, 0, k, None] + d[1] * R[:, 1, k, None] + d[2] * R[:, 2, k, None]
+               for k in range(3))
+    with np.errstate(all="ignore"):  # z = 0 (behind or on the camera plane): masked by the caller
+        xn = x / z
+        yn = y / z
+        u = K[:, 0, 0, None] * xn + K[:, 0, 1, None] * yn + K[:, 0, 2, None]
+        v = K[:, 1, 1, None] * yn + K[:, 1, 2, None]
+        dist = np.sqrt(x * x + y * y + z * z)
+    return x, y, z, u, v, dist
+
+
 def render_images(rig: Rig, truth: np.ndarray, rng: np.random.Generator,
                   config: WorldConfig = DEFAULT_WORLD,
                   occluders: np.ndarray | None = None) -> Images:
@@ -169,25 +190,24 @@ def render_images(rig: Rig, truth: np.ndarray, rng: np.random.Generator,
     """
     truth = np.asarray(truth, dtype=float).reshape(-1, 3)
     n_cam, n_mk = rig.n_cameras, truth.shape[0]
-    P = world_to_cameras(truth, rig.R_wc, rig.T_wc)                       # (N, M, 3)
-    vis = np.empty((n_cam, n_mk), dtype=bool)
-    for j in range(n_cam):  # the kernel's own view test, per camera (its K, W, H, near, far)
-        vis[j] = in_view(P[j], rig.K[j], int(rig.width[j]), int(rig.height[j]),
-                         rig.near[j], rig.far[j])
+    x, y, z, u, v, dist = _project_all(rig, truth)                        # (N, M) each
+    with np.errstate(invalid="ignore"):
+        vis = z > 0
+        vis &= u >= 0
+        vis &= u < rig.width.astype(np.int64)[:, None]  # in_view's int(W), int(H)
+        vis &= v >= 0
+        vis &= v < rig.height.astype(np.int64)[:, None]
+        vis &= dist >= rig.near[:, None]
+        vis &= dist <= rig.far[:, None]
     cam, mk = np.nonzero(vis)                      # camera-major, marker ids ascending
     if occluders is not None and len(occluders) and cam.size:
         spheres = np.asarray(occluders, dtype=float).reshape(-1, 4)
         keep = ~_occluded(rig.T_wc[cam], truth[mk], spheres)
         cam, mk = cam[keep], mk[keep]
 
-    Pv = P[cam, mk]                                                        # (Pv, 3)
-    K = rig.K[cam]
-    z = Pv[:, 2]
-    xn, yn = Pv[:, 0] / z, Pv[:, 1] / z
-    u = K[:, 0, 0] * xn + K[:, 0, 1] * yn + K[:, 0, 2]                     # as geometry.project
-    v = K[:, 1, 1] * yn + K[:, 1, 2]
-    rho = K[:, 0, 0] * float(config.marker_radius) / z
-    dist = np.sqrt(Pv[:, 0] ** 2 + Pv[:, 1] ** 2 + z ** 2)
+    flat = cam * n_mk + mk
+    z, u, v, dist = z.ravel()[flat], u.ravel()[flat], v.ravel()[flat], dist.ravel()[flat]
+    rho = rig.K[cam, 0, 0] * float(config.marker_radius) / z
     stride = float(rig.width.max()) + 2.0 * float(rho.max(initial=0.0)) + 1.0
     lab = _merge(cam, u, v, rho, stride)
 
