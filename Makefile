@@ -13,11 +13,12 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 # The main job: a real-time take, 20 camera processes (one per camera), a coordinator and a sim on
-# an embedded Zenoh router. 20 Hz is what a 2-core machine keeps with 20 Python camera processes
-# (README, bench/README.md); frames overlap and a frame that cannot make its budget is skipped.
+# an embedded Zenoh router, at the rate this machine keeps: --rate auto first finds it (the search
+# of `camsel capacity`, at most 90 s and 120 Hz; probes in results/demo/capacity/), says which rate
+# it chose and why, then plays. Frames overlap; a frame that cannot make its budget is skipped.
 demo: setup
 	$(BIN)/camsel launch --cameras 20 --markers 300 --cost quantity --first-level greedy --rays 2 \
-		--rate 20 --pace realtime --frames 600 --out results/demo
+		--rate auto --pace realtime --frames 600 --out results/demo
 
 # The same world frame after frame: each frame goes out when the previous tree is in; the trees
 # equal `camsel simulate`'s and the sustained rate is reported.

@@ -41,14 +41,15 @@ Sections (all run by default; --only SECTION runs one):
    growth ×, CPU ms/frame (total, sim, camnode, coordinator, router), camnode rx/tx per frame,
    projected e2e p50/p99 ms, verdict.
 2. max-rate — the highest rate kept, per N (--rate-n, default 10,20,50,100) × K (--rate-k,
-   default 1,10; K > 1 only where N ≥ 2K), M = 300, short takes (--rate-frames, default 360).
-   Rates are probed on a ladder (--ladder, default 240,120,90,60,45,30,20,15,10,5 Hz) by bisection
-   on it: start in the middle, go up if kept, down if not (so it assumes "kept" is monotone in the
-   rate; a noisy machine can break that, read the probes column). Columns: N, M, K, procs,
-   frames/take, highest kept Hz ("< lowest" if none), first not kept above it ("-" if the top of
-   the ladder was kept), e2e p50/p99 ms and kept % at the kept rate, probes (Hz ✓/✗ with
-   kept % and growth ×, in probe order). A failed probe ends its row's search ("failed", with
-   the probes so far).
+   default 1,10; K > 1 only where N ≥ 2K), M = 300: `camsel capacity` of each configuration
+   (app.commands.capacity.find_capacity: short probes bisected over its ladder of rates ~10 %
+   apart up to --rate-max Hz, default 240, the rate kept confirmed by a second probe, kept = kept %
+   ≥ 99; --rate-budget-s seconds each, default 90; probes of at least --rate-frames frames,
+   default 150), then a take right after it at the rate found (--after-frames, default 600):
+   is the capacity's rate kept? Columns: N, M, K, procs, capacity Hz ("none" if no rate was
+   kept), kept % over its probes, confirmed, first not kept Hz, CPU ms/frame at the rate (total,
+   sim, camnode, coordinator, router), search s, probes (Hz ✓/✗ with kept %, in probe order),
+   and the take after: frames, kept %, verdict (kept ≥ 99 %).
 3. lockstep — the sustained rate: the sim sends frame t+1 when the tree of t is in. N from
    --lockstep-n (default 20,100), K = 1 and K = 10 where N ≥ 100 (--lockstep-k), M = 300 for
    N < 50 else 500, --lockstep-frames (default 300). Columns: N, M, K, procs, frames, sustained
@@ -80,8 +81,8 @@ Sections (all run by default; --only SECTION runs one):
 --frames F sets the frames of every section's main runs (not the overload floor run); a
 section's own flag wins over it. --n N,... sets the N list of max-rate and lockstep; --markers M
 the M of every section; --budget-ms the budget of every real-time run. --quick: kept 240 frames;
-max-rate N = 10, 20 and 120 frames; lockstep N = 20 and 100 frames; overload 1200 frames, floor
-100; exchange 1 pair of 100 frames.
+max-rate N = 10, 20, probes of at least 100 frames, 240 after; lockstep N = 20 and 100 frames;
+overload 1200 frames, floor 100; exchange 1 pair of 100 frames.
 """
 
 from __future__ import annotations
@@ -91,7 +92,6 @@ import importlib.metadata
 import json
 import math
 import os
-import platform
 import signal
 import statistics
 import subprocess
@@ -105,24 +105,16 @@ import numpy as np
 from soak import Sampler  # bench/ is on sys.path: these run as scripts
 
 from app.cli import build_parser
+from app.commands import capacity, profile
 from app.commands import launch as launch_cmd
-from app.commands import profile
 
 SECTIONS = ("kept", "max-rate", "lockstep", "overload", "exchange")
 ROLES = ("sim", "camnode", "coordinator", "router")
-LADDER = (240.0, 120.0, 90.0, 60.0, 45.0, 30.0, 20.0, 15.0, 10.0, 5.0)
 KEPT_SHARE, GROWTH_MAX = 0.99, 1.2
 
 
 # ---- machine ----------------------------------------------------------------------------------------
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+cpu_model = capacity.cpu_model
 
 
 def machine_header(title: str = "latency") -> str:
@@ -315,68 +307,61 @@ def section_kept(ctx: Ctx) -> None:
 
 
 # ---- 2. max-rate ------------------------------------------------------------------------------------
-RATE_COLUMNS = ("N", "M", "K", "procs", "frames/take", "highest kept Hz", "first not kept Hz",
-                "e2e p50 ms", "e2e p99 ms", "kept %", "probes (Hz ✓/✗ kept % growth ×)")
-
-
-def bisect_ladder(ladder: Sequence[float], probe: Callable[[float], bool]) -> tuple[int | None, int | None]:
-    """Bisect a descending ladder of rates for the highest one ``probe`` keeps, assuming kept is
-    monotone (kept at r ⇒ kept below r). Returns (index of the highest kept rate or None, index of
-    the lowest rate found not kept or None)."""
-    lo, hi = 0, len(ladder) - 1  # indices still unknown
-    best = worst = None
-    while lo <= hi:
-        mid = (lo + hi) // 2
-        if probe(ladder[mid]):
-            best, hi = mid, mid - 1  # kept: try faster
-        else:
-            worst, lo = mid, mid + 1  # not kept: try slower
-    return best, worst
+RATE_COLUMNS = ("N", "M", "K", "procs", "capacity Hz", "kept % (probes)", "confirmed",
+                "first not kept Hz", "CPU ms/frame total", "sim", "camnode", "coordinator", "router",
+                "search s", "probes (Hz ✓/✗ kept %)", "take after: frames", "kept %", "verdict")
 
 
 def section_max_rate(ctx: Ctx) -> None:
     a = ctx.a
-    frames = ctx.frames(a.rate_frames, 120, 360)
+    min_frames = ctx.frames(a.rate_frames, 100, capacity.MIN_FRAMES)
+    after = a.after_frames or (240 if a.quick else 600)
     m = ctx.markers(300)
     ns = a.rate_n or a.n or ([10, 20] if a.quick else [10, 20, 50, 100])
-    ladder = sorted(a.ladder, reverse=True)
     configs = [(n, k) for n in ns for k in a.rate_k if k == 1 or n >= 2 * k]
     rows: list[list[str]] = []
-    rates = ", ".join(f"{r:g}" for r in ladder)
-    note = (f"Real-time takes of {frames} frames at rates of the ladder {rates} Hz, "
-            "bisected (start in the middle, up if kept, down if not). kept as in `kept` "
-            f"(kept % ≥ {100 * KEPT_SHARE:g}, growth × ≤ {GROWTH_MAX:g}); figures at the highest kept rate.")
+    note = (f"`camsel capacity` of each configuration ({a.rate_budget_s:g} s each, rates "
+            f"{capacity.MIN_RATE_HZ:g}..{a.rate_max:g} Hz, probes of {capacity.PROBE_S:g} s and at least "
+            f"{min_frames} frames; kept = kept % ≥ {100 * capacity.KEPT_SHARE:g}, confirmed = kept by a "
+            f"second probe), then a take of {after} frames at the rate found, right after it.")
     for n, k in configs:
-        head = [str(n), str(m), str(k), str(procs(n, k)), str(frames)]
-        probes: list[str] = []
-        at: dict[float, dict[str, Any]] = {}
-
-        def probe(hz: float, n: int = n, k: int = k, probes: list[str] = probes,
-                  at: dict[float, dict[str, Any]] = at) -> bool:
-            tag = f"N{n}-K{k}-{hz:g}Hz"
-            progress(ctx.t0, f"max-rate {tag}: {frames} frames realtime")
-            s = stats(run_launch(ctx.out / "max-rate" / tag, n, m, k, frames, "realtime", a.seed,
-                                 rate=hz, budget_ms=a.budget_ms), n)
-            at[hz] = s
-            probes.append(f"{hz:g} {'✓' if s['ok'] else '✗'} {s['kept_pct']:.0f} % {_f(s['growth'])}")
-            return bool(s["ok"])
-
+        tag = f"N{n}-K{k}"
+        head = [str(n), str(m), str(k), str(procs(n, k))]
+        progress(ctx.t0, f"max-rate {tag}: capacity, {a.rate_budget_s:g} s")
+        argv = ["capacity", "--cameras", str(n), "--markers", str(m), "--per-process", str(k),
+                "--seed", str(a.seed), "--no-progress"]
+        if a.budget_ms is not None:
+            argv += ["--budget-ms", repr(a.budget_ms)]
         try:
-            best, worst = bisect_ladder(ladder, probe)
+            doc = capacity.find_capacity(build_parser().parse_args(argv), ctx.out / "max-rate" / tag,
+                                         capacity.MIN_RATE_HZ, a.rate_max, a.rate_budget_s,
+                                         min_frames=min_frames)
         except Exception as exc:
-            probes.append(f"failed: {_why(exc)}")
-            rows.append(head + ["failed", "", "", "", "", ", ".join(probes)])
+            rows.append(failed_row(head, len(RATE_COLUMNS), _why(exc)))
         else:
-            if best is None:
-                s = None
-                cells = [f"< {ladder[-1]:g}", f"{ladder[-1]:g}"]
+            cpu = doc["cpu_ms_per_frame"]
+            rate = doc["rate_hz"]
+            cells = [("none" if rate is None else f"{rate:g}"), _f(doc["kept"] and 100 * doc["kept"], ".1f"),
+                     "yes" if doc["confirmed"] else "no", _f(doc["first_not_kept_hz"], "g"),
+                     _f(sum(cpu.values()) if cpu else None), *(_f(cpu.get(r)) for r in ROLES),
+                     _f(doc["search"]["elapsed_s"], ".0f"),
+                     ", ".join(capacity.format_probe(p) for p in doc["probes"]).replace("|", "/")]
+            if rate is None:
+                rows.append(head + cells + ["-", "-", "-"])
             else:
-                s = at[ladder[best]]
-                cells = [f"{ladder[best]:g}", f"{ladder[best - 1]:g}" if best > 0 else "-"]
-            rows.append(head + cells + ([_f(s["p50"]), _f(s["p99"]), _f(s["kept_pct"], ".1f")]
-                                        if s else ["-", "-", "-"]) + [", ".join(probes)])
+                progress(ctx.t0, f"max-rate {tag}: take after, {after} frames at {rate:g} Hz")
+                try:
+                    s = stats(run_launch(ctx.out / "max-rate" / f"{tag}-after", n, m, k, after,
+                                         "realtime", a.seed, rate=rate, budget_ms=a.budget_ms), n)
+                except Exception as exc:
+                    rows.append(head + cells + [str(after), f"failed: {_why(exc)}", "-"])
+                else:
+                    ok = s["kept_pct"] >= 100 * capacity.KEPT_SHARE
+                    rows.append(head + cells + [str(s["take"]["total"]), _f(s["kept_pct"], ".1f"),
+                                                "kept" if ok else "not kept"])
         print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
-        _section(ctx, "max-rate", "highest rate kept", note, RATE_COLUMNS, rows)
+        _section(ctx, "max-rate", "highest rate kept (camsel capacity), and the take after it", note,
+                 RATE_COLUMNS, rows)
 
 
 # ---- 3. lockstep ------------------------------------------------------------------------------------
@@ -590,10 +575,6 @@ def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x.strip()]
 
 
-def _floats(text: str) -> list[float]:
-    return [float(x) for x in text.split(",") if x.strip()]
-
-
 def _kept_rows(text: str) -> list[tuple[int, int, float]]:
     """N:K:Hz,N:K:Hz,…"""
     out = []
@@ -623,9 +604,14 @@ def build_args() -> argparse.ArgumentParser:
     g = ap.add_argument_group("max-rate")
     g.add_argument("--rate-n", type=_ints, default=None, help="N list (default 10,20,50,100)")
     g.add_argument("--rate-k", type=_ints, default=[1, 10], help="K list (default 1,10; K > 1 where N ≥ 2K)")
-    g.add_argument("--ladder", type=_floats, default=list(LADDER), metavar="HZ,...",
-                   help="rates, Hz (default " + ",".join(f"{r:g}" for r in LADDER) + ")")
-    g.add_argument("--rate-frames", type=int, default=None, help="frames per probe (default 360)")
+    g.add_argument("--rate-max", type=float, default=capacity.MAX_RATE_HZ, metavar="HZ",
+                   help=f"highest rate searched (default {capacity.MAX_RATE_HZ:g})")
+    g.add_argument("--rate-budget-s", type=float, default=capacity.BUDGET_S, metavar="S",
+                   help=f"seconds of each capacity search (default {capacity.BUDGET_S:g})")
+    g.add_argument("--rate-frames", type=int, default=None,
+                   help=f"fewest frames per probe (default {capacity.MIN_FRAMES}; --quick 100)")
+    g.add_argument("--after-frames", type=int, default=None,
+                   help="frames of the take after each search (default 600; --quick 240)")
     g = ap.add_argument_group("lockstep")
     g.add_argument("--lockstep-n", type=_ints, default=None, help="N list (default 20,100)")
     g.add_argument("--lockstep-k", type=_ints, default=[1, 10],

@@ -60,7 +60,7 @@ MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 240.0
 AUTO_MAX_HZ = 120.0      # launch --rate auto plays at most this
 PROBE_S, MIN_FRAMES = 2.5, 150
 MAX_PROBE_FACTOR = 4.0   # a probe's frames last at most this × --probe-s
-UTILISATION = 0.5        # share of the cores the first probe's CPU estimate counts on
+UTILISATION = 0.3        # share of the cores the first probe's CPU estimate counts on
 ROLES = profile.ROLES
 # Rates about 10 % apart, the ones a person would pick.
 LADDER = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 15, 16, 18, 20, 22, 24, 27, 30, 33, 36, 40,
