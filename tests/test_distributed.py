@@ -89,6 +89,9 @@ def check_equal_to_simulate(tmp_path: Path, out: str, run_args: list[str], frame
     for bit; returns the full results.json."""
     got = json.loads(out)
     want = simulate_json(run_args)
+    if "frames" in got:  # launch's frame lines also say what each frame got: here, all kept whole
+        outcomes = {(f.pop("outcome"), repr(f.pop("missing")), repr(f.pop("partial"))) for f in got["frames"]}
+        assert outcomes == {("kept", "[]", "[]")}, outcomes
     for key in (k for k in want if k not in OFFLINE_ONLY):  # the same object as simulate --json ...
         assert canon(got[key]) == canon(want[key]), key
     assert {"latency", "drops", "deliveries", "run"} <= set(got)  # ... plus the run's own sections

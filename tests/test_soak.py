@@ -146,8 +146,10 @@ def test_sim_keeps_fixed_storage_over_a_long_take(tmp_path: Path) -> None:
     assert frames.tolist() == list(range(F - H, F))
     assert (w["tree_rx"] > 0).tolist() == [bool(t % 2) for t in range(F - H, F)]
     sim.frames_file.close()
-    lines = (tmp_path / "frames.jsonl").read_text().splitlines()
-    assert [json.loads(x)["frame"] for x in lines] == answered
+    lines = [json.loads(x) for x in (tmp_path / "frames.jsonl").read_text().splitlines()]
+    assert sorted(e["frame"] for e in lines) == list(range(F))  # one line a frame, what it got
+    assert [e["frame"] for e in lines if e["outcome"] == "kept"] == answered
+    assert {e["outcome"] for e in lines if e["frame"] % 2 == 0} == {"no_tree"}
 
 
 @pytest.mark.integration

@@ -226,13 +226,54 @@ def deliveries(counters: Mapping[str, Mapping[str, int]], frames: int) -> dict[s
     return {"frames": int(frames), "by_role": by_role, "total": total}
 
 
+def _share(n: int, total: int) -> str:
+    return f"{100.0 * n / total:.1f} %" if total else "- %"
+
+
+def _by_count(counts: Mapping[str, int], words: Mapping[str, str] | None = None) -> str:
+    """The non-zero counts, largest first: "behind 280, in_flight 20" (reasons by name), or
+    "30 with cameras missing" (``words``: key → what the count is)."""
+    items = sorted(((v, k) for k, v in counts.items() if v), key=lambda x: -x[0])
+    return ", ".join(f"{v} {words[k]}" if words else f"{k} {v}" for v, k in items)
+
+
+PARTIAL_CAUSES = {"cameras_missing": "with cameras missing", "rows_partial": "with partial rows"}
+
+
 def format_take(take: Mapping[str, Any], budget_ms: float) -> str:
-    """One line: what became of the take's frames against the budget (:func:`take_outcomes`)."""
-    line = (f"take: {take['total']} frames, {take['kept']} kept (whole tree within {budget_ms:g} ms), "
+    """One line: what became of the take's frames against the budget (:func:`take_outcomes`),
+    with the skip reasons (``skipped_by_reason``)."""
+    line = (f"take: {take['total']} frames, {take['kept']} kept "
+            f"({_share(take['kept'], take['total'])}: whole tree within the {budget_ms:g} ms budget), "
             f"{take['partial']} partial, {take['late']} late, {take['no_tree']} without a tree, "
             f"{take['skipped']} skipped")
-    reasons = {k: v for k, v in take.get("skipped_by_reason", {}).items() if v}
-    return line + (f" {reasons}" if reasons else "")
+    reasons = _by_count(take.get("skipped_by_reason") or {})
+    return line + (f" ({reasons})" if reasons else "")
+
+
+def format_misses(take: Mapping[str, Any]) -> str:
+    """The frames a take did not keep, by cause with its share of all frames, largest first:
+    "300 skipped (30.0 %: behind 280, in_flight 20), 50 partial (5.0 %: 30 with cameras missing,
+    20 with partial rows), 30 late (3.0 %), 20 without a tree (2.0 %)"; "" if none."""
+    total = take["total"]
+    detail = {"skipped": _by_count(take.get("skipped_by_reason") or {}),
+              "partial": _by_count(take.get("partial_by_cause") or {}, PARTIAL_CAUSES)}
+    parts = []
+    for key, word in (("skipped", "skipped"), ("partial", "partial"), ("late", "late"),
+                      ("no_tree", "without a tree")):
+        n = int(take.get(key) or 0)
+        if n:
+            more = f": {detail[key]}" if detail.get(key) else ""
+            parts.append((n, f"{n} {word} ({_share(n, total)}{more})"))
+    return ", ".join(text for _, text in sorted(parts, key=lambda x: -x[0]))
+
+
+def format_period(frames: Mapping[str, int], period_ms: float) -> str:
+    """One line of :func:`frame_outcomes`, named for what it measures: trees in within one
+    frame period of their frame's due time (SPEC §11)."""
+    return (f"within one period ({period_ms:.3g} ms): {frames['on_time']} of {frames['total']} frames "
+            f"had their tree before the next frame was due, {frames['late']} after it, "
+            f"{frames['dropped']} no tree")
 
 
 def _pct(x: np.ndarray, q: float) -> float | None:
@@ -430,14 +471,22 @@ class RingColumn:
         self.data[t % self.capacity] = value
 
 
+#: Bits of a frame's ``partial`` flags: its tree listed missing cameras (their rows not in by the
+#: coordinator's deadline), or rows computed without some neighbour's table (``partial_rows``).
+PARTIAL_MISSING, PARTIAL_ROWS = 1, 2
+
+
 class TakeTally:
     """What became of every frame of a take, accumulated frame by frame in order (t = 0, 1, …),
     so a take of any length costs fixed memory.
 
-    ``add`` takes a frame's final stamps (pub 0: never sent; rx 0: no tree) and classifies it as
-    :func:`take_outcomes` and :func:`frame_outcomes` do; per window of ``window`` frames it keeps
-    the counts and the sim's round trips (tree in − frame sent), summarised when the window
-    closes (:meth:`windows`).
+    ``add`` takes a frame's final stamps (pub 0: never sent; rx 0: no tree) and its partial flags
+    (:data:`PARTIAL_MISSING` | :data:`PARTIAL_ROWS`, or a bool) and classifies it as
+    :func:`take_outcomes` and :func:`frame_outcomes` do; ``partial_by_cause`` splits the partial
+    frames into ``cameras_missing`` (missing cameras, with or without partial rows) and
+    ``rows_partial`` (every camera's row in, some computed without a neighbour's table). Per
+    window of ``window`` frames it keeps the counts and the sim's round trips (tree in − frame
+    sent), summarised when the window closes (:meth:`windows`).
     """
 
     KINDS = ("kept", "partial", "late", "no_tree", "skipped")
@@ -447,6 +496,7 @@ class TakeTally:
         self.next = 0  # the next frame to add
         self.take = dict.fromkeys(("total", *self.KINDS), 0)
         self.frames = {"total": 0, "on_time": 0, "late": 0, "dropped": 0}
+        self.partial_by_cause = {"cameras_missing": 0, "rows_partial": 0}
         self.sent, self.first_pub, self.last_pub = 0, 0, 0
         self._closed: list[dict[str, Any]] = []
         self._rt = _touched(self.window, np.int64)
@@ -459,11 +509,14 @@ class TakeTally:
     def _close(self) -> None:
         self._closed.append(self._current())
 
-    def add(self, t: int, pub: int, due: int, rx: int, partial: bool) -> None:
+    def add(self, t: int, pub: int, due: int, rx: int, partial: int | bool) -> None:
         if t != self.next:
             raise ValueError(f"frame {t} added out of order (expected {self.next})")
         if pub > 0 and rx > 0:
             kind = ("partial" if partial else "kept") if rx <= due + self.budget_ns else "late"
+            if kind == "partial":
+                self.partial_by_cause["rows_partial" if int(partial) == PARTIAL_ROWS
+                                      else "cameras_missing"] += 1
             self._rt[self._n_rt] = rx - pub
             self._n_rt += 1
         else:

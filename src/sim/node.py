@@ -8,12 +8,18 @@ tree that comes back on ``tree`` (SPEC §9).
 
 Pacing: ``realtime`` — frame t is due at t0 + t/rate, by the clock, whatever the trees do; frames
 overlap (t+1 goes out before tree t is in). Every frame carries its latency budget
-(``--budget-ms``): a tree within it is *kept* if whole, *partial* if it lists missing cameras, and
-*late* past it. Work is skipped, never queued: a frame is not sent (``skipped``, by reason) while
-as many frames as fit in the budget still wait for their trees (``in_flight``), or when the sim
-itself is more than a period behind (``behind``); frames an operator's stop cut off are
-``stopped``. ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs larger
-than the machine plays in real time; the sustained rate is reported). At the end it collects every
+(``--budget-ms``): a tree within it is *kept* if whole, *partial* if it lists missing cameras or
+partial rows, and *late* past it. Work is skipped, never queued, and decided before the frame is
+rendered (the world moves on every frame; only frames that are sent are rendered, ahead of their
+due time when the sim is idle): a frame is not sent (``skipped``, by reason) when the sim itself
+is more than a period behind (``behind``), while as many frames as fit in the budget still wait
+for their trees (``in_flight``), or when its tree is predicted back past the budget from the
+measured round trips and the frames in flight (``predicted_late``, :class:`Admission`; a frame
+with nothing in flight always goes); frames an operator's stop cut off are ``stopped``.
+``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs larger than the
+machine plays in real time; the sustained rate is reported). ``--frames-out`` gets one line per
+frame: its ``outcome`` (kept, partial, late, no_tree, skipped with its ``reason``), and for a
+tree its ``missing`` and ``partial`` cameras and its scores. At the end it collects every
 node's report (stamps, counters, CPU), tells all nodes to stop and writes the scores, latency,
 deliveries, drops and faults as one JSON file.
 
@@ -42,15 +48,93 @@ from camsel.errors import InputError
 from camsel.rigio import load_rig
 from camsel.runtime import Node, add_node_arguments, check_node_arguments, cpu_seconds, parse_ids, rss_mb
 from sim.evaluate import evaluate_tree, present_markers
+from sim.frames import Frame
 from sim.limits import check_sim_params
 from sim.motion import add_motion_arguments, sim_motion_params
 from sim.simulate import EvaluationMean, RunParams, frame_source, summarise_run
 
 PACES = wire.PACES
 REJOIN_S = 5.0  # lock-step, coordinator back: how long to wait for the cameras to be ready again
-SKIP_REASONS = ("in_flight", "behind", "no_coordinator", "stopped")
+SKIP_REASONS = ("in_flight", "predicted_late", "behind", "no_coordinator", "stopped")
 # Frames awaiting a tree whose ground truth the sim keeps; a tree of an older one is not scored.
 OBSERVED_MAX = 1024
+
+
+class Admission:
+    """Whether a real-time frame goes out: its tree predicted back within the budget (SPEC §10).
+
+    A first-in first-out model of the whole pipeline, fed with the round trips the sim measures
+    (frame sent → tree in, ns): ``lone`` is the median of the last ``samples`` round trips (what a
+    frame costs when nothing queues before it); ``spacing`` an exponential mean of the time between
+    two trees whose frames were in flight together (how fast the pipeline lets trees out when
+    frames queue). ``spacing`` halves for every second without such a pair, so after the load
+    eases a second frame in flight is tried again.
+
+    A frame sent at ``send`` while frames are in flight is predicted back at
+    ``max(send + lone, back(youngest in flight) + spacing)``, where back(f) is f's own prediction,
+    or the decision's time if f is overdue. :meth:`decide` gives None (send it) when nothing is
+    in flight (a lone frame always goes: the take never sends less than lock-step), else
+    ``"in_flight"`` when ``max_in_flight`` = max(1, budget // period) frames are, else
+    ``"predicted_late"`` when the prediction is past due + budget.
+    """
+
+    def __init__(self, budget_ns: int, period_ns: int, samples: int = 9,
+                 spacing_weight: float = 0.2) -> None:
+        self.budget_ns, self.period_ns = int(budget_ns), int(period_ns)
+        self.max_in_flight = max(1, self.budget_ns // self.period_ns)
+        self._rt: list[int] = []
+        self.samples, self.weight = int(samples), float(spacing_weight)
+        self.lone: int | None = None
+        self._spacing = 0.0
+        self._spacing_at = 0  # when spacing was last measured
+        self._last_rx = 0
+        self.back: dict[int, int] = {}  # in-flight frame → when its tree is predicted in
+
+    def spacing(self, now: int) -> float:
+        idle_s = max(0, now - self._spacing_at) / 1e9
+        return self._spacing * 0.5 ** idle_s
+
+    def _predict(self, send: int, ahead: list[int], at: int) -> int:
+        lone = self.lone or 0
+        if not ahead:
+            return send + lone
+        back = max(self.back.get(max(ahead), at), at)  # an overdue frame: at least until `at`
+        return int(max(send + lone, back + self.spacing(at)))
+
+    def decide(self, due: int, at: int, now: int, render_ns: int, in_flight: set[int]) -> str | None:
+        """The skip reason of a frame due at ``due`` decided for time ``at`` (= ``now``, or its
+        due time when deciding ahead: frames predicted back by then count as back), sent after
+        ``render_ns`` more; None: send it."""
+        ahead = [f for f in in_flight if not now < self.back.get(f, 0) <= at]
+        if not ahead:
+            return None
+        if len(ahead) >= self.max_in_flight:
+            return "in_flight"
+        if self.lone is None:
+            return None  # nothing measured yet
+        if self._predict(at + render_ns, ahead, at) > due + self.budget_ns:
+            return "predicted_late"
+        return None
+
+    def sent(self, t: int, pub: int, in_flight: set[int]) -> None:
+        """Frame t went out at ``pub``; ``in_flight`` the frames in flight before it."""
+        if len(self.back) > 4 * self.max_in_flight + 16:  # frames given up: forget them
+            self.back = {f: b for f, b in self.back.items() if f in in_flight}
+        self.back[t] = self._predict(pub, [f for f in in_flight if f != t], pub)
+
+    def tree(self, t: int, pub: int, rx: int) -> None:
+        """Frame t's tree came in at ``rx`` (it was sent at ``pub``)."""
+        self.back.pop(t, None)
+        self._rt.append(rx - pub)
+        if len(self._rt) > self.samples:
+            del self._rt[0]
+        self.lone = int(np.median(self._rt))
+        if self._last_rx and pub < self._last_rx < rx:  # in flight when the previous tree came
+            gap = rx - self._last_rx
+            self._spacing = gap if self._spacing_at == 0 else \
+                (1 - self.weight) * self.spacing(rx) + self.weight * gap
+            self._spacing_at = rx
+        self._last_rx = max(self._last_rx, rx)
 
 
 class CameraGaps:
@@ -150,7 +234,10 @@ class Sim(Node):
         self.ring = profiling.StampRing(min(params.frames, history), 4)
         self.due, self.pub, self.tree_rx, self.partial = (
             profiling.RingColumn(self.ring.table[:, k]) for k in range(4))
-        self.tally = profiling.TakeTally(self.budget_ns, int(1e9 / rate))
+        self.period_ns = int(1e9 / rate)
+        self.tally = profiling.TakeTally(self.budget_ns, self.period_ns)
+        self.admission = Admission(self.budget_ns, self.period_ns)
+        self.render_ns = 0  # the recent render's time (exponential mean)
         self.scores = EvaluationMean()
         # Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM.
         self.frames_file = _open_out(frames_out, "--frames-out")
@@ -191,21 +278,26 @@ class Sim(Node):
             return
         self.tree_rx[t] = rx
         self.in_flight.discard(t)
+        if self.pace == "realtime":
+            self.admission.tree(t, int(self.pub[t]), rx)
         tree = msg["tree"]
         observed, present, truth = self.observed.pop(t)
-        if not self.floor:
-            evaluation = evaluate_tree(tree, observed, self.params.rays, present)
-            self._scored(t, evaluation)
-            if self.scene is None or t > self.scene[0]:
-                self.scene = (t, tree, observed, truth, evaluation)
         if msg["missing"]:
             self.trees_with_missing += 1
             self.missing_cameras.update(msg["missing"])
             self.gaps.add(t, msg["missing"], msg["absent"])
-            self.partial[t] = True
+            self.partial[t] = profiling.PARTIAL_MISSING
         if msg["partial_rows"]:  # whole in cameras, but some rows lacked a neighbour's table
             self.trees_with_partial_rows += 1
-            self.partial[t] = True
+            self.partial[t] = int(self.partial[t]) | profiling.PARTIAL_ROWS
+        if not self.floor:
+            evaluation = evaluate_tree(tree, observed, self.params.rays, present)
+            outcome = ("partial" if self.partial[t] else "kept") \
+                if rx <= self.due[t] + self.budget_ns else "late"
+            self._scored(t, evaluation, {"outcome": outcome, "missing": msg["missing"],
+                                         "partial": msg["partial_rows"]})
+            if self.scene is None or t > self.scene[0]:
+                self.scene = (t, tree, observed, truth, evaluation)
         self.disagreements += msg["disagreements"]
         base = msg.get("reused_from", t)
         self.rebuild["built" if base == t else "reused"] += 1
@@ -295,7 +387,7 @@ class Sim(Node):
                              self.next_frame)
         self._cond.notify_all()
 
-    def _send(self, t: int, frame: Any, due: int) -> None:
+    def _send(self, t: int, frame: Frame, due: int) -> None:
         """Frame t's inputs (one per camnode process) and its frame message (coordinator)."""
         images, pred = frame.images, frame.predictions
         self._tally_until(t - self.ring.capacity)  # the frame whose place t takes leaves
@@ -307,9 +399,11 @@ class Sim(Node):
             oldest = next(iter(self.observed))  # (insertion order = frame order)
             del self.observed[oldest]
             self.in_flight.discard(oldest)
-        self.in_flight.add(t)
         stamps = {"frame_pub": wire.now_ns()}
         self.pub[t] = stamps["frame_pub"]
+        if self.pace == "realtime":
+            self.admission.sent(t, stamps["frame_pub"], self.in_flight)
+        self.in_flight.add(t)
         # Between two builds (--rebuild-every) the camnodes get nothing: the coordinator sends
         # the base frame's tree again on the frame message alone.
         rebuild = t % self.params.rebuild_every == 0
@@ -322,51 +416,90 @@ class Sim(Node):
         self.frame_pub.put(wire.encode(wire.make_frame(self.run, t, pred.shape[0], due,
                                                        self.budget_ns, self.pace, stamps)))
 
+    def _render(self, source: Any, t: int, pred: np.ndarray, truth: np.ndarray) -> Frame:
+        """Frame t's images (timed: the admission counts a render still to do)."""
+        t0 = time.perf_counter_ns()
+        images = source.render(t, truth)
+        took = time.perf_counter_ns() - t0
+        self.render_ns = took if self.render_ns == 0 else int(0.8 * self.render_ns + 0.2 * took)
+        return Frame(frame=t, predictions=pred, images=images, truth=truth)
+
+    def _skip(self, t: int, reason: str, frames: int = 1) -> None:
+        """Frames t .. t + frames − 1 are not sent: counted by reason, one line each in the
+        frames file."""
+        self.skipped[reason] += frames
+        if self.frames_file is not None and not self.floor:
+            self.frames_file.writelines(
+                json.dumps({"frame": f, "outcome": "skipped", "reason": reason}) + "\n"
+                for f in range(t, t + frames))
+
+    def _skip_reason(self, due: int, at: int, now: int, render_ns: int) -> str | None:
+        """Why a real-time frame due at ``due`` is not sent at ``at`` (None: it is). Under the
+        lock."""
+        if at > due + self.period_ns:  # the sim itself fell behind: latest frame wins
+            return "behind"
+        if not self.coordinator_up:  # no tree could come back
+            return "no_coordinator"
+        return self.admission.decide(due, at, now, render_ns, self.in_flight)
+
     def play(self) -> None:
-        period = int(1e9 / self.rate)
-        max_in_flight = max(1, self.budget_ns // period)
+        period = self.period_ns
         horizon = max(10 * self.budget_ns, 1_000_000_000)
         source = frame_source(self.params, self.rig)
-        first = next(source)  # rendered before the clock starts: the first render is the slowest
+        # Frame 0 is rendered before the clock starts (the first render is the slowest); in
+        # real time the others only when they will be sent, the skip decided first.
+        first = self._render(source, *source.advance())
         t0 = wire.now_ns() + 2 * period
         with self.lock:
             self.playing, self.t_play_ns = True, wire.now_ns()
         for t in range(self.params.frames):
             self.next_frame = t
             if self.stop.is_set():  # an operator's stop: the frames not played are counted
-                self.skipped["stopped"] += self.params.frames - t
+                with self.lock:
+                    self._skip(t, "stopped", self.params.frames - t)
                 break
-            # The world moves on every frame, played or skipped: same seed, same world.
-            # Bus floor: frame 0's images and predictions again and again, no rendering.
-            frame = first if t == 0 or self.floor else next(source)
-            with self.lock:
-                if self.pace == "realtime":
-                    due = t0 + t * period
-                    self._wait(due)
-                    now = wire.now_ns()
-                    # A frame is in flight until its tree is in, late or not: counting only those
-                    # within their budget would let a backlog build behind a slow coordinator.
-                    # Past the horizon a tree is given up on (a coordinator that died).
-                    self.in_flight = {f for f in self.in_flight if self.due[f] + horizon > now}
-                    if now > due + period:  # the sim itself fell behind: latest frame wins
-                        self.skipped["behind"] += 1
-                        continue
-                    if not self.coordinator_up:  # no tree could come back
-                        self.skipped["no_coordinator"] += 1
-                        continue
-                    if len(self.in_flight) >= max_in_flight:
-                        self.skipped["in_flight"] += 1
-                        continue
-                else:
+            frame: Frame | None = first
+            if t > 0 and not self.floor:  # bus floor: frame 0 again and again, nothing rendered
+                world = source.advance()  # the world moves on every frame, sent or skipped
+                frame = self._render(source, *world) if self.pace == "lockstep" else None
+            if self.pace == "lockstep":  # every frame goes; rendered while the tree of t−1 is out
+                with self.lock:
                     if t > 0:
                         self._wait(wire.now_ns() + int(self.tree_timeout_s * 1e9), want=t - 1)
                     if not self.coordinator_up and not self._await_coordinator(t):
-                        self.skipped["no_coordinator"] += self.params.frames - t
+                        self._skip(t, "no_coordinator", self.params.frames - t)
                         break
                     if self.stop.is_set():
-                        self.skipped["stopped"] += self.params.frames - t
+                        self._skip(t, "stopped", self.params.frames - t)
                         break
-                    due = wire.now_ns()
+                    self._send(t, frame, wire.now_ns())
+                continue
+            due = t0 + t * period
+            if frame is None:  # render ahead while waiting, if it will be sent at its due time
+                with self.lock:
+                    now = wire.now_ns()
+                    ahead = now < due and self._skip_reason(due, due, now, self.render_ns) is None
+                if ahead:
+                    frame = self._render(source, *world)
+            with self.lock:
+                self._wait(due)
+                now = wire.now_ns()
+                # A frame is in flight until its tree is in, late or not: counting only those
+                # within their budget would let a backlog build behind a slow coordinator.
+                # Past the horizon a tree is given up on (a coordinator that died).
+                self.in_flight = {f for f in self.in_flight if self.due[f] + horizon > now}
+                reason = self._skip_reason(due, now, now, 0 if frame else self.render_ns)
+                if reason is not None:
+                    self._skip(t, reason)
+                    continue
+                if frame is not None:
+                    self._send(t, frame, due)
+                    continue
+            frame = self._render(source, *world)  # admitted: rendered now, outside the lock
+            with self.lock:
+                if not self.coordinator_up:  # it went during the render
+                    self._skip(t, "no_coordinator")
+                    continue
                 self._send(t, frame, due)
         # The last trees: wait for every frame still in flight, bounded by its budget.
         with self.lock:
@@ -401,10 +534,10 @@ class Sim(Node):
         self.coordinator_lost = True
         return False
 
-    def _scored(self, t: int, evaluation: dict[str, Any]) -> None:
+    def _scored(self, t: int, evaluation: dict[str, Any], outcome: dict[str, Any]) -> None:
         self.scores.add(evaluation)
         if self.frames_file is not None:
-            self.frames_file.write(json.dumps({"frame": t, **evaluation}) + "\n")
+            self.frames_file.write(json.dumps({"frame": t, **outcome, **evaluation}) + "\n")
 
     def _tally_until(self, last: int) -> None:
         """Tally every frame up to ``last`` (in order) and forget what the sim held of it: a
@@ -413,9 +546,11 @@ class Sim(Node):
             if self.ring.has(f):
                 self.observed.pop(f, None)
                 self.in_flight.discard(f)
-                self.tally.add(f, int(self.pub[f]), int(self.due[f]), int(self.tree_rx[f]),
-                               bool(self.partial[f]))
-            else:  # never sent
+                rx = int(self.tree_rx[f])
+                self.tally.add(f, int(self.pub[f]), int(self.due[f]), rx, int(self.partial[f]))
+                if rx == 0 and self.frames_file is not None and not self.floor:
+                    self.frames_file.write(json.dumps({"frame": f, "outcome": "no_tree"}) + "\n")
+            else:  # never sent (its line was written when it was skipped)
                 self.tally.add(f, 0, 0, 0, False)
 
     def _window(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -463,7 +598,8 @@ class Sim(Node):
         # Stage figures: over the window of full detail (the last `history` frames).
         frames, w = self._window()
         samples = profiling.stage_samples(frames, w["pub"], cams, coord_rep)
-        take = {**tally.take, "skipped_by_reason": dict(self.skipped)}
+        take = {**tally.take, "skipped_by_reason": dict(self.skipped),
+                "partial_by_cause": dict(tally.partial_by_cause)}
         sim_e2e = (w["tree_rx"] - w["pub"])[(w["tree_rx"] > 0) & (w["pub"] > 0)]
         latency = profiling.summarise(samples)
         latency["sim_round_trip"] = profiling.percentiles_us(sim_e2e)
@@ -574,7 +710,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trees-out", default=None, metavar="PATH",
                    help="JSONL file of the trees, one {\"frame\", \"tree\"} a line, as they come")
     p.add_argument("--frames-out", default=None, metavar="PATH",
-                   help="JSONL file of each frame's scores, one {\"frame\", ...evaluation} a line")
+                   help="JSONL file, one line a frame: {\"frame\", \"outcome\", ...}; a tree's "
+                        "frame adds \"missing\", \"partial\" and its scores")
     profiling.add_history_argument(p)
     p.add_argument("--floor", action="store_true",
                    help="bus floor: replay frame 0 without rendering, do not score (bench)")

@@ -635,8 +635,10 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(f"latency ({lat['pace']}, {lat['rate_hz']:g} Hz requested, sustained "
           f"{lat['sustained_rate_hz']} Hz, clock {lat['clock']}):")
-    print(profiling.format_latency(lat, lat["frames"]))
-    print(profiling.format_take(lat["take"], lat["budget_ms"]))
+    print(profiling.format_latency(lat))
+    print(profiling.format_take(lat["take"], lat["budget_ms"]))  # the take's one summary
+    if lat["pace"] == "realtime":
+        print(profiling.format_period(lat["frames"], 1e3 / lat["rate_hz"]))
     print(profiling.format_split(lat["box"]))
     dv = result["deliveries"]
     print("deliveries per frame: " + ", ".join(
@@ -681,13 +683,14 @@ def format_faults(faults: dict[str, Any]) -> str | None:
 
 def overload_warning(lat: dict[str, Any]) -> str | None:
     """One line when a real-time take did not keep its frames (more than 1 % of them without a
-    whole tree within the budget), saying what to do about it; None otherwise."""
+    whole tree within the budget): the causes of the misses with their shares of the take
+    (profiling.format_misses), and what to do about it; None otherwise."""
     take = lat["take"]
     missed = take["total"] - take["kept"]
     if lat.get("pace") != "realtime" or take["total"] == 0 or missed <= 0.01 * take["total"]:
         return None
     return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz within {lat['budget_ms']:g} ms: "
-            f"{take['kept']} of {take['total']} frames kept ({take['skipped']} skipped, "
-            f"{take['partial']} partial, {take['late']} late, {take['no_tree']} without a tree). "
+            f"{take['kept']} of {take['total']} frames kept ({100.0 * take['kept'] / take['total']:.1f} %); "
+            f"missed: {profiling.format_misses(take)}. "
             "A lower --rate, --per-process K (fewer processes), --cap K (fewer tables) or a larger "
             "--budget-ms lower the load; --pace lockstep gives whole trees at the rate it can sustain.")

@@ -1,0 +1,285 @@
+"""Real time degrades, never collapses: frames are rendered only when sent, from a per-frame seed;
+the sim admits a frame only when its tree can come back in time; every frame's outcome is written.
+
+Offline: the frame source's advance/render split against full iteration and against the seed
+derivation by hand; the admission model against hand-worked timelines; the take's summary and
+warning lines. Integration: a short real-time take whose kept frames equal `camsel simulate`'s,
+tree for tree.
+"""
+
+from __future__ import annotations
+
+from itertools import islice
+
+import numpy as np
+import pytest
+
+from camsel import profiling
+from camsel.config import WorldConfig
+from camsel.errors import InputError
+from sim.frames import RENDER_STREAM, FrameSource, render_rng, rig_rng
+from sim.render import render_images
+from sim.rig import generate_rig
+
+MS = 1_000_000  # ns
+
+
+# --- the frame source: the world moves on, only sent frames are rendered ----------------------
+
+@pytest.mark.parametrize("cfg", [WorldConfig(), WorldConfig(dropout=0.2, spurious=2.0)])
+def test_skipping_renders_leaves_the_other_frames_bit_identical(cfg: WorldConfig) -> None:
+    rig = generate_rig(12, rig_rng(3))
+    full = list(islice(FrameSource(rig, 80, 5, cfg, occluders=2), 9))
+    sparse = FrameSource(rig, 80, 5, cfg, occluders=2)
+    for t in range(9):
+        t_, pred, truth = sparse.advance()  # every frame: the world moves on
+        assert t_ == t
+        assert np.array_equal(pred, full[t].predictions) and np.array_equal(truth, full[t].truth)
+        if t in (0, 4, 5, 8):  # only these are rendered, out of the stream's old order
+            assert sparse.render(t, truth).same_as(full[t].images), t
+
+
+def test_frame_render_seed_is_its_own_grandchild() -> None:
+    # By hand, from numpy's own spawning: root → child RENDER_STREAM → its child t.
+    ref = np.random.SeedSequence(11).spawn(4)[RENDER_STREAM].spawn(7)[6]
+    assert np.array_equal(render_rng(11, 6).random(5), np.random.default_rng(ref).random(5))
+    rig = generate_rig(6, rig_rng(1))
+    src = FrameSource(rig, 30, 11)
+    frames = list(islice(src, 7))
+    want = render_images(rig, frames[6].truth, np.random.default_rng(ref), WorldConfig())
+    assert frames[6].images.same_as(want)
+    assert not frames[5].images.same_as(frames[6].images)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputError):
+            render_rng(11, bad)
+
+
+# --- admission: a frame goes out only when its tree can come back in time ----------------------
+
+def test_admission_by_hand() -> None:
+    from sim.node import Admission
+
+    a = Admission(25 * MS, 8_333_333)
+    assert a.max_in_flight == 3  # ⌊25 / 8.33⌋
+    assert a.decide(0, 0, 0, 0, set()) is None  # nothing in flight: always sent
+    a.sent(0, 0, set())
+    assert a.decide(8 * MS, 8 * MS, 8 * MS, 0, {0}) is None  # nothing measured yet
+    assert a.decide(8 * MS, 8 * MS, 8 * MS, 0, {0, 1, 2}) == "in_flight"
+    a.tree(0, 0, 20 * MS)
+    assert a.lone == 20 * MS
+    a.sent(1, 100 * MS, set())  # alone: predicted back at 100 + 20
+    assert a.back[1] == 120 * MS
+    # Frame due at 110 with frame 1 in flight: back at max(110 + 20, 120 + no spacing yet) = 130,
+    # within 110 + 25; 6 ms of render still to do make it 136: past the budget.
+    assert a.decide(110 * MS, 110 * MS, 110 * MS, 0, {1}) is None
+    assert a.decide(110 * MS, 110 * MS, 110 * MS, 6 * MS, {1}) == "predicted_late"
+    # Decided ahead, at 110 for a frame due at 125: frame 1 is predicted back by then.
+    assert a.decide(125 * MS, 125 * MS, 110 * MS, 30 * MS, {1}) is None
+    # Overdue at 121 (predicted 120, no tree): still in flight at 125; 125 + 30 + 20 > 150.
+    assert a.decide(125 * MS, 125 * MS, 121 * MS, 30 * MS, {1}) == "predicted_late"
+    # A lone frame goes however long one frame takes.
+    assert a.decide(200 * MS, 200 * MS, 200 * MS, 10**9, set()) is None
+
+
+def test_admission_spacing_from_overlapping_trees() -> None:
+    from sim.node import Admission
+
+    a = Admission(25 * MS, 8_333_333)
+    a.sent(0, 0, set())
+    a.sent(1, 10 * MS, {0})
+    a.tree(0, 0, 40 * MS)
+    a.tree(1, 10 * MS, 80 * MS)  # sent before tree 0 came: 40 ms between the two trees
+    assert a.lone == 55 * MS  # median of 40 and 70
+    assert a.spacing(80 * MS) == 40 * MS
+    assert a.spacing(80 * MS + 10**9) == pytest.approx(20 * MS)  # halves per idle second
+    a.sent(2, 100 * MS, set())  # alone: back at 155
+    # Behind it, a frame due at 110 would be back at ≈ 155 + 40, far past 110 + 25.
+    assert a.decide(110 * MS, 110 * MS, 110 * MS, 0, {2}) == "predicted_late"
+    for k in range(12):  # the lone figure is the median of the last 9 round trips
+        a.tree(10 + k, 0, (k + 1) * MS)
+    assert a.lone == 8 * MS  # median of 4 .. 12 ms
+
+
+class _Server:
+    """A coordinator stand-in for the sim without a bus: frames are served one at a time,
+    first in first out, ``service_s`` each, and their trees handed to the sim as Zenoh would."""
+
+    def __init__(self, sim, tree, service_s: float) -> None:
+        import queue
+        import threading
+
+        self.sim, self.tree, self.service_s = sim, tree, service_s
+        self.queue: queue.Queue = queue.Queue()
+        # Per frame sent: (frames already waiting or being served, had a tree come back yet).
+        self.queued_at_send: list[tuple[int, bool]] = []
+        self._busy = 0
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def put(self, payload: bytes) -> None:  # the sim's frame publisher
+        self.queued_at_send.append((self._busy, self.sim.admission.lone is not None))
+        self._busy += 1
+        self.queue.put(payload)
+
+    def _serve(self) -> None:
+        import time
+
+        from camsel import wire
+        while (payload := self.queue.get()) is not None:
+            msg = wire.decode(payload)
+            time.sleep(self.service_s)  # the pipeline's compute, one frame at a time
+            reply = wire.encode(wire.make_tree(self.sim.run, msg["frame"], self.tree, [], 0,
+                                               msg["due_ns"], msg["budget_ns"]))
+            with self.sim.lock:
+                self._busy -= 1
+                self.sim._on_tree("tree", reply, wire.now_ns())
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self.thread.join(10)
+
+
+def test_overloaded_sim_renders_only_what_it_sends_and_queues_nothing(tmp_path, monkeypatch) -> None:
+    """A pipeline far slower than the rate (60 ms a frame, 120 Hz, budget 25 ms): the sim sends
+    a frame when the one before is back, never a second behind it once it has measured one, and
+    renders only the frames it sends (plus at most one rendered ahead and then not sent per frame
+    sent); every frame has one line saying what it got."""
+    import json
+
+    from camsel.rigio import save_rig
+    from coordinator.tree import association_tree
+    from sim import node as sim_node
+    from sim.simulate import RunParams, make_rig
+
+    F = 150
+    params = RunParams(cameras=4, markers=20, seed=2, frames=F)
+    save_rig(make_rig(params), tmp_path / "rig.json")
+    sim = sim_node.Sim(params, str(tmp_path / "rig.json"), "over", 120.0, "realtime", 25.0,
+                       [0, 1, 2, 3], 1.0, 1.0, False, frames_out=str(tmp_path / "frames.jsonl"))
+    renders = []
+    real_source = sim_node.frame_source
+
+    def counted(p, rig):
+        src = real_source(p, rig)
+        plain = src.render
+        src.render = lambda t, truth: (renders.append(t), plain(t, truth))[1]
+        return src
+
+    monkeypatch.setattr(sim_node, "frame_source", counted)
+    server = _Server(sim, association_tree(np.zeros((4, 4)), "greedy", "quantity"), 0.06)
+    sim.frame_pub, sim.input_pubs, sim.coordinator_up = server, [], True
+    try:
+        sim.play()
+    finally:
+        server.close()
+    with sim.lock:
+        sim._tally_until(F - 1)
+        sim.frames_file.close()
+    take, sent = sim.tally.take, sim.tally.sent
+    assert take["total"] == F and sent == len(server.queued_at_send) >= 2
+    assert take["skipped"] == F - sent == sum(sim.skipped.values())
+    assert sim.skipped["predicted_late"] + sim.skipped["in_flight"] > 0
+    assert max(q for q, measured in server.queued_at_send if measured) == 0  # none queued behind
+    assert len(renders) <= 2 * sent and set(renders) >= {t for t in range(F) if sim.pub[t]}
+    lines = [json.loads(x) for x in (tmp_path / "frames.jsonl").read_text().splitlines()]
+    assert sorted(e["frame"] for e in lines) == list(range(F))
+    by = {e["frame"]: e for e in lines}
+    for t in range(F):
+        if not sim.pub[t]:
+            assert by[t]["outcome"] == "skipped" and by[t]["reason"] in sim_node.SKIP_REASONS
+        elif sim.tree_rx[t]:  # 60 ms > 25 ms: a tree is late, unless it is the first ones' luck
+            assert by[t]["outcome"] == ("late" if sim.tree_rx[t] > sim.due[t] + 25 * MS else "kept")
+            assert by[t]["missing"] == [] and by[t]["partial"] == []
+        else:
+            assert by[t]["outcome"] == "no_tree"
+
+
+# --- the take's summary ---------------------------------------------------------------------
+
+TAKE = {"total": 1000, "kept": 600, "partial": 50, "late": 30, "no_tree": 20, "skipped": 300,
+        "skipped_by_reason": {"in_flight": 20, "predicted_late": 0, "behind": 280},
+        "partial_by_cause": {"cameras_missing": 30, "rows_partial": 20}}
+
+
+def test_one_take_summary_and_the_misses_by_cause() -> None:
+    from app.commands.launch import overload_warning
+
+    assert profiling.format_take(TAKE, 25.0) == (
+        "take: 1000 frames, 600 kept (60.0 %: whole tree within the 25 ms budget), 50 partial, "
+        "30 late, 20 without a tree, 300 skipped (behind 280, in_flight 20)")
+    assert profiling.format_misses(TAKE) == (
+        "300 skipped (30.0 %: behind 280, in_flight 20), 50 partial (5.0 %: 30 with cameras "
+        "missing, 20 with partial rows), 30 late (3.0 %), 20 without a tree (2.0 %)")
+    w = overload_warning({"pace": "realtime", "rate_hz": 120.0, "budget_ms": 25.0, "take": TAKE})
+    assert w is not None and "\n" not in w
+    assert "600 of 1000 frames kept (60.0 %); missed: 300 skipped (30.0 %: behind 280" in w
+    assert profiling.format_period({"total": 600, "on_time": 225, "late": 369, "dropped": 6}, 50.0) \
+        == ("within one period (50 ms): 225 of 600 frames had their tree before the next frame was "
+            "due, 369 after it, 6 no tree")
+
+
+def test_partial_frames_tallied_by_cause() -> None:
+    tally = profiling.TakeTally(budget_ns=100, period_ns=10)
+    flags = [0, profiling.PARTIAL_MISSING, profiling.PARTIAL_ROWS,
+             profiling.PARTIAL_MISSING | profiling.PARTIAL_ROWS, profiling.PARTIAL_ROWS]
+    rx = [50, 50, 50, 50, 500]  # the last one is late: late, whatever its rows
+    for t, (f, r) in enumerate(zip(flags, rx, strict=True)):
+        tally.add(t, 1, 0, r, f)
+    assert tally.take["kept"] == 1 and tally.take["partial"] == 3 and tally.take["late"] == 1
+    assert tally.partial_by_cause == {"cameras_missing": 2, "rows_partial": 1}
+
+
+# --- a real take: the kept frames are simulate's, tree for tree ---------------------------------
+
+@pytest.mark.integration
+async def test_kept_frames_equal_simulate_tree_for_tree(tmp_path) -> None:
+    """A short real-time take (8 cameras, 25 Hz, 80 frames, default budget): every frame's line
+    says what it got, agreeing with the take's tally and with the frame's own stamps; every kept
+    frame's tree and scores equal `camsel simulate`'s of that frame, whichever frames around it
+    were skipped, partial or late. A loaded machine loses frames, never correctness."""
+    import json
+    from collections import Counter
+
+    from test_distributed import canon, launch, simulate_json
+
+    from camsel.rigio import load_rig
+    from sim.node import SKIP_REASONS
+    from sim.simulate import RunParams, simulate_frames
+
+    F = 80
+    run_args = ["--cameras", "8", "--markers", "100", "--frames", str(F), "--seed", "6"]
+    code, out, err = await launch(tmp_path, *run_args, "--rate", "25", "--pace", "realtime",
+                                  "--save-trees", "--json")
+    assert code == 0, err
+    got = json.loads(out)
+    full = json.loads((tmp_path / "results.json").read_text())
+    lines = got["frames"]
+    assert [e["frame"] for e in lines] == list(range(F))  # one line a frame
+    take = got["latency"]["take"]
+    kinds = ("kept", "partial", "late", "no_tree", "skipped")
+    assert Counter(e["outcome"] for e in lines) == Counter({k: take[k] for k in kinds if take[k]})
+    raw = full["raw"]
+    assert raw["first_frame"] == 0 and len(raw["due_ns"]) == F  # the whole take in full detail
+    budget_ns = int(round(got["latency"]["budget_ms"] * 1e6))
+    want_frames = simulate_json(run_args)["frames"]
+    want_trees = [r.tree for r in simulate_frames(RunParams(**full["params"]),
+                                                  load_rig(tmp_path / "rig.json"))]
+    trees = full["trees"]
+    for e in lines:
+        t, outcome = e["frame"], e["outcome"]
+        pub, rx, due = raw["frame_pub_ns"][t], raw["tree_rx_ns"][t], raw["due_ns"][t]
+        if outcome == "skipped":
+            assert pub == 0 and trees[t] is None and e["reason"] in SKIP_REASONS
+            continue
+        if outcome == "no_tree":
+            assert pub > 0 and rx == 0
+            continue
+        assert rx > 0 and (rx > due + budget_ns) == (outcome == "late"), e
+        whole = not e["missing"] and not e["partial"]
+        if outcome != "late":
+            assert whole == (outcome == "kept"), e
+        if outcome == "kept":
+            assert canon(trees[t]) == canon(want_trees[t]), t
+            scores = {k: v for k, v in e.items() if k not in ("outcome", "missing", "partial")}
+            assert canon(scores) == canon(want_frames[t]), t
+    assert take["kept"] > 0
