@@ -286,7 +286,9 @@ def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
        column appears in no earlier row (and is no near-tie) takes it whatever came before — the
        column cannot have been taken — and marking all those columns up front changes no other
        row: a later row's column is not among an earlier row's candidates. Only the remaining
-       rows are read in a sequential loop (C-level builtins, no arithmetic);
+       rows are read in a sequential loop (C-level builtins, no arithmetic) — after a second
+       look settles, the same way, each row whose first column is listed earlier only by settled
+       rows that take other columns;
     2. p is then computed vectorised: entry (b, c) was present when row b was read iff column c
        was not taken by an earlier blob; Σw over those entries (bincount: left to right in
        ascending marker id), p = 1 − w*/Σw (1 − 1/k if Σw = 0; 1 if one entry).
@@ -344,6 +346,24 @@ def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
         near_blob = None
     ch = np.where(free, fc, -1)
     rest = (~free).nonzero()[0]
+    if rest.size:
+        # Second look: a blob whose first column is listed earlier only by settled blobs that
+        # take other columns takes it too (no earlier blob can have taken it), about half the
+        # rest on realistic frames. Blocking entries: any of an unsettled blob, and the column
+        # a settled blob takes.
+        block = ~free[grp]
+        block |= ch[grp] == mi
+        blk = np.empty(k, dtype=np.int64)
+        blk.fill(B)
+        np.minimum.at(blk, mi[block], bi[block])
+        two = blk[fc[rest]] == gb[rest]
+        if near_blob is not None:
+            two &= ~near_blob[rest]
+        if two.any():
+            got2 = rest[two]
+            ch[got2] = fc[got2]
+            free[got2] = True
+            rest = rest[~two]
     if rest.size:
         tka = np.zeros(k, dtype=np.uint8)
         tka[fc[free]] = 1
