@@ -1,26 +1,27 @@
 """Find the highest real-time rate this machine keeps for one configuration of `camsel launch`.
 
 A rate is kept when at least 99 % of a take's frames get a whole tree within the latency budget
-(`latency.take`: kept / total, the first frames of the take included). The search plays short
-real-time takes, the probes, each one `camsel launch` of the same configuration (every launch
-option works: --cameras, --markers, --per-process, --exchange, --cap, --cost, --budget-ms, …) at
-one rate of a ladder of rates about 10 % apart, and bisects the ladder: up after a kept probe,
-down after one not kept. After the first probe it jumps to the rate the CPU it measured would
-allow (a hint, the bisection decides). The rate it reports is kept twice: the highest rate kept
-is probed a second time, and if that probe misses, the search goes on below it.
+(`latency.take`: kept / total). The search plays short real-time takes, the probes, each one `camsel
+launch` of the same configuration (every launch option works: --cameras, --markers, --per-process,
+--exchange, --cap, --cost, --budget-ms, …) at one rate of a ladder of rates about 10 % apart, and
+bisects the ladder: up after a kept probe, down after one not kept. After the first probe it jumps
+to the rate the CPU it measured would allow (a hint, the bisection decides). The rate it reports is
+kept twice: the highest rate kept is probed a second time, and if that probe misses, the search goes
+on below it.
 
-A probe lasts --probe-s seconds of frames, at least --frames frames (150; at most 4 × --probe-s
-seconds of them, at low rates), plus the take's start-up and end. The whole search keeps to
---capacity-s seconds (90): a probe whose predicted length (its frames plus the start-up and end
-the probes so far took) no longer fits is not started, and the best rate proven so far is
-reported, said to be unconfirmed if it was kept only once. A probe that fails (a process that
-exits, a start-up that times out) counts as not kept and the search goes on.
+A probe counts --probe-s seconds of frames, at least --frames frames (150; at most 4 × --probe-s
+seconds of them, at low rates), after 10 warm-up frames it plays and does not count (a take's first
+frames pay for first calls in every process), plus the take's start-up and end. The whole search
+keeps to --capacity-s seconds (90): a probe whose predicted length (its frames plus the start-up and
+end the probes so far took) no longer fits is not started, and the best rate proven so far is
+reported, said to be unconfirmed if it was kept only once. A probe that fails (a process that exits,
+a start-up that times out) counts as not kept and the search goes on.
 
-It prints the rate, the share of frames kept there, the CPU per frame by role (each process's
-CPU after it was ready ÷ frames sent: sim, camnode, coordinator and the embedded router), every
-probe, and what to change for a higher rate (--per-process K, --cap K, fewer cameras) with the
-figures it measured. --json prints {"rate_hz", "kept", "probes": [...], …}; DIR/capacity.json
-holds the same, DIR/probe-NN-<rate>Hz/ each probe's launch outputs.
+It prints the rate, the share of frames kept there, the CPU per frame by role (each process's CPU
+after it was ready ÷ frames sent: sim, camnode, coordinator and the embedded router), every probe,
+and what to change for a higher rate (--per-process K, --cap K, fewer cameras) with the figures it
+measured. --json prints {"rate_hz", "kept", "probes": [...], …}; DIR/capacity.json holds the same,
+DIR/probe-NN-<rate>Hz/ each probe's launch outputs.
 
 `camsel launch --rate auto` runs this search first (at most 120 Hz) and plays at the rate found.
 
@@ -46,11 +47,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from app.commands import launch as launch_cmd
 from app.commands import profile
 from app.commands._checks import check_launch
 from app.progress import enabled as progress_enabled
 from app.progress import progress
+from camsel import profiling
 from camsel.errors import InputError
 
 HELP = "the highest real-time rate this machine keeps (>= 99 % of frames) for a launch configuration"
@@ -59,6 +63,7 @@ BUDGET_S = 90.0          # default length of the whole search
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 240.0
 AUTO_MAX_HZ = 120.0      # launch --rate auto plays at most this
 PROBE_S, MIN_FRAMES = 2.5, 150
+WARMUP_FRAMES = 10       # a probe's first frames, played and not counted (first calls everywhere)
 MAX_PROBE_FACTOR = 4.0   # a probe's frames last at most this × --probe-s
 UTILISATION = 0.3        # share of the cores the first probe's CPU estimate counts on
 ROLES = profile.ROLES
@@ -77,9 +82,11 @@ class Probe:
     rate_hz: float
     kind: str = "search"
     ok: bool = False
-    frames: int = 0
-    kept: float | None = None
-    take: dict[str, Any] | None = None
+    frames: int = 0                       # frames counted, after the warm-up
+    warmup: int = 0                       # frames played before them, not counted
+    kept: float | None = None             # share of the counted frames kept
+    take: dict[str, Any] | None = None    # their outcomes (profiling.take_outcomes)
+    take_all: dict[str, Any] | None = None  # the whole take's, warm-up included (launch's take)
     cpu_ms_per_frame: dict[str, float] = field(default_factory=dict)
     e2e_p50_ms: float | None = None
     e2e_p99_ms: float | None = None
@@ -219,23 +226,37 @@ def _probe_args(args: argparse.Namespace, rate: float, frames: int, out: Path, i
     return a
 
 
+def counted_take(res: dict[str, Any], warmup: int) -> dict[str, int]:
+    """The take's outcomes (profiling.take_outcomes) over its frames from ``warmup`` on, from the
+    raw per-frame stamps of a launch result (``raw``: frame_pub_ns, due_ns, tree_rx_ns, partial,
+    indexed from ``first_frame``); the whole take's if the raw stamps are not there."""
+    raw = res.get("raw") or {}
+    if not all(k in raw for k in ("frame_pub_ns", "due_ns", "tree_rx_ns", "partial")):
+        return dict(res["latency"]["take"])
+    w = max(0, warmup - int(raw.get("first_frame", 0)))
+    return profiling.take_outcomes(*(np.asarray(raw[k])[w:] for k in
+                                     ("frame_pub_ns", "due_ns", "tree_rx_ns", "partial")),
+                                   int(res["latency"]["budget_ms"] * 1e6))
+
+
 def run_probe(args: argparse.Namespace, rate: float, kind: str, frames: int, out: Path,
-              index: int, startup_s: float) -> Probe:
-    """One probe: `camsel launch` of ``args`` at ``rate`` for ``frames`` frames into ``out``, in
-    this process (no report page); a failure is a probe not kept, with its reason."""
+              index: int, startup_s: float, warmup: int = WARMUP_FRAMES) -> Probe:
+    """One probe: `camsel launch` of ``args`` at ``rate`` for ``warmup`` + ``frames`` frames into
+    ``out``, in this process (no report page), kept if KEPT_SHARE of the ``frames`` after the
+    warm-up are; a failure is a probe not kept, with its reason."""
     t0 = time.monotonic()
-    p = Probe(rate, kind, frames=frames, out=str(out))
+    p = Probe(rate, kind, frames=frames, warmup=warmup, out=str(out))
     try:
-        res = launch_cmd.launch(_probe_args(args, rate, frames, out, index, startup_s), echo=False,
-                                report=False)
+        res = launch_cmd.launch(_probe_args(args, rate, warmup + frames, out, index, startup_s),
+                                echo=False, report=False)
     except (InputError, Exception) as exc:  # noqa: BLE001 — a failed probe, not a failed search
         p.error = _why(exc)
         p.elapsed_s = time.monotonic() - t0
         return p
     p.elapsed_s = time.monotonic() - t0
     lat = res["latency"]
-    take = lat["take"]
-    p.take = {k: v for k, v in take.items()}
+    p.take_all = dict(lat["take"])
+    take = p.take = counted_take(res, warmup)
     p.kept = take["kept"] / take["total"] if take["total"] else 0.0
     p.ok = res.get("status") == "complete" and p.kept >= KEPT_SHARE
     p.cpu_ms_per_frame = profile.summarise(res, None)["cpu_ms_per_frame"]
@@ -270,14 +291,14 @@ class _Budget:
 
     def predicted(self, rate: float, frames: int) -> float:
         over = self.overhead_s if self.overhead_s is not None else self.guess_s
-        return over + frames / rate
+        return over + (WARMUP_FRAMES + frames) / rate
 
     def fits(self, rate: float, frames: int) -> bool:
         return self.predicted(rate, frames) * 1.1 <= self.left()
 
     def seen(self, p: Probe) -> None:
         if p.take is not None:  # a take that ran: what it took beyond its frames
-            over = p.elapsed_s - p.frames / p.rate_hz
+            over = p.elapsed_s - (p.warmup + p.frames) / p.rate_hz
             self.overhead_s = over if self.overhead_s is None else max(self.overhead_s, over)
         post = getattr(self.bar, "set_postfix_str", None)
         if post is not None:
@@ -345,7 +366,7 @@ def find_capacity(args: argparse.Namespace, out: Path, min_hz: float, max_hz: fl
         index[0] += 1
         frames = frames_at(rate)
         # A start-up may use what the budget has left, no more than the launch's own limit.
-        startup = max(5.0, min(args.startup_timeout, clock.left() - frames / rate))
+        startup = max(5.0, min(args.startup_timeout, clock.left() - (WARMUP_FRAMES + frames) / rate))
         p = run_probe(args, rate, kind, frames, out / f"probe-{index[0]:02d}-{rate:g}Hz", index[0],
                       startup)
         clock.seen(p)
@@ -432,7 +453,7 @@ def suggestions(doc: dict[str, Any], degree: float | None) -> list[str]:
         n2 = max(1, n // 2)
         rest = total - cam * (n - n2) / n
         out.append(f"fewer cameras: {cam / n:.2f} ms of camnode CPU per camera per frame; "
-                   f"{n2} cameras would need about {rest:.1f} ms per frame, about "
+                   f"{n2} camera{'s' if n2 > 1 else ''} would need about {rest:.1f} ms per frame, about "
                    f"{rate * total / rest:.0f} Hz at the same CPU (an estimate: camnode CPU "
                    "scaled with N)")
     return out
