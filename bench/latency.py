@@ -22,7 +22,7 @@ Shared definitions (every section):
   CPU ms/frame    `latency.cpu_run_s` (each process's CPU after it was ready, start-up left out;
                   router = the embedded router, i.e. this process) / frames sent
                   (`deliveries.frames`); "total" sums sim, camnode, coordinator and router. The
-                  sim renders skipped frames too (the world moves on), charged to the frames sent.
+                  sim renders only the frames it sends (the world moves on without rendering).
   rx/tx per frame `deliveries.by_role.camnode`: messages received / sent by all camnode processes
                   together, per frame sent.
   projected e2e   `latency.box.projected_end_to_end`: each frame's critical path replayed from its
@@ -59,9 +59,13 @@ Sections (all run by default; --only SECTION runs one):
    messages without computing; --no-lockstep-floor skips it): what no faster compute can beat.
 4. overload — sustained overload: N = 50 (--overload-n), K = 1, M = 300, 120 Hz
    (--overload-rate), --overload-frames (default 10,000; --quick 1200). First a bus-floor run
-   (`--floor`, lockstep, --floor-frames, default 300) of the same N, M, K for the floor's p99.
+   (`--floor`, lockstep, --floor-frames, default 300) of the same N, M, K for the floor's p99,
+   then a lock-step run (--overload-lockstep-frames, default 300; --quick 100), then the take.
    Columns: frames, kept, skipped (by reason, as in kept), partial, late,
-   no_tree; tree age p99 ms = p99 of (tree in at the sim − frame due) over the trees produced;
+   no_tree; trees/s of the take and of the lock-step run side by side, and realtime / lock-step
+   (trees in ÷ (last tree in − first frame sent), from the raw stamps; in brackets whole trees
+   only: no camera missing, no partial row); tree age p99 ms = p99 of (tree in at the sim − frame
+   due) over the trees produced;
    floor p99 ms = the floor run's round trip at the sim (`latency.sim_round_trip`, lockstep: sent
    = due); bound ms = budget + floor p99; within = tree age p99 ≤ bound; growth: p99 of the round
    trips (tree in − frame sent, from results.json raw frame_pub_ns / tree_rx_ns) over the first
@@ -448,8 +452,23 @@ def round_trip_growth(results_json: Path, window: int) -> dict[str, Any]:
             "start_ns": int(sent.min()), "end_ns": int(rx.max())}
 
 
+def tree_rates(results_json: Path) -> dict[str, Any]:
+    """Trees per second of one take from its raw stamps: trees in (and whole trees: no camera
+    missing, no partial row) over first frame sent → last tree in, the same for both paces."""
+    raw = json.loads(results_json.read_text())["raw"]
+    pub = np.asarray(raw["frame_pub_ns"], dtype=np.int64)
+    rx = np.asarray(raw["tree_rx_ns"], dtype=np.int64)
+    got = (pub > 0) & (rx > 0)
+    whole = got & ~np.asarray(raw["partial"], dtype=bool)
+    span = (rx.max() - pub[pub > 0].min()) / 1e9 if got.any() else 0.0
+    return {"trees": int(got.sum()), "whole": int(whole.sum()),
+            "per_s": got.sum() / span if span > 0 else None,
+            "whole_per_s": whole.sum() / span if span > 0 else None}
+
+
 OVER_COLUMNS = ("N", "M", "K", "Hz", "budget ms", "frames", "kept", "skipped (by reason)", "partial",
-                "late", "no_tree", "tree age p99 ms", "floor p99 ms",
+                "late", "no_tree", "trees/s realtime (whole)", "trees/s lock-step (whole)",
+                "realtime / lock-step (whole)", "tree age p99 ms", "floor p99 ms",
                 "bound ms", "within", "window", "round-trip p99 first / last ms", "growth ×",
                 "camnode peak RSS MB (max)", "camnode RSS first / last tenth MB (sampled)", "RSS")
 
@@ -458,11 +477,15 @@ def section_overload(ctx: Ctx) -> None:
     a = ctx.a
     frames = ctx.frames(a.overload_frames, 1200, 10000)
     floor_frames = a.floor_frames or (100 if a.quick else 300)
+    lock_frames = a.overload_lockstep_frames or (100 if a.quick else 300)
     m, k, hz = ctx.markers(300), 1, a.overload_rate
     rows: list[list[str]] = []
-    note = (f"{frames} frames at {hz:g} Hz, after a bus-floor lockstep run of {floor_frames} frames of "
-            "the same N, M, K. tree age: tree in at the sim − frame due; bound: budget + the floor's "
-            "round-trip p99. Growth from the raw stamps in results.json. Peak RSS is all a result "
+    note = (f"{frames} frames at {hz:g} Hz, after a bus-floor lockstep run of {floor_frames} frames and "
+            f"a lock-step run of {lock_frames} frames of the same N, M, K, back to back. trees/s: trees "
+            "in at the sim ÷ (last tree in − first frame sent), from the raw stamps, the same for both "
+            "paces; (whole): trees with no camera missing and no partial row. tree age: tree in at the "
+            "sim − frame due, over the trees produced; bound: budget + the floor's round-trip p99. "
+            "Growth from the raw stamps in results.json. Peak RSS is all a result "
             "holds; the sampled columns are VmRSS read from /proc during the take (~50 samples), "
             "mean over camnodes; \"flat\": grew ≤ max(2 MB, 2 %).")
     for n in a.overload_n:
@@ -472,6 +495,9 @@ def section_overload(ctx: Ctx) -> None:
             progress(ctx.t0, f"overload N{n}: bus floor, {floor_frames} frames lockstep")
             fl = stats(run_launch(base / f"N{n}-floor", n, m, k, floor_frames, "lockstep", a.seed,
                                   floor=True), n)
+            progress(ctx.t0, f"overload N{n}: lock-step, {lock_frames} frames")
+            run_launch(base / f"N{n}-lockstep", n, m, k, lock_frames, "lockstep", a.seed)
+            lock = tree_rates(base / f"N{n}-lockstep" / "results.json")
             tag = f"N{n}-K{k}-{hz:g}Hz"
             progress(ctx.t0, f"overload {tag}: {frames} frames realtime")
             # About 50 samples over the take's nominal length, 0.1..1 s apart.
@@ -481,6 +507,7 @@ def section_overload(ctx: Ctx) -> None:
                                  budget_ms=a.budget_ms)
             s = stats(res, n)
             g = round_trip_growth(base / tag / "results.json", a.window)
+            real = tree_rates(base / tag / "results.json")
         except Exception as exc:
             rows.append(failed_row(head, len(OVER_COLUMNS), _why(exc)))
         else:
@@ -499,6 +526,10 @@ def section_overload(ctx: Ctx) -> None:
             rows.append(head + [
                 _f(s["budget_ms"], "g"), str(t["total"]), str(t["kept"]), skipped(t), str(t["partial"]),
                 str(t["late"]), str(t["no_tree"]),
+                f"{_f(real['per_s'])} ({_f(real['whole_per_s'])})",
+                f"{_f(lock['per_s'])} ({_f(lock['whole_per_s'])})",
+                f"{_ratio(real['per_s'], lock['per_s'])} "
+                f"({_ratio(real['whole_per_s'], lock['whole_per_s'])})",
                 _f(g["age_p99"]), _f(fl["sim_rt_p99"]), _f(bound), within, str(g["window"]),
                 f"{_f(g['first'])} / {_f(g['last'])}", _f(g["ratio"]),
                 _f(max(peaks) if peaks else None, ".0f"), f"{_f(r0, '.1f')} / {_f(r1, '.1f')}", flat])
@@ -624,6 +655,8 @@ def build_args() -> argparse.ArgumentParser:
     g.add_argument("--overload-rate", type=float, default=120.0, help="Hz (default 120)")
     g.add_argument("--overload-frames", type=int, default=None, help="frames (default 10000; --quick 1200)")
     g.add_argument("--floor-frames", type=int, default=None, help="frames of the floor run (default 300)")
+    g.add_argument("--overload-lockstep-frames", type=int, default=None,
+                   help="frames of the lock-step run beside the take (default 300; --quick 100)")
     g.add_argument("--window", type=int, default=1000, help="growth window, trees (default 1000)")
     g = ap.add_argument_group("exchange")
     g.add_argument("--pairs", type=int, default=None, help="forward/mesh pairs (default 3; --quick 1)")

@@ -198,7 +198,8 @@ def test_overloaded_sim_renders_only_what_it_sends_and_queues_nothing(tmp_path, 
 
 TAKE = {"total": 1000, "kept": 600, "partial": 50, "late": 30, "no_tree": 20, "skipped": 300,
         "skipped_by_reason": {"in_flight": 20, "predicted_late": 0, "behind": 280},
-        "partial_by_cause": {"cameras_missing": 30, "rows_partial": 20}}
+        "partial_by_cause": {"cameras_missing": 30, "rows_partial": 20},
+        "late_by_cause": {"cameras_missing": 10, "rows_partial": 0}}
 
 
 def test_one_take_summary_and_the_misses_by_cause() -> None:
@@ -209,7 +210,8 @@ def test_one_take_summary_and_the_misses_by_cause() -> None:
         "30 late, 20 without a tree, 300 skipped (behind 280, in_flight 20)")
     assert profiling.format_misses(TAKE) == (
         "300 skipped (30.0 %: behind 280, in_flight 20), 50 partial (5.0 %: 30 with cameras "
-        "missing, 20 with partial rows), 30 late (3.0 %), 20 without a tree (2.0 %)")
+        "missing, 20 with partial rows), 30 late (3.0 %: 10 with cameras missing), 20 without a "
+        "tree (2.0 %)")
     w = overload_warning({"pace": "realtime", "rate_hz": 120.0, "budget_ms": 25.0, "take": TAKE})
     assert w is not None and "\n" not in w
     assert "600 of 1000 frames kept (60.0 %); missed: 300 skipped (30.0 %: behind 280" in w
@@ -227,6 +229,7 @@ def test_partial_frames_tallied_by_cause() -> None:
         tally.add(t, 1, 0, r, f)
     assert tally.take["kept"] == 1 and tally.take["partial"] == 3 and tally.take["late"] == 1
     assert tally.partial_by_cause == {"cameras_missing": 2, "rows_partial": 1}
+    assert tally.late_by_cause == {"cameras_missing": 0, "rows_partial": 1}
 
 
 # --- a real take: the kept frames are simulate's, tree for tree ---------------------------------

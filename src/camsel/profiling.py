@@ -254,10 +254,12 @@ def format_take(take: Mapping[str, Any], budget_ms: float) -> str:
 def format_misses(take: Mapping[str, Any]) -> str:
     """The frames a take did not keep, by cause with its share of all frames, largest first:
     "300 skipped (30.0 %: behind 280, in_flight 20), 50 partial (5.0 %: 30 with cameras missing,
-    20 with partial rows), 30 late (3.0 %), 20 without a tree (2.0 %)"; "" if none."""
+    20 with partial rows), 30 late (3.0 %: 10 with cameras missing), 20 without a tree (2.0 %)";
+    "" if none."""
     total = take["total"]
     detail = {"skipped": _by_count(take.get("skipped_by_reason") or {}),
-              "partial": _by_count(take.get("partial_by_cause") or {}, PARTIAL_CAUSES)}
+              "partial": _by_count(take.get("partial_by_cause") or {}, PARTIAL_CAUSES),
+              "late": _by_count(take.get("late_by_cause") or {}, PARTIAL_CAUSES)}
     parts = []
     for key, word in (("skipped", "skipped"), ("partial", "partial"), ("late", "late"),
                       ("no_tree", "without a tree")):
@@ -484,7 +486,8 @@ class TakeTally:
     (:data:`PARTIAL_MISSING` | :data:`PARTIAL_ROWS`, or a bool) and classifies it as
     :func:`take_outcomes` and :func:`frame_outcomes` do; ``partial_by_cause`` splits the partial
     frames into ``cameras_missing`` (missing cameras, with or without partial rows) and
-    ``rows_partial`` (every camera's row in, some computed without a neighbour's table). Per
+    ``rows_partial`` (every camera's row in, some computed without a neighbour's table), and
+    ``late_by_cause`` the late frames whose tree was not whole either, the same way. Per
     window of ``window`` frames it keeps the counts and the sim's round trips (tree in − frame
     sent), summarised when the window closes (:meth:`windows`).
     """
@@ -497,6 +500,7 @@ class TakeTally:
         self.take = dict.fromkeys(("total", *self.KINDS), 0)
         self.frames = {"total": 0, "on_time": 0, "late": 0, "dropped": 0}
         self.partial_by_cause = {"cameras_missing": 0, "rows_partial": 0}
+        self.late_by_cause = {"cameras_missing": 0, "rows_partial": 0}
         self.sent, self.first_pub, self.last_pub = 0, 0, 0
         self._closed: list[dict[str, Any]] = []
         self._rt = _touched(self.window, np.int64)
@@ -514,9 +518,9 @@ class TakeTally:
             raise ValueError(f"frame {t} added out of order (expected {self.next})")
         if pub > 0 and rx > 0:
             kind = ("partial" if partial else "kept") if rx <= due + self.budget_ns else "late"
-            if kind == "partial":
-                self.partial_by_cause["rows_partial" if int(partial) == PARTIAL_ROWS
-                                      else "cameras_missing"] += 1
+            if partial:
+                causes = self.partial_by_cause if kind == "partial" else self.late_by_cause
+                causes["rows_partial" if int(partial) == PARTIAL_ROWS else "cameras_missing"] += 1
             self._rt[self._n_rt] = rx - pub
             self._n_rt += 1
         else:

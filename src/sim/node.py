@@ -599,7 +599,8 @@ class Sim(Node):
         frames, w = self._window()
         samples = profiling.stage_samples(frames, w["pub"], cams, coord_rep)
         take = {**tally.take, "skipped_by_reason": dict(self.skipped),
-                "partial_by_cause": dict(tally.partial_by_cause)}
+                "partial_by_cause": dict(tally.partial_by_cause),
+                "late_by_cause": dict(tally.late_by_cause)}
         sim_e2e = (w["tree_rx"] - w["pub"])[(w["tree_rx"] > 0) & (w["pub"] > 0)]
         latency = profiling.summarise(samples)
         latency["sim_round_trip"] = profiling.percentiles_us(sim_e2e)
