@@ -149,6 +149,43 @@ def test_suggestions_by_hand() -> None:
     assert "10 cameras would need about 11.0 ms per frame, about 44 Hz" in got[2]
 
 
+def _doc(rate: float | None, stopped: str, above: float | None = None) -> dict:
+    return {"rate_hz": rate, "kept": None if rate is None else 0.995, "kept_frames": 300,
+            "confirmed": rate is not None, "first_not_kept_hz": above, "stopped": stopped,
+            "probes": [{}] * 5, "search": {"elapsed_s": 71.4}}
+
+
+def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.MonkeyPatch,
+                                                       tmp_path: Path, capsys) -> None:
+    seen = {}
+
+    def fake(args, out, lo, hi, budget, **_kw):  # noqa: ANN001, ANN202
+        seen.update(out=out, lo=lo, hi=hi, budget=budget)
+        return _doc(45.0, "converged", 50.0)
+
+    monkeypatch.setattr(capacity, "find_capacity", fake)
+    args = capacity.argparse.Namespace(pace="realtime", floor=False, capacity_s=60.0,
+                                       out=str(tmp_path / "take"), rate="auto", json=False,
+                                       no_progress=True)
+    got = capacity.choose_rate(args, echo=True)
+    assert args.rate == 45.0 and got["rate_hz"] == 45.0 and got["first_not_kept_hz"] == 50.0
+    assert seen == {"out": tmp_path / "take" / "capacity", "lo": 1.0, "hi": 120.0, "budget": 60.0}
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("camsel launch: --rate auto: 45 Hz, the highest rate this machine kept")
+    assert "99.5 % of 300" in line and "50 Hz not kept" in line and "5 probes in 71 s" in line
+    assert "\n" not in line
+
+    monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: _doc(120.0, "top"))
+    args.rate = "auto"
+    capacity.choose_rate(args, echo=True)
+    assert args.rate == 120.0 and "the most --rate auto plays" in capsys.readouterr().err
+
+    monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: _doc(None, "none", 1.0))
+    args.rate = "auto"
+    with pytest.raises(capacity.InputError, match="kept no rate of 1 to 120 Hz"):
+        capacity.choose_rate(args, echo=True)
+
+
 # ---- refusals -----------------------------------------------------------------------------------------
 def _camsel(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([CAMSEL, *argv], cwd=cwd, capture_output=True, text=True, timeout=60,
