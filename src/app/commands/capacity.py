@@ -249,7 +249,7 @@ def run_probe(args: argparse.Namespace, rate: float, kind: str, frames: int, out
     try:
         res = launch_cmd.launch(_probe_args(args, rate, warmup + frames, out, index, startup_s),
                                 echo=False, report=False)
-    except (InputError, Exception) as exc:  # noqa: BLE001 — a failed probe, not a failed search
+    except Exception as exc:  # noqa: BLE001 — a failed probe (InputError too), not a failed search
         p.error = _why(exc)
         p.elapsed_s = time.monotonic() - t0
         return p
