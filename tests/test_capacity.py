@@ -186,6 +186,18 @@ def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.Monke
         capacity.choose_rate(args, echo=True)
 
 
+def test_help_texts() -> None:
+    from app.cli import build_parser
+
+    parser = build_parser()
+    assert "capacity" in parser.format_help()  # every subcommand's HELP line is %-formatted
+    sub = parser._subparsers._group_actions[0].choices
+    text = " ".join(sub["capacity"].format_help().split())
+    assert "--capacity-s S seconds the whole search may take" in text
+    assert "--frames FRAMES fewest frames a probe plays" in text
+    assert "or auto: first find the highest rate" in " ".join(sub["launch"].format_help().split())
+
+
 # ---- refusals -----------------------------------------------------------------------------------------
 def _camsel(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([CAMSEL, *argv], cwd=cwd, capture_output=True, text=True, timeout=60,

@@ -57,7 +57,7 @@ from app.progress import progress
 from camsel import profiling
 from camsel.errors import InputError
 
-HELP = "the highest real-time rate this machine keeps (>= 99 % of frames) for a launch configuration"
+HELP = "the highest real-time rate this machine keeps (99 in 100 frames or more) for a launch configuration"
 KEPT_SHARE = 0.99        # a probe keeps its rate if this share of its frames is kept
 BUDGET_S = 90.0          # default length of the whole search
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 240.0
