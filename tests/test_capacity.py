@@ -171,14 +171,23 @@ def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.Monke
     assert args.rate == 45.0 and got["rate_hz"] == 45.0 and got["first_not_kept_hz"] == 50.0
     assert seen == {"out": tmp_path / "take" / "capacity", "lo": 1.0, "hi": 120.0, "budget": 60.0}
     line = capsys.readouterr().err.strip()
-    assert line.startswith("camsel launch: --rate auto: 45 Hz, the highest rate this machine kept")
-    assert "99.5 % of 300" in line and "50 Hz not kept" in line and "5 probes in 71 s" in line
+    assert line.startswith("camsel launch: --rate auto chose 45 Hz: the highest rate at which "
+                           "this machine kept >= 99 % of frames (99.5 % of 300; 50 Hz not kept)")
+    assert "5 probes in 71 s" in line
     assert "\n" not in line
+
+    missed = {**_doc(45.0, "converged", 50.0), "confirmed": False,
+              "probes": [{"rate_hz": 50.0, "take": {"total": 150}, "kept": 0.96}]}
+    monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: missed)
+    args.rate = "auto"
+    capacity.choose_rate(args, echo=True)
+    line = capsys.readouterr().err
+    assert "(99.5 % of 300; 50 Hz kept 96.0 %); kept by one probe only" in line
 
     monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: _doc(120.0, "top"))
     args.rate = "auto"
     capacity.choose_rate(args, echo=True)
-    assert args.rate == 120.0 and "the most --rate auto plays" in capsys.readouterr().err
+    assert args.rate == 120.0 and "--rate auto plays at most 120 Hz" in capsys.readouterr().err
 
     monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: _doc(None, "none", 1.0))
     args.rate = "auto"
@@ -319,8 +328,8 @@ def test_launch_rate_auto_plays_at_the_rate_found(tmp_path: Path) -> None:
         assert auto["rate_hz"] == doc["rate_hz"] == res["latency"]["rate_hz"]
         assert doc["search"]["max_hz"] == 120.0
         # One line says what was chosen and why.
-        chose = [line for line in r.stderr.splitlines() if "--rate auto:" in line]
-        assert len(chose) == 1 and f"{doc['rate_hz']:g} Hz" in chose[0], r.stderr
-        assert ("the most --rate auto plays" in chose[0]) == (doc["stopped"] == "top")
+        chose = [line for line in r.stderr.splitlines() if "--rate auto chose" in line]
+        assert len(chose) == 1 and f"chose {doc['rate_hz']:g} Hz:" in chose[0], r.stderr
+        assert ("--rate auto plays at most 120 Hz" in chose[0]) == (doc["stopped"] == "top")
     finally:
         _no_strays(tmp_path)

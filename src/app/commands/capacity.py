@@ -527,14 +527,16 @@ def choose_rate(args: argparse.Namespace, echo: bool) -> dict[str, Any]:
     args.rate = doc["rate_hz"]
     top = doc["stopped"] == "top"
     above = doc["first_not_kept_hz"]
-    why = (f"camsel launch: --rate auto: {args.rate:g} Hz, "
-           + (f"the most --rate auto plays; this machine kept it ({_pct(doc['kept'])} of frames)"
-              if top else
-              f"the highest rate this machine kept >= {100 * KEPT_SHARE:g} % of frames at "
-              f"({_pct(doc['kept'])} of {doc['kept_frames']})"
-              + (f", {above:g} Hz not kept" if above is not None else ""))
-           + ("" if doc["confirmed"] else ", kept once (the search's time ran out)")
-           + f"; {len(doc['probes'])} probes in {doc['search']['elapsed_s']:.0f} s, {out}")
+    missed = [q for q in doc["probes"] if q.get("rate_hz") == above and q.get("take")]
+    why = (f"camsel launch: --rate auto chose {args.rate:g} Hz: "
+           + (f"this machine kept {_pct(doc['kept'])} of {doc['kept_frames']} frames there, and "
+              f"--rate auto plays at most {AUTO_MAX_HZ:g} Hz" if top else
+              f"the highest rate at which this machine kept >= {100 * KEPT_SHARE:g} % of frames "
+              f"({_pct(doc['kept'])} of {doc['kept_frames']}"
+              + (f"; {above:g} Hz kept {_pct(missed[-1]['kept'])}" if missed else
+                 f"; {above:g} Hz not kept" if above is not None else "") + ")")
+           + ("" if doc["confirmed"] else "; kept by one probe only, the search's time ran out")
+           + f"; search: {len(doc['probes'])} probes in {doc['search']['elapsed_s']:.0f} s, {out}")
     if echo:
         print(why, file=sys.stderr, flush=True)
     return {"rate_hz": args.rate, "kept": doc["kept"], "confirmed": doc["confirmed"],
