@@ -38,6 +38,7 @@ import json
 import math
 import os
 import platform
+import signal
 import sys
 import threading
 import time
@@ -579,7 +580,6 @@ def run(args: argparse.Namespace) -> int:
     lo, hi = args.min_rate, args.max_rate
     first = _first_rate(args, lo, hi)
     out = Path(args.out or f"results/capacity-{uuid.uuid4().hex[:8]}")
-    import signal
     signal.signal(signal.SIGTERM, launch_cmd._interrupt)  # a TERM unwinds a probe: its children stop
     doc = find_capacity(args, out, lo, hi, args.capacity_s, args.probe_s, args.frames, first,
                         show=progress_enabled(args))
