@@ -18,8 +18,9 @@ measured round trips and the frames in flight (``predicted_late``, :class:`Admis
 with nothing in flight always goes); frames an operator's stop cut off are ``stopped``.
 ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs larger than the
 machine plays in real time; the sustained rate is reported). ``--frames-out`` gets one line per
-frame: its ``outcome`` (kept, partial, late, no_tree, skipped with its ``reason``), and for a
-tree its ``missing`` and ``partial`` cameras and its scores. At the end it collects every
+frame of the take played: its ``outcome`` (kept, partial, late, no_tree, skipped with its
+``reason``), and for a tree its ``missing`` and ``partial`` cameras and its scores (the frames
+after a take ended early are only counted). At the end it collects every
 node's report (stamps, counters, CPU), tells all nodes to stop and writes the scores, latency,
 deliveries, drops and faults as one JSON file.
 
@@ -425,13 +426,13 @@ class Sim(Node):
         return Frame(frame=t, predictions=pred, images=images, truth=truth)
 
     def _skip(self, t: int, reason: str, frames: int = 1) -> None:
-        """Frames t .. t + frames − 1 are not sent: counted by reason, one line each in the
-        frames file."""
+        """Frames t .. t + frames − 1 are not sent: counted by reason. A frame skipped during the
+        take gets its line in the frames file; the rest of a take that ends early (``frames`` >
+        1: stopped, or the coordinator lost in lock-step) gets none, however long it was."""
         self.skipped[reason] += frames
-        if self.frames_file is not None and not self.floor:
-            self.frames_file.writelines(
-                json.dumps({"frame": f, "outcome": "skipped", "reason": reason}) + "\n"
-                for f in range(t, t + frames))
+        if frames == 1 and self.frames_file is not None and not self.floor:
+            self.frames_file.write(json.dumps({"frame": t, "outcome": "skipped", "reason": reason})
+                                   + "\n")
 
     def _skip_reason(self, due: int, at: int, now: int, render_ns: int) -> str | None:
         """Why a real-time frame due at ``due`` is not sent at ``at`` (None: it is). Under the
@@ -488,7 +489,7 @@ class Sim(Node):
                 # within their budget would let a backlog build behind a slow coordinator.
                 # Past the horizon a tree is given up on (a coordinator that died).
                 self.in_flight = {f for f in self.in_flight if self.due[f] + horizon > now}
-                reason = self._skip_reason(due, now, now, 0 if frame else self.render_ns)
+                reason = self._skip_reason(due, now, now, 0 if frame is not None else self.render_ns)
                 if reason is not None:
                     self._skip(t, reason)
                     continue
