@@ -40,7 +40,7 @@ from sim.rig import generate_rig
 
 Table = tuple[np.ndarray, np.ndarray]
 # Keys of run_simulation's result that a distributed run does not have.
-OFFLINE_ONLY = ("identification",)
+OFFLINE_ONLY = ("identification", "reconstruction")
 _DEFAULTS = WorldConfig()
 
 
@@ -114,6 +114,7 @@ class FrameResult:
     evaluation: dict[str, Any]
     C: np.ndarray
     identification: np.ndarray | None = None  # (N, 3) sim.evaluate.identification_counts
+    reconstruction: dict[str, Any] | None = None  # sim.reconstruct.reconstruct_frame
 
 
 def make_rig(params: RunParams) -> Rig:
@@ -212,10 +213,12 @@ def combo_frames(params: RunParams, world: World, combos: Sequence[tuple[str, st
         yield frame, out
 
 
-def simulate_frames(params: RunParams, rig: Rig, compute_ns: dict[str, int] | None = None
-                    ) -> Iterator[FrameResult]:
+def simulate_frames(params: RunParams, rig: Rig, compute_ns: dict[str, int] | None = None,
+                    reconstruct: str | None = None) -> Iterator[FrameResult]:
     """The offline run of ``params`` on ``rig``, one scored :class:`FrameResult` per frame
-    (``compute_ns``: see :func:`combo_frames`)."""
+    (``compute_ns``: see :func:`combo_frames`). ``reconstruct`` (``"geometry"`` |
+    ``"identity"``): also match rays and triangulate along the tree, beside all pairs and the
+    oracle (:func:`sim.reconstruct.reconstruct_frame`), outside the timed pipeline."""
     world = make_world(rig, params.cap)
     key = (params.cost, params.first_level)
     scratch: dict[str, Any] = {}
@@ -227,8 +230,14 @@ def simulate_frames(params: RunParams, rig: Rig, compute_ns: dict[str, int] | No
         if overlaps is None:
             overlaps = frame_overlaps(rig, frame, params.sigma, params.assign)
         ident = identification_counts(overlaps, frame.images)
+        rec = None
+        if reconstruct is not None:
+            from sim.reconstruct import reconstruct_frame
+            rec = reconstruct_frame(rig, frame.images, frame.truth, tree, params.rays,
+                                    params.pixel_noise, reconstruct, overlaps)
         yield FrameResult(frame.frame, tree, evaluate_tree(
-            tree, frame.images.observed, params.rays, present_markers(frame.truth)), C, ident)
+            tree, frame.images.observed, params.rays, present_markers(frame.truth)), C, ident,
+            rec)
 
 
 _LEVEL_INT = ("level", "groups", "merges")
@@ -369,16 +378,18 @@ def summarise_run(params: RunParams, n_cameras: int,
 
 
 def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = None,
-                   save_trees: bool = False, compute_ns: dict[str, int] | None = None
-                   ) -> dict[str, Any]:
+                   save_trees: bool = False, compute_ns: dict[str, int] | None = None,
+                   reconstruct: str | None = None) -> dict[str, Any]:
     """One offline run → the :func:`summarise_run` object of its frames (with ``save_trees``,
     also ``trees``: every frame's tree, as `launch --save-trees` gives them); ``on_frame(t)`` is
     called after each frame t is scored (a progress bar); ``compute_ns``: see
     :func:`combo_frames`. Adds ``identification``: blob → marker precision and recall against the
-    truth, overall and per camera (:func:`sim.evaluate.identification_summary`)."""
+    truth, overall and per camera (:func:`sim.evaluate.identification_summary`). With
+    ``reconstruct`` (a mode of :func:`simulate_frames`) adds ``reconstruction``: the per-frame
+    means of :class:`sim.reconstruct.ReconstructionMean`."""
     rig = make_rig(params)
     results = []
-    for r in simulate_frames(params, rig, compute_ns):
+    for r in simulate_frames(params, rig, compute_ns, reconstruct):
         results.append(r)
         if on_frame is not None:
             on_frame(r.frame)
@@ -389,6 +400,12 @@ def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = N
         for r in results:
             ident.add_counts(r.identification)
         out["identification"] = ident.mean()
+        if reconstruct is not None:
+            from sim.reconstruct import ReconstructionMean
+            acc = ReconstructionMean()
+            for r in results:
+                acc.add(r.reconstruction)
+            out["reconstruction"] = acc.mean()
     if save_trees:
         out["trees"] = [r.tree for r in results]
     return out

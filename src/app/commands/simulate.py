@@ -2,7 +2,9 @@
 
 Per frame: render the cameras' blobs, im_overlap on every camera, cost rows over the overlap
 graph, assemble C, build the tree, and count the markers reconstructed at each level against the
-ground truth (SPEC §9). Prints a per-level table, or with --json the result object. With
+ground truth (SPEC §9). Then match the blobs' rays along the tree and triangulate them, beside all
+camera pairs and the oracle, scored against the truth (SPEC §9b; --match off skips it). Prints a
+per-level table and a reconstruction table, or with --json the result object. With
 --out DIR it also writes DIR/results.json, DIR/rig.json and DIR/report.html (`camsel report`).
 
 Example:
@@ -24,6 +26,7 @@ from app.progress import progress
 from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.rigio import save_rig
+from coordinator.reconstruct import MODES
 from sim.limits import check_simulate
 
 HELP = "offline run: simulate frames, build trees, score reconstruction per level"
@@ -36,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "earlier run's outputs there move to DIR/previous/)")
     parser.add_argument("--save-trees", action="store_true",
                         help="keep every frame's tree in the results (for the report's tree)")
+    parser.add_argument("--match", choices=(*MODES, "off"), default="geometry",
+                        help="real reconstruction: match rays by geometry only, or let "
+                             "im_overlap's labels propose pairs that geometry confirms "
+                             "(identity), or skip it (off) (default geometry)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
         check_out(Path(args.out))
     with progress(params.frames, "camsel simulate", progress_enabled(args)) as bar:
         result = run_simulation(params, on_frame=lambda _t: bar.update(),
-                                save_trees=args.save_trees or args.out is not None)
+                                save_trees=args.save_trees or args.out is not None,
+                                reconstruct=None if args.match == "off" else args.match)
     if args.out is not None:
         _write_run(Path(args.out), result, rig)
         if not args.save_trees:
@@ -60,6 +68,10 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         print(format_levels_table(result))
+        if "reconstruction" in result:
+            from sim.reconstruct import format_reconstruction
+            print()
+            print(format_reconstruction(result["reconstruction"], params.rays))
     return 0
 
 

@@ -1,0 +1,697 @@
+"""Real reconstruction along the association tree: match rays, build and grow points (SPEC §9b).
+
+Input: the frame's :class:`camsel.rays.Rays` (every blob back-projected), the SPEC §8 tree and r
+(``rays``: 2 or 3). The tree is walked level by level; every merge of groups A and B of a level is
+processed at once (vectorised over the merges, a Python loop only over levels), in three phases:
+
+1. **track + track**: a track (a set of matched rays with its least-squares point) built below in
+   A and one built in B are the same marker when their points agree within their covariances
+   (squared Mahalanobis distance ≤ ``GATE_3D2``); they become one track. Two that disagree but
+   lie within a marker diameter (no two markers are that close) are one marker seen through
+   merged blobs or a wrong ray: the track with fewer rays is given up.
+2. **ray + track**: a still-unmatched ray of a camera of the merged group joins a track lacking that
+   camera when the track's point projects within ``GATE_2D`` σ of its blob (σ² = σ_px² + the
+   point's covariance seen from the camera). A ray joins at most one track, a track takes at most
+   one ray per camera.
+3. **ray + ray**: the still-unmatched rays of A against those of B. Two rays match when their
+   closest approach is ≤ ``GATE_1D`` · √((σ_a s)² + (σ_b t)²) (s, t: distances along each ray),
+   both in front of their cameras (s, t > 0), the rays at least ``MIN_SIN`` apart and the closest
+   point inside the volume (± ``MARGIN``). Each pair of rays becomes a new track.
+
+Conflicts resolve one to one, greedily by normalised cost (:func:`greedy_one_to_one`, the same
+result as taking candidates one by one in increasing cost): a candidate's cost is its distance over
+its gate. Greedy rather than a minimum-cost assignment because the candidate graph is sparse and
+the whole level resolves in a few vectorised rounds; an assignment would be one scipy call per
+merge.
+
+Candidates (the tests counted in ``ray_tests``) come from cheap sorted sweeps, not all pairs:
+phase 3 sorts rays by the angle φ of their epipolar plane around each camera pair's baseline (two
+rays of one point share φ; the window is the φ error the noise allows), phase 2 sorts blobs by u
+and looks around each track's projection, phase 1 sorts points by x. ``mode="identity"``
+replaces the sweeps by im_overlap's blob → marker labels: only rays (and tracks) of one label are
+proposed, and the same gates confirm them.
+
+A point is reported once its track has ≥ r rays; with r = 3 a 2-ray track waits for a third ray
+(or another track) at a higher level, and one that never gets it is dropped at the end.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from camsel.rays import (
+    GATE_1D,
+    GATE_2D,
+    GATE_3D2,
+    MIN_SIN,
+    Rays,
+    closest_approach,
+    inv_sym3,
+    normal_terms,
+    solve_points,
+)
+
+MODES = ("geometry", "identity")
+MARGIN = 0.1  # m: a matched point may lie this far outside the capture volume
+WIDE_SIN = 0.2  # rays closer than this (sin) to a pair's baseline have wide epipolar windows
+# A track is given up when at least max(PRUNE_MISSING, its rays) cameras of its group see its point
+# (in view, SPEC §2) with no blob anywhere near it: a real marker is seen by most cameras that view
+# it (where it is not, another marker's blob usually covers it: SPEC §5's merging), a point made of
+# two wrongly matched rays by almost none.
+PRUNE_MISSING = 2
+MARKER_RADIUS = 0.02  # m: a blob within twice the marker's image radius may hide it (merged)
+
+
+@dataclass
+class LevelWork:
+    """What one level did: tests made by kind, SPEC §9's ray pairs considered, wall time."""
+
+    level: int
+    ray_ray_tests: int = 0        # closest-approach tests (phase 3)
+    ray_point_tests: int = 0      # projection tests of a ray's blob against a track (phase 2)
+    point_point_tests: int = 0    # covariance tests of two tracks (phase 1)
+    considered: int = 0           # Σ over merges |unmatched rays of A| · |unmatched rays of B|
+    ns: int = 0
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # snapshot, ≥ r rays
+    n_rays: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def ray_tests(self) -> int:
+        """Tests that involve a ray: ray + ray and ray + track."""
+        return self.ray_ray_tests + self.ray_point_tests
+
+
+@dataclass
+class Reconstruction:
+    """The result of :func:`reconstruct_tree` for one frame.
+
+    points : (P, 3) m, the points with ≥ r rays; n_rays : (P,) their ray counts;
+    ray_point : (B,) int64, the point each ray belongs to (−1: none); levels : one
+    :class:`LevelWork` per tree level.
+    """
+
+    points: np.ndarray
+    n_rays: np.ndarray
+    ray_point: np.ndarray
+    levels: list[LevelWork]
+
+
+# --------------------------------------------------------------------------------- kernels
+
+def ragged(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenated ranges ``starts[i] : starts[i] + counts[i]`` → (owner i, index) per element."""
+    counts = np.asarray(counts, dtype=np.int64)
+    owner = np.repeat(np.arange(counts.size), counts)
+    first = np.cumsum(counts) - counts
+    pos = np.arange(int(counts.sum())) - first[owner] + np.asarray(starts, dtype=np.int64)[owner]
+    return owner, pos
+
+
+def window_pairs(query: np.ndarray, half: np.ndarray, keys: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """All (i, j) with |query[i] − keys[j]| ≤ half[i]; ``keys`` sorted ascending. j indexes keys."""
+    lo = np.searchsorted(keys, query - half, side="left")
+    hi = np.searchsorted(keys, query + half, side="right")
+    return ragged(lo, np.maximum(hi - lo, 0))
+
+
+def equal_pairs(qkey: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All (i, j) with qkey[i] == keys[j] (int64 keys, ``keys`` sorted ascending)."""
+    lo = np.searchsorted(keys, qkey, side="left")
+    hi = np.searchsorted(keys, qkey, side="right")
+    return ragged(lo, hi - lo)
+
+
+def greedy_one_to_one(ka: np.ndarray, kb: np.ndarray, cost: np.ndarray) -> np.ndarray:
+    """(C,) bool: the candidates (ka[c], kb[c]) kept when taking them in increasing cost (ties:
+    smallest ka, then kb) and skipping any whose ka or kb is already taken.
+
+    Computed in rounds: a candidate that is the cheapest left for both its ends is taken (the
+    sequential greedy takes it too), the candidates touching a taken end are removed.
+    """
+    n = int(cost.size)
+    take = np.zeros(n, dtype=bool)
+    if n == 0:
+        return take
+    ua, ia = np.unique(ka, return_inverse=True)
+    ub, ib = np.unique(kb, return_inverse=True)
+    rank = np.empty(n, dtype=np.int64)
+    rank[np.lexsort((kb, ka, cost))] = np.arange(n)
+    live = np.arange(n)
+    while live.size:
+        ba = np.full(ua.size, n, dtype=np.int64)
+        bb = np.full(ub.size, n, dtype=np.int64)
+        np.minimum.at(ba, ia[live], rank[live])
+        np.minimum.at(bb, ib[live], rank[live])
+        win = live[(ba[ia[live]] == rank[live]) & (bb[ib[live]] == rank[live])]
+        take[win] = True
+        used_a = np.zeros(ua.size, dtype=bool)
+        used_b = np.zeros(ub.size, dtype=bool)
+        used_a[ia[win]] = True
+        used_b[ib[win]] = True
+        live = live[~(used_a[ia[live]] | used_b[ib[live]])]
+    return take
+
+
+def _baseline_frame(rays: Rays, ci: np.ndarray, cj: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit baseline e (camera ci → cj) and an orthonormal p, q ⊥ e per camera pair (P, 3)."""
+    e = rays.rig.T_wc[cj] - rays.rig.T_wc[ci]
+    e /= np.sqrt((e * e).sum(axis=1))[:, None]
+    helper = np.where((np.abs(e[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    p = np.cross(e, helper)
+    p /= np.sqrt((p * p).sum(axis=1))[:, None]
+    return e, p, np.cross(e, p)
+
+
+def _circular_window(kq: np.ndarray, fq: np.ndarray, half: np.ndarray, kt: np.ndarray,
+                     ft: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j): queries i and targets j of the same group k with |fq[i] − ft[j]| ≤ half[i] on the
+    circle (angles in [−π, π], groups k ≥ 0)."""
+    if kq.size == 0 or kt.size == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    wrap = float(min(half.max(), np.pi))
+    lo_w, hi_w = np.flatnonzero(ft < -np.pi + wrap), np.flatnonzero(ft > np.pi - wrap)
+    idx = np.concatenate([np.arange(ft.size), lo_w, hi_w])
+    f = np.concatenate([ft, ft[lo_w] + 2 * np.pi, ft[hi_w] - 2 * np.pi])
+    key = kt[idx] * 16.0 + f
+    order = np.argsort(key, kind="stable")
+    i, j = window_pairs(kq * 16.0 + fq, half, key[order])
+    return i, idx[order[j]]
+
+
+def epipolar_candidates(rays: Rays, ci: np.ndarray, cj: np.ndarray, eligible: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Ray pairs (a of camera ci[k], b of camera cj[k]) that may meet, for camera pairs k.
+
+    ``eligible`` (B,) bool: the rays taking part. Each ray gets φ, the angle of its epipolar plane
+    around the pair's baseline, and sin α, its angle to the baseline; rays of one point share φ,
+    and noise moves φ by about σ / sin α. A pair is a candidate when the φ difference is within
+    w_a + w_b, w = ``GATE_1D`` · σ / sin α (the closest-approach gate implies it: two lines at
+    distance δ whose closest point is ρ from the baseline differ in φ by about δ / ρ). The few
+    rays close to the baseline (sin α < ``WIDE_SIN``: wide windows) are swept from their own
+    side, so that they do not widen everyone's window.
+    """
+    ci = np.asarray(ci, dtype=np.int64)
+    cj = np.asarray(cj, dtype=np.int64)
+    empty = np.zeros(0, dtype=np.int64)
+    if ci.size == 0:
+        return empty, empty
+    idx = np.flatnonzero(eligible)
+    cnt = np.bincount(rays.camera[idx], minlength=rays.n_cameras)
+    start = np.cumsum(cnt) - cnt
+    e, p, q = _baseline_frame(rays, ci, cj)
+    sides = []
+    for cams in (ci, cj):
+        k, pos = ragged(start[cams], cnt[cams])
+        r = idx[pos]
+        d = rays.direction[r]
+        x = (d * p[k]).sum(axis=1)
+        y = (d * q[k]).sum(axis=1)
+        sin_a = np.hypot(x, y)
+        ok = sin_a >= 1e-9
+        w = GATE_1D * rays.sigma[r[ok]] / sin_a[ok]
+        sides.append((k[ok], r[ok], np.arctan2(y[ok], x[ok]), w, sin_a[ok] < WIDE_SIN))
+    (k0, r0, f0, w0, wide0), (k1, r1, f1, w1, wide1) = sides
+
+    def wmax(k: np.ndarray, w: np.ndarray) -> np.ndarray:
+        out = np.zeros(ci.size)
+        np.maximum.at(out, k, w)
+        return out
+
+    pa, pb = [], []
+    n1 = ~wide1  # every side-0 ray against the narrow side-1 rays
+    m = wmax(k1[n1], w1[n1])
+    i, j = _circular_window(k0, f0, w0 + m[k0], k1[n1], f1[n1])
+    pa.append(r0[i])
+    pb.append(r1[n1][j])
+    for sel0 in (~wide0, wide0):  # the wide side-1 rays against each part of side 0
+        m = wmax(k0[sel0], w0[sel0])
+        i, j = _circular_window(k1[wide1], f1[wide1], w1[wide1] + m[k1[wide1]], k0[sel0],
+                                f0[sel0])
+        pa.append(r0[sel0][j])
+        pb.append(r1[wide1][i])
+    return np.concatenate(pa), np.concatenate(pb)
+
+
+def pair_test(rays: Rays, a: np.ndarray, b: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The ray + ray gate of phase 3 (module docstring) on candidate pairs (a, b).
+
+    Returns ok (C,) bool, cost (C,) = distance / gate, s, t (C,) m along each ray.
+    """
+    s, t, dist, sin2 = closest_approach(rays.origin[a], rays.direction[a], rays.origin[b],
+                                        rays.direction[b])
+    with np.errstate(invalid="ignore"):
+        gate = GATE_1D * np.sqrt((rays.sigma[a] * s) ** 2 + (rays.sigma[b] * t) ** 2)
+        mid = 0.5 * (rays.origin[a] + s[:, None] * rays.direction[a]
+                     + rays.origin[b] + t[:, None] * rays.direction[b])
+        lo, hi = rays.rig.bounds
+        inside = ((mid >= lo - MARGIN) & (mid <= hi + MARGIN)).all(axis=1)
+        ok = (sin2 >= MIN_SIN ** 2) & (s > 0) & (t > 0) & (dist <= gate) & inside
+        cost = dist / gate
+    return ok, np.where(ok, cost, np.inf), s, t
+
+
+# ---------------------------------------------------------------------------------- tracks
+
+class _Tracks:
+    """Growing tracks of one frame: normal equations, point, rays, cameras (capacity B/2)."""
+
+    def __init__(self, rays: Rays, labels: np.ndarray | None) -> None:
+        cap = rays.n_rays // 2 + 1
+        n = rays.n_cameras
+        self.rays = rays
+        self.labels = labels
+        self.A = np.zeros((cap, 3, 3))
+        self.b = np.zeros((cap, 3))
+        self.X = np.zeros((cap, 3))
+        self.n = np.zeros(cap, dtype=np.int64)
+        self.cams = np.zeros((cap, n), dtype=bool)
+        self.cam0 = np.zeros(cap, dtype=np.int64)
+        self.label = np.full(cap, -1, dtype=np.int64)
+        self.cost = np.full(cap, np.inf)  # a 2-ray track's pair cost (distance / gate)
+        self.alive = np.zeros(cap, dtype=bool)
+        self.count = 0
+        self.ray_track = np.full(rays.n_rays, -1, dtype=np.int64)
+        self.blobs = BlobIndex(rays)
+
+    def live(self) -> np.ndarray:
+        return np.flatnonzero(self.alive[:self.count])
+
+    def add_pairs(self, a: np.ndarray, b: np.ndarray, s: np.ndarray, t: np.ndarray,
+                  cost: np.ndarray) -> np.ndarray:
+        """New 2-ray tracks from matched rays a, b (weights from their distances s, t) with their
+        pair costs; their ids."""
+        r = self.rays
+        Aa, ba = normal_terms(r.origin[a], r.direction[a], 1.0 / (r.sigma[a] * s) ** 2)
+        Ab, bb = normal_terms(r.origin[b], r.direction[b], 1.0 / (r.sigma[b] * t) ** 2)
+        new = np.arange(self.count, self.count + a.size)
+        self.count += a.size
+        self.A[new] = Aa + Ab
+        self.b[new] = ba + bb
+        self.X[new] = solve_points(self.A[new], self.b[new])
+        self.n[new] = 2
+        self.cost[new] = cost
+        self.cams[new, r.camera[a]] = True
+        self.cams[new, r.camera[b]] = True
+        self.cam0[new] = r.camera[a]
+        if self.labels is not None:
+            self.label[new] = self.labels[a]
+        self.alive[new] = True
+        self.ray_track[a] = new
+        self.ray_track[b] = new
+        return new
+
+    def add_rays(self, t: np.ndarray, ray: np.ndarray) -> None:
+        """Rays joining tracks t (a track may take several rays of different cameras)."""
+        r = self.rays
+        rho2 = ((self.X[t] - r.origin[ray]) ** 2).sum(axis=1)
+        A, b = normal_terms(r.origin[ray], r.direction[ray], 1.0 / (r.sigma[ray] ** 2 * rho2))
+        np.add.at(self.A, t, A)
+        np.add.at(self.b, t, b)
+        np.add.at(self.n, t, 1)
+        self.cams[t, r.camera[ray]] = True
+        self.ray_track[ray] = t
+        u = np.unique(t)
+        self.X[u] = solve_points(self.A[u], self.b[u])
+
+    def merge(self, keep: np.ndarray, gone: np.ndarray) -> None:
+        """Track gone[i] joins keep[i] (disjoint cameras, each track in one pair at most)."""
+        self.A[keep] += self.A[gone]
+        self.b[keep] += self.b[gone]
+        self.n[keep] += self.n[gone]
+        self.cams[keep] |= self.cams[gone]
+        self.alive[gone] = False
+        remap = np.arange(self.count)
+        remap[gone] = keep
+        m = self.ray_track >= 0
+        self.ray_track[m] = remap[self.ray_track[m]]
+        self.X[keep] = solve_points(self.A[keep], self.b[keep])
+
+    def dissolve(self, t: np.ndarray) -> None:
+        """Tracks t are given up: their rays are unmatched again."""
+        if t.size == 0:
+            return
+        self.alive[t] = False
+        dead = np.zeros(self.count, dtype=bool)
+        dead[t] = True
+        m = self.ray_track >= 0
+        rt = self.ray_track[m]
+        self.ray_track[m] = np.where(dead[rt], -1, rt)
+
+
+# ------------------------------------------------------------------------------- the walk
+
+@dataclass(frozen=True)
+class _Layout:
+    """One level of the tree, per camera: its group, the merge it is in (−1: its group passed up
+    alone), its side (0: first child, 1: second); and each group's cameras (CSR)."""
+
+    group: np.ndarray
+    merge: np.ndarray
+    side: np.ndarray
+    cams: np.ndarray
+    start: np.ndarray
+    size: np.ndarray
+
+
+def _level_layout(groups: list[dict[str, Any]], prev_of_cam: np.ndarray, n: int) -> _Layout:
+    group = np.empty(n, dtype=np.int64)
+    merge = np.full(n, -1, dtype=np.int64)
+    second = np.full(len(groups), -1, dtype=np.int64)
+    lists = []
+    for g, grp in enumerate(groups):  # a loop over groups, not markers
+        cams = np.asarray(grp["cameras"], dtype=np.int64)
+        lists.append(cams)
+        group[cams] = g
+        if len(grp["children"]) == 2:
+            merge[cams] = g
+            second[g] = grp["children"][1]
+    side = (prev_of_cam == second[group]).astype(np.int64)
+    size = np.array([c.size for c in lists], dtype=np.int64)
+    return _Layout(group, merge, side, np.concatenate(lists), np.cumsum(size) - size, size)
+
+
+def reconstruct_tree(rays: Rays, tree: dict[str, Any], r: int, mode: str = "geometry",
+                     labels: np.ndarray | None = None) -> Reconstruction:
+    """Match, triangulate and grow points along ``tree`` (module docstring; SPEC §9b).
+
+    rays : the frame's rays; tree : the SPEC §8 tree of the same N cameras; r : rays a point needs
+    (2 or 3); mode : ``"geometry"`` or ``"identity"`` (then ``labels`` (B,) int64 is each ray's
+    im_overlap marker id, −1 unlabelled). Returns a :class:`Reconstruction`.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode == "identity" and labels is None:
+        raise ValueError("identity mode needs the rays' labels")
+    n = rays.n_cameras
+    if int(tree["n_cameras"]) != n:
+        raise ValueError(f"tree has {tree['n_cameras']} cameras, the rays {n}")
+    ident = mode == "identity"
+    lab = np.asarray(labels, dtype=np.int64) if ident else None
+    tr = _Tracks(rays, lab)
+    prev_of_cam = np.arange(n)
+    levels = []
+    for ell, groups in enumerate(tree["levels"]):
+        t0 = time.perf_counter_ns()
+        work = LevelWork(ell)
+        lay = _level_layout(groups, prev_of_cam, n)
+        if (lay.merge >= 0).any():
+            _merge_tracks(tr, lay, ident, work)
+            _join_rays(tr, lay, ident, work)
+            new = _pair_rays(tr, lay, ident, work)
+            _merge_new(tr, lay, new, ident, work)
+            new = new[tr.alive[new]]
+            _prune(tr, lay, new, _views(tr, new, lay))
+        prev_of_cam = lay.group
+        t = tr.live()
+        t = t[tr.n[t] >= r]
+        work.points, work.n_rays = tr.X[t].copy(), tr.n[t].copy()
+        work.ns = time.perf_counter_ns() - t0
+        levels.append(work)
+    t = tr.live()
+    t = t[tr.n[t] >= r]
+    point_of_track = np.full(max(tr.count, 1), -1, dtype=np.int64)
+    point_of_track[t] = np.arange(t.size)
+    ray_point = np.where(tr.ray_track >= 0, point_of_track[np.maximum(tr.ray_track, 0)], -1)
+    return Reconstruction(tr.X[t].copy(), tr.n[t].copy(), ray_point, levels)
+
+
+def _in_merges(tr: _Tracks, lay: _Layout) -> np.ndarray:
+    t = tr.live()
+    return t[lay.merge[tr.cam0[t]] >= 0]
+
+
+def _merge_tracks(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
+    """Phase 1: tracks of A + tracks of B of the same merge whose points agree."""
+    t = _in_merges(tr, lay)
+    k = lay.merge[tr.cam0[t]]
+    sd = lay.side[tr.cam0[t]]
+    _merge_pairs(tr, t[sd == 0], k[sd == 0], t[sd == 1], k[sd == 1], ident, work)
+
+
+def _merge_new(tr: _Tracks, lay: _Layout, new: np.ndarray, ident: bool, work: LevelWork) -> None:
+    """After phase 3: a new track that is a track of its merge already (its rays were given back
+    by a wrong pair this level) joins it, if their cameras differ."""
+    new = new[tr.alive[new]]
+    if new.size == 0:
+        return
+    old = _in_merges(tr, lay)
+    old = old[~np.isin(old, new)]
+    _merge_pairs(tr, new, lay.merge[tr.cam0[new]], old, lay.merge[tr.cam0[old]], ident, work,
+                 disjoint=True)
+
+
+def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb: np.ndarray,
+                 ident: bool, work: LevelWork, disjoint: bool = False) -> None:
+    """Tracks ta (merge ka) + tb (merge kb) of the same merge whose points agree within their
+    covariances (squared Mahalanobis ≤ ``GATE_3D2``) become one, one to one; of two that do not
+    agree but lie within 2 · ``MARKER_RADIUS``, the one with fewer rays is given up. ``disjoint``:
+    skip pairs that share a camera (else guaranteed: A and B have no camera in common)."""
+    if ta.size == 0 or tb.size == 0:
+        return
+    ca, cb = inv_sym3(tr.A[ta]), inv_sym3(tr.A[tb])
+    if ident:
+        kb_key = kb * (1 << 32) + tr.label[tb]
+        order = np.argsort(kb_key, kind="stable")
+        i, j = equal_pairs(ka * (1 << 32) + tr.label[ta], kb_key[order])
+        j = order[j]
+    else:
+        sa = np.sqrt(np.trace(ca, axis1=1, axis2=2))
+        sb = np.sqrt(np.trace(cb, axis1=1, axis2=2))
+        lo, hi = tr.rays.rig.bounds
+        span = float((hi - lo)[0]) + 8.0 * MARGIN + 2.0
+        xa = np.clip(tr.X[ta, 0] - lo[0], -MARGIN, span - MARGIN)
+        xb = np.clip(tr.X[tb, 0] - lo[0], -MARGIN, span - MARGIN)
+        sbmax = np.zeros(int(max(ka.max(), kb.max())) + 1)
+        np.maximum.at(sbmax, kb, sb)
+        key = kb * span + xb
+        order = np.argsort(key, kind="stable")
+        half = np.maximum(np.sqrt(GATE_3D2) * (sa + sbmax[ka]), 2 * MARKER_RADIUS)
+        i, j = window_pairs(ka * span + xa, half, key[order])
+        j = order[j]
+        keep = ka[i] == kb[j]
+        i, j = i[keep], j[keep]
+    work.point_point_tests += int(i.size)
+    if disjoint and i.size:
+        keep = ~(tr.cams[ta[i]] & tr.cams[tb[j]]).any(axis=1)
+        i, j = i[keep], j[keep]
+    if i.size == 0:
+        return
+    a, b = ta[i], tb[j]
+    dX = tr.X[a] - tr.X[b]
+    Si = inv_sym3(ca[i] + cb[j])
+    m2 = (dX * (Si * dX[:, None, :]).sum(axis=2)).sum(axis=1)
+    ok = m2 <= GATE_3D2
+    take = greedy_one_to_one(a[ok], b[ok], m2[ok])
+    tr.merge(a[ok][take], b[ok][take])
+    # Two markers are never closer than their diameter: tracks that disagree but lie closer are
+    # one marker, one of them built of biased (merged) blobs or of a wrong ray. The one with fewer
+    # rays is given up, its rays unmatched again.
+    near = ~ok & ((dX * dX).sum(axis=1) < (2 * MARKER_RADIUS) ** 2) & tr.alive[a] & tr.alive[b]
+    a, b = a[near], b[near]
+    tr.dissolve(np.unique(np.where(tr.n[a] >= tr.n[b], b, a)))
+
+
+@dataclass(frozen=True)
+class _Views:
+    """(track, camera) pairs: every camera of the track's group it has no ray of, with the
+    track's point projected there (px), its depth z, the blob variance about it (px²) and
+    ``bare``: in view with no blob near (:meth:`BlobIndex.covered`)."""
+
+    t: np.ndarray
+    cam: np.ndarray
+    uv: np.ndarray
+    z: np.ndarray
+    var: np.ndarray
+    bare: np.ndarray
+
+
+def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points X (P, 3) m projected into cameras ``cam`` (P,): pixels (P, 2), depth z (P,), the
+    variance (P,) px² of a blob of the point about the projection (σ_px² + f² · tr Σ / z², Σ the
+    point's covariance, ``cov_trace`` its trace m²) and in view (P,) bool (SPEC §2's test)."""
+    d = X - rays.rig.T_wc[cam]
+    R = rays.rig.R_wc[cam]
+    pc = np.einsum("pji,pj->pi", R, d)
+    z = pc[:, 2]
+    K = rays.rig.K[cam]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xn, yn = pc[:, 0] / z, pc[:, 1] / z
+        uv = np.stack([K[:, 0, 0] * xn + K[:, 0, 1] * yn + K[:, 0, 2],
+                       K[:, 1, 1] * yn + K[:, 1, 2]], axis=1)
+        var = rays.sigma_px ** 2 + K[:, 0, 0] ** 2 * cov_trace / (z * z)
+        dist = np.sqrt((pc * pc).sum(axis=1))
+        inside = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < rays.rig.width[cam]) & (uv[:, 1] >= 0)
+                  & (uv[:, 1] < rays.rig.height[cam]) & (dist >= rays.rig.near[cam])
+                  & (dist <= rays.rig.far[cam]))
+    return uv, z, var, inside
+
+
+def ray_point_candidates(rays: Rays, free: np.ndarray, cam: np.ndarray, uv: np.ndarray,
+                         z: np.ndarray, var: np.ndarray, labels: np.ndarray | None = None,
+                         point_label: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Blobs of the ``free`` rays that may be a point projected at ``uv`` in camera ``cam``
+    (entries from :func:`project_points`). Proposals: the blobs of camera ``cam`` whose u lies
+    within the gate (geometry), or whose label equals ``point_label`` (identity, ``labels`` given).
+    Confirmed when ‖blob − uv‖² ≤ ``GATE_2D``² · var. Returns (entry, ray, cost = that ratio)
+    of the confirmed and the number of proposals tested."""
+    front = np.flatnonzero(z > 0)
+    if labels is not None:
+        fr = np.flatnonzero(free & (labels >= 0))
+        fkey = rays.camera[fr] * (1 << 32) + labels[fr]
+        order = np.argsort(fkey, kind="stable")
+        i, j = equal_pairs(cam[front] * (1 << 32) + point_label[front], fkey[order])
+        i, ray = front[i], fr[order[j]]
+    else:
+        fr = np.flatnonzero(free)
+        stride = 4.0 * float(np.abs(rays.rig.K[:, 0, 2]).max()) + 1e4
+        fkey = rays.camera[fr] * stride + rays.uv[fr, 0]
+        order = np.argsort(fkey, kind="stable")
+        qu = np.clip(uv[front, 0], -0.5e4, 0.5 * stride)
+        i, j = window_pairs(cam[front] * stride + qu, GATE_2D * np.sqrt(var[front]), fkey[order])
+        i, ray = front[i], fr[order[j]]
+        same = rays.camera[ray] == cam[i]
+        i, ray = i[same], ray[same]
+    tests = int(ray.size)
+    cost = ((rays.uv[ray] - uv[i]) ** 2).sum(axis=1) / (GATE_2D ** 2 * var[i])
+    ok = cost <= 1.0
+    return i[ok], ray[ok], cost[ok], tests
+
+
+class BlobIndex:
+    """Every blob of a frame sorted by (camera, u), to find the blobs near a pixel."""
+
+    def __init__(self, rays: Rays) -> None:
+        self.stride = 4.0 * float(np.abs(rays.rig.K[:, 0, 2]).max(initial=1.0)) + 1e4
+        key = rays.camera * self.stride + rays.uv[:, 0]
+        self.order = np.argsort(key, kind="stable")
+        self.key = key[self.order]
+        self.rays = rays
+
+    def near(self, cam: np.ndarray, uv: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """(P,) bool: camera cam[p] has a blob within radius[p] px of uv[p]."""
+        qu = np.clip(uv[:, 0], -0.5e4, 0.5 * self.stride)
+        i, j = window_pairs(cam * self.stride + qu, radius, self.key)
+        ray = self.order[j]
+        d2 = ((self.rays.uv[ray] - uv[i]) ** 2).sum(axis=1)
+        hit = (self.rays.camera[ray] == cam[i]) & (d2 <= radius[i] ** 2)
+        return np.bincount(i[hit], minlength=cam.size) > 0
+
+    def covered(self, cam: np.ndarray, uv: np.ndarray, z: np.ndarray, var: np.ndarray,
+                in_view: np.ndarray) -> np.ndarray:
+        """(P,) bool: in view, and a blob lies where the point's own blob would be or could be
+        merged into (2 · f · MARKER_RADIUS / z px, at least the gate)."""
+        out = np.zeros(cam.size, dtype=bool)
+        v = np.flatnonzero(in_view)
+        if v.size:
+            f = self.rays.rig.K[cam[v], 0, 0]
+            radius = np.maximum(2.0 * f * MARKER_RADIUS / z[v], GATE_2D * np.sqrt(var[v]))
+            out[v] = self.near(cam[v], uv[v], radius)
+        return out
+
+
+def _views(tr: _Tracks, t: np.ndarray, lay: _Layout) -> _Views:
+    g = lay.group[tr.cam0[t]]
+    owner, pos = ragged(lay.start[g], lay.size[g])
+    tt, cam = t[owner], lay.cams[pos]
+    m = ~tr.cams[tt, cam]
+    tt, cam = tt[m], cam[m]
+    uv, z, var, inside = project_points(tr.rays, tr.X[tt],
+                                        np.trace(inv_sym3(tr.A[tt]), axis1=1, axis2=2), cam)
+    return _Views(tt, cam, uv, z, var, inside & ~tr.blobs.covered(cam, uv, z, var, inside))
+
+
+def _prune(tr: _Tracks, lay: _Layout, t: np.ndarray, v: _Views) -> None:
+    """Give up the tracks ``t`` that too many cameras of their group see without a ray of them
+    (``PRUNE_MISSING``); ``v``: their :func:`_views` (cameras that since joined are skipped)."""
+    if t.size == 0:
+        return
+    lacking = v.bare & ~tr.cams[v.t, v.cam] & tr.alive[v.t]
+    missing = np.bincount(v.t[lacking], minlength=tr.count)[t]
+    tr.dissolve(t[missing >= np.maximum(PRUNE_MISSING, tr.n[t])])
+
+
+def _join_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
+    """Phase 2: the tracks that the merged group's cameras see with no blob near are given up
+    (:func:`_prune`), then its cameras' unmatched rays join its tracks."""
+    rays = tr.rays
+    t = _in_merges(tr, lay)
+    if t.size == 0:
+        return
+    v = _views(tr, t, lay)
+    _prune(tr, lay, t, v)
+    v = _Views(*(getattr(v, f)[tr.alive[v.t]] for f in ("t", "cam", "uv", "z", "var", "bare")))
+    rt = tr.ray_track
+    in_merge = lay.merge[rays.camera] >= 0
+    # A ray of a 2-ray track may move to a track of ≥ 3 rays: a wrong pair made below (two rays of
+    # different markers) gives its rays back to the markers' tracks and is dissolved.
+    weak = (rt >= 0) & (tr.n[np.maximum(rt, 0)] == 2)
+    i, ray, cost, tests = ray_point_candidates(
+        rays, in_merge & ((rt < 0) | weak), v.cam, v.uv, v.z, v.var,
+        tr.labels if ident else None, tr.label[v.t] if ident else None)
+    work.ray_point_tests += tests
+    src = rt[ray]
+    ok = (src < 0) | (tr.n[v.t[i]] >= 3)
+    i, ray, cost, src = i[ok], ray[ok], cost[ok], src[ok]
+    if ray.size:
+        take = np.flatnonzero(greedy_one_to_one(ray, i, cost))
+        lost = np.unique(src[take][src[take] >= 0])
+        take = take[~np.isin(v.t[i[take]], lost)]  # a track giving up a ray takes none
+        tr.dissolve(lost)
+        tr.add_rays(v.t[i[take]], ray[take])
+
+
+def _pair_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.ndarray:
+    """Phase 3: unmatched rays of A against unmatched rays of B, per merge → the new tracks.
+
+    A ray of a 2-ray track takes part too, paired with an unmatched ray only: when that pair is
+    cheaper than its track's, the track is given up and the new pair made (a wrong pair made
+    below gives its ray to the right partner)."""
+    rays = tr.rays
+    merge, side = lay.merge, lay.side
+    rt = tr.ray_track
+    in_merge = merge[rays.camera] >= 0
+    free = (rt < 0) & in_merge
+    weak = (rt >= 0) & (tr.n[np.maximum(rt, 0)] == 2) & in_merge
+    fcam = rays.camera[free]
+    n_side = np.zeros((int(merge.max()) + 1, 2), dtype=np.int64)
+    np.add.at(n_side, (merge[fcam], side[fcam]), 1)
+    work.considered += int((n_side[:, 0] * n_side[:, 1]).sum())
+    elig = free | weak
+    if ident:
+        fr = np.flatnonzero(elig & (tr.labels >= 0))
+        key = merge[rays.camera[fr]] * (1 << 32) + tr.labels[fr]
+        s = side[rays.camera[fr]]
+        f0, f1 = fr[s == 0], fr[s == 1]
+        k1 = key[s == 1]
+        order = np.argsort(k1, kind="stable")
+        i, j = equal_pairs(key[s == 0], k1[order])
+        a, b = f0[i], f1[order[j]]
+    else:
+        n_elig = np.bincount(rays.camera[elig], minlength=rays.n_cameras)
+        cams = np.flatnonzero((merge >= 0) & (n_elig > 0))
+        c0, c1 = cams[side[cams] == 0], cams[side[cams] == 1]
+        # Every (camera of A, camera of B) of the same merge.
+        ci, cj = np.repeat(c0, c1.size), np.tile(c1, c0.size)
+        same = merge[ci] == merge[cj]
+        a, b = epipolar_candidates(rays, ci[same], cj[same], elig)
+    one_free = free[a] | free[b]
+    a, b = a[one_free], b[one_free]
+    work.ray_ray_tests += int(a.size)
+    if a.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    ok, cost, s, t = pair_test(rays, a, b)
+    src = np.where(free[a], rt[b], rt[a])  # the 2-ray track a weak ray would leave, or −1
+    ok &= (src < 0) | (cost < tr.cost[np.maximum(src, 0)])
+    a, b, s, t, cost, src = a[ok], b[ok], s[ok], t[ok], cost[ok], src[ok]
+    take = greedy_one_to_one(a, b, cost)
+    tr.dissolve(np.unique(src[take][src[take] >= 0]))
+    return tr.add_pairs(a[take], b[take], s[take], t[take], cost[take])

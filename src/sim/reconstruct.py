@@ -1,0 +1,323 @@
+"""Real reconstruction of a simulated frame, scored against the truth, beside two baselines
+(SPEC §9b).
+
+Per frame, on the same blobs:
+
+- **tree**: :func:`coordinator.reconstruct.reconstruct_tree` along the frame's association tree;
+- **all pairs**: every camera pair's rays matched (N(N−1)/2 pairs, all rays, what the peers do),
+  one to one per pair, each match verified against every other camera (:func:`all_pairs`);
+- **oracle**: each marker triangulated from every ray whose blob truly is that marker
+  (:func:`oracle`), the best the images allow.
+
+Scores (:func:`score_points`): a point is a *true positive* when the one-to-one assignment of
+points to true markers within ``TP_TOLERANCE`` (the marker radius, 20 mm: the point lies inside
+the marker) gives it a marker; a *ghost* when no true marker lies within that tolerance; a
+*duplicate* when one does but was given to another point. *Missed*: markers seen by ≥ r cameras
+(reconstructable, SPEC §9) that no point took. Errors (mm) are those of the true positives.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from camsel.rays import Rays, back_project, inv_sym3, normal_terms, solve_points, triangulate
+from coordinator.reconstruct import (
+    MODES,
+    PRUNE_MISSING,
+    BlobIndex,
+    Reconstruction,
+    epipolar_candidates,
+    equal_pairs,
+    greedy_one_to_one,
+    pair_test,
+    project_points,
+    ray_point_candidates,
+    reconstruct_tree,
+)
+
+TP_TOLERANCE = 0.02   # m: a point within the marker's radius of it is that marker
+PARTS = ("tree", "all_pairs", "oracle")
+SCORE_KEYS = ("points", "true_positives", "ghosts", "duplicates", "missed", "rms_mm", "p95_mm",
+              "ray_tests", "ms")
+
+
+def frame_labels(overlaps: list[Any], offsets: np.ndarray) -> np.ndarray:
+    """(B,) int64 im_overlap's marker id of each blob (−1: unassigned), cameras concatenated."""
+    labels = np.full(int(offsets[-1]), -1, dtype=np.int64)
+    for j, t in enumerate(overlaps):  # one assignment per camera
+        labels[offsets[j] + np.asarray(t.blob, dtype=np.int64)] = t.ids
+    return labels
+
+
+# ----------------------------------------------------------------------------- baselines
+
+def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The all-pairs baseline: (points (P, 3), rays per point (P,), ray + ray tests made,
+    ray + point tests made).
+
+    1. Every camera pair (i < j) tests all rays of i against all rays of j (geometry: the
+       epipolar sweep; identity: rays of the same im_overlap label) with the ray + ray gate of
+       :func:`coordinator.reconstruct.pair_test`, one to one per camera pair: each match is a
+       hypothesis, its 2-ray least-squares point.
+    2. Each hypothesis is projected into every other camera; the nearest blob within the gate
+       (:func:`coordinator.reconstruct.ray_point_candidates`, same proposals as the tree's
+       joins) supports it. A hypothesis stands when it has ≥ r rays and fewer cameras that see
+       it with no blob near than max(``PRUNE_MISSING``, its rays), the tree's rule.
+    3. Hypotheses are ranked by rays, then by the cost of their pair; each ray goes to the best
+       hypothesis it supports, and a hypothesis left with ≥ r rays is a point, triangulated from
+       them (:func:`camsel.rays.triangulate`).
+    """
+    n, B = rays.n_cameras, rays.n_rays
+    ident = mode == "identity"
+    if ident:
+        fr = np.flatnonzero(np.asarray(labels) >= 0)
+        order = np.argsort(labels[fr], kind="stable")
+        i, j = equal_pairs(labels[fr], labels[fr][order])
+        a, b = fr[i], fr[order[j]]
+        keep = rays.camera[a] < rays.camera[b]
+        a, b = a[keep], b[keep]
+    else:
+        ci, cj = np.triu_indices(n, 1)
+        a, b = epipolar_candidates(rays, ci, cj, np.ones(B, dtype=bool))
+    tests = int(a.size)
+    none = np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    ok, cost, s, t = pair_test(rays, a, b)
+    a, b, cost, s, t = a[ok], b[ok], cost[ok], s[ok], t[ok]
+    pair = rays.camera[a] * n + rays.camera[b]
+    take = greedy_one_to_one(pair * B + a, pair * B + b, cost)
+    a, b, cost, s, t = a[take], b[take], cost[take], s[take], t[take]
+    H = a.size
+    if H == 0:
+        return *none, tests, 0
+    Aa, ba = normal_terms(rays.origin[a], rays.direction[a], 1.0 / (rays.sigma[a] * s) ** 2)
+    Ab, bb = normal_terms(rays.origin[b], rays.direction[b], 1.0 / (rays.sigma[b] * t) ** 2)
+    X = solve_points(Aa + Ab, ba + bb)
+    cov_tr = np.trace(inv_sym3(Aa + Ab), axis1=1, axis2=2)
+    # Every (hypothesis, other camera).
+    hh = np.repeat(np.arange(H), n)
+    cc = np.tile(np.arange(n), H)
+    other = (cc != rays.camera[a][hh]) & (cc != rays.camera[b][hh])
+    hh, cc = hh[other], cc[other]
+    uv, z, var, seen = project_points(rays, X[hh], cov_tr[hh], cc)
+    bare = seen & ~BlobIndex(rays).covered(cc, uv, z, var, seen)
+    e, ray, ecost, n_tests = ray_point_candidates(
+        rays, np.ones(B, dtype=bool), cc, uv, z, var, labels if ident else None,
+        labels[a][hh] if ident else None)
+    order = np.lexsort((ecost, e))
+    best = order[np.r_[True, e[order][1:] != e[order][:-1]]] if e.size else order
+    e, ray = e[best], ray[best]
+    n_rays = 2 + np.bincount(hh[e], minlength=H)
+    missing = np.bincount(hh[bare], minlength=H)
+    stands = (n_rays >= max(r, 2)) & (missing < np.maximum(PRUNE_MISSING, n_rays))
+    rank = np.empty(H, dtype=np.int64)
+    rank[np.lexsort((cost, -n_rays))] = np.arange(H)
+    mh = np.concatenate([np.arange(H), np.arange(H), hh[e]])
+    mr = np.concatenate([a, b, ray])
+    keep = stands[mh]
+    mh, mr = mh[keep], mr[keep]
+    order = np.lexsort((rank[mh], mr))
+    first = order[np.r_[True, mr[order][1:] != mr[order][:-1]]] if mr.size else order
+    mh, mr = mh[first], mr[first]
+    cnt = np.bincount(mh, minlength=H)
+    good = cnt >= max(r, 2)
+    sel = good[mh]
+    if not sel.any():
+        return *none, tests, n_tests
+    remap = np.cumsum(good) - 1
+    pts = triangulate(rays.origin[mr[sel]], rays.direction[mr[sel]], rays.sigma[mr[sel]],
+                      remap[mh[sel]], int(good.sum()))
+    return pts, cnt[good], tests, n_tests
+
+
+def oracle(rays: Rays, truth: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each marker from every ray whose blob truly is it (``truth`` (B,), −1 spurious), for the
+    markers with ≥ r such rays: (points (P, 3), rays per point (P,))."""
+    truth = np.asarray(truth, dtype=np.int64)
+    real = np.flatnonzero(truth >= 0)
+    ids, inv, cnt = np.unique(truth[real], return_inverse=True, return_counts=True)
+    good = cnt >= max(r, 2)
+    sel = good[inv]
+    if not sel.any():
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    remap = np.cumsum(good) - 1
+    ray = real[sel]
+    X = triangulate(rays.origin[ray], rays.direction[ray], rays.sigma[ray], remap[inv[sel]],
+                    int(good.sum()))
+    return X, cnt[good]
+
+
+# ---------------------------------------------------------------------------------- scores
+
+def score_points(points: np.ndarray, truth: np.ndarray, reconstructable: np.ndarray,
+                 tol: float = TP_TOLERANCE) -> dict[str, Any]:
+    """Scores of points (P, 3) against true markers ``truth`` (M, 3; NaN rows absent) (module
+    docstring). ``reconstructable`` (M,) bool: the markers seen by ≥ r cameras.
+
+    Returns {"points", "true_positives", "ghosts", "duplicates", "missed"} (ints) and "errors"
+    (TP,) m. The assignment maximises the true positives, then minimises their summed error.
+    """
+    P = np.asarray(points, float).reshape(-1, 3)
+    present = np.flatnonzero(~np.isnan(truth).any(axis=1))
+    matched = np.zeros(truth.shape[0], dtype=bool)
+    errors = np.zeros(0)
+    ghosts = P.shape[0]
+    tp = 0
+    if P.shape[0] and present.size:
+        sdm = cKDTree(P).sparse_distance_matrix(cKDTree(truth[present]), tol,
+                                                output_type="coo_matrix")
+        pi, mi, d = sdm.row, sdm.col, sdm.data
+        ghosts = P.shape[0] - np.unique(pi).size
+        if pi.size:
+            rows, ri = np.unique(pi, return_inverse=True)
+            cols, cj = np.unique(mi, return_inverse=True)
+            big = 1e3 * (tol + 1.0) * (rows.size + cols.size)  # any real candidate beats it
+            cost = np.full((rows.size, cols.size), big)
+            cost[ri, cj] = d
+            rr, cc = linear_sum_assignment(cost)
+            real = cost[rr, cc] < big
+            tp = int(real.sum())
+            errors = cost[rr[real], cc[real]]
+            matched[present[cols[cc[real]]]] = True
+    return {"points": int(P.shape[0]), "true_positives": tp, "ghosts": int(ghosts),
+            "duplicates": int(P.shape[0] - tp - ghosts),
+            "missed": int(np.count_nonzero(reconstructable & ~matched)), "errors": errors}
+
+
+def _summary(sc: dict[str, Any], ray_tests: int, ns: int) -> dict[str, Any]:
+    e = sc.pop("errors") * 1e3
+    sc["rms_mm"] = float(np.sqrt(np.mean(e * e))) if e.size else None
+    sc["p95_mm"] = float(np.percentile(e, 95)) if e.size else None
+    sc["ray_tests"] = int(ray_tests)
+    sc["ms"] = ns / 1e6
+    return sc
+
+
+def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, Any], r: int,
+                      pixel_noise: float, mode: str = "geometry",
+                      overlaps: list[Any] | None = None) -> dict[str, Any]:
+    """One frame's {"tree", "all_pairs", "oracle"} scores (see :data:`SCORE_KEYS`); the tree's
+    also has "by_level" (the points after each level, its tests and time) and the counts of
+    each test kind. ``overlaps``: the cameras' im_overlap tables (identity mode's labels).
+    ``ms`` is the wall time of back-projection plus matching and triangulation."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    recon_able = images.observed.sum(axis=0) >= r
+    labels = frame_labels(overlaps, images.offsets) if mode == "identity" else None
+    t0 = time.perf_counter_ns()
+    rays = back_project(rig, images.centroids, images.offsets, pixel_noise)
+    t_rays = time.perf_counter_ns() - t0
+    rec: Reconstruction = reconstruct_tree(rays, tree, r, mode, labels)
+    t_tree = time.perf_counter_ns() - t0
+    by_level = []
+    for lv in rec.levels:
+        s = _summary(score_points(lv.points, truth, recon_able), lv.ray_tests, lv.ns)
+        s.update(level=lv.level, ray_ray_tests=lv.ray_ray_tests,
+                 ray_point_tests=lv.ray_point_tests, point_point_tests=lv.point_point_tests,
+                 ray_pairs_considered=lv.considered)
+        by_level.append(s)
+    tree_out = _summary(score_points(rec.points, truth, recon_able),
+                        sum(lv.ray_tests for lv in rec.levels), t_tree)
+    for k in ("ray_ray_tests", "ray_point_tests", "point_point_tests"):
+        tree_out[k] = sum(getattr(lv, k) for lv in rec.levels)
+    tree_out["by_level"] = by_level
+    t1 = time.perf_counter_ns()
+    ap, _, ap_rr, ap_rp = all_pairs(rays, r, mode, labels)
+    ap_ns = time.perf_counter_ns() - t1 + t_rays
+    ap_out = _summary(score_points(ap, truth, recon_able), ap_rr + ap_rp, ap_ns)
+    ap_out.update(ray_ray_tests=ap_rr, ray_point_tests=ap_rp)
+    t2 = time.perf_counter_ns()
+    orc, _ = oracle(rays, images.truth, r)
+    or_ns = time.perf_counter_ns() - t2 + t_rays
+    return {"mode": mode, "tree": tree_out,
+            "all_pairs": ap_out,
+            "oracle": _summary(score_points(orc, truth, recon_able), 0, or_ns)}
+
+
+class ReconstructionMean:
+    """Per-frame means of :func:`reconstruct_frame` results, accumulated one frame at a time in
+    fixed memory. A ``None`` error (a frame without a true positive) is left out of its mean."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.mode: str | None = None
+        self._sums: dict[tuple[str, int, str], list[float]] = {}  # (part, level|-1, key) → [Σ, n]
+
+    def _add(self, part: str, level: int, row: dict[str, Any]) -> None:
+        for k, v in row.items():
+            if k in ("by_level", "level") or v is None:
+                continue
+            acc = self._sums.setdefault((part, level, k), [0.0, 0])
+            acc[0] += float(v)
+            acc[1] += 1
+
+    def add(self, f: dict[str, Any]) -> None:
+        """One frame's :func:`reconstruct_frame` result."""
+        self.n += 1
+        self.mode = f["mode"]
+        for part in PARTS:
+            self._add(part, -1, f[part])
+        for lv in f["tree"]["by_level"]:
+            self._add("tree", int(lv["level"]), lv)
+
+    def mean(self) -> dict[str, Any]:
+        """{"mode", "frames", "tree": {..., "by_level": [...]}, "all_pairs", "oracle"}: every
+        score key of :data:`SCORE_KEYS` (and the test counts) as a per-frame mean."""
+        if self.n == 0:
+            raise ValueError("no reconstruction to average")
+        out: dict[str, Any] = {"mode": self.mode, "frames": self.n}
+        levels: dict[int, dict[str, Any]] = {}
+        for (part, level, k), (total, cnt) in self._sums.items():
+            row = out.setdefault(part, {}) if level < 0 else levels.setdefault(level, {})
+            row[k] = total / cnt
+        for part in PARTS:
+            for k in SCORE_KEYS:
+                out.setdefault(part, {}).setdefault(k, None)
+        out["tree"]["by_level"] = [{"level": ell, **{k: levels[ell].get(k) for k in SCORE_KEYS},
+                                    **{k: v for k, v in levels[ell].items() if k not in SCORE_KEYS}}
+                                   for ell in sorted(levels)]
+        return out
+
+
+def _cell(x: float | None, digits: int = 1) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def format_reconstruction(rec: dict[str, Any], rays: int) -> str:
+    """A short table for people of a :class:`ReconstructionMean` mean (per-frame means)."""
+    head = ("", "points", "true pos.", "ghosts", "missed", "RMS mm", "p95 mm", "ray tests", "ms")
+    rows = [head]
+
+    def row(name: str, d: dict[str, Any]) -> None:
+        rows.append((name, _cell(d["points"]), _cell(d["true_positives"]), _cell(d["ghosts"]),
+                     _cell(d["missed"]), _cell(d["rms_mm"], 2), _cell(d["p95_mm"], 2),
+                     _cell(d["ray_tests"], 0), _cell(d["ms"], 2)))
+
+    for lv in rec["tree"]["by_level"]:
+        row(f"tree, after level {lv['level']}", lv)
+    row("tree", rec["tree"])
+    row("all pairs", rec["all_pairs"])
+    row("oracle", rec["oracle"])
+    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    lines = [f"reconstruction ({rec['mode']} matching, means over {rec['frames']} frame(s)):", ""]
+    for i, r in enumerate(rows):
+        lines.append("  ".join([r[0].ljust(widths[0])]
+                               + [c.rjust(w) for c, w in zip(r[1:], widths[1:], strict=True)]))
+        if i == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    t, ap = rec["tree"], rec["all_pairs"]
+    share = t["ray_tests"] / ap["ray_tests"] if ap["ray_tests"] else 0.0
+    tp = t["true_positives"] / ap["true_positives"] if ap["true_positives"] else 1.0
+    lines += ["",
+              f"points: built with >= {rays} rays; true pos.: within "
+              f"{TP_TOLERANCE * 1e3:.0f} mm of a true marker, one to one; ghosts: no true marker "
+              f"that near; missed: markers seen by >= {rays} cameras that no point found",
+              f"ray tests: ray+ray and ray+point tests made; tree vs all pairs: "
+              f"{100 * share:.1f}% of the tests for {100 * tp:.1f}% of the true positives; "
+              f"ms: matching and triangulation per frame (oracle: triangulation only)"]
+    return "\n".join(lines)
