@@ -3,7 +3,8 @@
 Each module bench/core_*.py exports CASES: a list of (name, zero-argument callable, target_ms).
 Prints one table with the machine's core count: median and best of repeated calls, and the target.
 A module may also export PAIRS: (name, before, after) — a path and the one that replaced it; they
-are timed side by side (calls alternate, so a busy machine slows both alike) and printed as a
+are timed side by side in CPU time of the calling thread (batches alternate, so a busy shared
+machine slows both alike, and time spent waiting for a core is not counted) and printed as a
 second table with both medians and the ratio before / after.
 """
 
@@ -32,17 +33,17 @@ def _time(fn, min_runs: int = 5, min_seconds: float = 0.5) -> np.ndarray:
 
 
 def _time_pair(before, after, rounds: int = 41, min_seconds: float = 0.02) -> tuple[float, float]:
-    """Medians (ms per call) of ``before`` and ``after`` timed in alternating batches."""
+    """Medians (CPU ms per call) of ``before`` and ``after`` timed in alternating batches."""
     before(), after()  # warm-up
     n = max(1, int(min_seconds / max(1e-6, min(_time(before, 3, 0.0).min(),
                                                _time(after, 3, 0.0).min()) / 1e3)))
     tb, ta = [], []
     for _ in range(rounds):
         for fn, out in ((before, tb), (after, ta)):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             for _ in range(n):
                 fn()
-            out.append((time.perf_counter() - t0) / n * 1e3)
+            out.append((time.thread_time() - t0) / n * 1e3)
     return float(np.median(tb)), float(np.median(ta))
 
 
@@ -67,7 +68,8 @@ def main() -> int:
         print(f"| {name:<52} | {med:9.3f} | {best:7.3f} | {target:9.3f} | {met:>3} |")
     if pairs:
         print()
-        print("# side by side: the path replaced (before) and its replacement (after), medians")
+        print("# side by side: the path replaced (before) and its replacement (after), "
+              "median CPU ms per call")
         print(f"| {'pass':<52} | before ms | after ms | ratio |")
         print(f"|{'-' * 54}|-----------|----------|-------|")
         for name, b, a in pairs:
