@@ -771,10 +771,16 @@ def hosted_overlaps(rig: Rig, cams: list[int] | tuple[int, ...], predictions: np
         ok &= z > 0
         ok &= dist >= st.near
         ok &= dist <= st.far
-        ci, mk = ok.nonzero()  # the predicted ids of each camera: camera-major, ascending
-        zc = z[ci, mk]
-        cu, cv = uv[ci, 0, mk], uv[ci, 1, mk]
-        radius = st.f[ci, 0] * (3.0 * sigma) / zc
+        M = pts.shape[0]
+        flat = ok.ravel().nonzero()[0]  # the predicted ids of each camera: camera-major, ascending
+        ci = flat // M
+        mk = flat - ci * M
+        at = ci * (3 * M) + mk  # (camera, coordinate, marker) flat index of coordinate 0
+        zc = P.ravel()[at + 2 * M]
+        at -= ci * M  # (camera, u|v, marker) of u
+        uvf = uv.ravel()
+        cu, cv = uvf[at], uvf[at + M]
+        radius = st.f.ravel()[ci] * (3.0 * sigma) / zc
         good = np.isfinite(cu)
         good &= np.isfinite(cv)
         good &= zc > 0
