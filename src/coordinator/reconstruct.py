@@ -9,14 +9,17 @@ processed at once (vectorised over the merges, a Python loop only over levels), 
    (squared Mahalanobis distance ≤ ``GATE_3D2``); they become one track. Two that disagree but
    lie within a marker diameter (no two markers are that close) are one marker seen through
    merged blobs or a wrong ray: the track with fewer rays is given up.
-2. **ray + track**: a still-unmatched ray of a camera of the merged group joins a track lacking that
-   camera when the track's point projects within ``GATE_2D`` σ of its blob (σ² = σ_px² + the
-   point's covariance seen from the camera). A ray joins at most one track, a track takes at most
-   one ray per camera.
+2. **ray + track**: first the tracks that too many of the merged group's cameras see with no blob
+   near are given up (``PRUNE_MISSING``). Then a still-unmatched ray (or a ray of a 2-ray track,
+   which is then given up) of a camera of the merged group joins a track lacking that camera when
+   the track's point is within the camera's reach and projects within ``GATE_2D`` σ of its blob
+   (σ² = σ_px² + the point's covariance seen from the camera). A ray joins at most one track, a
+   track takes at most one ray per camera.
 3. **ray + ray**: the still-unmatched rays of A against those of B. Two rays match when their
    closest approach is ≤ ``GATE_1D`` · √((σ_a s)² + (σ_b t)²) (s, t: distances along each ray),
-   both in front of their cameras (s, t > 0), the rays at least ``MIN_SIN`` apart and the closest
-   point inside the volume (± ``MARGIN``). Each pair of rays becomes a new track.
+   both in front of their cameras within their depth ranges (near ≤ s, t ≤ far, ± ``MARGIN``),
+   the rays at least ``MIN_SIN`` apart and the closest point inside the volume (± ``MARGIN``).
+   Each pair of rays becomes a new track.
 
 Conflicts resolve one to one, greedily by normalised cost (:func:`greedy_one_to_one`, the same
 result as taking candidates one by one in increasing cost): a candidate's cost is its distance over
@@ -30,6 +33,10 @@ rays of one point share φ; the window is the φ error the noise allows), phase 
 and looks around each track's projection, phase 1 sorts points by x. ``mode="identity"``
 replaces the sweeps by im_overlap's blob → marker labels: only rays (and tracks) of one label are
 proposed, and the same gates confirm them.
+
+After phase 3 a new track that duplicates a track of its merge joins it; then, of each track of
+≥ 3 rays, the ray that misses the point of the others by more than ``GATE_2D`` σ leaves it (a
+track left with two rays is given up).
 
 A point is reported once its track has ≥ r rays; with r = 3 a 2-ray track waits for a third ray
 (or another track) at a higher level, and one that never gets it is dropped at the end.
@@ -52,7 +59,6 @@ from camsel.rays import (
     closest_approach,
     inv_sym3,
     normal_terms,
-    solve_points,
 )
 
 MODES = ("geometry", "identity")
@@ -126,34 +132,43 @@ def equal_pairs(qkey: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndar
     return ragged(lo, hi - lo)
 
 
-def greedy_one_to_one(ka: np.ndarray, kb: np.ndarray, cost: np.ndarray) -> np.ndarray:
+def greedy_one_to_one(ka: np.ndarray, kb: np.ndarray, cost: np.ndarray,
+                      sizes: tuple[int, int] | None = None) -> np.ndarray:
     """(C,) bool: the candidates (ka[c], kb[c]) kept when taking them in increasing cost (ties:
     smallest ka, then kb) and skipping any whose ka or kb is already taken.
 
     Computed in rounds: a candidate that is the cheapest left for both its ends is taken (the
     sequential greedy takes it too), the candidates touching a taken end are removed.
+    ``sizes``: bounds (na, nb) of ka and kb when they are small non-negative ints (else they are
+    renumbered).
     """
     n = int(cost.size)
     take = np.zeros(n, dtype=bool)
     if n == 0:
         return take
-    ua, ia = np.unique(ka, return_inverse=True)
-    ub, ib = np.unique(kb, return_inverse=True)
+    if sizes is None:
+        ua, ia = np.unique(ka, return_inverse=True)
+        ub, ib = np.unique(kb, return_inverse=True)
+        na, nb = ua.size, ub.size
+    else:
+        (na, nb), ia, ib = sizes, ka, kb
     rank = np.empty(n, dtype=np.int64)
     rank[np.lexsort((kb, ka, cost))] = np.arange(n)
     live = np.arange(n)
+    ba = np.empty(na, dtype=np.int64)
+    bb = np.empty(nb, dtype=np.int64)
     while live.size:
-        ba = np.full(ua.size, n, dtype=np.int64)
-        bb = np.full(ub.size, n, dtype=np.int64)
-        np.minimum.at(ba, ia[live], rank[live])
-        np.minimum.at(bb, ib[live], rank[live])
-        win = live[(ba[ia[live]] == rank[live]) & (bb[ib[live]] == rank[live])]
-        take[win] = True
-        used_a = np.zeros(ua.size, dtype=bool)
-        used_b = np.zeros(ub.size, dtype=bool)
-        used_a[ia[win]] = True
-        used_b[ib[win]] = True
-        live = live[~(used_a[ia[live]] | used_b[ib[live]])]
+        la, lb, lr = ia[live], ib[live], rank[live]
+        ba[la] = n
+        bb[lb] = n
+        np.minimum.at(ba, la, lr)
+        np.minimum.at(bb, lb, lr)
+        won = (ba[la] == lr) & (bb[lb] == lr)
+        take[live[won]] = True
+        # A taken end's best is its winner's rank; every other candidate at that end loses.
+        ba[la[won]] = -1
+        bb[lb[won]] = -1
+        live = live[~won & (ba[la] >= 0) & (bb[lb] >= 0)]
     return take
 
 
@@ -252,7 +267,11 @@ def pair_test(rays: Rays, a: np.ndarray, b: np.ndarray
                      + rays.origin[b] + t[:, None] * rays.direction[b])
         lo, hi = rays.rig.bounds
         inside = ((mid >= lo - MARGIN) & (mid <= hi + MARGIN)).all(axis=1)
-        ok = (sin2 >= MIN_SIN ** 2) & (s > 0) & (t > 0) & (dist <= gate) & inside
+        rig = rays.rig
+        ca, cb = rays.camera[a], rays.camera[b]
+        reach = ((s >= rig.near[ca] - MARGIN) & (s <= rig.far[ca] + MARGIN)
+                 & (t >= rig.near[cb] - MARGIN) & (t <= rig.far[cb] + MARGIN))
+        ok = (sin2 >= MIN_SIN ** 2) & reach & (dist <= gate) & inside
         cost = dist / gate
     return ok, np.where(ok, cost, np.inf), s, t
 
@@ -270,6 +289,8 @@ class _Tracks:
         self.A = np.zeros((cap, 3, 3))
         self.b = np.zeros((cap, 3))
         self.X = np.zeros((cap, 3))
+        self.C = np.zeros((cap, 3, 3))   # covariance A⁻¹ of the point, m²
+        self.var = np.zeros(cap)          # its trace
         self.n = np.zeros(cap, dtype=np.int64)
         self.cams = np.zeros((cap, n), dtype=bool)
         self.cam0 = np.zeros(cap, dtype=np.int64)
@@ -278,7 +299,14 @@ class _Tracks:
         self.alive = np.zeros(cap, dtype=bool)
         self.count = 0
         self.ray_track = np.full(rays.n_rays, -1, dtype=np.int64)
+        self.ray_w = np.zeros(rays.n_rays)  # the weight each ray entered its track with
         self.blobs = BlobIndex(rays)
+
+    def _solve(self, t: np.ndarray) -> None:
+        C = inv_sym3(self.A[t])
+        self.C[t] = C
+        self.var[t] = C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2]
+        self.X[t] = (C * self.b[t][:, None, :]).sum(axis=2)
 
     def live(self) -> np.ndarray:
         return np.flatnonzero(self.alive[:self.count])
@@ -288,13 +316,15 @@ class _Tracks:
         """New 2-ray tracks from matched rays a, b (weights from their distances s, t) with their
         pair costs; their ids."""
         r = self.rays
-        Aa, ba = normal_terms(r.origin[a], r.direction[a], 1.0 / (r.sigma[a] * s) ** 2)
-        Ab, bb = normal_terms(r.origin[b], r.direction[b], 1.0 / (r.sigma[b] * t) ** 2)
+        wa, wb = 1.0 / (r.sigma[a] * s) ** 2, 1.0 / (r.sigma[b] * t) ** 2
+        Aa, ba = normal_terms(r.origin[a], r.direction[a], wa)
+        Ab, bb = normal_terms(r.origin[b], r.direction[b], wb)
+        self.ray_w[a], self.ray_w[b] = wa, wb
         new = np.arange(self.count, self.count + a.size)
         self.count += a.size
         self.A[new] = Aa + Ab
         self.b[new] = ba + bb
-        self.X[new] = solve_points(self.A[new], self.b[new])
+        self._solve(new)
         self.n[new] = 2
         self.cost[new] = cost
         self.cams[new, r.camera[a]] = True
@@ -311,14 +341,16 @@ class _Tracks:
         """Rays joining tracks t (a track may take several rays of different cameras)."""
         r = self.rays
         rho2 = ((self.X[t] - r.origin[ray]) ** 2).sum(axis=1)
-        A, b = normal_terms(r.origin[ray], r.direction[ray], 1.0 / (r.sigma[ray] ** 2 * rho2))
+        w = 1.0 / (r.sigma[ray] ** 2 * rho2)
+        self.ray_w[ray] = w
+        A, b = normal_terms(r.origin[ray], r.direction[ray], w)
         np.add.at(self.A, t, A)
         np.add.at(self.b, t, b)
         np.add.at(self.n, t, 1)
         self.cams[t, r.camera[ray]] = True
         self.ray_track[ray] = t
         u = np.unique(t)
-        self.X[u] = solve_points(self.A[u], self.b[u])
+        self._solve(u)
 
     def merge(self, keep: np.ndarray, gone: np.ndarray) -> None:
         """Track gone[i] joins keep[i] (disjoint cameras, each track in one pair at most)."""
@@ -331,7 +363,44 @@ class _Tracks:
         remap[gone] = keep
         m = self.ray_track >= 0
         self.ray_track[m] = remap[self.ray_track[m]]
-        self.X[keep] = solve_points(self.A[keep], self.b[keep])
+        self._solve(keep)
+
+    def drop_outliers(self, t: np.ndarray) -> None:
+        """Of each track t with ≥ 3 rays, the ray worst off the point of the track's other rays
+        leaves it when it misses that point by more than ``GATE_2D`` σ (its own σ·ρ and the
+        point's spread across it): a wrong ray let in while the point was still loose."""
+        t = t[self.alive[t] & (self.n[t] >= 3)]
+        if t.size == 0:
+            return
+        r = self.rays
+        mine = np.zeros(self.count, dtype=bool)
+        mine[t] = True
+        ray = np.flatnonzero((self.ray_track >= 0) & mine[np.maximum(self.ray_track, 0)])
+        tt = self.ray_track[ray]
+        # Leave one out: each ray against the point of the track's other rays.
+        Ai, bi = normal_terms(r.origin[ray], r.direction[ray], self.ray_w[ray])
+        C = inv_sym3(self.A[tt] - Ai)
+        X = (C * (self.b[tt] - bi)[:, None, :]).sum(axis=2)
+        v = X - r.origin[ray]
+        along = (v * r.direction[ray]).sum(axis=1)
+        perp2 = np.maximum((v * v).sum(axis=1) - along * along, 0.0)
+        dd = (C * r.direction[ray][:, None, :]).sum(axis=2)
+        across = 0.5 * (C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2] - (dd * r.direction[ray]).sum(axis=1))
+        res = perp2 / ((r.sigma[ray] * np.maximum(along, 1e-9)) ** 2 + across)
+        order = np.lexsort((-res, tt))
+        first = order[np.r_[True, tt[order][1:] != tt[order][:-1]]]
+        out = first[res[first] > GATE_2D ** 2]
+        if out.size == 0:
+            return
+        ray, tt = ray[out], tt[out]
+        A, b = normal_terms(r.origin[ray], r.direction[ray], self.ray_w[ray])
+        self.A[tt] -= A
+        self.b[tt] -= b
+        self.n[tt] -= 1
+        self.cams[tt, r.camera[ray]] = False
+        self.ray_track[ray] = -1
+        self._solve(tt)
+        self.dissolve(tt[self.n[tt] < 3])  # two rays left of three: neither is trusted
 
     def dissolve(self, t: np.ndarray) -> None:
         """Tracks t are given up: their rays are unmatched again."""
@@ -408,6 +477,7 @@ def reconstruct_tree(rays: Rays, tree: dict[str, Any], r: int, mode: str = "geom
             _merge_new(tr, lay, new, ident, work)
             new = new[tr.alive[new]]
             _prune(tr, lay, new, _views(tr, new, lay))
+            tr.drop_outliers(_in_merges(tr, lay))
         prev_of_cam = lay.group
         t = tr.live()
         t = t[tr.n[t] >= r]
@@ -455,15 +525,14 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     skip pairs that share a camera (else guaranteed: A and B have no camera in common)."""
     if ta.size == 0 or tb.size == 0:
         return
-    ca, cb = inv_sym3(tr.A[ta]), inv_sym3(tr.A[tb])
+    ca, cb = tr.C[ta], tr.C[tb]
     if ident:
         kb_key = kb * (1 << 32) + tr.label[tb]
         order = np.argsort(kb_key, kind="stable")
         i, j = equal_pairs(ka * (1 << 32) + tr.label[ta], kb_key[order])
         j = order[j]
     else:
-        sa = np.sqrt(np.trace(ca, axis1=1, axis2=2))
-        sb = np.sqrt(np.trace(cb, axis1=1, axis2=2))
+        sa, sb = np.sqrt(tr.var[ta]), np.sqrt(tr.var[tb])
         lo, hi = tr.rays.rig.bounds
         span = float((hi - lo)[0]) + 8.0 * MARGIN + 2.0
         xa = np.clip(tr.X[ta, 0] - lo[0], -MARGIN, span - MARGIN)
@@ -488,7 +557,7 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     Si = inv_sym3(ca[i] + cb[j])
     m2 = (dX * (Si * dX[:, None, :]).sum(axis=2)).sum(axis=1)
     ok = m2 <= GATE_3D2
-    take = greedy_one_to_one(a[ok], b[ok], m2[ok])
+    take = greedy_one_to_one(a[ok], b[ok], m2[ok], (tr.count, tr.count))
     tr.merge(a[ok][take], b[ok][take])
     # Two markers are never closer than their diameter: tracks that disagree but lie closer are
     # one marker, one of them built of biased (merged) blobs or of a wrong ray. The one with fewer
@@ -501,22 +570,25 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
 @dataclass(frozen=True)
 class _Views:
     """(track, camera) pairs: every camera of the track's group it has no ray of, with the
-    track's point projected there (px), its depth z, the blob variance about it (px²) and
+    track's point projected there (px), whether it is within the camera's reach
+    (:func:`project_points`), the blob variance about it (px²) and
     ``bare``: in view with no blob near (:meth:`BlobIndex.covered`)."""
 
     t: np.ndarray
     cam: np.ndarray
     uv: np.ndarray
-    z: np.ndarray
+    reach: np.ndarray
     var: np.ndarray
     bare: np.ndarray
 
 
 def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Points X (P, 3) m projected into cameras ``cam`` (P,): pixels (P, 2), depth z (P,), the
     variance (P,) px² of a blob of the point about the projection (σ_px² + f² · tr Σ / z², Σ the
-    point's covariance, ``cov_trace`` its trace m²) and in view (P,) bool (SPEC §2's test)."""
+    point's covariance, ``cov_trace`` its trace m²), in view (P,) bool (SPEC §2's test) and
+    within reach (P,) bool: in front, in the camera's depth range ± ``MARGIN`` (a camera has no
+    blob of a marker outside it)."""
     d = X - rays.rig.T_wc[cam]
     R = rays.rig.R_wc[cam]
     pc = np.einsum("pji,pj->pi", R, d)
@@ -531,19 +603,22 @@ def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.nda
         inside = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < rays.rig.width[cam]) & (uv[:, 1] >= 0)
                   & (uv[:, 1] < rays.rig.height[cam]) & (dist >= rays.rig.near[cam])
                   & (dist <= rays.rig.far[cam]))
-    return uv, z, var, inside
+        reach = ((z > 0) & (dist >= rays.rig.near[cam] - MARGIN)
+                 & (dist <= rays.rig.far[cam] + MARGIN))
+    return uv, z, var, inside, reach
 
 
 def ray_point_candidates(rays: Rays, free: np.ndarray, cam: np.ndarray, uv: np.ndarray,
-                         z: np.ndarray, var: np.ndarray, labels: np.ndarray | None = None,
+                         reach: np.ndarray, var: np.ndarray, labels: np.ndarray | None = None,
                          point_label: np.ndarray | None = None
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Blobs of the ``free`` rays that may be a point projected at ``uv`` in camera ``cam``
-    (entries from :func:`project_points`). Proposals: the blobs of camera ``cam`` whose u lies
-    within the gate (geometry), or whose label equals ``point_label`` (identity, ``labels`` given).
+    (entries from :func:`project_points`, those within reach). Proposals: the blobs of camera
+    ``cam`` whose u lies within the gate (geometry), or whose label equals ``point_label``
+    (identity, ``labels`` given).
     Confirmed when ‖blob − uv‖² ≤ ``GATE_2D``² · var. Returns (entry, ray, cost = that ratio)
     of the confirmed and the number of proposals tested."""
-    front = np.flatnonzero(z > 0)
+    front = np.flatnonzero(reach)
     if labels is not None:
         fr = np.flatnonzero(free & (labels >= 0))
         fkey = rays.camera[fr] * (1 << 32) + labels[fr]
@@ -604,9 +679,9 @@ def _views(tr: _Tracks, t: np.ndarray, lay: _Layout) -> _Views:
     tt, cam = t[owner], lay.cams[pos]
     m = ~tr.cams[tt, cam]
     tt, cam = tt[m], cam[m]
-    uv, z, var, inside = project_points(tr.rays, tr.X[tt],
-                                        np.trace(inv_sym3(tr.A[tt]), axis1=1, axis2=2), cam)
-    return _Views(tt, cam, uv, z, var, inside & ~tr.blobs.covered(cam, uv, z, var, inside))
+    uv, z, var, inside, reach = project_points(tr.rays, tr.X[tt],
+                                        tr.var[tt], cam)
+    return _Views(tt, cam, uv, reach, var, inside & ~tr.blobs.covered(cam, uv, z, var, inside))
 
 
 def _prune(tr: _Tracks, lay: _Layout, t: np.ndarray, v: _Views) -> None:
@@ -628,21 +703,21 @@ def _join_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
         return
     v = _views(tr, t, lay)
     _prune(tr, lay, t, v)
-    v = _Views(*(getattr(v, f)[tr.alive[v.t]] for f in ("t", "cam", "uv", "z", "var", "bare")))
+    v = _Views(*(getattr(v, f)[tr.alive[v.t]] for f in ("t", "cam", "uv", "reach", "var", "bare")))
     rt = tr.ray_track
     in_merge = lay.merge[rays.camera] >= 0
-    # A ray of a 2-ray track may move to a track of ≥ 3 rays: a wrong pair made below (two rays of
+    # A ray of a 2-ray track may move to another track: a wrong pair made below (two rays of
     # different markers) gives its rays back to the markers' tracks and is dissolved.
     weak = (rt >= 0) & (tr.n[np.maximum(rt, 0)] == 2)
     i, ray, cost, tests = ray_point_candidates(
-        rays, in_merge & ((rt < 0) | weak), v.cam, v.uv, v.z, v.var,
+        rays, in_merge & ((rt < 0) | weak), v.cam, v.uv, v.reach, v.var,
         tr.labels if ident else None, tr.label[v.t] if ident else None)
     work.ray_point_tests += tests
     src = rt[ray]
-    ok = (src < 0) | (tr.n[v.t[i]] >= 3)
+    ok = (src < 0) | (src != v.t[i])
     i, ray, cost, src = i[ok], ray[ok], cost[ok], src[ok]
     if ray.size:
-        take = np.flatnonzero(greedy_one_to_one(ray, i, cost))
+        take = np.flatnonzero(greedy_one_to_one(ray, i, cost, (rays.n_rays, v.t.size)))
         lost = np.unique(src[take][src[take] >= 0])
         take = take[~np.isin(v.t[i[take]], lost)]  # a track giving up a ray takes none
         tr.dissolve(lost)
@@ -692,6 +767,6 @@ def _pair_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.nd
     src = np.where(free[a], rt[b], rt[a])  # the 2-ray track a weak ray would leave, or −1
     ok &= (src < 0) | (cost < tr.cost[np.maximum(src, 0)])
     a, b, s, t, cost, src = a[ok], b[ok], s[ok], t[ok], cost[ok], src[ok]
-    take = greedy_one_to_one(a, b, cost)
+    take = greedy_one_to_one(a, b, cost, (rays.n_rays, rays.n_rays))
     tr.dissolve(np.unique(src[take][src[take] >= 0]))
     return tr.add_pairs(a[take], b[take], s[take], t[take], cost[take])

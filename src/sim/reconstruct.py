@@ -104,10 +104,10 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
     cc = np.tile(np.arange(n), H)
     other = (cc != rays.camera[a][hh]) & (cc != rays.camera[b][hh])
     hh, cc = hh[other], cc[other]
-    uv, z, var, seen = project_points(rays, X[hh], cov_tr[hh], cc)
+    uv, z, var, seen, reach = project_points(rays, X[hh], cov_tr[hh], cc)
     bare = seen & ~BlobIndex(rays).covered(cc, uv, z, var, seen)
     e, ray, ecost, n_tests = ray_point_candidates(
-        rays, np.ones(B, dtype=bool), cc, uv, z, var, labels if ident else None,
+        rays, np.ones(B, dtype=bool), cc, uv, reach, var, labels if ident else None,
         labels[a][hh] if ident else None)
     order = np.lexsort((ecost, e))
     best = order[np.r_[True, e[order][1:] != e[order][:-1]]] if e.size else order
@@ -290,13 +290,14 @@ def _cell(x: float | None, digits: int = 1) -> str:
 
 def format_reconstruction(rec: dict[str, Any], rays: int) -> str:
     """A short table for people of a :class:`ReconstructionMean` mean (per-frame means)."""
-    head = ("", "points", "true pos.", "ghosts", "missed", "RMS mm", "p95 mm", "ray tests", "ms")
+    head = ("", "points", "true pos.", "ghosts", "dupl.", "missed", "RMS mm", "p95 mm",
+            "ray tests", "ms")
     rows = [head]
 
     def row(name: str, d: dict[str, Any]) -> None:
         rows.append((name, _cell(d["points"]), _cell(d["true_positives"]), _cell(d["ghosts"]),
-                     _cell(d["missed"]), _cell(d["rms_mm"], 2), _cell(d["p95_mm"], 2),
-                     _cell(d["ray_tests"], 0), _cell(d["ms"], 2)))
+                     _cell(d["duplicates"]), _cell(d["missed"]), _cell(d["rms_mm"], 2),
+                     _cell(d["p95_mm"], 2), _cell(d["ray_tests"], 0), _cell(d["ms"], 2)))
 
     for lv in rec["tree"]["by_level"]:
         row(f"tree, after level {lv['level']}", lv)
@@ -314,10 +315,12 @@ def format_reconstruction(rec: dict[str, Any], rays: int) -> str:
     share = t["ray_tests"] / ap["ray_tests"] if ap["ray_tests"] else 0.0
     tp = t["true_positives"] / ap["true_positives"] if ap["true_positives"] else 1.0
     lines += ["",
-              f"points: built with >= {rays} rays; true pos.: within "
-              f"{TP_TOLERANCE * 1e3:.0f} mm of a true marker, one to one; ghosts: no true marker "
-              f"that near; missed: markers seen by >= {rays} cameras that no point found",
-              f"ray tests: ray+ray and ray+point tests made; tree vs all pairs: "
-              f"{100 * share:.1f}% of the tests for {100 * tp:.1f}% of the true positives; "
-              f"ms: matching and triangulation per frame (oracle: triangulation only)"]
+              f"points: built from >= {rays} rays; true pos.: within {TP_TOLERANCE * 1e3:.0f} mm "
+              f"of a true marker, one to one; ghosts: no true marker that near;",
+              "dupl.: a second point of one marker; missed: markers seen by >= "
+              f"{rays} cameras that no point found;",
+              "ray tests: ray+ray and ray+point tests made; ms: back-projection, matching and "
+              "triangulation per frame.",
+              f"tree vs all pairs: {100 * tp:.1f}% of the true positives for {100 * share:.1f}% "
+              "of the ray tests"]
     return "\n".join(lines)
