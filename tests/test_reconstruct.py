@@ -138,7 +138,10 @@ def test_greedy_one_to_one_equals_the_sequential_greedy():
         c = int(rng.integers(0, 40))
         ka, kb = rng.integers(0, 8, c), rng.integers(0, 8, c)
         cost = rng.integers(0, 5, c).astype(float)  # ties on purpose
-        assert np.array_equal(greedy_one_to_one(ka, kb, cost), _sequential_greedy(ka, kb, cost))
+        want = _sequential_greedy(ka, kb, cost)
+        assert np.array_equal(greedy_one_to_one(ka, kb, cost), want)
+        assert np.array_equal(greedy_one_to_one(ka, kb, cost, (8, 8)), want)
+        assert np.array_equal(greedy_one_to_one(ka * 1000 + 7, kb - 50, cost), want)
 
 
 # --------------------------------------------------------------------------- a simulated frame
@@ -249,6 +252,18 @@ def test_identity_mode_proposes_only_pairs_of_one_label(noisy):
         reconstruct_tree(rays, tree, 2, "identity")
     with pytest.raises(ValueError, match="mode"):
         reconstruct_tree(rays, tree, 2, "psychic")
+
+
+def test_at_the_defaults_the_tree_keeps_all_pairs_recall_at_a_fraction_of_its_tests():
+    p, rig, frame, tree, ov = _frame(cameras=20, markers=300)
+    out = reconstruct_frame(rig, frame.images, frame.truth, tree, p.rays, p.pixel_noise,
+                            "geometry", ov)
+    t, ap = out["tree"], out["all_pairs"]
+    assert t["true_positives"] >= 0.99 * ap["true_positives"]
+    assert t["ray_tests"] <= 0.15 * ap["ray_tests"]
+    assert t["ray_ray_tests"] <= 0.15 * ap["ray_ray_tests"]
+    assert t["ghosts"] <= 2 and t["duplicates"] <= 1
+    assert t["rms_mm"] <= out["oracle"]["rms_mm"] * 1.1
 
 
 def test_all_pairs_tests_every_camera_pair(noisy):

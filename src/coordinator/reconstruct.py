@@ -300,6 +300,7 @@ class _Tracks:
         self.count = 0
         self.ray_track = np.full(rays.n_rays, -1, dtype=np.int64)
         self.ray_w = np.zeros(rays.n_rays)  # the weight each ray entered its track with
+        self.grown = np.zeros(cap, dtype=bool)  # took rays or a track since the last outlier pass
         self.blobs = BlobIndex(rays)
 
     def _solve(self, t: np.ndarray) -> None:
@@ -349,6 +350,7 @@ class _Tracks:
         np.add.at(self.n, t, 1)
         self.cams[t, r.camera[ray]] = True
         self.ray_track[ray] = t
+        self.grown[t] = True
         u = np.unique(t)
         self._solve(u)
 
@@ -358,6 +360,7 @@ class _Tracks:
         self.b[keep] += self.b[gone]
         self.n[keep] += self.n[gone]
         self.cams[keep] |= self.cams[gone]
+        self.grown[keep] = True
         self.alive[gone] = False
         remap = np.arange(self.count)
         remap[gone] = keep
@@ -365,11 +368,14 @@ class _Tracks:
         self.ray_track[m] = remap[self.ray_track[m]]
         self._solve(keep)
 
-    def drop_outliers(self, t: np.ndarray) -> None:
-        """Of each track t with ≥ 3 rays, the ray worst off the point of the track's other rays
-        leaves it when it misses that point by more than ``GATE_2D`` σ (its own σ·ρ and the
-        point's spread across it): a wrong ray let in while the point was still loose."""
-        t = t[self.alive[t] & (self.n[t] >= 3)]
+    def drop_outliers(self) -> None:
+        """Of each track with ≥ 3 rays that grew since the last call, the ray worst off the
+        point of the track's other rays leaves it when it misses that point by more than
+        ``GATE_2D`` σ (its own σ·ρ and the point's spread across it): a wrong ray let in while
+        the point was still loose."""
+        t = np.flatnonzero(self.grown[:self.count] & self.alive[:self.count])
+        self.grown[:] = False
+        t = t[self.n[t] >= 3]
         if t.size == 0:
             return
         r = self.rays
@@ -477,7 +483,7 @@ def reconstruct_tree(rays: Rays, tree: dict[str, Any], r: int, mode: str = "geom
             _merge_new(tr, lay, new, ident, work)
             new = new[tr.alive[new]]
             _prune(tr, lay, new, _views(tr, new, lay))
-            tr.drop_outliers(_in_merges(tr, lay))
+            tr.drop_outliers()
         prev_of_cam = lay.group
         t = tr.live()
         t = t[tr.n[t] >= r]
@@ -520,32 +526,29 @@ def _merge_new(tr: _Tracks, lay: _Layout, new: np.ndarray, ident: bool, work: Le
 def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb: np.ndarray,
                  ident: bool, work: LevelWork, disjoint: bool = False) -> None:
     """Tracks ta (merge ka) + tb (merge kb) of the same merge whose points agree within their
-    covariances (squared Mahalanobis ≤ ``GATE_3D2``) become one, one to one; of two that do not
+    covariances (squared Mahalanobis ≤ ``GATE_3D2``; identity: and labels) become one, one to
+    one; of two that do not
     agree but lie within 2 · ``MARKER_RADIUS``, the one with fewer rays is given up. ``disjoint``:
     skip pairs that share a camera (else guaranteed: A and B have no camera in common)."""
     if ta.size == 0 or tb.size == 0:
         return
     ca, cb = tr.C[ta], tr.C[tb]
-    if ident:
-        kb_key = kb * (1 << 32) + tr.label[tb]
-        order = np.argsort(kb_key, kind="stable")
-        i, j = equal_pairs(ka * (1 << 32) + tr.label[ta], kb_key[order])
-        j = order[j]
-    else:
-        sa, sb = np.sqrt(tr.var[ta]), np.sqrt(tr.var[tb])
-        lo, hi = tr.rays.rig.bounds
-        span = float((hi - lo)[0]) + 8.0 * MARGIN + 2.0
-        xa = np.clip(tr.X[ta, 0] - lo[0], -MARGIN, span - MARGIN)
-        xb = np.clip(tr.X[tb, 0] - lo[0], -MARGIN, span - MARGIN)
-        sbmax = np.zeros(int(max(ka.max(), kb.max())) + 1)
-        np.maximum.at(sbmax, kb, sb)
-        key = kb * span + xb
-        order = np.argsort(key, kind="stable")
-        half = np.maximum(np.sqrt(GATE_3D2) * (sa + sbmax[ka]), 2 * MARKER_RADIUS)
-        i, j = window_pairs(ka * span + xa, half, key[order])
-        j = order[j]
-        keep = ka[i] == kb[j]
-        i, j = i[keep], j[keep]
+    # Proposals by position (also in identity mode: two tracks closer than a marker diameter are
+    # one marker whatever their labels; only label-equal ones may merge, below).
+    sa, sb = np.sqrt(tr.var[ta]), np.sqrt(tr.var[tb])
+    lo, hi = tr.rays.rig.bounds
+    span = float((hi - lo)[0]) + 8.0 * MARGIN + 2.0
+    xa = np.clip(tr.X[ta, 0] - lo[0], -MARGIN, span - MARGIN)
+    xb = np.clip(tr.X[tb, 0] - lo[0], -MARGIN, span - MARGIN)
+    sbmax = np.zeros(int(max(ka.max(), kb.max())) + 1)
+    np.maximum.at(sbmax, kb, sb)
+    key = kb * span + xb
+    order = np.argsort(key, kind="stable")
+    half = np.maximum(np.sqrt(GATE_3D2) * (sa + sbmax[ka]), 2 * MARKER_RADIUS)
+    i, j = window_pairs(ka * span + xa, half, key[order])
+    j = order[j]
+    keep = ka[i] == kb[j]
+    i, j = i[keep], j[keep]
     work.point_point_tests += int(i.size)
     if disjoint and i.size:
         keep = ~(tr.cams[ta[i]] & tr.cams[tb[j]]).any(axis=1)
@@ -557,6 +560,8 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     Si = inv_sym3(ca[i] + cb[j])
     m2 = (dX * (Si * dX[:, None, :]).sum(axis=2)).sum(axis=1)
     ok = m2 <= GATE_3D2
+    if ident:
+        ok &= tr.label[a] == tr.label[b]
     take = greedy_one_to_one(a[ok], b[ok], m2[ok], (tr.count, tr.count))
     tr.merge(a[ok][take], b[ok][take])
     # Two markers are never closer than their diameter: tracks that disagree but lie closer are

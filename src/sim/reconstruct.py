@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from camsel.rays import Rays, back_project, inv_sym3, normal_terms, solve_points, triangulate
 from coordinator.reconstruct import (
+    MARKER_RADIUS,
     MODES,
     PRUNE_MISSING,
     BlobIndex,
@@ -71,7 +72,8 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
        it with no blob near than max(``PRUNE_MISSING``, its rays), the tree's rule.
     3. Hypotheses are ranked by rays, then by the cost of their pair; each ray goes to the best
        hypothesis it supports, and a hypothesis left with ≥ r rays is a point, triangulated from
-       them (:func:`camsel.rays.triangulate`).
+       them (:func:`camsel.rays.triangulate`). Of two points closer than a marker diameter, the
+       one with fewer rays is dropped (as in the tree).
     """
     n, B = rays.n_cameras, rays.n_rays
     ident = mode == "identity"
@@ -132,7 +134,13 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
     remap = np.cumsum(good) - 1
     pts = triangulate(rays.origin[mr[sel]], rays.direction[mr[sel]], rays.sigma[mr[sel]],
                       remap[mh[sel]], int(good.sum()))
-    return pts, cnt[good], tests, n_tests
+    cnt = cnt[good]
+    # As the tree: of two points closer than a marker diameter, the one with fewer rays goes.
+    pairs = cKDTree(pts).query_pairs(2 * MARKER_RADIUS, output_type="ndarray")
+    gone = np.where(cnt[pairs[:, 0]] >= cnt[pairs[:, 1]], pairs[:, 1], pairs[:, 0])
+    keep = np.ones(pts.shape[0], dtype=bool)
+    keep[gone] = False
+    return pts[keep], cnt[keep], tests, n_tests
 
 
 def oracle(rays: Rays, truth: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
