@@ -30,6 +30,7 @@ GATE_2D = float(np.sqrt(-2.0 * np.log(6.334e-5)))  # √χ²₂ at the 4σ tail 
 GATE_3D2 = 26.9                                    # χ²₃ at the same tail (squared distance)
 MIN_SIN = 0.05            # two rays (or a ray and a baseline) within ~3° are too ill-posed to use
 FLOOR_PX = 0.05           # px: the centroid error the gates assume at least (σ_px = 0 stays usable)
+MARKER_RADIUS = 0.02      # m: default marker radius (SPEC §5)
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +45,8 @@ class Rays:
     sigma : (B,) float64, rad — angular std of the ray (σ_px / f of its camera, SPEC §2).
     rig : the calibration and volume (to project points back, to test the view).
     sigma_px : float — the centroid std the gates use (≥ FLOOR_PX).
+    marker_radius : float, m — the markers' radius (no two markers are closer than twice it; a
+        blob within its image may have swallowed another marker's, SPEC §5).
     """
 
     origin: np.ndarray
@@ -54,6 +57,7 @@ class Rays:
     sigma: np.ndarray
     rig: Rig
     sigma_px: float
+    marker_radius: float = MARKER_RADIUS
 
     @property
     def n_rays(self) -> int:
@@ -64,12 +68,13 @@ class Rays:
         return int(self.offsets.size - 1)
 
 
-def back_project(rig: Rig, centroids: np.ndarray, offsets: np.ndarray, pixel_noise: float) -> Rays:
+def back_project(rig: Rig, centroids: np.ndarray, offsets: np.ndarray, pixel_noise: float,
+                 marker_radius: float = MARKER_RADIUS) -> Rays:
     """The rays of every blob of a frame (SPEC §2 inverted).
 
     rig : the N cameras' calibration; centroids : (B, 2) px, cameras concatenated, camera j's
     rows ``offsets[j]:offsets[j+1]`` ((N+1,) int64); pixel_noise : the centroid std in px
-    (floored at FLOOR_PX for the gates).
+    (floored at FLOOR_PX for the gates); marker_radius : m.
     """
     offsets = np.asarray(offsets, dtype=np.int64)
     uv = np.asarray(centroids, dtype=float).reshape(-1, 2)
@@ -82,7 +87,7 @@ def back_project(rig: Rig, centroids: np.ndarray, offsets: np.ndarray, pixel_noi
     d /= np.sqrt((d * d).sum(axis=1))[:, None]
     spx = max(float(pixel_noise), FLOOR_PX)
     return Rays(origin=rig.T_wc[cam], direction=d, uv=uv, camera=cam, offsets=offsets,
-                sigma=spx / Kc[:, 0, 0], rig=rig, sigma_px=spx)
+                sigma=spx / Kc[:, 0, 0], rig=rig, sigma_px=spx, marker_radius=float(marker_radius))
 
 
 def closest_approach(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.ndarray

@@ -69,7 +69,6 @@ WIDE_SIN = 0.2  # rays closer than this (sin) to a pair's baseline have wide epi
 # it (where it is not, another marker's blob usually covers it: SPEC §5's merging), a point made of
 # two wrongly matched rays by almost none.
 PRUNE_MISSING = 2
-MARKER_RADIUS = 0.02  # m: a blob within twice the marker's image radius may hide it (merged)
 
 
 @dataclass
@@ -527,9 +526,9 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
                  ident: bool, work: LevelWork, disjoint: bool = False) -> None:
     """Tracks ta (merge ka) + tb (merge kb) of the same merge whose points agree within their
     covariances (squared Mahalanobis ≤ ``GATE_3D2``; identity: and labels) become one, one to
-    one; of two that do not
-    agree but lie within 2 · ``MARKER_RADIUS``, the one with fewer rays is given up. ``disjoint``:
-    skip pairs that share a camera (else guaranteed: A and B have no camera in common)."""
+    one; of two that do not agree but lie within a marker diameter (2 · ``Rays.marker_radius``),
+    the one with fewer rays is given up. ``disjoint``: skip pairs that share a camera (else
+    guaranteed: A and B have no camera in common)."""
     if ta.size == 0 or tb.size == 0:
         return
     ca, cb = tr.C[ta], tr.C[tb]
@@ -544,7 +543,7 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     np.maximum.at(sbmax, kb, sb)
     key = kb * span + xb
     order = np.argsort(key, kind="stable")
-    half = np.maximum(np.sqrt(GATE_3D2) * (sa + sbmax[ka]), 2 * MARKER_RADIUS)
+    half = np.maximum(np.sqrt(GATE_3D2) * (sa + sbmax[ka]), 2 * tr.rays.marker_radius)
     i, j = window_pairs(ka * span + xa, half, key[order])
     j = order[j]
     keep = ka[i] == kb[j]
@@ -567,7 +566,8 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     # Two markers are never closer than their diameter: tracks that disagree but lie closer are
     # one marker, one of them built of biased (merged) blobs or of a wrong ray. The one with fewer
     # rays is given up, its rays unmatched again.
-    near = ~ok & ((dX * dX).sum(axis=1) < (2 * MARKER_RADIUS) ** 2) & tr.alive[a] & tr.alive[b]
+    close = (dX * dX).sum(axis=1) < (2 * tr.rays.marker_radius) ** 2
+    near = ~ok & close & tr.alive[a] & tr.alive[b]
     a, b = a[near], b[near]
     tr.dissolve(np.unique(np.where(tr.n[a] >= tr.n[b], b, a)))
 
@@ -668,12 +668,13 @@ class BlobIndex:
     def covered(self, cam: np.ndarray, uv: np.ndarray, z: np.ndarray, var: np.ndarray,
                 in_view: np.ndarray) -> np.ndarray:
         """(P,) bool: in view, and a blob lies where the point's own blob would be or could be
-        merged into (2 · f · MARKER_RADIUS / z px, at least the gate)."""
+        merged into (2 · f · marker radius / z px, at least the gate)."""
         out = np.zeros(cam.size, dtype=bool)
         v = np.flatnonzero(in_view)
         if v.size:
             f = self.rays.rig.K[cam[v], 0, 0]
-            radius = np.maximum(2.0 * f * MARKER_RADIUS / z[v], GATE_2D * np.sqrt(var[v]))
+            radius = np.maximum(2.0 * f * self.rays.marker_radius / z[v],
+                                GATE_2D * np.sqrt(var[v]))
             out[v] = self.near(cam[v], uv[v], radius)
         return out
 

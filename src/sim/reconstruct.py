@@ -25,9 +25,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from camsel.rays import Rays, back_project, inv_sym3, normal_terms, solve_points, triangulate
+from camsel.rays import MARKER_RADIUS, Rays, back_project, inv_sym3, normal_terms, solve_points, triangulate
 from coordinator.reconstruct import (
-    MARKER_RADIUS,
     MODES,
     PRUNE_MISSING,
     BlobIndex,
@@ -41,7 +40,7 @@ from coordinator.reconstruct import (
     reconstruct_tree,
 )
 
-TP_TOLERANCE = 0.02   # m: a point within the marker's radius of it is that marker
+TP_TOLERANCE = MARKER_RADIUS  # m: a point within the marker's radius of it is that marker
 PARTS = ("tree", "all_pairs", "oracle")
 SCORE_KEYS = ("points", "true_positives", "ghosts", "duplicates", "missed", "rms_mm", "p95_mm",
               "ray_tests", "ms")
@@ -136,7 +135,7 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
                       remap[mh[sel]], int(good.sum()))
     cnt = cnt[good]
     # As the tree: of two points closer than a marker diameter, the one with fewer rays goes.
-    pairs = cKDTree(pts).query_pairs(2 * MARKER_RADIUS, output_type="ndarray")
+    pairs = cKDTree(pts).query_pairs(2 * rays.marker_radius, output_type="ndarray")
     gone = np.where(cnt[pairs[:, 0]] >= cnt[pairs[:, 1]], pairs[:, 1], pairs[:, 0])
     keep = np.ones(pts.shape[0], dtype=bool)
     keep[gone] = False
@@ -208,28 +207,31 @@ def _summary(sc: dict[str, Any], ray_tests: int, ns: int) -> dict[str, Any]:
 
 def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, Any], r: int,
                       pixel_noise: float, mode: str = "geometry",
-                      overlaps: list[Any] | None = None) -> dict[str, Any]:
+                      overlaps: list[Any] | None = None,
+                      marker_radius: float = MARKER_RADIUS) -> dict[str, Any]:
     """One frame's {"tree", "all_pairs", "oracle"} scores (see :data:`SCORE_KEYS`); the tree's
     also has "by_level" (the points after each level, its tests and time) and the counts of
-    each test kind. ``overlaps``: the cameras' im_overlap tables (identity mode's labels).
+    each test kind. ``overlaps``: the cameras' im_overlap tables (identity mode's labels);
+    ``marker_radius`` (m): the markers' (the matcher's spacing rule, and the true-positive
+    tolerance).
     ``ms`` is the wall time of back-projection plus matching and triangulation."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     recon_able = images.observed.sum(axis=0) >= r
     labels = frame_labels(overlaps, images.offsets) if mode == "identity" else None
     t0 = time.perf_counter_ns()
-    rays = back_project(rig, images.centroids, images.offsets, pixel_noise)
+    rays = back_project(rig, images.centroids, images.offsets, pixel_noise, marker_radius)
     t_rays = time.perf_counter_ns() - t0
     rec: Reconstruction = reconstruct_tree(rays, tree, r, mode, labels)
     t_tree = time.perf_counter_ns() - t0
     by_level = []
     for lv in rec.levels:
-        s = _summary(score_points(lv.points, truth, recon_able), lv.ray_tests, lv.ns)
+        s = _summary(score_points(lv.points, truth, recon_able, marker_radius), lv.ray_tests, lv.ns)
         s.update(level=lv.level, ray_ray_tests=lv.ray_ray_tests,
                  ray_point_tests=lv.ray_point_tests, point_point_tests=lv.point_point_tests,
                  ray_pairs_considered=lv.considered)
         by_level.append(s)
-    tree_out = _summary(score_points(rec.points, truth, recon_able),
+    tree_out = _summary(score_points(rec.points, truth, recon_able, marker_radius),
                         sum(lv.ray_tests for lv in rec.levels), t_tree)
     for k in ("ray_ray_tests", "ray_point_tests", "point_point_tests"):
         tree_out[k] = sum(getattr(lv, k) for lv in rec.levels)
@@ -237,14 +239,14 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
     t1 = time.perf_counter_ns()
     ap, _, ap_rr, ap_rp = all_pairs(rays, r, mode, labels)
     ap_ns = time.perf_counter_ns() - t1 + t_rays
-    ap_out = _summary(score_points(ap, truth, recon_able), ap_rr + ap_rp, ap_ns)
+    ap_out = _summary(score_points(ap, truth, recon_able, marker_radius), ap_rr + ap_rp, ap_ns)
     ap_out.update(ray_ray_tests=ap_rr, ray_point_tests=ap_rp)
     t2 = time.perf_counter_ns()
     orc, _ = oracle(rays, images.truth, r)
     or_ns = time.perf_counter_ns() - t2 + t_rays
     return {"mode": mode, "tree": tree_out,
             "all_pairs": ap_out,
-            "oracle": _summary(score_points(orc, truth, recon_able), 0, or_ns)}
+            "oracle": _summary(score_points(orc, truth, recon_able, marker_radius), 0, or_ns)}
 
 
 class ReconstructionMean:

@@ -234,7 +234,8 @@ def simulate_frames(params: RunParams, rig: Rig, compute_ns: dict[str, int] | No
         if reconstruct is not None:
             from sim.reconstruct import reconstruct_frame
             rec = reconstruct_frame(rig, frame.images, frame.truth, tree, params.rays,
-                                    params.pixel_noise, reconstruct, overlaps)
+                                    params.pixel_noise, reconstruct, overlaps,
+                                    params.world_config().marker_radius)
         yield FrameResult(frame.frame, tree, evaluate_tree(
             tree, frame.images.observed, params.rays, present_markers(frame.truth)), C, ident,
             rec)
