@@ -179,7 +179,8 @@ class Coordinator(Node):
                                               if h == SHARED else wire.bundle_key(self.run, h))
                             for h in sorted(relay.sources)}
         self.relay = relay
-        self.subscribe("tables", wire.kind_wildcard(self.run, "tables"), self._on_tables)
+        if relay.sources or self.memory:  # else no table goes anywhere (one process hosts all)
+            self.subscribe("tables", wire.kind_wildcard(self.run, "tables"), self._on_tables)
         self.log.info("relay: %d camnode processes, %d get a bundle of their own, %d share one",
                       len(hosts), len(relay.sources) - (SHARED in relay.sources), len(relay.dense))
 
