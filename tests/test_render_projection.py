@@ -1,11 +1,11 @@
 """The render's one projection of all cameras (sim.render), against the per-camera render it
 replaced, bit for bit, with the same RNG draws: same Images and the same generator state after.
 
-The reference below is the render as it was: ``world_to_cameras`` then ``camsel.geometry.in_view``
-camera by camera, then the visible entries projected again. Everything after the projection is the
-module's own (merge, noise, dropout, spurious, shuffle), so the check is on the projection and
-the view test, on random rigs, frames, NaN-absent markers (``render_present``), occluders and
-cameras that see nothing.
+The reference below is the render's projection as it was: ``world_to_cameras`` then
+``camsel.geometry.in_view`` camera by camera, then the visible entries projected again. What
+follows the projection is the module's own ``_blobs`` (merge, noise, dropout, spurious, shuffle),
+unchanged, so the check is on the projection and the view test, on random rigs, frames,
+NaN-absent markers (``render_present``), occluders and cameras that see nothing.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import pytest
 from camsel.config import WorldConfig
 from camsel.geometry import Rig, in_view, world_to_cameras
 from sim.motion import render_present
-from sim.render import DEFAULT_WORLD, Images, _merge, _occluded, random_occluders, render_images
+from sim.render import DEFAULT_WORLD, Images, _blobs, _occluded, random_occluders, render_images
 from sim.simulate import RunParams, frame_source, make_rig
 
 
@@ -46,43 +46,7 @@ def reference_render(rig: Rig, truth: np.ndarray, rng: np.random.Generator,
     v = K[:, 1, 1] * yn + K[:, 1, 2]
     rho = K[:, 0, 0] * float(config.marker_radius) / z
     dist = np.sqrt(Pv[:, 0] ** 2 + Pv[:, 1] ** 2 + z ** 2)
-    stride = float(rig.width.max()) + 2.0 * float(rho.max(initial=0.0)) + 1.0
-    lab = _merge(cam, u, v, rho, stride)
-    is_rep = lab == np.arange(lab.size)
-    comp = (np.cumsum(is_rep) - 1)[lab]
-    n_blob = int(is_rep.sum())
-    size = np.bincount(comp, minlength=n_blob)
-    bu = np.bincount(comp, weights=u, minlength=n_blob) / size
-    bv = np.bincount(comp, weights=v, minlength=n_blob) / size
-    b_truth = mk[is_rep].astype(np.int64)
-    multi = np.flatnonzero(size[comp] > 1)
-    if multi.size:
-        by = multi[np.lexsort((mk[multi], dist[multi], comp[multi]))]
-        head = np.r_[True, comp[by[1:]] != comp[by[:-1]]]
-        b_truth[comp[by[head]]] = mk[by[head]]
-    b_cam = cam[is_rep]
-    W = rig.width.astype(float)
-    H = rig.height.astype(float)
-    noise = rng.normal(0.0, float(config.pixel_noise), (n_blob, 2))
-    kept = rng.random(n_blob) >= float(config.dropout)
-    n_sp = rng.poisson(float(config.spurious), n_cam)
-    sp_cam = np.repeat(np.arange(n_cam), n_sp)
-    sp_wh = np.stack([W[sp_cam], H[sp_cam]], axis=1)
-    sp_uv = np.minimum(rng.random((sp_cam.size, 2)) * sp_wh, np.nextafter(sp_wh, 0.0))
-    bw, bh = W[b_cam], H[b_cam]
-    cu = np.clip(bu + noise[:, 0], 0.0, np.nextafter(bw, 0.0))
-    cv = np.clip(bv + noise[:, 1], 0.0, np.nextafter(bh, 0.0))
-    all_cam = np.concatenate([b_cam[kept], sp_cam])
-    all_uv = np.concatenate([np.stack([cu[kept], cv[kept]], axis=1), sp_uv])
-    all_truth = np.concatenate([b_truth[kept], np.full(sp_cam.size, -1, dtype=np.int64)])
-    shuffle = rng.random(all_cam.size)
-    order = np.argsort(2.0 * all_cam + shuffle, kind="stable")
-    observed = np.zeros((n_cam, n_mk), dtype=bool)
-    observed[b_cam[kept], b_truth[kept]] = True
-    offsets = np.zeros(n_cam + 1, dtype=np.int64)
-    np.cumsum(np.bincount(all_cam, minlength=n_cam), out=offsets[1:])
-    return Images(centroids=all_uv[order].reshape(-1, 2), offsets=offsets,
-                  truth=all_truth[order], observed=observed)
+    return _blobs(rig, n_mk, cam, mk, u, v, rho, dist, rng, config)
 
 
 def assert_same_render(rig, truth, config, occluders, seed, render=render_images):

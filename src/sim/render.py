@@ -189,7 +189,7 @@ def render_images(rig: Rig, truth: np.ndarray, rng: np.random.Generator,
     Returns :class:`Images` (B blobs in all).
     """
     truth = np.asarray(truth, dtype=float).reshape(-1, 3)
-    n_cam, n_mk = rig.n_cameras, truth.shape[0]
+    n_mk = truth.shape[0]
     x, y, z, u, v, dist = _project_all(rig, truth)                        # (N, M) each
     with np.errstate(invalid="ignore"):
         vis = z > 0
@@ -208,6 +208,16 @@ def render_images(rig: Rig, truth: np.ndarray, rng: np.random.Generator,
     flat = cam * n_mk + mk
     z, u, v, dist = z.ravel()[flat], u.ravel()[flat], v.ravel()[flat], dist.ravel()[flat]
     rho = rig.K[cam, 0, 0] * float(config.marker_radius) / z
+    return _blobs(rig, n_mk, cam, mk, u, v, rho, dist, rng, config)
+
+
+def _blobs(rig: Rig, n_mk: int, cam: np.ndarray, mk: np.ndarray, u: np.ndarray, v: np.ndarray,
+           rho: np.ndarray, dist: np.ndarray, rng: np.random.Generator, config: WorldConfig
+           ) -> Images:
+    """Steps 3–7 of the module docstring on the visible entries (camera-major, marker ids
+    ascending): ``cam``, ``mk`` (P,) and their projection ``u``, ``v`` px, disc radius ``rho``
+    px and distance ``dist`` m; every draw from ``rng``, in the documented order."""
+    n_cam = rig.n_cameras
     stride = float(rig.width.max()) + 2.0 * float(rho.max(initial=0.0)) + 1.0
     lab = _merge(cam, u, v, rho, stride)
 
