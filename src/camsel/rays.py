@@ -31,6 +31,7 @@ GATE_3D2 = 26.9                                    # χ²₃ at the same tail (s
 MIN_SIN = 0.05            # two rays (or a ray and a baseline) within ~3° are too ill-posed to use
 FLOOR_PX = 0.05           # px: the centroid error the gates assume at least (σ_px = 0 stays usable)
 MARKER_RADIUS = 0.02      # m: default marker radius (SPEC §5)
+_EYE = np.eye(3)[None, :, :]
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,7 +114,7 @@ def normal_terms(origin: np.ndarray, direction: np.ndarray, weight: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Each ray's terms of the normal equations: (P, 3, 3) w (I − d dᵀ) and (P, 3) w (I − d dᵀ) o."""
     d = direction
-    A = np.eye(3)[None, :, :] - d[:, :, None] * d[:, None, :]
+    A = _EYE - d[:, :, None] * d[:, None, :]
     A *= np.asarray(weight, float)[:, None, None]
     return A, np.einsum("pij,pj->pi", A, origin)
 

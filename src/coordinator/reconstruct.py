@@ -107,11 +107,25 @@ class Reconstruction:
 
 # --------------------------------------------------------------------------------- kernels
 
+def _nz(mask: np.ndarray) -> np.ndarray:
+    """Indices of the True entries of a 1-D mask."""
+    return mask.nonzero()[0]
+
+
+def _firsts(sorted_keys: np.ndarray) -> np.ndarray:
+    """(K,) bool: the first element of each run of equal values in ``sorted_keys``."""
+    out = np.empty(sorted_keys.size, dtype=bool)
+    if sorted_keys.size:
+        out[0] = True
+        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=out[1:])
+    return out
+
+
 def ragged(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Concatenated ranges ``starts[i] : starts[i] + counts[i]`` → (owner i, index) per element."""
     counts = np.asarray(counts, dtype=np.int64)
-    owner = np.repeat(np.arange(counts.size), counts)
-    first = np.cumsum(counts) - counts
+    owner = np.arange(counts.size).repeat(counts)
+    first = counts.cumsum() - counts
     pos = np.arange(int(counts.sum())) - first[owner] + np.asarray(starts, dtype=np.int64)[owner]
     return owner, pos
 
@@ -119,15 +133,15 @@ def ragged(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def window_pairs(query: np.ndarray, half: np.ndarray, keys: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
     """All (i, j) with |query[i] − keys[j]| ≤ half[i]; ``keys`` sorted ascending. j indexes keys."""
-    lo = np.searchsorted(keys, query - half, side="left")
-    hi = np.searchsorted(keys, query + half, side="right")
+    lo = keys.searchsorted(query - half, side="left")
+    hi = keys.searchsorted(query + half, side="right")
     return ragged(lo, np.maximum(hi - lo, 0))
 
 
 def equal_pairs(qkey: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All (i, j) with qkey[i] == keys[j] (int64 keys, ``keys`` sorted ascending)."""
-    lo = np.searchsorted(keys, qkey, side="left")
-    hi = np.searchsorted(keys, qkey, side="right")
+    lo = keys.searchsorted(qkey, side="left")
+    hi = keys.searchsorted(qkey, side="right")
     return ragged(lo, hi - lo)
 
 
@@ -177,9 +191,15 @@ def _baseline_frame(rays: Rays, ci: np.ndarray, cj: np.ndarray
     e = rays.rig.T_wc[cj] - rays.rig.T_wc[ci]
     e /= np.sqrt((e * e).sum(axis=1))[:, None]
     helper = np.where((np.abs(e[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    p = np.cross(e, helper)
+    p = _cross(e, helper)
     p /= np.sqrt((p * p).sum(axis=1))[:, None]
-    return e, p, np.cross(e, p)
+    return e, p, _cross(e, p)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a × b of (P, 3) arrays (np.cross costs more in Python than the product)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
 def _circular_window(kq: np.ndarray, fq: np.ndarray, half: np.ndarray, kt: np.ndarray,
@@ -189,11 +209,11 @@ def _circular_window(kq: np.ndarray, fq: np.ndarray, half: np.ndarray, kt: np.nd
     if kq.size == 0 or kt.size == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     wrap = float(min(half.max(), np.pi))
-    lo_w, hi_w = np.flatnonzero(ft < -np.pi + wrap), np.flatnonzero(ft > np.pi - wrap)
+    lo_w, hi_w = _nz(ft < -np.pi + wrap), _nz(ft > np.pi - wrap)
     idx = np.concatenate([np.arange(ft.size), lo_w, hi_w])
     f = np.concatenate([ft, ft[lo_w] + 2 * np.pi, ft[hi_w] - 2 * np.pi])
     key = kt[idx] * 16.0 + f
-    order = np.argsort(key, kind="stable")
+    order = key.argsort(kind="stable")
     i, j = window_pairs(kq * 16.0 + fq, half, key[order])
     return i, idx[order[j]]
 
@@ -215,9 +235,9 @@ def epipolar_candidates(rays: Rays, ci: np.ndarray, cj: np.ndarray, eligible: np
     empty = np.zeros(0, dtype=np.int64)
     if ci.size == 0:
         return empty, empty
-    idx = np.flatnonzero(eligible)
+    idx = _nz(eligible)
     cnt = np.bincount(rays.camera[idx], minlength=rays.n_cameras)
-    start = np.cumsum(cnt) - cnt
+    start = cnt.cumsum() - cnt
     e, p, q = _baseline_frame(rays, ci, cj)
     sides = []
     for cams in (ci, cj):
@@ -309,7 +329,7 @@ class _Tracks:
         self.X[t] = (C * self.b[t][:, None, :]).sum(axis=2)
 
     def live(self) -> np.ndarray:
-        return np.flatnonzero(self.alive[:self.count])
+        return _nz(self.alive[:self.count])
 
     def add_pairs(self, a: np.ndarray, b: np.ndarray, s: np.ndarray, t: np.ndarray,
                   cost: np.ndarray) -> np.ndarray:
@@ -350,8 +370,7 @@ class _Tracks:
         self.cams[t, r.camera[ray]] = True
         self.ray_track[ray] = t
         self.grown[t] = True
-        u = np.unique(t)
-        self._solve(u)
+        self._solve(t)  # a track twice in t is solved twice, the same
 
     def merge(self, keep: np.ndarray, gone: np.ndarray) -> None:
         """Track gone[i] joins keep[i] (disjoint cameras, each track in one pair at most)."""
@@ -372,7 +391,7 @@ class _Tracks:
         point of the track's other rays leaves it when it misses that point by more than
         ``GATE_2D`` σ (its own σ·ρ and the point's spread across it): a wrong ray let in while
         the point was still loose."""
-        t = np.flatnonzero(self.grown[:self.count] & self.alive[:self.count])
+        t = _nz(self.grown[:self.count] & self.alive[:self.count])
         self.grown[:] = False
         t = t[self.n[t] >= 3]
         if t.size == 0:
@@ -380,7 +399,7 @@ class _Tracks:
         r = self.rays
         mine = np.zeros(self.count, dtype=bool)
         mine[t] = True
-        ray = np.flatnonzero((self.ray_track >= 0) & mine[np.maximum(self.ray_track, 0)])
+        ray = _nz((self.ray_track >= 0) & mine[np.maximum(self.ray_track, 0)])
         tt = self.ray_track[ray]
         # Leave one out: each ray against the point of the track's other rays.
         Ai, bi = normal_terms(r.origin[ray], r.direction[ray], self.ray_w[ray])
@@ -393,7 +412,7 @@ class _Tracks:
         across = 0.5 * (C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2] - (dd * r.direction[ray]).sum(axis=1))
         res = perp2 / ((r.sigma[ray] * np.maximum(along, 1e-9)) ** 2 + across)
         order = np.lexsort((-res, tt))
-        first = order[np.r_[True, tt[order][1:] != tt[order][:-1]]]
+        first = order[_firsts(tt[order])]
         out = first[res[first] > GATE_2D ** 2]
         if out.size == 0:
             return
@@ -408,7 +427,7 @@ class _Tracks:
         self.dissolve(tt[self.n[tt] < 3])  # two rays left of three: neither is trusted
 
     def dissolve(self, t: np.ndarray) -> None:
-        """Tracks t are given up: their rays are unmatched again."""
+        """Tracks t (repeats allowed) are given up: their rays are unmatched again."""
         if t.size == 0:
             return
         self.alive[t] = False
@@ -517,18 +536,18 @@ def _merge_new(tr: _Tracks, lay: _Layout, new: np.ndarray, ident: bool, work: Le
     if new.size == 0:
         return
     old = _in_merges(tr, lay)
-    old = old[~np.isin(old, new)]
+    # Against every track of its merge, the other new ones included (each pair once).
     _merge_pairs(tr, new, lay.merge[tr.cam0[new]], old, lay.merge[tr.cam0[old]], ident, work,
-                 disjoint=True)
+                 disjoint=True, once=True)
 
 
 def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb: np.ndarray,
-                 ident: bool, work: LevelWork, disjoint: bool = False) -> None:
+                 ident: bool, work: LevelWork, disjoint: bool = False, once: bool = False) -> None:
     """Tracks ta (merge ka) + tb (merge kb) of the same merge whose points agree within their
     covariances (squared Mahalanobis ≤ ``GATE_3D2``; identity: and labels) become one, one to
     one; of two that do not agree but lie within a marker diameter (2 · ``Rays.marker_radius``),
-    the one with fewer rays is given up. ``disjoint``: skip pairs that share a camera (else
-    guaranteed: A and B have no camera in common)."""
+    the one with fewer rays is given up. ``disjoint``: pairs that share a camera do not merge
+    (else guaranteed: A and B have no camera in common)."""
     if ta.size == 0 or tb.size == 0:
         return
     ca, cb = tr.C[ta], tr.C[tb]
@@ -542,16 +561,15 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     sbmax = np.zeros(int(max(ka.max(), kb.max())) + 1)
     np.maximum.at(sbmax, kb, sb)
     key = kb * span + xb
-    order = np.argsort(key, kind="stable")
+    order = key.argsort(kind="stable")
     half = np.maximum(np.sqrt(GATE_3D2) * (sa + sbmax[ka]), 2 * tr.rays.marker_radius)
     i, j = window_pairs(ka * span + xa, half, key[order])
     j = order[j]
     keep = ka[i] == kb[j]
+    if once:  # ta and tb overlap: a track is not its own duplicate, and (a, b) is (b, a)
+        keep &= (ta[i] < tb[j]) | ~np.isin(tb[j], ta)
     i, j = i[keep], j[keep]
     work.point_point_tests += int(i.size)
-    if disjoint and i.size:
-        keep = ~(tr.cams[ta[i]] & tr.cams[tb[j]]).any(axis=1)
-        i, j = i[keep], j[keep]
     if i.size == 0:
         return
     a, b = ta[i], tb[j]
@@ -561,6 +579,8 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     ok = m2 <= GATE_3D2
     if ident:
         ok &= tr.label[a] == tr.label[b]
+    if disjoint:
+        ok &= ~(tr.cams[a] & tr.cams[b]).any(axis=1)
     take = greedy_one_to_one(a[ok], b[ok], m2[ok], (tr.count, tr.count))
     tr.merge(a[ok][take], b[ok][take])
     # Two markers are never closer than their diameter: tracks that disagree but lie closer are
@@ -569,7 +589,7 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     close = (dX * dX).sum(axis=1) < (2 * tr.rays.marker_radius) ** 2
     near = ~ok & close & tr.alive[a] & tr.alive[b]
     a, b = a[near], b[near]
-    tr.dissolve(np.unique(np.where(tr.n[a] >= tr.n[b], b, a)))
+    tr.dissolve(np.where(tr.n[a] >= tr.n[b], b, a))
 
 
 @dataclass(frozen=True)
@@ -623,18 +643,18 @@ def ray_point_candidates(rays: Rays, free: np.ndarray, cam: np.ndarray, uv: np.n
     (identity, ``labels`` given).
     Confirmed when ‖blob − uv‖² ≤ ``GATE_2D``² · var. Returns (entry, ray, cost = that ratio)
     of the confirmed and the number of proposals tested."""
-    front = np.flatnonzero(reach)
+    front = _nz(reach)
     if labels is not None:
-        fr = np.flatnonzero(free & (labels >= 0))
+        fr = _nz(free & (labels >= 0))
         fkey = rays.camera[fr] * (1 << 32) + labels[fr]
-        order = np.argsort(fkey, kind="stable")
+        order = fkey.argsort(kind="stable")
         i, j = equal_pairs(cam[front] * (1 << 32) + point_label[front], fkey[order])
         i, ray = front[i], fr[order[j]]
     else:
-        fr = np.flatnonzero(free)
+        fr = _nz(free)
         stride = 4.0 * float(np.abs(rays.rig.K[:, 0, 2]).max()) + 1e4
         fkey = rays.camera[fr] * stride + rays.uv[fr, 0]
-        order = np.argsort(fkey, kind="stable")
+        order = fkey.argsort(kind="stable")
         qu = np.clip(uv[front, 0], -0.5e4, 0.5 * stride)
         i, j = window_pairs(cam[front] * stride + qu, GATE_2D * np.sqrt(var[front]), fkey[order])
         i, ray = front[i], fr[order[j]]
@@ -652,7 +672,7 @@ class BlobIndex:
     def __init__(self, rays: Rays) -> None:
         self.stride = 4.0 * float(np.abs(rays.rig.K[:, 0, 2]).max(initial=1.0)) + 1e4
         key = rays.camera * self.stride + rays.uv[:, 0]
-        self.order = np.argsort(key, kind="stable")
+        self.order = key.argsort(kind="stable")
         self.key = key[self.order]
         self.rays = rays
 
@@ -670,7 +690,7 @@ class BlobIndex:
         """(P,) bool: in view, and a blob lies where the point's own blob would be or could be
         merged into (2 · f · marker radius / z px, at least the gate)."""
         out = np.zeros(cam.size, dtype=bool)
-        v = np.flatnonzero(in_view)
+        v = _nz(in_view)
         if v.size:
             f = self.rays.rig.K[cam[v], 0, 0]
             radius = np.maximum(2.0 * f * self.rays.marker_radius / z[v],
@@ -723,9 +743,11 @@ def _join_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
     ok = (src < 0) | (src != v.t[i])
     i, ray, cost, src = i[ok], ray[ok], cost[ok], src[ok]
     if ray.size:
-        take = np.flatnonzero(greedy_one_to_one(ray, i, cost, (rays.n_rays, v.t.size)))
-        lost = np.unique(src[take][src[take] >= 0])
-        take = take[~np.isin(v.t[i[take]], lost)]  # a track giving up a ray takes none
+        take = _nz(greedy_one_to_one(ray, i, cost, (rays.n_rays, v.t.size)))
+        lost = src[take][src[take] >= 0]
+        losing = np.zeros(tr.count, dtype=bool)
+        losing[lost] = True
+        take = take[~losing[v.t[i[take]]]]  # a track giving up a ray takes none
         tr.dissolve(lost)
         tr.add_rays(v.t[i[take]], ray[take])
 
@@ -748,17 +770,17 @@ def _pair_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.nd
     work.considered += int((n_side[:, 0] * n_side[:, 1]).sum())
     elig = free | weak
     if ident:
-        fr = np.flatnonzero(elig & (tr.labels >= 0))
+        fr = _nz(elig & (tr.labels >= 0))
         key = merge[rays.camera[fr]] * (1 << 32) + tr.labels[fr]
         s = side[rays.camera[fr]]
         f0, f1 = fr[s == 0], fr[s == 1]
         k1 = key[s == 1]
-        order = np.argsort(k1, kind="stable")
+        order = k1.argsort(kind="stable")
         i, j = equal_pairs(key[s == 0], k1[order])
         a, b = f0[i], f1[order[j]]
     else:
         n_elig = np.bincount(rays.camera[elig], minlength=rays.n_cameras)
-        cams = np.flatnonzero((merge >= 0) & (n_elig > 0))
+        cams = _nz((merge >= 0) & (n_elig > 0))
         c0, c1 = cams[side[cams] == 0], cams[side[cams] == 1]
         # Every (camera of A, camera of B) of the same merge.
         ci, cj = np.repeat(c0, c1.size), np.tile(c1, c0.size)
@@ -774,5 +796,5 @@ def _pair_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.nd
     ok &= (src < 0) | (cost < tr.cost[np.maximum(src, 0)])
     a, b, s, t, cost, src = a[ok], b[ok], s[ok], t[ok], cost[ok], src[ok]
     take = greedy_one_to_one(a, b, cost, (rays.n_rays, rays.n_rays))
-    tr.dissolve(np.unique(src[take][src[take] >= 0]))
+    tr.dissolve(src[take][src[take] >= 0])
     return tr.add_pairs(a[take], b[take], s[take], t[take], cost[take])
