@@ -287,7 +287,7 @@ class IntList(_Field):
     def type_text(self) -> str:
         rng = f" ≥ {self.lo}" if self.hi == INT64_MAX else f" {self.lo}..{_text(str(self.hi))}"
         order = ", ascending" if self.increasing else ""
-        return f"list of int{rng}{order}" + (f", starts with `{self.first}`" if self.first else "")
+        return f"list of int{rng}{order}" + (f", first = `{self.first}`" if self.first else "")
 
     def shape_text(self) -> str:
         n = self.length or self.bind

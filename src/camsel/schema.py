@@ -24,7 +24,7 @@ import numpy as np
 
 from camsel.clock import STAGES
 from camsel.codec import MAX_PAYLOAD, WireError
-from camsel.config import COSTS
+from camsel.config import COSTS, FIRST_LEVELS
 from camsel.fields import (
     INT64_MAX,
     Array,
@@ -210,8 +210,14 @@ ENVELOPE = (
         kind="map str → int"),
 )
 
-_HOST_CAMS = IntList("cams", "the sender's cameras, ascending; `cams[0]` is its host id",
-                     hi="N-1", bind="K", first="cam", increasing=True)
+
+
+def _host_cams(whose: str) -> IntList:
+    """Field ``cams`` of a per-host kind: the cameras of the process named by the key."""
+    return IntList("cams", f"{whose}, ascending; `cams[0]` is its host id", hi="N-1", bind="K",
+                   first="cam", increasing=True)
+
+
 _PACE = Choice("pace", "`realtime`: frames due on the clock; `lockstep`: each frame after the "
                "previous tree", allowed=PACES)
 
@@ -304,7 +310,7 @@ SCHEMAS: dict[str, Kind] = {k.name: k for k in (
         _PACE,
     ), timed=True, size=lambda n: 0, size_doc="H", doc="sim → coordinator: frame t is out"),
     _kind("input", (
-        _HOST_CAMS,
+        _host_cams("the cameras of the destination process"),
         Array("predictions", "x̂_m(t\\|t−1) in metres, world frame; row m is marker m",
               shape=("M", 3)),
         Array("centroids", "blob centroids (u, v) in pixels, each camera's in the shuffled order "
@@ -315,8 +321,8 @@ SCHEMAS: dict[str, Kind] = {k.name: k for k in (
     ), timed=True, cam_lo=0, cam_hi="N-1",
         size=lambda n: 24 * MAX_MARKERS + 16 * n * MAX_BLOBS + _lists(n),
         size_doc="H + 24·M + 16·N·MAX_BLOBS + L", doc="sim → one camnode process"),
-    _kind("tables", (_HOST_CAMS, *_table_body("tables")), timed=True, cam_lo=0, cam_hi="N-1",
-          size=lambda n: 16 * n * MAX_MARKERS + _lists(n), size_doc="H + 16·N·M + L",
+    _kind("tables", (_host_cams("the sender's cameras"), *_table_body("tables")), timed=True,
+          cam_lo=0, cam_hi="N-1", size=lambda n: 16 * n * MAX_MARKERS + _lists(n), size_doc="H + 16·N·M + L",
           doc="camnode process → neighbours (mesh) or the relay (forward)"),
     _kind("bundle", (
         IntList("cams", "the *other* processes' cameras whose tables follow, ascending; may be "
@@ -328,7 +334,7 @@ SCHEMAS: dict[str, Kind] = {k.name: k for k in (
         size=lambda n: 16 * n * MAX_MARKERS + _lists(n), size_doc="H + 16·N·M + L",
         doc="relay → camnode process"),
     _kind("rows", (
-        _HOST_CAMS,
+        _host_cams("the sender's cameras"),
         Array("rows", "row i is the cost row c(cams[i], ·), ≥ 0, zero at its own camera and for "
               "non-neighbours", shape=("K", "N")),
         Rule(_row_values),
@@ -338,8 +344,7 @@ SCHEMAS: dict[str, Kind] = {k.name: k for k in (
     ), timed=True, frame_lo=-1, cam_lo=0, cam_hi="N-1", size=lambda n: 8 * n * n + _lists(n),
         size_doc="H + 8·N² + L", doc="camnode process → coordinator"),
     _kind("host", (
-        IntList("cams", "the cameras the process hosts, `cams[0]` = host id", hi="N-1", bind="K",
-                first="cam", increasing=True),
+        _host_cams("the cameras the process hosts"),
         IntList("needs", "other processes' cameras whose tables its cameras need (their "
                 "overlap-graph neighbours); only final once the process's `ready` tokens are up "
                 "(before, it is `[]`)", hi="N-1", increasing=True, disjoint="cams",
@@ -354,8 +359,11 @@ SCHEMAS: dict[str, Kind] = {k.name: k for k in (
     ), frame_lo=-1, frame_fixed=-1, cam_lo=0, cam_hi="N-1", size=lambda n: MAX_VOXELS // 8,
         size_doc="H + MAX_VOXELS / 8", doc="a camera's voxel set (start-up queryable)"),
     _kind("tree", (
-        Custom("tree", "the SPEC §8 tree: `n_cameras` (= N if given), `first_level`, `cost`, "
-               "`levels` (§5; `camsel.treecheck`); with `--memory` also `\"memory\": true`",
+        Custom("tree", "the SPEC §8 tree: `n_cameras` (= N if given), `first_level` ("
+               + "/".join(f"`{x}`" for x in FIRST_LEVELS) + "), `cost` ("
+               + "/".join(f"`{x}`" for x in COSTS) + "), `levels` (§5, `camsel.treecheck`); "
+               "with `--memory` also `\"memory\": true` (higher levels scored by the markers not "
+               "yet reconstructed, `coordinator.memory`)",
                checker=lambda tree, ctx: check_tree(tree, ctx["N"]), bind="n_cameras",
                kind="map"),
         IdSet("missing", "cameras whose rows did not arrive by the time the tree was built (their "
