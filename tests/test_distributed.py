@@ -90,8 +90,9 @@ def check_equal_to_simulate(tmp_path: Path, out: str, run_args: list[str], frame
     got = json.loads(out)
     want = simulate_json(run_args)
     if "frames" in got:  # launch's frame lines also say what each frame got: here, all kept whole
-        outcomes = {(f.pop("outcome"), repr(f.pop("missing")), repr(f.pop("partial"))) for f in got["frames"]}
-        assert outcomes == {("kept", "[]", "[]")}, outcomes
+        outcomes = [(f.pop("outcome"), f.pop("missing", None), f.pop("partial", None))
+                    for f in got["frames"]]
+        assert all(o == ("kept", [], []) for o in outcomes), outcomes
     for key in (k for k in want if k not in OFFLINE_ONLY):  # the same object as simulate --json ...
         assert canon(got[key]) == canon(want[key]), key
     assert {"latency", "drops", "deliveries", "run"} <= set(got)  # ... plus the run's own sections

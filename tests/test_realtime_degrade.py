@@ -65,7 +65,7 @@ def test_admission_by_hand() -> None:
     a.sent(0, 0, set())
     assert a.decide(8 * MS, 8 * MS, 8 * MS, 0, {0}) is None  # nothing measured yet
     assert a.decide(8 * MS, 8 * MS, 8 * MS, 0, {0, 1, 2}) == "in_flight"
-    a.tree(0, 0, 20 * MS)
+    a.tree(0, 0, 20 * MS, 0)
     assert a.lone == 20 * MS
     a.sent(1, 100 * MS, set())  # alone: predicted back at 100 + 20
     assert a.back[1] == 120 * MS
@@ -84,20 +84,48 @@ def test_admission_by_hand() -> None:
 def test_admission_spacing_from_overlapping_trees() -> None:
     from sim.node import Admission
 
-    a = Admission(25 * MS, 8_333_333)
+    a = Admission(60 * MS, 8_333_333)
     a.sent(0, 0, set())
     a.sent(1, 10 * MS, {0})
-    a.tree(0, 0, 40 * MS)
-    a.tree(1, 10 * MS, 80 * MS)  # sent before tree 0 came: 40 ms between the two trees
+    a.tree(0, 0, 40 * MS, 0)
+    a.tree(1, 10 * MS, 80 * MS, 10 * MS)  # sent before tree 0 came: 40 ms between the two trees
     assert a.lone == 55 * MS  # median of 40 and 70
     assert a.spacing(80 * MS) == 40 * MS
     assert a.spacing(80 * MS + 10**9) == pytest.approx(20 * MS)  # halves per idle second
     a.sent(2, 100 * MS, set())  # alone: back at 155
-    # Behind it, a frame due at 110 would be back at ≈ 155 + 40, far past 110 + 25.
+    # Behind it, a frame due at 110 would be back at ≈ 155 + 40, past 110 + 60.
     assert a.decide(110 * MS, 110 * MS, 110 * MS, 0, {2}) == "predicted_late"
     for k in range(12):  # the lone figure is the median of the last 9 round trips
-        a.tree(10 + k, 0, (k + 1) * MS)
+        a.tree(10 + k, 0, (k + 1) * MS, 0)
     assert a.lone == 8 * MS  # median of 4 .. 12 ms
+    # A tree cut short by a deadline (not whole) did not make it in time: it counts as one
+    # period past its budget (due 0 + 60 + 8.33 ms), not as the 3 ms it took.
+    for k in range(5):
+        a.tree(30 + k, 0, 3 * MS, 0, whole=False)
+    assert a.lone == 60 * MS + 8_333_333  # 5 of the last 9 samples
+
+
+def test_admission_window_shrinks_on_a_miss_and_grows_back() -> None:
+    from sim.node import Admission
+
+    a = Admission(25 * MS, 8_333_333, cut=0.5)
+    assert a.window == 3.0  # starts at max_in_flight
+    a.tree(0, 0, 10 * MS, 0)  # in time: stays at the maximum
+    assert a.window == 3.0
+    a.tree(1, 5 * MS, 40 * MS, 5 * MS)  # late (40 > 5 + 25): halved
+    assert a.window == 1.5
+    a.tree(2, 10 * MS, 45 * MS, 10 * MS, whole=False)  # sent before that cut: not cut again
+    assert a.window == 1.5
+    assert a.decide(50 * MS, 50 * MS, 50 * MS, 0, {7}) == "in_flight"  # ⌊1.5⌋ = 1 in flight
+    a.tree(3, 50 * MS, 60 * MS, 50 * MS)  # in time: + 1/1.5
+    assert a.window == pytest.approx(1.5 + 1 / 1.5)
+    assert a.decide(90 * MS, 90 * MS, 90 * MS, 0, {7, 8}) == "in_flight"  # ⌊2.17⌋ = 2
+    a.tree(4, 70 * MS, 200 * MS, 70 * MS, whole=False)  # sent after the cut: halved again
+    assert a.window == pytest.approx((1.5 + 1 / 1.5) / 2)
+    a.tree(5, 250 * MS, 400 * MS, 250 * MS, whole=False)
+    assert a.window == 1.0  # never below one: a lone frame always goes
+    assert Admission(25 * MS, 8_333_333).cut == 0.75  # the default: a miss costs a quarter
+    assert a.decide(500 * MS, 500 * MS, 500 * MS, 0, set()) is None
 
 
 class _Server:
@@ -176,11 +204,13 @@ def test_overloaded_sim_renders_only_what_it_sends_and_queues_nothing(tmp_path, 
         sim._tally_until(F - 1)
         sim.frames_file.close()
     take, sent = sim.tally.take, sim.tally.sent
-    assert take["total"] == F and sent == len(server.queued_at_send) >= 2
-    assert take["skipped"] == F - sent == sum(sim.skipped.values())
-    assert sim.skipped["predicted_late"] + sim.skipped["in_flight"] > 0
-    assert max(q for q, measured in server.queued_at_send if measured) == 0  # none queued behind
-    assert len(renders) <= 2 * sent and set(renders) >= {t for t in range(F) if sim.pub[t]}
+    why = (take, sim.skipped, sent, len(renders), server.queued_at_send)
+    assert take["total"] == F and sent == len(server.queued_at_send) >= 2, why
+    assert take["skipped"] == F - sent == sum(sim.skipped.values()), why
+    assert sim.skipped["predicted_late"] + sim.skipped["in_flight"] > 0, why
+    assert max((q for q, measured in server.queued_at_send if measured), default=0) == 0, why
+    assert len(renders) <= 2 * sent, why
+    assert set(renders) >= {t for t in range(F) if sim.pub[t]}
     lines = [json.loads(x) for x in (tmp_path / "frames.jsonl").read_text().splitlines()]
     assert sorted(e["frame"] for e in lines) == list(range(F))
     by = {e["frame"]: e for e in lines}

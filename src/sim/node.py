@@ -62,27 +62,33 @@ OBSERVED_MAX = 1024
 
 
 class Admission:
-    """Whether a real-time frame goes out: its tree predicted back within the budget (SPEC §10).
+    """Whether a real-time frame goes out: its tree can come back whole within the budget
+    (SPEC §10; docs/protocol.md §6).
 
-    A first-in first-out model of the whole pipeline, fed with the round trips the sim measures
-    (frame sent → tree in, ns): ``lone`` is the median of the last ``samples`` round trips (what a
-    frame costs when nothing queues before it); ``spacing`` an exponential mean of the time between
-    two trees whose frames were in flight together (how fast the pipeline lets trees out when
-    frames queue). ``spacing`` halves for every second without such a pair, so after the load
-    eases a second frame in flight is tried again.
+    Fed with every tree the sim gets: its round trip (frame sent → tree in, ns) and whether it
+    came *in time* (whole — no camera missing but those down, no partial row — and by due +
+    budget). Two limits, and a frame with nothing in flight always goes (the take never sends
+    less than lock-step would, however slow one frame is):
 
-    A frame sent at ``send`` while frames are in flight is predicted back at
-    ``max(send + lone, back(youngest in flight) + spacing)``, where back(f) is f's own prediction,
-    or the decision's time if f is overdue. :meth:`decide` gives None (send it) when nothing is
-    in flight (a lone frame always goes: the take never sends less than lock-step), else
-    ``"in_flight"`` when ``max_in_flight`` = max(1, budget // period) frames are, else
-    ``"predicted_late"`` when the prediction is past due + budget.
+    * a window of frames in flight, ``window`` (1 … ``max_in_flight`` = max(1, ⌊budget /
+      period⌋)): + 1/window for a tree in time, × ``cut`` for one that was not (at most once
+      per round trip: not again for frames sent before the last cut), so the take carries as
+      many frames at once as the machine turns into whole trees → ``"in_flight"``;
+    * a prediction: a first-in first-out model of the pipeline with ``lone`` = the median of the
+      last ``samples`` round trips (a tree not in time counts as one period past its budget at
+      least) and ``spacing`` = an exponential mean of the time between two trees whose frames
+      were in flight together (halved for each second without such a pair, so a second frame is
+      tried again after the load eased). A frame sent at ``send`` is predicted back at
+      ``max(send + lone, back(youngest in flight) + spacing)`` (back(f): f's own prediction, at
+      least the decision's time); past due + budget → ``"predicted_late"``.
     """
 
     def __init__(self, budget_ns: int, period_ns: int, samples: int = 9,
-                 spacing_weight: float = 0.2) -> None:
+                 spacing_weight: float = 0.2, cut: float = 0.75) -> None:
         self.budget_ns, self.period_ns = int(budget_ns), int(period_ns)
         self.max_in_flight = max(1, self.budget_ns // self.period_ns)
+        self.window, self.cut = float(self.max_in_flight), float(cut)
+        self._cut_at = 0  # when the window was last halved
         self._rt: list[int] = []
         self.samples, self.weight = int(samples), float(spacing_weight)
         self.lone: int | None = None
@@ -109,7 +115,7 @@ class Admission:
         ahead = [f for f in in_flight if not now < self.back.get(f, 0) <= at]
         if not ahead:
             return None
-        if len(ahead) >= self.max_in_flight:
+        if len(ahead) >= min(self.max_in_flight, int(self.window)):
             return "in_flight"
         if self.lone is None:
             return None  # nothing measured yet
@@ -123,10 +129,17 @@ class Admission:
             self.back = {f: b for f, b in self.back.items() if f in in_flight}
         self.back[t] = self._predict(pub, [f for f in in_flight if f != t], pub)
 
-    def tree(self, t: int, pub: int, rx: int) -> None:
-        """Frame t's tree came in at ``rx`` (it was sent at ``pub``)."""
+    def tree(self, t: int, pub: int, rx: int, due: int, whole: bool = True) -> None:
+        """Frame t's tree came in at ``rx`` (it was due at ``due``, sent at ``pub``); ``whole``:
+        no camera missing (but those down) and no partial row."""
         self.back.pop(t, None)
-        self._rt.append(rx - pub)
+        in_time = whole and rx <= due + self.budget_ns
+        if in_time:
+            self.window = min(float(self.max_in_flight), self.window + 1.0 / self.window)
+        elif pub >= self._cut_at:  # sent after the last cut: this window did not carry it
+            self.window, self._cut_at = max(1.0, self.window * self.cut), rx
+        rt = rx - pub if whole else max(rx - pub, due + self.budget_ns + self.period_ns - pub)
+        self._rt.append(rt)
         if len(self._rt) > self.samples:
             del self._rt[0]
         self.lone = int(np.median(self._rt))
@@ -239,6 +252,7 @@ class Sim(Node):
         self.tally = profiling.TakeTally(self.budget_ns, self.period_ns)
         self.admission = Admission(self.budget_ns, self.period_ns)
         self.render_ns = 0  # the recent render's time (exponential mean)
+        self.rendered_ahead = -1  # the last frame rendered before its due time
         self.scores = EvaluationMean()
         # Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM.
         self.frames_file = _open_out(frames_out, "--frames-out")
@@ -279,8 +293,6 @@ class Sim(Node):
             return
         self.tree_rx[t] = rx
         self.in_flight.discard(t)
-        if self.pace == "realtime":
-            self.admission.tree(t, int(self.pub[t]), rx)
         tree = msg["tree"]
         observed, present, truth = self.observed.pop(t)
         if msg["missing"]:
@@ -291,6 +303,9 @@ class Sim(Node):
         if msg["partial_rows"]:  # whole in cameras, but some rows lacked a neighbour's table
             self.trees_with_partial_rows += 1
             self.partial[t] = int(self.partial[t]) | profiling.PARTIAL_ROWS
+        if self.pace == "realtime":  # cut short by a deadline? (a camera down is not lateness)
+            in_time = not msg["partial_rows"] and set(msg["missing"]) <= set(msg["absent"])
+            self.admission.tree(t, int(self.pub[t]), rx, int(self.due[t]), in_time)
         if not self.floor:
             evaluation = evaluate_tree(tree, observed, self.params.rays, present)
             outcome = ("partial" if self.partial[t] else "kept") \
@@ -423,6 +438,7 @@ class Sim(Node):
         images = source.render(t, truth)
         took = time.perf_counter_ns() - t0
         self.render_ns = took if self.render_ns == 0 else int(0.8 * self.render_ns + 0.2 * took)
+        self.counts["render"] = self.counts.get("render", 0) + 1
         return Frame(frame=t, predictions=pred, images=images, truth=truth)
 
     def _skip(self, t: int, reason: str, frames: int = 1) -> None:
@@ -430,6 +446,8 @@ class Sim(Node):
         take gets its line in the frames file; the rest of a take that ends early (``frames`` >
         1: stopped, or the coordinator lost in lock-step) gets none, however long it was."""
         self.skipped[reason] += frames
+        if self.rendered_ahead == t:  # rendered while waiting, then not sent after all
+            self.counts["render:unsent"] = self.counts.get("render:unsent", 0) + 1
         if frames == 1 and self.frames_file is not None and not self.floor:
             self.frames_file.write(json.dumps({"frame": t, "outcome": "skipped", "reason": reason})
                                    + "\n")
@@ -479,9 +497,11 @@ class Sim(Node):
             if frame is None:  # render ahead while waiting, if it will be sent at its due time
                 with self.lock:
                     now = wire.now_ns()
-                    ahead = now < due and self._skip_reason(due, due, now, self.render_ns) is None
+                    ahead = now + self.render_ns <= due and \
+                        self._skip_reason(due, due, now, self.render_ns) is None
                 if ahead:
                     frame = self._render(source, *world)
+                    self.rendered_ahead = t
             with self.lock:
                 self._wait(due)
                 now = wire.now_ns()
