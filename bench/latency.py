@@ -34,10 +34,10 @@ Sections (all run by default; --only SECTION runs one):
 
 1. kept — real time kept? Rows N:K:Hz (--kept, default 10:1:60, 20:1:30, 20:10:120), M = 300,
    --kept-frames F (default 1200: 10 s at 120 Hz). Columns: N, M, K, procs, Hz, budget ms,
-   frames, kept %, partial, late, skipped (by reason, `take.skipped_by_reason`: in_flight = as
-   many frames in flight as fit in the budget, the pipeline is behind; behind = the sim itself was
-   more than a period late, its own rendering did not keep up; any other reason the sim records
-   is listed too), no_tree, e2e p50/p99 ms,
+   frames, kept %, partial, late, skipped (by reason, `take.skipped_by_reason`: in_flight = the
+   sim's window of frames in flight is full, the pipeline is behind; predicted_late = the tree
+   would come back past the budget; behind = the sim itself was more than a period late; any
+   other reason the sim records is listed too), no_tree, e2e p50/p99 ms,
    growth ×, CPU ms/frame (total, sim, camnode, coordinator, router), camnode rx/tx per frame,
    projected e2e p50/p99 ms, verdict.
 2. max-rate — the highest rate kept, per N (--rate-n, default 10,20,50,100) × K (--rate-k,

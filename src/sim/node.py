@@ -12,10 +12,11 @@ overlap (t+1 goes out before tree t is in). Every frame carries its latency budg
 partial rows, and *late* past it. Work is skipped, never queued, and decided before the frame is
 rendered (the world moves on every frame; only frames that are sent are rendered, ahead of their
 due time when the sim is idle): a frame is not sent (``skipped``, by reason) when the sim itself
-is more than a period behind (``behind``), while as many frames as fit in the budget still wait
-for their trees (``in_flight``), or when its tree is predicted back past the budget from the
-measured round trips and the frames in flight (``predicted_late``, :class:`Admission`; a frame
-with nothing in flight always goes); frames an operator's stop cut off are ``stopped``.
+is more than a period behind (``behind``), while its window of frames in flight is full (at most
+as many as fit in the budget, fewer while trees come back cut short or late: ``in_flight``), or
+when its tree is predicted back past the budget from the measured round trips and the frames in
+flight (``predicted_late``; :class:`Admission`, a frame with nothing in flight always goes);
+frames an operator's stop cut off are ``stopped``.
 ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs larger than the
 machine plays in real time; the sustained rate is reported). ``--frames-out`` gets one line per
 frame of the take played: its ``outcome`` (kept, partial, late, no_tree, skipped with its
