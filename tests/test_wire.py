@@ -806,6 +806,65 @@ def test_stamp_uses_the_chosen_clock() -> None:
     assert set(fresh["stamps"]) == {"frame_rx"}
 
 
+def test_a_clock_is_a_value_its_owner_passes_on() -> None:
+    from camsel.clock import Clock
+    from camsel.runtime import Node
+    wall, mono = Clock("wall"), Clock("monotonic")
+    # the two sources are decades apart, so one second tells them apart
+    assert abs(wall.now_ns() - time.time_ns()) < 10**9
+    assert abs(mono.now_ns() - time.monotonic_ns()) < 10**9
+    msg: dict = {}
+    t = wall.stamp(msg, "row_pub")
+    assert msg == {"stamps": {"row_pub": t}} and abs(t - time.time_ns()) < 10**9
+    with pytest.raises(ValueError):
+        wall.stamp(msg, "nope")
+    for bad in ("gps", "", None, 1):
+        with pytest.raises(InputError):
+            Clock(bad)
+    assert Node("n", RUN, clock=wall).clock is wall  # injected: the process default is untouched
+    assert wire.get_clock() == "monotonic" and Node("n", RUN).clock is wire.default_clock()
+
+
+def test_wire_re_exports_each_job_modules_own_objects() -> None:
+    from camsel import clock, codec, drops, messages, schema, topology, treecheck
+    for mod in (clock, codec, drops, messages, schema, topology, treecheck):
+        shared = set(wire.__all__) & set(mod.__all__)
+        assert all(getattr(wire, n) is getattr(mod, n) for n in shared), mod.__name__
+    covered = set().union(*(m.__all__ for m in (clock, codec, drops, messages, schema, topology,
+                                                treecheck)))
+    assert set(wire.__all__) - covered == {"ENCODING", "default_clock", "set_clock", "get_clock",
+                                           "now_ns", "stamp"}
+
+
+def test_the_job_modules_do_not_import_the_facade() -> None:
+    import subprocess
+    import sys
+    code = ("import sys, camsel.topology, camsel.codec, camsel.clock, camsel.fields, camsel.schema, "
+            "camsel.messages, camsel.drops; print('camsel.wire' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_a_new_kind_is_one_schema_entry(monkeypatch: pytest.MonkeyPatch) -> None:
+    from camsel import schema
+    from camsel.fields import Choice, Int, Kind
+    ping = Kind("ping", (Int("seq", "how many pings before this one", lo=0, hi="N"),
+                         Choice("mood", "how the sender is", allowed=("ok", "busy"))),
+                frame_lo=-1, doc="anyone → anyone")
+    monkeypatch.setitem(schema.SCHEMAS, "ping", ping)
+    msg = {"v": 2, "kind": "ping", "run": RUN, "frame": -1, "cam": -1, "stamps": {}, "seq": 3,
+           "mood": "ok"}
+    assert wire.decode_validated(wire.encode(msg), "ping", n_cameras=3, run=RUN) == msg
+    for bad, reason in (({"seq": 4}, "range"), ({"seq": "3"}, "field"), ({"mood": "x"}, "field"),
+                        ({"frame": -2}, "range"), ({"cam": 0}, "range")):
+        with pytest.raises(WireError) as info:
+            wire.validate({**msg, **bad}, "ping", n_cameras=3, run=RUN)
+        assert info.value.reason == reason, bad
+    assert ("| ping | `seq` | int 0..N |  | how many pings before this one |"
+            in schema.doc_tables()["bodies"].splitlines())
+
+
 def test_drop_counter_counts_and_logs_first_few(caplog: pytest.LogCaptureFixture) -> None:
     drops = wire.DropCounter("test", log_first=2)
     with caplog.at_level(logging.WARNING, logger="test"):

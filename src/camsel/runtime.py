@@ -25,6 +25,7 @@ from typing import Any
 import zenoh
 
 from camsel import profiling, topology, wire
+from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
 
@@ -97,8 +98,12 @@ class Node:
     role = "node"
     n: int | None = None  # cameras in the rig, set by the role: sizes the payload limits
 
-    def __init__(self, name: str, run: str, exchange: str | None = None) -> None:
+    def __init__(self, name: str, run: str, exchange: str | None = None,
+                 clock: Clock | None = None) -> None:
         self.name, self.run, self.exchange = name, run, exchange
+        #: The stamp clock of this node's receive stamps and deadlines; by default the process's
+        #: (:func:`camsel.wire.default_clock`, which :func:`check_node_arguments` sets from --clock).
+        self.clock = clock if clock is not None else wire.default_clock()
         self.lock = threading.RLock()
         self._cond = threading.Condition(self.lock)
         self.stop = threading.Event()
@@ -192,7 +197,7 @@ class Node:
         (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock.
         A payload above :func:`camsel.wire.max_payload` is a drop ``<kind>/oversize``, unread."""
         self._route("receive", kind, "put")
-        lock, now, drops = self.lock, wire.now_ns, self.drops
+        lock, now, drops = self.lock, self.clock.now_ns, self.drops
         tally = self.counter("rx", kind)
         limit = wire.max_payload(kind, self.n)
 
@@ -360,7 +365,7 @@ class Node:
         """Keep time until stopped: sleep to the earliest deadline, then :meth:`on_deadline`."""
         with self._cond:
             while not self.stop.is_set():
-                now = wire.now_ns()
+                now = self.clock.now_ns()
                 if self._wake_ns is not None and self._wake_ns <= now:
                     self._wake_ns = None
                     try:
