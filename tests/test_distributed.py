@@ -76,7 +76,7 @@ def simulate_json(args: list[str]) -> dict:
     from app.cli import main
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert main(["simulate", "--json", *args]) == 0
+        assert main(["simulate", "--json", "--match", "off", *args]) == 0  # no wall times
     return json.loads(buf.getvalue())
 
 
@@ -374,7 +374,8 @@ def test_simulate_reference_is_reproducible_across_processes() -> None:
     interpreter (no state of this process leaks into it), and another seed gives another run."""
     import subprocess
     args = ["--cameras", "8", "--markers", "100", "--frames", "3", "--seed", "3"]
-    fresh = subprocess.run([sys.executable, "-m", "app.cli", "simulate", "--json", *args],
+    fresh = subprocess.run([sys.executable, "-m", "app.cli", "simulate", "--json", "--match", "off",
+                            *args],
                            capture_output=True, text=True, timeout=120, check=True)
     assert canon(json.loads(fresh.stdout)) == canon(simulate_json(args))
     assert canon(simulate_json(args[:-1] + ["4"])["levels"]) != canon(simulate_json(args)["levels"])
