@@ -117,3 +117,18 @@ def test_envelope_rows_name_the_envelope() -> None:
     for name in names:
         with pytest.raises(WireError):
             wire.validate({k: v for k, v in msg.items() if k != name}, "tree", **limits)
+
+
+def test_the_pages_size_limits_are_max_payload() -> None:
+    text = DOC.read_text(encoding="utf-8")
+    table = text[text.index("| kind | limit (bytes) | N = 6 | N = 20 | N = 500 |"):]
+    rows = table.split("\n\n")[0].splitlines()[2:]
+    seen = set()
+    for line in rows:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        for kind in (k.strip() for k in cells[0].split(",")):
+            seen.add(kind)
+            for n, cell in zip((6, 20, 500), cells[2:], strict=True):
+                want = wire.max_payload(kind, n)
+                assert cell == ("64 MiB" if want == 64 * 2**20 else f"{want:,}"), (kind, n, cell)
+    assert seen == set(wire.KINDS)

@@ -66,6 +66,7 @@ def _size(text: str) -> tuple[str, int, int]:
 
 
 def _text(text: str) -> str:
+    """A size as the doc writes it (a real minus sign)."""
     return text.replace("-", "−")
 
 
@@ -107,9 +108,11 @@ class _Field:
     TYPE: ClassVar[str] = ""
 
     def type_text(self) -> str:
+        """The doc's type column: the type and its limits."""
         return self.TYPE
 
     def shape_text(self) -> str:
+        """The doc's shape column ("" for a scalar)."""
         return ""
 
     def rows(self) -> Iterator[Row]:
@@ -521,17 +524,11 @@ class Records(_Field):
 
 
 @dataclass(frozen=True)
-class Custom(_Field):
-    """A field with a checker of its own, ``checker(value, ctx) → bound value``, binding
-    ``bind``; ``kind`` and ``size`` are its doc's type and shape."""
+class _Described(_Field):
+    """A field whose doc type and shape are given as text: ``kind`` and ``size``."""
 
-    checker: Callable[[Any, Ctx], Any] | None = None
-    bind: str = ""
     kind: str = ""
     size: str = ""
-
-    def _check(self, msg: dict[str, Any], ctx: Ctx) -> Any:
-        ctx[self.bind] = self.checker(msg.get(self.name), ctx)
 
     def type_text(self) -> str:
         return self.kind
@@ -541,20 +538,23 @@ class Custom(_Field):
 
 
 @dataclass(frozen=True)
-class Doc(_Field):
-    """A field that is documented and never checked (receivers ignore it like any extra field)."""
+class Custom(_Described):
+    """A field with a checker of its own, ``checker(value, ctx) → bound value``, binding
+    ``bind``."""
 
-    kind: str = ""
-    size: str = ""
+    checker: Callable[[Any, Ctx], Any] | None = None
+    bind: str = ""
+
+    def _check(self, msg: dict[str, Any], ctx: Ctx) -> Any:
+        ctx[self.bind] = self.checker(msg.get(self.name), ctx)
+
+
+@dataclass(frozen=True)
+class Doc(_Described):
+    """A field that is documented and never checked (receivers ignore it like any extra field)."""
 
     def _check(self, msg: dict[str, Any], ctx: Ctx) -> None:
         """Nothing to check."""
-
-    def type_text(self) -> str:
-        return self.kind
-
-    def shape_text(self) -> str:
-        return self.size
 
 
 @dataclass(frozen=True)
@@ -578,9 +578,10 @@ class Group:
     together: tuple[str, ...] = ()
     label: str | None = None
     need_msg: str = ""
+    compiled_checks: tuple[Check, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_run", compiled(self.checks))
+        object.__setattr__(self, "compiled_checks", compiled(self.checks))
 
     def check(self, msg: dict[str, Any], ctx: Ctx) -> None:
         if self.when is not None:
@@ -592,7 +593,7 @@ class Group:
                 return
             if not all(has):
                 raise WireError(self.need_msg, "field")
-        for check in self._run:
+        for check in self.compiled_checks:
             check(msg, ctx)
 
 
@@ -602,9 +603,9 @@ class Kind:
 
     ``frame_lo``: the lowest frame id (−1 for out-of-frame kinds); ``frame_fixed``: the only
     frame id allowed, if any. ``cam_lo`` / ``cam_hi``: the payload id's range (``cam_hi`` an int
-    or a size, e.g. ``"N-1"``). ``timed``: it carries ``due_ns`` and ``budget_ns`` (``head``,
-    checked before the body). ``size(n)``: the largest body in bytes for n cameras;
-    ``size_doc`` its formula. ``doc``: what the kind is for.
+    or ``"N-1"``, the receiver's last camera id). ``timed``: it carries ``due_ns`` and
+    ``budget_ns`` (``head``, checked before the body). ``size(n)``: the largest body in bytes for
+    n cameras; ``size_doc`` its formula. ``doc``: what the kind is for.
     """
 
     name: str

@@ -54,7 +54,7 @@ from camsel.treecheck import check_tree
 __all__ = [
     "SCHEMA_VERSION", "SCHEMAS", "KINDS", "TIMED_KINDS", "PACES", "COMMANDS", "MAX_CAMERAS",
     "MAX_MARKERS", "MAX_BLOBS", "MAX_VOXELS", "SCENE_ABSENT", "SCENE_FEW_RAYS", "SCENE_LEVEL_KEYS",
-    "SCENE_RIG_KEYS", "validate", "max_payload", "doc_tables", "sync_doc",
+    "SCENE_RIG_KEYS", "TIMING", "ENVELOPE", "validate", "max_payload", "doc_tables", "sync_doc",
 ]
 
 SCHEMA_VERSION = 2
