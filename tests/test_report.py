@@ -132,6 +132,36 @@ def test_report_command(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFix
 
 # ---- a real browser ----------------------------------------------------------------------------
 
+#: The page's visible text, its table cells and its latency table's rows, read in the browser.
+READ_PAGE = """return {text: document.body.innerText,
+  cells: Array.from(document.querySelectorAll('td, th')).map((c) => c.innerText.trim()),
+  latency: Array.from(document.querySelectorAll('#latency-table tr')).slice(1).map(
+    (r) => Array.from(r.cells).map((c) => c.innerText.trim()))}"""
+REPRS = ("None", "True", "False", "null", "undefined", "NaN", "[]", "{}")
+
+
+def assert_reads_well(page: dict) -> None:
+    """What a person sees: no JSON or Python repr in the text, no None / True / False cell."""
+    for raw in ('{"', "{'", '["', "['", "[{"):
+        assert raw not in page["text"], (raw, page["text"][page["text"].find(raw) - 200:][:400])
+    bad = [c for c in page["cells"] if c in REPRS or c.startswith(("[", "{"))]
+    assert not bad, bad
+
+
+def assert_latency_in_ms(rows: list[list[str]], lat: dict) -> None:
+    """The latency table: every percentile cell in ms, and each equal (to its 3 significant
+    digits) to results.json's µs over 1000."""
+    want = {s.replace("_", " "): v for s, v in lat["stages"].items()}
+    want["end to end"] = lat["end_to_end"]
+    assert {r[0] for r in rows} >= set(want), rows
+    for r in rows:
+        if r[0] not in want:
+            continue
+        for cell, q in zip(r[1:5], ("p50_us", "p95_us", "p99_us", "max_us"), strict=True):
+            assert cell.endswith(" ms"), r
+            assert float(cell[:-3]) == pytest.approx(want[r[0]][q] / 1e3, rel=6e-3), (r, q)
+
+
 def test_report_renders_in_headless_chromium(run_dir: Path, chromium: tuple[str, str],
                                              tmp_path: Path) -> None:
     driver = headless_chrome(chromium, "1400,2200", "--use-angle=swiftshader",
@@ -146,14 +176,83 @@ def test_report_renders_in_headless_chromium(run_dir: Path, chromium: tuple[str,
             " groups: document.querySelectorAll('#tree-svg g.group').length,"
             " leaves: document.querySelectorAll('#tree-svg g.camera').length}",
             lambda c: c["gl"] and c["plots"] >= 5)
+        page = driver.execute_script(READ_PAGE)
+        legends = driver.execute_script(
+            "return Array.from(document.querySelectorAll('.js-plotly-plot'))"
+            ".map((gd) => gd.querySelectorAll('.legend').length)")
         severe = finish_page(driver, tmp_path, "report")
     finally:
         driver.quit()
     assert not severe, severe
-    tree = load_run(run_dir)[0]["trees"][0]
+    assert_reads_well(page)
+    results = load_run(run_dir)[0]
+    assert_latency_in_ms(page["latency"], results["latency"])
+    assert "per-frame mean" in page["text"]  # the level table says what its columns are
+    assert legends == [1] * 5, legends  # a legend on every plot, one-trace plots too
+    tree = results["trees"][0]
     assert counts["gl"] >= 1, counts  # the 3D scene's WebGL canvas
     assert counts["plots"] == 5, counts  # scene, two level plots, stage bars, CDF
     assert counts["leaves"] == N_CAMERAS and counts["groups"] == sum(len(lv) for lv in tree["levels"])
+
+
+def test_faults_drops_and_new_keys_read_as_tables(run_dir: Path, chromium: tuple[str, str],
+                                                  tmp_path: Path) -> None:
+    """Missing cameras as a camera × frame strip and a per-camera table, drops by process as a
+    table, and keys this version has never seen (a ``reconstruction`` section, a per-frame
+    ``outcome``) as tables too: never JSON."""
+    results, rig = load_run(run_dir)
+    results["faults"]["cameras_missing"] = [
+        {"camera": 1, "first": 0, "last": 2, "frames": 3, "absent": 3},
+        {"camera": 1, "first": 6, "last": 6, "frames": 1, "absent": 0},
+        {"camera": 3, "first": 4, "last": 9, "frames": 6, "absent": 0}]
+    results["drops"]["by_process"] = {"coordinator/0": {"rows/field": 2}, "camnode/2": {"tables/decode": 1}}
+    results["reconstruction"] = {"matched": 12, "rmse_mm": 0.4, "ghost": False, "method": None,
+                                 "per_level": [{"level": 0, "points": 10}, {"level": 1, "points": 2}]}
+    for e in results["frames"]:
+        e["outcome"] = "kept"
+    page_file = tmp_path / "faults.html"
+    page_file.write_text(build_html(results, rig, frame_view(results, run_dir / "rig.json", FRAME)))
+    driver = headless_chrome(chromium, "1400,2200")
+    try:
+        driver.set_page_load_timeout(60)
+        driver.get(page_file.as_uri())
+        page = driver.execute_script(READ_PAGE)
+        got = driver.execute_script("""
+            const rows = (sel) => Array.from(document.querySelectorAll(sel + ' tr')).slice(1)
+              .map((r) => Array.from(r.cells).map((c) => c.innerText.trim()));
+            const bars = Array.from(document.querySelectorAll('#missing-strip rect.gap'));
+            return {missing: rows('#missing-table'), drops: rows('#section-drops h3 + table'),
+                    bars: bars.map((b) => [b.getAttribute('fill'), b.querySelector('title').textContent])}
+            """)
+    finally:
+        driver.quit()
+    assert_reads_well(page)
+    # Worked by hand from the three runs above: camera 1 misses 3 + 1 frames in two runs, 3 of
+    # them with its token down; camera 3 misses 6 frames, all by late rows.
+    assert got["missing"] == [["camera 1", "4", "0–6", "2", "absent in 3, rows late in 1"],
+                              ["camera 3", "6", "4–9", "1", "rows late"]], got["missing"]
+    assert [b[1] for b in got["bars"]] == [
+        "camera 1: frames 0–2, missing from 3 tree(s), absent in 3",
+        "camera 1: frames 6–6, missing from 1 tree(s), absent in 0",
+        "camera 3: frames 4–9, missing from 6 tree(s), absent in 0"]
+    assert got["bars"][0][0] != got["bars"][1][0] == got["bars"][2][0]  # absent vs late rows
+    assert ["camnode/2", "tables/decode", "1"] in got["drops"] and \
+        ["coordinator/0", "rows/field", "2"] in got["drops"], got["drops"]
+    text = page["text"]
+    assert "rmse\t0.4 mm" in text and "ghost\tno" in text and "method\t—" in text, text[-1500:]
+    assert "outcome\tkept" in text
+
+
+def test_values_read_for_people() -> None:
+    from app.report import cell_text, label
+
+    assert [cell_text(v) for v in (None, True, False, 3, 2.0, 0.123456, 1234.56, 123456.7)] == \
+        ["—", "yes", "no", "3", "2", "0.123", "1234.6", "123457"]
+    assert cell_text(101071.7, "p99_us") == "101.1 ms" and cell_text(5_000_000, "x_ns") == "5 ms"
+    assert cell_text(0.05, "sigma") == "0.05 m" and cell_text(60, "rate_hz") == "60 Hz"
+    assert cell_text(float("nan")) == "—" and cell_text("greedy", "assign") == "greedy"
+    assert label("p99_us") == "p99" and label("rx_bytes") == "rx bytes" and label("first_level") == \
+        "first level"
 
 
 def test_large_rig_scene_stays_few_traces(tmp_path: Path) -> None:
@@ -371,10 +470,12 @@ def test_experiment_report_renders_in_headless_chromium(experiment_dir: tuple[Pa
             const s = document.querySelector('#variants select[data-control="cost"]');
             s.value = 'static'; s.dispatchEvent(new Event('change'));
             return document.querySelectorAll('#variant-table tr.variant').length;""")
+        page = driver.execute_script(READ_PAGE)
         severe = finish_page(driver, tmp_path, "experiment")
     finally:
         driver.quit()
     assert not severe, severe
+    assert_reads_well(page)
     assert counts["plots"] >= 4 and counts["traces"] > 0, counts  # two figures' SVG layers
     assert counts["rows"] == 12 and sel == 4, (counts, sel)
     # Panel 1 of figure 8: 2 rays × first panel's cost, markers fixed, cameras varied.
@@ -422,15 +523,25 @@ def test_profile_writes_its_report(profile_dir: Path) -> None:
     figs = _figures(page)
     for tag in ("real", "floor"):
         stages = doc["runs"][tag]["latency"]["stages"]
+        e2e_us = doc["runs"][tag]["latency"]["end_to_end"]
         for q in ("p50", "p95", "p99"):
-            i = figs["stages"]["data"][0]["x"].index(f"{q} {tag}")
-            got = {t["name"]: t["y"][i] for t in figs["stages"]["data"] if t["type"] == "bar"}
-            assert got == {s: round(v[f"{q}_us"] / 1000, 3) for s, v in stages.items()}
+            # One bar trace per percentile and run, side by side: nothing stacked, nothing summed.
+            bars = next(t for t in figs["stages"]["data"] if t["name"] == f"{q} {tag}")
+            assert dict(zip(bars["x"], bars["y"], strict=True)) == {
+                **{s: round(v[f"{q}_us"] / 1000, 3) for s, v in stages.items()},
+                "end to end (measured)": round(e2e_us[f"{q}_us"] / 1000, 3)}
         e2e = doc["raw"][tag]["samples_ns"]["end_to_end"]
         cdf = next(t for t in figs["cdf"]["data"] if t["name"].startswith(tag))
         assert len(cdf["x"]) == len(e2e) and max(cdf["x"]) == pytest.approx(max(e2e) / 1e6)
         cpu = next(t for t in figs["cpu"]["data"] if t["name"] == tag)
         assert dict(zip(cpu["x"], cpu["y"], strict=True)) == doc["runs"][tag]["latency"]["cpu_run_s"]
+    assert figs["stages"]["layout"]["barmode"] == "group"
+    # The CDF marks the frame period and the budget that defines "kept", each a legend entry.
+    period = next(t for t in figs["cdf"]["data"] if t["name"].startswith("frame period"))
+    assert period["x"] == pytest.approx([1e3 / 60] * 2)  # the fixture's --rate 60
+    budget = doc["runs"]["real"]["latency"]["budget_ms"]
+    kept = next(t for t in figs["cdf"]["data"] if t["name"].startswith("budget"))
+    assert kept["x"] == [budget] * 2 and f"{budget:.3g} ms" in kept["name"]
     assert 'href="real/report.html"' in page and (profile_dir / "real" / "report.html").is_file()
 
 
@@ -446,10 +557,21 @@ def test_profile_report_renders_in_headless_chromium(profile_dir: Path, chromium
             " bars: document.querySelectorAll('.js-plotly-plot .barlayer .trace').length,"
             " lines: document.querySelectorAll('#fig-cdf .scatterlayer .trace').length}",
             lambda c: c["plots"] == 3 and c["bars"] and c["lines"] >= 2)
+        page = driver.execute_script(READ_PAGE)
+        e2e = driver.execute_script(
+            "return Array.from(document.querySelectorAll('#e2e-table tr')).slice(1)"
+            ".map((r) => Array.from(r.cells).map((c) => c.innerText.trim()))")
         severe = finish_page(driver, tmp_path, "profile")
     finally:
         driver.quit()
     assert not severe, severe
+    assert_reads_well(page)
+    doc = json.loads((profile_dir / "profile.json").read_text())
+    assert [r[0] for r in e2e] == ["real", "floor"]
+    for r in e2e:
+        lat = doc["runs"][r[0]]["latency"]["end_to_end"]
+        for cell, q in zip(r[1:5], ("p50_us", "p95_us", "p99_us", "max_us"), strict=True):
+            assert cell.endswith(" ms") and float(cell[:-3]) == pytest.approx(lat[q] / 1e3, rel=6e-3)
     assert counts["plots"] == 3 and counts["bars"] > 0 and counts["lines"] >= 2, counts
 
 

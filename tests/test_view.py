@@ -7,6 +7,7 @@ drops of the view."""
 from __future__ import annotations
 
 import json
+import re
 import signal
 import sys
 import time
@@ -384,6 +385,10 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
             scene()), 20, "the scene updating")
         pyramids = driver.execute_script(
             "const d = document.getElementById('fig-scene').data[3]; return [d.name, d.visible]")
+        # What a person reads: the status lines, the level table and the latency bars' labels.
+        shown_text = driver.execute_script(
+            "return {text: document.body.innerText, latency: Array.from("
+            "document.querySelectorAll('#latency text')).map((t) => t.textContent)}")
         counts = driver.execute_script(
             "return {svg: document.querySelectorAll('svg#tree').length,"
             " leaves: document.querySelectorAll('#tree rect[data-cam]').length,"
@@ -393,6 +398,12 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
     finally:
         driver.quit()
     assert not severe, severe
+    text = shown_text["text"]
+    assert '{"' not in text and not re.search(r"\[\d", text), text  # no JSON, no list reprs
+    assert not re.search(r"\b(None|True|False|null|undefined|NaN)\b", text), text
+    values = [t for t in shown_text["latency"] if t.startswith("p50")]
+    assert values and all(re.fullmatch(r"p50 \d+\.\d\d ms · now (\d+\.\d\d ms|—)", t)
+                          for t in values), values
     tree = _state(url)["live"]["tree"]
     assert counts["svg"] == 1 and counts["leaves"] == N_CAMERAS, counts
     # One dot per group above the leaves (the tree of the frame drawn may be a newer one, but the

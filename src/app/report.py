@@ -1,14 +1,18 @@
-"""A self-contained HTML report of one run: parameters, the 3D scene, the association tree, the
-per-level reconstruction, the latency profile, drops, skips and faults.
+"""Self-contained HTML pages of a run (parameters, the 3D scene, the association tree, the
+per-level reconstruction, the latency profile, drops, skips and faults), of an experiment folder
+and of a profile folder.
 
-:func:`build_html` is pure (data in, HTML string out); :func:`load_run` reads a run directory and
-:func:`frame_view` re-generates a frame offline (same seed, same world) for its markers. The
-plotly.js bundle under app/static is inlined, so the page opens with no network.
+The pages come from the Jinja2 templates under app/templates (autoescaped); this module builds
+what they show. :func:`build_html` is pure (data in, HTML string out); :func:`load_run` reads a
+run directory and :func:`frame_view` re-generates a frame offline (same seed, same world) for its
+markers. The plotly.js bundle under app/static is inlined, so a page opens with no network.
+Values of results.json are shown for people (:func:`cell_text`): units from the key's suffix,
+latency in ms, "—" for none, yes / no, mappings and records as tables, never JSON.
 """
 
 from __future__ import annotations
 
-import html
+import functools
 import json
 import math
 import os
@@ -17,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from jinja2 import Environment, PackageLoader, StrictUndefined
+from markupsafe import Markup
 
 from camsel.errors import InputError
 
@@ -26,11 +32,112 @@ PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e
 LEVEL_COLOURS = ("#2ca02c", "#1f77b4", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
                  "#bcbd22")
 MAX_TREE_LABELS = 120  # a level with more groups shows its scores on hover only
+FIG_TOP_PX = 78  # room above a plot for its title below plotly's toolbar (the modebar, ~30 px)
 
 
 def plotly_js() -> str:
     """The vendored plotly.js bundle (package data of app)."""
     return resources.files("app").joinpath("static/plotly.min.js").read_text(encoding="utf-8")
+
+
+# ---- templates and values for people -----------------------------------------------------------
+
+#: Key suffix → (factor, unit): a value under ``*_us`` is shown in ms, and so on.
+SUFFIX_UNITS = (("_us", 1e-3, "ms"), ("_ns", 1e-6, "ms"), ("_ms", 1.0, "ms"), ("_s", 1.0, "s"),
+                ("_hz", 1.0, "Hz"), ("_mm", 1.0, "mm"), ("_px", 1.0, "px"), ("_mb", 1.0, "MiB"),
+                ("_bytes", 1.0, "bytes"))
+#: Keys whose unit their name does not carry (RunParams and the run's settings).
+KEY_UNITS = {"sigma": "m", "pixel_noise": "px", "voxel": "m"}
+#: Suffixes a label drops (the value shows the unit); "rx_bytes" stays apart from "rx".
+LABEL_DROPS = ("_us", "_ns", "_ms", "_s", "_hz", "_mm", "_px")
+
+
+def _num_text(x: float) -> str:
+    """A number as a person reads it: integers whole, else 3 significant digits (1 decimal from
+    100 up, none from 10,000)."""
+    if isinstance(x, int):
+        return str(x)
+    if not math.isfinite(x):
+        return "—" if math.isnan(x) else ("∞" if x > 0 else "−∞")
+    if x == int(x) and abs(x) < 1e15:
+        return str(int(x))
+    a = abs(x)
+    return f"{x:.0f}" if a >= 1e4 else f"{x:.1f}" if a >= 100 else f"{x:.3g}"
+
+
+def _unit(key: str) -> tuple[float, str]:
+    for suffix, factor, unit in SUFFIX_UNITS:
+        if key.endswith(suffix) and len(key) > len(suffix):
+            return factor, unit
+    return 1.0, KEY_UNITS.get(key, "")
+
+
+def cell_text(v: Any, key: str = "") -> str:
+    """One scalar of results.json as a page shows it: None "—", booleans yes / no, numbers with the
+    unit of ``key`` (``p99_us`` 101071.7 → "101.1 ms", ``sigma`` 0.05 → "0.05 m")."""
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, float)):
+        factor, unit = _unit(str(key))
+        text = _num_text(v * factor if factor != 1.0 else v)
+        return f"{text} {unit}" if unit else text
+    return str(v)
+
+
+def label(key: Any) -> str:
+    """A results.json key as a column or row name: its time or rate suffix dropped (the value
+    carries the unit), underscores as spaces."""
+    k = str(key)
+    for suffix in LABEL_DROPS:
+        if k.endswith(suffix) and len(k) > len(suffix):
+            k = k[: -len(suffix)]
+            break
+    return k.replace("_", " ")
+
+
+def _columns(rows: list[dict[str, Any]]) -> list[str]:
+    """Every key of a list of records, in first-seen order."""
+    return list(dict.fromkeys(k for r in rows for k in r))
+
+
+def asset(name: str) -> Markup:
+    """A script or style sheet under app/templates, to inline as it is."""
+    return Markup(resources.files("app").joinpath(f"templates/{name}").read_text(encoding="utf-8"))
+
+
+@functools.lru_cache(maxsize=1)
+def templates() -> Environment:
+    """The pages' Jinja2 environment: autoescaped, strict about undefined names, JSON for the
+    embedded figure data kept in order and without NaN."""
+    env = Environment(loader=PackageLoader("app", "templates"), autoescape=True,
+                      undefined=StrictUndefined, trim_blocks=True, lstrip_blocks=True)
+    env.filters.update(cell=cell_text, label=label, columns=_columns, unit_key=unit_key)
+    env.globals["asset"] = asset
+    env.policies["json.dumps_kwargs"] = {"sort_keys": False, "allow_nan": False}
+    return env
+
+
+def render(template: str, js: str | None = None, **context: Any) -> str:
+    """Page ``template`` with ``context``; ``js`` the plotly bundle to inline (default the
+    vendored one, "" for none)."""
+    return templates().get_template(template).render(
+        plotly=Markup(js if js is not None else plotly_js()), **context)
+
+
+def rows_of(section: dict[str, Any] | None, notes: dict[str, str] | None = None,
+            skip: tuple[str, ...] = ()) -> list[dict[str, Any]]:
+    """Key/value rows of one results.json section for the ``kv`` macro, with what a known count
+    means (``notes``); keys in ``skip`` are drawn elsewhere."""
+    return [{"key": k, "label": label(k), "value": v, "note": (notes or {}).get(k, "")}
+            for k, v in (section or {}).items() if k not in skip]
+
+def unit_key(key: Any, parent: Any) -> str:
+    """The key whose unit a nested value takes: its own, else its parent's (``cpu_s: {sim: …}``
+    is in s)."""
+    k = str(key)
+    return k if _unit(k)[1] else str(parent)
 
 
 def load_run(run_dir: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -130,6 +237,14 @@ def marker_levels(tree: dict[str, Any], observed: np.ndarray, rays: int) -> list
 
 # ---- the figures (plotly figure dicts) ----------------------------------------------------------
 
+def fig_layout(title: str, height: int, **extra: Any) -> dict[str, Any]:
+    """A figure's layout: its title at the top left, in a top margin tall enough to hold it
+    below plotly's toolbar (plotly centres it there), and a legend always (plotly hides a
+    one-trace legend by default)."""
+    return {"title": {"text": title, "x": 0.02, "xanchor": "left"},
+            "height": height, "margin": {"t": FIG_TOP_PX}, "showlegend": True, **extra}
+
+
 def _box_lines(origin: list[float], volume: list[float]) -> tuple[list, list, list]:
     o, v = np.asarray(origin, float), np.asarray(volume, float)
     corners = [o + v * np.array([i, j, k]) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
@@ -160,27 +275,23 @@ def camera_pairs(tree: dict[str, Any] | None, n: int) -> list[int | None]:
     return out
 
 
-def scene_figure(rig: dict[str, Any], tree: dict[str, Any] | None,
-                 view: dict[str, Any] | None, rays: int) -> dict[str, Any]:
-    """The 3D view: the volume's box, cameras with optical axes and (toggled) view pyramids,
-    and the frame's markers coloured by status."""
-    cams = rig["cameras"]
-    volume = rig.get("volume", [5.0, 5.0, 5.0])
-    origin = rig.get("origin", [0.0, 0.0, 0.0])
-    n = len(cams)
-    pos = np.array([c["T_wc"] for c in cams], float).reshape(n, 3)
-    R = np.array([c["R_wc"] for c in cams], float).reshape(n, 3, 3)
-    axis = R[:, :, 2]
-    diag = float(np.linalg.norm(volume))
-    alen = 0.08 * diag
-    ax_x: list = []
-    ax_y: list = []
-    ax_z: list = []
+def camera_name(cam: dict[str, Any], j: int) -> str:
+    """A camera as people name it: its rig.json ``name`` (a serial) beside its id, else
+    "camera <id>"."""
+    ident = cam.get("id", j)
+    name = cam.get("name")
+    return f"{name} (camera {ident})" if name and name != f"cam{ident}" else f"camera {ident}"
+
+
+def _camera_lines(cams: list[dict[str, Any]], pos: np.ndarray, R: np.ndarray,
+                  axis_len: float) -> tuple[list[list], list[list]]:
+    """(optical axes, view pyramids) as [xs, ys, zs] polylines, None between cameras."""
+    axes: list[list] = [[], [], []]
     pyr: list[list] = [[], [], []]
     for j, c in enumerate(cams):
-        e = pos[j] + alen * axis[j]
-        for lst, a, b in zip((ax_x, ax_y, ax_z), pos[j], e, strict=True):
-            lst.extend((float(a), float(b), None))
+        e = pos[j] + axis_len * R[j][:, 2]
+        for k in range(3):
+            axes[k].extend((float(pos[j][k]), float(e[k]), None))
         Kinv = np.linalg.inv(np.asarray(c["K"], float))
         w, h = float(c.get("width", 1024)), float(c.get("height", 1024))
         tips = []
@@ -192,72 +303,91 @@ def scene_figure(rig: dict[str, Any], tree: dict[str, Any] | None,
                tips[2], tips[1]]
         for k in range(3):
             pyr[k].extend([float(pt[k]) for pt in seq] + [None])
+    return axes, pyr
+
+
+def _rig_traces(rig: dict[str, Any], tree: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The volume's box, the cameras (coloured by their level-0 group in ``tree``), their
+    optical axes and their view pyramids (hidden until asked for), in that order."""
+    cams = rig["cameras"]
+    volume = rig.get("volume", [5.0, 5.0, 5.0])
+    n = len(cams)
+    pos = np.array([c["T_wc"] for c in cams], float).reshape(n, 3)
+    R = np.array([c["R_wc"] for c in cams], float).reshape(n, 3, 3)
+    axes, pyr = _camera_lines(cams, pos, R, 0.08 * float(np.linalg.norm(volume)))
     pairs = camera_pairs(tree, n)
     cam_col = ["#444444" if g is None else PALETTE[g % len(PALETTE)] for g in pairs]
-    cam_text = [f"camera {c.get('id', j)}" + ("" if pairs[j] is None else f"<br>level-0 group {pairs[j]}")
+    cam_text = [camera_name(c, j) + ("" if pairs[j] is None else f"<br>level-0 group {pairs[j]}")
                 for j, c in enumerate(cams)]
-    bx, by, bz = _box_lines(origin, volume)
-    traces: list[dict[str, Any]] = [
+    bx, by, bz = _box_lines(rig.get("origin", [0.0, 0.0, 0.0]), volume)
+    return [
         {"type": "scatter3d", "mode": "lines", "x": bx, "y": by, "z": bz, "name": "volume",
          "line": {"color": "#888", "width": 2}, "hoverinfo": "skip"},
         {"type": "scatter3d", "mode": "markers", "name": "cameras",
          "x": pos[:, 0].tolist(), "y": pos[:, 1].tolist(), "z": pos[:, 2].tolist(),
          "marker": {"size": 4, "color": cam_col, "symbol": "square"}, "text": cam_text,
          "hoverinfo": "text"},
-        {"type": "scatter3d", "mode": "lines", "name": "optical axes", "x": ax_x, "y": ax_y,
-         "z": ax_z, "line": {"color": "#555", "width": 2}, "hoverinfo": "skip"},
+        {"type": "scatter3d", "mode": "lines", "name": "optical axes", "x": axes[0], "y": axes[1],
+         "z": axes[2], "line": {"color": "#555", "width": 2}, "hoverinfo": "skip"},
         {"type": "scatter3d", "mode": "lines", "name": "view pyramids", "x": pyr[0], "y": pyr[1],
          "z": pyr[2], "line": {"color": "#aa7", "width": 1}, "hoverinfo": "skip",
          "visible": False},
     ]
-    if view is not None:
-        truth = np.asarray(view["truth"], float)
-        levels = view["levels"] if "levels" in view else \
-            marker_levels(view["tree"], view["observed"], rays)  # the live view sends its own
-        groups: dict[str, list[int]] = {}
-        for i in range(truth.shape[0]):
-            if np.isnan(truth[i]).any():
-                continue
-            if view["seen_by"][i] < rays:
-                key = f"seen by < {rays} cameras"
-            elif levels[i] is None:
-                key = "not reconstructed"
-            else:
-                key = f"reconstructed at level {levels[i]}"
-            groups.setdefault(key, []).append(i)
 
-        def order(k: str) -> tuple[int, str]:
-            return (0, f"{int(k.rsplit(' ', 1)[1]):04d}") if k.startswith("recon") else (1, k)
 
-        for key in sorted(groups, key=order):
-            idx = groups[key]
-            if key.startswith("recon"):
-                col = LEVEL_COLOURS[int(key.rsplit(" ", 1)[1]) % len(LEVEL_COLOURS)]
-            else:
-                col = "#bbbbbb" if key.startswith("seen") else "#d62728"
-            pm = [view["p_min"][i] for i in idx]
-            # Symbol: identified with p = 1 by every camera that saw it (circle) or not (diamond).
-            sym = ["diamond" if (v is not None and v < 1.0) else "circle" for v in pm]
-            text = [f"marker {i}<br>{key}<br>seen by {view['seen_by'][i]}"
-                    + ("" if v is None else f"<br>min p {v:.3f}") for i, v in zip(idx, pm, strict=True)]
-            traces.append({"type": "scatter3d", "mode": "markers", "name": key,
-                           "x": truth[idx, 0].tolist(), "y": truth[idx, 1].tolist(),
-                           "z": truth[idx, 2].tolist(), "text": text, "hoverinfo": "text",
-                           "marker": {"size": 3, "color": col, "symbol": sym}})
+def _status_key(seen_by: int, level: int | None, rays: int) -> tuple[tuple[int, int], str]:
+    """(sort key, legend name) of a marker's status."""
+    if seen_by < rays:
+        return (2, 0), f"seen by < {rays} cameras"
+    if level is None:
+        return (1, 0), "not reconstructed"
+    return (0, level), f"reconstructed at level {level}"
+
+
+def _marker_traces(view: dict[str, Any], rays: int) -> list[dict[str, Any]]:
+    """One trace per marker status of the frame in ``view`` (reconstructed at each level in
+    order, not reconstructed, seen by too few cameras); absent markers are left out."""
+    truth = np.asarray(view["truth"], float)
+    levels = view["levels"] if "levels" in view else \
+        marker_levels(view["tree"], view["observed"], rays)  # the live view sends its own
+    groups: dict[tuple[tuple[int, int], str], list[int]] = {}
+    for i in np.flatnonzero(~np.isnan(truth).any(axis=1)).tolist():
+        groups.setdefault(_status_key(view["seen_by"][i], levels[i], rays), []).append(i)
+    traces = []
+    for (order, key), idx in sorted(groups.items()):
+        col = LEVEL_COLOURS[order[1] % len(LEVEL_COLOURS)] if order[0] == 0 else \
+            "#d62728" if order[0] == 1 else "#bbbbbb"
+        pm = [view["p_min"][i] for i in idx]
+        # Symbol: identified with p = 1 by every camera that saw it (circle) or not (diamond).
+        sym = ["diamond" if (v is not None and v < 1.0) else "circle" for v in pm]
+        text = [f"marker {i}<br>{key}<br>seen by {view['seen_by'][i]}"
+                + ("" if v is None else f"<br>min p {v:.3f}") for i, v in zip(idx, pm, strict=True)]
+        traces.append({"type": "scatter3d", "mode": "markers", "name": key,
+                       "x": truth[idx, 0].tolist(), "y": truth[idx, 1].tolist(),
+                       "z": truth[idx, 2].tolist(), "text": text, "hoverinfo": "text",
+                       "marker": {"size": 3, "color": col, "symbol": sym}})
+    return traces
+
+
+def scene_figure(rig: dict[str, Any], tree: dict[str, Any] | None,
+                 view: dict[str, Any] | None, rays: int) -> dict[str, Any]:
+    """The 3D view: the volume's box, cameras with optical axes and (toggled) view pyramids,
+    and the frame's markers coloured by status."""
+    traces = _rig_traces(rig, tree) + ([] if view is None else _marker_traces(view, rays))
     n_pyr = 3
-    layout = {
-        "title": {"text": "scene" + ("" if view is None else f" — frame {view['frame']}")},
-        "height": 640, "margin": {"l": 0, "r": 0, "t": 40, "b": 0},
+    layout = fig_layout("scene" + ("" if view is None else f" — frame {view['frame']}"), 640)
+    layout.update({
+        "margin": {"l": 0, "r": 0, "t": FIG_TOP_PX, "b": 0},
         "scene": {"aspectmode": "data", "xaxis": {"title": {"text": "x (m)"}},
                   "yaxis": {"title": {"text": "y (m)"}}, "zaxis": {"title": {"text": "z (m)"}}},
         "legend": {"itemsizing": "constant"},
-        "updatemenus": [{"type": "buttons", "direction": "right", "x": 0, "y": 1.06,
-                         "xanchor": "left", "buttons": [
+        "updatemenus": [{"type": "buttons", "direction": "right", "x": 0, "y": 1.0,
+                         "xanchor": "left", "yanchor": "top", "buttons": [
                              {"label": "show view pyramids", "method": "restyle",
                               "args": [{"visible": True}, [n_pyr]]},
                              {"label": "hide view pyramids", "method": "restyle",
                               "args": [{"visible": False}, [n_pyr]]}]}],
-    }
+    })
     return {"data": traces, "layout": layout}
 
 
@@ -266,8 +396,8 @@ def level_figures(results: dict[str, Any], frame_eval: dict[str, Any] | None
     """Reconstruction rate per level and unmatched markers after each level (as figures 8 and
     9 of the report), the run's mean and the chosen frame."""
     figs = []
-    for key, title in (("rate", "reconstruction rate per level"),
-                       ("unmatched", "unmatched markers after level")):
+    for key, title, axis in (("rate", "reconstruction rate per level", "rate (new / unmatched before)"),
+                             ("unmatched", "unmatched markers after level", "markers")):
         data = []
         for name, lv, dash in (("mean over frames", results.get("levels") or [], "solid"),
                                ("chosen frame", (frame_eval or {}).get("levels") or [], "dot")):
@@ -275,37 +405,108 @@ def level_figures(results: dict[str, Any], frame_eval: dict[str, Any] | None
                 data.append({"type": "scatter", "mode": "lines+markers", "name": name,
                              "x": [e["level"] for e in lv], "y": [e[key] for e in lv],
                              "line": {"dash": dash}})
-        figs.append({"data": data, "layout": {
-            "title": {"text": title, "x": 0.02, "xanchor": "left"}, "height": 340, "margin": {"t": 40},
-            "xaxis": {"title": {"text": "tree level"}, "dtick": 1},
-            "yaxis": {"title": {"text": key}}}})
+        figs.append({"data": data, "layout": fig_layout(
+            title, 340, xaxis={"title": {"text": "tree level"}, "dtick": 1},
+            yaxis={"title": {"text": axis}, "rangemode": "tozero"})})
     return figs
 
 
 def latency_figures(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """Per-stage latency as stacked bars (p50 / p95 / p99) and the end-to-end CDF."""
+    """Per-stage latency (p50 / p95 / p99 side by side) and the end-to-end CDF with the frame
+    period and the budget."""
     lat = results.get("latency") or {}
     figs = []
     if lat.get("stages"):
         figs.append(stage_bars([("", lat)]))
     e2e = ((results.get("raw") or {}).get("samples_ns") or {}).get("end_to_end") or []
     if any(isinstance(v, (int, float)) for v in e2e):
-        rate = lat.get("rate_hz")
-        figs.append(latency_cdf([("end to end", e2e)],
-                                float(rate) if isinstance(rate, (int, float)) and rate > 0 else None))
+        figs.append(latency_cdf([("end to end", e2e)], _positive(lat.get("rate_hz")),
+                                _positive(lat.get("budget_ms"))))
     return figs
+
+
+def _positive(x: Any) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 else None
+
+
+PERCENTILES = ("p50_us", "p95_us", "p99_us")
+SHADES = (("#9ecae1", "#4292c6", "#08519c"), ("#fdd0a2", "#fd8d3c", "#d94801"),
+          ("#c7e9c0", "#41ab5d", "#006d2c"))  # per run: p50, p95, p99
+
+
+def stage_order(runs: list[tuple[str, dict[str, Any]]]) -> list[str]:
+    """The stages of every run's latency section in pipeline order, then any this version does
+    not know; TypeError where a stage is not a mapping."""
+    from camsel import profiling
+
+    present: list[str] = []
+    for _, lat in runs:
+        for s, v in (lat.get("stages") or {}).items():
+            if not isinstance(v, dict):
+                raise TypeError(f"latency stage {s} is not a mapping")
+            if s not in present:
+                present.append(s)
+    return [s for s in profiling.STAGE_ORDER if s in present] + \
+        [s for s in present if s not in profiling.STAGE_ORDER]
+
+
+def _ms_of(section: dict[str, Any] | None, q: str) -> float | None:
+    v = (section or {}).get(q)
+    return round(float(v) / 1e3, 3) if isinstance(v, (int, float)) else None
+
+
+def stage_bars(runs: list[tuple[str, dict[str, Any]]], end_to_end: bool = True) -> dict[str, Any]:
+    """Per stage, in pipeline order, its p50 / p95 / p99 side by side (percentiles of stages do
+    not add up, so nothing is stacked), one bar per percentile and run (``runs``: (tag, latency
+    section)), and the measured end to end as the last group."""
+    names = stage_order(runs)
+    xs = names + (["end to end (measured)"] if end_to_end else [])
+    data = []
+    for r, (tag, lat) in enumerate(runs):
+        for i, q in enumerate(PERCENTILES):
+            ys = [_ms_of((lat.get("stages") or {}).get(s), q) for s in names]
+            if end_to_end:
+                ys.append(_ms_of(lat.get("end_to_end"), q))
+            data.append({"type": "bar", "name": f"{q[:3]} {tag}".strip(), "x": xs, "y": ys,
+                         "legendgroup": tag, "marker": {"color": SHADES[r % len(SHADES)][i]},
+                         "hovertemplate": "%{x}: %{y:.3g} ms<extra>%{fullData.name}</extra>"})
+    return {"data": data, "layout": fig_layout(
+        "latency per stage, pipeline order (p50, p95, p99 side by side)", 440, barmode="group",
+        yaxis={"title": {"text": "ms"}}, xaxis={"tickangle": -30})}
+
+
+def _vline(x_ms: float, name: str, colour: str, dash: str) -> dict[str, Any]:
+    return {"type": "scatter", "mode": "lines", "name": name, "x": [x_ms, x_ms], "y": [0, 1],
+            "line": {"color": colour, "dash": dash, "width": 1.5}, "hoverinfo": "name"}
+
+
+def latency_cdf(runs: list[tuple[str, list[Any]]], rate_hz: float | None = None,
+                budget_ms: float | None = None) -> dict[str, Any]:
+    """End-to-end latency CDF of each run (``runs``: (tag, samples in ns)), log time axis, with
+    the frame period and the budget (a tree by due + budget keeps its frame) as vertical lines."""
+    data = []
+    for tag, samples in runs:
+        xs = sorted(float(v) / 1e6 for v in samples if isinstance(v, (int, float)))
+        if xs:
+            data.append({"type": "scatter", "mode": "lines", "name": f"{tag} (n={len(xs)})",
+                         "x": xs, "y": [(i + 1) / len(xs) for i in range(len(xs))],
+                         "line": {"shape": "hv"}})
+    if rate_hz:
+        data.append(_vline(1e3 / rate_hz, f"frame period {1e3 / rate_hz:.3g} ms", "#d62728", "dash"))
+    if budget_ms:
+        data.append(_vline(budget_ms, f"budget {budget_ms:.3g} ms (kept: tree by due + budget)",
+                           "#2ca02c", "dot"))
+    return {"data": data, "layout": fig_layout(
+        "end-to-end latency CDF", 440, xaxis={"title": {"text": "ms (log)"}, "type": "log"},
+        yaxis={"title": {"text": "share of frames ≤ latency"}, "range": [0, 1.02]},
+        legend={"orientation": "h", "y": -0.2, "yanchor": "top"})}
 
 
 # ---- the tree as SVG ---------------------------------------------------------------------------
 
-def tree_svg(tree: dict[str, Any] | None) -> str:
-    """The association tree as an SVG: cameras as leaves at the bottom, each level a row above,
-    every group at the mean position of its cameras with its score."""
-    if not tree or not tree.get("levels"):
-        return '<svg id="tree-svg" width="400" height="40"><text x="4" y="24">no tree</text></svg>'
-    levels = tree["levels"]
-    n = int(tree.get("n_cameras", 0))
-    # Leaf order: depth first from the top, so that no edges cross.
+def _leaf_order(levels: list[list[dict[str, Any]]], n: int) -> list[int]:
+    """Cameras depth first from the top of the tree, so that no edges cross; cameras in no group
+    last."""
     order: list[int] = []
 
     def walk(ell: int, g: int) -> None:
@@ -318,68 +519,247 @@ def tree_svg(tree: dict[str, Any] | None) -> str:
 
     for g in range(len(levels[-1])):
         walk(len(levels) - 1, g)
-    order += [c for c in range(n) if c not in set(order)]
+    seen = set(order)
+    return order + [c for c in range(n) if c not in seen]
+
+
+def tree_geometry(tree: dict[str, Any] | None, names: list[str] | None = None) -> dict[str, Any] | None:
+    """Where tree.svg.j2 draws ``tree``: cameras as leaves at the bottom, each level a row above,
+    every group at the mean position of its cameras with its score; ``names`` the cameras' names
+    for their tooltips. None without a tree."""
+    if not tree or not tree.get("levels"):
+        return None
+    levels = tree["levels"]
+    order = _leaf_order(levels, int(tree.get("n_cameras", 0)))
     dx, dy, pad = 22.0, 70.0, 30.0
     xcam = {c: pad + i * dx for i, c in enumerate(order)}
     width = pad * 2 + max(len(order) - 1, 1) * dx
     height = pad * 2 + len(levels) * dy
-    y_of = lambda ell: height - pad - (ell + 1) * dy  # noqa: E731
-    parts: list[str] = []
-    gx: list[list[float]] = []
-    for ell, groups in enumerate(levels):
-        xs = [float(np.mean([xcam[int(c)] for c in g["cameras"]])) for g in groups]
+
+    def y_of(ell: int) -> float:
+        return round(height - pad - (ell + 1) * dy, 1)
+
+    edges, groups, gx = [], [], []
+    for ell, lv in enumerate(levels):
+        xs = [round(float(np.mean([xcam[int(c)] for c in g["cameras"]])), 1) for g in lv]
         gx.append(xs)
-        for g, group in enumerate(groups):
-            x0, y0 = xs[g], y_of(ell)
+        for g, group in enumerate(lv):
             kids = [(xcam[int(c)], height - pad) for c in group["children"]] if ell == 0 else \
                 [(gx[ell - 1][int(c)], y_of(ell - 1)) for c in group["children"]]
-            for kx, ky in kids:
-                parts.append(f'<line x1="{x0:.1f}" y1="{y0:.1f}" x2="{kx:.1f}" y2="{ky:.1f}"/>')
-    for ell, groups in enumerate(levels):
-        label = len(groups) <= MAX_TREE_LABELS
-        for g, group in enumerate(groups):
+            edges += [(xs[g], y_of(ell), kx, ky) for kx, ky in kids]
             score = group.get("score")
             s = "" if score is None else f"{float(score):.3g}"
-            tip = html.escape(f"level {ell} group {g}: cameras {group['cameras']} score {s}")
-            x0, y0 = gx[ell][g], y_of(ell)
-            parts.append(f'<g class="group"><title>{tip}</title><circle cx="{x0:.1f}" '
-                         f'cy="{y0:.1f}" r="5" fill="{LEVEL_COLOURS[ell % len(LEVEL_COLOURS)]}"/>'
-                         + (f'<text x="{x0 + 6:.1f}" y="{y0 - 6:.1f}">{s}</text>' if label and s
-                            else "") + "</g>")
-    label_cams = len(order) <= 200
-    for c, x in xcam.items():
-        parts.append(f'<g class="camera"><title>camera {c}</title><rect x="{x - 4:.1f}" '
-                     f'y="{height - pad - 4:.1f}" width="8" height="8" fill="#444"/>'
-                     + (f'<text x="{x:.1f}" y="{height - pad + 18:.1f}" '
-                        f'text-anchor="middle">{c}</text>' if label_cams else "") + "</g>")
-    for ell in range(len(levels)):
-        parts.append(f'<text x="2" y="{y_of(ell) + 4:.1f}" class="lvl">L{ell}</text>')
-    return (f'<svg id="tree-svg" xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {width:.0f} '
-            f'{height:.0f}" width="{width:.0f}" height="{height:.0f}" '
-            f'style="stroke:#666;font:10px sans-serif">' + "".join(parts) + "</svg>")
+            cams = ", ".join(str(c) for c in group["cameras"])
+            groups.append({"x": xs[g], "y": y_of(ell), "label": s if len(lv) <= MAX_TREE_LABELS else "",
+                           "colour": LEVEL_COLOURS[ell % len(LEVEL_COLOURS)],
+                           "tip": f"level {ell} group {g}: cameras {cams}" + (f"; score {s}" if s else "")})
+    cameras = [{"x": x, "label": str(c), "tip": names[c] if names and c < len(names) else f"camera {c}"}
+               for c, x in xcam.items()]
+    return {"width": f"{width:.0f}", "height": f"{height:.0f}", "leaf_y": height - pad, "edges": edges,
+            "groups": groups, "cameras": cameras, "label_cameras": len(order) <= 200,
+            "levels": [{"level": ell, "y": y_of(ell)} for ell in range(len(levels))]}
 
 
-# ---- the page ----------------------------------------------------------------------------------
+def tree_svg(tree: dict[str, Any] | None, names: list[str] | None = None) -> str:
+    """The association tree as an SVG element (see :func:`tree_geometry`)."""
+    return templates().get_template("tree.svg.j2").render(t=tree_geometry(tree, names))
 
-def _table(rows: list[tuple[str, Any]]) -> str:
+
+# ---- the run page ------------------------------------------------------------------------------
+
+TAKE_NOTES = {
+    "total": "frames of the take (each is one of the five below)",
+    "kept": "a whole tree (every camera) back by its due time + the budget",
+    "partial": "a tree by then, with some camera missing",
+    "late": "a tree after the budget",
+    "no_tree": "sent, but no tree came",
+    "skipped": "never sent: the sim was behind or the previous tree still in flight",
+    "skipped_by_reason": "why frames were skipped",
+}
+DROP_NOTES = {
+    "total": "payloads refused (undecodable or failing their checks), by process below; 0 is right",
+    "trees_with_missing_cameras": "trees built without some camera's row (absent or late)",
+    "trees_with_partial_rows": "trees whose rows lacked some neighbour's table",
+    "missing_cameras": "cameras missing from at least one tree",
+    "row_disagreements": "camera pairs whose two rows gave different costs, summed over the "
+                         "trees; cameras compute bit-identical costs, so 0 is right",
+    "reports_received": "end-of-take reports that reached the sim (one per process)",
+    "absent_cameras": "cameras left out of the take on purpose (--absent)",
+}
+FAULT_NOTES = {
+    "events": "restarts and losses in the order they happened",
+    "coordinator_lost": "the coordinator went down and never came back",
+    "frames_without_coordinator": "frames not played while the coordinator was down",
+    "exits": "processes that exited during the take",
+    "restarts": "restarts per process",
+}
+#: Sections of results.json the run page draws in its own way, or not at all (raw samples,
+#: per-process counters: in results.json for tools).
+OWN_SECTIONS = ("params", "run", "latency", "drops", "faults", "levels", "frames", "trees", "raw",
+                "processes", "status", "reason")
+STRIP_WIDTH_PX = 900
+MISSING_COLOURS = (("ready token down (absent)", "#d62728"), ("rows late", "#ff7f0e"),
+                   ("absent, then late", "#9467bd"))
+
+
+def _frame_eval(results: dict[str, Any], frame: int) -> dict[str, Any] | None:
+    for e in results.get("frames") or []:
+        if isinstance(e, dict) and e.get("frame") == frame:
+            return e
+    return None
+
+
+def _grid_section(title: str, columns: list[tuple[str, bool]], rows: list[list[str]]) -> dict[str, Any]:
+    return {"title": title, "columns": [{"name": c, "num": num} for c, num in columns], "rows": rows}
+
+
+def _drops_section(drops: dict[str, Any]) -> dict[str, Any]:
+    """The drops table and, where any process dropped payloads, who dropped what."""
+    by = drops.get("by_process") or {}
+    rows = [[str(p), label(reason), cell_text(n)] for p, d in sorted(by.items())
+            for reason, n in (d.items() if isinstance(d, dict) else [("total", d)])]
+    grids = [_grid_section("dropped, by process and reason", [("process", False), ("reason", False),
+                                                              ("payloads", True)], rows)] if rows else []
+    return {"id": "drops", "title": "drops", "rows": rows_of(drops, DROP_NOTES, ("by_process",)),
+            "grids": grids, "note": ""}
+
+
+def _missing_by_camera(gaps: list[dict[str, Any]], names: list[str]) -> list[list[str]]:
+    """One row per camera of faults.cameras_missing: frames missing, first–last, runs, why."""
+    per: dict[int, list[dict[str, Any]]] = {}
+    for g in gaps:
+        per.setdefault(int(g["camera"]), []).append(g)
+    rows = []
+    for cam, gs in sorted(per.items()):
+        frames, absent = sum(int(g["frames"]) for g in gs), sum(int(g.get("absent", 0)) for g in gs)
+        why = "absent" if absent == frames else "rows late" if absent == 0 else \
+            f"absent in {absent}, rows late in {frames - absent}"
+        rows.append([names[cam] if cam < len(names) else f"camera {cam}", str(frames),
+                     f"{min(int(g['first']) for g in gs)}–{max(int(g['last']) for g in gs)}",
+                     str(len(gs)), why])
+    return rows
+
+
+def missing_strip(gaps: list[dict[str, Any]], frames: int, names: list[str]) -> dict[str, Any] | None:
+    """faults.cameras_missing as a camera × frame strip (strip.svg.j2): one row per camera that
+    missed a tree, one bar per run of consecutive frames (coloured by why), and a table of the
+    same per camera. Its size follows the cameras and the runs, not the frames."""
+    if not gaps:
+        return None
+    frames = max(frames, max(int(g["last"]) for g in gaps) + 1, 1)
+    cams = sorted({int(g["camera"]) for g in gaps})
+    x0, row_h = 150, 16
+    scale = STRIP_WIDTH_PX / frames
+    rows = []
+    for i, cam in enumerate(cams):
+        bars = []
+        for g in (g for g in gaps if int(g["camera"]) == cam):
+            n, a = int(g["frames"]), int(g.get("absent", 0))
+            colour = MISSING_COLOURS[0 if a == n else 1 if a == 0 else 2][1]
+            bars.append({"x": round(x0 + int(g["first"]) * scale, 2),
+                         "w": round(max((int(g["last"]) - int(g["first"]) + 1) * scale, 1.5), 2),
+                         "colour": colour, "tip": f"{names[cam] if cam < len(names) else cam}: "
+                                                  f"frames {g['first']}–{g['last']}, missing from {n} "
+                                                  f"tree(s), absent in {a}"})
+        rows.append({"label": names[cam] if cam < len(names) else f"camera {cam}", "y": i * row_h,
+                     "gaps": bars})
+    ticks = np.unique(np.linspace(0, frames - 1, min(frames, 6)).round().astype(int)).tolist()
+    return {"x0": x0, "plot_width": STRIP_WIDTH_PX, "width": x0 + STRIP_WIDTH_PX + 20,
+            "rows_height": row_h * len(cams), "height": row_h * len(cams) + 56, "cameras": rows,
+            "ticks": [{"x": round(x0 + (t + 0.5) * scale, 1), "label": str(t)} for t in ticks],
+            "legend": MISSING_COLOURS,
+            "note": f"Cameras missing from the trees, frame by frame ({len(cams)} of the rig's "
+                    f"{len(names)} cameras missed at least one tree; hover a bar for its frames).",
+            "columns": [{"name": c, "num": num} for c, num in (
+                ("camera", False), ("frames missing", True), ("first–last", True),
+                ("runs", True), ("why", False))],
+            "rows": _missing_by_camera(gaps, names)}
+
+
+def _latency_table(lat: dict[str, Any]) -> dict[str, Any] | None:
+    """Per stage, end to end and the sim's round trip: p50 / p95 / p99 / max in ms and n."""
+    names = stage_order([("", lat)])
+    parts = [(s, (lat.get("stages") or {}).get(s)) for s in names] + \
+        [("end to end", lat.get("end_to_end")), ("sim round trip", lat.get("sim_round_trip"))]
+    rows = [[label(s)] + [cell_text(sec.get(q), q) for q in (*PERCENTILES, "max_us")]
+            + [cell_text(sec.get("n"))] for s, sec in parts if isinstance(sec, dict)]
     if not rows:
-        return '<p class="note">not in this run</p>'
-    body = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(_fmt(v))}</td></tr>"
-                   for k, v in rows)
-    return f"<table>{body}</table>"
+        return None
+    return {"columns": [{"name": c, "num": c != "stage"} for c in
+                        ("stage", "p50", "p95", "p99", "max", "samples")], "rows": rows,
+            "note": "Latency in ms: per stage (docs/latency.md), end to end = frame sent by the sim "
+                    "→ tree at the last camera node."}
 
 
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    if isinstance(v, (dict, list)):
-        return json.dumps(v)
-    return str(v)
+def _level_table(results: dict[str, Any]) -> dict[str, Any] | None:
+    """The per-level table of results.json: means over the frames scored."""
+    levels = [e for e in results.get("levels") or [] if isinstance(e, dict)]
+    if not levels:
+        return None
+    cols = _columns(levels)
+    n = len(results.get("frames") or []) or (results.get("params") or {}).get("frames")
+    return {"columns": [{"name": label(c), "num": True} for c in cols],
+            "rows": [[cell_text(e.get(c), c) for c in cols] for e in levels],
+            "note": "Every column is a per-frame mean" + (f" over the {n} frames scored" if n else "")
+                    + ": groups and merges at the level, markers newly reconstructed there (new), "
+                      "rate = new / unmatched before the level, unmatched after it, cumulative share "
+                      "of the reconstructable markers, ray comparisons made."}
 
 
-def _script_json(obj: Any) -> str:
-    """JSON safe inside a <script> element."""
-    return json.dumps(obj, allow_nan=False).replace("</", "<\\/")
+def _headline(lat: dict[str, Any]) -> dict[str, Any] | None:
+    e2e = lat.get("end_to_end") or {}
+    parts = [(q[:3], cell_text(e2e[q], q)) for q in ("p50_us", "p99_us")
+             if isinstance(e2e.get(q), (int, float))]
+    if not parts:
+        return None
+    take = lat.get("take") or {}
+    budget = cell_text(lat.get("budget_ms"), "budget_ms")
+    counted = isinstance(take.get("kept"), int) and isinstance(take.get("total"), int)
+    note = f"{take['kept']} of {take['total']} frames kept within the {budget} budget" if counted else ""
+    return {"label": "system latency, frame sent → tree at the last camera", "parts": parts, "note": note}
+
+
+def _extra_sections(results: dict[str, Any], frame: int) -> list[dict[str, Any]]:
+    """Every other section of results.json (rebuild, deliveries, reconstruction, …; scalars
+    together), drawn generically, and the chosen frame's own scores."""
+    scalars = {k: v for k, v in results.items() if k not in OWN_SECTIONS
+               and not isinstance(v, (dict, list))}
+    out = [{"title": "scores", "note": "means over the frames scored", "rows": rows_of(scalars)}] \
+        if scalars else []
+    for k, v in results.items():
+        if k not in OWN_SECTIONS and isinstance(v, (dict, list)) and v:
+            out.append({"title": label(k), "note": "", "rows": rows_of(v) if isinstance(v, dict)
+                        else [{"key": k, "label": label(k), "value": v, "note": ""}]})
+    ev = _frame_eval(results, frame)
+    if ev:
+        out.append({"title": f"frame {frame}", "note": "this frame's own scores (its levels in the "
+                                                       "plots above)", "rows": rows_of(ev, skip=("levels",))})
+    return out
+
+
+def _run_notes(note: str | None, view: dict[str, Any] | None) -> list[str]:
+    notes = [note] if note else []
+    if view is None:
+        notes.append("markers: not shown (the frame could not be re-generated from the params)")
+    else:
+        notes.append(f"markers of frame {view['frame']} re-generated offline from the run's params "
+                     f"(same seed, same world); tree of that frame from the "
+                     f"{'run' if view['tree_source'] == 'run' else 'offline run (the run saved none)'}; "
+                     "marker symbol: diamond = identified with p < 1 by some camera that saw it, "
+                     "circle = p = 1 (or seen by none)")
+    return notes
+
+
+def _run_sections(results: dict[str, Any]) -> list[dict[str, Any]]:
+    lat = results.get("latency") or {}
+    run = {**(results.get("run") or {}), "status": results.get("status"), "reason": results.get("reason")}
+    return [{"id": "params", "title": "parameters", "rows": rows_of(results.get("params")), "grids": [],
+             "note": ""},
+            {"id": "run", "title": "run", "rows": rows_of(run), "grids": [], "note": ""},
+            {"id": "take", "title": "take", "rows": rows_of(lat.get("take"), TAKE_NOTES), "grids": [],
+             "note": f"against the budget of {cell_text(lat.get('budget_ms'), 'budget_ms')}"
+             if lat.get("budget_ms") is not None else ""},
+            _drops_section(results.get("drops") or {})]
 
 
 def build_html(results: dict[str, Any], rig: dict[str, Any], view: dict[str, Any] | None = None,
@@ -388,91 +768,26 @@ def build_html(results: dict[str, Any], rig: dict[str, Any], view: dict[str, Any
     chosen frame from :func:`frame_view` or None); ``js`` the plotly bundle (default the vendored
     one)."""
     params = results.get("params") or {}
-    rays = int(params.get("rays", 2))
     trees = results.get("trees") or []
     frame = view["frame"] if view else 0
     tree = view["tree"] if view else (trees[0] if trees else None)
-    frame_eval = None
-    for e in results.get("frames") or []:
-        if e.get("frame") == frame:
-            frame_eval = e
-    figs = {"scene": scene_figure(rig, tree, view, rays)}
-    for i, f in enumerate(level_figures(results, frame_eval)):
+    figs = {"scene": scene_figure(rig, tree, view, int(params.get("rays", 2)))}
+    for i, f in enumerate(level_figures(results, _frame_eval(results, frame))):
         figs[f"levels{i}"] = f
     for i, f in enumerate(latency_figures(results)):
         figs[f"latency{i}"] = f
     lat = results.get("latency") or {}
-    take = lat.get("take") or {}
-    drops = results.get("drops") or {}
-    faults = results.get("faults") or {}
-    notes = [note] if note else []
-    if view is None:
-        notes.append("markers: not shown (the frame could not be re-generated from the params)")
-    else:
-        notes.append(f"markers of frame {frame} re-generated offline from the run's params "
-                     f"(same seed, same world); tree of that frame from the "
-                     f"{'run' if view['tree_source'] == 'run' else 'offline run (the run saved none)'}; "
-                     "marker symbol: diamond = identified with p < 1 by some camera that saw it, "
-                     "circle = p = 1 (or seen by none)")
-    run_rows = list((results.get("run") or {}).items()) + [("status", results.get("status")),
-                                                           ("reason", results.get("reason"))]
-    divs = "".join(f'<div id="fig-{k}" class="fig {"wide" if k == "scene" else ""}"></div>'
-                   for k in figs if k != "scene")
-    tree_source = "" if view is None else f" ({view['tree_source']})"
-    page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>camsel report {html.escape(str(
-        (results.get('run') or {}).get('id', '')))}</title>
-<style>
-body {{ font: 14px sans-serif; margin: 16px; }} table {{ border-collapse: collapse; margin: 8px 0; }}
-th, td {{ border: 1px solid #ccc; padding: 2px 8px; text-align: left; vertical-align: top; }}
-th {{ background: #f4f4f4; }} .figs {{ display: flex; flex-wrap: wrap; }}
-.fig {{ width: 48%; min-width: 420px; }} #tree-box {{ overflow-x: auto; border: 1px solid #ddd; }}
-.note {{ color: #555; }} .grid {{ display: flex; flex-wrap: wrap; gap: 24px; }}
-</style>
-<script>{js if js is not None else plotly_js()}</script>
-</head><body>
-<h1>camsel run report</h1>
-{"".join(f'<p class="note">{html.escape(n)}</p>' for n in notes)}
-<div class="grid"><div><h2>parameters</h2>{_table(list(params.items()))}</div>
-<div><h2>run</h2>{_table(run_rows)}</div>
-<div><h2>take</h2>{_table([(k, v) for k, v in take.items()])}</div>
-<div><h2>drops</h2>{_table([(k, v) for k, v in drops.items()])}</div>
-<div><h2>faults</h2>{_table([(k, v) for k, v in faults.items()])}</div></div>
-<h2>scene</h2><div id="fig-scene"></div>
-<h2>association tree, frame {frame}{tree_source}</h2><div id="tree-box">{tree_svg(tree)}</div>
-<h2>reconstruction and latency</h2><div class="figs">{divs}</div>
-<script type="application/json" id="camsel-figures">{_script_json(figs)}</script>
-<script>
-const FIGS = JSON.parse(document.getElementById("camsel-figures").textContent);
-for (const [k, f] of Object.entries(FIGS)) {{
-  Plotly.newPlot("fig-" + k, f.data, f.layout, {{responsive: true, displaylogo: false}});
-}}
-</script>
-</body></html>
-"""
-    return page
-
-
-# ---- the page's common frame -------------------------------------------------------------------
-
-_STYLE = """body { font: 14px sans-serif; margin: 16px; } table { border-collapse: collapse; margin: 8px 0; }
-th, td { border: 1px solid #ccc; padding: 2px 8px; text-align: left; vertical-align: top; }
-th { background: #f4f4f4; } .figs { display: flex; flex-wrap: wrap; }
-.fig { width: 48%; min-width: 420px; } .note { color: #555; }
-.grid { display: flex; flex-wrap: wrap; gap: 24px; } .controls label { margin-right: 14px; }
-td.num { text-align: right; font-variant-numeric: tabular-nums; }"""
-
-_RENDER_FIGS = """const FIGS = JSON.parse(document.getElementById("camsel-figures").textContent);
-for (const [k, f] of Object.entries(FIGS)) {
-  Plotly.newPlot("fig-" + k, f.data, f.layout, {responsive: true, displaylogo: false});
-}"""
-
-
-def _page(title: str, body: str, script: str, js: str | None) -> str:
-    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>'
-            f'{html.escape(title)}</title>\n<style>\n{_STYLE}\n</style>\n'
-            f"<script>{js if js is not None else plotly_js()}</script>\n</head><body>\n{body}\n"
-            f"<script>\n{script}\n</script>\n</body></html>\n")
+    faults = dict(results.get("faults") or {})
+    names = [camera_name(c, j) for j, c in enumerate(rig["cameras"])]
+    strip = missing_strip(faults.pop("cameras_missing", None) or [], int(params.get("frames") or 0), names)
+    return render(
+        "run.html.j2", js, title=f"camsel report {(results.get('run') or {}).get('id', '')}".strip(),
+        notes=_run_notes(note, view), headline=_headline(lat), sections=_run_sections(results),
+        strip=strip, faults=rows_of(faults, FAULT_NOTES), latency=_latency_table(lat),
+        levels=_level_table(results), frame=frame,
+        tree_source="" if view is None else f" ({view['tree_source']})",
+        tree=Markup(tree_svg(tree, names)), fig_names=[k for k in figs if k != "scene"],
+        wide=("latency0",), extra=_extra_sections(results, frame), figs=figs)
 
 
 # ---- an experiment folder (camsel experiment: runs.csv) ----------------------------------------
@@ -695,205 +1010,24 @@ def load_experiment(exp_dir: str | Path) -> tuple[dict[str, Any], str | None]:
     return data, header
 
 
-_EXPERIMENT_JS = r"""
-const D = JSON.parse(document.getElementById("camsel-experiment").textContent);
-const VIRIDIS = [[68,1,84],[65,68,135],[42,120,142],[34,168,132],[122,209,81],[253,231,37]];
-const DASHES = ["solid", "dash", "dot", "dashdot", "longdash", "longdashdot"];
-const LABEL = {markers: "M", cameras: "N"};
-function colour(t, a) {  // viridis at t in [0, 1]
-  const s = t * (VIRIDIS.length - 1), i = Math.min(Math.floor(s), VIRIDIS.length - 2), f = s - i;
-  const c = VIRIDIS[i].map((v, k) => Math.round(v + f * (VIRIDIS[i + 1][k] - v)));
-  return a === undefined ? `rgb(${c})` : `rgba(${c},${a})`;
-}
-function el(tag, attrs, text) {
-  const e = document.createElement(tag);
-  for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, v);
-  if (text !== undefined) e.textContent = text;
-  return e;
-}
-function select(parent, name, options, value, onchange, labels) {
-  const lab = el("label", {}, name + " ");
-  const s = el("select", {"data-control": name});
-  options.forEach((o, i) => {
-    const opt = el("option", {value: String(o)}, labels ? labels[i] : String(o));
-    if (String(o) === String(value)) opt.selected = true;
-    s.appendChild(opt);
-  });
-  s.addEventListener("change", onchange);
-  lab.appendChild(s);
-  parent.appendChild(lab);
-  return s;
-}
-function same(a, b) { return String(a) === String(b); }
-
-// Figures 8 and 9: lines = the varied world dimension (colour) x one variant (dash), panels =
-// rows x columns of two variants; the other variants not implied by the dashed one are fixed
-// together by one selector of the combinations that exist. Mean over repeats, +-1 sd band on
-// the first dashed value, as the matplotlib figures draw them.
-function levelFigure(id, vary, fixedDim) {
-  const box = document.getElementById(id), ctl = el("div", {class: "controls"});
-  const plot = el("div", {class: "plot"});
-  box.appendChild(ctl); box.appendChild(plot);
-  const vd = D.variant_dims;
-  const pick = (want, avoid) => vd.includes(want) && !avoid.includes(want) ? want : "(none)";
-  const st = {metric: D.level_metrics.includes("unmatched") ? "unmatched" : D.level_metrics[0],
-              fixed: D.fixed[fixedDim], combo: 0};
-  st.rows = pick("rays", []); st.cols = pick("cost", [st.rows]);
-  const free = vd.filter((d) => d !== st.rows && d !== st.cols);
-  st.dash = free.length ? free.reduce((a, d) => D.values[d].length > D.values[a].length ? d : a)
-    : "(none)";
-  const dimOpts = ["(none)", ...vd];
-  function implied(d, by) {  // every value of `by` goes with one value of d
-    if (by === "(none)") return false;
-    const seen = new Map();
-    return D.cells.every((c) => {
-      const k = String(c.key[by]), v = String(c.key[d]);
-      if (!seen.has(k)) seen.set(k, v);
-      return seen.get(k) === v;
-    });
-  }
-  function rest() {
-    const ds = vd.filter((d) => ![st.rows, st.cols, st.dash].includes(d) && !implied(d, st.dash));
-    const combos = [], keys = new Set();
-    for (const c of D.cells) {
-      const k = JSON.stringify(ds.map((d) => c.key[d]));
-      if (!keys.has(k)) { keys.add(k); combos.push(Object.fromEntries(ds.map((d) => [d, c.key[d]]))); }
-    }
-    return {dims: ds, combos: combos};
-  }
-  function controls() {
-    ctl.innerHTML = "";
-    const upd = (k) => (e) => { st[k] = e.target.value; st.combo = 0; controls(); draw(); };
-    select(ctl, "metric", D.level_metrics, st.metric, upd("metric"));
-    select(ctl, fixedDim, D.values[fixedDim], st.fixed, upd("fixed"));
-    select(ctl, "rows", dimOpts, st.rows, upd("rows"));
-    select(ctl, "columns", dimOpts, st.cols, upd("cols"));
-    select(ctl, "dash", dimOpts, st.dash, upd("dash"));
-    const r = rest();
-    if (r.dims.length) {
-      select(ctl, r.dims.join(", "), r.combos.map((_, i) => i), st.combo,
-             (e) => { st.combo = Number(e.target.value); draw(); },
-             r.combos.map((c) => r.dims.map((d) => `${d}=${c[d]}`).join(", ")));
-    }
-  }
-  function draw() {
-    const rv = st.rows === "(none)" ? [null] : D.values[st.rows];
-    const cv = st.cols === "(none)" ? [null] : D.values[st.cols];
-    const dv = st.dash === "(none)" ? [null] : D.values[st.dash];
-    const vv = D.values[vary], r = rest(), combo = r.combos[st.combo] || {};
-    const data = [], ann = [];
-    let k = 0;
-    rv.forEach((rw, i) => cv.forEach((c, j) => {
-      k += 1;
-      const ax = k === 1 ? "" : String(k);
-      vv.forEach((v, vi) => dv.forEach((dsh, di) => {
-        const cell = D.cells.find((cl) => same(cl.key[vary], v) && same(cl.key[fixedDim], st.fixed)
-          && (rw === null || same(cl.key[st.rows], rw)) && (c === null || same(cl.key[st.cols], c))
-          && (dsh === null || same(cl.key[st.dash], dsh))
-          && r.dims.every((d) => same(cl.key[d], combo[d])));
-        if (!cell || !cell.levels[st.metric]) return;
-        const m = cell.levels[st.metric], x = m.mean.map((_, l) => l);
-        const t = vv.length > 1 ? 0.85 * vi / (vv.length - 1) : 0, col = colour(t);
-        const name = `${LABEL[vary] || vary}=${v}` + (dsh === null ? "" : ` ${dsh}`);
-        if (di === 0 && cell.n > 1) {
-          data.push({type: "scatter", mode: "lines", x: x.concat(x.slice().reverse()),
-            y: m.mean.map((u, l) => u + m.sd[l]).concat(m.mean.map((u, l) => u - m.sd[l]).reverse()),
-            fill: "toself", fillcolor: colour(t, 0.15), line: {width: 0}, hoverinfo: "skip",
-            showlegend: false, xaxis: "x" + ax, yaxis: "y" + ax});
-        }
-        data.push({type: "scatter", mode: "lines+markers", name: name, legendgroup: name,
-          showlegend: k === 1, x: x, y: m.mean, customdata: m.sd,
-          hovertemplate: `${name}<br>level %{x}: %{y:.4g} ± %{customdata:.3g} (n=${cell.n})<extra></extra>`,
-          line: {color: col, dash: DASHES[di % DASHES.length], width: 1.8},
-          marker: {size: 5, color: col}, xaxis: "x" + ax, yaxis: "y" + ax});
-      }));
-      const t = [c === null ? "" : `${st.cols} ${c}`, rw === null ? "" : `${st.rows} ${rw}`]
-        .filter((s) => s).join(", ");
-      ann.push({text: t, showarrow: false, xref: `x${ax} domain`, yref: `y${ax} domain`,
-                x: 0.5, y: 1.0, yanchor: "bottom", font: {size: 12}});
-    }));
-    const layout = {grid: {rows: rv.length, columns: cv.length, pattern: "independent"},
-      height: 120 + 300 * rv.length, margin: {t: 60, b: 50}, annotations: ann,
-      title: {text: `${st.metric} per level, ${vary} varied (${fixedDim} = ${st.fixed}; band ±1 sd)`,
-              x: 0.02, xanchor: "left"},
-      legend: {orientation: "h", y: -0.1, yanchor: "top"}};
-    for (let n = 1; n <= k; n++) {
-      const s = n === 1 ? "" : String(n);
-      layout["xaxis" + s] = {dtick: 1, title: {text: n > k - cv.length ? "tree level" : ""}};
-      layout["yaxis" + s] = {rangemode: "tozero",
-                             title: {text: (n - 1) % cv.length === 0 ? st.metric : ""}};
-    }
-    Plotly.react(plot, data, layout, {responsive: true, displaylogo: false});
-  }
-  controls(); draw();
-}
-
-// The per-variant table: a selector per variant dimension (all or one value) and a sort key.
-function variantTable() {
-  const box = document.getElementById("variants"), ctl = el("div", {class: "controls"});
-  const tbl = el("table", {id: "variant-table"});
-  box.appendChild(ctl); box.appendChild(tbl);
-  const vd = D.variant_dims, filt = {};
-  const cols = ["runs", "share_L0", "share_L1", "share_L2", "area"]
-    .concat(D.variants.some((v) => "zero_rate_levels" in v) ? ["zero_rate_levels"] : [])
-    .concat(D.run_metrics.filter((m) => !m.startsWith("zero_rate_")));
-  let sortBy = "area";
-  for (const d of vd) {
-    select(ctl, d, ["(all)", ...D.values[d]], "(all)", (e) => { filt[d] = e.target.value; draw(); });
-  }
-  select(ctl, "sort by", [...vd, ...cols], sortBy, (e) => { sortBy = e.target.value; draw(); });
-  const fmt = (c, v) => v === undefined || v === null ? "" : c === "zero_rate_levels" ? v :
-    typeof v === "number" && !Number.isInteger(v) ? v.toFixed(c === "area" ? 1 : 3) : String(v);
-  function draw() {
-    const rows = D.variants.filter(
-      (r) => vd.every((d) => !filt[d] || filt[d] === "(all)" || same(r.key[d], filt[d])));
-    const val = (r) => vd.includes(sortBy) ? r.key[sortBy] : r[sortBy];
-    rows.sort((a, b) => (val(a) < val(b) ? -1 : val(a) > val(b) ? 1 : 0));
-    tbl.innerHTML = "";
-    const head = el("tr");
-    for (const c of [...vd, ...cols]) head.appendChild(el("th", {}, c));
-    tbl.appendChild(head);
-    for (const r of rows) {
-      const tr = el("tr", {class: "variant"});
-      for (const d of vd) tr.appendChild(el("td", {}, String(r.key[d])));
-      for (const c of cols) {
-        const td = el("td", {class: "num"}, c === "zero_rate_levels" && r.zero_rate_chances !== undefined
-          ? `${r[c]} of ${r.zero_rate_chances}` : fmt(c, r[c]));
-        tr.appendChild(td);
-      }
-      tbl.appendChild(tr);
-    }
-  }
-  draw();
-}
-variantTable();
-levelFigure("fig8", "cameras", "markers");
-levelFigure("fig9", "markers", "cameras");
-"""
-
-
 def build_experiment_html(data: dict[str, Any], header: str | None = None,
                           js: str | None = None) -> str:
     """The page of an experiment folder (``data`` from :func:`experiment_data`)."""
-    params = [("runs", data["runs"]), ("repeats", data["repeats"]), ("rows of runs.csv", data["rows"])]
-    params += [(d, ", ".join(str(v) for v in data["values"][d])) for d in data["dims"]]
-    params += [("level metrics", ", ".join(data["level_metrics"])),
-               ("run metrics", ", ".join(data["run_metrics"]) or "-")]
-    body = f"""<h1>camsel experiment report</h1>
-{'' if header is None else f'<p class="note">{html.escape(header)}</p>'}
-<h2>grid</h2>{_table(params)}
-<h2>variants</h2>
-<p class="note">Per variant, over every world (markers × cameras) and repeat: the cumulative share
-of the reconstructable markers after levels 0, 1 and 2; the area, Σ over levels of the unmatched
-markers (lower: reconstructed earlier in the tree); levels ≥ 1 that reconstructed nothing while
-reconstructable markers were left (from runs.csv's levels, which are means over the frames of a
-world: with --frames &gt; 1 a level counts only where every frame reconstructed nothing), and
-the mean of every other per-run column.</p>
-<div id="variants"></div>
-<h2>figure 8: per level, cameras varied</h2><div id="fig8" class="level-fig"></div>
-<h2>figure 9: per level, markers varied</h2><div id="fig9" class="level-fig"></div>
-<script type="application/json" id="camsel-experiment">{_script_json(data)}</script>"""
-    return _page("camsel experiment report", body, _EXPERIMENT_JS, js)
+    params: list[tuple[str, Any]] = [("runs", data["runs"]), ("repeats", data["repeats"]),
+                                     ("rows of runs.csv", data["rows"])]
+    params += [(d, data["values"][d]) for d in data["dims"]]
+    params += [("level metrics", data["level_metrics"]), ("run metrics", data["run_metrics"])]
+    rows = [{"key": "", "label": k, "value": v, "note": ""} for k, v in params]
+    return render("experiment.html.j2", js, title="camsel experiment report",
+                  header=None if header is None else _plain_header(header), params=rows, data=data)
+
+
+def _plain_header(line: str) -> str:
+    """summary.md's grid line for the page: without its Markdown backticks and without a
+    Python repr of the grid's values (the grid table shows them)."""
+    import re
+
+    return re.sub(r"\s*\(\{.*?\}\)", "", line).replace("`", "")
 
 
 def write_experiment_report(exp_dir: str | Path, out: str | Path | None = None) -> Path:
@@ -917,64 +1051,6 @@ def _write(page: str, path: str | Path) -> Path:
 
 # ---- a profile folder (camsel profile: profile.json) -------------------------------------------
 
-def stage_bars(runs: list[tuple[str, dict[str, Any]]], end_to_end: bool = True) -> dict[str, Any]:
-    """Per-stage p50 / p95 / p99 stacked in pipeline order, one bar per percentile and run
-    (``runs``: (tag, latency section)), with the measured end to end as a tick on each bar."""
-    from camsel import profiling
-
-    qs = ("p50_us", "p95_us", "p99_us")
-    xs = [f"{q[:3]} {tag}".strip() for q in qs for tag, _ in runs]
-    present: list[str] = []
-    for _, lat in runs:
-        for s, v in (lat.get("stages") or {}).items():
-            if not isinstance(v, dict):
-                raise TypeError(f"latency stage {s} is not a mapping")
-            if s not in present:
-                present.append(s)
-    # Pipeline order, then any stage this version does not know.
-    names = [s for s in profiling.STAGE_ORDER if s in present] + \
-        [s for s in present if s not in profiling.STAGE_ORDER]
-    data: list[dict[str, Any]] = []
-    for s in names:
-        data.append({"type": "bar", "name": s, "x": xs,
-                     "y": [round(float(((lat.get("stages") or {}).get(s) or {}).get(q) or 0) / 1e3, 3)
-                           for q in qs for _, lat in runs]})
-    if end_to_end:
-        data.append({"type": "scatter", "mode": "markers", "name": "end to end (measured)", "x": xs,
-                     "y": [round(float((lat.get("end_to_end") or {}).get(q) or 0) / 1e3, 3)
-                           for q in qs for _, lat in runs],
-                     "marker": {"symbol": "line-ew-open", "size": 40, "color": "black",
-                                "line": {"width": 3}}})
-    return {"data": data, "layout": {
-        "title": {"text": "latency per stage (stacked, pipeline order)", "x": 0.02, "xanchor": "left"},
-        "barmode": "stack", "height": 420, "margin": {"t": 40}, "yaxis": {"title": {"text": "ms"}}}}
-
-
-def latency_cdf(runs: list[tuple[str, list[Any]]], rate_hz: float | None = None) -> dict[str, Any]:
-    """End-to-end latency CDF of each run (``runs``: (tag, samples in ns)), log time axis, and
-    the frame period as a vertical line."""
-    data = []
-    for tag, samples in runs:
-        xs = sorted(float(v) / 1e6 for v in samples if isinstance(v, (int, float)))
-        if xs:
-            data.append({"type": "scatter", "mode": "lines", "name": f"{tag} (n={len(xs)})",
-                         "x": xs, "y": [(i + 1) / len(xs) for i in range(len(xs))],
-                         "line": {"shape": "hv"}})
-    layout: dict[str, Any] = {
-        "title": {"text": "end-to-end latency CDF",
-                  "x": 0.02, "xanchor": "left"},
-        "height": 420, "margin": {"t": 40}, "xaxis": {"title": {"text": "ms"}, "type": "log"},
-        "yaxis": {"title": {"text": "share of frames ≤ latency"}, "range": [0, 1.02]}}
-    if rate_hz:
-        layout["shapes"] = [{"type": "line", "xref": "x", "yref": "paper", "x0": 1e3 / rate_hz,
-                             "x1": 1e3 / rate_hz, "y0": 0, "y1": 1,
-                             "line": {"color": "#d62728", "dash": "dash"}}]
-        layout["annotations"] = [{"x": math.log10(1e3 / rate_hz), "xref": "x", "y": 1.0,
-                                  "yref": "paper", "text": f"frame period {1e3 / rate_hz:.3g} ms",
-                                  "showarrow": False, "xanchor": "left", "font": {"color": "#d62728"}}]
-    return {"data": data, "layout": layout}
-
-
 def load_profile(prof_dir: str | Path) -> dict[str, Any]:
     """DIR/profile.json of `camsel profile`, checked for the parts the page draws."""
     d = Path(prof_dir)
@@ -995,27 +1071,44 @@ def load_profile(prof_dir: str | Path) -> dict[str, Any]:
     return doc
 
 
+
+
+def _profile_tags(doc: dict[str, Any]) -> list[str]:
+    return [t for t in ("real", "floor") if isinstance(doc["runs"].get(t), dict)]
+
+
 def profile_figures(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """The profile page's figures: stages per percentile (real and floor side by side), the
-    end-to-end CDF of each, and CPU seconds per role after start-up."""
-    tags = [t for t in ("real", "floor") if isinstance(doc["runs"].get(t), dict)]
+    end-to-end CDF of each with the frame period and the budget, and CPU seconds per role after
+    start-up."""
+    tags = _profile_tags(doc)
     lats = [(t, doc["runs"][t]["latency"]) for t in tags]
     raw = doc.get("raw") if isinstance(doc.get("raw"), dict) else {}
     samples = [(t, ((raw.get(t) or {}).get("samples_ns") or {}).get("end_to_end") or []) for t in tags]
-    rate = (doc.get("params") or {}).get("rate_hz") or doc["runs"]["real"]["latency"].get("rate_hz")
-    rate = float(rate) if isinstance(rate, (int, float)) and rate > 0 else None
-    figs = {"stages": stage_bars(lats), "cdf": latency_cdf(samples, rate)}
+    real = doc["runs"]["real"]["latency"]
+    rate = _positive((doc.get("params") or {}).get("rate_hz") or real.get("rate_hz"))
+    figs = {"stages": stage_bars(lats), "cdf": latency_cdf(samples, rate, _positive(real.get("budget_ms")))}
     roles = []
     for _, lat in lats:
         roles += [r for r in (lat.get("cpu_run_s") or lat.get("cpu_s") or {}) if r not in roles]
     figs["cpu"] = {"data": [{"type": "bar", "name": t, "x": roles,
                              "y": [float((lat.get("cpu_run_s") or lat.get("cpu_s") or {}).get(r, 0.0))
                                    for r in roles]} for t, lat in lats],
-                   "layout": {"title": {"text": "CPU s per role after start-up", "x": 0.02,
-                                        "xanchor": "left"},
-                              "barmode": "group", "height": 380, "margin": {"t": 40},
-                              "yaxis": {"title": {"text": "CPU s"}}}}
+                   "layout": fig_layout("CPU s per role after start-up", 380, barmode="group",
+                                        yaxis={"title": {"text": "CPU s"}})}
     return figs
+
+
+def _profile_e2e(doc: dict[str, Any]) -> dict[str, Any]:
+    """Per run: end to end p50 / p95 / p99 / max in ms and what became of its frames."""
+    cols = ("run", "p50", "p95", "p99", "max", "frames", "on time", "late", "dropped")
+    rows = []
+    for t in _profile_tags(doc):
+        lat = doc["runs"][t]["latency"]
+        e2e, fr = lat.get("end_to_end") or {}, lat.get("frames") or {}
+        rows.append([t] + [cell_text(e2e.get(q), q) for q in (*PERCENTILES, "max_us")]
+                    + [cell_text(fr.get(k)) for k in ("total", "on_time", "late", "dropped")])
+    return {"columns": [{"name": c, "num": c != "run"} for c in cols], "rows": rows}
 
 
 def build_profile_html(doc: dict[str, Any], links: dict[str, str] | None = None,
@@ -1023,30 +1116,15 @@ def build_profile_html(doc: dict[str, Any], links: dict[str, str] | None = None,
     """The page of a profile folder (``doc`` = profile.json; ``links``: tag → the run's own
     report, relative to the page)."""
     figs = profile_figures(doc)
-    tags = [t for t in ("real", "floor") if isinstance(doc["runs"].get(t), dict)]
-    pct_rows = []
-    for t in tags:
-        lat = doc["runs"][t]["latency"]
-        e2e = lat.get("end_to_end") or {}
-        fr = lat.get("frames") or {}
-        pct_rows.append((t, ", ".join(f"{k[:3]} {float(e2e[k]) / 1e3:.3g} ms" for k in
-                                      ("p50_us", "p95_us", "p99_us", "max_us")
-                                      if isinstance(e2e.get(k), (int, float)))
-                         + f"; frames {fr.get('total', '?')}, on time {fr.get('on_time', '?')}, "
-                           f"late {fr.get('late', '?')}, dropped {fr.get('dropped', '?')}"))
-    cpu = doc.get("cpu_ms_per_frame") or {}
-    link_html = " ".join(f'<a href="{html.escape(href)}">{html.escape(t)} run report</a>'
-                         for t, href in (links or {}).items())
-    divs = "".join(f'<div id="fig-{k}" class="fig"></div>' for k in figs)
-    body = f"""<h1>camsel profile report</h1>
-<p class="note">{link_html or "no per-run reports beside profile.json"}</p>
-<div class="grid"><div><h2>parameters</h2>{_table(list((doc.get("params") or {}).items()))}</div>
-<div><h2>end to end</h2>{_table(pct_rows)}
-<h2>CPU, real run, ms per frame</h2>{_table(list(cpu.items()))}
-<h2>take</h2>{_table(list((doc.get("take") or {}).items()))}</div></div>
-<h2>latency and CPU</h2><div class="figs">{divs}</div>
-<script type="application/json" id="camsel-figures">{_script_json(figs)}</script>"""
-    return _page("camsel profile report", body, _RENDER_FIGS, js)
+    cpu = {f"{k}_ms" if not str(k).endswith("_ms") else k: v
+           for k, v in (doc.get("cpu_ms_per_frame") or {}).items()}
+    return render("profile.html.j2", js, title="camsel profile report",
+                  links=[{"tag": t, "href": href} for t, href in (links or {}).items()],
+                  params=rows_of(doc.get("params")), e2e=_profile_e2e(doc),
+                  e2e_note="ms, frame sent by the sim → tree at the last camera node; frames on time "
+                           "within one frame period",
+                  cpu=rows_of(cpu), take=rows_of(doc.get("take"), TAKE_NOTES), fig_names=list(figs),
+                  wide=("stages",), figs=figs)
 
 
 def write_profile_report(prof_dir: str | Path, out: str | Path | None = None) -> Path:

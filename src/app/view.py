@@ -28,7 +28,7 @@ from starlette.requests import Request
 from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Route
 
-from app.report import camera_pairs, level_figures, scene_figure
+from app.report import camera_pairs, level_figures, scene_figure, templates
 from camsel import wire
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
@@ -36,7 +36,6 @@ from camsel.runtime import Presence, parent_death_signal
 from camsel.zconf import client_config
 
 HOST = "127.0.0.1"  # never another address: the page can start processes
-PAGE = Path(__file__).parent / "static" / "view.html"
 PLOTLY = Path(__file__).parent / "static" / "plotly.min.js"
 WINDOW = 200  # trees kept for the per-stage medians
 TREES_KEPT = 64  # recent trees by frame: the scene's cameras are coloured by its own frame's tree
@@ -428,8 +427,9 @@ async def _events(hub: Hub, request: Request) -> AsyncIterator[str]:
 
 
 def _page() -> str:
+    """The page (app/templates/view.html.j2), the take form's defaults and choices in it."""
     config = {"defaults": FORM_DEFAULTS, "choices": FORM_CHOICES, "note": LIVE_NOTE}
-    return PAGE.read_text().replace("__CONFIG__", json.dumps(config))
+    return templates().get_template("view.html.j2").render(config=config)
 
 
 def make_app(hub: Hub) -> Starlette:

@@ -1,81 +1,5 @@
-<!DOCTYPE html>
-<html lang="en">
-<head>
-<meta charset="utf-8">
-<title>camsel view</title>
-<link rel="icon" href="data:,">
-<script src="/plotly.min.js"></script>
-<style>
-  body { font: 14px system-ui, sans-serif; margin: 1em; color: #222; }
-  h1 { font-size: 1.3em; margin: 0 0 .4em; }
-  h2 { font-size: 1.05em; margin: 1em 0 .3em; }
-  .row { display: flex; gap: 2em; flex-wrap: wrap; }
-  .box { border: 1px solid #ccc; border-radius: 4px; padding: .6em .8em; }
-  .muted { color: #777; }
-  .bad { color: #b00; }
-  table { border-collapse: collapse; }
-  td, th { padding: 2px 8px; text-align: right; }
-  th { text-align: left; }
-  svg text { font-size: 11px; }
-  form label { display: inline-block; margin: 2px 10px 2px 0; }
-  input { width: 6em; }
-  #fig-scene { width: 820px; max-width: 100%; }
-  .plot { width: 440px; }
-</style>
-</head>
-<body>
-<h1>camsel view</h1>
-<div class="row">
-  <div class="box">
-    run <b id="run">—</b> on <span id="endpoint">—</span><br>
-    frame <b id="frame">—</b> · trees <span id="trees">0</span> ·
-    <span id="rate">0</span> trees/s · with missing cameras <span id="with-missing">0</span> ·
-    drops <span id="drops">0</span><br>
-    nodes ready: <span id="nodes">—</span>
-  </div>
-  <div class="box">
-    <form id="take-form">
-      <b>new take</b> (camsel launch on its own router)<br>
-      <label>cameras <input name="cameras" type="number" min="1"></label>
-      <label>markers <input name="markers" type="number" min="1"></label>
-      <label>rate Hz <input name="rate" type="number" min="0.1" step="any"></label>
-      <label>frames <input name="frames" type="number" min="1"></label><br>
-      <label>cost <select name="cost"></select></label>
-      <label>first level <select name="first_level"></select></label>
-      <label>rays <select name="rays"></select></label>
-      <button type="submit" id="start">start</button>
-      <button type="button" id="stop">stop</button>
-    </form>
-    <div id="take">no take started here</div>
-  </div>
-</div>
-<h2>scene, frame <span id="scene-frame">—</span> <span class="muted" id="scene-info">(waiting for
-the sim's first scored frame)</span></h2>
-<div class="row">
-  <div id="fig-scene"></div>
-  <div>
-    <div id="fig-rate" class="plot"></div>
-    <div id="fig-unmatched" class="plot"></div>
-  </div>
-</div>
-<h2>association tree <span class="muted" id="tree-info"></span></h2>
-<svg id="tree" width="900" height="260" role="img" aria-label="association tree"></svg>
-<div class="row">
-  <div>
-    <h2>levels</h2>
-    <table id="levels"><tr><th>level</th><th>groups</th><th>score sum</th><th></th></tr></table>
-  </div>
-  <div>
-    <h2>latency per stage (ms) <span class="muted" id="budget"></span></h2>
-    <svg id="latency" width="520" height="150" role="img" aria-label="latency per stage"></svg>
-  </div>
-</div>
-<p class="muted" id="live-note"></p>
-<p class="muted">Delays to this view use its own clock: meaningful when the take runs on this host
-(monotonic clock) or the hosts' wall clocks agree.</p>
-<script>
 "use strict";
-const CONFIG = __CONFIG__;
+const CONFIG = JSON.parse(document.getElementById("camsel-view-config").textContent);
 const SVG = "http://www.w3.org/2000/svg";
 const $ = (id) => document.getElementById(id);
 
@@ -157,7 +81,8 @@ function drawLatency(stages) {
     if (s.p50_ms === null) { el(svg, "text", {x: 180, y: y + 10, fill: "#777"}, "not in the tree"); return; }
     el(svg, "rect", {x: 180, y: y, width: scale(s.p50_ms), height: 12, fill: "#8ab"});
     if (s.now_ms !== null) el(svg, "rect", {x: 180 + scale(s.now_ms), y: y - 2, width: 2, height: 16, fill: "#222"});
-    el(svg, "text", {x: 390, y: y + 10}, `p50 ${s.p50_ms.toFixed(2)} · now ${s.now_ms === null ? "—" : s.now_ms.toFixed(2)}`);
+    el(svg, "text", {x: 390, y: y + 10},
+       `p50 ${s.p50_ms.toFixed(2)} ms · now ${s.now_ms === null ? "—" : s.now_ms.toFixed(2) + " ms"}`);
   });
 }
 
@@ -202,7 +127,7 @@ function drawScene(run, sc) {
 
 function showTake(take) {
   if (!take) return;
-  const state = take.running ? "running" : `exited (${take.exit})`;
+  const state = take.running ? "running" : `exited with code ${take.exit}`;
   $("take").textContent = `take ${take.run}: ${state}, pid ${take.pid}, results in ${take.out}`;
 }
 
@@ -217,15 +142,16 @@ function render(s) {
   $("with-missing").textContent = live.trees_with_missing;
   $("drops").textContent = Object.values(live.drops).reduce((a, b) => a + b, 0);
   const nd = live.nodes;
-  $("nodes").textContent = `${nd.camnodes.length} camnodes [${nd.camnodes.join(", ")}]` +
+  $("nodes").textContent = `${nd.camnodes.length} camnodes` +
+    (nd.camnodes.length ? ` (cameras ${nd.camnodes.join(", ")})` : "") +
     (nd.coordinator ? " + coordinator" : ", no coordinator");
   const t = live.tree;
   if (t) {
     $("frame").textContent = t.frame;
     $("tree-info").textContent = `${t.n_cameras} cameras, cost ${t.cost}, first level ${t.first_level}` +
-      (t.missing.length ? `, missing [${t.missing.join(", ")}]` : "") +
-      (t.absent.length ? `, absent [${t.absent.join(", ")}]` : "") +
-      `, ${t.disagreements} row disagreements`;
+      (t.missing.length ? `, missing cameras ${t.missing.join(", ")}` : ", no camera missing") +
+      (t.absent.length ? ` (absent: ${t.absent.join(", ")})` : "") +
+      `, ${t.disagreements} row disagreements (camera pairs whose rows differ; 0 is right)`;
     $("budget").textContent = `budget ${t.budget_ms} ms` +
       (t.built_after_due_ms === null ? "" : `, this tree built ${t.built_after_due_ms.toFixed(2)} ms after due`);
   }
@@ -267,6 +193,3 @@ $("live-note").textContent = CONFIG.note;
 setUpForm();
 const source = new EventSource("/events");
 source.onmessage = (ev) => render(JSON.parse(ev.data));
-</script>
-</body>
-</html>
