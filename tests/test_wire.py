@@ -846,6 +846,37 @@ def test_the_job_modules_do_not_import_the_facade() -> None:
     assert out.strip() == "False"
 
 
+def test_route_key_builds_every_routes_key_as_its_builder_does() -> None:
+    from camsel import topology
+    ids = {"host": 3, "cam": 3, "role": "camnode", "id": 3}
+    for r in topology.ROUTES:
+        parts = {p: ids[p] for p in ("host", "cam", "role", "id") if f"<{p}>" in r.key}
+        want = f"camsel/{RUN}/" + r.key.replace("<host>", "3").replace("<cam>", "3") \
+            .replace("<role>", "camnode").replace("<id>", "3")
+        assert wire.route_key(RUN, r.key, **parts) == want, r.key
+    assert wire.route_key(RUN, "rows/<host>", host=3) == wire.rows_key(RUN, 3)
+    assert wire.route_key(RUN, "stats/<role>/<id>", role="sim", id=0) == wire.stats_key(RUN, "sim", 0)
+    for template, parts in (("rows/<host>", {"host": -1}), ("alive/<role>/<id>",
+                                                            {"role": "router", "id": 0})):
+        with pytest.raises(InputError):
+            wire.route_key(RUN, template, **parts)
+    for template, parts in (("rows/<host>", {}), ("rows/<host>", {"host": 1, "cam": 1}),
+                            ("rows/<x>", {})):
+        with pytest.raises(ValueError):
+            wire.route_key(RUN, template, **parts)
+
+
+def test_make_converts_each_field_as_the_schema_declares() -> None:
+    # the fields in make_rows' order, so the bytes can be compared with the hand-written builder
+    msg = wire.make("rows", RUN, frame=4, cam=1, due_ns=np.int64(10), budget_ns=20,
+                    cams=np.array([1, 3]), rows=[[0, 0, 2.5, 1], [4, 0.5, 0, 0]], cost="quality",
+                    partial=False)
+    assert msg["cams"] == [1, 3] and all(type(c) is int for c in msg["cams"])
+    assert type(msg["due_ns"]) is int and msg["rows"].dtype.str == "<f8"
+    assert wire.encode(msg) == wire.encode(wire.make_rows(RUN, 4, [1, 3], ROWS, "quality", 10, 20))
+    assert np.array_equal(check(msg, "rows")["rows"], ROWS)
+
+
 def test_a_new_kind_is_one_schema_entry(monkeypatch: pytest.MonkeyPatch) -> None:
     from camsel import schema
     from camsel.fields import Choice, Int, Kind
@@ -853,9 +884,12 @@ def test_a_new_kind_is_one_schema_entry(monkeypatch: pytest.MonkeyPatch) -> None
                          Choice("mood", "how the sender is", allowed=("ok", "busy"))),
                 frame_lo=-1, doc="anyone → anyone")
     monkeypatch.setitem(schema.SCHEMAS, "ping", ping)
-    msg = {"v": 2, "kind": "ping", "run": RUN, "frame": -1, "cam": -1, "stamps": {}, "seq": 3,
-           "mood": "ok"}
+    msg = wire.make("ping", RUN, seq=np.int64(3), mood="ok")  # the schema's own builder
+    assert msg == {"v": 2, "kind": "ping", "run": RUN, "frame": -1, "cam": -1, "stamps": {},
+                   "seq": 3, "mood": "ok"} and type(msg["seq"]) is int
     assert wire.decode_validated(wire.encode(msg), "ping", n_cameras=3, run=RUN) == msg
+    with pytest.raises(ValueError):
+        wire.make("ping", RUN, seq=1, colour="red")  # not a field of ping
     for bad, reason in (({"seq": 4}, "range"), ({"seq": "3"}, "field"), ({"mood": "x"}, "field"),
                         ({"frame": -2}, "range"), ({"cam": 0}, "range")):
         with pytest.raises(WireError) as info:

@@ -14,10 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from camsel.schema import SCENE_LEVEL_KEYS, SCHEMA_VERSION
+from camsel.fields import Array, Group, IdSet, Int, IntList, Number, Rule
+from camsel.schema import SCENE_LEVEL_KEYS, SCHEMA_VERSION, SCHEMAS
 from camsel.topology import check_role, check_run
 
-__all__ = ["make_frame", "make_input", "make_tables", "split_tables", "make_bundle", "make_rows",
+__all__ = ["make", "make_frame", "make_input", "make_tables", "split_tables", "make_bundle", "make_rows",
            "make_host", "make_voxels", "unpack_voxels", "make_tree", "make_control", "make_stats",
            "make_scene", "make_report"]
 
@@ -42,6 +43,43 @@ def _ints(a: Any) -> list[int]:
     """A short list of ints (camera ids, offsets, counts): msgpack decodes these in C, with no
     array to build, which is what a per-frame message with one or a few cameras wants."""
     return np.asarray(a, dtype=np.int64).reshape(-1).tolist()
+
+
+def make(kind: str, run: str, frame: int = -1, cam: int = -1,
+         stamps: Mapping[str, int] | None = None, **body: Any) -> dict[str, Any]:
+    """A message of ``kind`` from its schema alone: the envelope plus ``body``, each field
+    converted as :data:`camsel.schema.SCHEMAS` declares it (arrays to their dtype, C order; id
+    lists to plain ints; ints and numbers to Python scalars; the rest as given). A field the kind
+    does not declare is a ValueError. What ``make_<kind>`` does for the kinds that have one,
+    without the shaping those builders add."""
+    declared = {f.name: f for f in _fields(SCHEMAS[kind].head + SCHEMAS[kind].body)}
+    unknown = set(body) - set(declared)
+    if unknown:
+        raise ValueError(f"{kind} has no field {', '.join(sorted(unknown))}")
+    msg = _envelope(kind, run, frame, cam, stamps)
+    for name, value in body.items():
+        f = declared[name]
+        if isinstance(f, Array):
+            value = np.ascontiguousarray(value, dtype=f.dtype)
+        elif isinstance(f, IntList | IdSet):
+            value = _ints(value)
+        elif isinstance(f, Int):
+            value = int(value)
+        elif isinstance(f, Number):
+            value = float(value)
+        msg[name] = value
+    return msg
+
+
+def _fields(checks: Sequence[Any]) -> list[Any]:
+    """The fields among ``checks``, groups opened (rules have no name)."""
+    out: list[Any] = []
+    for c in checks:
+        if isinstance(c, Group):
+            out += _fields(c.checks)
+        elif not isinstance(c, Rule):
+            out.append(c)
+    return out
 
 
 def make_frame(run: str, frame: int, n_markers: int, due_ns: int, budget_ns: int,

@@ -7,8 +7,9 @@ the order a receiver checks them, the rules across fields, and the largest paylo
 docs/protocol.md (:func:`doc_tables`; ``python -m camsel.schema docs/protocol.md`` rewrites them,
 and a test fails when the page and this module disagree).
 
-A new message kind is one entry here, one row of :data:`camsel.topology.ROUTES`, its builder in
-:mod:`camsel.messages` and its handler.
+A new message kind is one entry here, one row of :data:`camsel.topology.ROUTES` and its handler:
+:func:`camsel.messages.make` builds it from this entry, :func:`camsel.topology.route_key` names its
+key from that row, and the validator, the payload limit and the doc's tables follow.
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ __all__ = [
     "check_run", "check_role", "frame_key", "input_key", "tables_key", "bundle_key",
     "bundle_all_key", "rows_key", "host_key", "voxels_key", "tree_key", "scene_key", "alive_key",
     "ready_key", "control_key",
-    "stats_key", "run_wildcard", "kind_wildcard", "alive_wildcard", "ready_wildcard",
+    "stats_key", "route_key", "run_wildcard", "kind_wildcard", "alive_wildcard", "ready_wildcard",
     "stats_wildcard", "parse_id", "parse_role_id",
     "Route", "ROUTES", "routes", "allows", "as_dicts",
 ]
@@ -165,6 +165,21 @@ def stats_key(run: str, role: str, ident: int | str) -> str:
     """``camsel/<run>/stats/<role>/<id>``: a node's report (queryable while it runs, and put once
     when it stops)."""
     return f"{_base(run)}/stats/{check_role(role)}/{_id_chunk(ident)}"
+
+
+_PLACEHOLDER = re.compile(r"<(host|cam|role|id)>")
+
+
+def route_key(run: str, template: str, **parts: int | str) -> str:
+    """The key of a :data:`ROUTES` template for ``run``, e.g. ``route_key(r, "rows/<host>",
+    host=3)`` → ``camsel/<r>/rows/3``: ``host`` / ``cam`` are ids ≥ 0, ``role`` one of
+    :data:`ROLES`, ``id`` a node id (InputError otherwise, as every key builder). A new kind's key
+    needs no builder of its own."""
+    check = {"host": _cam_chunk, "cam": _cam_chunk, "role": check_role, "id": _id_chunk}
+    names = _PLACEHOLDER.findall(template)
+    if set(names) != set(parts) or "<" in _PLACEHOLDER.sub("", template):
+        raise ValueError(f"template {template!r} takes {names}, got {sorted(parts)}")
+    return f"{_base(run)}/" + _PLACEHOLDER.sub(lambda m: check[m[1]](parts[m[1]]), template)
 
 
 def run_wildcard(run: str) -> str:

@@ -4,12 +4,14 @@ or takes off Zenoh (documented for outside clients in ``docs/protocol.md``).
 This module is the facade; each job lives in a module of its own, and every name here is the same
 object as there:
 
-* **Keys** — :mod:`camsel.topology` (with the routes): ``camsel/<run>/...`` builders, parsers.
+* **Keys** — :mod:`camsel.topology` (with the routes): ``camsel/<run>/...`` builders (and
+  :func:`route_key` for any route's template), parsers.
 * **Codec** — :mod:`camsel.codec`: msgpack, numpy arrays as extension type 1; :class:`WireError`.
 * **Schema** — :mod:`camsel.schema`: one declaration per message kind, from which :func:`validate`,
   :func:`max_payload` and the field tables of docs/protocol.md come (field types:
   :mod:`camsel.fields`; the tree's validator: :mod:`camsel.treecheck`).
-* **Messages** — :mod:`camsel.messages`: ``make_<kind>(...)`` builders.
+* **Messages** — :mod:`camsel.messages`: ``make_<kind>(...)`` builders, and :func:`make` for any
+  kind from its schema.
 * **Stamps** — :mod:`camsel.clock`: a :class:`Clock` value a process owns and passes to what
   stamps (``Node.clock``).
 * **Drops** — :mod:`camsel.drops`: :class:`DropCounter`, :func:`decode_or_drop`.
@@ -29,6 +31,7 @@ from camsel.config import COSTS, FIRST_LEVELS  # noqa: F401 — names this modul
 from camsel.drops import DropCounter, decode_or_drop, decode_validated
 from camsel.errors import InputError  # noqa: F401
 from camsel.messages import (
+    make,
     make_bundle,
     make_control,
     make_frame,
@@ -80,6 +83,7 @@ from camsel.topology import (
     parse_role_id,
     ready_key,
     ready_wildcard,
+    route_key,
     rows_key,
     run_wildcard,
     scene_key,
@@ -98,11 +102,11 @@ __all__ = [
     "WireError", "check_run",
     "frame_key", "input_key", "tables_key", "bundle_key", "bundle_all_key", "ALL_HOSTS",
     "rows_key", "host_key", "voxels_key", "scene_key",
-    "tree_key", "alive_key", "ready_key", "control_key", "stats_key", "run_wildcard",
+    "tree_key", "alive_key", "ready_key", "control_key", "stats_key", "route_key", "run_wildcard",
     "kind_wildcard", "alive_wildcard", "ready_wildcard", "stats_wildcard", "parse_id",
     "parse_role_id", "encode", "decode", "Clock", "default_clock", "set_clock", "get_clock",
     "now_ns", "stamp",
-    "make_frame", "make_input", "make_tables", "split_tables", "make_bundle", "make_rows",
+    "make", "make_frame", "make_input", "make_tables", "split_tables", "make_bundle", "make_rows",
     "make_host", "make_voxels", "unpack_voxels", "make_tree", "make_control", "make_stats",
     "make_report", "make_scene", "SCENE_ABSENT", "SCENE_FEW_RAYS",
     "check_tree", "validate", "decode_validated", "DropCounter", "decode_or_drop",
