@@ -85,10 +85,20 @@ def back_project(rig: Rig, centroids: np.ndarray, offsets: np.ndarray, pixel_noi
     xn = (uv[:, 0] - Kc[:, 0, 2] - Kc[:, 0, 1] * yn) / Kc[:, 0, 0]
     R = rig.R_wc[cam]
     d = R[:, :, 0] * xn[:, None] + R[:, :, 1] * yn[:, None] + R[:, :, 2]
-    d /= np.sqrt((d * d).sum(axis=1))[:, None]
+    d /= np.sqrt(dot3(d, d))[:, None]
     spx = max(float(pixel_noise), FLOOR_PX)
     return Rays(origin=rig.T_wc[cam], direction=d, uv=uv, camera=cam, offsets=offsets,
                 sigma=spx / Kc[:, 0, 0], rig=rig, sigma_px=spx, marker_radius=float(marker_radius))
+
+
+def dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a · b of (P, 3) arrays (column sums: a reduction over a length-3 axis is slow)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def matvec3(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(P, 3) products M[p] @ v[p] of (P, 3, 3) and (P, 3) arrays."""
+    return np.einsum("pij,pj->pi", M, v)
 
 
 def closest_approach(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.ndarray
@@ -99,15 +109,15 @@ def closest_approach(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.ndar
     sin² (P,) of the angle between the rays (0 for parallel rays: s, t are then not finite).
     """
     w = o1 - o2
-    b = (d1 * d2).sum(axis=1)
-    dw = (d1 * w).sum(axis=1)
-    ew = (d2 * w).sum(axis=1)
+    b = dot3(d1, d2)
+    dw = dot3(d1, w)
+    ew = dot3(d2, w)
     den = 1.0 - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (b * ew - dw) / den
         t = (ew - b * dw) / den
     gap = w + s[:, None] * d1 - t[:, None] * d2
-    return s, t, np.sqrt((gap * gap).sum(axis=1)), den
+    return s, t, np.sqrt(dot3(gap, gap)), den
 
 
 def normal_terms(origin: np.ndarray, direction: np.ndarray, weight: np.ndarray
@@ -135,7 +145,7 @@ def inv_sym3(A: np.ndarray) -> np.ndarray:
 def solve_points(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(P, 3) solutions of the symmetric (P, 3, 3) systems A X = b."""
     Ai = inv_sym3(A)
-    return (Ai * b[:, None, :]).sum(axis=2)
+    return matvec3(Ai, b)
 
 
 def triangulate(origin: np.ndarray, direction: np.ndarray, sigma: np.ndarray,
@@ -156,6 +166,7 @@ def triangulate(origin: np.ndarray, direction: np.ndarray, sigma: np.ndarray,
         np.add.at(As, point, A)
         np.add.at(bs, point, b)
         X = solve_points(As, bs)
-        rho2 = ((X[point] - origin) ** 2).sum(axis=1)
+        g = X[point] - origin
+        rho2 = dot3(g, g)
         w = 1.0 / (sigma ** 2 * rho2)
     return X

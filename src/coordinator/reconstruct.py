@@ -57,7 +57,9 @@ from camsel.rays import (
     MIN_SIN,
     Rays,
     closest_approach,
+    dot3,
     inv_sym3,
+    matvec3,
     normal_terms,
 )
 
@@ -189,10 +191,10 @@ def _baseline_frame(rays: Rays, ci: np.ndarray, cj: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit baseline e (camera ci → cj) and an orthonormal p, q ⊥ e per camera pair (P, 3)."""
     e = rays.rig.T_wc[cj] - rays.rig.T_wc[ci]
-    e /= np.sqrt((e * e).sum(axis=1))[:, None]
+    e /= np.sqrt(dot3(e, e))[:, None]
     helper = np.where((np.abs(e[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
     p = _cross(e, helper)
-    p /= np.sqrt((p * p).sum(axis=1))[:, None]
+    p /= np.sqrt(dot3(p, p))[:, None]
     return e, p, _cross(e, p)
 
 
@@ -244,32 +246,33 @@ def epipolar_candidates(rays: Rays, ci: np.ndarray, cj: np.ndarray, eligible: np
         k, pos = ragged(start[cams], cnt[cams])
         r = idx[pos]
         d = rays.direction[r]
-        x = (d * p[k]).sum(axis=1)
-        y = (d * q[k]).sum(axis=1)
+        x = dot3(d, p[k])
+        y = dot3(d, q[k])
         sin_a = np.hypot(x, y)
         ok = sin_a >= 1e-9
         w = GATE_1D * rays.sigma[r[ok]] / sin_a[ok]
         sides.append((k[ok], r[ok], np.arctan2(y[ok], x[ok]), w, sin_a[ok] < WIDE_SIN))
     (k0, r0, f0, w0, wide0), (k1, r1, f1, w1, wide1) = sides
 
-    def wmax(k: np.ndarray, w: np.ndarray) -> np.ndarray:
-        out = np.zeros(ci.size)
-        np.maximum.at(out, k, w)
-        return out
-
-    pa, pb = [], []
-    n1 = ~wide1  # every side-0 ray against the narrow side-1 rays
-    m = wmax(k1[n1], w1[n1])
-    i, j = _circular_window(k0, f0, w0 + m[k0], k1[n1], f1[n1])
-    pa.append(r0[i])
-    pb.append(r1[n1][j])
-    for sel0 in (~wide0, wide0):  # the wide side-1 rays against each part of side 0
-        m = wmax(k0[sel0], w0[sel0])
-        i, j = _circular_window(k1[wide1], f1[wide1], w1[wide1] + m[k1[wide1]], k0[sel0],
-                                f0[sel0])
-        pa.append(r0[sel0][j])
-        pb.append(r1[wide1][i])
-    return np.concatenate(pa), np.concatenate(pb)
+    K = ci.size
+    # Three sweeps in one: every side-0 ray against the narrow side-1 rays (case 0), the wide
+    # side-1 rays against the narrow (case 1) and the wide (case 2) side-0 rays; the window is
+    # the query's own w plus the largest w among the case's targets of the same camera pair.
+    n1, w1i = ~wide1, wide1.nonzero()[0]
+    tcase = np.concatenate([np.zeros(int(n1.sum()), np.int64), np.where(wide0, 2, 1)])
+    tk = np.concatenate([k1[n1], k0]) + K * tcase
+    tf = np.concatenate([f1[n1], f0])
+    tw = np.concatenate([w1[n1], w0])
+    tray = np.concatenate([r1[n1], r0])
+    wmax = np.zeros(3 * K)
+    np.maximum.at(wmax, tk, tw)
+    qk = np.concatenate([k0, k1[w1i] + K, k1[w1i] + 2 * K])
+    qf = np.concatenate([f0, f1[w1i], f1[w1i]])
+    qw = np.concatenate([w0, w1[w1i], w1[w1i]])
+    qray = np.concatenate([r0, r1[w1i], r1[w1i]])
+    i, j = _circular_window(qk, qf, qw + wmax[qk], tk, tf)
+    from_side0 = i < k0.size  # case 0: the query is the side-0 ray
+    return np.where(from_side0, qray[i], tray[j]), np.where(from_side0, tray[j], qray[i])
 
 
 def pair_test(rays: Rays, a: np.ndarray, b: np.ndarray
@@ -326,7 +329,7 @@ class _Tracks:
         C = inv_sym3(self.A[t])
         self.C[t] = C
         self.var[t] = C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2]
-        self.X[t] = (C * self.b[t][:, None, :]).sum(axis=2)
+        self.X[t] = matvec3(C, self.b[t])
 
     def live(self) -> np.ndarray:
         return _nz(self.alive[:self.count])
@@ -360,7 +363,8 @@ class _Tracks:
     def add_rays(self, t: np.ndarray, ray: np.ndarray) -> None:
         """Rays joining tracks t (a track may take several rays of different cameras)."""
         r = self.rays
-        rho2 = ((self.X[t] - r.origin[ray]) ** 2).sum(axis=1)
+        g = self.X[t] - r.origin[ray]
+        rho2 = dot3(g, g)
         w = 1.0 / (r.sigma[ray] ** 2 * rho2)
         self.ray_w[ray] = w
         A, b = normal_terms(r.origin[ray], r.direction[ray], w)
@@ -404,12 +408,12 @@ class _Tracks:
         # Leave one out: each ray against the point of the track's other rays.
         Ai, bi = normal_terms(r.origin[ray], r.direction[ray], self.ray_w[ray])
         C = inv_sym3(self.A[tt] - Ai)
-        X = (C * (self.b[tt] - bi)[:, None, :]).sum(axis=2)
+        X = matvec3(C, self.b[tt] - bi)
         v = X - r.origin[ray]
-        along = (v * r.direction[ray]).sum(axis=1)
-        perp2 = np.maximum((v * v).sum(axis=1) - along * along, 0.0)
-        dd = (C * r.direction[ray][:, None, :]).sum(axis=2)
-        across = 0.5 * (C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2] - (dd * r.direction[ray]).sum(axis=1))
+        d = r.direction[ray]
+        along = dot3(v, d)
+        perp2 = np.maximum(dot3(v, v) - along * along, 0.0)
+        across = 0.5 * (C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2] - dot3(matvec3(C, d), d))
         res = perp2 / ((r.sigma[ray] * np.maximum(along, 1e-9)) ** 2 + across)
         order = np.lexsort((-res, tt))
         first = order[_firsts(tt[order])]
@@ -575,7 +579,7 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     a, b = ta[i], tb[j]
     dX = tr.X[a] - tr.X[b]
     Si = inv_sym3(ca[i] + cb[j])
-    m2 = (dX * (Si * dX[:, None, :]).sum(axis=2)).sum(axis=1)
+    m2 = dot3(dX, matvec3(Si, dX))
     ok = m2 <= GATE_3D2
     if ident:
         ok &= tr.label[a] == tr.label[b]
@@ -586,7 +590,7 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     # Two markers are never closer than their diameter: tracks that disagree but lie closer are
     # one marker, one of them built of biased (merged) blobs or of a wrong ray. The one with fewer
     # rays is given up, its rays unmatched again.
-    close = (dX * dX).sum(axis=1) < (2 * tr.rays.marker_radius) ** 2
+    close = dot3(dX, dX) < (2 * tr.rays.marker_radius) ** 2
     near = ~ok & close & tr.alive[a] & tr.alive[b]
     a, b = a[near], b[near]
     tr.dissolve(np.where(tr.n[a] >= tr.n[b], b, a))
@@ -624,7 +628,7 @@ def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.nda
         uv = np.stack([K[:, 0, 0] * xn + K[:, 0, 1] * yn + K[:, 0, 2],
                        K[:, 1, 1] * yn + K[:, 1, 2]], axis=1)
         var = rays.sigma_px ** 2 + K[:, 0, 0] ** 2 * cov_trace / (z * z)
-        dist = np.sqrt((pc * pc).sum(axis=1))
+        dist = np.sqrt(dot3(pc, pc))
         inside = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < rays.rig.width[cam]) & (uv[:, 1] >= 0)
                   & (uv[:, 1] < rays.rig.height[cam]) & (dist >= rays.rig.near[cam])
                   & (dist <= rays.rig.far[cam]))
@@ -661,7 +665,8 @@ def ray_point_candidates(rays: Rays, free: np.ndarray, cam: np.ndarray, uv: np.n
         same = rays.camera[ray] == cam[i]
         i, ray = i[same], ray[same]
     tests = int(ray.size)
-    cost = ((rays.uv[ray] - uv[i]) ** 2).sum(axis=1) / (GATE_2D ** 2 * var[i])
+    du = rays.uv[ray] - uv[i]
+    cost = (du[:, 0] ** 2 + du[:, 1] ** 2) / (GATE_2D ** 2 * var[i])
     ok = cost <= 1.0
     return i[ok], ray[ok], cost[ok], tests
 
@@ -681,7 +686,8 @@ class BlobIndex:
         qu = np.clip(uv[:, 0], -0.5e4, 0.5 * self.stride)
         i, j = window_pairs(cam * self.stride + qu, radius, self.key)
         ray = self.order[j]
-        d2 = ((self.rays.uv[ray] - uv[i]) ** 2).sum(axis=1)
+        du = self.rays.uv[ray] - uv[i]
+        d2 = du[:, 0] ** 2 + du[:, 1] ** 2
         hit = (self.rays.camera[ray] == cam[i]) & (d2 <= radius[i] ** 2)
         return np.bincount(i[hit], minlength=cam.size) > 0
 
