@@ -81,6 +81,26 @@ def test_admission_by_hand() -> None:
     assert a.decide(200 * MS, 200 * MS, 200 * MS, 10**9, set()) is None
 
 
+def test_a_lone_frame_under_overload_carries_a_budget_it_can_make() -> None:
+    """Round trips under the deadline's share of the budget: every frame carries the take's
+    budget. Past it (overload), a frame sent alone carries 3 measured round trips, at most 8
+    budgets, so its waits do not cut it short; a frame with another in flight never does."""
+    from sim.node import Admission
+
+    a = Admission(25 * MS, 8_333_333)
+    assert a.frame_budget(set()) == 25 * MS  # nothing measured yet
+    a.tree(0, 0, 20 * MS, 0)  # 20 ms < 0.85 × 25 ms: the budget fits
+    assert a.frame_budget(set()) == 25 * MS
+    for t in range(1, 10):  # the round trip grows to 50 ms (whole trees, late)
+        a.tree(t, 100 * t * MS, (100 * t + 50) * MS, 100 * t * MS)
+    assert a.lone == 50 * MS
+    assert a.frame_budget(set()) == 150 * MS
+    assert a.frame_budget({7}) == 25 * MS  # not alone: the take's budget
+    for t in range(10, 20):
+        a.tree(t, 100 * t * MS, (100 * t + 90) * MS, 100 * t * MS)
+    assert a.frame_budget(set()) == 200 * MS  # 3 × 90 ms capped at 8 × 25 ms
+
+
 def test_admission_spacing_from_overlapping_trees() -> None:
     from sim.node import Admission
 

@@ -62,6 +62,13 @@ SKIP_REASONS = ("in_flight", "predicted_late", "behind", "no_coordinator", "stop
 OBSERVED_MAX = 1024
 
 
+# A lone frame under overload (Admission.frame_budget): its wire budget is this many measured
+# round trips, at most LONE_CAP take budgets (a frame in flight longer than 10 budgets is given up);
+# DEADLINE_SHARE: the coordinator's default deadline share of a budget, below which a round trip
+# still fits the take's own budget.
+LONE_MARGIN, LONE_CAP, DEADLINE_SHARE = 3.0, 8.0, 0.85
+
+
 class Admission:
     """Whether a real-time frame goes out: its tree can come back whole within the budget
     (SPEC §10; docs/protocol.md §6).
@@ -123,6 +130,17 @@ class Admission:
         if self._predict(at + render_ns, ahead, at) > due + self.budget_ns:
             return "predicted_late"
         return None
+
+    def frame_budget(self, in_flight: set[int]) -> int:
+        """The budget frame t carries on the wire, from which the cameras' table wait and the
+        coordinator's deadline are fractions: the take's budget, except for a frame sent alone
+        while round trips exceed that budget (overload). That frame gets ``LONE_MARGIN`` × the
+        measured round trip (at most ``LONE_CAP`` × the budget), so it comes back as a whole
+        tree, late, instead of a tree cut at a deadline it could not make; it is still judged
+        against the take's budget."""
+        if in_flight or self.lone is None or self.lone <= self.budget_ns * DEADLINE_SHARE:
+            return self.budget_ns
+        return int(min(LONE_CAP * self.budget_ns, max(self.budget_ns, LONE_MARGIN * self.lone)))
 
     def sent(self, t: int, pub: int, in_flight: set[int]) -> None:
         """Frame t went out at ``pub``; ``in_flight`` the frames in flight before it."""
@@ -253,6 +271,7 @@ class Sim(Node):
         self.tally = profiling.TakeTally(self.budget_ns, self.period_ns)
         self.admission = Admission(self.budget_ns, self.period_ns)
         self.render_ns = 0  # the recent render's time (exponential mean)
+        self.lone_frames = 0  # frames sent alone under overload with a longer wire budget
         self.rendered_ahead = -1  # the last frame rendered before its due time
         self.scores = EvaluationMean()
         # Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM.
@@ -418,7 +437,10 @@ class Sim(Node):
             self.in_flight.discard(oldest)
         stamps = {"frame_pub": wire.now_ns()}
         self.pub[t] = stamps["frame_pub"]
+        budget = self.budget_ns
         if self.pace == "realtime":
+            budget = self.admission.frame_budget(self.in_flight)
+            self.lone_frames += budget > self.budget_ns
             self.admission.sent(t, stamps["frame_pub"], self.in_flight)
         self.in_flight.add(t)
         # Between two builds (--rebuild-every) the camnodes get nothing: the coordinator sends
@@ -429,9 +451,9 @@ class Sim(Node):
             xy = np.concatenate([images.centroids[a:b] for a, b in zip(starts, ends, strict=True)])
             offsets = np.concatenate([[0], np.cumsum(ends - starts)])
             pub.put(wire.encode(wire.make_input(self.run, t, cams, pred, offsets, xy, due,
-                                                self.budget_ns, self.pace, stamps)))
+                                                budget, self.pace, stamps)))
         self.frame_pub.put(wire.encode(wire.make_frame(self.run, t, pred.shape[0], due,
-                                                       self.budget_ns, self.pace, stamps)))
+                                                       budget, self.pace, stamps)))
 
     def _render(self, source: Any, t: int, pred: np.ndarray, truth: np.ndarray) -> Frame:
         """Frame t's images (timed: the admission counts a render still to do)."""
@@ -621,6 +643,7 @@ class Sim(Node):
         frames, w = self._window()
         samples = profiling.stage_samples(frames, w["pub"], cams, coord_rep)
         take = {**tally.take, "skipped_by_reason": dict(self.skipped),
+                "sent_alone_with_longer_budget": self.lone_frames,
                 "partial_by_cause": dict(tally.partial_by_cause),
                 "late_by_cause": dict(tally.late_by_cause)}
         sim_e2e = (w["tree_rx"] - w["pub"])[(w["tree_rx"] > 0) & (w["pub"] > 0)]
