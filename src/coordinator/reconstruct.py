@@ -19,7 +19,8 @@ processed at once (vectorised over the merges, a Python loop only over levels), 
    closest approach is ≤ ``GATE_1D`` · √((σ_a s)² + (σ_b t)²) (s, t: distances along each ray),
    both in front of their cameras within their depth ranges (near ≤ s, t ≤ far, ± ``MARGIN``),
    the rays at least ``MIN_SIN`` apart and the closest point inside the volume (± ``MARGIN``).
-   Each pair of rays becomes a new track.
+   Each pair of rays becomes a new track. A ray of a 2-ray track takes part too, against unmatched
+   rays only: a pair cheaper than its track's replaces that track.
 
 Conflicts resolve one to one, greedily by normalised cost (:func:`greedy_one_to_one`, the same
 result as taking candidates one by one in increasing cost): a candidate's cost is its distance over
@@ -32,11 +33,12 @@ phase 3 sorts rays by the angle φ of their epipolar plane around each camera pa
 rays of one point share φ; the window is the φ error the noise allows), phase 2 sorts blobs by u
 and looks around each track's projection, phase 1 sorts points by x. ``mode="identity"``
 replaces the sweeps by im_overlap's blob → marker labels: only rays (and tracks) of one label are
-proposed, and the same gates confirm them.
+proposed, and the same gates confirm them (the diameter rule of phase 1 still goes by position).
 
-After phase 3 a new track that duplicates a track of its merge joins it; then, of each track of
-≥ 3 rays, the ray that misses the point of the others by more than ``GATE_2D`` σ leaves it (a
-track left with two rays is given up).
+After phase 3 the new tracks are checked against every track of their merge as in phase 1 (the
+other new ones included) and pruned as in phase 2; then, of each track of ≥ 3 rays that grew, the
+ray that misses the point of the others by more than ``GATE_2D`` σ leaves it (a track left with
+two rays is given up).
 
 A point is reported once its track has ≥ r rays; with r = 3 a 2-ray track waits for a third ray
 (or another track) at a higher level, and one that never gets it is dropped at the end.
