@@ -17,7 +17,7 @@ processed at once (vectorised over the merges, a Python loop only over levels), 
    track takes at most one ray per camera.
 3. **ray + ray**: the still-unmatched rays of A against those of B. Two rays match when their
    closest approach is ≤ ``GATE_1D`` · √((σ_a s)² + (σ_b t)²) (s, t: distances along each ray),
-   both in front of their cameras within their depth ranges (near ≤ s, t ≤ far, ± ``MARGIN``),
+   both in front of their cameras within their depth ranges (near ≤ s, t ≤ far, ± ``DEPTH_MARGIN``),
    the rays at least ``MIN_SIN`` apart and the closest point inside the volume (± ``MARGIN``).
    Each pair of rays becomes a new track. A ray of a 2-ray track takes part too, against unmatched
    rays only: a pair cheaper than its track's replaces that track.
@@ -36,7 +36,7 @@ replaces the sweeps by im_overlap's blob → marker labels: only rays (and track
 proposed, and the same gates confirm them (the diameter rule of phase 1 still goes by position).
 
 After phase 3 the new tracks are checked against every track of their merge as in phase 1 (the
-other new ones included) and pruned as in phase 2; then, of each track of ≥ 3 rays that grew, the
+other new ones included) and go through phase 2 themselves; then, of each track of ≥ 3 rays that grew, the
 ray that misses the point of the others by more than ``GATE_2D`` σ leaves it (a track left with
 two rays is given up).
 
@@ -67,6 +67,7 @@ from camsel.rays import (
 
 MODES = ("geometry", "identity")
 MARGIN = 0.1  # m: a matched point may lie this far outside the capture volume
+DEPTH_MARGIN = 0.03  # m: ... and this far outside a camera's depth range [near, far]
 WIDE_SIN = 0.2  # rays closer than this (sin) to a pair's baseline have wide epipolar windows
 # A track is given up when at least max(PRUNE_MISSING, its rays) cameras of its group see its point
 # (in view, SPEC §2) with no blob anywhere near it: a real marker is seen by most cameras that view
@@ -293,8 +294,8 @@ def pair_test(rays: Rays, a: np.ndarray, b: np.ndarray
         inside = ((mid >= lo - MARGIN) & (mid <= hi + MARGIN)).all(axis=1)
         rig = rays.rig
         ca, cb = rays.camera[a], rays.camera[b]
-        reach = ((s >= rig.near[ca] - MARGIN) & (s <= rig.far[ca] + MARGIN)
-                 & (t >= rig.near[cb] - MARGIN) & (t <= rig.far[cb] + MARGIN))
+        reach = ((s >= rig.near[ca] - DEPTH_MARGIN) & (s <= rig.far[ca] + DEPTH_MARGIN)
+                 & (t >= rig.near[cb] - DEPTH_MARGIN) & (t <= rig.far[cb] + DEPTH_MARGIN))
         ok = (sin2 >= MIN_SIN ** 2) & reach & (dist <= gate) & inside
         cost = dist / gate
     return ok, np.where(ok, cost, np.inf), s, t
@@ -506,7 +507,7 @@ def reconstruct_tree(rays: Rays, tree: dict[str, Any], r: int, mode: str = "geom
             new = _pair_rays(tr, lay, ident, work)
             _merge_new(tr, lay, new, ident, work)
             new = new[tr.alive[new]]
-            _prune(tr, lay, new, _views(tr, new, lay))
+            _join_rays(tr, lay, ident, work, new)  # the new tracks' own phase 2
             tr.drop_outliers()
         prev_of_cam = lay.group
         t = tr.live()
@@ -618,7 +619,7 @@ def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.nda
     """Points X (P, 3) m projected into cameras ``cam`` (P,): pixels (P, 2), depth z (P,), the
     variance (P,) px² of a blob of the point about the projection (σ_px² + f² · tr Σ / z², Σ the
     point's covariance, ``cov_trace`` its trace m²), in view (P,) bool (SPEC §2's test) and
-    within reach (P,) bool: in front, in the camera's depth range ± ``MARGIN`` (a camera has no
+    within reach (P,) bool: in front, in the camera's depth range ± ``DEPTH_MARGIN`` (a camera has no
     blob of a marker outside it)."""
     d = X - rays.rig.T_wc[cam]
     R = rays.rig.R_wc[cam]
@@ -634,8 +635,8 @@ def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.nda
         inside = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < rays.rig.width[cam]) & (uv[:, 1] >= 0)
                   & (uv[:, 1] < rays.rig.height[cam]) & (dist >= rays.rig.near[cam])
                   & (dist <= rays.rig.far[cam]))
-        reach = ((z > 0) & (dist >= rays.rig.near[cam] - MARGIN)
-                 & (dist <= rays.rig.far[cam] + MARGIN))
+        reach = ((z > 0) & (dist >= rays.rig.near[cam] - DEPTH_MARGIN)
+                 & (dist <= rays.rig.far[cam] + DEPTH_MARGIN))
     return uv, z, var, inside, reach
 
 
@@ -728,11 +729,13 @@ def _prune(tr: _Tracks, lay: _Layout, t: np.ndarray, v: _Views) -> None:
     tr.dissolve(t[missing >= np.maximum(PRUNE_MISSING, tr.n[t])])
 
 
-def _join_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
+def _join_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork,
+               t: np.ndarray | None = None) -> None:
     """Phase 2: the tracks that the merged group's cameras see with no blob near are given up
-    (:func:`_prune`), then its cameras' unmatched rays join its tracks."""
+    (:func:`_prune`), then its cameras' unmatched rays join its tracks. ``t``: only these tracks
+    (default: every track of the level's merges)."""
     rays = tr.rays
-    t = _in_merges(tr, lay)
+    t = _in_merges(tr, lay) if t is None else t
     if t.size == 0:
         return
     v = _views(tr, t, lay)
