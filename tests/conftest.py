@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import subprocess
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -14,6 +16,47 @@ import pytest
 from _procs import Procs
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+
+# Tests that take far longer than the rest (a long take, a time budget, a browser on a live take):
+# under pytest-xdist they are handed out first, so that none of them starts last and then runs
+# alone while the other workers are idle. The order of a serial run is left as collected.
+LONG_FIRST = (
+    "tests/test_soak.py::test_soak_2000_frames_no_frame_lost_memory_flat",
+    "tests/test_capacity.py::test_launch_rate_auto_plays_at_the_rate_found",
+    "tests/test_variants.py::",
+    "tests/test_multihost.py::",
+    "tests/test_deploy.py::test_two_hosts_on_loopback",
+    "tests/test_view.py::",
+    "tests/test_evaluate_simulate.py::test_experiment_small_end_to_end",
+    "tests/test_reconnect.py::test_take_survives_router_restart",
+    "tests/test_security.py::test_secured_multihost_take_via_run_host",
+    "tests/test_report.py::",
+    "tests/test_progress.py::test_simulate_quiet_off_a_terminal_and_with_json",
+)
+
+
+def _module_fixtures(item: pytest.Item) -> list[str]:
+    """The module-scoped fixtures of ``item``'s own module that it uses."""
+    info = getattr(item, "_fixtureinfo", None)
+    module = item.nodeid.split("::", 1)[0]
+    if info is None:
+        return []
+    return sorted(name for name in item.fixturenames
+                  if (defs := info.name2fixturedefs.get(name))
+                  and defs[-1].scope == "module" and defs[-1].baseid == module)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """For pytest-xdist (``--dist loadgroup``): the tests that share a module-scoped fixture (a
+    take, an experiment, a running view) go to one worker, which builds it once instead of once
+    per worker; the LONG_FIRST tests are collected first (only in xdist workers, which all
+    collect alike, so a serial run keeps the file order and its module fixtures are set up
+    once)."""
+    for item in items:
+        for name in _module_fixtures(item):
+            item.add_marker(pytest.mark.xdist_group(f"{item.nodeid.split('::', 1)[0]}:{name}"))
+    if hasattr(config, "workerinput"):
+        items.sort(key=lambda it: not it.nodeid.startswith(LONG_FIRST))
 
 
 @pytest.fixture
@@ -31,35 +74,70 @@ def procs():
 @pytest.fixture(scope="session")
 def chromium() -> tuple[str, str]:
     """Debian's chromium and chromedriver, installed once if missing (as root, with apt); the
-    test skips with the reason where they cannot be installed."""
-    if not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)):
-        if os.geteuid() != 0 or shutil.which("apt-get") is None:
-            pytest.skip("chromium/chromium-driver missing and cannot be installed (not root or no apt)")
-        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-        for cmd in (["apt-get", "update"], ["apt-get", "install", "-y", "chromium", "chromium-driver"]):
-            try:
-                r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
-            except subprocess.TimeoutExpired:
-                pytest.skip(f"{' '.join(cmd)} timed out")
-            if r.returncode != 0:
-                pytest.skip(f"{' '.join(cmd)} failed: {r.stderr.strip()[-300:]}")
+    test skips with the reason where they cannot be installed. The check and the install hold
+    a machine-wide file lock, so parallel test workers (pytest-xdist) install it once: the
+    others wait and then find it installed."""
+    lock = Path(tempfile.gettempdir()) / "camsel-chromium-install.lock"
+    with open(lock, "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # released when the file closes, whatever happens
+        if not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)):
+            if os.geteuid() != 0 or shutil.which("apt-get") is None:
+                pytest.skip("chromium/chromium-driver missing and cannot be installed (not root or no apt)")
+            env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+            for cmd in (["apt-get", "update"], ["apt-get", "install", "-y", "chromium", "chromium-driver"]):
+                try:
+                    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+                except subprocess.TimeoutExpired:
+                    pytest.skip(f"{' '.join(cmd)} timed out")
+                if r.returncode != 0:
+                    pytest.skip(f"{' '.join(cmd)} failed: {r.stderr.strip()[-300:]}")
     pytest.importorskip("selenium", reason="selenium is in the test extras")
     return CHROMIUM, CHROMEDRIVER
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item: pytest.Item):
+    """One headless browser at a time on this machine: a test that uses ``chromium`` runs its
+    body holding a machine-wide file lock, so parallel workers (pytest-xdist) do not render
+    WebGL pages side by side on a 2-core machine until a page-load timeout."""
+    if "chromium" not in getattr(item, "fixturenames", ()):
+        yield
+        return
+    with open(Path(tempfile.gettempdir()) / "camsel-chromium-run.lock", "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        yield
+
+
 def headless_chrome(chromium: tuple[str, str], size: str, *args: str) -> Any:
     """A headless Chrome driver on the system chromium and chromedriver (given both paths,
-    Selenium Manager fetches nothing), keeping the browser console's log."""
+    Selenium Manager fetches nothing), keeping the browser console's log. Each driver has a
+    user-data-dir of its own (two browsers on one profile lock each other out when tests run
+    in parallel), removed by ``driver.quit()``."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
+    profile = tempfile.mkdtemp(prefix="camsel-chrome-")
     opts = webdriver.ChromeOptions()
     opts.binary_location = chromium[0]
     for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", f"--window-size={size}",
-              *args):
+              f"--user-data-dir={profile}", *args):
         opts.add_argument(a)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    return webdriver.Chrome(service=Service(chromium[1]), options=opts)
+    try:
+        driver = webdriver.Chrome(service=Service(chromium[1]), options=opts)
+    except BaseException:
+        shutil.rmtree(profile, ignore_errors=True)
+        raise
+    quit_browser = driver.quit
+
+    def quit_and_remove_profile() -> None:
+        try:
+            quit_browser()
+        finally:
+            shutil.rmtree(profile, ignore_errors=True)
+
+    driver.quit = quit_and_remove_profile
+    return driver
 
 
 def page_counts(driver: Any, script: str, done: Callable[[dict], bool],
