@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,9 +28,9 @@ import numpy as np
 from camnode.cost import cost_matrix, static_matrix
 from camnode.im_overlap import OverlapTable, im_overlap, predicted_in_view
 from camnode.partition import overlap_counts, overlap_graph, space_partition
-from camsel.config import WorldConfig
 from camsel.geometry import Rig
 from camsel.rigio import load_rig
+from camsel.runspec import RunParams
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.memory import MatchMemory
 from coordinator.tree import association_tree
@@ -41,53 +41,6 @@ from sim.rig import generate_rig
 Table = tuple[np.ndarray, np.ndarray]
 # Keys of run_simulation's result that a distributed run does not have.
 OFFLINE_ONLY = ("identification", "reconstruction")
-_DEFAULTS = WorldConfig()
-
-
-@dataclass(frozen=True)
-class RunParams:
-    """Everything that determines one offline run (and one distributed run, `camsel launch`)."""
-
-    cameras: int = 20
-    markers: int = 300
-    cost: str = "quantity"                 # quantity | quality | static
-    first_level: str = "greedy"            # greedy | max | matching
-    rays: int = 2                          # r of SPEC §9
-    frames: int = 1
-    sigma: float = _DEFAULTS.sigma         # prediction error σ, m (world and im_overlap)
-    seed: int = 0
-    rig: str | None = None                 # rig file; None → generated from the seed
-    cap: int | None = None                 # neighbour cap K of the overlap graph; None → all
-    dropout: float = _DEFAULTS.dropout
-    spurious: float = _DEFAULTS.spurious
-    occluders: int = _DEFAULTS.occluders
-    pixel_noise: float = _DEFAULTS.pixel_noise
-    # Real motion (sim.motion): a take's file; then markers is the take's M.
-    markers_from: str | None = None
-    markers_transform: str | None = None   # None → the default placement
-    markers_loop: bool = False             # loop the take (else the run may not outlast it)
-    markers_rate: float | None = None      # Hz the take is resampled to; None → its own
-    # Variants beyond the report (its behaviour is the default of each).
-    memory: bool = False                   # higher levels score only markers not yet reconstructed
-    rebuild_every: int = 1                 # build the tree every K frames, reuse it in between
-    assign: str = "greedy"                 # im_overlap: greedy (the report) | global
-
-    def world_config(self) -> WorldConfig:
-        """The :class:`WorldConfig` of this run (defaults for every field not a run parameter)."""
-        return WorldConfig(sigma=self.sigma, dropout=self.dropout, spurious=self.spurious,
-                           occluders=self.occluders, pixel_noise=self.pixel_noise)
-
-    def as_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        if self.markers_from is None:  # a synthetic run's params stay as they always were
-            for k in _MOTION_FIELDS:
-                del d[k]
-        return d
-
-
-_MOTION_FIELDS = ("markers_from", "markers_transform", "markers_loop", "markers_rate")
-
-
 @dataclass(frozen=True, eq=False)
 class World:
     """The per-run static part: rig, space partition and overlap graph (computed once)."""

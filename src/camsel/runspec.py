@@ -1,0 +1,331 @@
+"""The description of one run, declared once and read by every process (SPEC §5–§10).
+
+:class:`RunParams` is what decides a run's world and strategy: the offline run
+(`camsel simulate`) needs nothing else. :class:`RunSpec` adds what a distributed take needs: the
+run id, the rig file, the clock and pace, the latency budget and the node settings. `camsel
+launch` builds a RunSpec from its command line, checks it once and writes it as ``DIR/run.json``;
+every node reads that file (``--spec FILE``) and takes on its command line only what differs per
+process (``--connect``, ``--id``/``--ids``, ``--auth``). A multi-host run is set up by copying one
+file to every host.
+
+The file is JSON::
+
+    {"spec": 1, "run": "r1234", "rig": "rig.json", "params": {...RunParams...},
+     "rate": 120.0, "pace": "realtime", "budget_ms": 25.0, ...}
+
+Paths in it (``rig``, ``outputs``) are relative to the file's folder unless absolute. Reading a
+file checks its shape and every value's type and range (:func:`RunSpec.from_dict`): a file written
+by hand or damaged on the way is a one-line :class:`InputError`, never a node that crashes later.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from camsel.clock import CLOCKS
+from camsel.config import ASSIGNS, COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS, RAYS, WorldConfig
+from camsel.errors import InputError
+from camsel.profiling import DEFAULT_HISTORY
+from camsel.schema import PACES
+from camsel.topology import EXCHANGES, check_run
+
+SPEC_VERSION = 1
+FILE_NAME = "run.json"  # the spec's name in a launch's output directory, beside rig.json
+BUDGET_PERIODS = 3.0  # a real-time frame's default latency budget, in frame periods
+DEADLINE_FRACTION = 0.85  # the coordinator's default tree deadline: due + this share of the budget
+TABLE_WAIT_FRACTION = 0.5  # a camera's default wait for tables: due + this share of the budget
+MAX_MS, MAX_S, MAX_RATE_HZ = 1e9, 1e6, 1e6  # upper bounds of every duration and rate
+_W = WorldConfig()
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """Everything that determines one offline run (and the world and strategy of a take)."""
+
+    cameras: int = 20
+    markers: int = 300
+    cost: str = "quantity"                 # quantity | quality | static
+    first_level: str = "greedy"            # greedy | max | matching
+    rays: int = 2                          # r of SPEC §9
+    frames: int = 1
+    sigma: float = _W.sigma                # prediction error σ, m (world and im_overlap)
+    seed: int = 0
+    rig: str | None = None                 # rig file; None → generated from the seed
+    cap: int | None = None                 # neighbour cap K of the overlap graph; None → all
+    dropout: float = _W.dropout
+    spurious: float = _W.spurious
+    occluders: int = _W.occluders
+    pixel_noise: float = _W.pixel_noise
+    # Real motion (sim.motion): a take's file; then markers is the take's M.
+    markers_from: str | None = None
+    markers_transform: str | None = None   # None → the default placement
+    markers_loop: bool = False             # loop the take (else the run may not outlast it)
+    markers_rate: float | None = None      # Hz the take is resampled to; None → its own
+    # Variants beyond the report (its behaviour is the default of each).
+    memory: bool = False                   # higher levels score only markers not yet reconstructed
+    rebuild_every: int = 1                 # build the tree every K frames, reuse it in between
+    assign: str = "greedy"                 # im_overlap: greedy (the report) | global
+
+    def world_config(self) -> WorldConfig:
+        """The :class:`WorldConfig` of this run (defaults for every field not a run parameter)."""
+        return WorldConfig(sigma=self.sigma, dropout=self.dropout, spurious=self.spurious,
+                           occluders=self.occluders, pixel_noise=self.pixel_noise)
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        if self.markers_from is None:  # a synthetic run's params stay as they always were
+            for k in MOTION_FIELDS:
+                del d[k]
+        return d
+
+
+MOTION_FIELDS = ("markers_from", "markers_transform", "markers_loop", "markers_rate")
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """Where the sim writes a take's files (relative to the spec's folder unless absolute)."""
+
+    result: str | None = None      # the sim's result JSON (None: stdout)
+    frames: str | None = None      # one line a frame: its scores and outcome (None: not kept)
+    trees: str | None = None       # one line a tree, as they come (None: not kept)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One take: its world and strategy (``params``) and how its processes play it.
+
+    rate : Hz. pace : realtime (frame t due at t0 + t/rate) or lockstep (the next frame when the
+    tree is in). budget_ms : a frame's latency budget after its due time; None when built means
+    :func:`default_budget_ms`, and the file always holds the number. deadline_ms /
+    table_wait_ms : the coordinator's tree deadline and the cameras' wait for neighbour tables
+    after the due time (None: :data:`DEADLINE_FRACTION` / :data:`TABLE_WAIT_FRACTION` of each
+    frame's own budget). exchange : how tables reach a camera (forward: the coordinator's relay;
+    mesh: directly). expect : the camera ids that take part, ascending (empty: every camera of
+    the rig; the rest of the rig is absent). per_process : camera nodes per camnode process.
+    history : frames of full per-frame detail each node keeps. floor : the bus floor (same
+    messages, no computing). clock : the stamp clock (wall across hosts). startup_timeout_s :
+    how long a node waits for the others at start-up (the sim a minute more: it outwaits the
+    coordinator's own wait). tree_timeout_s : in lockstep, and for the take's last tree, how long
+    the sim waits for a tree.
+    """
+
+    run: str
+    rig: str
+    params: RunParams
+    rate: float = DEFAULT_RATE_HZ
+    pace: str = "realtime"
+    budget_ms: float | None = None
+    deadline_ms: float | None = None
+    table_wait_ms: float | None = None
+    exchange: str = "forward"
+    expect: tuple[int, ...] = ()
+    per_process: int = 1
+    history: int = DEFAULT_HISTORY
+    floor: bool = False
+    clock: str = "monotonic"
+    startup_timeout_s: float = 60.0
+    tree_timeout_s: float = 5.0
+    outputs: Outputs = field(default_factory=Outputs)
+
+    def __post_init__(self) -> None:
+        if self.budget_ms is None and _is_number(self.rate) and self.rate > 0 \
+                and _is_number(self.tree_timeout_s):
+            object.__setattr__(self, "budget_ms",
+                               default_budget_ms(self.rate, self.pace, self.tree_timeout_s))
+        object.__setattr__(self, "expect", tuple(self.expect))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object of the file (``spec`` first: the format's version)."""
+        d = asdict(self)
+        d["params"] = self.params.as_dict()
+        d["expect"] = list(self.expect)
+        return {"spec": SPEC_VERSION, **d}
+
+    def save(self, path: str | Path) -> Path:
+        """Write the spec as JSON to ``path``; InputError (one line) if it cannot be written."""
+        path = Path(path)
+        try:
+            path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        except OSError as exc:
+            raise InputError(f"cannot write {path} ({exc.strerror or exc})") from None
+        return path
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "run spec") -> RunSpec:
+        """A RunSpec from its JSON object, every field's type and range checked: InputError, one
+        line naming ``source`` and the field."""
+        if not isinstance(data, dict):
+            raise InputError(f"{source}: expected a JSON object")
+        if data.get("spec") != SPEC_VERSION:
+            raise InputError(f"{source}: spec version {data.get('spec')!r}, this camsel reads "
+                             f"{SPEC_VERSION}")
+        _known(data, {f.name for f in fields(cls)} | {"spec"}, source)
+        for key in ("run", "rig", "params"):
+            if key not in data:
+                raise InputError(f"{source}: missing field '{key}'")
+        kw = {k: v for k, v in data.items() if k not in ("spec", "params", "outputs", "expect")}
+        spec = cls(params=_params(data["params"], f"{source}: params"),
+                   outputs=_outputs(data.get("outputs", {}), f"{source}: outputs"),
+                   expect=tuple(_ids(data.get("expect", []), f"{source}: expect")), **kw)
+        spec.check(source)
+        return spec
+
+    @classmethod
+    def load(cls, path: str | Path) -> RunSpec:
+        """Read and check a spec file (InputError, one line); its relative paths are taken from
+        the file's folder."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except OSError as exc:
+            raise InputError(f"cannot read run spec {path} ({exc.strerror or exc})") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: not valid JSON ({exc})") from None
+        return cls.from_dict(data, str(path)).relative_to(path.parent)
+
+    def relative_to(self, folder: str | Path) -> RunSpec:
+        """The spec with each relative path (rig, outputs, the take, params.rig) taken from
+        ``folder``."""
+        def at(p: str | None) -> str | None:
+            return p if p is None or Path(p).is_absolute() else str(Path(folder) / p)
+
+        o, p = self.outputs, self.params
+        return replace(self, rig=at(self.rig), outputs=Outputs(at(o.result), at(o.frames), at(o.trees)),
+                       params=replace(p, rig=at(p.rig), markers_from=at(p.markers_from)))
+
+    def check(self, source: str = "run spec") -> None:
+        """The settings' types, ranges and relations (InputError). The params' own ranges and
+        the memory a run needs are :mod:`sim.limits`'s, checked where the spec is built and by
+        the sim (which holds the world)."""
+        _check_values(self, source)
+
+    def expected(self, n_cameras: int) -> list[int]:
+        """The camera ids that take part in a rig of ``n_cameras`` (InputError for an id not in
+        it)."""
+        if not self.expect:
+            return list(range(n_cameras))
+        if self.expect[-1] >= n_cameras:
+            raise InputError(f"camera id {self.expect[-1]} of the spec's expect is not in the rig "
+                             f"(ids 0..{n_cameras - 1})")
+        return list(self.expect)
+
+    @property
+    def period_ms(self) -> float:
+        return 1e3 / self.rate
+
+
+def default_budget_ms(rate: float, pace: str, tree_timeout_s: float) -> float:
+    """A frame's default latency budget, ms: 3 periods in real time, the tree timeout in lockstep."""
+    return BUDGET_PERIODS * 1e3 / rate if pace == "realtime" else tree_timeout_s * 1e3
+
+
+# --- checks -----------------------------------------------------------------------------------
+
+def _known(data: dict, names: set[str], source: str) -> None:
+    extra = sorted(set(data) - names)
+    if extra:
+        raise InputError(f"{source}: unknown field '{extra[0]}'")
+
+
+def _ids(value: Any, where: str) -> list[int]:
+    if not isinstance(value, list) or not all(_is_int(v) and v >= 0 for v in value):
+        raise InputError(f"{where}: expected a list of camera ids >= 0")
+    if value != sorted(set(value)):
+        raise InputError(f"{where}: camera ids must be ascending, each once")
+    return value
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+#: RunParams fields by JSON type (the rest are choices, paths or optional; see _params).
+_PARAM_KINDS = {"int": ("cameras", "markers", "frames", "seed", "occluders", "rebuild_every"),
+                "number": ("sigma", "dropout", "spurious", "pixel_noise"),
+                "bool": ("memory", "markers_loop")}
+_CHECK_KIND = {"int": (_is_int, "an integer"), "number": (_is_number, "a finite number"),
+               "bool": (lambda v: isinstance(v, bool), "true or false")}
+
+
+def _params(value: Any, where: str) -> RunParams:
+    if not isinstance(value, dict):
+        raise InputError(f"{where}: expected an object")
+    _known(value, {f.name for f in fields(RunParams)}, where)
+    p = RunParams(**value)
+    for kind, names in _PARAM_KINDS.items():
+        ok, what = _CHECK_KIND[kind]
+        for name in names:
+            if not ok(getattr(p, name)):
+                raise InputError(f"{where}: {name} must be {what}, got {getattr(p, name)!r}")
+    for name, choices in (("cost", COSTS), ("first_level", FIRST_LEVELS), ("assign", ASSIGNS),
+                          ("rays", RAYS)):
+        v = getattr(p, name)
+        if isinstance(v, bool) or v not in choices:
+            raise InputError(f"{where}: {name} must be one of {', '.join(map(str, choices))}, "
+                             f"got {v!r}")
+    if p.cap is not None and not (_is_int(p.cap) and p.cap >= 1):
+        raise InputError(f"{where}: cap must be an integer >= 1 or null, got {p.cap!r}")
+    for name in ("rig", "markers_from", "markers_transform"):
+        v = getattr(p, name)
+        if v is not None and not (isinstance(v, str) and v):
+            raise InputError(f"{where}: {name} must be a non-empty string or null, got {v!r}")
+    if p.markers_rate is not None and not (_is_number(p.markers_rate) and p.markers_rate > 0):
+        raise InputError(f"{where}: markers_rate must be a number of Hz > 0 or null, "
+                         f"got {p.markers_rate!r}")
+    return p
+
+
+def _outputs(value: Any, where: str) -> Outputs:
+    if not isinstance(value, dict):
+        raise InputError(f"{where}: expected an object")
+    _known(value, {f.name for f in fields(Outputs)}, where)
+    for k, v in value.items():
+        if v is not None and not (isinstance(v, str) and v):
+            raise InputError(f"{where}: {k} must be a path or null, got {v!r}")
+    return Outputs(**value)
+
+
+def _check_values(s: RunSpec, source: str) -> None:
+    def fail(message: str) -> None:
+        raise InputError(f"{source}: {message}")
+
+    try:
+        check_run(s.run)
+    except InputError as exc:
+        fail(str(exc))
+    if not (isinstance(s.rig, str) and s.rig):
+        fail(f"rig must name a rig file, got {s.rig!r}")
+    for name, v, hi, unit in (("rate", s.rate, MAX_RATE_HZ, "Hz"), ("budget_ms", s.budget_ms, MAX_MS, "ms"),
+                              ("startup_timeout_s", s.startup_timeout_s, MAX_S, "s"),
+                              ("tree_timeout_s", s.tree_timeout_s, MAX_S, "s")):
+        if not (_is_number(v) and 0 < v < hi):
+            fail(f"{name} must be a number of {unit} > 0 and < {hi:g}, got {v!r}")
+    for name, v in (("deadline_ms", s.deadline_ms), ("table_wait_ms", s.table_wait_ms)):
+        if v is not None and not (_is_number(v) and 0 <= v < MAX_MS):
+            fail(f"{name} must be a number of ms >= 0 or null, got {v!r}")
+    if s.deadline_ms == 0:
+        fail("deadline_ms must be > 0 (a tree built at the due time has no rows)")
+    for name, v, choices in (("pace", s.pace, PACES), ("exchange", s.exchange, EXCHANGES),
+                             ("clock", s.clock, CLOCKS)):
+        if v not in choices:
+            fail(f"{name} must be one of {', '.join(choices)}, got {v!r}")
+    for name, v, hi in (("per_process", s.per_process, None), ("history", s.history, 10_000_000)):
+        if not (_is_int(v) and v >= 1 and (hi is None or v <= hi)):
+            fail(f"{name} must be an integer >= 1{'' if hi is None else f' and <= {hi}'}, got {v!r}")
+    if not isinstance(s.floor, bool):
+        fail(f"floor must be true or false, got {s.floor!r}")
+    deadline = s.deadline_ms if s.deadline_ms is not None else DEADLINE_FRACTION * s.budget_ms
+    wait = s.table_wait_ms if s.table_wait_ms is not None else TABLE_WAIT_FRACTION * s.budget_ms
+    if deadline > s.budget_ms:
+        fail(f"deadline_ms ({deadline:g}) exceeds budget_ms ({s.budget_ms:g}): no tree is kept")
+    if wait >= deadline:
+        fail(f"table_wait_ms ({wait:g}) must be below the deadline ({deadline:g} ms)")
