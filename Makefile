@@ -35,9 +35,20 @@ realtime: setup
 simulate: setup
 	$(BIN)/camsel simulate --cameras 20 --markers 300 --cost quantity --first-level greedy --rays 2
 
+# The whole suite in two steps. Most tests wait on processes they start, so they run on
+# TEST_WORKERS pytest-xdist workers (a module's shared take or experiment stays on one worker:
+# tests/conftest.py). The tests marked realtime assert what the machine keeps up with (frames
+# within a budget, a rate kept, latency bounds): they run after that, one at a time, with nothing
+# beside them. Both steps always run and print their slowest 25 tests; `make test` fails if
+# either failed.
+TEST_WORKERS ?= 3
 test: setup
 	$(BIN)/ruff check src tests bench
-	$(BIN)/python -m pytest -q
+	status=0; \
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder \
+		-m "not realtime" --durations=25 || status=1; \
+	$(BIN)/python -m pytest -q -m realtime --durations=25 || status=1; \
+	exit $$status
 
 lint: setup
 	$(BIN)/ruff check src tests bench

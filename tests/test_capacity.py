@@ -269,6 +269,7 @@ CONFIG = ["--cameras", "4", "--markers", "60"]
 
 
 @pytest.mark.integration
+@pytest.mark.realtime
 def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
     try:
         r = _run([CAMSEL, "capacity", *CONFIG, "--min-rate", "5", "--max-rate", "120",

@@ -138,6 +138,7 @@ async def test_launch_equals_simulate_lockstep(tmp_path: Path, cost: str, extra:
         assert len({canon(t) for t in full["trees"]}) == 1
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("exchange", ["mesh", "forward"])
 async def test_launch_equals_simulate_realtime(tmp_path: Path, exchange: str) -> None:
     """A real-time take the box keeps easily (8 cameras, 30 Hz) gives the offline trees.
@@ -287,6 +288,7 @@ async def test_deliveries_per_frame_follow_the_topology(tmp_path: Path, exchange
         assert any(k.startswith(f"camsel/{run}/{kind}") for k in keys), kind
 
 
+@pytest.mark.realtime
 async def test_overload_skips_frames_instead_of_queueing(tmp_path: Path) -> None:
     """Far more frames per second than the box can play: frames are skipped at the source and
     counted, the trees that come back stay within a bounded latency (no queue builds up over the

@@ -272,6 +272,7 @@ async def test_launch_rebuild_every_3_equals_simulate(tmp_path: Path, exchange: 
 
 
 @pytest.mark.integration
+@pytest.mark.realtime
 async def test_launch_rebuild_every_3_in_real_time_equals_simulate(tmp_path: Path) -> None:
     """Paced by the clock, the frames between builds still carry no inputs and get the offline
     trees. Slow rate, generous budget (a shared machine): this is about equality, not speed;
