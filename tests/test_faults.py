@@ -45,6 +45,7 @@ class Take:
         self.err: list[str] = []
         self.ready = threading.Event()
         self.trees: set[int] = set()
+        self.stderr_closed = False  # launch ended (or closed its stderr): no more trees to wait for
         self._cond = threading.Condition()
         self.session: zenoh.Session | None = None
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -59,6 +60,9 @@ class Take:
                 self.session.declare_subscriber(wire.tree_key(self.run), self._on_tree)
             if "ready in" in line:
                 self.ready.set()
+        with self._cond:
+            self.stderr_closed = True
+            self._cond.notify_all()
 
     def _on_tree(self, sample: zenoh.Sample) -> None:
         msg = wire.decode(sample.payload.to_bytes())
@@ -69,8 +73,8 @@ class Take:
     def wait_trees(self, n: int, timeout: float = TIMEOUT_S) -> None:
         """Block until ``n`` trees of the take went by (or fail)."""
         with self._cond:
-            assert self._cond.wait_for(lambda: len(self.trees) >= n or self.proc.poll() is not None,
-                                       timeout), "no trees"
+            assert self._cond.wait_for(lambda: len(self.trees) >= n or self.stderr_closed
+                                       or self.proc.poll() is not None, timeout), "no trees"
         assert len(self.trees) >= n, "".join(self.err)
 
     def pids(self) -> dict[str, int]:
