@@ -40,11 +40,14 @@ simulate: setup
 # tests/conftest.py). The tests marked realtime assert what the machine keeps up with (frames
 # within a budget, a rate kept, latency bounds): they run after that, one at a time, with nothing
 # beside them. Both steps always run and print their slowest 25 tests; `make test` fails if
-# either failed.
+# either failed. The tests start hundreds of Python processes: src and bench are compiled first,
+# and bytecode is written during the run, so that no process compiles them again (an environment
+# with PYTHONDONTWRITEBYTECODE set would otherwise have each one compile all it imports).
 TEST_WORKERS ?= 3
 test: setup
 	$(BIN)/ruff check src tests bench
-	status=0; \
+	$(BIN)/python -m compileall -q src bench tests
+	status=0; export PYTHONDONTWRITEBYTECODE=; \
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder \
 		-m "not realtime" --durations=25 || status=1; \
 	$(BIN)/python -m pytest -q -m realtime --durations=25 || status=1; \
