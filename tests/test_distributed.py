@@ -130,10 +130,12 @@ async def launch_lockstep_equals_simulate(tmp_path: Path, run_args: list[str], f
 ])
 async def test_launch_equals_simulate_lockstep(tmp_path: Path, cost: str, extra: list[str],
                                                hosting: list[str]) -> None:
+    # 40 frames, each tree compared bit for bit with the offline one: every frame takes the same
+    # paths (lock-step, nothing carried from frame to frame), so more frames add CPU, not checks.
     sim_args = [a for a in extra if a not in ("--exchange", "mesh", "forward")]
-    run_args = ["--cameras", "8", "--markers", "100", "--frames", "100", "--cost", cost,
+    run_args = ["--cameras", "8", "--markers", "100", "--frames", "40", "--cost", cost,
                 "--seed", "3", *sim_args]
-    full = await launch_lockstep_equals_simulate(tmp_path, run_args, 100, *extra, *hosting)
+    full = await launch_lockstep_equals_simulate(tmp_path, run_args, 40, *extra, *hosting)
     if cost == "static":  # one tree built once, sent with every frame
         assert len({canon(t) for t in full["trees"]}) == 1
 
