@@ -18,6 +18,9 @@ from app.report import build_html, camera_pairs, frame_view, load_run, plotly_js
 
 ROOT = Path(__file__).resolve().parents[1]
 N_CAMERAS, N_MARKERS, N_FRAMES, FRAME = 4, 30, 10, 3
+# A page inlines the 3.6 MB plotly bundle and draws WebGL in software: on a busy 2-core machine
+# its load takes a minute at times. A wait, not a measurement.
+PAGE_LOAD_S = 180
 
 pytestmark = pytest.mark.integration
 
@@ -167,7 +170,7 @@ def test_report_renders_in_headless_chromium(run_dir: Path, chromium: tuple[str,
     driver = headless_chrome(chromium, "1400,2200", "--use-angle=swiftshader",
                              "--enable-unsafe-swiftshader")  # WebGL without a GPU
     try:
-        driver.set_page_load_timeout(60)
+        driver.set_page_load_timeout(PAGE_LOAD_S)
         driver.get((run_dir / "report.html").as_uri())
         counts = page_counts(
             driver,
@@ -214,7 +217,7 @@ def test_faults_drops_and_new_keys_read_as_tables(run_dir: Path, chromium: tuple
     page_file.write_text(build_html(results, rig, frame_view(results, run_dir / "rig.json", FRAME)))
     driver = headless_chrome(chromium, "1400,2200")
     try:
-        driver.set_page_load_timeout(60)
+        driver.set_page_load_timeout(PAGE_LOAD_S)
         driver.get(page_file.as_uri())
         page = driver.execute_script(READ_PAGE)
         got = driver.execute_script("""
@@ -453,7 +456,7 @@ def test_experiment_report_renders_in_headless_chromium(experiment_dir: tuple[Pa
     data = _embedded((out / "report.html").read_text(), "camsel-experiment")
     driver = headless_chrome(chromium, "1400,2400")
     try:
-        driver.set_page_load_timeout(60)
+        driver.set_page_load_timeout(PAGE_LOAD_S)
         driver.get((out / "report.html").as_uri())
         count_js = ("return {plots: document.querySelectorAll('.js-plotly-plot .main-svg').length,"
                     " traces: document.querySelectorAll('.js-plotly-plot .scatterlayer .trace').length,"
@@ -549,7 +552,7 @@ def test_profile_report_renders_in_headless_chromium(profile_dir: Path, chromium
                                                      tmp_path: Path) -> None:
     driver = headless_chrome(chromium, "1400,1500")
     try:
-        driver.set_page_load_timeout(60)
+        driver.set_page_load_timeout(PAGE_LOAD_S)
         driver.get((profile_dir / "report.html").as_uri())
         counts = page_counts(
             driver,

@@ -356,7 +356,7 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
     driver = headless_chrome(chromium, "1400,1600", "--use-angle=swiftshader",
                              "--enable-unsafe-swiftshader")  # WebGL without a GPU
     try:
-        driver.set_page_load_timeout(30)
+        driver.set_page_load_timeout(90)  # a wait on a busy machine, not a measurement
         driver.get(url)
 
         def frame() -> int | None:

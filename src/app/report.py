@@ -575,9 +575,12 @@ TAKE_NOTES = {
     "no_tree": "sent, but no tree came",
     "skipped": "never sent: the sim was behind or the previous tree still in flight",
     "skipped_by_reason": "why frames were skipped",
+    "partial_by_cause": "what the partial trees lacked",
+    "late_by_cause": "what the late trees lacked",
 }
 DROP_NOTES = {
-    "total": "payloads refused (undecodable or failing their checks), by process below; 0 is right",
+    "total": "payloads refused as undecodable or failing their checks (0 is right); who refused what is "
+             "listed below when any",
     "trees_with_missing_cameras": "trees built without some camera's row (absent or late)",
     "trees_with_partial_rows": "trees whose rows lacked some neighbour's table",
     "missing_cameras": "cameras missing from at least one tree",
@@ -592,6 +595,13 @@ FAULT_NOTES = {
     "frames_without_coordinator": "frames not played while the coordinator was down",
     "exits": "processes that exited during the take",
     "restarts": "restarts per process",
+}
+SCORE_NOTES = {
+    "reconstructable": "markers seen by enough cameras to be reconstructed, mean per frame",
+    "all_pairs_ray_comparisons": "ray pairs compared if every camera were matched with every other "
+                                 "(the baseline the tree's ray comparisons beat), mean per frame",
+    "group_comparisons": "group merges the tree makes (N − 1)",
+    "all_pairs_group_comparisons": "camera pairs, N(N − 1)/2",
 }
 #: Sections of results.json the run page draws in its own way, or not at all (raw samples,
 #: per-process counters: in results.json for tools).
@@ -724,8 +734,7 @@ def _extra_sections(results: dict[str, Any], frame: int) -> list[dict[str, Any]]
     together), drawn generically, and the chosen frame's own scores."""
     scalars = {k: v for k, v in results.items() if k not in OWN_SECTIONS
                and not isinstance(v, (dict, list))}
-    out = [{"title": "scores", "note": "means over the frames scored", "rows": rows_of(scalars)}] \
-        if scalars else []
+    out = [{"title": "scores", "note": "", "rows": rows_of(scalars, SCORE_NOTES)}] if scalars else []
     for k, v in results.items():
         if k not in OWN_SECTIONS and isinstance(v, (dict, list)) and v:
             out.append({"title": label(k), "note": "", "rows": rows_of(v) if isinstance(v, dict)
@@ -772,22 +781,23 @@ def build_html(results: dict[str, Any], rig: dict[str, Any], view: dict[str, Any
     frame = view["frame"] if view else 0
     tree = view["tree"] if view else (trees[0] if trees else None)
     figs = {"scene": scene_figure(rig, tree, view, int(params.get("rays", 2)))}
-    for i, f in enumerate(level_figures(results, _frame_eval(results, frame))):
-        figs[f"levels{i}"] = f
-    for i, f in enumerate(latency_figures(results)):
-        figs[f"latency{i}"] = f
     lat = results.get("latency") or {}
+    level_figs = {f"levels{i}": f for i, f in enumerate(level_figures(results, _frame_eval(results, frame)))}
+    latency_figs = {f"latency{i}": f for i, f in enumerate(latency_figures(results))}
+    figs.update(level_figs)
+    figs.update(latency_figs)
     faults = dict(results.get("faults") or {})
     names = [camera_name(c, j) for j, c in enumerate(rig["cameras"])]
-    strip = missing_strip(faults.pop("cameras_missing", None) or [], int(params.get("frames") or 0), names)
+    played = (lat.get("take") or {}).get("total") or params.get("frames") or 0
+    strip = missing_strip(faults.pop("cameras_missing", None) or [], int(played), names)
     return render(
         "run.html.j2", js, title=f"camsel report {(results.get('run') or {}).get('id', '')}".strip(),
         notes=_run_notes(note, view), headline=_headline(lat), sections=_run_sections(results),
         strip=strip, faults=rows_of(faults, FAULT_NOTES), latency=_latency_table(lat),
         levels=_level_table(results), frame=frame,
         tree_source="" if view is None else f" ({view['tree_source']})",
-        tree=Markup(tree_svg(tree, names)), fig_names=[k for k in figs if k != "scene"],
-        wide=("latency0",), extra=_extra_sections(results, frame), figs=figs)
+        tree=Markup(tree_svg(tree, names)), level_figs=list(level_figs), latency_figs=list(latency_figs),
+        latency_wide=bool(lat.get("stages")), extra=_extra_sections(results, frame), figs=figs)
 
 
 # ---- an experiment folder (camsel experiment: runs.csv) ----------------------------------------
