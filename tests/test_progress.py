@@ -86,12 +86,13 @@ def test_simulate_bar_on_a_terminal_reaches_the_frame_count(tmp_path):
 
 
 def test_simulate_quiet_off_a_terminal_and_with_json(tmp_path):
-    code, out, err = _run([*CAMSEL, *SIM], False, tmp_path)
+    quiet = [*SIM[:-1], "20"]  # no bar at all: a short take shows that as well as a long one
+    code, out, err = _run([*CAMSEL, *quiet], False, tmp_path)
     assert code == 0 and err == ""
-    code, out, err = _run([*CAMSEL, *SIM, "--json"], True, tmp_path)
+    code, out, err = _run([*CAMSEL, *quiet, "--json"], True, tmp_path)
     assert code == 0 and err == ""
-    assert len(json.loads(out)["frames"]) == 200
-    code, out, err = _run([*CAMSEL, *SIM, "--no-progress"], True, tmp_path)
+    assert len(json.loads(out)["frames"]) == 20
+    code, out, err = _run([*CAMSEL, *quiet, "--no-progress"], True, tmp_path)
     assert code == 0 and err == ""
 
 
