@@ -1,4 +1,4 @@
-"""Who says what to whom: every key of a run, its publisher and its receivers, declared once.
+"""Who says what to whom (SPEC §10): every key of a run, its publisher and its receivers, declared once.
 
 Two halves, one per question a process asks:
 

@@ -1,4 +1,4 @@
-"""The one validator of a SPEC §8 association tree (docs/protocol.md §5, "tree").
+"""The one validator of a SPEC §8 association tree (SPEC §10; docs/protocol.md §5, "tree").
 
 Receivers of ``tree`` messages use it through :func:`camsel.schema.validate`, the coordinator's
 ``validate_tree`` (JSON trees) directly. Failures are :class:`camsel.codec.WireError`: ``field``
