@@ -74,9 +74,9 @@ def test_a_missed_confirmation_goes_on_below() -> None:
 
 
 def test_the_first_probe_estimate_is_where_the_second_goes() -> None:
-    fake = Fake(55.0, estimate=57.0)
-    found = bisect_rates(RATES, fake, _always, first=20.0)
-    assert fake.calls[0] == (20.0, "search")
+    fake = Fake(55.0, estimate=57.0)  # 120 Hz not kept, 57 Hz's worth of frames kept
+    found = bisect_rates(RATES, fake, _always, first=120.0)
+    assert fake.calls[0] == (120.0, "search")
     assert fake.calls[1] == (55.0, "search")  # the highest ladder rate at or below 57 Hz
     assert found.rate_hz == 55.0 and found.confirmed
 
@@ -106,8 +106,6 @@ def test_probe_length_and_ladder_by_hand() -> None:
     assert probe_frames(1.0, 2.5, 150) == 10
     assert ladder(1.0, 120.0)[:4] == [1.0, 2.0, 3.0, 4.0] and ladder(1.0, 120.0)[-2:] == [110.0, 120.0]
     assert ladder(25.0, 35.0) == [25.0, 27.0, 30.0, 33.0, 35.0]
-    assert capacity.estimate_rate(10.0, 2, 0.5) == pytest.approx(100.0)
-    assert capacity.estimate_rate(0.0, 2) is None
 
 
 def test_a_failed_probe_is_a_probe_not_kept(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

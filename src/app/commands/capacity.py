@@ -4,10 +4,10 @@ A rate is kept when at least 99 % of a take's frames get a whole tree within the
 (`latency.take`: kept / total). The search plays short real-time takes, the probes, each one `camsel
 launch` of the same configuration (every launch option works: --cameras, --markers, --per-process,
 --exchange, --cap, --cost, --budget-ms, …) at one rate of a ladder of rates about 10 % apart, and
-bisects the ladder: up after a kept probe, down after one not kept. After the first probe it jumps
-to the rate the CPU it measured would allow (a hint, the bisection decides). The rate it reports is
-kept twice: the highest rate kept is probed a second time, and if that probe misses, the search goes
-on below it.
+bisects the ladder: up after a kept probe, down after one not kept; after a first probe not kept it
+goes to the rate of the frames that probe did keep (its rate × the share kept), where a bisection
+step would waste a slow probe far below. The rate it reports is kept twice: the highest rate kept is
+probed a second time, and if that probe misses, the search goes on below it.
 
 A probe counts --probe-s seconds of frames, at least --frames frames (150; at most 4 × --probe-s
 seconds of them, at low rates), after 10 warm-up frames it plays and does not count (a take's first
@@ -66,7 +66,6 @@ AUTO_MAX_HZ = 120.0      # launch --rate auto plays at most this
 PROBE_S, MIN_FRAMES = 2.5, 150
 WARMUP_FRAMES = 10       # a probe's first frames, played and not counted (first calls everywhere)
 MAX_PROBE_FACTOR = 4.0   # a probe's frames last at most this × --probe-s
-UTILISATION = 0.3        # share of the cores the first probe's CPU estimate counts on
 ROLES = profile.ROLES
 # Rates about 10 % apart, the ones a person would pick.
 LADDER = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 15, 16, 18, 20, 22, 24, 27, 30, 33, 36, 40,
@@ -78,7 +77,8 @@ LADDER = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 15, 16, 18, 20, 22, 24, 27,
 class Probe:
     """One probe: a real-time take at ``rate_hz``. ``kind``: "search" (a step of the bisection)
     or "confirm" (the highest rate kept, played again). ``kept``: share of the take's frames
-    kept (None if it failed); ``estimate_hz``: the rate its CPU per frame would allow, or None."""
+    kept (None if it failed); ``estimate_hz``: for a probe not kept, the rate of the frames it did
+    keep (rate × kept share), a lower guess of the rate kept; else None."""
 
     rate_hz: float
     kind: str = "search"
@@ -128,15 +128,6 @@ def probe_frames(rate_hz: float, probe_s: float = PROBE_S, min_frames: int = MIN
                min(min_frames, math.ceil(rate_hz * probe_s * MAX_PROBE_FACTOR)))
 
 
-def estimate_rate(cpu_ms_per_frame: float, cores: int, utilisation: float = UTILISATION) -> float | None:
-    """The rate at which ``cpu_ms_per_frame`` of CPU fills ``utilisation`` of ``cores`` (Hz), or
-    None without a CPU figure. A hint for the next probe: CPU per frame measured at a low rate
-    carries per-second costs too, so this errs low."""
-    if not cpu_ms_per_frame > 0:
-        return None
-    return utilisation * cores * 1e3 / cpu_ms_per_frame
-
-
 def _floor_index(rates: Sequence[float], hz: float) -> int:
     """Index of the highest rate <= hz (0 if none)."""
     return max([i for i, r in enumerate(rates) if r <= hz], default=0)
@@ -150,10 +141,11 @@ def bisect_rates(rates: Iterable[float], probe: Callable[[float, str], Probe],
 
     ``probe(rate, kind)`` plays one probe (kind "search" or "confirm") and says whether it was
     kept (``Probe.ok``); the first probe's ``estimate_hz``, if any, is where the second one goes
-    (the highest rate at or below it, if still unknown). ``affordable(rate)``: whether a probe at
-    ``rate`` still fits the time budget; the search stops at the first that does not. A
-    confirming probe that misses makes its rate not kept, and the search goes on below it.
-    ``first``: the first probe's rate (the highest rate at or below it; default the middle).
+    (the highest rate at or below it, if still unknown), else the middle of what is unknown.
+    ``affordable(rate)``: whether a probe at ``rate`` still fits the time budget; the search
+    stops at the first that does not. A confirming probe that misses makes its rate not kept,
+    and the search goes on below it. ``first``: the first probe's rate (the highest rate at or
+    below it; default the middle).
     """
     rs = sorted({float(r) for r in rates})
     if not rs:
@@ -180,12 +172,12 @@ def bisect_rates(rates: Iterable[float], probe: Callable[[float, str], Probe],
         if r.ok:
             passes[i] += 1
             lo = max(lo, i)
-            if len(probes) == 1 and r.estimate_hz is not None:
-                nxt = _floor_index(rs, r.estimate_hz)
         else:
             hi = min(hi, i)
             if lo >= hi:  # a confirmation missed: the highest rate below still kept
                 lo = max((j for j in range(hi) if passes[j]), default=-1)
+        if len(probes) == 1 and r.estimate_hz is not None:
+            nxt = _floor_index(rs, r.estimate_hz)
     return Found(rs[lo] if lo >= 0 else None, lo >= 0 and passes[lo] >= 1 + confirm,
                  rs[hi] if hi < len(rs) else None, stopped, probes)
 
@@ -265,7 +257,7 @@ def run_probe(args: argparse.Namespace, rate: float, kind: str, frames: int, out
     p.e2e_p50_ms = None if e2e.get("p50_us") is None else round(e2e["p50_us"] / 1e3, 3)
     p.e2e_p99_ms = None if e2e.get("p99_us") is None else round(e2e["p99_us"] / 1e3, 3)
     p.growth = (lat.get("growth") or {}).get("p99_ratio")
-    p.estimate_hz = estimate_rate(sum(p.cpu_ms_per_frame.values()), cores())
+    p.estimate_hz = None if p.ok else rate * p.kept
     return p
 
 
