@@ -8,6 +8,7 @@ tests, hand-placed points.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,11 +22,14 @@ from coordinator.reconstruct import (
     reconstruct_tree,
 )
 from sim.reconstruct import (
+    DUPLICATE,
+    GHOST,
     ReconstructionMean,
     all_pairs,
     format_reconstruction,
     frame_labels,
     oracle,
+    point_residuals,
     reconstruct_frame,
     score_points,
 )
@@ -289,7 +293,22 @@ def test_scores_by_hand():
     assert {k: sc[k] for k in ("points", "true_positives", "ghosts", "duplicates", "missed")} == \
         {"points": 4, "true_positives": 2, "ghosts": 1, "duplicates": 1, "missed": 1}
     assert np.allclose(np.sort(sc["errors"]), [0.003, 0.005])
+    assert sc["assigned"].tolist() == [0, DUPLICATE, 1, GHOST]  # the marker each point was given
     assert score_points(np.zeros((0, 3)), truth, np.ones(4, bool))["missed"] == 4
+
+
+def test_point_residuals_by_hand():
+    """Two rays along x and y through the origin's neighbourhood: a point 3 mm above both rays'
+    plane misses each by 3 mm; a point on one ray and 4 mm from the other, RMS √(16 / 2) mm."""
+    rig = Rig(np.full(3, 5.0), 0.2, np.stack([square_intrinsics(64, 64)] * 2),
+              np.stack([np.eye(3)] * 2), np.zeros((2, 3)), np.full(2, 64), np.full(2, 64),
+              np.full(2, 0.1), np.full(2, 9.0))
+    rays = back_project(rig, np.zeros((2, 2)), np.arange(3), 0.0)
+    rays = replace(rays, origin=np.array([[-1.0, 0, 0], [0, -1.0, 0]]),
+                   direction=np.array([[1.0, 0, 0], [0, 1.0, 0]]))
+    pts = np.array([[0.0, 0, 0.003], [0.004, 0.0, 0.0]])
+    assert np.allclose(point_residuals(rays, np.array([0, 0]), pts[:1]), [0.003])
+    assert np.allclose(point_residuals(rays, np.array([1, 1]), pts), [0.0, np.sqrt(16e-6 / 2)])
 
 
 def test_simulate_results_carry_the_reconstruction_means():

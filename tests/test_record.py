@@ -6,6 +6,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
+import ezc3d
 import numpy as np
 import pytest
 
@@ -63,6 +64,16 @@ def test_the_recording_holds_the_run(sim_run: Path, capsys: pytest.CaptureFixtur
         assert truth.shape == (30, 3) and np.allclose(truth, frame.truth, atol=1e-6)
         blobs = np.asarray(data["/world/cameras/cam4/image/blobs"][t][0]["Points2D:positions"])
         assert np.allclose(blobs.reshape(-1, 2), frame.images.blobs(4), atol=1e-3)
+        # The reconstructed points are the run's markers.c3d (read here with ezc3d itself):
+        # its slots that hold a point, each labelled by its slot.
+        c3d = ezc3d.c3d(str(sim_run / "markers.c3d"))
+        xyz = c3d["data"]["points"][:3, :, t].T / 1e3
+        have = c3d["data"]["meta_points"]["residuals"][0, :, t] >= 0
+        rebuilt = data["/world/markers/reconstructed"][t][0]
+        assert np.allclose(np.reshape(rebuilt["Points3D:positions"], (-1, 3)), xyz[have],
+                           atol=1e-6)
+        assert rebuilt["Points3D:labels"] == [lb for lb, h in zip(
+            c3d["parameters"]["POINT"]["LABELS"]["value"], have, strict=True) if h]
     # One line per merge of two groups: level 0's pairs join camera centres.
     tree0 = results["trees"][0]["levels"][0]
     pairs = [g["cameras"] for g in tree0 if len(g["children"]) == 2]

@@ -10,7 +10,9 @@ rig, its results and per-frame lines, and the world of every frame made again fr
   pinhole with the camera's ``K`` and image size (OpenCV axes: x right, y down, z forward), static;
 * ``world/cameras/<name>/image/blobs`` — the camera's 2D blobs of each frame, in pixels;
 * ``world/markers/truth`` — the true marker positions of each frame (absent markers left out);
-* ``world/markers/reconstructed`` — the 3D points the tree rebuilt, where the run has them;
+* ``world/markers/reconstructed`` — the 3D points the tree rebuilt, where the run has them (a
+  per-frame line's ``points``, else the run's ``markers.c3d``, :mod:`sim.c3d`: its true
+  positives green, its ghosts and duplicates red, each labelled with its C3D slot);
 * ``world/tree/level_<ℓ>`` — each merge of level ℓ as a 3D line between the camera centres of
   its two groups (their means);
 * ``metrics/kept`` — frames kept so far (tree within the budget; every frame offline);
@@ -90,6 +92,7 @@ def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool =
         raise InputError(f"{run_dir}: results.json has no run parameters")
     rate = float(results.get("run", {}).get("rate") or params.get("markers_rate") or 120.0)
     lines = _frame_lines(run_dir, results)
+    rebuilt = _c3d_points(run_dir / "markers.c3d")
     trees = results.get("trees") or []
     frames = int(params.get("frames", 0))
     names = rig.camera_names
@@ -109,6 +112,8 @@ def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool =
             rec.set_time("frame", sequence=t)
             rec.set_time("time", duration=t / rate)
             _log_frame(rec, rr, rig, names, frame, trees[t] if t < len(trees) else None, line)
+            if rebuilt is not None and "points" not in line and t < rebuilt[0].shape[0]:
+                _log_c3d_frame(rec, rr, rebuilt[0][t], rebuilt[1])
             kept += line.get("outcome") in KEPT and (not lines or t in lines)
             rec.log("metrics/kept", rr.Scalars(float(kept)))
             bar.update()
@@ -117,6 +122,30 @@ def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool =
         rec.flush()
         rec.disconnect()
     return {"frames": frames, "cameras": rig.n_cameras, "path": str(path)}
+
+
+def _c3d_points(path: Path) -> tuple[np.ndarray, list[str]] | None:
+    """A simulate run's markers.c3d as ((F, P, 3) m, NaN where a slot is empty; P labels), or
+    None where there is none; InputError if it cannot be read."""
+    if not path.is_file():
+        return None
+    from sim.c3d import read_points
+
+    try:
+        xyz, labels, _ = read_points(path)
+    except (RuntimeError, ValueError, KeyError) as exc:  # ezc3d raises plain errors on bad files
+        raise InputError(f"{path}: not a readable C3D file ({exc})") from None
+    return xyz, labels
+
+
+def _log_c3d_frame(rec: Any, rr: Any, xyz: np.ndarray, labels: list[str]) -> None:
+    """One frame of markers.c3d: the slots that hold a point, true positives green, others red."""
+    have = np.flatnonzero(~np.isnan(xyz).any(axis=1))
+    names = [labels[i] for i in have]
+    bad = np.array([n.startswith(("GHOST_", "DUP_")) for n in names], dtype=bool)
+    colors = np.where(bad[:, None], [[220, 50, 40]], [[30, 160, 60]]).astype(np.uint8)
+    rec.log("world/markers/reconstructed",
+            rr.Points3D(xyz[have], radii=0.012, colors=colors, labels=names))
 
 
 def _log_static(rec: Any, rr: Any, rig: Rig, names: list[str]) -> None:

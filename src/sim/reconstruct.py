@@ -25,7 +25,16 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from camsel.rays import MARKER_RADIUS, Rays, back_project, inv_sym3, normal_terms, solve_points, triangulate
+from camsel.rays import (
+    MARKER_RADIUS,
+    Rays,
+    back_project,
+    dot3,
+    inv_sym3,
+    normal_terms,
+    solve_points,
+    triangulate,
+)
 from coordinator.reconstruct import (
     MODES,
     PRUNE_MISSING,
@@ -41,6 +50,7 @@ from coordinator.reconstruct import (
 )
 
 TP_TOLERANCE = MARKER_RADIUS  # m: a point within the marker's radius of it is that marker
+GHOST, DUPLICATE = -1, -2  # score_points' "assigned" of a point that is no true positive
 PARTS = ("tree", "all_pairs", "oracle")
 SCORE_KEYS = ("points", "true_positives", "ghosts", "duplicates", "missed", "rms_mm", "p95_mm",
               "ray_tests", "ms")
@@ -166,12 +176,15 @@ def score_points(points: np.ndarray, truth: np.ndarray, reconstructable: np.ndar
     """Scores of points (P, 3) against true markers ``truth`` (M, 3; NaN rows absent) (module
     docstring). ``reconstructable`` (M,) bool: the markers seen by ≥ r cameras.
 
-    Returns {"points", "true_positives", "ghosts", "duplicates", "missed"} (ints) and "errors"
-    (TP,) m. The assignment maximises the true positives, then minimises their summed error.
+    Returns {"points", "true_positives", "ghosts", "duplicates", "missed"} (ints), "errors"
+    (TP,) m and "assigned" (P,) int64: the true marker each point was given as a true positive,
+    :data:`GHOST` for a ghost, :data:`DUPLICATE` for a duplicate. The assignment maximises the
+    true positives, then minimises their summed error.
     """
     P = np.asarray(points, float).reshape(-1, 3)
     present = np.flatnonzero(~np.isnan(truth).any(axis=1))
     matched = np.zeros(truth.shape[0], dtype=bool)
+    assigned = np.full(P.shape[0], GHOST, dtype=np.int64)
     errors = np.zeros(0)
     ghosts = P.shape[0]
     tp = 0
@@ -180,6 +193,7 @@ def score_points(points: np.ndarray, truth: np.ndarray, reconstructable: np.ndar
                                                 output_type="coo_matrix")
         pi, mi, d = sdm.row, sdm.col, sdm.data
         ghosts = P.shape[0] - np.unique(pi).size
+        assigned[pi] = DUPLICATE
         if pi.size:
             rows, ri = np.unique(pi, return_inverse=True)
             cols, cj = np.unique(mi, return_inverse=True)
@@ -191,12 +205,15 @@ def score_points(points: np.ndarray, truth: np.ndarray, reconstructable: np.ndar
             tp = int(real.sum())
             errors = cost[rr[real], cc[real]]
             matched[present[cols[cc[real]]]] = True
+            assigned[rows[rr[real]]] = present[cols[cc[real]]]
     return {"points": int(P.shape[0]), "true_positives": tp, "ghosts": int(ghosts),
             "duplicates": int(P.shape[0] - tp - ghosts),
-            "missed": int(np.count_nonzero(reconstructable & ~matched)), "errors": errors}
+            "missed": int(np.count_nonzero(reconstructable & ~matched)), "errors": errors,
+            "assigned": assigned}
 
 
 def _summary(sc: dict[str, Any], ray_tests: int, ns: int) -> dict[str, Any]:
+    sc.pop("assigned")
     e = sc.pop("errors") * 1e3
     sc["rms_mm"] = float(np.sqrt(np.mean(e * e))) if e.size else None
     sc["p95_mm"] = float(np.percentile(e, 95)) if e.size else None
@@ -208,12 +225,15 @@ def _summary(sc: dict[str, Any], ray_tests: int, ns: int) -> dict[str, Any]:
 def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, Any], r: int,
                       pixel_noise: float, mode: str = "geometry",
                       overlaps: list[Any] | None = None,
-                      marker_radius: float = MARKER_RADIUS) -> dict[str, Any]:
+                      marker_radius: float = MARKER_RADIUS, keep_points: bool = False
+                      ) -> dict[str, Any]:
     """One frame's {"tree", "all_pairs", "oracle"} scores (see :data:`SCORE_KEYS`); the tree's
     also has "by_level" (the points after each level, its tests and time) and the counts of
     each test kind. ``overlaps``: the cameras' im_overlap tables (identity mode's labels);
     ``marker_radius`` (m): the markers' (the matcher's spacing rule, and the true-positive
-    tolerance).
+    tolerance). ``keep_points``: also "frame_points" = {"points" (P, 3) m, the tree's points;
+    "assigned" (P,) :func:`score_points`' marker of each (GHOST, DUPLICATE); "residual_mm" (P,)
+    :func:`point_residuals` in mm}.
     ``ms`` is the wall time of back-projection plus matching and triangulation."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -231,8 +251,9 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
                  ray_point_tests=lv.ray_point_tests, point_point_tests=lv.point_point_tests,
                  ray_pairs_considered=lv.considered)
         by_level.append(s)
-    tree_out = _summary(score_points(rec.points, truth, recon_able, marker_radius),
-                        sum(lv.ray_tests for lv in rec.levels), t_tree)
+    sc = score_points(rec.points, truth, recon_able, marker_radius)
+    assigned = sc["assigned"]
+    tree_out = _summary(sc, sum(lv.ray_tests for lv in rec.levels), t_tree)
     for k in ("ray_ray_tests", "ray_point_tests", "point_point_tests"):
         tree_out[k] = sum(getattr(lv, k) for lv in rec.levels)
     tree_out["by_level"] = by_level
@@ -244,9 +265,28 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
     t2 = time.perf_counter_ns()
     orc, _ = oracle(rays, images.truth, r)
     or_ns = time.perf_counter_ns() - t2 + t_rays
-    return {"mode": mode, "tree": tree_out,
-            "all_pairs": ap_out,
-            "oracle": _summary(score_points(orc, truth, recon_able, marker_radius), 0, or_ns)}
+    out = {"mode": mode, "tree": tree_out,
+           "all_pairs": ap_out,
+           "oracle": _summary(score_points(orc, truth, recon_able, marker_radius), 0, or_ns)}
+    if keep_points:
+        out["frame_points"] = {"points": rec.points, "assigned": assigned,
+                               "residual_mm": 1e3 * point_residuals(rays, rec.ray_point,
+                                                                    rec.points)}
+    return out
+
+
+def point_residuals(rays: Rays, ray_point: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(P,) m: the RMS distance from each point (P, 3) to its rays (``ray_point`` (B,), the point
+    of each ray, −1 none) — the residual a C3D file stores with a point."""
+    sel = np.flatnonzero(ray_point >= 0)
+    p = ray_point[sel]
+    g = points[p] - rays.origin[sel]
+    along = dot3(g, rays.direction[sel])
+    miss = g - along[:, None] * rays.direction[sel]
+    n = np.bincount(p, minlength=points.shape[0])
+    sq = np.bincount(p, weights=dot3(miss, miss), minlength=points.shape[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(np.where(n > 0, sq / np.maximum(n, 1), 0.0))
 
 
 class ReconstructionMean:

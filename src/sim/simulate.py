@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -68,6 +68,9 @@ class FrameResult:
     C: np.ndarray
     identification: np.ndarray | None = None  # (N, 3) sim.evaluate.identification_counts
     reconstruction: dict[str, Any] | None = None  # sim.reconstruct.reconstruct_frame
+    # keep_points: {"truth": (M, 3) m, NaN absent} and, when reconstructed, the tree's points
+    # (reconstruct_frame's "frame_points": "points", "assigned", "residual_mm")
+    points: dict[str, Any] | None = None
 
 
 def make_rig(params: RunParams) -> Rig:
@@ -167,11 +170,13 @@ def combo_frames(params: RunParams, world: World, combos: Sequence[tuple[str, st
 
 
 def simulate_frames(params: RunParams, rig: Rig, compute_ns: dict[str, int] | None = None,
-                    reconstruct: str | None = None) -> Iterator[FrameResult]:
+                    reconstruct: str | None = None, keep_points: bool = False
+                    ) -> Iterator[FrameResult]:
     """The offline run of ``params`` on ``rig``, one scored :class:`FrameResult` per frame
     (``compute_ns``: see :func:`combo_frames`). ``reconstruct`` (``"geometry"`` |
     ``"identity"``): also match rays and triangulate along the tree, beside all pairs and the
-    oracle (:func:`sim.reconstruct.reconstruct_frame`), outside the timed pipeline."""
+    oracle (:func:`sim.reconstruct.reconstruct_frame`), outside the timed pipeline.
+    ``keep_points``: each result's ``points`` holds the frame's truth and the tree's points."""
     world = make_world(rig, params.cap)
     key = (params.cost, params.first_level)
     scratch: dict[str, Any] = {}
@@ -188,10 +193,13 @@ def simulate_frames(params: RunParams, rig: Rig, compute_ns: dict[str, int] | No
             from sim.reconstruct import reconstruct_frame
             rec = reconstruct_frame(rig, frame.images, frame.truth, tree, params.rays,
                                     params.pixel_noise, reconstruct, overlaps,
-                                    params.world_config().marker_radius)
+                                    params.world_config().marker_radius, keep_points)
+        points = None
+        if keep_points:
+            points = {"truth": frame.truth, **(rec.pop("frame_points") if rec else {})}
         yield FrameResult(frame.frame, tree, evaluate_tree(
             tree, frame.images.observed, params.rays, present_markers(frame.truth)), C, ident,
-            rec)
+            rec, points)
 
 
 _LEVEL_INT = ("level", "groups", "merges")
@@ -333,17 +341,22 @@ def summarise_run(params: RunParams, n_cameras: int,
 
 def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = None,
                    save_trees: bool = False, compute_ns: dict[str, int] | None = None,
-                   reconstruct: str | None = None) -> dict[str, Any]:
+                   reconstruct: str | None = None,
+                   on_points: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """One offline run → the :func:`summarise_run` object of its frames (with ``save_trees``,
     also ``trees``: every frame's tree, as `launch --save-trees` gives them); ``on_frame(t)`` is
     called after each frame t is scored (a progress bar); ``compute_ns``: see
     :func:`combo_frames`. Adds ``identification``: blob → marker precision and recall against the
     truth, overall and per camera (:func:`sim.evaluate.identification_summary`). With
     ``reconstruct`` (a mode of :func:`simulate_frames`) adds ``reconstruction``: the per-frame
-    means of :class:`sim.reconstruct.ReconstructionMean`."""
+    means of :class:`sim.reconstruct.ReconstructionMean`. ``on_points(points)``, given, gets
+    each frame's :attr:`FrameResult.points` in frame order (a C3D writer); they are not kept."""
     rig = make_rig(params)
     results = []
-    for r in simulate_frames(params, rig, compute_ns, reconstruct):
+    for r in simulate_frames(params, rig, compute_ns, reconstruct, on_points is not None):
+        if on_points is not None:
+            on_points(r.points)
+            r = replace(r, points=None)
         results.append(r)
         if on_frame is not None:
             on_frame(r.frame)

@@ -5,7 +5,9 @@ graph, assemble C, build the tree, and count the markers reconstructed at each l
 ground truth (SPEC §9). Then match the blobs' rays along the tree and triangulate them, beside all
 camera pairs and the oracle, scored against the truth (SPEC §9b; --match off skips it). Prints a
 per-level table and a reconstruction table, or with --json the result object. With
---out DIR it also writes DIR/results.json, DIR/rig.json and DIR/report.html (`camsel report`).
+--out DIR it also writes DIR/results.json, DIR/rig.json, DIR/report.html (`camsel report`),
+DIR/truth.c3d (the true markers) and DIR/markers.c3d (the tree's points, unless --match off):
+C3D files at --rate in millimetres, labelled as :mod:`sim.c3d` says.
 
 Example:
   camsel simulate --cameras 50 --markers 300 --cost quantity --first-level greedy --rays 3
@@ -16,11 +18,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import shutil
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from app.commands._checks import check_out, prepare_out
-from app.commands._params import add_run_arguments, check_rig, params_from_args
+from app.commands._checks import PREVIOUS, check_out, prepare_out
+from app.commands._params import add_run_arguments, check_rig, params_from_args, resolve_rate
 from app.progress import enabled as progress_enabled
 from app.progress import progress
 from camsel.errors import InputError
@@ -29,14 +34,18 @@ from camsel.rigio import save_rig
 from coordinator.reconstruct import MODES
 from sim.limits import check_simulate
 
+if TYPE_CHECKING:
+    from sim.c3d import RunC3D
+
 HELP = "offline run: simulate frames, build trees, score reconstruction per level"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     parser.add_argument("--out", default=None, metavar="DIR",
-                        help="also write results.json, rig.json and report.html to DIR (an "
-                             "earlier run's outputs there move to DIR/previous/)")
+                        help="also write results.json, rig.json, report.html, truth.c3d and "
+                             "markers.c3d (the reconstructed points, in mm at --rate) to DIR "
+                             "(an earlier run's outputs there move to DIR/previous/)")
     parser.add_argument("--save-trees", action="store_true",
                         help="keep every frame's tree in the results (for the report's tree)")
     parser.add_argument("--match", choices=(*MODES, "off"), default="geometry",
@@ -49,6 +58,9 @@ def run(args: argparse.Namespace) -> int:
     from sim.simulate import format_levels_table, make_rig, run_simulation
 
     params = params_from_args(args)
+    rate = resolve_rate(args)
+    if not (math.isfinite(rate) and rate > 0):
+        raise InputError(f"--rate must be a finite number of Hz > 0, got {rate}")
     check_simulate(params)
     rig = make_rig(params)
     check_rig(rig, params.rig or "the generated rig", args.strict)
@@ -56,12 +68,23 @@ def run(args: argparse.Namespace) -> int:
         if not args.out.strip():
             raise InputError("--out must name a directory, got an empty string")
         check_out(Path(args.out))
+    c3d = None
+    if args.out is not None:
+        from sim.c3d import RunC3D, marker_labels
+        labels = None
+        if params.markers_from is not None:
+            from sim.motion import read_take
+            labels = read_take(params.markers_from).labels
+        c3d = RunC3D(params.frames, params.markers, marker_labels(params.markers, labels))
     with progress(params.frames, "camsel simulate", progress_enabled(args)) as bar:
         result = run_simulation(params, on_frame=lambda _t: bar.update(),
                                 save_trees=args.save_trees or args.out is not None,
-                                reconstruct=None if args.match == "off" else args.match)
+                                reconstruct=None if args.match == "off" else args.match,
+                                on_points=None if c3d is None else
+                                lambda p: c3d.add(p["truth"], p if "points" in p else None))
     if args.out is not None:
-        _write_run(Path(args.out), result, rig)
+        result["c3d"] = {"rate_hz": rate, "units": "mm"}
+        _write_run(Path(args.out), result, rig, c3d, rate)
         if not args.save_trees:
             result.pop("trees", None)
     if args.json:
@@ -75,12 +98,26 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_run(out: Path, result: dict, rig: Rig) -> None:
-    """results.json (with the trees, for the report), rig.json and report.html in ``out``."""
+def _write_run(out: Path, result: dict, rig: Rig, c3d: RunC3D, rate: float) -> None:
+    """results.json (with the trees, for the report), rig.json, the C3D files and report.html
+    in ``out``."""
     from app.commands.report import write_report
+    from sim.c3d import C3D_FILES
 
-    prepare_out(out)
+    prev = prepare_out(out)
+    # An earlier run's C3D files go with its other outputs (a --match off run writes no
+    # markers.c3d, and must not leave an older one looking like its own).
+    old = [out / name for name in C3D_FILES if (out / name).exists()]
+    if old:
+        if prev is None:
+            prev = out / PREVIOUS
+            shutil.rmtree(prev, ignore_errors=True)
+            prev.mkdir()
+        for path in old:
+            path.replace(prev / path.name)
     save_rig(rig, out / "rig.json")
+    written = c3d.write(out, rate)
+    result["c3d"]["files"] = [p.name for p in written]
     (out / "results.json").write_text(json.dumps(result) + "\n")
     try:
         write_report(out)

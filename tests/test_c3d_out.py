@@ -1,0 +1,155 @@
+"""`camsel simulate --out DIR` writes DIR/truth.c3d and DIR/markers.c3d (sim.c3d), read back here
+with ezc3d's own reader and checked against the world made again from the run's seed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import ezc3d
+import numpy as np
+import pytest
+
+from app.cli import main
+from sim.c3d import RunC3D, marker_labels
+from sim.reconstruct import DUPLICATE, GHOST
+from sim.simulate import RunParams, frame_source, make_rig
+
+DATA = Path(__file__).parent / "data"
+RADIUS_MM = 20.0  # the true-positive tolerance: the markers' radius (SPEC §5)
+
+
+def read(path: Path) -> dict:
+    """points (F, P, 3) mm with NaN where invalid (residual < 0), residuals (F, P), labels,
+    rate, units and the header's frame count, straight from ezc3d."""
+    c = ezc3d.c3d(str(path))
+    res = c["data"]["meta_points"]["residuals"][0].T
+    xyz = c["data"]["points"][:3].transpose(2, 1, 0).copy()
+    xyz[res < 0] = np.nan
+    point = c["parameters"]["POINT"]
+    h = c["header"]["points"]
+    return {"xyz": xyz, "res": res, "labels": list(point["LABELS"]["value"]),
+            "rate": float(point["RATE"]["value"][0]), "units": point["UNITS"]["value"][0],
+            "frames": h["last_frame"] - h["first_frame"] + 1}
+
+
+def world_truth(out: Path) -> list[np.ndarray]:
+    """Every frame's true markers (M, 3) m, made again from results.json's parameters."""
+    results = json.loads((out / "results.json").read_text())
+    params = RunParams(**results["params"])
+    frames = frame_source(params, make_rig(params))
+    return [next(frames) for _ in range(params.frames)]
+
+
+def run(out: Path, *extra: str) -> dict:
+    assert main(["simulate", "--cameras", "6", "--markers", "30", "--frames", "4", "--seed", "3",
+                 "--out", str(out), "--no-progress", "--json", *extra]) == 0
+    return json.loads((out / "results.json").read_text())
+
+
+def test_truth_and_markers_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    results = run(tmp_path, "--rate", "60")
+    capsys.readouterr()
+    truth, rebuilt = read(tmp_path / "truth.c3d"), read(tmp_path / "markers.c3d")
+    labels = [f"M{i:03d}" for i in range(30)]
+    for f in (truth, rebuilt):
+        assert f["frames"] == 4 and f["rate"] == 60.0 and f["units"] == "mm"
+        assert f["xyz"].shape[0] == 4
+    assert truth["labels"] == labels and rebuilt["labels"][:30] == labels
+    extra = rebuilt["labels"][30:]
+    ghosts = [lb for lb in extra if lb.startswith("GHOST_")]
+    assert ghosts == [f"GHOST_{k + 1}" for k in range(len(ghosts))]
+    assert all(lb.startswith(("GHOST_", "DUP_")) for lb in extra)
+    frames = world_truth(tmp_path)
+    tp, gh = [], []
+    for t, frame in enumerate(frames):
+        mm = frame.truth * 1e3
+        assert np.allclose(truth["xyz"][t], mm, atol=1e-3, equal_nan=True)  # float32 in the file
+        pts = rebuilt["xyz"][t]
+        have = ~np.isnan(pts).any(axis=1)
+        # A marker's slot holds a point within the tolerance of that true marker.
+        d = np.linalg.norm(pts[:30][have[:30]] - mm[have[:30]], axis=1)
+        assert d.size and (d <= RADIUS_MM).all()
+        # A ghost has no true marker that near; a duplicate has one.
+        present = mm[~np.isnan(mm).any(axis=1)]
+        for k, lb in enumerate(extra):
+            if have[30 + k]:
+                near = np.linalg.norm(present - pts[30 + k], axis=1).min()
+                assert (near > RADIUS_MM) == lb.startswith("GHOST_")
+        tp.append(have[:30].sum())
+        gh.append(sum(have[30 + k] for k, lb in enumerate(extra) if lb.startswith("GHOST_")))
+    # The file's counts are the run's scores.
+    tree = results["reconstruction"]["tree"]
+    assert np.isclose(np.mean(tp), tree["true_positives"])
+    assert np.isclose(np.mean(gh), tree["ghosts"])
+    assert results["c3d"] == {"rate_hz": 60.0, "units": "mm", "files": ["truth.c3d", "markers.c3d"]}
+
+
+def test_noise_free_markers_are_the_truth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """No pixel noise, dropout or spurious blob: every marker seen by >= 2 cameras comes back
+    within 0.1 mm in its own slot, and no ghost slot holds a point."""
+    run(tmp_path, "--pixel-noise", "0", "--dropout", "0", "--spurious", "0")
+    capsys.readouterr()
+    rebuilt = read(tmp_path / "markers.c3d")
+    assert rebuilt["rate"] == 120.0  # the default rate
+    for t, frame in enumerate(world_truth(tmp_path)):
+        seen = frame.images.observed.sum(axis=0) >= 2
+        pts = rebuilt["xyz"][t]
+        assert not np.isnan(pts[:30][seen]).any()
+        assert np.abs(pts[:30][seen] - frame.truth[seen] * 1e3).max() < 0.1
+        ghost = [k for k, lb in enumerate(rebuilt["labels"]) if lb.startswith("GHOST_")]
+        assert np.isnan(pts[ghost]).all()
+
+
+def test_match_off_writes_only_the_truth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run(tmp_path)
+    results = run(tmp_path, "--match", "off")
+    capsys.readouterr()
+    assert (tmp_path / "truth.c3d").is_file() and not (tmp_path / "markers.c3d").exists()
+    # The earlier run's files went to previous/ with its results.
+    assert (tmp_path / "previous" / "markers.c3d").is_file()
+    assert results["c3d"]["files"] == ["truth.c3d"]
+
+
+def test_a_take_keeps_its_labels_rate_and_gaps(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    rig = tmp_path / "mouse.json"
+    assert main(["rig", "--import", str(DATA / "anipose-12cam-calibration.toml"), "--format",
+                 "anipose", "--out", str(rig)]) == 0
+    take = DATA / "vicon-nexus-51markers-100hz.c3d"
+    out = tmp_path / "run"
+    assert main(["simulate", "--rig", str(rig), "--markers-from", str(take), "--frames", "3",
+                 "--out", str(out), "--no-progress", "--json"]) == 0
+    capsys.readouterr()
+    from sim.motion import read_take
+
+    labels = list(read_take(str(take)).labels)
+    truth = read(out / "truth.c3d")
+    assert truth["labels"] == labels and truth["rate"] == 100.0 and truth["frames"] == 3
+    assert read(out / "markers.c3d")["labels"][:len(labels)] == labels
+    for t, frame in enumerate(world_truth(out)):
+        assert np.allclose(truth["xyz"][t], frame.truth * 1e3, atol=1e-3, equal_nan=True)
+
+
+def test_slots_of_a_hand_made_run(tmp_path: Path) -> None:
+    """Two frames: frame 0 one true positive of marker 1, two ghosts and a duplicate; frame 1
+    nothing rebuilt. Ghost slots are as many as the most ghosts of a frame."""
+    acc = RunC3D(2, 3, marker_labels(3))
+    truth = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [np.nan] * 3])
+    points = np.array([[1.001, 0.0, 1.0], [3.0, 3.0, 1.0], [4.0, 3.0, 1.0], [1.01, 0.0, 1.0]])
+    acc.add(truth, {"points": points, "assigned": np.array([1, GHOST, GHOST, DUPLICATE]),
+                    "residual_mm": np.array([0.5, 1.0, 9.0, 0.25])})
+    acc.add(truth, {"points": np.zeros((0, 3)), "assigned": np.zeros(0, np.int64),
+                    "residual_mm": np.zeros(0)})
+    acc.write(tmp_path, 100.0)
+    f = read(tmp_path / "markers.c3d")
+    assert f["labels"] == ["M000", "M001", "M002", "GHOST_1", "GHOST_2", "DUP_1"]
+    want0 = np.array([[np.nan] * 3, [1001, 0, 1000], [np.nan] * 3, [3000, 3000, 1000],
+                      [4000, 3000, 1000], [1010, 0, 1000]])
+    assert np.allclose(f["xyz"][0], want0, equal_nan=True)
+    assert np.isnan(f["xyz"][1]).all()
+    # Residuals in 0.01 mm steps, clipped at 2.55 mm; invalid samples -1.
+    assert np.allclose(f["res"][0], [-1, 0.5, -1, 1.0, 2.55, 0.25], atol=0.006)
+    assert (f["res"][1] == -1).all()
+    t = read(tmp_path / "truth.c3d")
+    assert np.allclose(t["xyz"][1], truth * 1e3, equal_nan=True)
