@@ -264,19 +264,31 @@ def _no_strays(root: Path) -> None:
 
 
 CONFIG = ["--cameras", "4", "--markers", "60"]
+BUSY_LOAD = 4.0  # load average per core above which a real-time claim is not tested
+
+
+def _skip_if_busy() -> None:
+    """Skip (saying why) when other processes keep the machine's cores several times over: what
+    it keeps in real time then changes from one second to the next, and a take says nothing
+    about the rate a search found a minute before."""
+    load, n = os.getloadavg()[0], os.cpu_count() or 1
+    if load > BUSY_LOAD * n:
+        pytest.skip(f"load average {load:.1f} on {n} cores (> {BUSY_LOAD:g} per core): too busy "
+                    "to test a real-time rate")
 
 
 @pytest.mark.integration
 @pytest.mark.realtime
 def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
+    _skip_if_busy()
     try:
         r = _run([CAMSEL, "capacity", *CONFIG, "--min-rate", "5", "--max-rate", "120",
-                  "--capacity-s", "50", "--probe-s", "2", "--json", "--out", str(tmp_path / "cap")],
-                 SEARCH_TIMEOUT_S)
+                  "--capacity-s", "60", "--probe-s", "1.5", "--frames", "100", "--json",
+                  "--out", str(tmp_path / "cap")], SEARCH_TIMEOUT_S)
         assert r.returncode == 0, r.stderr
         got = json.loads(r.stdout)
         probes = got["probes"]
-        assert got["search"]["elapsed_s"] <= 50.0 + 10.0  # the budget, less than a probe over
+        assert got["search"]["elapsed_s"] <= 60.0 + 10.0  # the budget, less than a probe over
         if got["rate_hz"] is None:  # every probe missed: the machine is too busy to say anything
             assert got["stopped"] in ("none", "time")
             pytest.skip("this machine kept no rate >= 5 Hz of 4 cameras now (others load it): "
@@ -295,7 +307,7 @@ def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
                    and p["rate_hz"] == got["first_not_kept_hz"])
         assert set(got["cpu_ms_per_frame"]) == {"sim", "camnode", "coordinator", "router"}
         assert all(v > 0 for v in got["cpu_ms_per_frame"].values())
-        assert all(p["frames"] >= 150 for p in probes)  # at least --frames, 2 s at most rates
+        assert all(p["frames"] >= 100 and p["warmup"] == 10 for p in probes)  # at least --frames
 
         # A take right after it at the reported rate, its warm-up counted too: kept >= 99 %.
         rate = got["rate_hz"]
@@ -305,7 +317,8 @@ def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
         assert t.returncode == 0, t.stderr
         lat = json.loads(t.stdout)["latency"]
         assert lat["rate_hz"] == rate
-        assert lat["take"]["kept"] >= 0.99 * lat["take"]["total"], lat["take"]
+        assert lat["take"]["kept"] >= 0.99 * lat["take"]["total"], (
+            lat["take"], os.getloadavg(), [capacity.format_probe(p) for p in probes])
     finally:
         _no_strays(tmp_path)
 
