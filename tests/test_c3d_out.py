@@ -4,6 +4,7 @@ with ezc3d's own reader and checked against the world made again from the run's 
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 import ezc3d
@@ -19,16 +20,30 @@ DATA = Path(__file__).parent / "data"
 RADIUS_MM = 20.0  # the true-positive tolerance: the markers' radius (SPEC §5)
 
 
+def standard_words(path: Path, frames: int, n_points: int) -> tuple[np.ndarray, float]:
+    """Each point's fourth word (F, P) int and the header's scale factor, read from the bytes as
+    the C3D standard lays out an Intel float file without analog data (header words 7-8: the
+    scale; word 9: the data's first 512-byte block; 4 float32 per point per frame)."""
+    raw = path.read_bytes()
+    scale = struct.unpack_from("<f", raw, 12)[0]
+    start = 512 * (struct.unpack_from("<H", raw, 16)[0] - 1)
+    data = np.frombuffer(raw, "<f4", count=frames * n_points * 4, offset=start)
+    return data.reshape(frames, n_points, 4)[:, :, 3].astype(np.int32), scale
+
+
 def read(path: Path) -> dict:
-    """points (F, P, 3) mm with NaN where invalid (residual < 0), residuals (F, P), labels,
-    rate, units and the header's frame count, straight from ezc3d."""
+    """points (F, P, 3) mm with NaN where invalid, labels, rate, units and the header's frame
+    count from ezc3d; residuals (F, P) mm (−1 invalid) from the standard's low byte."""
     c = ezc3d.c3d(str(path))
-    res = c["data"]["meta_points"]["residuals"][0].T
     xyz = c["data"]["points"][:3].transpose(2, 1, 0).copy()
-    xyz[res < 0] = np.nan
     point = c["parameters"]["POINT"]
     h = c["header"]["points"]
-    return {"xyz": xyz, "res": res, "labels": list(point["LABELS"]["value"]),
+    F, P = xyz.shape[:2]
+    word, scale = standard_words(path, F, P)
+    assert np.isclose(scale, point["SCALE"]["value"][0]) and scale < 0  # float, header = param
+    res = np.where(word < 0, -1.0, (word & 0xFF) * abs(scale))
+    assert (np.isnan(xyz).any(axis=2) == (word < 0)).all()  # ezc3d's gaps are the invalid words
+    return {"xyz": xyz, "res": res, "scale": abs(scale), "labels": list(point["LABELS"]["value"]),
             "rate": float(point["RATE"]["value"][0]), "units": point["UNITS"]["value"][0],
             "frames": h["last_frame"] - h["first_frame"] + 1}
 
@@ -148,8 +163,9 @@ def test_slots_of_a_hand_made_run(tmp_path: Path) -> None:
                       [4000, 3000, 1000], [1010, 0, 1000]])
     assert np.allclose(f["xyz"][0], want0, equal_nan=True)
     assert np.isnan(f["xyz"][1]).all()
-    # Residuals in 0.01 mm steps, clipped at 2.55 mm; invalid samples -1.
-    assert np.allclose(f["res"][0], [-1, 0.5, -1, 1.0, 2.55, 0.25], atol=0.006)
+    # Residuals in steps of the scale (largest coordinate 4000 mm / 32000); invalid samples -1.
+    assert np.isclose(f["scale"], 4000 / 32000)
+    assert np.allclose(f["res"][0], [-1, 0.5, -1, 1.0, 9.0, 0.25], atol=0.07)
     assert (f["res"][1] == -1).all()
     t = read(tmp_path / "truth.c3d")
     assert np.allclose(t["xyz"][1], truth * 1e3, equal_nan=True)

@@ -10,7 +10,8 @@
 Both: one C3D frame per run frame at the run's rate (``POINT:RATE``, Hz: ``--rate``, default
 120 Hz, a take's own with ``--markers-from``), first frame 1; world coordinates (SPEC §2, z up:
 ``POINT:X_SCREEN`` +X, ``POINT:Y_SCREEN`` +Z) in millimetres (``POINT:UNITS`` "mm"); float
-storage (``POINT:SCALE`` −0.01, so residuals are kept in 0.01 mm steps up to 2.55 mm). A point
+storage (``POINT:SCALE`` = −(the largest coordinate / 32000), as the standard asks, in the header
+too; each valid point's residual in steps of that size, at most 255 steps). A point
 that does not exist in a frame is the C3D standard's invalid sample: coordinates 0 and residual
 −1 (ezc3d reads it back as NaN, Mokka and Nexus show a gap).
 
@@ -33,6 +34,7 @@ frames are unrelated points (as Nexus's unlabelled ``*k`` points are before labe
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -44,8 +46,6 @@ MARKERS_FILE = "markers.c3d"
 TRUTH_FILE = "truth.c3d"
 C3D_FILES = (MARKERS_FILE, TRUTH_FILE)
 UNITS = "mm"
-RESIDUAL_STEP_MM = 0.01  # |POINT:SCALE|: a float C3D stores a residual as one byte of this step
-RESIDUAL_MAX_MM = 255 * RESIDUAL_STEP_MM
 
 
 def marker_labels(n_markers: int, labels: tuple[str, ...] | list[str] | None = None) -> list[str]:
@@ -123,8 +123,8 @@ class RunC3D:
 def write_points(path: Path, xyz_mm: np.ndarray, residual_mm: np.ndarray, labels: list[str],
                  rate: float) -> None:
     """A C3D file of points (module docstring): ``xyz_mm`` (F, P, 3) mm, NaN where a point does
-    not exist in a frame (written invalid); ``residual_mm`` (F, P) ≥ 0 (clipped to
-    :data:`RESIDUAL_MAX_MM`); ``labels`` P names; ``rate`` Hz."""
+    not exist in a frame (written invalid); ``residual_mm`` (F, P) ≥ 0 (kept in steps of
+    |POINT:SCALE|, at most 255 steps); ``labels`` P names; ``rate`` Hz."""
     import ezc3d
 
     xyz = np.asarray(xyz_mm, dtype=float)
@@ -132,18 +132,45 @@ def write_points(path: Path, xyz_mm: np.ndarray, residual_mm: np.ndarray, labels
     gap = np.isnan(xyz).any(axis=2)                              # (F, P)
     pts = np.ones((4, P, F))
     pts[:3] = np.where(gap[..., None], 0.0, xyz).transpose(2, 1, 0)
-    res = np.clip(np.asarray(residual_mm, float), 0.0, RESIDUAL_MAX_MM)
-    res = np.where(gap, -1.0, res).T[None]                       # (1, P, F)
+    # The standard's scale: the largest coordinate over 32000 (the file stays valid if a tool
+    # converts it to integers); it is also the residuals' step.
+    step = max(float(np.abs(pts[:3]).max(initial=0.0)) / 32000.0, 1e-3)
+    word = np.where(gap, -1.0, np.clip(np.rint(np.asarray(residual_mm, float) / step), 0, 255))
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [float(rate)]
     c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
-    c["parameters"]["POINT"]["SCALE"]["value"] = [-RESIDUAL_STEP_MM]
+    c["parameters"]["POINT"]["SCALE"]["value"] = [-step]
     c.add_parameter("POINT", "UNITS", UNITS)
     c.add_parameter("POINT", "X_SCREEN", "+X")
     c.add_parameter("POINT", "Y_SCREEN", "+Z")
     c["data"]["points"] = pts
-    c["data"]["meta_points"] = {"residuals": res}
+    c["data"]["meta_points"] = {"residuals": np.where(gap, -1.0, 0.0).T[None]}
     c.write(str(path))
+    _standard_words(path, -step, word)
+
+
+def _standard_words(path: Path, scale: float, word: np.ndarray) -> None:
+    """Put in the file what ezc3d (1.7) writes otherwise: the header's scale factor (words 7–8),
+    which it leaves at −1 whatever POINT:SCALE says, and each point's fourth word (F, P): the
+    residual in its low byte, as the C3D standard has it (ezc3d puts it in the high byte, the
+    camera mask's; the mask stays 0: N cameras do not fit its 7 bits). Float, Intel format, no
+    analog data: what :func:`write_points` has ezc3d write."""
+    with open(path, "r+b") as f:
+        head = f.read(512)
+        f.seek(512 * (head[0] - 1) + 3)
+        if f.read(1) != b"\x54":
+            raise ValueError(f"{path}: not an Intel-format C3D file")
+        n_points, n_analog = struct.unpack_from("<HH", head, 2)
+        data_start = struct.unpack_from("<H", head, 16)[0]
+        if n_points != word.shape[1] or n_analog != 0:
+            raise ValueError(f"{path}: unexpected layout ({n_points} points, {n_analog} analog)")
+        f.seek(12)
+        f.write(struct.pack("<f", scale))
+        f.seek(512 * (data_start - 1))
+        data = np.frombuffer(f.read(16 * word.size), dtype="<f4").reshape(word.shape + (4,)).copy()
+        data[:, :, 3] = word
+        f.seek(512 * (data_start - 1))
+        f.write(data.tobytes())
 
 
 def read_points(path: Path) -> tuple[np.ndarray, list[str], float]:
