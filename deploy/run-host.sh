@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # camsel: start this host's share of a multi-host run against one Zenoh router (deploy/README.md).
 #
-#   deploy/run-host.sh --router tcp/HOST:7447 --rig rig.json --run RUN [--cameras 0-24]
-#       [--per-process K] [--coordinator] [--sim "SIM ARGS..."] [--cost C] [--first-level F]
-#       [--clock wall] [--auth-dir DIR] [--logs DIR] [--dry-run] ...
+#   deploy/run-host.sh --router tcp/HOST:7447 --spec run.json [--cameras 0-24] [--per-process K]
+#       [--coordinator] [--sim] [--auth-dir DIR] [--logs DIR] [--dry-run] [--topology]
 #
+# The run is described once, in run.json (camsel launch --prepare writes it, with the rig.json it
+# names beside it): every host gets the same file, and every node reads it (--spec). This script
+# passes each child only what differs per process: the router, its camera ids, its credentials.
 # Starts the given camera ids (one camnode process per camera, or K per process with camnode
 # --ids), optionally the coordinator and/or the sim, every one a Zenoh client of --router. Each
 # child runs in its own process group, logs to DIR/<name>.log, and its pid is written to DIR/pids
@@ -23,33 +25,22 @@ GRACE_S=5
 
 usage() {
   cat <<'EOF'
-usage: deploy/run-host.sh --router tcp/HOST:PORT --rig FILE --run RUN [options]
+usage: deploy/run-host.sh --router tcp/HOST:PORT --spec FILE [options]
+
+the run (the same file on every host):
+  --spec FILE           the run's description, run.json (camsel launch --prepare): run id, rig,
+                        parameters, pace, budget, clock and every node setting; its relative paths
+                        (rig.json, the sim's outputs) are taken from its folder
 
 what to start on this host (at least one):
   --cameras IDS         camera ids, e.g. 0-24 or 0-9,20,30-31 (one camnode process each)
   --per-process K       host K cameras per camnode process (camnode --ids), default 1
   --coordinator         start the coordinator
-  --sim "ARGS"          start the sim with these extra arguments (split on whitespace), e.g.
-                        --sim "--markers 300 --frames 600 --pace realtime --out results.json"
-
-run parameters (give the same values on every host):
-  --cost C              cost function for camnodes, coordinator and sim (node default: quantity)
-  --first-level F       first level of the tree, coordinator and sim (node default: greedy)
-  --sigma S             prediction error sigma in m, camnodes and sim
-  --cap K               neighbour cap, camnodes and sim
-  --exchange X          forward (default: the coordinator relays the tables) or mesh (camnodes
-                        send them to each other), camnodes and coordinator
-  --rate HZ             frame rate, sim
-  --budget-ms MS        latency budget of a frame after its due time, sim (default 3 periods;
-                        lockstep: the tree timeout); the deadlines below default to shares of it
-  --deadline-ms MS      coordinator builds a frame's tree this long after its due time
-  --table-wait-ms MS    a camnode sends partial rows this long after a frame's due time
-  --startup-timeout S   seconds every node waits for the others at start-up
-  --clock wall|monotonic  stamp clock; use wall across hosts (clocks synchronised by NTP/PTP)
-  --auth-dir DIR        secured router (camsel secure): each child authenticates with its own
-                        credentials file DIR/<name>.json (camnode-<lowest id>, coordinator, sim)
+  --sim                 start the sim (it writes the outputs the spec names)
 
 other:
+  --auth-dir DIR        secured router (camsel secure): each child authenticates with its own
+                        credentials file DIR/<name>.json (camnode-<lowest id>, coordinator, sim)
   --logs DIR            logs and the pids file (default: camsel-logs/RUN-HOSTNAME)
   --dry-run             print the commands, start nothing
   --topology            print the keys this host's processes send and receive (camsel topology
@@ -68,24 +59,11 @@ need() { # option value-count check: need OPTION NUMBER-OF-ARGS-LEFT
 }
 
 ROUTER=""
-RIG=""
-RUN=""
+SPEC=""
 CAMERAS=""
 PER_PROCESS=1
 COORDINATOR=0
 SIM=0
-SIM_STR=""
-COST=""
-FIRST_LEVEL=""
-SIGMA=""
-CAP=""
-RATE=""
-DEADLINE_MS=""
-EXCHANGE=""
-BUDGET_MS=""
-TABLE_WAIT_MS=""
-STARTUP_TIMEOUT=""
-CLOCK=""
 LOGS=""
 AUTH_DIR=""
 DRY_RUN=0
@@ -94,23 +72,11 @@ TOPOLOGY=0
 while (($# > 0)); do
   case "$1" in
     --router) need "$1" $#; ROUTER="$2"; shift 2 ;;
-    --rig) need "$1" $#; RIG="$2"; shift 2 ;;
-    --run) need "$1" $#; RUN="$2"; shift 2 ;;
+    --spec) need "$1" $#; SPEC="$2"; shift 2 ;;
     --cameras) need "$1" $#; CAMERAS="$2"; shift 2 ;;
     --per-process) need "$1" $#; PER_PROCESS="$2"; shift 2 ;;
     --coordinator) COORDINATOR=1; shift ;;
-    --sim) need "$1" $#; SIM=1; SIM_STR="$2"; shift 2 ;;
-    --cost) need "$1" $#; COST="$2"; shift 2 ;;
-    --first-level) need "$1" $#; FIRST_LEVEL="$2"; shift 2 ;;
-    --sigma) need "$1" $#; SIGMA="$2"; shift 2 ;;
-    --cap) need "$1" $#; CAP="$2"; shift 2 ;;
-    --rate) need "$1" $#; RATE="$2"; shift 2 ;;
-    --deadline-ms) need "$1" $#; DEADLINE_MS="$2"; shift 2 ;;
-    --exchange) need "$1" $#; EXCHANGE="$2"; shift 2 ;;
-    --budget-ms) need "$1" $#; BUDGET_MS="$2"; shift 2 ;;
-    --table-wait-ms) need "$1" $#; TABLE_WAIT_MS="$2"; shift 2 ;;
-    --startup-timeout) need "$1" $#; STARTUP_TIMEOUT="$2"; shift 2 ;;
-    --clock) need "$1" $#; CLOCK="$2"; shift 2 ;;
+    --sim) SIM=1; shift ;;
     --logs) need "$1" $#; LOGS="$2"; shift 2 ;;
     --auth-dir) need "$1" $#; AUTH_DIR="$2"; shift 2 ;;
     --dry-run) DRY_RUN=1; shift ;;
@@ -120,24 +86,19 @@ while (($# > 0)); do
   esac
 done
 
-# ---- checks (the nodes validate everything again; these catch the common slips early) ----------
+# ---- checks (the nodes read and check the spec; these catch the common slips early) -------------
 [[ -n "$ROUTER" ]] || die "--router tcp/HOST:PORT is required"
 [[ "$ROUTER" =~ ^(tcp|tls)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):[0-9]{1,5}$ ]] ||
   die "bad --router '$ROUTER': expected tcp/HOST:PORT, e.g. tcp/192.168.10.1:7447 (tls/ with --auth-dir)"
-[[ -n "$RIG" ]] || die "--rig FILE is required (the same rig file on every host)"
-[[ -f "$RIG" ]] || die "rig file '$RIG' not found"
-[[ -n "$RUN" ]] || die "--run RUN is required (the same run id on every host)"
-[[ "$RUN" =~ ^[A-Za-z0-9_.-]{1,64}$ ]] || die "bad --run '$RUN': use 1-64 characters from [A-Za-z0-9_.-]"
+[[ -n "$SPEC" ]] || die "--spec FILE is required (the same run.json on every host: camsel launch --prepare)"
+[[ -f "$SPEC" ]] || die "run spec '$SPEC' not found"
 if ! [[ "$PER_PROCESS" =~ ^[0-9]+$ ]] || ((10#$PER_PROCESS < 1)); then
   die "--per-process must be an integer >= 1, got '$PER_PROCESS'"
 fi
 PER_PROCESS=$((10#$PER_PROCESS))
-if [[ -n "$CLOCK" && "$CLOCK" != wall && "$CLOCK" != monotonic ]]; then
-  die "--clock must be wall or monotonic, got '$CLOCK'"
-fi
 [[ -z "$AUTH_DIR" || -d "$AUTH_DIR" ]] || die "--auth-dir '$AUTH_DIR' is not a directory"
 if [[ -z "$CAMERAS" && "$COORDINATOR" == 0 && "$SIM" == 0 ]]; then
-  die "nothing to start: give --cameras IDS, --coordinator and/or --sim ARGS"
+  die "nothing to start: give --cameras IDS, --coordinator and/or --sim"
 fi
 
 # Camera ids: "0-24" or "0-9,20,30-31" -> ascending unique list.
@@ -154,11 +115,6 @@ if [[ -n "$CAMERAS" ]]; then
     for ((j = lo; j <= hi; j++)); do ALL_IDS+=("$j"); done
   done
   mapfile -t IDS < <(printf '%s\n' "${ALL_IDS[@]}" | sort -n -u)
-fi
-
-SIM_ARGS=()
-if [[ -n "$SIM_STR" ]]; then
-  read -r -a SIM_ARGS <<<"$SIM_STR"
 fi
 
 exe() { # the venv's console script if present, else the one on PATH
@@ -180,37 +136,11 @@ if ((TOPOLOGY)); then # the routes of this host's roles, from the one table the 
   ROLES=()
   ((${#IDS[@]} == 0)) || ROLES+=(--role camnode)
   ((COORDINATOR == 0)) || ROLES+=(--role coordinator)
-  [[ -z "$SIM_STR" ]] || ROLES+=(--role sim)
-  TOPO=(--run "$RUN")
-  [[ -z "$EXCHANGE" ]] || TOPO+=(--exchange "$EXCHANGE")
-  exec "$(exe camsel)" topology "${TOPO[@]}" "${ROLES[@]}"
+  ((SIM == 0)) || ROLES+=(--role sim)
+  exec "$(exe camsel)" topology --spec "$SPEC" "${ROLES[@]}"
 fi
 
-COMMON=(--connect "$ROUTER" --rig "$RIG" --run "$RUN")
-[[ -z "$STARTUP_TIMEOUT" ]] || COMMON+=(--startup-timeout "$STARTUP_TIMEOUT")
-[[ -z "$CLOCK" ]] || COMMON+=(--clock "$CLOCK")
-
-CAM_ARGS=()
-[[ -z "$COST" ]] || CAM_ARGS+=(--cost "$COST")
-[[ -z "$SIGMA" ]] || CAM_ARGS+=(--sigma "$SIGMA")
-[[ -z "$CAP" ]] || CAM_ARGS+=(--cap "$CAP")
-[[ -z "$TABLE_WAIT_MS" ]] || CAM_ARGS+=(--table-wait-ms "$TABLE_WAIT_MS")
-[[ -z "$EXCHANGE" ]] || CAM_ARGS+=(--exchange "$EXCHANGE")
-
-COORD_ARGS=()
-[[ -z "$COST" ]] || COORD_ARGS+=(--cost "$COST")
-[[ -z "$FIRST_LEVEL" ]] || COORD_ARGS+=(--first-level "$FIRST_LEVEL")
-[[ -z "$DEADLINE_MS" ]] || COORD_ARGS+=(--deadline-ms "$DEADLINE_MS")
-[[ -z "$EXCHANGE" ]] || COORD_ARGS+=(--exchange "$EXCHANGE")
-
-# The sim gets the run parameters first, so that the same option in --sim "ARGS" wins.
-SIM_PARAMS=()
-[[ -z "$COST" ]] || SIM_PARAMS+=(--cost "$COST")
-[[ -z "$FIRST_LEVEL" ]] || SIM_PARAMS+=(--first-level "$FIRST_LEVEL")
-[[ -z "$SIGMA" ]] || SIM_PARAMS+=(--sigma "$SIGMA")
-[[ -z "$CAP" ]] || SIM_PARAMS+=(--cap "$CAP")
-[[ -z "$RATE" ]] || SIM_PARAMS+=(--rate "$RATE")
-[[ -z "$BUDGET_MS" ]] || SIM_PARAMS+=(--budget-ms "$BUDGET_MS")
+COMMON=(--spec "$SPEC" --connect "$ROUTER")
 
 # Every child's credentials file must be there before the first child starts.
 if [[ -n "$AUTH_DIR" ]]; then
@@ -229,7 +159,9 @@ PIDS=()
 NAMES=()
 PIDFILE=""
 if ((DRY_RUN == 0)); then
-  LOGS="${LOGS:-camsel-logs/$RUN-$(hostname -s 2>/dev/null || echo host)}"
+  # The run id, read from the spec for the default name only (the nodes parse the file properly).
+  RUN="$(grep -o '"run": *"[A-Za-z0-9_.-]*"' "$SPEC" | head -n 1 | sed 's/.*"\([^"]*\)"$/\1/' || true)"
+  LOGS="${LOGS:-camsel-logs/${RUN:-run}-$(hostname -s 2>/dev/null || echo host)}"
   mkdir -p "$LOGS"
   PIDFILE="$LOGS/pids"
   : >"$PIDFILE"
@@ -298,15 +230,15 @@ for ((i = 0; i < ${#IDS[@]}; i += PER_PROCESS)); do
     who=(--ids "$(IFS=','; printf '%s' "${group[*]}")")
   fi
   mapfile -t AUTH < <(auth "camnode-${group[0]}")
-  start "camnode-${group[0]}" "$CAMNODE" "${who[@]}" "${COMMON[@]}" "${CAM_ARGS[@]}" "${AUTH[@]}"
+  start "camnode-${group[0]}" "$CAMNODE" "${who[@]}" "${COMMON[@]}" "${AUTH[@]}"
 done
 if ((COORDINATOR)); then
   mapfile -t AUTH < <(auth coordinator)
-  start coordinator "$COORD" "${COMMON[@]}" "${COORD_ARGS[@]}" "${AUTH[@]}"
+  start coordinator "$COORD" "${COMMON[@]}" "${AUTH[@]}"
 fi
 if ((SIM)); then
   mapfile -t AUTH < <(auth sim)
-  start sim "$SIMEXE" "${COMMON[@]}" "${SIM_PARAMS[@]}" "${SIM_ARGS[@]}" "${AUTH[@]}"
+  start sim "$SIMEXE" "${COMMON[@]}" "${AUTH[@]}"
 fi
 if ((DRY_RUN)); then
   trap - EXIT

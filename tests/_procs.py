@@ -108,3 +108,16 @@ class Procs:
         for f in self.files:
             f.close()
         return sorted(g for g in self.groups() if group_alive(g))
+
+
+def write_spec(path: Path, rig: Path | str, run: str = "run0", params: dict | None = None,
+               **settings: object) -> Path:
+    """A run spec file (camsel.runspec, what `camsel launch` writes as DIR/run.json) for nodes
+    started by hand: ``rig`` and ``run``, RunParams fields in ``params``, any other RunSpec field
+    by name (``outputs`` as a dict of Outputs fields). Not checked: a test may write a bad one."""
+    from camsel.runspec import Outputs, RunParams, RunSpec
+
+    outputs = Outputs(**settings.pop("outputs", {}))
+    spec = RunSpec(run=run, rig=str(rig), params=RunParams(**(params or {})), outputs=outputs,
+                   **settings)
+    return spec.save(path)

@@ -209,27 +209,46 @@ def node_rig(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+# (node and its own arguments, a bad field of its run spec, the words the line names it by).
 NODE_BAD = [
-    (["camnode.node", "--id", "0", "--table-wait-ms", "-5"], "--table-wait-ms"),
-    (["camnode.node", "--id", "0", "--table-wait-ms", "nan"], "--table-wait-ms"),
-    (["camnode.node", "--id", "0", "--startup-timeout", "0"], "--startup-timeout"),
-    (["coordinator.node", "--deadline-ms", "nan"], "--deadline-ms"),
-    (["coordinator.node", "--deadline-ms", "0"], "--deadline-ms"),
-    (["sim.node", "--markers", "5", "--frames", "1", "--rate", "inf"], "--rate"),
-    (["sim.node", "--markers", "5", "--frames", "1", "--tree-timeout", "-1"], "--tree-timeout"),
-    (["sim.node", "--markers", "5", "--frames", "1", "--dropout", "2"], "--dropout"),
-    (["sim.node", "--markers", "1000000000", "--frames", "1"], "--markers"),
+    (["camnode.node", "--id", "0"], {"table_wait_ms": -5}, "table_wait_ms"),
+    (["camnode.node", "--id", "0"], {"table_wait_ms": float("nan")}, "table_wait_ms"),
+    (["camnode.node", "--id", "0"], {"startup_timeout_s": 0}, "startup_timeout_s"),
+    (["camnode.node", "--id", "0"], {"params": {"sigma": "wide"}}, "sigma"),
+    (["coordinator.node"], {"deadline_ms": float("nan")}, "deadline_ms"),
+    (["coordinator.node"], {"deadline_ms": 0}, "deadline_ms"),
+    (["coordinator.node"], {"params": {"rebuild_every": 0.5}}, "rebuild_every"),
+    (["sim.node"], {"rate": float("inf")}, "rate"),
+    (["sim.node"], {"tree_timeout_s": -1}, "tree_timeout_s"),
+    (["sim.node"], {"params": {"dropout": 2}}, "--dropout"),
+    (["sim.node"], {"params": {"markers": 1_000_000_000}}, "markers"),
 ]
 
 
-@pytest.mark.parametrize(("argv", "option"), NODE_BAD, ids=[" ".join(a) for a, _ in NODE_BAD])
-def test_node_cli_refuses_bad_value(tmp_path: Path, node_rig: Path, argv: list[str], option: str):
+@pytest.mark.parametrize(("argv", "change", "option"), NODE_BAD,
+                         ids=[f"{a[0]} {c}" for a, c, _ in NODE_BAD])
+def test_node_cli_refuses_bad_value(tmp_path: Path, node_rig: Path, argv: list[str], change: dict,
+                                    option: str):
+    from _procs import write_spec
+    spec = write_spec(tmp_path / "run.json", node_rig, params={"markers": 5})
+    data = json.loads(spec.read_text())
+    data.update({k: ({**data[k], **v} if isinstance(v, dict) else v) for k, v in change.items()})
+    spec.write_text(json.dumps(data))
     # Port 9 (discard) on loopback: nothing listens; the check must come before any connect.
-    r = subprocess.run([sys.executable, "-m", *argv, "--rig", str(node_rig), "--connect",
+    r = subprocess.run([sys.executable, "-m", *argv, "--spec", str(spec), "--connect",
                         "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=30,
                        stdin=subprocess.DEVNULL, cwd=tmp_path)
-    line = _one_error_line(r, option if option != "--markers" else "markers")
+    line = _one_error_line(r, option)
     assert "cannot reach" not in line
+
+
+@pytest.mark.parametrize("flag", ["--rig", "--rate", "--cost", "--run", "--startup-timeout"])
+def test_node_cli_has_no_run_flags(tmp_path: Path, flag: str):
+    """A run's settings come from its spec only: a node refuses the old flags with one line."""
+    r = subprocess.run([sys.executable, "-m", "camnode.node", "--id", "0", "--spec", "run.json",
+                        "--connect", "tcp/127.0.0.1:9", flag, "1"], capture_output=True, text=True,
+                       timeout=30, stdin=subprocess.DEVNULL, cwd=tmp_path)
+    assert "unknown flag " + flag in _one_error_line(r, flag)
 
 
 def test_prepare_out_moves_previous_outputs(tmp_path: Path):

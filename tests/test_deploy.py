@@ -32,8 +32,8 @@ RUN_HOST = REPO / "deploy" / "run-host.sh"
 VENV_BIN = REPO / ".venv" / "bin"
 LINE_TIMEOUT_S = 20.0
 RUN_TIMEOUT_S = 120.0
-LOCKSTEP = ["--deadline-ms", "2000", "--table-wait-ms", "1200", "--clock", "wall",
-            "--startup-timeout", "60"]
+LOCKSTEP = ["--pace", "lockstep", "--deadline-ms", "2000", "--table-wait-ms", "1200", "--clock",
+            "wall", "--startup-timeout", "60"]
 
 
 def _router_argv(*args: str) -> list[str]:
@@ -44,6 +44,14 @@ def _router_argv(*args: str) -> list[str]:
 def _command(name: str, argv: list[str]) -> int:
     """`camsel NAME ARGV` in-process."""
     return cli.main([name, *argv])
+
+
+def _prepare(folder: Path, run: str, *args: str) -> Path:
+    """The files of a multi-host run, as deploy/README.md makes them: `camsel launch --prepare`
+    writes FOLDER/rig.json and FOLDER/run.json, which every host gets."""
+    assert _command("launch", [*args, "--run-id", run, "--out", str(folder), "--prepare"]) == 0
+    assert {p.name for p in folder.iterdir()} == {"rig.json", "run.json"}
+    return folder / "run.json"
 
 
 def _read_pids(logs: Path) -> dict[str, int]:
@@ -128,16 +136,15 @@ def _wait_all(hosts: list[subprocess.Popen], timeout: float) -> list[int]:
 
 def test_two_hosts_on_loopback(procs, tmp_path):
     endpoint = _start_router(procs, tmp_path)
-    rig = tmp_path / "rig.json"
-    assert _command("rig", ["--cameras", "6", "--out", str(rig)]) == 0
     run = "deploy-test"
-    common = ["--router", endpoint, "--rig", str(rig), "--run", run, *LOCKSTEP]
+    spec = _prepare(tmp_path / "run", run, "--cameras", "6", "--markers", "50", "--frames", "10",
+                    *LOCKSTEP)
+    common = ["--router", endpoint, "--spec", str(spec)]
     host_a, logs_a = _run_host(procs, tmp_path, "a", *common, "--cameras", "0-2")
     host_b, logs_b = _run_host(procs, tmp_path, "b", *common, "--cameras", "3-5", "--per-process", "3",
                                "--coordinator")
-    res = tmp_path / "res.json"
-    host_c, logs_c = _run_host(procs, tmp_path, "c", *common, "--sim",
-                               f"--markers 50 --frames 10 --pace lockstep --out {res}")
+    host_c, logs_c = _run_host(procs, tmp_path, "c", *common, "--sim")
+    res = tmp_path / "run" / "sim-result.json"  # where the spec says the sim writes it
     hosts = [host_a, host_b, host_c]
     try:
         codes = _wait_all(hosts, RUN_TIMEOUT_S)
@@ -164,12 +171,11 @@ def test_two_hosts_on_loopback(procs, tmp_path):
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_run_host_signal_stops_its_children(procs, tmp_path, sig, code):
     endpoint = _start_router(procs, tmp_path)
-    rig = tmp_path / "rig.json"
-    assert _command("rig", ["--cameras", "6", "--out", str(rig)]) == 0
     run = "deploy-sigterm"
+    spec = _prepare(tmp_path / "run", run, "--cameras", "6", "--markers", "20", "--startup-timeout", "120")
     # Two of six cameras: they come up and wait for the other four, which never start.
-    host, logs = _run_host(procs, tmp_path, "a", "--router", endpoint, "--rig", str(rig),
-                           "--run", run, "--cameras", "0-1", "--startup-timeout", "120")
+    host, logs = _run_host(procs, tmp_path, "a", "--router", endpoint, "--spec", str(spec),
+                           "--cameras", "0-1")
     want = {wire.alive_key(run, "camnode", j) for j in (0, 1)}
     up: set[str] = set()
     cond = threading.Condition()
@@ -206,28 +212,28 @@ def test_run_host_signal_stops_its_children(procs, tmp_path, sig, code):
 
 # ---- (c) --dry-run --------------------------------------------------------------------------
 def test_run_host_dry_run(tmp_path):
-    rig = tmp_path / "rig.json"
-    rig.write_text("{}")  # --dry-run only checks that the file exists
+    """Every child gets the one spec file and only what differs per process."""
+    spec = tmp_path / "run.json"
+    spec.write_text("{}")  # --dry-run only checks that the file exists
     r = "tcp/10.0.0.1:7447"  # printed, never contacted
     out = subprocess.run(
-        ["bash", str(RUN_HOST), "--router", r, "--rig", str(rig), "--run", "r1",
-         "--cameras", "0-4,7", "--per-process", "2", "--coordinator", "--sim", "--markers 5 --frames 3",
-         "--cost", "static", "--first-level", "max", "--clock", "wall", "--dry-run"],
+        ["bash", str(RUN_HOST), "--router", r, "--spec", str(spec), "--cameras", "0-4,7",
+         "--per-process", "2", "--coordinator", "--sim", "--dry-run"],
         capture_output=True, text=True, timeout=30, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     bindir = f"{VENV_BIN}/" if (VENV_BIN / "camnode").exists() else ""
-    common = f"--connect {r} --rig {rig} --run r1 --clock wall"
+    common = f"--spec {spec} --connect {r}"
     assert out.stdout.splitlines() == [
-        f"{bindir}camnode --ids 0,1 {common} --cost static",
-        f"{bindir}camnode --ids 2,3 {common} --cost static",
-        f"{bindir}camnode --ids 4,7 {common} --cost static",
-        f"{bindir}coordinator {common} --cost static --first-level max",
-        f"{bindir}sim {common} --cost static --first-level max --markers 5 --frames 3",
+        f"{bindir}camnode --ids 0,1 {common}",
+        f"{bindir}camnode --ids 2,3 {common}",
+        f"{bindir}camnode --ids 4,7 {common}",
+        f"{bindir}coordinator {common}",
+        f"{bindir}sim {common}",
     ]
     assert not (tmp_path / "camsel-logs").exists(), "--dry-run must not create anything"
-    one = subprocess.run(["bash", str(RUN_HOST), "--router", r, "--rig", str(rig), "--run", "r1",
+    one = subprocess.run(["bash", str(RUN_HOST), "--router", r, "--spec", str(spec),
                           "--cameras", "3", "--dry-run"], capture_output=True, text=True, timeout=30)
-    assert one.stdout.splitlines() == [f"{bindir}camnode --id 3 --connect {r} --rig {rig} --run r1"]
+    assert one.stdout.splitlines() == [f"{bindir}camnode --id 3 {common}"]
 
 
 @pytest.mark.parametrize("args", [
@@ -237,11 +243,13 @@ def test_run_host_dry_run(tmp_path):
     ["--router", "tcp/127.0.0.1:7447", "--cameras", "x"],
     ["--router", "tcp/127.0.0.1:7447", "--cameras", "1", "--per-process", "0"],
     ["--router", "tcp/127.0.0.1:7447", "--coordinator", "--bogus"],
+    ["--router", "tcp/127.0.0.1:7447", "--coordinator", "--rig", "rig.json"],  # the spec has it
+    ["--router", "tcp/127.0.0.1:7447", "--coordinator", "--spec", "missing.json"],
 ])
 def test_run_host_bad_input_exits_2(tmp_path, args):
-    rig = tmp_path / "rig.json"
-    rig.write_text("{}")
-    out = subprocess.run(["bash", str(RUN_HOST), "--rig", str(rig), "--run", "r1", *args, "--dry-run"],
-                         capture_output=True, text=True, timeout=30)
+    spec = tmp_path / "run.json"
+    spec.write_text("{}")
+    out = subprocess.run(["bash", str(RUN_HOST), "--spec", str(spec), *args, "--dry-run"],
+                         capture_output=True, text=True, timeout=30, cwd=tmp_path)
     assert out.returncode == 2
     assert out.stderr.startswith("run-host.sh: error:") and len(out.stderr.splitlines()) == 1

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from _procs import alive
+from _procs import alive, write_spec
 
 from camsel import wire
 from camsel.rigio import load_rig
@@ -346,31 +346,44 @@ async def test_realtime_run_reports_latency_and_frames(tmp_path: Path) -> None:
     assert set(full["latency"]["cpu_s"]) == {"sim", "camnode", "coordinator", "router"}
 
 
-@pytest.mark.parametrize("argv", [
-    ["camnode.node", "--id", "99", "--rig", "RIG", "--connect", "tcp/127.0.0.1:7447"],
-    ["camnode.node", "--id", "0", "--rig", "RIG", "--connect", "udp/1.2.3.4"],
-    ["camnode.node", "--id", "0", "--rig", "missing.json", "--connect", "tcp/127.0.0.1:7447"],
-    ["coordinator.node", "--rig", "RIG", "--connect", "tcp/127.0.0.1:7447", "--deadline-ms", "-1"],
-    ["coordinator.node", "--rig", "RIG", "--connect", "tcp/127.0.0.1:7447", "--run", "a/b"],
-    ["sim.node", "--rig", "RIG", "--markers", "5", "--frames", "1", "--budget-ms", "nan",
-     "--connect", "tcp/127.0.0.1:7447"],
-    ["sim.node", "--rig", "RIG", "--markers", "0", "--frames", "1",
-     "--connect", "tcp/127.0.0.1:7447"],
-])
-async def test_node_bad_arguments_exit_2(tmp_path: Path, argv: list[str]) -> None:
+# (node and its arguments, changes to a good run spec); SPEC: --spec FILE of that spec.
+NODE_BAD = [
+    (["camnode.node", "--id", "99", "--spec", "SPEC", "--connect", "tcp/127.0.0.1:7447"], {}),
+    (["camnode.node", "--id", "0", "--spec", "SPEC", "--connect", "udp/1.2.3.4"], {}),
+    (["camnode.node", "--id", "0", "--spec", "missing.json", "--connect", "tcp/127.0.0.1:7447"], {}),
+    (["camnode.node", "--id", "0", "--spec", "SPEC", "--connect", "tcp/127.0.0.1:7447"],
+     {"rig": "missing-rig.json"}),
+    (["camnode.node", "--id", "0", "--spec", "SPEC", "--connect", "tcp/127.0.0.1:7447"],
+     {"expect": [0, 7]}),
+    (["camnode.node", "--id", "0", "--rig", "SPEC", "--connect", "tcp/127.0.0.1:7447"], {}),
+    (["coordinator.node", "--spec", "SPEC", "--connect", "tcp/127.0.0.1:7447"], {"deadline_ms": -1}),
+    (["coordinator.node", "--spec", "SPEC", "--connect", "tcp/127.0.0.1:7447"], {"run": "a/b"}),
+    (["sim.node", "--spec", "SPEC", "--connect", "tcp/127.0.0.1:7447"], {"budget_ms": float("nan")}),
+    (["sim.node", "--spec", "SPEC", "--connect", "tcp/127.0.0.1:7447"], {"params": {"markers": 0}}),
+]
+
+
+@pytest.mark.parametrize(("argv", "change"), NODE_BAD,
+                         ids=[f"{a[0]}-{i}" for i, (a, _) in enumerate(NODE_BAD)])
+async def test_node_bad_arguments_exit_2(tmp_path: Path, argv: list[str], change: dict) -> None:
+    """A node's bad input — its own arguments, or a run spec it cannot use — is one line, exit 2."""
     from camsel.rigio import save_rig
     from sim.frames import rig_rng
     from sim.rig import generate_rig
     rig = tmp_path / "rig.json"
     save_rig(generate_rig(4, rig_rng(0)), rig)
-    argv = [str(rig) if a == "RIG" else a for a in argv]
+    spec = write_spec(tmp_path / "run.json", rig, params={"markers": 5})
+    data = json.loads(spec.read_text())
+    data.update({k: ({**data[k], **v} if isinstance(v, dict) else v) for k, v in change.items()})
+    spec.write_text(json.dumps(data))
+    argv = [str(spec) if a == "SPEC" else a for a in argv]
     proc = await asyncio.create_subprocess_exec(sys.executable, "-m", *argv,
                                                 stderr=asyncio.subprocess.PIPE,
-                                                stdout=asyncio.subprocess.PIPE)
+                                                stdout=asyncio.subprocess.PIPE, cwd=tmp_path)
     _, err = await asyncio.wait_for(proc.communicate(), 60)
     assert proc.returncode == 2
     lines = err.decode().strip().splitlines()
-    assert len(lines) == 1 and "error:" in lines[0]
+    assert len(lines) == 1 and "error:" in lines[0], lines
 
 
 def test_simulate_reference_is_reproducible_across_processes() -> None:
@@ -394,13 +407,14 @@ async def test_camera_that_never_starts_times_out_and_is_listed(tmp_path: Path) 
     rig = tmp_path / "rig.json"
     save_rig(generate_rig(3, rig_rng(1)), rig)
     out = tmp_path / "sim.json"
+    spec = write_spec(tmp_path / "run.json", rig, "nostart", {"markers": 40, "frames": 10},
+                      pace="lockstep", startup_timeout_s=2.0, deadline_ms=20000.0, tree_timeout_s=25.0,
+                      outputs={"result": out.name})
     procs: list[asyncio.subprocess.Process] = []
     with EmbeddedRouter() as router:
-        common = ["--rig", str(rig), "--connect", router.endpoint, "--run", "nostart"]
-        argvs = [["camnode.node", "--ids", "0,1", "--startup-timeout", "2", *common],
-                 ["coordinator.node", "--startup-timeout", "2", "--deadline-ms", "20000", *common],
-                 ["sim.node", "--markers", "40", "--frames", "10", "--pace", "lockstep",
-                  "--startup-timeout", "6", "--out", str(out), *common]]
+        common = ["--spec", str(spec), "--connect", router.endpoint]
+        argvs = [["camnode.node", "--ids", "0,1", *common], ["coordinator.node", *common],
+                 ["sim.node", *common]]
         try:
             for argv in argvs:
                 procs.append(await asyncio.create_subprocess_exec(

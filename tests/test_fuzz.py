@@ -600,14 +600,14 @@ async def test_second_run_with_the_same_run_id_is_refused(tmp_path: Path) -> Non
 
     async def while_running() -> None:
         endpoint = json.loads((first / "router.json").read_text())["endpoint"]
-        rig = str(first / "rig.json")
-        common = ["--rig", rig, "--connect", endpoint, "--run", run, "--startup-timeout", "5"]
+        # The first take's own spec: the same run id, read by each node started by hand.
+        common = ["--spec", str(first / "run.json"), "--connect", endpoint]
         argvs = {
             "launch": ["app.cli", "launch", *args, "--run-id", run, "--router", endpoint,
                        "--out", str(second)],
             "camnode": ["camnode.node", "--id", "3", *common],
             "coordinator": ["coordinator.node", *common],
-            "sim": ["sim.node", "--markers", "40", "--frames", "5", *common],
+            "sim": ["sim.node", *common],
         }
 
         async def one(name: str, argv: list[str]) -> None:

@@ -122,17 +122,17 @@ def test_take_across_netns_hosts_survives_a_cut_link(netns_rig, tmp_path):
                     [sys.executable, "-m", "app.cli", "router", "--listen", ENDPOINT],
                     tmp_path / "router.log", stdout_pipe=True)
     assert first_line(router, 30.0) == f"router listening on {ENDPOINT}"
-    rig = tmp_path / "rig.json"
-    assert cli.main(["rig", "--cameras", str(N), "--out", str(rig)]) == 0
     run = f"netns-{name}"
-    common = ["bash", str(RUN_HOST), "--router", ENDPOINT, "--rig", str(rig), "--run", run,
-              "--clock", "wall", "--startup-timeout", "60"]
+    # One run.json for every host (deploy/README.md): written once, read by every node.
+    assert cli.main(["launch", "--cameras", str(N), "--markers", "30", "--frames", str(FRAMES),
+                     "--rate", str(RATE), "--pace", "realtime", "--clock", "wall",
+                     "--startup-timeout", "60", "--save-trees", "--run-id", run,
+                     "--out", str(tmp_path), "--prepare"]) == 0
+    common = ["bash", str(RUN_HOST), "--router", ENDPOINT, "--spec", str(tmp_path / "run.json")]
     hosts = {h: _in_ns(procs, f"{name}-{h}", [*common, "--cameras", ids, "--logs", str(tmp_path / h)],
                        tmp_path / f"run-host-{h}.log") for h, ids in CAMERAS.items()}
-    res, trees_file = tmp_path / "result.json", tmp_path / "trees.jsonl"
-    sim = (f"--markers 30 --frames {FRAMES} --rate {RATE} --pace realtime --out {res} "
-           f"--save-trees --trees-out {trees_file} --frames-out {tmp_path / 'frames.jsonl'}")
-    hosts["ctl"] = _in_ns(procs, f"{name}-ctl", [*common, "--coordinator", "--sim", sim,
+    res, trees_file = tmp_path / "sim-result.json", tmp_path / "trees.jsonl"  # as the spec says
+    hosts["ctl"] = _in_ns(procs, f"{name}-ctl", [*common, "--coordinator", "--sim",
                                                 "--logs", str(tmp_path / "ctl")],
                           tmp_path / "run-host-ctl.log")
 
@@ -183,7 +183,8 @@ def test_take_across_netns_hosts_survives_a_cut_link(netns_rig, tmp_path):
     # Later trees are whole again (no camera missing) and equal the offline computation.
     last_gap = max(g["last"] for g in gaps if g["camera"] in cut_off)
     assert last_gap < FRAMES - 20, f"cam1 never rejoined: missing up to frame {last_gap}"
-    offline = [r.tree for r in simulate_frames(RunParams(**result["params"]), load_rig(rig))]
+    rig = load_rig(tmp_path / "rig.json")
+    offline = [r.tree for r in simulate_frames(RunParams(**result["params"]), rig)]
     tail = [t for t in range(last_gap + 1, FRAMES) if trees[t] is not None]
     assert len(tail) >= 15, tail
     # On a loaded box any camera's rows can still be late now and then: those trees are partial.

@@ -114,13 +114,16 @@ def test_cli_bad_input_is_one_line(tmp_path: Path, capsys, argv, msg) -> None:
 
 @pytest.mark.parametrize("module", ["camnode.node"])  # every node shares check_node_arguments
 def test_node_bad_credentials_file_exits_2(tmp_path: Path, module: str) -> None:
+    from _procs import write_spec
+
     from app import cli
     rig = tmp_path / "rig.json"
     assert cli.main(["rig", "--cameras", "2", "--out", str(rig)]) == 0
+    spec = write_spec(tmp_path / "run.json", rig)
     bad = tmp_path / "bad.json"
     bad.write_text("{\"user\": 1}")
-    who = {"camnode.node": ["--id", "0"], "sim.node": ["--markers", "5", "--frames", "2"]}.get(module, [])
-    r = subprocess.run([sys.executable, "-m", module, *who, "--rig", str(rig), "--connect",
+    who = {"camnode.node": ["--id", "0"]}.get(module, [])
+    r = subprocess.run([sys.executable, "-m", module, *who, "--spec", str(spec), "--connect",
                         "tcp/127.0.0.1:7447", "--auth", str(bad)], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "bad credentials file" in r.stderr, r.stderr
@@ -355,8 +358,11 @@ def test_secured_multihost_take_via_run_host(tmp_path: Path) -> None:
     run, auth = "sechosts", tmp_path / "auth"
     assert cli.main(["secure", "--run", run, "--out", str(auth), "--cameras", "0-2",
                      "--cameras", "3-5", "--per-process", "3"]) == 0
-    rig = tmp_path / "rig.json"
-    assert cli.main(["rig", "--cameras", "6", "--out", str(rig)]) == 0
+    # The run's one description, copied to every host (deploy/README.md).
+    spec = tmp_path / "run" / "run.json"
+    assert cli.main(["launch", "--cameras", "6", "--markers", "50", "--frames", "10", "--pace",
+                     "lockstep", "--clock", "wall", "--startup-timeout", "60", "--run-id", run,
+                     "--out", str(spec.parent), "--prepare"]) == 0
     procs = Procs()
     try:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -365,13 +371,12 @@ def test_secured_multihost_take_via_run_host(tmp_path: Path) -> None:
         assert first_line(router, LINE_TIMEOUT_S) == f"router listening on {endpoint}"
         with pytest.raises(zenoh.ZError):  # the standalone router refuses a client without them
             _open(endpoint)
-        common = ["--router", endpoint, "--rig", str(rig), "--run", run, "--clock", "wall",
-                  "--startup-timeout", "60", "--auth-dir", str(auth)]
-        res = tmp_path / "res.json"
+        common = ["--router", endpoint, "--spec", str(spec), "--auth-dir", str(auth)]
+        res = spec.parent / "sim-result.json"
         hosts = {}
         for name, args in (("a", ["--cameras", "0-2", "--per-process", "3"]),
                            ("b", ["--cameras", "3-5", "--per-process", "3", "--coordinator"]),
-                           ("c", ["--sim", f"--markers 50 --frames 10 --pace lockstep --out {res}"])):
+                           ("c", ["--sim"])):
             hosts[name] = procs.start(["bash", str(RUN_HOST), *common, *args, "--logs",
                                        str(tmp_path / f"logs-{name}")],
                                       log=tmp_path / f"run-host-{name}.log", cwd=tmp_path)

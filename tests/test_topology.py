@@ -88,21 +88,20 @@ def test_run_host_prints_the_routes_of_the_roles_it_starts(tmp_path) -> None:
     import subprocess
     from pathlib import Path
 
-    from camsel.rigio import save_rig
-    from sim.frames import rig_rng
-    from sim.rig import generate_rig
-    rig = tmp_path / "rig.json"
-    save_rig(generate_rig(4, rig_rng(0)), rig)
+    from _procs import write_spec
+
     script = Path(__file__).resolve().parents[1] / "deploy" / "run-host.sh"
 
-    def keys(*extra: str) -> set[str]:
-        out = subprocess.run(["bash", str(script), "--router", "tcp/127.0.0.1:7447", "--rig",
-                              str(rig), "--run", "r1", "--topology", *extra],
+    def keys(*extra: str, exchange: str = "forward") -> set[str]:
+        # The run id and the exchange come from the run's spec, as for the nodes themselves.
+        spec = write_spec(tmp_path / f"run-{exchange}.json", "rig.json", "r1", exchange=exchange)
+        out = subprocess.run(["bash", str(script), "--router", "tcp/127.0.0.1:7447", "--spec",
+                              str(spec), "--topology", *extra],
                              capture_output=True, text=True, timeout=60, check=True).stdout
         return {line.split()[0] for line in out.splitlines()[1:]}
 
     cams_fwd = keys("--cameras", "0-3")
     assert "camsel/r1/bundle/<host>" in cams_fwd and "camsel/r1/frame" not in cams_fwd
-    cams_mesh = keys("--cameras", "0-3", "--exchange", "mesh")
+    cams_mesh = keys("--cameras", "0-3", exchange="mesh")
     assert "camsel/r1/bundle/<host>" not in cams_mesh and "camsel/r1/tables/<host>" in cams_mesh
     assert "camsel/r1/frame" in keys("--coordinator")  # the coordinator's, not a camera's

@@ -38,10 +38,10 @@ from camnode.cost import cost_rows, static_row
 from camnode.im_overlap import hosted_overlaps, load_solver
 from camnode.partition import neighbours, overlap_counts, overlap_graph, voxel_set
 from camsel import profiling, wire
-from camsel.config import ASSIGNS, COSTS
+from camsel.argparsing import Parser
 from camsel.errors import InputError
 from camsel.geometry import Rig, axis_sines_row
-from camsel.rigio import load_rig
+from camsel.runspec import TABLE_WAIT_FRACTION
 from camsel.runtime import (
     Node,
     add_node_arguments,
@@ -58,7 +58,6 @@ CAM_STAGES = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "
 KEEP_FRAMES = 16  # frames of state kept behind the newest; tables for older ones are dropped
 AHEAD_FRAMES = 64  # a neighbour's table this far past the newest frame is bogus: it would
 # move the newest frame and prune every real one (the sim's inputs set the frame clock)
-TABLE_WAIT_FRACTION = 0.5  # default table deadline: due + this share of the frame's budget
 
 
 @dataclass
@@ -467,56 +466,28 @@ class CamNode(Node):
                 self.put("stats", wire.stats_key(self.run, "camnode", j), self.report(j))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="camnode", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> Parser:
+    """``--spec FILE`` (the run's settings), the cameras of this process, router and credentials."""
+    p = Parser(prog="camnode", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--id", type=int, help="camera id J of this node")
     who.add_argument("--ids", help="host several camera nodes in this process, e.g. 0-24 or 0-9,20")
-    p.add_argument("--rig", required=True, help="rig file (SPEC §3 JSON)")
     add_node_arguments(p)
-    p.add_argument("--cost", choices=COSTS, default="quantity", help="cost function (SPEC §7)")
-    p.add_argument("--exchange", choices=wire.EXCHANGES, default="forward",
-                   help="how neighbour tables arrive: mesh (each neighbour process's tables "
-                        "directly) or forward (one bundle per frame from the coordinator's relay; "
-                        "the default)")
-    p.add_argument("--sigma", type=float, default=0.05, help="prediction error σ in m (SPEC §6)")
-    p.add_argument("--assign", choices=ASSIGNS, default="greedy",
-                   help="im_overlap: greedy (the report's row-by-row reading, SPEC §6) or global "
-                        "(a minimum-cost assignment of blobs to predicted markers)")
-    p.add_argument("--cap", type=int, default=None,
-                   help="keep only each camera's K strongest static overlaps as neighbours")
-    p.add_argument("--table-wait-ms", type=float, default=None,
-                   help="how long after a frame's due time to wait for neighbour tables before "
-                        f"sending partial rows (default {TABLE_WAIT_FRACTION:g} × the frame's budget)")
-    p.add_argument("--expect", default=None,
-                   help="camera ids to wait for at start-up (default: every camera of the rig)")
-    p.add_argument("--floor", action="store_true",
-                   help="bus floor: forward same-size payloads at once, no compute (bench)")
-    profiling.add_history_argument(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        endpoints = check_node_arguments(args)
-        rig = load_rig(args.rig)
+        inputs = check_node_arguments(args)
+        spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
         ids = [args.id] if args.id is not None else parse_ids(args.ids, rig.n_cameras)
         if ids[0] < 0 or ids[-1] >= rig.n_cameras:
             raise InputError(f"camera id {ids[-1]} is not in the rig (ids 0..{rig.n_cameras - 1})")
-        if not args.sigma > 0 or not np.isfinite(args.sigma):
-            raise InputError(f"--sigma must be a finite number > 0, got {args.sigma}")
-        if args.cap is not None and args.cap < 1:
-            raise InputError(f"--cap must be >= 1, got {args.cap}")
-        if args.table_wait_ms is not None and not (0 <= args.table_wait_ms < 1e9):
-            raise InputError(f"--table-wait-ms must be a number of ms >= 0, got {args.table_wait_ms}")
-        expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
-        profiling.check_history(args.history)
-        node = CamNode(rig, ids, args.run, args.cost, args.sigma, args.cap, args.exchange,
-                       args.table_wait_ms, args.startup_timeout, expect, args.floor, args.history,
-                       assign=args.assign)
-        node.start(endpoints)
+        node = CamNode(rig, ids, spec.run, p.cost, p.sigma, p.cap, spec.exchange, spec.table_wait_ms,
+                       spec.startup_timeout_s, spec.expected(rig.n_cameras), spec.floor, spec.history,
+                       assign=p.assign)
+        node.start(inputs.endpoints)
         node.refuse_if_running(node.ids)  # a second run with this run id
     except InputError as exc:
         print(f"camnode: error: {exc}", file=sys.stderr)

@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -27,6 +28,9 @@ import zenoh
 from camsel import profiling, topology, wire
 from camsel.clock import Clock
 from camsel.errors import InputError
+from camsel.geometry import Rig
+from camsel.rigio import load_rig
+from camsel.runspec import RunSpec
 from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
 
 log = logging.getLogger("camsel.runtime")
@@ -36,33 +40,41 @@ _ENCODING = zenoh.Encoding(wire.ENCODING)
 
 
 def add_node_arguments(p: argparse.ArgumentParser) -> None:
-    """The options every node takes: router endpoint(s), run id, stamp clock, start-up wait."""
-    p.add_argument("--connect", required=True, action="append",
+    """The options every node takes: the run's spec file and what differs per process (the
+    router endpoints, the credentials). The run's settings are all in the spec."""
+    p.add_argument("--spec", required=True, metavar="FILE",
+                   help="the run's description (run.json, written by camsel launch; see "
+                        "docs/protocol.md): run id, rig, parameters and every node setting")
+    p.add_argument("--connect", required=True, action="append", metavar="ENDPOINT",
                    help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--run", default="run0", help="run id: the key prefix camsel/<run>/ (default run0)")
-    p.add_argument("--clock", choices=("monotonic", "wall"), default="monotonic",
-                   help="stamp clock: monotonic on one host, wall across hosts")
-    p.add_argument("--startup-timeout", type=float, default=60.0,
-                   help="seconds to wait for the other nodes at start-up (default 60)")
     p.add_argument("--auth", default=None, metavar="FILE",
                    help="credentials file of this node's user on a secured router (camsel secure); "
                         "passwords are only ever read from files, never from the command line")
 
 
-def check_node_arguments(args: argparse.Namespace) -> list[str]:
-    """Validate the :func:`add_node_arguments` options (InputError); set the clock and the
-    credentials :func:`open_client` uses; return the endpoints."""
+@dataclass(frozen=True)
+class NodeInputs:
+    """What a node starts from: its router endpoints, the run's spec and the spec's rig."""
+
+    endpoints: list[str]
+    spec: RunSpec
+    rig: Rig
+
+
+def check_node_arguments(args: argparse.Namespace) -> NodeInputs:
+    """Check the :func:`add_node_arguments` options and read the spec and its rig (InputError,
+    one line); set the stamp clock (the spec's) and the credentials :func:`open_client` uses."""
     global _AUTH_FILE
     endpoints = [check_endpoint(e) for e in args.connect]
-    wire.check_run(args.run)
-    wire.set_clock(args.clock)
-    if not (args.startup_timeout > 0 and args.startup_timeout < 1e6):
-        raise InputError(f"--startup-timeout must be a number of seconds > 0, got {args.startup_timeout}")
+    spec = RunSpec.load(args.spec)
+    rig = load_rig(spec.rig)
+    spec.expected(rig.n_cameras)  # an expected camera not in the rig: refused here
+    wire.set_clock(spec.clock)
     auth = getattr(args, "auth", None)
     if auth is not None:
         client_config(endpoints, auth_file=auth)  # a bad file is a one-line error now, not later
     _AUTH_FILE = auth
-    return endpoints
+    return NodeInputs(endpoints, spec, rig)
 
 
 class Publisher:
@@ -102,7 +114,7 @@ class Node:
                  clock: Clock | None = None) -> None:
         self.name, self.run, self.exchange = name, run, exchange
         #: The stamp clock of this node's receive stamps and deadlines; by default the process's
-        #: (:func:`camsel.wire.default_clock`, which :func:`check_node_arguments` sets from --clock).
+        #: (:func:`camsel.wire.default_clock`, which :func:`check_node_arguments` sets from the spec).
         self.clock = clock if clock is not None else wire.default_clock()
         self.lock = threading.RLock()
         self._cond = threading.Condition(self.lock)

@@ -33,15 +33,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from camsel import profiling, wire
-from camsel.config import COSTS, FIRST_LEVELS, RAYS
+from camsel.argparsing import Parser
 from camsel.errors import InputError
-from camsel.rigio import load_rig
+from camsel.runspec import DEADLINE_FRACTION
 from camsel.runtime import (
     Node,
     add_node_arguments,
     check_node_arguments,
     cpu_seconds,
-    parse_ids,
     rss_mb,
 )
 from coordinator.assemble import assemble_cost_matrix
@@ -57,7 +56,6 @@ _TREE_PUB, _RELAY_CPU, _BUNDLE_PUB = (COORD_STAGES.index(s)
                                       for s in ("tree_pub", "relay_cpu_ns", "bundle_pub"))
 AHEAD = 64  # a row this many frames past the newest known frame is treated as bogus
 KEEP_BUILT = 256  # frames remembered as built, to refuse their late rows
-DEADLINE_FRACTION = 0.85  # default tree deadline: due + this share of the frame's budget
 RELAY_FRACTION = 0.4  # forward exchange: bundles go out by due + this share of the budget
 
 
@@ -489,50 +487,24 @@ class Coordinator(Node):
             self.put("stats", wire.stats_key(self.run, "coordinator", 0), self.report())
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="coordinator", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rig", required=True, help="rig file (SPEC §3 JSON)")
+def build_parser() -> Parser:
+    """``--spec FILE`` (the run's settings), router and credentials."""
+    p = Parser(prog="coordinator", description=__doc__,
+               formatter_class=argparse.RawDescriptionHelpFormatter)
     add_node_arguments(p)
-    p.add_argument("--cost", choices=COSTS, default="quantity", help="cost function (SPEC §7)")
-    p.add_argument("--first-level", choices=FIRST_LEVELS, default="greedy",
-                   help="first level of the tree (SPEC §8)")
-    p.add_argument("--exchange", choices=wire.EXCHANGES, default="forward",
-                   help="forward: also relay the tables, one bundle per camnode process per frame")
-    p.add_argument("--deadline-ms", type=float, default=None,
-                   help="build the tree this long after the frame's due time with the rows in by "
-                        f"then (default {DEADLINE_FRACTION:g} × the frame's latency budget)")
-    p.add_argument("--floor", action="store_true",
-                   help="bus floor: send a same-size tree at once, no assembly or tree (bench)")
-    p.add_argument("--expect", default=None,
-                   help="camera ids to wait for at start-up (default: every camera of the rig)")
-    p.add_argument("--memory", action="store_true",
-                   help="higher levels score a group pair only by the markers not yet "
-                        "reconstructed below (needs every camera's table)")
-    p.add_argument("--rays", type=int, choices=RAYS, default=2,
-                   help="rays that reconstruct a marker (SPEC §9), for --memory")
-    p.add_argument("--rebuild-every", type=int, default=1, metavar="K",
-                   help="build the tree every K frames and send it again in between")
-    profiling.add_history_argument(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        endpoints = check_node_arguments(args)
-        rig = load_rig(args.rig)
-        if args.deadline_ms is not None and not (0 < args.deadline_ms < 1e9):
-            raise InputError(f"--deadline-ms must be a number of ms > 0, got {args.deadline_ms}")
-        expect = parse_ids(args.expect, rig.n_cameras) if args.expect else None
-        profiling.check_history(args.history)
-        if args.rebuild_every < 1:
-            raise InputError(f"--rebuild-every must be >= 1, got {args.rebuild_every}")
-        node = Coordinator(rig.n_cameras, args.run, args.cost, args.first_level, args.exchange,
-                           args.deadline_ms, args.startup_timeout, args.floor, expect,
-                           args.history, memory=args.memory, rays=args.rays,
-                           rebuild_every=args.rebuild_every, axes=rig.optical_axes)
-        node.start(endpoints)
+        inputs = check_node_arguments(args)
+        spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
+        node = Coordinator(rig.n_cameras, spec.run, p.cost, p.first_level, spec.exchange,
+                           spec.deadline_ms, spec.startup_timeout_s, spec.floor,
+                           spec.expected(rig.n_cameras), spec.history, memory=p.memory, rays=p.rays,
+                           rebuild_every=p.rebuild_every, axes=rig.optical_axes)
+        node.start(inputs.endpoints)
         node.refuse_if_running([0])  # a second run with this run id
     except InputError as exc:
         print(f"coordinator: error: {exc}", file=sys.stderr)

@@ -47,7 +47,6 @@ take, frames 1.. n−1 of each loop, every marker present at t.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
@@ -232,23 +231,20 @@ def add_motion_arguments(g: Any) -> None:
                    help="loop the take (default: it stops; --frames beyond its end is refused)")
 
 
-def sim_motion_params(params: Any, args: Any, rig: Rig) -> Any:
-    """The sim node's RunParams for a take (``args.markers_from``, resampled to ``args.rate``):
-    InputError unless its M is ``params.markers`` (the launcher's) and the take covers the frames."""
-    take = read_take(args.markers_from)
+def check_take(params: Any) -> None:
+    """The sim node's check of its run's take (``params.markers_from``, resampled to
+    ``params.markers_rate``): InputError unless this host's file has the launcher's M
+    (``params.markers``) and covers the frames."""
+    take = read_take(params.markers_from)
     if take.n_markers != params.markers:
-        raise InputError(f"--markers {params.markers} but --markers-from {args.markers_from} has "
+        raise InputError(f"markers {params.markers} but {params.markers_from} has "
                          f"{take.n_markers} markers")
-    if args.markers_transform is not None:
-        parse_transform(args.markers_transform)
-    params = dataclasses.replace(params, markers_from=args.markers_from,
-                                 markers_transform=args.markers_transform,
-                                 markers_loop=bool(args.markers_loop), markers_rate=float(args.rate))
+    if params.markers_transform is not None:
+        parse_transform(params.markers_transform)
     n = played_length(take, params.markers_rate)
     if not params.markers_loop and params.frames > n:
-        raise InputError(f"--frames {params.frames} is longer than the take ({n} frames at "
-                         f"{params.markers_rate:g} Hz): use --markers-loop or fewer frames")
-    return params
+        raise InputError(f"frames {params.frames} is longer than the take {params.markers_from} "
+                         f"({n} frames): loop it (markers_loop) or play fewer frames")
 
 
 # ---- placement ---------------------------------------------------------------------------------

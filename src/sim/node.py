@@ -36,6 +36,7 @@ or ``late`` (its rows missed the coordinator's deadline), with every token chang
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -45,14 +46,15 @@ from typing import Any
 import numpy as np
 
 from camsel import profiling, wire
-from camsel.config import ASSIGNS, COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS, RAYS
+from camsel.argparsing import Parser
 from camsel.errors import InputError
 from camsel.rigio import load_rig
-from camsel.runtime import Node, add_node_arguments, check_node_arguments, cpu_seconds, parse_ids, rss_mb
+from camsel.runspec import DEADLINE_FRACTION
+from camsel.runtime import Node, add_node_arguments, check_node_arguments, cpu_seconds, rss_mb
 from sim.evaluate import evaluate_tree, present_markers
 from sim.frames import Frame
 from sim.limits import check_sim_params
-from sim.motion import add_motion_arguments, sim_motion_params
+from sim.motion import check_take
 from sim.simulate import EvaluationMean, RunParams, frame_source, summarise_run
 
 PACES = wire.PACES
@@ -66,7 +68,10 @@ OBSERVED_MAX = 1024
 # round trips, at most LONE_CAP take budgets (a frame in flight longer than 10 budgets is given up);
 # DEADLINE_SHARE: the coordinator's default deadline share of a budget, below which a round trip
 # still fits the take's own budget.
-LONE_MARGIN, LONE_CAP, DEADLINE_SHARE = 3.0, 8.0, 0.85
+LONE_MARGIN, LONE_CAP, DEADLINE_SHARE = 3.0, 8.0, DEADLINE_FRACTION
+# The coordinator's own start-up wait may run to the full start-up timeout (a camera absent): the
+# sim waits this much longer for it.
+COORDINATOR_MARGIN_S = 60.0
 
 
 class Admission:
@@ -217,7 +222,7 @@ def _open_out(path: str | None, option: str) -> Any:
     try:
         return open(path, "w")  # noqa: SIM115 — closed by Sim.result
     except OSError as exc:
-        raise InputError(f"{option} {path}: {exc.strerror or exc}") from None
+        raise InputError(f"cannot write the {option} file {path} ({exc.strerror or exc})") from None
 
 
 def scene_message(run: str, scene: tuple[int, dict[str, Any], np.ndarray, np.ndarray,
@@ -274,9 +279,8 @@ class Sim(Node):
         self.lone_frames = 0  # frames sent alone under overload with a longer wire budget
         self.rendered_ahead = -1  # the last frame rendered before its due time
         self.scores = EvaluationMean()
-        # Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM.
-        self.frames_file = _open_out(frames_out, "--frames-out")
-        self.trees_file = _open_out(trees_out if save_trees else None, "--trees-out")
+        self.frames_file = self.trees_file = None
+        self.open_outputs(frames_out, trees_out if save_trees else None)
         self.trees_with_missing = 0
         self.missing_cameras: set[int] = set()
         self.trees_with_partial_rows = 0
@@ -301,6 +305,14 @@ class Sim(Node):
         self._want_tree = False
         # The latest scored frame, for the scene queryable: references kept, nothing computed.
         self.scene: tuple[int, dict[str, Any], np.ndarray, np.ndarray, dict[str, Any]] | None = None
+
+    def open_outputs(self, frames_out: str | None, trees_out: str | None) -> None:
+        """Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM;
+        InputError if one cannot be written. A second sim of a running take opens them only after
+        it was let in (:meth:`refuse_if_running`): it must not truncate the first one's files."""
+        self.frames_file = _open_out(frames_out, "frames")
+        self.trees_file = _open_out(trees_out, "trees")
+        self.save_trees = trees_out is not None
 
     def _on_tree(self, key: str, payload: bytes, rx: int) -> None:
         """Score a tree of a frame still awaited (runs on Zenoh's thread, under the lock)."""
@@ -367,12 +379,14 @@ class Sim(Node):
         self.token("alive", wire.alive_key(run, "sim", 0))
         presence = self.presence("ready", wire.ready_wildcard(run), self._on_ready)
         t0 = time.monotonic()
-        want = [wire.ready_key(run, "coordinator", 0)]
-        want += [wire.ready_key(run, "camnode", j) for j in self.expect]
-        missing = presence.wait_for(want, self.startup_timeout_s, self.stop)
+        coordinator = wire.ready_key(run, "coordinator", 0)
+        wait_s = self.startup_timeout_s + COORDINATOR_MARGIN_S
+        if presence.wait_for([coordinator], wait_s, self.stop):
+            raise InputError(f"no coordinator ready after {wait_s:.0f} s")
+        # The coordinator waited for the cameras' alive tokens; their ready tokens follow.
+        missing = presence.wait_for([wire.ready_key(run, "camnode", j) for j in self.expect],
+                                    self.startup_timeout_s, self.stop)
         self.startup_s = time.monotonic() - t0
-        if wire.ready_key(run, "coordinator", 0) in missing:
-            raise InputError(f"no coordinator ready after {self.startup_timeout_s:.0f} s")
         if missing:
             self.log.warning("starting without %d expected camera(s)", len(missing))
         if self.params.cost != "static":
@@ -716,93 +730,35 @@ class Sim(Node):
         return out
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="sim", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rig", required=True, help="rig file (SPEC §3 JSON)")
+def build_parser() -> Parser:
+    """``--spec FILE`` (the run: world, pace, budget, outputs), router and credentials."""
+    p = Parser(prog="sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_node_arguments(p)
-    p.add_argument("--markers", type=int, required=True, help="number of markers M")
-    p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="frame rate in Hz (default 120)")
-    p.add_argument("--frames", type=int, required=True, help="number of frames F")
-    p.add_argument("--seed", type=int, default=0, help="seed of the world (default 0)")
-    p.add_argument("--pace", choices=PACES, default="realtime",
-                   help="realtime: frames at t0 + t/rate; lockstep: next frame when the tree is in")
-    p.add_argument("--budget-ms", type=float, default=None,
-                   help="latency budget of a frame's tree after its due time (default 3 frame "
-                        "periods in real time; the tree timeout in lockstep)")
-    p.add_argument("--rays", type=int, choices=RAYS, default=2, help="rays required (SPEC §9)")
-    p.add_argument("--cost", choices=COSTS, default="quantity",
-                   help="cost function (static: no inputs are sent; recorded in the results)")
-    p.add_argument("--first-level", choices=FIRST_LEVELS, default="greedy",
-                   help="recorded in the results")
-    p.add_argument("--cap", type=int, default=None, help="neighbour cap, recorded in the results")
-    p.add_argument("--memory", action="store_true", help="memory of matches, recorded")
-    p.add_argument("--rebuild-every", type=int, default=1, metavar="K",
-                   help="the tree is rebuilt every K frames")
-    p.add_argument("--assign", choices=ASSIGNS, default="greedy", help="im_overlap, recorded")
-    p.add_argument("--sigma", type=float, default=0.05, help="prediction error σ, m")
-    p.add_argument("--dropout", type=float, default=0.0, help="blob dropout probability")
-    p.add_argument("--spurious", type=float, default=0.0, help="mean spurious blobs per camera")
-    p.add_argument("--occluders", type=int, default=0, help="opaque spheres in the volume")
-    p.add_argument("--pixel-noise", type=float, default=0.3, help="centroid noise, px")
-    add_motion_arguments(p)  # the take is resampled to --rate
-    p.add_argument("--expect", default=None,
-                   help="camera ids to wait for at start-up (default: every camera of the rig)")
-    p.add_argument("--tree-timeout", type=float, default=5.0,
-                   help="seconds to wait for a tree in lockstep, and for the last one (default 5)")
-    p.add_argument("--out", default=None, help="write the result JSON here (default: stdout)")
-    p.add_argument("--save-trees", action="store_true",
-                   help="write every tree to --trees-out (default trees.jsonl beside --out)")
-    p.add_argument("--trees-out", default=None, metavar="PATH",
-                   help="JSONL file of the trees, one {\"frame\", \"tree\"} a line, as they come")
-    p.add_argument("--frames-out", default=None, metavar="PATH",
-                   help="JSONL file, one line a frame: {\"frame\", \"outcome\", ...}; a tree's "
-                        "frame adds \"missing\", \"partial\" and its scores")
-    profiling.add_history_argument(p)
-    p.add_argument("--floor", action="store_true",
-                   help="bus floor: replay frame 0 without rendering, do not score (bench)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    node = None
     try:
-        endpoints = check_node_arguments(args)
-        rig = load_rig(args.rig)
-        if args.markers < 1 or args.frames < 1:
-            raise InputError("--markers and --frames must be >= 1")
-        if not (0 < args.rate < 1e6):
-            raise InputError(f"--rate must be a number of Hz > 0, got {args.rate}")
-        if not (0 < args.tree_timeout < 1e6):
-            raise InputError(f"--tree-timeout must be a number of seconds > 0, got {args.tree_timeout}")
-        budget = args.budget_ms
-        if budget is None:
-            budget = 3e3 / args.rate if args.pace == "realtime" else args.tree_timeout * 1e3
-        if not (0 < budget < 1e9):
-            raise InputError(f"--budget-ms must be a number of ms > 0, got {budget}")
-        expect = parse_ids(args.expect, rig.n_cameras) if args.expect else list(range(rig.n_cameras))
-        params = RunParams(cameras=rig.n_cameras, markers=args.markers, cost=args.cost,
-                           first_level=args.first_level, rays=args.rays, frames=args.frames,
-                           sigma=args.sigma, seed=args.seed, rig=None, cap=args.cap,
-                           dropout=args.dropout, spurious=args.spurious, occluders=args.occluders,
-                           pixel_noise=args.pixel_noise, memory=args.memory,
-                           rebuild_every=args.rebuild_every, assign=args.assign)
-        if args.markers_from is not None:  # a take: the same file and placement as the launcher's
-            params = sim_motion_params(params, args, rig)
+        inputs = check_node_arguments(args)
+        spec, rig = inputs.spec, inputs.rig
+        # The rig file decides N; a take's file must be the launcher's (same M, long enough).
+        params = dataclasses.replace(spec.params, cameras=rig.n_cameras, rig=None)
+        if params.markers_from is not None:
+            check_take(params)
         check_sim_params(params)
-        profiling.check_history(args.history)
-        trees_out = args.trees_out
-        if args.save_trees and trees_out is None:
-            if args.out is None:
-                raise InputError("--save-trees needs --trees-out or --out (trees go to a file)")
-            trees_out = str(Path(args.out).parent / "trees.jsonl")
-        node = Sim(params, args.rig, args.run, args.rate, args.pace, budget, expect,
-                   args.startup_timeout, args.tree_timeout, args.save_trees, args.floor,
-                   args.history, trees_out, args.frames_out)
+        out = spec.outputs
+        node = Sim(params, spec.rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
+                   spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s,
+                   False, spec.floor, spec.history)
         t_start = time.monotonic()
-        node.start(endpoints)
+        node.start(inputs.endpoints)
         node.refuse_if_running([0])  # a second run with this run id: before any stop is sent
+        node.open_outputs(out.frames, out.trees)
     except InputError as exc:
+        if node is not None:
+            node.close()
         print(f"sim: error: {exc}", file=sys.stderr)
         return 2
     try:
@@ -823,12 +779,12 @@ def main(argv: list[str] | None = None) -> int:
         node.close()
     result["latency"]["process_s"] = round(time.monotonic() - t_start, 3)
     text = json.dumps(result)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    if out.result is not None:
+        Path(out.result).write_text(text + "\n")
     else:
         print(text)
     take = result["latency"]["take"]
-    node.log.info("done: %d/%d trees, e2e p50 %s µs, take %s", node.scores.n, args.frames,
+    node.log.info("done: %d/%d trees, e2e p50 %s µs, take %s", node.scores.n, params.frames,
                   result["latency"]["end_to_end"].get("p50_us"), take)
     return 0
 

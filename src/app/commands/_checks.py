@@ -21,18 +21,27 @@ import os
 import shutil
 import tempfile
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 from app.commands._params import params_from_args, resolve_rate
-from camnode.node import TABLE_WAIT_FRACTION
 from camsel import profiling, wire
 from camsel.errors import InputError
 from camsel.geometry import Rig, grid_shape
 from camsel.rigio import available_memory
+from camsel.runspec import (
+    DEADLINE_FRACTION,
+    FILE_NAME,
+    MAX_MS,
+    MAX_RATE_HZ,
+    MAX_S,
+    TABLE_WAIT_FRACTION,
+    Outputs,
+    RunSpec,
+    default_budget_ms,
+)
 from camsel.runtime import parse_ids
 from camsel.zconf import check_endpoint
-from coordinator.node import DEADLINE_FRACTION
 from sim.limits import check_memory, launch_needs
 from sim.simulate import RunParams, make_rig
 
@@ -42,14 +51,16 @@ from sim.simulate import RunParams, make_rig
 # time; 344 connect and close cleanly; two routers on one host take 250 each. The margin covers
 # the launcher's own session (external router) and a restarted node's overlap.
 MAX_SESSIONS = 340
-MAX_MS = 1e9        # upper bound of every duration in ms (≈ 11.6 days)
-MAX_S = 1e6         # of every duration in s, as the node CLIs check them
-MAX_RATE_HZ = 1e6
 MAX_RESTARTS = 1000
+# The sim's files in the output directory (the run spec's outputs, relative to it).
+SIM_RESULT, FRAMES_FILE, TREES_FILE = "sim-result.json", "frames.jsonl", "trees.jsonl"
+RIG_FILE = "rig.json"
 # What a launch writes into its output directory; a reused directory has these moved aside.
-RUN_OUTPUTS = ("results.json", "levels.csv", "latency.csv", "sim-result.json", "frames.jsonl",
-               "trees.jsonl", "router.json", "topology.json", "pids.json", "rig.json", "logs",
-               "auth", "report.html")
+RUN_OUTPUTS = ("results.json", "levels.csv", "latency.csv", SIM_RESULT, FRAMES_FILE, TREES_FILE,
+               "router.json", "topology.json", "pids.json", RIG_FILE, FILE_NAME, "logs", "auth",
+               "report.html")
+# RunSpec settings whose launch option has another name (every other one: the option of its name).
+SPEC_OPTIONS = {"startup_timeout_s": "startup_timeout", "tree_timeout_s": "tree_timeout"}
 PREVIOUS = "previous"
 
 
@@ -69,6 +80,7 @@ class LaunchPlan:
     deadline_ms: float         # the coordinator's tree deadline after the due time
     table_wait_ms: float       # a camera's wait for neighbour tables after the due time
     memory_bytes: float
+    spec: RunSpec              # what every node reads (DIR/run.json)
 
 
 def _number(name: str, value: float, lo: float, hi: float, unit: str, lo_open: bool = True) -> float:
@@ -146,10 +158,9 @@ def _timings(args: argparse.Namespace) -> tuple[float, float, float]:
     lockstep = args.pace == "lockstep"
     if args.budget_ms is not None:
         budget, how = args.budget_ms, "--budget-ms"
-    elif lockstep:
-        budget, how = args.tree_timeout * 1e3, "the lockstep budget, --tree-timeout"
     else:
-        budget, how = 3e3 / args.rate, "the budget, 3 periods of --rate"
+        budget = default_budget_ms(args.rate, args.pace, args.tree_timeout)
+        how = "the lockstep budget, --tree-timeout" if lockstep else "the budget, 3 periods of --rate"
     if not budget < MAX_MS:
         raise InputError(f"the latency budget ({how}) must be < {MAX_MS:g} ms, got {budget:g} ms")
     deadline = args.deadline_ms if args.deadline_ms is not None else DEADLINE_FRACTION * budget
@@ -205,7 +216,27 @@ def check_launch(args: argparse.Namespace) -> LaunchPlan:
     n_vox = math.prod(grid_shape(rig.volume, rig.voxel))
     history = getattr(args, "history", profiling.DEFAULT_HISTORY)
     need = _check_launch_memory(params, n, n_vox, present, k, history)
-    return LaunchPlan(params, rig, run, out, absent, present, groups, budget, deadline, wait, need)
+    spec = run_spec(args, run, replace(params, cameras=n), present, budget)
+    return LaunchPlan(params, rig, run, out, absent, present, groups, budget, deadline, wait, need,
+                      spec)
+
+
+def run_spec(args: argparse.Namespace, run: str, params: RunParams, present: list[int],
+             budget_ms: float) -> RunSpec:
+    """The run's description (DIR/run.json) from launch's checked options: each setting of
+    :class:`RunSpec` is the option of its name (:data:`SPEC_OPTIONS` for the two that differ),
+    its default where launch has no such option. The rig is DIR/rig.json beside it; the take's
+    file is named by its absolute path."""
+    names = {f.name for f in fields(RunSpec)} - {"run", "rig", "params", "expect", "outputs"}
+    settings = {name: getattr(args, SPEC_OPTIONS.get(name, name)) for name in names
+                if hasattr(args, SPEC_OPTIONS.get(name, name))}
+    take = params.markers_from
+    params = replace(params, rig=None, markers_from=None if take is None else str(Path(take).resolve()))
+    outputs = Outputs(SIM_RESULT, FRAMES_FILE, TREES_FILE if getattr(args, "save_trees", False) else None)
+    spec = RunSpec(run=run, rig=RIG_FILE, params=params, expect=tuple(present), outputs=outputs,
+                   **{**settings, "budget_ms": budget_ms})
+    spec.check("launch")
+    return spec
 
 
 def _sizes(n_present: int, k: int) -> list[int]:

@@ -46,20 +46,30 @@ from typing import Any
 
 import zenoh
 
-from app.commands._checks import check_launch, prepare_out
+from app.commands._checks import (
+    FRAMES_FILE,
+    RIG_FILE,
+    SIM_RESULT,
+    TREES_FILE,
+    LaunchPlan,
+    check_launch,
+    prepare_out,
+)
 from app.commands._params import add_run_arguments, check_rig
 from app.progress import TakeProgress
 from app.progress import enabled as progress_enabled
 from camsel import profiling, security, topology, wire
+from camsel.clock import CLOCKS
 from camsel.errors import InputError
 from camsel.rigio import save_rig
+from camsel.runspec import FILE_NAME
 from camsel.runtime import PARENT_ENV, Presence
 from camsel.zconf import EmbeddedRouter, check_endpoint, client_config
 from sim.simulate import format_levels_table
 
 HELP = "run the distributed system: embedded Zenoh router, camera nodes, coordinator, sim"
 SIM_REPORT_S = 30.0  # after a stop signal, how long the sim may take to collect and write results
-STREAMS = {"frames": "frames.jsonl", "trees": "trees.jsonl"}  # the sim's per-frame files
+STREAMS = {"frames": FRAMES_FILE, "trees": TREES_FILE}  # the sim's per-frame files
 INLINE_FRAMES = 10_000  # takes up to this long get them copied into results.json
 SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_comparisons",
                  "group_comparisons", "all_pairs_group_comparisons", "frames", "motion")
@@ -133,6 +143,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     profiling.add_history_argument(g)
     g.add_argument("--floor", action="store_true",
                    help="bus floor: same processes, keys and message sizes, all compute removed")
+    g.add_argument("--clock", choices=CLOCKS, default="monotonic",
+                   help="stamp clock of every node: monotonic (one host, the default) or wall "
+                        "(across hosts, clocks synchronised by NTP/PTP)")
+    g.add_argument("--prepare", action="store_true",
+                   help="check every input, write DIR/rig.json and DIR/run.json (the run's "
+                        "description every node reads) and start nothing: the files of a "
+                        "multi-host run, see deploy/README.md")
     g.add_argument("--secure", action="store_true",
                    help="authenticate every node to the embedded router (fresh per-role passwords "
                         "in DIR/auth/, mode 0600) and enforce access-control rules from the "
@@ -251,10 +268,6 @@ def _inline_streams(out: Path, result: dict[str, Any], frames: int) -> None:
             result["trees"] = trees
 
 
-def _node_argv(module: str, *args: str) -> list[str]:
-    return [sys.executable, "-m", module, *args]
-
-
 def _write_csvs(out: Path, result: dict[str, Any]) -> None:
     with open(out / "levels.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -270,6 +283,29 @@ def _write_csvs(out: Path, result: dict[str, Any]) -> None:
             w.writerow([name, p["p50_us"], p["p95_us"], p["p99_us"], p["max_us"], p["n"]])
 
 
+def write_run(args: argparse.Namespace) -> tuple[LaunchPlan, Path]:
+    """Check every input, the rig, --out, the process count and the memory before anything is
+    started or written (app.commands._checks); then move a reused --out's old outputs aside and
+    write DIR/rig.json and the run's description DIR/run.json, which every node reads (its
+    command line says only what differs per process). Returns the plan and run.json's path."""
+    plan = check_launch(args)
+    check_rig(plan.rig, plan.params.rig or "the generated rig", args.strict)
+    prepare_out(plan.out)
+    args.out = str(plan.out)  # the summary names where the results went
+    save_rig(plan.rig, plan.out / RIG_FILE)
+    return plan, plan.spec.save(plan.out / FILE_NAME)
+
+
+def prepare(args: argparse.Namespace) -> int:
+    """--prepare: the files of a multi-host run, nothing started (deploy/README.md)."""
+    plan, spec_path = write_run(args)
+    print(f"camsel launch: run {plan.run}: wrote {spec_path} and {plan.out / RIG_FILE} "
+          f"({len(plan.present)} cameras, {plan.params.frames} frames, budget {plan.budget_ms:g} ms, "
+          f"clock {plan.spec.clock}); copy the folder to every host and start each host's share "
+          f"with deploy/run-host.sh --spec {spec_path}", file=sys.stderr)
+    return 0
+
+
 def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> dict[str, Any]:
     """Run the distributed system for parsed ``args``; return the sim's full result. With
     --rate auto, the capacity search runs first and ``args.rate`` becomes its rate; ``report``
@@ -278,19 +314,10 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     if args.rate == AUTO:
         from app.commands.capacity import choose_rate
         auto = choose_rate(args, echo)
-    # Every input, the rig, --out, the process count and the memory, before anything is
-    # started or written (app.commands._checks); then a reused --out's old outputs move aside.
-    plan = check_launch(args)
+    plan, spec_path = write_run(args)
     params, rig, run, out, present = plan.params, plan.rig, plan.run, plan.out, plan.present
     n, absent, budget_ms = rig.n_cameras, set(plan.absent), plan.budget_ms
-    check_rig(rig, params.rig or "the generated rig", args.strict)
-    prepare_out(out)
-    args.out = str(out)  # the summary names where the results went
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    rig_path = out / "rig.json"
-    save_rig(rig, rig_path)
-    common = ["--rig", str(rig_path), "--run", run, "--history", str(args.history),
-              "--startup-timeout", str(args.startup_timeout)]
     t0 = time.monotonic()
     # The embedded router lives in this process, which otherwise only waits: its CPU over the run
     # is the router's relaying (role "router"; not measurable for an external router).
@@ -307,12 +334,13 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
                              args.exchange, ["127.0.0.1"] if args.tls else None) \
         if args.secure else None
 
-    def auth_arg(user: str) -> list[str]:
-        return [] if auth is None else ["--auth", str(auth[user])]
-
     with EmbeddedRouter(auth_dir=out / "auth" if auth else None, tls=args.tls) if args.router is None \
             else _External(args.router) as router:
-        connect = ["--connect", router.endpoint]
+
+        def node(module: str, user: str, *who: str) -> list[str]:
+            return [sys.executable, "-m", module, "--spec", str(spec_path), "--connect", router.endpoint,
+                    *who, *([] if auth is None else ["--auth", str(auth[user])])]
+
         if args.router is not None:
             _refuse_run_in_use(router.session, run, router.endpoint)
         (out / "router.json").write_text(json.dumps(
@@ -331,58 +359,15 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         procs = Processes(out / "logs")
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         try:
-            sim_out = out / "sim-result.json"
+            sim_out = out / SIM_RESULT
             sim_out.unlink(missing_ok=True)
             for name in STREAMS.values():  # a reused --out: no earlier run's lines
                 (out / name).unlink(missing_ok=True)
-            cam_args = ["--cost", params.cost, "--sigma", repr(params.sigma),
-                        "--exchange", args.exchange, "--expect", ",".join(map(str, present)),
-                        "--assign", params.assign]
-            if args.table_wait_ms is not None:
-                cam_args += ["--table-wait-ms", repr(args.table_wait_ms)]
-            floor = ["--floor"] if args.floor else []
-            if params.cap is not None:
-                cam_args += ["--cap", str(params.cap)]
-            for i in range(0, len(present), args.per_process):
-                ids = present[i:i + args.per_process]
+            for ids in plan.groups:
                 who = ["--id", str(ids[0])] if len(ids) == 1 else ["--ids", ",".join(map(str, ids))]
-                procs.start(f"camnode-{ids[0]}", _node_argv("camnode.node", *who, *connect, *common,
-                                                             *cam_args, *floor,
-                                                             *auth_arg(security.camnode_user(ids[0]))))
-            coord_args = [] if args.deadline_ms is None else ["--deadline-ms", repr(args.deadline_ms)]
-            procs.start("coordinator", _node_argv(
-                "coordinator.node", *connect, *common, "--cost", params.cost,
-                "--first-level", params.first_level, "--exchange", args.exchange, *coord_args,
-                "--rays", str(params.rays), "--rebuild-every", str(params.rebuild_every),
-                *(["--memory"] if params.memory else []),
-                "--expect", ",".join(map(str, present)), *floor, *auth_arg("coordinator")))
-            sim_argv = ["--markers", str(params.markers), "--frames", str(params.frames),
-                        "--rate", repr(args.rate), "--seed", str(params.seed), "--pace", args.pace,
-                        "--budget-ms", repr(budget_ms),
-                        "--rays", str(params.rays), "--cost", params.cost,
-                        "--first-level", params.first_level, "--sigma", repr(params.sigma),
-                        "--dropout", repr(params.dropout), "--spurious", repr(params.spurious),
-                        "--occluders", str(params.occluders), "--pixel-noise", repr(params.pixel_noise),
-                        "--expect", ",".join(map(str, present)), "--tree-timeout", repr(args.tree_timeout),
-                        "--out", str(sim_out), "--assign", params.assign,
-                        "--rebuild-every", str(params.rebuild_every),
-                        *(["--memory"] if params.memory else [])]
-            if params.cap is not None:
-                sim_argv += ["--cap", str(params.cap)]
-            if params.markers_from is not None:  # the sim plays the same take (sim.motion)
-                sim_argv += ["--markers-from", params.markers_from]
-                if params.markers_transform is not None:
-                    sim_argv += ["--markers-transform", params.markers_transform]
-                sim_argv += ["--markers-loop"] if params.markers_loop else []
-            sim_argv += ["--frames-out", str(out / STREAMS["frames"])]
-            if args.save_trees:
-                sim_argv += ["--save-trees", "--trees-out", str(out / STREAMS["trees"])]
-            sim_argv += floor
-            # The sim outwaits the coordinator's own start-up wait (which may run to the full
-            # --startup-timeout when a camera is absent) before it gives up.
-            sim_common = [*common[:-1], str(args.startup_timeout + 60)]
-            sim = procs.start("sim", _node_argv("sim.node", *connect, *sim_common, *sim_argv,
-                                                *auth_arg("sim")))
+                procs.start(f"camnode-{ids[0]}", node("camnode.node", security.camnode_user(ids[0]), *who))
+            procs.start("coordinator", node("coordinator.node", "coordinator"))
+            sim = procs.start("sim", node("sim.node", "sim"))
             startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo,
                                      t_spawn, interrupt)
             cpu_ready = time.process_time()
@@ -614,6 +599,8 @@ def _interrupt(signum: int, _frame: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.prepare:
+        return prepare(args)
     signal.signal(signal.SIGTERM, _interrupt)
     code = 0
     try:

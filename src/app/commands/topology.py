@@ -8,6 +8,7 @@ Examples:
   camsel topology                      # both exchanges
   camsel topology --exchange forward --run take7 --json
   camsel topology --role camnode       # what a camera process sends and receives
+  camsel topology --spec results/demo/run.json --role sim
 """
 
 from __future__ import annotations
@@ -26,9 +27,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="<run>", help="run id to put in the keys (default <run>)")
     p.add_argument("--role", action="append", choices=wire.ROLES, default=None,
                    help="only the routes this role sends or receives (repeatable)")
+    p.add_argument("--spec", default=None, metavar="FILE",
+                   help="take the run id and the exchange from this run spec (run.json)")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.spec is not None:
+        from camsel.runspec import RunSpec
+
+        spec = RunSpec.load(args.spec)
+        args.run, args.exchange = spec.run, spec.exchange
     if args.run != "<run>":
         wire.check_run(args.run)
     rows = topology.as_dicts(args.exchange)
