@@ -26,6 +26,7 @@ from typing import Any
 import zenoh
 
 from camsel import profiling, topology, wire
+from camsel.argparsing import Parser
 from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel.geometry import Rig
@@ -77,6 +78,40 @@ def check_node_arguments(args: argparse.Namespace) -> NodeInputs:
     return NodeInputs(endpoints, spec, rig)
 
 
+def node_parser(prog: str, description: str | None) -> Parser:
+    """A node's parser (whole flags only, one-line usage errors) with the options every node
+    takes (:func:`add_node_arguments`); the role adds its own (a camnode's ``--id`` / ``--ids``)."""
+    p = Parser(prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_node_arguments(p)
+    return p
+
+
+def node_main(parser: argparse.ArgumentParser, argv: list[str] | None,
+              build: Callable[[NodeInputs, argparse.Namespace], Node]) -> int:
+    """A node process from its command line to its exit code, the same for every role: parse,
+    read the spec (:func:`check_node_arguments`), ``build`` the role's node, open its session,
+    refuse a second node of its ids in the run (:meth:`Node.refuse_if_running` on
+    :meth:`Node.idents`), then :meth:`Node.admitted` and :meth:`Node.serve`, and close. Bad input
+    up to the refusal: one line ``<prog>: error: ...``, exit 2."""
+    args = parser.parse_args(argv)
+    node = None
+    try:
+        inputs = check_node_arguments(args)
+        node = build(inputs, args)
+        node.start(inputs.endpoints)
+        node.refuse_if_running(node.idents())
+        node.admitted()
+    except InputError as exc:
+        if node is not None:
+            node.close()
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return node.serve()
+    finally:
+        node.close()
+
+
 class Publisher:
     """A declared Zenoh publisher that counts what it sends (``tx:<kind>``, ``txb:<kind>``)."""
 
@@ -126,6 +161,36 @@ class Node:
         self._wake_ns: int | None = None
         self.cpu_ready_s = 0.0
         self.log = setup_logging(name)
+
+    # ---- life cycle (node_main) ------------------------------------------------------------
+    def idents(self) -> list[int]:
+        """The ids of this process's nodes in its role (a camnode's cameras; else ``[0]``)."""
+        return [0]
+
+    def admitted(self) -> None:
+        """Called once the session is open and no other node of these ids is in the run (the
+        sim opens its output files here); InputError: exit 2."""
+
+    def setup(self) -> None:
+        """The role's start-up: declarations, waits, ready token (docs/protocol.md §8)."""
+
+    def final_reports(self) -> None:
+        """The role's end-of-run reports, put once on stop."""
+
+    def serve(self) -> int:
+        """The process after start-up checks: :meth:`setup`, keep time until a stop command or
+        signal, the final reports; the exit code. The sim overrides it (it plays the take)."""
+        self.setup()
+        self.run_until_stopped()
+        self.final_reports()
+        self.log.info("stopped: %s drops %s", getattr(self, "stats", {}), self.drops.as_dict())
+        return 0
+
+    def _on_control(self, key: str, payload: bytes, rx: int) -> None:
+        """``control``: a ``stop`` ends :meth:`run_until_stopped` (every role subscribes)."""
+        msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
+        if msg is not None and msg["cmd"] == "stop":
+            self.request_stop()
 
     # ---- session and declarations --------------------------------------------------------
     def start(self, endpoints: list[str]) -> None:

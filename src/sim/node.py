@@ -8,7 +8,7 @@ tree that comes back on ``tree`` (SPEC §9).
 
 Pacing: ``realtime`` — frame t is due at t0 + t/rate, by the clock, whatever the trees do; frames
 overlap (t+1 goes out before tree t is in). Every frame carries its latency budget
-(``--budget-ms``): a tree within it is *kept* if whole, *partial* if it lists missing cameras or
+(the run spec's ``budget_ms``): a tree within it is *kept* if whole, *partial* if it lists missing cameras or
 partial rows, and *late* past it. Work is skipped, never queued, and decided before the frame is
 rendered (the world moves on every frame; only frames that are sent are rendered, ahead of their
 due time when the sim is idle): a frame is not sent (``skipped``, by reason) when the sim itself
@@ -18,7 +18,7 @@ when its tree is predicted back past the budget from the measured round trips an
 flight (``predicted_late``; :class:`Admission`, a frame with nothing in flight always goes);
 frames an operator's stop cut off are ``stopped``.
 ``lockstep`` — frame t+1 goes out as soon as the tree of t is in (for runs larger than the
-machine plays in real time; the sustained rate is reported). ``--frames-out`` gets one line per
+machine plays in real time; the sustained rate is reported). The spec's ``outputs.frames`` gets one line per
 frame of the take played: its ``outcome`` (kept, partial, late, no_tree, skipped with its
 ``reason``), and for a tree its ``missing`` and ``partial`` cameras and its scores (the frames
 after a take ended early are only counted). At the end it collects every
@@ -46,11 +46,10 @@ from typing import Any
 import numpy as np
 
 from camsel import profiling, wire
-from camsel.argparsing import Parser
 from camsel.errors import InputError
 from camsel.rigio import load_rig
-from camsel.runspec import DEADLINE_FRACTION
-from camsel.runtime import Node, add_node_arguments, check_node_arguments, cpu_seconds, rss_mb
+from camsel.runspec import DEADLINE_FRACTION, Outputs
+from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser, rss_mb
 from sim.evaluate import evaluate_tree, present_markers
 from sim.frames import Frame
 from sim.limits import check_sim_params
@@ -257,8 +256,10 @@ class Sim(Node):
                  budget_ms: float, expect: list[int], startup_timeout_s: float,
                  tree_timeout_s: float, save_trees: bool, floor: bool = False,
                  history: int = profiling.DEFAULT_HISTORY, trees_out: str | None = None,
-                 frames_out: str | None = None) -> None:
+                 frames_out: str | None = None, outputs: Outputs | None = None) -> None:
         super().__init__("sim", run)
+        self.outputs = outputs if outputs is not None else Outputs()  # opened once admitted
+        self.t_start = time.monotonic()
         self.floor = floor
         self.params, self.rate, self.pace = params, rate, pace
         self.rig = load_rig(rig_path)
@@ -305,6 +306,37 @@ class Sim(Node):
         self._want_tree = False
         # The latest scored frame, for the scene queryable: references kept, nothing computed.
         self.scene: tuple[int, dict[str, Any], np.ndarray, np.ndarray, dict[str, Any]] | None = None
+
+    def admitted(self) -> None:
+        """The spec's output files, opened only now: a second sim of a running take, refused, must
+        not truncate the first one's."""
+        self.open_outputs(self.outputs.frames, self.outputs.trees)
+
+    def serve(self) -> int:
+        """Start-up, the take, the reports, the stop command to every node, the result (to the
+        spec's ``outputs.result``, else stdout); exit 3 when no coordinator came."""
+        try:
+            self.setup()
+        except InputError as exc:
+            print(f"sim: error: {exc}", file=sys.stderr)
+            self.stop_everyone()
+            return 3
+        t_play = time.monotonic()
+        self.play()
+        wall = time.monotonic() - t_play
+        self.rss_end_mb = profiling.vmrss_mb()  # the take's end, before the reports come in
+        reports = self.collect_reports()
+        self.stop_everyone()
+        result = self.result(reports, wall)
+        result["latency"]["process_s"] = round(time.monotonic() - self.t_start, 3)
+        text = json.dumps(result)
+        if self.outputs.result is not None:
+            Path(self.outputs.result).write_text(text + "\n")
+        else:
+            print(text)
+        self.log.info("done: %d/%d trees, e2e p50 %s µs, take %s", self.scores.n, self.params.frames,
+                      result["latency"]["end_to_end"].get("p50_us"), result["latency"]["take"])
+        return 0
 
     def open_outputs(self, frames_out: str | None, trees_out: str | None) -> None:
         """Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM;
@@ -407,11 +439,6 @@ class Sim(Node):
             return None
         return wire.encode(scene_message(self.run, self.scene, self.params.rays,
                                          self.rig if with_rig else None))
-
-    def _on_control(self, key: str, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
-        if msg is not None and msg["cmd"] == "stop":
-            self.request_stop()
 
     def _on_ready(self, key: str, up: bool) -> None:
         """A ready token came or went (under the lock): the coordinator's gates the frames."""
@@ -730,63 +757,25 @@ class Sim(Node):
         return out
 
 
-def build_parser() -> Parser:
+def build_parser() -> argparse.ArgumentParser:
     """``--spec FILE`` (the run: world, pace, budget, outputs), router and credentials."""
-    p = Parser(prog="sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_node_arguments(p)
-    return p
+    return node_parser("sim", __doc__)
+
+
+def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Sim:
+    spec, rig = inputs.spec, inputs.rig
+    # The rig file decides N; a take's file must be the launcher's (same M, long enough).
+    params = dataclasses.replace(spec.params, cameras=rig.n_cameras, rig=None)
+    if params.markers_from is not None:
+        check_take(params)
+    check_sim_params(params)
+    return Sim(params, spec.rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
+               spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s, False,
+               spec.floor, spec.history, outputs=spec.outputs)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    node = None
-    try:
-        inputs = check_node_arguments(args)
-        spec, rig = inputs.spec, inputs.rig
-        # The rig file decides N; a take's file must be the launcher's (same M, long enough).
-        params = dataclasses.replace(spec.params, cameras=rig.n_cameras, rig=None)
-        if params.markers_from is not None:
-            check_take(params)
-        check_sim_params(params)
-        out = spec.outputs
-        node = Sim(params, spec.rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
-                   spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s,
-                   False, spec.floor, spec.history)
-        t_start = time.monotonic()
-        node.start(inputs.endpoints)
-        node.refuse_if_running([0])  # a second run with this run id: before any stop is sent
-        node.open_outputs(out.frames, out.trees)
-    except InputError as exc:
-        if node is not None:
-            node.close()
-        print(f"sim: error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        try:
-            node.setup()
-        except InputError as exc:
-            print(f"sim: error: {exc}", file=sys.stderr)
-            node.stop_everyone()
-            return 3
-        t_play = time.monotonic()
-        node.play()
-        wall = time.monotonic() - t_play
-        node.rss_end_mb = profiling.vmrss_mb()  # the take's end, before the reports come in
-        reports = node.collect_reports()
-        node.stop_everyone()
-        result = node.result(reports, wall)
-    finally:
-        node.close()
-    result["latency"]["process_s"] = round(time.monotonic() - t_start, 3)
-    text = json.dumps(result)
-    if out.result is not None:
-        Path(out.result).write_text(text + "\n")
-    else:
-        print(text)
-    take = result["latency"]["take"]
-    node.log.info("done: %d/%d trees, e2e p50 %s µs, take %s", node.scores.n, params.frames,
-                  result["latency"]["end_to_end"].get("p50_us"), take)
-    return 0
+    return node_main(build_parser(), argv, _build)
 
 
 if __name__ == "__main__":
