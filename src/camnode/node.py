@@ -38,18 +38,10 @@ from camnode.cost import cost_rows, static_row
 from camnode.im_overlap import hosted_overlaps, load_solver
 from camnode.partition import neighbours, overlap_counts, overlap_graph, voxel_set
 from camsel import profiling, wire
-from camsel.argparsing import Parser
 from camsel.errors import InputError
 from camsel.geometry import Rig, axis_sines_row
 from camsel.runspec import TABLE_WAIT_FRACTION
-from camsel.runtime import (
-    Node,
-    add_node_arguments,
-    check_node_arguments,
-    cpu_seconds,
-    parse_ids,
-    rss_mb,
-)
+from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser, parse_ids, rss_mb
 
 # Per-frame stamps a camnode reports for each camera (SPEC §11), then the CPU time (ns) of its
 # handlers' thread for the frame, and the slowest neighbour table's time on the wire.
@@ -118,6 +110,9 @@ class CamNode(Node):
         self.is_ready = False
 
     # ---- start-up -------------------------------------------------------------------------
+    def idents(self) -> list[int]:
+        return self.ids
+
     def _host_reply(self) -> bytes:
         return wire.encode(wire.make_host(self.run, self.ids, sorted(self.needs)))
 
@@ -466,40 +461,27 @@ class CamNode(Node):
                 self.put("stats", wire.stats_key(self.run, "camnode", j), self.report(j))
 
 
-def build_parser() -> Parser:
+def build_parser() -> argparse.ArgumentParser:
     """``--spec FILE`` (the run's settings), the cameras of this process, router and credentials."""
-    p = Parser(prog="camnode", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = node_parser("camnode", __doc__)
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--id", type=int, help="camera id J of this node")
     who.add_argument("--ids", help="host several camera nodes in this process, e.g. 0-24 or 0-9,20")
-    add_node_arguments(p)
     return p
 
 
+def _build(inputs: NodeInputs, args: argparse.Namespace) -> CamNode:
+    spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
+    ids = [args.id] if args.id is not None else parse_ids(args.ids, rig.n_cameras)
+    if ids[0] < 0 or ids[-1] >= rig.n_cameras:
+        raise InputError(f"camera id {ids[-1]} is not in the rig (ids 0..{rig.n_cameras - 1})")
+    return CamNode(rig, ids, spec.run, p.cost, p.sigma, p.cap, spec.exchange, spec.table_wait_ms,
+                   spec.startup_timeout_s, spec.expected(rig.n_cameras), spec.floor, spec.history,
+                   assign=p.assign)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        inputs = check_node_arguments(args)
-        spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
-        ids = [args.id] if args.id is not None else parse_ids(args.ids, rig.n_cameras)
-        if ids[0] < 0 or ids[-1] >= rig.n_cameras:
-            raise InputError(f"camera id {ids[-1]} is not in the rig (ids 0..{rig.n_cameras - 1})")
-        node = CamNode(rig, ids, spec.run, p.cost, p.sigma, p.cap, spec.exchange, spec.table_wait_ms,
-                       spec.startup_timeout_s, spec.expected(rig.n_cameras), spec.floor, spec.history,
-                       assign=p.assign)
-        node.start(inputs.endpoints)
-        node.refuse_if_running(node.ids)  # a second run with this run id
-    except InputError as exc:
-        print(f"camnode: error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        node.setup()
-        node.run_until_stopped()
-        node.final_reports()
-    finally:
-        node.close()
-    node.log.info("stopped: %s drops %s", node.stats, node.drops.as_dict())
-    return 0
+    return node_main(build_parser(), argv, _build)
 
 
 if __name__ == "__main__":

@@ -33,16 +33,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from camsel import profiling, wire
-from camsel.argparsing import Parser
 from camsel.errors import InputError
 from camsel.runspec import DEADLINE_FRACTION
-from camsel.runtime import (
-    Node,
-    add_node_arguments,
-    check_node_arguments,
-    cpu_seconds,
-    rss_mb,
-)
+from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser, rss_mb
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.memory import MatchMemory
 from coordinator.relay import SHARED, TableRelay
@@ -482,41 +475,26 @@ class Coordinator(Node):
                 nxt = slot.deadline
         return nxt
 
-    def final_report(self) -> None:
+    def final_reports(self) -> None:
         with self.lock:
             self.put("stats", wire.stats_key(self.run, "coordinator", 0), self.report())
 
 
-def build_parser() -> Parser:
+def build_parser() -> argparse.ArgumentParser:
     """``--spec FILE`` (the run's settings), router and credentials."""
-    p = Parser(prog="coordinator", description=__doc__,
-               formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_node_arguments(p)
-    return p
+    return node_parser("coordinator", __doc__)
+
+
+def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Coordinator:
+    spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
+    return Coordinator(rig.n_cameras, spec.run, p.cost, p.first_level, spec.exchange,
+                       spec.deadline_ms, spec.startup_timeout_s, spec.floor,
+                       spec.expected(rig.n_cameras), spec.history, memory=p.memory, rays=p.rays,
+                       rebuild_every=p.rebuild_every, axes=rig.optical_axes)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        inputs = check_node_arguments(args)
-        spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
-        node = Coordinator(rig.n_cameras, spec.run, p.cost, p.first_level, spec.exchange,
-                           spec.deadline_ms, spec.startup_timeout_s, spec.floor,
-                           spec.expected(rig.n_cameras), spec.history, memory=p.memory, rays=p.rays,
-                           rebuild_every=p.rebuild_every, axes=rig.optical_axes)
-        node.start(inputs.endpoints)
-        node.refuse_if_running([0])  # a second run with this run id
-    except InputError as exc:
-        print(f"coordinator: error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        node.setup()
-        node.run_until_stopped()
-        node.final_report()
-    finally:
-        node.close()
-    node.log.info("stopped: %s drops %s", node.stats, node.drops.as_dict())
-    return 0
+    return node_main(build_parser(), argv, _build)
 
 
 if __name__ == "__main__":
