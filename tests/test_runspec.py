@@ -184,3 +184,25 @@ def test_default_deadlines_are_shares_of_the_budget() -> None:
 def test_run_params_has_one_home() -> None:
     from sim.simulate import RunParams as FromSim
     assert FromSim is RunParams
+
+
+def test_launch_builds_the_spec_its_options_say(tmp_path: Path) -> None:
+    """`camsel launch`'s checked options become the spec every node reads: each setting is the
+    option of its name, the defaults resolved once (budget = 3 periods of --rate), the cameras
+    that take part are those not --absent, the rig and the sim's files sit beside run.json."""
+    from app.cli import build_parser
+    from app.commands._checks import check_launch
+
+    args = build_parser().parse_args([
+        "launch", "--cameras", "5", "--markers", "40", "--frames", "3", "--rate", "60",
+        "--absent", "2", "--exchange", "mesh", "--deadline-ms", "30", "--run-id", "abc",
+        "--clock", "wall", "--save-trees", "--history", "50", "--out", str(tmp_path / "o")])
+    spec = check_launch(args).spec
+    assert (spec.run, spec.rig, spec.rate, spec.budget_ms) == ("abc", "rig.json", 60.0, 50.0)
+    assert spec.expect == (0, 1, 3, 4) and spec.exchange == "mesh" and spec.deadline_ms == 30.0
+    assert spec.table_wait_ms is None and spec.clock == "wall" and spec.history == 50
+    assert spec.startup_timeout_s == args.startup_timeout and spec.tree_timeout_s == args.tree_timeout
+    assert spec.outputs == Outputs("sim-result.json", "frames.jsonl", "trees.jsonl")
+    assert spec.params == RunParams(cameras=5, markers=40, frames=3)
+    assert RunSpec.from_dict(spec.to_dict()) == spec
+    assert not (tmp_path / "o").exists()  # checking writes nothing
