@@ -106,6 +106,8 @@ def test_probe_length_and_ladder_by_hand() -> None:
     assert probe_frames(1.0, 2.5, 150) == 10
     assert ladder(1.0, 120.0)[:4] == [1.0, 2.0, 3.0, 4.0] and ladder(1.0, 120.0)[-2:] == [110.0, 120.0]
     assert ladder(25.0, 35.0) == [25.0, 27.0, 30.0, 33.0, 35.0]
+    assert capacity.next_guess(30.0, 0.9) == pytest.approx(27.0)
+    assert capacity.next_guess(22.0, 0.11) is None  # far over: bisect instead
 
 
 def test_a_failed_probe_is_a_probe_not_kept(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

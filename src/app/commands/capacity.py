@@ -4,10 +4,11 @@ A rate is kept when at least 99 % of a take's frames get a whole tree within the
 (`latency.take`: kept / total). The search plays short real-time takes, the probes, each one `camsel
 launch` of the same configuration (every launch option works: --cameras, --markers, --per-process,
 --exchange, --cap, --cost, --budget-ms, …) at one rate of a ladder of rates about 10 % apart, and
-bisects the ladder: up after a kept probe, down after one not kept; after a first probe not kept it
-goes to the rate of the frames that probe did keep (its rate × the share kept), where a bisection
-step would waste a slow probe far below. The rate it reports is kept twice: the highest rate kept is
-probed a second time, and if that probe misses, the search goes on below it.
+bisects the ladder: up after a kept probe, down after one not kept; after a first probe not kept
+that kept at least half its frames it goes to the rate of the frames it did keep (its rate × the
+share kept), where a bisection step would waste a slow probe far below. The rate it reports is kept
+twice: the highest rate kept is probed a second time, and if that probe misses, the search goes on
+below it.
 
 A probe counts --probe-s seconds of frames, at least --frames frames (150; at most 4 × --probe-s
 seconds of them, at low rates), after 10 warm-up frames it plays and does not count (a take's first
@@ -77,8 +78,7 @@ LADDER = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 15, 16, 18, 20, 22, 24, 27,
 class Probe:
     """One probe: a real-time take at ``rate_hz``. ``kind``: "search" (a step of the bisection)
     or "confirm" (the highest rate kept, played again). ``kept``: share of the take's frames
-    kept (None if it failed); ``estimate_hz``: for a probe not kept, the rate of the frames it did
-    keep (rate × kept share), a lower guess of the rate kept; else None."""
+    kept (None if it failed); ``estimate_hz``: for a probe not kept, :func:`next_guess`."""
 
     rate_hz: float
     kind: str = "search"
@@ -126,6 +126,13 @@ def probe_frames(rate_hz: float, probe_s: float = PROBE_S, min_frames: int = MIN
     no more than MAX_PROBE_FACTOR × ``probe_s`` seconds (so a low rate does not take minutes)."""
     return max(1, math.ceil(rate_hz * probe_s),
                min(min_frames, math.ceil(rate_hz * probe_s * MAX_PROBE_FACTOR)))
+
+
+def next_guess(rate_hz: float, kept: float) -> float | None:
+    """Where to look after a first probe at ``rate_hz`` that kept only the share ``kept`` of its
+    frames: the rate of the frames it did keep (Hz), if it kept at least half; below that, kept
+    collapses faster than the load grows and says little (None: bisect)."""
+    return rate_hz * kept if kept >= 0.5 else None
 
 
 def _floor_index(rates: Sequence[float], hz: float) -> int:
@@ -257,7 +264,7 @@ def run_probe(args: argparse.Namespace, rate: float, kind: str, frames: int, out
     p.e2e_p50_ms = None if e2e.get("p50_us") is None else round(e2e["p50_us"] / 1e3, 3)
     p.e2e_p99_ms = None if e2e.get("p99_us") is None else round(e2e["p99_us"] / 1e3, 3)
     p.growth = (lat.get("growth") or {}).get("p99_ratio")
-    p.estimate_hz = None if p.ok else rate * p.kept
+    p.estimate_hz = None if p.ok else next_guess(rate, p.kept)
     return p
 
 
