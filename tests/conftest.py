@@ -47,14 +47,31 @@ def _module_fixtures(item: pytest.Item) -> list[str]:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """For pytest-xdist (``--dist loadgroup``): the tests that share a module-scoped fixture (a
-    take, an experiment, a running view) go to one worker, which builds it once instead of once
-    per worker; the LONG_FIRST tests are collected first (only in xdist workers, which all
-    collect alike, so a serial run keeps the file order and its module fixtures are set up
-    once)."""
+    """For pytest-xdist (``--dist loadgroup``): tests that share a module-scoped fixture (a take,
+    an experiment, a running view) go to one worker, which builds it once instead of once per
+    worker, and so do all the tests that drive a browser (one headless chromium at a time renders
+    in seconds; three side by side on 2 cores reach their page timeouts). Tests linked through
+    any of these are one group. The LONG_FIRST tests are collected first, only in xdist workers
+    (which all collect alike), so a serial run keeps the file order and sets each module fixture
+    up once."""
+    parent: dict[str, str] = {}
+
+    def root(key: str) -> str:
+        while parent.setdefault(key, key) != key:
+            key = parent[key]
+        return key
+
+    keys = {}
     for item in items:
-        for name in _module_fixtures(item):
-            item.add_marker(pytest.mark.xdist_group(f"{item.nodeid.split('::', 1)[0]}:{name}"))
+        module = item.nodeid.split("::", 1)[0]
+        keys[item.nodeid] = [f"{module}:{name}" for name in _module_fixtures(item)]
+        if "chromium" in getattr(item, "fixturenames", ()):
+            keys[item.nodeid].append("chromium")
+        for key in keys[item.nodeid][1:]:
+            parent[root(key)] = root(keys[item.nodeid][0])
+    for item in items:
+        if keys[item.nodeid]:
+            item.add_marker(pytest.mark.xdist_group(root(keys[item.nodeid][0])))
     if hasattr(config, "workerinput"):
         items.sort(key=lambda it: not it.nodeid.startswith(LONG_FIRST))
 
