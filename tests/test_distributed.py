@@ -301,8 +301,7 @@ async def test_overload_skips_frames_instead_of_queueing(tmp_path: Path) -> None
     assert code == 0, err
     got = json.loads(out)
     take = got["latency"]["take"]
-    assert take["skipped_by_reason"]["in_flight"] + take["skipped_by_reason"]["behind"] \
-        == take["skipped"] > 0, take
+    assert sum(take["skipped_by_reason"].values()) == take["skipped"] > 0, take
     full = json.loads((tmp_path / "results.json").read_text())
     pub = np.array(full["raw"]["frame_pub_ns"])
     rx = np.array(full["raw"]["tree_rx_ns"])
@@ -321,7 +320,7 @@ async def test_realtime_run_reports_latency_and_frames(tmp_path: Path) -> None:
     code, out, err = await launch(tmp_path, "--cameras", "6", "--markers", "100", "--frames",
                                   "120", "--rate", "60")
     assert code == 0, err
-    assert "level" in out and "end_to_end" in out and "frames: 120 total" in out
+    assert "level" in out and "end_to_end" in out and "take: 120 frames" in out and "p50 ms" in out
     full = json.loads((tmp_path / "results.json").read_text())
     # The take's outcome, recounted frame by frame from the raw stamps.
     raw, lat = full["raw"], full["latency"]

@@ -131,14 +131,14 @@ def frame_outcomes(due_ns: np.ndarray, tree_rx_ns: np.ndarray, period_ns: int) -
 
 
 def format_latency(summary: Mapping[str, Any], frames: Mapping[str, int] | None = None) -> str:
-    """A human-readable table of :func:`summarise` (µs)."""
-    lines = [f"{'stage':<16} {'p50 µs':>9} {'p95 µs':>9} {'p99 µs':>9} {'max µs':>10} {'n':>8}"]
+    """A human-readable table of :func:`summarise`, in ms (the summary itself is in µs)."""
+    lines = [f"{'stage':<16} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'max ms':>8} {'frames':>7}"]
 
     def row(name: str, p: Mapping[str, Any]) -> str:
         if not p.get("n"):
-            return f"{name:<16} {'-':>9} {'-':>9} {'-':>9} {'-':>10} {0:>8}"
-        return (f"{name:<16} {p['p50_us']:>9.1f} {p['p95_us']:>9.1f} {p['p99_us']:>9.1f} "
-                f"{p['max_us']:>10.1f} {p['n']:>8}")
+            return f"{name:<16} {'-':>8} {'-':>8} {'-':>8} {'-':>8} {0:>7}"
+        return (f"{name:<16} {ms_text(p['p50_us']):>8} {ms_text(p['p95_us']):>8} {ms_text(p['p99_us']):>8} "
+                f"{ms_text(p['max_us']):>8} {p['n']:>7}")
 
     for name, p in summary["stages"].items():
         lines.append(row(name, p))
@@ -147,6 +147,14 @@ def format_latency(summary: Mapping[str, Any], frames: Mapping[str, int] | None 
         lines.append(f"frames: {frames['total']} total, {frames['on_time']} on time, "
                      f"{frames['late']} late, {frames['dropped']} dropped")
     return "\n".join(lines)
+
+
+def ms_text(us: float | None) -> str:
+    """µs as ms for people: two decimals under 10 ms, one under 100, none above."""
+    if us is None:
+        return "-"
+    ms = us / 1e3
+    return f"{ms:.2f}" if ms < 10 else f"{ms:.1f}" if ms < 100 else f"{ms:.0f}"
 
 
 def take_outcomes(pub_ns: np.ndarray, due_ns: np.ndarray, tree_rx_ns: np.ndarray,
@@ -365,23 +373,19 @@ def split_and_project(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[
 
 
 def format_split(sp: Mapping[str, Any]) -> str:
-    """The :func:`split_and_project` table, µs."""
+    """The :func:`split_and_project` table, in ms."""
     if not sp.get("stages"):
         return "what the box adds: no frame with every stamp"
-    lines = ["what the box adds (p50 µs; wire = the fastest that hop was in the take):",
+    lines = ["what the box adds (p50 ms; wire = the fastest that hop was in the take):",
              f"{'stage':<16} {'measured':>9} {'wire':>8} {'computing':>10} {'waiting':>9}"]
     for name, s in sp["stages"].items():
-        lines.append(f"{name:<16} {_fmt(s['measured_p50_us']):>9} {_fmt(s['wire_us']):>8} "
-                     f"{_fmt(s['computing_p50_us']):>10} {_fmt(s['waiting_p50_us']):>9}")
+        lines.append(f"{name:<16} {ms_text(s['measured_p50_us']):>9} {ms_text(s['wire_us']):>8} "
+                     f"{ms_text(s['computing_p50_us']):>10} {ms_text(s['waiting_p50_us']):>9}")
     m, pr = sp["measured_end_to_end"], sp["projected_end_to_end"]
-    lines.append(f"end to end: measured here p50 {_fmt(m['p50_us'])} p99 {_fmt(m['p99_us'])}; "
-                 f"projected with one CPU per camera p50 {_fmt(pr['p50_us'])} "
-                 f"p99 {_fmt(pr['p99_us'])} ({sp['frames']} frames)")
+    lines.append(f"end to end: measured here p50 {ms_text(m['p50_us'])} ms, p99 {ms_text(m['p99_us'])} ms; "
+                 f"projected with one CPU per camera p50 {ms_text(pr['p50_us'])} ms, "
+                 f"p99 {ms_text(pr['p99_us'])} ms ({sp['frames']} whole frames)")
     return "\n".join(lines)
-
-
-def _fmt(x: float | None) -> str:
-    return "-" if x is None else f"{x:.1f}"
 
 
 # ---- bounded per-frame storage ------------------------------------------------------------------

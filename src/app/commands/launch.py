@@ -96,32 +96,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                            "--capacity-s) and play at it (default: the take's own with "
                            "--markers-from, else 120)")
     g = p.add_argument_group("distributed run")
-    g.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime",
-                   help="realtime: frame t due at t0 + t/rate; lockstep: next frame when the tree "
-                        "is in (for runs larger than the machine plays in real time)")
-    g.add_argument("--per-process", type=int, default=1, metavar="K",
-                   help="camera nodes hosted per camnode process, >= 1 (default 1: one process each; "
-                        "a router here accepts about 340 processes, launch says which K fits)")
-    g.add_argument("--budget-ms", type=float, default=None,
-                   help="latency budget: a frame's tree is kept if whole within this long of the "
-                        "frame's due time, > 0 (default 3 frame periods; lockstep: the tree timeout)")
-    g.add_argument("--exchange", choices=("mesh", "forward"), default="forward",
-                   help="how neighbour tables reach a camera: mesh (from each neighbour process "
-                        "directly) or forward (the coordinator relays one bundle per frame to each "
-                        "process that needs other processes' tables; the default: fewer wake-ups "
-                        "per frame, see bench/README.md); both "
-                        "give the same trees")
-    g.add_argument("--deadline-ms", type=float, default=None,
-                   help="coordinator builds the tree this long after the frame's due time with "
-                        "the rows in by then, > 0 and at most the budget (default 0.85 × the budget)")
-    g.add_argument("--table-wait-ms", type=float, default=None,
-                   help="a camera sends partial rows this long after the frame's due time, >= 0 and "
-                        "below the deadline (default 0.5 × the budget)")
-    g.add_argument("--startup-timeout", type=float, default=180.0,
-                   help="seconds to wait for every node to be ready, > 0 (default 180)")
-    g.add_argument("--tree-timeout", type=float, default=25.0,
-                   help="lockstep: seconds the sim waits for a tree before it sends the next "
-                        "frame; it is the lockstep budget; > 0 (default 25)")
+    _add_timing_arguments(g)
     g.add_argument("--absent", default=None, metavar="IDS",
                    help="camera ids NOT to start (a failed camera); the run goes on without them")
     g.add_argument("--restart", choices=("never", "on-failure"), default="on-failure",
@@ -162,6 +137,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "127.0.0.1, its address on stderr; not with --secure")
     g.add_argument("--view-port", type=int, default=0, metavar="P",
                    help="port of --view (default: a free one)")
+
+
+def _add_timing_arguments(g: Any) -> None:
+    """Pace, processes per camnode, exchange and the frame's deadlines after its due time."""
+    g.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime: frame t due at t0 + t/rate; lockstep: next frame when the tree "
+                        "is in (for runs larger than the machine plays in real time)")
+    g.add_argument("--per-process", type=int, default=1, metavar="K",
+                   help="camera nodes hosted per camnode process, >= 1 (default 1: one process each; "
+                        "a router here accepts about 340 processes, launch says which K fits)")
+    g.add_argument("--budget-ms", type=float, default=None,
+                   help="latency budget: a frame's tree is kept if whole within this long of the "
+                        "frame's due time, > 0 (default 3 frame periods; lockstep: the tree timeout)")
+    g.add_argument("--exchange", choices=("mesh", "forward"), default="forward",
+                   help="how neighbour tables reach a camera: mesh (from each neighbour process "
+                        "directly) or forward (the coordinator relays one bundle per frame to each "
+                        "process that needs other processes' tables; the default: fewer wake-ups "
+                        "per frame, see bench/README.md); both "
+                        "give the same trees")
+    g.add_argument("--deadline-ms", type=float, default=None,
+                   help="coordinator builds the tree this long after the frame's due time with "
+                        "the rows in by then, > 0 and at most the budget (default 0.85 × the budget)")
+    g.add_argument("--table-wait-ms", type=float, default=None,
+                   help="a camera sends partial rows this long after the frame's due time, >= 0 and "
+                        "below the deadline (default 0.5 × the budget)")
+    g.add_argument("--startup-timeout", type=float, default=180.0,
+                   help="seconds to wait for every node to be ready, > 0 (default 180)")
+    g.add_argument("--tree-timeout", type=float, default=25.0,
+                   help="lockstep: seconds the sim waits for a tree before it sends the next "
+                        "frame; it is the lockstep budget; > 0 (default 25)")
 
 
 @dataclass
@@ -283,6 +288,13 @@ def _write_csvs(out: Path, result: dict[str, Any]) -> None:
             w.writerow([name, p["p50_us"], p["p95_us"], p["p99_us"], p["max_us"], p["n"]])
 
 
+def _choose_rate(args: argparse.Namespace, echo: bool) -> dict[str, Any]:
+    """--rate auto: the capacity search's rate, written to ``args.rate``; what it found."""
+    from app.commands.capacity import choose_rate
+
+    return choose_rate(args, echo)
+
+
 def write_run(args: argparse.Namespace) -> tuple[LaunchPlan, Path]:
     """Check every input, the rig, --out, the process count and the memory before anything is
     started or written (app.commands._checks); then move a reused --out's old outputs aside and
@@ -310,25 +322,16 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     """Run the distributed system for parsed ``args``; return the sim's full result. With
     --rate auto, the capacity search runs first and ``args.rate`` becomes its rate; ``report``
     False: no report.html (the capacity's probes)."""
-    auto = None
-    if args.rate == AUTO:
-        from app.commands.capacity import choose_rate
-        auto = choose_rate(args, echo)
+    auto = _choose_rate(args, echo) if args.rate == AUTO else None
     plan, spec_path = write_run(args)
     params, rig, run, out, present = plan.params, plan.rig, plan.run, plan.out, plan.present
-    n, absent, budget_ms = rig.n_cameras, set(plan.absent), plan.budget_ms
+    n, absent = rig.n_cameras, set(plan.absent)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    # The embedded router lives in this process, which otherwise only waits: its CPU over the run
-    # is the router's relaying (role "router"; not measurable for an external router).
+    # The embedded router's CPU over the run (this process otherwise only waits): role "router".
     cpu0 = cpu_ready = time.process_time()
     exits: list[dict[str, Any]] = []  # children that failed during the take, and what was done
     interrupt = Interrupt()
-    if args.secure and args.router is not None:
-        raise InputError("--secure works with the embedded router; for an external one generate "
-                         "credentials with camsel secure and run camsel router --auth-dir")
-    if args.tls and not args.secure:
-        raise InputError("--tls needs --secure")
     # Per-role credentials and ACL of this run (camsel.security); None: an open router.
     auth = security.generate(out / "auth", run, security.group_cameras(present, args.per_process),
                              args.exchange, ["127.0.0.1"] if args.tls else None) \
@@ -336,38 +339,16 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
 
     with EmbeddedRouter(auth_dir=out / "auth" if auth else None, tls=args.tls) if args.router is None \
             else _External(args.router) as router:
-
-        def node(module: str, user: str, *who: str) -> list[str]:
-            return [sys.executable, "-m", module, "--spec", str(spec_path), "--connect", router.endpoint,
-                    *who, *([] if auth is None else ["--auth", str(auth[user])])]
-
         if args.router is not None:
             _refuse_run_in_use(router.session, run, router.endpoint)
-        (out / "router.json").write_text(json.dumps(
-            {"endpoint": router.endpoint, "run": run, "embedded": args.router is None}) + "\n")
-        # The keys of this run, who sends and who receives them (camsel.topology).
-        routes = topology.as_dicts(args.exchange)
-        for r in routes:
-            r["key"] = f"{wire.PREFIX}/{run}/{r['key']}"
-        (out / "topology.json").write_text(json.dumps(routes, indent=1) + "\n")
-        if echo:
-            print(f"camsel launch: run {run} on zenoh router {router.endpoint} "
-                  f"({'embedded' if args.router is None else 'external'}), {params.frames} frames, "
-                  f"exchange {args.exchange}, budget {budget_ms:g} ms", file=sys.stderr)
+        _announce(router.endpoint, args, plan, echo)
         view = _start_view(args, router.endpoint, run, out,
                            None if auth is None else auth[security.OPERATOR])
         procs = Processes(out / "logs")
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
+        sim_out = out / SIM_RESULT  # a reused --out's older one is in DIR/previous/ (prepare_out)
         try:
-            sim_out = out / SIM_RESULT
-            sim_out.unlink(missing_ok=True)
-            for name in STREAMS.values():  # a reused --out: no earlier run's lines
-                (out / name).unlink(missing_ok=True)
-            for ids in plan.groups:
-                who = ["--id", str(ids[0])] if len(ids) == 1 else ["--ids", ",".join(map(str, ids))]
-                procs.start(f"camnode-{ids[0]}", node("camnode.node", security.camnode_user(ids[0]), *who))
-            procs.start("coordinator", node("coordinator.node", "coordinator"))
-            sim = procs.start("sim", node("sim.node", "sim"))
+            sim = _start_nodes(procs, plan.groups, spec_path, router.endpoint, auth)
             startup_s = _await_ready(router, run, present, procs, args.startup_timeout + 60, echo,
                                      t_spawn, interrupt)
             cpu_ready = time.process_time()
@@ -382,8 +363,7 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
                 view.close()
             interrupt.restore()
         router_cpu_s, router_run_s = time.process_time() - cpu0, time.process_time() - cpu_ready
-    p = params.as_dict()
-    p["cameras"] = n
+    p = {**params.as_dict(), "cameras": n}
     run_info = {"id": run, "router": router.endpoint, "embedded_router": args.router is None,
                 "exchange": args.exchange, "per_process": args.per_process,
                 "pace": args.pace, "frames": params.frames, "out": str(out),
@@ -401,31 +381,66 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     _inline_streams(out, result, params.frames)
     result["status"], result["reason"] = status, reason
     result["faults"] = {**result.get("faults", {}), "exits": exits, "restarts": restarts}
-    p = params.as_dict()
-    p["cameras"] = n
     result["params"] = p
     result["run"] = run_info
-    result["latency"]["launch_startup_s"] = round(startup_s, 3)
-    result["latency"]["launch_total_s"] = round(time.monotonic() - t0, 3)
-    result["latency"]["cpu_s"] = _cpu_by_role(result["processes"]["cpu_s"])
-    result["latency"]["cpu_run_s"] = _cpu_by_role(result["processes"]["cpu_run_s"])
+    lat = result["latency"]
+    lat["launch_startup_s"] = round(startup_s, 3)
+    lat["launch_total_s"] = round(time.monotonic() - t0, 3)
+    lat["cpu_s"] = _cpu_by_role(result["processes"]["cpu_s"])
+    lat["cpu_run_s"] = _cpu_by_role(result["processes"]["cpu_run_s"])
     if args.router is None:
-        result["latency"]["cpu_s"]["router"] = round(router_cpu_s, 3)
-        result["latency"]["cpu_run_s"]["router"] = round(router_run_s, 3)
-    result["latency"]["camnode_rss_mb"] = _camnode_rss(result["processes"]["rss_mb"])
+        lat["cpu_s"]["router"], lat["cpu_run_s"]["router"] = round(router_cpu_s, 3), round(router_run_s, 3)
+    lat["camnode_rss_mb"] = _camnode_rss(result["processes"]["rss_mb"])
     if absent:
         result["drops"]["absent_cameras"] = sorted(absent)
+    _write_results(out, result, report)
+    if status == "cut_short":
+        raise CutShort(interrupt.signum, reason, result)
+    return result
+
+
+def _write_results(out: Path, result: dict[str, Any], report: bool) -> None:
+    """results.json, levels.csv, latency.csv and (``report``) report.html, whose failure is a
+    warning: the report is a view of the take, not the take."""
     (out / "results.json").write_text(json.dumps(result) + "\n")
     _write_csvs(out, result)
-    try:  # the report is a view of the take: its failure must not fail the take
+    try:
         if report:
             from app.commands.report import write_report
             write_report(out)
     except Exception as exc:  # noqa: BLE001
         print(f"camsel launch: warning: no report.html ({exc})", file=sys.stderr)
-    if status == "cut_short":
-        raise CutShort(interrupt.signum, reason, result)
-    return result
+
+
+def _announce(endpoint: str, args: argparse.Namespace, plan: LaunchPlan, echo: bool) -> None:
+    """DIR/router.json (the endpoint and run id, for an outside client), DIR/topology.json (the
+    run's keys, who sends and who receives them: camsel.topology), and one line on stderr."""
+    out, run = plan.out, plan.run
+    (out / "router.json").write_text(json.dumps(
+        {"endpoint": endpoint, "run": run, "embedded": args.router is None}) + "\n")
+    routes = topology.as_dicts(args.exchange)
+    for r in routes:
+        r["key"] = f"{wire.PREFIX}/{run}/{r['key']}"
+    (out / "topology.json").write_text(json.dumps(routes, indent=1) + "\n")
+    if echo:
+        print(f"camsel launch: run {run} on zenoh router {endpoint} "
+              f"({'embedded' if args.router is None else 'external'}), {plan.params.frames} frames, "
+              f"exchange {args.exchange}, budget {plan.budget_ms:g} ms", file=sys.stderr)
+
+
+def _start_nodes(procs: Processes, groups: list[list[int]], spec_path: Path, endpoint: str,
+                 auth: dict[str, Path] | None) -> Child:
+    """Every camnode process (its cameras ``groups[i]``), the coordinator and the sim, each with
+    only ``--spec`` and what differs per process (router, cameras, credentials); the sim's child."""
+    def node(module: str, user: str, *who: str) -> list[str]:
+        return [sys.executable, "-m", module, "--spec", str(spec_path), "--connect", endpoint, *who,
+                *([] if auth is None else ["--auth", str(auth[user])])]
+
+    for ids in groups:
+        who = ["--id", str(ids[0])] if len(ids) == 1 else ["--ids", ",".join(map(str, ids))]
+        procs.start(f"camnode-{ids[0]}", node("camnode.node", security.camnode_user(ids[0]), *who))
+    procs.start("coordinator", node("coordinator.node", "coordinator"))
+    return procs.start("sim", node("sim.node", "sim"))
 
 
 def _start_view(args: argparse.Namespace, endpoint: str, run: str, out: Path,
@@ -632,9 +647,7 @@ def run(args: argparse.Namespace) -> int:
         f"{role} rx {r['rx_per_frame']:g} tx {r['tx_per_frame']:g}"
         for role, r in sorted(dv["by_role"].items()))
         + f"; {dv['total']['bytes_per_frame'] / 1e3:.1f} kB in + out per frame")
-    d = result["drops"]
-    print(f"drops: {d['total']} payloads, {d['trees_with_missing_cameras']} trees with missing "
-          f"cameras {d['missing_cameras'][:10]}, {d['row_disagreements']} row disagreements")
+    print(format_drops(result["drops"]))
     rb = result.get("rebuild")
     if rb and rb.get("every", 1) > 1:
         print(f"trees: built every {rb['every']} frames: {rb['built']} built, {rb['reused']} "
@@ -647,6 +660,26 @@ def run(args: argparse.Namespace) -> int:
         print(warning)
     print(f"results: {args.out}")
     return code
+
+
+def id_list(ids: list[int], most: int = 10) -> str:
+    """``0, 1, 2 and 17 more``: ids for people, none cut silently."""
+    text = ", ".join(map(str, ids[:most]))
+    return text + (f" and {len(ids) - most} more" if len(ids) > most else "")
+
+
+def format_drops(d: dict[str, Any]) -> str:
+    """What the take lost or had to reconcile, each count with what it means."""
+    parts = [f"{d['total']} payload(s) refused by their receiver (malformed, stale, unexpected or "
+             "oversize; by process and reason in results.json drops)" if d["total"] else
+             "no payload refused"]
+    if d["trees_with_missing_cameras"]:
+        parts.append(f"{d['trees_with_missing_cameras']} tree(s) built without some cameras' rows "
+                     f"(cameras {id_list(d['missing_cameras'])}; see faults)")
+    if d["row_disagreements"]:
+        parts.append(f"{d['row_disagreements']} camera pair(s) whose two cost rows differed (one row "
+                     "was made without the other camera's table; the tree used the lower id's)")
+    return "drops: " + "; ".join(parts)
 
 
 def format_faults(faults: dict[str, Any]) -> str | None:

@@ -216,18 +216,19 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         for name, line in zip(names, table[1:], strict=True):
             r = summary["stages"].get(name) or summary["end_to_end"]
             f = fs.get(name, {})
-            rows.append(f"{line}  │ {_num(f.get('p50_us')):>9} {_num(f.get('p99_us')):>9} │ "
+            rows.append(f"{line}  │ {profiling.ms_text(f.get('p50_us')):>9} "
+                        f"{profiling.ms_text(f.get('p99_us')):>9} │ "
                         f"{_ratio(r.get('p50_us'), f.get('p50_us')):>6} "
                         f"{_ratio(r.get('p99_us'), f.get('p99_us')):>6}")
         table = rows
-    lines += ["", "latency, µs (real run" + (", bus floor beside it, ratio real/floor)" if floor else ")"),
+    lines += ["", "latency, ms (real run" + (", bus floor beside it, ratio real/floor)" if floor else ")"),
               *table, ""]
 
     def frames_line(tag: str, res: Mapping[str, Any]) -> str:
         fr = res["latency"]["frames"]
         share = 100.0 * fr["on_time"] / fr["total"] if fr["total"] else 0.0
-        return (f"frames {tag:<5}: {fr['total']} total, {fr['on_time']} on time ({share:.1f} %), "
-                f"{fr['late']} late, {fr['dropped']} dropped; sustained "
+        return (f"frames {tag:<5}: {fr['total']} total, {fr['on_time']} within one period "
+                f"({share:.1f} %), {fr['late']} later, {fr['dropped']} without a tree; sustained "
                 f"{_num(res['latency'].get('sustained_rate_hz'), '.2f')} Hz")
     lines.append(frames_line("real", real))
     if floor is not None:
@@ -236,9 +237,9 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         lines.append(profiling.format_take(lat["take"], lat["budget_ms"]))
         g = lat.get("growth") or {}
         if g.get("window"):
-            lines.append(f"growth: round-trip p99 {_num(g['first']['p99_us'])} µs over the first "
-                         f"{g['window']} trees, {_num(g['last']['p99_us'])} µs over the last "
-                         f"{g['window']} (× {g['p99_ratio']})")
+            first, last = (profiling.ms_text(g[k]["p99_us"]) for k in ("first", "last"))
+            lines.append(f"growth: round-trip p99 {first} ms over the first {g['window']} trees, "
+                         f"{last} ms over the last {g['window']} (× {g['p99_ratio']})")
     warning = launch_cmd.overload_warning(lat)
     if warning:
         lines.append(warning)

@@ -1,0 +1,41 @@
+"""What the terminal shows a person: ms for latency, counts with their meaning, no cut lists."""
+
+from __future__ import annotations
+
+from app.commands.launch import format_drops, id_list
+from camsel.profiling import format_latency, ms_text
+
+
+def test_ms_text_reads_microseconds_as_milliseconds() -> None:
+    assert ms_text(None) == "-"
+    assert ms_text(1234.5) == "1.23"      # under 10 ms: two decimals
+    assert ms_text(53595.3) == "53.6"     # under 100 ms: one
+    assert ms_text(101071.7) == "101"     # above: none (the issue's µs figure, as ms)
+
+
+def test_latency_table_is_in_ms() -> None:
+    p = {"p50_us": 2500.0, "p95_us": 4000.0, "p99_us": 9000.0, "max_us": 12000.0, "n": 7}
+    text = format_latency({"stages": {"im_overlap": p}, "end_to_end": p})
+    head, row, e2e = text.splitlines()
+    assert "p50 ms" in head and "µs" not in text
+    assert row.split() == ["im_overlap", "2.50", "4.00", "9.00", "12.0", "7"]
+    assert e2e.split()[0] == "end_to_end"
+
+
+def test_no_list_is_cut_silently() -> None:
+    assert id_list(list(range(3))) == "0, 1, 2"
+    assert id_list(list(range(20))) == "0, 1, 2, 3, 4, 5, 6, 7, 8, 9 and 10 more"
+
+
+def test_drops_say_what_each_count_means() -> None:
+    quiet = {"total": 0, "trees_with_missing_cameras": 0, "missing_cameras": [],
+             "row_disagreements": 0}
+    assert format_drops(quiet) == "drops: no payload refused"  # no "0 trees with missing cameras []"
+    busy = {"total": 4284, "trees_with_missing_cameras": 113, "missing_cameras": list(range(20)),
+            "row_disagreements": 8985}
+    line = format_drops(busy)
+    assert "[" not in line and "{" not in line
+    assert "4284 payload(s) refused by their receiver" in line
+    assert "113 tree(s) built without some cameras' rows (cameras 0, 1, 2, 3, 4, 5, 6, 7, 8, 9 and " \
+           "10 more" in line
+    assert "8985 camera pair(s) whose two cost rows differed" in line
