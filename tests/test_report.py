@@ -258,6 +258,27 @@ def test_values_read_for_people() -> None:
         "first level"
 
 
+def test_text_from_results_is_escaped(tmp_path: Path) -> None:
+    """Autoescape: markup in a results.json string is text in the tables and stays inert in the
+    embedded figure data (which still parses back to the same string)."""
+    from camsel.rigio import save_rig
+    from sim.simulate import RunParams, make_rig, run_simulation
+
+    params = RunParams(cameras=3, markers=5, frames=1, seed=1)
+    save_rig(make_rig(params), tmp_path / "rig.json")
+    bad = "</script><script>alert(1)</script><b>x</b>"
+    results = {**run_simulation(params), "run": {"id": bad}, "notes": {"who": bad}}
+    (tmp_path / "results.json").write_text(json.dumps(results))
+    results, rig = load_run(tmp_path)
+    rig["cameras"][0]["name"] = bad
+    page = build_html(results, rig, frame_view(results, tmp_path / "rig.json", 0), js="")
+    assert bad not in page and "alert(1)" not in _outside_scripts(page).replace(
+        "&lt;/script&gt;&lt;script&gt;alert(1)&lt;/script&gt;&lt;b&gt;x&lt;/b&gt;", "")
+    assert page.count("<script") == 3  # the bundle, the figure data, the drawing script
+    cams = next(t for t in _figures(page)["scene"]["data"] if t["name"] == "cameras")
+    assert cams["text"][0].startswith(bad)  # JSON-escaped in the page, the same string back
+
+
 def test_large_rig_scene_stays_few_traces(tmp_path: Path) -> None:
     """500 cameras and 500 markers (a `camsel simulate` result beside its rig.json): every
     pyramid is in one line trace, so the scene has a handful of traces whatever N is."""
