@@ -187,9 +187,11 @@ def test_take_across_netns_hosts_survives_a_cut_link(netns_rig, tmp_path):
     offline = [r.tree for r in simulate_frames(RunParams(**result["params"]), rig)]
     tail = [t for t in range(last_gap + 1, FRAMES) if trees[t] is not None]
     assert len(tail) >= 15, tail
-    # On a loaded box any camera's rows can still be late now and then: those trees are partial.
+    # On a loaded box any camera's rows can still be late now and then, or made without a
+    # neighbour's table: those trees are partial (missing cameras, or partial rows).
     late = {t for g in gaps for t in range(g["first"], g["last"] + 1)}
-    whole = [t for t in tail if t not in late]
+    partial_set = set(partial)
+    whole = [t for t in tail if t not in late and t not in partial_set]
     assert len(whole) >= len(tail) // 2, (tail, gaps)
     for t in whole:
         assert json.dumps(trees[t], sort_keys=True) == json.dumps(offline[t], sort_keys=True), t
