@@ -667,9 +667,44 @@ class Sim(Node):
         self.put("control", wire.control_key(self.run),
                  wire.encode(wire.make_control(self.run, "stop")))
 
+    def _by_process(self, reports: dict[str, Any]) -> tuple[dict, dict, dict]:
+        """Drops, message counters and the processes' figures (CPU, CPU after start-up, peak
+        memory, VmRSS at ready and at the take's end, a trace by frame and its growth after the
+        first tenth of the take, start-up's allocations left out), by ``role/id``: the sim's own
+        and every node report's."""
+        drops = {"sim": self.drops.as_dict()}
+        cpu = {"sim": cpu_seconds()}
+        cpu_run = {"sim": cpu["sim"] - self.cpu_ready_s}  # after start-up: the frames' own CPU
+        rss = {"sim": rss_mb()}
+        rss_ready, rss_end = {"sim": self.rss_ready_mb}, {"sim": self.rss_end_mb}
+        traces = {"sim": self.rss_trace.points()}
+        counters = {"sim/0": dict(self.counts)}
+        for k, r in sorted(reports.items()):
+            drops[k] = {c[5:]: v for c, v in r["counters"].items() if c.startswith("drop:")}
+            cpu[k] = r["cpu_s"]
+            cpu_run[k] = max(0.0, r["cpu_s"] - r.get("cpu_ready_s", 0.0))
+            rss[k] = r.get("rss_mb", 0.0)
+            for into, field in ((rss_ready, "rss_ready_mb"), (rss_end, "rss_end_mb")):
+                v = r.get(field)
+                if isinstance(v, (int, float)) and np.isfinite(v) and v > 0:
+                    into[k] = float(v)
+            trace = _trace(r.get("rss_trace"))
+            if trace:
+                traces[k] = trace
+            counters[k] = {c: v for c, v in r["counters"].items() if not c.startswith("drop:")}
+        warmup = max(profiling.RSS_WARMUP_FRAMES, self.params.frames // 10)
+        growth = {k: g for k, tr in traces.items()
+                  if (g := profiling.rss_growth(tr, warmup)) is not None}
+        return drops, counters, {"cpu_s": cpu, "cpu_run_s": cpu_run, "rss_mb": rss,
+                                 "rss_ready_mb": rss_ready, "rss_end_mb": rss_end,
+                                 "rss_trace_mb": traces, "rss_growth": growth, "counters": counters}
+
     def result(self, reports: dict[str, Any], wall_s: float) -> dict[str, Any]:
         with self.lock:  # every frame tallied; a tree that comes after this is not counted
-            self._tally_until(self.params.frames - 1)
+            # Frames from where the play stopped on were never sent: counted at once, so a
+            # stop keeps its results whatever the take's length.
+            self._tally_until(min(self.next_frame, self.params.frames - 1))
+            self.tally.add_unsent(self.params.frames - self.tally.next)
             for f in (self.frames_file, self.trees_file):
                 if f is not None:
                     f.close()
@@ -698,26 +733,7 @@ class Sim(Node):
                              "whole_take": int(frames.size) == self.params.frames}
         latency["windows"] = tally.windows()
         span = (tally.last_pub - tally.first_pub) / 1e9 if tally.sent > 1 else 0.0
-        drops = {"sim": self.drops.as_dict()}
-        cpu = {"sim": cpu_seconds()}
-        cpu_run = {"sim": cpu["sim"] - self.cpu_ready_s}  # after start-up: the frames' own CPU
-        rss = {"sim": rss_mb()}
-        rss_ready, rss_end = {"sim": self.rss_ready_mb}, {"sim": self.rss_end_mb}
-        traces = {"sim": self.rss_trace.points()}
-        counters = {"sim/0": dict(self.counts)}
-        for k, r in sorted(reports.items()):
-            drops[k] = {c[5:]: v for c, v in r["counters"].items() if c.startswith("drop:")}
-            cpu[k] = r["cpu_s"]
-            cpu_run[k] = max(0.0, r["cpu_s"] - r.get("cpu_ready_s", 0.0))
-            rss[k] = r.get("rss_mb", 0.0)
-            for into, field in ((rss_ready, "rss_ready_mb"), (rss_end, "rss_end_mb")):
-                v = r.get(field)
-                if isinstance(v, (int, float)) and np.isfinite(v) and v > 0:
-                    into[k] = float(v)
-            trace = _trace(r.get("rss_trace"))
-            if trace:
-                traces[k] = trace
-            counters[k] = {c: v for c, v in r["counters"].items() if not c.startswith("drop:")}
+        drops, counters, processes = self._by_process(reports)
         published = tally.sent
         out["latency"] = {
             **latency, "frames": dict(tally.frames), "take": take, "pace": self.pace, "rate_hz": self.rate,
@@ -740,15 +756,7 @@ class Sim(Node):
         out["faults"] = {"cameras_missing": self.gaps.as_list(), "events": self.events,
                          "coordinator_lost": self.coordinator_lost,
                          "frames_without_coordinator": self.skipped["no_coordinator"]}
-        # Memory: peak (rss_mb), VmRSS at ready and at the take's end, a trace by frame, and
-        # the growth after the first tenth of the take (start-up's allocations left out).
-        warmup = max(profiling.RSS_WARMUP_FRAMES, self.params.frames // 10)
-        growth = {k: g for k, tr in traces.items()
-                  if (g := profiling.rss_growth(tr, warmup)) is not None}
-        out["processes"] = {"cpu_s": cpu, "cpu_run_s": cpu_run, "rss_mb": rss,
-                            "rss_ready_mb": rss_ready, "rss_end_mb": rss_end,
-                            "rss_trace_mb": traces, "rss_growth": growth,
-                            "counters": counters}
+        out["processes"] = processes
         # Per frame of the window (latency.window): frame ids from its "first".
         out["raw"] = {"samples_ns": {k: v.tolist() for k, v in samples.items()},
                       "first_frame": int(frames[0]) if frames.size else 0,
