@@ -95,6 +95,9 @@ BAD_LAUNCH = [
     (["--deadline-ms", "6000"], "--deadline-ms"),
     (["--table-wait-ms", "4500"], "--table-wait-ms"),  # default deadline 0.85 × 5000 ms
     (["--markers", "1e9"], "--markers"),
+    # A take's length: a week of real time at most, and per-frame files that fit on the disk.
+    (["--pace", "realtime", "--rate", "120", "--frames", "1e12"], "--frames"),
+    (["--frames", "1e15"], "--frames"),
 ]
 
 

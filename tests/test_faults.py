@@ -220,7 +220,9 @@ def test_sigkill_of_launch_takes_every_child_with_it(tmp_path: Path) -> None:
 
 
 def test_sigterm_of_launch_writes_a_cut_short_result(tmp_path: Path) -> None:
-    take = Take(tmp_path, *RUN, "--frames", "100000")
+    """A long take stopped early keeps the results of the frames it played: the levels, the
+    latency and a take that counts every frame, played or not."""
+    take = Take(tmp_path, *RUN, "--frames", "1000000")
     try:
         take.wait_trees(20)
         take.proc.send_signal(signal.SIGTERM)
@@ -232,6 +234,7 @@ def test_sigterm_of_launch_writes_a_cut_short_result(tmp_path: Path) -> None:
     take_ = full["latency"]["take"]
     played = take_["total"] - take_["skipped_by_reason"]["stopped"]
     assert played >= 20 and take_["skipped_by_reason"]["stopped"] > 0
+    assert take_["total"] == 1_000_000 and full["levels"] and full["latency"]["end_to_end"]["n"] > 0
     assert "cut short" in "".join(take.err)
 
 

@@ -72,6 +72,32 @@ def test_take_tally_equals_the_whole_take_functions() -> None:
         tally.add(F + 1, 0, 0, 0, False)
 
 
+def test_unsent_rest_of_a_take_counts_at_once_as_frame_by_frame() -> None:
+    """The rest of a take that stopped early, counted in one call, equals the same frames added
+    one by one (a short rest); a rest of 10^12 frames is counted too, in one extra window."""
+    def played(tally: profiling.TakeTally, n: int) -> None:
+        for t in range(n):
+            tally.add(t, 10 + t, 5 + t, 40 + t if t % 3 else 0, t % 5 == 0)
+
+    a, b = profiling.TakeTally(20, 10, window=100), profiling.TakeTally(20, 10, window=100)
+    played(a, 130)
+    played(b, 130)
+    for t in range(130, 350):
+        a.add(t, 0, 0, 0, False)
+    b.add_unsent(220)
+    assert (a.take, a.frames, a.next) == (b.take, b.frames, b.next)
+    wa, wb = a.windows(), b.windows()
+    assert [(w["first"], w["frames"], w["skipped"]) for w in wa[:2]] == \
+        [(w["first"], w["frames"], w["skipped"]) for w in wb[:2]]  # the windows filled alike
+    assert (wb[2]["first"], wb[2]["last"], wb[2]["skipped"]) == (200, 349, 150)  # the rest: one
+    huge = profiling.TakeTally(20, 10, window=100)
+    played(huge, 130)
+    huge.add_unsent(10**12)
+    assert huge.take["total"] == 130 + 10**12 and huge.take["skipped"] == 10**12
+    assert huge.frames["dropped"] - a.frames["dropped"] == 10**12 - 220
+    assert len(huge.windows()) == 3 and huge.windows()[-1]["last"] == 130 + 10**12 - 1
+
+
 def test_evaluation_mean_does_not_depend_on_order() -> None:
     """Trees scored as they arrive (any order) average to the same bits as in frame order, and
     to the exact mean of the values."""

@@ -546,6 +546,34 @@ class TakeTally:
             self._close()
             self._open()
 
+    def add_unsent(self, count: int) -> None:
+        """The next ``count`` frames were never sent (a take that ended early): counted at
+        once, in fixed time and memory whatever ``count``. The open window is filled first;
+        the rest of the take is one window of its own."""
+        count = int(count)
+        if count <= 0:
+            return
+        fill = min(count, self.window - (self.next - self._w["first"]))
+        for kind_counts in (self.take, self._w):
+            kind_counts["skipped"] += fill
+        self.take["total"] += fill
+        self.frames["total"] += fill
+        self.frames["dropped"] += fill
+        self.next += fill
+        if self.next - self._w["first"] == self.window:
+            self._close()
+            self._open()
+        rest = count - fill
+        if rest:
+            self._w["skipped"] = rest
+            self.take["total"] += rest
+            self.take["skipped"] += rest
+            self.frames["total"] += rest
+            self.frames["dropped"] += rest
+            self.next += rest
+            self._close()
+            self._open()
+
     def windows(self) -> list[dict[str, Any]]:
         """One entry per window of the take (the last one possibly shorter): ``{"first", "last",
         "frames", "kept", "partial", "late", "no_tree", "skipped", "round_trip":

@@ -28,7 +28,7 @@ from app.commands._params import params_from_args, resolve_rate
 from camsel import profiling, wire
 from camsel.errors import InputError
 from camsel.geometry import Rig, grid_shape
-from camsel.rigio import available_memory
+from camsel.rigio import GIB, available_memory
 from camsel.runspec import (
     DEADLINE_FRACTION,
     FILE_NAME,
@@ -216,6 +216,7 @@ def check_launch(args: argparse.Namespace) -> LaunchPlan:
     n_vox = math.prod(grid_shape(rig.volume, rig.voxel))
     history = getattr(args, "history", profiling.DEFAULT_HISTORY)
     need = _check_launch_memory(params, n, n_vox, present, k, history)
+    _check_take_length(params.frames, n, args.rate, args.pace, out, getattr(args, "save_trees", False))
     spec = run_spec(args, run, replace(params, cameras=n), present, budget)
     return LaunchPlan(params, rig, run, out, absent, present, groups, budget, deadline, wait, need,
                       spec)
@@ -237,6 +238,31 @@ def run_spec(args: argparse.Namespace, run: str, params: RunParams, present: lis
                    **{**settings, "budget_ms": budget_ms})
     spec.check("launch")
     return spec
+
+
+MAX_TAKE_S = 7 * 24 * 3600.0  # a real-time take longer than a week is a typo, not a take
+
+
+def take_file_bytes(frames: int, n_cameras: int, save_trees: bool) -> int:
+    """Bytes the sim's per-frame files take (one frames.jsonl line a frame, about 1 kB at N = 20:
+    the per-level scores and the missing cameras; trees.jsonl about 80 B per camera a frame)."""
+    levels = math.ceil(math.log2(max(2, n_cameras))) + 1
+    line = 256 + 160 * levels + 8 * n_cameras + (80 * n_cameras if save_trees else 0)
+    return int(frames) * line
+
+
+def _check_take_length(frames: int, n: int, rate: float | str, pace: str, out: Path,
+                       save_trees: bool) -> None:
+    """Refuse a take whose real-time length or per-frame files could not be what was meant."""
+    if pace == "realtime" and isinstance(rate, int | float) and frames / rate > MAX_TAKE_S:
+        raise InputError(f"--frames {frames} at {rate:g} Hz is a take of {frames / rate / 86400:.3g} "
+                         f"days (at most {MAX_TAKE_S / 86400:g}): use fewer --frames")
+    where = next((p for p in (out, *out.resolve().parents) if p.exists()), Path("."))
+    free = shutil.disk_usage(where).free
+    need = take_file_bytes(frames, n, save_trees)
+    if need > free:
+        raise InputError(f"--frames {frames}: the take's per-frame files need ~{need / GIB:.3g} GiB, "
+                         f"{free / GIB:.3g} GiB free under {where}: use fewer --frames")
 
 
 def _sizes(n_present: int, k: int) -> list[int]:
