@@ -4,8 +4,8 @@
 #   deploy/run-host.sh --router tcp/HOST:7447 --spec run.json [--cameras 0-24] [--per-process K]
 #       [--coordinator] [--sim] [--auth-dir DIR] [--logs DIR] [--dry-run] [--topology]
 #
-# The run is described once, in run.json (camsel launch --prepare writes it, with the rig.json it
-# names beside it): every host gets the same file, and every node reads it (--spec). This script
+# The run is described once, in run.json (camsel launch --prepare writes it, the rig inside): every
+# host gets a copy of that one file, and every node reads it (--spec). This script
 # passes each child only what differs per process: the router, its camera ids, its credentials.
 # Starts the given camera ids (one camnode process per camera, or K per process with camnode
 # --ids), optionally the coordinator and/or the sim, every one a Zenoh client of --router. Each
@@ -29,8 +29,8 @@ usage: deploy/run-host.sh --router tcp/HOST:PORT --spec FILE [options]
 
 the run (the same file on every host):
   --spec FILE           the run's description, run.json (camsel launch --prepare): run id, rig,
-                        parameters, pace, budget, clock and every node setting; its relative paths
-                        (rig.json, the sim's outputs) are taken from its folder
+                        parameters, pace, budget, clock and every node setting; relative paths in
+                        it (the sim's outputs, a rig file) are taken from its folder
 
 what to start on this host (at least one):
   --cameras IDS         camera ids, e.g. 0-24 or 0-9,20,30-31 (one camnode process each)

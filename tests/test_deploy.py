@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import queue
+import shutil
 import signal
 import subprocess
 import sys
@@ -47,8 +48,8 @@ def _command(name: str, argv: list[str]) -> int:
 
 
 def _prepare(folder: Path, run: str, *args: str) -> Path:
-    """The files of a multi-host run, as deploy/README.md makes them: `camsel launch --prepare`
-    writes FOLDER/rig.json and FOLDER/run.json, which every host gets."""
+    """The file of a multi-host run, as deploy/README.md makes it: `camsel launch --prepare`
+    writes FOLDER/run.json, its rig inside (and FOLDER/rig.json for people); every host gets it."""
     assert _command("launch", [*args, "--run-id", run, "--out", str(folder), "--prepare"]) == 0
     assert {p.name for p in folder.iterdir()} == {"rig.json", "run.json"}
     return folder / "run.json"
@@ -143,8 +144,12 @@ def test_two_hosts_on_loopback(procs, tmp_path):
     host_a, logs_a = _run_host(procs, tmp_path, "a", *common, "--cameras", "0-2")
     host_b, logs_b = _run_host(procs, tmp_path, "b", *common, "--cameras", "3-5", "--per-process", "3",
                                "--coordinator")
-    host_c, logs_c = _run_host(procs, tmp_path, "c", *common, "--sim")
-    res = tmp_path / "run" / "sim-result.json"  # where the spec says the sim writes it
+    # The sim's host gets nothing but a copy of run.json, in a folder of its own.
+    (tmp_path / "simhost").mkdir()
+    shutil.copy(spec, tmp_path / "simhost" / "run.json")
+    host_c, logs_c = _run_host(procs, tmp_path, "c", "--router", endpoint, "--spec",
+                               str(tmp_path / "simhost" / "run.json"), "--sim")
+    res = tmp_path / "simhost" / "sim-result.json"  # where the spec says, beside it
     hosts = [host_a, host_b, host_c]
     try:
         codes = _wait_all(hosts, RUN_TIMEOUT_S)

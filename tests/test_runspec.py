@@ -206,3 +206,27 @@ def test_launch_builds_the_spec_its_options_say(tmp_path: Path) -> None:
     assert spec.params == RunParams(cameras=5, markers=40, frames=3)
     assert RunSpec.from_dict(spec.to_dict()) == spec
     assert not (tmp_path / "o").exists()  # checking writes nothing
+
+
+def test_a_spec_can_hold_its_rig(tmp_path: Path) -> None:
+    """``rig`` may be the rig's SPEC §3 object itself: the file is then all a host needs (read
+    from any folder), the rig comes back bit for bit, and a bad rig inside is one line."""
+    import numpy as np
+
+    from camsel.rigio import rig_to_dict
+    from sim.frames import rig_rng
+    from sim.rig import generate_rig
+
+    rig = generate_rig(6, rig_rng(3))
+    spec = _spec(rig=rig_to_dict(rig))
+    (tmp_path / "host").mkdir()
+    loaded = RunSpec.load(spec.save(tmp_path / "host" / "run.json"))
+    assert loaded == spec.relative_to(tmp_path / "host")  # the outputs, not the rig, are paths
+    assert loaded.rig == spec.rig
+    back = loaded.load_rig()
+    for name in ("K", "R_wc", "T_wc", "volume"):
+        assert np.array_equal(getattr(back, name), getattr(rig, name)), name
+    broken = {**spec.to_dict(), "rig": {**rig_to_dict(rig), "voxel": -1}}
+    with pytest.raises(InputError) as err:
+        RunSpec.from_dict(broken, "run.json")
+    assert str(err.value).startswith("run.json: rig: ") and "\n" not in str(err.value)

@@ -5,15 +5,16 @@
 run id, the rig file, the clock and pace, the latency budget and the node settings. `camsel
 launch` builds a RunSpec from its command line, checks it once and writes it as ``DIR/run.json``;
 every node reads that file (``--spec FILE``) and takes on its command line only what differs per
-process (``--connect``, ``--id``/``--ids``, ``--auth``). A multi-host run is set up by copying one
-file to every host.
+process (``--connect``, ``--id``/``--ids``, ``--auth``). ``rig`` names the rig file, or holds the
+rig itself (its SPEC §3 object): such a spec is self-contained, and a multi-host run is set up by
+copying that one file to every host (``camsel launch --prepare``).
 
 The file is JSON::
 
     {"spec": 1, "run": "r1234", "rig": "rig.json", "params": {...RunParams...},
      "rate": 120.0, "pace": "realtime", "budget_ms": 25.0, ...}
 
-Paths in it (``rig``, ``outputs``) are relative to the file's folder unless absolute. Reading a
+Paths in it (``rig``, ``outputs``, a take) are relative to the file's folder unless absolute. Reading a
 file checks its shape and every value's type and range (:func:`RunSpec.from_dict`): a file written
 by hand or damaged on the way is a one-line :class:`InputError`, never a node that crashes later.
 """
@@ -29,7 +30,9 @@ from typing import Any
 from camsel.clock import CLOCKS
 from camsel.config import ASSIGNS, COSTS, DEFAULT_RATE_HZ, FIRST_LEVELS, RAYS, WorldConfig
 from camsel.errors import InputError
+from camsel.geometry import Rig
 from camsel.profiling import DEFAULT_HISTORY
+from camsel.rigio import load_rig, rig_from_dict
 from camsel.schema import PACES
 from camsel.topology import EXCHANGES, check_run
 
@@ -99,23 +102,23 @@ class Outputs:
 class RunSpec:
     """One take: its world and strategy (``params``) and how its processes play it.
 
-    rate : Hz. pace : realtime (frame t due at t0 + t/rate) or lockstep (the next frame when the
-    tree is in). budget_ms : a frame's latency budget after its due time; None when built means
-    :func:`default_budget_ms`, and the file always holds the number. deadline_ms /
-    table_wait_ms : the coordinator's tree deadline and the cameras' wait for neighbour tables
-    after the due time (None: :data:`DEADLINE_FRACTION` / :data:`TABLE_WAIT_FRACTION` of each
-    frame's own budget). exchange : how tables reach a camera (forward: the coordinator's relay;
-    mesh: directly). expect : the camera ids that take part, ascending (empty: every camera of
-    the rig; the rest of the rig is absent). per_process : camera nodes per camnode process.
-    history : frames of full per-frame detail each node keeps. floor : the bus floor (same
-    messages, no computing). clock : the stamp clock (wall across hosts). startup_timeout_s :
-    how long a node waits for the others at start-up (the sim a minute more: it outwaits the
-    coordinator's own wait). tree_timeout_s : in lockstep, and for the take's last tree, how long
-    the sim waits for a tree.
+    rig : the rig file, or the rig's SPEC §3 object itself. rate : Hz. pace : realtime (frame t due
+    at t0 + t/rate) or lockstep (the next frame when the tree is in). budget_ms : a frame's latency
+    budget after its due time; None when built means :func:`default_budget_ms`, and the file always
+    holds the number. deadline_ms / table_wait_ms : the coordinator's tree deadline and the cameras'
+    wait for neighbour tables after the due time (None: :data:`DEADLINE_FRACTION` /
+    :data:`TABLE_WAIT_FRACTION` of each frame's own budget). exchange : how tables reach a camera
+    (forward: the coordinator's relay; mesh: directly). expect : the camera ids that take part,
+    ascending (empty: every camera of the rig; the rest of the rig is absent). per_process : camera
+    nodes per camnode process. history : frames of full per-frame detail each node keeps. floor :
+    the bus floor (same messages, no computing). clock : the stamp clock (wall across hosts).
+    startup_timeout_s : how long a node waits for the others at start-up (the sim a minute more: it
+    outwaits the coordinator's own wait). tree_timeout_s : in lockstep, and for the take's last
+    tree, how long the sim waits for a tree.
     """
 
     run: str
-    rig: str
+    rig: str | dict[str, Any]
     params: RunParams
     rate: float = DEFAULT_RATE_HZ
     pace: str = "realtime"
@@ -195,7 +198,8 @@ class RunSpec:
             return p if p is None or Path(p).is_absolute() else str(Path(folder) / p)
 
         o, p = self.outputs, self.params
-        return replace(self, rig=at(self.rig), outputs=Outputs(at(o.result), at(o.frames), at(o.trees)),
+        rig = at(self.rig) if isinstance(self.rig, str) else self.rig
+        return replace(self, rig=rig, outputs=Outputs(at(o.result), at(o.frames), at(o.trees)),
                        params=replace(p, rig=at(p.rig), markers_from=at(p.markers_from)))
 
     def check(self, source: str = "run spec") -> None:
@@ -203,6 +207,10 @@ class RunSpec:
         the memory a run needs are :mod:`sim.limits`'s, checked where the spec is built and by
         the sim (which holds the world)."""
         _check_values(self, source)
+
+    def load_rig(self) -> Rig:
+        """The run's rig: its file read, or its object built (InputError, one line)."""
+        return load_rig(self.rig) if isinstance(self.rig, str) else rig_from_dict(self.rig, "run spec: rig")
 
     def expected(self, n_cameras: int) -> list[int]:
         """The camera ids that take part in a rig of ``n_cameras`` (InputError for an id not in
@@ -302,8 +310,10 @@ def _check_values(s: RunSpec, source: str) -> None:
         check_run(s.run)
     except InputError as exc:
         fail(str(exc))
-    if not (isinstance(s.rig, str) and s.rig):
-        fail(f"rig must name a rig file, got {s.rig!r}")
+    if isinstance(s.rig, dict):
+        rig_from_dict(s.rig, f"{source}: rig")  # a rig held in the spec: checked as a rig file is
+    elif not (isinstance(s.rig, str) and s.rig):
+        fail(f"rig must name a rig file or be a rig object, got {s.rig!r}")
     for name, v, hi, unit in (("rate", s.rate, MAX_RATE_HZ, "Hz"), ("budget_ms", s.budget_ms, MAX_MS, "ms"),
                               ("startup_timeout_s", s.startup_timeout_s, MAX_S, "s"),
                               ("tree_timeout_s", s.tree_timeout_s, MAX_S, "s")):

@@ -30,7 +30,6 @@ from camsel.argparsing import Parser
 from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel.geometry import Rig
-from camsel.rigio import load_rig
 from camsel.runspec import RunSpec
 from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
 
@@ -68,7 +67,7 @@ def check_node_arguments(args: argparse.Namespace) -> NodeInputs:
     global _AUTH_FILE
     endpoints = [check_endpoint(e) for e in args.connect]
     spec = RunSpec.load(args.spec)
-    rig = load_rig(spec.rig)
+    rig = spec.load_rig()
     spec.expected(rig.n_cameras)  # an expected camera not in the rig: refused here
     wire.set_clock(spec.clock)
     auth = getattr(args, "auth", None)

@@ -47,6 +47,7 @@ import numpy as np
 
 from camsel import profiling, wire
 from camsel.errors import InputError
+from camsel.geometry import Rig
 from camsel.rigio import load_rig
 from camsel.runspec import DEADLINE_FRACTION, Outputs
 from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser, rss_mb
@@ -252,7 +253,7 @@ class Sim(Node):
 
     role = "sim"
 
-    def __init__(self, params: RunParams, rig_path: str, run: str, rate: float, pace: str,
+    def __init__(self, params: RunParams, rig: Rig | str, run: str, rate: float, pace: str,
                  budget_ms: float, expect: list[int], startup_timeout_s: float,
                  tree_timeout_s: float, save_trees: bool, floor: bool = False,
                  history: int = profiling.DEFAULT_HISTORY, trees_out: str | None = None,
@@ -262,7 +263,7 @@ class Sim(Node):
         self.t_start = time.monotonic()
         self.floor = floor
         self.params, self.rate, self.pace = params, rate, pace
-        self.rig = load_rig(rig_path)
+        self.rig = rig if isinstance(rig, Rig) else load_rig(rig)  # a rig, or its file
         self.n = self.rig.n_cameras
         self.expect = expect
         self.budget_ns = int(budget_ms * 1e6)
@@ -639,9 +640,10 @@ class Sim(Node):
                 self.tally.add(f, 0, 0, 0, False)
 
     def _window(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """The frames of full detail (the last ``history`` of the take) and their due, pub,
-        tree_rx and partial (0 for a frame not sent)."""
-        F = self.params.frames
+        """The frames of full detail (the last ``history`` of the frames played: a take stopped
+        early ends where it stopped) and their due, pub, tree_rx and partial (0 for a frame not
+        sent)."""
+        F = min(self.params.frames, self.next_frame + 1)
         frames = np.arange(max(0, F - self.ring.capacity), F, dtype=np.int64)
         i = frames % self.ring.capacity
         held = self.ring.frames[i] == frames
@@ -777,7 +779,7 @@ def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Sim:
     if params.markers_from is not None:
         check_take(params)
     check_sim_params(params)
-    return Sim(params, spec.rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
+    return Sim(params, rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
                spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s, False,
                spec.floor, spec.history, outputs=spec.outputs)
 

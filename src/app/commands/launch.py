@@ -40,7 +40,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,7 +61,7 @@ from app.progress import enabled as progress_enabled
 from camsel import profiling, security, topology, wire
 from camsel.clock import CLOCKS
 from camsel.errors import InputError
-from camsel.rigio import save_rig
+from camsel.rigio import rig_to_dict, save_rig
 from camsel.runspec import FILE_NAME
 from camsel.runtime import PARENT_ENV, Presence
 from camsel.zconf import EmbeddedRouter, check_endpoint, client_config
@@ -309,12 +309,14 @@ def write_run(args: argparse.Namespace) -> tuple[LaunchPlan, Path]:
 
 
 def prepare(args: argparse.Namespace) -> int:
-    """--prepare: the files of a multi-host run, nothing started (deploy/README.md)."""
+    """--prepare: the run's one self-contained file (its rig inside) for a multi-host run, and
+    DIR/rig.json beside it for people; nothing started (deploy/README.md)."""
     plan, spec_path = write_run(args)
-    print(f"camsel launch: run {plan.run}: wrote {spec_path} and {plan.out / RIG_FILE} "
-          f"({len(plan.present)} cameras, {plan.params.frames} frames, budget {plan.budget_ms:g} ms, "
-          f"clock {plan.spec.clock}); copy the folder to every host and start each host's share "
-          f"with deploy/run-host.sh --spec {spec_path}", file=sys.stderr)
+    replace(plan.spec, rig=rig_to_dict(plan.rig)).save(spec_path)
+    print(f"camsel launch: run {plan.run}: wrote {spec_path} ({len(plan.present)} cameras, its rig "
+          f"included, {plan.params.frames} frames, budget {plan.budget_ms:g} ms, clock "
+          f"{plan.spec.clock}); copy it to every host and start each host's share with "
+          f"deploy/run-host.sh --spec FILE", file=sys.stderr)
     return 0
 
 
