@@ -1,11 +1,13 @@
 """The live view of a running take: a Zenoh client that keeps the latest tree of a run and asks
 the sim for its latest scored frame (the ``scene`` queryable) at the view's own rate, a child
 `camsel launch` started from the page, and the starlette app that serves both to a browser
-(server-sent events at a fixed rate, the latest state winning whatever the frame rate)."""
+(server-sent events at a fixed rate, the latest state winning whatever the frame rate). When a
+take whose run folder the view knows ends, the view serves its replay (:mod:`app.replay`)."""
 
 from __future__ import annotations
 
 import asyncio
+import atexit
 import json
 import os
 import signal
@@ -23,11 +25,13 @@ from typing import Any
 import numpy as np
 import uvicorn
 import zenoh
+from anyio import to_thread
 from starlette.applications import Starlette
 from starlette.requests import Request
 from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Route
 
+from app.replay import Replay
 from app.report import camera_pairs, level_figures, scene_figure, templates
 from camsel import wire
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
@@ -53,7 +57,11 @@ FORM_NUMBERS = {"cameras": (int, 1, 500), "markers": (int, 1, 10_000), "rate": (
                 "frames": (int, 1, 10_000_000)}
 FORM_CHOICES = {"cost": COSTS, "first_level": FIRST_LEVELS, "rays": RAYS}
 FORM_DEFAULTS = {"cameras": 4, "markers": 30, "rate": 10.0, "frames": 100_000,
-                 "cost": COSTS[0], "first_level": FIRST_LEVELS[0], "rays": RAYS[0]}
+                 "cost": COSTS[0], "first_level": FIRST_LEVELS[0], "rays": RAYS[0],
+                 "rig": "", "markers_from": ""}
+FORM_PATHS = ("rig", "markers_from")  # files on this host, checked before launch starts
+RESULTS_POLL_S = 0.25  # how often a view whose take ended looks for the run's results.json
+RESULTS_WAIT_S = 120.0  # how long it looks before it says the take left no results
 
 
 def _ms(ns: float) -> float:
@@ -290,6 +298,8 @@ def check_form(form: Any) -> dict[str, Any]:
             if not lo <= x <= hi or (kind is int and x != float(value)):
                 raise InputError(f"{name} must be {'an integer ' if kind is int else ''}in {lo}..{hi}")
             out[name] = x
+        elif name in FORM_PATHS:
+            out[name] = check_path(name, value)
         elif name in FORM_CHOICES:
             choices = FORM_CHOICES[name]
             x = int(value) if choices is RAYS and str(value).isdigit() else value
@@ -301,13 +311,44 @@ def check_form(form: Any) -> dict[str, Any]:
     return out
 
 
+def check_path(name: str, value: Any) -> str:
+    """A rig file (``rig``) or a C3D / JSON take (``markers_from``) of the form, a path on this
+    host: "" for none, else the absolute path once the file reads as one; InputError (one line)
+    otherwise."""
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return ""
+    if not isinstance(value, str):
+        raise InputError(f"{name} must be a path on the view's host")
+    path = Path(value.strip()).expanduser()
+    what = "rig file" if name == "rig" else "take (--markers-from)"
+    if not path.is_file():
+        raise InputError(f"{what} {path}: no such file on the view's host")
+    try:
+        if name == "rig":
+            from camsel.rigio import load_rig
+            load_rig(path)
+        else:
+            from sim.motion import read_take
+            read_take(str(path))
+    except InputError as exc:
+        raise InputError(str(exc).splitlines()[0]) from None
+    except (OSError, ValueError, KeyError, RuntimeError) as exc:  # ezc3d raises plain errors
+        raise InputError(f"{what} {path}: not readable ({str(exc).splitlines()[0][:160]})") from None
+    return str(path.resolve())
+
+
 def launch_argv(opts: dict[str, Any], run: str, out: Path) -> list[str]:
-    """`camsel launch` with the form's options, on its own embedded router."""
-    return [sys.executable, "-m", "app.cli", "launch", "--cameras", str(opts["cameras"]),
-            "--markers", str(opts["markers"]), "--cost", opts["cost"],
-            "--first-level", opts["first_level"], "--rays", str(opts["rays"]),
+    """`camsel launch` with the form's options, on its own embedded router; a rig file decides
+    the cameras, a take the markers."""
+    argv = [sys.executable, "-m", "app.cli", "launch", "--cameras", str(opts["cameras"]),
+            "--cost", opts["cost"], "--first-level", opts["first_level"], "--rays", str(opts["rays"]),
             "--rate", repr(float(opts["rate"])), "--frames", str(opts["frames"]),
             "--run-id", run, "--out", str(out)]
+    if opts.get("rig"):
+        argv += ["--rig", opts["rig"]]
+    if opts.get("markers_from"):
+        return argv + ["--markers-from", opts["markers_from"]]
+    return argv + ["--markers", str(opts["markers"])]
 
 
 class Take:
@@ -367,40 +408,106 @@ class Take:
         self.log.close()
 
 
+def finished_run(run_dir: Path, run: str | None) -> dict[str, Any] | None:
+    """The results.json of ``run`` (any run if None) in ``run_dir`` once the take wrote it,
+    else None (not there yet, torn, or another run's)."""
+    try:
+        results = json.loads((run_dir / "results.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(results, dict):
+        return None
+    if run is not None and (results.get("run") or {}).get("id") != run:
+        return None
+    return results
+
+
 class Hub:
-    """What the page shows: the current feed, the child take, and whether the view is closing."""
+    """What the page shows: the current feed (or the last state of a take that ended), the
+    child take, the replay of a finished take, and whether the view is closing."""
 
     def __init__(self, takes_dir: Path, hz: float) -> None:
         self.takes_dir = takes_dir
         self.period_s = 1.0 / hz
         self.feed: Feed | None = None
         self.take: Take | None = None
+        self.replay: Replay | None = None
+        self.ended: str | None = None  # what became of the take that ended, for the page
         self.closing = threading.Event()
         self.lock = asyncio.Lock()  # one start / stop at a time
+        self._last: dict[str, Any] | None = None  # the live state when the feed closed
+        self._follow = 0  # the run folder followed: a newer follow() ends the older
 
     def watch(self, endpoint: str, run: str, auth_file: str | Path | None = None) -> None:
         """Follow ``run`` on ``endpoint`` from now on (closing the previous feed)."""
         feed = Feed(endpoint, run, self.period_s, auth_file)
         old, self.feed = self.feed, feed
+        self.replay, self.ended, self._last = None, None, None
         if old is not None:
             old.close()
 
+    def end_feed(self) -> None:
+        """The take watched is over: keep its last state for the page, close the session."""
+        feed, self.feed = self.feed, None
+        if feed is not None:
+            self._last = feed.state.snapshot()
+            feed.close()
+
+    def load_replay(self, run_dir: Path, run: str | None) -> bool:
+        """Serve the replay of ``run`` in ``run_dir`` if its results.json is there; True once
+        there is something to say (the replay, or why there is none)."""
+        results = finished_run(run_dir, run)
+        if results is None:
+            return False
+        try:
+            replay = Replay(run_dir)
+        except InputError as exc:
+            self.ended = f"the take ended without a replay: {exc}"
+            return True
+        self.end_feed()
+        self.replay, self.ended = replay, f"the take ended ({replay.results.get('status') or 'complete'})"
+        return True
+
+    def follow(self, run_dir: Path, run: str | None) -> threading.Thread:
+        """From now on, look for ``run``'s results.json in ``run_dir`` and switch to its replay
+        when it comes (a thread, ended by a later follow() or the view closing)."""
+        self._follow += 1
+        mine = self._follow
+
+        def look() -> None:
+            deadline = time.monotonic() + RESULTS_WAIT_S
+            while mine == self._follow and not self.closing.wait(RESULTS_POLL_S):
+                if self.load_replay(run_dir, run):
+                    return
+                if self.feed is None and time.monotonic() > deadline:
+                    self.ended = f"the take ended; {run_dir / 'results.json'} never came"
+                    return
+                if self.feed is not None:
+                    deadline = time.monotonic() + RESULTS_WAIT_S  # the take is still on
+
+        thread = threading.Thread(target=look, name="camsel-view-results", daemon=True)
+        thread.start()
+        return thread
+
     def snapshot(self) -> dict[str, Any]:
-        live = self.feed.state.snapshot() if self.feed is not None else None
+        live = self.feed.state.snapshot() if self.feed is not None else self._last
         return {"endpoint": None if self.feed is None else self.feed.endpoint, "live": live,
-                "take": None if self.take is None else self.take.status(), "note": LIVE_NOTE}
+                "take": None if self.take is None else self.take.status(), "note": LIVE_NOTE,
+                "replay": None if self.replay is None else self.replay.page_config()["run"],
+                "ended": self.ended}
 
     async def start_take(self, opts: dict[str, Any]) -> dict[str, Any]:
         await self.stop_take()
         run = f"v{os.urandom(5).hex()}"
         self.take = Take(opts, run, self.takes_dir / run)
         endpoint = await self.take.endpoint()
-        await asyncio.to_thread(self.watch, endpoint, run)
+        await to_thread.run_sync(self.watch, endpoint, run)
+        self.follow(self.take.out, run)
         return {**self.take.status(), "endpoint": endpoint}
 
     async def stop_take(self) -> None:
         if self.take is not None:
-            await asyncio.to_thread(self.take.stop)
+            await to_thread.run_sync(self.take.stop)
 
     def close(self) -> None:
         """Stop the child take and close the Zenoh session (on the way out of the view)."""
@@ -432,12 +539,33 @@ def _page() -> str:
     return templates().get_template("view.html.j2").render(config=config)
 
 
+def replay_page(replay: Replay) -> str:
+    """The replay page of a finished take (app/templates/replay.html.j2)."""
+    return templates().get_template("replay.html.j2").render(config=replay.page_config(),
+                                                             counts=replay.counts())
+
+
 def make_app(hub: Hub) -> Starlette:
-    """The view's routes: the page, its event stream, the state as JSON, the rig's traces of the
-    scene, the vendored plotly.js, start and stop a take."""
+    """The view's routes: the page (the replay's once a take ended, the live one at /live), its
+    event stream, the state as JSON, the rig's traces of the scene, the vendored plotly.js, start
+    and stop a take, and a finished take's frames (/replay/frame/<t>)."""
 
     async def page(_: Request) -> Response:
+        replay = hub.replay
+        return HTMLResponse(_page() if replay is None else replay_page(replay))
+
+    async def live_page(_: Request) -> Response:
         return HTMLResponse(_page())
+
+    async def replay_frame(request: Request) -> Response:
+        replay = hub.replay
+        if replay is None:
+            return JSONResponse({"error": "no finished take to replay"}, status_code=404)
+        try:
+            shown = await to_thread.run_sync(replay.frame, int(request.path_params["t"]))
+        except InputError as exc:
+            return JSONResponse({"error": str(exc)}, status_code=404)
+        return JSONResponse(shown)
 
     async def events(request: Request) -> Response:
         return StreamingResponse(_events(hub, request), media_type="text/event-stream",
@@ -473,7 +601,9 @@ def make_app(hub: Hub) -> Starlette:
             await hub.stop_take()
         return JSONResponse({"take": None if hub.take is None else hub.take.status()})
 
-    return Starlette(routes=[Route("/", page), Route("/events", events), Route("/state", state),
+    return Starlette(routes=[Route("/", page), Route("/live", live_page),
+                             Route("/replay/frame/{t:int}", replay_frame),
+                             Route("/events", events), Route("/state", state),
                              Route("/plotly.min.js", plotly), Route("/scene/base", scene_base),
                              Route("/take", start, methods=["POST"]),
                              Route("/take/stop", stop, methods=["POST"])])
@@ -502,10 +632,16 @@ def server_config(hub: Hub) -> uvicorn.Config:
 
 class InProcess:
     """The view served from a thread of another process (`camsel launch --view`), watching
-    ``run`` on ``endpoint``; ``close()`` stops it, any take started from it, and its session."""
+    ``run`` on ``endpoint``, whose results go to ``run_dir`` (default: the parent of
+    ``takes_dir``, as launch lays out its --out). ``close()`` (the take is over) closes its
+    session and keeps the page: it switches to the replay of the run folder once results.json is
+    written, and at the process's exit, if the take completed, serves it on until Ctrl-C or
+    SIGTERM; a take stopped early (cut short, failed) stops the view with the process."""
 
     def __init__(self, endpoint: str, run: str, port: int, takes_dir: Path, hz: float = 4.0,
-                 auth_file: str | Path | None = None) -> None:
+                 auth_file: str | Path | None = None, run_dir: Path | None = None) -> None:
+        self.run = run
+        self.run_dir = Path(run_dir) if run_dir is not None else Path(takes_dir).parent
         self.hub = Hub(takes_dir, hz)
         self.sock = bind_local(port)
         try:
@@ -521,6 +657,37 @@ class InProcess:
         self.thread.start()
 
     def close(self) -> None:
+        """The take is over: the page keeps its last state, then shows the replay."""
+        if self.hub.closing.is_set():
+            return
+        self.hub.end_feed()
+        self.hub.follow(self.run_dir, self.run)
+        atexit.register(self._linger)
+
+    def _linger(self) -> None:
+        """At the process's exit (main thread): serve a completed take's replay until SIGINT or
+        SIGTERM, then stop."""
+        if self.hub.replay is None:
+            self.hub.load_replay(self.run_dir, self.run)
+        replay = self.hub.replay
+        if replay is None or replay.results.get("status") not in (None, "complete") \
+                or not self.thread.is_alive():
+            self.stop()
+            return
+        print(f"camsel launch: the take is over; its replay stays at {self.url} (Ctrl-C to stop)",
+              file=sys.stderr, flush=True)
+        done = threading.Event()
+        previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            while not done.wait(0.5) and self.thread.is_alive():
+                pass
+        finally:
+            self.stop()
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+    def stop(self) -> None:
+        """Stop serving, any take started from the page, and the session."""
         self.hub.closing.set()
         self.server.should_exit = True
         self.thread.join(timeout=10)

@@ -132,6 +132,8 @@ function showTake(take) {
 }
 
 function render(s) {
+  if (s.replay) { location.assign("/"); return; }  // the take ended: its replay is the page now
+  $("ended").textContent = s.ended || "";
   $("endpoint").textContent = s.endpoint || "—";
   showTake(s.take);
   const live = s.live;

@@ -1,0 +1,257 @@
+"""A finished take on a timeline: the run folder of `camsel launch` or `camsel simulate --out`
+(results.json, rig.json, frames.jsonl, the trees, markers.c3d) as what the replay page draws.
+
+The take's own figures (kept / partial / late over the frames, the latency of each frame) come
+from the folder once; a frame's scene is made on request: its world regenerated from the run's
+seed (one seed gives one world, as :mod:`app.record` and the report's frame view rely on), its
+markers coloured by the level of the run's tree that reconstructs them, and the reconstructed
+points of markers.c3d where the run wrote them. Frames drawn are kept in an LRU cache; the world
+is walked forward from the nearest checkpoint (every CHECKPOINT frames), so scrubbing back
+costs at most CHECKPOINT steps of the random walk.
+"""
+
+from __future__ import annotations
+
+import copy
+import threading
+from collections import Counter, OrderedDict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from markupsafe import Markup
+
+from app.record import _c3d_points, _frame_lines
+from app.report import TAKE_NOTES, camera_name, fig_layout, marker_levels, scene_figure, tree_svg
+from camsel.errors import InputError
+
+CHECKPOINT = 256  # frames between two saved world states
+CACHED_FRAMES = 128  # frames' drawings kept (LRU)
+MAX_BARS = 300  # the outcome figure groups frames into at most this many bars
+OUTCOMES = (("kept", "#2ca02c"), ("partial", "#ff7f0e"), ("late", "#d62728"),
+            ("no_tree", "#7f7f7f"), ("skipped", "#bbbbbb"))
+SCENE_ROUND = 4  # decimals of a metre sent to the page: 0.1 mm
+
+
+class World:
+    """The run's frames by index (SPEC §5), regenerated from its seed: ``frame(t)`` walks the
+    world from the nearest checkpoint at or before t (copies of the frame source taken every
+    CHECKPOINT frames as the walk passes them) and renders frame t alone. Not thread-safe."""
+
+    def __init__(self, params: Any, rig: Any) -> None:
+        from sim.simulate import frame_source
+
+        self._source = frame_source(params, rig)
+        # Shared, never copied: the rig and a take's positions are read-only here.
+        self._shared = {id(rig): rig, id(self._source.motion): self._source.motion}
+        self._next = 0  # the frame the source's next advance() makes
+        self._saved: dict[int, Any] = {0: self._copy()}
+
+    def _copy(self) -> Any:
+        return copy.deepcopy(self._source, dict(self._shared))
+
+    def frame(self, t: int) -> Any:
+        """Frame ``t`` (a :class:`sim.frames.Frame`), the same as the t-th of a full iteration."""
+        from sim.frames import Frame
+
+        if t < self._next:
+            start = max(k for k in self._saved if k <= t)
+            self._source, self._next = copy.deepcopy(self._saved[start], dict(self._shared)), start
+        while True:
+            if self._next % CHECKPOINT == 0 and self._next not in self._saved:
+                self._saved[self._next] = self._copy()
+            k, pred, truth = self._source.advance()
+            self._next = k + 1
+            if k == t:
+                return Frame(frame=k, predictions=pred, images=self._source.render(k, truth), truth=truth)
+
+
+def _latency_ms(results: dict[str, Any], frames: int) -> np.ndarray:
+    """(F,) ms from a frame's due time to its tree back at the sim (results.json's raw stamps,
+    from raw.first_frame); NaN where the run has no tree or no stamps of that frame."""
+    raw = results.get("raw") or {}
+    out = np.full(frames, np.nan)
+    due, rx = raw.get("due_ns"), raw.get("tree_rx_ns")
+    if not isinstance(due, list) or not isinstance(rx, list) or len(due) != len(rx):
+        return out
+    first = int(raw.get("first_frame") or 0)
+    d, r = np.asarray(due, dtype=np.float64), np.asarray(rx, dtype=np.float64)
+    idx = first + np.arange(d.size)
+    ok = (r > 0) & (d > 0) & (idx >= 0) & (idx < frames)
+    out[idx[ok]] = (r[ok] - d[ok]) / 1e6
+    return out
+
+
+class Replay:
+    """One run folder, read once; ``frame(t)`` what the page draws of frame t (cached)."""
+
+    def __init__(self, run_dir: str | Path) -> None:
+        from app.report import load_run
+        from camsel.rigio import rig_from_dict
+        from sim.simulate import RunParams
+
+        self.dir = Path(run_dir)
+        self.results, self.rig_dict = load_run(self.dir)
+        params = self.results.get("params")
+        if not isinstance(params, dict) or not self.results.get("levels"):
+            raise InputError(f"{self.dir}: results.json holds no finished take (status "
+                             f"{self.results.get('status') or 'unknown'})")
+        self.rig = rig_from_dict(self.rig_dict, str(self.dir / "rig.json"))
+        fields = set(RunParams.__dataclass_fields__)
+        try:
+            self.params = RunParams(**{k: v for k, v in params.items() if k in fields})
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"{self.dir}: results.json's params are not a run's ({exc})") from None
+        lat = self.results.get("latency") or {}
+        self.lines = _frame_lines(self.dir, self.results)
+        played = (lat.get("take") or {}).get("total")
+        self.frames = int(played if isinstance(played, int) and played > 0 else self.params.frames)
+        self.timed = any("outcome" in e for e in self.lines.values())  # a launch take, not offline
+        self.rate = float(lat.get("rate_hz") or 10.0)
+        self.budget_ms = lat.get("budget_ms")
+        self.latency = _latency_ms(self.results, self.frames)
+        self.trees = self.results.get("trees") or []
+        self.names = [camera_name(c, j) for j, c in enumerate(self.rig_dict["cameras"])]
+        self.points = _c3d_points(self.dir / "markers.c3d")
+        self._world = World(self.params, self.rig)
+        self._static: Any = None  # the world's static part, for trees built here
+        self._lock = threading.Lock()
+        self._cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+
+    # ---- the take as a whole --------------------------------------------------------------
+
+    def outcomes(self) -> list[str | None]:
+        """Each frame's outcome (frames.jsonl; None where the run has no line of it)."""
+        return [self.lines.get(t, {}).get("outcome") for t in range(self.frames)]
+
+    def counts(self) -> list[dict[str, Any]]:
+        """Frames per outcome over the take, with what each means (offline: every frame has
+        its tree, no clock)."""
+        if not self.timed:
+            return [{"key": "frames", "label": "frames", "value": self.frames,
+                     "note": "an offline run (camsel simulate): every frame has its tree, no clock"}]
+        got = Counter(self.outcomes())
+        return [{"key": name, "label": name.replace("_", " "), "value": got.get(name, 0),
+                 "note": TAKE_NOTES[name]} for name, _ in OUTCOMES]
+
+    def summary_figures(self) -> dict[str, dict[str, Any]]:
+        """The outcome of the frames (stacked bars, ``MAX_BARS`` at most) and each frame's latency
+        with the budget, on the frame axis."""
+        figs: dict[str, dict[str, Any]] = {}
+        xaxis = {"title": {"text": "frame"}, "range": [-0.5, self.frames - 0.5]}
+        if self.timed:
+            width = max(1, -(-self.frames // MAX_BARS))
+            out = self.outcomes()
+            starts = list(range(0, self.frames, width))
+            data = []
+            for name, colour in OUTCOMES:
+                hits = np.array([o == name for o in out], dtype=np.int64)
+                ys = np.add.reduceat(hits, starts).tolist() if hits.size else []
+                if any(ys):
+                    data.append({"type": "bar", "name": name.replace("_", " "), "x": [s + (width - 1) / 2
+                                                                                    for s in starts],
+                                 "y": ys, "width": width, "marker": {"color": colour},
+                                 "hovertemplate": f"frames %{{x}}: %{{y}} {name}<extra></extra>"})
+            figs["outcomes"] = {"data": data, "layout": fig_layout(
+                "frames kept / partial / late over the take" + (f" ({width} frames a bar)" if width > 1
+                                                                 else ""), 260, barmode="stack",
+                xaxis=xaxis, yaxis={"title": {"text": "frames"}}, bargap=0)}
+        ok = ~np.isnan(self.latency)
+        if ok.any():
+            xs = np.flatnonzero(ok)
+            data = [{"type": "scattergl", "mode": "markers", "name": "frame due → tree at the sim",
+                     "x": xs.tolist(), "y": np.round(self.latency[ok], 3).tolist(),
+                     "marker": {"size": 4, "color": "#1f77b4"},
+                     "hovertemplate": "frame %{x}: %{y:.2f} ms<extra></extra>"}]
+            if self.budget_ms:
+                data.append({"type": "scatter", "mode": "lines", "name": f"budget {self.budget_ms:g} ms",
+                             "x": [0, self.frames - 1], "y": [self.budget_ms] * 2,
+                             "line": {"color": "#2ca02c", "dash": "dot"}, "hoverinfo": "name"})
+            figs["latency"] = {"data": data, "layout": fig_layout(
+                "latency of each frame (ms)", 260, xaxis=xaxis,
+                yaxis={"title": {"text": "ms"}, "rangemode": "tozero"})}
+        return figs
+
+    def page_config(self) -> dict[str, Any]:
+        """What the replay page embeds: the take's length and rate, its figures and counts."""
+        run = self.results.get("run") or {}
+        return {"run": run.get("id") or self.dir.name, "dir": str(self.dir), "frames": self.frames,
+                "rate": self.rate, "timed": self.timed, "figures": self.summary_figures(),
+                "cameras": len(self.names), "markers": int(self.params.markers),
+                "status": self.results.get("status") or "complete"}
+
+    # ---- one frame ------------------------------------------------------------------------
+
+    def frame(self, t: int) -> dict[str, Any]:
+        """Frame ``t`` as the page draws it (cached, LRU); InputError outside the take."""
+        if not 0 <= t < self.frames:
+            raise InputError(f"frame {t} is not in the take (0..{self.frames - 1})")
+        with self._lock:
+            if t in self._cache:
+                self._cache.move_to_end(t)
+                return self._cache[t]
+            fr = self._world.frame(t)
+        shown = self._draw(t, fr)
+        with self._lock:
+            self._cache[t] = shown
+            while len(self._cache) > CACHED_FRAMES:
+                self._cache.popitem(last=False)
+        return shown
+
+    def _offline_tree(self, fr: Any) -> dict[str, Any]:
+        """The tree `camsel simulate` builds of frame ``fr`` (SPEC §8), for a run that saved none."""
+        from coordinator.tree import association_tree
+        from sim.simulate import dynamic_cost, frame_tables, make_world
+
+        p = self.params
+        if self._static is None:
+            self._static = make_world(self.rig, p.cap)
+        C = self._static.static_cost() if p.cost == "static" else \
+            dynamic_cost(p.cost, frame_tables(self.rig, fr, p.sigma, p.assign), self._static)
+        return association_tree(C, p.first_level, p.cost)
+
+    def _draw(self, t: int, fr: Any) -> dict[str, Any]:
+        rays = int(self.params.rays)
+        tree = self.trees[t] if t < len(self.trees) else None
+        tree_source = "the run's"
+        if tree is None:
+            tree = self._offline_tree(fr)
+            tree_source = "built here as camsel simulate would (the run saved none)"
+        observed = np.asarray(fr.images.observed, dtype=bool)
+        truth = np.round(fr.truth, SCENE_ROUND)
+        m = truth.shape[0]
+        levels = marker_levels(tree, observed, rays)
+        view = {"frame": t, "truth": truth.tolist(), "seen_by": observed.sum(axis=0).tolist(),
+                "p_min": [None] * m, "levels": levels}
+        fig = scene_figure(self.rig_dict, tree, view, rays)
+        fig["layout"].update(height=560, uirevision=str(self.dir))  # the user's camera stays
+        rebuilt = self._rebuilt(t)
+        if rebuilt is not None:
+            xyz, labels = rebuilt
+            fig["data"].append({"type": "scatter3d", "mode": "markers", "name": "reconstructed (markers.c3d)",
+                                "x": xyz[:, 0].tolist(), "y": xyz[:, 1].tolist(), "z": xyz[:, 2].tolist(),
+                                "text": labels, "hoverinfo": "text",
+                                "marker": {"size": 5, "color": "rgba(0,0,0,0)",
+                                           "line": {"color": "#000", "width": 1}}})
+        line = self.lines.get(t, {})
+        lat = self.latency[t]
+        present = int((~np.isnan(fr.truth).any(axis=1)).sum())
+        return {"frame": t, "fig": fig, "tree": Markup(tree_svg(tree, self.names)),
+                "tree_source": tree_source,
+                "outcome": line.get("outcome") or ("offline" if not self.timed else "not recorded"),
+                "missing": [self.names[c] for c in line.get("missing") or [] if 0 <= c < len(self.names)],
+                "partial": [self.names[c] for c in line.get("partial") or [] if 0 <= c < len(self.names)],
+                "latency_ms": None if np.isnan(lat) else round(float(lat), 3),
+                "markers": m, "present": present, "reconstructable": line.get("reconstructable"),
+                "rebuilt": 0 if rebuilt is None else int(rebuilt[0].shape[0]),
+                "levels": [{"level": e["level"], "new": e["new"],
+                            "share": round(100 * float(e.get("cumulative_share", 0.0)), 1)}
+                           for e in line.get("levels") or []]}
+
+    def _rebuilt(self, t: int) -> tuple[np.ndarray, list[str]] | None:
+        """Frame t's reconstructed points ((P, 3) m, labels), from markers.c3d; None without."""
+        if self.points is None or t >= self.points[0].shape[0]:
+            return None
+        xyz = self.points[0][t]
+        have = np.flatnonzero(~np.isnan(xyz).any(axis=1))
+        return np.round(xyz[have], SCENE_ROUND), [self.points[1][i] for i in have]

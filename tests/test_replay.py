@@ -1,0 +1,209 @@
+"""`camsel view RUN_DIR`: the replay of a finished take (a real `camsel launch`, a `camsel
+simulate --out`), in a real headless chromium: the timeline moves frames and each frame's markers
+are that frame's world made again independently from the run's seed; the take's outcome counts
+are its frames.jsonl's; the page shows no raw JSON. A `launch --view` take's page still answers
+once the take is over (its replay), until the process is stopped; the form's rig and C3D fields
+are checked."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import re
+import signal
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _procs import Procs, first_line
+from conftest import finish_page, headless_chrome, page_counts
+from test_view import _get, _state, _wait
+
+from app.view import check_form, launch_argv
+from camsel.errors import InputError
+from camsel.zconf import free_port
+
+pytestmark = pytest.mark.integration
+
+CAMSEL = [sys.executable, "-m", "app.cli"]
+FRAMES = 40
+
+
+def _truth(run_dir: Path) -> list[np.ndarray]:
+    """Every frame's true markers of the run, made again here from its results.json params and
+    rig.json (a full iteration of the frame source, not the replay's checkpoints)."""
+    from camsel.rigio import rig_from_dict
+    from sim.simulate import RunParams, frame_source
+
+    results = json.loads((run_dir / "results.json").read_text())
+    fields = set(RunParams.__dataclass_fields__)
+    params = RunParams(**{k: v for k, v in results["params"].items() if k in fields})
+    rig = rig_from_dict(json.loads((run_dir / "rig.json").read_text()))
+    return [f.truth for f in itertools.islice(frame_source(params, rig), params.frames)]
+
+
+def _serve(procs: Procs, run_dir: Path, log: Path) -> str:
+    proc = procs.start([*CAMSEL, "view", str(run_dir), "--json", "--port", str(free_port())],
+                       log=log, pipe=True)
+    return json.loads(first_line(proc, 30))["url"]
+
+
+@pytest.fixture(scope="module")
+def take(tmp_path_factory: pytest.TempPathFactory):
+    """A finished launch take replayed by `camsel view RUN_DIR`: yields (url, run dir)."""
+    tmp = tmp_path_factory.mktemp("replay")
+    procs = Procs()
+    try:
+        out = tmp / "take"
+        launch = procs.start([*CAMSEL, "launch", "--cameras", "3", "--markers", "20", "--rate", "10",
+                              "--frames", str(FRAMES), "--run-id", "replaytest", "--out", str(out)],
+                             log=tmp / "launch.log")
+        assert launch.wait(timeout=120) == 0, (tmp / "launch.log").read_text()[-2000:]
+        yield _serve(procs, out, tmp / "view.log"), out
+    finally:
+        assert not procs.stop_all()
+
+
+MARKER_TRACES = "return document.getElementById('fig-scene').data.filter((t) => " \
+    "t.name.startsWith('reconstructed at') || t.name === 'not reconstructed' || " \
+    "t.name.startsWith('seen by')).flatMap((t) => t.x.map((x, i) => [x, t.y[i], t.z[i]]))"
+
+
+def _same_points(shown: list, truth: np.ndarray) -> bool:
+    want = truth[~np.isnan(truth).any(axis=1)]
+    got = np.array(shown, float).reshape(-1, 3)
+    if got.shape != want.shape:
+        return False
+    order = np.lexsort(want.T[::-1])
+    return bool(np.allclose(got[np.lexsort(got.T[::-1])], want[order], atol=1e-4))
+
+
+def test_replay_page_timeline(take, chromium, tmp_path: Path) -> None:
+    url, run_dir = take
+    truth = _truth(run_dir)
+    lines = [json.loads(x) for x in (run_dir / "frames.jsonl").read_text().splitlines()]
+    outcomes = Counter(e["outcome"] for e in lines)
+    driver = headless_chrome(chromium, "1400,2200")
+    try:
+        driver.set_page_load_timeout(60)
+        driver.get(url)
+        shown = "document.getElementById('frame').textContent"
+        page_counts(driver, f"return {{f: {shown}}}", lambda c: c["f"] == "0", 30)
+        first = driver.execute_script(MARKER_TRACES)
+        for _ in range(3):  # step ▶ three times
+            driver.execute_script("document.getElementById('next').click()")
+            page_counts(driver, f"return {{f: {shown}}}", lambda c: c["f"] != "0", 20)
+        got = page_counts(driver, f"return {{f: {shown}}}", lambda c: c["f"] == "3", 20)
+        third = driver.execute_script(MARKER_TRACES)
+        # scrubbing: the range input set to frame 31, as a drag would
+        driver.execute_script("const s = document.getElementById('scrub'); s.value = 31;"
+                              "s.dispatchEvent(new Event('input'))")
+        scrubbed = page_counts(driver, f"return {{f: {shown}}}", lambda c: c["f"] == "31", 20)
+        at31 = driver.execute_script(MARKER_TRACES)
+        info = driver.execute_script(
+            "return {table: Array.from(document.querySelectorAll('#frame-table tr')).map((r) =>"
+            " r.innerText), text: document.body.innerText,"
+            " tree: document.querySelectorAll('#tree-box svg circle').length,"
+            " figs: ['outcomes', 'latency'].map((n) => (document.getElementById('fig-' + n).data"
+            " || []).length)}")
+        # play at the take's rate moves on by itself, pause stops it
+        driver.execute_script("document.getElementById('play').click()")
+        played = page_counts(driver, f"return {{f: {shown}}}", lambda c: int(c["f"]) > 31, 20)
+        driver.execute_script("document.getElementById('play').click()")
+        severe = finish_page(driver, tmp_path, "replay")
+    finally:
+        driver.quit()
+    assert not severe, severe
+    assert got["f"] == "3" and scrubbed["f"] == "31" and int(played["f"]) > 31, (got, scrubbed, played)
+    # Each frame's markers are that frame's regenerated truth, and they move between frames.
+    assert _same_points(first, truth[0]) and _same_points(third, truth[3]) and _same_points(at31, truth[31])
+    assert not np.allclose(np.array(first), np.array(third))
+    text = info["text"]
+    for name in ("kept", "partial", "late", "no tree", "skipped"):
+        row = re.search(rf"^{name}\t(\d+)", text, re.M)
+        assert row and int(row.group(1)) == outcomes.get(name.replace(" ", "_"), 0), (name, text[:800])
+    assert f"outcome\t{lines[31]['outcome'].replace('_', ' ')}" in info["table"], info["table"]
+    assert re.search(r"latency\t(\d+\.\d\d ms|— \(not measured\))", "\n".join(info["table"]))
+    assert info["tree"] >= 2 and info["figs"][0] >= 1 and info["figs"][1] >= 1, info
+    assert '{"' not in text and not re.search(r"\[\d", text), text
+    assert not re.search(r"\b(None|True|False|null|undefined|NaN)\b", text), text
+
+
+def test_replay_of_a_simulate_run_shows_its_c3d_points(tmp_path: Path, procs: Procs) -> None:
+    from sim.c3d import read_points
+
+    out = tmp_path / "sim"
+    sim = procs.start([*CAMSEL, "simulate", "--cameras", "4", "--markers", "20", "--frames", "12",
+                       "--out", str(out)], log=tmp_path / "sim.log")
+    assert sim.wait(timeout=120) == 0
+    url = _serve(procs, out, tmp_path / "view.log")
+    xyz, labels, _ = read_points(out / "markers.c3d")
+    truth = _truth(out)
+    for t in (7, 2):  # back in time too
+        frame = json.loads(_get(f"{url}replay/frame/{t}")[2])
+        traces = {tr["name"]: tr for tr in frame["fig"]["data"]}
+        rebuilt = traces["reconstructed (markers.c3d)"]
+        have = ~np.isnan(xyz[t]).any(axis=1)
+        assert np.allclose(np.c_[rebuilt["x"], rebuilt["y"], rebuilt["z"]], xyz[t][have], atol=1e-4)
+        assert rebuilt["text"] == [lb for lb, h in zip(labels, have, strict=True) if h]
+        pts = [p for name, tr in traces.items() if name.startswith(("reconstructed at", "not rec", "seen by"))
+               for p in zip(tr["x"], tr["y"], tr["z"], strict=True)]
+        assert _same_points(pts, truth[t]) and frame["outcome"] == "offline"
+    assert "an offline run" in _get(url)[2]
+
+
+def test_view_of_a_folder_that_is_no_run_is_a_one_line_error(tmp_path: Path, procs: Procs) -> None:
+    for target in (tmp_path / "nowhere", tmp_path):
+        proc = procs.start([*CAMSEL, "view", str(target), "--port", "0"], log=tmp_path / "v.log")
+        assert proc.wait(timeout=60) == 2
+        err = (tmp_path / "v.log").read_text().strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("camsel view: error:"), err
+
+
+def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, procs: Procs) -> None:
+    port = free_port()
+    out = tmp_path / "take"
+    launch = procs.start([*CAMSEL, "launch", "--cameras", "2", "--markers", "10", "--rate", "10",
+                          "--frames", "30", "--run-id", "lingers", "--view", "--view-port", str(port),
+                          "--out", str(out)], log=tmp_path / "launch.log")
+    url = f"http://127.0.0.1:{port}/"
+    log = tmp_path / "launch.log"
+    _wait(lambda: "its replay stays at " + url in log.read_text(), 90, "the take ending")
+    results = json.loads((out / "results.json").read_text())
+    assert results["status"] == "complete" and launch.poll() is None
+    status, _, page = _get(url)
+    assert status == 200 and "<title>camsel replay lingers</title>" in page
+    frame = json.loads(_get(url + "replay/frame/29")[2])
+    assert frame["frame"] == 29 and frame["outcome"] in ("kept", "partial", "late", "no_tree", "skipped")
+    assert _state(url)["replay"] == "lingers"
+    launch.send_signal(signal.SIGTERM)  # now the view stops, with the take's own exit code
+    assert launch.wait(timeout=30) == 0
+    with pytest.raises(OSError):
+        _get(url, timeout=2)
+
+
+def test_take_form_checks_rig_and_c3d_paths(tmp_path: Path) -> None:
+    from camsel.rigio import rig_to_dict
+    from sim.simulate import RunParams, make_rig
+
+    rig = tmp_path / "rig.json"
+    rig.write_text(json.dumps(rig_to_dict(make_rig(RunParams(cameras=3)))))
+    bad = tmp_path / "bad.c3d"
+    bad.write_bytes(b"not a c3d file at all")
+    for form, words in (({"rig": str(tmp_path / "none.json")}, "no such file"),
+                        ({"rig": str(bad)}, "bad.c3d"), ({"markers_from": str(bad)}, "bad.c3d"),
+                        ({"rig": 3}, "path")):
+        with pytest.raises(InputError) as exc:
+            check_form(form)
+        assert words in str(exc.value) and "\n" not in str(exc.value), exc.value
+    opts = check_form({"rig": str(rig), "markers_from": ""})
+    assert opts["rig"] == str(rig.resolve()) and opts["markers_from"] == ""
+    argv = launch_argv(opts, "r1", tmp_path / "o")
+    assert argv[argv.index("--rig") + 1] == str(rig.resolve()) and "--markers" in argv
+    take = Path(__file__).parent / "data"
+    c3d = next(iter(sorted(take.glob("*.c3d"))), None)
+    if c3d is not None:
+        argv = launch_argv(check_form({"markers_from": str(c3d)}), "r1", tmp_path / "o")
+        assert argv[argv.index("--markers-from") + 1] == str(c3d.resolve()) and "--markers" not in argv
