@@ -207,3 +207,35 @@ def test_take_form_checks_rig_and_c3d_paths(tmp_path: Path) -> None:
     if c3d is not None:
         argv = launch_argv(check_form({"markers_from": str(c3d)}), "r1", tmp_path / "o")
         assert argv[argv.index("--markers-from") + 1] == str(c3d.resolve()) and "--markers" not in argv
+
+
+def test_latency_over_a_long_take_is_binned(take, monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.replay as replay_mod
+
+    _, run_dir = take
+    rp = replay_mod.Replay(run_dir)
+    rp.latency[3] = np.nan  # a frame without a tree is left out of its bin
+    monkeypatch.setattr(replay_mod, "MAX_POINTS", 7)
+    top, mean = rp._latency_traces(~np.isnan(rp.latency))
+    width = -(-FRAMES // 7)
+    for i, x in enumerate(top["x"]):  # brute force, bin by bin
+        vals = [v for v in rp.latency[i * width:(i + 1) * width] if not np.isnan(v)]
+        assert x == i * width + (width - 1) / 2
+        assert top["y"][i] == pytest.approx(max(vals), abs=1e-3)
+        assert mean["y"][i] == pytest.approx(sum(vals) / len(vals), abs=1e-3)
+
+
+def test_view_of_a_running_take_folder_replays_it_when_it_ends(tmp_path: Path, procs: Procs) -> None:
+    out = tmp_path / "take"
+    launch = procs.start([*CAMSEL, "launch", "--cameras", "2", "--markers", "10", "--rate", "10",
+                          "--frames", "120", "--run-id", "watched", "--out", str(out)],
+                         log=tmp_path / "launch.log")
+    _wait(lambda: (out / "router.json").is_file() and not (out / "results.json").is_file(), 60,
+          "the take's router.json")
+    url = _serve(procs, out, tmp_path / "view.log")
+    live = _wait(lambda: (_state(url)["live"] or {}).get("tree"), 30, "a live tree")
+    assert _state(url)["replay"] is None and live["n_cameras"] == 2
+    assert launch.wait(timeout=120) == 0
+    _wait(lambda: _state(url)["replay"] == "watched", 30, "the replay of the ended take")
+    assert "<title>camsel replay watched</title>" in _get(url)[2]
+    assert json.loads(_get(url + "replay/frame/119")[2])["frame"] == 119

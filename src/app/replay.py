@@ -28,6 +28,7 @@ from camsel.errors import InputError
 CHECKPOINT = 256  # frames between two saved world states
 CACHED_FRAMES = 128  # frames' drawings kept (LRU)
 MAX_BARS = 300  # the outcome figure groups frames into at most this many bars
+MAX_POINTS = 5000  # the latency figure: one point a frame up to this, else mean and max per bin
 OUTCOMES = (("kept", "#2ca02c"), ("partial", "#ff7f0e"), ("late", "#d62728"),
             ("no_tree", "#7f7f7f"), ("skipped", "#bbbbbb"))
 SCENE_ROUND = 4  # decimals of a metre sent to the page: 0.1 mm
@@ -158,11 +159,7 @@ class Replay:
                 xaxis=xaxis, yaxis={"title": {"text": "frames"}}, bargap=0)}
         ok = ~np.isnan(self.latency)
         if ok.any():
-            xs = np.flatnonzero(ok)
-            data = [{"type": "scattergl", "mode": "markers", "name": "frame due → tree at the sim",
-                     "x": xs.tolist(), "y": np.round(self.latency[ok], 3).tolist(),
-                     "marker": {"size": 4, "color": "#1f77b4"},
-                     "hovertemplate": "frame %{x}: %{y:.2f} ms<extra></extra>"}]
+            data = self._latency_traces(ok)
             if self.budget_ms:
                 data.append({"type": "scatter", "mode": "lines", "name": f"budget {self.budget_ms:g} ms",
                              "x": [0, self.frames - 1], "y": [self.budget_ms] * 2,
@@ -171,6 +168,27 @@ class Replay:
                 "latency of each frame (ms)", 260, xaxis=xaxis,
                 yaxis={"title": {"text": "ms"}, "rangemode": "tozero"})}
         return figs
+
+    def _latency_traces(self, ok: np.ndarray) -> list[dict[str, Any]]:
+        """Each frame's latency (ms, frame due → tree at the sim) as points; a longer take as the
+        mean and the max of each bin of frames (a page cannot draw millions of points)."""
+        name = "frame due → tree at the sim"
+        if ok.sum() <= MAX_POINTS:
+            xs = np.flatnonzero(ok)
+            return [{"type": "scattergl", "mode": "markers", "name": name, "x": xs.tolist(),
+                     "y": np.round(self.latency[ok], 3).tolist(), "marker": {"size": 4, "color": "#1f77b4"},
+                     "hovertemplate": "frame %{x}: %{y:.2f} ms<extra></extra>"}]
+        width = -(-self.frames // MAX_POINTS)
+        starts = np.arange(0, self.frames, width)
+        n = np.add.reduceat(ok.astype(np.int64), starts)
+        total = np.add.reduceat(np.where(ok, self.latency, 0.0), starts)
+        top = np.fmax.reduceat(self.latency, starts)  # fmax: NaN (no tree) left out
+        has = n > 0
+        xs = (starts + (width - 1) / 2)[has].tolist()
+        return [{"type": "scattergl", "mode": "lines", "name": f"{name}, max of {width} frames",
+                 "x": xs, "y": np.round(top[has], 3).tolist(), "line": {"color": "#d62728", "width": 1}},
+                {"type": "scattergl", "mode": "lines", "name": f"{name}, mean of {width} frames",
+                 "x": xs, "y": np.round(total[has] / n[has], 3).tolist(), "line": {"color": "#1f77b4"}}]
 
     def page_config(self) -> dict[str, Any]:
         """What the replay page embeds: the take's length and rate, its figures and counts."""
