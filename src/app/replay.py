@@ -272,4 +272,6 @@ class Replay:
             return None
         xyz = self.points[0][t]
         have = np.flatnonzero(~np.isnan(xyz).any(axis=1))
-        return np.round(xyz[have], SCENE_ROUND), [self.points[1][i] for i in have]
+        labels = self.points[1]  # sim.c3d reads POINT:LABELS alone: past 255 points, no label
+        return np.round(xyz[have], SCENE_ROUND), [labels[i] if i < len(labels) else f"point {i + 1}"
+                                                  for i in have]
