@@ -162,21 +162,41 @@ def test_view_of_a_folder_that_is_no_run_is_a_one_line_error(tmp_path: Path, pro
         assert len(err) == 1 and err[0].startswith("camsel view: error:"), err
 
 
-def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, procs: Procs) -> None:
+def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, procs: Procs,
+                                                              chromium) -> None:
     port = free_port()
     out = tmp_path / "take"
     launch = procs.start([*CAMSEL, "launch", "--cameras", "2", "--markers", "10", "--rate", "10",
-                          "--frames", "30", "--run-id", "lingers", "--view", "--view-port", str(port),
+                          "--frames", "100", "--run-id", "lingers", "--view", "--view-port", str(port),
                           "--out", str(out)], log=tmp_path / "launch.log")
     url = f"http://127.0.0.1:{port}/"
     log = tmp_path / "launch.log"
-    _wait(lambda: "its replay stays at " + url in log.read_text(), 90, "the take ending")
+    driver = headless_chrome(chromium, "1200,900")
+    try:
+        def live() -> bool:
+            try:
+                return bool((_state(url)["live"] or {}).get("tree"))
+            except OSError:
+                return False  # not serving yet
+        _wait(live, 60, "the live page's first tree")
+        driver.set_page_load_timeout(60)
+        driver.get(url)  # the live page, open while the take runs ...
+        assert driver.title == "camsel view"
+        _wait(lambda: "its replay stays at " + url in log.read_text(), 90, "the take ending")
+        # ... turns into the take's replay by itself once the take is over
+        title = page_counts(driver, "return {t: document.title, f: document.getElementById('frame')"
+                            " && document.getElementById('frame').textContent}",
+                            lambda c: c["t"] == "camsel replay lingers" and c["f"] == "0", 30)
+        severe = finish_page(driver, tmp_path, "replay-after-live")
+    finally:
+        driver.quit()
+    assert title == {"t": "camsel replay lingers", "f": "0"} and not severe, (title, severe)
     results = json.loads((out / "results.json").read_text())
     assert results["status"] == "complete" and launch.poll() is None
     status, _, page = _get(url)
     assert status == 200 and "<title>camsel replay lingers</title>" in page
-    frame = json.loads(_get(url + "replay/frame/29")[2])
-    assert frame["frame"] == 29 and frame["outcome"] in ("kept", "partial", "late", "no_tree", "skipped")
+    frame = json.loads(_get(url + "replay/frame/99")[2])
+    assert frame["frame"] == 99 and frame["outcome"] in ("kept", "partial", "late", "no_tree", "skipped")
     assert _state(url)["replay"] == "lingers"
     launch.send_signal(signal.SIGTERM)  # now the view stops, with the take's own exit code
     assert launch.wait(timeout=30) == 0
