@@ -259,3 +259,32 @@ def test_view_of_a_running_take_folder_replays_it_when_it_ends(tmp_path: Path, p
     _wait(lambda: _state(url)["replay"] == "watched", 30, "the replay of the ended take")
     assert "<title>camsel replay watched</title>" in _get(url)[2]
     assert json.loads(_get(url + "replay/frame/119")[2])["frame"] == 119
+
+
+def test_take_from_the_form_on_a_rig_and_a_c3d_take_is_replayed(tmp_path: Path, procs: Procs) -> None:
+    """The form's rig file and C3D take reach the take (12 named cameras, the take's 51 markers),
+    and once the take is over the page is its replay."""
+    from test_view import _post
+
+    data = Path(__file__).parent / "data"
+    rig = tmp_path / "mouse.json"
+    imp = procs.start([*CAMSEL, "rig", "--import", str(data / "anipose-12cam-calibration.toml"),
+                       "--format", "anipose", "--out", str(rig)], log=tmp_path / "rig.log")
+    assert imp.wait(timeout=60) == 0
+    view = procs.start([*CAMSEL, "view", "--json", "--port", str(free_port()),
+                        "--out", str(tmp_path / "takes")], log=tmp_path / "view.log", pipe=True)
+    url = json.loads(first_line(view, 30))["url"]
+    status, reply = _post(url + "take", json.dumps({"rig": str(tmp_path / "nope.json")}).encode())
+    assert status == 400 and "no such file" in reply["error"], reply
+    status, take = _post(url + "take", json.dumps(
+        {"rig": str(rig), "markers_from": str(data / "vicon-nexus-51markers-100hz.c3d"),
+         "rate": 10, "frames": 20}).encode())
+    assert status == 200, take
+    _wait(lambda: _state(url)["replay"] == take["run"], 120, "the form's take replayed")
+    results = json.loads((Path(take["out"]) / "results.json").read_text())
+    assert results["params"]["cameras"] == 12 and results["params"]["markers"] == 51
+    assert results["params"]["markers_from"].endswith("vicon-nexus-51markers-100hz.c3d")
+    frame = json.loads(_get(url + "replay/frame/19")[2])
+    names = json.loads(rig.read_text())["cameras"]
+    cams = next(t for t in frame["fig"]["data"] if t["name"] == "cameras")
+    assert [t.split("<br>")[0] for t in cams["text"]] == [f"{c['name']} (camera {c['id']})" for c in names]
