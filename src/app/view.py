@@ -441,6 +441,7 @@ class Hub:
     def watch(self, endpoint: str, run: str, auth_file: str | Path | None = None) -> None:
         """Follow ``run`` on ``endpoint`` from now on (closing the previous feed)."""
         feed = Feed(endpoint, run, self.period_s, auth_file)
+        self._follow += 1  # an older take's folder no longer decides what the page shows
         old, self.feed = self.feed, feed
         self.replay, self.ended, self._last = None, None, None
         if old is not None:

@@ -131,8 +131,13 @@ function showTake(take) {
   $("take").textContent = `take ${take.run}: ${state}, pid ${take.pid}, results in ${take.out}`;
 }
 
+let replaySeen;  // the replay served when this page loaded (it may be opened from one, at /live)
 function render(s) {
-  if (s.replay) { location.assign("/"); return; }  // the take ended: its replay is the page now
+  if (s.replay !== replaySeen) {
+    // a take followed here ended: its replay is the page now
+    if (s.replay && replaySeen !== undefined) { location.assign("/"); return; }
+    replaySeen = s.replay;
+  }
   $("ended").textContent = s.ended || "";
   $("endpoint").textContent = s.endpoint || "—";
   showTake(s.take);
