@@ -155,11 +155,17 @@ def test_replay_of_a_simulate_run_shows_its_c3d_points(tmp_path: Path, procs: Pr
 
 
 def test_view_of_a_folder_that_is_no_run_is_a_one_line_error(tmp_path: Path, procs: Procs) -> None:
-    for target in (tmp_path / "nowhere", tmp_path):
+    failed = tmp_path / "failed"  # what launch leaves of a take that never played
+    failed.mkdir()
+    (failed / "results.json").write_text(json.dumps({"status": "failed", "reason": "no sim",
+                                                     "params": {"cameras": 2}, "run": {"id": "x"}}))
+    (failed / "rig.json").write_text(json.dumps({"cameras": []}))
+    for target, words in ((tmp_path / "nowhere", "not a directory"), (tmp_path, "not a run folder"),
+                          (failed, "no finished take (status failed)")):
         proc = procs.start([*CAMSEL, "view", str(target), "--port", "0"], log=tmp_path / "v.log")
         assert proc.wait(timeout=60) == 2
         err = (tmp_path / "v.log").read_text().strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("camsel view: error:"), err
+        assert len(err) == 1 and err[0].startswith("camsel view: error:") and words in err[0], err
 
 
 def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, procs: Procs,
