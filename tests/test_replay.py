@@ -92,10 +92,9 @@ def test_replay_page_timeline(take, chromium, tmp_path: Path) -> None:
         shown = "document.getElementById('frame').textContent"
         page_counts(driver, f"return {{f: {shown}}}", lambda c: c["f"] == "0", 30)
         first = driver.execute_script(MARKER_TRACES)
-        for _ in range(3):  # step ▶ three times
+        for step in ("1", "2", "3"):  # step ▶ three times, each once the last is drawn
             driver.execute_script("document.getElementById('next').click()")
-            page_counts(driver, f"return {{f: {shown}}}", lambda c: c["f"] != "0", 20)
-        got = page_counts(driver, f"return {{f: {shown}}}", lambda c: c["f"] == "3", 20)
+            got = page_counts(driver, f"return {{f: {shown}}}", lambda c, want=step: c["f"] == want, 20)
         third = driver.execute_script(MARKER_TRACES)
         # scrubbing: the range input set to frame 31, as a drag would
         driver.execute_script("const s = document.getElementById('scrub'); s.value = 31;"
