@@ -172,7 +172,7 @@ def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, pro
     port = free_port()
     out = tmp_path / "take"
     launch = procs.start([*CAMSEL, "launch", "--cameras", "2", "--markers", "10", "--rate", "10",
-                          "--frames", "100", "--run-id", "lingers", "--view", "--view-port", str(port),
+                          "--frames", "150", "--run-id", "lingers", "--view", "--view-port", str(port),
                           "--out", str(out)], log=tmp_path / "launch.log")
     url = f"http://127.0.0.1:{port}/"
     log = tmp_path / "launch.log"
