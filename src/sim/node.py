@@ -51,6 +51,7 @@ from camsel.geometry import Rig
 from camsel.rigio import load_rig
 from camsel.runspec import DEADLINE_FRACTION, Outputs
 from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser, rss_mb
+from coordinator.tree import association_tree
 from sim.evaluate import evaluate_tree, present_markers
 from sim.frames import Frame
 from sim.limits import check_sim_params
@@ -489,13 +490,35 @@ class Sim(Node):
         # the base frame's tree again on the frame message alone.
         rebuild = t % self.params.rebuild_every == 0
         for cams, pub in zip(self.hosts, self.input_pubs, strict=True) if rebuild else ():
-            starts, ends = images.offsets[cams], images.offsets[cams + 1]
-            xy = np.concatenate([images.centroids[a:b] for a, b in zip(starts, ends, strict=True)])
-            offsets = np.concatenate([[0], np.cumsum(ends - starts)])
-            pub.put(wire.encode(wire.make_input(self.run, t, cams, pred, offsets, xy, due,
-                                                budget, self.pace, stamps)))
+            pub.put(self._input_payload(t, frame, cams, due, budget, stamps))
         self.frame_pub.put(wire.encode(wire.make_frame(self.run, t, pred.shape[0], due,
                                                        budget, self.pace, stamps)))
+
+    def _input_payload(self, t: int, frame: Frame, cams: np.ndarray, due: int, budget: int,
+                       stamps: dict[str, int]) -> bytes:
+        """Frame t's input for the camnode process hosting ``cams``: their blobs and the
+        predictions."""
+        images = frame.images
+        starts, ends = images.offsets[cams], images.offsets[cams + 1]
+        xy = np.concatenate([images.centroids[a:b] for a, b in zip(starts, ends, strict=True)])
+        offsets = np.concatenate([[0], np.cumsum(ends - starts)])
+        return wire.encode(wire.make_input(self.run, t, cams, frame.predictions, offsets, xy, due,
+                                           budget, self.pace, stamps))
+
+    def _warm_up(self, frame: Frame) -> None:
+        """Run the per-frame path once on frame 0 before the clock starts (an input encoded, a
+        tree decoded and scored), so the first frames of the take do not pay for first calls
+        (numpy's first use of each routine) inside their budget, as the camnodes and the
+        coordinator do at their start. Nothing is sent."""
+        if self.floor:
+            return
+        tree = association_tree(np.zeros((self.n, self.n)), self.params.first_level, self.params.cost)
+        msg = wire.make_tree(self.run, 0, tree, [], 0, 0, self.budget_ns, {})
+        got = wire.decode_or_drop(wire.encode(msg), "tree", self.drops, run=self.run, n_cameras=self.n)
+        evaluate_tree(got["tree"] if got else tree, frame.images.observed, self.params.rays,
+                      present_markers(frame.truth))
+        for cams in self.hosts:
+            self._input_payload(0, frame, cams, 0, self.budget_ns, {"frame_pub": 0})
 
     def _render(self, source: Any, t: int, pred: np.ndarray, truth: np.ndarray) -> Frame:
         """Frame t's images (timed: the admission counts a render still to do)."""
@@ -533,6 +556,7 @@ class Sim(Node):
         # Frame 0 is rendered before the clock starts (the first render is the slowest); in
         # real time the others only when they will be sent, the skip decided first.
         first = self._render(source, *source.advance())
+        self._warm_up(first)
         t0 = wire.now_ns() + 2 * period
         with self.lock:
             self.playing, self.t_play_ns = True, wire.now_ns()
