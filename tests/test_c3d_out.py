@@ -169,3 +169,14 @@ def test_slots_of_a_hand_made_run(tmp_path: Path) -> None:
     assert (f["res"][1] == -1).all()
     t = read(tmp_path / "truth.c3d")
     assert np.allclose(t["xyz"][1], truth * 1e3, equal_nan=True)
+
+
+def test_labels_past_255_are_read_from_the_continuation_groups() -> None:
+    """C3D keeps at most 255 labels in POINT:LABELS and continues in LABELS2, LABELS3, …; a point
+    left without one is named by its index."""
+    from sim.c3d import point_labels
+
+    first = [f"M{i:03d}" for i in range(255)]
+    point = {"LABELS": {"value": [f"{x}  " for x in first]}, "LABELS2": {"value": ["GHOST_1"]}}
+    got = point_labels(point, 258)
+    assert got[:255] == first and got[255:] == ["GHOST_1", "point 256", "point 257"]

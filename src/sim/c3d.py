@@ -188,4 +188,14 @@ def read_points(path: Path) -> tuple[np.ndarray, list[str], float]:
     xyz = np.asarray(c["data"]["points"], float)[:3].transpose(2, 1, 0) * SCALES[unit]
     res = np.asarray(c["data"]["meta_points"]["residuals"], float)[0].T
     xyz[res < 0] = np.nan
-    return xyz, [str(s) for s in point["LABELS"]["value"]], float(point["RATE"]["value"][0])
+    return xyz, point_labels(point, xyz.shape[1]), float(point["RATE"]["value"][0])
+
+
+def point_labels(point: dict, n: int) -> list[str]:
+    """The ``n`` point labels of a C3D POINT group: LABELS, then LABELS2, LABELS3, … (the
+    standard's continuation past 255 labels); a point with none is ``point <i>``."""
+    labels: list[str] = []
+    for key in ["LABELS", *(f"LABELS{i}" for i in range(2, 2 + n // 255 + 1))]:
+        if key in point:
+            labels += [str(v).strip() for v in point[key]["value"]]
+    return labels[:n] + [f"point {i}" for i in range(len(labels), n)]
