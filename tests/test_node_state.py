@@ -201,6 +201,21 @@ def test_relay_in_the_coordinator_bundles_and_expires() -> None:
     assert node.bundle_pubs[1].sent[0]["frame"] == 0 and node.bundle_pubs[1].sent[0]["cams"] == []
 
 
+def test_relay_wait_sets_when_incomplete_bundles_go() -> None:
+    """The run spec's relay_wait_ms replaces the default 0.4 × budget: with 1.5 ms and a 10 ms
+    budget, frame 1's bundles (no table came) wait until due + 1.5 ms, not due + 4 ms."""
+    now = wire.now_ns()
+    hosts = {0: ([0], [1]), 1: ([1], [0])}
+    node = coordinator(2, hosts)
+    node.relay_wait_ns = int(1.5 * MS)
+    node._on_frame(wire.frame_key(RUN), wire.encode(wire.make_frame(RUN, 1, 5, now, 10 * MS)), now)
+    assert node.on_deadline(now + MS) == now + int(1.5 * MS)  # the next wake: the relay wait
+    assert node.bundle_pubs[0].sent == []
+    node.on_deadline(now + int(1.5 * MS))
+    assert [b["frame"] for b in node.bundle_pubs[0].sent] == [1]
+    assert node.bundle_pubs[0].sent[0]["cams"] == [] and node.stats["bundles_partial"] == 2
+
+
 def test_relay_does_not_wait_for_a_camera_that_became_ready_mid_frame() -> None:
     """Camera 2 comes back (its ready token) after frame 0 was seen: the sim sent it no input of
     frame 0, so host 0's bundle goes out with camera 1's table alone, not at the relay deadline;

@@ -106,6 +106,7 @@ BAD = [
     (("deadline_ms",), 1000.0, "deadline_ms (1000) exceeds budget_ms (900)"),
     (("table_wait_ms",), "x", "table_wait_ms must be a number"),
     (("table_wait_ms",), 400.0, "table_wait_ms (400) must be below the deadline (400 ms)"),
+    (("relay_wait_ms",), -1, "relay_wait_ms must be a number of ms >= 0 or null"),
     (("pace",), "fast", "pace must be one of realtime, lockstep"),
     (("exchange",), "bus", "exchange must be one of mesh, forward"),
     (("clock",), "sun", "clock must be one of"),
@@ -196,11 +197,13 @@ def test_launch_builds_the_spec_its_options_say(tmp_path: Path) -> None:
     args = build_parser().parse_args([
         "launch", "--cameras", "5", "--markers", "40", "--frames", "3", "--rate", "60",
         "--absent", "2", "--exchange", "mesh", "--deadline-ms", "30", "--run-id", "abc",
-        "--clock", "wall", "--save-trees", "--history", "50", "--out", str(tmp_path / "o")])
+        "--clock", "wall", "--save-trees", "--history", "50", "--relay-wait-ms", "5",
+        "--out", str(tmp_path / "o")])
     spec = check_launch(args).spec
     assert (spec.run, spec.rig, spec.rate, spec.budget_ms) == ("abc", "rig.json", 60.0, 50.0)
     assert spec.expect == (0, 1, 3, 4) and spec.exchange == "mesh" and spec.deadline_ms == 30.0
     assert spec.table_wait_ms is None and spec.clock == "wall" and spec.history == 50
+    assert spec.relay_wait_ms == 5.0  # an option of a setting's name needs no code in launch
     assert spec.startup_timeout_s == args.startup_timeout and spec.tree_timeout_s == args.tree_timeout
     assert spec.outputs == Outputs("sim-result.json", "frames.jsonl", "trees.jsonl")
     assert spec.params == RunParams(cameras=5, markers=40, frames=3)
@@ -230,3 +233,17 @@ def test_a_spec_can_hold_its_rig(tmp_path: Path) -> None:
     with pytest.raises(InputError) as err:
         RunSpec.from_dict(broken, "run.json")
     assert str(err.value).startswith("run.json: rig: ") and "\n" not in str(err.value)
+
+
+def test_relay_wait_must_come_before_the_cameras_table_wait() -> None:
+    """The forward exchange's bundle time: a bundle sent after the cameras stopped waiting for
+    tables is never used, so a relay wait at or past the table wait (200 ms here) is refused;
+    with the mesh exchange there is no relay and the field is not related to anything."""
+    ok = _spec(exchange="forward", relay_wait_ms=150.0)
+    assert RunSpec.from_dict(ok.to_dict()) == ok
+    assert RunSpec.from_dict({**ok.to_dict(), "relay_wait_ms": None}).relay_wait_ms is None
+    with pytest.raises(InputError, match=r"relay_wait_ms \(200\) must be below the cameras' table "
+                                         r"wait \(200 ms\)"):
+        RunSpec.from_dict({**ok.to_dict(), "relay_wait_ms": 200.0})
+    mesh = _spec(exchange="mesh", relay_wait_ms=500.0)
+    assert RunSpec.from_dict(mesh.to_dict()) == mesh

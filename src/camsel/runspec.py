@@ -41,6 +41,7 @@ FILE_NAME = "run.json"  # the spec's name in a launch's output directory, beside
 BUDGET_PERIODS = 3.0  # a real-time frame's default latency budget, in frame periods
 DEADLINE_FRACTION = 0.85  # the coordinator's default tree deadline: due + this share of the budget
 TABLE_WAIT_FRACTION = 0.5  # a camera's default wait for tables: due + this share of the budget
+RELAY_FRACTION = 0.4  # forward exchange: the relay's default bundle time, due + this share
 MAX_MS, MAX_S, MAX_RATE_HZ = 1e9, 1e6, 1e6  # upper bounds of every duration and rate
 _W = WorldConfig()
 
@@ -107,7 +108,10 @@ class RunSpec:
     budget after its due time; None when built means :func:`default_budget_ms`, and the file always
     holds the number. deadline_ms / table_wait_ms : the coordinator's tree deadline and the cameras'
     wait for neighbour tables after the due time (None: :data:`DEADLINE_FRACTION` /
-    :data:`TABLE_WAIT_FRACTION` of each frame's own budget). exchange : how tables reach a camera
+    :data:`TABLE_WAIT_FRACTION` of each frame's own budget). relay_wait_ms : forward exchange, when
+    the coordinator's relay sends a camera process its bundle with the tables it has, after the
+    due time (None: :data:`RELAY_FRACTION` of the budget; a whole bundle goes at once). exchange :
+    how tables reach a camera
     (forward: the coordinator's relay; mesh: directly). expect : the camera ids that take part,
     ascending (empty: every camera of the rig; the rest of the rig is absent). per_process : camera
     nodes per camnode process. history : frames of full per-frame detail each node keeps. floor :
@@ -125,6 +129,7 @@ class RunSpec:
     budget_ms: float | None = None
     deadline_ms: float | None = None
     table_wait_ms: float | None = None
+    relay_wait_ms: float | None = None
     exchange: str = "forward"
     expect: tuple[int, ...] = ()
     per_process: int = 1
@@ -319,7 +324,8 @@ def _check_values(s: RunSpec, source: str) -> None:
                               ("tree_timeout_s", s.tree_timeout_s, MAX_S, "s")):
         if not (_is_number(v) and 0 < v < hi):
             fail(f"{name} must be a number of {unit} > 0 and < {hi:g}, got {v!r}")
-    for name, v in (("deadline_ms", s.deadline_ms), ("table_wait_ms", s.table_wait_ms)):
+    for name, v in (("deadline_ms", s.deadline_ms), ("table_wait_ms", s.table_wait_ms),
+                    ("relay_wait_ms", s.relay_wait_ms)):
         if v is not None and not (_is_number(v) and 0 <= v < MAX_MS):
             fail(f"{name} must be a number of ms >= 0 or null, got {v!r}")
     if s.deadline_ms == 0:
@@ -339,3 +345,6 @@ def _check_values(s: RunSpec, source: str) -> None:
         fail(f"deadline_ms ({deadline:g}) exceeds budget_ms ({s.budget_ms:g}): no tree is kept")
     if wait >= deadline:
         fail(f"table_wait_ms ({wait:g}) must be below the deadline ({deadline:g} ms)")
+    if s.exchange == "forward" and s.relay_wait_ms is not None and s.relay_wait_ms >= wait:
+        fail(f"relay_wait_ms ({s.relay_wait_ms:g}) must be below the cameras' table wait "
+             f"({wait:g} ms): a bundle sent after it is never used")

@@ -10,9 +10,10 @@ disagreements counted.
 
 ``--exchange forward``: the coordinator also relays the tables (``coordinator.relay``): it
 subscribes to every ``tables/<h>`` and sends each camnode process whose cameras need tables of
-other processes one bundle per frame with those tables, as soon as they are in (or at 0.4 × the
-budget): on ``bundle/<h>``, or, for the processes that need every other camera's table (a dense
-rig), one shared ``bundle/all`` that the router fans out.
+other processes one bundle per frame with those tables, as soon as they are in (or at the run
+spec's ``relay_wait_ms`` after the due time, by default 0.4 × the budget): on ``bundle/<h>``,
+or, for the processes that need every other camera's table (a dense rig), one shared
+``bundle/all`` that the router fans out.
 
 ``--memory``: the levels above 0 are scored by :mod:`coordinator.memory` from every camera's table
 of the frame, kept in the frame's slot until its tree is built (the relay's ``tables/*`` with
@@ -34,7 +35,7 @@ import numpy as np
 
 from camsel import profiling, wire
 from camsel.errors import InputError
-from camsel.runspec import DEADLINE_FRACTION
+from camsel.runspec import DEADLINE_FRACTION, RELAY_FRACTION
 from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser, rss_mb
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.memory import MatchMemory
@@ -49,7 +50,6 @@ _TREE_PUB, _RELAY_CPU, _BUNDLE_PUB = (COORD_STAGES.index(s)
                                       for s in ("tree_pub", "relay_cpu_ns", "bundle_pub"))
 AHEAD = 64  # a row this many frames past the newest known frame is treated as bogus
 KEEP_BUILT = 256  # frames remembered as built, to refuse their late rows
-RELAY_FRACTION = 0.4  # forward exchange: bundles go out by due + this share of the budget
 
 
 @dataclass
@@ -75,7 +75,8 @@ class Coordinator(Node):
                  deadline_ms: float | None, startup_timeout_s: float, floor: bool = False,
                  expect: list[int] | None = None,
                  history: int = profiling.DEFAULT_HISTORY, *, memory: bool = False,
-                 rays: int = 2, rebuild_every: int = 1, axes: np.ndarray | None = None) -> None:
+                 rays: int = 2, rebuild_every: int = 1, axes: np.ndarray | None = None,
+                 relay_wait_ms: float | None = None) -> None:
         super().__init__("coordinator", run, exchange)
         self.memory, self.rays, self.rebuild_every = memory, rays, rebuild_every
         if memory and cost != "static" and axes is None:
@@ -84,6 +85,7 @@ class Coordinator(Node):
         self.expect = list(range(n)) if expect is None else expect
         self.n, self.cost, self.first_level, self.exchange = n, cost, first_level, exchange
         self.deadline_ns = None if deadline_ms is None else int(deadline_ms * 1e6)
+        self.relay_wait_ns = None if relay_wait_ms is None else int(relay_wait_ms * 1e6)
         self.startup_timeout_s = startup_timeout_s
         self.slots: dict[int, FrameRows] = {}
         self.built: set[int] = set()
@@ -304,7 +306,7 @@ class Coordinator(Node):
         slot.rec["frame_rx"] = rx
         if self.relay is not None and self.relay.pending(t):
             self.relay_due[t] = (due, budget)
-            self.wake_at(due + int(RELAY_FRACTION * budget))
+            self.wake_at(self._relay_at(due, budget))
 
     # ---- reuse (--rebuild-every K) -----------------------------------------------------------
     def _reuse(self, t: int, frame_pub: int, rx: int, due: int, budget: int) -> None:
@@ -443,7 +445,7 @@ class Coordinator(Node):
             return
         self.relay_due.setdefault(t, (msg["due_ns"], msg["budget_ns"]))
         if self.relay.pending(t):
-            self.wake_at(msg["due_ns"] + int(RELAY_FRACTION * msg["budget_ns"]))
+            self.wake_at(self._relay_at(msg["due_ns"], msg["budget_ns"]))
         pub = msg["stamps"].get("table_pub", 0)
         entries = {c: (table, nc, npb, pub) for (c, table), nc, npb in zip(
             wire.split_tables(msg).items(), msg["n_certain"], msg["n_probable"], strict=True)}
@@ -457,11 +459,16 @@ class Coordinator(Node):
         if msg is not None and msg["cmd"] == "stop":
             self.request_stop()
 
+    def _relay_at(self, due: int, budget: int) -> int:
+        """When the relay sends a frame's bundles with what it has (stamp clock, ns)."""
+        return due + (self.relay_wait_ns if self.relay_wait_ns is not None
+                      else int(RELAY_FRACTION * budget))
+
     def on_deadline(self, now: int) -> int | None:
         """Build every tree whose deadline passed, release overdue bundles; the next deadline."""
         nxt = None
         for t, (due, budget) in list(self.relay_due.items()):
-            at = due + int(RELAY_FRACTION * budget)
+            at = self._relay_at(due, budget)
             if at <= now:
                 self._send_bundles(t, self.relay.expire(t), partial=True)
                 self.relay_due.pop(t, None)
@@ -490,7 +497,8 @@ def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Coordinator:
     return Coordinator(rig.n_cameras, spec.run, p.cost, p.first_level, spec.exchange,
                        spec.deadline_ms, spec.startup_timeout_s, spec.floor,
                        spec.expected(rig.n_cameras), spec.history, memory=p.memory, rays=p.rays,
-                       rebuild_every=p.rebuild_every, axes=rig.optical_axes)
+                       rebuild_every=p.rebuild_every, axes=rig.optical_axes,
+                       relay_wait_ms=spec.relay_wait_ms)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -162,6 +162,11 @@ def _add_timing_arguments(g: Any) -> None:
     g.add_argument("--table-wait-ms", type=float, default=None,
                    help="a camera sends partial rows this long after the frame's due time, >= 0 and "
                         "below the deadline (default 0.5 × the budget)")
+    g.add_argument("--relay-wait-ms", type=float, default=None,
+                   help="forward exchange: the coordinator sends each camera process its bundle "
+                        "of neighbour tables this long after the frame's due time with the tables "
+                        "it has (at once when all are in), >= 0 and below the table wait (default "
+                        "0.4 × the budget)")
     g.add_argument("--startup-timeout", type=float, default=180.0,
                    help="seconds to wait for every node to be ready, > 0 (default 180)")
     g.add_argument("--tree-timeout", type=float, default=25.0,
