@@ -186,7 +186,7 @@ class CamNode(Node):
         for j in self.ids:
             payload = wire.encode(wire.make_voxels(run, j, self.voxels[j]))
             self.queryable("voxels", wire.voxels_key(run, j), lambda p=payload: p)
-            self.queryable("stats", wire.stats_key(run, "camnode", j), lambda j=j: self.report(j))
+        self.declare_reports()
         self.queryable("host", wire.host_key(run, self.host), self._host_reply)
         self.subscribe("control", wire.control_key(run), self._on_control)
         self.subscribe("tree", wire.tree_key(run), self._on_tree)
@@ -436,11 +436,6 @@ class CamNode(Node):
             if not self.records.has(t) and (row := self.records.row(t)) is not None:
                 row[CAM_STAGES.index("tree_rx")] = rx
 
-    def _on_control(self, key: str, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
-        if msg is not None and msg["cmd"] == "stop":
-            self.request_stop()
-
     def on_deadline(self, now: int) -> int | None:
         """Send the rows of every frame whose table deadline passed; return the next deadline."""
         nxt = None
@@ -452,13 +447,6 @@ class CamNode(Node):
             elif nxt is None or slot.wait_until < nxt:
                 nxt = slot.wait_until
         return nxt
-
-    def final_reports(self) -> None:
-        """Put every hosted camera's report on its stats key once, on stop: a subscriber that
-        listens then gets it after the queryables are gone (a put, not stored: best effort)."""
-        with self.lock:
-            for j in self.ids:
-                self.put("stats", wire.stats_key(self.run, "camnode", j), self.report(j))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -173,8 +173,24 @@ class Node:
     def setup(self) -> None:
         """The role's start-up: declarations, waits, ready token (docs/protocol.md §8)."""
 
+    def report(self, ident: int) -> bytes | None:
+        """The end-of-run report of this process's node ``ident`` (a role's counters, CPU,
+        memory and stamps); None: the role reports nothing."""
+        return None
+
+    def declare_reports(self) -> None:
+        """A queryable ``stats/<role>/<id>`` answering :meth:`report` for each of :meth:`idents`."""
+        for i in self.idents():
+            self.queryable("stats", wire.stats_key(self.run, self.role, i), lambda i=i: self.report(i))
+
     def final_reports(self) -> None:
-        """The role's end-of-run reports, put once on stop."""
+        """Put each node's report on its stats key once, on stop: a subscriber that listens then
+        gets it after the queryables are gone (a put, not stored: best effort)."""
+        with self.lock:
+            for i in self.idents():
+                payload = self.report(i)
+                if payload is not None:
+                    self.put("stats", wire.stats_key(self.run, self.role, i), payload)
 
     def serve(self) -> int:
         """The process after start-up checks: :meth:`setup`, keep time until a stop command or

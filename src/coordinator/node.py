@@ -131,7 +131,7 @@ class Coordinator(Node):
             for t in list(self.relay.frames):
                 self._send_bundles(t, self.relay.recheck(t, self._relay_hosts(t)))
 
-    def report(self) -> bytes:
+    def report(self, ident: int = 0) -> bytes:
         """Counters, CPU, memory (peak, VmRSS at ready and now) and the stamps of the last
         ``history`` trees built."""
         frames, table = self.records.window(self.records.table[:, _TREE_PUB] > 0)
@@ -179,7 +179,7 @@ class Coordinator(Node):
 
     def setup(self) -> None:
         run = self.run
-        self.queryable("stats", wire.stats_key(run, "coordinator", 0), self.report)
+        self.declare_reports()
         self.subscribe("control", wire.control_key(run), self._on_control)
         self.subscribe("frame", wire.frame_key(run), self._on_frame)
         if self.cost != "static":
@@ -454,11 +454,6 @@ class Coordinator(Node):
         if row is not None:
             row[_RELAY_CPU] += time.thread_time_ns() - cpu0
 
-    def _on_control(self, key: str, payload: bytes, rx: int) -> None:
-        msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
-        if msg is not None and msg["cmd"] == "stop":
-            self.request_stop()
-
     def _relay_at(self, due: int, budget: int) -> int:
         """When the relay sends a frame's bundles with what it has (stamp clock, ns)."""
         return due + (self.relay_wait_ns if self.relay_wait_ns is not None
@@ -481,10 +476,6 @@ class Coordinator(Node):
             elif nxt is None or slot.deadline < nxt:
                 nxt = slot.deadline
         return nxt
-
-    def final_reports(self) -> None:
-        with self.lock:
-            self.put("stats", wire.stats_key(self.run, "coordinator", 0), self.report())
 
 
 def build_parser() -> argparse.ArgumentParser:
