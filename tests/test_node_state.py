@@ -15,6 +15,7 @@ from camnode.node import CamNode
 from camnode.partition import neighbours, overlap_counts, overlap_graph, space_partition
 from camsel import wire
 from camsel.geometry import axis_sines_row
+from camsel.runspec import TABLE_WAIT_FRACTION
 from coordinator.node import Coordinator
 from coordinator.relay import TableRelay
 from sim.simulate import RunParams, frame_source, frame_tables, make_rig
@@ -99,14 +100,15 @@ def test_table_deadline_sends_partial_rows_and_late_tables_are_dropped(world) ->
     now = wire.now_ns()
     node._on_input(wire.input_key(RUN, 2), input_of(frame, 5, [2], now, 10 * MS), now)
     assert node.rows_pub.sent == []
-    assert node.on_deadline(now + 4 * MS) == now + 5 * MS  # table wait: 0.5 × budget
-    node.on_deadline(now + 5 * MS)
+    wait = int(TABLE_WAIT_FRACTION * 10 * MS)  # the table wait: its share of the 10 ms budget
+    assert node.on_deadline(now + wait - MS) == now + wait
+    node.on_deadline(now + wait)
     (rows,) = node.rows_pub.sent
     assert node.stats["rows_partial"] == 1
     assert not rows["rows"].any()  # no neighbour table came: every cost is 0
     k = sorted(node.needs)[0]
     late = wire.make_tables(RUN, 5, [k], [offline[k]], [0], [0], now, 10 * MS)
-    node._on_tables(wire.tables_key(RUN, k), wire.encode(late), now + 6 * MS)
+    node._on_tables(wire.tables_key(RUN, k), wire.encode(late), now + wait + MS)
     assert node.drops.count("tables/late") == 1 and len(node.rows_pub.sent) == 1
 
 
@@ -114,7 +116,8 @@ def test_an_input_past_its_table_deadline_is_skipped_not_computed(world) -> None
     _, _, frame = world
     node = camnode(world, [3])
     due = wire.now_ns()
-    node._on_input(wire.input_key(RUN, 3), input_of(frame, 7, [3], due, 10 * MS), due + 6 * MS)
+    past = int(TABLE_WAIT_FRACTION * 10 * MS) + MS  # past the table wait of a 10 ms budget
+    node._on_input(wire.input_key(RUN, 3), input_of(frame, 7, [3], due, 10 * MS), due + past)
     assert node.stats["skip:expired"] == 1
     assert node.tables_pub.sent == [] and node.rows_pub.sent == []
     # The same frame again is stale: it is not computed a second time.
@@ -252,7 +255,7 @@ def test_partial_rows_are_flagged_and_the_tree_says_so(world) -> None:
     node = camnode(world, [2], exchange="mesh")
     now = wire.now_ns()
     node._on_input(wire.input_key(RUN, 2), input_of(frame, 5, [2], now, 10 * MS), now)
-    node.on_deadline(now + 5 * MS)
+    node.on_deadline(now + int(TABLE_WAIT_FRACTION * 10 * MS))  # the table wait ran out
     (rows,) = node.rows_pub.sent
     assert rows["partial"] is True
     # The coordinator passes it on: a tree whole in cameras but built on a partial row.

@@ -202,7 +202,9 @@ def test_launch_builds_the_spec_its_options_say(tmp_path: Path) -> None:
     spec = check_launch(args).spec
     assert (spec.run, spec.rig, spec.rate, spec.budget_ms) == ("abc", "rig.json", 60.0, 50.0)
     assert spec.expect == (0, 1, 3, 4) and spec.exchange == "mesh" and spec.deadline_ms == 30.0
-    assert spec.table_wait_ms is None and spec.clock == "wall" and spec.history == 50
+    # A deadline given alone: the cameras' wait is its default share of it (30 × 0.75 / 0.85 ms)
+    assert spec.table_wait_ms == pytest.approx(30 * 0.75 / 0.85)
+    assert spec.clock == "wall" and spec.history == 50
     assert spec.relay_wait_ms == 5.0  # an option of a setting's name needs no code in launch
     assert spec.startup_timeout_s == args.startup_timeout and spec.tree_timeout_s == args.tree_timeout
     assert spec.outputs == Outputs("sim-result.json", "frames.jsonl", "trees.jsonl")

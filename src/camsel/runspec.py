@@ -40,7 +40,9 @@ SPEC_VERSION = 1
 FILE_NAME = "run.json"  # the spec's name in a launch's output directory, beside rig.json
 BUDGET_PERIODS = 3.0  # a real-time frame's default latency budget, in frame periods
 DEADLINE_FRACTION = 0.85  # the coordinator's default tree deadline: due + this share of the budget
-TABLE_WAIT_FRACTION = 0.5  # a camera's default wait for tables: due + this share of the budget
+TABLE_WAIT_FRACTION = 0.75  # a camera's default wait for tables: due + this share of the budget
+# (bench/waits.py: at N = 20, K = 10, 120 Hz, 0.5 kept 53–92 % of frames, most misses rows made
+# without a table that was still on its way; 0.75 kept 95 %, leaving 0.1 × the budget for the rows)
 RELAY_FRACTION = 0.4  # forward exchange: the relay's default bundle time, due + this share
 MAX_MS, MAX_S, MAX_RATE_HZ = 1e9, 1e6, 1e6  # upper bounds of every duration and rate
 _W = WorldConfig()

@@ -168,6 +168,10 @@ def _timings(args: argparse.Namespace) -> tuple[float, float, float]:
         raise InputError(f"--deadline-ms ({deadline:g}) must not exceed the latency budget "
                          f"({how}: {budget:g} ms): a tree built after it is never kept")
     wait = args.table_wait_ms if args.table_wait_ms is not None else TABLE_WAIT_FRACTION * budget
+    if args.table_wait_ms is None and args.deadline_ms is not None:
+        # A deadline given alone: the cameras' wait keeps its default share of it, and the spec
+        # carries that number (a share of each frame's budget could fall after the deadline).
+        wait = args.table_wait_ms = deadline * TABLE_WAIT_FRACTION / DEADLINE_FRACTION
     if wait >= deadline:
         w = f"{wait:g}" if args.table_wait_ms is not None else \
             f"default {TABLE_WAIT_FRACTION:g} × budget = {wait:g}"

@@ -161,7 +161,8 @@ def _add_timing_arguments(g: Any) -> None:
                         "the rows in by then, > 0 and at most the budget (default 0.85 × the budget)")
     g.add_argument("--table-wait-ms", type=float, default=None,
                    help="a camera sends partial rows this long after the frame's due time, >= 0 and "
-                        "below the deadline (default 0.5 × the budget)")
+                        "below the deadline (default 0.75 × the budget; with --deadline-ms alone, "
+                        "0.75/0.85 of it)")
     g.add_argument("--relay-wait-ms", type=float, default=None,
                    help="forward exchange: the coordinator sends each camera process its bundle "
                         "of neighbour tables this long after the frame's due time with the tables "
