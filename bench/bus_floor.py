@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import sys
 
-from app.cli import main
+from camsel_cli.cli import main
 
 if __name__ == "__main__":
     argv = sys.argv[1:]

@@ -42,7 +42,7 @@ Sections (all run by default; --only SECTION runs one):
    projected e2e p50/p99 ms, verdict.
 2. max-rate — the highest rate kept, per N (--rate-n, default 10,20,50,100) × K (--rate-k,
    default 1,10; K > 1 only where N ≥ 2K), M = 300: `camsel capacity` of each configuration
-   (app.commands.capacity.find_capacity: short probes bisected over its ladder of rates ~10 %
+   (camsel_cli.commands.capacity.find_capacity: short probes bisected over its ladder of rates ~10 %
    apart up to --rate-max Hz, default 240, the rate kept confirmed by a second probe, kept = kept %
    ≥ 99; --rate-budget-s seconds each, default 90; probes of at least --rate-frames frames,
    default 150), then a take right after it at the rate found (--after-frames, default 600):
@@ -108,9 +108,9 @@ from typing import Any
 import numpy as np
 from soak import Sampler  # bench/ is on sys.path: these run as scripts
 
-from app.cli import build_parser
-from app.commands import capacity, profile
-from app.commands import launch as launch_cmd
+from camsel_cli.cli import build_parser
+from camsel_cli.commands import capacity, profile
+from camsel_cli.commands import launch as launch_cmd
 
 SECTIONS = ("kept", "max-rate", "lockstep", "overload", "exchange")
 ROLES = ("sim", "camnode", "coordinator", "router")

@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from app.commands.capacity import cpu_model
 from camsel.config import COSTS, RAYS
 from camsel.rays import back_project
+from camsel_cli.commands.capacity import cpu_model
 from coordinator.reconstruct import MODES, reconstruct_tree
 from sim.experiment import COMBOS
 from sim.reconstruct import all_pairs, frame_labels, oracle, score_points
@@ -310,7 +310,7 @@ def grid_markdown(seeds: int, frames: int, take_frames: int) -> str:
     from io import StringIO
     from tempfile import TemporaryDirectory
 
-    from app.cli import main as cli
+    from camsel_cli.cli import main as cli
 
     t0 = time.perf_counter()
     accs: dict = defaultdict(_Acc)

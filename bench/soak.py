@@ -88,7 +88,7 @@ class Sampler:
 def launch_argv(out: Path, cameras: int, frames: int, rate: float, pace: str, markers: int,
                 per_process: int, extra: list[str] | None = None) -> list[str]:
     """The `camsel launch` command line of a soak."""
-    return [sys.executable, "-m", "app.cli", "launch", "--cameras", str(cameras),
+    return [sys.executable, "-m", "camsel_cli.cli", "launch", "--cameras", str(cameras),
             "--markers", str(markers), "--frames", str(frames), "--rate", repr(rate),
             "--pace", pace, "--per-process", str(per_process), "--out", str(out), "--json",
             *(extra or [])]

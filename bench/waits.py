@@ -23,8 +23,8 @@ from pathlib import Path
 
 from latency import _f, _why, cpu_model, git_state, machine_header, md_table, progress, skipped, stats
 
-from app.cli import build_parser
-from app.commands import launch as launch_cmd
+from camsel_cli.cli import build_parser
+from camsel_cli.commands import launch as launch_cmd
 
 COLUMNS = ("N", "K", "Hz", "budget ms", "table wait", "deadline", "kept %", "partial",
            "(rows partial)", "late", "skipped", "round trip p99 ms")

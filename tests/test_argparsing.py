@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from app.cli import main
 from camsel.argparsing import Parser, suggest
+from camsel_cli.cli import main
 
 
 def usage_error(capsys: pytest.CaptureFixture[str], *argv: str) -> str:

@@ -11,7 +11,7 @@ import ezc3d
 import numpy as np
 import pytest
 
-from app.cli import main
+from camsel_cli.cli import main
 from sim.c3d import RunC3D, marker_labels
 from sim.reconstruct import DUPLICATE, GHOST
 from sim.simulate import RunParams, frame_source, make_rig

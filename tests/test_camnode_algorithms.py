@@ -420,7 +420,7 @@ def test_static_rows_equal_static_matrix():
 # ------------------------------------------------------------------ camsel costs
 
 def _run_costs(argv):
-    from app.commands import costs
+    from camsel_cli.commands import costs
     p = argparse.ArgumentParser()
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")

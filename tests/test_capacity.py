@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 from _procs import alive
 
-from app.commands import capacity
-from app.commands.capacity import Probe, bisect_rates, ladder, probe_frames
+from camsel_cli.commands import capacity
+from camsel_cli.commands.capacity import Probe, bisect_rates, ladder, probe_frames
 
 CAMSEL = str(Path(sys.executable).with_name("camsel"))
 RATES = [float(r) for r in capacity.LADDER]
@@ -196,7 +196,7 @@ def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.Monke
 
 
 def test_help_texts() -> None:
-    from app.cli import build_parser
+    from camsel_cli.cli import build_parser
 
     parser = build_parser()
     assert "capacity" in parser.format_help()  # every subcommand's HELP line is %-formatted

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import pytest
 
-from app.commands._checks import MAX_SESSIONS, RUN_OUTPUTS, prepare_out
 from camsel import wire
 from camsel.errors import InputError
 from camsel.rigio import rig_to_dict, save_rig
 from camsel.zconf import free_port
+from camsel_cli.commands._checks import MAX_SESSIONS, RUN_OUTPUTS, prepare_out
 from sim.frames import rig_rng
 from sim.rig import generate_rig
 
@@ -327,7 +327,7 @@ def test_memory_refusal_names_a_per_process_that_fits(monkeypatch: pytest.Monkey
     """A grid that 40 camnode processes cannot each hold fits in fewer: the refusal names the
     smallest --per-process K whose estimate fits, and its estimate is at least the 40 copies of
     the partition itself (one bool per camera and voxel in every process)."""
-    from app.commands import _checks
+    from camsel_cli.commands import _checks
     from sim.limits import launch_needs
     from sim.simulate import RunParams
 

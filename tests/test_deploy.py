@@ -22,9 +22,9 @@ import pytest
 import zenoh
 from _procs import Procs, first_line, group_alive
 
-from app import cli
 from camsel import wire
 from camsel.zconf import client_config, free_port
+from camsel_cli import cli
 
 pytestmark = pytest.mark.integration
 
@@ -39,7 +39,7 @@ LOCKSTEP = ["--pace", "lockstep", "--deadline-ms", "2000", "--table-wait-ms", "1
 
 def _router_argv(*args: str) -> list[str]:
     """`camsel router ARGS` as a subprocess (this interpreter, so the venv's package)."""
-    return [sys.executable, "-m", "app.cli", "router", *args]
+    return [sys.executable, "-m", "camsel_cli.cli", "router", *args]
 
 
 def _command(name: str, argv: list[str]) -> int:
@@ -117,8 +117,8 @@ def test_cli_router_in_process(capsys):
 
 
 def test_router_module_entry_point(procs):
-    """`python -m app.commands.router` behaves as `camsel router`."""
-    p = procs.start([sys.executable, "-m", "app.commands.router", "--listen", "tcp/127.0.0.1"])
+    """`python -m camsel_cli.commands.router` behaves as `camsel router`."""
+    p = procs.start([sys.executable, "-m", "camsel_cli.commands.router", "--listen", "tcp/127.0.0.1"])
     assert p.wait(timeout=30.0) == 2
 
 

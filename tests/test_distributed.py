@@ -35,7 +35,7 @@ async def launch(out: Path, *args: str, timeout: float = LAUNCH_TIMEOUT_S,
                  on_ready=None) -> tuple[int, str, str]:
     """Run `camsel launch ... --out OUT`; return (exit code, stdout, stderr)."""
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "app.cli", "launch", *args, "--out", str(out),
+        sys.executable, "-m", "camsel_cli.cli", "launch", *args, "--out", str(out),
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, start_new_session=True)
     try:
         if on_ready is None:
@@ -73,7 +73,7 @@ def simulate_json(args: list[str]) -> dict:
     import contextlib
     import io
 
-    from app.cli import main
+    from camsel_cli.cli import main
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert main(["simulate", "--json", "--match", "off", *args]) == 0  # no wall times
@@ -390,7 +390,7 @@ def test_simulate_reference_is_reproducible_across_processes() -> None:
     interpreter (no state of this process leaks into it), and another seed gives another run."""
     import subprocess
     args = ["--cameras", "8", "--markers", "100", "--frames", "3", "--seed", "3"]
-    fresh = subprocess.run([sys.executable, "-m", "app.cli", "simulate", "--json", "--match", "off",
+    fresh = subprocess.run([sys.executable, "-m", "camsel_cli.cli", "simulate", "--json", "--match", "off",
                             *args],
                            capture_output=True, text=True, timeout=120, check=True)
     assert canon(json.loads(fresh.stdout)) == canon(simulate_json(args))

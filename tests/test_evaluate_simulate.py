@@ -271,13 +271,13 @@ def test_simulate_with_rig_file(tmp_path):
 @pytest.fixture(autouse=True)
 def _only_our_commands(monkeypatch):
     """Build the CLI with just the subcommands under test (the others are tested elsewhere)."""
-    import app.cli
+    import camsel_cli.cli
 
-    monkeypatch.setattr(app.cli, "COMMANDS", ("simulate", "experiment"))
+    monkeypatch.setattr(camsel_cli.cli, "COMMANDS", ("simulate", "experiment"))
 
 
 def test_cli_simulate_table_and_json(capsys):
-    from app.cli import main
+    from camsel_cli.cli import main
 
     assert main(["simulate", "--cameras", "10", "--markers", "50", "--rays", "3",
                  "--cost", "static", "--first-level", "max"]) == 0
@@ -294,7 +294,7 @@ def test_cli_simulate_table_and_json(capsys):
     ["--sigma", "0"], ["--sigma", "nan"], ["--dropout", "1.5"], ["--spurious", "-1"],
     ["--cost", "nope"], ["--rays", "4"], ["--rig", "/nonexistent/rig.json"]])
 def test_cli_simulate_bad_args_exit_2(argv, capsys):
-    from app.cli import main
+    from camsel_cli.cli import main
 
     try:
         code = main(["simulate", "--markers", "10", "--cameras", "4"] + argv)
@@ -308,7 +308,7 @@ def test_cli_simulate_bad_args_exit_2(argv, capsys):
 # --- experiment ------------------------------------------------------------------------------
 
 def test_experiment_small_end_to_end(tmp_path, capsys):
-    from app.cli import main
+    from camsel_cli.cli import main
     from sim.experiment import GRIDS
 
     out = tmp_path / "exp"
@@ -341,7 +341,7 @@ def test_experiment_small_end_to_end(tmp_path, capsys):
 
 
 def test_experiment_bad_args(capsys):
-    from app.cli import main
+    from camsel_cli.cli import main
 
     assert main(["experiment", "--grid", "small", "--repeats", "0"]) == 2
     assert "repeats" in capsys.readouterr().err

@@ -39,7 +39,7 @@ class Take:
     def __init__(self, out: Path, *args: str) -> None:
         self.out, self.run = out, f"faults-{uuid.uuid4().hex[:8]}"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "launch", *args, "--run-id", self.run, "--out",
+            [sys.executable, "-m", "camsel_cli.cli", "launch", *args, "--run-id", self.run, "--out",
              str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             start_new_session=True)
         self.err: list[str] = []

@@ -359,7 +359,7 @@ async def run_launch(out: Path, *args: str, timeout: float = 120.0, on_ready=Non
     """`camsel launch ... --out OUT`: (exit code, stdout, stderr); every child it started is gone
     afterwards (killed and reported if not). ``on_ready`` runs once launch says all are ready."""
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "app.cli", "launch", *args, "--out", str(out),
+        sys.executable, "-m", "camsel_cli.cli", "launch", *args, "--out", str(out),
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, start_new_session=True)
     err_lines: list[bytes] = []
     try:
@@ -387,7 +387,7 @@ async def run_launch(out: Path, *args: str, timeout: float = 120.0, on_ready=Non
 
 
 def simulate_json(args: list[str]) -> dict:
-    from app.cli import main
+    from camsel_cli.cli import main
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert main(["simulate", "--json", *args]) == 0
@@ -603,7 +603,7 @@ async def test_second_run_with_the_same_run_id_is_refused(tmp_path: Path) -> Non
         # The first take's own spec: the same run id, read by each node started by hand.
         common = ["--spec", str(first / "run.json"), "--connect", endpoint]
         argvs = {
-            "launch": ["app.cli", "launch", *args, "--run-id", run, "--router", endpoint,
+            "launch": ["camsel_cli.cli", "launch", *args, "--run-id", run, "--router", endpoint,
                        "--out", str(second)],
             "camnode": ["camnode.node", "--id", "3", *common],
             "coordinator": ["coordinator.node", *common],

@@ -210,7 +210,7 @@ def test_small_and_all_zero(n):
 
 def test_option_is_known_everywhere():
     assert "matching" in FIRST_LEVELS
-    from app.cli import main
+    from camsel_cli.cli import main
     with pytest.raises(SystemExit) as exc:  # argparse accepts it (then --help exits 0)
         main(["simulate", "--first-level", "matching", "--help"])
     assert exc.value.code == 0

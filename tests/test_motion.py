@@ -16,9 +16,9 @@ import ezc3d
 import numpy as np
 import pytest
 
-from app import cli
 from camsel.config import WorldConfig
 from camsel.errors import InputError
+from camsel_cli import cli
 from sim.evaluate import evaluate_tree
 from sim.frames import FrameSource, rig_rng
 from sim.motion import (
@@ -357,7 +357,7 @@ def test_simulate_markers_from_reports_the_motion_block():
     (["--rate", "-5"], "--rate must be"),
 ])
 def test_simulate_markers_from_bad_input_is_one_line_exit_2(argv, why):
-    r = subprocess.run([sys.executable, "-m", "app.cli", "simulate", "--markers-from", str(C3D),
+    r = subprocess.run([sys.executable, "-m", "camsel_cli.cli", "simulate", "--markers-from", str(C3D),
                         *argv], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1

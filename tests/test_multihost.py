@@ -24,8 +24,8 @@ from pathlib import Path
 import pytest
 from _procs import first_line
 
-from app import cli
 from camsel.rigio import load_rig
+from camsel_cli import cli
 from sim.simulate import RunParams, simulate_frames
 
 pytestmark = pytest.mark.integration
@@ -119,7 +119,7 @@ def test_take_across_netns_hosts_survives_a_cut_link(netns_rig, tmp_path):
     name, procs = netns_rig
     t_start = time.monotonic()
     router = _in_ns(procs, f"{name}-router",
-                    [sys.executable, "-m", "app.cli", "router", "--listen", ENDPOINT],
+                    [sys.executable, "-m", "camsel_cli.cli", "router", "--listen", ENDPOINT],
                     tmp_path / "router.log", stdout_pipe=True)
     assert first_line(router, 30.0) == f"router listening on {ENDPOINT}"
     run = f"netns-{name}"

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from app.commands.launch import format_drops, id_list
 from camsel.profiling import format_latency, ms_text
+from camsel_cli.commands.launch import format_drops, id_list
 
 
 def test_ms_text_reads_microseconds_as_milliseconds() -> None:

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.commands import profile
 from camsel import profiling
+from camsel_cli.commands import profile
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PROFILE_TIMEOUT_S = 180.0
@@ -286,7 +286,7 @@ def test_cpu_split_by_hand() -> None:
 def test_profile_floor_json(tmp_path: Path) -> None:
     out = tmp_path / "prof"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "profile", "--cameras", "4", "--markers", "50",
+        [sys.executable, "-m", "camsel_cli.cli", "profile", "--cameras", "4", "--markers", "50",
          "--frames", "60", "--rate", "60", "--floor", "--json", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
@@ -411,7 +411,7 @@ def test_stage_samples_with_missing_stamps() -> None:
 
 
 def test_overload_warning_only_when_realtime_misses() -> None:
-    from app.commands.launch import overload_warning
+    from camsel_cli.commands.launch import overload_warning
 
     def lat(pace: str, kept: int, skipped: int, partial: int, late: int) -> dict:
         take = {"total": 1000, "kept": kept, "skipped": skipped, "partial": partial, "late": late,

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CAMSEL = [sys.executable, "-m", "app.cli"]
+CAMSEL = [sys.executable, "-m", "camsel_cli.cli"]
 TIMEOUT_S = 120
 
 
@@ -131,8 +131,8 @@ class _Payload:
 
 
 def test_take_progress_counts_played_frames_and_ignores_garbage():
-    from app.progress import TakeProgress
     from camsel import wire
+    from camsel_cli.progress import TakeProgress
 
     tp = TakeProgress(None, "r1", 10, False)  # off: no subscriber; fed by hand below
     seen = []

@@ -253,7 +253,7 @@ TAKE = {"total": 1000, "kept": 600, "partial": 50, "late": 30, "no_tree": 20, "s
 
 
 def test_one_take_summary_and_the_misses_by_cause() -> None:
-    from app.commands.launch import overload_warning
+    from camsel_cli.commands.launch import overload_warning
 
     assert profiling.format_take(TAKE, 25.0) == (
         "take: 1000 frames, 600 kept (60.0 %: whole tree within the 25 ms budget), 50 partial, "

@@ -41,7 +41,7 @@ OUTAGE_S = 2.0  # how long the router stays dead: the fault itself, not a synchr
 
 def _router(procs: Procs, endpoint: str) -> subprocess.Popen:
     """`camsel router --listen ENDPOINT` as its own process, returned once it listens."""
-    p = procs.start([sys.executable, "-m", "app.cli", "router", "--listen", endpoint], pipe=True,
+    p = procs.start([sys.executable, "-m", "camsel_cli.cli", "router", "--listen", endpoint], pipe=True,
                     cwd=REPO)
     assert first_line(p, LINE_TIMEOUT_S) == f"router listening on {endpoint}"
     return p
@@ -126,7 +126,7 @@ def test_take_survives_router_restart(procs, tmp_path):
     router = _router(procs, endpoint)
     n, frames, rate = 4, 150, 10.0
     out = tmp_path / "take"
-    launch = procs.start([sys.executable, "-m", "app.cli", "launch", "--router", endpoint,
+    launch = procs.start([sys.executable, "-m", "camsel_cli.cli", "launch", "--router", endpoint,
                           "--cameras", str(n), "--markers", "30", "--frames", str(frames),
                           "--rate", str(rate), "--save-trees", "--startup-timeout", "60",
                           "--out", str(out)], cwd=REPO)

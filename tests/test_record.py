@@ -10,7 +10,7 @@ import ezc3d
 import numpy as np
 import pytest
 
-from app.cli import main
+from camsel_cli.cli import main
 
 rr_chunk = pytest.importorskip("rerun.chunk")
 

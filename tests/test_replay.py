@@ -21,13 +21,13 @@ from _procs import Procs, first_line
 from conftest import finish_page, headless_chrome, page_counts
 from test_view import _get, _state, _wait
 
-from app.view import check_form, launch_argv
 from camsel.errors import InputError
 from camsel.zconf import free_port
+from camsel_cli.view import check_form, launch_argv
 
 pytestmark = pytest.mark.integration
 
-CAMSEL = [sys.executable, "-m", "app.cli"]
+CAMSEL = [sys.executable, "-m", "camsel_cli.cli"]
 FRAMES = 40
 
 
@@ -235,7 +235,7 @@ def test_take_form_checks_rig_and_c3d_paths(tmp_path: Path) -> None:
 
 
 def test_latency_over_a_long_take_is_binned(take, monkeypatch: pytest.MonkeyPatch) -> None:
-    import app.replay as replay_mod
+    import camsel_cli.replay as replay_mod
 
     _, run_dir = take
     rp = replay_mod.Replay(run_dir)

@@ -13,8 +13,8 @@ import pytest
 from _procs import Procs
 from conftest import finish_page, headless_chrome, page_counts
 
-from app.cli import main
-from app.report import build_html, camera_pairs, frame_view, load_run, plotly_js, tree_svg
+from camsel_cli.cli import main
+from camsel_cli.report import build_html, camera_pairs, frame_view, load_run, plotly_js, tree_svg
 
 ROOT = Path(__file__).resolve().parents[1]
 N_CAMERAS, N_MARKERS, N_FRAMES, FRAME = 4, 30, 10, 3
@@ -30,7 +30,7 @@ def _camsel_into(out: Path, command: str, *args: str) -> Path:
     log = out.parent / f"{command}.log"
     procs = Procs()
     try:
-        proc = procs.start([sys.executable, "-m", "app.cli", command, *args, "--out", str(out)],
+        proc = procs.start([sys.executable, "-m", "camsel_cli.cli", command, *args, "--out", str(out)],
                            log=log, cwd=ROOT)
         rc = proc.wait(timeout=240)
     finally:
@@ -247,7 +247,7 @@ def test_faults_drops_and_new_keys_read_as_tables(run_dir: Path, chromium: tuple
 
 
 def test_values_read_for_people() -> None:
-    from app.report import cell_text, label
+    from camsel_cli.report import cell_text, label
 
     assert [cell_text(v) for v in (None, True, False, 3, 2.0, 0.123456, 1234.56, 123456.7)] == \
         ["—", "yes", "no", "3", "2", "0.123", "1234.6", "123457"]
@@ -300,7 +300,7 @@ def test_large_rig_scene_stays_few_traces(tmp_path: Path) -> None:
 
 def test_a_failing_report_does_not_fail_the_take(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                  capsys: pytest.CaptureFixture) -> None:
-    import app.commands.report as report_cmd
+    import camsel_cli.commands.report as report_cmd
 
     def broken(*_a: object, **_k: object) -> Path:
         raise RuntimeError("disk on fire")
@@ -436,7 +436,7 @@ def test_extra_runs_csv_columns_become_variants(experiment_dir: tuple[Path, dict
     world is a variant dimension, a float per run a metric, a per-world text a label."""
     import csv
 
-    from app.report import experiment_data, read_runs_csv
+    from camsel_cli.report import experiment_data, read_runs_csv
 
     out, _ = experiment_dir
     with open(out / "runs.csv", newline="") as fh:
@@ -518,12 +518,12 @@ def test_experiment_report_renders_in_headless_chromium(experiment_dir: tuple[Pa
 def test_a_failing_experiment_report_does_not_fail_the_grid(tmp_path: Path,
                                                              monkeypatch: pytest.MonkeyPatch,
                                                              capsys: pytest.CaptureFixture) -> None:
-    import app.report
+    import camsel_cli.report
 
     def broken(*_a: object, **_k: object) -> Path:
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(app.report, "write_experiment_report", broken)
+    monkeypatch.setattr(camsel_cli.report, "write_experiment_report", broken)
     assert main(["experiment", "--grid", "small", "--repeats", "1", "--jobs", "1",
                  "--out", str(tmp_path)]) == 0
     assert "warning: no report.html (disk on fire)" in capsys.readouterr().err

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import cli
 from camnode.partition import space_partition
 from camsel.calib import build_rig, read_calibration
 from camsel.geometry import Rig, look_at, project, world_to_camera
 from camsel.rigio import load_rig, rig_to_dict
+from camsel_cli import cli
 
 ANIPOSE = Path(__file__).resolve().parent / "data" / "anipose-12cam-calibration.toml"
 SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}

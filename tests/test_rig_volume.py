@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from app import cli
 from camnode.partition import space_partition
 from camsel.config import WorldConfig
 from camsel.rigio import load_rig, rig_to_dict, save_rig
+from camsel_cli import cli
 from sim.frames import FrameSource, rig_rng
 from sim.rig import generate_rig
 

@@ -191,8 +191,8 @@ def test_launch_builds_the_spec_its_options_say(tmp_path: Path) -> None:
     """`camsel launch`'s checked options become the spec every node reads: each setting is the
     option of its name, the defaults resolved once (budget = 3 periods of --rate), the cameras
     that take part are those not --absent, the rig and the sim's files sit beside run.json."""
-    from app.cli import build_parser
-    from app.commands._checks import check_launch
+    from camsel_cli.cli import build_parser
+    from camsel_cli.commands._checks import check_launch
 
     args = build_parser().parse_args([
         "launch", "--cameras", "5", "--markers", "40", "--frames", "3", "--rate", "60",

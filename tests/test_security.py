@@ -106,7 +106,7 @@ def test_bad_credentials_files_are_one_line_errors(tmp_path: Path) -> None:
     (["router", "--listen", "tcp/127.0.0.1:7447", "--auth-dir", "OUT"], "not found"),
 ])
 def test_cli_bad_input_is_one_line(tmp_path: Path, capsys, argv, msg) -> None:
-    from app import cli
+    from camsel_cli import cli
     assert cli.main([a.replace("OUT", str(tmp_path / "o")) for a in argv]) == 2
     err = capsys.readouterr().err
     assert msg in err and len(err.strip().splitlines()) == 1, err
@@ -116,7 +116,7 @@ def test_cli_bad_input_is_one_line(tmp_path: Path, capsys, argv, msg) -> None:
 def test_node_bad_credentials_file_exits_2(tmp_path: Path, module: str) -> None:
     from _procs import write_spec
 
-    from app import cli
+    from camsel_cli import cli
     rig = tmp_path / "rig.json"
     assert cli.main(["rig", "--cameras", "2", "--out", str(rig)]) == 0
     spec = write_spec(tmp_path / "run.json", rig)
@@ -286,7 +286,7 @@ class Attacker(threading.Thread):
 
 
 def _simulate_json(args: list[str]) -> dict:
-    from app.cli import main
+    from camsel_cli.cli import main
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert main(["simulate", "--json", *args]) == 0
@@ -297,7 +297,7 @@ def test_secured_take_under_attack_equals_simulate(tmp_path: Path) -> None:
     out = tmp_path / "take"
     run = "sectake"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "launch", *TAKE, "--pace", "lockstep", "--secure",
+        [sys.executable, "-m", "camsel_cli.cli", "launch", *TAKE, "--pace", "lockstep", "--secure",
          "--run-id", run, "--save-trees", "--json", "--out", str(out), "--startup-timeout", "40",
          "--tree-timeout", "10"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -352,8 +352,8 @@ def test_secured_multihost_take_via_run_host(tmp_path: Path) -> None:
     from _procs import Procs, first_line, group_alive
     from test_deploy import LINE_TIMEOUT_S, RUN_HOST, _read_pids
 
-    from app import cli
     from camsel.zconf import free_port
+    from camsel_cli import cli
 
     run, auth = "sechosts", tmp_path / "auth"
     assert cli.main(["secure", "--run", run, "--out", str(auth), "--cameras", "0-2",
@@ -366,7 +366,7 @@ def test_secured_multihost_take_via_run_host(tmp_path: Path) -> None:
     procs = Procs()
     try:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        router = procs.start([sys.executable, "-m", "app.cli", "router", "--listen", endpoint,
+        router = procs.start([sys.executable, "-m", "camsel_cli.cli", "router", "--listen", endpoint,
                               "--auth-dir", str(auth)], log=tmp_path / "router.err", pipe=True)
         assert first_line(router, LINE_TIMEOUT_S) == f"router listening on {endpoint}"
         with pytest.raises(zenoh.ZError):  # the standalone router refuses a client without them

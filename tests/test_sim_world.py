@@ -8,7 +8,6 @@ from itertools import islice
 import numpy as np
 import pytest
 
-from app import cli
 from camsel.config import WorldConfig
 from camsel.errors import InputError
 from camsel.geometry import (
@@ -20,6 +19,7 @@ from camsel.geometry import (
     world_to_camera,
 )
 from camsel.rigio import RigError, load_rig, rig_to_dict, save_rig
+from camsel_cli import cli
 from sim.frames import FrameSource, rig_rng, stream_rng
 from sim.markers import initial_markers, step
 from sim.render import _merge, random_occluders, render_images

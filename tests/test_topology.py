@@ -9,9 +9,9 @@ import json
 
 import pytest
 
-from app.cli import main
 from camsel import topology, wire
 from camsel.runtime import Node
+from camsel_cli.cli import main
 
 # The key each template names, built by the wire module's own builders for run "r", id 3.
 BUILT = {

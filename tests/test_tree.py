@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import app.cli
+import camsel_cli.cli
 from camsel.errors import InputError
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.tree import (
@@ -463,10 +463,10 @@ def test_assemble_random_matches_definition():
 @pytest.fixture
 def cli(monkeypatch, capsys):
     # Only this command: the other subcommand modules are written in parallel.
-    monkeypatch.setattr(app.cli, "COMMANDS", ("tree",))
+    monkeypatch.setattr(camsel_cli.cli, "COMMANDS", ("tree",))
 
     def run(*argv):
-        code = app.cli.main(["tree", *argv])
+        code = camsel_cli.cli.main(["tree", *argv])
         out, err = capsys.readouterr()
         return code, out, err
     return run

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from app import variants as app_variants
+from camsel_cli import variants as app_variants
 
-CAMSEL = [sys.executable, "-m", "app.cli"]
+CAMSEL = [sys.executable, "-m", "camsel_cli.cli"]
 
 
 def camsel(*args: str, check: bool = True) -> subprocess.CompletedProcess:

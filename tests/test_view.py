@@ -24,16 +24,16 @@ from conftest import finish_page, headless_chrome
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.view import LiveState
 from camsel import wire
 from camsel.zconf import client_config, free_port
+from camsel_cli.view import LiveState
 from sim.evaluate import evaluate_tree, present_markers
 from sim.node import scene_message
 
 pytestmark = pytest.mark.integration
 
 RUN, N_CAMERAS, HZ = "viewtest", 4, 4.0
-CAMSEL = [sys.executable, "-m", "app.cli"]
+CAMSEL = [sys.executable, "-m", "camsel_cli.cli"]
 
 
 def _get(url: str, timeout: float = 10.0) -> tuple[int, str, str]:
@@ -236,7 +236,7 @@ def test_scene_reply_of_a_hand_built_frame() -> None:
 
 
 def test_scene_reply_statuses_are_the_evaluations_on_offline_frames() -> None:
-    from app.report import marker_levels
+    from camsel_cli.report import marker_levels
     from sim.simulate import RunParams, frame_source, make_rig, simulate_frames
     params = RunParams(cameras=10, markers=80, frames=4, rays=3, seed=3)
     rig = make_rig(params)
@@ -340,7 +340,7 @@ def test_view_exit_stops_the_take_it_started(sig: int, tmp_path: Path) -> None:
 
 
 def test_view_bad_arguments_are_one_line_errors(capsys: pytest.CaptureFixture) -> None:
-    from app.cli import main
+    from camsel_cli.cli import main
 
     port = free_port()
     for argv in (["--connect", "tcp/127.0.0.1:7447"], ["--run", "x"], ["--hz", "0"],

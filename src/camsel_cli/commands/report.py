@@ -58,7 +58,7 @@ def folder_kind(folder: str | Path) -> str:
 
 def write_any_report(folder: str | Path, out: str | Path | None = None, frame: int = 0) -> Path:
     """The report of ``folder``, whichever kind it is (see :func:`folder_kind`)."""
-    from app.report import write_experiment_report, write_profile_report
+    from camsel_cli.report import write_experiment_report, write_profile_report
 
     kind = folder_kind(folder)
     if kind == "experiment":
@@ -70,7 +70,7 @@ def write_any_report(folder: str | Path, out: str | Path | None = None, frame: i
 
 def write_report(run_dir: str | Path, out: str | Path | None = None, frame: int = 0) -> Path:
     """Build the report of ``run_dir`` and write it to ``out`` (default RUN_DIR/report.html)."""
-    from app.report import build_html, frame_view, load_run
+    from camsel_cli.report import build_html, frame_view, load_run
 
     results, rig = load_run(run_dir)
     try:

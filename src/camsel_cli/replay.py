@@ -3,7 +3,7 @@
 
 The take's own figures (kept / partial / late over the frames, the latency of each frame) come
 from the folder once; a frame's scene is made on request: its world regenerated from the run's
-seed (one seed gives one world, as :mod:`app.record` and the report's frame view rely on), its
+seed (one seed gives one world, as :mod:`camsel_cli.record` and the report's frame view rely on), its
 markers coloured by the level of the run's tree that reconstructs them, and the reconstructed
 points of markers.c3d where the run wrote them. Frames drawn are kept in an LRU cache; the world
 is walked forward from the nearest checkpoint (every CHECKPOINT frames), so scrubbing back
@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 from markupsafe import Markup
 
-from app.record import _c3d_points, _frame_lines
-from app.report import TAKE_NOTES, camera_name, fig_layout, marker_levels, scene_figure, tree_svg
 from camsel.errors import InputError
+from camsel_cli.record import _c3d_points, _frame_lines
+from camsel_cli.report import TAKE_NOTES, camera_name, fig_layout, marker_levels, scene_figure, tree_svg
 
 CHECKPOINT = 256  # frames between two saved world states
 CACHED_FRAMES = 128  # frames' drawings kept (LRU)
@@ -87,8 +87,8 @@ class Replay:
     """One run folder, read once; ``frame(t)`` what the page draws of frame t (cached)."""
 
     def __init__(self, run_dir: str | Path) -> None:
-        from app.report import load_run
         from camsel.rigio import rig_from_dict
+        from camsel_cli.report import load_run
         from sim.simulate import RunParams
 
         self.dir = Path(run_dir)

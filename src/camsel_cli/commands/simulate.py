@@ -24,13 +24,13 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from app.commands._checks import PREVIOUS, check_out, prepare_out
-from app.commands._params import add_run_arguments, check_rig, params_from_args, resolve_rate
-from app.progress import enabled as progress_enabled
-from app.progress import progress
 from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.rigio import save_rig
+from camsel_cli.commands._checks import PREVIOUS, check_out, prepare_out
+from camsel_cli.commands._params import add_run_arguments, check_rig, params_from_args, resolve_rate
+from camsel_cli.progress import enabled as progress_enabled
+from camsel_cli.progress import progress
 from coordinator.reconstruct import MODES
 from sim.limits import check_simulate
 
@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
 def _write_run(out: Path, result: dict, rig: Rig, c3d: RunC3D, rate: float) -> None:
     """results.json (with the trees, for the report), rig.json, the C3D files and report.html
     in ``out``."""
-    from app.commands.report import write_report
+    from camsel_cli.commands.report import write_report
     from sim.c3d import C3D_FILES
 
     prev = prepare_out(out)

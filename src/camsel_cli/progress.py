@@ -1,9 +1,9 @@
 """Progress bars for the long commands: tqdm on standard error, only on a terminal.
 
-The rooms (sim, camnode, coordinator, camsel) never import tqdm: their loops take a callback,
-and the commands here turn the callback into a bar. A bar shows done / total, the rate and the
-ETA; it is off with ``--json``, ``--no-progress``, or when standard error is not a terminal (a
-pipe or a log file would only collect carriage returns).
+The packages below this layer (sim, camnode, coordinator, camsel) never import tqdm: their
+loops take a callback, and the commands here turn the callback into a bar. A bar shows done /
+total, the rate and the ETA; it is off with ``--json``, ``--no-progress``, or when standard error
+is not a terminal (a pipe or a log file would only collect carriage returns).
 """
 
 from __future__ import annotations

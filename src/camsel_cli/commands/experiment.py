@@ -70,13 +70,13 @@ def run(args: argparse.Namespace) -> int:
     args.frames = args.frames or 1
     if args.jobs is not None and args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
-    from app.commands._params import motion_params
+    from camsel_cli.commands._params import motion_params
     from sim.experiment import run_experiment
 
     motion = motion_params(args) if args.markers_from is not None else None
     if motion is None and (args.markers_transform or args.markers_loop or args.rate is not None):
         raise InputError("--markers-transform, --markers-loop and --rate need --markers-from")
-    from app.progress import enabled, progress
+    from camsel_cli.progress import enabled, progress
     from sim.experiment import grid_tasks
 
     worlds = len(grid_tasks(args.grid, args.repeats, args.frames, args.seed, motion=motion))
@@ -109,7 +109,7 @@ def _write_report(out: str, summary: dict) -> None:
     """DIR/report.html of runs.csv, added to the outputs; a view: its failure is a warning."""
     import sys
 
-    from app.report import write_experiment_report
+    from camsel_cli.report import write_experiment_report
     try:
         summary["outputs"].append(str(write_experiment_report(out)))
     except Exception as exc:  # noqa: BLE001 - the grid's results are written whatever the page does
@@ -119,9 +119,9 @@ def _write_report(out: str, summary: dict) -> None:
 def _run_variants(args: argparse.Namespace) -> int:
     import sys
 
-    from app import variants
-    from app.commands._params import check_rig, motion_params
-    from app.progress import enabled, progress
+    from camsel_cli import variants
+    from camsel_cli.commands._params import check_rig, motion_params
+    from camsel_cli.progress import enabled, progress
     from sim.limits import check_params
     from sim.simulate import RunParams, make_rig
     from sim.variants import VARIANTS, format_table, variant_worlds

@@ -22,7 +22,7 @@ LATENCY_RUN = {"cameras": 20, "markers": 300, "rate": 120.0, "pace": "lockstep"}
 
 def _launch_args(variant: str, out: Path, frames: int, base: RunParams | None,
                  seed: int) -> argparse.Namespace:
-    from app.cli import build_parser
+    from camsel_cli.cli import build_parser
 
     o = VARIANTS[variant][0]
     argv = ["launch", "--seed", str(seed), "--frames", str(frames),
@@ -55,7 +55,7 @@ def distributed_latency(variants: list[str], out: Path, frames: int, base: RunPa
     end-to-end latency percentiles (frames whose tree was built: frame published → tree at the
     last camnode), the sim's round trip of every frame (``round_trip``), the sustained rate, CPU
     per role and deliveries per frame."""
-    from app.commands import launch as launch_cmd
+    from camsel_cli.commands import launch as launch_cmd
 
     lat: dict[str, dict[str, Any]] = {}
     for v in variants:

@@ -3,7 +3,7 @@
 The recording holds the cameras as pinholes with their poses, the true markers (and the rebuilt
 ones, where the run has them), each camera's 2D blobs, the tree's merges as 3D lines, and the kept
 frames, latency and per-level rates as time series, on the take's frame timeline (the entities are
-listed in app.record). Needs the ``rerun-sdk`` package (``pip install 'camsel[record]'``).
+listed in camsel_cli.record). Needs the ``rerun-sdk`` package (``pip install 'camsel[record]'``).
 
 Examples:
   camsel simulate --cameras 20 --markers 300 --frames 100 --out results/sim
@@ -17,8 +17,8 @@ import argparse
 import json
 from pathlib import Path
 
-from app.progress import enabled
 from camsel.errors import InputError
+from camsel_cli.progress import enabled
 
 HELP = "write a finished run as a Rerun recording (.rrd) with its cameras, markers, blobs and tree"
 
@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def record(run_dir: str | Path, out: str | Path | None, show_progress: bool) -> dict:
     """Write ``run_dir``'s recording to ``out`` (default DIR/take.rrd); what it holds."""
-    from app.record import write_recording
+    from camsel_cli.record import write_recording
 
     path = Path(out) if out is not None else Path(run_dir) / "take.rrd"
     if path.suffix != ".rrd":

@@ -1,8 +1,8 @@
-"""`camsel`: the command line of the project (one subcommand per module in app.commands).
+"""`camsel`: the command line of the project (one subcommand per module in camsel_cli.commands).
 
 Each command module exports ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``.
 Every subcommand gets ``--seed``, ``--json`` and ``--no-progress`` (the long ones draw a progress
-bar on a terminal's stderr, app.progress); bad input ends with a one-line error and exit 2.
+bar on a terminal's stderr, camsel_cli.progress); bad input ends with a one-line error and exit 2.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def build_parser() -> Parser:
                     "experiments, and the distributed run over Eclipse Zenoh.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        mod = importlib.import_module(f"app.commands.{name}")
+        mod = importlib.import_module(f"camsel_cli.commands.{name}")
         p = sub.add_parser(name, help=mod.HELP, description=mod.__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")

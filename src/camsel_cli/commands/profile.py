@@ -28,8 +28,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from app.commands import launch as launch_cmd
 from camsel import profiling
+from camsel_cli.commands import launch as launch_cmd
 
 HELP = "profile the distributed system: per-stage latency, frames on time, CPU (against the bus floor)"
 PCTS = ("p50_us", "p95_us", "p99_us", "max_us")
@@ -72,7 +72,7 @@ def run_profile(args: argparse.Namespace, echo: bool = False) -> dict[str, Any]:
     write_profile_json(out / "profile.json", summary, real, floor)
     plot_profile(out / "profile.png", real, floor)
     try:  # the page is a view of the profile: its failure must not fail the profile
-        from app.report import write_profile_report
+        from camsel_cli.report import write_profile_report
         write_profile_report(out)
     except Exception as exc:  # noqa: BLE001
         print(f"camsel profile: warning: no report.html ({exc})", file=sys.stderr)

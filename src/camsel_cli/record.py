@@ -80,9 +80,9 @@ def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool =
     except ImportError:
         raise InputError("recordings need the rerun-sdk package: pip install 'camsel[record]'") from None
 
-    from app.progress import progress
-    from app.report import load_run
     from camsel.rigio import rig_from_dict
+    from camsel_cli.progress import progress
+    from camsel_cli.report import load_run
 
     run_dir = Path(run_dir)
     results, rig_dict = load_run(run_dir)

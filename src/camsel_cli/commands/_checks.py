@@ -24,7 +24,6 @@ import uuid
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
-from app.commands._params import params_from_args, resolve_rate
 from camsel import profiling, wire
 from camsel.errors import InputError
 from camsel.geometry import Rig, grid_shape
@@ -42,6 +41,7 @@ from camsel.runspec import (
 )
 from camsel.runtime import parse_ids
 from camsel.zconf import check_endpoint
+from camsel_cli.commands._params import params_from_args, resolve_rate
 from sim.limits import check_memory, launch_needs
 from sim.simulate import RunParams, make_rig
 
@@ -262,9 +262,10 @@ def _check_take_length(frames: int, n: int, rate: float | str, pace: str, out: P
         raise InputError(f"--frames {frames} at {rate:g} Hz is a take of {frames / rate / 86400:.3g} "
                          f"days (at most {MAX_TAKE_S / 86400:g}): use fewer --frames")
     where = next((p for p in (out, *out.resolve().parents) if p.exists()), Path("."))
-    free = shutil.disk_usage(where).free
+    disk = shutil.disk_usage(where)
     need = take_file_bytes(frames, n, save_trees)
-    if need > free:
+    free = disk.free
+    if disk.total and need > free:  # (no size at all: no real file system; creating --out tells)
         raise InputError(f"--frames {frames}: the take's per-frame files need ~{need / GIB:.3g} GiB, "
                          f"{free / GIB:.3g} GiB free under {where}: use fewer --frames")
 

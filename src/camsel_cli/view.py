@@ -2,7 +2,7 @@
 the sim for its latest scored frame (the ``scene`` queryable) at the view's own rate, a child
 `camsel launch` started from the page, and the starlette app that serves both to a browser
 (server-sent events at a fixed rate, the latest state winning whatever the frame rate). When a
-take whose run folder the view knows ends, the view serves its replay (:mod:`app.replay`)."""
+take whose run folder the view knows ends, the view serves its replay (:mod:`camsel_cli.replay`)."""
 
 from __future__ import annotations
 
@@ -31,13 +31,13 @@ from starlette.requests import Request
 from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Route
 
-from app.replay import Replay
-from app.report import camera_pairs, level_figures, scene_figure, templates
 from camsel import wire
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.runtime import Presence, parent_death_signal
 from camsel.zconf import client_config
+from camsel_cli.replay import Replay
+from camsel_cli.report import camera_pairs, level_figures, scene_figure, templates
 
 HOST = "127.0.0.1"  # never another address: the page can start processes
 PLOTLY = Path(__file__).parent / "static" / "plotly.min.js"
@@ -340,7 +340,7 @@ def check_path(name: str, value: Any) -> str:
 def launch_argv(opts: dict[str, Any], run: str, out: Path) -> list[str]:
     """`camsel launch` with the form's options, on its own embedded router; a rig file decides
     the cameras, a take the markers."""
-    argv = [sys.executable, "-m", "app.cli", "launch", "--cameras", str(opts["cameras"]),
+    argv = [sys.executable, "-m", "camsel_cli.cli", "launch", "--cameras", str(opts["cameras"]),
             "--cost", opts["cost"], "--first-level", opts["first_level"], "--rays", str(opts["rays"]),
             "--rate", repr(float(opts["rate"])), "--frames", str(opts["frames"]),
             "--run-id", run, "--out", str(out)]
@@ -535,13 +535,13 @@ async def _events(hub: Hub, request: Request) -> AsyncIterator[str]:
 
 
 def _page() -> str:
-    """The page (app/templates/view.html.j2), the take form's defaults and choices in it."""
+    """The page (camsel_cli/templates/view.html.j2), the take form's defaults and choices in it."""
     config = {"defaults": FORM_DEFAULTS, "choices": FORM_CHOICES, "note": LIVE_NOTE}
     return templates().get_template("view.html.j2").render(config=config)
 
 
 def replay_page(replay: Replay) -> str:
-    """The replay page of a finished take (app/templates/replay.html.j2)."""
+    """The replay page of a finished take (camsel_cli/templates/replay.html.j2)."""
     return templates().get_template("replay.html.j2").render(config=replay.page_config(),
                                                              counts=replay.counts())
 

@@ -15,9 +15,9 @@ import sys
 
 import numpy as np
 
-from app.commands._params import add_strict_argument, check_rig
 from camsel.errors import InputError
 from camsel.rigio import load_rig
+from camsel_cli.commands._params import add_strict_argument, check_rig
 
 HELP = "compute the static cost matrix of a rig file (JSON N×N array for `camsel tree`)"
 

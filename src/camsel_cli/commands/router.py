@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m app.commands.router ...``: the same as ``camsel router ...``."""
+    """``python -m camsel_cli.commands.router ...``: the same as ``camsel router ...``."""
     parser = argparse.ArgumentParser(prog="camsel router", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, default=0, help="unused; accepted like every subcommand")

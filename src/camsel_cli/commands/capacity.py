@@ -51,13 +51,13 @@ from typing import Any
 
 import numpy as np
 
-from app.commands import launch as launch_cmd
-from app.commands import profile
-from app.commands._checks import check_launch
-from app.progress import enabled as progress_enabled
-from app.progress import progress
 from camsel import profiling
 from camsel.errors import InputError
+from camsel_cli.commands import launch as launch_cmd
+from camsel_cli.commands import profile
+from camsel_cli.commands._checks import check_launch
+from camsel_cli.progress import enabled as progress_enabled
+from camsel_cli.progress import progress
 
 HELP = "the highest real-time rate this machine keeps (99 in 100 frames or more) for a launch configuration"
 KEPT_SHARE = 0.99        # a probe keeps its rate if this share of its frames is kept

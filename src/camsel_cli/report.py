@@ -2,10 +2,10 @@
 per-level reconstruction, the latency profile, drops, skips and faults), of an experiment folder
 and of a profile folder.
 
-The pages come from the Jinja2 templates under app/templates (autoescaped); this module builds
+The pages come from the Jinja2 templates under camsel_cli/templates (autoescaped); this module builds
 what they show. :func:`build_html` is pure (data in, HTML string out); :func:`load_run` reads a
 run directory and :func:`frame_view` re-generates a frame offline (same seed, same world) for its
-markers. The plotly.js bundle under app/static is inlined, so a page opens with no network.
+markers. The plotly.js bundle under camsel_cli/static is inlined, so a page opens with no network.
 Values of results.json are shown for people (:func:`cell_text`): units from the key's suffix,
 latency in ms, "—" for none, yes / no, mappings and records as tables, never JSON.
 """
@@ -37,7 +37,7 @@ FIG_TOP_PX = 78  # room above a plot for its title below plotly's toolbar (the m
 
 def plotly_js() -> str:
     """The vendored plotly.js bundle (package data of app)."""
-    return resources.files("app").joinpath("static/plotly.min.js").read_text(encoding="utf-8")
+    return resources.files("camsel_cli").joinpath("static/plotly.min.js").read_text(encoding="utf-8")
 
 
 # ---- templates and values for people -----------------------------------------------------------
@@ -103,15 +103,15 @@ def _columns(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def asset(name: str) -> Markup:
-    """A script or style sheet under app/templates, to inline as it is."""
-    return Markup(resources.files("app").joinpath(f"templates/{name}").read_text(encoding="utf-8"))
+    """A script or style sheet under camsel_cli/templates, to inline as it is."""
+    return Markup(resources.files("camsel_cli").joinpath(f"templates/{name}").read_text(encoding="utf-8"))
 
 
 @functools.lru_cache(maxsize=1)
 def templates() -> Environment:
     """The pages' Jinja2 environment: autoescaped, strict about undefined names, JSON for the
     embedded figure data kept in order and without NaN."""
-    env = Environment(loader=PackageLoader("app", "templates"), autoescape=True,
+    env = Environment(loader=PackageLoader("camsel_cli", "templates"), autoescape=True,
                       undefined=StrictUndefined, trim_blocks=True, lstrip_blocks=True)
     env.filters.update(cell=cell_text, label=label, columns=_columns, unit_key=unit_key)
     env.globals["asset"] = asset

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import uvicorn
 
-from app.view import HOST, Hub, bind_local, finished_run, server_config
 from camsel import wire
 from camsel.errors import InputError
+from camsel_cli.view import HOST, Hub, bind_local, finished_run, server_config
 
 HELP = "web page of a take (127.0.0.1): live, or replayed from its run folder; a form starts one"
 

@@ -46,7 +46,14 @@ from typing import Any
 
 import zenoh
 
-from app.commands._checks import (
+from camsel import profiling, security, topology, wire
+from camsel.clock import CLOCKS
+from camsel.errors import InputError
+from camsel.rigio import rig_to_dict, save_rig
+from camsel.runspec import FILE_NAME
+from camsel.runtime import PARENT_ENV, Presence
+from camsel.zconf import EmbeddedRouter, check_endpoint, client_config
+from camsel_cli.commands._checks import (
     FRAMES_FILE,
     RIG_FILE,
     SIM_RESULT,
@@ -55,16 +62,9 @@ from app.commands._checks import (
     check_launch,
     prepare_out,
 )
-from app.commands._params import add_run_arguments, check_rig
-from app.progress import TakeProgress
-from app.progress import enabled as progress_enabled
-from camsel import profiling, security, topology, wire
-from camsel.clock import CLOCKS
-from camsel.errors import InputError
-from camsel.rigio import rig_to_dict, save_rig
-from camsel.runspec import FILE_NAME
-from camsel.runtime import PARENT_ENV, Presence
-from camsel.zconf import EmbeddedRouter, check_endpoint, client_config
+from camsel_cli.commands._params import add_run_arguments, check_rig
+from camsel_cli.progress import TakeProgress
+from camsel_cli.progress import enabled as progress_enabled
 from sim.simulate import format_levels_table
 
 HELP = "run the distributed system: embedded Zenoh router, camera nodes, coordinator, sim"
@@ -73,7 +73,7 @@ STREAMS = {"frames": FRAMES_FILE, "trees": TREES_FILE}  # the sim's per-frame fi
 INLINE_FRAMES = 10_000  # takes up to this long get them copied into results.json
 SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_comparisons",
                  "group_comparisons", "all_pairs_group_comparisons", "frames", "motion")
-AUTO = "auto"  # --rate auto: the capacity search's rate (app.commands.capacity.choose_rate)
+AUTO = "auto"  # --rate auto: the capacity search's rate (camsel_cli.commands.capacity.choose_rate)
 
 
 def _rate_or_auto(text: str) -> float | str:
@@ -296,14 +296,14 @@ def _write_csvs(out: Path, result: dict[str, Any]) -> None:
 
 def _choose_rate(args: argparse.Namespace, echo: bool) -> dict[str, Any]:
     """--rate auto: the capacity search's rate, written to ``args.rate``; what it found."""
-    from app.commands.capacity import choose_rate
+    from camsel_cli.commands.capacity import choose_rate
 
     return choose_rate(args, echo)
 
 
 def write_run(args: argparse.Namespace) -> tuple[LaunchPlan, Path]:
     """Check every input, the rig, --out, the process count and the memory before anything is
-    started or written (app.commands._checks); then move a reused --out's old outputs aside and
+    started or written (camsel_cli.commands._checks); then move a reused --out's old outputs aside and
     write DIR/rig.json and the run's description DIR/run.json, which every node reads (its
     command line says only what differs per process). Returns the plan and run.json's path."""
     plan = check_launch(args)
@@ -414,7 +414,7 @@ def _write_results(out: Path, result: dict[str, Any], report: bool) -> None:
     _write_csvs(out, result)
     try:
         if report:
-            from app.commands.report import write_report
+            from camsel_cli.commands.report import write_report
             write_report(out)
     except Exception as exc:  # noqa: BLE001
         print(f"camsel launch: warning: no report.html ({exc})", file=sys.stderr)
@@ -453,11 +453,11 @@ def _start_nodes(procs: Processes, groups: list[list[int]], spec_path: Path, end
 
 def _start_view(args: argparse.Namespace, endpoint: str, run: str, out: Path,
                 auth_file: Path | None) -> Any:
-    """With --view: the live view of this take served from a thread here (app.view.InProcess);
+    """With --view: the live view of this take served from a thread here (camsel_cli.view.InProcess);
     on a secured router it reads the run as the operator (``auth_file``)."""
     if not args.view:
         return None
-    from app.view import InProcess  # starlette and uvicorn only when asked for
+    from camsel_cli.view import InProcess  # starlette and uvicorn only when asked for
 
     view = InProcess(endpoint, run, args.view_port, out / "takes", auth_file=auth_file)
     print(f"camsel launch: live view {view.url}", file=sys.stderr, flush=True)
