@@ -353,10 +353,11 @@ def section_max_rate(ctx: Ctx) -> None:
             if rate is None:
                 rows.append(head + cells + ["-", "-", "-"])
             else:
-                progress(ctx.t0, f"max-rate {tag}: take after, {after} frames at {rate:g} Hz")
+                play = doc["run_at_hz"]  # the rate capacity says to play at (headroom below)
+                progress(ctx.t0, f"max-rate {tag}: take after, {after} frames at {play:g} Hz")
                 try:
                     s = stats(run_launch(ctx.out / "max-rate" / f"{tag}-after", n, m, k, after,
-                                         "realtime", a.seed, rate=rate, budget_ms=a.budget_ms), n)
+                                         "realtime", a.seed, rate=play, budget_ms=a.budget_ms), n)
                 except Exception as exc:
                     rows.append(head + cells + [str(after), f"failed: {_why(exc)}", "-"])
                 else:

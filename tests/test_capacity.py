@@ -150,7 +150,8 @@ def test_suggestions_by_hand() -> None:
 
 
 def _doc(rate: float | None, stopped: str, above: float | None = None) -> dict:
-    return {"rate_hz": rate, "kept": None if rate is None else 0.995, "kept_frames": 300,
+    return {"rate_hz": rate, "run_at_hz": capacity.run_at(rate),
+            "kept": None if rate is None else 0.995, "kept_frames": 300,
             "confirmed": rate is not None, "first_not_kept_hz": above, "stopped": stopped,
             "probes": [{}] * 5, "search": {"elapsed_s": 71.4}}
 
@@ -168,11 +169,13 @@ def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.Monke
                                        out=str(tmp_path / "take"), rate="auto", json=False,
                                        no_progress=True)
     got = capacity.choose_rate(args, echo=True)
-    assert args.rate == 45.0 and got["rate_hz"] == 45.0 and got["first_not_kept_hz"] == 50.0
+    # Played 15 % below the rate kept (45 Hz × 0.85 = 38.25 → 38.2 Hz).
+    assert args.rate == 38.2 and got["rate_hz"] == 38.2 and got["first_not_kept_hz"] == 50.0
     assert seen == {"out": tmp_path / "take" / "capacity", "lo": 1.0, "hi": 120.0, "budget": 60.0}
     line = capsys.readouterr().err.strip()
-    assert line.startswith("camsel launch: --rate auto chose 45 Hz: the highest rate at which "
-                           "this machine kept >= 99 % of frames (99.5 % of 300; 50 Hz not kept)")
+    assert line.startswith("camsel launch: --rate auto chose 38.2 Hz, 15 % below 45 Hz: the highest "
+                           "rate at which this machine kept >= 99 % of frames (99.5 % of 300; 50 Hz "
+                           "not kept)")
     assert "5 probes in 71 s" in line
     assert "\n" not in line
 
@@ -187,7 +190,7 @@ def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.Monke
     monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: _doc(120.0, "top"))
     args.rate = "auto"
     capacity.choose_rate(args, echo=True)
-    assert args.rate == 120.0 and "--rate auto plays at most 120 Hz" in capsys.readouterr().err
+    assert args.rate == 102.0 and "--rate auto plays at most 120 Hz" in capsys.readouterr().err
 
     monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: _doc(None, "none", 1.0))
     args.rate = "auto"
@@ -311,8 +314,9 @@ def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
         assert all(v > 0 for v in got["cpu_ms_per_frame"].values())
         assert all(p["frames"] >= 100 and p["warmup"] == 10 for p in probes)  # at least --frames
 
-        # A take right after it at the reported rate, its warm-up counted too: kept >= 99 %.
-        rate = got["rate_hz"]
+        # A take right after it at the rate it says to play at (15 % below the rate kept).
+        assert got["run_at_hz"] == pytest.approx(0.85 * got["rate_hz"], abs=0.05)
+        rate = got["run_at_hz"]
         take = tmp_path / "take"
         t = _run([CAMSEL, "launch", *CONFIG, "--rate", f"{rate:g}", "--frames", "300", "--json",
                   "--no-progress", "--out", str(take)], SEARCH_TIMEOUT_S)
@@ -339,11 +343,12 @@ def test_launch_rate_auto_plays_at_the_rate_found(tmp_path: Path) -> None:
         doc = json.loads((out / "capacity" / "capacity.json").read_text())
         auto = res["run"]["rate_auto"]
         assert doc["rate_hz"] is not None and doc["rate_hz"] <= 120.0
-        assert auto["rate_hz"] == doc["rate_hz"] == res["latency"]["rate_hz"]
+        assert auto["rate_hz"] == doc["run_at_hz"] == res["latency"]["rate_hz"]  # 15 % below
         assert doc["search"]["max_hz"] == 120.0
         # One line says what was chosen and why.
         chose = [line for line in r.stderr.splitlines() if "--rate auto chose" in line]
-        assert len(chose) == 1 and f"chose {doc['rate_hz']:g} Hz:" in chose[0], r.stderr
+        assert len(chose) == 1 and f"chose {doc['run_at_hz']:g} Hz, 15 % below {doc['rate_hz']:g} Hz:" \
+            in chose[0], r.stderr
         assert ("--rate auto plays at most 120 Hz" in chose[0]) == (doc["stopped"] == "top")
     finally:
         _no_strays(tmp_path)

@@ -393,6 +393,15 @@ def _degree(plan: Any) -> float | None:
         return None
 
 
+HEADROOM = 0.85  # a take is played this far below the highest rate kept: real time on a shared
+# machine varies from one minute to the next (a take at the very rate one probe kept kept 83 % in CI)
+
+
+def run_at(rate_hz: float | None) -> float | None:
+    """The rate to play a take at: :data:`HEADROOM` × the highest rate kept, to 0.1 Hz."""
+    return None if rate_hz is None else round(HEADROOM * rate_hz, 1)
+
+
 def summary(found: Found, plan: Any, args: argparse.Namespace, budget_s: float, used_s: float,
             bounds: tuple[float, float]) -> dict[str, Any]:
     """The --json object: the rate, the share kept there (over every probe at it), the CPU per
@@ -407,7 +416,8 @@ def summary(found: Found, plan: Any, args: argparse.Namespace, budget_s: float, 
             cpu[r] = cpu.get(r, 0.0) + v / len(at)
     n = len(plan.present)
     doc: dict[str, Any] = {
-        "rate_hz": found.rate_hz, "kept": None if kept is None else round(kept, 4),
+        "rate_hz": found.rate_hz, "run_at_hz": run_at(found.rate_hz),
+        "kept": None if kept is None else round(kept, 4),
         "kept_frames": frames, "confirmed": found.confirmed,
         "first_not_kept_hz": found.first_not_kept_hz, "stopped": found.stopped,
         "cpu_ms_per_frame": {r: round(v, 3) for r, v in cpu.items()},
@@ -493,6 +503,10 @@ def format_capacity(doc: dict[str, Any]) -> str:
             + ("; the highest rate searched" if doc["stopped"] == "top" else "")
             + (f"; {above:g} Hz not kept ({format_probe(above_p[-1]).split(' ', 3)[3]})"
                if above is not None and above_p else ""))
+    if doc["rate_hz"] is not None:
+        lines.append(f"play takes at {doc['run_at_hz']:g} Hz: {100 * (1 - HEADROOM):.0f} % below the "
+                     "rate kept, as real time on a shared machine varies from one minute to the next "
+                     "(launch --rate auto does)")
     cpu = doc["cpu_ms_per_frame"]
     if cpu:
         total = sum(cpu.values())
@@ -524,11 +538,12 @@ def choose_rate(args: argparse.Namespace, echo: bool) -> dict[str, Any]:
                          f"{AUTO_MAX_HZ:g} Hz at >= {100 * KEPT_SHARE:g} % of frames "
                          f"({len(doc['probes'])} probes in {doc['search']['elapsed_s']:.0f} s, {out}); "
                          "--pace lockstep plays it as fast as it can")
-    args.rate = doc["rate_hz"]
+    args.rate = doc["run_at_hz"]
     top = doc["stopped"] == "top"
     above = doc["first_not_kept_hz"]
     missed = [q for q in doc["probes"] if q.get("rate_hz") == above and q.get("take")]
-    why = (f"camsel launch: --rate auto chose {args.rate:g} Hz: "
+    why = (f"camsel launch: --rate auto chose {args.rate:g} Hz, {100 * (1 - HEADROOM):.0f} % below "
+           f"{doc['rate_hz']:g} Hz: "
            + (f"this machine kept {_pct(doc['kept'])} of {doc['kept_frames']} frames there, and "
               f"--rate auto plays at most {AUTO_MAX_HZ:g} Hz" if top else
               f"the highest rate at which this machine kept >= {100 * KEPT_SHARE:g} % of frames "
