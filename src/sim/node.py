@@ -280,6 +280,7 @@ class Sim(Node):
         self.admission = Admission(self.budget_ns, self.period_ns)
         self.render_ns = 0  # the recent render's time (exponential mean)
         self.lone_frames = 0  # frames sent alone under overload with a longer wire budget
+        self.play_end: int | None = None  # the first frame not played of a take that ended early
         self.rendered_ahead = -1  # the last frame rendered before its due time
         self.scores = EvaluationMean()
         self.frames_file = self.trees_file = None
@@ -534,6 +535,8 @@ class Sim(Node):
         take gets its line in the frames file; the rest of a take that ends early (``frames`` >
         1: stopped, or the coordinator lost in lock-step) gets none, however long it was."""
         self.skipped[reason] += frames
+        if frames > 1:  # the take ends here: frames t on are counted at once, not one by one
+            self.play_end = t
         if self.rendered_ahead == t:  # rendered while waiting, then not sent after all
             self.counts["render:unsent"] = self.counts.get("render:unsent", 0) + 1
         if frames == 1 and self.frames_file is not None and not self.floor:
@@ -667,7 +670,7 @@ class Sim(Node):
         """The frames of full detail (the last ``history`` of the frames played: a take stopped
         early ends where it stopped) and their due, pub, tree_rx and partial (0 for a frame not
         sent)."""
-        F = min(self.params.frames, self.next_frame + 1)
+        F = self.play_end if self.play_end is not None else self.params.frames
         frames = np.arange(max(0, F - self.ring.capacity), F, dtype=np.int64)
         i = frames % self.ring.capacity
         held = self.ring.frames[i] == frames
@@ -729,7 +732,8 @@ class Sim(Node):
         with self.lock:  # every frame tallied; a tree that comes after this is not counted
             # Frames from where the play stopped on were never sent: counted at once, so a
             # stop keeps its results whatever the take's length.
-            self._tally_until(min(self.next_frame, self.params.frames - 1))
+            end = self.play_end if self.play_end is not None else self.params.frames
+            self._tally_until(end - 1)
             self.tally.add_unsent(self.params.frames - self.tally.next)
             for f in (self.frames_file, self.trees_file):
                 if f is not None:
