@@ -169,13 +169,15 @@ def test_view_of_a_folder_that_is_no_run_is_a_one_line_error(tmp_path: Path, pro
 
 def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, procs: Procs,
                                                               chromium) -> None:
-    port = free_port()
     out = tmp_path / "take"
+    # The view binds a port of its own choosing (0): a port picked here could be taken by another
+    # test before launch binds it; the address is read from launch's line.
     launch = procs.start([*CAMSEL, "launch", "--cameras", "2", "--markers", "10", "--rate", "10",
-                          "--frames", "150", "--run-id", "lingers", "--view", "--view-port", str(port),
+                          "--frames", "150", "--run-id", "lingers", "--view", "--view-port", "0",
                           "--out", str(out)], log=tmp_path / "launch.log")
-    url = f"http://127.0.0.1:{port}/"
     log = tmp_path / "launch.log"
+    _wait(lambda: "camsel launch: live view http" in log.read_text(), 120, "the view's address")
+    url = re.search(r"live view (http://127\.0\.0\.1:\d+/)", log.read_text()).group(1)
     driver = headless_chrome(chromium, "1200,900")
     try:
         def live() -> bool:
