@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from camsel.geometry import listed
 from camsel.profiling import format_latency, ms_text
-from camsel_cli.commands.launch import format_drops, id_list
+from camsel_cli.commands.launch import format_drops
 
 
 def test_ms_text_reads_microseconds_as_milliseconds() -> None:
@@ -23,8 +24,8 @@ def test_latency_table_is_in_ms() -> None:
 
 
 def test_no_list_is_cut_silently() -> None:
-    assert id_list(list(range(3))) == "0, 1, 2"
-    assert id_list(list(range(20))) == "0, 1, 2, 3, 4, 5, 6, 7, 8, 9 and 10 more"
+    assert listed(["0", "1", "2"]) == "0, 1, 2"
+    assert listed([str(j) for j in range(20)]) == "0, 1, 2, 3, 4, 5, 6, 7, 8, 9 and 10 more"
 
 
 def test_drops_say_what_each_count_means() -> None:

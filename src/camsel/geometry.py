@@ -19,6 +19,12 @@ import numpy as np
 HALF_ANGLE = np.pi / 6  # θ*, half of the full field of view π/3 (SPEC §2)
 
 
+def listed(texts: list[str], most: int = 10) -> str:
+    """``a, b, c and 17 more``: at most ``most`` of ``texts``, and how many were left out (output
+    for people never cuts a list silently)."""
+    return ", ".join(texts[:most]) + (f" and {len(texts) - most} more" if len(texts) > most else "")
+
+
 def default_camera_name(j: int) -> str:
     """The name of camera ``j`` in a rig whose cameras have none."""
     return f"cam{j}"
@@ -67,9 +73,7 @@ class Rig:
     def camera_labels(self, ids: np.ndarray | list[int], most: int = 10) -> str:
         """``ids`` as a comma-separated list of :meth:`camera_label`, at most ``most`` of them and
         then how many more."""
-        ids = [int(j) for j in ids]
-        text = ", ".join(self.camera_label(j) for j in ids[:most])
-        return text + (f" and {len(ids) - most} more" if len(ids) > most else "")
+        return listed([self.camera_label(int(j)) for j in ids], most)
 
     @property
     def camera_names(self) -> list[str]:

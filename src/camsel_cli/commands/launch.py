@@ -49,6 +49,7 @@ import zenoh
 from camsel import profiling, security, topology, wire
 from camsel.clock import CLOCKS
 from camsel.errors import InputError
+from camsel.geometry import listed
 from camsel.rigio import rig_to_dict, save_rig
 from camsel.runspec import FILE_NAME
 from camsel.runtime import PARENT_ENV, Presence
@@ -670,12 +671,6 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
-def id_list(ids: list[int], most: int = 10) -> str:
-    """``0, 1, 2 and 17 more``: ids for people, none cut silently."""
-    text = ", ".join(map(str, ids[:most]))
-    return text + (f" and {len(ids) - most} more" if len(ids) > most else "")
-
-
 def format_drops(d: dict[str, Any]) -> str:
     """What the take lost or had to reconcile, each count with what it means."""
     parts = [f"{d['total']} payload(s) refused by their receiver (malformed, stale, unexpected or "
@@ -683,7 +678,7 @@ def format_drops(d: dict[str, Any]) -> str:
              "no payload refused"]
     if d["trees_with_missing_cameras"]:
         parts.append(f"{d['trees_with_missing_cameras']} tree(s) built without some cameras' rows "
-                     f"(cameras {id_list(d['missing_cameras'])}; see faults)")
+                     f"(cameras {listed([str(j) for j in d['missing_cameras']])}; see faults)")
     if d["row_disagreements"]:
         parts.append(f"{d['row_disagreements']} camera pair(s) whose two cost rows differed (one row "
                      "was made without the other camera's table; the tree used the lower id's)")
