@@ -177,9 +177,10 @@ def progress(t0: float, msg: str) -> None:
 # ---- one run ----------------------------------------------------------------------------------------
 def run_launch(out: Path, n: int, m: int, k: int, frames: int, pace: str, seed: int,
                rate: float | None = None, exchange: str = "forward", floor: bool = False,
-               budget_ms: float | None = None) -> dict[str, Any]:
-    """One `camsel launch` into ``out``; its result (without the raw samples, which stay in
-    out/results.json). Raises on failure (InputError from launch, or anything else)."""
+               budget_ms: float | None = None, extra: Sequence[str] = ()) -> dict[str, Any]:
+    """One `camsel launch` into ``out`` (``extra``: more launch options); its result (without the
+    raw samples, which stay in out/results.json). Raises on failure (InputError from launch, or
+    anything else)."""
     argv = ["launch", "--cameras", str(n), "--markers", str(m), "--frames", str(frames),
             "--pace", pace, "--per-process", str(k), "--exchange", exchange, "--seed", str(seed),
             "--out", str(out)]
@@ -189,6 +190,7 @@ def run_launch(out: Path, n: int, m: int, k: int, frames: int, pace: str, seed: 
         argv += ["--budget-ms", repr(budget_ms)]
     if floor:
         argv.append("--floor")
+    argv += extra
     res = launch_cmd.launch(build_parser().parse_args(argv), echo=False)
     res.pop("raw", None)
     res.pop("trees", None)

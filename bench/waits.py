@@ -21,10 +21,18 @@ import sys
 import time
 from pathlib import Path
 
-from latency import _f, _why, cpu_model, git_state, machine_header, md_table, progress, skipped, stats
-
-from camsel_cli.cli import build_parser
-from camsel_cli.commands import launch as launch_cmd
+from latency import (
+    _f,
+    _why,
+    cpu_model,
+    git_state,
+    machine_header,
+    md_table,
+    progress,
+    run_launch,
+    skipped,
+    stats,
+)
 
 COLUMNS = ("N", "K", "Hz", "budget ms", "table wait", "deadline", "kept %", "partial",
            "(rows partial)", "late", "skipped", "round trip p99 ms")
@@ -32,13 +40,11 @@ COLUMNS = ("N", "K", "Hz", "budget ms", "table wait", "deadline", "kept %", "par
 
 def run(out: Path, n: int, k: int, hz: float, wait: float, deadline: float, frames: int,
         m: int, seed: int) -> dict:
+    """One real-time take with the table wait and the deadline at these shares of its budget."""
     budget = 3e3 / hz
-    argv = ["launch", "--cameras", str(n), "--markers", str(m), "--frames", str(frames),
-            "--rate", repr(hz), "--per-process", str(k), "--seed", str(seed), "--out", str(out),
-            "--table-wait-ms", repr(wait * budget), "--deadline-ms", repr(deadline * budget)]
-    res = launch_cmd.launch(build_parser().parse_args(argv), echo=False)
-    res.pop("raw", None)
-    return res
+    return run_launch(out, n, m, k, frames, "realtime", seed, rate=hz,
+                      extra=["--table-wait-ms", repr(wait * budget),
+                             "--deadline-ms", repr(deadline * budget)])
 
 
 def main(argv: list[str] | None = None) -> int:
