@@ -551,28 +551,17 @@ class TakeTally:
         once, in fixed time and memory whatever ``count``. The open window is filled first;
         the rest of the take is one window of its own."""
         count = int(count)
-        if count <= 0:
-            return
-        fill = min(count, self.window - (self.next - self._w["first"]))
-        for kind_counts in (self.take, self._w):
-            kind_counts["skipped"] += fill
-        self.take["total"] += fill
-        self.frames["total"] += fill
-        self.frames["dropped"] += fill
-        self.next += fill
-        if self.next - self._w["first"] == self.window:
-            self._close()
-            self._open()
-        rest = count - fill
-        if rest:
-            self._w["skipped"] = rest
-            self.take["total"] += rest
-            self.take["skipped"] += rest
-            self.frames["total"] += rest
-            self.frames["dropped"] += rest
-            self.next += rest
-            self._close()
-            self._open()
+        fill = max(0, min(count, self.window - (self.next - self._w["first"])))
+        for part, rest in ((fill, False), (count - fill, True)):
+            if part <= 0:
+                continue
+            for counts, key in ((self.take, "total"), (self.take, "skipped"), (self._w, "skipped"),
+                                (self.frames, "total"), (self.frames, "dropped")):
+                counts[key] += part
+            self.next += part
+            if rest or self.next - self._w["first"] == self.window:
+                self._close()
+                self._open()
 
     def windows(self) -> list[dict[str, Any]]:
         """One entry per window of the take (the last one possibly shorter): ``{"first", "last",
