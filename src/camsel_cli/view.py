@@ -38,6 +38,7 @@ from camsel.runtime import Presence, parent_death_signal
 from camsel.zconf import client_config
 from camsel_cli.replay import Replay
 from camsel_cli.report import camera_pairs, level_figures, scene_figure, templates
+from camsel_cli.signals import StopSignals
 
 HOST = "127.0.0.1"  # never another address: the page can start processes
 PLOTLY = Path(__file__).parent / "static" / "plotly.min.js"
@@ -677,15 +678,12 @@ class InProcess:
             return
         print(f"camsel launch: the take is over; its replay stays at {self.url} (Ctrl-C to stop)",
               file=sys.stderr, flush=True)
-        done = threading.Event()
-        previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            while not done.wait(0.5) and self.thread.is_alive():
-                pass
-        finally:
-            self.stop()
-            for s, h in previous.items():
-                signal.signal(s, h)
+        with StopSignals() as stop:
+            try:
+                while not stop.wait(0.5) and self.thread.is_alive():
+                    pass
+            finally:
+                self.stop()
 
     def stop(self) -> None:
         """Stop serving, any take started from the page, and the session."""

@@ -20,15 +20,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
-import threading
-from typing import Any
 
 import zenoh
 
 from camsel.errors import InputError
 from camsel.zconf import check_endpoint, load_config, router_config, secure_router
+from camsel_cli.signals import StopSignals
 
 HELP = "run a standalone Zenoh router (a zenohd stand-in) for a run across hosts"
 # A client whose cable is cut ties up router receive workers until its TCP socket fails (zenoh
@@ -82,14 +80,8 @@ def _plain_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
 
 def run(args: argparse.Namespace) -> int:
     conf, listen = _config(args)
-    stop = threading.Event()
-
-    def handle(_signum: int, _frame: Any) -> None:
-        stop.set()
-
     # Handlers first: a TERM arriving while the router opens still ends it cleanly.
-    previous = {s: signal.signal(s, handle) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
+    with StopSignals() as stop:
         try:
             os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME)  # read once, at the first open
             session = zenoh.open(conf)
@@ -101,13 +93,9 @@ def run(args: argparse.Namespace) -> int:
                 print(json.dumps({"router": "listening", "endpoints": listen}), flush=True)
             else:
                 print(f"router listening on {', '.join(listen)}", flush=True)
-            while not stop.is_set():
-                stop.wait()
+            stop.wait()
         print("camsel router: stopped", file=sys.stderr)
         return 0
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 def main(argv: list[str] | None = None) -> int:
