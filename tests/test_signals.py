@@ -24,10 +24,32 @@ def test_a_signal_during_the_wait_ends_it():
         assert stop.signum == signal.SIGINT
 
 
-def test_many_signals_fill_no_pipe_and_the_handlers_come_back():
-    before = signal.getsignal(signal.SIGTERM)
+def test_a_signal_taken_by_another_thread_wakes_the_waiting_main_thread():
+    """The kernel may give a process's signal to any thread that does not block it: with the
+    signals blocked in the main thread, only the other thread can take it, and its C handler's
+    wakeup byte must end the main thread's wait."""
+    took = threading.Event()
+
+    def other() -> None:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+        took.wait(30.0)
+
     with StopSignals() as stop:
-        for _ in range(100_000):  # more bytes than a pipe holds (64 KiB on Linux)
-            stop._handle(signal.SIGTERM, None)
-        assert stop.wait(0)
+        t = threading.Thread(target=other)
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+        try:
+            t.start()
+            os.kill(os.getpid(), signal.SIGTERM)  # only the other thread can take it
+            assert stop.wait(30.0) and stop.signum == signal.SIGTERM
+        finally:
+            took.set()
+            t.join()
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def test_the_handlers_and_wakeup_fd_come_back():
+    before = signal.getsignal(signal.SIGTERM)
+    with StopSignals():
+        pass
     assert signal.getsignal(signal.SIGTERM) is before
+    assert signal.set_wakeup_fd(-1) == -1
