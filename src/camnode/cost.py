@@ -22,19 +22,14 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from camnode.partition import overlap_counts
+from camsel.costs import check_dynamic, dynamic_cost
 from camsel.geometry import axis_sines, axis_sines_row
 
 Table = tuple[np.ndarray, np.ndarray]
 """(ids (n,) int64 ascending unique marker ids, p (n,) float64 confidences) of one camera."""
 
-DYNAMIC_COSTS = ("quantity", "quality")
 # cost_rows: (hosted camera, table entry) pairs per chunk.
 _PAIR_CHUNK = 1 << 20
-
-
-def _check_cost(cost: str) -> None:
-    if cost not in DYNAMIC_COSTS:
-        raise ValueError(f"cost must be one of {DYNAMIC_COSTS}, got {cost!r}")
 
 
 def cost_row(cost: str, j: int, own: Table, neighbours: Mapping[int, Table],
@@ -45,7 +40,7 @@ def cost_row(cost: str, j: int, own: Table, neighbours: Mapping[int, Table],
     j talks to (an entry for j itself is ignored). sines_row : (N,) |sin θ_jk| =
     ``axis_sines_row(axes, j)``. Entries for non-neighbours and the diagonal are 0.
     """
-    _check_cost(cost)
+    check_dynamic(cost)
     sines_row = np.asarray(sines_row, dtype=np.float64)
     row = np.zeros(sines_row.size, dtype=np.float64)
     ks = sorted(k for k in neighbours if k != j)
@@ -76,16 +71,7 @@ def cost_row(cost: str, j: int, own: Table, neighbours: Mapping[int, Table],
     # left to right in ascending common-marker id, the same sum camera k forms for c(k, j).
     total = np.bincount(ho, weights=prod, minlength=len(ks))
     kk = np.array(ks, dtype=np.int64)
-    qty = sines_row[kk] * total
-    if cost == "quantity":
-        row[kk] = qty
-    else:
-        count = np.bincount(ho, minlength=len(ks))
-        if count.all():
-            row[kk] = qty / count
-        else:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                row[kk] = np.where(count > 0, qty / count, 0.0)
+    row[kk] = dynamic_cost(cost, sines_row[kk], total, lambda: np.bincount(ho, minlength=len(ks)))
     return row
 
 
@@ -106,7 +92,7 @@ def cost_rows(cost: str, cams: Sequence[int], tables: Mapping[int, Table], mask:
     tables by marker id finds, for every (hosted camera, neighbour entry), whether the id is
     common. Work ~ K × (entries of all tables concerned), chunked over the hosted cameras.
     """
-    _check_cost(cost)
+    check_dynamic(cost)
     cams = [int(j) for j in cams]
     sines = np.asarray(sines, dtype=np.float64)
     mask = np.asarray(mask, dtype=bool)
@@ -158,11 +144,8 @@ def cost_rows(cost: str, cams: Sequence[int], tables: Mapping[int, Table], mask:
         g -= a * n
         span = (b - a) * n
         total = np.bincount(g, weights=prod, minlength=span).reshape(b - a, n)
-        qty = sines[a:b] * total
-        if cost == "quality":
-            count = np.bincount(g, minlength=span).reshape(b - a, n)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                qty = np.where(count > 0, qty / count, 0.0)
+        qty = dynamic_cost(cost, sines[a:b], total,
+                           lambda g=g, span=span, k=b - a: np.bincount(g, minlength=span).reshape(k, n))
         out[a:b] = np.where(use[a:b], qty, 0.0)
     return out
 
@@ -190,7 +173,7 @@ def cost_matrix(cost: str, tables: list[Table], axes: np.ndarray,
                 adjacency: np.ndarray) -> np.ndarray:
     """(N, N) dynamic cost matrix: row j is exactly ``cost_row(cost, j, tables[j], {k: tables[k]
     for neighbours k}, axis_sines_row(axes, j))``. adjacency : (N, N) bool overlap graph."""
-    _check_cost(cost)
+    check_dynamic(cost)
     n = len(tables)
     # One pass over every camera (cost_rows equals cost_row per row, on the sine rows each
     # camnode computes), so C is exactly what the camnodes send.

@@ -6,7 +6,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-COSTS = ("quantity", "quality", "static")
+from camsel.costs import COSTS  # noqa: F401 — the cost names live with their formula
+
 FIRST_LEVELS = ("greedy", "max", "matching")  # matching: maximum-weight level 0
 RAYS = (2, 3)
 ASSIGNS = ("greedy", "global")  # im_overlap: the report's row-greedy reading, or optimal

@@ -40,13 +40,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from camsel.costs import DYNAMIC_COSTS, averaged, dynamic_cost
 from camsel.geometry import axis_sines
 
 if TYPE_CHECKING:
     from scipy import sparse
 
 Table = tuple[np.ndarray, np.ndarray]
-MEMORY_COSTS = ("quantity", "quality")
+MEMORY_COSTS = DYNAMIC_COSTS
 
 
 def _coo(tables: Sequence[Table | None], n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray,
@@ -105,7 +106,8 @@ def _pairs(cost: str, cam: np.ndarray, col: np.ndarray, p: np.ndarray, n: int, m
         return _NO_PAIRS
     cam, col, w = cam[sel], col[sel], p[sel]
     G = _gram(cam, col, w, n, m)
-    if cost == "quality":
+    count = None
+    if averaged(cost):
         K = _gram(cam, col, np.ones(cam.size), n, m)
         G.sort_indices()  # the same order as K's, to pair each sum with its count
         K.sort_indices()
@@ -117,9 +119,8 @@ def _pairs(cost: str, cam: np.ndarray, col: np.ndarray, p: np.ndarray, n: int, m
     a = np.repeat(np.arange(n), np.diff(G.indptr))
     b, v = G.indices.astype(np.intp), G.data
     up = a < b
-    a, b, v = a[up], b[up], S[a[up], b[up]] * v[up]
-    if cost == "quality":
-        v = v / count[up]
+    a, b = a[up], b[up]
+    v = dynamic_cost(cost, S[a, b], v[up], lambda: count[up])
     ok = C[a, b] > 0
     return a[ok], b[ok], v[ok]
 
