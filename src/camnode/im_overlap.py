@@ -305,16 +305,29 @@ def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
     starts = new.nonzero()[0]
     grp = new.cumsum()
     grp -= 1
-    G = starts.size
     gb = bi[starts]
     # (blob, w, marker) order: key = blob + w/2 keeps blobs apart (w ∈ [0, 1]) and is monotone
     # in w, so the blobs keep their positions; a stable sort breaks equal keys by the input order,
-    # ascending marker id. Near-ties (flagged, re-read literally): consecutive w of a blob that
-    # differ by ≤ 2^-48 relative, or by ≤ ``thr`` absolute — this covers distinct w whose keys
-    # collapse (|Δw| ≤ 2 ulp(B) ≤ thr), whose order the sort then does not see — and w so small
-    # that a quotient could underflow to a tie with 0.
+    # ascending marker id.
     ow = (bi + 0.5 * w).argsort(kind="stable")  # input is nearly sorted: cheap
     wo, mo = w[ow], mi[ow]
+    near_blob = _near_rows(wo, new, grp, starts.size, B)
+    fc = mo[starts]  # each blob's first column in (w, id) order
+    ch, free, rest = _settle(bi, mi, grp, gb, fc, near_blob, k, B)
+    if rest.size:
+        ch[rest] = _read_rows(starts, rest, fc[free], mo, mi, w, near_blob, k)
+    return _chosen_p(bi, mi, w, grp, gb, ch, k, B)
+
+
+def _near_rows(wo: np.ndarray, new: np.ndarray, grp: np.ndarray, G: int, B: int
+               ) -> np.ndarray | None:
+    """(G,) bool: the blobs whose row must be read literally (near-ties), or None for none.
+
+    ``wo`` (E,) w in (blob, w, marker) order. Near-ties: consecutive w of a blob that differ by
+    ≤ 2^-48 relative, or by ≤ ``thr`` absolute — this covers distinct w whose keys collapse
+    (|Δw| ≤ 2 ulp(B) ≤ thr), whose order the sort then does not see — and w so small that a
+    quotient could underflow to a tie with 0.
+    """
     thr = 2.0 ** (int(B).bit_length() - 50)
     gap = wo[1:] - wo[:-1]
     lim = wo[1:] * 2.0 ** -48
@@ -330,20 +343,27 @@ def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
     else:
         tiny = None
         near_any = bool(near.any())
+    if not near_any:
+        return None
+    near_blob = np.zeros(G, dtype=bool)
+    near_blob[grp[1:][near]] = True
+    if tiny is not None and tiny[0]:
+        near_blob[0] = True
+    return near_blob
+
+
+def _settle(bi: np.ndarray, mi: np.ndarray, grp: np.ndarray, gb: np.ndarray, fc: np.ndarray,
+            near_blob: np.ndarray | None, k: int, B: int
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The blobs whose column is settled without a sequential read → (chosen column (G,), −1
+    where unsettled; settled (G,) bool; the unsettled blobs' indices, ascending)."""
     # Column c is uncontested for its first blob (the lowest that lists it).
     first = np.empty(k, dtype=np.int64)
     first.fill(B)
     np.minimum.at(first, mi, bi)
-    fc = mo[starts]  # each blob's first column in (w, id) order
     free = first[fc] == gb
-    if near_any:
-        near_blob = np.zeros(G, dtype=bool)
-        near_blob[grp[1:][near]] = True
-        if tiny is not None and tiny[0]:
-            near_blob[0] = True
+    if near_blob is not None:
         free &= ~near_blob
-    else:
-        near_blob = None
     ch = np.where(free, fc, -1)
     rest = (~free).nonzero()[0]
     if rest.size:
@@ -364,34 +384,46 @@ def _resolve(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
             ch[got2] = fc[got2]
             free[got2] = True
             rest = rest[~two]
-    if rest.size:
-        tka = np.zeros(k, dtype=np.uint8)
-        tka[fc[free]] = 1
-        tk = bytearray(tka)
-        colw = mo.tolist()
-        ends = np.empty(G, dtype=np.int64)
-        ends[:-1] = starts[1:]
-        ends[-1] = E
-        got = []
-        if near_blob is None:
-            for a, e in zip(starts[rest].tolist(), ends[rest].tolist(), strict=True):
-                c = next(filterfalse(tk.__getitem__, colw[a:e]), -1)  # first column not taken
-                if c >= 0:
-                    tk[c] = 1
-                got.append(c)
+    return ch, free, rest
+
+
+def _read_rows(starts: np.ndarray, rest: np.ndarray, settled_cols: np.ndarray, mo: np.ndarray,
+               mi: np.ndarray, w: np.ndarray, near_blob: np.ndarray | None, k: int) -> list[int]:
+    """The columns of the unsettled blobs ``rest``, read in blob order (−1: none left), the
+    columns ``settled_cols`` being taken already; a near-tie row is read literally."""
+    tka = np.zeros(k, dtype=np.uint8)
+    tka[settled_cols] = 1
+    tk = bytearray(tka)
+    colw = mo.tolist()
+    ends = np.empty(starts.size, dtype=np.int64)
+    ends[:-1] = starts[1:]
+    ends[-1] = mo.size
+    got = []
+    if near_blob is None:
+        for a, e in zip(starts[rest].tolist(), ends[rest].tolist(), strict=True):
+            c = next(filterfalse(tk.__getitem__, colw[a:e]), -1)  # first column not taken
+            if c >= 0:
+                tk[c] = 1
+            got.append(c)
+        return got
+    cols, ws = mi.tolist(), w.tolist()
+    for a, e, nb in zip(starts[rest].tolist(), ends[rest].tolist(), near_blob[rest].tolist(),
+                        strict=True):
+        if nb:
+            c = _exact_choice(cols[a:e], ws[a:e], tk)
         else:
-            cols, ws = mi.tolist(), w.tolist()
-            for a, e, nb in zip(starts[rest].tolist(), ends[rest].tolist(),
-                                near_blob[rest].tolist(), strict=True):
-                if nb:
-                    c = _exact_choice(cols[a:e], ws[a:e], tk)
-                else:
-                    c = next(filterfalse(tk.__getitem__, colw[a:e]), -1)
-                if c >= 0:
-                    tk[c] = 1
-                got.append(c)
-        ch[rest] = got
-    taker = first  # reused: B where a column is not taken
+            c = next(filterfalse(tk.__getitem__, colw[a:e]), -1)
+        if c >= 0:
+            tk[c] = 1
+        got.append(c)
+    return got
+
+
+def _chosen_p(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, grp: np.ndarray, gb: np.ndarray,
+              ch: np.ndarray, k: int, B: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(marker, blob, p) of every blob that took column ``ch`` (phase 2 of :func:`_resolve`)."""
+    G = gb.size
+    taker = np.empty(k, dtype=np.int64)  # B where a column is not taken
     taker.fill(B)
     ok = ch >= 0
     taker[ch[ok]] = gb[ok]
@@ -510,6 +542,26 @@ def _assign_global(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, k: int, B: int
     return mi[sel], sb, p
 
 
+def _circles(cam: CameraModel, pos: np.ndarray, sigma: float
+             ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
+    """The markers ``pos`` (k, 3) that have a circle in ``cam``'s image → (their indices, None
+    for all; centre u, v and radius r_m = f · 3σ / z_c in px of each, SPEC §6)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        P = cam.to_camera(pos)
+        z = P[2]
+        centres = cam.project(P)
+        radius = cam.f * (3.0 * sigma) / z
+        good = np.isfinite(centres)
+        ok = good[0] & good[1]
+        ok &= z > 0
+        ok &= np.isfinite(radius)
+    circ = None if ok.all() else ok.nonzero()[0]
+    cu, cv = centres[0], centres[1]
+    if circ is not None:
+        cu, cv, radius = cu[circ], cv[circ], radius[circ]
+    return circ, cu, cv, radius
+
+
 def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sigma: float,
                blobs: np.ndarray, camera: CameraModel | None = None, assign: str = "greedy"
                ) -> OverlapTable:
@@ -547,20 +599,7 @@ def im_overlap(rig: Rig, j: int, pred_ids: np.ndarray, pred_pos: np.ndarray, sig
     blobs = np.asarray(blobs, dtype=float).reshape(-1, 2)
     B = blobs.shape[0]
     cam = camera if camera is not None else camera_model(rig, j)
-
-    with np.errstate(divide="ignore", invalid="ignore"):
-        P = cam.to_camera(pos)
-        z = P[2]
-        centres = cam.project(P)
-        radius = cam.f * (3.0 * sigma) / z
-        good = np.isfinite(centres)
-        ok = good[0] & good[1]
-        ok &= z > 0
-        ok &= np.isfinite(radius)
-    circ = None if ok.all() else ok.nonzero()[0]
-    cu, cv = centres[0], centres[1]
-    if circ is not None:
-        cu, cv, radius = cu[circ], cv[circ], radius[circ]
+    circ, cu, cv, radius = _circles(cam, pos, sigma)
     good = np.isfinite(blobs)
     fin = None if good.all() else np.flatnonzero(good[:, 0] & good[:, 1])
     fb = blobs if fin is None else blobs[fin]
@@ -715,41 +754,12 @@ def _sweep_cameras(cc: np.ndarray | None, cu: np.ndarray, cv: np.ndarray, radius
     return bi[hit], mi[hit], d[hit] / r[hit]
 
 
-def hosted_overlaps(rig: Rig, cams: list[int] | tuple[int, ...], predictions: np.ndarray,
-                    sigma: float, centroids: np.ndarray, offsets: np.ndarray,
-                    assign: str = "greedy") -> list[OverlapTable]:
-    """:func:`predicted_in_view` then :func:`im_overlap` of every camera of ``cams``, in one pass.
-
-    predictions : (M, 3) float64 x̂, world metres (NaN rows — absent markers — are in no view).
-    centroids : (B, 2) float64 blob centroids, px; camera ``cams[i]``'s are rows
-        ``offsets[i]:offsets[i + 1]`` (offsets (K+1,) non-decreasing, from 0 to B), in the order
-        received. sigma, assign : as :func:`im_overlap`.
-    Returns one :class:`OverlapTable` per camera of ``cams``, equal bit for bit (values and
-    dtypes) to ``im_overlap(rig, j, ids, predictions[ids], sigma, blobs_j, assign=assign)`` with
-    ``ids = predicted_in_view(rig, j, predictions)``.
-
-    How: the K cameras' coordinates, projections and view tests are one (K, 3, M) broadcast of the
-    same element-wise operations; the candidates are one sweep over all cameras' circles and blobs
-    (:func:`_sweep_cameras`; a camera whose table exceeds ``_SWEEP_CELLS`` takes the grid, as
-    alone); the greedy reading is one :func:`_resolve` over every camera's rows in camera order.
-    That reading is exact per camera: a camera's columns appear only in its own rows, and a larger
-    blob count only flags more rows as near-ties, which are then read literally. ``"global"`` runs
-    its solver per camera (its tie order is the solver's on one camera's matrix).
-    """
-    if not sigma > 0:
-        raise ValueError(f"sigma must be > 0, got {sigma}")
-    if assign not in ASSIGNS:
-        raise ValueError(f"assign must be one of {', '.join(ASSIGNS)}, got {assign!r}")
-    cams = tuple(int(j) for j in cams)
-    K = len(cams)
-    pts = np.asarray(predictions, dtype=float).reshape(-1, 3)
-    xy = np.asarray(centroids, dtype=float).reshape(-1, 2)
-    off = np.asarray(offsets, dtype=np.int64).ravel()
-    if off.size != K + 1 or (K and (off[0] != 0 or off[-1] != xy.shape[0] or (np.diff(off) < 0).any())):
-        raise ValueError(f"offsets must be {K + 1} non-decreasing row bounds from 0 to {xy.shape[0]}")
-    if K == 0:
-        return []
-    st = camera_stack(rig, cams)
+def _stack_circles(st: CameraStack, pts: np.ndarray, sigma: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                              np.ndarray]:
+    """:func:`predicted_in_view` and the circles of :func:`_circles` for every camera of ``st``
+    at once, from the (M, 3) predictions ``pts`` → (camera index, marker id, u, v, r, has a
+    circle), one entry per (camera, predicted-in-view marker), camera-major, ids ascending."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # (K, 3, M): the element-wise sums of CameraModel.to_camera, per camera.
         d = np.subtract(pts.T[None], st.T)
@@ -785,6 +795,45 @@ def hosted_overlaps(rig: Rig, cams: list[int] | tuple[int, ...], predictions: np
         good &= np.isfinite(cv)
         good &= zc > 0
         good &= np.isfinite(radius)
+    return ci, mk, cu, cv, radius, good
+
+
+def hosted_overlaps(rig: Rig, cams: list[int] | tuple[int, ...], predictions: np.ndarray,
+                    sigma: float, centroids: np.ndarray, offsets: np.ndarray,
+                    assign: str = "greedy") -> list[OverlapTable]:
+    """:func:`predicted_in_view` then :func:`im_overlap` of every camera of ``cams``, in one pass.
+
+    predictions : (M, 3) float64 x̂, world metres (NaN rows — absent markers — are in no view).
+    centroids : (B, 2) float64 blob centroids, px; camera ``cams[i]``'s are rows
+        ``offsets[i]:offsets[i + 1]`` (offsets (K+1,) non-decreasing, from 0 to B), in the order
+        received. sigma, assign : as :func:`im_overlap`.
+    Returns one :class:`OverlapTable` per camera of ``cams``, equal bit for bit (values and
+    dtypes) to ``im_overlap(rig, j, ids, predictions[ids], sigma, blobs_j, assign=assign)`` with
+    ``ids = predicted_in_view(rig, j, predictions)``.
+
+    How: the K cameras' coordinates, projections and view tests are one (K, 3, M) broadcast of the
+    same element-wise operations; the candidates are one sweep over all cameras' circles and blobs
+    (:func:`_sweep_cameras`; a camera whose table exceeds ``_SWEEP_CELLS`` takes the grid, as
+    alone); the greedy reading is one :func:`_resolve` over every camera's rows in camera order.
+    That reading is exact per camera: a camera's columns appear only in its own rows, and a larger
+    blob count only flags more rows as near-ties, which are then read literally. ``"global"`` runs
+    its solver per camera (its tie order is the solver's on one camera's matrix).
+    """
+    if not sigma > 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+    if assign not in ASSIGNS:
+        raise ValueError(f"assign must be one of {', '.join(ASSIGNS)}, got {assign!r}")
+    cams = tuple(int(j) for j in cams)
+    K = len(cams)
+    pts = np.asarray(predictions, dtype=float).reshape(-1, 3)
+    xy = np.asarray(centroids, dtype=float).reshape(-1, 2)
+    off = np.asarray(offsets, dtype=np.int64).ravel()
+    if off.size != K + 1 or (K and (off[0] != 0 or off[-1] != xy.shape[0] or (np.diff(off) < 0).any())):
+        raise ValueError(f"offsets must be {K + 1} non-decreasing row bounds from 0 to {xy.shape[0]}")
+    if K == 0:
+        return []
+    st = camera_stack(rig, cams)
+    ci, mk, cu, cv, radius, good = _stack_circles(st, pts, sigma)
     ncol = np.bincount(ci, minlength=K)
     col_off = np.zeros(K + 1, dtype=np.int64)
     np.cumsum(ncol, out=col_off[1:])
@@ -809,14 +858,31 @@ def hosted_overlaps(rig: Rig, cams: list[int] | tuple[int, ...], predictions: np
     if assign == "greedy":
         rm, rb, rp = _resolve(bi, mi, w, S, B)
     else:
-        parts = []
-        ends = bi.searchsorted(off)
-        for i in range(K):  # the solver's tie order is per camera: one matrix each
-            a, e = int(ends[i]), int(ends[i + 1])
-            m_, b_, p_ = _assign_global(bi[a:e] - off[i], mi[a:e] - col_off[i], w[a:e],
-                                        int(ncol[i]), int(nb_cam[i]))
-            parts.append((m_ + col_off[i], b_ + off[i], p_))
-        rm, rb, rp = (np.concatenate(x) for x in zip(*parts, strict=True))
+        rm, rb, rp = _global_per_camera(bi, mi, w, off, col_off, ncol)
+    return _camera_tables(K, S, ci, mk, mi, off, rm, rb, rp)
+
+
+def _global_per_camera(bi: np.ndarray, mi: np.ndarray, w: np.ndarray, off: np.ndarray,
+                       col_off: np.ndarray, ncol: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_assign_global` of each camera alone (the solver's tie order is per camera: one
+    matrix each) → (column, blob, p) of all; blobs ``off``, columns ``col_off`` per camera."""
+    parts = []
+    ends = bi.searchsorted(off)
+    nb_cam = np.diff(off)
+    for i in range(ncol.size):
+        a, e = int(ends[i]), int(ends[i + 1])
+        m_, b_, p_ = _assign_global(bi[a:e] - off[i], mi[a:e] - col_off[i], w[a:e],
+                                    int(ncol[i]), int(nb_cam[i]))
+        parts.append((m_ + col_off[i], b_ + off[i], p_))
+    return tuple(np.concatenate(x) for x in zip(*parts, strict=True))
+
+
+def _camera_tables(K: int, S: int, ci: np.ndarray, mk: np.ndarray, mi: np.ndarray,
+                   off: np.ndarray, rm: np.ndarray, rb: np.ndarray, rp: np.ndarray
+                   ) -> list[OverlapTable]:
+    """Split the reading (column ``rm``, blob ``rb``, p ``rp``) of all S columns (camera ``ci``,
+    marker ``mk``) into one :class:`OverlapTable` per camera; ``mi`` every candidate's column."""
     had = np.zeros(S, dtype=bool)
     had[mi] = True
     taken = np.zeros(S, dtype=bool)
