@@ -3,6 +3,8 @@
 Each command module exports ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``.
 Every subcommand gets ``--seed``, ``--json`` and ``--no-progress`` (the long ones draw a progress
 bar on a terminal's stderr, camsel_cli.progress); bad input ends with a one-line error and exit 2.
+The run commands also take ``--config FILE``, a project file (camsel_cli.project) whose settings
+become their defaults: the command line is parsed again over them, so a flag given wins.
 """
 
 from __future__ import annotations
@@ -13,9 +15,10 @@ import sys
 
 from camsel.argparsing import Parser
 from camsel.errors import InputError
+from camsel_cli import project
 
 COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "capacity", "router",
-            "profile", "topology", "secure", "report", "view", "record")
+            "profile", "topology", "secure", "report", "view", "record", "init")
 
 
 def build_parser() -> Parser:
@@ -33,6 +36,8 @@ def build_parser() -> Parser:
         p.add_argument("--no-progress", action="store_true",
                        help="no progress bar on stderr (there is none with --json or off a terminal)")
         mod.add_arguments(p)
+        if name in project.COMMANDS:
+            project.add_config_argument(p)
         p.set_defaults(_run=mod.run)
     return parser
 
@@ -48,9 +53,23 @@ def _glue_negative_axes(argv: list[str]) -> list[str]:
     return out
 
 
+def parse(argv: list[str]) -> argparse.Namespace:
+    """Parsed ``argv``; with ``--config FILE`` parsed again over the file's settings (its
+    command's defaults now), so that a flag given wins. A usage error or a bad project file:
+    one line on stderr, SystemExit 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "config", None) is not None:
+        try:
+            project.apply_config(parser, args)
+        except InputError as exc:
+            parser.exit(2, f"camsel {args.command}: error: {exc}\n")
+        args = parser.parse_args(argv)
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = _glue_negative_axes(list(sys.argv[1:] if argv is None else argv))
-    args = build_parser().parse_args(argv)
+    args = parse(_glue_negative_axes(list(sys.argv[1:] if argv is None else argv)))
     try:
         return int(args._run(args) or 0)
     except InputError as exc:
