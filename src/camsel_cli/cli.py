@@ -16,9 +16,12 @@ import sys
 from camsel.argparsing import Parser
 from camsel.errors import InputError
 from camsel_cli import project
+from camsel_cli.commands.record import add_record_argument
 
 COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "capacity", "router",
             "profile", "topology", "secure", "report", "view", "record", "init")
+
+RECORDS = ("launch", "simulate")  # --record FILE.rrd: the take as a Rerun recording at its end
 
 
 def build_parser() -> Parser:
@@ -38,6 +41,8 @@ def build_parser() -> Parser:
         mod.add_arguments(p)
         if name in project.COMMANDS:
             project.add_config_argument(p)
+        if name in RECORDS:
+            add_record_argument(p)
         p.set_defaults(_run=mod.run)
     return parser
 

@@ -71,15 +71,20 @@ def _world_frames(params: dict[str, Any], rig: Rig) -> Iterator[Any]:
     return frame_source(RunParams(**params), rig)
 
 
-def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool = False) -> dict[str, Any]:
-    """Write the Rerun recording of the run in ``run_dir`` to ``path``; returns what it holds
-    (``{"frames", "cameras", "path"}``). InputError for a directory that is not a run, or
-    without the rerun-sdk package. ``show_progress``: a bar of the frames on stderr."""
+def require_rerun() -> Any:
+    """The ``rerun`` module; InputError (one line, how to install it) without the package."""
     try:
         import rerun as rr
     except ImportError:
         raise InputError("recordings need the rerun-sdk package: pip install 'camsel[record]'") from None
+    return rr
 
+
+def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool = False) -> dict[str, Any]:
+    """Write the Rerun recording of the run in ``run_dir`` to ``path``; returns what it holds
+    (``{"frames", "cameras", "path"}``). InputError for a directory that is not a run, or
+    without the rerun-sdk package. ``show_progress``: a bar of the frames on stderr."""
+    rr = require_rerun()
     from camsel.rigio import rig_from_dict
     from camsel_cli.progress import progress
     from camsel_cli.report import load_run

@@ -623,6 +623,18 @@ def _interrupt(signum: int, _frame: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """The take (or --prepare's files), then --record's recording of a complete take."""
+    from camsel_cli.commands import record as record_cmd
+
+    if args.record is not None and not args.prepare:
+        record_cmd.check_path(args.record, "--record")  # refused before the take, not after it
+    code = _take(args)
+    if code == 0 and not args.prepare:
+        record_cmd.record_take(args, args.out, "launch")
+    return code
+
+
+def _take(args: argparse.Namespace) -> int:
     if args.prepare:
         return prepare(args)
     signal.signal(signal.SIGTERM, _interrupt)

@@ -5,9 +5,13 @@ ones, where the run has them), each camera's 2D blobs, the tree's merges as 3D l
 frames, latency and per-level rates as time series, on the take's frame timeline (the entities are
 listed in camsel_cli.record). Needs the ``rerun-sdk`` package (``pip install 'camsel[record]'``).
 
+`camsel launch` and `camsel simulate --out DIR` write the same recording at the end of the take
+with ``--record FILE.rrd``.
+
 Examples:
   camsel simulate --cameras 20 --markers 300 --frames 100 --out results/sim
   camsel record results/sim                 # results/sim/take.rrd
+  camsel simulate --cameras 20 --markers 300 --frames 100 --out results/sim --record sim.rrd
   camsel record results/demo --out /tmp/demo.rrd
 """
 
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from camsel.errors import InputError
@@ -29,14 +34,51 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="recording to write (default DIR/take.rrd)")
 
 
-def record(run_dir: str | Path, out: str | Path | None, show_progress: bool) -> dict:
+def add_record_argument(p: argparse.ArgumentParser) -> None:
+    """``--record FILE.rrd`` of `camsel launch` and `camsel simulate`."""
+    p.add_argument("--record", default=None, metavar="FILE.rrd",
+                   help="at the end of the take, write it as a Rerun recording to FILE.rrd (that of "
+                        "camsel record: cameras, markers, blobs, the tree, kept frames and latency "
+                        "on the frame timeline; needs the rerun-sdk package)")
+
+
+def check_path(path: str | Path, flag: str = "--out") -> Path:
+    """``path`` if it can name a recording (a .rrd file, not a directory, rerun-sdk installed);
+    InputError otherwise, so that a take with a --record that cannot be written never starts."""
+    from camsel_cli.record import require_rerun
+
+    path = Path(path)
+    if path.suffix != ".rrd":
+        raise InputError(f"{flag} must name a .rrd file, got {str(path)!r}")
+    if path.is_dir():
+        raise InputError(f"{flag} {path} is a directory: name the .rrd file")
+    require_rerun()
+    return path
+
+
+def record(run_dir: str | Path, out: str | Path | None, show_progress: bool,
+           flag: str = "--out") -> dict:
     """Write ``run_dir``'s recording to ``out`` (default DIR/take.rrd); what it holds."""
     from camsel_cli.record import write_recording
 
-    path = Path(out) if out is not None else Path(run_dir) / "take.rrd"
-    if path.suffix != ".rrd":
-        raise InputError(f"--out must name a .rrd file, got {str(path)!r}")
+    path = check_path(out if out is not None else Path(run_dir) / "take.rrd", flag)
+    path.parent.mkdir(parents=True, exist_ok=True)
     return write_recording(run_dir, path, show_progress)
+
+
+def record_take(args: argparse.Namespace, run_dir: str | Path, command: str) -> dict | None:
+    """``--record``: the take just written to ``run_dir`` as a recording, one line on stderr
+    (stdout is the take's summary or its JSON); None without --record."""
+    if getattr(args, "record", None) is None:
+        return None
+    held = record(run_dir, args.record, enabled(args), "--record")
+    print(f"camsel {command}: {_held(held)}", file=sys.stderr)
+    return held
+
+
+def _held(held: dict) -> str:
+    return (f"recording of {held['frames']} frames and {held['cameras']} cameras -> {held['path']} "
+            f"(open it with: rerun {held['path']})")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,6 +86,5 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(held))
     else:
-        print(f"recording of {held['frames']} frames and {held['cameras']} cameras -> {held['path']} "
-              f"(open it with: rerun {held['path']})")
+        print(_held(held))
     return 0
