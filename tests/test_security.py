@@ -405,3 +405,40 @@ def test_secured_multihost_take_via_run_host(tmp_path: Path) -> None:
         procs.stop_all()
         left = sorted(g for g in procs.groups() if group_alive(g))
         assert not left, f"process groups left running: {left}"
+
+
+def test_camnode_reads_only_its_own_input_and_bundle(secured) -> None:
+    """camnode-2's credentials: its own input and bundle, the shared bundle, the tree and control
+    arrive; another process's input and bundle keys never do, by an exact key or a wildcard."""
+    endpoint, files = secured
+    p = f"camsel/{RUN}"
+    got: list[str] = []
+    lock = threading.Lock()
+
+    def on_sample(s: zenoh.Sample) -> None:
+        with lock:
+            got.append(str(s.key_expr))
+
+    own = [f"{p}/input/2", f"{p}/bundle/2", f"{p}/bundle/all", f"{p}/tree", f"{p}/control"]
+    others = [f"{p}/input/0", f"{p}/input/3", f"{p}/bundle/0", f"{p}/bundle/3"]
+    by_sender = {"sim": [k for k in own + others if "/input/" in k or k.endswith("control")],
+                 "coordinator": [k for k in own + others if "/bundle/" in k or k.endswith("tree")]}
+    with _open(endpoint, files["camnode-2"]) as cam, _open(endpoint, files["sim"]) as sim, \
+            _open(endpoint, files["coordinator"]) as coord:
+        subs = [cam.declare_subscriber(k, on_sample) for k in own + others]
+        subs += [cam.declare_subscriber(f"{p}/input/*", on_sample),
+                 cam.declare_subscriber(f"{p}/bundle/**", on_sample)]
+        senders = {"sim": sim, "coordinator": coord}
+
+        def attempt() -> bool:
+            for who, keys in by_sender.items():
+                for k in sorted(keys, key=lambda k: k in own):  # the others' first, in order
+                    senders[who].put(k, b"x")
+            with lock:
+                return set(own) <= set(got)
+
+        assert _wait(attempt), got
+        with lock:
+            assert set(got) == set(own), f"another process's keys arrived: {set(got) - set(own)}"
+        for s in subs:
+            s.undeclare()

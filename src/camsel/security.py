@@ -11,8 +11,10 @@ flow and key expression, bound to usernames), default deny. This module builds b
   :data:`camsel.topology.ROUTES` lists it as the sender of, and a camnode process only its own
   (``tables/<h>``, ``rows/<h>``, ``host/<h>``, and ``voxels/<j>``, ``stats/camnode/<j>``,
   ``alive|ready/camnode/<j>`` for its cameras ``j``);
-* receive rules, key wildcards: a role may subscribe to, query, or watch the tokens of the kinds
-  it receives;
+* receive rules: a role may subscribe to, query, or watch the tokens of the kinds it receives;
+  a key addressed to one camnode process (a per-host kind the process does not send itself:
+  ``input/<h>``, ``bundle/<h>``) only by that process, every other kind by wildcard (in the mesh
+  exchange a process reads its neighbours' ``tables``, which it learns only at start-up);
 * ``control``: the sim (which stops every node at the end of a take) and the operator;
 * the operator may also read every key of the run (subscribe, query, watch tokens).
 
@@ -100,7 +102,17 @@ def _send_keys(route: topology.Route, prefix: str, cams: Sequence[int] | None) -
     return [_fill(route.key, prefix, host, "*", "")]
 
 
-def _recv_key(route: topology.Route, prefix: str) -> str:
+def _addressed(route: topology.Route) -> bool:
+    """Whether ``route``'s key names the one camnode process it is sent to (``input/<host>``,
+    ``bundle/<host>``: a per-host key a camnode receives but does not send)."""
+    return "<host>" in route.key and route.sender != "camnode" and "camnode" in route.receivers
+
+
+def _recv_key(route: topology.Route, prefix: str, cams: Sequence[int] | None = None) -> str:
+    """The key expression ``route``'s receivers may read: the process's own key if the route is
+    addressed to one camnode process (``cams``: its cameras), else every id of the kind."""
+    if cams is not None and _addressed(route):
+        return _fill(route.key, prefix, str(min(cams)), "*", "**")
     return _fill(route.key, prefix, "*", "*", "**")
 
 
@@ -112,10 +124,15 @@ def _rule(rules: list[dict[str, Any]], rid: str, messages: list[str], flow: str,
 
 
 def _role_rules(rules: list[dict[str, Any]], rid: str, role: str, prefix: str,
-                cams: Sequence[int] | None, exchange: str | None, send: bool) -> list[str]:
-    """Rules for the ``send`` (or receive) side of ``role``; rule ids start with ``rid``."""
+                cams: Sequence[int] | None, exchange: str | None, send: bool,
+                addressed: bool | None = None) -> list[str]:
+    """Rules for the ``send`` (or receive) side of ``role``; rule ids start with ``rid``. On the
+    receive side ``addressed`` True / False keeps only the routes addressed to one camnode
+    process (:func:`_addressed`) / only the others; None keeps all."""
     by_msgs: dict[tuple[str, tuple[str, ...]], set[str]] = {}
     for r in topology.routes(exchange):
+        if not send and addressed is not None and _addressed(r) != addressed:
+            continue
         if send and r.sender == role:
             keys = _send_keys(r, prefix, cams)
             by_msgs.setdefault(("ingress", tuple(_SEND[r.how])), set()).update(keys)
@@ -123,8 +140,9 @@ def _role_rules(rules: list[dict[str, Any]], rid: str, role: str, prefix: str,
                 by_msgs.setdefault(("egress", tuple(_SEND_EGRESS[r.how])), set()).add(
                     _recv_key(r, prefix))
         elif not send and role in r.receivers:
-            by_msgs.setdefault(("ingress", tuple(_RECV[r.how])), set()).add(_recv_key(r, prefix))
-            by_msgs.setdefault(("egress", tuple(_RECV_EGRESS[r.how])), set()).add(_recv_key(r, prefix))
+            key = _recv_key(r, prefix, cams)
+            by_msgs.setdefault(("ingress", tuple(_RECV[r.how])), set()).add(key)
+            by_msgs.setdefault(("egress", tuple(_RECV_EGRESS[r.how])), set()).add(key)
     return [_rule(rules, f"{rid}-{i}", list(msgs), flow, keys)
             for i, ((flow, msgs), keys) in enumerate(sorted(by_msgs.items()))]
 
@@ -154,13 +172,18 @@ def access_control(run: str, processes: Iterable[Sequence[int]],
     everyone = subject("everyone", users_for(procs))
     policies.append({"rules": [_rule(rules, "declarations", _DECLARATIONS, "egress",
                                      [f"{prefix}/**"])], "subjects": [everyone]})
-    cam_recv = _role_rules(rules, "camnode-recv", "camnode", prefix, None, exchange, send=False)
+    # What every camnode process reads alike (trees, control, neighbours' tables, host and voxel
+    # queries, tokens), then each process's own: its send keys and the keys addressed to it.
+    cam_recv = _role_rules(rules, "camnode-recv", "camnode", prefix, None, exchange, send=False,
+                           addressed=False)
     policies.append({"rules": cam_recv,
                      "subjects": [subject("camnodes", [camnode_user(h) for h in hosts])]})
     for cams in procs:
         user = camnode_user(cams[0])
         policies.append({"rules": _role_rules(rules, f"{user}-send", "camnode", prefix, cams,
-                                              exchange, send=True),
+                                              exchange, send=True)
+                         + _role_rules(rules, f"{user}-recv", "camnode", prefix, cams, exchange,
+                                       send=False, addressed=True),
                          "subjects": [subject(user, [user])]})
     for role in ("coordinator", "sim"):
         policies.append({"rules": _role_rules(rules, f"{role}-send", role, prefix, None, exchange, True)
