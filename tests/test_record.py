@@ -103,3 +103,64 @@ def test_bad_inputs_are_one_line_errors(sim_run: Path, tmp_path: Path,
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 3 and all(line.startswith("camsel record: error:") for line in err)
     assert not (tmp_path / "x.txt").exists()
+
+
+def _plain(data: dict) -> dict:
+    """Every entity's rows but the recording's own properties (its start time)."""
+    return {e: dict(rows) for e, rows in data.items() if e != "/__properties"}
+
+
+def test_simulate_record_writes_camsel_records_recording(tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert main(["simulate", "--cameras", "5", "--markers", "20", "--frames", "3", "--seed", "7",
+                 "--out", str(out), "--record", str(tmp_path / "rec" / "take.rrd"),
+                 "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert f"recording of 3 frames and 5 cameras -> {tmp_path / 'rec' / 'take.rrd'}" in err
+    data = read_back(tmp_path / "rec" / "take.rrd")
+    assert {f"/world/cameras/cam{j}/image/blobs" for j in range(5)} <= set(data)
+    assert set(data["/world/markers/truth"]) == {0, 1, 2}
+    # the option is the command: camsel record over the same folder writes the same entities
+    assert main(["record", str(out), "--out", str(tmp_path / "again.rrd")]) == 0
+    assert _plain(data) == _plain(read_back(tmp_path / "again.rrd"))
+
+
+@pytest.mark.parametrize(("extra", "why"), [
+    ([], "--record needs --out DIR"),
+    (["--out", "OUT"], "--record must name a .rrd file, got"),
+])
+def test_a_record_that_cannot_be_written_is_refused_before_the_take(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], why: str) -> None:
+    extra = [str(tmp_path / "out") if a == "OUT" else a for a in extra]
+    rec = str(tmp_path / ("take.rrd" if not extra else "take.txt"))
+    assert main(["simulate", "--cameras", "3", "--markers", "5", "--record", rec, *extra]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and why in err[0]
+    assert not (tmp_path / "out").exists()  # nothing was run
+
+
+@pytest.mark.integration
+def test_launch_record_holds_the_take(tmp_path: Path, procs) -> None:  # noqa: ANN001 (fixture)
+    import sys
+
+    out, rec = tmp_path / "take", tmp_path / "take.rrd"
+    launch = procs.start([sys.executable, "-m", "camsel_cli.cli", "launch", "--cameras", "3",
+                          "--markers", "20", "--rate", "10", "--frames", "6", "--pace", "lockstep",
+                          "--out", str(out), "--record", str(rec), "--no-progress"],
+                         log=tmp_path / "launch.log")
+    assert launch.wait(timeout=180) == 0, (tmp_path / "launch.log").read_text()[-2000:]
+    assert f"recording of 6 frames and 3 cameras -> {rec}" in (tmp_path / "launch.log").read_text()
+    data = read_back(rec)
+    results = json.loads((out / "results.json").read_text())
+    assert set(data["/world/markers/truth"]) == set(range(6))
+    assert {f"/world/cameras/cam{j}" for j in range(3)} <= set(data)
+    # each frame's latency is its tree's arrival at the sim after its due time (results' raw stamps)
+    raw = results["raw"]
+    expect = {raw["first_frame"] + i: (rx - due) / 1e6
+              for i, (due, rx) in enumerate(zip(raw["due_ns"], raw["tree_rx_ns"], strict=True)) if rx > 0}
+    assert expect and set(data["/metrics/latency_ms"]) == set(expect)
+    for t, rows in data["/metrics/latency_ms"].items():
+        assert np.isclose(rows[0]["Scalars:scalars"][0], expect[t])
+    kept = data["/metrics/kept"][5][0]["Scalars:scalars"][0]
+    assert kept == results["latency"]["take"]["kept"]

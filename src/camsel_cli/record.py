@@ -16,7 +16,8 @@ rig, its results and per-frame lines, and the world of every frame made again fr
 * ``world/tree/level_<ℓ>`` — each merge of level ℓ as a 3D line between the camera centres of
   its two groups (their means);
 * ``metrics/kept`` — frames kept so far (tree within the budget; every frame offline);
-  ``metrics/latency_ms`` — the frame's latency in ms, where the run measured it;
+  ``metrics/latency_ms`` — the frame's latency in ms (due → tree at the sim), where the run
+  measured it (a take's raw stamps, :func:`frame_latency_ms`);
   ``metrics/reconstructed/level_<ℓ>`` — the share of the reconstructable markers rebuilt by level ℓ.
 """
 
@@ -50,6 +51,22 @@ def _frame_lines(run_dir: Path, results: dict[str, Any]) -> dict[int, dict[str, 
             out[int(e["frame"])] = e
         except (ValueError, KeyError, TypeError):
             continue
+    return out
+
+
+def frame_latency_ms(results: dict[str, Any], frames: int) -> np.ndarray:
+    """(F,) ms from a frame's due time to its tree back at the sim (results.json's raw stamps,
+    from raw.first_frame); NaN where the run has no tree or no stamps of that frame."""
+    raw = results.get("raw") or {}
+    out = np.full(frames, np.nan)
+    due, rx = raw.get("due_ns"), raw.get("tree_rx_ns")
+    if not isinstance(due, list) or not isinstance(rx, list) or len(due) != len(rx):
+        return out
+    first = int(raw.get("first_frame") or 0)
+    d, r = np.asarray(due, dtype=np.float64), np.asarray(rx, dtype=np.float64)
+    idx = first + np.arange(d.size)
+    ok = (r > 0) & (d > 0) & (idx >= 0) & (idx < frames)
+    out[idx[ok]] = (r[ok] - d[ok]) / 1e6
     return out
 
 
@@ -100,6 +117,7 @@ def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool =
     rebuilt = _c3d_points(run_dir / "markers.c3d")
     trees = results.get("trees") or []
     frames = int(params.get("frames", 0))
+    latency = frame_latency_ms(results, frames)
     names = rig.camera_names
     rec = rr.RecordingStream(APP_ID, recording_id=f"{APP_ID}-{run_dir.resolve().name}")
     try:
@@ -117,6 +135,8 @@ def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool =
             rec.set_time("frame", sequence=t)
             rec.set_time("time", duration=t / rate)
             _log_frame(rec, rr, rig, names, frame, trees[t] if t < len(trees) else None, line)
+            if not np.isnan(latency[t]):
+                rec.log("metrics/latency_ms", rr.Scalars(float(latency[t])))
             if rebuilt is not None and "points" not in line and t < rebuilt[0].shape[0]:
                 _log_c3d_frame(rec, rr, rebuilt[0][t], rebuilt[1])
             kept += line.get("outcome") in KEPT and (not lines or t in lines)
@@ -177,8 +197,6 @@ def _log_frame(rec: Any, rr: Any, rig: Rig, names: list[str], frame: Any,
                             colors=[[30, 160, 60]]))
     for ell, ends in _merge_lines(rig, tree) if tree else ():
         rec.log(f"world/tree/level_{ell}", rr.LineStrips3D(ends))
-    if line.get("latency_ms") is not None:
-        rec.log("metrics/latency_ms", rr.Scalars(float(line["latency_ms"])))
     for lv in line.get("levels", []):
         rec.log(f"metrics/reconstructed/level_{lv['level']}",
                 rr.Scalars(float(lv.get("cumulative_share", 0.0))))

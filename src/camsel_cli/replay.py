@@ -22,7 +22,7 @@ import numpy as np
 from markupsafe import Markup
 
 from camsel.errors import InputError
-from camsel_cli.record import _c3d_points, _frame_lines
+from camsel_cli.record import _c3d_points, _frame_lines, frame_latency_ms
 from camsel_cli.report import TAKE_NOTES, camera_name, fig_layout, marker_levels, scene_figure, tree_svg
 
 CHECKPOINT = 256  # frames between two saved world states
@@ -67,22 +67,6 @@ class World:
                 return Frame(frame=k, predictions=pred, images=self._source.render(k, truth), truth=truth)
 
 
-def _latency_ms(results: dict[str, Any], frames: int) -> np.ndarray:
-    """(F,) ms from a frame's due time to its tree back at the sim (results.json's raw stamps,
-    from raw.first_frame); NaN where the run has no tree or no stamps of that frame."""
-    raw = results.get("raw") or {}
-    out = np.full(frames, np.nan)
-    due, rx = raw.get("due_ns"), raw.get("tree_rx_ns")
-    if not isinstance(due, list) or not isinstance(rx, list) or len(due) != len(rx):
-        return out
-    first = int(raw.get("first_frame") or 0)
-    d, r = np.asarray(due, dtype=np.float64), np.asarray(rx, dtype=np.float64)
-    idx = first + np.arange(d.size)
-    ok = (r > 0) & (d > 0) & (idx >= 0) & (idx < frames)
-    out[idx[ok]] = (r[ok] - d[ok]) / 1e6
-    return out
-
-
 class Replay:
     """One run folder, read once; ``frame(t)`` what the page draws of frame t (cached)."""
 
@@ -110,7 +94,7 @@ class Replay:
         self.timed = any("outcome" in e for e in self.lines.values())  # a launch take, not offline
         self.rate = float(lat.get("rate_hz") or 10.0)
         self.budget_ms = lat.get("budget_ms")
-        self.latency = _latency_ms(self.results, self.frames)
+        self.latency = frame_latency_ms(self.results, self.frames)
         self.trees = self.results.get("trees") or []
         self.names = [camera_name(c, j) for j, c in enumerate(self.rig_dict["cameras"])]
         self.points = _c3d_points(self.dir / "markers.c3d")

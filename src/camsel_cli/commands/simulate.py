@@ -7,7 +7,8 @@ camera pairs and the oracle, scored against the truth (SPEC §9b; --match off sk
 per-level table and a reconstruction table, or with --json the result object. With
 --out DIR it also writes DIR/results.json, DIR/rig.json, DIR/report.html (`camsel report`),
 DIR/truth.c3d (the true markers) and DIR/markers.c3d (the tree's points, unless --match off):
-C3D files at --rate in millimetres, labelled as :mod:`sim.c3d` says.
+C3D files at --rate in millimetres, labelled as :mod:`sim.c3d` says; with --record FILE.rrd also
+the run as a Rerun recording (`camsel record`).
 
 Example:
   camsel simulate --cameras 50 --markers 300 --cost quantity --first-level greedy --rays 3
@@ -29,6 +30,7 @@ from camsel.geometry import Rig
 from camsel.rigio import save_rig
 from camsel_cli.commands._checks import PREVIOUS, check_out, prepare_out
 from camsel_cli.commands._params import add_run_arguments, check_rig, params_from_args, resolve_rate
+from camsel_cli.commands.record import check_path, record_take
 from camsel_cli.progress import enabled as progress_enabled
 from camsel_cli.progress import progress
 from coordinator.reconstruct import MODES
@@ -68,6 +70,10 @@ def run(args: argparse.Namespace) -> int:
         if not args.out.strip():
             raise InputError("--out must name a directory, got an empty string")
         check_out(Path(args.out))
+    if args.record is not None:
+        if args.out is None:
+            raise InputError("--record needs --out DIR: the recording is made from the run's folder")
+        check_path(args.record, "--record")
     c3d = None
     if args.out is not None:
         from sim.c3d import RunC3D, marker_labels
@@ -87,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         _write_run(Path(args.out), result, rig, c3d, rate)
         if not args.save_trees:
             result.pop("trees", None)
+        record_take(args, args.out, "simulate")
     if args.json:
         print(json.dumps(result))
     else:
