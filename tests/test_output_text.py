@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from camsel.geometry import listed
 from camsel.profiling import format_latency, ms_text
 from camsel_cli.commands.launch import format_drops
@@ -40,3 +42,30 @@ def test_drops_say_what_each_count_means() -> None:
     assert "113 tree(s) built without some cameras' rows (cameras 0, 1, 2, 3, 4, 5, 6, 7, 8, 9 and " \
            "10 more" in line
     assert "8985 camera pair(s) whose two cost rows differed" in line
+
+
+def _named_rig(n: int):
+    from dataclasses import replace
+
+    from sim.rig import generate_rig
+
+    names = tuple(f"cam{800 + 7 * j}" for j in range(n))
+    return replace(generate_rig(n, np.random.default_rng(0)), names=names)
+
+
+def test_drops_and_faults_name_each_camera_beside_its_id() -> None:
+    from camsel_cli.commands.launch import format_faults
+
+    rig = _named_rig(12)
+    drops = {"total": 0, "trees_with_missing_cameras": 3, "missing_cameras": [2, 11],
+             "row_disagreements": 0}
+    assert "(cameras 2 (cam814), 11 (cam877); see faults)" in format_drops(drops, rig)
+    assert "(cameras 2, 11; see faults)" in format_drops(drops)  # no rig at hand: ids alone
+    faults = {"exits": [{"node": "camnode-4", "cameras": [4, 5], "exit": 1, "t_s": 2.5,
+                         "restarted": True},
+                        {"node": "coordinator", "exit": -9, "t_s": 3.0, "restarted": False}],
+              "cameras_missing": [{"camera": 11, "frames": 3, "first": 7, "last": 9, "absent": 0}]}
+    assert format_faults(faults, rig).splitlines() == [
+        "fault: camnode-4 (camera 4 (cam828), 5 (cam835)) exit 1 at 2.5 s, restarted",
+        "fault: coordinator killed by SIGKILL at 3 s, not restarted",
+        "fault: camera 11 (cam877) missing from 3 tree(s) of frames 7..9 (late rows)"]

@@ -49,8 +49,8 @@ import zenoh
 from camsel import profiling, security, topology, wire
 from camsel.clock import CLOCKS
 from camsel.errors import InputError
-from camsel.geometry import listed
-from camsel.rigio import rig_to_dict, save_rig
+from camsel.geometry import Rig, listed
+from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
 from camsel.runspec import FILE_NAME
 from camsel.runtime import PARENT_ENV, Presence
 from camsel.zconf import EmbeddedRouter, check_endpoint, client_config
@@ -193,9 +193,10 @@ class Processes:
     is killed with SIGKILL (camsel.runtime.die_with_parent).
     """
 
-    def __init__(self, log_dir: Path) -> None:
+    def __init__(self, log_dir: Path, hosted: dict[str, tuple[list[int], str]] | None = None) -> None:
         self.log_dir = log_dir
         self.children: list[Child] = []
+        self.hosted = hosted or {}  # camnode process → its camera ids and their labels (id, name)
         self.env = {**os.environ, PARENT_ENV: str(os.getpid())}
 
     def _spawn(self, argv: list[str], log: Any) -> subprocess.Popen:
@@ -353,7 +354,8 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         _announce(router.endpoint, args, plan, echo)
         view = _start_view(args, router.endpoint, run, out,
                            None if auth is None else auth[security.OPERATOR])
-        procs = Processes(out / "logs")
+        procs = Processes(out / "logs", {f"camnode-{ids[0]}": (ids, rig.camera_labels(ids))
+                                         for ids in plan.groups})
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         sim_out = out / SIM_RESULT  # a reused --out's older one is in DIR/previous/ (prepare_out)
         try:
@@ -528,10 +530,12 @@ def _supervise(procs: Processes, sim: Child, args: argparse.Namespace, exits: li
                 continue
             restart = (args.restart == "on-failure" and c.restarts < args.max_restarts
                        and not interrupt.signum)
+            ids, labels = procs.hosted.get(c.name, ([], ""))
             exits.append({"node": c.name, "exit": code, "t_s": round(time.monotonic() - t0, 3),
-                          "restarted": restart})
+                          "restarted": restart, **({"cameras": ids} if ids else {})})
             if echo:
-                print(f"camsel launch: {c.name} {_exit_text(code)}; " + (
+                hosts = f" (camera {labels})" if labels else ""
+                print(f"camsel launch: {c.name}{hosts} {_exit_text(code)}; " + (
                     f"restarting it ({c.restarts + 1} of {args.max_restarts})" if restart else
                     "not restarted (--restart never)" if args.restart == "never" else
                     f"not restarted (--max-restarts {args.max_restarts} reached)"),
@@ -668,12 +672,13 @@ def _take(args: argparse.Namespace) -> int:
         f"{role} rx {r['rx_per_frame']:g} tx {r['tx_per_frame']:g}"
         for role, r in sorted(dv["by_role"].items()))
         + f"; {dv['total']['bytes_per_frame'] / 1e3:.1f} kB in + out per frame")
-    print(format_drops(result["drops"]))
+    rig = _saved_rig(Path(args.out))
+    print(format_drops(result["drops"], rig))
     rb = result.get("rebuild")
     if rb and rb.get("every", 1) > 1:
         print(f"trees: built every {rb['every']} frames: {rb['built']} built, {rb['reused']} "
               f"reused ({rb['reused_other']} from an older frame: their base was not played)")
-    faults = format_faults(result["faults"])
+    faults = format_faults(result["faults"], rig)
     if faults:
         print(faults)
     warning = overload_warning(lat)
@@ -683,29 +688,46 @@ def _take(args: argparse.Namespace) -> int:
     return code
 
 
-def format_drops(d: dict[str, Any]) -> str:
-    """What the take lost or had to reconcile, each count with what it means."""
+def _saved_rig(out: Path) -> Rig | None:
+    """The take's DIR/rig.json, for the cameras' names in its summary; None if unreadable."""
+    try:  # rig_from_dict: load_rig would print the rig's warnings a second time
+        return rig_from_dict(json.loads((out / RIG_FILE).read_text()), str(out / RIG_FILE))
+    except (OSError, ValueError, InputError):
+        return None
+
+
+def _cameras(ids: list[int], rig: Rig | None) -> str:
+    """``ids`` for people: each with its name where the rig has names, at most 10 and the count."""
+    return rig.camera_labels(ids) if rig is not None else listed([str(j) for j in ids])
+
+
+def format_drops(d: dict[str, Any], rig: Rig | None = None) -> str:
+    """What the take lost or had to reconcile, each count with what it means; cameras named as
+    ``rig`` names them."""
     parts = [f"{d['total']} payload(s) refused by their receiver (malformed, stale, unexpected or "
              "oversize; by process and reason in results.json drops)" if d["total"] else
              "no payload refused"]
     if d["trees_with_missing_cameras"]:
         parts.append(f"{d['trees_with_missing_cameras']} tree(s) built without some cameras' rows "
-                     f"(cameras {listed([str(j) for j in d['missing_cameras']])}; see faults)")
+                     f"(cameras {_cameras(d['missing_cameras'], rig)}; see faults)")
     if d["row_disagreements"]:
         parts.append(f"{d['row_disagreements']} camera pair(s) whose two cost rows differed (one row "
                      "was made without the other camera's table; the tree used the lower id's)")
     return "drops: " + "; ".join(parts)
 
 
-def format_faults(faults: dict[str, Any]) -> str | None:
-    """Lines on what went wrong during the take (exits, restarts, cameras missing); None if
-    nothing did."""
-    lines = [f"fault: {e['node']} {_exit_text(e['exit'])} at {e['t_s']:g} s"
+def format_faults(faults: dict[str, Any], rig: Rig | None = None) -> str | None:
+    """Lines on what went wrong during the take (exits, restarts, cameras missing), cameras
+    named as ``rig`` names them; None if nothing did."""
+    lines = [f"fault: {e['node']}"
+             + (f" (camera {_cameras(e['cameras'], rig)})" if e.get("cameras") else "")
+             + f" {_exit_text(e['exit'])} at {e['t_s']:g} s"
              + (", restarted" if e["restarted"] else ", not restarted") for e in faults["exits"]]
     for g in faults.get("cameras_missing", []):
         why = "absent" if g["absent"] == g["frames"] else \
             "late rows" if g["absent"] == 0 else f"{g['absent']} absent, rest late rows"
-        lines.append(f"fault: camera {g['camera']} missing from {g['frames']} tree(s) of frames "
+        lines.append(f"fault: camera {_cameras([g['camera']], rig)} missing from {g['frames']} "
+                     "tree(s) of frames "
                      f"{g['first']}..{g['last']} ({why})")
     if faults.get("frames_without_coordinator"):
         lines.append(f"fault: {faults['frames_without_coordinator']} frame(s) not played while "
