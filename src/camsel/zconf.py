@@ -21,7 +21,7 @@ from camsel.errors import InputError
 from camsel.security import load_credentials, load_root_ca, load_router_settings, load_tls
 
 __all__ = ["DEFAULT_ENDPOINT", "check_endpoint", "free_port", "router_config", "client_config",
-           "secure_router", "load_config", "EmbeddedRouter"]
+           "secure_router", "load_config", "EmbeddedRouter", "error_text", "open_error"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -58,6 +58,45 @@ def check_endpoint(s: str) -> str:
         raise InputError(f"bad endpoint {s!r}: {host!r} is not an IP address or host name"
                          ) from None
     return s
+
+
+# zenoh's error text ends with its own source location ("... at /root/.cargo/.../orchestrator.rs:388."):
+# of no use to a user, and it names the build machine's paths.
+_SOURCE = re.compile(r"\s*\bat\s+\S+\.rs:\d+(:\d+)?\.?")
+
+
+def error_text(exc: BaseException) -> str:
+    """The first line of a zenoh error without zenoh's source paths, at most 160 characters."""
+    text = str(exc).strip()
+    first = _SOURCE.sub("", text.splitlines()[0]).strip() if text else ""
+    return first[:160] or type(exc).__name__
+
+
+def _listening(endpoint: str, timeout_s: float = 0.5) -> bool:
+    """Whether something accepts TCP connections at ``endpoint`` (``tcp|tls/HOST:PORT``)."""
+    m = _ENDPOINT.fullmatch(endpoint)
+    if m is None:
+        return False
+    try:
+        with socket.create_connection((m["host"].strip("[]"), int(m["port"])), timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def open_error(endpoint: str, exc: BaseException, credentials: bool) -> InputError:
+    """A one-line InputError for a client session on ``endpoint`` that zenoh could not open:
+    nothing listening there, or a router that refused this session (a secured router refuses a
+    session without its credentials or with other ones; an open router refuses credentials)."""
+    if not _listening(endpoint):
+        return InputError(f"cannot reach zenoh router {endpoint}: nothing accepts connections "
+                          "there")
+    if credentials:
+        return InputError(f"zenoh router {endpoint} refused this session's credentials (not "
+                          "the ones it was started with, or the router is open: then no "
+                          f"credentials are needed): {error_text(exc)}")
+    return InputError(f"zenoh router {endpoint} refused a session without credentials: its take "
+                      "is secured (give the operator's, e.g. the take's DIR/auth/operator.json)")
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -168,8 +207,7 @@ def load_config(path: str | Path) -> zenoh.Config:
     try:
         conf = zenoh.Config.from_file(str(p))
     except Exception as exc:  # noqa: BLE001 — zenoh raises ZError for every parse problem
-        first = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
-        raise InputError(f"bad zenoh config {str(p)!r}: {first}") from None
+        raise InputError(f"bad zenoh config {str(p)!r}: {error_text(exc)}") from None
     return _no_scouting(conf)
 
 
@@ -213,7 +251,7 @@ class EmbeddedRouter:
             except zenoh.ZError as exc:
                 last = exc
         self.port = fixed
-        first = str(last).splitlines()[0][:160] if last else "unknown error"
+        first = error_text(last) if last else "unknown error"
         raise InputError(f"cannot start embedded zenoh router on {self.host}: {first}")
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,

@@ -35,7 +35,7 @@ from camsel import wire
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.runtime import Presence, parent_death_signal
-from camsel.zconf import client_config
+from camsel.zconf import client_config, open_error
 from camsel_cli.replay import Replay
 from camsel_cli.report import camera_pairs, level_figures, scene_figure, templates
 from camsel_cli.signals import StopSignals
@@ -253,9 +253,8 @@ class Feed:
         try:
             self.session = zenoh.open(client_config([endpoint], timeout_ms=5_000,
                                                     auth_file=auth_file))
-        except zenoh.ZError as exc:
-            raise InputError(f"cannot reach zenoh router {endpoint}: "
-                             f"{str(exc).splitlines()[0][:120] if str(exc) else 'no answer'}") from None
+        except zenoh.ZError as exc:  # nothing there, or credentials refused: which one
+            raise open_error(endpoint, exc, auth_file is not None) from None
         self._sub = self.session.declare_subscriber(wire.tree_key(run), self.state.on_tree)
         self._presence = Presence(self.session, wire.ready_wildcard(run), self.state.on_node)
         self._stop = threading.Event()
@@ -357,6 +356,7 @@ class Take:
 
     def __init__(self, opts: dict[str, Any], run: str, out: Path) -> None:
         self.opts, self.run, self.out = opts, run, out
+        self.auth: str | None = None
         out.parent.mkdir(parents=True, exist_ok=True)
         self.log = open(out.parent / f"{run}.launch.log", "w")  # noqa: SIM115 — closed in stop
         self.proc = subprocess.Popen(launch_argv(opts, run, out), stdin=subprocess.DEVNULL,
@@ -376,6 +376,7 @@ class Take:
             try:
                 info = json.loads(path.read_text())
                 if info.get("run") == self.run:
+                    self.auth = info.get("auth")  # a secured take: its operator's credentials
                     return str(info["endpoint"])
             except (OSError, ValueError, KeyError):
                 pass
@@ -503,7 +504,7 @@ class Hub:
         run = f"v{os.urandom(5).hex()}"
         self.take = Take(opts, run, self.takes_dir / run)
         endpoint = await self.take.endpoint()
-        await to_thread.run_sync(self.watch, endpoint, run)
+        await to_thread.run_sync(self.watch, endpoint, run, self.take.auth)
         self.follow(self.take.out, run)
         return {**self.take.status(), "endpoint": endpoint}
 

@@ -5,7 +5,9 @@ A refused run exits 2 with one line, has started no process and written nothing:
 directory, not a file in it. The checks, in order: each option's range (finite numbers only);
 the run id, router endpoint and output directory; the run parameters and the rig (a rig file is
 loaded and validated, see camsel.rigio); the relations between the timing options; the number
-of processes a router accepts; and the memory the run needs against what is available now.
+of processes a router accepts; the memory the run needs against what is available now; and an
+external router's credentials (--auth-dir). launch then checks an external router is reachable
+(within 2 s) and that no node of the run id is on it, still before it writes anything.
 
 A reused output directory: once every check has passed, :func:`prepare_out` moves the previous
 run's outputs (:data:`RUN_OUTPUTS`) into ``DIR/previous/`` (replacing an older ``previous/``) before
@@ -16,6 +18,7 @@ own. A refused run leaves the directory exactly as it was: its results are still
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import shutil
@@ -24,7 +27,7 @@ import uuid
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
-from camsel import profiling, wire
+from camsel import profiling, security, wire
 from camsel.errors import InputError
 from camsel.geometry import Rig, grid_shape
 from camsel.rigio import GIB, available_memory
@@ -81,6 +84,7 @@ class LaunchPlan:
     table_wait_ms: float       # a camera's wait for neighbour tables after the due time
     memory_bytes: float
     spec: RunSpec              # what every node reads (DIR/run.json)
+    auth: dict[str, Path] | None = None  # an external router's credentials (--auth-dir), by user
 
 
 def _number(name: str, value: float, lo: float, hi: float, unit: str, lo_open: bool = True) -> float:
@@ -113,17 +117,55 @@ def _check_options(args: argparse.Namespace) -> None:
         raise InputError(f"--max-restarts must be in 0..{MAX_RESTARTS}, got {restarts}")
     if getattr(args, "history", None) is not None:
         profiling.check_history(args.history)
-    if getattr(args, "tls", False) and not getattr(args, "secure", False):
-        raise InputError("--tls needs --secure")
-    if args.router is not None:
+    _check_security_options(args)
+
+
+def _check_security_options(args: argparse.Namespace) -> None:
+    """A take is secured unless --insecure: with the embedded router launch makes the run's
+    credentials; an external router was started with them (camsel secure, --auth-dir)."""
+    insecure, auth_dir = getattr(args, "insecure", False), getattr(args, "auth_dir", None)
+    if insecure and getattr(args, "secure", False):
+        raise InputError("--secure and --insecure contradict each other (a take is secured "
+                         "unless --insecure)")
+    if insecure and getattr(args, "tls", False):
+        raise InputError("--tls encrypts a secured take's links: not with --insecure")
+    if args.router is None:
+        if auth_dir is not None:
+            raise InputError("--auth-dir is for an external --router (the embedded router gets "
+                             "fresh credentials in DIR/auth/)")
+        return
+    try:
+        check_endpoint(args.router)
+    except InputError as exc:
+        raise InputError(f"--router: {exc}") from None
+    if getattr(args, "tls", False):
+        raise InputError("--tls works with the embedded router; an external one has the TLS "
+                         "certificate camsel secure --tls-host made for it")
+    if insecure and auth_dir is not None:
+        raise InputError("--auth-dir and --insecure contradict each other")
+    if not insecure and auth_dir is None:
+        raise InputError("--router: a take is secured by the credentials its router was started "
+                         "with: give --auth-dir DIR (camsel secure, camsel router --auth-dir DIR), "
+                         "or --insecure for an open router")
+
+
+def check_auth_dir(auth_dir: str | Path, run: str, groups: list[list[int]]) -> dict[str, Path]:
+    """``{user: credentials file}`` of every process of run ``run`` (camnode processes
+    ``groups``, coordinator, sim, operator) in ``auth_dir`` (camsel secure); InputError (one
+    line) if one is missing, malformed or made for another run."""
+    files = {u: security.credentials_file(auth_dir, u)
+             for u in security.users_for(groups)}
+    for user, f in files.items():
         try:
-            check_endpoint(args.router)
+            security.load_credentials(f)
+            made_for = json.loads(f.read_text()).get("run")
         except InputError as exc:
-            raise InputError(f"--router: {exc}") from None
-        if getattr(args, "secure", False):
-            raise InputError("--secure works with the embedded router; for an external one "
-                             "generate credentials with camsel secure and run camsel router "
-                             "--auth-dir")
+            raise InputError(f"--auth-dir: {exc} (camsel secure --cameras as this take's "
+                             "--per-process groups them)") from None
+        if made_for != run:
+            raise InputError(f"--auth-dir: {user}'s credentials are for run {made_for!r}, not "
+                             f"{run!r}: give --run-id {made_for} or make them for this run")
+    return files
 
 
 def _check_run_id(run_id: str | None) -> str:
@@ -222,8 +264,10 @@ def check_launch(args: argparse.Namespace) -> LaunchPlan:
     need = _check_launch_memory(params, n, n_vox, present, k, history)
     _check_take_length(params.frames, n, args.rate, args.pace, out, getattr(args, "save_trees", False))
     spec = run_spec(args, run, replace(params, cameras=n), present, budget)
+    auth_dir = getattr(args, "auth_dir", None)
+    auth = None if auth_dir is None else check_auth_dir(auth_dir, run, groups)
     return LaunchPlan(params, rig, run, out, absent, present, groups, budget, deadline, wait, need,
-                      spec)
+                      spec, auth)
 
 
 def run_spec(args: argparse.Namespace, run: str, params: RunParams, present: list[int],

@@ -53,7 +53,7 @@ from camsel.geometry import Rig, listed
 from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
 from camsel.runspec import FILE_NAME
 from camsel.runtime import PARENT_ENV, Presence
-from camsel.zconf import EmbeddedRouter, check_endpoint, client_config
+from camsel.zconf import EmbeddedRouter, check_endpoint, client_config, open_error
 from camsel_cli.commands._checks import (
     FRAMES_FILE,
     RIG_FILE,
@@ -126,16 +126,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="check every input, write DIR/rig.json and DIR/run.json (the run's "
                         "description every node reads) and start nothing: the files of a "
                         "multi-host run, see deploy/README.md")
+    g.add_argument("--insecure", action="store_true",
+                   help="an open take: no credentials, no access control, anyone who reaches the "
+                        "router may read and send any key of the run. By default every node "
+                        "authenticates to the embedded router (fresh per-role passwords in "
+                        "DIR/auth/, mode 0600) and may publish and subscribe only to its own keys "
+                        "(rules from camsel topology; refusals counted in results.json drops)")
     g.add_argument("--secure", action="store_true",
-                   help="authenticate every node to the embedded router (fresh per-role passwords "
-                        "in DIR/auth/, mode 0600) and enforce access-control rules from the "
-                        "topology: each node may publish only its own keys (deploy/README.md)")
+                   help="the default (kept so that older command lines still work)")
+    g.add_argument("--auth-dir", default=None, metavar="DIR",
+                   help="with --router: the run's credentials the router was started with "
+                        "(camsel secure; camsel router --auth-dir DIR); --run-id their run")
     g.add_argument("--tls", action="store_true",
-                   help="with --secure: TLS links too (tls/127.0.0.1, a certificate made for the "
-                        "run with openssl): the traffic is encrypted")
+                   help="TLS links too (tls/127.0.0.1, a certificate made for the run with "
+                        "openssl): the traffic is encrypted; not with --insecure")
     g.add_argument("--view", action="store_true",
                    help="serve the live view of the take (camsel view) from this process on "
-                        "127.0.0.1, its address on stderr; not with --secure")
+                        "127.0.0.1, its address on stderr (it reads the take as the operator)")
     g.add_argument("--view-port", type=int, default=0, metavar="P",
                    help="port of --view (default: a free one)")
 
@@ -303,13 +310,20 @@ def _choose_rate(args: argparse.Namespace, echo: bool) -> dict[str, Any]:
     return choose_rate(args, echo)
 
 
-def write_run(args: argparse.Namespace) -> tuple[LaunchPlan, Path]:
+def check_run(args: argparse.Namespace) -> LaunchPlan:
     """Check every input, the rig, --out, the process count and the memory before anything is
-    started or written (camsel_cli.commands._checks); then move a reused --out's old outputs aside and
-    write DIR/rig.json and the run's description DIR/run.json, which every node reads (its
-    command line says only what differs per process). Returns the plan and run.json's path."""
+    started or written (camsel_cli.commands._checks)."""
     plan = check_launch(args)
     check_rig(plan.rig, plan.params.rig or "the generated rig", args.strict)
+    return plan
+
+
+def write_run(args: argparse.Namespace, plan: LaunchPlan | None = None) -> tuple[LaunchPlan, Path]:
+    """Once every input is checked (``plan``, else :func:`check_run` now), move a reused --out's
+    old outputs aside and write DIR/rig.json and the run's description DIR/run.json, which
+    every node reads (its command line says only what differs per process). Returns the plan
+    and run.json's path."""
+    plan = plan if plan is not None else check_run(args)
     prepare_out(plan.out)
     args.out = str(plan.out)  # the summary names where the results went
     save_rig(plan.rig, plan.out / RIG_FILE)
@@ -328,12 +342,28 @@ def prepare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _checked_and_written(args: argparse.Namespace
+                         ) -> tuple[_External | None, LaunchPlan, Path, dict[str, Path] | None]:
+    """Every check first (the options, and an external router reachable with the run id free on
+    it), then the run's files and credentials: ``(external router session or None, plan,
+    run.json, credentials by user or None)``."""
+    plan = check_run(args)
+    external = None if args.router is None else _External(args.router, plan).__enter__()
+    try:
+        plan, spec_path = write_run(args, plan)
+        return external, plan, spec_path, _credentials(args, plan)
+    except BaseException:
+        if external is not None:
+            external.__exit__()
+        raise
+
+
 def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> dict[str, Any]:
     """Run the distributed system for parsed ``args``; return the sim's full result. With
     --rate auto, the capacity search runs first and ``args.rate`` becomes its rate; ``report``
     False: no report.html (the capacity's probes)."""
     auto = _choose_rate(args, echo) if args.rate == AUTO else None
-    plan, spec_path = write_run(args)
+    external, plan, spec_path, auth = _checked_and_written(args)
     params, rig, run, out, present = plan.params, plan.rig, plan.run, plan.out, plan.present
     n, absent = rig.n_cameras, set(plan.absent)
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -342,16 +372,10 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     cpu0 = cpu_ready = time.process_time()
     exits: list[dict[str, Any]] = []  # children that failed during the take, and what was done
     interrupt = Interrupt()
-    # Per-role credentials and ACL of this run (camsel.security); None: an open router.
-    auth = security.generate(out / "auth", run, security.group_cameras(present, args.per_process),
-                             args.exchange, ["127.0.0.1"] if args.tls else None) \
-        if args.secure else None
 
-    with EmbeddedRouter(auth_dir=out / "auth" if auth else None, tls=args.tls) if args.router is None \
-            else _External(args.router) as router:
-        if args.router is not None:
-            _refuse_run_in_use(router.session, run, router.endpoint)
-        _announce(router.endpoint, args, plan, echo)
+    with external or EmbeddedRouter(auth_dir=out / "auth" if auth else None, tls=args.tls) \
+            as router:
+        _announce(router.endpoint, args, plan, echo, auth)
         view = _start_view(args, router.endpoint, run, out,
                            None if auth is None else auth[security.OPERATOR])
         procs = Processes(out / "logs", {f"camnode-{ids[0]}": (ids, rig.camera_labels(ids))
@@ -376,6 +400,7 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         router_cpu_s, router_run_s = time.process_time() - cpu0, time.process_time() - cpu_ready
     p = {**params.as_dict(), "cameras": n}
     run_info = {"id": run, "router": router.endpoint, "embedded_router": args.router is None,
+                "secured": auth is not None,
                 "exchange": args.exchange, "per_process": args.per_process,
                 "pace": args.pace, "frames": params.frames, "out": str(out),
                 **({"rate_auto": auto} if auto else {})}
@@ -423,19 +448,36 @@ def _write_results(out: Path, result: dict[str, Any], report: bool) -> None:
         print(f"camsel launch: warning: no report.html ({exc})", file=sys.stderr)
 
 
-def _announce(endpoint: str, args: argparse.Namespace, plan: LaunchPlan, echo: bool) -> None:
-    """DIR/router.json (the endpoint and run id, for an outside client), DIR/topology.json (the
-    run's keys, who sends and who receives them: camsel.topology), and one line on stderr."""
+def _credentials(args: argparse.Namespace, plan: LaunchPlan) -> dict[str, Path] | None:
+    """``{user: credentials file}`` of a secured take, None for --insecure: fresh per-role
+    credentials and ACL in DIR/auth/ for the embedded router (camsel.security), or the ones an
+    external router was started with (--auth-dir, checked)."""
+    if args.insecure:
+        return None
+    if plan.auth is not None:
+        return plan.auth
+    return security.generate(plan.out / "auth", plan.run, plan.groups, args.exchange,
+                             ["127.0.0.1"] if args.tls else None)
+
+
+def _announce(endpoint: str, args: argparse.Namespace, plan: LaunchPlan, echo: bool,
+              auth: dict[str, Path] | None) -> None:
+    """DIR/router.json (the endpoint, run id and, on a secured take, the operator's credentials
+    file, for an outside client such as camsel view), DIR/topology.json (the run's keys, who
+    sends and who receives them: camsel.topology), and one line on stderr."""
     out, run = plan.out, plan.run
+    operator = None if auth is None else str(auth[security.OPERATOR].resolve())
     (out / "router.json").write_text(json.dumps(
-        {"endpoint": endpoint, "run": run, "embedded": args.router is None}) + "\n")
+        {"endpoint": endpoint, "run": run, "embedded": args.router is None,
+         "secured": auth is not None, "auth": operator}) + "\n")
     routes = topology.as_dicts(args.exchange)
     for r in routes:
         r["key"] = f"{wire.PREFIX}/{run}/{r['key']}"
     (out / "topology.json").write_text(json.dumps(routes, indent=1) + "\n")
     if echo:
         print(f"camsel launch: run {run} on zenoh router {endpoint} "
-              f"({'embedded' if args.router is None else 'external'}), {plan.params.frames} frames, "
+              f"({'embedded' if args.router is None else 'external'}, "
+              f"{'open: --insecure' if auth is None else 'secured'}), {plan.params.frames} frames, "
               f"exchange {args.exchange}, budget {plan.budget_ms:g} ms", file=sys.stderr)
 
 
@@ -558,20 +600,34 @@ def _refuse_run_in_use(session: zenoh.Session, run: str, endpoint: str) -> None:
                              "up): give another --run-id")
 
 
+REACH_MS = 2_000  # an external router that has not answered by then is refused
+
+
 class _External:
     """An external router (e.g. zenohd) in the shape of :class:`EmbeddedRouter`: ``.session`` is
-    a client session on it, used only to watch the nodes' liveliness tokens."""
+    a client session on it (the operator's, on a secured take), used only to watch the nodes'
+    liveliness tokens. Entering it checks that the router answers within :data:`REACH_MS` and
+    that no node of the run is on it yet."""
 
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str, plan: LaunchPlan) -> None:
         self.endpoint = check_endpoint(endpoint)
+        self.run = plan.run
+        self.auth = None if plan.auth is None else plan.auth[security.OPERATOR]
         self.session: zenoh.Session | None = None
 
     def __enter__(self) -> _External:
+        if self.session is not None:  # entered once already (launch checks it before writing)
+            return self
         try:
-            self.session = zenoh.open(client_config([self.endpoint], timeout_ms=5000))
+            self.session = zenoh.open(client_config([self.endpoint], timeout_ms=REACH_MS,
+                                                    auth_file=self.auth))
         except zenoh.ZError as exc:
-            raise InputError(f"cannot reach zenoh router {self.endpoint}: "
-                             f"{str(exc).splitlines()[0][:120]}") from None
+            raise open_error(self.endpoint, exc, self.auth is not None) from None
+        try:
+            _refuse_run_in_use(self.session, self.run, self.endpoint)
+        except BaseException:
+            self.__exit__()
+            raise
         return self
 
     def __exit__(self, *exc: object) -> None:

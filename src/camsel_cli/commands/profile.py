@@ -57,8 +57,8 @@ def run_profile(args: argparse.Namespace, echo: bool = False) -> dict[str, Any]:
     "out": Path}.
     """
     out = Path(args.out or f"results/profile-{uuid.uuid4().hex[:8]}")
-    out.mkdir(parents=True, exist_ok=True)
     runs: dict[str, dict[str, Any] | None] = {"floor": None, "real": None}
+    todo = {}
     for name in ("floor", "real"):
         if name == "floor" and not args.floor:
             continue
@@ -66,6 +66,10 @@ def run_profile(args: argparse.Namespace, echo: bool = False) -> dict[str, Any]:
         a.floor = name == "floor"
         a.out = str(out / name)
         a.run_id = f"{args.run_id}-{name}" if args.run_id else None
+        if not isinstance(a.rate, str):  # both runs checked before either writes (auto: later)
+            launch_cmd.check_run(copy.copy(a))
+        todo[name] = a
+    for name, a in todo.items():  # each launch makes DIR/<name> (and DIR) once its checks pass
         runs[name] = launch_cmd.launch(a, echo=echo)
     real, floor = runs["real"], runs["floor"]
     summary = summarise(real, floor, args)

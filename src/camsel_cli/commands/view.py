@@ -88,7 +88,7 @@ def _open_run_dir(hub: Hub, run_dir: Path) -> str:
     except (OSError, ValueError, KeyError, TypeError):
         raise InputError(f"{run_dir} is not a run folder: no results.json, and no router.json of "
                          "a running take") from None
-    hub.watch(endpoint, run_id)
+    hub.watch(endpoint, run_id, info.get("auth"))  # a secured take: its operator's credentials
     hub.follow(run_dir, run_id)
     return f"run {run_id} on {endpoint}, live; its replay when it ends"
 
@@ -103,8 +103,8 @@ def run(args: argparse.Namespace) -> int:
     if args.run is not None:
         wire.check_run(args.run)
     if args.auth is not None and args.connect is None:
-        raise InputError("--auth needs --connect and --run (a take started from the page is "
-                         "not secured)")
+        raise InputError("--auth needs --connect and --run (a run folder's take and one "
+                         "started from the page are read with their own operator's credentials)")
     wire.set_clock(args.clock)
     hub = Hub(Path(args.out), args.hz)
     sock = bind_local(args.port)
