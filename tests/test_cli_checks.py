@@ -285,8 +285,8 @@ def _alive(pid: int) -> bool:
 
 def test_reused_out_never_shows_an_old_result(tmp_path: Path):
     """A tiny take writes results; a refused run on the same --out leaves them as they are (they
-    are still the latest); a run that passes the checks and then fails (no router at --router)
-    has them moved to previous/ first, so no results.json of the earlier take is left on top."""
+    are still the latest), a router not reachable at --router included: it is checked before
+    anything is written or moved."""
     out = tmp_path / "out"
     r = _camsel("launch", *SMALL, "--out", str(out), "--json", cwd=tmp_path, timeout=240)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -303,14 +303,11 @@ def test_reused_out_never_shows_an_old_result(tmp_path: Path):
 
     port = free_port()  # nothing listens there
     r = _camsel("launch", *SMALL, "--out", str(out), "--router", f"tcp/127.0.0.1:{port}",
-                cwd=tmp_path)
+                "--insecure", cwd=tmp_path)
     line = _one_error_line(r, f"127.0.0.1:{port}")
     assert "cannot reach" in line
-    assert (out / "previous" / "results.json").read_bytes() == first
-    top = out / "results.json"
-    assert not top.exists() or json.loads(top.read_text()).get("status") == "failed"
-    for name in ("levels.csv", "latency.csv", "pids.json"):
-        assert not (out / name).exists() and (out / "previous" / name).is_file()
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert (out / "results.json").read_bytes() == first
 
 
 def test_count_options_take_integral_floats(tmp_path: Path):

@@ -216,7 +216,7 @@ async def test_bad_payloads_are_dropped_not_fatal(tmp_path: Path, exchange: str)
         injector.start()
         try:
             code, out, err = await launch(tmp_path, *args, "--pace", "lockstep", "--run-id", run,
-                                          "--exchange", exchange, "--router", router.endpoint,
+                                          "--exchange", exchange, "--router", router.endpoint, "--insecure",
                                           "--json")
         finally:
             stop.set()

@@ -39,8 +39,8 @@ class Take:
     def __init__(self, out: Path, *args: str) -> None:
         self.out, self.run = out, f"faults-{uuid.uuid4().hex[:8]}"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "camsel_cli.cli", "launch", *args, "--run-id", self.run, "--out",
-             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            [sys.executable, "-m", "camsel_cli.cli", "launch", *args, "--insecure", "--run-id", self.run,
+             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             start_new_session=True)
         self.err: list[str] = []
         self.ready = threading.Event()

@@ -554,7 +554,7 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
     with EmbeddedRouter() as router, Hostile(router.endpoint, run, n, exchange) as hostile:
         code, out, err = await run_launch(
             tmp_path, *args, "--pace", "lockstep", "--run-id", run, "--exchange", exchange,
-            "--router", router.endpoint, "--tree-timeout", "10", "--startup-timeout", "30",
+            "--router", router.endpoint, "--insecure", "--tree-timeout", "10", "--startup-timeout", "30",
             "--restart", "never", "--save-trees", "--json", timeout=60)
     assert code == 0, err[-3000:]
     assert time.monotonic() - t0 < 60
@@ -603,7 +603,7 @@ async def test_second_run_with_the_same_run_id_is_refused(tmp_path: Path) -> Non
         # The first take's own spec: the same run id, read by each node started by hand.
         common = ["--spec", str(first / "run.json"), "--connect", endpoint]
         argvs = {
-            "launch": ["camsel_cli.cli", "launch", *args, "--run-id", run, "--router", endpoint,
+            "launch": ["camsel_cli.cli", "launch", *args, "--run-id", run, "--router", endpoint, "--insecure",
                        "--out", str(second)],
             "camnode": ["camnode.node", "--id", "3", *common],
             "coordinator": ["coordinator.node", *common],
@@ -626,7 +626,7 @@ async def test_second_run_with_the_same_run_id_is_refused(tmp_path: Path) -> Non
 
     # Real time, slow and with a budget far above any stall of a busy machine (four processes
     # start beside the take's), so that the take outlasts the refusals and keeps every frame.
-    code, out, err = await run_launch(first, *args, "--run-id", run, "--rate", "5",
+    code, out, err = await run_launch(first, *args, "--insecure", "--run-id", run, "--rate", "5",
                                       "--budget-ms", "5000", "--pace", "realtime",
                                       "--save-trees", on_ready=while_running)
     assert code == 0, err[-3000:]

@@ -127,7 +127,7 @@ def test_take_survives_router_restart(procs, tmp_path):
     n, frames, rate = 4, 150, 10.0
     out = tmp_path / "take"
     launch = procs.start([sys.executable, "-m", "camsel_cli.cli", "launch", "--router", endpoint,
-                          "--cameras", str(n), "--markers", "30", "--frames", str(frames),
+                          "--insecure", "--cameras", str(n), "--markers", "30", "--frames", str(frames),
                           "--rate", str(rate), "--save-trees", "--startup-timeout", "60",
                           "--out", str(out)], cwd=REPO)
     trees_file = out / "trees.jsonl"

@@ -72,7 +72,8 @@ def view(tmp_path_factory: pytest.TempPathFactory):
     procs = Procs()
     take = tmp / "take"
     launch = procs.start([*CAMSEL, "launch", "--cameras", str(N_CAMERAS), "--markers", "30",
-                          "--rate", "10", "--frames", "100000", "--run-id", RUN, "--out", str(take)],
+                          "--rate", "10", "--frames", "100000", "--run-id", RUN, "--out", str(take),
+                          "--insecure"],
                          log=tmp / "launch.log")
     try:
         router = _wait(lambda: (take / "router.json").is_file()
@@ -455,7 +456,7 @@ def test_launch_serves_its_own_view(secure: bool, tmp_path: Path) -> None:
         launch = procs.start([*CAMSEL, "launch", "--cameras", "2", "--markers", "10", "--rate", "10",
                               "--frames", "100000", "--run-id", "withview", "--view", "--view-port",
                               str(port), "--out", str(tmp_path / "take"),
-                              *(["--secure"] if secure else [])], log=tmp_path / "launch.log")
+                              *(["--secure"] if secure else ["--insecure"])], log=tmp_path / "launch.log")
         url = f"http://127.0.0.1:{port}/"
 
         def frame() -> int | None:
