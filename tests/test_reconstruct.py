@@ -125,9 +125,11 @@ def test_two_equal_weight_rays_triangulate_to_their_closest_approach_midpoint():
     assert np.abs(got - mid).max() < 1e-9
 
 
-def _sequential_greedy(ka, kb, cost):
+def _sequential_greedy(ka, kb, cost, shared=False):
     order = sorted(range(len(cost)), key=lambda i: (cost[i], ka[i], kb[i]))
     ua, ub, take = set(), set(), np.zeros(len(cost), bool)
+    if shared:
+        ub = ua
     for i in order:
         if ka[i] not in ua and kb[i] not in ub:
             take[i] = True
@@ -146,6 +148,10 @@ def test_greedy_one_to_one_equals_the_sequential_greedy():
         assert np.array_equal(greedy_one_to_one(ka, kb, cost), want)
         assert np.array_equal(greedy_one_to_one(ka, kb, cost, (8, 8)), want)
         assert np.array_equal(greedy_one_to_one(ka * 1000 + 7, kb - 50, cost), want)
+        # One namespace for both ends (a ray taken as either end is taken).
+        kb2 = np.where(kb == ka, (kb + 1) % 8, kb)
+        assert np.array_equal(greedy_one_to_one(ka, kb2, cost, (8, 8), shared=True),
+                              _sequential_greedy(ka, kb2, cost, shared=True))
 
 
 # --------------------------------------------------------------------------- a simulated frame
@@ -216,6 +222,27 @@ def test_zero_noise_tree_rebuilds_every_marker_with_two_clean_blobs_exactly():
             assert np.abs(rec.points[q] - dlt).max() < 1e-6
             checked += 1
     assert checked > 0.8 * rec.points.shape[0]
+
+
+def test_a_corrected_merged_blob_is_two_true_markers_and_its_point_is_exact():
+    p, rig, frame, tree, _ = _frame(cameras=20, markers=300, pixel_noise=0.0, dropout=0.0,
+                                    spurious=0.0)
+    rays = back_project(rig, frame.images.centroids, frame.images.offsets, 0.0)
+    rec = reconstruct_tree(rays, tree, 2)
+    fixed = np.flatnonzero(rec.corrected)
+    assert fixed.size > 0 and (rec.ray_point[fixed] >= 0).all()
+    truth = frame.truth
+    for ray in fixed:  # from the truth: the blob is the mean of its point's marker and another's
+        c = rays.camera[ray]
+        q = rec.ray_point[ray]
+        m = int(np.argmin(np.linalg.norm(truth - rec.points[q], axis=1)))
+        assert np.linalg.norm(truth[m] - rec.points[q]) < 1e-4
+        uv = project(world_to_camera(truth, rig.R_wc[c], rig.T_wc[c]), rig.K[c])
+        mean = 0.5 * (uv[m] + uv)
+        gap = np.linalg.norm(mean - rays.uv[ray], axis=1)
+        gap[m] = np.inf
+        assert gap.min() < 1e-3  # px
+        assert np.linalg.norm(uv[m] - rays.uv[ray]) > 0.1  # the blob is not m's own projection
 
 
 def test_every_ray_of_a_point_is_counted_and_belongs_to_it(noisy):

@@ -40,6 +40,13 @@ other new ones included) and go through phase 2 themselves; then, of each track 
 ray that misses the point of the others by more than ``GATE_2D`` σ leaves it (a track left with
 two rays is given up).
 
+At the last level, **phase 4** rebuilds markers whose blob was merged with another marker's in
+some camera (SPEC §5: the centroid is the mean of the members' projections, so the ray misses its
+marker and no gate takes it): a free blob within a merge's reach of a track's projection, in a
+camera the track has no ray of, is corrected to 2 · blob − projection; the corrected rays (σ twice
+the centroid's) are matched to the free rays as in phase 3, each new track checked as above and
+kept with ≥ ``MERGED_MIN_RAYS`` rays (:func:`_unmerge`).
+
 A point is reported once its track has ≥ r rays; with r = 3 a 2-ray track waits for a third ray
 (or another track) at a higher level, and one that never gets it is dropped at the end.
 """
@@ -47,7 +54,7 @@ A point is reported once its track has ≥ r rays; with r = 3 a 2-ray track wait
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -58,6 +65,7 @@ from camsel.rays import (
     GATE_3D2,
     MIN_SIN,
     Rays,
+    back_project,
     closest_approach,
     dot3,
     inv_sym3,
@@ -74,6 +82,7 @@ WIDE_SIN = 0.2  # rays closer than this (sin) to a pair's baseline have wide epi
 # it (where it is not, another marker's blob usually covers it: SPEC §5's merging), a point made of
 # two wrongly matched rays by almost none.
 PRUNE_MISSING = 2
+MERGED_MIN_RAYS = 3  # rays a track of a corrected (merged) blob needs (phase 4)
 
 
 @dataclass
@@ -101,13 +110,15 @@ class Reconstruction:
 
     points : (P, 3) m, the points with ≥ r rays; n_rays : (P,) their ray counts;
     ray_point : (B,) int64, the point each ray belongs to (−1: none); levels : one
-    :class:`LevelWork` per tree level.
+    :class:`LevelWork` per tree level; corrected : (B,) bool, the rays that entered their point
+    with a merged blob's corrected centroid (phase 4), not the blob's own.
     """
 
     points: np.ndarray
     n_rays: np.ndarray
     ray_point: np.ndarray
     levels: list[LevelWork]
+    corrected: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
 # --------------------------------------------------------------------------------- kernels
@@ -151,14 +162,15 @@ def equal_pairs(qkey: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def greedy_one_to_one(ka: np.ndarray, kb: np.ndarray, cost: np.ndarray,
-                      sizes: tuple[int, int] | None = None) -> np.ndarray:
+                      sizes: tuple[int, int] | None = None, shared: bool = False) -> np.ndarray:
     """(C,) bool: the candidates (ka[c], kb[c]) kept when taking them in increasing cost (ties:
     smallest ka, then kb) and skipping any whose ka or kb is already taken.
 
     Computed in rounds: a candidate that is the cheapest left for both its ends is taken (the
     sequential greedy takes it too), the candidates touching a taken end are removed.
     ``sizes``: bounds (na, nb) of ka and kb when they are small non-negative ints (else they are
-    renumbered).
+    renumbered). ``shared``: ka and kb name the same things (an item taken at either end is
+    taken at both; needs ``sizes``, na = nb).
     """
     n = int(cost.size)
     take = np.zeros(n, dtype=bool)
@@ -174,7 +186,7 @@ def greedy_one_to_one(ka: np.ndarray, kb: np.ndarray, cost: np.ndarray,
     rank[np.lexsort((kb, ka, cost))] = np.arange(n)
     live = np.arange(n)
     ba = np.empty(na, dtype=np.int64)
-    bb = np.empty(nb, dtype=np.int64)
+    bb = ba if shared else np.empty(nb, dtype=np.int64)
     while live.size:
         la, lb, lr = ia[live], ib[live], rank[live]
         ba[la] = n
@@ -325,8 +337,24 @@ class _Tracks:
         self.count = 0
         self.ray_track = np.full(rays.n_rays, -1, dtype=np.int64)
         self.ray_w = np.zeros(rays.n_rays)  # the weight each ray entered its track with
+        self.corrected = np.zeros(rays.n_rays, dtype=bool)  # entered with a corrected centroid
         self.grown = np.zeros(cap, dtype=bool)  # took rays or a track since the last outlier pass
         self.blobs = BlobIndex(rays)
+
+    _PER_TRACK = ("A", "b", "X", "C", "var", "n", "cams", "cam0", "label", "cost", "alive",
+                  "grown")
+
+    def _reserve(self, k: int) -> None:
+        """Room for k more tracks (ids are never reused: a dissolved track keeps its slot)."""
+        cap = self.alive.size
+        if self.count + k <= cap:
+            return
+        grow = max(self.count + k, 2 * cap) - cap
+        for name in self._PER_TRACK:
+            arr = getattr(self, name)
+            fill = -1 if name == "label" else (np.inf if name == "cost" else 0)
+            pad = np.full((grow, *arr.shape[1:]), fill, dtype=arr.dtype)
+            setattr(self, name, np.concatenate([arr, pad]))
 
     def _solve(self, t: np.ndarray) -> None:
         C = inv_sym3(self.A[t])
@@ -338,14 +366,22 @@ class _Tracks:
         return _nz(self.alive[:self.count])
 
     def add_pairs(self, a: np.ndarray, b: np.ndarray, s: np.ndarray, t: np.ndarray,
-                  cost: np.ndarray) -> np.ndarray:
+                  cost: np.ndarray, via: tuple[Rays, np.ndarray] | None = None) -> np.ndarray:
         """New 2-ray tracks from matched rays a, b (weights from their distances s, t) with their
-        pair costs; their ids."""
-        r = self.rays
+        pair costs; their ids. ``via`` = (rays, blob): a, b index these rays instead (the frame's
+        rays with corrected centroids), ray i standing for the frame's ray blob[i]."""
+        r = self.rays if via is None else via[0]
         wa, wb = 1.0 / (r.sigma[a] * s) ** 2, 1.0 / (r.sigma[b] * t) ** 2
         Aa, ba = normal_terms(r.origin[a], r.direction[a], wa)
         Ab, bb = normal_terms(r.origin[b], r.direction[b], wb)
+        if via is not None:
+            fixed = via[0].uv != self.rays.uv[via[1]]
+            self.corrected[via[1][a]] = fixed[a].any(axis=1)
+            self.corrected[via[1][b]] = fixed[b].any(axis=1)
+            a, b = via[1][a], via[1][b]
+            r = self.rays
         self.ray_w[a], self.ray_w[b] = wa, wb
+        self._reserve(a.size)
         new = np.arange(self.count, self.count + a.size)
         self.count += a.size
         self.A[new] = Aa + Ab
@@ -509,6 +545,8 @@ def reconstruct_tree(rays: Rays, tree: dict[str, Any], r: int, mode: str = "geom
             new = new[tr.alive[new]]
             _join_rays(tr, lay, ident, work, new)  # the new tracks' own phase 2
             tr.drop_outliers()
+            if ell == len(tree["levels"]) - 1:
+                _unmerge(tr, lay, ident, work)
         prev_of_cam = lay.group
         t = tr.live()
         t = t[tr.n[t] >= r]
@@ -520,7 +558,8 @@ def reconstruct_tree(rays: Rays, tree: dict[str, Any], r: int, mode: str = "geom
     point_of_track = np.full(max(tr.count, 1), -1, dtype=np.int64)
     point_of_track[t] = np.arange(t.size)
     ray_point = np.where(tr.ray_track >= 0, point_of_track[np.maximum(tr.ray_track, 0)], -1)
-    return Reconstruction(tr.X[t].copy(), tr.n[t].copy(), ray_point, levels)
+    return Reconstruction(tr.X[t].copy(), tr.n[t].copy(), ray_point, levels,
+                          tr.corrected & (ray_point >= 0))
 
 
 def _in_merges(tr: _Tracks, lay: _Layout) -> np.ndarray:
@@ -809,3 +848,111 @@ def _pair_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.nd
     take = greedy_one_to_one(a, b, cost, (rays.n_rays, rays.n_rays))
     tr.dissolve(src[take][src[take] >= 0])
     return tr.add_pairs(a[take], b[take], s[take], t[take], cost[take])
+
+
+def _unmerge(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
+    """Phase 4 (the last level): tracks of merged blobs (:func:`_merged_blobs`), checked against
+    the merge's tracks (:func:`_merge_new`) and grown (phase 2); one left with fewer than
+    ``MERGED_MIN_RAYS`` rays is given up (a corrected ray is twice as noisy, and the rays still
+    free at the end are mostly of markers no other camera sees: two of them meet by chance)."""
+    new = _merged_blobs(tr, lay, ident, work)
+    _merge_new(tr, lay, new, ident, work)
+    new = new[tr.alive[new]]
+    _join_rays(tr, lay, ident, work, new)
+    tr.dissolve(new[tr.alive[new] & (tr.n[new] < MERGED_MIN_RAYS)])
+
+
+def _merged_blobs(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.ndarray:
+    """Phase 4 (the last level): blobs merged with an occluded marker's (SPEC §5) → new tracks.
+
+    A merged blob's centroid is the mean of its members' projections, so its ray misses its
+    marker and no gate matches it. Where a track's point lies in view of a camera it has no ray
+    of, with a free blob of that camera within 2 f r / z px (the reach of a merge,
+    :meth:`BlobIndex.covered`) but not at the point's projection, the blob may be that marker's
+    and another's: the other's projection is then 2 · blob − projection, a *corrected* ray with
+    twice the centroid's σ (and the point's spread). The corrected rays are matched against the
+    free rays and each other across the cameras of the merged groups (epipolar sweep, phase 3's
+    gate, one to one by blob). Returns the new tracks' ids."""
+    rays = tr.rays
+    t = _in_merges(tr, lay)
+    free = (tr.ray_track < 0) & (lay.merge[rays.camera] >= 0)
+    none = np.zeros(0, dtype=np.int64)
+    if t.size == 0 or not free.any():
+        return none
+    g = lay.group[tr.cam0[t]]
+    owner, pos = ragged(lay.start[g], lay.size[g])
+    tt, cam = t[owner], lay.cams[pos]
+    keep = ~tr.cams[tt, cam]
+    tt, cam = tt[keep], cam[keep]
+    uv, z, var, inside, _ = project_points(rays, tr.X[tt], tr.var[tt], cam)
+    v = _nz(inside)
+    cam, uv, z, var = cam[v], uv[v], z[v], var[v]
+    radius = 2.0 * rays.rig.K[cam, 0, 0] * rays.marker_radius / z
+    fr = _nz(free)
+    stride = tr.blobs.stride
+    key = rays.camera[fr] * stride + rays.uv[fr, 0]
+    order = key.argsort(kind="stable")
+    i, j = window_pairs(cam * stride + np.clip(uv[:, 0], -0.5e4, 0.5 * stride), radius,
+                        key[order])
+    ray = fr[order[j]]
+    du = rays.uv[ray] - uv[i]
+    d2 = du[:, 0] ** 2 + du[:, 1] ** 2
+    work.ray_point_tests += int(i.size)
+    ok = (rays.camera[ray] == cam[i]) & (d2 <= radius[i] ** 2) & (d2 > GATE_2D ** 2 * var[i])
+    i, ray = i[ok], ray[ok]
+    if ray.size == 0:
+        return none
+    spx = rays.sigma_px
+    # The pool: every free ray as it is, then the corrected ones; sorted by camera.
+    pcam = np.concatenate([rays.camera[fr], cam[i]])
+    order = pcam.argsort(kind="stable")
+    pcam = pcam[order]
+    puv = np.concatenate([rays.uv[fr], 2.0 * rays.uv[ray] - uv[i]])[order]
+    blob = np.concatenate([fr, ray])[order]
+    fixed = (np.arange(pcam.size) >= fr.size)[order]
+    sig_px = np.concatenate([np.full(fr.size, spx), np.sqrt(var[i] + 3.0 * spx ** 2)])[order]
+    cnt = np.bincount(pcam, minlength=rays.n_cameras)
+    pool = back_project(rays.rig, puv, np.r_[0, cnt.cumsum()], spx, rays.marker_radius)
+    pool = replace(pool, sigma=sig_px / rays.rig.K[pcam, 0, 0])
+    # The other member's projection and disc radius (px), for the check of the merge below.
+    other = np.concatenate([np.full((fr.size, 3), np.nan),
+                            np.column_stack([uv[i], 0.5 * radius[i]])])[order]
+    new, ends = _pair_corrected(tr, lay, ident, work, pool, blob, fixed)
+    # Each corrected end's blob must be a merge: the new point's disc and the other member's
+    # overlap there (SPEC §5's rule), else the corrected ray met another by chance.
+    end_t, end_p = ends
+    c = pool.camera[end_p]
+    puv2, pz, pvar, _, _ = project_points(rays, tr.X[end_t], tr.var[end_t], c)
+    gap = np.hypot(*(puv2 - other[end_p, :2]).T)
+    rho = rays.rig.K[c, 0, 0] * rays.marker_radius / pz
+    bad = ~(gap < rho + other[end_p, 2] + GATE_2D * np.sqrt(pvar))
+    tr.dissolve(end_t[bad])
+    return new
+
+
+def _pair_corrected(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork, pool: Rays,
+                    blob: np.ndarray, fixed: np.ndarray
+                    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """Phase 4's matching: pairs of ``pool`` rays (``blob``: the frame's ray each stands for;
+    ``fixed``: a corrected one) of different cameras of one merge, at least one corrected, that
+    pass phase 3's gate (identity: of one label), one to one by blob → the new tracks, and
+    (track, pool ray) of each corrected end."""
+    cams = np.unique(pool.camera)
+    ci, cj = np.triu_indices(cams.size, 1)
+    ci, cj = cams[ci], cams[cj]
+    same = lay.merge[ci] == lay.merge[cj]
+    a, b = epipolar_candidates(pool, ci[same], cj[same], np.ones(pool.n_rays, dtype=bool))
+    keep = fixed[a] | fixed[b]
+    if ident:
+        la, lb = tr.labels[blob[a]], tr.labels[blob[b]]
+        keep &= (la == lb) & (la >= 0)
+    a, b = a[keep], b[keep]
+    work.ray_ray_tests += int(a.size)
+    ok, cost, s, t = pair_test(pool, a, b)
+    a, b, s, t, cost = a[ok], b[ok], s[ok], t[ok], cost[ok]
+    n = tr.rays.n_rays
+    take = greedy_one_to_one(blob[a], blob[b], cost, (n, n), shared=True)
+    a, b = a[take], b[take]
+    new = tr.add_pairs(a, b, s[take], t[take], cost[take], via=(pool, blob))
+    ends = np.concatenate([a[fixed[a]], b[fixed[b]]])
+    return new, (np.concatenate([new[fixed[a]], new[fixed[b]]]), ends)

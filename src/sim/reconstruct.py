@@ -269,9 +269,10 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
            "all_pairs": ap_out,
            "oracle": _summary(score_points(orc, truth, recon_able, marker_radius), 0, or_ns)}
     if keep_points:
+        # A corrected (merged) blob's own ray misses its point by the merge: left out.
+        own = np.where(rec.corrected, -1, rec.ray_point)
         out["frame_points"] = {"points": rec.points, "assigned": assigned,
-                               "residual_mm": 1e3 * point_residuals(rays, rec.ray_point,
-                                                                    rec.points)}
+                               "residual_mm": 1e3 * point_residuals(rays, own, rec.points)}
     return out
 
 
