@@ -51,6 +51,7 @@ from dataclasses import dataclass
 from functools import reduce
 from itertools import filterfalse
 from operator import add
+from typing import Any
 
 import numpy as np
 
@@ -151,20 +152,19 @@ def camera_model(rig: Rig, j: int) -> CameraModel:
     (nothing edits its arrays in place); pass ``camera=CameraModel.of(rig, j)`` explicitly if it
     may be.
     """
+    return _per_rig(_MODELS, rig, j, CameraModel.of)
+
+
+def _per_rig(cache: weakref.WeakKeyDictionary, rig: Rig, key: Any, build: Any) -> Any:
+    """``build(rig, key)``, kept in ``cache`` (weakly keyed by the rig) under ``key``."""
     try:
-        models = _MODELS[rig]
-    except KeyError:
-        models = {}
-        try:
-            _MODELS[rig] = models
-        except TypeError:  # not weak-referenceable: build every time
-            return CameraModel.of(rig, j)
-    except TypeError:
-        return CameraModel.of(rig, j)
-    cam = models.get(j)
-    if cam is None:
-        cam = models[j] = CameraModel.of(rig, j)
-    return cam
+        entries = cache.setdefault(rig, {})
+    except TypeError:  # not weak-referenceable: build every time
+        return build(rig, key)
+    got = entries.get(key)
+    if got is None:
+        got = entries[key] = build(rig, key)
+    return got
 
 
 def predicted_in_view(rig: Rig, j: int, predictions: np.ndarray,
@@ -678,14 +678,7 @@ _STACKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 def camera_stack(rig: Rig, cams: tuple[int, ...]) -> CameraStack:
     """The :class:`CameraStack` of ``cams``, cached per rig object (as :func:`camera_model`)."""
-    try:
-        stacks = _STACKS.setdefault(rig, {})
-    except TypeError:  # not weak-referenceable: build every time
-        return CameraStack.of(rig, cams)
-    st = stacks.get(cams)
-    if st is None:
-        st = stacks[cams] = CameraStack.of(rig, cams)
-    return st
+    return _per_rig(_STACKS, rig, cams, CameraStack.of)
 
 
 def _sweep_cameras(cc: np.ndarray | None, cu: np.ndarray, cv: np.ndarray, radius: np.ndarray,

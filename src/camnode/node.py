@@ -1,15 +1,7 @@
 """`camnode`: one smart camera, or several each its own node on the wire, over Zenoh (SPEC §10).
 
-Start-up:
-  1. compute V_j (SPEC §4); answer queries for it (``voxels/<j>``) and for what this process hosts
-     (``host/<h>``); subscribe to its inputs and the trees; declare ``alive/camnode/<j>``;
-  2. wait for every camera of the rig to be alive (or the start-up timeout), fetch every voxel set
-     and derive the overlap graph (SPEC §7) exactly as the offline run does;
-  3. dynamic cost: subscribe to the tables the hosted cameras need — each neighbour process's
-     ``tables/<h>`` (``--exchange mesh``) or this process's ``bundle/<h>`` from the coordinator's
-     relay (``--exchange forward``); static cost: compute the static rows and answer the
-     coordinator's query for them;
-  4. declare ``ready/camnode/<j>``.
+Start-up (:mod:`camnode.startup`): voxel sets, the overlap graph, the exchange's subscriptions,
+then ``ready/camnode/<j>``.
 
 A neighbour's table is awaited only while its ready token is up: a camera that is down, or
 restarting and not ready yet, costs its neighbours no wait; one whose token vanishes mid-frame
@@ -34,14 +26,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from camnode.cost import cost_rows, static_row
-from camnode.im_overlap import hosted_overlaps, load_solver
-from camnode.partition import neighbours, overlap_counts, overlap_graph, voxel_set
+from camnode.cost import cost_rows
+from camnode.im_overlap import hosted_overlaps
+from camnode.partition import voxel_set
+from camnode.startup import StartUp
 from camsel import profiling, wire
+from camsel.clock import Clock
+from camsel.costs import is_static
 from camsel.errors import InputError
-from camsel.geometry import Rig, axis_sines_row
+from camsel.geometry import Rig
 from camsel.runspec import TABLE_WAIT_FRACTION
-from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser, parse_ids, rss_mb
+from camsel.runtime import Node, NodeInputs, parse_ids, token_of
 
 # Per-frame stamps a camnode reports for each camera (SPEC §11), then the CPU time (ns) of its
 # handlers' thread for the frame, and the slowest neighbour table's time on the wire.
@@ -69,7 +64,7 @@ class Slot:
     overlap_done: dict[int, int] = field(default_factory=dict)
 
 
-class CamNode(Node):
+class CamNode(StartUp, Node):
     """The I/O shell around the camera-side pure functions for the hosted cameras ``ids``."""
 
     role = "camnode"
@@ -78,8 +73,8 @@ class CamNode(Node):
                  cap: int | None, exchange: str, table_wait_ms: float | None,
                  startup_timeout_s: float, expect: list[int] | None = None,
                  floor: bool = False, history: int = profiling.DEFAULT_HISTORY, *,
-                 assign: str = "greedy") -> None:
-        super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run, exchange)
+                 assign: str = "greedy", clock: Clock | None = None) -> None:
+        super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run, exchange, clock)
         self.assign = assign
         self.rig, self.cost, self.sigma, self.cap, self.exchange = rig, cost, sigma, cap, exchange
         self.ids = list(ids)
@@ -103,23 +98,31 @@ class CamNode(Node):
         # The last `history` frames' CAM_STAGES stamps (column 1 unused), then overlap_done of
         # each hosted camera: fixed memory however long the take.
         self.records = profiling.StampRing(history, len(CAM_STAGES) + len(self.ids))
-        self.rss_ready_mb = 0.0
-        self.rss_trace = profiling.RssTrace()
         self.stats = {"frames": 0, "tables": 0, "rows": 0, "rows_partial": 0, "trees": 0,
                       "skip:expired": 0, "skip:stale": 0, "skip:starting": 0}
         self.is_ready = False
 
+    @classmethod
+    def from_inputs(cls, inputs: NodeInputs, args: argparse.Namespace) -> CamNode:
+        spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
+        ids = [args.id] if args.id is not None else parse_ids(args.ids, rig.n_cameras)
+        if ids[0] < 0 or ids[-1] >= rig.n_cameras:
+            raise InputError(f"camera id {ids[-1]} is not in the rig (ids 0..{rig.n_cameras - 1})")
+        return cls(rig, ids, spec.run, p.cost, p.sigma, p.cap, spec.exchange, spec.table_wait_ms,
+                   spec.startup_timeout_s, spec.expected(rig.n_cameras), spec.floor, spec.history,
+                   assign=p.assign, clock=inputs.clock)
+
+    @classmethod
+    def add_arguments(cls, p: argparse.ArgumentParser) -> None:
+        """The cameras of this process: ``--id`` or ``--ids``."""
+        who = p.add_mutually_exclusive_group(required=True)
+        who.add_argument("--id", type=int, help="camera id J of this node")
+        who.add_argument("--ids", help="host several camera nodes in this process, e.g. 0-24 or "
+                                       "0-9,20")
+
     # ---- start-up -------------------------------------------------------------------------
     def idents(self) -> list[int]:
         return self.ids
-
-    def _host_reply(self) -> bytes:
-        return wire.encode(wire.make_host(self.run, self.ids, sorted(self.needs)))
-
-    def _static_reply(self) -> bytes | None:
-        if self.static_rows is None:
-            return None
-        return wire.encode(wire.make_rows(self.run, -1, self.ids, self.static_rows, "static"))
 
     def report(self, j: int) -> bytes:
         """Camera j's end-of-run report: its stamps for the last ``history`` frames it did; the
@@ -128,16 +131,10 @@ class CamNode(Node):
         frames, rows = self.records.window()
         table = rows[:, :len(CAM_STAGES)]
         table[:, 1] = rows[:, len(CAM_STAGES) + self.ids.index(j)]
-        if j == self.host:
-            counters = {**self.stats, **self.counters(), "hosted": len(self.ids)}
-            cpu, rss, cpu_ready = cpu_seconds(), rss_mb(), self.cpu_ready_s
-            memory = {"rss_ready_mb": self.rss_ready_mb, "rss_end_mb": profiling.vmrss_mb(),
-                      "rss_trace": self.rss_trace.points()}
-        else:
-            counters, cpu, rss, cpu_ready, memory = {"hosted": 0}, 0.0, 0.0, 0.0, {}
-        msg = wire.make_report(self.run, "camnode", j, counters, cpu, rss, CAM_STAGES, frames,
-                               table, cpu_ready_s=cpu_ready)
-        return wire.encode({**msg, **memory, "history": self.records.capacity})
+        host = j == self.host
+        counters = {**self.stats, **self.counters(), "hosted": len(self.ids)} if host \
+            else {"hosted": 0}
+        return self.stamps_report(j, CAM_STAGES, frames, table, counters, process=host)
 
     def _on_presence(self, key: str, up: bool) -> None:
         """A camera's alive or ready token came or went (SPEC §10 presence).
@@ -147,11 +144,9 @@ class CamNode(Node):
         is awaited from its alive token on, so a frame sent right after the last ready token
         cannot miss a table whose token is still on its way.
         """
-        try:
-            token, (_, ident) = key.rsplit("/", 3)[-3], wire.parse_role_id(key)
-            k = int(ident)
-        except (wire.WireError, ValueError, IndexError):
+        if (tok := token_of(key)) is None:
             return
+        token, k = tok
         if up:
             (self.alive.add if token == "alive" else self.down.discard)(k)
             return
@@ -163,112 +158,6 @@ class CamNode(Node):
             if k in slot.waiting:
                 slot.waiting.discard(k)
                 self._try_rows(t, slot)
-
-    def _gather_voxels(self) -> np.ndarray:
-        """(N, V) voxel sets of every camera that answered; a silent camera's row stays empty."""
-        n_vox = next(iter(self.voxels.values())).size
-        partition = np.zeros((self.n, n_vox), dtype=bool)
-        for msg in self.query_covering("voxels", wire.kind_wildcard(self.run, "voxels"),
-                                       self.startup_timeout_s, lambda m: [m["cam"]],
-                                       lambda: self.alive, n_cameras=self.n, n_voxels=n_vox):
-            partition[msg["cam"]] = wire.unpack_voxels(msg)
-        return partition
-
-    def _hosts(self) -> dict[int, list[int]]:
-        """Host id → cameras, of every camnode process (from their ``host/<h>`` queryables)."""
-        return {msg["cam"]: msg["cams"] for msg in self.query_covering(
-            "host", wire.kind_wildcard(self.run, "host"), self.startup_timeout_s,
-            lambda m: m["cams"], lambda: self.alive, n_cameras=self.n)}
-
-    def setup(self) -> None:
-        """Steps 1–4 of the module docstring."""
-        run = self.run
-        for j in self.ids:
-            payload = wire.encode(wire.make_voxels(run, j, self.voxels[j]))
-            self.queryable("voxels", wire.voxels_key(run, j), lambda p=payload: p)
-        self.declare_reports()
-        self.queryable("host", wire.host_key(run, self.host), self._host_reply)
-        self.subscribe("control", wire.control_key(run), self._on_control)
-        self.subscribe("tree", wire.tree_key(run), self._on_tree)
-        if self.cost != "static":
-            self.subscribe("input", wire.input_key(run, self.host), self._on_input)
-            self.tables_pub = self.publisher("tables", wire.tables_key(run, self.host))
-            self.rows_pub = self.publisher("rows", wire.rows_key(run, self.host))
-        presence = self.presence("alive", wire.alive_wildcard(run, "camnode"), self._on_presence)
-        self.presence("ready", wire.ready_wildcard(run, "camnode"), self._on_presence)
-        for j in self.ids:
-            self.token("alive", wire.alive_key(run, "camnode", j))
-        everyone = [wire.alive_key(run, "camnode", k) for k in self.expect]
-        missing = presence.wait_for(everyone, self.startup_timeout_s, self.stop)
-        if missing:
-            self.log.warning("start-up: %d camera(s) not alive after %.1f s: %s", len(missing),
-                             self.startup_timeout_s, sorted(wire.parse_role_id(k)[1] for k in missing))
-        partition = self._gather_voxels()
-        adjacency = overlap_graph(overlap_counts(partition), self.cap)
-        axes = self.rig.optical_axes
-        with self.lock:
-            for j in self.ids:
-                self.nbrs[j] = [int(k) for k in neighbours(adjacency, j)]
-                self.sines[j] = axis_sines_row(axes, j)
-            self.needs = frozenset(k for j in self.ids for k in self.nbrs[j]) - set(self.ids)
-            if self.cost == "static":
-                self.static_rows = np.stack([
-                    static_row(j, self.voxels[j], {k: partition[k] for k in self.nbrs[j]},
-                               self.sines[j]) for j in self.ids])
-        if self.cost == "static":
-            self.queryable("rows", wire.rows_key(run, self.host), self._static_reply)
-        elif self.exchange == "forward":
-            # The relay sends a process that needs every other camera's table the shared bundle
-            # (coordinator.relay.dense_hosts, from the same host replies), any other its own.
-            self.subscribe("bundle", wire.bundle_key(run, self.host), self._on_bundle)
-            others = {c for cams in self._hosts().values() for c in cams} - set(self.ids)
-            if others and others <= self.needs:
-                self.subscribe("bundle", wire.bundle_all_key(run), self._on_bundle)
-        else:
-            hosts = self._hosts()
-            for h in sorted(h for h, cams in hosts.items()
-                            if h != self.host and self.needs.intersection(cams)):
-                self.subscribe("tables", wire.tables_key(run, h), self._on_tables)
-        self._warm_up()
-        self.cpu_ready_s = cpu_seconds()  # start-up's CPU: imports, session, voxel sets
-        self.rss_ready_mb = profiling.vmrss_mb()
-        with self.lock:
-            self.is_ready = True
-        for j in self.ids:
-            self.token("ready", wire.ready_key(run, "camnode", j))
-        degrees = [len(self.nbrs[j]) for j in self.ids]
-        self.log.info("ready: cameras %s, neighbours %d..%d, needs %d other cameras' tables, "
-                      "cost %s, exchange %s", self.ids[:8], min(degrees), max(degrees),
-                      len(self.needs), self.cost, self.exchange)
-
-    def _warm_up(self) -> None:
-        """Run the frame path once on a made-up frame, so the first real frame does not pay for
-        first calls (lazy imports, numpy's first use of each routine) inside its budget."""
-        if self.cost == "static" or self.floor:
-            return
-        if self.assign == "global":
-            load_solver()
-        j = self.ids[0]
-        centre = self.rig.T_wc[j] + 2.0 * self.rig.optical_axes[j]
-        pred = centre + np.linspace(-0.2, 0.2, 12).reshape(4, 3)
-        k = len(self.ids)
-        res = hosted_overlaps(self.rig, self.ids, pred, self.sigma, np.full((3 * k, 2), 512.0),
-                              np.arange(0, 3 * k + 1, 3), assign=self.assign)
-        table = (res[0].ids, res[0].p)
-        cost_rows(self.cost, self.ids, {c: (r.ids, r.p) for c, r in zip(self.ids, res, strict=True)},
-                  *self._rows_inputs())
-        msg = wire.make_tables(self.run, 0, self.ids[:1], [table], [0], [0], 0, 1)
-        wire.validate(wire.decode(wire.encode(msg)), "tables", n_cameras=self.n)
-
-    def _rows_inputs(self) -> tuple[np.ndarray, np.ndarray]:
-        """(K, N) bool neighbour mask and (K, N) sine rows of the hosted cameras, made once from
-        ``nbrs`` and ``sines`` (fixed after start-up) for :func:`camnode.cost.cost_rows`."""
-        if self._row_inputs is None:
-            mask = np.zeros((len(self.ids), self.n), dtype=bool)
-            for i, j in enumerate(self.ids):
-                mask[i, self.nbrs[j]] = True
-            self._row_inputs = (mask, np.stack([self.sines[j] for j in self.ids]))
-        return self._row_inputs
 
     # ---- per frame ------------------------------------------------------------------------
     def _slot(self, t: int, due: int, budget: int) -> Slot | None:
@@ -334,13 +223,13 @@ class CamNode(Node):
             tables = [(r.ids, r.p) for r in res]
             n_certain = [r.certainly_occluded.size for r in res]
             n_probable = [r.probably_occluded.size for r in res]
-        done = wire.now_ns()
+        done = self.clock.now_ns()
         for j, table in zip(self.ids, tables, strict=True):
             slot.tables[j] = table
             slot.overlap_done[j] = done
         out = wire.make_tables(self.run, t, self.ids, tables, n_certain, n_probable, due, budget,
                                stamps={"frame_pub": slot.frame_pub})
-        slot.rec["table_pub"] = wire.stamp(out, "table_pub")
+        slot.rec["table_pub"] = self.clock.stamp(out, "table_pub")
         self.tables_pub.put(wire.encode(out))
         self.stats["tables"] += len(self.ids)
         slot.own_done = True
@@ -396,14 +285,14 @@ class CamNode(Node):
             return False
         cpu0 = time.thread_time_ns()
         slot.rows_sent = True  # first: rows that fail to compute are not retried forever
-        slot.rec["tables_in"] = wire.now_ns()
+        slot.rec["tables_in"] = self.clock.now_ns()
         if self.floor:
             rows = np.zeros((len(self.ids), self.n))
         else:  # every hosted camera's row in one pass (SPEC §7 per camera)
             rows = cost_rows(self.cost, self.ids, slot.tables, *self._rows_inputs())
         msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, slot.due, slot.budget,
                              stamps={"frame_pub": slot.frame_pub}, partial=partial)
-        slot.rec["row_pub"] = wire.stamp(msg, "row_pub")
+        slot.rec["row_pub"] = self.clock.stamp(msg, "row_pub")
         self.rows_pub.put(wire.encode(msg))
         self.stats["rows"] += len(self.ids)
         if partial:
@@ -432,7 +321,7 @@ class CamNode(Node):
         slot = self.slots.pop(t, None)
         if slot is not None:
             self._record(t, slot, rx)
-        elif self.cost == "static":
+        elif is_static(self.cost):
             if not self.records.has(t) and (row := self.records.row(t)) is not None:
                 row[CAM_STAGES.index("tree_rx")] = rx
 
@@ -449,28 +338,7 @@ class CamNode(Node):
         return nxt
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """``--spec FILE`` (the run's settings), the cameras of this process, router and credentials."""
-    p = node_parser("camnode", __doc__)
-    who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--id", type=int, help="camera id J of this node")
-    who.add_argument("--ids", help="host several camera nodes in this process, e.g. 0-24 or 0-9,20")
-    return p
-
-
-def _build(inputs: NodeInputs, args: argparse.Namespace) -> CamNode:
-    spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
-    ids = [args.id] if args.id is not None else parse_ids(args.ids, rig.n_cameras)
-    if ids[0] < 0 or ids[-1] >= rig.n_cameras:
-        raise InputError(f"camera id {ids[-1]} is not in the rig (ids 0..{rig.n_cameras - 1})")
-    return CamNode(rig, ids, spec.run, p.cost, p.sigma, p.cap, spec.exchange, spec.table_wait_ms,
-                   spec.startup_timeout_s, spec.expected(rig.n_cameras), spec.floor, spec.history,
-                   assign=p.assign)
-
-
-def main(argv: list[str] | None = None) -> int:
-    return node_main(build_parser(), argv, _build)
-
+main = CamNode.main
 
 if __name__ == "__main__":
     sys.exit(main())

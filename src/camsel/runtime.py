@@ -54,27 +54,31 @@ def add_node_arguments(p: argparse.ArgumentParser) -> None:
 
 @dataclass(frozen=True)
 class NodeInputs:
-    """What a node starts from: its router endpoints, the run's spec and the spec's rig."""
+    """What a node starts from: its router endpoints, the run's spec, the spec's rig and the
+    stamp clock the spec names (every process of a run stamps with the same one)."""
 
     endpoints: list[str]
     spec: RunSpec
     rig: Rig
+    clock: Clock
 
 
 def check_node_arguments(args: argparse.Namespace) -> NodeInputs:
     """Check the :func:`add_node_arguments` options and read the spec and its rig (InputError,
-    one line); set the stamp clock (the spec's) and the credentials :func:`open_client` uses."""
+    one line); the spec's stamp clock, also made the process default (:func:`camsel.wire.now_ns`,
+    which the sim still reads), and the credentials :func:`open_client` uses."""
     global _AUTH_FILE
     endpoints = [check_endpoint(e) for e in args.connect]
     spec = RunSpec.load(args.spec)
     rig = spec.load_rig()
     spec.expected(rig.n_cameras)  # an expected camera not in the rig: refused here
+    clock = Clock(spec.clock)
     wire.set_clock(spec.clock)
     auth = getattr(args, "auth", None)
     if auth is not None:
         client_config(endpoints, auth_file=auth)  # a bad file is a one-line error now, not later
     _AUTH_FILE = auth
-    return NodeInputs(endpoints, spec, rig)
+    return NodeInputs(endpoints, spec, rig, clock)
 
 
 def node_parser(prog: str, description: str | None) -> Parser:
@@ -159,7 +163,32 @@ class Node:
         self._decls: list[Any] = []
         self._wake_ns: int | None = None
         self.cpu_ready_s = 0.0
+        self.rss_ready_mb = 0.0
+        self.rss_trace = profiling.RssTrace()
+        self.records: profiling.StampRing | None = None  # a role's per-frame stamps, if it keeps any
         self.log = setup_logging(name)
+
+    # ---- the role's process (node_main) -------------------------------------------------------
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """The role's own options beside :func:`add_node_arguments` (a camnode's ``--id``)."""
+
+    @classmethod
+    def from_inputs(cls, inputs: NodeInputs, args: argparse.Namespace) -> Node:
+        """The role's node from the checked spec and its own options (InputError: exit 2)."""
+        raise NotImplementedError
+
+    @classmethod
+    def parser(cls) -> Parser:
+        """The role's parser: its module's docstring as help, the common and its own options."""
+        p = node_parser(cls.role, sys.modules[cls.__module__].__doc__)
+        cls.add_arguments(p)
+        return p
+
+    @classmethod
+    def main(cls, argv: list[str] | None = None) -> int:
+        """The role's process from its command line to its exit code (:func:`node_main`)."""
+        return node_main(cls.parser(), argv, cls.from_inputs)
 
     # ---- life cycle (node_main) ------------------------------------------------------------
     def idents(self) -> list[int]:
@@ -177,6 +206,29 @@ class Node:
         """The end-of-run report of this process's node ``ident`` (a role's counters, CPU,
         memory and stamps); None: the role reports nothing."""
         return None
+
+    def mark_ready(self) -> None:
+        """Note the CPU and memory start-up took (reported beside the take's)."""
+        self.cpu_ready_s = cpu_seconds()
+        self.rss_ready_mb = profiling.vmrss_mb()
+
+    def stamps_report(self, ident: int, stages: tuple[str, ...], frames: Any, table: Any,
+                      counters: dict[str, int], process: bool = True) -> bytes:
+        """Node ``ident``'s report (docs/protocol.md §9): ``table`` (F, len(stages)) int64 values
+        of its last ``frames`` (F,); with ``process``, the process's CPU and memory too (peak;
+        VmRSS at ready, now and every few hundred frames) — true for one node of a process only,
+        so sums over reports count each process once."""
+        extra: dict[str, Any] = {}
+        cpu = rss = ready = 0.0
+        if process:
+            cpu, rss, ready = cpu_seconds(), rss_mb(), self.cpu_ready_s
+            extra = {"rss_ready_mb": self.rss_ready_mb, "rss_end_mb": profiling.vmrss_mb(),
+                     "rss_trace": self.rss_trace.points()}
+        msg = wire.make_report(self.run, self.role, ident, counters, cpu, rss, stages, frames,
+                               table, cpu_ready_s=ready)
+        if self.records is not None:
+            extra["history"] = self.records.capacity
+        return wire.encode({**msg, **extra})
 
     def declare_reports(self) -> None:
         """A queryable ``stats/<role>/<id>`` answering :meth:`report` for each of :meth:`idents`."""
@@ -471,6 +523,15 @@ class Node:
     def counters(self) -> dict[str, int]:
         """Message counts by direction and kind, and drops by reason (``drop:<reason>``)."""
         return {**self.counts, **{f"drop:{k}": v for k, v in self.drops.as_dict().items()}}
+
+
+def token_of(key: str) -> tuple[str, int] | None:
+    """(``"alive"`` or ``"ready"``, node id) of a liveliness key; None for any other key."""
+    try:
+        token, (_, ident) = key.rsplit("/", 3)[-3], wire.parse_role_id(key)
+        return token, int(ident)
+    except (wire.WireError, ValueError, IndexError):
+        return None
 
 
 class Presence:

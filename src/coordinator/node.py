@@ -29,44 +29,25 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from camsel import profiling, wire
+from camsel.clock import Clock
+from camsel.costs import is_static
 from camsel.errors import InputError
-from camsel.runspec import DEADLINE_FRACTION, RELAY_FRACTION
-from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser, rss_mb
+from camsel.runspec import DEADLINE_FRACTION
+from camsel.runtime import Node, NodeInputs, token_of
 from coordinator.assemble import assemble_cost_matrix
+from coordinator.forward import Tables
+from coordinator.frames import _RELAY_CPU, _TREE_PUB, AHEAD, COORD_STAGES, KEEP_BUILT, FrameRows
 from coordinator.memory import MatchMemory
-from coordinator.relay import SHARED, TableRelay
+from coordinator.relay import TableRelay
+from coordinator.reuse import Reuse
 from coordinator.tree import association_tree
 
-# Per-frame stamps the coordinator reports (SPEC §11), then its compute split (ns) and the CPU
-# time of its thread for the frame's rows/tree (build_cpu_ns) and relaying (relay_cpu_ns).
-COORD_STAGES = ("frame_rx", "rows_in", "tree_built", "tree_pub", "assemble_ns", "tree_ns",
-                "encode_ns", "build_cpu_ns", "relay_cpu_ns", "bundle_pub")
-_TREE_PUB, _RELAY_CPU, _BUNDLE_PUB = (COORD_STAGES.index(s)
-                                      for s in ("tree_pub", "relay_cpu_ns", "bundle_pub"))
-AHEAD = 64  # a row this many frames past the newest known frame is treated as bogus
-KEEP_BUILT = 256  # frames remembered as built, to refuse their late rows
 
-
-@dataclass
-class FrameRows:
-    rows: np.ndarray
-    reported: np.ndarray
-    due: int
-    budget: int
-    deadline: int
-    awaiting: set[int] = field(default_factory=set)  # ready cameras whose row is not in yet
-    expected: frozenset[int] = frozenset()  # the cameras ready when the frame was first seen
-    partial_rows: list[int] = field(default_factory=list)  # rows made without some table
-    rec: dict[str, int] = field(default_factory=dict)
-    tables: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # --memory
-
-
-class Coordinator(Node):
+class Coordinator(Tables, Reuse, Node):
     """The I/O shell around assembly, the tree algorithms and the table relay."""
 
     role = "coordinator"
@@ -76,10 +57,10 @@ class Coordinator(Node):
                  expect: list[int] | None = None,
                  history: int = profiling.DEFAULT_HISTORY, *, memory: bool = False,
                  rays: int = 2, rebuild_every: int = 1, axes: np.ndarray | None = None,
-                 relay_wait_ms: float | None = None) -> None:
-        super().__init__("coordinator", run, exchange)
+                 relay_wait_ms: float | None = None, clock: Clock | None = None) -> None:
+        super().__init__("coordinator", run, exchange, clock)
         self.memory, self.rays, self.rebuild_every = memory, rays, rebuild_every
-        if memory and cost != "static" and axes is None:
+        if memory and not is_static(cost) and axes is None:
             raise InputError("--memory needs the rig's optical axes")
         self.axes = axes
         self.expect = list(range(n)) if expect is None else expect
@@ -101,8 +82,6 @@ class Coordinator(Node):
         # The last `history` frames' COORD_STAGES values (the relay's two columns are written
         # as it relays, the others when the tree goes out): fixed memory however long the take.
         self.records = profiling.StampRing(history, len(COORD_STAGES))
-        self.rss_ready_mb = 0.0
-        self.rss_trace = profiling.RssTrace()
         # --rebuild-every K: the trees of the latest base frames (t % K == 0) as built, and the
         # frames between that wait for their base frame's tree (base → [(t, rec, due, budget)]).
         self.base_trees: dict[int, tuple[dict, list[int], list[int]]] = {}
@@ -115,10 +94,9 @@ class Coordinator(Node):
 
     # ---- start-up -------------------------------------------------------------------------
     def _on_presence(self, key: str, alive: bool) -> None:
-        try:
-            j = int(wire.parse_role_id(key)[1])
-        except (wire.WireError, ValueError):
+        if (tok := token_of(key)) is None:
             return
+        j = tok[1]
         if alive:
             self.ready.add(j)
             return
@@ -135,20 +113,15 @@ class Coordinator(Node):
         """Counters, CPU, memory (peak, VmRSS at ready and now) and the stamps of the last
         ``history`` trees built."""
         frames, table = self.records.window(self.records.table[:, _TREE_PUB] > 0)
-        counters = {**self.stats, **self.counters()}
-        msg = wire.make_report(self.run, "coordinator", 0, counters, cpu_seconds(), rss_mb(),
-                               COORD_STAGES, frames, table, cpu_ready_s=self.cpu_ready_s)
-        return wire.encode({**msg, "rss_ready_mb": self.rss_ready_mb,
-                            "rss_end_mb": profiling.vmrss_mb(),
-                            "rss_trace": self.rss_trace.points(),
-                            "history": self.records.capacity})
+        return self.stamps_report(0, COORD_STAGES, frames, table,
+                                  {**self.stats, **self.counters()})
 
     def _static_tree(self) -> None:
         rows = np.zeros((self.n, self.n))
         reported = np.zeros(self.n, dtype=bool)
         for msg in self.query("rows", wire.kind_wildcard(self.run, "rows"), self.startup_timeout_s,
                               n_cameras=self.n):
-            if msg["frame"] != -1 or msg["cost"] != "static":
+            if msg["frame"] != -1 or not is_static(msg["cost"]):
                 self.drops.drop("rows/not-static", f"host {msg['cam']} frame {msg['frame']}")
                 continue
             rows[msg["cams"]] = msg["rows"]
@@ -160,29 +133,12 @@ class Coordinator(Node):
         self.log.info("static tree built from %d/%d rows, %d disagreements",
                       int(reported.sum()), self.n, dis)
 
-    def _setup_relay(self) -> None:
-        hosts: dict[int, tuple[list[int], list[int]]] = {}
-        for msg in self.query_covering("host", wire.kind_wildcard(self.run, "host"),
-                                       self.startup_timeout_s, lambda m: m["cams"],
-                                       lambda: self.ready, n_cameras=self.n):
-            hosts[msg["cam"]] = (msg["cams"], msg["needs"])
-        self.host_of = {c: h for h, (cams, _) in hosts.items() for c in cams}
-        relay = TableRelay(hosts, shared=True)
-        self.bundle_pubs = {h: self.publisher("bundle", wire.bundle_all_key(self.run)
-                                              if h == SHARED else wire.bundle_key(self.run, h))
-                            for h in sorted(relay.sources)}
-        self.relay = relay
-        if relay.sources or self.memory:  # else no table goes anywhere (one process hosts all)
-            self.subscribe("tables", wire.kind_wildcard(self.run, "tables"), self._on_tables)
-        self.log.info("relay: %d camnode processes, %d get a bundle of their own, %d share one",
-                      len(hosts), len(relay.sources) - (SHARED in relay.sources), len(relay.dense))
-
     def setup(self) -> None:
         run = self.run
         self.declare_reports()
         self.subscribe("control", wire.control_key(run), self._on_control)
         self.subscribe("frame", wire.frame_key(run), self._on_frame)
-        if self.cost != "static":
+        if not is_static(self.cost):
             self.subscribe("rows", wire.kind_wildcard(run, "rows"), self._on_rows)
         presence = self.presence("ready", wire.ready_wildcard(run, "camnode"), self._on_presence)
         self.token("alive", wire.alive_key(run, "coordinator", 0))
@@ -191,7 +147,7 @@ class Coordinator(Node):
         if missing:
             self.log.warning("start-up: %d camera(s) not ready after %.1f s", len(missing),
                              self.startup_timeout_s)
-        if self.cost == "static":
+        if is_static(self.cost):
             self._static_tree()
         elif self.exchange == "forward":
             self._setup_relay()
@@ -201,12 +157,11 @@ class Coordinator(Node):
         # Warm up the frame path (first calls of numpy routines) outside any frame's budget.
         C, _ = assemble_cost_matrix(np.zeros((self.n, self.n)), np.ones(self.n, bool))
         wire.encode(wire.make_tree(run, 0, association_tree(C, self.first_level, self.cost)))
-        if self.memory and self.cost != "static":
+        if self.memory and not is_static(self.cost):
             fake = [(np.array([j]), np.ones(1)) for j in range(self.n)]  # nothing reconstructed
             association_tree(C + 1.0 - np.eye(self.n), self.first_level, self.cost, trusted=True,
                              memory=MatchMemory(fake, self.axes, self.cost, self.rays))
-        self.cpu_ready_s = cpu_seconds()
-        self.rss_ready_mb = profiling.vmrss_mb()
+        self.mark_ready()
         self.token("ready", wire.ready_key(run, "coordinator", 0))
         self.log.info("ready: %d cameras, cost %s, first level %s, exchange %s", self.n, self.cost,
                       self.first_level, self.exchange)
@@ -230,7 +185,7 @@ class Coordinator(Node):
                  due: int, budget: int, t_assemble: int, t_tree: int, cpu0: int,
                  expected: frozenset[int] | None = None, partial_rows: list[int] = (),
                  reused_from: int | None = None) -> None:
-        rec["tree_built"] = wire.now_ns()
+        rec["tree_built"] = self.clock.now_ns()
         # Absent: not ready for the whole frame (down, restarting, or gone mid-frame); the
         # others missing were late.
         ready = self.ready if expected is None else self.ready & expected
@@ -241,7 +196,7 @@ class Coordinator(Node):
         t0 = time.perf_counter_ns()
         payload = wire.encode(msg)
         t_encode = time.perf_counter_ns() - t0
-        rec["tree_pub"] = wire.now_ns()  # after encoding: it lives in the report, not the message
+        rec["tree_pub"] = self.clock.now_ns()  # after encoding: it lives in the report, not the message
         self.tree_pub.put(payload)
         row = self.records.row(t)
         if row is not None:
@@ -258,7 +213,7 @@ class Coordinator(Node):
         slot = self.slots.pop(t)
         self.built.add(t)
         rec = slot.rec
-        rec["rows_in"] = wire.now_ns()
+        rec["rows_in"] = self.clock.now_ns()
         t0 = time.perf_counter_ns()
         if self.floor_tree is None:
             C, dis = assemble_cost_matrix(slot.rows, slot.reported)
@@ -308,48 +263,6 @@ class Coordinator(Node):
             self.relay_due[t] = (due, budget)
             self.wake_at(self._relay_at(due, budget))
 
-    # ---- reuse (--rebuild-every K) -----------------------------------------------------------
-    def _reuse(self, t: int, frame_pub: int, rx: int, due: int, budget: int) -> None:
-        """A frame between two builds: the tree of frame t − t % K, at once or, while that one
-        is still being built, right after it."""
-        if t in self.built or t < self.oldest_kept:
-            self.drops.drop("frame/duplicate", f"frame {t}")
-            return
-        self.built.add(t)  # no rows for it are awaited: any that come are late
-        self.newest = max(self.newest, t)
-        base = t - t % self.rebuild_every
-        rec = {"frame_pub": frame_pub, "frame_rx": rx}
-        if base in self.slots:
-            self.held.setdefault(base, []).append((t, rec, due, budget))
-        else:
-            self._send_reused(t, base, rec, due, budget)
-
-    def _send_reused(self, t: int, base: int, rec: dict[str, int], due: int, budget: int) -> None:
-        cpu0 = time.thread_time_ns()
-        rec.setdefault("rows_in", wire.now_ns())
-        if base not in self.base_trees:
-            # The base frame will not be built (the sim skipped it, or it is long gone): the
-            # newest tree there is, which reused_from names; none yet: a tree of no rows.
-            self.stats["trees_reused_fallback"] += 1
-            if self.base_trees:
-                base = max(self.base_trees)
-            else:
-                tree = association_tree(np.zeros((self.n, self.n)), self.first_level, self.cost)
-                self._publish(t, tree, list(range(self.n)), 0, rec, due, budget, 0, 0, cpu0)
-                return
-        tree, missing, partial_rows = self.base_trees[base]
-        self._publish(t, tree, missing, 0, rec, due, budget, 0, 0, cpu0,
-                      partial_rows=partial_rows, reused_from=base)
-        self.stats["trees_reused"] += 1
-
-    def _base_built(self, t: int, tree: dict, missing: list[int], partial_rows: list[int]) -> None:
-        """Keep a base frame's tree and send it for the frames that waited on it."""
-        self.base_trees[t] = (tree, missing, list(partial_rows))
-        for b in sorted(self.base_trees)[:-4]:  # a few, for frames that come late
-            del self.base_trees[b]
-        for f, rec, due, budget in self.held.pop(t, []):
-            self._send_reused(f, t, rec, due, budget)
-
     def _on_rows(self, key: str, payload: bytes, rx: int) -> None:
         msg = wire.decode_or_drop(payload, "rows", self.drops, run=self.run, key=key, n_cameras=self.n)
         if msg is None:
@@ -377,88 +290,6 @@ class Coordinator(Node):
         if not slot.awaiting:
             self._build(t)
 
-    # ---- memory of matches (--memory) ---------------------------------------------------------
-    def _keep_tables(self, t: int, msg: dict) -> None:
-        """Keep a process's tables of frame t in its slot until the tree is built. They come
-        before its rows over the same session, so they are in when the rows complete the frame."""
-        if self.rebuild_every > 1 and t % self.rebuild_every:
-            return  # a frame that reuses its base frame's tree builds nothing
-        slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
-        if slot is None:
-            return
-        tables = wire.split_tables(msg)
-        if any(c in slot.tables for c in tables):  # the first copy of a frame's table stands
-            self.drops.drop("tables/duplicate", f"host {msg['cam']} frame {t}")
-            return
-        slot.tables.update(tables)
-
-    def _memory(self, t: int, slot: FrameRows) -> MatchMemory | None:
-        if not self.memory:
-            return None
-        lost = [j for j in range(self.n) if j not in slot.tables]
-        if lost:  # scored as empty tables: those cameras identify nothing
-            self.drops.drop("tables/missing", f"frame {t}: no table of camera(s) {lost}")
-        return MatchMemory([slot.tables.get(j) for j in range(self.n)], self.axes, self.cost,
-                           self.rays)
-
-    # ---- relay (forward exchange) -----------------------------------------------------------
-    def _send_bundles(self, t: int, bundles: list, partial: bool = False) -> None:
-        due, budget = self.relay_due.get(t, (0, 1))
-        for dest, cams, entries in bundles:
-            msg = wire.make_bundle(self.run, t, dest, cams, [e[0] for e in entries],
-                                   [e[1] for e in entries], [e[2] for e in entries],
-                                   [e[3] for e in entries], due, budget)
-            self.bundle_pubs[dest].put(wire.encode(msg))
-            self.stats["bundles"] += 1
-            self.stats["bundles_partial"] += partial
-        if bundles:
-            row = self.records.row(t)
-            if row is not None:
-                row[_BUNDLE_PUB] = wire.now_ns()
-        if not self.relay.pending(t):
-            self.relay_due.pop(t, None)
-
-    def _relay_hosts(self, t: int) -> set[int]:
-        """The camnode processes whose tables frame t's bundles wait for: those with a camera
-        ready when the frame was first seen here and still ready. A camera that became ready
-        later got no input of that frame from the sim and sends no table for it."""
-        slot = self.slots.get(t)
-        cams = self.ready if slot is None else slot.expected & self.ready
-        return {self.host_of[c] for c in cams if c in self.host_of}
-
-    def _on_tables(self, key: str, payload: bytes, rx: int) -> None:
-        cpu0 = time.thread_time_ns()
-        msg = wire.decode_or_drop(payload, "tables", self.drops, run=self.run, key=key,
-                                  n_cameras=self.n)
-        if msg is None:
-            return
-        t = msg["frame"]
-        if t in self.built or t < self.oldest_kept:
-            self.drops.drop("tables/late", f"host {msg['cam']} frame {t}")
-            return
-        if t > self.newest + AHEAD and self.newest >= 0:  # bogus: relay state for no frame
-            self.drops.drop("tables/future", f"host {msg['cam']} frame {t}, newest {self.newest}")
-            return
-        if self.memory:
-            self._keep_tables(t, msg)
-        if self.relay is None:
-            return
-        self.relay_due.setdefault(t, (msg["due_ns"], msg["budget_ns"]))
-        if self.relay.pending(t):
-            self.wake_at(self._relay_at(msg["due_ns"], msg["budget_ns"]))
-        pub = msg["stamps"].get("table_pub", 0)
-        entries = {c: (table, nc, npb, pub) for (c, table), nc, npb in zip(
-            wire.split_tables(msg).items(), msg["n_certain"], msg["n_probable"], strict=True)}
-        self._send_bundles(t, self.relay.add(t, msg["cam"], entries, self._relay_hosts(t)))
-        row = self.records.row(t)
-        if row is not None:
-            row[_RELAY_CPU] += time.thread_time_ns() - cpu0
-
-    def _relay_at(self, due: int, budget: int) -> int:
-        """When the relay sends a frame's bundles with what it has (stamp clock, ns)."""
-        return due + (self.relay_wait_ns if self.relay_wait_ns is not None
-                      else int(RELAY_FRACTION * budget))
-
     def on_deadline(self, now: int) -> int | None:
         """Build every tree whose deadline passed, release overdue bundles; the next deadline."""
         nxt = None
@@ -477,24 +308,17 @@ class Coordinator(Node):
                 nxt = slot.deadline
         return nxt
 
-
-def build_parser() -> argparse.ArgumentParser:
-    """``--spec FILE`` (the run's settings), router and credentials."""
-    return node_parser("coordinator", __doc__)
-
-
-def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Coordinator:
-    spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
-    return Coordinator(rig.n_cameras, spec.run, p.cost, p.first_level, spec.exchange,
-                       spec.deadline_ms, spec.startup_timeout_s, spec.floor,
-                       spec.expected(rig.n_cameras), spec.history, memory=p.memory, rays=p.rays,
-                       rebuild_every=p.rebuild_every, axes=rig.optical_axes,
-                       relay_wait_ms=spec.relay_wait_ms)
+    @classmethod
+    def from_inputs(cls, inputs: NodeInputs, _args: argparse.Namespace) -> Coordinator:
+        spec, rig, p = inputs.spec, inputs.rig, inputs.spec.params
+        return cls(rig.n_cameras, spec.run, p.cost, p.first_level, spec.exchange,
+                   spec.deadline_ms, spec.startup_timeout_s, spec.floor,
+                   spec.expected(rig.n_cameras), spec.history, memory=p.memory, rays=p.rays,
+                   rebuild_every=p.rebuild_every, axes=rig.optical_axes,
+                   relay_wait_ms=spec.relay_wait_ms, clock=inputs.clock)
 
 
-def main(argv: list[str] | None = None) -> int:
-    return node_main(build_parser(), argv, _build)
-
+main = Coordinator.main
 
 if __name__ == "__main__":
     sys.exit(main())

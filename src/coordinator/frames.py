@@ -1,0 +1,32 @@
+"""The coordinator's per-frame record: its report's columns and one frame's rows (SPEC §10, §11)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Per-frame stamps the coordinator reports (SPEC §11), then its compute split (ns) and the CPU
+# time of its thread for the frame's rows/tree (build_cpu_ns) and relaying (relay_cpu_ns).
+COORD_STAGES = ("frame_rx", "rows_in", "tree_built", "tree_pub", "assemble_ns", "tree_ns",
+                "encode_ns", "build_cpu_ns", "relay_cpu_ns", "bundle_pub")
+_TREE_PUB, _RELAY_CPU, _BUNDLE_PUB = (COORD_STAGES.index(s)
+                                      for s in ("tree_pub", "relay_cpu_ns", "bundle_pub"))
+AHEAD = 64  # a row this many frames past the newest known frame is treated as bogus
+KEEP_BUILT = 256  # frames remembered as built, to refuse their late rows
+
+
+@dataclass
+class FrameRows:
+    """What the coordinator has of one frame until its tree is built."""
+
+    rows: np.ndarray
+    reported: np.ndarray
+    due: int
+    budget: int
+    deadline: int
+    awaiting: set[int] = field(default_factory=set)  # ready cameras whose row is not in yet
+    expected: frozenset[int] = frozenset()  # the cameras ready when the frame was first seen
+    partial_rows: list[int] = field(default_factory=list)  # rows made without some table
+    rec: dict[str, int] = field(default_factory=dict)
+    tables: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # --memory
