@@ -74,19 +74,34 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
     1. Every camera pair (i < j) tests all rays of i against all rays of j (geometry: the
        epipolar sweep; identity: rays of the same im_overlap label) with the ray + ray gate of
        :func:`coordinator.reconstruct.pair_test`, one to one per camera pair: each match is a
-       hypothesis, its 2-ray least-squares point.
+       hypothesis, its 2-ray least-squares point (:func:`_hypotheses`).
     2. Each hypothesis is projected into every other camera; the nearest blob within the gate
        (:func:`coordinator.reconstruct.ray_point_candidates`, same proposals as the tree's
        joins) supports it. A hypothesis stands when it has ≥ r rays and fewer cameras that see
-       it with no blob near than max(``PRUNE_MISSING``, its rays), the tree's rule.
+       it with no blob near than max(``PRUNE_MISSING``, its rays), the tree's rule
+       (:func:`_support`).
     3. Hypotheses are ranked by rays, then by the cost of their pair; each ray goes to the best
        hypothesis it supports, and a hypothesis left with ≥ r rays is a point, triangulated from
        them (:func:`camsel.rays.triangulate`). Of two points closer than a marker diameter, the
-       one with fewer rays is dropped (as in the tree).
+       one with fewer rays is dropped (as in the tree) (:func:`_resolve`).
     """
-    n, B = rays.n_cameras, rays.n_rays
     ident = mode == "identity"
-    if ident:
+    a, b, cost, X, cov_tr, tests = _hypotheses(rays, labels if ident else None)
+    if a.size == 0:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), tests, 0
+    he, ray, n_rays, stands, n_tests = _support(rays, r, a, b, X, cov_tr,
+                                                labels if ident else None)
+    pts, cnt = _resolve(rays, r, a, b, cost, he, ray, n_rays, stands)
+    return pts, cnt, tests, n_tests
+
+
+def _hypotheses(rays: Rays, labels: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Step 1 of :func:`all_pairs` (``labels`` given: identity proposals): the matched rays
+    a, b (H,), their costs (H,), 2-ray points X (H, 3) m, covariance traces (H,) m² and the
+    ray + ray tests made."""
+    n, B = rays.n_cameras, rays.n_rays
+    if labels is not None:
         fr = np.flatnonzero(np.asarray(labels) >= 0)
         order = np.argsort(labels[fr], kind="stable")
         i, j = equal_pairs(labels[fr], labels[fr][order])
@@ -97,20 +112,26 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
         ci, cj = np.triu_indices(n, 1)
         a, b = epipolar_candidates(rays, ci, cj, np.ones(B, dtype=bool))
     tests = int(a.size)
-    none = np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     ok, cost, s, t = pair_test(rays, a, b)
     a, b, cost, s, t = a[ok], b[ok], cost[ok], s[ok], t[ok]
     pair = rays.camera[a] * n + rays.camera[b]
     take = greedy_one_to_one(pair * B + a, pair * B + b, cost)
     a, b, cost, s, t = a[take], b[take], cost[take], s[take], t[take]
-    H = a.size
-    if H == 0:
-        return *none, tests, 0
     Aa, ba = normal_terms(rays.origin[a], rays.direction[a], 1.0 / (rays.sigma[a] * s) ** 2)
     Ab, bb = normal_terms(rays.origin[b], rays.direction[b], 1.0 / (rays.sigma[b] * t) ** 2)
     X = solve_points(Aa + Ab, ba + bb)
     cov_tr = np.trace(inv_sym3(Aa + Ab), axis1=1, axis2=2)
-    # Every (hypothesis, other camera).
+    return a, b, cost, X, cov_tr, tests
+
+
+def _support(rays: Rays, r: int, a: np.ndarray, b: np.ndarray, X: np.ndarray,
+             cov_tr: np.ndarray, labels: np.ndarray | None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Step 2 of :func:`all_pairs`: every (hypothesis hh[k], other camera) entry k; of the
+    entries with a supporting blob, ``e`` and that blob ``ray``; each hypothesis' rays (H,),
+    whether it stands (H,) bool, and the ray + point tests made."""
+    n, B = rays.n_cameras, rays.n_rays
+    H = a.size
     hh = np.repeat(np.arange(H), n)
     cc = np.tile(np.arange(n), H)
     other = (cc != rays.camera[a][hh]) & (cc != rays.camera[b][hh])
@@ -118,17 +139,26 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
     uv, z, var, seen, reach = project_points(rays, X[hh], cov_tr[hh], cc)
     bare = seen & ~BlobIndex(rays).covered(cc, uv, z, var, seen)
     e, ray, ecost, n_tests = ray_point_candidates(
-        rays, np.ones(B, dtype=bool), cc, uv, reach, var, labels if ident else None,
-        labels[a][hh] if ident else None)
+        rays, np.ones(B, dtype=bool), cc, uv, reach, var, labels,
+        None if labels is None else labels[a][hh])
     order = np.lexsort((ecost, e))
     best = order[np.r_[True, e[order][1:] != e[order][:-1]]] if e.size else order
     e, ray = e[best], ray[best]
     n_rays = 2 + np.bincount(hh[e], minlength=H)
     missing = np.bincount(hh[bare], minlength=H)
     stands = (n_rays >= max(r, 2)) & (missing < np.maximum(PRUNE_MISSING, n_rays))
+    return hh[e], ray, n_rays, stands, n_tests
+
+
+def _resolve(rays: Rays, r: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray,
+             he: np.ndarray, ray: np.ndarray, n_rays: np.ndarray, stands: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Step 3 of :func:`all_pairs`: hypotheses (pairs a, b, their costs; supporting blobs ``ray``
+    of hypotheses ``he``) → the points (P, 3) and their ray counts (P,)."""
+    H = a.size
     rank = np.empty(H, dtype=np.int64)
     rank[np.lexsort((cost, -n_rays))] = np.arange(H)
-    mh = np.concatenate([np.arange(H), np.arange(H), hh[e]])
+    mh = np.concatenate([np.arange(H), np.arange(H), he])
     mr = np.concatenate([a, b, ray])
     keep = stands[mh]
     mh, mr = mh[keep], mr[keep]
@@ -139,7 +169,7 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
     good = cnt >= max(r, 2)
     sel = good[mh]
     if not sel.any():
-        return *none, tests, n_tests
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     remap = np.cumsum(good) - 1
     pts = triangulate(rays.origin[mr[sel]], rays.direction[mr[sel]], rays.sigma[mr[sel]],
                       remap[mh[sel]], int(good.sum()))
@@ -149,7 +179,7 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
     gone = np.where(cnt[pairs[:, 0]] >= cnt[pairs[:, 1]], pairs[:, 1], pairs[:, 0])
     keep = np.ones(pts.shape[0], dtype=bool)
     keep[gone] = False
-    return pts[keep], cnt[keep], tests, n_tests
+    return pts[keep], cnt[keep]
 
 
 def oracle(rays: Rays, truth: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
