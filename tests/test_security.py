@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -407,17 +408,23 @@ def test_secured_multihost_take_via_run_host(tmp_path: Path) -> None:
         assert not left, f"process groups left running: {left}"
 
 
-def test_camnode_reads_only_its_own_input_and_bundle(secured) -> None:
-    """camnode-2's credentials: its own input and bundle, the shared bundle, the tree and control
-    arrive; another process's input and bundle keys never do, by an exact key or a wildcard."""
-    endpoint, files = secured
-    p = f"camsel/{RUN}"
+def key_sink() -> tuple[list[str], threading.Lock, Callable[[zenoh.Sample], None]]:
+    """``(keys received, their lock, the subscriber callback that appends to them)``."""
     got: list[str] = []
     lock = threading.Lock()
 
     def on_sample(s: zenoh.Sample) -> None:
         with lock:
             got.append(str(s.key_expr))
+    return got, lock, on_sample
+
+
+def test_camnode_reads_only_its_own_input_and_bundle(secured) -> None:
+    """camnode-2's credentials: its own input and bundle, the shared bundle, the tree and control
+    arrive; another process's input and bundle keys never do, by an exact key or a wildcard."""
+    endpoint, files = secured
+    p = f"camsel/{RUN}"
+    got, lock, on_sample = key_sink()
 
     own = [f"{p}/input/2", f"{p}/bundle/2", f"{p}/bundle/all", f"{p}/tree", f"{p}/control"]
     others = [f"{p}/input/0", f"{p}/input/3", f"{p}/bundle/0", f"{p}/bundle/3"]

@@ -47,7 +47,7 @@ from camsel.errors import InputError
 
 __all__ = ["OPERATOR", "ROUTER_FILE", "DICTIONARY_FILE", "camnode_user", "group_cameras",
            "users_for", "access_control", "generate", "load_credentials", "load_root_ca", "load_tls",
-           "load_router_settings", "credentials_file"]
+           "load_router_settings", "credentials_file", "run_of"]
 
 OPERATOR = "operator"
 ROUTER_FILE = "router.json5"
@@ -357,3 +357,13 @@ def load_router_settings(auth_dir: str | Path) -> tuple[Path, dict[str, Any]]:
     if not isinstance(acl, dict) or acl.get("enabled") is not True:
         raise InputError(f"bad router fragment {str(frag)!r}: access_control not enabled")
     return dictionary.resolve(), acl
+
+
+def run_of(acl: dict[str, Any]) -> str:
+    """The run id an ``access_control`` object of :func:`access_control` is for (from the
+    operator's read rule, ``camsel/<run>/**``)."""
+    for rule in acl.get("rules", []):
+        if rule.get("id") == "operator-read" and rule.get("key_exprs"):
+            prefix = str(rule["key_exprs"][0]).removesuffix("/**")
+            return wire.check_run(prefix.removeprefix(f"{wire.PREFIX}/"))
+    raise InputError("the router fragment has no operator rule: generate it with camsel secure")

@@ -40,6 +40,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,8 @@ import zenoh
 
 from camsel import profiling, security, topology, wire
 from camsel.clock import CLOCKS
+from camsel.denials import Capture
+from camsel.denials import summary as refusals
 from camsel.errors import InputError
 from camsel.geometry import Rig, listed
 from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
@@ -373,8 +376,9 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     exits: list[dict[str, Any]] = []  # children that failed during the take, and what was done
     interrupt = Interrupt()
 
-    with external or EmbeddedRouter(auth_dir=out / "auth" if auth else None, tls=args.tls) \
-            as router:
+    refused = Capture() if auth is not None and external is None else nullcontext(None)
+    with refused as denials, external or EmbeddedRouter(auth_dir=out / "auth" if auth else None,
+                                                        tls=args.tls) as router:
         _announce(router.endpoint, args, plan, echo, auth)
         view = _start_view(args, router.endpoint, run, out,
                            None if auth is None else auth[security.OPERATOR])
@@ -409,7 +413,8 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         # No take to report: say so in results.json, so nothing older looks current.
         (out / "results.json").write_text(json.dumps(
             {"status": status if status != "complete" else "failed", "reason": reason,
-             "params": p, "run": run_info, "faults": {"exits": exits, "restarts": restarts}}) + "\n")
+             "params": p, "run": run_info, "faults": {"exits": exits, "restarts": restarts},
+             **({} if denials is None else {"drops": {"router": denials.as_dict()}})}) + "\n")
         if status == "cut_short":
             raise CutShort(interrupt.signum, reason)
         raise InputError(f"{reason}; see {out / 'logs'}")
@@ -429,6 +434,8 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     lat["camnode_rss_mb"] = _camnode_rss(result["processes"]["rss_mb"])
     if absent:
         result["drops"]["absent_cameras"] = sorted(absent)
+    if denials is not None:  # what the embedded router's access control refused, and whose
+        result["drops"]["router"] = denials.as_dict()
     _write_results(out, result, report)
     if status == "cut_short":
         raise CutShort(interrupt.signum, reason, result)
@@ -766,6 +773,9 @@ def format_drops(d: dict[str, Any], rig: Rig | None = None) -> str:
     if d["trees_with_missing_cameras"]:
         parts.append(f"{d['trees_with_missing_cameras']} tree(s) built without some cameras' rows "
                      f"(cameras {_cameras(d['missing_cameras'], rig)}; see faults)")
+    router = d.get("router")
+    if router is not None:
+        parts.append(refusals(router))
     if d["row_disagreements"]:
         parts.append(f"{d['row_disagreements']} camera pair(s) whose two cost rows differed (one row "
                      "was made without the other camera's table; the tree used the lower id's)")

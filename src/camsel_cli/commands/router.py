@@ -7,7 +7,10 @@ only on the given endpoints. Every camsel node (camnode, coordinator, sim) is a 
 <endpoint>", on stdout.
 
 With ``--auth-dir DIR`` (written by `camsel secure`) every client must authenticate with one of
-the run's credentials and may only send and receive what its role's access rules allow.
+the run's credentials and may only send and receive what its role's access rules allow. What the
+access control refused is counted by user and by key (camsel.denials): the router answers a
+query on ``camsel/<run>/router/refused`` with the counts so far (JSON; the run's operator may
+ask), and says them on stderr when it stops.
 
 Examples:
   camsel router --listen tcp/192.168.10.1:7447
@@ -21,11 +24,15 @@ import argparse
 import json
 import os
 import sys
+from contextlib import nullcontext
 
 import zenoh
 
+from camsel import security, wire
+from camsel.denials import Capture
+from camsel.denials import summary as refusals
 from camsel.errors import InputError
-from camsel.zconf import check_endpoint, load_config, router_config, secure_router
+from camsel.zconf import check_endpoint, error_text, load_config, router_config, secure_router
 from camsel_cli.signals import StopSignals
 
 HELP = "run a standalone Zenoh router (a zenohd stand-in) for a run across hosts"
@@ -80,22 +87,31 @@ def _plain_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
 
 def run(args: argparse.Namespace) -> int:
     conf, listen = _config(args)
+    run_id = None  # a secured router: the run its rules are for, whose refusals it counts
+    if getattr(args, "auth_dir", None) is not None:
+        run_id = security.run_of(security.load_router_settings(args.auth_dir)[1])
     # Handlers first: a TERM arriving while the router opens still ends it cleanly.
-    with StopSignals() as stop:
+    with StopSignals() as stop, (Capture() if run_id else nullcontext(None)) as refused:
         try:
             os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME)  # read once, at the first open
             session = zenoh.open(conf)
         except zenoh.ZError as exc:
-            first = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
-            raise InputError(f"cannot start the router on {', '.join(listen)}: {first}") from None
+            raise InputError(f"cannot start the router on {', '.join(listen)}: "
+                             f"{error_text(exc)}") from None
         with session:
+            if refused is not None:  # its own session's queryable: not subject to the rules
+                session.declare_queryable(
+                    f"{wire.PREFIX}/{run_id}/router/refused",
+                    lambda q: q.reply(q.key_expr, json.dumps(refused.as_dict())))
             if args.json:
                 print(json.dumps({"router": "listening", "endpoints": listen}), flush=True)
             else:
                 print(f"router listening on {', '.join(listen)}", flush=True)
             stop.wait()
-        print("camsel router: stopped", file=sys.stderr)
-        return 0
+    if refused is not None:
+        print(f"camsel router: {refusals(refused.as_dict())}", file=sys.stderr)
+    print("camsel router: stopped", file=sys.stderr)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
