@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import secrets
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -66,6 +68,7 @@ class RunParams:
     spurious: float = _W.spurious
     occluders: int = _W.occluders
     pixel_noise: float = _W.pixel_noise
+    marker_radius: float = _W.marker_radius  # m: a marker's image disc, where blobs merge (§5)
     # Real motion (sim.motion): a take's file; then markers is the take's M.
     markers_from: str | None = None
     markers_transform: str | None = None   # None → the default placement
@@ -79,13 +82,16 @@ class RunParams:
     def world_config(self) -> WorldConfig:
         """The :class:`WorldConfig` of this run (defaults for every field not a run parameter)."""
         return WorldConfig(sigma=self.sigma, dropout=self.dropout, spurious=self.spurious,
-                           occluders=self.occluders, pixel_noise=self.pixel_noise)
+                           occluders=self.occluders, pixel_noise=self.pixel_noise,
+                           marker_radius=self.marker_radius)
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         if self.markers_from is None:  # a synthetic run's params stay as they always were
             for k in MOTION_FIELDS:
                 del d[k]
+        if self.marker_radius == _W.marker_radius:  # and so do those of the default markers
+            del d["marker_radius"]
         return d
 
 
@@ -120,7 +126,9 @@ class RunSpec:
     the bus floor (same messages, no computing). clock : the stamp clock (wall across hosts).
     startup_timeout_s : how long a node waits for the others at start-up (the sim a minute more: it
     outwaits the coordinator's own wait). tree_timeout_s : in lockstep, and for the take's last
-    tree, how long the sim waits for a tree.
+    tree, how long the sim waits for a tree. token : the take's own secret, fresh for each spec
+    built (a file without one: null, any stop is taken); a ``stop`` must carry it
+    (docs/protocol.md §8).
     """
 
     run: str
@@ -141,6 +149,7 @@ class RunSpec:
     startup_timeout_s: float = 60.0
     tree_timeout_s: float = 5.0
     outputs: Outputs = field(default_factory=Outputs)
+    token: str | None = field(default_factory=lambda: secrets.token_hex(16), compare=False)
 
     def __post_init__(self) -> None:
         if self.budget_ms is None and _is_number(self.rate) and self.rate > 0 \
@@ -179,6 +188,7 @@ class RunSpec:
             if key not in data:
                 raise InputError(f"{source}: missing field '{key}'")
         kw = {k: v for k, v in data.items() if k not in ("spec", "params", "outputs", "expect")}
+        kw.setdefault("token", None)  # not a fresh one: every process must read the same
         spec = cls(params=_params(data["params"], f"{source}: params"),
                    outputs=_outputs(data.get("outputs", {}), f"{source}: outputs"),
                    expect=tuple(_ids(data.get("expect", []), f"{source}: expect")), **kw)
@@ -239,6 +249,9 @@ def default_budget_ms(rate: float, pace: str, tree_timeout_s: float) -> float:
     return BUDGET_PERIODS * 1e3 / rate if pace == "realtime" else tree_timeout_s * 1e3
 
 
+_TOKEN = re.compile(r"[0-9a-f]{16,128}")
+
+
 # --- checks -----------------------------------------------------------------------------------
 
 def _known(data: dict, names: set[str], source: str) -> None:
@@ -265,7 +278,7 @@ def _is_number(v: Any) -> bool:
 
 #: RunParams fields by JSON type (the rest are choices, paths or optional; see _params).
 _PARAM_KINDS = {"int": ("cameras", "markers", "frames", "seed", "occluders", "rebuild_every"),
-                "number": ("sigma", "dropout", "spurious", "pixel_noise"),
+                "number": ("sigma", "dropout", "spurious", "pixel_noise", "marker_radius"),
                 "bool": ("memory", "markers_loop")}
 _CHECK_KIND = {"int": (_is_int, "an integer"), "number": (_is_number, "a finite number"),
                "bool": (lambda v: isinstance(v, bool), "true or false")}
@@ -341,6 +354,8 @@ def _check_values(s: RunSpec, source: str) -> None:
             fail(f"{name} must be an integer >= 1{'' if hi is None else f' and <= {hi}'}, got {v!r}")
     if not isinstance(s.floor, bool):
         fail(f"floor must be true or false, got {s.floor!r}")
+    if s.token is not None and not (isinstance(s.token, str) and _TOKEN.fullmatch(s.token)):
+        fail("token must be 16 to 128 hex digits or null")
     deadline = s.deadline_ms if s.deadline_ms is not None else DEADLINE_FRACTION * s.budget_ms
     wait = s.table_wait_ms if s.table_wait_ms is not None else TABLE_WAIT_FRACTION * s.budget_ms
     if deadline > s.budget_ms:

@@ -61,6 +61,8 @@ def check_params(p: RunParams) -> RunParams:
         raise InputError(f"--occluders must be >= 0, got {p.occluders}")
     if not _finite("pixel-noise", p.pixel_noise) >= 0:
         raise InputError(f"--pixel-noise must be >= 0, got {p.pixel_noise}")
+    if not _finite("marker-radius", p.marker_radius) > 0:
+        raise InputError(f"--marker-radius must be > 0, got {p.marker_radius}")
     if p.rebuild_every < 1:
         raise InputError(f"--rebuild-every must be >= 1, got {p.rebuild_every}")
     if p.assign not in ASSIGNS:

@@ -87,6 +87,10 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"opaque occluder spheres in the volume, >= 0 (default {_D.occluders})")
     g.add_argument("--pixel-noise", type=float, default=_D.pixel_noise, metavar="PX",
                    help=f"std of blob centroid noise in pixels, >= 0 (default {_D.pixel_noise})")
+    g.add_argument("--marker-radius", type=float, default=_D.marker_radius, metavar="M",
+                   help="radius of a marker in metres, > 0: markers whose image discs overlap merge "
+                        f"into one blob (default {_D.marker_radius}; a take scaled by "
+                        "--markers-transform S wants its markers scaled too)")
     add_motion_arguments(g)
     g.add_argument("--rate", type=float, default=None,
                    help=f"frame rate in Hz, > 0 (default: the take's own with --markers-from, "
@@ -158,5 +162,6 @@ def params_from_args(args: argparse.Namespace) -> RunParams:
         cameras=args.cameras, cost=args.cost, first_level=args.first_level,
         rays=args.rays, frames=args.frames, seed=args.seed, rig=args.rig,
         cap=args.cap, dropout=args.dropout, spurious=args.spurious, occluders=args.occluders,
-        pixel_noise=args.pixel_noise, memory=args.memory, rebuild_every=args.rebuild_every,
+        pixel_noise=args.pixel_noise, marker_radius=args.marker_radius, memory=args.memory,
+        rebuild_every=args.rebuild_every,
         assign=args.assign, **motion_params(args)))
