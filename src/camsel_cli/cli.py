@@ -24,13 +24,19 @@ COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "capacit
 RECORDS = ("launch", "simulate")  # --record FILE.rrd: the take as a Rerun recording at its end
 
 
-def build_parser() -> Parser:
+def build_parser(only: str | None = None) -> Parser:
+    """The parser of every command; with ``only`` (a command's name) that command's module alone
+    is imported and given its options, the others are listed bare (a process runs one command,
+    and importing all of them cost every `camsel` process about 0.1 s of CPU)."""
     parser = Parser(
         prog="camsel",
         description="Camera association trees for optical motion capture: offline simulation, "
                     "experiments, and the distributed run over Eclipse Zenoh.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
+        if only in COMMANDS and name != only:
+            sub.add_parser(name)
+            continue
         mod = importlib.import_module(f"camsel_cli.commands.{name}")
         p = sub.add_parser(name, help=mod.HELP, description=mod.__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -62,9 +68,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
     """Parsed ``argv``; with ``--config FILE`` parsed again over the file's settings (its
     command's defaults now), so that a flag given wins. A usage error or a bad project file:
     one line on stderr, SystemExit 2."""
-    parser = build_parser()
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     if getattr(args, "config", None) is not None:
+        parser = build_parser()  # a project file's keys are checked against every command's
         try:
             project.apply_config(parser, args)
         except InputError as exc:
