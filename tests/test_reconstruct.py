@@ -293,7 +293,7 @@ def test_at_the_defaults_the_tree_keeps_all_pairs_recall_at_a_fraction_of_its_te
     assert t["true_positives"] >= 0.99 * ap["true_positives"]
     assert t["ray_tests"] <= 0.15 * ap["ray_tests"]
     assert t["ray_ray_tests"] <= 0.15 * ap["ray_ray_tests"]
-    assert t["ghosts"] <= 2 and t["duplicates"] <= 1
+    assert t["ghosts"] <= min(ap["ghosts"], 2) and t["duplicates"] <= 1
     assert t["rms_mm"] <= out["oracle"]["rms_mm"] * 1.1
 
 

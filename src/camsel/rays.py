@@ -134,12 +134,19 @@ def inv_sym3(A: np.ndarray) -> np.ndarray:
     several times faster than LAPACK's batched inverse at these sizes)."""
     a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
     d, e, f = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
-    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
-    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    out = np.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], axis=1).reshape(-1, 3, 3)
+    out = np.empty((A.shape[0], 3, 3))
+    o = out.reshape(-1, 9)  # the cofactors written in place (no stack of nine columns)
+    np.subtract(d * f, e * e, out=o[:, 0])
+    np.subtract(c * e, b * f, out=o[:, 1])
+    np.subtract(b * e, c * d, out=o[:, 2])
+    np.subtract(a * f, c * c, out=o[:, 4])
+    np.subtract(b * c, a * e, out=o[:, 5])
+    np.subtract(a * d, b * b, out=o[:, 8])
+    o[:, 3], o[:, 6], o[:, 7] = o[:, 1], o[:, 2], o[:, 5]
+    det = a * o[:, 0] + b * o[:, 1] + c * o[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        return out / det[:, None, None]
+        out /= det[:, None, None]
+    return out
 
 
 def solve_points(A: np.ndarray, b: np.ndarray) -> np.ndarray:

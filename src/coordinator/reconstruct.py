@@ -40,12 +40,14 @@ other new ones included) and go through phase 2 themselves; then, of each track 
 ray that misses the point of the others by more than ``GATE_2D`` σ leaves it (a track left with
 two rays is given up).
 
-At the last level, **phase 4** rebuilds markers whose blob was merged with another marker's in
-some camera (SPEC §5: the centroid is the mean of the members' projections, so the ray misses its
-marker and no gate takes it): a free blob within a merge's reach of a track's projection, in a
-camera the track has no ray of, is corrected to 2 · blob − projection; the corrected rays (σ twice
-the centroid's) are matched to the free rays as in phase 3, each new track checked as above and
-kept with ≥ ``MERGED_MIN_RAYS`` rays (:func:`_unmerge`).
+At the last level, **phase 4** deals with blobs merged with another marker's (SPEC §5: the
+centroid is the mean of the members' projections, so the ray misses its marker): a 2-ray track
+with a blob where it and another track's marker would have merged is given up (two rays cannot
+tell the blob's error: such pairs were most of the tree's ghosts beyond all pairs'); then a free
+blob within a merge's reach of a track's projection, in a camera the track has no ray of, is
+corrected to 2 · blob − projection, and the corrected rays (σ twice the centroid's) are matched
+to the free rays as in phase 3, each new track checked as above and kept with ≥
+``MERGED_MIN_RAYS`` rays (:func:`_unmerge`).
 
 A point is reported once its track has ≥ r rays; with r = 3 a 2-ray track waits for a third ray
 (or another track) at a higher level, and one that never gets it is dropped at the end.
@@ -263,7 +265,7 @@ def epipolar_candidates(rays: Rays, ci: np.ndarray, cj: np.ndarray, eligible: np
         d = rays.direction[r]
         x = dot3(d, p[k])
         y = dot3(d, q[k])
-        sin_a = np.hypot(x, y)
+        sin_a = np.sqrt(x * x + y * y)  # (np.hypot is three times slower)
         ok = sin_a >= 1e-9
         w = GATE_1D * rays.sigma[r[ok]] / sin_a[ok]
         sides.append((k[ok], r[ok], np.arctan2(y[ok], x[ok]), w, sin_a[ok] < WIDE_SIN))
@@ -423,10 +425,9 @@ class _Tracks:
         self.cams[keep] |= self.cams[gone]
         self.grown[keep] = True
         self.alive[gone] = False
-        remap = np.arange(self.count)
-        remap[gone] = keep
-        m = self.ray_track >= 0
-        self.ray_track[m] = remap[self.ray_track[m]]
+        remap = np.arange(-1, self.count)  # shifted by one: a free ray's −1 maps to itself
+        remap[gone + 1] = keep
+        self.ray_track[:] = remap[self.ray_track + 1]
         self._solve(keep)
 
     def drop_outliers(self) -> None:
@@ -474,11 +475,9 @@ class _Tracks:
         if t.size == 0:
             return
         self.alive[t] = False
-        dead = np.zeros(self.count, dtype=bool)
-        dead[t] = True
-        m = self.ray_track >= 0
-        rt = self.ray_track[m]
-        self.ray_track[m] = np.where(dead[rt], -1, rt)
+        dead = np.zeros(self.count + 1, dtype=bool)  # shifted by one: a free ray's −1 is index 0
+        dead[t + 1] = True
+        self.ray_track[dead[self.ray_track + 1]] = -1
 
 
 # ------------------------------------------------------------------------------- the walk
@@ -613,7 +612,9 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     j = order[j]
     keep = ka[i] == kb[j]
     if once:  # ta and tb overlap: a track is not its own duplicate, and (a, b) is (b, a)
-        keep &= (ta[i] < tb[j]) | ~np.isin(tb[j], ta)
+        in_a = np.zeros(tr.count, dtype=bool)
+        in_a[ta] = True
+        keep &= (ta[i] < tb[j]) | ~in_a[tb[j]]
     i, j = i[keep], j[keep]
     work.point_point_tests += int(i.size)
     if i.size == 0:
@@ -664,12 +665,13 @@ def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.nda
     R = rays.rig.R_wc[cam]
     pc = np.einsum("pji,pj->pi", R, d)
     z = pc[:, 2]
-    K = rays.rig.K[cam]
+    K = rays.rig.K.reshape(-1, 9)[:, [0, 1, 2, 4, 5]][cam]  # fx, skew, cx, fy, cy
     with np.errstate(divide="ignore", invalid="ignore"):
         xn, yn = pc[:, 0] / z, pc[:, 1] / z
-        uv = np.stack([K[:, 0, 0] * xn + K[:, 0, 1] * yn + K[:, 0, 2],
-                       K[:, 1, 1] * yn + K[:, 1, 2]], axis=1)
-        var = rays.sigma_px ** 2 + K[:, 0, 0] ** 2 * cov_trace / (z * z)
+        uv = np.empty((cam.size, 2))
+        uv[:, 0] = K[:, 0] * xn + K[:, 1] * yn + K[:, 2]
+        uv[:, 1] = K[:, 3] * yn + K[:, 4]
+        var = rays.sigma_px ** 2 + K[:, 0] ** 2 * cov_trace / (z * z)
         dist = np.sqrt(dot3(pc, pc))
         inside = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < rays.rig.width[cam]) & (uv[:, 1] >= 0)
                   & (uv[:, 1] < rays.rig.height[cam]) & (dist >= rays.rig.near[cam])
@@ -851,18 +853,70 @@ def _pair_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.nd
 
 
 def _unmerge(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
-    """Phase 4 (the last level): tracks of merged blobs (:func:`_merged_blobs`), checked against
-    the merge's tracks (:func:`_merge_new`) and grown (phase 2); one left with fewer than
+    """Phase 4 (the last level): 2-ray tracks of a merged blob given up
+    (:func:`_drop_merged_pairs`), then tracks of merged blobs (:func:`_merged_blobs`), checked
+    against the merge's tracks (:func:`_merge_new`) and grown (phase 2); one left with fewer than
     ``MERGED_MIN_RAYS`` rays is given up (a corrected ray is twice as noisy, and the rays still
     free at the end are mostly of markers no other camera sees: two of them meet by chance)."""
-    new = _merged_blobs(tr, lay, ident, work)
+    seen = _in_view(tr, lay)
+    _drop_merged_pairs(tr, seen, work)
+    new = _merged_blobs(tr, lay, ident, work, seen)
     _merge_new(tr, lay, new, ident, work)
     new = new[tr.alive[new]]
     _join_rays(tr, lay, ident, work, new)
     tr.dissolve(new[tr.alive[new] & (tr.n[new] < MERGED_MIN_RAYS)])
 
 
-def _merged_blobs(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.ndarray:
+def _in_view(tr: _Tracks, lay: _Layout) -> tuple[np.ndarray, ...]:
+    """(track, camera) entries of every track of the level's merges in view of a camera of its
+    group that it has no ray of: track, camera, projection (E, 2) px, depth m, blob variance
+    px² (:func:`project_points`)."""
+    t = _in_merges(tr, lay)
+    g = lay.group[tr.cam0[t]]
+    owner, pos = ragged(lay.start[g], lay.size[g])
+    tt, cam = t[owner], lay.cams[pos]
+    keep = ~tr.cams[tt, cam]
+    tt, cam = tt[keep], cam[keep]
+    uv, z, var, inside, _ = project_points(tr.rays, tr.X[tt], tr.var[tt], cam)
+    v = _nz(inside)
+    return tt[v], cam[v], uv[v], z[v], var[v]
+
+
+def _drop_merged_pairs(tr: _Tracks, seen: tuple[np.ndarray, ...], work: LevelWork) -> None:
+    """Phase 4, first: a 2-ray track one of whose blobs lies where it and another track's marker
+    would have merged (SPEC §5: within half their disc radii f r / z of the other's projection,
+    ± the gate) is given up: that blob's centroid is the mean of the two, and two rays cannot
+    tell its error. ``seen``: :func:`_in_view` (the tracks' views of cameras they lack)."""
+    rays = tr.rays
+    rt = tr.ray_track
+    mine = np.zeros(tr.count + 1, dtype=bool)
+    live = _nz(tr.alive[:tr.count])
+    mine[live[tr.n[live] == 2] + 1] = True
+    r2 = _nz(mine[rt + 1])
+    tt, cam, uv, z, var = seen
+    if r2.size == 0 or tt.size == 0:
+        return
+    f = rays.rig.K[:, 0, 0]
+    rho_t = f[cam] * rays.marker_radius / z
+    c2 = rays.camera[r2]
+    _, z2, _, _, _ = project_points(rays, tr.X[rt[r2]], tr.var[rt[r2]], c2)
+    rho2 = f[c2] * rays.marker_radius / z2
+    stride = tr.blobs.stride
+    key = c2 * stride + rays.uv[r2, 0]
+    order = key.argsort(kind="stable")
+    gate = GATE_2D * np.sqrt(var)
+    i, j = window_pairs(cam * stride + np.clip(uv[:, 0], -0.5e4, 0.5 * stride),
+                        0.5 * (rho_t + rho2.max()) + gate, key[order])
+    k = order[j]
+    du = rays.uv[r2[k]] - uv[i]
+    work.ray_point_tests += int(i.size)
+    hit = (c2[k] == cam[i]) & (du[:, 0] ** 2 + du[:, 1] ** 2
+                               < (0.5 * (rho_t[i] + rho2[k]) + gate[i]) ** 2)
+    tr.dissolve(rt[r2[k[hit]]])
+
+
+def _merged_blobs(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork,
+                  seen: tuple[np.ndarray, ...]) -> np.ndarray:
     """Phase 4 (the last level): blobs merged with an occluded marker's (SPEC §5) → new tracks.
 
     A merged blob's centroid is the mean of its members' projections, so its ray misses its
@@ -874,19 +928,12 @@ def _merged_blobs(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np
     free rays and each other across the cameras of the merged groups (epipolar sweep, phase 3's
     gate, one to one by blob). Returns the new tracks' ids."""
     rays = tr.rays
-    t = _in_merges(tr, lay)
     free = (tr.ray_track < 0) & (lay.merge[rays.camera] >= 0)
     none = np.zeros(0, dtype=np.int64)
-    if t.size == 0 or not free.any():
+    v = _nz(tr.alive[seen[0]])  # the tracks :func:`_drop_merged_pairs` left
+    _, cam, uv, z, var = (x[v] for x in seen)
+    if cam.size == 0 or not free.any():
         return none
-    g = lay.group[tr.cam0[t]]
-    owner, pos = ragged(lay.start[g], lay.size[g])
-    tt, cam = t[owner], lay.cams[pos]
-    keep = ~tr.cams[tt, cam]
-    tt, cam = tt[keep], cam[keep]
-    uv, z, var, inside, _ = project_points(rays, tr.X[tt], tr.var[tt], cam)
-    v = _nz(inside)
-    cam, uv, z, var = cam[v], uv[v], z[v], var[v]
     radius = 2.0 * rays.rig.K[cam, 0, 0] * rays.marker_radius / z
     fr = _nz(free)
     stride = tr.blobs.stride
@@ -956,3 +1003,4 @@ def _pair_corrected(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork, poo
     new = tr.add_pairs(a, b, s[take], t[take], cost[take], via=(pool, blob))
     ends = np.concatenate([a[fixed[a]], b[fixed[b]]])
     return new, (np.concatenate([new[fixed[a]], new[fixed[b]]]), ends)
+
