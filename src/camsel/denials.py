@@ -48,6 +48,7 @@ _CACHING = re.compile(rb"caching permissions for `([^`]*)`")
 _DECISION = re.compile(rb"(?:Using cached result: )?([0-9a-f]+)(?: on (\S+))? is (un)?authorized "
                        rb"to (.+?) on (\S+)\s*$")
 _USER = re.compile(rb"Username\(([^)]*)\)")
+_TARGET = ACL_TARGET.encode()
 
 
 class Denials:
@@ -89,6 +90,10 @@ class _Parser:
 
     def feed(self, line: bytes, sinks: list[Denials]) -> bool:
         """Count ``line`` into ``sinks`` if it is a refusal; False if it is no access-control line."""
+        if _TARGET not in line:
+            return False
+        if not self.caching and b"unauthorized" not in line and b"caching" not in line:
+            return True  # a message let through: most lines, skipped without a regex
         m = _LINE.search(_ANSI.sub(b"", line))
         if m is None:
             return False
@@ -203,10 +208,10 @@ class _Redirect:
                 break
             lines = (rest + chunk).split(b"\n")
             rest = lines.pop()
-            other = []
+            other, sinks = [], list(cls.sinks)
             for line in lines:
                 try:
-                    if not parser.feed(line, list(cls.sinks)):
+                    if not parser.feed(line, sinks):
                         other.append(line)
                 except Exception:  # noqa: BLE001 — never stop reading: the router would block
                     continue
