@@ -64,11 +64,12 @@ class WorldTask:
     markers_transform: str | None = None
     markers_loop: bool = False
     markers_rate: float | None = None
+    marker_radius: float = RunParams.marker_radius  # m
 
 
 def grid_tasks(grid: str, repeats: int, frames: int, base_seed: int,
-               sigma: float = RunParams.sigma, motion: dict[str, Any] | None = None
-               ) -> list[WorldTask]:
+               sigma: float = RunParams.sigma, motion: dict[str, Any] | None = None,
+               marker_radius: float = RunParams.marker_radius) -> list[WorldTask]:
     """The worlds of ``grid`` in output order (markers, cameras, repeat). ``motion``: the
     RunParams fields of a take (``markers`` and ``sigma`` included), replacing the grid's marker
     counts by the take's M."""
@@ -80,7 +81,8 @@ def grid_tasks(grid: str, repeats: int, frames: int, base_seed: int,
     for m in markers:
         for n in g["cameras"]:
             for r in range(repeats):
-                tasks.append(WorldTask(len(tasks), m, n, r, base_seed + r, frames, sigma, **motion))
+                tasks.append(WorldTask(len(tasks), m, n, r, base_seed + r, frames, sigma, **motion,
+                                       marker_radius=marker_radius))
     return tasks
 
 
@@ -89,7 +91,7 @@ def run_world(task: WorldTask) -> list[dict[str, Any]]:
     params = RunParams(cameras=task.cameras, markers=task.markers, frames=task.frames,
                        sigma=task.sigma, seed=task.seed, markers_from=task.markers_from,
                        markers_transform=task.markers_transform, markers_loop=task.markers_loop,
-                       markers_rate=task.markers_rate)
+                       markers_rate=task.markers_rate, marker_radius=task.marker_radius)
     world = make_world(make_rig(params), params.cap)
     evals: dict[tuple[int, str, str], list[dict]] = {(r, c, f): [] for r in RAYS
                                                      for c, f in COMBOS}
@@ -405,20 +407,25 @@ def findings_markdown(fnd: dict[str, Any]) -> list[str]:
 
 
 _STYLE = {"greedy": "-", "max": "--"}
+_HUE = {"greedy": "tab:blue", "max": "tab:orange"}  # one value varied: the first levels' own hues
 _SYMBOL = {"cameras": "N", "markers": "M"}
+_COUNT = {"cameras": "camera count", "markers": "marker count"}
 
 
 def _plot(runs: Sequence[dict[str, Any]], path: Path, vary: str, fixed: str, fixed_value: int,
           title: str) -> None:
     """Unmatched markers after each level: rows = rays, columns = cost, lines = ``vary`` values
-    (colour) × first level (solid greedy, dashed max), mean over repeats with ±sd band."""
+    (colour) × first level (solid greedy, dashed max), mean over repeats with ±sd band. Where
+    ``vary`` has one value (a take decides M) the first levels are what varies: a hue each."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     cs = cells(runs)
     values = sorted({k[0 if vary == "markers" else 1] for k in cs})
     colours = plt.get_cmap("viridis")(np.linspace(0.0, 0.85, max(len(values), 2)))
+    single = len(values) == 1
     fig, axes = plt.subplots(len(RAYS), len(COSTS), figsize=(4.2 * len(COSTS), 3.6 * len(RAYS)),
                              sharex=True, squeeze=False)
     for i, r in enumerate(RAYS):
@@ -433,12 +440,14 @@ def _plot(runs: Sequence[dict[str, Any]], path: Path, vary: str, fixed: str, fix
                     u = _level_values(rs, "unmatched")
                     x = np.arange(u.shape[1])
                     mu = u.mean(axis=0)
-                    ax.plot(x, mu, _STYLE[f], color=col, marker="o", ms=3, lw=1.6,
-                            label=f"{_SYMBOL[vary]}={v} {f}")
-                    if f == "greedy" and u.shape[0] > 1:
+                    hue = _HUE.get(f, col) if single else col
+                    ax.plot(x, mu, _STYLE[f], color=hue, marker="o", ms=3, lw=1.6,
+                            label=f if single else f"{_SYMBOL[vary]}={v} {f}")
+                    if (f == "greedy" or single) and u.shape[0] > 1:
                         sd = u.std(axis=0, ddof=1)
-                        ax.fill_between(x, mu - sd, mu + sd, color=col, alpha=0.15, lw=0)
+                        ax.fill_between(x, mu - sd, mu + sd, color=hue, alpha=0.15, lw=0)
             ax.set_title(f"{c}, {r} rays", fontsize=10)
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # levels are whole
             ax.grid(alpha=0.3)
             if i == len(RAYS) - 1:
                 ax.set_xlabel("tree level")
@@ -448,7 +457,9 @@ def _plot(runs: Sequence[dict[str, Any]], path: Path, vary: str, fixed: str, fix
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=9,
                frameon=False)
-    fig.suptitle(f"{title} ({fixed} = {fixed_value}; solid greedy, dashed max, band ±1 sd)",
+    what = (f"one {_COUNT[vary]}, {_SYMBOL[vary]} = {values[0]}: the lines are the first levels"
+            if single else title)
+    fig.suptitle(f"{what} ({fixed} = {fixed_value}; solid greedy, dashed max, band ±1 sd)",
                  fontsize=11)
     fig.tight_layout(rect=(0, 0.07, 1, 0.96))
     fig.savefig(path, dpi=110)
@@ -471,7 +482,8 @@ def write_plots(runs: Sequence[dict[str, Any]], out: Path) -> list[Path]:
 def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
                    jobs: int | None = None, base_seed: int = 0,
                    progress_stream: Any = None, motion: dict[str, Any] | None = None,
-                   on_task: Callable[[], None] | None = None) -> dict[str, Any]:
+                   on_task: Callable[[], None] | None = None,
+                   marker_radius: float = RunParams.marker_radius) -> dict[str, Any]:
     """Run ``grid`` and write DIR/runs.csv, DIR/summary.md and the two figures.
 
     ``on_task()`` is called as each world finishes (in any order with jobs > 1); given, it
@@ -484,7 +496,7 @@ def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
     jobs = jobs or os.cpu_count() or 1
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
-    tasks = grid_tasks(grid, repeats, frames, base_seed, motion=motion)
+    tasks = grid_tasks(grid, repeats, frames, base_seed, motion=motion, marker_radius=marker_radius)
     t0 = time.perf_counter()
     bar = None if on_task else Progress(len(tasks), f"camsel experiment {grid}", progress_stream)
     runs = run_grid(tasks, jobs, on_task or bar.step)  # type: ignore[union-attr]

@@ -17,6 +17,7 @@ import json
 import os
 
 from camsel.errors import InputError
+from camsel.runspec import RunParams
 from sim.motion import add_motion_arguments
 
 HELP = "run the report's experiment grid: CSV, summary and figures"
@@ -36,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, default=None,
                         help=f"worker processes (default the core count, {os.cpu_count()})")
     add_motion_arguments(parser)  # a take replaces the grid's marker counts by its M
+    parser.add_argument("--marker-radius", type=float, default=RunParams.marker_radius, metavar="M",
+                        help="radius of a marker in metres, > 0 (default "
+                             f"{RunParams.marker_radius}; as for camsel simulate)")
     parser.add_argument("--rate", type=float, default=None,
                         help="with --markers-from: Hz the take is resampled to (default its own)")
     v = parser.add_argument_group("--grid variants")
@@ -63,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--frames must be >= 1, got {args.frames}")
     if args.latency_frames < 0:
         raise InputError(f"--latency-frames must be >= 0, got {args.latency_frames}")
+    if not args.marker_radius > 0:  # (NaN too)
+        raise InputError(f"--marker-radius must be > 0, got {args.marker_radius}")
     if args.grid == "variants":
         return _run_variants(args)
     if args.rig is not None or args.variants is not None:
@@ -79,12 +85,13 @@ def run(args: argparse.Namespace) -> int:
     from camsel_cli.progress import enabled, progress
     from sim.experiment import grid_tasks
 
-    worlds = len(grid_tasks(args.grid, args.repeats, args.frames, args.seed, motion=motion))
+    worlds = len(grid_tasks(args.grid, args.repeats, args.frames, args.seed, motion=motion,
+                            marker_radius=args.marker_radius))
     try:
         with progress(worlds, f"camsel experiment {args.grid}", enabled(args), "world") as bar:
             summary = run_experiment(args.grid, args.repeats, args.out, frames=args.frames,
                                      jobs=args.jobs, base_seed=args.seed, motion=motion,
-                                     on_task=bar.update)
+                                     on_task=bar.update, marker_radius=args.marker_radius)
     except OSError as exc:
         raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
     return _finish(args, summary)
@@ -123,14 +130,15 @@ def _run_variants(args: argparse.Namespace) -> int:
     from camsel_cli.commands._params import check_rig, motion_params
     from camsel_cli.progress import enabled, progress
     from sim.limits import check_params
-    from sim.simulate import RunParams, make_rig
+    from sim.simulate import make_rig
     from sim.variants import VARIANTS, format_table, variant_worlds
 
     args.frames = args.frames or 20
     base = None
     if args.rig is not None or args.markers_from is not None:
         fields = motion_params(args) if args.markers_from is not None else {}
-        base = check_params(RunParams(rig=args.rig, frames=args.frames, seed=args.seed, **fields))
+        base = check_params(RunParams(rig=args.rig, frames=args.frames, seed=args.seed,
+                                      marker_radius=args.marker_radius, **fields))
         if args.rig is not None:
             check_rig(make_rig(base), args.rig, False)
     names = args.variants.split(",") if args.variants else list(VARIANTS)

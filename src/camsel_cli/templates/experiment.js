@@ -2,6 +2,9 @@ const D = JSON.parse(document.getElementById("camsel-experiment").textContent);
 const VIRIDIS = [[68,1,84],[65,68,135],[42,120,142],[34,168,132],[122,209,81],[253,231,37]];
 const DASHES = ["solid", "dash", "dot", "dashdot", "longdash", "longdashdot"];
 const LABEL = {markers: "M", cameras: "N"};
+// Distinct hues for the lines of one world (a single varied value: the variants are the lines).
+const HUES = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+              "#7f7f7f", "#bcbd22", "#17becf"];
 function colour(t, a) {  // viridis at t in [0, 1]
   const s = t * (VIRIDIS.length - 1), i = Math.min(Math.floor(s), VIRIDIS.length - 2), f = s - i;
   const c = VIRIDIS[i].map((v, k) => Math.round(v + f * (VIRIDIS[i + 1][k] - v)));
@@ -31,14 +34,28 @@ function same(a, b) { return String(a) === String(b); }
 // Figures 8 and 9: lines = the varied world dimension (colour) x one variant (dash), panels =
 // rows x columns of two variants; the other variants not implied by the dashed one are fixed
 // together by one selector of the combinations that exist. Mean over repeats, +-1 sd band on
-// the first dashed value, as the matplotlib figures draw them.
+// the first dashed value, as the matplotlib figures draw them. Where the varied dimension has
+// one value (an experiment on one rig, or a take's one marker count) what varies is the
+// variant: each gets a hue of its own and the figure is titled so; where neither dimension
+// varies, figure 9 would repeat figure 8 and says so instead.
 function levelFigure(id, vary, fixedDim) {
   const box = document.getElementById(id), ctl = el("div", {class: "controls"});
   const plot = el("div", {class: "plot"});
+  const single = D.values[vary].length === 1, head = box.previousElementSibling;
+  if (single && D.values[fixedDim].length === 1 && id === "fig9") {
+    head.textContent = "figure 9: per level, markers varied — not drawn";
+    box.appendChild(el("p", {class: "note"}, `One world (${fixedDim} = ${D.values[fixedDim][0]}, ` +
+      `${vary} = ${D.values[vary][0]}): nothing here varies the ${vary}; figure 8 draws each variant.`));
+    return;
+  }
+  if (single) head.textContent = head.textContent.replace(/, \w+ varied$/, `, each variant (${vary} = ${D.values[vary][0]})`);
   box.appendChild(ctl); box.appendChild(plot);
   const vd = D.variant_dims;
   const pick = (want, avoid) => vd.includes(want) && !avoid.includes(want) ? want : "(none)";
-  const st = {metric: D.level_metrics.includes("unmatched") ? "unmatched" : D.level_metrics[0],
+  // one world: the share rebuilt by each level tells the variants apart more than the markers
+  // left (which all variants start and end alike)
+  const first = single && D.level_metrics.includes("cumulative_share") ? "cumulative_share" : "unmatched";
+  const st = {metric: D.level_metrics.includes(first) ? first : D.level_metrics[0],
               fixed: D.fixed[fixedDim], combo: 0};
   st.rows = pick("rays", []); st.cols = pick("cost", [st.rows]);
   const free = vd.filter((d) => d !== st.rows && d !== st.cols);
@@ -95,9 +112,11 @@ function levelFigure(id, vary, fixedDim) {
           && r.dims.every((d) => same(cl.key[d], combo[d])));
         if (!cell || !cell.levels[st.metric]) return;
         const m = cell.levels[st.metric], x = m.mean.map((_, l) => l);
-        const t = vv.length > 1 ? 0.85 * vi / (vv.length - 1) : 0, col = colour(t);
-        const name = `${LABEL[vary] || vary}=${v}` + (dsh === null ? "" : ` ${dsh}`);
-        if (di === 0 && cell.n > 1) {
+        const t = vv.length > 1 ? 0.85 * vi / (vv.length - 1) : 0;
+        const col = single ? HUES[di % HUES.length] : colour(t);
+        const name = single && dsh !== null ? String(dsh)
+          : `${LABEL[vary] || vary}=${v}` + (dsh === null ? "" : ` ${dsh}`);
+        if (di === 0 && cell.n > 1 && !single) {
           data.push({type: "scatter", mode: "lines", x: x.concat(x.slice().reverse()),
             y: m.mean.map((u, l) => u + m.sd[l]).concat(m.mean.map((u, l) => u - m.sd[l]).reverse()),
             fill: "toself", fillcolor: colour(t, 0.15), line: {width: 0}, hoverinfo: "skip",
@@ -106,7 +125,7 @@ function levelFigure(id, vary, fixedDim) {
         data.push({type: "scatter", mode: "lines+markers", name: name, legendgroup: name,
           showlegend: k === 1, x: x, y: m.mean, customdata: m.sd,
           hovertemplate: `${name}<br>level %{x}: %{y:.4g} ± %{customdata:.3g} (n=${cell.n})<extra></extra>`,
-          line: {color: col, dash: DASHES[di % DASHES.length], width: 1.8},
+          line: {color: col, dash: single ? "solid" : DASHES[di % DASHES.length], width: 1.8},
           marker: {size: 5, color: col}, xaxis: "x" + ax, yaxis: "y" + ax});
       }));
       const t = [c === null ? "" : `${st.cols} ${c}`, rw === null ? "" : `${st.rows} ${rw}`]
@@ -116,13 +135,16 @@ function levelFigure(id, vary, fixedDim) {
     }));
     const layout = {grid: {rows: rv.length, columns: cv.length, pattern: "independent"},
       height: 120 + 300 * rv.length, margin: {t: 60, b: 50}, annotations: ann,
-      title: {text: `${st.metric} per level, ${vary} varied (${fixedDim} = ${st.fixed}; band ±1 sd)`,
+      title: {text: single
+        ? `${st.metric} per level of each ${st.dash} (one world: ${vary} = ${vv[0]}, ${fixedDim} = ` +
+          `${st.fixed}; ±1 sd on hover)`
+        : `${st.metric} per level, ${vary} varied (${fixedDim} = ${st.fixed}; band ±1 sd)`,
               x: 0.02, xanchor: "left"},
       legend: {orientation: "h", y: -0.1, yanchor: "top"}};
     for (let n = 1; n <= k; n++) {
       const s = n === 1 ? "" : String(n);
       layout["xaxis" + s] = {dtick: 1, title: {text: n > k - cv.length ? "tree level" : ""}};
-      layout["yaxis" + s] = {rangemode: "tozero",
+      layout["yaxis" + s] = {rangemode: single ? "normal" : "tozero",  // one world: zoom on the spread
                              title: {text: (n - 1) % cv.length === 0 ? st.metric : ""}};
     }
     Plotly.react(plot, data, layout, {responsive: true, displaylogo: false});
