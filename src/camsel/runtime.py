@@ -31,6 +31,7 @@ from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.runspec import RunSpec
+from camsel.trust import AHEAD_SLACK, FrameGate, Senders
 from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
 
 log = logging.getLogger("camsel.runtime")
@@ -101,6 +102,7 @@ def node_main(parser: argparse.ArgumentParser, argv: list[str] | None,
     try:
         inputs = check_node_arguments(args)
         node = build(inputs, args)
+        node.gate = Node.frame_gate(inputs.spec)
         node.start(inputs.endpoints)
         node.refuse_if_running(node.idents())
         node.admitted()
@@ -127,9 +129,11 @@ class Publisher:
         # Batching stays on (express=False): express cost a third of the lock-step rate here.
         self._pub = node.session.declare_publisher(
             key, encoding=_ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
+        # Names this session on every message: a subscriber declared ``from_role`` checks it.
+        self._source = zenoh.SourceInfo(self._pub.id, 0)
 
     def put(self, payload: bytes) -> None:
-        self._pub.put(payload)
+        self._pub.put(payload, source_info=self._source)
         self._tally(len(payload))
 
     def undeclare(self) -> None:
@@ -158,6 +162,12 @@ class Node:
         self._cond = threading.Condition(self.lock)
         self.stop = threading.Event()
         self.drops = wire.DropCounter(name)
+        #: The launcher's per-take token (the spec's): a ``stop`` without it is refused.
+        self.take_token: str | None = None
+        self.senders = Senders(run, self.drops, self.lock)
+        #: Which frame ids can be the sim's (the take's, set with the token; else any).
+        self.gate = FrameGate()
+        self._closing = False
         self.counts: dict[str, int] = {}
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
@@ -254,10 +264,26 @@ class Node:
         return 0
 
     def _on_control(self, key: str, payload: bytes, rx: int) -> None:
-        """``control``: a ``stop`` ends :meth:`run_until_stopped` (every role subscribes)."""
+        """``control``: a ``stop`` with the take's token ends :meth:`run_until_stopped` (every
+        role subscribes); one without it is a drop ``control/bad_token``."""
         msg = wire.decode_or_drop(payload, "control", self.drops, run=self.run)
-        if msg is not None and msg["cmd"] == "stop":
-            self.request_stop()
+        if msg is None or msg["cmd"] != "stop":
+            return
+        if self.take_token is not None and msg["args"].get("token") != self.take_token:
+            self.drops.drop("control/bad_token", "a stop without the take's token: ignored")
+            return
+        self.request_stop()
+
+    def send_stop(self) -> None:
+        """Put a ``stop`` with the take's token on ``control``: every node of the run stops."""
+        args = {"token": self.take_token} if self.take_token is not None else None
+        self.put("control", wire.control_key(self.run),
+                 wire.encode(wire.make_control(self.run, "stop", args)))
+
+    @staticmethod
+    def frame_gate(spec: RunSpec) -> FrameGate:
+        """The :class:`camsel.trust.FrameGate` of a take: its frame count and rate."""
+        return FrameGate(spec.params.frames, spec.rate, AHEAD_SLACK)
 
     # ---- session and declarations --------------------------------------------------------
     def start(self, endpoints: list[str]) -> None:
@@ -336,18 +362,30 @@ class Node:
             raise ValueError(f"{self.role} may not {direction} {kind} by {how} "
                              f"(exchange {self.exchange}): not in camsel.topology")
 
-    def subscribe(self, kind: str, key: str, handler: Handler) -> None:
+    def subscribe(self, kind: str, key: str, handler: Handler, from_role: str | None = None) -> None:
         """Call ``handler(key, payload, rx_ns)`` for every sample on ``key``, on Zenoh's thread
         (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock.
-        A payload above :func:`camsel.wire.max_payload` is a drop ``<kind>/oversize``, unread."""
+        A payload above :func:`camsel.wire.max_payload` is a drop ``<kind>/oversize``, unread;
+        with ``from_role``, one from any session but that role's tracked node's
+        (:class:`camsel.trust.Senders`) is a drop ``<kind>/wrong_sender``, unread."""
         self._route("receive", kind, "put")
+        if from_role is not None and not self.senders.tracked(from_role):
+            self._route("receive", "stats", "query")
+            self.senders.track(from_role, self.presence, lambda: self.session)
         lock, now, drops = self.lock, self.clock.now_ns, self.drops
         tally = self.counter("rx", kind)
         limit = wire.max_payload(kind, self.n)
+        accepts = self.senders.accepts
 
         def on_sample(sample: zenoh.Sample) -> None:
             rx = now()
             size = len(sample.payload)
+            if from_role is not None and not accepts(from_role, sample):
+                with lock:
+                    tally(size)
+                    drops.drop(f"{kind}/wrong_sender", f"{str(sample.key_expr)[:80]}: not from "
+                               f"the {from_role} session tracked")
+                return
             if size > limit:  # dropped unread: no copy, no decode of a flood of huge payloads
                 with lock:
                     tally(size)
@@ -356,11 +394,13 @@ class Node:
                 return
             payload = sample.payload.to_bytes()
             with lock:
+                if self._closing:  # publishers may be undeclared already: nothing more is done
+                    return
                 tally(len(payload))
                 try:
                     handler(str(sample.key_expr), payload, rx)
                 except Exception as exc:  # noqa: BLE001 — one bad event must not take the node down
-                    drops.drop("internal", f"{kind}: {type(exc).__name__}: {exc}")
+                    self.error(kind, exc)
 
         self._decls.append(self.session.declare_subscriber(
             key, zenoh.handlers.Callback(on_sample, indirect=False)))
@@ -386,7 +426,7 @@ class Node:
                 try:
                     payload = reply()
                 except Exception as exc:  # noqa: BLE001
-                    self.drops.drop("internal", f"query {key}: {type(exc).__name__}: {exc}")
+                    self.error("query", exc, key)
                     return
             if payload is not None:
                 query.reply(key, payload, encoding=_ENCODING)
@@ -459,14 +499,26 @@ class Node:
                 try:
                     on_change(key, alive)
                 except Exception as exc:  # noqa: BLE001
-                    self.drops.drop("internal", f"presence: {type(exc).__name__}: {exc}")
+                    self.error("presence", exc)
 
         p = Presence(self.session, wildcard, locked if on_change is not None else None)
         self._decls.append(p)
         return p
 
+    def error(self, where: str, exc: BaseException, detail: str = "") -> None:
+        """An exception inside the node (a handler of ``where``: a message kind, ``query``,
+        ``presence`` or ``deadline``): a drop ``<where>/error`` in the node's report, logged with
+        its traceback; the node goes on."""
+        what = f"{detail + ': ' if detail else ''}{type(exc).__name__}: {exc}"
+        self.drops.drop(f"{where}/error", what)
+        if self.drops.count(f"{where}/error") <= self.drops.log_first:
+            self.log.error("%s handler failed: %s", where, what, exc_info=exc)
+
     def close(self) -> None:
-        """Undeclare everything (newest first) and close the session."""
+        """Undeclare everything (newest first) and close the session; a sample that arrives
+        meanwhile is not handled (its handler could use a publisher already undeclared)."""
+        with self.lock:
+            self._closing = True
         for d in reversed(self._decls):
             try:
                 d.undeclare()
@@ -515,7 +567,7 @@ class Node:
                     try:
                         self.wake_at(self.on_deadline(now))
                     except Exception as exc:  # noqa: BLE001
-                        self.drops.drop("internal", f"deadline: {type(exc).__name__}: {exc}")
+                        self.error("deadline", exc)
                     continue
                 # Bounded: a stop from a signal handler is noticed even if its notify is missed.
                 self._cond.wait(1.0 if self._wake_ns is None else min(1.0, (self._wake_ns - now) / 1e9))

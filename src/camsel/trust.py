@@ -1,0 +1,136 @@
+"""What an open take (no access control on the router) still refuses (SPEC §10;
+docs/protocol.md §9): frame ids the sim cannot have sent, and messages of a kind only one
+role sends that come from another session.
+
+* :class:`FrameGate` — a frame id is the sim's only if it is below the take's frame count and no
+  further past the newest one seen than the frames the sim can have sent since (the rate times
+  the time passed, plus :data:`AHEAD_SLACK`). The sim sends frame ids in order, one a period in
+  real time (skipping ahead only by the frames a stall cost it) and one a tree in lock-step, so a
+  real take never comes near the bound; a forged id far ahead is refused instead of becoming the
+  newest frame, which would make every real frame after it look stale.
+* :class:`Senders` — the Zenoh session (its id, ``zid``) of a tracked node: learnt from the
+  replier of a valid answer on the node's ``stats/<role>/<id>`` queryable each time its ready
+  token comes up, forgotten when it goes. A subscription ``from_role`` takes only samples whose
+  ``source_info`` names that session (:class:`camsel.runtime.Publisher` puts it on every
+  message). Without access control a sender states its own ``source_info``: this stops a client
+  that sends on another node's key from its own session, and a forger that copies the session
+  id is seen as a second replier (the tracked session is then unknown, every sample dropped and
+  counted); only ``--secure``'s access rules stop a sender for good.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from camsel import wire
+from camsel.drops import DropCounter
+
+log = logging.getLogger("camsel.trust")
+
+#: Frames past the newest one (beyond what the rate allows) that still pass :class:`FrameGate`:
+#: below the camnodes' 16 frames of state, so an id let through never prunes a real frame.
+AHEAD_SLACK = 8
+
+
+class FrameGate:
+    """Admits the frame ids the sim can have sent (module docstring).
+
+    ``frames``: the take's frame count (None: no bound); ``rate_hz``: its rate (None: frames
+    may come at any pace, the bound is ``slack`` past the newest); ``slack`` None: no bound past
+    the newest (the default gate admits every id). ``rx_ns`` are the receiving node's own clock
+    readings.
+    """
+
+    def __init__(self, frames: int | None = None, rate_hz: float | None = None,
+                 slack: int | None = None) -> None:
+        self.frames, self.rate, self.slack = frames, rate_hz, slack
+        self.newest = -1
+        self._rx_newest = 0
+
+    def limit(self, rx_ns: int) -> int | None:
+        """The highest frame id admitted at ``rx_ns`` (None: any below the frame count)."""
+        top = None if self.frames is None else self.frames - 1
+        if self.newest < 0 or self.slack is None:
+            return top
+        ahead = self.newest + self.slack
+        if self.rate is not None:
+            ahead += int(max(0, rx_ns - self._rx_newest) * self.rate / 1e9)
+        return ahead if top is None else min(ahead, top)
+
+    def admit(self, t: int, rx_ns: int) -> bool:
+        """Whether frame ``t``, received at ``rx_ns``, can be the sim's; an admitted id past
+        the newest becomes the newest."""
+        lim = self.limit(rx_ns)
+        if lim is not None and t > lim:
+            return False
+        if t > self.newest:
+            self.newest, self._rx_newest = t, rx_ns
+        return True
+
+
+class Senders:
+    """The tracked session of each role's node (module docstring), for ``Node.subscribe``."""
+
+    def __init__(self, run: str, drops: DropCounter, lock: threading.RLock) -> None:
+        self.run, self.drops, self.lock = run, drops, lock
+        self._zid: dict[str, str | None] = {}
+        self._tracked: set[str] = set()
+
+    def tracked(self, role: str) -> bool:
+        return role in self._tracked
+
+    def track(self, role: str, presence: Callable[..., Any], session: Callable[[], Any]) -> None:
+        """Track ``role``'s node 0 (``presence(kind, wildcard, on_change)`` watches its ready
+        token; ``session()`` the session to ask on)."""
+        self._tracked.add(role)
+        self._zid[role] = None
+        want = wire.ready_key(self.run, role, 0)
+
+        def on_change(key: str, up: bool) -> None:
+            if key != want:
+                return
+            self._zid[role] = None
+            if up:  # asked from a thread of its own: a get must not wait on Zenoh's thread
+                threading.Thread(target=self._learn, args=(role, session()), daemon=True,
+                                 name=f"camsel-sender-{role}").start()
+
+        presence("ready", wire.ready_wildcard(self.run, role), on_change)
+
+    def _learn(self, role: str, session: zenoh.Session | None) -> None:
+        if session is None:
+            return
+        key = wire.stats_key(self.run, role, 0)
+        zids: set[str] = set()
+        try:
+            for reply in session.get(key, timeout=5.0, consolidation=zenoh.ConsolidationMode.NONE):
+                if reply.ok is None or reply.replier_id is None:
+                    continue
+                with self.lock:
+                    msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "stats", self.drops,
+                                              run=self.run, key=str(reply.ok.key_expr))
+                if msg is not None and msg.get("role") == role:
+                    zids.add(str(reply.replier_id.zid))
+        except zenoh.ZError as exc:  # the session closed under the get: nothing to learn
+            log.info("%s: no session learnt (%s)", key, exc)
+            return
+        with self.lock:
+            self._zid[role] = next(iter(zids)) if len(zids) == 1 else None
+            if len(zids) > 1:
+                self.drops.drop(f"stats/{role}_sessions", f"{len(zids)} sessions answer as "
+                                f"{role} 0: its messages are refused until one is left")
+        log.info("%s 0 is session %s", role, self._zid[role] or f"unknown ({len(zids)} answered)")
+
+    def accepts(self, role: str, sample: zenoh.Sample) -> bool:
+        """Whether ``sample`` comes from ``role``'s tracked session."""
+        want = self._zid.get(role)
+        si = sample.source_info
+        return want is not None and si is not None and str(si.source_id.zid) == want
+
+    def session_of(self, role: str) -> str | None:
+        """The tracked session id of ``role`` (None: none known now)."""
+        return self._zid.get(role)
