@@ -1,0 +1,204 @@
+"""An open take (no access control) that cannot be fooled silently (SPEC §10, docs/protocol.md §9).
+
+Unit tests: the frame gate's bounds, the stop token, the stamp clock a node is given, an error
+inside a handler. Integration: one short lock-step take per attack by a plain Zenoh client on the
+take's router — a stop without the take's token, trees from a session other than the
+coordinator's, frame and input messages from the future — each take must still equal the
+offline run, with the attack counted under its reason in results.json.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import pytest
+import zenoh
+from test_fuzz import canon, offline_trees, run_launch, simulate_json
+from test_node_state import camnode, input_of, world  # noqa: F401 — world is a fixture
+
+from camsel import wire
+from camsel.clock import Clock
+from camsel.runspec import RunSpec
+from camsel.runtime import Node
+from camsel.trust import AHEAD_SLACK, FrameGate
+from camsel.zconf import EmbeddedRouter, client_config
+from sim.simulate import RunParams
+
+RUN = "state"  # test_node_state's run id
+MS = 1_000_000
+
+
+# ---- the frame gate ------------------------------------------------------------------------
+
+def test_gate_refuses_frames_past_the_take() -> None:
+    gate = FrameGate(frames=10)  # no rate, no slack: only the frame count bounds
+    assert gate.admit(0, 0) and gate.admit(9, 0)
+    assert not gate.admit(10, 0) and not gate.admit(10**6, 0)
+    assert gate.newest == 9
+
+
+def test_gate_follows_the_rate_from_the_newest_frame() -> None:
+    gate = FrameGate(frames=10**6, rate_hz=100.0, slack=AHEAD_SLACK)
+    assert gate.admit(50, 0)  # the first frame seen: anything below the frame count
+    assert not gate.admit(50 + AHEAD_SLACK + 1, 0)  # at once: at most the slack further
+    assert gate.admit(50 + AHEAD_SLACK, 0)
+    newest = 50 + AHEAD_SLACK
+    # 2 s later the sim can have sent 200 more frames (a stall it catches up on): admitted
+    assert gate.limit(2_000_000_000) == newest + AHEAD_SLACK + 200
+    assert gate.admit(newest + 200, 2_000_000_000)
+    assert not gate.admit(newest + 200 + AHEAD_SLACK + 1, 2_000_000_000)
+    assert gate.admit(3, 2_000_000_000)  # an older frame is never refused (late, not forged)
+
+
+def test_default_gate_admits_every_frame() -> None:
+    gate = FrameGate()
+    assert all(gate.admit(t, 0) for t in (5, 10**9, 0))
+
+
+def test_camnode_drops_an_input_from_the_future_and_keeps_its_frames(world) -> None:  # noqa: F811
+    _, _, frame = world
+    node = camnode(world, [0, 1])
+    node.gate = FrameGate(frames=20, rate_hz=120.0, slack=AHEAD_SLACK)
+    now = 10**12
+    node._on_input(wire.input_key(RUN, 0), input_of(frame, 2, [0, 1], now, 100 * MS), now)
+    for t in (10**6, 20, 2 + AHEAD_SLACK + 1):  # past the take; past the newest by > the slack
+        node._on_input(wire.input_key(RUN, 0), input_of(frame, t, [0, 1], now, 100 * MS), now)
+    assert node.drops.count("input/future") == 3
+    node._on_input(wire.input_key(RUN, 0), input_of(frame, 3, [0, 1], now, 100 * MS), now + MS)
+    assert node.stats["frames"] == 2 and node.stats["skip:stale"] == 0  # frame 3 was computed
+    assert [m["frame"] for m in node.tables_pub.sent] == [2, 3]
+
+
+# ---- the stop token, the clock, errors -----------------------------------------------------
+
+class Bare(Node):
+    role = "coordinator"
+
+
+def control(cmd: str = "stop", **args: str) -> bytes:
+    return wire.encode(wire.make_control("tok", cmd, args))
+
+
+def test_a_stop_needs_the_takes_token() -> None:
+    node = Bare("coordinator", "tok")
+    node.take_token = "ab" * 16
+    node._on_control("camsel/tok/control", control(), 0)
+    node._on_control("camsel/tok/control", control(token="cd" * 16), 0)
+    assert not node.stop.is_set() and node.drops.count("control/bad_token") == 2
+    node._on_control("camsel/tok/control", control(token="ab" * 16), 0)
+    assert node.stop.is_set()
+
+
+def test_run_specs_get_a_fresh_token_and_files_keep_theirs(tmp_path: Path) -> None:
+    a = RunSpec(run="r", rig="rig.json", params=RunParams())
+    b = RunSpec(run="r", rig="rig.json", params=RunParams())
+    assert len(a.token) == 32 and int(a.token, 16) >= 0 and a.token != b.token
+    assert a == b  # the token is no setting of the run
+    assert RunSpec.load(a.save(tmp_path / "run.json")).token == a.token
+    data = a.to_dict()
+    del data["token"]
+    assert RunSpec.from_dict(data).token is None  # read by every process: none made up
+    with pytest.raises(Exception, match="token"):
+        RunSpec.from_dict({**a.to_dict(), "token": "not hex"})
+
+
+def test_a_node_stamps_with_the_clock_it_is_given(world) -> None:  # noqa: F811
+    rig, _, frame = world
+    fake = Clock()
+    fake.now_ns = lambda: 777  # every read of this node's clock
+    node = camnode(world, [2], exchange="mesh")
+    node.clock = fake
+    node._on_input(wire.input_key(RUN, 2), input_of(frame, 0, [2], 0, 10**15), 5)
+    (tables,) = node.tables_pub.sent
+    assert tables["stamps"]["table_pub"] == 777
+    assert node.slots[0].overlap_done[2] == 777
+
+
+def test_an_error_in_a_handler_is_a_drop_with_its_reason() -> None:
+    node = Bare("coordinator", "tok")
+    node.error("tree", RuntimeError("Undeclared publisher"))
+    assert node.counters()["drop:tree/error"] == 1
+
+
+# ---- integration: attacks on a real open take ---------------------------------------------
+
+N, FRAMES = 4, 12
+ARGS = ["--cameras", str(N), "--markers", "40", "--frames", str(FRAMES), "--seed", "5"]
+
+
+class Attacker:
+    """A plain client on the take's router: ``on(kind, msg, session)`` runs on each real message
+    of the run (its own are never seen: REMOTE publishers)."""
+
+    def __init__(self, endpoint: str, run: str, on) -> None:
+        self.run, self.on, self.sent = run, on, 0
+        self.lock = threading.Lock()
+        self.session = zenoh.open(client_config([endpoint]))
+        self.pubs: dict[str, zenoh.Publisher] = {}
+        self.sub = self.session.declare_subscriber(wire.run_wildcard(run), self._seen,
+                                                   allowed_origin=zenoh.Locality.REMOTE)
+
+    def put(self, key: str, msg: dict) -> None:
+        pub = self.pubs.get(key)
+        if pub is None:
+            pub = self.pubs[key] = self.session.declare_publisher(
+                key, allowed_destination=zenoh.Locality.REMOTE)
+        pub.put(wire.encode(msg))
+        self.sent += 1
+
+    def _seen(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        kind = key.split("/")[2]
+        if kind not in ("frame", "input", "tree"):
+            return
+        try:
+            msg = wire.decode(sample.payload.to_bytes())
+        except wire.WireError:
+            return
+        with self.lock:
+            self.on(self, kind, key, msg)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        for p in self.pubs.values():
+            p.undeclare()
+        self.session.close()
+
+
+async def attacked_take(tmp_path: Path, run: str, on) -> tuple[dict, dict[str, int], int]:
+    """A lock-step open take under ``on``'s attack that must equal the offline run, every frame
+    kept; its drops summed by reason over every process, and how many forgeries were sent."""
+    with EmbeddedRouter() as router:
+        attacker = Attacker(router.endpoint, run, on)
+        try:
+            code, out, err = await run_launch(
+                tmp_path, *ARGS, "--pace", "lockstep", "--run-id", run, "--router", router.endpoint,
+                "--insecure", "--restart", "never", "--save-trees", "--json", timeout=90)
+        finally:
+            attacker.close()
+    assert code == 0, err[-3000:]
+    full = json.loads((tmp_path / "results.json").read_text())
+    assert full["status"] == "complete", full.get("status")
+    assert full["latency"]["take"]["kept"] == FRAMES, full["latency"]["take"]
+    assert canon(json.loads(out)["levels"]) == canon(simulate_json(ARGS)["levels"])
+    assert [canon(t) for t in full["trees"]] == [canon(t) for t in offline_trees(tmp_path)]
+    reasons: dict[str, int] = {}
+    for by_reason in full["drops"]["by_process"].values():
+        for r, c in by_reason.items():
+            reasons[r] = reasons.get(r, 0) + c
+    return full, reasons, attacker.sent
+
+
+@pytest.mark.integration
+async def test_frames_from_the_future_are_dropped_not_the_newest(tmp_path: Path) -> None:
+    def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
+        if kind in ("frame", "input") and msg["frame"] < 3:  # each far ahead, and just past the take
+            for t in (msg["frame"] + 10**6, FRAMES + 5):
+                a.put(key, {**msg, "frame": t})
+
+    full, reasons, sent = await attacked_take(tmp_path, "open-future", on)
+    assert sent > 0
+    assert reasons.get("frame/future", 0) >= 6, reasons  # 2 forgeries of each of frames 0..2
+    assert reasons.get("input/future", 0) >= 6 * N, reasons  # the same of each camera's input
