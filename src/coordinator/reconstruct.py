@@ -644,7 +644,8 @@ class _Views:
     """(track, camera) pairs: every camera of the track's group it has no ray of, with the
     track's point projected there (px), whether it is within the camera's reach
     (:func:`project_points`), the blob variance about it (px²) and
-    ``bare``: in view with no blob near (:meth:`BlobIndex.covered`)."""
+    ``bare``: in view with no blob near (:meth:`BlobIndex.covered`; searched only for the tracks
+    that enough of their views could give up, False for the others)."""
 
     t: np.ndarray
     cam: np.ndarray
@@ -755,9 +756,12 @@ def _views(tr: _Tracks, t: np.ndarray, lay: _Layout) -> _Views:
     tt, cam = t[owner], lay.cams[pos]
     m = ~tr.cams[tt, cam]
     tt, cam = tt[m], cam[m]
-    uv, z, var, inside, reach = project_points(tr.rays, tr.X[tt],
-                                        tr.var[tt], cam)
-    return _Views(tt, cam, uv, reach, var, inside & ~tr.blobs.covered(cam, uv, z, var, inside))
+    uv, z, var, inside, reach = project_points(tr.rays, tr.X[tt], tr.var[tt], cam)
+    # Only a track in view of at least max(PRUNE_MISSING, its rays) of these cameras can be
+    # given up (:func:`_prune`): the blob search is skipped for the others' views.
+    n_in = np.bincount(tt[inside], minlength=tr.count)
+    may = inside & (n_in[tt] >= np.maximum(PRUNE_MISSING, tr.n[tt]))
+    return _Views(tt, cam, uv, reach, var, may & ~tr.blobs.covered(cam, uv, z, var, may))
 
 
 def _prune(tr: _Tracks, lay: _Layout, t: np.ndarray, v: _Views) -> None:
