@@ -47,6 +47,8 @@ def test_a_config_run_is_the_flags_run(tmp_path: Path) -> None:
     assert main(["launch", "--prepare", "--config", str(cfg), "--out", str(a)]) == 0
     assert main(["launch", "--prepare", *flags, "--out", str(b)]) == 0
     spec_a, spec_b = (json.loads((d / "run.json").read_text()) for d in (a, b))
+    for spec in (spec_a, spec_b):  # each take's own fresh token (camsel.trust), no setting
+        spec.pop("token", None)
     assert spec_a == spec_b
     assert spec_a["params"]["cost"] == "quality" and spec_a["tree_timeout_s"] == 7.0
     assert spec_a["pace"] == "realtime" and spec_a["rate"] == 50.0  # untouched: the defaults

@@ -39,7 +39,8 @@ def add_record_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", default=None, metavar="FILE.rrd",
                    help="at the end of the take, write it as a Rerun recording to FILE.rrd (that of "
                         "camsel record: cameras, markers, blobs, the tree, kept frames and latency "
-                        "on the frame timeline; needs the rerun-sdk package)")
+                        "on the frame timeline; needs the rerun-sdk package; none for a take that "
+                        "was cut short or failed)")
 
 
 def check_path(path: str | Path, flag: str = "--out") -> Path:
