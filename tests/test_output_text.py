@@ -69,3 +69,19 @@ def test_drops_and_faults_name_each_camera_beside_its_id() -> None:
         "fault: camnode-4 (camera 4 (cam828), 5 (cam835)) exit 1 at 2.5 s, restarted",
         "fault: coordinator killed by SIGKILL at 3 s, not restarted",
         "fault: camera 11 (cam877) missing from 3 tree(s) of frames 7..9 (late rows)"]
+
+
+def test_profile_says_what_the_take_lost_with_camera_names() -> None:
+    from test_profile import synthetic_result
+
+    from camsel_cli.commands import profile
+
+    real = synthetic_result(2.0)
+    real["drops"] = {"total": 0, "trees_with_missing_cameras": 2, "missing_cameras": [3],
+                     "row_disagreements": 0}
+    real["faults"] = {"exits": [], "cameras_missing": [
+        {"camera": 3, "frames": 2, "first": 4, "last": 5, "absent": 2}]}
+    lines = profile.format_profile(real, None, 1, _named_rig(6)).splitlines()
+    assert "drops: no payload refused; 2 tree(s) built without some cameras' rows (cameras " \
+           "3 (cam821); see faults)" in lines
+    assert "fault: camera 3 (cam821) missing from 2 tree(s) of frames 4..5 (absent)" in lines

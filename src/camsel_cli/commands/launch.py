@@ -768,15 +768,15 @@ def format_drops(d: dict[str, Any], rig: Rig | None = None) -> str:
     """What the take lost or had to reconcile, each count with what it means; cameras named as
     ``rig`` names them."""
     parts = [f"{d['total']} payload(s) refused by their receiver (malformed, stale, unexpected or "
-             "oversize; by process and reason in results.json drops)" if d["total"] else
+             "oversize; by process and reason in results.json drops)" if d.get("total") else
              "no payload refused"]
-    if d["trees_with_missing_cameras"]:
+    if d.get("trees_with_missing_cameras"):
         parts.append(f"{d['trees_with_missing_cameras']} tree(s) built without some cameras' rows "
                      f"(cameras {_cameras(d['missing_cameras'], rig)}; see faults)")
     router = d.get("router")
     if router is not None:
         parts.append(refusals(router))
-    if d["row_disagreements"]:
+    if d.get("row_disagreements"):
         parts.append(f"{d['row_disagreements']} camera pair(s) whose two cost rows differed (one row "
                      "was made without the other camera's table; the tree used the lower id's)")
     return "drops: " + "; ".join(parts)

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from camsel import profiling
+from camsel.geometry import Rig
 from camsel_cli.commands import launch as launch_cmd
 
 HELP = "profile the distributed system: per-stage latency, frames on time, CPU (against the bus floor)"
@@ -199,9 +200,10 @@ def _pace(lat: Mapping[str, Any]) -> str:
 
 
 def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
-                   per_process: int = 1) -> str:
+                   per_process: int = 1, rig: Rig | None = None) -> str:
     """A readable report: stages and end to end (floor side by side, real/floor ratios), frames,
-    sustained rate, CPU per role and per frame (compute vs messaging)."""
+    sustained rate, what the real take lost and its faults (cameras named as ``rig`` names
+    them), CPU per role and per frame (compute vs messaging)."""
     lat = real["latency"]
     prm = real.get("params", {})
     rate = lat.get("rate_hz") or 0
@@ -247,6 +249,11 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
     warning = launch_cmd.overload_warning(lat)
     if warning:
         lines.append(warning)
+    if real.get("drops"):
+        lines.append(launch_cmd.format_drops(real["drops"], rig))
+    faults = launch_cmd.format_faults(real["faults"], rig) if real.get("faults") else None
+    if faults:
+        lines.append(faults)
     if lat.get("box"):
         lines += ["", profiling.format_split(lat["box"])]
     dv = real.get("deliveries")
@@ -369,7 +376,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(done["summary"]))
         return 0
-    print(format_profile(done["real"], done["floor"], args.per_process))
+    real_out = done["real"].get("run", {}).get("out")
+    rig = launch_cmd._saved_rig(Path(real_out)) if real_out else None
+    print(format_profile(done["real"], done["floor"], args.per_process, rig))
     print(f"\nwritten: {done['out'] / 'profile.json'}, {done['out'] / 'profile.png'}"
           + (f", {done['out'] / 'report.html'}" if (done["out"] / "report.html").is_file() else ""))
     return 0
