@@ -131,6 +131,8 @@ def config_defaults(parsers: dict[str, argparse.ArgumentParser], command: str,
     named: dict[str, str] = {}  # dest → the top-level key that set it
     for key, value in doc.items():
         if isinstance(value, dict) and key in COMMANDS:
+            if key not in parsers:
+                continue  # a parser built without that command (tests build a few)
             where = f"{path} [{key}]"
             known = set(settings_of(parsers[key]))
             for k, v in value.items():
