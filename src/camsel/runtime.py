@@ -32,7 +32,7 @@ from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.runspec import RunSpec
 from camsel.trust import AHEAD_SLACK, FrameGate, Senders
-from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
+from camsel.zconf import CONNECT_TIMEOUT_MS, LEASE_MS, check_endpoint, client_config
 
 log = logging.getLogger("camsel.runtime")
 
@@ -168,6 +168,11 @@ class Node:
         #: Which frame ids can be the sim's (the take's, set with the token; else any).
         self.gate = FrameGate()
         self._closing = False
+        self.stall = StallWatch()
+        #: Why the presence change being handled happened: ``"node"`` (that node's session came
+        #: or went) or ``"own_session"`` (this process stalled past its lease: the router dropped
+        #: its session, so every other node seemed to leave and come back).
+        self.presence_cause = "node"
         self.counts: dict[str, int] = {}
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
@@ -312,6 +317,7 @@ class Node:
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
         die_with_parent()
+        self.stall.start()
         self.session = open_client(endpoints)
 
     def refuse_if_running(self, idents: Iterable[int | str], grace_s: float = 2.0) -> None:
@@ -496,6 +502,7 @@ class Node:
 
         def locked(key: str, alive: bool) -> None:
             with self.lock:
+                self.presence_cause = "own_session" if self.stall.recent() else "node"
                 try:
                     on_change(key, alive)
                 except Exception as exc:  # noqa: BLE001
@@ -575,6 +582,41 @@ class Node:
     def counters(self) -> dict[str, int]:
         """Message counts by direction and kind, and drops by reason (``drop:<reason>``)."""
         return {**self.counts, **{f"drop:{k}": v for k, v in self.drops.as_dict().items()}}
+
+
+class StallWatch:
+    """Whether this process itself stalled (stopped, or starved of CPU) long enough for the
+    router to drop its session: a thread that wakes every ``tick_s`` notes each wake-up that
+    came ``threshold_s`` or more after the one before. When the process resumes, its session's
+    tokens of every other node go and come back at once, before or just after that thread wakes:
+    :meth:`recent` says so for both orders."""
+
+    def __init__(self, threshold_s: float = 0.75 * LEASE_MS / 1e3, tick_s: float = 0.1,
+                 after_s: float = 2.0) -> None:
+        self.threshold_s, self.tick_s, self.after_s = threshold_s, tick_s, after_s
+        self._beat = time.monotonic()
+        self._stall_end = -1e9
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="camsel-stall", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            time.sleep(self.tick_s)
+            now = time.monotonic()
+            if now - self._beat >= self.threshold_s:
+                self._stall_end = now
+            self._beat = now
+
+    def recent(self) -> bool:
+        """A stall is going on (the thread has not woken for ``threshold_s``) or ended less
+        than ``after_s`` ago."""
+        now = time.monotonic()
+        return self._thread is not None and (now - self._beat >= self.threshold_s
+                                             or now - self._stall_end < self.after_s)
 
 
 def token_of(key: str) -> tuple[str, int] | None:
