@@ -7,7 +7,8 @@ through its option's own argparse type and choices and becomes that option's def
 given on the command line wins and every later check (RunParams, RunSpec, launch's checks) is the
 one a flag meets: the file is another way to write the command line, not a second description.
 
-* Relative paths in it (:data:`PATH_KEYS`) are relative to the file's folder.
+* Relative paths in it (the options whose value is a FILE or DIR: rig, markers_from, out, ...)
+  are relative to the file's folder.
 * A table named after a command (``[capacity]``) holds settings of that command only; they win
   over the top-level ones, which each command takes where it has the option.
 * A key no command has, a value of the wrong type, a file that cannot be read or is not TOML: one
@@ -31,7 +32,7 @@ from camsel_cli.commands._params import _count
 
 COMMANDS = ("launch", "simulate", "profile", "capacity")  # the commands that take --config
 ALIASES = {"startup_timeout_s": "startup_timeout", "tree_timeout_s": "tree_timeout", "run": "run_id"}
-PATH_KEYS = frozenset({"rig", "markers_from", "out", "record"})
+PATH_METAVARS = frozenset({"FILE", "DIR", "FILE.rrd"})  # an option naming a path, as --help shows it
 SKIP = frozenset({"help", "config"})  # options that are no setting of a project
 _NUMBER_TYPES = {int: "an integer", _count: "an integer", float: "a number"}
 _SWITCHES = (argparse._StoreTrueAction, argparse._StoreFalseAction)
@@ -53,6 +54,11 @@ def subparsers(root: argparse.ArgumentParser) -> dict[str, argparse.ArgumentPars
 def settings_of(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
     """The actions a project file may set, by dest."""
     return {a.dest: a for a in parser._actions if a.dest not in SKIP}
+
+
+def is_path(action: argparse.Action) -> bool:
+    """Whether ``action``'s value names a file or folder (its metavar says so)."""
+    return action.metavar in PATH_METAVARS
 
 
 def _show(value: Any) -> str:
@@ -150,7 +156,7 @@ def config_defaults(parsers: dict[str, argparse.ArgumentParser], command: str,
         if dest not in mine:
             continue  # another command's option
         value = check_value(mine[dest], value, where)
-        if dest in PATH_KEYS and isinstance(value, str) and value and not Path(value).is_absolute():
+        if is_path(mine[dest]) and isinstance(value, str) and value and not Path(value).is_absolute():
             value = str(base / value)
         out[dest] = value
     return out
@@ -183,7 +189,7 @@ def _entry(dest: str, action: argparse.Action, note: str = "") -> list[str]:
     text = (action.help or "").replace("%(default)s", str(action.default))
     lines = _comment(text + note)
     if action.default is None:
-        kind = "a path (relative to this file)" if dest in PATH_KEYS else _kind(action)
+        kind = "a path (relative to this file)" if is_path(action) else _kind(action)
         lines.append(f"# {dest}: {kind}; unset by default")
     else:
         lines.append(f"#{dest} = {toml_value(action.default)}")
@@ -196,7 +202,8 @@ HEADER = """\
 #
 # Every setting is shown commented out at its default: uncomment a line to set it. The keys are
 # the options' names (--first-level is first_level); a flag given on the command line wins over
-# this file. Relative paths (rig, markers_from, out, record) are relative to this file's folder.
+# this file. Relative paths (a FILE or DIR: rig, markers_from, out, ...) are relative to this
+# file's folder.
 # Top-level settings apply to each command that has the option; a table named after a command
 # (e.g. [capacity]) holds settings for that command only, over the top-level ones.
 """
