@@ -659,7 +659,9 @@ def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeo
                 raise _CutShort
             if procs.dead():
                 d = procs.dead()[0]
-                raise InputError(f"{d.name} exited (code {d.proc.returncode}) during start-up; "
+                hosts = procs.hosted.get(d.name, ([], ""))[1]
+                raise InputError(f"{d.name}{f' (camera {hosts})' if hosts else ''} exited (code "
+                                 f"{d.proc.returncode}) during start-up; "
                                  f"see its log in {procs.log_dir}")
             if time.monotonic() - t0 > timeout:
                 raise InputError(f"{len(missing)} node(s) not ready after {timeout:.0f} s")
