@@ -161,3 +161,22 @@ def test_attacked_launch_reports_the_refusals_in_results(tmp_path: Path) -> None
     assert set(refused["by_key"]) <= {f"{p}/rows/3", f"{p}/control", f"{p}/tree"}, refused
     assert refused["total"] == sum(refused["by_user"].values())
     assert refused == json.loads((out / "results.json").read_text())["drops"]["router"]
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("exchange", ["mesh", "forward"])
+def test_every_subscription_and_send_of_a_clean_take_is_allowed(tmp_path: Path,
+                                                                exchange: str) -> None:
+    """The rules come from camsel.topology and the nodes declare only what it lists: a secured
+    take nobody attacks has nothing refused (each camnode process reads only its own input and
+    bundle, and no node is denied anything it needs), and every frame is kept."""
+    r = subprocess.run([sys.executable, "-m", "camsel_cli.cli", "launch", "--cameras", "5",
+                        "--markers", "30", "--frames", "8", "--pace", "lockstep", "--per-process",
+                        "2", "--exchange", exchange, "--json", "--out", str(tmp_path / "take"),
+                        "--startup-timeout", "60", "--tree-timeout", "10"],
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads(r.stdout)
+    assert got["drops"]["router"] == {"total": 0, "by_user": {}, "by_key": {}, "by_message": {}}
+    assert got["latency"]["take"]["kept"] == 8, got["latency"]["take"]
+    assert json.loads((tmp_path / "take" / "router.json").read_text())["secured"] is True
