@@ -8,6 +8,10 @@ stage, what the box adds and the projection to one CPU per camera, and the messa
 role; writes results.json, levels.csv, latency.csv and topology.json to --out, and stops every
 process it started.
 
+A take is secured unless --insecure: fresh per-role credentials in DIR/auth/ and deny-by-default
+access rules on the router (from camsel.topology: each process publishes and subscribes only to its
+own keys); what the router refused is counted by user and key in results.json drops.router.
+
 It supervises the take: a camnode or the coordinator that fails is restarted (``--restart``,
 ``--max-restarts``) while the take goes on without it, and results.json says which frames had
 which cameras missing and why (``faults``). Its children die with it, even on SIGKILL. A first
@@ -109,7 +113,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-restarts", type=int, default=3, metavar="K",
                    help="restarts per process at most, 0..1000 (default 3)")
     g.add_argument("--router", default=None, metavar="ENDPOINT",
-                   help="use this Zenoh router (e.g. a zenohd) instead of the embedded one")
+                   help="use this Zenoh router (e.g. a zenohd) instead of the embedded one, with "
+                        "the credentials it was started with (--auth-dir) or --insecure; it must "
+                        "answer within 2 s, checked before anything is written")
     g.add_argument("--run-id", default=None, help="run id of the keys camsel/<run>/ (default random)")
     g.add_argument("--out", default=None, metavar="DIR",
                    help="directory for results, logs and the rig (default results/launch-<run>); "
