@@ -245,6 +245,27 @@ def test_a_corrected_merged_blob_is_two_true_markers_and_its_point_is_exact():
         assert np.linalg.norm(uv[m] - rays.uv[ray]) > 0.1  # the blob is not m's own projection
 
 
+def test_a_dense_frame_outgrows_the_first_track_capacity(monkeypatch):
+    import coordinator.reconstruct as rc
+    grew = []
+    reserve = rc._Tracks._reserve
+
+    def spy(self, k):
+        before = self.alive.size
+        reserve(self, k)
+        grew.append(self.alive.size > before)
+
+    monkeypatch.setattr(rc._Tracks, "_reserve", spy)
+    p, rig, frame, tree, _ = _frame(cameras=20, markers=1000)
+    rays = back_project(rig, frame.images.centroids, frame.images.offsets, p.pixel_noise)
+    rec = reconstruct_tree(rays, tree, 2)
+    assert any(grew)  # more tracks were made than there are ray pairs
+    counts = np.bincount(rec.ray_point[rec.ray_point >= 0], minlength=rec.points.shape[0])
+    assert np.array_equal(counts, rec.n_rays) and (rec.n_rays >= 2).all()
+    sc = score_points(rec.points, frame.truth, frame.images.observed.sum(axis=0) >= 2)
+    assert sc["true_positives"] >= 0.95 * (frame.images.observed.sum(axis=0) >= 2).sum()
+
+
 def test_every_ray_of_a_point_is_counted_and_belongs_to_it(noisy):
     p, rig, frame, tree, _ = noisy
     rays = back_project(rig, frame.images.centroids, frame.images.offsets, p.pixel_noise)
