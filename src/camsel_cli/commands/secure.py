@@ -6,7 +6,9 @@ user/password dictionary and access_control rules derived from `camsel topology`
 camnode-<h> for every camnode process (h = its lowest camera id), coordinator, sim and operator.
 Give each host only the files of the processes it runs (deploy/run-host.sh --auth-dir DIR picks
 each child's file by name), start the router with `camsel router --auth-dir DIR`. Passwords are
-new on every call: regenerate for every run.
+new on every call: regenerate for every run. (A one-host `camsel launch` makes its own in
+DIR/auth/; `camsel launch --router ENDPOINT --auth-dir DIR --run-id RUN` runs a take on a router
+started with these.)
 
 --cameras is one host's camera ids, repeatable (one per camera host), grouped into camnode
 processes of --per-process K cameras as deploy/run-host.sh groups them on that host.
