@@ -143,9 +143,8 @@ def ragged(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarr
     """Concatenated ranges ``starts[i] : starts[i] + counts[i]`` → (owner i, index) per element."""
     counts = np.asarray(counts, dtype=np.int64)
     owner = np.arange(counts.size).repeat(counts)
-    first = counts.cumsum() - counts
-    pos = np.arange(int(counts.sum())) - first[owner] + np.asarray(starts, dtype=np.int64)[owner]
-    return owner, pos
+    off = np.asarray(starts, dtype=np.int64) - (counts.cumsum() - counts)  # start − first slot
+    return owner, np.arange(owner.size) + off[owner]
 
 
 def window_pairs(query: np.ndarray, half: np.ndarray, keys: np.ndarray
