@@ -135,3 +135,12 @@ def test_profile_writes_nothing_when_a_run_is_refused(tmp_path: Path) -> None:
                     f"tcp/127.0.0.1:{port}", "--insecure"], tmp_path, out)
     assert msg.startswith(f"cannot reach zenoh router tcp/127.0.0.1:{port}"), msg
     assert not out.exists()
+
+
+def test_rate_auto_checks_the_router_before_its_search(tmp_path: Path, used_out: Path) -> None:
+    """--rate auto's probes write DIR/capacity/: a closed --router port is refused before them."""
+    port = free_port()
+    msg = _refused(["launch", "--cameras", "3", "--markers", "5", "--frames", "3", "--rate", "auto",
+                    "--out", str(used_out), "--router", f"tcp/127.0.0.1:{port}", "--insecure"],
+                   tmp_path, used_out)
+    assert msg == f"cannot reach zenoh router tcp/127.0.0.1:{port}: nothing accepts connections there"

@@ -117,10 +117,10 @@ def _check_options(args: argparse.Namespace) -> None:
         raise InputError(f"--max-restarts must be in 0..{MAX_RESTARTS}, got {restarts}")
     if getattr(args, "history", None) is not None:
         profiling.check_history(args.history)
-    _check_security_options(args)
+    check_security_options(args)
 
 
-def _check_security_options(args: argparse.Namespace) -> None:
+def check_security_options(args: argparse.Namespace) -> None:
     """A take is secured unless --insecure: with the embedded router launch makes the run's
     credentials; an external router was started with them (camsel secure, --auth-dir)."""
     insecure, auth_dir = getattr(args, "insecure", False), getattr(args, "auth_dir", None)

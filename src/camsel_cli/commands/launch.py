@@ -68,6 +68,7 @@ from camsel_cli.commands._checks import (
     TREES_FILE,
     LaunchPlan,
     check_launch,
+    check_security_options,
     prepare_out,
 )
 from camsel_cli.commands._params import add_run_arguments, check_rig
@@ -351,6 +352,18 @@ def prepare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reachable(args: argparse.Namespace) -> None:
+    """InputError (one line) unless the options of an external router agree and it answers
+    within :data:`REACH_MS` (with the operator's credentials of --auth-dir, if given)."""
+    check_security_options(args)
+    auth = None if args.auth_dir is None else security.credentials_file(args.auth_dir,
+                                                                          security.OPERATOR)
+    try:
+        zenoh.open(client_config([args.router], timeout_ms=REACH_MS, auth_file=auth)).close()
+    except zenoh.ZError as exc:
+        raise open_error(args.router, exc, auth is not None) from None
+
+
 def _checked_and_written(args: argparse.Namespace
                          ) -> tuple[_External | None, LaunchPlan, Path, dict[str, Path] | None]:
     """Every check first (the options, and an external router reachable with the run id free on
@@ -371,6 +384,8 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     """Run the distributed system for parsed ``args``; return the sim's full result. With
     --rate auto, the capacity search runs first and ``args.rate`` becomes its rate; ``report``
     False: no report.html (the capacity's probes)."""
+    if args.rate == AUTO and args.router is not None:
+        _reachable(args)  # before the search, whose probes write DIR/capacity/
     auto = _choose_rate(args, echo) if args.rate == AUTO else None
     external, plan, spec_path, auth = _checked_and_written(args)
     params, rig, run, out, present = plan.params, plan.rig, plan.run, plan.out, plan.present
