@@ -1,0 +1,238 @@
+"""How the sim plays a take frame by frame (SPEC §10; docs/protocol.md §6): real time or lock-step.
+
+:class:`Pacing` is the part of :class:`sim.node.Sim` that sends the frames: the waits on the clock
+and on trees, the render of a frame only when it will be sent, the skip decision (by reason,
+before the render), the frame's messages, and the last trees of the take. It runs on the sim's
+own thread and takes the node's lock around what the tree handler shares with it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from camsel import wire
+from coordinator.tree import association_tree
+from sim.evaluate import evaluate_tree, present_markers
+from sim.frames import Frame
+
+REJOIN_S = 5.0  # lock-step, coordinator back: how long to wait for the cameras to be ready again
+SKIP_REASONS = ("in_flight", "predicted_late", "behind", "no_coordinator", "stopped")
+# Frames awaiting a tree whose ground truth the sim keeps; a tree of an older one is not scored.
+OBSERVED_MAX = 1024
+
+
+class Pacing:
+    """The play loops of :class:`sim.node.Sim` (a mixin: it reads and writes the sim's state)."""
+
+    def _wait(self, until_ns: int, want: int | None = None) -> None:
+        """Sleep (trees keep arriving) until the clock reaches ``until_ns`` or, with ``want``, the
+        tree of that frame is in. Call under the lock."""
+        self._want_tree = want is not None
+        try:
+            while not self.stop.is_set():
+                if want is not None and (self.tree_rx[want] or not self.coordinator_up):
+                    return
+                left = until_ns - wire.now_ns()
+                if left <= 0:
+                    return
+                self._cond.wait(left / 1e9)
+        finally:
+            self._want_tree = False
+
+    def _send(self, t: int, frame: Frame, due: int) -> None:
+        """Frame t's inputs (one per camnode process) and its frame message (coordinator)."""
+        images, pred = frame.images, frame.predictions
+        self._tally_until(t - self.ring.capacity)  # the frame whose place t takes leaves
+        self.ring.row(t)
+        self.rss_trace.tick(t)
+        self.due[t] = due
+        self.observed[t] = (images.observed, present_markers(frame.truth), frame.truth)
+        if len(self.observed) > OBSERVED_MAX:  # fixed memory: the oldest awaited frame is given up
+            oldest = next(iter(self.observed))  # (insertion order = frame order)
+            del self.observed[oldest]
+            self.in_flight.discard(oldest)
+        stamps = {"frame_pub": wire.now_ns()}
+        self.pub[t] = stamps["frame_pub"]
+        budget = self.budget_ns
+        if self.pace == "realtime":
+            budget = self.admission.frame_budget(self.in_flight)
+            self.lone_frames += budget > self.budget_ns
+            self.admission.sent(t, stamps["frame_pub"], self.in_flight)
+        self.in_flight.add(t)
+        # Between two builds (--rebuild-every) the camnodes get nothing: the coordinator sends
+        # the base frame's tree again on the frame message alone.
+        rebuild = t % self.params.rebuild_every == 0
+        for cams, pub in zip(self.hosts, self.input_pubs, strict=True) if rebuild else ():
+            pub.put(self._input_payload(t, frame, cams, due, budget, stamps))
+        self.frame_pub.put(wire.encode(wire.make_frame(self.run, t, pred.shape[0], due,
+                                                       budget, self.pace, stamps)))
+
+    def _input_payload(self, t: int, frame: Frame, cams: np.ndarray, due: int, budget: int,
+                       stamps: dict[str, int]) -> bytes:
+        """Frame t's input for the camnode process hosting ``cams``: their blobs and the
+        predictions."""
+        images = frame.images
+        starts, ends = images.offsets[cams], images.offsets[cams + 1]
+        xy = np.concatenate([images.centroids[a:b] for a, b in zip(starts, ends, strict=True)])
+        offsets = np.concatenate([[0], np.cumsum(ends - starts)])
+        return wire.encode(wire.make_input(self.run, t, cams, frame.predictions, offsets, xy, due,
+                                           budget, self.pace, stamps))
+
+    def _warm_up(self, frame: Frame) -> None:
+        """Run the per-frame path once on frame 0 before the clock starts (an input encoded, a
+        tree decoded and scored), so the first frames of the take do not pay for first calls
+        (numpy's first use of each routine) inside their budget, as the camnodes and the
+        coordinator do at their start. Nothing is sent."""
+        if self.floor:
+            return
+        tree = association_tree(np.zeros((self.n, self.n)), self.params.first_level, self.params.cost)
+        msg = wire.make_tree(self.run, 0, tree, [], 0, 0, self.budget_ns, {})
+        got = wire.decode_or_drop(wire.encode(msg), "tree", self.drops, run=self.run, n_cameras=self.n)
+        evaluate_tree(got["tree"] if got else tree, frame.images.observed, self.params.rays,
+                      present_markers(frame.truth))
+        for cams in self.hosts:
+            self._input_payload(0, frame, cams, 0, self.budget_ns, {"frame_pub": 0})
+
+    def _render(self, source: Any, t: int, pred: np.ndarray, truth: np.ndarray) -> Frame:
+        """Frame t's images (timed: the admission counts a render still to do)."""
+        t0 = time.perf_counter_ns()
+        images = source.render(t, truth)
+        took = time.perf_counter_ns() - t0
+        self.render_ns = took if self.render_ns == 0 else int(0.8 * self.render_ns + 0.2 * took)
+        self.counts["render"] = self.counts.get("render", 0) + 1
+        return Frame(frame=t, predictions=pred, images=images, truth=truth)
+
+    def _skip(self, t: int, reason: str, frames: int = 1) -> None:
+        """Frames t .. t + frames − 1 are not sent: counted by reason. A frame skipped during the
+        take gets its line in the frames file; the rest of a take that ends early (``frames`` >
+        1: stopped, or the coordinator lost in lock-step) gets none, however long it was."""
+        self.skipped[reason] += frames
+        if frames > 1:  # the take ends here: frames t on are counted at once, not one by one
+            self.play_end = t
+        if self.rendered_ahead == t:  # rendered while waiting, then not sent after all
+            self.counts["render:unsent"] = self.counts.get("render:unsent", 0) + 1
+        if frames == 1 and self.frames_file is not None and not self.floor:
+            self.frames_file.write(json.dumps({"frame": t, "outcome": "skipped", "reason": reason})
+                                   + "\n")
+
+    def _skip_reason(self, due: int, at: int, now: int, render_ns: int) -> str | None:
+        """Why a real-time frame due at ``due`` is not sent at ``at`` (None: it is). Under the
+        lock."""
+        if at > due + self.period_ns:  # the sim itself fell behind: latest frame wins
+            return "behind"
+        if not self.coordinator_up:  # no tree could come back
+            return "no_coordinator"
+        return self.admission.decide(due, at, now, render_ns, self.in_flight)
+    def _stopped(self, t: int) -> bool:
+        """Frame t is next; True if an operator's stop came: the frames not played are counted."""
+        self.next_frame = t
+        if not self.stop.is_set():
+            return False
+        with self.lock:
+            self._skip(t, "stopped", self.params.frames - t)
+        return True
+
+    def _play_lockstep(self, source: Any, first: Frame) -> None:
+        """Every frame goes, when the tree of the one before is in; frame t is rendered while the
+        tree of t − 1 is out (the bus floor sends frame 0 again and again, nothing rendered)."""
+        for t in range(self.params.frames):
+            if self._stopped(t):
+                break
+            frame = first if t == 0 or self.floor else self._render(source, *source.advance())
+            with self.lock:
+                if t > 0:
+                    self._wait(wire.now_ns() + int(self.tree_timeout_s * 1e9), want=t - 1)
+                if not self.coordinator_up and not self._await_coordinator(t):
+                    self._skip(t, "no_coordinator", self.params.frames - t)
+                    break
+                if self.stop.is_set():
+                    self._skip(t, "stopped", self.params.frames - t)
+                    break
+                self._send(t, frame, wire.now_ns())
+
+    def _play_realtime(self, source: Any, first: Frame, t0: int) -> None:
+        """Frame t is due at ``t0`` + t × period whatever the trees do; the world moves on every
+        frame, a frame is rendered only if it is sent (the bus floor: frame 0 again and again)."""
+        for t in range(self.params.frames):
+            if self._stopped(t):
+                break
+            frame: Frame | None = first
+            world = None
+            if t > 0 and not self.floor:
+                world = source.advance()  # the world moves on every frame, sent or skipped
+                frame = None
+            self._realtime_frame(source, t, t0 + t * self.period_ns, frame, world)
+
+    def _realtime_frame(self, source: Any, t: int, due: int, frame: Frame | None,
+                        world: tuple[int, np.ndarray, np.ndarray] | None) -> None:
+        """Frame t, due at ``due``: sent at its due time or skipped (the decision before the
+        render; rendered ahead while waiting if it is predicted to go)."""
+        if frame is None:  # render ahead while waiting, if it will be sent at its due time
+            with self.lock:
+                now = wire.now_ns()
+                ahead = now + self.render_ns <= due and \
+                    self._skip_reason(due, due, now, self.render_ns) is None
+            if ahead:
+                frame = self._render(source, *world)
+                self.rendered_ahead = t
+        with self.lock:
+            self._wait(due)
+            now = wire.now_ns()
+            # A frame is in flight until its tree is in, late or not: counting only those within
+            # their budget would let a backlog build behind a slow coordinator. Past the horizon
+            # a tree is given up on (a coordinator that died).
+            horizon = max(10 * self.budget_ns, 1_000_000_000)
+            self.in_flight = {f for f in self.in_flight if self.due[f] + horizon > now}
+            reason = self._skip_reason(due, now, now, 0 if frame is not None else self.render_ns)
+            if reason is not None:
+                self._skip(t, reason)
+                return
+            if frame is not None:
+                self._send(t, frame, due)
+                return
+        frame = self._render(source, *world)  # admitted: rendered now, outside the lock
+        with self.lock:
+            if not self.coordinator_up:  # it went during the render
+                self._skip(t, "no_coordinator")
+                return
+            self._send(t, frame, due)
+
+    def _last_trees(self) -> None:
+        """The take's end: wait for every frame still in flight, bounded by its budget (lock-step:
+        the tree timeout), then briefly for stragglers of earlier frames."""
+        period = self.period_ns
+        with self.lock:
+            self.playing = False  # token changes from here on are the take's own end
+            if self.in_flight:
+                last = max(self.in_flight)
+                limit = self.due[last] + self.budget_ns + 2 * period
+                if self.pace == "lockstep":
+                    limit = wire.now_ns() + int(self.tree_timeout_s * 1e9)
+                self._wait(int(limit), want=last)
+                self._wait(wire.now_ns() + 2 * period)  # stragglers of earlier frames
+
+    def _await_coordinator(self, t: int) -> bool:
+        """Lock-step with the coordinator down: wait for its ready token (up to the start-up
+        timeout). False if it did not come back: the rest of the take is not played."""
+        self.log.warning("frame %d: waiting up to %.0f s for the coordinator", t,
+                         self.startup_timeout_s)
+        deadline = time.monotonic() + self.startup_timeout_s
+        with self.lock:
+            while not (self.coordinator_up or self.stop.is_set()) and time.monotonic() < deadline:
+                self._cond.wait(max(0.01, min(1.0, deadline - time.monotonic())))
+            if self.coordinator_up or self.stop.is_set():
+                # After a router restart every node re-declares itself; a frame sent before a
+                # camera's subscriptions are back would wait out the tree deadline for its rows.
+                rejoin = time.monotonic() + REJOIN_S
+                while not (set(self.expect) <= self.ready_cams or self.stop.is_set()) and \
+                        time.monotonic() < rejoin:
+                    self._cond.wait(max(0.01, rejoin - time.monotonic()))
+                return True
+        self.log.error("no coordinator for %.0f s: the take ends at frame %d",
+                       self.startup_timeout_s, t)
+        self.coordinator_lost = True
+        return False
