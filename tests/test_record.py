@@ -164,3 +164,14 @@ def test_launch_record_holds_the_take(tmp_path: Path, procs) -> None:  # noqa: A
         assert np.isclose(rows[0]["Scalars:scalars"][0], expect[t])
     kept = data["/metrics/kept"][5][0]["Scalars:scalars"][0]
     assert kept == results["latency"]["take"]["kept"]
+
+
+def test_launch_refuses_a_record_it_could_not_write_before_the_take(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "take"
+    assert main(["launch", "--cameras", "2", "--markers", "5", "--frames", "2", "--out", str(out),
+                 "--record", str(tmp_path / "take.mp4")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"camsel launch: error: --record must name a .rrd file, got "
+                   f"'{tmp_path / 'take.mp4'}'"]
+    assert not out.exists()  # nothing started, nothing written
