@@ -89,17 +89,25 @@ def test_secured_router_counts_each_forgery_by_user_and_key(tmp_path: Path) -> N
     assert d["total"] == 13
 
 
+def _standalone(procs, auth: Path, log: Path) -> tuple[str, subprocess.Popen]:  # noqa: ANN001
+    """`camsel router --auth-dir auth` on a free port, once it listens: (endpoint, process)."""
+    from _procs import first_line
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = procs.start([sys.executable, "-m", "camsel_cli.cli", "router", "--listen", endpoint,
+                          "--auth-dir", str(auth)], log=log, pipe=True)
+    assert first_line(router, 60) == f"router listening on {endpoint}"
+    return endpoint, router
+
+
 def test_standalone_router_reports_refusals_on_query_and_on_exit(tmp_path: Path) -> None:
-    from _procs import Procs, first_line
+    from _procs import Procs
 
     auth = tmp_path / "auth"
     files = security.generate(auth, RUN, [[0]])
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs = Procs()
     try:
-        router = procs.start([sys.executable, "-m", "camsel_cli.cli", "router", "--listen", endpoint,
-                              "--auth-dir", str(auth)], log=tmp_path / "router.err", pipe=True)
-        assert first_line(router, 60) == f"router listening on {endpoint}"
+        endpoint, router = _standalone(procs, auth, tmp_path / "router.err")
         p = f"camsel/{RUN}"
         with zenoh.open(client_config([endpoint], auth_file=files["camnode-0"])) as cam, \
                 zenoh.open(client_config([endpoint], auth_file=files["operator"])) as op:
@@ -180,3 +188,33 @@ def test_every_subscription_and_send_of_a_clean_take_is_allowed(tmp_path: Path,
     assert got["drops"]["router"] == {"total": 0, "by_user": {}, "by_key": {}, "by_message": {}}
     assert got["latency"]["take"]["kept"] == 8, got["latency"]["take"]
     assert json.loads((tmp_path / "take" / "router.json").read_text())["secured"] is True
+
+
+@pytest.mark.integration
+def test_launch_on_a_standalone_router_reports_its_refusals(tmp_path: Path) -> None:
+    """`launch --router --auth-dir` on a `camsel router --auth-dir`: the router's counts (3
+    forged stops before the take, nothing refused during it) land in results.json."""
+    from _procs import Procs
+
+    run, auth = "standalone", tmp_path / "auth"
+    files = security.generate(auth, run, [[0], [1], [2]])
+    procs = Procs()
+    try:
+        endpoint, _ = _standalone(procs, auth, tmp_path / "router.err")
+        with zenoh.open(client_config([endpoint], auth_file=files["camnode-2"])) as cam:
+            for _ in range(3):
+                cam.put(f"camsel/{run}/control", b"forged stop")
+            cam.put(f"camsel/{run}/rows/2", b"its own")  # in order behind them
+        out = tmp_path / "take"
+        r = subprocess.run([sys.executable, "-m", "camsel_cli.cli", "launch", "--cameras", "3",
+                            "--markers", "20", "--frames", "5", "--pace", "lockstep", "--router",
+                            endpoint, "--auth-dir", str(auth), "--run-id", run, "--json", "--out",
+                            str(out), "--startup-timeout", "60", "--tree-timeout", "10"],
+                           capture_output=True, text=True, timeout=240)
+        assert r.returncode == 0, r.stderr[-2000:]
+        refused = json.loads(r.stdout)["drops"]["router"]
+        assert refused == {"total": 3, "by_user": {"camnode-2": 3},
+                           "by_key": {f"camsel/{run}/control": 3},
+                           "by_message": {"put (ingress)": 3}}, refused
+    finally:
+        procs.stop_all()

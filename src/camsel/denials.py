@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import fcntl
 import io
+import json
 import os
 import re
 import sys
@@ -34,9 +35,10 @@ from typing import Any
 
 import zenoh
 
+from camsel import wire
 from camsel.geometry import listed
 
-__all__ = ["ACL_TARGET", "Capture", "Denials", "parse_lines", "summary"]
+__all__ = ["ACL_TARGET", "Capture", "Denials", "parse_lines", "summary", "refused_key", "ask"]
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 PIPE_BYTES = 1 << 20
@@ -266,3 +268,22 @@ def summary(d: dict[str, Any]) -> str:
         return listed([f"{k} {v}" for k, v in counts.items()], 3)
     return (f"{d['total']} message(s) refused by the router's access control (by user: "
             f"{top(d['by_user'])}; by key: {top(d['by_key'])})")
+
+
+def refused_key(run: str) -> str:
+    """``camsel/<run>/router/refused``: where `camsel router --auth-dir` answers its counts."""
+    return f"{wire.PREFIX}/{wire.check_run(run)}/router/refused"
+
+
+def ask(session: zenoh.Session, run: str, timeout_s: float = 2.0) -> dict[str, Any] | None:
+    """The refusals so far of the `camsel router` that ``session`` is on (an operator's session
+    of run ``run``), or None if no such router answers (a zenohd, an open router)."""
+    try:
+        for reply in session.get(refused_key(run), timeout=timeout_s):
+            if reply.ok is not None:
+                d = json.loads(reply.ok.payload.to_bytes())
+                if isinstance(d, dict) and isinstance(d.get("total"), int):
+                    return d
+    except (zenoh.ZError, ValueError):
+        return None
+    return None

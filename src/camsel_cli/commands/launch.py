@@ -54,6 +54,7 @@ import zenoh
 from camsel import profiling, security, topology, wire
 from camsel.clock import CLOCKS
 from camsel.denials import Capture
+from camsel.denials import ask as denials_ask
 from camsel.denials import summary as refusals
 from camsel.errors import InputError
 from camsel.geometry import Rig, listed
@@ -423,19 +424,18 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
                 view.close()
             interrupt.restore()
         router_cpu_s, router_run_s = time.process_time() - cpu0, time.process_time() - cpu_ready
+        asked = denials_ask(router.session, run) if external is not None and auth else None
+    # What the router refused: the embedded one's counted here, a camsel router's asked for.
+    refused_counts = denials.as_dict() if denials is not None else asked
     p = {**params.as_dict(), "cameras": n}
-    run_info = {"id": run, "router": router.endpoint, "embedded_router": args.router is None,
-                "secured": auth is not None,
-                "exchange": args.exchange, "per_process": args.per_process,
-                "pace": args.pace, "frames": params.frames, "out": str(out),
-                **({"rate_auto": auto} if auto else {})}
+    run_info = _run_info(args, plan, router.endpoint, auth is not None, auto)
     restarts = {c.name: c.restarts for c in procs.children if c.restarts}
     if status == "failed" or not sim_out.is_file():
         # No take to report: say so in results.json, so nothing older looks current.
         (out / "results.json").write_text(json.dumps(
             {"status": status if status != "complete" else "failed", "reason": reason,
              "params": p, "run": run_info, "faults": {"exits": exits, "restarts": restarts},
-             **({} if denials is None else {"drops": {"router": denials.as_dict()}})}) + "\n")
+             **({} if refused_counts is None else {"drops": {"router": refused_counts}})}) + "\n")
         if status == "cut_short":
             raise CutShort(interrupt.signum, reason)
         raise InputError(f"{reason}; see {out / 'logs'}")
@@ -455,12 +455,21 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     lat["camnode_rss_mb"] = _camnode_rss(result["processes"]["rss_mb"])
     if absent:
         result["drops"]["absent_cameras"] = sorted(absent)
-    if denials is not None:  # what the embedded router's access control refused, and whose
-        result["drops"]["router"] = denials.as_dict()
+    if refused_counts is not None:  # what the router's access control refused, and whose
+        result["drops"]["router"] = refused_counts
     _write_results(out, result, report)
     if status == "cut_short":
         raise CutShort(interrupt.signum, reason, result)
     return result
+
+
+def _run_info(args: argparse.Namespace, plan: LaunchPlan, endpoint: str, secured: bool,
+              auto: dict[str, Any] | None) -> dict[str, Any]:
+    """results.json ``run``: the run id, its router, whether it was secured, how it ran."""
+    return {"id": plan.run, "router": endpoint, "embedded_router": args.router is None,
+            "secured": secured, "exchange": args.exchange, "per_process": args.per_process,
+            "pace": args.pace, "frames": plan.params.frames, "out": str(plan.out),
+            **({"rate_auto": auto} if auto else {})}
 
 
 def _write_results(out: Path, result: dict[str, Any], report: bool) -> None:

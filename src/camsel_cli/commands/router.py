@@ -28,8 +28,8 @@ from contextlib import nullcontext
 
 import zenoh
 
-from camsel import security, wire
-from camsel.denials import Capture
+from camsel import security
+from camsel.denials import Capture, refused_key
 from camsel.denials import summary as refusals
 from camsel.errors import InputError
 from camsel.zconf import check_endpoint, error_text, load_config, router_config, secure_router
@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         with session:
             if refused is not None:  # its own session's queryable: not subject to the rules
                 session.declare_queryable(
-                    f"{wire.PREFIX}/{run_id}/router/refused",
+                    refused_key(run_id),
                     lambda q: q.reply(q.key_expr, json.dumps(refused.as_dict())))
             if args.json:
                 print(json.dumps({"router": "listening", "endpoints": listen}), flush=True)
