@@ -85,3 +85,16 @@ def test_profile_says_what_the_take_lost_with_camera_names() -> None:
     assert "drops: no payload refused; 2 tree(s) built without some cameras' rows (cameras " \
            "3 (cam821); see faults)" in lines
     assert "fault: camera 3 (cam821) missing from 2 tree(s) of frames 4..5 (absent)" in lines
+
+
+def test_nodes_not_ready_are_named_with_their_cameras(tmp_path) -> None:  # noqa: ANN001
+    from camsel import wire
+    from camsel_cli.commands.launch import Processes, _not_ready
+
+    rig = _named_rig(3)
+    procs = Processes(tmp_path, {"camnode-0": ([0, 1], rig.camera_labels([0, 1])),
+                                 "camnode-2": ([2], rig.camera_labels([2]))})
+    missing = {wire.ready_key("r1", "camnode", 2), wire.ready_key("r1", "coordinator", 0)}
+    assert _not_ready(missing, "r1", procs) == "camnode-2 (camera 2 (cam814)), coordinator"
+    assert _not_ready({wire.ready_key("r1", "camnode", 1)}, "r1", procs) == \
+        "camnode-0 (camera 0 (cam800), 1 (cam807))"

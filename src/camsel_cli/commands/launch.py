@@ -694,7 +694,8 @@ def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeo
                                  f"{d.proc.returncode}) during start-up; "
                                  f"see its log in {procs.log_dir}")
             if time.monotonic() - t0 > timeout:
-                raise InputError(f"{len(missing)} node(s) not ready after {timeout:.0f} s")
+                raise InputError(f"{len(missing)} node(s) not ready after {timeout:.0f} s: "
+                                 f"{_not_ready(set(missing), run, procs)}")
     finally:
         presence.undeclare()
     elapsed = time.monotonic() - t_spawn
@@ -702,6 +703,15 @@ def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeo
         print(f"camsel launch: {len(cams)} camera nodes + coordinator ready in "
               f"{elapsed:.1f} s (since the first process started)", file=sys.stderr)
     return elapsed
+
+
+def _not_ready(missing: set[str], run: str, procs: Processes) -> str:
+    """The processes behind the ready tokens ``missing``, each camnode with its cameras named."""
+    names = [f"{name} (camera {labels})" for name, (ids, labels) in procs.hosted.items()
+             if any(wire.ready_key(run, "camnode", j) in missing for j in ids)]
+    if wire.ready_key(run, "coordinator", 0) in missing:
+        names.append("coordinator")
+    return listed(names)
 
 
 def _cpu_by_role(cpu: dict[str, float]) -> dict[str, float]:
