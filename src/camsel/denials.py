@@ -61,6 +61,7 @@ class Denials:
         self.by_key: Counter[str] = Counter()
         self.by_message: Counter[str] = Counter()
         self.total = 0
+        self.counted = True  # False: this process has no standard output to read zenoh's log from
         self._lock = threading.Lock()
 
     def add(self, user: str, message: str, key: str) -> None:
@@ -80,7 +81,8 @@ class Denials:
             return {"total": self.total,
                     **{name: dict(c.most_common()) for name, c in
                        (("by_user", self.by_user), ("by_key", self.by_key),
-                        ("by_message", self.by_message))}}
+                        ("by_message", self.by_message))},
+                    **({} if self.counted else {"counted": False})}
 
 
 class _Parser:
@@ -158,17 +160,26 @@ class _Redirect:
     @classmethod
     def open(cls, sink: Denials) -> None:
         with cls.lock:
-            cls.start_logging()
             cls.sinks.append(sink)
+            if sys.__stdout__ is None:  # started without fd 1: any file may hold that number now
+                sink.counted = False
+                return
+            cls.start_logging()
             if cls.saved is not None:
                 return
-            sys.stdout.flush()
+            _flush()
             r, w = os.pipe()
             try:
                 fcntl.fcntl(w, 1031, PIPE_BYTES)  # F_SETPIPE_SZ (Linux)
             except OSError:
                 pass
-            cls.saved = os.dup(1)
+            try:
+                cls.saved = os.dup(1)
+            except OSError:  # no standard output at all: zenoh's lines go nowhere, none counted
+                os.close(r)
+                os.close(w)
+                sink.counted = False
+                return
             os.dup2(w, 1)
             os.close(w)
             cls.stdout = sys.stdout
@@ -183,11 +194,13 @@ class _Redirect:
     @classmethod
     def close(cls, sink: Denials) -> None:
         with cls.lock:
+            if sink not in cls.sinks:
+                return
             last = len(cls.sinks) == 1 and cls.saved is not None
             if last:
                 # fd 1 back: the pipe's last writer is gone, so the reader drains it and ends
                 # (every line written so far is counted before this returns).
-                sys.stdout.flush()
+                _flush()
                 if sys.stdout is not cls.stdout and cls.stdout is not None:
                     sys.stdout.close()
                     sys.stdout = cls.stdout
@@ -222,6 +235,11 @@ class _Redirect:
         if rest:
             _write_all(out, rest)
         os.close(fd)
+
+
+def _flush() -> None:
+    if sys.stdout is not None:  # None: started without a standard output
+        sys.stdout.flush()
 
 
 def _on_fd1(stream: Any) -> bool:
@@ -261,6 +279,8 @@ class Capture:
 
 def summary(d: dict[str, Any]) -> str:
     """One line for people from :meth:`Denials.as_dict`: the count, the top users and keys."""
+    if d.get("counted") is False:
+        return "the router's refusals were not counted (no standard output to read its log from)"
     if not d["total"]:
         return "no message refused by the router's access control"
 
