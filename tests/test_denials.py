@@ -218,3 +218,18 @@ def test_launch_on_a_standalone_router_reports_its_refusals(tmp_path: Path) -> N
                            "by_message": {"put (ingress)": 3}}, refused
     finally:
         procs.stop_all()
+
+
+def test_launch_without_a_standard_output_says_it_did_not_count(tmp_path: Path) -> None:
+    """No fd 1 to read zenoh's log from: the take runs, and results.json says nothing was counted
+    (not that nothing was refused)."""
+    import os
+
+    out = tmp_path / "take"
+    r = subprocess.run([sys.executable, "-m", "camsel_cli.cli", "launch", "--cameras", "3",
+                        "--markers", "20", "--frames", "4", "--pace", "lockstep", "--no-progress",
+                        "--out", str(out)], stderr=subprocess.PIPE, text=True, timeout=240,
+                       preexec_fn=lambda: os.close(1))
+    assert r.returncode == 0, r.stderr[-2000:]
+    refused = json.loads((out / "results.json").read_text())["drops"]["router"]
+    assert refused == {"total": 0, "by_user": {}, "by_key": {}, "by_message": {}, "counted": False}
