@@ -156,9 +156,10 @@ async def test_launch_equals_simulate_realtime(tmp_path: Path, exchange: str) ->
     full = check_equal_to_simulate(tmp_path, out, run_args, 60)
     lat = full["latency"]
     assert lat["pace"] == "realtime" and lat["take"]["skipped"] == 0
-    # Paced by the clock: frame t was due 1/30 s after frame t-1, whatever the trees did.
-    due = np.array(full["raw"]["due_ns"])
-    assert np.all(np.diff(due) == int(1e9 / 30))
+    # Paced by the clock: frame t ≥ 1 was due 1/30 s after frame t-1, whatever the trees did,
+    # from the moment the tree of frame 0 (sent alone, before the clock) came in.
+    due, rx = np.array(full["raw"]["due_ns"]), np.array(full["raw"]["tree_rx_ns"])
+    assert np.all(np.diff(due[1:]) == int(1e9 / 30)) and due[1] == rx[0] + int(1e9 / 30)
 
 
 async def test_missing_camnode_is_listed(tmp_path: Path) -> None:

@@ -152,11 +152,13 @@ class _Server:
     """A coordinator stand-in for the sim without a bus: frames are served one at a time,
     first in first out, ``service_s`` each, and their trees handed to the sim as Zenoh would."""
 
-    def __init__(self, sim, tree, service_s: float) -> None:
+    def __init__(self, sim, tree, service_s: float, first_s: float | None = None) -> None:
         import queue
         import threading
 
         self.sim, self.tree, self.service_s = sim, tree, service_s
+        self.first_s = service_s if first_s is None else first_s  # frame 0's service
+        self.budgets: dict[int, int] = {}  # frame → the budget_ns it carried
         self.queue: queue.Queue = queue.Queue()
         # Per frame sent: (frames already waiting or being served, had a tree come back yet).
         self.queued_at_send: list[tuple[int, bool]] = []
@@ -175,7 +177,9 @@ class _Server:
         from camsel import wire
         while (payload := self.queue.get()) is not None:
             msg = wire.decode(payload)
-            time.sleep(self.service_s)  # the pipeline's compute, one frame at a time
+            self.budgets[msg["frame"]] = msg["budget_ns"]
+            # The pipeline's compute, one frame at a time.
+            time.sleep(self.first_s if msg["frame"] == 0 else self.service_s)
             reply = wire.encode(wire.make_tree(self.sim.run, msg["frame"], self.tree, [], 0,
                                                msg["due_ns"], msg["budget_ns"]))
             with self.sim.lock:
@@ -187,6 +191,23 @@ class _Server:
         self.thread.join(10)
 
 
+def _play_served(sim, service_s: float, first_s: float | None = None) -> _Server:
+    """Play ``sim``'s take against a :class:`_Server` (4 cameras' trees) and tally every frame."""
+    from coordinator.tree import association_tree
+
+    server = _Server(sim, association_tree(np.zeros((4, 4)), "greedy", "quantity"), service_s,
+                     first_s)
+    sim.frame_pub, sim.input_pubs, sim.coordinator_up = server, [], True
+    try:
+        sim.play()
+    finally:
+        server.close()
+    with sim.lock:
+        sim._tally_until(sim.params.frames - 1)
+        sim.frames_file.close()
+    return server
+
+
 def test_overloaded_sim_renders_only_what_it_sends_and_queues_nothing(tmp_path, monkeypatch) -> None:
     """A pipeline far slower than the rate (60 ms a frame, 120 Hz, budget 25 ms): the sim sends
     a frame when the one before is back, never a second behind it once it has measured one, and
@@ -195,7 +216,6 @@ def test_overloaded_sim_renders_only_what_it_sends_and_queues_nothing(tmp_path, 
     import json
 
     from camsel.rigio import save_rig
-    from coordinator.tree import association_tree
     from sim import node as sim_node
     from sim.simulate import RunParams, make_rig
 
@@ -214,15 +234,7 @@ def test_overloaded_sim_renders_only_what_it_sends_and_queues_nothing(tmp_path, 
         return src
 
     monkeypatch.setattr(sim_node, "frame_source", counted)
-    server = _Server(sim, association_tree(np.zeros((4, 4)), "greedy", "quantity"), 0.06)
-    sim.frame_pub, sim.input_pubs, sim.coordinator_up = server, [], True
-    try:
-        sim.play()
-    finally:
-        server.close()
-    with sim.lock:
-        sim._tally_until(F - 1)
-        sim.frames_file.close()
+    server = _play_served(sim, 0.06)
     take, sent = sim.tally.take, sim.tally.sent
     why = (take, sim.skipped, sent, len(renders), server.queued_at_send)
     assert take["total"] == F and sent == len(server.queued_at_send) >= 2, why
@@ -242,6 +254,46 @@ def test_overloaded_sim_renders_only_what_it_sends_and_queues_nothing(tmp_path, 
             assert by[t]["missing"] == [] and by[t]["partial"] == []
         else:
             assert by[t]["outcome"] == "no_tree"
+
+
+def test_frame_zero_goes_alone_and_the_clock_starts_when_its_tree_is_in(tmp_path) -> None:
+    """A take whose first frame is slow (500 ms where the others take 1 ms; 10 Hz, budget
+    300 ms), as every process's first messages make it: frame 0 is sent alone with the lock-step
+    budget on the wire, and frames 1.. are due from the moment its tree came in (t0 = tree 0's
+    arrival, frame t at t0 + t × period), so none of them waits behind it or is judged against a
+    clock that ran while it was out. Frame 0 is judged as any frame (late: 500 ms > 300 ms), and
+    its round trip is not fed to the admission."""
+    import json
+
+    from camsel.rigio import save_rig
+    from sim import node as sim_node
+    from sim.simulate import RunParams, make_rig
+
+    F, period, budget, tree_timeout_s = 6, 100 * MS, 300 * MS, 5.0
+    params = RunParams(cameras=4, markers=20, seed=3, frames=F)
+    save_rig(make_rig(params), tmp_path / "rig.json")
+    sim = sim_node.Sim(params, str(tmp_path / "rig.json"), "first", 10.0, "realtime", 300.0,
+                       [0, 1, 2, 3], 1.0, tree_timeout_s, False,
+                       frames_out=str(tmp_path / "frames.jsonl"))
+    server = _play_served(sim, 0.001, first_s=0.5)
+    rx0 = int(sim.tree_rx[0])
+    why = (sim.tally.take, sim.skipped, server.budgets, rx0)
+    assert server.budgets[0] == int(tree_timeout_s * 1e9), why  # the lock-step budget
+    assert server.queued_at_send[0] == (0, False) and rx0 > 0, why
+    sent = [t for t in range(1, F) if sim.pub[t]]
+    assert sent and sent[0] == 1, why  # nothing in flight at frame 1: it always goes
+    assert server.queued_at_send[1][0] == 0, why  # frame 0 was served and back before it
+    for t in sent:  # the schedule starts at tree 0's arrival
+        assert int(sim.due[t]) == rx0 + t * period and int(sim.pub[t]) >= rx0, (t, why)
+        assert server.budgets[t] <= 8 * budget, (t, why)  # a take's budget, not frame 0's
+    # Frame 0 is scored against the take's budget from its send: 500 ms served → late.
+    lines = {e["frame"]: e for e in map(json.loads, (tmp_path / "frames.jsonl").read_text()
+                                         .splitlines())}
+    assert int(sim.due[0]) <= int(sim.pub[0]) and rx0 - int(sim.due[0]) > budget
+    assert lines[0]["outcome"] == "late" and sim.tally.take["late"] >= 1, why
+    # The admission saw every tree but frame 0's (F − 1 ≤ its 9 samples: all of them kept).
+    want = sorted(int(sim.tree_rx[t]) - int(sim.pub[t]) for t in sent if sim.tree_rx[t])
+    assert sorted(sim.admission._rt) == want, why
 
 
 # --- the take's summary ---------------------------------------------------------------------

@@ -6,8 +6,11 @@ sends each process one ``input/<h>`` message (the predictions and its cameras' b
 order) and the coordinator one small ``frame`` message, keeps the ground truth, and scores each
 tree that comes back on ``tree`` (SPEC §9).
 
-Pacing: ``realtime`` — frame t is due at t0 + t/rate, by the clock, whatever the trees do; frames
-overlap (t+1 goes out before tree t is in). Every frame carries its latency budget
+Pacing: ``realtime`` — frame 0 goes first and alone, before the clock starts, with the lock-step
+budget on the wire (the tree timeout), and its tree is awaited (at most the tree timeout): every
+process's first messages are paid outside the schedule; it is judged as any frame, from its send.
+Frame t ≥ 1 is due at t0 + t/rate, t0 = when tree 0 came in, by the clock, whatever the trees do;
+frames overlap (t+1 goes out before tree t is in). Every frame carries its latency budget
 (the run spec's ``budget_ms``): a tree within it is *kept* if whole, *partial* if it lists missing cameras or
 partial rows, and *late* past it. Work is skipped, never queued, and decided before the frame is
 rendered (the world moves on every frame; only frames that are sent are rendered, ahead of their
@@ -188,7 +191,8 @@ class Sim(Pacing, TakeReport, Node):
         if msg["partial_rows"]:  # whole in cameras, but some rows lacked a neighbour's table
             self.trees_with_partial_rows += 1
             self.partial[t] = int(self.partial[t]) | profiling.PARTIAL_ROWS
-        if self.pace == "realtime":  # cut short by a deadline? (a camera down is not lateness)
+        if self.pace == "realtime" and t > 0:  # frame 0 (alone, one-off costs) is not a sample
+            # Cut short by a deadline? (a camera down is not lateness)
             in_time = not msg["partial_rows"] and set(msg["missing"]) <= set(msg["absent"])
             self.admission.tree(t, int(self.pub[t]), rx, int(self.due[t]), in_time)
         if not self.floor:
@@ -210,7 +214,7 @@ class Sim(Pacing, TakeReport, Node):
 
     def setup(self) -> None:
         run = self.run
-        self.subscribe("tree", wire.tree_key(run), self._on_tree)
+        self.subscribe("tree", wire.tree_key(run), self._on_tree, from_role="coordinator")
         self.subscribe("control", wire.control_key(run), self._on_control)
         for rig in (False, True):  # a view's live scene: built only when asked, from self.scene
             self.queryable("scene", wire.scene_key(run, rig), lambda rig=rig: self._scene_reply(rig))
@@ -264,7 +268,7 @@ class Sim(Pacing, TakeReport, Node):
             return
         self.events.append({"frame": self.next_frame, "t_s": round(
             (wire.now_ns() - self.t_play_ns) / 1e9, 3), "node": f"{role}/{ident}",
-            "ready": up})
+            "ready": up, "cause": self.presence_cause})
         if role == "coordinator":
             self.log.warning("coordinator %s at frame %d", "back" if up else "gone",
                              self.next_frame)
@@ -277,18 +281,16 @@ class Sim(Pacing, TakeReport, Node):
         # real time the others only when they will be sent, the skip decided first.
         first = self._render(source, *source.advance())
         self._warm_up(first)
-        t0 = wire.now_ns() + 2 * self.period_ns
         with self.lock:
             self.playing, self.t_play_ns = True, wire.now_ns()
         if self.pace == "lockstep":
             self._play_lockstep(source, first)
         else:
-            self._play_realtime(source, first, t0)
+            self._play_realtime(source, first)
         self._last_trees()
 
     def stop_everyone(self) -> None:
-        self.put("control", wire.control_key(self.run),
-                 wire.encode(wire.make_control(self.run, "stop")))
+        self.send_stop()  # with the take's token: a stop without it is refused
 
 
 def build_parser() -> argparse.ArgumentParser:

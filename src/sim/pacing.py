@@ -43,8 +43,9 @@ class Pacing:
         finally:
             self._want_tree = False
 
-    def _send(self, t: int, frame: Frame, due: int) -> None:
-        """Frame t's inputs (one per camnode process) and its frame message (coordinator)."""
+    def _send(self, t: int, frame: Frame, due: int, budget: int | None = None) -> None:
+        """Frame t's inputs (one per camnode process) and its frame message (coordinator), with
+        ``budget`` (ns) on the wire if given, else the take's (real time: the admission's)."""
         images, pred = frame.images, frame.predictions
         self._tally_until(t - self.ring.capacity)  # the frame whose place t takes leaves
         self.ring.row(t)
@@ -57,11 +58,11 @@ class Pacing:
             self.in_flight.discard(oldest)
         stamps = {"frame_pub": wire.now_ns()}
         self.pub[t] = stamps["frame_pub"]
-        budget = self.budget_ns
-        if self.pace == "realtime":
+        if budget is None and self.pace == "realtime":
             budget = self.admission.frame_budget(self.in_flight)
             self.lone_frames += budget > self.budget_ns
             self.admission.sent(t, stamps["frame_pub"], self.in_flight)
+        budget = self.budget_ns if budget is None else budget
         self.in_flight.add(t)
         # Between two builds (--rebuild-every) the camnodes get nothing: the coordinator sends
         # the base frame's tree again on the frame message alone.
@@ -154,18 +155,43 @@ class Pacing:
                     break
                 self._send(t, frame, wire.now_ns())
 
-    def _play_realtime(self, source: Any, first: Frame, t0: int) -> None:
-        """Frame t is due at ``t0`` + t × period whatever the trees do; the world moves on every
-        frame, a frame is rendered only if it is sent (the bus floor: frame 0 again and again)."""
-        for t in range(self.params.frames):
+    def _play_realtime(self, source: Any, first: Frame) -> None:
+        """Frame 0 alone (:meth:`_first_alone`), then frame t is due at t0 + t × period whatever
+        the trees do; the world moves on every frame, a frame is rendered only if it is sent (the
+        bus floor: frame 0 again and again)."""
+        if self._stopped(0):
+            return
+        t0 = self._first_alone(first)
+        for t in range(1, self.params.frames):
             if self._stopped(t):
                 break
             frame: Frame | None = first
             world = None
-            if t > 0 and not self.floor:
+            if not self.floor:
                 world = source.advance()  # the world moves on every frame, sent or skipped
                 frame = None
             self._realtime_frame(source, t, t0 + t * self.period_ns, frame, world)
+
+    def _first_alone(self, first: Frame) -> int:
+        """Real time, before the clock starts: frame 0 is sent alone, as in lock-step, and its tree
+        awaited (at most the tree timeout; a stop or the coordinator going ends the wait). Every
+        process's first messages and first real frame are paid here, outside the schedule. It
+        carries the lock-step budget (the tree timeout) on the wire so that the cameras' waits
+        and the coordinator's deadline let it come back whole; it is judged, as any frame,
+        against the take's budget from its send time, and its round trip is not fed to the
+        admission (one-off costs). Returns t0: when tree 0 came in (or the wait ended)."""
+        wait_ns = int(self.tree_timeout_s * 1e9)
+        with self.lock:
+            if not self.coordinator_up:
+                self._skip(0, "no_coordinator")
+                return wire.now_ns()
+            now = wire.now_ns()
+            self._send(0, first, now, budget=wait_ns)
+            self._wait(now + wait_ns, want=0)
+            # Past its wait the coordinator's deadline for it is long gone: frame 0 no longer
+            # holds a place in flight (a tree that still comes is scored, late).
+            self.in_flight.discard(0)
+            return int(self.tree_rx[0]) or wire.now_ns()
 
     def _realtime_frame(self, source: Any, t: int, due: int, frame: Frame | None,
                         world: tuple[int, np.ndarray, np.ndarray] | None) -> None:
