@@ -580,7 +580,7 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
     # replays of finished frames: dropped as late / stale / unexpected, never taken; the same a
     # million frames ahead: dropped as from the future (the sim's frame and input messages set
     # the frame clock: forging those is for access control)
-    assert reasons.get("rows/late", 0) > 0 and reasons.get("tree/unexpected", 0) > 0, reasons
+    assert reasons.get("rows/late", 0) > 0 and reasons.get("tree/wrong_sender", 0) > 0, reasons
     assert reasons.get("rows/unknown-frame", 0) > 0 and reasons.get("tables/future", 0) > 0, reasons
     if exchange == "forward":
         assert reasons.get("bundle/future", 0) > 0, reasons

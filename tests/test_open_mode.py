@@ -10,20 +10,25 @@ offline run, with the attack counted under its reason in results.json.
 from __future__ import annotations
 
 import json
+import signal
 import threading
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
+from test_faults import Take
 from test_fuzz import canon, offline_trees, run_launch, simulate_json
 from test_node_state import camnode, input_of, world  # noqa: F401 — world is a fixture
 
 from camsel import wire
 from camsel.clock import Clock
 from camsel.runspec import RunSpec
-from camsel.runtime import Node
+from camsel.runtime import Node, StallWatch
 from camsel.trust import AHEAD_SLACK, FrameGate
 from camsel.zconf import EmbeddedRouter, client_config
+from coordinator.tree import association_tree
 from sim.simulate import RunParams
 
 RUN = "state"  # test_node_state's run id
@@ -192,6 +197,35 @@ async def attacked_take(tmp_path: Path, run: str, on) -> tuple[dict, dict[str, i
 
 
 @pytest.mark.integration
+async def test_a_stop_without_the_token_is_dropped_by_every_node(tmp_path: Path) -> None:
+    def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
+        if kind == "tree" and msg["frame"] in (1, 2):  # mid-take: a stop as the sim sends it
+            a.put(wire.control_key(a.run), wire.make_control(a.run, "stop"))
+
+    full, reasons, sent = await attacked_take(tmp_path, "open-stop", on)
+    assert sent >= 1
+    by_process = full["drops"]["by_process"]
+    for proc in ("sim", "coordinator/0", *(f"camnode/{j}" for j in range(N))):
+        assert by_process.get(proc, {}).get("control/bad_token", 0) >= 1, (proc, by_process)
+
+
+@pytest.mark.integration
+async def test_trees_from_another_session_are_dropped_by_the_sim(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    C = rng.random((N, N))
+    forged = association_tree(C + C.T, "max")  # not the take's tree: it would score otherwise
+
+    def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
+        if kind == "frame":  # the moment a frame goes out, its tree, before the real one
+            a.put(wire.tree_key(a.run), wire.make_tree(a.run, msg["frame"], forged, [], 0,
+                                                       msg["due_ns"], msg["budget_ns"]))
+
+    full, reasons, sent = await attacked_take(tmp_path, "open-trees", on)
+    assert sent >= FRAMES
+    assert full["drops"]["by_process"]["sim"].get("tree/wrong_sender", 0) >= sent, reasons
+
+
+@pytest.mark.integration
 async def test_frames_from_the_future_are_dropped_not_the_newest(tmp_path: Path) -> None:
     def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
         if kind in ("frame", "input") and msg["frame"] < 3:  # each far ahead, and just past the take
@@ -202,3 +236,43 @@ async def test_frames_from_the_future_are_dropped_not_the_newest(tmp_path: Path)
     assert sent > 0
     assert reasons.get("frame/future", 0) >= 6, reasons  # 2 forgeries of each of frames 0..2
     assert reasons.get("input/future", 0) >= 6 * N, reasons  # the same of each camera's input
+
+
+# ---- true fault records ---------------------------------------------------------------------
+
+def test_stall_watch_says_when_this_process_stalled() -> None:
+    watch = StallWatch(threshold_s=1.5, after_s=2.0)
+    assert not watch.recent()  # not started: never
+    watch._thread = threading.current_thread()  # as started, its beats set by hand below
+    now = time.monotonic()
+    watch._beat = now
+    assert not watch.recent()
+    watch._beat = now - 1.6  # no beat for longer than the threshold: stalled now
+    assert watch.recent()
+    watch._beat, watch._stall_end = now, now - 1.0  # resumed a second ago
+    assert watch.recent()
+    watch._stall_end = now - 2.5
+    assert not watch.recent()
+
+
+@pytest.mark.integration
+def test_the_sims_own_session_timing_out_is_recorded_as_that(tmp_path: Path) -> None:
+    """The sim stopped (SIGSTOP) past its session's lease: the router drops its session, and
+    every node's ready token goes and comes back in the sim's view. Each of those events says
+    its cause is the sim's own session, not the node."""
+    take = Take(tmp_path, "--cameras", "3", "--markers", "30", "--frames", "80", "--rate", "10",
+                "--seed", "2", "--restart", "never")
+    try:
+        assert take.ready.wait(120), "".join(take.err)
+        take.wait_trees(5)
+        take.kill("sim", signal.SIGSTOP)
+        # The stall is the stimulus: longer than the 2 s lease, so the router drops the session.
+        time.sleep(3.5)
+        take.kill("sim", signal.SIGCONT)
+        code, full = take.finish()
+    finally:
+        take.close()
+    events = full["faults"]["events"]
+    assert events, full["faults"]
+    assert {e["cause"] for e in events} == {"own_session"}, events
+    assert {e["node"] for e in events if not e["ready"]} >= {"coordinator/0", "camnode/0"}

@@ -321,9 +321,9 @@ class CamNode(StartUp, Node):
             return
         t = msg["frame"]
         self.stats["trees"] += 1
-        slot = self.slots.pop(t, None)
-        if slot is not None:
-            self._record(t, slot, rx)
+        slot = self.slots.get(t)
+        if slot is not None and slot.rows_sent:  # before: not this frame's tree, or ours is late
+            self._record(t, self.slots.pop(t), rx)
         elif is_static(self.cost):
             if not self.records.has(t) and (row := self.records.row(t)) is not None:
                 row[CAM_STAGES.index("tree_rx")] = rx

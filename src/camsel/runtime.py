@@ -102,7 +102,7 @@ def node_main(parser: argparse.ArgumentParser, argv: list[str] | None,
     try:
         inputs = check_node_arguments(args)
         node = build(inputs, args)
-        node.gate = Node.frame_gate(inputs.spec)
+        node.take_token, node.gate = inputs.spec.token, Node.frame_gate(inputs.spec)
         node.start(inputs.endpoints)
         node.refuse_if_running(node.idents())
         node.admitted()
