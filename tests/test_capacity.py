@@ -9,9 +9,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import resource
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -269,35 +271,96 @@ def _no_strays(root: Path) -> None:
 
 
 CONFIG = ["--cameras", "4", "--markers", "60"]
-BUSY_LOAD = 4.0  # load average per core above which a real-time claim is not tested
+IDLE_CORES = 0.25  # CPU in use (cores, all processes) below which the machine counts as idle
+IDLE_WAIT_S = 60.0  # the longest wait for an idle CPU before a real-time claim is tested anyway
+OTHERS_CORES = 0.5  # CPU used beside our search (cores) that makes a search's miss worth a retry
 
 
-def _skip_if_busy() -> None:
-    """Skip (saying why) when other processes keep the machine's cores several times over: what
-    it keeps in real time then changes from one second to the next, and a take says nothing
-    about the rate a search found a minute before."""
-    load, n = os.getloadavg()[0], os.cpu_count() or 1
-    if load > BUSY_LOAD * n:
-        pytest.skip(f"load average {load:.1f} on {n} cores (> {BUSY_LOAD:g} per core): too busy "
-                    "to test a real-time rate")
+def _cpu_s() -> tuple[float, float]:
+    """(busy, ours): CPU seconds every process of the machine spent since boot (/proc/stat's
+    first line: all but idle and iowait; guest time is inside user), and those of this test's
+    finished children (their whole process trees, each waited for)."""
+    with open("/proc/stat") as f:
+        ticks = [int(x) for x in f.readline().split()[1:9]]
+    busy = (sum(ticks) - ticks[3] - ticks[4]) / os.sysconf("SC_CLK_TCK")
+    ours = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return busy, ours.ru_utime + ours.ru_stime
+
+
+class CpuUse:
+    """The machine's CPU use from when it was made to :meth:`measure`: cores busy on average, all
+    processes and all but this test's finished children (what else a real-time claim shared
+    the machine with)."""
+
+    def __init__(self) -> None:
+        self.wall, (self.busy, self.ours) = time.monotonic(), _cpu_s()
+        self.every = self.others = 0.0
+
+    def measure(self) -> CpuUse:
+        busy, ours = _cpu_s()
+        wall = max(1e-6, time.monotonic() - self.wall)
+        self.every = (busy - self.busy) / wall
+        self.others = max(0.0, busy - self.busy - (ours - self.ours)) / wall
+        return self
+
+    def __str__(self) -> str:
+        return (f"{self.every:.2f} of {os.cpu_count()} cores busy, {self.others:.2f} of them "
+                f"other processes' (1-minute load average {os.getloadavg()[0]:.1f})")
+
+
+def _wait_until_idle() -> str:
+    """Wait until the CPU is idle: under IDLE_CORES busy over a 0.5 s window of /proc/stat (the
+    load average still remembers a minute ago when the CPU has been idle for seconds). At most
+    IDLE_WAIT_S, then the test runs anyway. Returns what was measured, for failure messages."""
+    t0 = time.monotonic()
+    while True:
+        window = CpuUse()
+        time.sleep(0.5)  # the window over which the CPU's use is measured
+        busy = window.measure().every
+        waited = time.monotonic() - t0
+        if busy < IDLE_CORES or waited >= IDLE_WAIT_S:
+            state = "idle" if busy < IDLE_CORES else "still busy: run anyway"
+            return f"{busy:.2f} cores busy after {waited:.0f} s of waiting ({state})"
+
+
+def _search(tmp_path: Path, name: str) -> tuple[dict, CpuUse]:
+    """One capacity search of CONFIG (5–120 Hz, 60 s) into tmp_path/name: its JSON and what the
+    CPU did during it."""
+    use = CpuUse()
+    r = _run([CAMSEL, "capacity", *CONFIG, "--min-rate", "5", "--max-rate", "120",
+              "--capacity-s", "60", "--probe-s", "1.5", "--frames", "100", "--json",
+              "--out", str(tmp_path / name)], SEARCH_TIMEOUT_S)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout), use.measure()
+
+
+def _search_keeping_a_rate(tmp_path: Path) -> tuple[dict, str]:
+    """A search that kept a rate, and what the CPU did before and during it. No rate kept is a
+    failure saying what the probes got and what else used the CPU; once, when other processes
+    used more than OTHERS_CORES during the search (a measured reason), it is run again after
+    the CPU is idle."""
+    idle = _wait_until_idle()
+    got, use = _search(tmp_path, "cap")
+    cpu = f"before the search: {idle}; during it: {use}"
+    if got["rate_hz"] is None and use.others > OTHERS_CORES:
+        idle = _wait_until_idle()
+        got, use = _search(tmp_path, "cap-again")
+        cpu = f"first search (no rate kept): {cpu}; again, before: {idle}; during: {use}"
+    assert got["rate_hz"] is not None, (
+        "no rate >= 5 Hz of 4 cameras kept >= 99 % of its frames: "
+        + ", ".join(capacity.format_probe(p) for p in got["probes"]) + f"; {cpu}")
+    return got, cpu
 
 
 @pytest.mark.integration
 @pytest.mark.realtime
 def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
-    _skip_if_busy()
+    """Run on an idle CPU (awaited, at most IDLE_WAIT_S): the rate a search reports is kept by a
+    take right after it. Never skipped: a miss says what the CPU did meanwhile."""
     try:
-        r = _run([CAMSEL, "capacity", *CONFIG, "--min-rate", "5", "--max-rate", "120",
-                  "--capacity-s", "60", "--probe-s", "1.5", "--frames", "100", "--json",
-                  "--out", str(tmp_path / "cap")], SEARCH_TIMEOUT_S)
-        assert r.returncode == 0, r.stderr
-        got = json.loads(r.stdout)
+        got, cpu = _search_keeping_a_rate(tmp_path)
         probes = got["probes"]
         assert got["search"]["elapsed_s"] <= 60.0 + 10.0  # the budget, less than a probe over
-        if got["rate_hz"] is None:  # every probe missed: the machine is too busy to say anything
-            assert got["stopped"] in ("none", "time")
-            pytest.skip("this machine kept no rate >= 5 Hz of 4 cameras now (others load it): "
-                        + ", ".join(capacity.format_probe(p) for p in probes))
         # The answer agrees with the probes: the rate was kept by every probe played at it, and
         # the first rate above it not kept was missed; the share is recounted from the probes.
         at = [p for p in probes if p["rate_hz"] == got["rate_hz"]]
@@ -318,27 +381,32 @@ def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
         assert got["run_at_hz"] == pytest.approx(0.85 * got["rate_hz"], abs=0.05)
         rate = got["run_at_hz"]
         take = tmp_path / "take"
+        use = CpuUse()
         t = _run([CAMSEL, "launch", *CONFIG, "--rate", f"{rate:g}", "--frames", "300", "--json",
                   "--no-progress", "--out", str(take)], SEARCH_TIMEOUT_S)
         assert t.returncode == 0, t.stderr
         lat = json.loads(t.stdout)["latency"]
         assert lat["rate_hz"] == rate
         assert lat["take"]["kept"] >= 0.99 * lat["take"]["total"], (
-            lat["take"], os.getloadavg(), [capacity.format_probe(p) for p in probes])
+            lat["take"], f"during the take: {use.measure()}; {cpu}",
+            [capacity.format_probe(p) for p in probes])
     finally:
         _no_strays(tmp_path)
 
 
 @pytest.mark.integration
+@pytest.mark.realtime
 def test_launch_rate_auto_plays_at_the_rate_found(tmp_path: Path) -> None:
+    """A real-time claim (its search must keep a rate of 3 cameras): run on an idle CPU, with
+    the other real-time tests; never skipped: no rate kept fails, saying what the CPU did."""
     out = tmp_path / "auto"
     try:
+        idle = _wait_until_idle()
+        use = CpuUse()
         r = _run([CAMSEL, "launch", "--cameras", "3", "--markers", "30", "--rate", "auto",
                   "--capacity-s", "25", "--frames", "60", "--no-progress", "--out", str(out)],
                  SEARCH_TIMEOUT_S)
-        if r.returncode == 2 and "--rate auto: this machine kept no rate" in r.stderr:
-            pytest.skip(f"this machine kept no rate of 3 cameras now (others load it): {r.stderr}")
-        assert r.returncode == 0, r.stderr
+        assert r.returncode == 0, f"{r.stderr.strip()} (before: {idle}; during: {use.measure()})"
         res = json.loads((out / "results.json").read_text())
         doc = json.loads((out / "capacity" / "capacity.json").read_text())
         auto = res["run"]["rate_auto"]
