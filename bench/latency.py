@@ -64,7 +64,8 @@ Sections (all run by default; --only SECTION runs one):
    Columns: frames, kept, skipped (by reason, as in kept), partial, late,
    no_tree; trees/s of the take and of the lock-step run side by side, and realtime / lock-step
    (trees in ÷ (last tree in − first frame sent), from the raw stamps; in brackets whole trees
-   only: no camera missing, no partial row); tree age p99 ms = p99 of (tree in at the sim − frame
+   only: no camera missing, no partial row; frame 0, played alone in both paces before the
+   real-time clock starts, counts in both); tree age p99 ms = p99 of (tree in at the sim − frame
    due) over the trees produced;
    floor p99 ms = the floor run's round trip at the sim (`latency.sim_round_trip`, lockstep: sent
    = due); bound ms = budget + floor p99; within = tree age p99 ≤ bound; growth: p99 of the round
@@ -486,7 +487,8 @@ def section_overload(ctx: Ctx) -> None:
     note = (f"{frames} frames at {hz:g} Hz, after a bus-floor lockstep run of {floor_frames} frames and "
             f"a lock-step run of {lock_frames} frames of the same N, M, K, back to back. trees/s: trees "
             "in at the sim ÷ (last tree in − first frame sent), from the raw stamps, the same for both "
-            "paces; (whole): trees with no camera missing and no partial row. tree age: tree in at the "
+            "paces (frame 0, sent alone before the real-time clock starts, in both); (whole): trees "
+            "with no camera missing and no partial row. tree age: tree in at the "
             "sim − frame due, over the trees produced; bound: budget + the floor's round-trip p99. "
             "Growth from the raw stamps in results.json. Peak RSS is all a result "
             "holds; the sampled columns are VmRSS read from /proc during the take (~50 samples), "
