@@ -225,8 +225,9 @@ def test_zero_noise_tree_rebuilds_every_marker_with_two_clean_blobs_exactly():
 
 
 def test_a_corrected_merged_blob_is_two_true_markers_and_its_point_is_exact():
+    # Seed 5: a frame where a marker is seen through a blob merged with another's (rare).
     p, rig, frame, tree, _ = _frame(cameras=20, markers=300, pixel_noise=0.0, dropout=0.0,
-                                    spurious=0.0)
+                                    spurious=0.0, seed=5)
     rays = back_project(rig, frame.images.centroids, frame.images.offsets, 0.0)
     rec = reconstruct_tree(rays, tree, 2)
     fixed = np.flatnonzero(rec.corrected)

@@ -46,8 +46,8 @@ with a blob where it and another track's marker would have merged is given up (t
 tell the blob's error: such pairs were most of the tree's ghosts beyond all pairs'); then a free
 blob within a merge's reach of a track's projection, in a camera the track has no ray of, is
 corrected to 2 · blob − projection, and the corrected rays (σ twice the centroid's) are matched
-to the free rays as in phase 3, each new track checked as above and kept with ≥
-``MERGED_MIN_RAYS`` rays (:func:`_unmerge`).
+to the free rays as in phase 3; a new track is kept where no track lies within a marker diameter,
+with ≥ ``MERGED_MIN_RAYS`` rays (:func:`_unmerge`).
 
 A point is reported once its track has ≥ r rays; with r = 3 a 2-ray track waits for a third ray
 (or another track) at a higher level, and one that never gets it is dropped at the end.
@@ -857,13 +857,23 @@ def _pair_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> np.nd
 
 def _unmerge(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
     """Phase 4 (the last level): 2-ray tracks of a merged blob given up
-    (:func:`_drop_merged_pairs`), then tracks of merged blobs (:func:`_merged_blobs`), checked
-    against the merge's tracks (:func:`_merge_new`) and grown (phase 2); one left with fewer than
-    ``MERGED_MIN_RAYS`` rays is given up (a corrected ray is twice as noisy, and the rays still
-    free at the end are mostly of markers no other camera sees: two of them meet by chance)."""
+    (:func:`_drop_merged_pairs`), then tracks of merged blobs (:func:`_merged_blobs`): one within a
+    marker diameter of a track already there is given up (the phase adds markers, it does not
+    replace them: on a rig whose blobs merge in clusters, corrected rays outvoted good tracks),
+    the others checked against each other (:func:`_merge_new`) and grown (phase 2); one left
+    with fewer than ``MERGED_MIN_RAYS`` rays is given up (a corrected ray is twice as noisy, and
+    the rays still free at the end are mostly of markers no other camera sees: two of them meet
+    by chance)."""
     seen = _in_view(tr, lay)
     _drop_merged_pairs(tr, seen, work)
     new = _merged_blobs(tr, lay, ident, work, seen)
+    if new.size:  # the phase only adds: a new track within a marker diameter of a track is given up
+        from scipy.spatial import cKDTree  # here: the coordinator's start-up does without scipy
+        old = np.setdiff1d(tr.live(), new)
+        if old.size:
+            d, _ = cKDTree(tr.X[old]).query(tr.X[new],
+                                             distance_upper_bound=2 * tr.rays.marker_radius)
+            tr.dissolve(new[np.isfinite(d)])
     _merge_new(tr, lay, new, ident, work)
     new = new[tr.alive[new]]
     _join_rays(tr, lay, ident, work, new)
