@@ -138,6 +138,9 @@ async def test_launch_equals_simulate_lockstep(tmp_path: Path, cost: str, extra:
     full = await launch_lockstep_equals_simulate(tmp_path, run_args, 40, *extra, *hosting)
     if cost == "static":  # one tree built once, sent with every frame
         assert len({canon(t) for t in full["trees"]}) == 1
+    elif "--cap" not in extra:  # the whole overlap graph: its deliveries follow the topology
+        check_deliveries(tmp_path, full, 8, 40, extra[extra.index("--exchange") + 1],
+                         int(hosting[1]) if hosting else 1)
 
 
 @pytest.mark.realtime
@@ -239,21 +242,28 @@ async def test_bad_payloads_are_dropped_not_fatal(tmp_path: Path, exchange: str)
     assert canon(got["levels"]) == canon(want["levels"])
 
 
-@pytest.mark.parametrize("exchange,per_process", [("mesh", 1), ("forward", 1), ("mesh", 3),
-                                                  ("forward", 3)])
+# (mesh, 1), (forward, 1) and (mesh, 3) are checked on the lock-step takes above (quality with
+# forward and 3 rays, quality with mesh, quantity with mesh and 3 cameras a process), which count
+# their messages the same way: a take of its own for each would only repeat the start-up.
+@pytest.mark.parametrize("exchange,per_process", [("forward", 3)])
 async def test_deliveries_per_frame_follow_the_topology(tmp_path: Path, exchange: str,
                                                         per_process: int) -> None:
-    """Messages counted by every process equal what the topology implies, worked out here from
-    the rig's overlap graph: one input per camnode process and a frame message per frame from the
-    sim; one tables and one rows message per process; tables from each neighbour process (mesh)
-    or one bundle (forward); one tree to everyone."""
-    from camnode.partition import overlap_counts, overlap_graph, space_partition
     frames, n = 30, 8
     code, out, err = await launch(tmp_path, "--cameras", str(n), "--markers", "60", "--frames",
                                   str(frames), "--pace", "lockstep", "--exchange", exchange,
                                   "--per-process", str(per_process), "--json")
     assert code == 0, err
-    got = json.loads(out)
+    check_deliveries(tmp_path, json.loads(out), n, frames, exchange, per_process)
+
+
+def check_deliveries(tmp_path: Path, got: dict, n: int, frames: int, exchange: str,
+                     per_process: int) -> None:
+    """Messages counted by every process of the take in ``tmp_path`` (``got``: its results)
+    equal what the topology implies, worked out here from the rig's overlap graph: one input per
+    camnode process and a frame message per frame from the sim; one tables and one rows message
+    per process; tables from each neighbour process (mesh) or one bundle (forward); one tree to
+    everyone."""
+    from camnode.partition import overlap_counts, overlap_graph, space_partition
     rig = load_rig(tmp_path / "rig.json")
     adj = overlap_graph(overlap_counts(space_partition(rig)))
     hosts = [list(range(i, min(n, i + per_process))) for i in range(0, n, per_process)]
