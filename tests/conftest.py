@@ -17,6 +17,13 @@ from _procs import Procs
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 
+# One BLAS thread in every process the tests start (inherited through the environment), unless
+# the caller chose otherwise. The tests run tens of numpy processes side by side on 2 cores: a
+# second OpenBLAS thread per process only spins (a loop of small SVDs costs twice the CPU in
+# the same wall time) and its start-up costs each process ~30 ms of CPU. Results do not change:
+# the equality tests compare runs made under the same setting.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 # Tests that take far longer than the rest (a long take, a time budget, a browser on a live take):
 # under pytest-xdist they are handed out first, so that none of them starts last and then runs
 # alone while the other workers are idle. The order of a serial run is left as collected.
