@@ -182,7 +182,7 @@ def test_camnode_not_restarted_with_restart_never(tmp_path: Path) -> None:
     assert [(e["node"], e["restarted"]) for e in full["faults"]["exits"]] == [("camnode-4", False)]
     (gap,) = full["faults"]["cameras_missing"]
     assert gap["camera"] == 4 and gap["last"] == frames - 1 and gap["absent"] == gap["frames"]
-    assert "camnode-4 killed by SIGKILL" in "".join(take.err)
+    assert "camnode-4 (camera 4) killed by SIGKILL" in "".join(take.err)
 
 
 def test_coordinator_killed_is_noticed_restarted_and_trees_resume(tmp_path: Path) -> None:
