@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import resource
 import signal
 import sys
 import threading
@@ -30,9 +29,21 @@ from camsel.argparsing import Parser
 from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel.geometry import Rig
+from camsel.process import (  # noqa: F401 — the runtime's names, where they always were
+    ORPHAN_GRACE_S,
+    PARENT_ENV,
+    StallWatch,
+    cpu_seconds,
+    die_with_parent,
+    orphaned,
+    parent_death_signal,
+    parse_ids,
+    rss_mb,
+    setup_logging,
+)
 from camsel.runspec import RunSpec
 from camsel.trust import AHEAD_SLACK, FrameGate, Senders
-from camsel.zconf import CONNECT_TIMEOUT_MS, LEASE_MS, check_endpoint, client_config
+from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
 
 log = logging.getLogger("camsel.runtime")
 
@@ -584,41 +595,6 @@ class Node:
         return {**self.counts, **{f"drop:{k}": v for k, v in self.drops.as_dict().items()}}
 
 
-class StallWatch:
-    """Whether this process itself stalled (stopped, or starved of CPU) long enough for the
-    router to drop its session: a thread that wakes every ``tick_s`` notes each wake-up that
-    came ``threshold_s`` or more after the one before. When the process resumes, its session's
-    tokens of every other node go and come back at once, before or just after that thread wakes:
-    :meth:`recent` says so for both orders."""
-
-    def __init__(self, threshold_s: float = 0.75 * LEASE_MS / 1e3, tick_s: float = 0.1,
-                 after_s: float = 2.0) -> None:
-        self.threshold_s, self.tick_s, self.after_s = threshold_s, tick_s, after_s
-        self._beat = time.monotonic()
-        self._stall_end = -1e9
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="camsel-stall", daemon=True)
-            self._thread.start()
-
-    def _run(self) -> None:
-        while True:
-            time.sleep(self.tick_s)
-            now = time.monotonic()
-            if now - self._beat >= self.threshold_s:
-                self._stall_end = now
-            self._beat = now
-
-    def recent(self) -> bool:
-        """A stall is going on (the thread has not woken for ``threshold_s``) or ended less
-        than ``after_s`` ago."""
-        now = time.monotonic()
-        return self._thread is not None and (now - self._beat >= self.threshold_s
-                                             or now - self._stall_end < self.after_s)
-
-
 def token_of(key: str) -> tuple[str, int] | None:
     """(``"alive"`` or ``"ready"``, node id) of a liveliness key; None for any other key."""
     try:
@@ -672,59 +648,6 @@ class Presence:
         self._sub.undeclare()
 
 
-PARENT_ENV = "CAMSEL_PARENT_PID"  # set by `camsel launch` for its children
-ORPHAN_GRACE_S = 3.0
-_PR_SET_PDEATHSIG = 1
-
-
-def orphaned() -> bool:
-    """Whether this process was started by a launcher (``CAMSEL_PARENT_PID``) that is gone."""
-    parent = os.environ.get(PARENT_ENV)
-    return parent is not None and os.getppid() != int(parent)
-
-
-def parent_death_signal() -> None:
-    """Have the kernel send this process SIGTERM when its parent dies, even by SIGKILL (Linux
-    ``PR_SET_PDEATHSIG``; elsewhere nothing)."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-
-
-def die_with_parent() -> None:
-    """When started by `camsel launch`, get SIGTERM the moment the launcher dies
-    (:func:`parent_death_signal`), so that no node outlives it; if it is already gone, stop now.
-    No effect for a node started by hand or by deploy/run-host.sh."""
-    if os.environ.get(PARENT_ENV) is None:
-        return
-    parent_death_signal()
-    if orphaned():  # the launcher died before the line above: nobody will signal us
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
-def parse_ids(text: str, n_cameras: int | None = None) -> list[int]:
-    """Camera ids from ``"3"``, ``"0-24"`` or ``"0-9,20,30-31"`` (ascending, unique)."""
-    ids: set[int] = set()
-    try:
-        for part in text.split(","):
-            part = part.strip()
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-", 1))
-                if b < a:
-                    raise ValueError
-                ids.update(range(a, b + 1))
-            else:
-                ids.add(int(part))
-    except ValueError:
-        raise InputError(f"bad camera ids {text!r}: expected e.g. 3, 0-24 or 0-9,20") from None
-    if not ids or min(ids) < 0:
-        raise InputError(f"bad camera ids {text!r}: ids must be >= 0")
-    if n_cameras is not None and max(ids) >= n_cameras:
-        raise InputError(f"camera id {max(ids)} is not in the rig (ids 0..{n_cameras - 1})")
-    return sorted(ids)
-
-
 # Credentials file set by check_node_arguments (--auth): one node per process.
 _AUTH_FILE: str | None = None
 
@@ -740,29 +663,3 @@ def open_client(endpoints: list[str], auth_file: str | None = None) -> zenoh.Ses
         first = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
         why = " (or it refused the credentials of --auth)" if auth is not None else ""
         raise InputError(f"cannot reach zenoh router {', '.join(endpoints)}{why}: {first}") from None
-
-
-def cpu_seconds() -> float:
-    """User + system CPU seconds of this process so far."""
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-def rss_mb() -> float:
-    """Peak resident memory of this process, MiB.
-
-    Read from ``VmHWM`` in /proc/self/status where there is one: ``ru_maxrss`` survives fork and
-    exec on Linux, so a node started by a large launcher would report the launcher's peak.
-    """
-    mb = profiling.proc_status_mb("VmHWM")
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 if mb is None else mb
-
-
-def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
-    # Zenoh delivers samples on its own threads, which must take the GIL to enqueue them. With
-    # CPython's default 5 ms switch interval a busy node thread delays every arrival by up to
-    # 5 ms; 0.2 ms keeps hand-offs well under the 8.33 ms frame period.
-    sys.setswitchinterval(float(os.environ.get("CAMSEL_SWITCH_INTERVAL", "0.0002")))
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
-                        format=f"%(asctime)s {name}[{os.getpid()}] %(levelname)s %(message)s")
-    return logging.getLogger(name)
