@@ -276,3 +276,61 @@ def test_the_sims_own_session_timing_out_is_recorded_as_that(tmp_path: Path) -> 
     assert events, full["faults"]
     assert {e["cause"] for e in events} == {"own_session"}, events
     assert {e["node"] for e in events if not e["ready"]} >= {"coordinator/0", "camnode/0"}
+
+
+# ---- the tracked sender, on a real router ---------------------------------------------------
+
+class SimSide(Node):
+    role = "sim"
+
+
+def _await(cond, timeout: float = 10.0) -> bool:
+    """Poll ``cond`` until true or ``timeout`` (a Zenoh callback of another session sets it)."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+@pytest.mark.integration
+def test_a_subscription_from_a_role_takes_only_its_tracked_session() -> None:
+    run = "trusted"
+    report = wire.encode(wire.make_report(run, "coordinator", 0, {}, 0.0, 1.0, ["frame_rx"], [],
+                                          np.zeros((0, 1), dtype=np.int64)))
+    tree = wire.encode(wire.make_tree(run, 0, association_tree(np.ones((3, 3)) - np.eye(3)), [],
+                                      0, 0, 1))
+    got: list[int] = []
+    with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as coord, \
+            zenoh.open(client_config([router.endpoint])) as other:
+        node = SimSide("sim", run)
+        try:
+            node.session = zenoh.open(client_config([router.endpoint]))  # no signal handlers
+            node.subscribe("tree", wire.tree_key(run), lambda k, p, rx: got.append(len(p)),
+                           from_role="coordinator")
+            coord.declare_queryable(wire.stats_key(run, "coordinator", 0),
+                                    lambda q: q.reply(q.key_expr, report))
+            token = coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
+            assert node.senders.wait_learnt("coordinator", 1, 10)
+            assert node.senders.session_of("coordinator") == str(coord.zid())
+            pub = coord.declare_publisher(wire.tree_key(run))
+            pub.put(tree, source_info=zenoh.SourceInfo(pub.id, 0))  # as runtime publishers do
+            assert _await(lambda: len(got) == 1)
+            other.put(wire.tree_key(run), tree)  # another session, no source_info
+            forged = other.declare_publisher(wire.tree_key(run))
+            forged.put(tree, source_info=zenoh.SourceInfo(forged.id, 0))  # its own session's id
+            assert _await(lambda: node.drops.count("tree/wrong_sender") == 2)
+            # A second session answering as the coordinator: the tracked one is unknown now
+            other.declare_queryable(wire.stats_key(run, "coordinator", 0),
+                                    lambda q: q.reply(q.key_expr, report))
+            token.undeclare()
+            token = coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
+            assert node.senders.wait_learnt("coordinator", 2, 10)
+            assert node.senders.session_of("coordinator") is None
+            assert node.drops.count("stats/coordinator_sessions") == 1
+            pub.put(tree, source_info=zenoh.SourceInfo(pub.id, 0))
+            assert _await(lambda: node.drops.count("tree/wrong_sender") == 3)
+            assert len(got) == 1
+        finally:
+            node.close()

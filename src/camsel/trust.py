@@ -80,6 +80,8 @@ class Senders:
         self.run, self.drops, self.lock = run, drops, lock
         self._zid: dict[str, str | None] = {}
         self._tracked: set[str] = set()
+        self._learnt = threading.Condition()
+        self._tries: dict[str, int] = {}  # learning rounds finished, per role
 
     def tracked(self, role: str) -> bool:
         return role in self._tracked
@@ -124,6 +126,14 @@ class Senders:
                 self.drops.drop(f"stats/{role}_sessions", f"{len(zids)} sessions answer as "
                                 f"{role} 0: its messages are refused until one is left")
         log.info("%s 0 is session %s", role, self._zid[role] or f"unknown ({len(zids)} answered)")
+        with self._learnt:
+            self._tries[role] = self._tries.get(role, 0) + 1
+            self._learnt.notify_all()
+
+    def wait_learnt(self, role: str, rounds: int, timeout: float) -> bool:
+        """Block until ``rounds`` learning rounds of ``role`` have finished (or ``timeout``)."""
+        with self._learnt:
+            return self._learnt.wait_for(lambda: self._tries.get(role, 0) >= rounds, timeout)
 
     def accepts(self, role: str, sample: zenoh.Sample) -> bool:
         """Whether ``sample`` comes from ``role``'s tracked session."""
