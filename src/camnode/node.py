@@ -322,7 +322,7 @@ class CamNode(StartUp, Node):
         t = msg["frame"]
         self.stats["trees"] += 1
         slot = self.slots.get(t)
-        if slot is not None and slot.rows_sent:  # before: not this frame's tree, or ours is late
+        if slot is not None and slot.rows_sent:  # one before our rows: not this frame's, or ours are late
             self._record(t, self.slots.pop(t), rx)
         elif is_static(self.cost):
             if not self.records.has(t) and (row := self.records.row(t)) is not None:
