@@ -28,7 +28,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # under pytest-xdist they are handed out first, so that none of them starts last and then runs
 # alone while the other workers are idle. The order of a serial run is left as collected.
 LONG_FIRST = (
-    "tests/test_soak.py::test_soak_2000_frames_no_frame_lost_memory_flat",
+    "tests/test_soak.py::test_soak_no_frame_lost_memory_flat",
     "tests/test_capacity.py::test_launch_rate_auto_plays_at_the_rate_found",
     "tests/test_variants.py::",
     "tests/test_multihost.py::",

@@ -3,9 +3,10 @@
 The unit tests drive the bounded stores (camsel.profiling.StampRing, TakeTally and
 sim.simulate.EvaluationMean) against the whole-take functions they replace, and the sim's
 per-frame state through its own handlers without a bus. The integration test
-runs `camsel launch` for 2,000 lock-step frames on a small rig (bench/soak.py's runner) with a
-history shorter than the take, so every ring wraps, and checks that no frame was lost and that
-no process's resident memory grew by more than a bound from ready to the end of the take.
+runs `camsel launch` for 1,250 lock-step frames on a small rig (bench/soak.py's runner; the
+long soaks are bench/soak.py's) with a history shorter than the take, so every ring wraps, and
+checks that no frame was lost and that no process's resident memory grew by more than a bound
+over the take's second half.
 """
 
 from __future__ import annotations
@@ -24,14 +25,20 @@ from sim.simulate import EvaluationMean
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
 import soak  # noqa: E402 — bench/soak.py, not a package
 
-FRAMES = 2000
+FRAMES = 1250
 CAMERAS = 5
-HISTORY = 500  # < FRAMES: the rings of every node wrap 4 times
-# VmRSS growth allowed per process from frame 500 to the take's last RSS point (frame 1750),
-# MiB. With per-frame records kept in RAM this take grew every camnode by 1.2–1.35 MiB, the
-# coordinator by 1.0 and the sim by 2.1; with the fixed rings by at most 0.45 (0.05–0.2 for
-# most processes): allocator settling, not records.
-RSS_GROWTH_MAX_MB = 0.7
+MARKERS = 10
+HISTORY = 250  # < FRAMES: the rings of every node wrap 5 times
+RSS_FROM, RSS_TO = 500, 1000  # the growth's frames: after start-up, to the last RSS point
+# VmRSS growth allowed per process from frame RSS_FROM to RSS_TO, MiB. Per-frame records kept in
+# RAM grew a process by about 1 KiB a frame (a dict of stamps; with 60 markers, 2,000 frames:
+# every camnode 1.2–1.35 MiB, the coordinator 1.0 and the sim 2.1 over 1,250 frames), so by
+# 0.4 MiB or more over these 500 frames, whatever the markers. With the fixed rings and 10
+# markers a process grew by at most 0.035 MiB here (a machine loaded at 17 on 2 cores): the
+# allocator settling. 60 markers made that settling up to 0.45 MiB, which needed 1,250 frames
+# measured and 2,000 played; 10 markers keep the per-frame arrays small and steady, so a short
+# take tells records from settling.
+RSS_GROWTH_MAX_MB = 0.2
 
 
 def test_stamp_ring_keeps_the_last_frames() -> None:
@@ -179,8 +186,8 @@ def test_sim_keeps_fixed_storage_over_a_long_take(tmp_path: Path) -> None:
 
 
 @pytest.mark.integration
-def test_soak_2000_frames_no_frame_lost_memory_flat(tmp_path: Path) -> None:
-    argv = soak.launch_argv(tmp_path, CAMERAS, FRAMES, 120.0, "lockstep", 60, 1,
+def test_soak_no_frame_lost_memory_flat(tmp_path: Path) -> None:
+    argv = soak.launch_argv(tmp_path, CAMERAS, FRAMES, 120.0, "lockstep", MARKERS, 1,
                             ["--seed", "7", "--save-trees", "--history", str(HISTORY)])
     run = soak.run_soak(tmp_path, argv, period_s=0.5, timeout_s=240.0)
     assert run["code"] == 0, run["stderr"][-3000:]
@@ -215,5 +222,5 @@ def test_soak_2000_frames_no_frame_lost_memory_flat(tmp_path: Path) -> None:
     assert all(0 < v < 1024 for v in procs["rss_ready_mb"].values())
     growth = procs["rss_growth"]
     assert set(growth) == names
-    assert all(g["from_frame"] == 500 and g["to_frame"] == 1750 for g in growth.values()), growth
+    assert all(g["from_frame"] == RSS_FROM and g["to_frame"] == RSS_TO for g in growth.values()), growth
     assert max(g["mb"] for g in growth.values()) < RSS_GROWTH_MAX_MB, growth
