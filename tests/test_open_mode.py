@@ -210,6 +210,38 @@ async def test_a_stop_without_the_token_is_dropped_by_every_node(tmp_path: Path)
 
 
 @pytest.mark.integration
+async def test_a_stop_with_the_token_cuts_the_take_short_and_says_so(tmp_path: Path) -> None:
+    """A stop that carries the take's token (read from the take's run.json, as an operator's
+    tool would) is obeyed: the take ends early, exit 1, and results.json says cut_short, where
+    and why, with the frames played kept."""
+    run = "open-tokened-stop"
+
+    def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
+        if kind == "tree" and msg["frame"] == 2 and not a.sent:
+            token = json.loads((tmp_path / "run.json").read_text())["token"]
+            a.put(wire.control_key(a.run), wire.make_control(a.run, "stop", {"token": token}))
+
+    with EmbeddedRouter() as router:
+        attacker = Attacker(router.endpoint, run, on)
+        try:
+            code, _, err = await run_launch(
+                tmp_path, *ARGS, "--frames", "400", "--pace", "lockstep", "--run-id", run,
+                "--router", router.endpoint, "--insecure", "--restart", "never", timeout=90)
+        finally:
+            attacker.close()
+    assert attacker.sent == 1
+    assert code == 1, err[-3000:]
+    full = json.loads((tmp_path / "results.json").read_text())
+    take = full["latency"]["take"]
+    stopped = take["skipped_by_reason"]["stopped"]
+    assert full["status"] == "cut_short" and 0 < stopped < 400 - 2, (full["status"], take)
+    assert full["reason"] == (f"stopped by a control message at frame {400 - stopped} "
+                              f"({stopped} frames not played)")
+    assert take["kept"] >= 3  # frames 0..2 at least were played and scored
+    assert "take cut short (stopped by a control message" in err
+
+
+@pytest.mark.integration
 async def test_trees_from_another_session_are_dropped_by_the_sim(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     C = rng.random((N, N))

@@ -441,6 +441,10 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         raise InputError(f"{reason}; see {out / 'logs'}")
     result = json.loads(sim_out.read_text())
     _inline_streams(out, result, params.frames)
+    stopped = result["latency"]["take"].get("skipped_by_reason", {}).get("stopped", 0)
+    if status == "complete" and stopped:  # a stop with the take's token came over the bus
+        status, reason = "cut_short", (f"stopped by a control message at frame "
+                                       f"{params.frames - stopped} ({stopped} frames not played)")
     result["status"], result["reason"] = status, reason
     result["faults"] = {**result.get("faults", {}), "exits": exits, "restarts": restarts}
     result["params"] = p
@@ -752,9 +756,10 @@ def _take(args: argparse.Namespace) -> int:
         result = launch(args, echo=not args.json)
     except CutShort as cut:
         print(f"camsel launch: take cut short ({cut.reason}); results: {args.out}", file=sys.stderr)
+        code = 128 + cut.signum if cut.signum else 1  # 1: stopped over the bus, not by a signal
         if cut.result is None:
-            return 128 + cut.signum
-        result, code = cut.result, 128 + cut.signum
+            return code
+        result = cut.result
     if args.json:
         print(json.dumps({**{k: result[k] for k in SIMULATE_KEYS if k in result},
                           "status": result["status"], "run": result["run"],
