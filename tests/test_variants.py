@@ -3,7 +3,9 @@ variant, the pooled table is the mean of the rows, the distributed part plays ev
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 import subprocess
 import sys
@@ -11,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from camsel_cli import cli
 from camsel_cli import variants as app_variants
 
 CAMSEL = [sys.executable, "-m", "camsel_cli.cli"]
@@ -19,6 +22,15 @@ CAMSEL = [sys.executable, "-m", "camsel_cli.cli"]
 def camsel(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     return subprocess.run([*CAMSEL, *args], capture_output=True, text=True, check=check,
                           timeout=600)
+
+
+def simulate_json(*args: str) -> dict:
+    """`camsel simulate ARGS --json`, run in this process: the same command and output, without
+    an interpreter started per row."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert cli.main(["simulate", *args, "--json"]) == 0
+    return json.loads(buf.getvalue())
 
 
 def read_runs(path: Path) -> list[dict[str, str]]:
@@ -44,9 +56,8 @@ def test_each_row_is_what_simulate_gives(small_grid: Path) -> None:
         for rays in ("2", "3"):
             got = [r for r in rows if r["variant"] == variant and r["world"] == "M40xN10"
                    and r["repeat"] == "1" and r["rays"] == rays]
-            res = json.loads(camsel("simulate", "--cameras", "10", "--markers", "40",
-                                    "--frames", "6", "--seed", "1", "--rays", rays, *extra,
-                                    "--json").stdout)
+            res = simulate_json("--cameras", "10", "--markers", "40", "--frames", "6",
+                                "--seed", "1", "--rays", rays, *extra)
             assert len(got) == len(res["levels"]) > 1
             for row, lv in zip(got, res["levels"], strict=True):
                 for k in ("new", "unmatched", "cumulative_share", "ray_comparisons"):
