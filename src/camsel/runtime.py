@@ -43,7 +43,7 @@ from camsel.process import (  # noqa: F401 — the runtime's names, where they a
 )
 from camsel.runspec import RunSpec
 from camsel.trust import AHEAD_SLACK, FrameGate, Senders
-from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config
+from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config, error_text
 
 log = logging.getLogger("camsel.runtime")
 
@@ -660,6 +660,6 @@ def open_client(endpoints: list[str], auth_file: str | None = None) -> zenoh.Ses
     try:
         return zenoh.open(client_config(endpoints, timeout_ms=CONNECT_TIMEOUT_MS, auth_file=auth))
     except zenoh.ZError as exc:
-        first = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
         why = " (or it refused the credentials of --auth)" if auth is not None else ""
-        raise InputError(f"cannot reach zenoh router {', '.join(endpoints)}{why}: {first}") from None
+        raise InputError(f"cannot reach zenoh router {', '.join(endpoints)}{why}: "
+                         f"{error_text(exc)}") from None
