@@ -144,3 +144,16 @@ def test_rate_auto_checks_the_router_before_its_search(tmp_path: Path, used_out:
                     "--out", str(used_out), "--router", f"tcp/127.0.0.1:{port}", "--insecure"],
                    tmp_path, used_out)
     assert msg == f"cannot reach zenoh router tcp/127.0.0.1:{port}: nothing accepts connections there"
+
+
+def test_zenoh_error_text_loses_its_source_paths() -> None:
+    """zconf.error_text: zenoh's own text, its first line, without the `at <file>.rs:L:C` that
+    zenoh appends (a hand-written message as zenoh 1.10 words them)."""
+    from camsel.zconf import error_text
+
+    raw = ("Unable to connect to any of [Single(tcp/127.0.0.1:9)]. Timeout! at "
+           "/home/runner/.cargo/registry/src/index.crates.io/zenoh-1.10.2/src/net/runtime/"
+           "orchestrator.rs:512:13.\nsecond line")
+    assert error_text(RuntimeError(raw)) == \
+        "Unable to connect to any of [Single(tcp/127.0.0.1:9)]. Timeout!"
+    assert error_text(RuntimeError("")) == "RuntimeError"
