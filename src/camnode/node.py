@@ -68,6 +68,7 @@ class CamNode(StartUp, Node):
     """The I/O shell around the camera-side pure functions for the hosted cameras ``ids``."""
 
     role = "camnode"
+    trust_token = "alive"  # the coordinator is ready only after the cameras: learn it earlier
 
     def __init__(self, rig: Rig, ids: list[int], run: str, cost: str, sigma: float,
                  cap: int | None, exchange: str, table_wait_ms: float | None,

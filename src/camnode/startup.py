@@ -2,14 +2,16 @@
 
 Start-up:
   1. compute V_j (SPEC §4); answer queries for it (``voxels/<j>``) and for what this process hosts
-     (``host/<h>``); subscribe to its inputs and the trees; declare ``alive/camnode/<j>``;
+     (``host/<h>``); subscribe to its inputs and the trees (taken only from the coordinator's
+     session, learnt from its ``alive`` token); declare ``alive/camnode/<j>``;
   2. wait for every camera of the rig to be alive (or the start-up timeout), fetch every voxel set
      and derive the overlap graph (SPEC §7) exactly as the offline run does;
   3. dynamic cost: subscribe to the tables the hosted cameras need — each neighbour process's
      ``tables/<h>`` (``--exchange mesh``) or this process's ``bundle/<h>`` from the coordinator's
      relay (``--exchange forward``); static cost: compute the static rows and answer the
      coordinator's query for them;
-  4. declare ``ready/camnode/<j>``.
+  4. once the coordinator's session is learnt (or the start-up timeout), declare
+     ``ready/camnode/<j>``.
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ class StartUp:
         self.declare_reports()
         self.queryable("host", wire.host_key(run, self.host), self._host_reply)
         self.subscribe("control", wire.control_key(run), self._on_control)
-        self.subscribe("tree", wire.tree_key(run), self._on_tree)
+        self.subscribe("tree", wire.tree_key(run), self._on_tree, from_role="coordinator")
         if not is_static(self.cost):
             self.subscribe("input", wire.input_key(run, self.host), self._on_input)
             self.tables_pub = self.publisher("tables", wire.tables_key(run, self.host))
@@ -97,6 +99,7 @@ class StartUp:
         else:
             self._subscribe_tables()
         self._warm_up()
+        self._await_coordinator()
         self.mark_ready()  # start-up's CPU and memory: imports, session, voxel sets
         with self.lock:
             self.is_ready = True
@@ -107,16 +110,26 @@ class StartUp:
                       "cost %s, exchange %s", self.ids[:8], min(degrees), max(degrees),
                       len(self.needs), self.cost, self.exchange)
 
+    def _await_coordinator(self) -> None:
+        """Before the ready tokens (the sim plays once they are up): the coordinator's session,
+        learnt from its alive token, so that its first tree and bundle are not refused as from
+        another session (a coordinator not there yet is learnt whenever it comes)."""
+        if not self.senders.wait_learnt("coordinator", 1, self.startup_timeout_s):
+            self.log.warning("start-up: no coordinator session learnt after %.1f s: its "
+                             "trees and bundles are refused until it is", self.startup_timeout_s)
+
     def _subscribe_tables(self) -> None:
         """Step 3, dynamic cost: the neighbour tables, from their processes or the relay."""
         run = self.run
         if self.exchange == "forward":
             # The relay sends a process that needs every other camera's table the shared bundle
             # (coordinator.relay.dense_hosts, from the same host replies), any other its own.
-            self.subscribe("bundle", wire.bundle_key(run, self.host), self._on_bundle)
+            self.subscribe("bundle", wire.bundle_key(run, self.host), self._on_bundle,
+                           from_role="coordinator")
             others = {c for cams in self._hosts().values() for c in cams} - set(self.ids)
             if others and others <= self.needs:
-                self.subscribe("bundle", wire.bundle_all_key(run), self._on_bundle)
+                self.subscribe("bundle", wire.bundle_all_key(run), self._on_bundle,
+                               from_role="coordinator")
             return
         hosts = self._hosts()
         for h in sorted(h for h, cams in hosts.items()

@@ -162,6 +162,9 @@ class Node:
 
     role = "node"
     n: int | None = None  # cameras in the rig, set by the role: sizes the payload limits
+    #: The token whose coming up has a ``from_role`` subscription learn that role's session
+    #: (:meth:`camsel.trust.Senders.track`).
+    trust_token = "ready"
 
     def __init__(self, name: str, run: str, exchange: str | None = None,
                  clock: Clock | None = None) -> None:
@@ -388,7 +391,7 @@ class Node:
         self._route("receive", kind, "put")
         if from_role is not None and not self.senders.tracked(from_role):
             self._route("receive", "stats", "query")
-            self.senders.track(from_role, self.presence, lambda: self.session)
+            self.senders.track(from_role, self.presence, lambda: self.session, self.trust_token)
         lock, now, drops = self.lock, self.clock.now_ns, self.drops
         tally = self.counter("rx", kind)
         limit = wire.max_payload(kind, self.n)

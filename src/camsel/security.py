@@ -108,12 +108,27 @@ def _addressed(route: topology.Route) -> bool:
     return "<host>" in route.key and route.sender != "camnode" and "camnode" in route.receivers
 
 
-def _recv_key(route: topology.Route, prefix: str, cams: Sequence[int] | None = None) -> str:
+def _recv_key(route: topology.Route, prefix: str, cams: Sequence[int] | None = None,
+              one_sender: bool = False) -> str:
     """The key expression ``route``'s receivers may read: the process's own key if the route is
-    addressed to one camnode process (``cams``: its cameras), else every id of the kind."""
+    addressed to one camnode process (``cams``: its cameras); the sender's role's keys if the
+    receiver asks only that role by this primitive (``one_sender``: a camnode queries the
+    coordinator's report, not every camera's); else every id of the kind."""
     if cams is not None and _addressed(route):
         return _fill(route.key, prefix, str(min(cams)), "*", "**")
+    if one_sender and "<role>/<id>" in route.key:
+        return _fill(route.key, prefix, "*", "*", f"{route.sender}/*")
     return _fill(route.key, prefix, "*", "*", "**")
+
+
+def _one_sender(role: str, exchange: str | None) -> set[tuple[str, str]]:
+    """The (kind, primitive) pairs ``role`` queries from a single sender role (tokens and puts
+    stay by kind: a role's presence wildcards cover every role)."""
+    senders: dict[tuple[str, str], set[str]] = {}
+    for r in topology.routes(exchange):
+        if role in r.receivers and r.how == "query":
+            senders.setdefault((r.kind, r.how), set()).add(r.sender)
+    return {k for k, v in senders.items() if len(v) == 1}
 
 
 def _rule(rules: list[dict[str, Any]], rid: str, messages: list[str], flow: str,
@@ -130,6 +145,7 @@ def _role_rules(rules: list[dict[str, Any]], rid: str, role: str, prefix: str,
     receive side ``addressed`` True / False keeps only the routes addressed to one camnode
     process (:func:`_addressed`) / only the others; None keeps all."""
     by_msgs: dict[tuple[str, tuple[str, ...]], set[str]] = {}
+    single = _one_sender(role, exchange)
     for r in topology.routes(exchange):
         if not send and addressed is not None and _addressed(r) != addressed:
             continue
@@ -140,7 +156,7 @@ def _role_rules(rules: list[dict[str, Any]], rid: str, role: str, prefix: str,
                 by_msgs.setdefault(("egress", tuple(_SEND_EGRESS[r.how])), set()).add(
                     _recv_key(r, prefix))
         elif not send and role in r.receivers:
-            key = _recv_key(r, prefix, cams)
+            key = _recv_key(r, prefix, cams, (r.kind, r.how) in single)
             by_msgs.setdefault(("ingress", tuple(_RECV[r.how])), set()).add(key)
             by_msgs.setdefault(("egress", tuple(_RECV_EGRESS[r.how])), set()).add(key)
     return [_rule(rules, f"{rid}-{i}", list(msgs), flow, keys)

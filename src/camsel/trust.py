@@ -10,9 +10,9 @@ role sends that come from another session.
   newest frame, which would make every real frame after it look stale.
 * :class:`Senders` — the Zenoh session (its id, ``zid``) of a tracked node: learnt from the
   replier of a valid answer on the node's ``stats/<role>/<id>`` queryable each time its ready
-  token comes up, forgotten when it goes. A subscription ``from_role`` takes only samples whose
-  ``source_info`` names that session (:class:`camsel.runtime.Publisher` puts it on every
-  message). Without access control a sender states its own ``source_info``: this stops a client
+  (or alive) token comes up, forgotten when it goes. A subscription ``from_role`` takes only
+  samples whose ``source_info`` names that session (:class:`camsel.runtime.Publisher` puts it
+  on every message). Without access control a sender states its own ``source_info``: this stops a client
   that sends on another node's key from its own session, and a forger that copies the session
   id is seen as a second replier (the tracked session is then unknown, every sample dropped and
   counted); only ``--secure``'s access rules stop a sender for good.
@@ -86,12 +86,15 @@ class Senders:
     def tracked(self, role: str) -> bool:
         return role in self._tracked
 
-    def track(self, role: str, presence: Callable[..., Any], session: Callable[[], Any]) -> None:
-        """Track ``role``'s node 0 (``presence(kind, wildcard, on_change)`` watches its ready
-        token; ``session()`` the session to ask on)."""
+    def track(self, role: str, presence: Callable[..., Any], session: Callable[[], Any],
+              token: str = "ready") -> None:
+        """Track ``role``'s node 0 (``presence(kind, wildcard, on_change)`` watches its
+        ``token``, ``ready`` or ``alive``; ``session()`` the session to ask on). A node whose
+        own start-up must end before that node's does (a camnode: the coordinator is ready only
+        after the cameras) tracks ``alive``, which comes after the stats queryable."""
         self._tracked.add(role)
         self._zid[role] = None
-        want = wire.ready_key(self.run, role, 0)
+        want = (wire.alive_key if token == "alive" else wire.ready_key)(self.run, role, 0)
 
         def on_change(key: str, up: bool) -> None:
             if key != want:
@@ -101,7 +104,8 @@ class Senders:
                 threading.Thread(target=self._learn, args=(role, session()), daemon=True,
                                  name=f"camsel-sender-{role}").start()
 
-        presence("ready", wire.ready_wildcard(self.run, role), on_change)
+        wildcard = (wire.alive_wildcard if token == "alive" else wire.ready_wildcard)(self.run, role)
+        presence(token, wildcard, on_change)
 
     def _learn(self, role: str, session: zenoh.Session | None) -> None:
         if session is None:
