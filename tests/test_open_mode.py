@@ -3,8 +3,9 @@
 Unit tests: the frame gate's bounds, the stop token, the stamp clock a node is given, an error
 inside a handler. Integration: one short lock-step take per attack by a plain Zenoh client on the
 take's router — a stop without the take's token, trees from a session other than the
-coordinator's, frame and input messages from the future — each take must still equal the
-offline run, with the attack counted under its reason in results.json.
+coordinator's (at the sim, and after a camera's rows), relay bundles from another session, frame
+and input messages from the future — each take must still equal the offline run, with the attack
+counted under its reason in results.json.
 """
 
 from __future__ import annotations
@@ -156,7 +157,7 @@ class Attacker:
     def _seen(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         kind = key.split("/")[2]
-        if kind not in ("frame", "input", "tree"):
+        if kind not in ("frame", "input", "tree", "rows"):
             return
         try:
             msg = wire.decode(sample.payload.to_bytes())
@@ -268,6 +269,48 @@ async def test_frames_from_the_future_are_dropped_not_the_newest(tmp_path: Path)
     assert sent > 0
     assert reasons.get("frame/future", 0) >= 6, reasons  # 2 forgeries of each of frames 0..2
     assert reasons.get("input/future", 0) >= 6 * N, reasons  # the same of each camera's input
+
+
+@pytest.mark.integration
+async def test_trees_from_another_session_do_not_end_a_cameras_frame(tmp_path: Path) -> None:
+    """A tree forged the moment a camera's rows go out (so it comes after them, where a tree
+    ends the camera's frame) is refused by every camnode as not from the coordinator's session."""
+    forged = association_tree(np.ones((N, N)) - np.eye(N), "max")
+    seen: set[int] = set()
+
+    def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
+        if kind == "rows" and msg["frame"] >= 0 and msg["frame"] not in seen:
+            seen.add(msg["frame"])
+            a.put(wire.tree_key(a.run), wire.make_tree(a.run, msg["frame"], forged, [], 0,
+                                                       msg["due_ns"], msg["budget_ns"]))
+
+    full, reasons, sent = await attacked_take(tmp_path, "open-cam-trees", on)
+    assert sent >= FRAMES
+    by_process = full["drops"]["by_process"]
+    for proc in (f"camnode/{j}" for j in range(N)):  # every forgery reached every camera
+        assert by_process.get(proc, {}).get("tree/wrong_sender", 0) == sent, (proc, by_process)
+
+
+@pytest.mark.integration
+async def test_bundles_from_another_session_are_dropped_by_the_cameras(tmp_path: Path) -> None:
+    """A bundle of empty tables for every other camera, forged on each camnode process's own
+    bundle key the moment its input goes out (before the relay's): taken, it would end the
+    camera's wait with nothing in it and change the rows; refused, the take equals simulate."""
+    empty = (np.zeros(0, dtype=np.int64), np.zeros(0))
+
+    def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
+        if kind == "input":
+            h, others = msg["cam"], [k for k in range(N) if k not in msg["cams"]]
+            a.put(wire.bundle_key(a.run, h), wire.make_bundle(
+                a.run, msg["frame"], h, others, [empty] * len(others), [0] * len(others),
+                [0] * len(others), [0] * len(others), msg["due_ns"], msg["budget_ns"]))
+
+    full, reasons, sent = await attacked_take(tmp_path, "open-bundles", on)
+    assert sent == FRAMES * N  # one per frame and camnode process (one camera each)
+    by_process = full["drops"]["by_process"]
+    for j in range(N):
+        assert by_process.get(f"camnode/{j}", {}).get("bundle/wrong_sender", 0) == FRAMES, \
+            (j, by_process)
 
 
 # ---- true fault records ---------------------------------------------------------------------
