@@ -868,12 +868,12 @@ def _unmerge(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork) -> None:
     _drop_merged_pairs(tr, seen, work)
     new = _merged_blobs(tr, lay, ident, work, seen)
     if new.size:  # the phase only adds: a new track within a marker diameter of a track is given up
-        from scipy.spatial import cKDTree  # here: the coordinator's start-up does without scipy
         old = np.setdiff1d(tr.live(), new)
-        if old.size:
-            d, _ = cKDTree(tr.X[old]).query(tr.X[new],
-                                             distance_upper_bound=2 * tr.rays.marker_radius)
-            tr.dissolve(new[np.isfinite(d)])
+        x = tr.X[old, 0]
+        order = x.argsort()
+        i, j = window_pairs(tr.X[new, 0], np.full(new.size, 2 * tr.rays.marker_radius), x[order])
+        gap = tr.X[new[i]] - tr.X[old[order[j]]]
+        tr.dissolve(new[i[dot3(gap, gap) < (2 * tr.rays.marker_radius) ** 2]])
     _merge_new(tr, lay, new, ident, work)
     new = new[tr.alive[new]]
     _join_rays(tr, lay, ident, work, new)
