@@ -126,18 +126,138 @@ def test_simulate_record_writes_camsel_records_recording(tmp_path: Path,
     assert _plain(data) == _plain(read_back(tmp_path / "again.rrd"))
 
 
-@pytest.mark.parametrize(("extra", "why"), [
-    ([], "--record needs --out DIR"),
-    (["--out", "OUT"], "--record must name a .rrd file, got"),
-])
+def test_simulate_record_without_out_is_the_same_run_and_recording(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """No --out: the recording is made from a temporary folder, removed afterwards; the run
+    printed and recorded is the one --out writes."""
+    import tempfile
+
+    run = ["simulate", "--cameras", "4", "--markers", "12", "--frames", "3", "--seed", "4",
+           "--no-progress", "--json"]
+    before = set(Path(tempfile.gettempdir()).glob("camsel-simulate-*"))
+    assert main([*run, "--record", str(tmp_path / "alone.rrd")]) == 0
+    alone = capsys.readouterr()
+    assert set(Path(tempfile.gettempdir()).glob("camsel-simulate-*")) == before  # removed
+    assert alone.err.splitlines() == [
+        f"camsel simulate: recording of 3 frames and 4 cameras -> {tmp_path / 'alone.rrd'} "
+        f"(open it with: rerun {tmp_path / 'alone.rrd'})"]
+    assert main([*run]) == 0
+    # the same run (but for its measured times), and no c3d files named: they are gone
+    assert _untimed(json.loads(alone.out)) == _untimed(json.loads(capsys.readouterr().out))
+    assert main([*run, "--out", str(tmp_path / "run"), "--record", str(tmp_path / "out.rrd")]) == 0
+    assert _plain(read_back(tmp_path / "alone.rrd")) == _plain(read_back(tmp_path / "out.rrd"))
+
+
+def _untimed(doc: object) -> object:
+    """``doc`` without its wall-clock measurements (the ``ms`` keys)."""
+    if isinstance(doc, dict):
+        return {k: _untimed(v) for k, v in doc.items() if k != "ms"}
+    return [_untimed(v) for v in doc] if isinstance(doc, list) else doc
+
+
 def test_a_record_that_cannot_be_written_is_refused_before_the_take(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], why: str) -> None:
-    extra = [str(tmp_path / "out") if a == "OUT" else a for a in extra]
-    rec = str(tmp_path / ("take.rrd" if not extra else "take.txt"))
-    assert main(["simulate", "--cameras", "3", "--markers", "5", "--record", rec, *extra]) == 2
-    err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and why in err[0]
-    assert not (tmp_path / "out").exists()  # nothing was run
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    assert main(["simulate", "--cameras", "3", "--markers", "5", "--record",
+                 str(tmp_path / "take.txt"), "--out", str(out)]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"camsel simulate: error: --record must name a .rrd file, got '{tmp_path / 'take.txt'}'"]
+    assert not out.exists()  # nothing was run
+
+
+def _as_cut_short(run: Path, dest: Path, played: int, status: str, reason: str) -> Path:
+    """A copy of simulate run ``run`` as a take that ``status`` after ``played`` frames: its
+    per-frame lines of those frames in frames.jsonl (as the sim streams them), results.json
+    saying so."""
+    import shutil
+
+    shutil.copytree(run, dest)
+    results = json.loads((dest / "results.json").read_text())
+    with open(dest / "frames.jsonl", "w") as f:
+        for e in results["frames"][:played]:
+            f.write(json.dumps(e) + "\n")
+    results.update(status=status, reason=reason)
+    (dest / "results.json").write_text(json.dumps(results))
+    return dest
+
+
+def test_a_take_cut_short_records_the_frames_it_played(
+        sim_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from camsel_cli.commands.record import record_take
+
+    take = _as_cut_short(sim_run, tmp_path / "take", 2, "cut_short", "interrupted by SIGTERM")
+    rec = tmp_path / "take.rrd"
+    args = argparse.Namespace(record=str(rec), no_progress=True, json=False)
+    held = record_take(args, take, "launch", complete=False)
+    assert held == {"frames": 2, "cameras": 6, "path": str(rec), "status": "cut_short",
+                    "take_frames": 4}
+    assert capsys.readouterr().err.splitlines() == [
+        f"camsel launch: recording of 2 frames of the 4 the take was to play (it was cut short) "
+        f"and 6 cameras -> {rec} (open it with: rerun {rec})"]
+    data = read_back(rec)
+    assert set(data["/world/markers/truth"]) == {0, 1}  # frames 2 and 3 were not played
+    assert set(data["/world/cameras/cam0/image/blobs"]) == {0, 1}
+    assert main(["record", str(sim_run), "--out", str(tmp_path / "whole.rrd")]) == 0
+    whole = read_back(tmp_path / "whole.rrd")  # the frames played are the whole run's first
+    for t in (0, 1):
+        assert data["/world/markers/truth"][t] == whole["/world/markers/truth"][t]
+
+
+@pytest.mark.parametrize(("lines", "results", "message"), [
+    (0, True, "the take played no frame before it ended (sim failed (exit 1))"),
+    (None, False, "the take ended before it played a frame"),
+])
+def test_a_take_that_played_nothing_says_no_recording_was_written(
+        sim_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], lines: int | None,
+        results: bool, message: str) -> None:
+    import argparse
+
+    from camsel_cli.commands.record import record_take
+
+    take = _as_cut_short(sim_run, tmp_path / "take", lines or 0, "failed", "sim failed (exit 1)")
+    doc = json.loads((take / "results.json").read_text())
+    doc.pop("frames")  # a failed take's results.json has no per-frame lines (launch)
+    (take / "results.json").write_text(json.dumps(doc))
+    if not results:  # start-up failed: no results.json at all
+        (take / "results.json").unlink()
+    rec = tmp_path / "take.rrd"
+    args = argparse.Namespace(record=str(rec), no_progress=True, json=False)
+    assert record_take(args, take, "launch", complete=False) is None
+    assert capsys.readouterr().err.splitlines() == [f"camsel launch: no recording written: {message}"]
+    assert not rec.exists()
+    if results:  # camsel record over the same folder: the same words, as its one-line error
+        assert main(["record", str(take), "--out", str(rec)]) == 2
+        assert capsys.readouterr().err.splitlines() == [f"camsel record: error: {message}"]
+        assert not rec.exists()
+
+
+@pytest.mark.integration
+def test_launch_cut_short_by_sigterm_records_what_it_played(tmp_path: Path) -> None:
+    import signal
+
+    from test_faults import Take
+
+    rec = tmp_path / "take.rrd"
+    take = Take(tmp_path / "take", "--cameras", "3", "--markers", "10", "--seed", "2", "--pace",
+                "lockstep", "--frames", "100000", "--record", str(rec), "--no-progress")
+    try:
+        take.wait_trees(5)
+        take.proc.send_signal(signal.SIGTERM)
+        code, full = take.finish()
+    finally:
+        take.close()
+    assert code == 128 + signal.SIGTERM and full["status"] == "cut_short"
+    take_ = full["latency"]["take"]
+    played = take_["total"] - take_["skipped_by_reason"]["stopped"]  # the sim's own count
+    assert played >= 5
+    err = "".join(take.err).splitlines()
+    assert (f"camsel launch: recording of {played} frames of the 100000 the take was to play "
+            f"(it was cut short) and 3 cameras -> {rec} (open it with: rerun {rec})") in err, err
+    data = read_back(rec)
+    assert set(data["/world/markers/truth"]) == set(range(played))
+    assert {f"/world/cameras/cam{j}" for j in range(3)} <= set(data)
 
 
 @pytest.mark.integration

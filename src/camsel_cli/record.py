@@ -97,10 +97,27 @@ def require_rerun() -> Any:
     return rr
 
 
+class NothingPlayed(InputError):
+    """A take cut short or failed before it played a frame: there is nothing to record."""
+
+
+def played_frames(results: dict[str, Any], lines: dict[int, dict[str, Any]]) -> int:
+    """How many frames the recording holds: all the run's (``params.frames``) for an offline run
+    or a complete take; for a take cut short or failed (results.json ``status``), the frames it
+    played: 0 .. the last one with a per-frame line (the sim writes none for the frames a stop
+    left unplayed)."""
+    total = int((results.get("params") or {}).get("frames", 0))
+    if results.get("status") in (None, "complete"):
+        return total
+    return min(total, max(lines) + 1) if lines else 0
+
+
 def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool = False) -> dict[str, Any]:
     """Write the Rerun recording of the run in ``run_dir`` to ``path``; returns what it holds
-    (``{"frames", "cameras", "path"}``). InputError for a directory that is not a run, or
-    without the rerun-sdk package. ``show_progress``: a bar of the frames on stderr."""
+    (``{"frames", "cameras", "path"}``, and for a take cut short or failed its ``status`` and
+    ``take_frames``, the frames it was to play). InputError for a directory that is not a run, or
+    without the rerun-sdk package; NothingPlayed (no file written) for a take that played no
+    frame. ``show_progress``: a bar of the frames on stderr."""
     rr = require_rerun()
     from camsel.rigio import rig_from_dict
     from camsel_cli.progress import progress
@@ -116,7 +133,11 @@ def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool =
     lines = _frame_lines(run_dir, results)
     rebuilt = _c3d_points(run_dir / "markers.c3d")
     trees = results.get("trees") or []
-    frames = int(params.get("frames", 0))
+    frames = played_frames(results, lines)
+    status = results.get("status")
+    if frames == 0 and status not in (None, "complete"):
+        why = results.get("reason") or status.replace("_", " ")
+        raise NothingPlayed(f"the take played no frame before it ended ({why})")
     latency = frame_latency_ms(results, frames)
     names = rig.camera_names
     rec = rr.RecordingStream(APP_ID, recording_id=f"{APP_ID}-{run_dir.resolve().name}")
@@ -146,7 +167,10 @@ def write_recording(run_dir: str | Path, path: str | Path, show_progress: bool =
     finally:
         rec.flush()
         rec.disconnect()
-    return {"frames": frames, "cameras": rig.n_cameras, "path": str(path)}
+    held = {"frames": frames, "cameras": rig.n_cameras, "path": str(path)}
+    if status not in (None, "complete"):
+        held.update(status=status, take_frames=int(params.get("frames", 0)))
+    return held
 
 
 def _c3d_points(path: Path) -> tuple[np.ndarray, list[str]] | None:

@@ -389,6 +389,7 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         _reachable(args)  # before the search, whose probes write DIR/capacity/
     auto = _choose_rate(args, echo) if args.rate == AUTO else None
     external, plan, spec_path, auth = _checked_and_written(args)
+    args.take_started = True  # DIR is this take's now (--record of a failed take reads it)
     params, rig, run, out, present = plan.params, plan.rig, plan.run, plan.out, plan.present
     n, absent = rig.n_cameras, set(plan.absent)
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -736,14 +737,21 @@ def _interrupt(signum: int, _frame: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """The take (or --prepare's files), then --record's recording of a complete take."""
+    """The take (or --prepare's files), then --record's recording of what it played: the whole
+    take, or the frames a take cut short or failed played (one line if none)."""
     from camsel_cli.commands import record as record_cmd
 
-    if args.record is not None and not args.prepare:
+    if args.prepare:
+        return _take(args)
+    if args.record is not None:
         record_cmd.check_path(args.record, "--record")  # refused before the take, not after it
-    code = _take(args)
-    if code == 0 and not args.prepare:
-        record_cmd.record_take(args, args.out, "launch")
+    try:
+        code = _take(args)
+    except InputError:
+        if getattr(args, "take_started", False):  # this take's folder, not an older take's
+            record_cmd.record_take(args, args.out, "launch", complete=False)
+        raise
+    record_cmd.record_take(args, args.out, "launch", complete=code == 0)
     return code
 
 

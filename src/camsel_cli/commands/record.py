@@ -5,13 +5,14 @@ ones, where the run has them), each camera's 2D blobs, the tree's merges as 3D l
 frames, latency and per-level rates as time series, on the take's frame timeline (the entities are
 listed in camsel_cli.record). Needs the ``rerun-sdk`` package (``pip install 'camsel[record]'``).
 
-`camsel launch` and `camsel simulate --out DIR` write the same recording at the end of the take
-with ``--record FILE.rrd``.
+`camsel launch` and `camsel simulate` (with or without --out) write the same recording at the end
+of the take with ``--record FILE.rrd``; a launch take cut short (a signal, a stop) or failed
+records the frames it played, and one that played none says so.
 
 Examples:
   camsel simulate --cameras 20 --markers 300 --frames 100 --out results/sim
   camsel record results/sim                 # results/sim/take.rrd
-  camsel simulate --cameras 20 --markers 300 --frames 100 --out results/sim --record sim.rrd
+  camsel simulate --cameras 20 --markers 300 --frames 100 --record sim.rrd
   camsel record results/demo --out /tmp/demo.rrd
 """
 
@@ -39,8 +40,8 @@ def add_record_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", default=None, metavar="FILE.rrd",
                    help="at the end of the take, write it as a Rerun recording to FILE.rrd (that of "
                         "camsel record: cameras, markers, blobs, the tree, kept frames and latency "
-                        "on the frame timeline; needs the rerun-sdk package; none for a take that "
-                        "was cut short or failed)")
+                        "on the frame timeline; needs the rerun-sdk package; a take cut short or "
+                        "failed: the frames it played)")
 
 
 def check_path(path: str | Path, flag: str = "--out") -> Path:
@@ -67,19 +68,37 @@ def record(run_dir: str | Path, out: str | Path | None, show_progress: bool,
     return write_recording(run_dir, path, show_progress)
 
 
-def record_take(args: argparse.Namespace, run_dir: str | Path, command: str) -> dict | None:
+def record_take(args: argparse.Namespace, run_dir: str | Path, command: str,
+                complete: bool = True) -> dict | None:
     """``--record``: the take just written to ``run_dir`` as a recording, one line on stderr
-    (stdout is the take's summary or its JSON); None without --record."""
+    (stdout is the take's summary or its JSON); None without --record or with no recording.
+
+    ``complete`` False (a take cut short or failed): the recording holds the frames it played,
+    and a recording that cannot be made is said in one line instead of raised (the take's own
+    exit code and error stand)."""
+    from camsel_cli.record import NothingPlayed
+
     if getattr(args, "record", None) is None:
         return None
-    held = record(run_dir, args.record, enabled(args), "--record")
+    try:
+        if not complete and not (Path(run_dir) / "results.json").is_file():
+            raise NothingPlayed("the take ended before it played a frame")
+        held = record(run_dir, args.record, enabled(args), "--record")
+    except InputError as exc:
+        if complete and not isinstance(exc, NothingPlayed):
+            raise
+        print(f"camsel {command}: no recording written: {exc}", file=sys.stderr)
+        return None
     print(f"camsel {command}: {_held(held)}", file=sys.stderr)
     return held
 
 
 def _held(held: dict) -> str:
-    return (f"recording of {held['frames']} frames and {held['cameras']} cameras -> {held['path']} "
-            f"(open it with: rerun {held['path']})")
+    take = "" if "status" not in held else (
+        f" of the {held['take_frames']} the take was to play (it was "
+        f"{held['status'].replace('_', ' ')})")
+    return (f"recording of {held['frames']} frames{take} and {held['cameras']} cameras -> "
+            f"{held['path']} (open it with: rerun {held['path']})")
 
 
 def run(args: argparse.Namespace) -> int:
