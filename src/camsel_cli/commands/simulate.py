@@ -7,8 +7,9 @@ camera pairs and the oracle, scored against the truth (SPEC §9b; --match off sk
 per-level table and a reconstruction table, or with --json the result object. With
 --out DIR it also writes DIR/results.json, DIR/rig.json, DIR/report.html (`camsel report`),
 DIR/truth.c3d (the true markers) and DIR/markers.c3d (the tree's points, unless --match off):
-C3D files at --rate in millimetres, labelled as :mod:`sim.c3d` says; with --record FILE.rrd also
-the run as a Rerun recording (`camsel record`).
+C3D files at --rate in millimetres, labelled as :mod:`sim.c3d` says. With --record FILE.rrd it
+also writes the run as a Rerun recording (`camsel record`), with or without --out (without, from
+a temporary folder removed afterwards).
 
 Example:
   camsel simulate --cameras 50 --markers 300 --cost quantity --first-level greedy --rays 3
@@ -22,6 +23,9 @@ import json
 import math
 import shutil
 import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -38,6 +42,7 @@ from sim.limits import check_simulate
 
 if TYPE_CHECKING:
     from sim.c3d import RunC3D
+    from sim.simulate import RunParams
 
 HELP = "offline run: simulate frames, build trees, score reconstruction per level"
 
@@ -57,7 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.simulate import format_levels_table, make_rig, run_simulation
+    from sim.simulate import format_levels_table, make_rig
 
     params = params_from_args(args)
     rate = resolve_rate(args)
@@ -71,29 +76,9 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--out must name a directory, got an empty string")
         check_out(Path(args.out))
     if args.record is not None:
-        if args.out is None:
-            raise InputError("--record needs --out DIR: the recording is made from the run's folder")
         check_path(args.record, "--record")
-    c3d = None
-    if args.out is not None:
-        from sim.c3d import RunC3D, marker_labels
-        labels = None
-        if params.markers_from is not None:
-            from sim.motion import read_take
-            labels = read_take(params.markers_from).labels
-        c3d = RunC3D(params.frames, params.markers, marker_labels(params.markers, labels))
-    with progress(params.frames, "camsel simulate", progress_enabled(args)) as bar:
-        result = run_simulation(params, on_frame=lambda _t: bar.update(),
-                                save_trees=args.save_trees or args.out is not None,
-                                reconstruct=None if args.match == "off" else args.match,
-                                on_points=None if c3d is None else
-                                lambda p: c3d.add(p["truth"], p if "points" in p else None))
-    if args.out is not None:
-        result["c3d"] = {"rate_hz": rate, "units": "mm"}
-        _write_run(Path(args.out), result, rig, c3d, rate)
-        if not args.save_trees:
-            result.pop("trees", None)
-        record_take(args, args.out, "simulate")
+    with _run_folder(args.out, args.record) as out:
+        result = _simulate(args, params, rig, rate, out)
     if args.json:
         print(json.dumps(result))
     else:
@@ -105,9 +90,51 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_run(out: Path, result: dict, rig: Rig, c3d: RunC3D, rate: float) -> None:
-    """results.json (with the trees, for the report), rig.json, the C3D files and report.html
-    in ``out``."""
+@contextmanager
+def _run_folder(out: str | None, record: str | None) -> Iterator[Path | None]:
+    """The folder the run is written to: --out, or for --record alone a temporary one (the
+    recording is made from a run's folder) removed afterwards; None for neither."""
+    if out is not None or record is None:
+        yield None if out is None else Path(out)
+        return
+    with tempfile.TemporaryDirectory(prefix="camsel-simulate-") as tmp:
+        yield Path(tmp)
+
+
+def _simulate(args: argparse.Namespace, params: RunParams, rig: Rig, rate: float,
+              out: Path | None) -> dict:
+    """The run, written to ``out`` (and recorded with --record) where there is one."""
+    from sim.simulate import run_simulation
+
+    c3d = None
+    if out is not None:
+        from sim.c3d import RunC3D, marker_labels
+        labels = None
+        if params.markers_from is not None:
+            from sim.motion import read_take
+            labels = read_take(params.markers_from).labels
+        c3d = RunC3D(params.frames, params.markers, marker_labels(params.markers, labels))
+    with progress(params.frames, "camsel simulate", progress_enabled(args)) as bar:
+        result = run_simulation(params, on_frame=lambda _t: bar.update(),
+                                save_trees=args.save_trees or out is not None,
+                                reconstruct=None if args.match == "off" else args.match,
+                                on_points=None if c3d is None else
+                                lambda p: c3d.add(p["truth"], p if "points" in p else None))
+    if out is not None:
+        result["c3d"] = {"rate_hz": rate, "units": "mm"}
+        _write_run(out, result, rig, c3d, rate, report=args.out is not None)
+        if not args.save_trees:
+            result.pop("trees", None)
+        record_take(args, out, "simulate")
+        if args.out is None:  # the temporary folder's files are gone: not the run's outputs
+            result.pop("c3d")
+    return result
+
+
+def _write_run(out: Path, result: dict, rig: Rig, c3d: RunC3D, rate: float,
+               report: bool = True) -> None:
+    """results.json (with the trees, for the report), rig.json, the C3D files and (``report``)
+    report.html in ``out``."""
     from camsel_cli.commands.report import write_report
     from sim.c3d import C3D_FILES
 
@@ -126,6 +153,8 @@ def _write_run(out: Path, result: dict, rig: Rig, c3d: RunC3D, rate: float) -> N
     written = c3d.write(out, rate)
     result["c3d"]["files"] = [p.name for p in written]
     (out / "results.json").write_text(json.dumps(result) + "\n")
+    if not report:
+        return
     try:
         write_report(out)
     except Exception as exc:  # noqa: BLE001 — the run's results are written; the page is extra
