@@ -155,3 +155,75 @@ def test_init_writes_every_option_at_every_commands_default(
     assert main(["init", str(path)]) == 2  # not over an existing file
     assert "exists: give --force" in capsys.readouterr().err
     assert main(["init", str(path), "--force"]) == 0
+
+
+def test_every_switch_set_true_in_the_file_is_turned_off_by_its_no_flag(tmp_path: Path) -> None:
+    from camsel_cli.project import NO_NEGATIVE
+
+    parsers = subparsers(build_parser())
+    checked = 0
+    for command in COMMANDS:
+        for dest, action in settings_of(parsers[command]).items():
+            if action.nargs != 0 or action.const is not True or dest in NO_NEGATIVE:
+                continue  # not a store_true switch
+            cfg = write(tmp_path / f"{command}-{dest}.toml", f"[{command}]\n{dest} = true\n")
+            name = action.option_strings[0][2:]
+            flag = "--" + name[3:] if name.startswith("no-") else "--no-" + name
+            assert getattr(parse([command, "--config", str(cfg)]), dest) is True, (command, dest)
+            assert getattr(parse([command, "--config", str(cfg), flag]), dest) is False, flag
+            assert getattr(parse([command, flag]), dest) is False  # and without a file, the default
+            checked += 1
+    assert checked >= 4 * 3  # each command has several (--json, --strict, --markers-loop, ...)
+    sim = parse(["simulate", "--config", str(write(tmp_path / "c.toml", "save_trees = true\n")),
+                 "--no-save-trees", "--save-trees"])
+    assert sim.save_trees is True  # the last flag given wins, as argparse's own
+
+
+def test_help_and_init_say_how_to_turn_a_true_off(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["launch", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "--markers-loop loop the take" in help_text
+    assert "(--no-markers-loop undoes it, over a project file's markers_loop = true)" in help_text
+    assert "(--progress undoes it, over a project file's no_progress = true)" in help_text
+    assert "--no-secure" not in help_text  # --secure is a no-op: --no-secure would read as --insecure
+    assert main(["init", str(tmp_path / "camsel.toml")]) == 0
+    text = " ".join((tmp_path / "camsel.toml").read_text().replace("#", " ").split())
+    assert "a switch set true here is turned off by its --no- flag" in text
+    assert "(--no-markers-loop undoes it, over a project file's markers_loop = true) " \
+           "markers_loop = false" in text
+
+
+def test_absent_takes_an_array_as_its_flag_takes_a_comma_list(tmp_path: Path) -> None:
+    cfg = write(tmp_path / "c.toml", 'cameras = 6\nframes = 2\nrun = "ab"\nabsent = [0, "2-3"]\n')
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["launch", "--prepare", "--config", str(cfg), "--out", str(a)]) == 0
+    assert main(["launch", "--prepare", "--cameras", "6", "--frames", "2", "--run-id", "ab",
+                 "--absent", "0,2-3", "--out", str(b)]) == 0
+    spec_a, spec_b = (json.loads((d / "run.json").read_text()) for d in (a, b))
+    for spec in (spec_a, spec_b):
+        spec.pop("token", None)
+    assert spec_a == spec_b
+    assert parse(["launch", "--config", str(write(tmp_path / "one.toml", "absent = 4\n"))]).absent == "4"
+
+
+@pytest.mark.parametrize(("value", "message"), [
+    ("[true]", 'absent must be a string or an array of camera ids (e.g. "0-2,7" or [0, 1, 2, 7]), '
+               "got [True]"),
+    ("[]", "absent must be a string or an array of camera ids"),
+    ("[1.5]", "absent must be a string or an array of camera ids"),
+    ("[[1]]", "absent must be a string or an array of camera ids"),
+    ('["x"]', "--absent: bad camera ids 'x': expected e.g. 3, 0-24 or 0-9,20"),  # the flag's check
+])
+def test_a_bad_absent_array_is_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                   value: str, message: str) -> None:
+    cfg = write(tmp_path / "c.toml", f"cameras = 4\nabsent = {value}\n")
+    try:
+        code = main(["launch", "--prepare", "--config", str(cfg), "--out", str(tmp_path / "o")])
+    except SystemExit as exc:
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("camsel launch: error: ") and message in err[0], err
+    assert not (tmp_path / "o").exists()

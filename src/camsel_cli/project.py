@@ -9,6 +9,8 @@ one a flag meets: the file is another way to write the command line, not a secon
 
 * Relative paths in it (the options whose value is a FILE or DIR: rig, markers_from, out, ...)
   are relative to the file's folder.
+* A switch set ``true`` in the file is turned off by its ``--no-`` flag (:func:`add_negatives`).
+* An option taking a comma list of camera ids (``absent``) takes a TOML array too: ``[0, "4-6"]``.
 * A table named after a command (``[capacity]``) holds settings of that command only; they win
   over the top-level ones, which each command takes where it has the option.
 * A key no command has, a value of the wrong type, a file that cannot be read or is not TOML: one
@@ -33,16 +35,49 @@ from camsel_cli.commands._params import _count
 COMMANDS = ("launch", "simulate", "profile", "capacity")  # the commands that take --config
 ALIASES = {"startup_timeout_s": "startup_timeout", "tree_timeout_s": "tree_timeout", "run": "run_id"}
 PATH_METAVARS = frozenset({"FILE", "DIR", "FILE.rrd"})  # an option naming a path, as --help shows it
+LIST_METAVARS = frozenset({"IDS"})  # an option taking a comma list (--absent 0-2,7): a TOML array too
 SKIP = frozenset({"help", "config"})  # options that are no setting of a project
+# switches given no --no- form: launch's --secure is a no-op kept for older command lines, and a
+# --no-secure would read as --insecure
+NO_NEGATIVE = frozenset({"secure"})
 _NUMBER_TYPES = {int: "an integer", _count: "an integer", float: "a number"}
 _SWITCHES = (argparse._StoreTrueAction, argparse._StoreFalseAction)
 
 
+class Negative(argparse._StoreFalseAction):
+    """``--no-X`` of a switch ``--X`` (``--X`` of ``--no-X``): sets the same setting false, so
+    that a project file's ``X = true`` can be turned off from the command line (not a setting of
+    its own)."""
+
+
 def add_config_argument(p: argparse.ArgumentParser) -> None:
-    """``--config FILE`` on a command of :data:`COMMANDS`."""
+    """``--config FILE`` on a command of :data:`COMMANDS`, and a ``--no-X`` beside each of its
+    switches ``--X`` (the command line always wins over the file, a true in it included)."""
     p.add_argument("--config", default=None, metavar="FILE",
                    help="project file (TOML, `camsel init` writes one): its settings are this "
-                        "command's defaults; a flag given here wins")
+                        "command's defaults; a flag given here wins (a switch set true there is "
+                        "turned off by its --no- form)")
+    add_negatives(p)
+
+
+def add_negatives(p: argparse.ArgumentParser) -> None:
+    """``--no-X`` (hidden in --help; ``--X``'s own help names it) for every ``--X`` store_true
+    option of ``p`` that is a project setting and has no such form yet (``--X`` for a
+    ``--no-X`` switch: ``--progress`` undoes ``--no-progress``)."""
+    for group in p._action_groups:
+        for action in list(group._group_actions):
+            if not isinstance(action, argparse._StoreTrueAction) or action.dest in SKIP | NO_NEGATIVE:
+                continue
+            flag = next((s for s in action.option_strings if s.startswith("--")), None)
+            if flag is None:
+                continue
+            neg = "--" + flag[5:] if flag.startswith("--no-") else "--no-" + flag[2:]
+            if neg in p._option_string_actions:
+                continue
+            group.add_argument(neg, dest=action.dest, action=Negative, default=action.default,
+                               help=argparse.SUPPRESS)
+            action.help = f"{action.help or ''} ({neg} undoes it, over a project file's " \
+                          f"{action.dest} = true)"
 
 
 def subparsers(root: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -53,7 +88,7 @@ def subparsers(root: argparse.ArgumentParser) -> dict[str, argparse.ArgumentPars
 
 def settings_of(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
     """The actions a project file may set, by dest."""
-    return {a.dest: a for a in parser._actions if a.dest not in SKIP}
+    return {a.dest: a for a in parser._actions if a.dest not in SKIP and not isinstance(a, Negative)}
 
 
 def is_path(action: argparse.Action) -> bool:
@@ -68,6 +103,8 @@ def _show(value: Any) -> str:
 def _kind(action: argparse.Action) -> str:
     if isinstance(action, _SWITCHES):
         return "true or false"
+    if action.metavar in LIST_METAVARS:
+        return 'a string or an array of camera ids (e.g. "0-2,7" or [0, 1, 2, 7])'
     if action.choices is not None:
         return "one of " + ", ".join(_show(c) for c in action.choices)
     if action.type is None:
@@ -83,6 +120,8 @@ def check_value(action: argparse.Action, value: Any, where: str) -> Any:
         if not isinstance(value, bool):
             raise wrong
         return value
+    if action.metavar in LIST_METAVARS:
+        value = _comma_list(value, wrong)
     if isinstance(value, bool) or not isinstance(value, str | int | float):
         raise wrong  # a table, an array or a date is no option's value
     if isinstance(value, str) and action.type in _NUMBER_TYPES or \
@@ -100,6 +139,17 @@ def check_value(action: argparse.Action, value: Any, where: str) -> Any:
         close = suggest(str(out), [str(c) for c in action.choices])
         raise InputError(f"{where} must be {_kind(action)}, got {_show(value)}{close}")
     return out
+
+
+def _comma_list(value: Any, wrong: InputError) -> Any:
+    """A TOML array of ids or ranges (``[0, 1, "4-6"]``) as the comma list its flag takes
+    (``"0,1,4-6"``), or an integer as its text; any other value as it is."""
+    items = value if isinstance(value, list) else [value] if isinstance(value, int) else None
+    if items is None:
+        return value
+    if not items or any(isinstance(v, bool) or not isinstance(v, int | str) for v in items):
+        raise wrong
+    return ",".join(str(v) for v in items)
 
 
 def read_file(path: str | Path) -> dict[str, Any]:
@@ -202,7 +252,8 @@ HEADER = """\
 #
 # Every setting is shown commented out at its default: uncomment a line to set it. The keys are
 # the options' names (--first-level is first_level); a flag given on the command line wins over
-# this file. Relative paths (a FILE or DIR: rig, markers_from, out, ...) are relative to this
+# this file, and a switch set true here is turned off by its --no- flag (markers_loop = true:
+# --no-markers-loop). Relative paths (a FILE or DIR: rig, markers_from, out, ...) are relative to this
 # file's folder.
 # Top-level settings apply to each command that has the option; a table named after a command
 # (e.g. [capacity]) holds settings for that command only, over the top-level ones.
@@ -220,7 +271,7 @@ def template(root: argparse.ArgumentParser, name: str = "camsel.toml") -> str:
     lacking = {c: set(settings_of(lead)) - set(settings_of(parsers[c])) for c in COMMANDS[1:]}
     for group in lead._action_groups:
         for action in group._group_actions:
-            if action.dest in SKIP:
+            if action.dest in SKIP or isinstance(action, Negative):
                 continue
             without = [c for c, dests in lacking.items() if action.dest in dests]
             note = f" (not an option of {', '.join(without)})" if without else ""
