@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from camsel import profiling, wire
+from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.rigio import load_rig
@@ -79,8 +80,9 @@ class Sim(Pacing, TakeReport, Node):
                  budget_ms: float, expect: list[int], startup_timeout_s: float,
                  tree_timeout_s: float, save_trees: bool, floor: bool = False,
                  history: int = profiling.DEFAULT_HISTORY, trees_out: str | None = None,
-                 frames_out: str | None = None, outputs: Outputs | None = None) -> None:
-        super().__init__("sim", run)
+                 frames_out: str | None = None, outputs: Outputs | None = None,
+                 clock: Clock | None = None) -> None:
+        super().__init__("sim", run, clock=clock)
         self.outputs = outputs if outputs is not None else Outputs()  # opened once admitted
         self.t_start = time.monotonic()
         self.floor = floor
@@ -267,7 +269,7 @@ class Sim(Pacing, TakeReport, Node):
         if not self.playing:
             return
         self.events.append({"frame": self.next_frame, "t_s": round(
-            (wire.now_ns() - self.t_play_ns) / 1e9, 3), "node": f"{role}/{ident}",
+            (self.clock.now_ns() - self.t_play_ns) / 1e9, 3), "node": f"{role}/{ident}",
             "ready": up, "cause": self.presence_cause})
         if role == "coordinator":
             self.log.warning("coordinator %s at frame %d", "back" if up else "gone",
@@ -282,7 +284,7 @@ class Sim(Pacing, TakeReport, Node):
         first = self._render(source, *source.advance())
         self._warm_up(first)
         with self.lock:
-            self.playing, self.t_play_ns = True, wire.now_ns()
+            self.playing, self.t_play_ns = True, self.clock.now_ns()
         if self.pace == "lockstep":
             self._play_lockstep(source, first)
         else:
@@ -307,7 +309,7 @@ def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Sim:
     check_sim_params(params)
     return Sim(params, rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
                spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s, False,
-               spec.floor, spec.history, outputs=spec.outputs)
+               spec.floor, spec.history, outputs=spec.outputs, clock=inputs.clock)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -36,7 +36,7 @@ class Pacing:
             while not self.stop.is_set():
                 if want is not None and (self.tree_rx[want] or not self.coordinator_up):
                     return
-                left = until_ns - wire.now_ns()
+                left = until_ns - self.clock.now_ns()
                 if left <= 0:
                     return
                 self._cond.wait(left / 1e9)
@@ -56,7 +56,7 @@ class Pacing:
             oldest = next(iter(self.observed))  # (insertion order = frame order)
             del self.observed[oldest]
             self.in_flight.discard(oldest)
-        stamps = {"frame_pub": wire.now_ns()}
+        stamps = {"frame_pub": self.clock.now_ns()}
         self.pub[t] = stamps["frame_pub"]
         if budget is None and self.pace == "realtime":
             budget = self.admission.frame_budget(self.in_flight)
@@ -146,14 +146,14 @@ class Pacing:
             frame = first if t == 0 or self.floor else self._render(source, *source.advance())
             with self.lock:
                 if t > 0:
-                    self._wait(wire.now_ns() + int(self.tree_timeout_s * 1e9), want=t - 1)
+                    self._wait(self.clock.now_ns() + int(self.tree_timeout_s * 1e9), want=t - 1)
                 if not self.coordinator_up and not self._await_coordinator(t):
                     self._skip(t, "no_coordinator", self.params.frames - t)
                     break
                 if self.stop.is_set():
                     self._skip(t, "stopped", self.params.frames - t)
                     break
-                self._send(t, frame, wire.now_ns())
+                self._send(t, frame, self.clock.now_ns())
 
     def _play_realtime(self, source: Any, first: Frame) -> None:
         """Frame 0 alone (:meth:`_first_alone`), then frame t is due at t0 + t × period whatever
@@ -184,14 +184,14 @@ class Pacing:
         with self.lock:
             if not self.coordinator_up:
                 self._skip(0, "no_coordinator")
-                return wire.now_ns()
-            now = wire.now_ns()
+                return self.clock.now_ns()
+            now = self.clock.now_ns()
             self._send(0, first, now, budget=wait_ns)
             self._wait(now + wait_ns, want=0)
             # Past its wait the coordinator's deadline for it is long gone: frame 0 no longer
             # holds a place in flight (a tree that still comes is scored, late).
             self.in_flight.discard(0)
-            return int(self.tree_rx[0]) or wire.now_ns()
+            return int(self.tree_rx[0]) or self.clock.now_ns()
 
     def _realtime_frame(self, source: Any, t: int, due: int, frame: Frame | None,
                         world: tuple[int, np.ndarray, np.ndarray] | None) -> None:
@@ -199,7 +199,7 @@ class Pacing:
         render; rendered ahead while waiting if it is predicted to go)."""
         if frame is None:  # render ahead while waiting, if it will be sent at its due time
             with self.lock:
-                now = wire.now_ns()
+                now = self.clock.now_ns()
                 ahead = now + self.render_ns <= due and \
                     self._skip_reason(due, due, now, self.render_ns) is None
             if ahead:
@@ -207,7 +207,7 @@ class Pacing:
                 self.rendered_ahead = t
         with self.lock:
             self._wait(due)
-            now = wire.now_ns()
+            now = self.clock.now_ns()
             # A frame is in flight until its tree is in, late or not: counting only those within
             # their budget would let a backlog build behind a slow coordinator. Past the horizon
             # a tree is given up on (a coordinator that died).
@@ -237,9 +237,9 @@ class Pacing:
                 last = max(self.in_flight)
                 limit = self.due[last] + self.budget_ns + 2 * period
                 if self.pace == "lockstep":
-                    limit = wire.now_ns() + int(self.tree_timeout_s * 1e9)
+                    limit = self.clock.now_ns() + int(self.tree_timeout_s * 1e9)
                 self._wait(int(limit), want=last)
-                self._wait(wire.now_ns() + 2 * period)  # stragglers of earlier frames
+                self._wait(self.clock.now_ns() + 2 * period)  # stragglers of earlier frames
 
     def _await_coordinator(self, t: int) -> bool:
         """Lock-step with the coordinator down: wait for its ready token (up to the start-up
