@@ -2,7 +2,8 @@
 `capacity`, its meaning and its default, made from the commands' own options (so it is never out
 of date). Each setting is commented out at its default; uncomment and edit the ones the project
 sets (the rig, the take, the run's options), then run a command with ``--config FILE``: the file's
-settings are its defaults, and a flag given on the command line wins.
+settings are its defaults, and a flag given on the command line wins (a switch set true in the
+file is turned off by its undoing flag: ``--no-markers-loop``, ``--progress``).
 
 Examples:
   camsel init                       # ./camsel.toml
