@@ -195,7 +195,7 @@ class CamNode(StartUp, Node):
         if msg["cams"] != self.ids:
             self.drops.drop("input/cams", f"frame {t} carries cameras {msg['cams'][:8]}")
             return
-        if not self.gate.admit(t, rx):  # not a frame the sim can have sent: not the newest
+        if not self.gate.admit(t, rx, due):  # not a frame the sim can have sent: not the newest
             self.drops.drop("input/future", f"frame {t}, newest {self.gate.newest}")
             return
         if not self.is_ready:  # still starting: nobody awaits this camera's table yet

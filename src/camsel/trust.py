@@ -4,10 +4,12 @@ role sends that come from another session.
 
 * :class:`FrameGate` — a frame id is the sim's only if it is below the take's frame count and no
   further past the newest one seen than the frames the sim can have sent since (the rate times
-  the time passed, plus :data:`AHEAD_SLACK`). The sim sends frame ids in order, one a period in
-  real time (skipping ahead only by the frames a stall cost it) and one a tree in lock-step, so a
-  real take never comes near the bound; a forged id far ahead is refused instead of becoming the
-  newest frame, which would make every real frame after it look stale.
+  the time passed since the newest frame was *due*, plus :data:`AHEAD_SLACK`). The sim sends
+  frame t at or after its due time, frame t ≥ 1 of real time at least (t − s) periods after
+  frame s was due (skipped frames in between or not), and one frame a tree in lock-step, so a
+  real take never passes the bound however late the newest frame was delivered; a forged id far
+  ahead is refused instead of becoming the newest frame, which would make every real frame after
+  it look stale.
 * :class:`Senders` — the Zenoh session (its id, ``zid``) of a tracked node: learnt from the
   replier of a valid answer on the node's ``stats/<role>/<id>`` queryable each time its ready
   (or alive) token comes up, forgotten when it goes. A subscription ``from_role`` takes only
@@ -42,8 +44,10 @@ class FrameGate:
 
     ``frames``: the take's frame count (None: no bound); ``rate_hz``: its rate (None: frames
     may come at any pace, the bound is ``slack`` past the newest); ``slack`` None: no bound past
-    the newest (the default gate admits every id). ``rx_ns`` are the receiving node's own clock
-    readings.
+    the newest (the default gate admits every id). ``rx_ns`` are the receiving node's readings of
+    the run's stamp clock, ``due_ns`` the frame's due time on the same clock: the bound counts
+    from when the newest frame was due (never later than it was received), not from its
+    delivery, which a loaded machine or a busy link delays by many periods.
     """
 
     def __init__(self, frames: int | None = None, rate_hz: float | None = None,
@@ -62,14 +66,15 @@ class FrameGate:
             ahead += int(max(0, rx_ns - self._rx_newest) * self.rate / 1e9)
         return ahead if top is None else min(ahead, top)
 
-    def admit(self, t: int, rx_ns: int) -> bool:
-        """Whether frame ``t``, received at ``rx_ns``, can be the sim's; an admitted id past
-        the newest becomes the newest."""
+    def admit(self, t: int, rx_ns: int, due_ns: int | None = None) -> bool:
+        """Whether frame ``t``, received at ``rx_ns`` (due at ``due_ns``), can be the sim's; an
+        admitted id past the newest becomes the newest."""
         lim = self.limit(rx_ns)
         if lim is not None and t > lim:
             return False
         if t > self.newest:
-            self.newest, self._rx_newest = t, rx_ns
+            self.newest = t
+            self._rx_newest = rx_ns if due_ns is None else min(rx_ns, due_ns)
         return True
 
 

@@ -241,7 +241,7 @@ class Coordinator(Tables, Reuse, Node):
         if msg is None:
             return
         t, due, budget = msg["frame"], msg["due_ns"], msg["budget_ns"]
-        if not self.gate.admit(t, rx):  # not a frame the sim can have sent: not the newest
+        if not self.gate.admit(t, rx, due):  # not a frame the sim can have sent: not the newest
             self.drops.drop("frame/future", f"frame {t}, newest {self.gate.newest}")
             return
         if self.static_tree is not None:
