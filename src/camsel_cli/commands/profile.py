@@ -211,34 +211,51 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
     lines = [f"camsel profile: {prm.get('cameras', '?')} cameras, {prm.get('markers', '?')} markers, "
              f"cost {prm.get('cost', '?')}, {prm.get('frames', '?')} frames, {_pace(lat)}, frame period "
              f"{period}, {per_process} camera(s) per camnode process"]
+    lines += ["", "latency, ms (real run" + (", bus floor beside it, ratio real/floor)" if floor else ")"),
+              *_latency_table(lat, floor), ""]
+    lines += _take_lines(real, floor, rig)
+    lines += _deliveries_lines(real.get("deliveries"))
+    lines.append("")
+    lines += _cpu_lines(real, floor)
+    return "\n".join(lines)
+
+
+def _latency_table(lat: Mapping[str, Any], floor: Mapping[str, Any] | None) -> list[str]:
+    """The stages and end to end, p50 … max in ms; with the floor, its p50/p99 and the ratios."""
     summary = {"stages": {s: lat["stages"][s] for s in profiling.STAGE_ORDER if s in lat["stages"]},
                "end_to_end": lat["end_to_end"]}
     table = profiling.format_latency(summary).splitlines()
-    if floor is not None:
-        fl = floor["latency"]
-        fs = {**fl["stages"], "end_to_end": fl["end_to_end"]}
-        names = [*summary["stages"], "end_to_end"]
-        rows = [f"{table[0]}  │ {'floor p50':>9} {'floor p99':>9} │ {'p50 ×':>6} {'p99 ×':>6}"]
-        for name, line in zip(names, table[1:], strict=True):
-            r = summary["stages"].get(name) or summary["end_to_end"]
-            f = fs.get(name, {})
-            rows.append(f"{line}  │ {profiling.ms_text(f.get('p50_us')):>9} "
-                        f"{profiling.ms_text(f.get('p99_us')):>9} │ "
-                        f"{_ratio(r.get('p50_us'), f.get('p50_us')):>6} "
-                        f"{_ratio(r.get('p99_us'), f.get('p99_us')):>6}")
-        table = rows
-    lines += ["", "latency, ms (real run" + (", bus floor beside it, ratio real/floor)" if floor else ")"),
-              *table, ""]
+    if floor is None:
+        return table
+    fl = floor["latency"]
+    fs = {**fl["stages"], "end_to_end": fl["end_to_end"]}
+    names = [*summary["stages"], "end_to_end"]
+    rows = [f"{table[0]}  │ {'floor p50':>9} {'floor p99':>9} │ {'p50 ×':>6} {'p99 ×':>6}"]
+    for name, line in zip(names, table[1:], strict=True):
+        r = summary["stages"].get(name) or summary["end_to_end"]
+        f = fs.get(name, {})
+        rows.append(f"{line}  │ {profiling.ms_text(f.get('p50_us')):>9} "
+                    f"{profiling.ms_text(f.get('p99_us')):>9} │ "
+                    f"{_ratio(r.get('p50_us'), f.get('p50_us')):>6} "
+                    f"{_ratio(r.get('p99_us'), f.get('p99_us')):>6}")
+    return rows
 
-    def frames_line(tag: str, res: Mapping[str, Any]) -> str:
-        fr = res["latency"]["frames"]
-        share = 100.0 * fr["on_time"] / fr["total"] if fr["total"] else 0.0
-        return (f"frames {tag:<5}: {fr['total']} total, {fr['on_time']} within one period "
-                f"({share:.1f} %), {fr['late']} later, {fr['dropped']} without a tree; sustained "
-                f"{_num(res['latency'].get('sustained_rate_hz'), '.2f')} Hz")
-    lines.append(frames_line("real", real))
+
+def _frames_line(tag: str, res: Mapping[str, Any]) -> str:
+    fr = res["latency"]["frames"]
+    share = 100.0 * fr["on_time"] / fr["total"] if fr["total"] else 0.0
+    return (f"frames {tag:<5}: {fr['total']} total, {fr['on_time']} within one period "
+            f"({share:.1f} %), {fr['late']} later, {fr['dropped']} without a tree; sustained "
+            f"{_num(res['latency'].get('sustained_rate_hz'), '.2f')} Hz")
+
+
+def _take_lines(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
+                rig: Rig | None) -> list[str]:
+    """Frames (real, floor), the take's outcome and growth, the overload warning, drops, faults."""
+    lat = real["latency"]
+    lines = [_frames_line("real", real)]
     if floor is not None:
-        lines.append(frames_line("floor", floor))
+        lines.append(_frames_line("floor", floor))
     if "take" in lat:
         lines.append(profiling.format_take(lat["take"], lat["budget_ms"]))
         g = lat.get("growth") or {}
@@ -256,22 +273,32 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         lines.append(faults)
     if lat.get("box"):
         lines += ["", profiling.format_split(lat["box"])]
-    dv = real.get("deliveries")
-    if dv:
-        lines += ["", f"{'deliveries':<12} {'procs':>5} {'rx/frame':>9} {'tx/frame':>9} "
-                      f"{'kB in/frame':>11} {'kB out/frame':>12}"]
-        n = max(1, dv["frames"])
-        for role, r in sorted(dv["by_role"].items()):
-            lines.append(f"{role:<12} {r['processes']:>5} {r['rx_per_frame']:>9.2f} "
-                         f"{r['tx_per_frame']:>9.2f} {r['rx_bytes'] / n / 1e3:>11.1f} "
-                         f"{r['tx_bytes'] / n / 1e3:>12.1f}")
-    lines.append("")
+    return lines
+
+
+def _deliveries_lines(dv: Mapping[str, Any] | None) -> list[str]:
+    """Messages and kB in and out per frame, by role."""
+    if not dv:
+        return []
+    lines = ["", f"{'deliveries':<12} {'procs':>5} {'rx/frame':>9} {'tx/frame':>9} "
+                 f"{'kB in/frame':>11} {'kB out/frame':>12}"]
+    n = max(1, dv["frames"])
+    for role, r in sorted(dv["by_role"].items()):
+        lines.append(f"{role:<12} {r['processes']:>5} {r['rx_per_frame']:>9.2f} "
+                     f"{r['tx_per_frame']:>9.2f} {r['rx_bytes'] / n / 1e3:>11.1f} "
+                     f"{r['tx_bytes'] / n / 1e3:>12.1f}")
+    return lines
+
+
+def _cpu_lines(real: Mapping[str, Any], floor: Mapping[str, Any] | None) -> list[str]:
+    """CPU by role (whole life in s; per frame from the run's own CPU, after ready), the floor
+    beside it, then the per-frame split into compute and messaging."""
+    lat = real["latency"]
     nf = _played(real)
-    # Whole life (start-up included) in s; per frame from the run's own CPU (after ready).
     head = f"{'CPU':<12} {'life s':>8} {'run ms/frame':>12}"
     if floor is not None:
         head += f"  │ {'floor life s':>12} {'run ms/frame':>12} │ {'compute ms/frame':>16}"
-    lines.append(head)
+    lines = [head]
     cpu = lat.get("cpu_s", {})
     run = _run_cpu(lat)
     fcpu = floor["latency"].get("cpu_s", {}) if floor is not None else {}
@@ -294,7 +321,7 @@ def format_profile(real: Mapping[str, Any], floor: Mapping[str, Any] | None,
         lines.append(f"CPU per frame: {split['total_ms']:.3f} ms = compute ≈ {split['compute_ms']:.3f} ms "
                      f"(time in {', '.join(COMPUTE_STAGES)}) + messaging ≈ {split['messaging_ms']:.3f} "
                      "ms (the rest; run with --floor for a measured split)")
-    return "\n".join(lines)
+    return lines
 
 
 # ---- plot ------------------------------------------------------------------------------------------
