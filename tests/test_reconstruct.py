@@ -15,12 +15,8 @@ import pytest
 
 from camsel.geometry import Rig, look_at, project, square_intrinsics, world_to_camera
 from camsel.rays import back_project, closest_approach, triangulate
-from coordinator.reconstruct import (
-    epipolar_candidates,
-    greedy_one_to_one,
-    pair_test,
-    reconstruct_tree,
-)
+from coordinator.match_kernels import epipolar_candidates, greedy_one_to_one, pair_test
+from coordinator.reconstruct import reconstruct_tree
 from sim.reconstruct import (
     DUPLICATE,
     GHOST,

@@ -35,19 +35,16 @@ from camsel.rays import (
     solve_points,
     triangulate,
 )
-from coordinator.reconstruct import (
-    MODES,
-    PRUNE_MISSING,
+from coordinator.match_kernels import (
     BlobIndex,
-    Reconstruction,
     epipolar_candidates,
     equal_pairs,
     greedy_one_to_one,
     pair_test,
     project_points,
     ray_point_candidates,
-    reconstruct_tree,
 )
+from coordinator.reconstruct import MODES, PRUNE_MISSING, Reconstruction, reconstruct_tree
 
 TP_TOLERANCE = MARKER_RADIUS  # m: a point within the marker's radius of it is that marker
 GHOST, DUPLICATE = -1, -2  # score_points' "assigned" of a point that is no true positive
@@ -73,10 +70,10 @@ def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | N
 
     1. Every camera pair (i < j) tests all rays of i against all rays of j (geometry: the
        epipolar sweep; identity: rays of the same im_overlap label) with the ray + ray gate of
-       :func:`coordinator.reconstruct.pair_test`, one to one per camera pair: each match is a
+       :func:`coordinator.match_kernels.pair_test`, one to one per camera pair: each match is a
        hypothesis, its 2-ray least-squares point (:func:`_hypotheses`).
     2. Each hypothesis is projected into every other camera; the nearest blob within the gate
-       (:func:`coordinator.reconstruct.ray_point_candidates`, same proposals as the tree's
+       (:func:`coordinator.match_kernels.ray_point_candidates`, same proposals as the tree's
        joins) supports it. A hypothesis stands when it has ≥ r rays and fewer cameras that see
        it with no blob near than max(``PRUNE_MISSING``, its rays), the tree's rule
        (:func:`_support`).
