@@ -18,6 +18,7 @@ functions of ``camnode``, ``coordinator`` and ``sim`` and adds nothing of its ow
 from __future__ import annotations
 
 import math
+import textwrap
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -402,6 +403,12 @@ def format_levels_table(result: dict[str, Any]) -> str:
     tree_rays = sum(lv["ray_comparisons"] for lv in result["levels"])
     allp = result["all_pairs_ray_comparisons"]
     share = tree_rays / allp if allp else 0.0
+    lines += textwrap.wrap(
+        f"means per frame over {p['frames']} frame(s). groups: the level's camera groups; merges: "
+        f"those made of two groups below; new: markers first reconstructable at the level (seen "
+        f"by >= {p['rays']} cameras of one group); rate: new / markers unmatched before it; "
+        "unmatched: after it; cum.share: share of the reconstructable markers done by the level; "
+        "ray comp.: ray-pair comparisons its merges make (SPEC §9)", 100)
     lines += ["",
               f"reconstructable markers (seen by >= {p['rays']} cameras): "
               f"{_num(result['reconstructable'])} of {p['markers']}",
