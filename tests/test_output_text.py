@@ -98,3 +98,51 @@ def test_nodes_not_ready_are_named_with_their_cameras(tmp_path) -> None:  # noqa
     assert _not_ready(missing, "r1", procs) == "camnode-2 (camera 2 (cam814)), coordinator"
     assert _not_ready({wire.ready_key("r1", "camnode", 1)}, "r1", procs) == \
         "camnode-0 (camera 0 (cam800), 1 (cam807))"
+
+
+def _no_raw_text(text: str) -> None:
+    """No Python repr, dict or list, and latency not in µs."""
+    for raw in ("{", "}", "['", "[0", "None", "True", "False", "µs", "_us"):
+        assert raw not in text, (raw, text)
+
+
+def test_simulate_says_what_the_level_columns_mean(capsys) -> None:  # noqa: ANN001
+    from camsel_cli.cli import main
+
+    assert main(["simulate", "--cameras", "4", "--markers", "10", "--frames", "2", "--rays", "3",
+                 "--match", "off", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    _no_raw_text(out)
+    legend = " ".join(out.split())
+    assert "means per frame over 2 frame(s). groups: the level's camera groups" in legend
+    assert "new: markers first reconstructable at the level (seen by >= 3 cameras of one group)" in legend
+    assert "ray comp.: ray-pair comparisons its merges make (SPEC §9)" in legend
+
+
+def test_a_capacity_probe_says_its_count_is_of_frames_kept() -> None:
+    from camsel_cli.commands.capacity import format_probe
+
+    probe = {"rate_hz": 45.0, "ok": False, "error": None, "kept": 0.96, "frames": 240,
+             "kind": "search"}
+    assert format_probe(probe) == "45 Hz ✗ 96.0 % of 240 frames kept"
+    assert format_probe({**probe, "ok": True, "kept": 1.0, "kind": "confirm"}) == \
+        "45 Hz ✓ 100.0 % of 240 frames kept (confirm)"
+
+
+def test_experiment_says_what_a_run_is(tmp_path, capsys) -> None:  # noqa: ANN001
+    from camsel_cli.cli import main
+
+    assert main(["experiment", "--grid", "variants", "--small", "--repeats", "1", "--frames", "2",
+                 "--latency-frames", "0", "--variants", "report,max", "--jobs", "1",
+                 "--out", str(tmp_path / "v"), "--no-progress"]) == 0
+    last = capsys.readouterr().out.splitlines()[-1]
+    # the small grid's 2 worlds, each under 2 variants with 2 and with 3 rays: 8 runs
+    assert last.startswith("2 worlds (a rig and its markers each), 8 runs (each world under every "
+                           "variant, with 2 and 3 rays) in "), last
+    assert main(["experiment", "--grid", "small", "--repeats", "1", "--frames", "1", "--jobs", "1",
+                 "--out", str(tmp_path / "s"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    _no_raw_text(out)
+    # markers {40, 80} × cameras {6, 10} worlds, each under 3 costs × 2 first levels × 2 rays
+    assert out.splitlines()[-1].startswith("4 worlds (a rig and its markers each), 48 runs (each "
+                                           "world under every cost, first level and rays) in ")

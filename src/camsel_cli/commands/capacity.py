@@ -475,9 +475,10 @@ def _pct(x: float | None) -> str:
 
 
 def format_probe(p: dict[str, Any]) -> str:
-    """``45 Hz ✗ 96.0 % of 240`` (or ``failed: why``), ``(confirm)`` for a confirming probe."""
+    """``45 Hz ✗ 96.0 % of 240 frames kept`` (or ``failed: why``), ``(confirm)`` for a
+    confirming probe."""
     mark = "✓" if p["ok"] else "✗"
-    what = f"failed: {p['error']}" if p["error"] else f"{_pct(p['kept'])} of {p['frames']}"
+    what = f"failed: {p['error']}" if p["error"] else f"{_pct(p['kept'])} of {p['frames']} frames kept"
     return f"{p['rate_hz']:g} Hz {mark} {what}" + (" (confirm)" if p["kind"] == "confirm" else "")
 
 
@@ -513,7 +514,8 @@ def format_capacity(doc: dict[str, Any]) -> str:
         lines.append(f"CPU per frame at {doc['rate_hz']:g} Hz: {total:.1f} ms = "
                      + " + ".join(f"{r} {cpu.get(r, 0.0):.1f}" for r in ROLES)
                      + f" ({total * doc['rate_hz'] / 1e3:.2f} of {m['cores']} cores busy)")
-    lines.append(f"probes ({len(doc['probes'])} in {s['elapsed_s']:.0f} s of {s['budget_s']:g} s): "
+    lines.append(f"probes ({len(doc['probes'])} in {s['elapsed_s']:.0f} s of the {s['budget_s']:g} s "
+                 "budget): "
                  + ", ".join(format_probe(p) for p in doc["probes"]))
     if doc["suggestions"]:
         lines.append("for a higher rate:")

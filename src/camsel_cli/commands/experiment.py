@@ -97,9 +97,10 @@ def run(args: argparse.Namespace) -> int:
     return _finish(args, summary)
 
 
-def _finish(args: argparse.Namespace, summary: dict, table: str | None = None,
-            wall: str = "") -> int:
-    """Write the report page, then print the summary (JSON, or ``table`` and the outputs)."""
+def _finish(args: argparse.Namespace, summary: dict, table: str | None = None, wall: str = "",
+            runs_are: str = "each world under every cost, first level and rays") -> int:
+    """Write the report page, then print the summary (JSON, or ``table`` and the outputs);
+    ``runs_are``: what one run of the grid is, beside their count."""
     _write_report(args.out, summary)
     if args.json:
         print(json.dumps(summary))
@@ -108,7 +109,7 @@ def _finish(args: argparse.Namespace, summary: dict, table: str | None = None,
         print(table)
     print(f"wrote {', '.join(summary['outputs'])}")
     print(f"{summary['worlds']} worlds (a rig and its markers each), {summary['runs']} runs "
-          f"(each world under every cost, first level and rays) in {summary['wall_seconds']:.1f} s{wall}")
+          f"({runs_are}) in {summary['wall_seconds']:.1f} s{wall}")
     return 0
 
 
@@ -156,4 +157,5 @@ def _run_variants(args: argparse.Namespace) -> int:
             summary = variants.run(args, base, worlds, names, bar.update, echo)
     except OSError as exc:
         raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
-    return _finish(args, summary, format_table(summary["table"]), " offline")
+    return _finish(args, summary, format_table(summary["table"]), " offline",
+                   "each world under every variant, with 2 and 3 rays")
