@@ -129,7 +129,7 @@ def test_take_survives_router_restart(procs, tmp_path):
     launch = procs.start([sys.executable, "-m", "camsel_cli.cli", "launch", "--router", endpoint,
                           "--insecure", "--cameras", str(n), "--markers", "30", "--frames", str(frames),
                           "--rate", str(rate), "--save-trees", "--startup-timeout", "60",
-                          "--out", str(out)], cwd=REPO)
+                          "--out", str(out)], cwd=REPO, log=tmp_path / "launch.txt")
     trees_file = out / "trees.jsonl"
 
     def trees_in() -> int:
@@ -161,11 +161,16 @@ def test_take_survives_router_restart(procs, tmp_path):
     assert take["skipped"] + take["no_tree"] == no_tree, take
     assert take["kept"] + take["partial"] + take["late"] + no_tree == frames, take
     assert result["faults"]["frames_without_coordinator"] == take["skipped_by_reason"]["no_coordinator"]
-    # The sim saw every node go and come back (ready tokens), in that order.
+    # The sim saw every node go and come back (ready tokens), in that order, and says why: its
+    # link to the router went (none of them left), in results.json and in launch's fault lines.
     events = result["faults"]["events"]
     for node in [f"camnode/{j}" for j in range(n)] + ["coordinator/0"]:
-        seen = [e["ready"] for e in events if e["node"] == node]
-        assert seen[:2] == [False, True], (node, seen)
+        seen = [(e["ready"], e["cause"]) for e in events if e["node"] == node]
+        assert seen[:2] == [(False, "router"), (True, "router")], (node, seen)
+    said = (tmp_path / "launch.txt").read_text()
+    assert (f"fault: the link to the router went (the router restarted, or the link was cut) "
+            f"at {events[0]['t_s']:g} s (frame {events[0]['frame']}): {n + 1} node(s) seemed to "
+            f"leave, {n + 1} came back by ") in said, said[-3000:]
     # Trees resumed: after the last frame without one, trees again, and those with no camera
     # missing (a loaded box may still make some camera's rows late now and then) equal the
     # offline computation of the same frames.

@@ -1,6 +1,7 @@
 """The process side of a camsel node (SPEC §10): its life with the launcher (die with it,
-never outlive it), camera id lists, CPU, memory and logging, and whether the process itself
-stalled past its session's lease (:class:`StallWatch`)."""
+never outlive it), camera id lists, CPU, memory and logging, whether the process itself
+stalled past its session's lease (:class:`StallWatch`) and whether its link to the router went
+(:class:`RouterLink`)."""
 
 from __future__ import annotations
 
@@ -50,6 +51,36 @@ class StallWatch:
         now = time.monotonic()
         return self._thread is not None and (now - self._beat >= self.threshold_s
                                              or now - self._stall_end < self.after_s)
+
+
+class RouterLink:
+    """Whether this process's session lost its router (the router restarted, or the link was cut):
+    fed by the session's transport events (:meth:`lost`, :meth:`back`). When the link goes, the
+    router's end undeclares every other node's token first, and the transport's own event comes
+    just after them: :meth:`lost` returns whether a presence change noted ``before_s`` earlier
+    belongs to it. Once back, every token comes again: :meth:`recent` says so for ``after_s``."""
+
+    def __init__(self, after_s: float = 2.0, before_s: float = 0.5) -> None:
+        self.after_s, self.before_s = after_s, before_s
+        self._down = False
+        self._back_at = -1e9
+        self.losses = 0
+
+    def lost(self) -> None:
+        self._down = True
+        self.losses += 1
+
+    def back(self) -> None:
+        if self._down:
+            self._down, self._back_at = False, time.monotonic()
+
+    def recent(self) -> bool:
+        """The link is down now, or came back less than ``after_s`` ago."""
+        return self._down or time.monotonic() - self._back_at < self.after_s
+
+    def covers(self, t: float) -> bool:
+        """Whether a presence change at ``t`` (monotonic s) came just before the link's loss."""
+        return self._down and time.monotonic() - t <= self.before_s
 
 
 PARENT_ENV = "CAMSEL_PARENT_PID"  # set by `camsel launch` for its children

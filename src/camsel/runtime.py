@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -32,6 +33,7 @@ from camsel.geometry import Rig
 from camsel.process import (  # noqa: F401 — the runtime's names, where they always were
     ORPHAN_GRACE_S,
     PARENT_ENV,
+    RouterLink,
     StallWatch,
     cpu_seconds,
     die_with_parent,
@@ -183,10 +185,15 @@ class Node:
         self.gate = FrameGate()
         self._closing = False
         self.stall = StallWatch()
+        self.link = RouterLink()
         #: Why the presence change being handled happened: ``"node"`` (that node's session came
-        #: or went) or ``"own_session"`` (this process stalled past its lease: the router dropped
-        #: its session, so every other node seemed to leave and come back).
+        #: or went), ``"own_session"`` (this process stalled past its lease: the router dropped
+        #: its session, so every other node seemed to leave and come back) or ``"router"`` (this
+        #: session lost its router — restarted, or the link cut — and every token went with it).
+        #: A change recorded by :meth:`presence_event` is relabelled ``"router"`` when the link's
+        #: loss is known, just after the tokens it took.
         self.presence_cause = "node"
+        self._changes: deque[tuple[float, dict[str, Any]]] = deque(maxlen=1024)
         self.counts: dict[str, int] = {}
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
@@ -333,6 +340,29 @@ class Node:
         die_with_parent()
         self.stall.start()
         self.session = open_client(endpoints)
+        self._decls.append(self.session.info.declare_transport_events_listener(self._on_transport))
+
+    def _on_transport(self, event: Any) -> None:
+        """The session's link to its router opened or closed (a Zenoh transport event)."""
+        if event.transport.whatami != zenoh.WhatAmI.ROUTER:
+            return
+        with self.lock:
+            if event.kind == zenoh.SampleKind.PUT:
+                self.link.back()
+                return
+            self.link.lost()
+            for t, change in self._changes:  # the tokens the loss took, noted just before it
+                if change.get("cause") == "node" and self.link.covers(t):
+                    change["cause"] = "router"
+        self.log.warning("the link to the router went: reconnecting")
+
+    def presence_event(self, change: dict[str, Any]) -> dict[str, Any]:
+        """``change`` (a role's record of a presence change, made in an ``on_change``) with its
+        ``cause`` (:attr:`presence_cause`), kept so that a router loss noticed a moment later
+        relabels it."""
+        change["cause"] = self.presence_cause
+        self._changes.append((time.monotonic(), change))
+        return change
 
     def refuse_if_running(self, idents: Iterable[int | str], grace_s: float = 2.0) -> None:
         """Refuse to start (close the session, raise InputError) if a node of this role with one
@@ -516,7 +546,8 @@ class Node:
 
         def locked(key: str, alive: bool) -> None:
             with self.lock:
-                self.presence_cause = "own_session" if self.stall.recent() else "node"
+                self.presence_cause = "own_session" if self.stall.recent() else \
+                    "router" if self.link.recent() else "node"
                 try:
                     on_change(key, alive)
                 except Exception as exc:  # noqa: BLE001

@@ -268,9 +268,9 @@ class Sim(Pacing, TakeReport, Node):
                 self.in_flight.clear()
         if not self.playing:
             return
-        self.events.append({"frame": self.next_frame, "t_s": round(
+        self.events.append(self.presence_event({"frame": self.next_frame, "t_s": round(
             (self.clock.now_ns() - self.t_play_ns) / 1e9, 3), "node": f"{role}/{ident}",
-            "ready": up, "cause": self.presence_cause})
+            "ready": up}))
         if role == "coordinator":
             self.log.warning("coordinator %s at frame %d", "back" if up else "gone",
                              self.next_frame)

@@ -73,6 +73,7 @@ from camsel_cli.commands._checks import (
     prepare_out,
 )
 from camsel_cli.commands._params import add_run_arguments, check_rig
+from camsel_cli.fault_events import event_lines
 from camsel_cli.progress import TakeProgress
 from camsel_cli.progress import enabled as progress_enabled
 from sim.simulate import format_levels_table
@@ -838,12 +839,13 @@ def format_drops(d: dict[str, Any], rig: Rig | None = None) -> str:
 
 
 def format_faults(faults: dict[str, Any], rig: Rig | None = None) -> str | None:
-    """Lines on what went wrong during the take (exits, restarts, cameras missing), cameras
-    named as ``rig`` names them; None if nothing did."""
+    """Lines on what went wrong during the take (exits, restarts, nodes that left and why,
+    cameras missing), cameras named as ``rig`` names them; None if nothing did."""
     lines = [f"fault: {e['node']}"
              + (f" (camera {_cameras(e['cameras'], rig)})" if e.get("cameras") else "")
              + f" {_exit_text(e['exit'])} at {e['t_s']:g} s"
              + (", restarted" if e["restarted"] else ", not restarted") for e in faults["exits"]]
+    lines += event_lines(faults.get("events", []), lambda ids: _cameras(ids, rig))
     for g in faults.get("cameras_missing", []):
         why = "absent" if g["absent"] == g["frames"] else \
             "late rows" if g["absent"] == 0 else f"{g['absent']} absent, rest late rows"
