@@ -146,3 +146,21 @@ def test_experiment_says_what_a_run_is(tmp_path, capsys) -> None:  # noqa: ANN00
     # markers {40, 80} × cameras {6, 10} worlds, each under 3 costs × 2 first levels × 2 rays
     assert out.splitlines()[-1].startswith("4 worlds (a rig and its markers each), 48 runs (each "
                                            "world under every cost, first level and rays) in ")
+
+
+def test_simulate_out_names_every_file_it_wrote(tmp_path, capsys) -> None:  # noqa: ANN001
+    from camsel_cli.cli import main
+
+    out = tmp_path / "run"
+    run = ["simulate", "--cameras", "4", "--markers", "10", "--frames", "2", "--out", str(out),
+           "--no-progress"]
+    assert main(run) == 0
+    last = capsys.readouterr().out.splitlines()[-1]
+    names = ["results.json", "rig.json", "truth.c3d", "markers.c3d", "report.html"]
+    assert last == "written: " + ", ".join(str(out / n) for n in names)
+    assert sorted(p.name for p in out.iterdir()) == sorted(names)  # each file named, no other
+    assert main([*run, "--match", "off"]) == 0  # no markers.c3d now; the earlier run moved aside
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last == ("written: " + ", ".join(str(out / n) for n in names if n != "markers.c3d")
+                    + f"; an earlier run's outputs moved to {out / 'previous'}")
+    assert sorted(p.name for p in (out / "previous").iterdir()) == sorted(names)

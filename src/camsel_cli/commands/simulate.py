@@ -7,7 +7,8 @@ camera pairs and the oracle, scored against the truth (SPEC §9b; --match off sk
 per-level table and a reconstruction table, or with --json the result object. With
 --out DIR it also writes DIR/results.json, DIR/rig.json, DIR/report.html (`camsel report`),
 DIR/truth.c3d (the true markers) and DIR/markers.c3d (the tree's points, unless --match off):
-C3D files at --rate in millimetres, labelled as :mod:`sim.c3d` says. With --record FILE.rrd it
+C3D files at --rate in millimetres, labelled as :mod:`sim.c3d` says, and ends with a line naming
+every file written. With --record FILE.rrd it
 also writes the run as a Rerun recording (`camsel record`), with or without --out (without, from
 a temporary folder removed afterwards).
 
@@ -78,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     if args.record is not None:
         check_path(args.record, "--record")
     with _run_folder(args.out, args.record) as out:
-        result = _simulate(args, params, rig, rate, out)
+        result, written = _simulate(args, params, rig, rate, out)
     if args.json:
         print(json.dumps(result))
     else:
@@ -87,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
             from sim.reconstruct import format_reconstruction
             print()
             print(format_reconstruction(result["reconstruction"], params.rays))
+        if args.out is not None:
+            print(f"\n{written}")
     return 0
 
 
@@ -102,8 +105,9 @@ def _run_folder(out: str | None, record: str | None) -> Iterator[Path | None]:
 
 
 def _simulate(args: argparse.Namespace, params: RunParams, rig: Rig, rate: float,
-              out: Path | None) -> dict:
-    """The run, written to ``out`` (and recorded with --record) where there is one."""
+              out: Path | None) -> tuple[dict, str | None]:
+    """The run, written to ``out`` (and recorded with --record) where there is one; the
+    result and the line naming the files written (None without ``out``)."""
     from sim.simulate import run_simulation
 
     c3d = None
@@ -120,21 +124,22 @@ def _simulate(args: argparse.Namespace, params: RunParams, rig: Rig, rate: float
                                 reconstruct=None if args.match == "off" else args.match,
                                 on_points=None if c3d is None else
                                 lambda p: c3d.add(p["truth"], p if "points" in p else None))
+    written = None
     if out is not None:
         result["c3d"] = {"rate_hz": rate, "units": "mm"}
-        _write_run(out, result, rig, c3d, rate, report=args.out is not None)
+        written = _write_run(out, result, rig, c3d, rate, report=args.out is not None)
         if not args.save_trees:
             result.pop("trees", None)
         record_take(args, out, "simulate")
         if args.out is None:  # the temporary folder's files are gone: not the run's outputs
             result.pop("c3d")
-    return result
+    return result, written
 
 
 def _write_run(out: Path, result: dict, rig: Rig, c3d: RunC3D, rate: float,
-               report: bool = True) -> None:
+               report: bool = True) -> str:
     """results.json (with the trees, for the report), rig.json, the C3D files and (``report``)
-    report.html in ``out``."""
+    report.html in ``out``; the line that names them (and where an earlier run's went)."""
     from camsel_cli.commands.report import write_report
     from sim.c3d import C3D_FILES
 
@@ -153,9 +158,11 @@ def _write_run(out: Path, result: dict, rig: Rig, c3d: RunC3D, rate: float,
     written = c3d.write(out, rate)
     result["c3d"]["files"] = [p.name for p in written]
     (out / "results.json").write_text(json.dumps(result) + "\n")
-    if not report:
-        return
-    try:
-        write_report(out)
-    except Exception as exc:  # noqa: BLE001 — the run's results are written; the page is extra
-        print(f"camsel simulate: warning: no report.html ({exc})", file=sys.stderr)
+    files = [out / "results.json", out / "rig.json", *written]
+    if report:
+        try:
+            files.append(write_report(out))
+        except Exception as exc:  # noqa: BLE001 — the run's results are written; the page is extra
+            print(f"camsel simulate: warning: no report.html ({exc})", file=sys.stderr)
+    moved = "" if prev is None else f"; an earlier run's outputs moved to {prev}"
+    return f"written: {', '.join(str(f) for f in files)}{moved}"
