@@ -295,3 +295,31 @@ def test_launch_refuses_a_record_it_could_not_write_before_the_take(
     assert err == [f"camsel launch: error: --record must name a .rrd file, got "
                    f"'{tmp_path / 'take.mp4'}'"]
     assert not out.exists()  # nothing started, nothing written
+
+
+@pytest.mark.parametrize("started", [True, False])
+def test_a_failed_launch_records_what_it_played_only_if_the_take_started(
+        sim_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch, started: bool) -> None:
+    """A take that fails after playing 3 frames records them, then its error; one refused
+    before it started records nothing, though its --out holds an older run."""
+    from camsel.errors import InputError
+    from camsel_cli.commands import launch
+
+    take = _as_cut_short(sim_run, tmp_path / "take", 3, "failed", "sim failed (exit 1)")
+    rec = tmp_path / "take.rrd"
+
+    def failing(args) -> int:  # noqa: ANN001 — what launch() does when the sim fails
+        args.take_started = started
+        raise InputError(f"sim failed (exit 1); see {take / 'logs'}")
+
+    monkeypatch.setattr(launch, "_take", failing)
+    assert main(["launch", "--out", str(take), "--record", str(rec), "--no-progress"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    fail = f"camsel launch: error: sim failed (exit 1); see {take / 'logs'}"
+    if started:
+        assert err == [f"camsel launch: recording of 3 frames of the 4 the take was to play (it "
+                       f"failed) and 6 cameras -> {rec} (open it with: rerun {rec})", fail]
+        assert set(read_back(rec)["/world/markers/truth"]) == {0, 1, 2}
+    else:
+        assert err == [fail] and not rec.exists()

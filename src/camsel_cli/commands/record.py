@@ -94,9 +94,10 @@ def record_take(args: argparse.Namespace, run_dir: str | Path, command: str,
 
 
 def _held(held: dict) -> str:
+    ended = {"cut_short": "it was cut short", "failed": "it failed"}
     take = "" if "status" not in held else (
-        f" of the {held['take_frames']} the take was to play (it was "
-        f"{held['status'].replace('_', ' ')})")
+        f" of the {held['take_frames']} the take was to play "
+        f"({ended.get(held['status'], held['status'])})")
     return (f"recording of {held['frames']} frames{take} and {held['cameras']} cameras -> "
             f"{held['path']} (open it with: rerun {held['path']})")
 
