@@ -5,7 +5,8 @@ inside a handler. Integration: one short lock-step take per attack by a plain Ze
 take's router — a stop without the take's token, trees from a session other than the
 coordinator's (at the sim, and after a camera's rows), relay bundles from another session, frame
 and input messages from the future — each take must still equal the offline run, with the attack
-counted under its reason in results.json.
+counted under its reason in results.json; in real time (marked realtime), a stop without the
+token and frames from the future, each take played whole.
 """
 
 from __future__ import annotations
@@ -311,6 +312,67 @@ async def test_bundles_from_another_session_are_dropped_by_the_cameras(tmp_path:
     for j in range(N):
         assert by_process.get(f"camnode/{j}", {}).get("bundle/wrong_sender", 0) == FRAMES, \
             (j, by_process)
+
+
+async def realtime_take(tmp_path: Path, run: str, on) -> tuple[dict, dict[str, int], int]:
+    """:func:`attacked_take` in real time (10 Hz): every frame played and the take complete; its
+    results.json, drops summed by reason, and how many forgeries were sent. Whether each frame
+    kept its budget depends on the machine's load: the callers bound what the attack could do."""
+    with EmbeddedRouter() as router:
+        attacker = Attacker(router.endpoint, run, on)
+        try:
+            code, _, err = await run_launch(
+                tmp_path, *ARGS, "--rate", "10", "--run-id", run, "--router", router.endpoint,
+                "--insecure", "--restart", "never", "--save-trees", timeout=90)
+        finally:
+            attacker.close()
+    assert code == 0, err[-3000:]
+    full = json.loads((tmp_path / "results.json").read_text())
+    take = full["latency"]["take"]
+    assert full["status"] == "complete" and take["total"] == FRAMES, (full["status"], take)
+    assert take["skipped_by_reason"]["stopped"] == 0, take
+    reasons: dict[str, int] = {}
+    for by_reason in full["drops"]["by_process"].values():
+        for r, c in by_reason.items():
+            reasons[r] = reasons.get(r, 0) + c
+    return full, reasons, attacker.sent
+
+
+@pytest.mark.integration
+@pytest.mark.realtime
+async def test_a_stop_without_the_token_in_real_time_plays_the_whole_take(tmp_path: Path) -> None:
+    def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
+        if kind == "tree" and msg["frame"] in (1, 2):
+            a.put(wire.control_key(a.run), wire.make_control(a.run, "stop"))
+
+    full, reasons, sent = await realtime_take(tmp_path, "open-rt-stop", on)
+    assert sent >= 1
+    for proc in ("sim", "coordinator/0", *(f"camnode/{j}" for j in range(N))):
+        assert full["drops"]["by_process"].get(proc, {}).get("control/bad_token", 0) >= 1, proc
+
+
+@pytest.mark.integration
+@pytest.mark.realtime
+async def test_frames_from_the_future_in_real_time_make_no_partial_trees(tmp_path: Path) -> None:
+    """Taken as the newest frame, one input far ahead made each camera skip every real input
+    after it as stale: every later tree lacked its rows. Refused, the cameras' rows are in the
+    trees (a loaded machine may still make a few late), and every tree kept equals the offline
+    tree of its frame."""
+    def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
+        if kind in ("frame", "input") and msg["frame"] < 3:
+            for t in (msg["frame"] + 10**6, FRAMES + 5):
+                a.put(key, {**msg, "frame": t})
+
+    full, reasons, sent = await realtime_take(tmp_path, "open-rt-future", on)
+    assert reasons.get("frame/future", 0) >= 6 and reasons.get("input/future", 0) >= 6 * N, reasons
+    take = full["latency"]["take"]
+    lacking = take["partial_by_cause"]["cameras_missing"] + take["late_by_cause"]["cameras_missing"]
+    assert lacking <= FRAMES // 4, take  # the forgery's doing: every frame from 3 on
+    offline = [canon(t) for t in offline_trees(tmp_path)]
+    kept = [t for t, tree in enumerate(full["trees"]) if tree is not None
+            and not full["raw"]["partial"][t]]
+    assert len(kept) >= FRAMES // 2, take
+    assert all(canon(full["trees"][t]) == offline[t] for t in kept)
 
 
 # ---- true fault records ---------------------------------------------------------------------
