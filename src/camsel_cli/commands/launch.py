@@ -338,6 +338,7 @@ def write_run(args: argparse.Namespace, plan: LaunchPlan | None = None) -> tuple
     plan = plan if plan is not None else check_run(args)
     prepare_out(plan.out)
     args.out = str(plan.out)  # the summary names where the results went
+    args.take_started = True  # DIR is this take's now (--record of a failed take reads it)
     save_rig(plan.rig, plan.out / RIG_FILE)
     return plan, plan.spec.save(plan.out / FILE_NAME)
 
@@ -390,7 +391,6 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         _reachable(args)  # before the search, whose probes write DIR/capacity/
     auto = _choose_rate(args, echo) if args.rate == AUTO else None
     external, plan, spec_path, auth = _checked_and_written(args)
-    args.take_started = True  # DIR is this take's now (--record of a failed take reads it)
     params, rig, run, out, present = plan.params, plan.rig, plan.run, plan.out, plan.present
     n, absent = rig.n_cameras, set(plan.absent)
     (out / "logs").mkdir(parents=True, exist_ok=True)
