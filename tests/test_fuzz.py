@@ -69,6 +69,10 @@ def valid_cases() -> dict[str, tuple[dict, str | None, dict]]:
                    {"n_cameras": N, "n_voxels": V}),
         "stats": (report, None, {"n_cameras": N}),
         "scene": (scene_case(rng, C), None, {"n_cameras": N, "n_markers": M}),
+        "points": (wire.make("points", RUN, 5, n_cameras=N, mode="geometry",
+                             points=rng.random((3, 3)), n_rays=[2, 3, 6], residual_mm=[0.5, 0, 1],
+                             ray_tests=40, reconstruct_ms=0.25, missing=[4]),
+                   None, {"n_cameras": N}),
     }
 
 
@@ -186,6 +190,8 @@ REQUIRED = {  # the body fields docs/protocol.md §4 lists (a stats without "rol
     "control": ("cmd", "args"),
     "stats": ("counters", "cpu_s", "ident", "rss_mb", "stages", "frames", "table"),
     "scene": ("n_cameras", "rays", "truth", "seen_by", "status", "levels", "reconstructable"),
+    "points": ("n_cameras", "mode", "points", "n_rays", "residual_mm", "ray_tests",
+               "reconstruct_ms", "missing"),
 }
 
 

@@ -24,6 +24,7 @@ BUILT = {
     "control": wire.control_key("r"), "stats/<role>/<id>": wire.stats_key("r", "camnode", 3),
     "alive/<role>/<id>": wire.alive_key("r", "camnode", 3),
     "ready/<role>/<id>": wire.ready_key("r", "camnode", 3),
+    "points": wire.route_key("r", "points"),
 }
 
 

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from camnode.blobs import overlaps_riding
 from camnode.cost import cost_rows
-from camnode.im_overlap import hosted_overlaps
 from camnode.partition import voxel_set
 from camnode.startup import StartUp
 from camsel import profiling, wire
@@ -62,6 +62,7 @@ class Slot:
     frame_pub: int = 0
     rec: dict[str, int] = field(default_factory=dict)
     overlap_done: dict[int, int] = field(default_factory=dict)
+    blobs: tuple | None = None  # what rides on the rows with --reconstruct (camnode.blobs)
 
 
 class CamNode(StartUp, Node):
@@ -74,9 +75,9 @@ class CamNode(StartUp, Node):
                  cap: int | None, exchange: str, table_wait_ms: float | None,
                  startup_timeout_s: float, expect: list[int] | None = None,
                  floor: bool = False, history: int = profiling.DEFAULT_HISTORY, *,
-                 assign: str = "greedy", clock: Clock | None = None) -> None:
+                 assign: str = "greedy", clock: Clock | None = None, reconstruct: str = "off") -> None:
         super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run, exchange, clock)
-        self.assign = assign
+        self.assign, self.reconstruct = assign, reconstruct
         self.rig, self.cost, self.sigma, self.cap, self.exchange = rig, cost, sigma, cap, exchange
         self.ids = list(ids)
         self.host = self.ids[0]
@@ -111,7 +112,7 @@ class CamNode(StartUp, Node):
             raise InputError(f"camera id {ids[-1]} is not in the rig (ids 0..{rig.n_cameras - 1})")
         return cls(rig, ids, spec.run, p.cost, p.sigma, p.cap, spec.exchange, spec.table_wait_ms,
                    spec.startup_timeout_s, spec.expected(rig.n_cameras), spec.floor, spec.history,
-                   assign=p.assign, clock=inputs.clock)
+                   assign=p.assign, clock=inputs.clock, reconstruct=spec.reconstruct)
 
     @classmethod
     def add_arguments(cls, p: argparse.ArgumentParser) -> None:
@@ -222,8 +223,8 @@ class CamNode(StartUp, Node):
                       (min(offsets[i + 1] - offsets[i], len(pred)) for i in range(len(self.ids)))]
             n_certain = n_probable = [0] * len(self.ids)
         else:  # every hosted camera in one pass (SPEC §6 per camera)
-            res = hosted_overlaps(self.rig, self.ids, pred, self.sigma, xy, offsets,
-                                  assign=self.assign)
+            res, slot.blobs = overlaps_riding(self.rig, self.ids, pred, self.sigma, xy, offsets,
+                                              self.assign, self.reconstruct)
             tables = [(r.ids, r.p) for r in res]
             n_certain = [r.certainly_occluded.size for r in res]
             n_probable = [r.probably_occluded.size for r in res]
@@ -295,7 +296,7 @@ class CamNode(StartUp, Node):
         else:  # every hosted camera's row in one pass (SPEC §7 per camera)
             rows = cost_rows(self.cost, self.ids, slot.tables, *self._rows_inputs())
         msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, slot.due, slot.budget,
-                             stamps={"frame_pub": slot.frame_pub}, partial=partial)
+                             stamps={"frame_pub": slot.frame_pub}, partial=partial, blobs=slot.blobs)
         slot.rec["row_pub"] = self.clock.stamp(msg, "row_pub")
         self.rows_pub.put(wire.encode(msg))
         self.stats["rows"] += len(self.ids)

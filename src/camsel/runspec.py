@@ -35,7 +35,7 @@ from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.profiling import DEFAULT_HISTORY
 from camsel.rigio import load_rig, rig_from_dict
-from camsel.schema import PACES
+from camsel.schema import PACES, RECONSTRUCT_MODES
 from camsel.topology import EXCHANGES, check_run
 
 SPEC_VERSION = 1
@@ -47,6 +47,7 @@ TABLE_WAIT_FRACTION = 0.75  # a camera's default wait for tables: due + this sha
 # without a table that was still on its way; 0.75 kept 95 %, leaving 0.1 × the budget for the rows)
 RELAY_FRACTION = 0.4  # forward exchange: the relay's default bundle time, due + this share
 MAX_MS, MAX_S, MAX_RATE_HZ = 1e9, 1e6, 1e6  # upper bounds of every duration and rate
+RECONSTRUCT = ("off", *RECONSTRUCT_MODES)  # the take's real reconstruction (RunSpec.reconstruct)
 _W = WorldConfig()
 
 
@@ -128,7 +129,11 @@ class RunSpec:
     outwaits the coordinator's own wait). tree_timeout_s : in lockstep, and for the take's last
     tree, how long the sim waits for a tree. token : the take's own secret, fresh for each spec
     built (a file without one: null, any stop is taken); a ``stop`` must carry it
-    (docs/protocol.md §8).
+    (docs/protocol.md §8). reconstruct : ``off``, or how the coordinator matches the rays
+    (``geometry`` | ``identity``, SPEC §9b): the camnodes' rows then carry their blobs (and, for
+    identity, im_overlap's labels), the coordinator publishes each frame's 3D points on
+    ``points``, and the sim scores them into the result's ``reconstruction`` and writes
+    ``truth.c3d`` and ``markers.c3d`` beside its result file.
     """
 
     run: str
@@ -148,6 +153,7 @@ class RunSpec:
     clock: str = "monotonic"
     startup_timeout_s: float = 60.0
     tree_timeout_s: float = 5.0
+    reconstruct: str = "off"
     outputs: Outputs = field(default_factory=Outputs)
     token: str | None = field(default_factory=lambda: secrets.token_hex(16), compare=False)
 
@@ -322,6 +328,20 @@ def _outputs(value: Any, where: str) -> Outputs:
     return Outputs(**value)
 
 
+def _check_reconstruct(s: RunSpec, fail: Any) -> None:
+    """A reconstructing take needs every frame's blobs on the rows: per-frame rows (a dynamic
+    cost, a tree built every frame) and real ones (not the bus floor)."""
+    if s.reconstruct not in RECONSTRUCT:
+        fail(f"reconstruct must be one of {', '.join(RECONSTRUCT)}, got {s.reconstruct!r}")
+    if s.reconstruct == "off":
+        return
+    why = ("static cost sends no per-frame rows" if s.params.cost == "static" else
+           "rebuild_every > 1 sends no rows between builds" if s.params.rebuild_every != 1 else
+           "the bus floor computes nothing" if s.floor is True else None)
+    if why is not None:
+        fail(f"reconstruct {s.reconstruct} needs the blobs of every frame, and {why}")
+
+
 def _check_values(s: RunSpec, source: str) -> None:
     def fail(message: str) -> None:
         raise InputError(f"{source}: {message}")
@@ -356,6 +376,7 @@ def _check_values(s: RunSpec, source: str) -> None:
         fail(f"floor must be true or false, got {s.floor!r}")
     if s.token is not None and not (isinstance(s.token, str) and _TOKEN.fullmatch(s.token)):
         fail("token must be 16 to 128 hex digits or null")
+    _check_reconstruct(s, fail)
     deadline = s.deadline_ms if s.deadline_ms is not None else DEADLINE_FRACTION * s.budget_ms
     wait = s.table_wait_ms if s.table_wait_ms is not None else TABLE_WAIT_FRACTION * s.budget_ms
     if deadline > s.budget_ms:

@@ -54,7 +54,8 @@ from camsel.treecheck import check_tree
 
 __all__ = [
     "SCHEMA_VERSION", "SCHEMAS", "KINDS", "TIMED_KINDS", "PACES", "COMMANDS", "MAX_CAMERAS",
-    "MAX_MARKERS", "MAX_BLOBS", "MAX_VOXELS", "SCENE_ABSENT", "SCENE_FEW_RAYS", "SCENE_LEVEL_KEYS",
+    "MAX_MARKERS", "MAX_BLOBS", "MAX_VOXELS", "MAX_POINTS", "RECONSTRUCT_MODES", "SCENE_ABSENT",
+    "SCENE_FEW_RAYS", "SCENE_LEVEL_KEYS",
     "SCENE_RIG_KEYS", "TIMING", "ENVELOPE", "validate", "max_payload", "doc_tables", "sync_doc",
 ]
 
@@ -67,6 +68,10 @@ MAX_CAMERAS = 500
 MAX_MARKERS = 10_000
 MAX_BLOBS = 2 * MAX_MARKERS
 MAX_VOXELS = 2**24
+#: Points of one frame's reconstruction: every marker and as many ghosts.
+MAX_POINTS = 2 * MAX_MARKERS
+#: How a reconstruction matches rays (coordinator.reconstruct.MODES; the kernel cannot import it).
+RECONSTRUCT_MODES = ("geometry", "identity")
 _HEAD = 4096  # envelope, stamps, names and scalars of any kind, with room to spare
 _INT = 9  # the largest msgpack int
 #: Status of a marker in a scene message that is not a level: absent from the frame (a gap of
@@ -132,6 +137,25 @@ def _row_values(msg: dict[str, Any], ctx: Ctx) -> None:
         raise WireError("rows have negative costs", "range")
     if (rows[np.arange(len(cams)), cams] != 0).any():
         raise WireError("a row's diagonal entry is not zero", "range")
+
+
+def _blob_labels(msg: dict[str, Any], ctx: Ctx) -> None:
+    """Every label in −1..M−1."""
+    lab = msg.get("blob_labels")
+    if lab is None or not lab.size:
+        return
+    hi = ctx["M"]
+    if lab.min() < -1 or (hi is not None and lab.max() >= hi):
+        raise WireError(f"field 'blob_labels' outside -1..{'M' if hi is None else hi}-1", "range")
+
+
+def _point_values(msg: dict[str, Any], ctx: Ctx) -> None:
+    """Every ``n_rays`` in 2..``n_cameras``; every ``residual_mm`` ≥ 0."""
+    n_rays, nc = msg["n_rays"], ctx["n_cameras"]
+    if n_rays.size and (n_rays.min() < 2 or n_rays.max() > nc):
+        raise WireError(f"field 'n_rays' outside 2..{nc}", "range")
+    if msg["residual_mm"].size and msg["residual_mm"].min() < 0:
+        raise WireError("field 'residual_mm' is negative", "range")
 
 
 def _voxel_padding(msg: dict[str, Any], ctx: Ctx) -> None:
@@ -205,7 +229,7 @@ ENVELOPE = (
         "messages (`host`, `voxels`, static `rows`, `control`, `stats`)", kind="int"),
     Doc("cam", "the host id for `input`, `tables`, `rows`, `host`; the destination host id for "
         "`bundle` (−1 for the shared `bundle/all`); the camera id for `voxels`; for `stats` the "
-        "camera id of a camnode report, else −1; −1 for `frame`, `tree`, `control`, `scene`. For "
+        "camera id of a camnode report, else −1; −1 for `frame`, `tree`, `points`, `control`, `scene`. For "
         "keyed kinds it equals the id in the key", kind="int"),
     Doc("stamps", "stage stamps in ns (§7), each an int 0..2⁶³−1 of a known stage; may be empty",
         kind="map str → int"),
@@ -342,8 +366,22 @@ SCHEMAS: dict[str, Kind] = {k.name: k for k in (
         Choice("cost", "the cost function (SPEC §7)", allowed=COSTS),
         Flag("partial", "default false: the rows were computed without some awaited neighbour's "
              "table (its table wait ran out)", optional=True),
-    ), timed=True, frame_lo=-1, cam_lo=0, cam_hi="N-1", size=lambda n: 8 * n * n + _lists(n),
-        size_doc="H + 8·N² + L", doc="camnode process → coordinator"),
+        Group((
+            Array("blobs", "only with `--reconstruct` (run spec `reconstruct`): the cameras' blob "
+                  "centroids (u, v) px as their `input` carried them, in its order; B may be 0",
+                  shape=("B", 2), optional=True),
+            Offsets("blob_offsets", "with `blobs` (both or neither): camera `cams[i]`'s blobs "
+                    "are `blobs[blob_offsets[i]:blob_offsets[i+1]]`", length="K+1", hi="B",
+                    optional=True),
+            Array("blob_labels", "only with `reconstruct` = `identity`: each blob's im_overlap "
+                  "marker id, −1 unassigned, in −1..M−1", dtype="<i8", shape=("B",),
+                  optional=True),
+            Rule(_blob_labels),
+        ), together=("blobs", "blob_offsets"),
+            need_msg="a rows message's blobs need both blobs and blob_offsets"),
+    ), timed=True, frame_lo=-1, cam_lo=0, cam_hi="N-1",
+        size=lambda n: 8 * n * n + 24 * n * MAX_BLOBS + _lists(n),
+        size_doc="H + 8·N² + 24·N·MAX_BLOBS + L", doc="camnode process → coordinator"),
     _kind("host", (
         _host_cams("the cameras the process hosts"),
         IntList("needs", "other processes' cameras whose tables its cameras need (their "
@@ -392,6 +430,25 @@ SCHEMAS: dict[str, Kind] = {k.name: k for k in (
         _REPORT,
     ), frame_lo=-1, cam_hi="N-1", size=lambda n: MAX_PAYLOAD,
         size_doc="64 MiB (end-of-run reports)", doc="a node's report"),
+    _kind("points", (
+        Int("n_cameras", "N", lo=1, hi="N", hi_default=MAX_CAMERAS, eq="N",
+            eq_msg="points of {x} cameras, expected {want}", bind="n_cameras"),
+        Choice("mode", "how the rays were matched (SPEC §9b): `geometry`, or `identity` "
+               "(im_overlap's labels propose, geometry confirms)", allowed=RECONSTRUCT_MODES),
+        Array("points", "the frame's reconstructed 3D points after the tree's last level, world "
+              "frame, metres (the rig's units, SPEC §2); P may be 0", shape=("P", 3)),
+        Array("n_rays", "rays (cameras) each point was triangulated from, 2..N", dtype="<i8",
+              shape=("P",)),
+        Array("residual_mm", "RMS distance of each point to its rays, mm, ≥ 0 (a C3D point's "
+              "residual)", shape=("P",)),
+        Rule(_point_values),
+        Int("ray_tests", "ray-pair and ray-point tests the matching made"),
+        Number("reconstruct_ms", "the coordinator's time for back-projection, matching and "
+               "triangulation, ms"),
+        IdSet("missing", "cameras whose blobs did not arrive (their rows were missing from the "
+              "tree): the points are made without them", within="n_cameras", increasing=True),
+    ), size=lambda n: 40 * MAX_POINTS + _lists(n), size_doc="H + 40·MAX_POINTS + L",
+        doc="coordinator → sim and any client: a frame's 3D points (`--reconstruct`)"),
     _kind("scene", _SCENE_FIELDS,
           size=lambda n: 32 * MAX_MARKERS + _levels(n) * 128 + n * 200 + 128,
           size_doc="H + 32·M + (⌈log₂N⌉ + 1) · 128 + 200·N + 128",

@@ -285,6 +285,9 @@ ROUTES: tuple[Route, ...] = (
           "static cost: the static rows, asked once at start-up (frame -1)"),
     Route("tree", "tree", "put", "coordinator", ("camnode", "sim"), None,
           "the association tree of frame t and the cameras missing from it"),
+    Route("points", "points", "put", "coordinator", ("sim",), None,
+          "with --reconstruct: frame t's 3D points rebuilt along its tree (any operator may "
+          "subscribe: the rig's output)"),
     Route("host", "host/<host>", "query", "camnode", ("camnode", "coordinator", "sim"), None,
           "which cameras a process hosts and whose tables they need"),
     Route("voxels", "voxels/<cam>", "query", "camnode", ("camnode",), None,

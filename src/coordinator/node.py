@@ -42,12 +42,13 @@ from coordinator.assemble import assemble_cost_matrix
 from coordinator.forward import Tables
 from coordinator.frames import _RELAY_CPU, _TREE_PUB, AHEAD, COORD_STAGES, KEEP_BUILT, FrameRows
 from coordinator.memory import MatchMemory
+from coordinator.points import Points, PointsConfig, points_config
 from coordinator.relay import TableRelay
 from coordinator.reuse import Reuse
 from coordinator.tree import association_tree
 
 
-class Coordinator(Tables, Reuse, Node):
+class Coordinator(Points, Tables, Reuse, Node):
     """The I/O shell around assembly, the tree algorithms and the table relay."""
 
     role = "coordinator"
@@ -57,8 +58,10 @@ class Coordinator(Tables, Reuse, Node):
                  expect: list[int] | None = None,
                  history: int = profiling.DEFAULT_HISTORY, *, memory: bool = False,
                  rays: int = 2, rebuild_every: int = 1, axes: np.ndarray | None = None,
-                 relay_wait_ms: float | None = None, clock: Clock | None = None) -> None:
+                 relay_wait_ms: float | None = None, clock: Clock | None = None,
+                 points: PointsConfig | None = None) -> None:
         super().__init__("coordinator", run, exchange, clock)
+        self._init_points(points)
         self.memory, self.rays, self.rebuild_every = memory, rays, rebuild_every
         if memory and not is_static(cost) and axes is None:
             raise InputError("--memory needs the rig's optical axes")
@@ -154,6 +157,7 @@ class Coordinator(Tables, Reuse, Node):
         elif self.memory:  # mesh: the tree's memory needs every camera's table too
             self.subscribe("tables", wire.kind_wildcard(run, "tables"), self._on_tables)
         self.tree_pub = self.publisher("tree", wire.tree_key(run))
+        self._setup_points()
         # Warm up the frame path (first calls of numpy routines) outside any frame's budget.
         C, _ = assemble_cost_matrix(np.zeros((self.n, self.n)), np.ones(self.n, bool))
         wire.encode(wire.make_tree(run, 0, association_tree(C, self.first_level, self.cost)))
@@ -227,6 +231,7 @@ class Coordinator(Tables, Reuse, Node):
         missing = [int(j) for j in np.flatnonzero(~slot.reported)]
         self._publish(t, tree, missing, dis, rec, slot.due, slot.budget, t1 - t0, t2 - t1, cpu0,
                       slot.expected, slot.partial_rows)
+        self._publish_points(t, tree)
         if self.rebuild_every > 1 and t % self.rebuild_every == 0:
             self._base_built(t, tree, missing, slot.partial_rows)
         if len(self.built) > 2 * KEEP_BUILT:
@@ -286,6 +291,7 @@ class Coordinator(Tables, Reuse, Node):
             return
         slot.rows[cams] = msg["rows"]
         slot.reported[cams] = True
+        self._take_blobs(t, msg)
         if msg["partial"]:
             slot.partial_rows.extend(cams)
         slot.awaiting.difference_update(cams)
@@ -318,7 +324,8 @@ class Coordinator(Tables, Reuse, Node):
                    spec.deadline_ms, spec.startup_timeout_s, spec.floor,
                    spec.expected(rig.n_cameras), spec.history, memory=p.memory, rays=p.rays,
                    rebuild_every=p.rebuild_every, axes=rig.optical_axes,
-                   relay_wait_ms=spec.relay_wait_ms, clock=inputs.clock)
+                   relay_wait_ms=spec.relay_wait_ms, clock=inputs.clock,
+                   points=points_config(spec, rig))
 
 
 main = Coordinator.main

@@ -60,6 +60,7 @@ from sim.evaluate import evaluate_tree
 from sim.limits import check_sim_params
 from sim.motion import check_take
 from sim.pacing import OBSERVED_MAX, SKIP_REASONS, Pacing
+from sim.points import TakePoints
 from sim.simulate import EvaluationMean, RunParams, frame_source
 from sim.take import CameraGaps, TakeReport, open_out, scene_message
 
@@ -71,7 +72,7 @@ PACES = wire.PACES
 COORDINATOR_MARGIN_S = 60.0
 
 
-class Sim(Pacing, TakeReport, Node):
+class Sim(TakePoints, Pacing, TakeReport, Node):
     """The I/O shell around the world (frame source) and the evaluation."""
 
     role = "sim"
@@ -81,8 +82,9 @@ class Sim(Pacing, TakeReport, Node):
                  tree_timeout_s: float, save_trees: bool, floor: bool = False,
                  history: int = profiling.DEFAULT_HISTORY, trees_out: str | None = None,
                  frames_out: str | None = None, outputs: Outputs | None = None,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, reconstruct: str = "off") -> None:
         super().__init__("sim", run, clock=clock)
+        self._init_points(reconstruct)
         self.outputs = outputs if outputs is not None else Outputs()  # opened once admitted
         self.t_start = time.monotonic()
         self.floor = floor
@@ -150,10 +152,12 @@ class Sim(Pacing, TakeReport, Node):
         t_play = time.monotonic()
         self.play()
         wall = time.monotonic() - t_play
+        self._last_points()
         self.rss_end_mb = profiling.vmrss_mb()  # the take's end, before the reports come in
         reports = self.collect_reports()
         self.stop_everyone()
         result = self.result(reports, wall)
+        self.finish_points(result)
         result["latency"]["process_s"] = round(time.monotonic() - self.t_start, 3)
         text = json.dumps(result)
         if self.outputs.result is not None:
@@ -185,6 +189,7 @@ class Sim(Pacing, TakeReport, Node):
         self.in_flight.discard(t)
         tree = msg["tree"]
         observed, present, truth = self.observed.pop(t)
+        self._await_points(t, observed, truth)
         if msg["missing"]:
             self.trees_with_missing += 1
             self.missing_cameras.update(msg["missing"])
@@ -217,6 +222,7 @@ class Sim(Pacing, TakeReport, Node):
     def setup(self) -> None:
         run = self.run
         self.subscribe("tree", wire.tree_key(run), self._on_tree, from_role="coordinator")
+        self._subscribe_points()
         self.subscribe("control", wire.control_key(run), self._on_control)
         for rig in (False, True):  # a view's live scene: built only when asked, from self.scene
             self.queryable("scene", wire.scene_key(run, rig), lambda rig=rig: self._scene_reply(rig))
@@ -309,7 +315,8 @@ def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Sim:
     check_sim_params(params)
     return Sim(params, rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
                spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s, False,
-               spec.floor, spec.history, outputs=spec.outputs, clock=inputs.clock)
+               spec.floor, spec.history, outputs=spec.outputs, clock=inputs.clock,
+               reconstruct=spec.reconstruct)
 
 
 def main(argv: list[str] | None = None) -> int:

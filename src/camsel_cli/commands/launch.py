@@ -59,7 +59,7 @@ from camsel.denials import summary as refusals
 from camsel.errors import InputError
 from camsel.geometry import Rig, listed
 from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
-from camsel.runspec import FILE_NAME
+from camsel.runspec import FILE_NAME, RECONSTRUCT
 from camsel.runtime import PARENT_ENV, Presence
 from camsel.zconf import EmbeddedRouter, check_endpoint, client_config, open_error
 from camsel_cli.commands._checks import (
@@ -83,7 +83,8 @@ SIM_REPORT_S = 30.0  # after a stop signal, how long the sim may take to collect
 STREAMS = {"frames": FRAMES_FILE, "trees": TREES_FILE}  # the sim's per-frame files
 INLINE_FRAMES = 10_000  # takes up to this long get them copied into results.json
 SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_comparisons",
-                 "group_comparisons", "all_pairs_group_comparisons", "frames", "motion")
+                 "group_comparisons", "all_pairs_group_comparisons", "frames", "motion",
+                 "reconstruction", "c3d")
 AUTO = "auto"  # --rate auto: the capacity search's rate (camsel_cli.commands.capacity.choose_rate)
 
 
@@ -131,6 +132,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     profiling.add_history_argument(g)
     g.add_argument("--floor", action="store_true",
                    help="bus floor: same processes, keys and message sizes, all compute removed")
+    g.add_argument("--reconstruct", choices=RECONSTRUCT, default="off",
+                   help="rebuild the markers in 3D during the take (SPEC 9b): the cameras' blobs "
+                        "ride on their rows, the coordinator matches their rays along each tree "
+                        "(geometry, or identity: im_overlap's labels propose, geometry confirms) "
+                        "and publishes each frame's points on camsel/<run>/points; results.json "
+                        "gets reconstruction (the tree's points scored), DIR gets truth.c3d and "
+                        "markers.c3d. Default off: it costs the coordinator CPU every frame, "
+                        "after each tree (see bench/README.md)")
     g.add_argument("--clock", choices=CLOCKS, default="monotonic",
                    help="stamp clock of every node: monotonic (one host, the default) or wall "
                         "(across hosts, clocks synchronised by NTP/PTP)")
@@ -777,6 +786,12 @@ def _take(args: argparse.Namespace) -> int:
                           **({"rebuild": result["rebuild"]} if "rebuild" in result else {})}))
         return code
     print(format_levels_table(result).replace("camsel simulate:", "camsel launch:", 1))
+    if "reconstruction" in result:  # --reconstruct: the tree's points (the baselines are offline)
+        from sim.reconstruct import format_reconstruction
+        text = format_reconstruction(result["reconstruction"], result["params"]["rays"])
+        print("\n" + "\n".join(line for line in text.splitlines() if not line.startswith(
+            ("all pairs", "oracle", "tree vs all pairs"))))
+        print("(all pairs and the oracle, on the same images: camsel simulate with the same seed)")
     lat = result["latency"]
     print()
     print(f"latency ({lat['pace']}, {lat['rate_hz']:g} Hz requested, sustained "

@@ -1,0 +1,137 @@
+"""The coordinator's reconstruction of a take (``--reconstruct``; SPEC §9b, §10): from the blobs
+that ride on the rows to each frame's 3D points on ``camsel/<run>/points``.
+
+Each camnode process's ``rows`` message carries its cameras' blob centroids (and, for identity
+matching, im_overlap's labels; :mod:`camnode.blobs`). Once a frame's tree is out, the blobs of
+every camera whose rows came in are concatenated in camera order, back-projected through the
+coordinator's rig (:func:`camsel.rays.back_project`) and matched along the tree
+(:func:`coordinator.reconstruct.reconstruct_tree`), the call `camsel simulate` makes on the same
+blobs; the points go out in one ``points`` message per frame (docs/protocol.md §4). A camera whose
+rows are missing from the tree has no blobs either: the points are made without it, and the
+message says so (``missing``). The work runs on the coordinator's handler thread after the tree is
+published: it delays no tree of its own frame, only what queues behind it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from camsel import wire
+from camsel.geometry import Rig
+from camsel.rays import Rays, back_project, dot3
+from coordinator.reconstruct import Reconstruction, reconstruct_tree
+from coordinator.tree import association_tree
+
+
+@dataclass(frozen=True)
+class PointsConfig:
+    """What the coordinator needs to rebuild points: the rig (calibration and volume), the mode
+    (``geometry`` | ``identity``), r (rays a point needs), the centroid noise σ px the gates
+    assume and the markers' radius, m (the run's params)."""
+
+    rig: Rig
+    mode: str
+    rays: int
+    pixel_noise: float
+    marker_radius: float
+
+
+def points_config(spec: Any, rig: Rig) -> PointsConfig | None:
+    """The run spec's reconstruction settings (None: ``reconstruct`` off)."""
+    if spec.reconstruct == "off":
+        return None
+    p = spec.params
+    return PointsConfig(rig, spec.reconstruct, p.rays, p.pixel_noise, p.marker_radius)
+
+
+def point_residuals(rays: Rays, ray_point: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(P,) m: the RMS distance from each point (P, 3) to its rays (``ray_point`` (B,), the point
+    of each ray, −1 none): the residual a C3D file stores with a point (the same operations as
+    :func:`sim.reconstruct.point_residuals`, which the offline C3D file uses)."""
+    sel = np.flatnonzero(ray_point >= 0)
+    p = ray_point[sel]
+    g = points[p] - rays.origin[sel]
+    along = dot3(g, rays.direction[sel])
+    miss = g - along[:, None] * rays.direction[sel]
+    n = np.bincount(p, minlength=points.shape[0])
+    sq = np.bincount(p, weights=dot3(miss, miss), minlength=points.shape[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(np.where(n > 0, sq / np.maximum(n, 1), 0.0))
+
+
+def frame_points(cfg: PointsConfig, blobs: dict[int, tuple[np.ndarray, np.ndarray | None]],
+                 tree: dict[str, Any]) -> tuple[Reconstruction, np.ndarray, int]:
+    """One frame's reconstruction from ``blobs`` (camera → (centroids (B_j, 2) px, labels (B_j,)
+    or None); a camera absent has none) along ``tree``: (the reconstruction, each point's
+    residual (P,) mm, ns taken by back-projection, matching and triangulation)."""
+    n = cfg.rig.n_cameras
+    counts = np.zeros(n, dtype=np.int64)
+    for j, (xy, _) in blobs.items():
+        counts[j] = xy.shape[0]
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    cams = sorted(blobs)
+    xy = np.concatenate([blobs[j][0] for j in cams]) if cams else np.zeros((0, 2))
+    labels = None
+    if cfg.mode == "identity":
+        labels = np.concatenate([blobs[j][1] for j in cams]) if cams else np.zeros(0, np.int64)
+    t0 = time.perf_counter_ns()
+    rays = back_project(cfg.rig, xy, offsets, cfg.pixel_noise, cfg.marker_radius)
+    rec = reconstruct_tree(rays, tree, cfg.rays, cfg.mode, labels)
+    ns = time.perf_counter_ns() - t0
+    # A corrected (merged) blob's own ray misses its point by the merge: left out.
+    own = np.where(rec.corrected, -1, rec.ray_point)
+    return rec, 1e3 * point_residuals(rays, own, rec.points), ns
+
+
+class Points:
+    """The coordinator's reconstruction (a mixin of :class:`coordinator.node.Coordinator`): the
+    blobs of each frame as its rows come in, and its points once its tree is out."""
+
+    def _init_points(self, cfg: PointsConfig | None) -> None:
+        """The settings (None: off) and no blobs yet."""
+        self.points_cfg = cfg
+        self.frame_blobs: dict[int, dict[int, tuple[np.ndarray, np.ndarray | None]]] = {}
+
+    def _setup_points(self) -> None:
+        """Declare the ``points`` publisher and warm the matching up (its first numpy calls)
+        outside any frame's budget; nothing when off."""
+        cfg = self.points_cfg
+        if cfg is None:
+            return
+        self.points_pub = self.publisher("points", wire.route_key(self.run, "points"))
+        self.stats.update({"points_frames": 0, "rows_without_blobs": 0})
+        n = cfg.rig.n_cameras
+        frame_points(cfg, {}, association_tree(np.zeros((n, n))))
+
+    def _take_blobs(self, t: int, msg: dict[str, Any]) -> None:
+        """Keep the blobs of a validated rows message of frame ``t``, per camera."""
+        if self.points_cfg is None:
+            return
+        if "blobs" not in msg or (self.points_cfg.mode == "identity" and "blob_labels" not in msg):
+            self.stats["rows_without_blobs"] += 1  # its cameras count as missing from the points
+            return
+        xy, o, lab = msg["blobs"], msg["blob_offsets"], msg.get("blob_labels")
+        got = self.frame_blobs.setdefault(t, {})
+        for i, j in enumerate(msg["cams"]):
+            got[j] = (xy[o[i]:o[i + 1]], None if lab is None else lab[o[i]:o[i + 1]])
+
+    def _publish_points(self, t: int, tree: dict[str, Any]) -> None:
+        """Frame ``t``'s points along its ``tree``, on ``points`` (after the tree went out)."""
+        if self.points_cfg is None:
+            return
+        blobs = self.frame_blobs.pop(t, {})
+        for old in [f for f in self.frame_blobs if f < t - 64]:  # frames never built: forgotten
+            del self.frame_blobs[old]
+        rec, residual_mm, ns = frame_points(self.points_cfg, blobs, tree)
+        n = self.points_cfg.rig.n_cameras
+        msg = wire.make("points", self.run, t, n_cameras=n, mode=self.points_cfg.mode,
+                        points=rec.points, n_rays=rec.n_rays, residual_mm=residual_mm,
+                        ray_tests=sum(lv.ray_tests for lv in rec.levels),
+                        reconstruct_ms=ns / 1e6,
+                        missing=[j for j in range(n) if j not in blobs])
+        self.points_pub.put(wire.encode(msg))
+        self.stats["points_frames"] += 1

@@ -1,0 +1,108 @@
+"""The take's reconstructed points, scored (``--reconstruct``; SPEC §9b, §10): a part of the sim.
+
+The coordinator publishes each frame's 3D points on ``camsel/<run>/points`` (docs/protocol.md §4);
+the sim takes them from the tracked coordinator's session only, scores each frame against its
+truth as `camsel simulate` scores its tree's points (:func:`sim.reconstruct.score_points`, one to
+one within the marker radius), and at the end adds the per-frame means to the result as
+``reconstruction`` (its ``tree`` entry; the baselines, all pairs and the oracle, are the offline
+run's: their keys are null here) and writes ``truth.c3d`` and ``markers.c3d`` (:mod:`sim.c3d`)
+beside its result file, at the take's rate, in millimetres. A frame whose points never came is a
+gap in markers.c3d (and its truth, if it was not sent, a gap in truth.c3d).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from camsel import wire
+from sim.c3d import RunC3D, marker_labels
+from sim.pacing import OBSERVED_MAX
+from sim.reconstruct import ReconstructionMean, _summary, score_points
+
+
+class TakePoints:
+    """The points part of :class:`sim.node.Sim` (a mixin: it reads the sim's params, rate, lock,
+    drops, observed frames and outputs)."""
+
+    def _init_points(self, mode: str) -> None:
+        """``mode``: the run spec's ``reconstruct`` (``off``: nothing is kept or subscribed)."""
+        self.points_mode = mode
+        self.points_mean = ReconstructionMean()
+        self.points_wanted: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # t → (truth, able)
+        self.points_done: set[int] = set()
+        self.points_frames: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}  # for the C3D
+
+    def _subscribe_points(self) -> None:
+        if self.points_mode != "off":
+            self.subscribe("points", wire.route_key(self.run, "points"), self._on_points,
+                           from_role="coordinator")
+
+    def _await_points(self, t: int, observed: np.ndarray, truth: np.ndarray) -> None:
+        """Frame ``t``'s tree is in: keep what scoring its points needs until they come."""
+        if self.points_mode != "off" and t not in self.points_done:
+            self.points_wanted[t] = (truth, observed.sum(axis=0) >= self.params.rays)
+            if len(self.points_wanted) > OBSERVED_MAX:  # fixed memory: the oldest is given up
+                del self.points_wanted[next(iter(self.points_wanted))]
+
+    def _on_points(self, key: str, payload: bytes, rx: int) -> None:
+        """Score one frame's points (Zenoh's thread, under the lock)."""
+        msg = wire.decode_or_drop(payload, "points", self.drops, run=self.run, n_cameras=self.n)
+        if msg is None:
+            return
+        t = msg["frame"]
+        held = self.points_wanted.pop(t, None)
+        if held is None and t in self.observed and t not in self.points_done:  # before its tree
+            observed, _, truth = self.observed[t]
+            held = (truth, observed.sum(axis=0) >= self.params.rays)
+        if held is None:
+            self.drops.drop("points/unexpected", f"frame {t}")
+            return
+        truth, able = held
+        self.points_done.add(t)
+        sc = score_points(msg["points"], truth, able, self.params.marker_radius)
+        assigned = sc["assigned"]
+        tree = _summary(sc, msg["ray_tests"], int(msg["reconstruct_ms"] * 1e6))
+        tree["by_level"] = []  # the points message carries the last level's points only
+        self.points_mean.add({"mode": msg["mode"], "tree": tree, "all_pairs": {}, "oracle": {}})
+        if self.outputs.result is not None:
+            self.points_frames[t] = (truth, {"points": msg["points"], "assigned": assigned,
+                                             "residual_mm": msg["residual_mm"]})
+        if not self.points_wanted:
+            self._cond.notify_all()
+
+    def _last_points(self) -> None:
+        """The take's end: wait (at most the tree timeout) for the points of every tree in."""
+        if self.points_mode == "off":
+            return
+        with self.lock:
+            self._cond.wait_for(lambda: not self.points_wanted or self.stop.is_set(),
+                                self.tree_timeout_s)
+
+    def finish_points(self, result: dict[str, Any]) -> None:
+        """The result's ``reconstruction`` and ``c3d``, and the C3D files beside the result."""
+        if self.points_mode == "off":
+            return
+        with self.lock:
+            frames, self.points_frames = self.points_frames, {}
+            for t, (truth, _) in self.points_wanted.items():  # a tree in, its points not
+                frames.setdefault(t, (truth, None))
+            if self.points_mean.n:
+                result["reconstruction"] = self.points_mean.mean()
+        if self.outputs.result is None:
+            return
+        p = self.params
+        labels = None
+        if p.markers_from is not None:
+            from sim.motion import read_take
+            labels = read_take(p.markers_from).labels
+        end = self.play_end if self.play_end is not None else p.frames
+        c3d = RunC3D(end, p.markers, marker_labels(p.markers, labels))
+        gap = np.full((p.markers, 3), np.nan)
+        for t in range(end):  # frame order; a frame without points is a gap
+            truth, points = frames.get(t, (gap, None))
+            c3d.add(truth, points)
+        c3d.write(Path(self.outputs.result).parent, self.rate)
+        result["c3d"] = {"rate_hz": self.rate, "units": "mm"}

@@ -1,0 +1,188 @@
+"""The distributed take rebuilds the points (``--reconstruct``; SPEC §9b, §10).
+
+Integration: a short lock-step take on a real local Zenoh; a client subscribed to
+``camsel/<run>/points`` before the take gets every frame's points, which equal, bit for bit,
+those `camsel simulate`'s pipeline rebuilds from the same seed (its own in-process run, not the
+take's); markers.c3d and truth.c3d equal the files that run's frames give; results.json's
+reconstruction means equal simulate's. Units: the blobs riding on the rows (present only with the
+option, validated, malformed ones a counted drop), the run spec's check of the option.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from test_distributed import launch
+
+from camsel import wire
+from camsel.errors import InputError
+from camsel.rigio import load_rig
+from camsel.runspec import RunParams, RunSpec
+from camsel.zconf import EmbeddedRouter, client_config
+
+N, M, FRAMES, SEED = 5, 30, 12, 3
+RUN_ARGS = ["--cameras", str(N), "--markers", str(M), "--frames", str(FRAMES), "--seed", str(SEED)]
+
+
+# ------------------------------------------------------------------------------------- units
+
+def _rows(blobs):
+    return wire.make_rows("pt1", 4, [1, 2], np.zeros((2, N)), "quantity", 10, 1000, blobs=blobs)
+
+
+def _dropped(msg: dict) -> list[str]:
+    drops = wire.DropCounter("test", log_first=0)
+    out = wire.decode_or_drop(wire.encode(msg), "rows", drops, key=wire.rows_key("pt1", 1),
+                              run="pt1", n_cameras=N, n_markers=M)
+    assert (out is None) == (drops.total == 1)
+    return list(drops.as_dict())
+
+
+def test_rows_carry_blobs_only_when_given_and_they_round_trip() -> None:
+    plain = _rows(None)
+    assert not {"blobs", "blob_offsets", "blob_labels"} & set(plain)  # off: not a byte more
+    xy = np.array([[10.0, 20.0], [30.5, 40.25], [1.0, 2.0]])
+    msg = _rows(([0, 2, 3], xy, np.array([5, -1, 29])))
+    got = wire.decode_validated(wire.encode(msg), "rows", n_cameras=N, n_markers=M)
+    assert got["blob_offsets"] == [0, 2, 3]
+    assert np.array_equal(got["blobs"], xy) and got["blobs"].dtype == np.dtype("<f8")
+    assert got["blob_labels"].tolist() == [5, -1, 29]
+    assert len(wire.encode(msg)) - len(wire.encode(plain)) > xy.nbytes
+
+
+def test_rows_with_malformed_blobs_are_counted_drops() -> None:
+    xy = np.array([[10.0, 20.0], [30.5, 40.25], [1.0, 2.0]])
+    good = _rows(([0, 2, 3], xy, np.array([5, -1, 29])))
+    assert _dropped(good) == []
+    nan = xy.copy()
+    nan[1, 0] = np.nan
+    cases = {
+        "rows/nonfinite": {**good, "blobs": nan},
+        "rows/shape": {**good, "blobs": xy[:, :1].copy()},
+        "rows/field": {**good, "blob_offsets": [0, 3, 2]},  # not non-decreasing to B
+    }
+    for reason, msg in cases.items():
+        assert _dropped(msg) == [reason], reason
+    assert _dropped({k: v for k, v in good.items() if k != "blob_offsets"}) == ["rows/field"]
+    assert _dropped({**good, "blob_offsets": [0, 2]}) == ["rows/shape"]  # K + 1 entries
+    assert _dropped({**good, "blob_labels": np.array([5, -2, 0])}) == ["rows/range"]
+    assert _dropped({**good, "blob_labels": np.array([5, 0, M])}) == ["rows/range"]
+    assert _dropped({**good, "blobs": xy.astype("<f4")}) == ["rows/dtype"]
+
+
+def test_camnode_labels_are_the_offline_labels() -> None:
+    """camnode.blobs' labels of one process's cameras equal sim.reconstruct.frame_labels of the
+    whole frame, on those cameras' rows (two implementations, same im_overlap tables)."""
+    from camnode.blobs import overlaps_riding
+    from sim.reconstruct import frame_labels
+    from sim.simulate import frame_overlaps, frame_source, make_rig
+    params = RunParams(cameras=N, markers=M, seed=SEED)
+    rig = make_rig(params)
+    frame = next(iter(frame_source(params, rig)))
+    im = frame.images
+    want = frame_labels(frame_overlaps(rig, frame, params.sigma), im.offsets)
+    cams = [1, 2, 3]
+    a, b = im.offsets[1], im.offsets[4]
+    offsets = (im.offsets[1:5] - a).tolist()
+    for mode in ("off", "geometry", "identity"):
+        res, riding = overlaps_riding(rig, cams, frame.predictions, params.sigma, im.centroids[a:b],
+                                      offsets, "greedy", mode)
+        assert len(res) == 3
+        if mode == "off":
+            assert riding is None
+            continue
+        assert riding[0] == offsets and np.array_equal(riding[1], im.centroids[a:b])
+        assert (riding[2] is None) == (mode == "geometry")
+        if mode == "identity":
+            assert np.array_equal(riding[2], want[a:b])
+
+
+def test_run_spec_checks_reconstruct() -> None:
+    spec = RunSpec(run="r1", rig="rig.json", params=RunParams(), reconstruct="geometry")
+    spec.check()
+    for bad, text in ((replace(spec, reconstruct="yes"), "reconstruct must be one of"),
+                      (replace(spec, params=RunParams(cost="static")), "static cost"),
+                      (replace(spec, params=RunParams(rebuild_every=2)), "rebuild_every"),
+                      (replace(spec, floor=True), "bus floor")):
+        with pytest.raises(InputError, match=text):
+            bad.check()
+    assert RunSpec.from_dict(spec.to_dict()).reconstruct == "geometry"
+
+
+# -------------------------------------------------------------------------------- integration
+
+def _offline(full: dict, rig_path: Path):
+    """simulate's frames with the tree's points, on the take's params and rig."""
+    from sim.simulate import simulate_frames
+    params = RunParams(**full["params"])
+    return params, list(simulate_frames(params, load_rig(rig_path), reconstruct="geometry",
+                                        keep_points=True))
+
+
+@pytest.mark.integration
+async def test_take_points_equal_simulate(tmp_path: Path) -> None:
+    run = "points1"
+    got: dict[int, dict] = {}
+    lock = threading.Lock()
+    with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as s:
+        def on_points(sample: zenoh.Sample) -> None:
+            msg = wire.decode_validated(sample.payload.to_bytes(), "points", n_cameras=N, run=run)
+            with lock:
+                assert msg["frame"] not in got
+                got[msg["frame"]] = msg
+
+        sub = s.declare_subscriber(wire.route_key(run, "points"), on_points)
+        code, out, err = await launch(tmp_path, *RUN_ARGS, "--pace", "lockstep", "--run-id", run,
+                                      "--router", router.endpoint, "--insecure", "--per-process",
+                                      "2", "--reconstruct", "geometry", "--json")
+        await asyncio.sleep(0)
+        sub.undeclare()
+    assert code == 0, err
+    full = json.loads((tmp_path / "results.json").read_text())
+    params, frames = _offline(full, tmp_path / "rig.json")
+    assert sorted(got) == list(range(FRAMES))
+    for f in frames:
+        msg, want = got[f.frame], f.points
+        assert msg["missing"] == [] and msg["mode"] == "geometry"
+        assert np.array_equal(msg["points"], want["points"]), f.frame  # bit for bit
+        assert np.array_equal(msg["residual_mm"], want["residual_mm"]), f.frame
+        assert msg["ray_tests"] == f.reconstruction["tree"]["ray_tests"]
+        assert (msg["n_rays"] >= 2).all() and msg["n_rays"].shape == (want["points"].shape[0],)
+    _check_scores(full, frames)
+    _check_c3d(tmp_path, frames, params, full["c3d"]["rate_hz"])
+
+
+def _check_scores(full: dict, frames: list) -> None:
+    from sim.reconstruct import SCORE_KEYS, ReconstructionMean
+    acc = ReconstructionMean()
+    for f in frames:
+        acc.add(f.reconstruction)
+    want, have = acc.mean()["tree"], full["reconstruction"]["tree"]
+    assert full["reconstruction"]["frames"] == FRAMES
+    for k in SCORE_KEYS:
+        if k != "ms":  # a wall time
+            assert have[k] == want[k], k
+    assert full["reconstruction"]["all_pairs"]["points"] is None  # offline only
+
+
+def _check_c3d(out: Path, frames: list, params: RunParams, rate: float) -> None:
+    """The take's C3D files equal those sim.c3d writes from the offline frames."""
+    from sim.c3d import MARKERS_FILE, TRUTH_FILE, RunC3D, marker_labels, read_points
+    c3d = RunC3D(len(frames), params.markers, marker_labels(params.markers))
+    for f in frames:
+        c3d.add(f.points["truth"], f.points)
+    ref = out / "offline"
+    ref.mkdir()
+    c3d.write(ref, rate)
+    for name in (MARKERS_FILE, TRUTH_FILE):
+        xyz, labels, hz = read_points(out / name)
+        xyz_want, labels_want, hz_want = read_points(ref / name)
+        assert labels == labels_want and hz == hz_want == rate, name
+        assert np.array_equal(xyz, xyz_want, equal_nan=True), name
