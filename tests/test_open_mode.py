@@ -471,3 +471,32 @@ def test_a_subscription_from_a_role_takes_only_its_tracked_session() -> None:
             assert len(got) == 1
         finally:
             node.close()
+
+
+@pytest.mark.integration
+def test_a_tracked_node_that_does_not_answer_at_once_is_asked_again() -> None:
+    """The coordinator's first answer missing (its queryable lets the first get go unanswered):
+    the session is still learnt, by a second get, not left unknown until its token's next
+    coming (which would refuse every tree of the take)."""
+    run = "trusted-retry"
+    report = wire.encode(wire.make_report(run, "coordinator", 0, {}, 0.0, 1.0, ["frame_rx"], [],
+                                          np.zeros((0, 1), dtype=np.int64)))
+    asked: list[int] = []
+
+    def answer(q: zenoh.Query) -> None:
+        asked.append(1)
+        if len(asked) > 1:
+            q.reply(q.key_expr, report)
+
+    with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as coord:
+        node = SimSide("sim", run)
+        try:
+            node.session = zenoh.open(client_config([router.endpoint]))
+            node.subscribe("tree", wire.tree_key(run), lambda k, p, rx: None, from_role="coordinator")
+            coord.declare_queryable(wire.stats_key(run, "coordinator", 0), answer)
+            coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
+            assert node.senders.wait_learnt("coordinator", 1, 20)
+            assert node.senders.session_of("coordinator") == str(coord.zid())
+            assert len(asked) == 2
+        finally:
+            node.close()

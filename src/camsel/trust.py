@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -37,6 +38,8 @@ log = logging.getLogger("camsel.trust")
 #: Frames past the newest one (beyond what the rate allows) that still pass :class:`FrameGate`:
 #: below the camnodes' 16 frames of state, so an id let through never prunes a real frame.
 AHEAD_SLACK = 8
+#: Gets of a tracked node's report, at most, each time its token comes up, until one is answered.
+LEARN_TRIES = 3
 
 
 class FrameGate:
@@ -118,14 +121,14 @@ class Senders:
         key = wire.stats_key(self.run, role, 0)
         zids: set[str] = set()
         try:
-            for reply in session.get(key, timeout=5.0, consolidation=zenoh.ConsolidationMode.NONE):
-                if reply.ok is None or reply.replier_id is None:
-                    continue
-                with self.lock:
-                    msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "stats", self.drops,
-                                              run=self.run, key=str(reply.ok.key_expr))
-                if msg is not None and msg.get("role") == role:
-                    zids.add(str(reply.replier_id.zid))
+            # Asked again if nobody answered (a get made while routes settle can come back empty):
+            # a session not learnt would refuse every message of the role until its token's next
+            # coming.
+            for attempt in range(LEARN_TRIES):
+                zids = self._answering(session, key, role)
+                if zids or attempt == LEARN_TRIES - 1:
+                    break
+                time.sleep(0.2 * (attempt + 1))
         except zenoh.ZError as exc:  # the session closed under the get: nothing to learn
             log.info("%s: no session learnt (%s)", key, exc)
             return
@@ -138,6 +141,19 @@ class Senders:
         with self._learnt:
             self._tries[role] = self._tries.get(role, 0) + 1
             self._learnt.notify_all()
+
+    def _answering(self, session: zenoh.Session, key: str, role: str) -> set[str]:
+        """The session ids of every valid reply of ``role`` on ``key``."""
+        zids: set[str] = set()
+        for reply in session.get(key, timeout=5.0, consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is None or reply.replier_id is None:
+                continue
+            with self.lock:
+                msg = wire.decode_or_drop(reply.ok.payload.to_bytes(), "stats", self.drops,
+                                          run=self.run, key=str(reply.ok.key_expr))
+            if msg is not None and msg.get("role") == role:
+                zids.add(str(reply.replier_id.zid))
+        return zids
 
     def wait_learnt(self, role: str, rounds: int, timeout: float) -> bool:
         """Block until ``rounds`` learning rounds of ``role`` have finished (or ``timeout``)."""
