@@ -132,11 +132,48 @@ def pytest_runtest_call(item: pytest.Item):
         yield
 
 
+_BROWSERS: dict[tuple[str, ...], Any] = {}  # this process's idle browsers, by their extra flags
+
+
 def headless_chrome(chromium: tuple[str, str], size: str, *args: str) -> Any:
     """A headless Chrome driver on the system chromium and chromedriver (given both paths,
-    Selenium Manager fetches nothing), keeping the browser console's log. Each driver has a
-    user-data-dir of its own (two browsers on one profile lock each other out when tests run
-    in parallel), removed by ``driver.quit()``."""
+    Selenium Manager fetches nothing), keeping the browser console's log, its window ``size``
+    ("W,H") and the extra flags ``args``. ``driver.quit()`` leaves the page (about:blank, which
+    closes its connections) and keeps the browser for the next test of this process asking for
+    the same flags, which gets it back resized, with the default page-load timeout and its
+    console log emptied (starting chromium costs ~0.8 s of CPU, once per browser test
+    otherwise); a browser that no longer answers is replaced. Each browser has a user-data-dir
+    of its own (two browsers on one profile lock each other out when tests run in parallel);
+    the session's end quits them and removes it."""
+    driver = _BROWSERS.pop(args, None)
+    if driver is not None:
+        try:
+            driver.get("about:blank")
+            driver.set_window_size(*(int(v) for v in size.split(",")))
+            driver.set_page_load_timeout(300)  # Selenium's default: a test sets its own
+            driver.get_log("browser")  # what earlier pages logged is not this test's
+        except Exception:
+            driver.quit_browser()
+            driver = None
+    if driver is None:
+        driver = _start_chrome(chromium, size, args)
+
+    def keep() -> None:
+        try:
+            driver.get("about:blank")
+        except Exception:
+            driver.quit_browser()
+            return
+        if _BROWSERS.setdefault(args, driver) is not driver:
+            driver.quit_browser()  # a browser with these flags is kept already
+
+    driver.quit = keep
+    return driver
+
+
+def _start_chrome(chromium: tuple[str, str], size: str, args: tuple[str, ...]) -> Any:
+    """A new headless chromium with a profile of its own; ``quit_browser()`` ends it and
+    removes the profile."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -157,11 +194,19 @@ def headless_chrome(chromium: tuple[str, str], size: str, *args: str) -> Any:
     def quit_and_remove_profile() -> None:
         try:
             quit_browser()
+        except Exception:
+            pass  # already gone
         finally:
             shutil.rmtree(profile, ignore_errors=True)
 
-    driver.quit = quit_and_remove_profile
+    driver.quit_browser = quit_and_remove_profile
     return driver
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    """Quit the browsers kept for reuse (each pytest-xdist worker its own)."""
+    while _BROWSERS:
+        _BROWSERS.popitem()[1].quit_browser()
 
 
 def page_counts(driver: Any, script: str, done: Callable[[dict], bool],
