@@ -407,12 +407,16 @@ def test_the_sims_own_session_timing_out_is_recorded_as_that(tmp_path: Path) -> 
         time.sleep(3.5)
         take.kill("sim", signal.SIGCONT)
         code, full = take.finish()
+        said = take.proc.stdout.read()
     finally:
         take.close()
     events = full["faults"]["events"]
     assert events, full["faults"]
     assert {e["cause"] for e in events} == {"own_session"}, events
     assert {e["node"] for e in events if not e["ready"]} >= {"coordinator/0", "camnode/0"}
+    first = events[0]  # one burst, one line: launch says whose fault it was
+    assert (f"fault: the sim's own session timed out (the sim stalled past its lease) at "
+            f"{first['t_s']:g} s (frame {first['frame']}): ") in said, said
 
 
 # ---- the tracked sender, on a real router ---------------------------------------------------
