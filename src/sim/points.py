@@ -104,5 +104,5 @@ class TakePoints:
         for t in range(end):  # frame order; a frame without points is a gap
             truth, points = frames.get(t, (gap, None))
             c3d.add(truth, points)
-        c3d.write(Path(self.outputs.result).parent, self.rate)
-        result["c3d"] = {"rate_hz": self.rate, "units": "mm"}
+        written = c3d.write(Path(self.outputs.result).parent, self.rate)
+        result["c3d"] = {"rate_hz": self.rate, "units": "mm", "files": [f.name for f in written]}
