@@ -580,16 +580,19 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
         for r, c in by_reason.items():
             reasons[r] = reasons.get(r, 0) + c
     attacked = {kind for kind, _ in hostile.keys}
-    for kind in attacked:
+    unread = {"tree", "bundle"}  # taken only from the coordinator's session: refused unread
+    for kind in attacked - unread:
         for why in ("decode", "oversize", "run", "range", "version", "field"):
             assert reasons.get(f"{kind}/{why}", 0) > 0, (kind, why, sorted(reasons))
+    for kind in attacked & unread:
+        assert reasons.get(f"{kind}/wrong_sender", 0) > 0, (kind, sorted(reasons))
     # replays of finished frames: dropped as late / stale / unexpected, never taken; the same a
     # million frames ahead: dropped as from the future (the sim's frame and input messages set
     # the frame clock: forging those is for access control)
     assert reasons.get("rows/late", 0) > 0 and reasons.get("tree/wrong_sender", 0) > 0, reasons
     assert reasons.get("rows/unknown-frame", 0) > 0 and reasons.get("tables/future", 0) > 0, reasons
     if exchange == "forward":
-        assert reasons.get("bundle/future", 0) > 0, reasons
+        assert reasons.get("bundle/wrong_sender", 0) > 0, reasons
     assert full["drops"]["total"] == sum(reasons.values())
     (tmp_path / "fuzz-reasons.json").write_text(json.dumps(reasons, indent=1, sort_keys=True))
 
