@@ -118,17 +118,18 @@ def test_run_spec_checks_reconstruct() -> None:
 
 # -------------------------------------------------------------------------------- integration
 
-def _offline(full: dict, rig_path: Path):
+def _offline(full: dict, rig_path: Path, mode: str):
     """simulate's frames with the tree's points, on the take's params and rig."""
     from sim.simulate import simulate_frames
     params = RunParams(**full["params"])
-    return params, list(simulate_frames(params, load_rig(rig_path), reconstruct="geometry",
+    return params, list(simulate_frames(params, load_rig(rig_path), reconstruct=mode,
                                         keep_points=True))
 
 
 @pytest.mark.integration
-async def test_take_points_equal_simulate(tmp_path: Path) -> None:
-    run = "points1"
+@pytest.mark.parametrize("mode,hosting", [("geometry", "2"), ("identity", "3")])
+async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: str) -> None:
+    run = f"points-{mode}"
     got: dict[int, dict] = {}
     lock = threading.Lock()
     with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as s:
@@ -141,16 +142,17 @@ async def test_take_points_equal_simulate(tmp_path: Path) -> None:
         sub = s.declare_subscriber(wire.route_key(run, "points"), on_points)
         code, out, err = await launch(tmp_path, *RUN_ARGS, "--pace", "lockstep", "--run-id", run,
                                       "--router", router.endpoint, "--insecure", "--per-process",
-                                      "2", "--reconstruct", "geometry", "--json")
+                                      hosting, "--reconstruct", mode, "--json")
         await asyncio.sleep(0)
         sub.undeclare()
     assert code == 0, err
     full = json.loads((tmp_path / "results.json").read_text())
-    params, frames = _offline(full, tmp_path / "rig.json")
+    params, frames = _offline(full, tmp_path / "rig.json", mode)
     assert sorted(got) == list(range(FRAMES))
+    assert sum(m["points"].shape[0] for m in got.values()) > 5 * FRAMES  # points to compare
     for f in frames:
         msg, want = got[f.frame], f.points
-        assert msg["missing"] == [] and msg["mode"] == "geometry"
+        assert msg["missing"] == [] and msg["mode"] == mode
         assert np.array_equal(msg["points"], want["points"]), f.frame  # bit for bit
         assert np.array_equal(msg["residual_mm"], want["residual_mm"]), f.frame
         assert msg["ray_tests"] == f.reconstruction["tree"]["ray_tests"]
