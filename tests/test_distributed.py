@@ -232,7 +232,8 @@ async def test_bad_payloads_are_dropped_not_fatal(tmp_path: Path, exchange: str)
     for reason in ("rows/decode", "rows/nonfinite", "rows/shape", "rows/range", "frame/version"):
         assert coord.get(reason, 0) > 0, (reason, coord)
     cams = {r for k, d in drops.items() if k.startswith("camnode") for r in d}
-    assert "input/decode" in cams and "tree/field" in cams, cams
+    # A tree from any session but the coordinator's is refused before it is read.
+    assert "input/decode" in cams and "tree/wrong_sender" in cams, cams
     kind = "tables/" if exchange == "mesh" else "bundle/"
     assert any(r.startswith(kind) for r in cams), cams
     if exchange == "forward":  # the relay validates what it forwards
