@@ -504,3 +504,14 @@ def test_a_tracked_node_that_does_not_answer_at_once_is_asked_again() -> None:
             assert len(asked) == 2
         finally:
             node.close()
+
+
+def test_a_camnode_waiting_for_the_coordinators_session_stops_on_a_stop(world) -> None:  # noqa: F811
+    node = camnode(world, [0])
+    node.senders.track("coordinator", lambda *a: None, lambda: None, "alive")  # never learnt
+    node.startup_timeout_s = 1e9
+    waiter = threading.Thread(target=node._await_coordinator, daemon=True)
+    waiter.start()
+    node.request_stop()
+    waiter.join(30)
+    assert not waiter.is_alive()

@@ -16,6 +16,8 @@ Start-up:
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from camnode.cost import cost_rows, static_row
@@ -114,9 +116,15 @@ class StartUp:
         """Before the ready tokens (the sim plays once they are up): the coordinator's session,
         learnt from its alive token, so that its first tree and bundle are not refused as from
         another session (a coordinator not there yet is learnt whenever it comes)."""
-        if not self.senders.wait_learnt("coordinator", 1, self.startup_timeout_s):
-            self.log.warning("start-up: no coordinator session learnt after %.1f s: its "
-                             "trees and bundles are refused until it is", self.startup_timeout_s)
+        deadline = time.monotonic() + self.startup_timeout_s
+        while not self.senders.wait_learnt("coordinator", 1, 0.2):
+            if self.stop.is_set():  # a stop ends the wait
+                return
+            if time.monotonic() >= deadline:
+                self.log.warning("start-up: no coordinator session learnt after %.1f s: its "
+                                 "trees and bundles are refused until it is",
+                                 self.startup_timeout_s)
+                return
 
     def _subscribe_tables(self) -> None:
         """Step 3, dynamic cost: the neighbour tables, from their processes or the relay."""
