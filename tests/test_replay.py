@@ -180,15 +180,18 @@ def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, pro
     url = re.search(r"live view (http://127\.0\.0\.1:\d+/)", log.read_text()).group(1)
     driver = headless_chrome(chromium, "1200,900")
     try:
-        def live() -> bool:
+        def serving() -> bool:
             try:
-                return bool((_state(url)["live"] or {}).get("tree"))
+                return _state(url)["replay"] is None
             except OSError:
                 return False  # not serving yet
-        _wait(live, 60, "the live page's first tree")
+        # Opened as soon as the view serves (a loaded machine takes seconds to load the page:
+        # waiting for the first tree first let the take end before the page was up).
+        _wait(serving, 60, "the live view serving")
         driver.set_page_load_timeout(60)
         driver.get(url)  # the live page, open while the take runs ...
         assert driver.title == "camsel view"
+        assert "its replay stays at " not in log.read_text(), "the take ended before the page was up"
         _wait(lambda: "its replay stays at " + url in log.read_text(), 90, "the take ending")
         # ... turns into the take's replay by itself once the take is over
         title = page_counts(driver, "return {t: document.title, f: document.getElementById('frame')"
