@@ -22,8 +22,6 @@ import time
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
 
 from camsel.rays import (
     MARKER_RADIUS,
@@ -171,6 +169,8 @@ def _resolve(rays: Rays, r: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray,
     pts = triangulate(rays.origin[mr[sel]], rays.direction[mr[sel]], rays.sigma[mr[sel]],
                       remap[mh[sel]], int(good.sum()))
     cnt = cnt[good]
+    from scipy.spatial import cKDTree  # lazy: the sim and simulate import this module at start
+
     # As the tree: of two points closer than a marker diameter, the one with fewer rays goes.
     pairs = cKDTree(pts).query_pairs(2 * rays.marker_radius, output_type="ndarray")
     gone = np.where(cnt[pairs[:, 0]] >= cnt[pairs[:, 1]], pairs[:, 1], pairs[:, 0])
@@ -216,6 +216,9 @@ def score_points(points: np.ndarray, truth: np.ndarray, reconstructable: np.ndar
     ghosts = P.shape[0]
     tp = 0
     if P.shape[0] and present.size:
+        from scipy.optimize import linear_sum_assignment  # lazy, as above: ~0.7 s of imports
+        from scipy.spatial import cKDTree
+
         sdm = cKDTree(P).sparse_distance_matrix(cKDTree(truth[present]), tol,
                                                 output_type="coo_matrix")
         pi, mi, d = sdm.row, sdm.col, sdm.data
