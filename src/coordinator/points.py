@@ -14,6 +14,8 @@ published: it delays no tree of its own frame, only what queues behind it.
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -26,18 +28,23 @@ from camsel.rays import Rays, back_project, dot3
 from coordinator.reconstruct import Reconstruction, reconstruct_tree
 from coordinator.tree import association_tree
 
+#: Frames the points thread may have queued: lock-step waits beyond it (every frame gets its
+#: points, in bounded memory); real time skips a frame's points while one is still queued.
+LOCKSTEP_BACKLOG, REALTIME_BACKLOG = 8, 1
+
 
 @dataclass(frozen=True)
 class PointsConfig:
     """What the coordinator needs to rebuild points: the rig (calibration and volume), the mode
     (``geometry`` | ``identity``), r (rays a point needs), the centroid noise σ px the gates
-    assume and the markers' radius, m (the run's params)."""
+    assume and the markers' radius, m (the run's params), and the take's pace."""
 
     rig: Rig
     mode: str
     rays: int
     pixel_noise: float
     marker_radius: float
+    pace: str = "lockstep"
 
 
 def points_config(spec: Any, rig: Rig) -> PointsConfig | None:
@@ -45,7 +52,7 @@ def points_config(spec: Any, rig: Rig) -> PointsConfig | None:
     if spec.reconstruct == "off":
         return None
     p = spec.params
-    return PointsConfig(rig, spec.reconstruct, p.rays, p.pixel_noise, p.marker_radius)
+    return PointsConfig(rig, spec.reconstruct, p.rays, p.pixel_noise, p.marker_radius, spec.pace)
 
 
 def point_residuals(rays: Rays, ray_point: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -95,6 +102,8 @@ class Points:
         """The settings (None: off) and no blobs yet."""
         self.points_cfg = cfg
         self.frame_blobs: dict[int, dict[int, tuple[np.ndarray, np.ndarray | None]]] = {}
+        self.points_jobs: queue.Queue = queue.Queue(
+            LOCKSTEP_BACKLOG if cfg is not None and cfg.pace == "lockstep" else REALTIME_BACKLOG)
 
     def _setup_points(self) -> None:
         """Declare the ``points`` publisher and warm the matching up (its first numpy calls)
@@ -103,9 +112,12 @@ class Points:
         if cfg is None:
             return
         self.points_pub = self.publisher("points", wire.route_key(self.run, "points"))
-        self.stats.update({"points_frames": 0, "rows_without_blobs": 0})
+        self.stats.update({"points_frames": 0, "points_skipped": 0, "rows_without_blobs": 0})
+        for k in ("tx:points", "txb:points"):  # the thread's counters exist before it runs
+            self.counts.setdefault(k, 0)
         n = cfg.rig.n_cameras
         frame_points(cfg, {}, association_tree(np.zeros((n, n))))
+        threading.Thread(target=self._points_worker, name="points", daemon=True).start()
 
     def _take_blobs(self, t: int, msg: dict[str, Any]) -> None:
         """Keep the blobs of a validated rows message of frame ``t``, per camera."""
@@ -120,18 +132,40 @@ class Points:
             got[j] = (xy[o[i]:o[i + 1]], None if lab is None else lab[o[i]:o[i + 1]])
 
     def _publish_points(self, t: int, tree: dict[str, Any]) -> None:
-        """Frame ``t``'s points along its ``tree``, on ``points`` (after the tree went out)."""
+        """Hand frame ``t``'s blobs and ``tree`` to the points thread (after the tree went out).
+        Lock-step: every frame, waiting while :data:`LOCKSTEP_BACKLOG` frames are queued; real
+        time: skipped (counted ``points_skipped``) while the thread still has one queued."""
         if self.points_cfg is None:
             return
         blobs = self.frame_blobs.pop(t, {})
         for old in [f for f in self.frame_blobs if f < t - 64]:  # frames never built: forgotten
             del self.frame_blobs[old]
-        rec, residual_mm, ns = frame_points(self.points_cfg, blobs, tree)
-        n = self.points_cfg.rig.n_cameras
-        msg = wire.make("points", self.run, t, n_cameras=n, mode=self.points_cfg.mode,
-                        points=rec.points, n_rays=rec.n_rays, residual_mm=residual_mm,
-                        ray_tests=sum(lv.ray_tests for lv in rec.levels),
-                        reconstruct_ms=ns / 1e6,
-                        missing=[j for j in range(n) if j not in blobs])
-        self.points_pub.put(wire.encode(msg))
-        self.stats["points_frames"] += 1
+        job = (t, tree, blobs)
+        if self.points_cfg.pace == "lockstep":
+            self.points_jobs.put(job)
+            return
+        try:
+            self.points_jobs.put_nowait(job)
+        except queue.Full:
+            self.stats["points_skipped"] += 1
+
+    def _points_worker(self) -> None:
+        """The points thread: each queued frame's points, on ``points``, in frame order. Off the
+        handlers' lock: the trees never wait for the matching (only for the interpreter, a
+        fraction of a millisecond), and a lock-step take's handler waiting on a full queue
+        cannot block it."""
+        cfg = self.points_cfg
+        n = cfg.rig.n_cameras
+        while True:
+            t, tree, blobs = self.points_jobs.get()
+            try:
+                rec, residual_mm, ns = frame_points(cfg, blobs, tree)
+                msg = wire.make("points", self.run, t, n_cameras=n, mode=cfg.mode,
+                                points=rec.points, n_rays=rec.n_rays, residual_mm=residual_mm,
+                                ray_tests=sum(lv.ray_tests for lv in rec.levels),
+                                reconstruct_ms=ns / 1e6,
+                                missing=[j for j in range(n) if j not in blobs])
+                self.points_pub.put(wire.encode(msg))
+                self.stats["points_frames"] += 1  # only this thread writes it
+            except Exception:  # noqa: BLE001 — a frame's failure must not end the thread
+                self.log.exception("frame %d: no points", t)

@@ -12,6 +12,7 @@ gap in markers.c3d (and its truth, if it was not sent, a gap in truth.c3d).
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,8 @@ from camsel import wire
 from sim.c3d import RunC3D, marker_labels
 from sim.pacing import OBSERVED_MAX
 from sim.reconstruct import ReconstructionMean, _summary, score_points
+
+POINTS_IDLE_S = 0.5  # real time, the take's end: no points for this long, none is coming
 
 
 class TakePoints:
@@ -34,6 +37,7 @@ class TakePoints:
         self.points_wanted: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # t → (truth, able)
         self.points_done: set[int] = set()
         self.points_frames: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}  # for the C3D
+        self.points_rx = time.monotonic()  # when the last points came (the end's wait)
 
     def _subscribe_points(self) -> None:
         if self.points_mode != "off":
@@ -62,6 +66,7 @@ class TakePoints:
             return
         truth, able = held
         self.points_done.add(t)
+        self.points_rx = time.monotonic()
         sc = score_points(msg["points"], truth, able, self.params.marker_radius)
         assigned = sc["assigned"]
         tree = _summary(sc, msg["ray_tests"], int(msg["reconstruct_ms"] * 1e6))
@@ -74,12 +79,20 @@ class TakePoints:
             self._cond.notify_all()
 
     def _last_points(self) -> None:
-        """The take's end: wait (at most the tree timeout) for the points of every tree in."""
+        """The take's end: wait for the points of every tree in: lock-step at most the tree
+        timeout; real time, where the coordinator skips the points of frames it has no time
+        for, until none has come for :data:`POINTS_IDLE_S` (or four periods)."""
         if self.points_mode == "off":
             return
+        end = time.monotonic() + self.tree_timeout_s
+        idle = max(POINTS_IDLE_S, 4 / self.rate)
         with self.lock:
-            self._cond.wait_for(lambda: not self.points_wanted or self.stop.is_set(),
-                                self.tree_timeout_s)
+            while self.points_wanted and not self.stop.is_set():
+                now = time.monotonic()
+                quiet = now - self.points_rx > idle if self.pace == "realtime" else False
+                if now >= end or quiet:
+                    return
+                self._cond.wait(min(end - now, idle))
 
     def finish_points(self, result: dict[str, Any]) -> None:
         """The result's ``reconstruction`` and ``c3d``, and the C3D files beside the result."""
@@ -91,6 +104,8 @@ class TakePoints:
                 frames.setdefault(t, (truth, None))
             if self.points_mean.n:
                 result["reconstruction"] = self.points_mean.mean()
+                # Trees in without points: skipped by a coordinator short of time (real time).
+                result["reconstruction"]["frames_without_points"] = len(self.points_wanted)
         if self.outputs.result is None:
             return
         p = self.params

@@ -138,11 +138,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(geometry, or identity: im_overlap's labels propose, geometry confirms) "
                         "and publishes each frame's points on camsel/<run>/points; results.json "
                         "gets reconstruction (the tree's points scored), DIR gets truth.c3d and "
-                        "markers.c3d. Default off: it is CPU in the coordinator every frame, after "
-                        "each tree, and the next trees wait for it (N=20, M=300 on a loaded 2-core "
-                        "box: coordinator 3 -> 22 ms CPU a frame, lock-step 33 -> 12 Hz, at 30 Hz "
-                        "145-149 -> 41-130 of 150 frames kept); lock-step gives every frame's "
-                        "points")
+                        "markers.c3d. Default off: the matching is CPU in the coordinator every "
+                        "frame (its own thread, after each tree; N=20, M=300 on a shared 2-core box: "
+                        "coordinator 3 -> 22 ms CPU a frame, lock-step 63 -> 28 Hz, at 30 Hz "
+                        "142-145 -> 98-132 of 150 frames kept). Lock-step gives every frame's "
+                        "points; real time skips a frame's points while the last ones are not "
+                        "done (counted)")
     g.add_argument("--clock", choices=CLOCKS, default="monotonic",
                    help="stamp clock of every node: monotonic (one host, the default) or wall "
                         "(across hosts, clocks synchronised by NTP/PTP)")
