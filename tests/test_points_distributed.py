@@ -188,3 +188,31 @@ def _check_c3d(out: Path, frames: list, params: RunParams, rate: float) -> None:
         xyz_want, labels_want, hz_want = read_points(ref / name)
         assert labels == labels_want and hz == hz_want == rate, name
         assert np.array_equal(xyz, xyz_want, equal_nan=True), name
+
+
+def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> None:
+    """The points thread's queue (not started here): lock-step takes every frame up to its
+    backlog; real time takes one and counts the frames it skips while that one waits."""
+    from coordinator.points import LOCKSTEP_BACKLOG, Points, PointsConfig
+    from coordinator.tree import association_tree
+    from sim.simulate import make_rig
+    rig = make_rig(RunParams(cameras=N, markers=M, seed=SEED))
+    tree = association_tree(np.ones((N, N)) - np.eye(N))
+
+    class Shell(Points):
+        run = "pt1"
+
+        def __init__(self, pace: str) -> None:
+            self._init_points(PointsConfig(rig, "geometry", 2, 0.3, 0.02, pace))
+            self.stats = {"points_skipped": 0}
+
+    rt = Shell("realtime")
+    for t in range(3):
+        rt._publish_points(t, tree)
+    assert rt.stats["points_skipped"] == 2 and rt.points_jobs.get_nowait()[0] == 0
+    ls = Shell("lockstep")
+    for t in range(LOCKSTEP_BACKLOG):
+        ls._publish_points(t, tree)
+    assert ls.stats["points_skipped"] == 0
+    assert [ls.points_jobs.get_nowait()[0] for _ in range(LOCKSTEP_BACKLOG)] == list(
+        range(LOCKSTEP_BACKLOG))
