@@ -561,7 +561,7 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
         code, out, err = await run_launch(
             tmp_path, *args, "--pace", "lockstep", "--run-id", run, "--exchange", exchange,
             "--router", router.endpoint, "--insecure", "--tree-timeout", "10", "--startup-timeout", "30",
-            "--restart", "never", "--save-trees", "--json", timeout=60)
+            "--restart", "never", "--save-trees", "--reconstruct", "geometry", "--json", timeout=60)
     assert code == 0, err[-3000:]
     assert time.monotonic() - t0 < 60
     got = json.loads(out)
@@ -579,8 +579,8 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
     for by_reason in drops.values():
         for r, c in by_reason.items():
             reasons[r] = reasons.get(r, 0) + c
-    attacked = {kind for kind, _ in hostile.keys}
-    unread = {"tree", "bundle"}  # taken only from the coordinator's session: refused unread
+    attacked = {kind for kind, _ in hostile.keys} - {"points"}  # no --reconstruct: nobody listens
+    unread = {"tree", "bundle", "points"}  # taken only from the coordinator's session: unread
     for kind in attacked - unread:
         for why in ("decode", "oversize", "run", "range", "version", "field"):
             assert reasons.get(f"{kind}/{why}", 0) > 0, (kind, why, sorted(reasons))
