@@ -573,6 +573,7 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
     assert canon(got["levels"]) == canon(want["levels"])
     assert [canon(t) for t in full["trees"]] == [canon(t) for t in offline_trees(tmp_path)]
     assert full["latency"]["take"]["kept"] == frames, full["latency"]["take"]
+    assert full["reconstruction"]["frames"] == frames  # every frame's points, forged ones refused
     # every attacked kind shows up as counted drops in results.json, by reason
     drops = full["drops"]["by_process"]
     reasons: dict[str, int] = {}
