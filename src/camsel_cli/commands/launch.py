@@ -456,22 +456,13 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         raise InputError(f"{reason}; see {out / 'logs'}")
     result = json.loads(sim_out.read_text())
     _inline_streams(out, result, params.frames)
-    stopped = result["latency"]["take"].get("skipped_by_reason", {}).get("stopped", 0)
-    if status == "complete" and stopped:  # a stop with the take's token came over the bus
-        status, reason = "cut_short", (f"stopped by a control message at frame "
-                                       f"{params.frames - stopped} ({stopped} frames not played)")
+    status, reason = _stopped_over_the_bus(result, params.frames, status, reason)
     result["status"], result["reason"] = status, reason
     result["faults"] = {**result.get("faults", {}), "exits": exits, "restarts": restarts}
     result["params"] = p
     result["run"] = run_info
-    lat = result["latency"]
-    lat["launch_startup_s"] = round(startup_s, 3)
-    lat["launch_total_s"] = round(time.monotonic() - t0, 3)
-    lat["cpu_s"] = _cpu_by_role(result["processes"]["cpu_s"])
-    lat["cpu_run_s"] = _cpu_by_role(result["processes"]["cpu_run_s"])
-    if args.router is None:
-        lat["cpu_s"]["router"], lat["cpu_run_s"]["router"] = round(router_cpu_s, 3), round(router_run_s, 3)
-    lat["camnode_rss_mb"] = _camnode_rss(result["processes"]["rss_mb"])
+    router_cpu = (router_cpu_s, router_run_s) if args.router is None else None
+    _add_launch_figures(result, round(startup_s, 3), round(time.monotonic() - t0, 3), router_cpu)
     if absent:
         result["drops"]["absent_cameras"] = sorted(absent)
     if refused_counts is not None:  # what the router's access control refused, and whose
@@ -480,6 +471,30 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     if status == "cut_short":
         raise CutShort(interrupt.signum, reason, result)
     return result
+
+
+def _stopped_over_the_bus(result: dict[str, Any], frames: int, status: str, reason: str | None
+                          ) -> tuple[str, str | None]:
+    """A take the sim ended early on a stop with the take's token (its frames skipped as
+    ``stopped``, no signal here) is cut short, and the reason says where."""
+    stopped = result["latency"]["take"].get("skipped_by_reason", {}).get("stopped", 0)
+    if status == "complete" and stopped:
+        return "cut_short", (f"stopped by a control message at frame {frames - stopped} "
+                             f"({stopped} frames not played)")
+    return status, reason
+
+
+def _add_launch_figures(result: dict[str, Any], startup_s: float, total_s: float,
+                        router_cpu: tuple[float, float] | None) -> None:
+    """results.json latency: launch's start-up and total time (s), CPU by role (the embedded
+    router's, this process's, as ``router``: its whole life and after ready), camnode RSS."""
+    lat = result["latency"]
+    lat["launch_startup_s"], lat["launch_total_s"] = startup_s, total_s
+    lat["cpu_s"] = _cpu_by_role(result["processes"]["cpu_s"])
+    lat["cpu_run_s"] = _cpu_by_role(result["processes"]["cpu_run_s"])
+    if router_cpu is not None:
+        lat["cpu_s"]["router"], lat["cpu_run_s"]["router"] = (round(c, 3) for c in router_cpu)
+    lat["camnode_rss_mb"] = _camnode_rss(result["processes"]["rss_mb"])
 
 
 def _run_info(args: argparse.Namespace, plan: LaunchPlan, endpoint: str, secured: bool,
