@@ -177,3 +177,18 @@ def triangulate(origin: np.ndarray, direction: np.ndarray, sigma: np.ndarray,
         rho2 = dot3(g, g)
         w = 1.0 / (sigma ** 2 * rho2)
     return X
+
+
+def point_residuals(rays: Rays, ray_point: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(P,) m: the RMS distance from each point (P, 3) to its rays (``ray_point`` (B,), the point
+    of each ray, −1 none) — the residual a C3D file stores with a point (the offline run's and
+    the coordinator's points alike)."""
+    sel = np.flatnonzero(ray_point >= 0)
+    p = ray_point[sel]
+    g = points[p] - rays.origin[sel]
+    along = dot3(g, rays.direction[sel])
+    miss = g - along[:, None] * rays.direction[sel]
+    n = np.bincount(p, minlength=points.shape[0])
+    sq = np.bincount(p, weights=dot3(miss, miss), minlength=points.shape[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(np.where(n > 0, sq / np.maximum(n, 1), 0.0))

@@ -24,7 +24,7 @@ import numpy as np
 
 from camsel import wire
 from camsel.geometry import Rig
-from camsel.rays import Rays, back_project, dot3
+from camsel.rays import back_project, point_residuals
 from coordinator.reconstruct import Reconstruction, reconstruct_tree
 from coordinator.tree import association_tree
 
@@ -53,21 +53,6 @@ def points_config(spec: Any, rig: Rig) -> PointsConfig | None:
         return None
     p = spec.params
     return PointsConfig(rig, spec.reconstruct, p.rays, p.pixel_noise, p.marker_radius, spec.pace)
-
-
-def point_residuals(rays: Rays, ray_point: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(P,) m: the RMS distance from each point (P, 3) to its rays (``ray_point`` (B,), the point
-    of each ray, −1 none): the residual a C3D file stores with a point (the same operations as
-    :func:`sim.reconstruct.point_residuals`, which the offline C3D file uses)."""
-    sel = np.flatnonzero(ray_point >= 0)
-    p = ray_point[sel]
-    g = points[p] - rays.origin[sel]
-    along = dot3(g, rays.direction[sel])
-    miss = g - along[:, None] * rays.direction[sel]
-    n = np.bincount(p, minlength=points.shape[0])
-    sq = np.bincount(p, weights=dot3(miss, miss), minlength=points.shape[0])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.sqrt(np.where(n > 0, sq / np.maximum(n, 1), 0.0))
 
 
 def frame_points(cfg: PointsConfig, blobs: dict[int, tuple[np.ndarray, np.ndarray | None]],

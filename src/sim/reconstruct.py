@@ -27,9 +27,9 @@ from camsel.rays import (
     MARKER_RADIUS,
     Rays,
     back_project,
-    dot3,
     inv_sym3,
     normal_terms,
+    point_residuals,
     solve_points,
     triangulate,
 )
@@ -304,20 +304,6 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
         out["frame_points"] = {"points": rec.points, "assigned": assigned,
                                "residual_mm": 1e3 * point_residuals(rays, own, rec.points)}
     return out
-
-
-def point_residuals(rays: Rays, ray_point: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(P,) m: the RMS distance from each point (P, 3) to its rays (``ray_point`` (B,), the point
-    of each ray, −1 none) — the residual a C3D file stores with a point."""
-    sel = np.flatnonzero(ray_point >= 0)
-    p = ray_point[sel]
-    g = points[p] - rays.origin[sel]
-    along = dot3(g, rays.direction[sel])
-    miss = g - along[:, None] * rays.direction[sel]
-    n = np.bincount(p, minlength=points.shape[0])
-    sq = np.bincount(p, weights=dot3(miss, miss), minlength=points.shape[0])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.sqrt(np.where(n > 0, sq / np.maximum(n, 1), 0.0))
 
 
 class ReconstructionMean:
