@@ -66,6 +66,8 @@ class TakePoints:
             return
         truth, able = held
         self.points_done.add(t)
+        if len(self.points_done) > 2 * OBSERVED_MAX:  # a frame this old is unexpected anyway
+            self.points_done = {f for f in self.points_done if f > t - OBSERVED_MAX}
         self.points_rx = time.monotonic()
         sc = score_points(msg["points"], truth, able, self.params.marker_radius)
         assigned = sc["assigned"]
