@@ -580,7 +580,7 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
     for by_reason in drops.values():
         for r, c in by_reason.items():
             reasons[r] = reasons.get(r, 0) + c
-    attacked = {kind for kind, _ in hostile.keys} - {"points"}  # no --reconstruct: nobody listens
+    attacked = {kind for kind, _ in hostile.keys}
     unread = {"tree", "bundle", "points"}  # taken only from the coordinator's session: unread
     for kind in attacked - unread:
         for why in ("decode", "oversize", "run", "range", "version", "field"):
