@@ -43,7 +43,9 @@ simulate: setup
 # either failed. The tests start hundreds of Python processes: src and bench are compiled first,
 # and bytecode is written during the run, so that no process compiles them again (an environment
 # with PYTHONDONTWRITEBYTECODE set would otherwise have each one compile all it imports).
-TEST_WORKERS ?= 3
+# 4 workers on 2 cores: the parallel step mostly waits (takes paced in real time, start-ups,
+# the browser); a CI run on this 2-core machine took 224 s with 4 against 252 s with 3.
+TEST_WORKERS ?= 4
 test: setup
 	$(BIN)/ruff check src tests bench
 	$(BIN)/python -m compileall -q src bench tests

@@ -382,7 +382,9 @@ def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
         rate = got["run_at_hz"]
         take = tmp_path / "take"
         use = CpuUse()
-        t = _run([CAMSEL, "launch", *CONFIG, "--rate", f"{rate:g}", "--frames", "300", "--json",
+        # 600 frames, make demo's take: the first frames after frame 0 run about twice the
+        # steady round trip, and a transient stall on a 2-core box costs a few frames any take.
+        t = _run([CAMSEL, "launch", *CONFIG, "--rate", f"{rate:g}", "--frames", "600", "--json",
                   "--no-progress", "--out", str(take)], SEARCH_TIMEOUT_S)
         assert t.returncode == 0, t.stderr
         lat = json.loads(t.stdout)["latency"]
