@@ -164,3 +164,17 @@ def test_simulate_out_names_every_file_it_wrote(tmp_path, capsys) -> None:  # no
     assert last == ("written: " + ", ".join(str(out / n) for n in names if n != "markers.c3d")
                     + f"; an earlier run's outputs moved to {out / 'previous'}")
     assert sorted(p.name for p in (out / "previous").iterdir()) == sorted(names)
+
+
+def test_launch_names_every_file_and_folder_it_wrote(tmp_path) -> None:  # noqa: ANN001
+    """launch's last line lists what is in its --out folder, folders marked, and where an
+    earlier take's outputs went (the folder's own listing, made by hand here)."""
+    from camsel_cli.commands.launch import written_line
+
+    for name in ("results.json", "rig.json", "run.json", "frames.jsonl"):
+        (tmp_path / name).write_text("{}")
+    (tmp_path / "logs").mkdir()
+    assert written_line(tmp_path) == (f"results: {tmp_path}: frames.jsonl, logs/, results.json, "
+                                      "rig.json, run.json")
+    (tmp_path / "previous").mkdir()
+    assert written_line(tmp_path).endswith(f"; an earlier take's outputs are in {tmp_path / 'previous'}")

@@ -837,8 +837,16 @@ def _take(args: argparse.Namespace) -> int:
     warning = overload_warning(lat)
     if warning:
         print(warning)
-    print(f"results: {args.out}")
+    print(written_line(Path(args.out)))
     return code
+
+
+def written_line(out: Path) -> str:
+    """The line naming what the take wrote in ``out``: its files and folders (an earlier take's
+    outputs are in ``out/previous/``, moved there before this one wrote anything)."""
+    names = sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir() if p.name != "previous")
+    moved = f"; an earlier take's outputs are in {out / 'previous'}" if (out / "previous").is_dir() else ""
+    return f"results: {out}: {', '.join(names)}{moved}"
 
 
 def _saved_rig(out: Path) -> Rig | None:
