@@ -475,13 +475,20 @@ class _Views:
 
 
 
-def _views(tr: _Tracks, t: np.ndarray, lay: _Layout) -> _Views:
+def _unseen(tr: _Tracks, lay: _Layout, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Each of tracks ``t`` with each camera of its group it has no ray of, projected there:
+    track, camera, then :func:`project_points`' projection (E, 2) px, depth m, blob variance
+    px², inside the image, reach."""
     g = lay.group[tr.cam0[t]]
     owner, pos = ragged(lay.start[g], lay.size[g])
     tt, cam = t[owner], lay.cams[pos]
-    m = ~tr.cams[tt, cam]
-    tt, cam = tt[m], cam[m]
-    uv, z, var, inside, reach = project_points(tr.rays, tr.X[tt], tr.var[tt], cam)
+    keep = ~tr.cams[tt, cam]
+    tt, cam = tt[keep], cam[keep]
+    return (tt, cam, *project_points(tr.rays, tr.X[tt], tr.var[tt], cam))
+
+
+def _views(tr: _Tracks, t: np.ndarray, lay: _Layout) -> _Views:
+    tt, cam, uv, z, var, inside, reach = _unseen(tr, lay, t)
     # Only a track in view of at least max(PRUNE_MISSING, its rays) of these cameras can be
     # given up (:func:`_prune`): the blob search is skipped for the others' views.
     n_in = np.bincount(tt[inside], minlength=tr.count)
@@ -610,13 +617,7 @@ def _in_view(tr: _Tracks, lay: _Layout) -> tuple[np.ndarray, ...]:
     """(track, camera) entries of every track of the level's merges in view of a camera of its
     group that it has no ray of: track, camera, projection (E, 2) px, depth m, blob variance
     px² (:func:`project_points`)."""
-    t = _in_merges(tr, lay)
-    g = lay.group[tr.cam0[t]]
-    owner, pos = ragged(lay.start[g], lay.size[g])
-    tt, cam = t[owner], lay.cams[pos]
-    keep = ~tr.cams[tt, cam]
-    tt, cam = tt[keep], cam[keep]
-    uv, z, var, inside, _ = project_points(tr.rays, tr.X[tt], tr.var[tt], cam)
+    tt, cam, uv, z, var, inside, _ = _unseen(tr, lay, _in_merges(tr, lay))
     v = nz(inside)
     return tt[v], cam[v], uv[v], z[v], var[v]
 
