@@ -167,11 +167,19 @@ def test_camnode_killed_is_missing_then_restarted_and_back(tmp_path: Path, excha
              for t in range(gap["first"], gap["last"] + 1)]
     assert max(e2e_s) < 5.0, e2e_s
     take_ = full["latency"]["take"]
-    assert take_["kept"] + take_["partial"] == frames and take_["partial"] == gap["frames"]
-    # Every other frame's tree is the offline tree, bit for bit.
+    assert take_["kept"] + take_["partial"] == frames
+    # Partial: the frames without camera 2, and at most a few as it returns whose rows were
+    # made, by it or a neighbour, without the other's table (the return seen at different
+    # moments by different processes: flagged by the rows' `without`, never kept).
+    outcome = {f["frame"]: f for f in full["frames"]}
+    extra = [t for t in range(frames) if outcome[t]["outcome"] == "partial"
+             and not gap["first"] <= t <= gap["last"]]
+    assert take_["partial"] == gap["frames"] + len(extra)
+    assert all(gap["last"] < t < up + 10 and outcome[t]["partial"] for t in extra), extra
+    # Every kept frame's tree is the offline tree, bit for bit.
     offline = _offline_trees(tmp_path, full)
     for t in range(frames):
-        if not gap["first"] <= t <= gap["last"]:
+        if outcome[t]["outcome"] == "kept":
             assert _canon(full["trees"][t]) == _canon(offline[t]), t
 
 

@@ -296,7 +296,8 @@ class CamNode(StartUp, Node):
         else:  # every hosted camera's row in one pass (SPEC §7 per camera)
             rows = cost_rows(self.cost, self.ids, slot.tables, *self._rows_inputs())
         msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, slot.due, slot.budget,
-                             stamps={"frame_pub": slot.frame_pub}, partial=partial, blobs=slot.blobs)
+                             stamps={"frame_pub": slot.frame_pub}, partial=partial, blobs=slot.blobs,
+                             without=sorted(self.needs - slot.tables.keys()))
         slot.rec["row_pub"] = self.clock.stamp(msg, "row_pub")
         self.rows_pub.put(wire.encode(msg))
         self.stats["rows"] += len(self.ids)

@@ -151,16 +151,19 @@ def make_bundle(run: str, frame: int, host: int, cams: Sequence[int],
 def make_rows(run: str, frame: int, cams: Sequence[int] | np.ndarray, rows: np.ndarray, cost: str,
               due_ns: int = 0, budget_ns: int = 1,
               stamps: Mapping[str, int] | None = None, partial: bool = False,
-              blobs: tuple[Sequence[int], np.ndarray, np.ndarray | None] | None = None
-              ) -> dict[str, Any]:
+              blobs: tuple[Sequence[int], np.ndarray, np.ndarray | None] | None = None,
+              without: Sequence[int] = ()) -> dict[str, Any]:
     """Rows message (camnode process → coordinator): cost rows (K,N) of cameras ``cams``;
     frame −1 for the static rows (start-up). ``partial``: computed without some neighbour's
-    table (its table wait ran out). ``blobs`` (``--reconstruct``): (offsets (K+1,), centroids
+    table (its table wait ran out); ``without``: the neighbours whose tables the rows lack, for
+    whatever reason (sent only when some). ``blobs`` (``--reconstruct``): (offsets (K+1,), centroids
     (B, 2) px, labels (B,) or None) of the cameras' blobs, as their input carried them."""
     c = _ints(cams)
     msg = _timing(_envelope("rows", run, frame, c[0], stamps), due_ns, budget_ns)
     msg.update(cams=c, rows=np.ascontiguousarray(rows, dtype="<f8").reshape(len(c), -1), cost=cost,
                partial=bool(partial))
+    if len(without):
+        msg["without"] = sorted(int(k) for k in without)
     if blobs is not None:
         offsets, xy, labels = blobs
         msg.update(blobs=np.ascontiguousarray(xy, dtype="<f8").reshape(-1, 2),

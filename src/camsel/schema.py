@@ -366,6 +366,10 @@ SCHEMAS: dict[str, Kind] = {k.name: k for k in (
         Choice("cost", "the cost function (SPEC §7)", allowed=COSTS),
         Flag("partial", "default false: the rows were computed without some awaited neighbour's "
              "table (its table wait ran out)", optional=True),
+        IdSet("without", "default `[]`: the neighbours of `cams` whose tables the rows were "
+              "computed without (not awaited: down or restarting; or their wait ran out); a tree "
+              "is partial when one of them has rows in the same frame", within="N",
+              increasing=True, optional=True),
         Group((
             Array("blobs", "only with `--reconstruct` (run spec `reconstruct`): the cameras' blob "
                   "centroids (u, v) px as their `input` carried them, in its order; B may be 0",

@@ -28,5 +28,14 @@ class FrameRows:
     awaiting: set[int] = field(default_factory=set)  # ready cameras whose row is not in yet
     expected: frozenset[int] = frozenset()  # the cameras ready when the frame was first seen
     partial_rows: list[int] = field(default_factory=list)  # rows made without some table
+    without: list[tuple[list[int], list[int]]] = field(default_factory=list)  # (cams, tables lacked)
     rec: dict[str, int] = field(default_factory=dict)
     tables: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # --memory
+
+    def flag_lacking_present_tables(self) -> None:
+        """Rows made without the table of a camera that has rows in this frame (down or
+        restarting when they were made, back within the frame) are not the rows of the whole
+        frame: their senders join the partial rows, so the tree is partial, not kept."""
+        for cams, lacked in self.without:
+            if self.reported[lacked].any():
+                self.partial_rows.extend(c for c in cams if c not in self.partial_rows)

@@ -229,6 +229,7 @@ class Coordinator(Points, Tables, Reuse, Node):
         t2 = time.perf_counter_ns()
         self.stats["disagreements"] += dis
         missing = [int(j) for j in np.flatnonzero(~slot.reported)]
+        slot.flag_lacking_present_tables()
         self._publish(t, tree, missing, dis, rec, slot.due, slot.budget, t1 - t0, t2 - t1, cpu0,
                       slot.expected, slot.partial_rows)
         self._publish_points(t, tree)
@@ -294,6 +295,8 @@ class Coordinator(Points, Tables, Reuse, Node):
         self._take_blobs(t, msg)
         if msg["partial"]:
             slot.partial_rows.extend(cams)
+        if msg["without"]:
+            slot.without.append((cams, msg["without"]))
         slot.awaiting.difference_update(cams)
         self.stats["rows"] += len(cams)
         if not slot.awaiting:
