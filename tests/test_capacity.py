@@ -273,7 +273,6 @@ def _no_strays(root: Path) -> None:
 CONFIG = ["--cameras", "4", "--markers", "60"]
 IDLE_CORES = 0.25  # CPU in use (cores, all processes) below which the machine counts as idle
 IDLE_WAIT_S = 60.0  # the longest wait for an idle CPU before a real-time claim is tested anyway
-OTHERS_CORES = 0.5  # CPU used beside our search (cores) that makes a search's miss worth a retry
 
 
 def _cpu_s() -> tuple[float, float]:
@@ -323,102 +322,77 @@ def _wait_until_idle() -> str:
             return f"{busy:.2f} cores busy after {waited:.0f} s of waiting ({state})"
 
 
-def _search(tmp_path: Path, name: str) -> tuple[dict, CpuUse]:
-    """One capacity search of CONFIG (5–120 Hz, 60 s) into tmp_path/name: its JSON and what the
-    CPU did during it."""
-    use = CpuUse()
-    r = _run([CAMSEL, "capacity", *CONFIG, "--min-rate", "5", "--max-rate", "120",
-              "--capacity-s", "60", "--probe-s", "1.5", "--frames", "100", "--json",
-              "--out", str(tmp_path / name)], SEARCH_TIMEOUT_S)
-    assert r.returncode == 0, r.stderr
-    return json.loads(r.stdout), use.measure()
-
-
-def _search_keeping_a_rate(tmp_path: Path) -> tuple[dict, str]:
-    """A search that kept a rate, and what the CPU did before and during it. No rate kept is a
-    failure saying what the probes got and what else used the CPU; once, when other processes
-    used more than OTHERS_CORES during the search (a measured reason), it is run again after
-    the CPU is idle."""
-    idle = _wait_until_idle()
-    got, use = _search(tmp_path, "cap")
-    cpu = f"before the search: {idle}; during it: {use}"
-    if got["rate_hz"] is None and use.others > OTHERS_CORES:
-        idle = _wait_until_idle()
-        got, use = _search(tmp_path, "cap-again")
-        cpu = f"first search (no rate kept): {cpu}; again, before: {idle}; during: {use}"
-    assert got["rate_hz"] is not None, (
-        "no rate >= 5 Hz of 4 cameras kept >= 99 % of its frames: "
-        + ", ".join(capacity.format_probe(p) for p in got["probes"]) + f"; {cpu}")
-    return got, cpu
+def _check_search(got: dict, budget_s: float) -> None:
+    """A search's answer agrees with its probes: the rate was kept by every probe played at it,
+    the first rate above it not kept was missed, the share is recounted from the probes, and
+    the search kept to its time budget (less than a probe over)."""
+    probes = got["probes"]
+    assert got["search"]["elapsed_s"] <= budget_s + 10.0
+    at = [p for p in probes if p["rate_hz"] == got["rate_hz"]]
+    assert at and all(p["ok"] and p["kept"] >= 0.99 for p in at)
+    kept = sum(p["take"]["kept"] for p in at) / sum(p["take"]["total"] for p in at)
+    assert got["kept"] == pytest.approx(kept, abs=1e-4)
+    assert all(p["take"]["kept"] / p["take"]["total"] == pytest.approx(p["kept"])
+               for p in probes if p["take"])
+    if got["first_not_kept_hz"] is not None:
+        assert not [p for p in probes if p["rate_hz"] == got["first_not_kept_hz"]][-1]["ok"]
+    assert set(got["cpu_ms_per_frame"]) == {"sim", "camnode", "coordinator", "router"}
+    assert all(v > 0 for v in got["cpu_ms_per_frame"].values())
+    assert all(p["warmup"] == 10 for p in probes)
+    assert got["run_at_hz"] == pytest.approx(0.85 * got["rate_hz"], abs=0.05)
 
 
 @pytest.mark.integration
-@pytest.mark.realtime
-def test_the_reported_rate_is_kept_by_the_take_after_it(tmp_path: Path) -> None:
-    """Run on an idle CPU (awaited, at most IDLE_WAIT_S): the rate a search reports is kept by a
-    take right after it. Never skipped: a miss says what the CPU did meanwhile."""
+def test_capacity_json_is_the_search_and_its_probes(tmp_path: Path) -> None:
+    """`camsel capacity --json` of a small search: the rate, its share, the probes and the rate to
+    play at, consistent with each other (what the machine keeps now is the real-time test's)."""
     try:
-        got, cpu = _search_keeping_a_rate(tmp_path)
-        probes = got["probes"]
-        assert got["search"]["elapsed_s"] <= 60.0 + 10.0  # the budget, less than a probe over
-        # The answer agrees with the probes: the rate was kept by every probe played at it, and
-        # the first rate above it not kept was missed; the share is recounted from the probes.
-        at = [p for p in probes if p["rate_hz"] == got["rate_hz"]]
-        assert at and all(p["ok"] and p["kept"] >= 0.99 for p in at)
-        kept = sum(p["take"]["kept"] for p in at) / sum(p["take"]["total"] for p in at)
-        assert got["kept"] == pytest.approx(kept, abs=1e-4)
-        assert all(p["take"]["kept"] / p["take"]["total"] == pytest.approx(p["kept"])
-                   for p in probes if p["take"])
-        if got["first_not_kept_hz"] is not None:
-            assert not [p for p in probes if p["rate_hz"] == got["first_not_kept_hz"]][-1]["ok"]
-        assert all(p["rate_hz"] > got["rate_hz"] for p in probes if not p["ok"]
-                   and p["rate_hz"] == got["first_not_kept_hz"])
-        assert set(got["cpu_ms_per_frame"]) == {"sim", "camnode", "coordinator", "router"}
-        assert all(v > 0 for v in got["cpu_ms_per_frame"].values())
-        assert all(p["frames"] >= 100 and p["warmup"] == 10 for p in probes)  # at least --frames
-
-        # A take right after it at the rate it says to play at (15 % below the rate kept).
-        assert got["run_at_hz"] == pytest.approx(0.85 * got["rate_hz"], abs=0.05)
-        rate = got["run_at_hz"]
-        take = tmp_path / "take"
-        use = CpuUse()
-        # 600 frames, make demo's take: the first frames after frame 0 run about twice the
-        # steady round trip, and a transient stall on a 2-core box costs a few frames any take.
-        t = _run([CAMSEL, "launch", *CONFIG, "--rate", f"{rate:g}", "--frames", "600", "--json",
-                  "--no-progress", "--out", str(take)], SEARCH_TIMEOUT_S)
-        assert t.returncode == 0, t.stderr
-        lat = json.loads(t.stdout)["latency"]
-        assert lat["rate_hz"] == rate
-        assert lat["take"]["kept"] >= 0.99 * lat["take"]["total"], (
-            lat["take"], f"during the take: {use.measure()}; {cpu}",
-            [capacity.format_probe(p) for p in probes])
+        r = _run([CAMSEL, "capacity", "--cameras", "2", "--markers", "10", "--min-rate", "5",
+                  "--max-rate", "10", "--capacity-s", "20", "--probe-s", "1", "--frames", "40",
+                  "--json", "--out", str(tmp_path / "cap")], SEARCH_TIMEOUT_S)
+        assert r.returncode == 0, r.stderr
+        got = json.loads(r.stdout)
+        assert {"rate_hz", "kept", "probes", "run_at_hz", "search"} <= set(got)
+        assert got["probes"] and all({"rate_hz", "ok", "kept", "take"} <= set(p) for p in got["probes"])
+        assert got == json.loads((tmp_path / "cap" / "capacity.json").read_text())
+        if got["rate_hz"] is not None:
+            _check_search(got, 20.0)
+        else:  # nothing kept on a loaded machine: every probe says so
+            assert not any(p["ok"] for p in got["probes"]) and got["run_at_hz"] is None
     finally:
         _no_strays(tmp_path)
 
 
 @pytest.mark.integration
 @pytest.mark.realtime
-def test_launch_rate_auto_plays_at_the_rate_found(tmp_path: Path) -> None:
-    """A real-time claim (its search must keep a rate of 3 cameras): run on an idle CPU, with
-    the other real-time tests; never skipped: no rate kept fails, saying what the CPU did."""
+def test_launch_rate_auto_keeps_the_rate_it_found(tmp_path: Path) -> None:
+    """Run on an idle CPU (awaited, at most IDLE_WAIT_S): `launch --rate auto` runs the capacity
+    search, says on one line what it chose and why, and plays the take right after at the rate
+    the search says to play at (15 % below the highest rate kept), which keeps >= 99 % of its
+    600 frames (make demo's take; the first frames after frame 0 run about twice the steady
+    round trip, and a transient stall on a 2-core box costs a few frames in any take). Never
+    skipped: a miss says what the CPU did meanwhile."""
     out = tmp_path / "auto"
     try:
         idle = _wait_until_idle()
         use = CpuUse()
-        r = _run([CAMSEL, "launch", "--cameras", "3", "--markers", "30", "--rate", "auto",
-                  "--capacity-s", "25", "--frames", "60", "--no-progress", "--out", str(out)],
-                 SEARCH_TIMEOUT_S)
-        assert r.returncode == 0, f"{r.stderr.strip()} (before: {idle}; during: {use.measure()})"
+        r = _run([CAMSEL, "launch", *CONFIG, "--rate", "auto", "--capacity-s", "40", "--frames",
+                  "600", "--no-progress", "--out", str(out)], SEARCH_TIMEOUT_S)
+        cpu = f"before: {idle}; during the search and the take: {use.measure()}"
+        assert r.returncode == 0, f"{r.stderr.strip()} ({cpu})"
         res = json.loads((out / "results.json").read_text())
         doc = json.loads((out / "capacity" / "capacity.json").read_text())
-        auto = res["run"]["rate_auto"]
-        assert doc["rate_hz"] is not None and doc["rate_hz"] <= 120.0
-        assert auto["rate_hz"] == doc["run_at_hz"] == res["latency"]["rate_hz"]  # 15 % below
+        assert doc["rate_hz"] is not None and doc["rate_hz"] <= 120.0, cpu
+        _check_search(doc, 40.0)
         assert doc["search"]["max_hz"] == 120.0
-        # One line says what was chosen and why.
+        auto = res["run"]["rate_auto"]
+        assert auto["rate_hz"] == doc["run_at_hz"] == res["latency"]["rate_hz"]
         chose = [line for line in r.stderr.splitlines() if "--rate auto chose" in line]
         assert len(chose) == 1 and f"chose {doc['run_at_hz']:g} Hz, 15 % below {doc['rate_hz']:g} Hz:" \
             in chose[0], r.stderr
         assert ("--rate auto plays at most 120 Hz" in chose[0]) == (doc["stopped"] == "top")
+        take = res["latency"]["take"]
+        assert take["kept"] >= 0.99 * take["total"], (
+            take, cpu, [capacity.format_probe(p) for p in doc["probes"]])
     finally:
         _no_strays(tmp_path)
