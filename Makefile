@@ -7,9 +7,11 @@ BIN := $(VENV)/bin
 
 setup: $(VENV)/.installed
 
+# --no-compile: pip would compile every module of every dependency (half of the install's 46 s
+# here); a module is compiled when first imported instead, once (bytecode is written).
 $(VENV)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q --no-compile -e '.[test]'
 	touch $@
 
 # The main job: a real-time take, 20 camera processes (one per camera), a coordinator and a sim on
