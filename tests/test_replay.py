@@ -171,10 +171,11 @@ def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, pro
                                                               chromium) -> None:
     out = tmp_path / "take"
     # The view binds a port of its own choosing (0): a port picked here could be taken by another
-    # test before launch binds it; the address is read from launch's line. A 30 s take: under the
-    # parallel step's load the page took over 15 s to load once, and the take must outlast it.
+    # test before launch binds it; the address is read from launch's line. A 60 s take: under the
+    # parallel step's load the page (plotly.js parsed and run in a chromium sharing two cores with
+    # four test workers) took over 30 s to load, and the take must outlast it.
     launch = procs.start([*CAMSEL, "launch", "--cameras", "2", "--markers", "10", "--rate", "10",
-                          "--frames", "300", "--run-id", "lingers", "--view", "--view-port", "0",
+                          "--frames", "600", "--run-id", "lingers", "--view", "--view-port", "0",
                           "--out", str(out)], log=tmp_path / "launch.log")
     log = tmp_path / "launch.log"
     _wait(lambda: "camsel launch: live view http" in log.read_text(), 120, "the view's address")
