@@ -143,6 +143,20 @@ async def test_launch_equals_simulate_lockstep(tmp_path: Path, cost: str, extra:
                          int(hosting[1]) if hosting else 1)
 
 
+@pytest.mark.parametrize("spawn", ["fork", "exec"])
+async def test_nodes_forked_or_new_interpreters_equal_simulate(tmp_path: Path, spawn: str) -> None:
+    """--spawn fork (the default: forks of one preloaded process) and exec (a new interpreter
+    each) start the same nodes: both equal simulate, and pids.json names the spawner only with
+    fork."""
+    run_args = ["--cameras", "6", "--markers", "80", "--frames", "12", "--cost", "quality",
+                "--seed", "5"]
+    await launch_lockstep_equals_simulate(tmp_path, run_args, 12, "--spawn", spawn)
+    pids = json.loads((tmp_path / "pids.json").read_text())
+    assert ("spawner" in pids) == (spawn == "fork")
+    assert {n for n in pids if n != "spawner"} == {*(f"camnode-{i}" for i in range(6)),
+                                                   "coordinator", "sim"}
+
+
 @pytest.mark.realtime
 @pytest.mark.parametrize("exchange", ["mesh", "forward"])
 async def test_launch_equals_simulate_realtime(tmp_path: Path, exchange: str) -> None:

@@ -61,6 +61,8 @@ from camsel.geometry import Rig, listed
 from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
 from camsel.runspec import FILE_NAME, RECONSTRUCT
 from camsel.runtime import PARENT_ENV, Presence
+from camsel.spawner import Forked, Spawner
+from camsel.spawner import available as spawner_available
 from camsel.zconf import EmbeddedRouter, check_endpoint, client_config, open_error
 from camsel_cli.commands._checks import (
     FRAMES_FILE,
@@ -81,6 +83,8 @@ from sim.simulate import format_levels_table
 HELP = "run the distributed system: embedded Zenoh router, camera nodes, coordinator, sim"
 SIM_REPORT_S = 30.0  # after a stop signal, how long the sim may take to collect and write results
 STREAMS = {"frames": FRAMES_FILE, "trees": TREES_FILE}  # the sim's per-frame files
+# What a node process imports: preloaded by the spawner that forks them (camsel.spawner).
+NODE_MODULES = ["numpy", "zenoh", "camnode.node", "coordinator.node", "sim.node"]
 INLINE_FRAMES = 10_000  # takes up to this long get them copied into results.json
 SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_comparisons",
                  "group_comparisons", "all_pairs_group_comparisons", "frames", "motion",
@@ -203,6 +207,11 @@ def _add_timing_arguments(g: Any) -> None:
                         "0.4 × the budget)")
     g.add_argument("--startup-timeout", type=float, default=180.0,
                    help="seconds to wait for every node to be ready, > 0 (default 180)")
+    g.add_argument("--spawn", choices=("fork", "exec"), default="fork",
+                   help="how node processes start: fork (the default, Linux: as forks of one "
+                        "process that imported numpy, zenoh and the node modules once, about 0.3 s "
+                        "of CPU less per process) or exec (a new Python interpreter each; the "
+                        "default elsewhere)")
     g.add_argument("--tree-timeout", type=float, default=25.0,
                    help="lockstep: seconds the sim waits for a tree before it sends the next "
                         "frame; it is the lockstep budget; > 0 (default 25)")
@@ -212,7 +221,7 @@ def _add_timing_arguments(g: Any) -> None:
 class Child:
     name: str
     argv: list[str]
-    proc: subprocess.Popen
+    proc: subprocess.Popen | Forked
     log: Any
     restarts: int = 0
     handled: bool = False  # its exit has been seen by the supervisor
@@ -225,20 +234,28 @@ class Processes:
     is killed with SIGKILL (camsel.runtime.die_with_parent).
     """
 
-    def __init__(self, log_dir: Path, hosted: dict[str, tuple[list[int], str]] | None = None) -> None:
+    def __init__(self, log_dir: Path, hosted: dict[str, tuple[list[int], str]] | None = None,
+                 spawn: str = "fork") -> None:
         self.log_dir = log_dir
         self.children: list[Child] = []
         self.hosted = hosted or {}  # camnode process → its camera ids and their labels (id, name)
         self.env = {**os.environ, PARENT_ENV: str(os.getpid())}
+        self.spawner: Spawner | None = None
+        if spawn == "fork" and spawner_available():
+            self._spawner_log = open(log_dir / "spawner.log", "w")  # noqa: SIM115 — stop_all
+            self.spawner = Spawner(NODE_MODULES, self.env, self._spawner_log)
 
-    def _spawn(self, argv: list[str], log: Any) -> subprocess.Popen:
+    def _spawn(self, argv: list[str], log: Any) -> subprocess.Popen | Forked:
+        if self.spawner is not None and argv[1:2] == ["-m"]:
+            return self.spawner.spawn(argv[2:], log)
         return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env=self.env)
 
     def _write_pids(self) -> None:
         # pids.json: so a user (or a test) can see exactly which processes this launch owns.
+        own = {} if self.spawner is None else {"spawner": self.spawner.proc.pid}
         (self.log_dir.parent / "pids.json").write_text(json.dumps(
-            {c.name: c.proc.pid for c in self.children}, indent=1) + "\n")
+            {**own, **{c.name: c.proc.pid for c in self.children}}, indent=1) + "\n")
 
     def start(self, name: str, argv: list[str]) -> Child:
         log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 — closed in stop_all
@@ -284,6 +301,9 @@ class Processes:
             deadline = time.monotonic() + 2.0
         for c in self.children:
             c.log.close()
+        if self.spawner is not None:
+            self.spawner.close()
+            self._spawner_log.close()
 
 
 def _exit_text(code: int) -> str:
@@ -420,7 +440,7 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         view = _start_view(args, router.endpoint, run, out,
                            None if auth is None else auth[security.OPERATOR])
         procs = Processes(out / "logs", {f"camnode-{ids[0]}": (ids, rig.camera_labels(ids))
-                                         for ids in plan.groups})
+                                         for ids in plan.groups}, getattr(args, "spawn", "fork"))
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         sim_out = out / SIM_RESULT  # a reused --out's older one is in DIR/previous/ (prepare_out)
         try:

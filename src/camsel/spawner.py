@@ -1,0 +1,209 @@
+"""Start node processes as forks of one process that has already imported what they import.
+
+A node started as a new interpreter (``python -m camnode.node ...``) spends about 0.3-0.4 s of
+CPU importing numpy, zenoh and the node's modules before it does anything; a take of N cameras,
+one per process, pays that N + 2 times at start-up, and again for every restart. A
+:class:`Spawner` is one such interpreter that has done those imports once (``preload``); each
+:meth:`Spawner.spawn` forks it, and the fork runs the node module as ``python -m`` would, with the
+same arguments, environment and working directory.
+
+What a spawned process is, to the caller, is what ``subprocess.Popen(argv, stdout=log,
+stderr=STDOUT, stdin=DEVNULL, start_new_session=True)`` gives: its own session and process group,
+the log file as stdout and stderr, and the caller as its parent. The spawner forks twice and the
+caller is a child subreaper (Linux ``PR_SET_CHILD_SUBREAPER``), so the node is re-parented to the
+caller as the intermediate process exits; the node waits for that before running, so that its
+parent-death signal (:func:`camsel.process.die_with_parent`) is armed against the caller.
+:class:`Forked` is the caller's handle: ``pid``, ``poll``, ``wait``, ``returncode`` as Popen's.
+
+Linux only (:func:`available`); elsewhere callers start new interpreters.
+
+The protocol on the socket pair between caller and spawner: a request is one JSON line
+``{"argv": [module, arg, ...]}`` sent with the log file's descriptor (SCM_RIGHTS); the reply is
+``{"pid": N}`` or ``{"error": "..."}``. The spawner exits when the caller closes its end.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import time
+from typing import IO, Any
+
+from camsel.process import parent_death_signal
+
+_PR_SET_CHILD_SUBREAPER = 36
+_MAX_REQUEST = 1 << 20
+
+
+def available() -> bool:
+    """Whether processes can be spawned by fork here (Linux: subreaper and pidfd)."""
+    return sys.platform.startswith("linux") and hasattr(os, "pidfd_open")
+
+
+class Forked:
+    """A process spawned by a :class:`Spawner` and re-parented to this one: the part of
+    ``subprocess.Popen`` that a supervisor uses."""
+
+    def __init__(self, pid: int, args: list[str]) -> None:
+        self.pid, self.args = pid, args
+        self.returncode: int | None = None
+        self._pidfd = os.pidfd_open(pid)
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:  # reaped elsewhere: its status is lost
+                pid, status = self.pid, 255 << 8
+            if pid == self.pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+                os.close(self._pidfd)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        """Its exit code (negative: killed by that signal); ``subprocess.TimeoutExpired`` if it
+        has not exited within ``timeout`` seconds. Waits on the process's pidfd, no polling."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+            select.select([self._pidfd], [], [], left)
+        assert self.returncode is not None
+        return self.returncode
+
+
+class Spawner:
+    """One preloaded interpreter that forks the processes this one asks for (module docstring).
+
+    ``preload``: modules it imports before its first fork. ``env``: the environment of the spawner
+    and so of every process it starts. ``log``: where the spawner's own messages go."""
+
+    def __init__(self, preload: list[str], env: dict[str, str], log: IO[Any]) -> None:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_CHILD_SUBREAPER) failed")
+        self._sock, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        with theirs:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "camsel.spawner", str(theirs.fileno()), ",".join(preload)],
+                pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, stdout=log,
+                stderr=subprocess.STDOUT, env=env)
+        self._reader = self._sock.makefile("rb")
+
+    def spawn(self, argv: list[str], log: IO[Any]) -> Forked:
+        """Run ``argv`` = ``[module, arg, ...]`` as ``python -m module arg ...`` would, its
+        stdout and stderr on ``log``, in a new session."""
+        line = (json.dumps({"argv": argv}) + "\n").encode()
+        try:
+            socket.send_fds(self._sock, [line], [log.fileno()])
+            reply = self._reader.readline()
+        except OSError as exc:
+            raise OSError(f"the process spawner is gone ({exc}); see its log") from None
+        if not reply:
+            raise OSError(f"the process spawner exited ({self.proc.poll()}); see its log")
+        answer = json.loads(reply)
+        if "error" in answer:
+            raise OSError(f"the process spawner could not start {argv[0]}: {answer['error']}")
+        return Forked(int(answer["pid"]), [sys.executable, "-m", *argv])
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the spawner (it exits when its socket closes); the processes it started go on."""
+        self._reader.close()
+        self._sock.close()
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _fork_node(sock: socket.socket, argv: list[str], log_fd: int) -> list[str] | None:
+    """In the spawner: fork a node for ``argv``; reply with its pid. Returns ``argv`` in the
+    node itself (which then runs it), None in the spawner."""
+    pid_r, pid_w = os.pipe()
+    go_r, go_w = os.pipe()  # closed by the spawner once the node is re-parented
+    middle = os.fork()
+    if middle == 0:
+        os.close(pid_r)
+        os.close(go_w)
+        node = os.fork()
+        if node == 0:
+            os.close(pid_w)
+            os.setsid()
+            devnull = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(devnull, 0)
+            os.dup2(log_fd, 1)
+            os.dup2(log_fd, 2)
+            os.close(devnull)
+            os.close(log_fd)
+            sock.close()
+            os.read(go_r, 1)  # EOF: the intermediate process has exited and been reaped
+            os.close(go_r)
+            return argv
+        os.write(pid_w, str(node).encode())
+        os._exit(0)
+    os.close(pid_w)
+    os.close(go_r)
+    os.close(log_fd)
+    os.waitpid(middle, 0)
+    pid = int(os.read(pid_r, 32) or b"0")
+    os.close(pid_r)
+    os.close(go_w)
+    sock.sendall((json.dumps({"pid": pid} if pid else {"error": "fork failed"}) + "\n").encode())
+    return None
+
+
+def _serve(sock: socket.socket) -> list[str] | None:
+    """Answer spawn requests until the socket closes (None) or this process is a node (argv)."""
+    buf = b""
+    while True:
+        data, fds, _flags, _addr = socket.recv_fds(sock, 65536, 4)
+        if not data:
+            return None
+        buf += data
+        while b"\n" in buf:
+            line, buf = buf.split(b"\n", 1)
+            try:
+                argv = json.loads(line)["argv"]
+                if not (fds and isinstance(argv, list) and argv
+                        and all(isinstance(a, str) for a in argv)):
+                    raise ValueError("a request is {\"argv\": [module, ...]} with a log descriptor")
+            except (ValueError, KeyError, TypeError) as exc:
+                for fd in fds:
+                    os.close(fd)
+                sock.sendall((json.dumps({"error": f"bad request: {exc}"}) + "\n").encode())
+                continue
+            for extra in fds[1:]:
+                os.close(extra)
+            if (node_argv := _fork_node(sock, argv, fds[0])) is not None:
+                return node_argv
+            fds = []
+        if len(buf) > _MAX_REQUEST:
+            return None
+
+
+def main(argv: list[str]) -> None:
+    """``python -m camsel.spawner FD MODULES``: preload MODULES (comma-separated), then serve
+    the socket on descriptor FD; in a forked node, run the requested module as ``__main__``."""
+    import runpy
+
+    sock = socket.socket(fileno=int(argv[0]))
+    parent_death_signal()  # the spawner never outlives the process that started it
+    for name in filter(None, argv[1].split(",") if len(argv) > 1 else []):
+        importlib.import_module(name)
+    node_argv = _serve(sock)
+    if node_argv is None:
+        return
+    sys.argv = [node_argv[0], *node_argv[1:]]
+    runpy.run_module(node_argv[0], run_name="__main__", alter_sys=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

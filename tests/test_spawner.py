@@ -1,0 +1,107 @@
+"""camsel.spawner: a forked process is what Popen(start_new_session=True) would give the caller."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from camsel.spawner import Spawner, available
+
+pytestmark = pytest.mark.skipif(not available(), reason="fork spawning is Linux only")
+
+
+WAITER = "import os, select\nprint('up', os.getpid(), flush=True)\nselect.select([], [], [])\n"
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    """The environment, with a module ``waiter`` (prints, then blocks forever) on the path."""
+    (tmp_path / "mods").mkdir(exist_ok=True)
+    (tmp_path / "mods" / "waiter.py").write_text(WAITER)
+    path = os.pathsep.join(filter(None, [str(tmp_path / "mods"), os.environ.get("PYTHONPATH")]))
+    return {**os.environ, "PYTHONPATH": path}
+
+
+@pytest.fixture
+def spawner(tmp_path: Path):
+    with open(tmp_path / "spawner.log", "w") as log:
+        s = Spawner(["json"], _env(tmp_path), log)
+        try:
+            yield s
+        finally:
+            s.close()
+    assert s.proc.returncode == 0, (tmp_path / "spawner.log").read_text()
+
+
+def _ppid(pid: int) -> int:
+    # /proc/PID/stat: "pid (comm) state ppid ..."; comm may hold spaces, so split after ')'.
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
+def test_a_module_runs_as_python_m_would_with_its_output_in_the_log(spawner, tmp_path):
+    doc = tmp_path / "doc.json"
+    doc.write_text('{"b": [1, 2], "a": null}')
+    with open(tmp_path / "node.log", "w") as log:
+        child = spawner.spawn(["json.tool", "--sort-keys", "--compact", str(doc)], log)
+        assert child.wait(timeout=30) == 0
+    # What `python -m json.tool` prints for the same file, run as a new interpreter.
+    expected = subprocess.run([sys.executable, "-m", "json.tool", "--sort-keys", "--compact",
+                               str(doc)], capture_output=True, text=True, check=True).stdout
+    assert (tmp_path / "node.log").read_text() == expected == '{"a":null,"b":[1,2]}\n'
+
+
+def test_a_failing_module_exits_with_its_code_and_its_error_in_the_log(spawner, tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with open(tmp_path / "node.log", "w") as log:
+        child = spawner.spawn(["json.tool", str(bad)], log)
+        assert child.wait(timeout=30) == 1
+    assert "Expecting property name" in (tmp_path / "node.log").read_text()
+    assert child.poll() == 1 and child.returncode == 1
+
+
+def test_the_child_is_ours_in_its_own_session_and_dies_by_the_signal_sent(spawner, tmp_path):
+    with open(tmp_path / "node.log", "w") as log:
+        child = spawner.spawn(["waiter"], log)
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):
+            child.wait(timeout=0.5)
+        assert _ppid(child.pid) == os.getpid()  # re-parented to us, not the spawner
+        assert os.readlink(f"/proc/{child.pid}/fd/1") == str(tmp_path / "node.log")
+        assert os.readlink(f"/proc/{child.pid}/fd/2") == str(tmp_path / "node.log")
+        assert os.getsid(child.pid) == child.pid and os.getpgid(child.pid) == child.pid
+        os.killpg(child.pid, signal.SIGTERM)
+        assert child.wait(timeout=30) == -signal.SIGTERM
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait(timeout=30)
+
+
+def test_a_bad_request_is_refused_and_the_spawner_serves_on(spawner, tmp_path):
+    import socket
+    line = (json.dumps({"argv": "json.tool"}) + "\n").encode()  # argv must be a list
+    with open(tmp_path / "node.log", "w") as log:
+        socket.send_fds(spawner._sock, [line], [log.fileno()])
+        assert "bad request" in json.loads(spawner._reader.readline())["error"]
+        doc = tmp_path / "doc.json"
+        doc.write_text("[]")
+        assert spawner.spawn(["json.tool", str(doc)], log).wait(timeout=30) == 0
+
+
+def test_the_spawner_exits_when_closed_and_its_children_go_on(tmp_path):
+    with open(tmp_path / "spawner.log", "w") as log, open(tmp_path / "node.log", "w") as nlog:
+        s = Spawner([], _env(tmp_path), log)
+        child = s.spawn(["waiter"], nlog)
+        s.close()
+    try:
+        assert s.proc.returncode == 0
+        assert child.poll() is None  # the node does not depend on the spawner
+    finally:
+        os.killpg(child.pid, signal.SIGKILL)
+        assert child.wait(timeout=30) == -signal.SIGKILL
