@@ -47,15 +47,22 @@ simulate: setup
 # with PYTHONDONTWRITEBYTECODE set would otherwise have each one compile all it imports).
 # 4 workers on 2 cores: the parallel step mostly waits (takes paced in real time, start-ups,
 # the browser); a CI run on this 2-core machine took 224 s with 4 against 252 s with 3.
+# The browser tests' chromium is installed first, in the background (tests/browsers.py: apt, as
+# root, once), so that its download overlaps the set-up and the first tests; the tests that need
+# it wait for it, and make waits for it before it ends.
 TEST_WORKERS ?= 4
-test: setup
-	$(BIN)/ruff check src tests bench
-	$(BIN)/python -m compileall -q src bench tests
-	status=0; export PYTHONDONTWRITEBYTECODE=; \
+test:
+	$(PY) tests/browsers.py & browsers=$$!; \
+	status=0; $(MAKE) --no-print-directory setup || status=1; \
+	if [ $$status = 0 ]; then $(BIN)/ruff check src tests bench || status=1; fi; \
+	if [ $$status = 0 ]; then \
+	$(BIN)/python -m compileall -q src bench tests; \
+	export PYTHONDONTWRITEBYTECODE=; \
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder \
 		-m "not realtime" --durations=25 || status=1; \
 	$(BIN)/python -m pytest -q -m realtime --durations=25 || status=1; \
-	exit $$status
+	fi; \
+	wait $$browsers; exit $$status
 
 lint: setup
 	$(BIN)/ruff check src tests bench

@@ -5,17 +5,16 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
-import subprocess
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import browsers
 import pytest
 from _procs import Procs
-
-CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+from browsers import CHROMEDRIVER, CHROMIUM
 
 # One BLAS thread in every process the tests start (inherited through the environment), unless
 # the caller chose otherwise. The tests run tens of numpy processes side by side on 2 cores: a
@@ -97,24 +96,11 @@ def procs():
 
 @pytest.fixture(scope="session")
 def chromium() -> tuple[str, str]:
-    """Debian's chromium and chromedriver, installed once if missing (as root, with apt); the
-    test skips with the reason where they cannot be installed. The check and the install hold
-    a machine-wide file lock, so parallel test workers (pytest-xdist) install it once: the
-    others wait and then find it installed."""
-    lock = Path(tempfile.gettempdir()) / "camsel-chromium-install.lock"
-    with open(lock, "a") as held:
-        fcntl.flock(held, fcntl.LOCK_EX)  # released when the file closes, whatever happens
-        if not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)):
-            if os.geteuid() != 0 or shutil.which("apt-get") is None:
-                pytest.skip("chromium/chromium-driver missing and cannot be installed (not root or no apt)")
-            env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-            for cmd in (["apt-get", "update"], ["apt-get", "install", "-y", "chromium", "chromium-driver"]):
-                try:
-                    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
-                except subprocess.TimeoutExpired:
-                    pytest.skip(f"{' '.join(cmd)} timed out")
-                if r.returncode != 0:
-                    pytest.skip(f"{' '.join(cmd)} failed: {r.stderr.strip()[-300:]}")
+    """Debian's chromium and chromedriver, installed once if missing (tests/browsers.py); the
+    test skips with the reason where they cannot be installed."""
+    why = browsers.ensure()
+    if why is not None:
+        pytest.skip(why)
     pytest.importorskip("selenium", reason="selenium is in the test extras")
     return CHROMIUM, CHROMEDRIVER
 

@@ -331,7 +331,9 @@ def test_view_exit_stops_the_take_it_started(sig: int, tmp_path: Path) -> None:
         assert status == 200, take
         _wait(lambda: (_state(url)["live"] or {}).get("tree"), 60, "a tree of the take")
         pids = json.loads((Path(take["out"]) / "pids.json").read_text())
-        assert len(pids) == 4  # 2 camnodes, the coordinator, the sim: all up once trees come
+        # 2 camnodes, the coordinator, the sim (and the spawner that forked them): all up once
+        # trees come
+        assert set(pids) - {"spawner"} == {"camnode-0", "camnode-1", "coordinator", "sim"}
         proc.send_signal(sig)
         proc.wait(timeout=40)
         _wait(lambda: not alive(take["pid"]), 30, "the take's launch exiting")
