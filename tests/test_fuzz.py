@@ -508,7 +508,12 @@ class Hostile:
                 big = not big_once and self.newest_tree >= 1
             big_once |= big
             for kind, key in self.keys:
-                pubs[key].put(self.garbage(kind, key, i, big))
+                if big:  # blocking, not dropped if the queue is full of the MBs just sent
+                    self.session.put(key, self.garbage(kind, key, i, big),
+                                     congestion_control=zenoh.CongestionControl.BLOCK,
+                                     allowed_destination=zenoh.Locality.REMOTE)
+                else:
+                    pubs[key].put(self.garbage(kind, key, i, big))
                 self.sent["garbage"] += 1
             with self.lock:  # replays of frames whose tree is out: every receiver is past them
                 # per key, one of its last few messages (in turn) of a frame already done

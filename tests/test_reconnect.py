@@ -178,12 +178,17 @@ def test_take_survives_router_restart(procs, tmp_path):
     assert last_gap < frames - 20, f"trees did not resume: last frame without a tree {last_gap}"
     late = {t for g in result["faults"]["cameras_missing"] for t in range(g["first"], g["last"] + 1)}
     resumed = [t for t in range(last_gap + 1, frames) if trees[t] is not None]
+    # Partial frames (a camera's rows made without a neighbour's table, which the reconnecting
+    # nodes see at different moments) are flagged as such, and left out like missing cameras.
+    by_frame = {f["frame"]: f for f in result["frames"]}
+    late |= {t for t, f in by_frame.items() if f.get("partial")}
     whole = [t for t in resumed if t not in late]
     assert len(whole) >= len(resumed) // 2, result["faults"]["cameras_missing"]
     offline = [r.tree for r in simulate_frames(RunParams(**result["params"]),
                                                load_rig(out / "rig.json"))]
     for t in [*(t for t in range(min(before, 10)) if t not in late), *whole]:
-        assert json.dumps(trees[t], sort_keys=True) == json.dumps(offline[t], sort_keys=True), t
+        assert json.dumps(trees[t], sort_keys=True) == json.dumps(offline[t], sort_keys=True), \
+            (t, by_frame.get(t))
 
 
 @pytest.mark.parametrize("name", ["zenoh-node.json5", "zenoh-router.json5", "zenohd-multihost.json5"])
