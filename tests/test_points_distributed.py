@@ -110,10 +110,14 @@ def test_run_spec_checks_reconstruct() -> None:
     for bad, text in ((replace(spec, reconstruct="yes"), "reconstruct must be one of"),
                       (replace(spec, params=RunParams(cost="static")), "static cost"),
                       (replace(spec, params=RunParams(rebuild_every=2)), "rebuild_every"),
-                      (replace(spec, floor=True), "bus floor")):
+                      (replace(spec, floor=True), "bus floor"),
+                      (replace(spec, baseline_frames=-1), "baseline_frames must be an integer"),
+                      (replace(spec, baseline_frames=2.5), "baseline_frames must be an integer"),
+                      (replace(spec, baseline_frames=10**6), "from 0 to 100000")):
         with pytest.raises(InputError, match=text):
             bad.check()
     assert RunSpec.from_dict(spec.to_dict()).reconstruct == "geometry"
+    assert RunSpec.from_dict(replace(spec, baseline_frames=0).to_dict()).baseline_frames == 0
 
 
 # -------------------------------------------------------------------------------- integration
@@ -127,8 +131,11 @@ def _offline(full: dict, rig_path: Path, mode: str):
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("mode,hosting", [("geometry", "2"), ("identity", "3")])
-async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: str) -> None:
+@pytest.mark.parametrize("mode,hosting,baselines", [("geometry", "2", None), ("identity", "3", 4)])
+async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: str,
+                                          baselines: int | None) -> None:
+    """``baselines``: --baseline-frames (None: the default, 20, so every one of the 12 frames;
+    4: every third frame, 0, 3, 6 and 9)."""
     run = f"points-{mode}"
     got: dict[int, dict] = {}
     lock = threading.Lock()
@@ -142,7 +149,9 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
         sub = s.declare_subscriber(wire.route_key(run, "points"), on_points)
         code, out, err = await launch(tmp_path, *RUN_ARGS, "--pace", "lockstep", "--run-id", run,
                                       "--router", router.endpoint, "--insecure", "--per-process",
-                                      hosting, "--reconstruct", mode, "--json")
+                                      hosting, "--reconstruct", mode, "--json",
+                                      *([] if baselines is None else
+                                        ["--baseline-frames", str(baselines)]))
         await asyncio.sleep(0)
         sub.undeclare()
     assert code == 0, err
@@ -157,21 +166,34 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
         assert np.array_equal(msg["residual_mm"], want["residual_mm"]), f.frame
         assert msg["ray_tests"] == f.reconstruction["tree"]["ray_tests"]
         assert (msg["n_rays"] >= 2).all() and msg["n_rays"].shape == (want["points"].shape[0],)
-    _check_scores(full, frames)
+    _check_scores(full, frames, 1 if baselines is None else 3)
     _check_c3d(tmp_path, frames, params, full["c3d"]["rate_hz"])
 
 
-def _check_scores(full: dict, frames: list) -> None:
+def _check_scores(full: dict, frames: list, every: int) -> None:
+    """The take's tree scores are the offline run's over every frame; its baselines (all pairs,
+    the oracle, the tree level by level) the offline run's over every ``every``-th frame."""
     from sim.reconstruct import SCORE_KEYS, ReconstructionMean
-    acc = ReconstructionMean()
+    acc, some = ReconstructionMean(), ReconstructionMean()
     for f in frames:
         acc.add(f.reconstruction)
-    want, have = acc.mean()["tree"], full["reconstruction"]["tree"]
-    assert full["reconstruction"]["frames"] == FRAMES
+        if f.frame % every == 0:
+            some.add(f.reconstruction)
+    rec = full["reconstruction"]
+    want, have = acc.mean()["tree"], rec["tree"]
+    assert rec["frames"] == FRAMES
     for k in SCORE_KEYS:
         if k != "ms":  # a wall time
             assert have[k] == want[k], k
-    assert full["reconstruction"]["all_pairs"]["points"] is None  # offline only
+    sampled = some.mean()
+    assert rec["baselines"]["frames"] == len(range(0, FRAMES, every)) == sampled["frames"]
+    assert rec["baselines"]["every"] == every and rec["baselines"]["without_tree"] == 0
+    for got, ref in [(rec["all_pairs"], sampled["all_pairs"]), (rec["oracle"], sampled["oracle"]),
+                     (rec["baselines"]["tree"], sampled["tree"]),
+                     *zip(rec["tree"]["by_level"], sampled["tree"]["by_level"], strict=True)]:
+        assert {k: v for k, v in got.items() if k != "ms"} == \
+            {k: v for k, v in ref.items() if k not in ("ms", "by_level")}
+    assert rec["all_pairs"]["ray_tests"] > rec["baselines"]["tree"]["ray_tests"] > 0
 
 
 def _check_c3d(out: Path, frames: list, params: RunParams, rate: float) -> None:

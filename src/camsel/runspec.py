@@ -48,6 +48,8 @@ TABLE_WAIT_FRACTION = 0.75  # a camera's default wait for tables: due + this sha
 RELAY_FRACTION = 0.4  # forward exchange: the relay's default bundle time, due + this share
 MAX_MS, MAX_S, MAX_RATE_HZ = 1e9, 1e6, 1e6  # upper bounds of every duration and rate
 RECONSTRUCT = ("off", *RECONSTRUCT_MODES)  # the take's real reconstruction (RunSpec.reconstruct)
+DEFAULT_BASELINE_FRAMES = 20  # frames the baselines are also run on after the take
+MAX_BASELINE_FRAMES = 100_000  # their images are kept in RAM until the take ends
 _W = WorldConfig()
 
 
@@ -133,7 +135,11 @@ class RunSpec:
     (``geometry`` | ``identity``, SPEC §9b): the camnodes' rows then carry their blobs (and, for
     identity, im_overlap's labels), the coordinator publishes each frame's 3D points on
     ``points``, and the sim scores them into the result's ``reconstruction`` and writes
-    ``truth.c3d`` and ``markers.c3d`` beside its result file.
+    ``truth.c3d`` and ``markers.c3d`` beside its result file. baseline_frames : with
+    reconstruct, on how many of the take's frames (evenly spaced) the sim also runs, after the
+    take and on the same images, all camera pairs and the oracle, and the tree's offline
+    reconstruction level by level (0: none; all pairs costs about 0.2 s a frame at N = 20,
+    M = 300).
     """
 
     run: str
@@ -154,6 +160,7 @@ class RunSpec:
     startup_timeout_s: float = 60.0
     tree_timeout_s: float = 5.0
     reconstruct: str = "off"
+    baseline_frames: int = DEFAULT_BASELINE_FRAMES
     outputs: Outputs = field(default_factory=Outputs)
     token: str | None = field(default_factory=lambda: secrets.token_hex(16), compare=False)
 
@@ -369,6 +376,9 @@ def _check_values(s: RunSpec, source: str) -> None:
                              ("clock", s.clock, CLOCKS)):
         if v not in choices:
             fail(f"{name} must be one of {', '.join(choices)}, got {v!r}")
+    if not (_is_int(s.baseline_frames) and 0 <= s.baseline_frames <= MAX_BASELINE_FRAMES):
+        fail(f"baseline_frames must be an integer from 0 to {MAX_BASELINE_FRAMES}, "
+             f"got {s.baseline_frames!r}")
     for name, v, hi in (("per_process", s.per_process, None), ("history", s.history, 10_000_000)):
         if not (_is_int(v) and v >= 1 and (hi is None or v <= hi)):
             fail(f"{name} must be an integer >= 1{'' if hi is None else f' and <= {hi}'}, got {v!r}")

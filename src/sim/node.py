@@ -82,9 +82,10 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
                  tree_timeout_s: float, save_trees: bool, floor: bool = False,
                  history: int = profiling.DEFAULT_HISTORY, trees_out: str | None = None,
                  frames_out: str | None = None, outputs: Outputs | None = None,
-                 clock: Clock | None = None, reconstruct: str = "off") -> None:
+                 clock: Clock | None = None, reconstruct: str = "off",
+                 baseline_frames: int = 0) -> None:
         super().__init__("sim", run, clock=clock)
-        self._init_points(reconstruct)
+        self._init_points(reconstruct, baseline_frames)
         self.outputs = outputs if outputs is not None else Outputs()  # opened once admitted
         self.t_start = time.monotonic()
         self.floor = floor
@@ -189,7 +190,7 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.in_flight.discard(t)
         tree = msg["tree"]
         observed, present, truth = self.observed.pop(t)
-        self._await_points(t, observed, truth)
+        self._await_points(t, observed, truth, msg["tree"])
         if msg["missing"]:
             self.trees_with_missing += 1
             self.missing_cameras.update(msg["missing"])
@@ -316,7 +317,7 @@ def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Sim:
     return Sim(params, rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
                spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s, False,
                spec.floor, spec.history, outputs=spec.outputs, clock=inputs.clock,
-               reconstruct=spec.reconstruct)
+               reconstruct=spec.reconstruct, baseline_frames=spec.baseline_frames)
 
 
 def main(argv: list[str] | None = None) -> int:

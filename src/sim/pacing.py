@@ -52,6 +52,7 @@ class Pacing:
         self.rss_trace.tick(t)
         self.due[t] = due
         self.observed[t] = (images.observed, present_markers(frame.truth), frame.truth)
+        self._keep_for_baselines(t, frame)
         if len(self.observed) > OBSERVED_MAX:  # fixed memory: the oldest awaited frame is given up
             oldest = next(iter(self.observed))  # (insertion order = frame order)
             del self.observed[oldest]

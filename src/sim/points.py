@@ -4,10 +4,18 @@ The coordinator publishes each frame's 3D points on ``camsel/<run>/points`` (doc
 the sim takes them from the tracked coordinator's session only, scores each frame against its
 truth as `camsel simulate` scores its tree's points (:func:`sim.reconstruct.score_points`, one to
 one within the marker radius), and at the end adds the per-frame means to the result as
-``reconstruction`` (its ``tree`` entry; the baselines, all pairs and the oracle, are the offline
-run's: their keys are null here) and writes ``truth.c3d`` and ``markers.c3d`` (:mod:`sim.c3d`)
+``reconstruction`` (its ``tree`` entry; the baselines below fill ``all_pairs`` and ``oracle``,
+else null) and writes ``truth.c3d`` and ``markers.c3d`` (:mod:`sim.c3d`)
 beside its result file, at the take's rate, in millimetres. A frame whose points never came is a
 gap in markers.c3d (and its truth, if it was not sent, a gap in truth.c3d).
+
+The baselines (``baseline_frames`` of the run spec): the sim keeps the frames of every
+``stride``-th frame it sends (at most that many, evenly spaced over the take) and, once the take
+is over, runs on each, with the tree that came for it, what `camsel simulate` runs
+(:func:`sim.reconstruct.reconstruct_frame`): the tree level by level, all camera pairs and the
+oracle, on the same images. Their means are the result's ``all_pairs``, ``oracle`` and
+``tree.by_level``; ``baselines`` says on which frames, with the tree's offline scores on those
+same frames beside them, so that the three compare like with like.
 """
 
 from __future__ import annotations
@@ -30,9 +38,13 @@ class TakePoints:
     """The points part of :class:`sim.node.Sim` (a mixin: it reads the sim's params, rate, lock,
     drops, observed frames and outputs)."""
 
-    def _init_points(self, mode: str) -> None:
-        """``mode``: the run spec's ``reconstruct`` (``off``: nothing is kept or subscribed)."""
+    def _init_points(self, mode: str, baseline_frames: int = 0) -> None:
+        """``mode``: the run spec's ``reconstruct`` (``off``: nothing is kept or subscribed);
+        ``baseline_frames``: on how many frames the baselines run after the take."""
         self.points_mode = mode
+        self.baseline_frames = baseline_frames if mode != "off" else 0
+        self.baseline_kept: dict[int, Any] = {}  # t → the frame sent (sim.frames.Frame)
+        self.baseline_trees: dict[int, dict[str, Any]] = {}  # t → the tree that came for it
         self.points_mean = ReconstructionMean()
         self.points_wanted: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # t → (truth, able)
         self.points_done: set[int] = set()
@@ -44,8 +56,19 @@ class TakePoints:
             self.subscribe("points", wire.route_key(self.run, "points"), self._on_points,
                            from_role="coordinator")
 
-    def _await_points(self, t: int, observed: np.ndarray, truth: np.ndarray) -> None:
+    def _baseline_stride(self) -> int:
+        return -(-self.params.frames // self.baseline_frames)  # ceil: at most K frames
+
+    def _keep_for_baselines(self, t: int, frame: Any) -> None:
+        """Frame ``t`` goes out: keep it if it is one the baselines run on."""
+        if self.baseline_frames and t % self._baseline_stride() == 0:
+            self.baseline_kept[t] = frame
+
+    def _await_points(self, t: int, observed: np.ndarray, truth: np.ndarray,
+                      tree: dict[str, Any] | None = None) -> None:
         """Frame ``t``'s tree is in: keep what scoring its points needs until they come."""
+        if t in self.baseline_kept and tree is not None:
+            self.baseline_trees[t] = tree
         if self.points_mode != "off" and t not in self.points_done:
             self.points_wanted[t] = (truth, observed.sum(axis=0) >= self.params.rays)
             if len(self.points_wanted) > OBSERVED_MAX:  # fixed memory: the oldest is given up
@@ -108,6 +131,14 @@ class TakePoints:
                 result["reconstruction"] = self.points_mean.mean()
                 # Trees in without points: skipped by a coordinator short of time (real time).
                 result["reconstruction"]["frames_without_points"] = len(self.points_wanted)
+            kept, trees = self.baseline_kept, self.baseline_trees
+            self.baseline_kept, self.baseline_trees = {}, {}
+        if "reconstruction" in result and trees:
+            rec, m = result["reconstruction"], self._baselines(kept, trees)
+            rec["all_pairs"], rec["oracle"] = m["all_pairs"], m["oracle"]
+            rec["tree"]["by_level"] = m["tree"].pop("by_level")
+            rec["baselines"] = {"frames": m["frames"], "every": self._baseline_stride(),
+                                "without_tree": len(kept) - m["frames"], "tree": m["tree"]}
         if self.outputs.result is None:
             return
         p = self.params
@@ -123,3 +154,20 @@ class TakePoints:
             c3d.add(truth, points)
         written = c3d.write(Path(self.outputs.result).parent, self.rate)
         result["c3d"] = {"rate_hz": self.rate, "units": "mm", "files": [f.name for f in written]}
+
+    def _baselines(self, kept: dict[int, Any], trees: dict[int, dict[str, Any]]
+                   ) -> dict[str, Any]:
+        """After the take: the tree level by level, all pairs and the oracle on the kept frames
+        that got a tree (module docstring); their :class:`ReconstructionMean` mean."""
+        from sim.reconstruct import reconstruct_frame
+        from sim.simulate import frame_overlaps
+
+        p, mean = self.params, ReconstructionMean()
+        radius = p.world_config().marker_radius
+        for t in sorted(trees):
+            frame = kept[t]
+            overlaps = (frame_overlaps(self.rig, frame, p.sigma, p.assign)
+                        if self.points_mode == "identity" else None)
+            mean.add(reconstruct_frame(self.rig, frame.images, frame.truth, trees[t], p.rays,
+                                       p.pixel_noise, self.points_mode, overlaps, radius))
+        return mean.mean()

@@ -59,7 +59,7 @@ from camsel.denials import summary as refusals
 from camsel.errors import InputError
 from camsel.geometry import Rig, listed
 from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
-from camsel.runspec import FILE_NAME, RECONSTRUCT
+from camsel.runspec import DEFAULT_BASELINE_FRAMES, FILE_NAME, RECONSTRUCT
 from camsel.runtime import PARENT_ENV, Presence
 from camsel.spawner import Forked, Spawner
 from camsel.spawner import available as spawner_available
@@ -148,6 +148,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "142-145 -> 98-132 of 150 frames kept). Lock-step gives every frame's "
                         "points; real time skips a frame's points while the last ones are not "
                         "done (counted)")
+    g.add_argument("--baseline-frames", type=int, default=DEFAULT_BASELINE_FRAMES, metavar="K",
+                   help="with --reconstruct: on K of the take's frames, evenly spaced, the sim "
+                        "also runs all camera pairs and the oracle after the take, on the same "
+                        "images, and the tree level by level, as `camsel simulate` does "
+                        f"(reconstruction's all_pairs, oracle and tree.by_level; default "
+                        f"{DEFAULT_BASELINE_FRAMES}; 0: none; all pairs costs about 0.2 s a frame "
+                        "at N = 20, M = 300)")
     g.add_argument("--clock", choices=CLOCKS, default="monotonic",
                    help="stamp clock of every node: monotonic (one host, the default) or wall "
                         "(across hosts, clocks synchronised by NTP/PTP)")
@@ -304,6 +311,28 @@ class Processes:
         if self.spawner is not None:
             self.spawner.close()
             self._spawner_log.close()
+
+
+def _reconstruction_text(rec: dict[str, Any], rays: int) -> str:
+    """The take's points over every frame, then the baselines' table on the frames they ran on
+    (sim.points), both as `camsel simulate` prints its one table."""
+    from sim.reconstruct import format_reconstruction
+
+    whole = format_reconstruction({**rec, "tree": {**rec["tree"], "by_level": []}},
+                                  rays).splitlines()
+    table = whole[:whole.index("", 2)]  # title, blank, the table; not its legend
+    table = [line for line in table if not line.startswith(("all pairs", "oracle"))]
+    b = rec.get("baselines")
+    if b is None:
+        return "\n".join([*table, "", "(no baselines: --baseline-frames 0; camsel simulate with "
+                           "the same seed runs all pairs and the oracle on the same images)"])
+    same = format_reconstruction(
+        {"mode": rec["mode"], "frames": b["frames"], "all_pairs": rec["all_pairs"],
+         "oracle": rec["oracle"], "tree": {**b["tree"], "by_level": rec["tree"]["by_level"]}},
+        rays).splitlines()
+    return "\n".join([*table, "", f"after the take, on {b['frames']} of its frames (every "
+                       f"{b['every']}), on the same images: the tree level by level, all camera "
+                       "pairs and the oracle", *same[1:]])
 
 
 def _exit_text(code: int) -> str:
@@ -825,12 +854,8 @@ def _take(args: argparse.Namespace) -> int:
                           **({"rebuild": result["rebuild"]} if "rebuild" in result else {})}))
         return code
     print(format_levels_table(result).replace("camsel simulate:", "camsel launch:", 1))
-    if "reconstruction" in result:  # --reconstruct: the tree's points (the baselines are offline)
-        from sim.reconstruct import format_reconstruction
-        text = format_reconstruction(result["reconstruction"], result["params"]["rays"])
-        print("\n" + "\n".join(line for line in text.splitlines() if not line.startswith(
-            ("all pairs", "oracle", "tree vs all pairs"))))
-        print("(all pairs and the oracle, on the same images: camsel simulate with the same seed)")
+    if "reconstruction" in result:  # --reconstruct: the tree's points, and the baselines
+        print("\n" + _reconstruction_text(result["reconstruction"], result["params"]["rays"]))
     lat = result["latency"]
     print()
     print(f"latency ({lat['pace']}, {lat['rate_hz']:g} Hz requested, sustained "
