@@ -113,7 +113,7 @@ def test_run_spec_checks_reconstruct() -> None:
                       (replace(spec, floor=True), "bus floor"),
                       (replace(spec, baseline_frames=-1), "baseline_frames must be an integer"),
                       (replace(spec, baseline_frames=2.5), "baseline_frames must be an integer"),
-                      (replace(spec, baseline_frames=10**6), "from 0 to 100000")):
+                      (replace(spec, baseline_frames=1001), "from 0 to 1000")):
         with pytest.raises(InputError, match=text):
             bad.check()
     assert RunSpec.from_dict(spec.to_dict()).reconstruct == "geometry"

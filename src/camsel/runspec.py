@@ -49,7 +49,7 @@ RELAY_FRACTION = 0.4  # forward exchange: the relay's default bundle time, due +
 MAX_MS, MAX_S, MAX_RATE_HZ = 1e9, 1e6, 1e6  # upper bounds of every duration and rate
 RECONSTRUCT = ("off", *RECONSTRUCT_MODES)  # the take's real reconstruction (RunSpec.reconstruct)
 DEFAULT_BASELINE_FRAMES = 20  # frames the baselines are also run on after the take
-MAX_BASELINE_FRAMES = 100_000  # their images are kept in RAM until the take ends
+MAX_BASELINE_FRAMES = 1000  # their frames (images, truth) stay in RAM until the take ends
 _W = WorldConfig()
 
 

@@ -5,7 +5,8 @@ The take's own figures (kept / partial / late over the frames, the latency of ea
 from the folder once; a frame's scene is made on request: its world regenerated from the run's
 seed (one seed gives one world, as :mod:`camsel_cli.record` and the report's frame view rely on), its
 markers coloured by the level of the run's tree that reconstructs them, and the reconstructed
-points of markers.c3d where the run wrote them. Frames drawn are kept in an LRU cache; the world
+points of markers.c3d where the run wrote them, scored against that truth as the run scores them
+(true positives, ghosts, duplicates, missed markers: :func:`camsel_cli.report.mark_points`). Frames drawn are kept in an LRU cache; the world
 is walked forward from the nearest checkpoint (every CHECKPOINT frames), so scrubbing back
 costs at most CHECKPOINT steps of the random walk.
 """
@@ -23,7 +24,17 @@ from markupsafe import Markup
 
 from camsel.errors import InputError
 from camsel_cli.record import _c3d_points, _frame_lines, frame_latency_ms
-from camsel_cli.report import TAKE_NOTES, camera_name, fig_layout, marker_levels, scene_figure, tree_svg
+from camsel_cli.report import (
+    POINT_KINDS,
+    TAKE_NOTES,
+    camera_name,
+    fig_layout,
+    mark_points,
+    marker_levels,
+    point_traces,
+    scene_figure,
+    tree_svg,
+)
 
 CHECKPOINT = 256  # frames between two saved world states
 CACHED_FRAMES = 128  # frames' drawings kept (LRU)
@@ -98,10 +109,20 @@ class Replay:
         self.trees = self.results.get("trees") or []
         self.names = [camera_name(c, j) for j, c in enumerate(self.rig_dict["cameras"])]
         self.points = _c3d_points(self.dir / "markers.c3d")
+        self.labels = self._marker_labels()
         self._world = World(self.params, self.rig)
         self._static: Any = None  # the world's static part, for trees built here
         self._lock = threading.Lock()
         self._cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+
+    def _marker_labels(self) -> list[str]:
+        """The true markers' names: markers.c3d's first slots (one per true marker, in
+        truth.c3d's order, :mod:`sim.c3d`), else M000, M001, …"""
+        from sim.c3d import marker_labels
+
+        m = int(self.params.markers)
+        have = self.points[1] if self.points is not None else []
+        return have[:m] if len(have) >= m else marker_labels(m)
 
     # ---- the take as a whole --------------------------------------------------------------
 
@@ -228,13 +249,12 @@ class Replay:
         fig = scene_figure(self.rig_dict, tree, view, rays)
         fig["layout"].update(height=560, uirevision=str(self.dir))  # the user's camera stays
         rebuilt = self._rebuilt(t)
+        points = None
         if rebuilt is not None:
-            xyz, labels = rebuilt
-            fig["data"].append({"type": "scatter3d", "mode": "markers", "name": "reconstructed (markers.c3d)",
-                                "x": xyz[:, 0].tolist(), "y": xyz[:, 1].tolist(), "z": xyz[:, 2].tolist(),
-                                "text": labels, "hoverinfo": "text",
-                                "marker": {"size": 5, "color": "rgba(0,0,0,0)",
-                                           "line": {"color": "#000", "width": 1}}})
+            marks = mark_points(rebuilt, fr.truth, observed.sum(axis=0) >= rays,
+                                float(self.params.marker_radius))
+            fig["data"] += point_traces(rebuilt, fr.truth, marks, self.labels, with_truth=False)
+            points = points_json(rebuilt, marks)
         line = self.lines.get(t, {})
         lat = self.latency[t]
         present = int((~np.isnan(fr.truth).any(axis=1)).sum())
@@ -245,17 +265,25 @@ class Replay:
                 "partial": [self.names[c] for c in line.get("partial") or [] if 0 <= c < len(self.names)],
                 "latency_ms": None if np.isnan(lat) else round(float(lat), 3),
                 "markers": m, "present": present, "reconstructable": line.get("reconstructable"),
-                "rebuilt": 0 if rebuilt is None else int(rebuilt[0].shape[0]),
+                "rebuilt": 0 if rebuilt is None else int(rebuilt.shape[0]), "points": points,
                 "levels": [{"level": e["level"], "new": e["new"],
                             "share": round(100 * float(e.get("cumulative_share", 0.0)), 1)}
                            for e in line.get("levels") or []]}
 
-    def _rebuilt(self, t: int) -> tuple[np.ndarray, list[str]] | None:
-        """Frame t's reconstructed points ((P, 3) m, labels), from markers.c3d; None without."""
+    def _rebuilt(self, t: int) -> np.ndarray | None:
+        """Frame t's reconstructed points (P, 3) m, from markers.c3d; None without."""
         if self.points is None or t >= self.points[0].shape[0]:
             return None
         xyz = self.points[0][t]
-        have = np.flatnonzero(~np.isnan(xyz).any(axis=1))
-        labels = self.points[1]  # sim.c3d reads POINT:LABELS alone: past 255 points, no label
-        return np.round(xyz[have], SCENE_ROUND), [labels[i] if i < len(labels) else f"point {i + 1}"
-                                                  for i in have]
+        return xyz[~np.isnan(xyz).any(axis=1)]
+
+
+def points_json(points: np.ndarray, marks: dict[str, np.ndarray]) -> dict[str, Any]:
+    """A frame's reconstructed points as the replay's frame JSON carries them: "xyz" (P, 3) m,
+    the indices of its "ghosts" and "duplicates" among them, the "missed" true markers'
+    indices, and the "counts" of each kind (:data:`camsel_cli.report.POINT_KINDS`)."""
+    return {"xyz": np.round(points, SCENE_ROUND).tolist(),
+            "ghosts": np.flatnonzero(marks["ghosts"]).tolist(),
+            "duplicates": np.flatnonzero(marks["duplicates"]).tolist(),
+            "missed": np.flatnonzero(marks["missed"]).tolist(),
+            "counts": {k.replace(" ", "_"): int(marks[k].sum()) for k in POINT_KINDS}}

@@ -391,6 +391,222 @@ def scene_figure(rig: dict[str, Any], tree: dict[str, Any] | None,
     return {"data": traces, "layout": layout}
 
 
+# ---- reconstructed points over the truth ------------------------------------------------------
+
+#: Names of what a reconstructed point or a true marker turned out to be, in trace order.
+POINT_KINDS = ("true positives", "ghosts", "duplicates", "missed")
+
+
+def mark_points(points: np.ndarray, truth: np.ndarray, reconstructable: np.ndarray,
+                radius: float) -> dict[str, np.ndarray]:
+    """Which of a frame's points (P, 3) m are true positives, ghosts or duplicates and which
+    true markers (``truth`` (M, 3) m, NaN rows absent) were missed, by the run's own scoring
+    (:func:`sim.reconstruct.score_points`, one to one within ``radius`` m). ``reconstructable``
+    (M,) bool: the markers a point was owed for. Returns (P,) bool masks "true positives",
+    "ghosts", "duplicates", (M,) bool "missed", and (P,) int64 "assigned" (the marker of each
+    true positive, negative otherwise)."""
+    from sim.reconstruct import DUPLICATE, GHOST, score_points
+
+    pts = np.asarray(points, float).reshape(-1, 3)
+    truth = np.asarray(truth, float).reshape(-1, 3)
+    assigned = score_points(pts, truth, np.asarray(reconstructable, bool), radius)["assigned"]
+    taken = np.zeros(truth.shape[0], dtype=bool)
+    taken[assigned[assigned >= 0]] = True
+    present = ~np.isnan(truth).any(axis=1)
+    return {"true positives": assigned >= 0, "ghosts": assigned == GHOST,
+            "duplicates": assigned == DUPLICATE,
+            "missed": present & np.asarray(reconstructable, bool) & ~taken, "assigned": assigned}
+
+
+def _xyz(a: np.ndarray) -> dict[str, list[float]]:
+    a = np.round(np.asarray(a, float).reshape(-1, 3), 4)  # 0.1 mm: what a page can show
+    return {"x": a[:, 0].tolist(), "y": a[:, 1].tolist(), "z": a[:, 2].tolist()}
+
+
+def point_traces(points: np.ndarray, truth: np.ndarray, marks: dict[str, np.ndarray],
+                 labels: list[str] | None = None, with_truth: bool = True) -> list[dict[str, Any]]:
+    """Scatter3d traces of a frame's points over its truth (:func:`mark_points`' ``marks``):
+    the present true markers (``with_truth``), true positives (green dots), ghosts (red x),
+    duplicates (orange x), missed markers (hollow circles on the truth), each legend name with
+    its count. Hover says the distance to the point's marker (true positive, duplicate) or to
+    the nearest true marker (ghost), in mm. ``labels``: the markers' names (default their index)."""
+    pts = np.asarray(points, float).reshape(-1, 3)
+    truth = np.asarray(truth, float).reshape(-1, 3)
+    present = np.flatnonzero(~np.isnan(truth).any(axis=1))
+    names = np.asarray(labels if labels is not None else [str(i) for i in range(truth.shape[0])],
+                       dtype=object)
+    near_mm = np.full(pts.shape[0], np.nan)
+    near = np.zeros(pts.shape[0], dtype=np.int64)
+    if pts.shape[0] and present.size:
+        from scipy.spatial import cKDTree
+
+        d, j = cKDTree(truth[present]).query(pts)
+        near_mm, near = 1e3 * d, present[j]
+    a = marks["assigned"]
+    tp = a >= 0
+    own = np.where(tp, a, near)  # a true positive's own marker, else the nearest
+    dist = near_mm.copy()
+    dist[tp] = 1e3 * np.linalg.norm(pts[tp] - truth[a[tp]], axis=1)
+    traces = []
+    if with_truth:
+        traces.append({"type": "scatter3d", "mode": "markers", "uid": "points-truth",
+                       "name": f"true markers ({present.size})", **_xyz(truth[present]),
+                       "customdata": names[present].tolist(),
+                       "hovertemplate": "true marker %{customdata}<extra></extra>",
+                       "marker": {"size": 3, "color": "#9a9a9a"}})
+    styles = {"true positives": ({"size": 4, "color": "#2ca02c", "symbol": "circle"},
+                                 "true positive: marker %{customdata[0]}, %{customdata[1]:.1f} mm"),
+              "ghosts": ({"size": 5, "color": "#d62728", "symbol": "x"},
+                         "ghost: nearest true marker %{customdata[0]} at %{customdata[1]:.0f} mm"),
+              "duplicates": ({"size": 5, "color": "#ff7f0e", "symbol": "x"},
+                             "duplicate: near marker %{customdata[0]} (%{customdata[1]:.1f} mm), "
+                             "which another point took")}
+    for kind, (marker, hover) in styles.items():
+        sel = marks[kind]
+        if kind == "duplicates" and not sel.any():
+            continue  # rare after the tree's last level: no empty legend entry for it
+        traces.append({"type": "scatter3d", "mode": "markers", "uid": f"points-{kind.replace(' ', '-')}",
+                       "name": f"{kind} ({int(sel.sum())})", **_xyz(pts[sel]),
+                       "customdata": np.c_[names[own[sel]], np.round(dist[sel], 1)].tolist(),
+                       "hovertemplate": hover + "<extra></extra>", "marker": marker})
+    miss = np.flatnonzero(marks["missed"])
+    traces.append({"type": "scatter3d", "mode": "markers", "uid": "points-missed",
+                   "name": f"missed ({miss.size})", **_xyz(truth[miss]),
+                   "customdata": names[miss].tolist(),
+                   "hovertemplate": "missed: true marker %{customdata}, no point within the radius"
+                                    "<extra></extra>",
+                   "marker": {"size": 9, "symbol": "circle-open", "color": "#9467bd",
+                              "line": {"width": 2}}})
+    return traces
+
+
+def points_frame(run_dir: str | Path, results: dict[str, Any], rig: dict[str, Any]
+                 ) -> dict[str, Any] | None:
+    """The frame of DIR/markers.c3d with the most points, against DIR/truth.c3d: {"frame",
+    "points" (P, 3) m, "truth" (M, 3) m, "labels", "reconstructable" (M,) bool, "seen" (True when
+    reconstructable is the markers seen by >= rays cameras of the frame made again from the run's
+    seed, False when it is every present marker), "radius" m}. None without both files; InputError
+    if one cannot be read."""
+    from sim.c3d import MARKERS_FILE, TRUTH_FILE, read_points
+    from sim.simulate import RunParams
+
+    d = Path(run_dir)
+    if not ((d / MARKERS_FILE).is_file() and (d / TRUTH_FILE).is_file()):
+        return None
+    try:
+        xyz, _, _ = read_points(d / MARKERS_FILE)
+        truth, labels, _ = read_points(d / TRUTH_FILE)
+    except (RuntimeError, ValueError, KeyError, OSError) as exc:  # ezc3d raises plain errors
+        raise InputError(f"{d}: a C3D file is not readable ({exc})") from None
+    frames = min(xyz.shape[0], truth.shape[0])
+    if frames == 0:
+        return None
+    valid = ~np.isnan(xyz[:frames]).any(axis=2)
+    t = int(np.argmax(valid.sum(axis=1)))  # the first frame with the most points
+    params = dict(results.get("params") or {})
+    radius = float(params.get("marker_radius", RunParams.marker_radius))
+    truth_t = truth[t]
+    able, seen = ~np.isnan(truth_t).any(axis=1), False
+    observed = _observed_again(params, rig, d, t, truth_t)
+    if observed is not None:
+        able, seen = observed.sum(axis=0) >= int(params.get("rays", RunParams.rays)), True
+    return {"frame": t, "points": xyz[t][valid[t]], "truth": truth_t, "labels": labels,
+            "reconstructable": able, "seen": seen, "radius": radius}
+
+
+def _observed_again(params: dict[str, Any], rig: dict[str, Any], run_dir: Path, t: int,
+                    truth: np.ndarray) -> np.ndarray | None:
+    """(N, M) bool which camera saw which marker in frame ``t``, the frame made again from the
+    run's params and seed (the replay's walk: only frame t is rendered); None if it cannot be
+    made or its markers are not those of truth.c3d (then no one knows who saw what)."""
+    from camsel.rigio import rig_from_dict
+    from camsel_cli.replay import World
+    from sim.simulate import RunParams
+
+    fields = set(RunParams.__dataclass_fields__)
+    try:
+        fr = World(RunParams(**{k: v for k, v in params.items() if k in fields}),
+                   rig_from_dict(rig, str(run_dir / "rig.json"))).frame(t)
+    except (InputError, TypeError, ValueError, KeyError, OSError, IndexError):
+        return None
+    if fr.truth.shape != truth.shape or not np.allclose(fr.truth, truth, atol=1e-4, equal_nan=True):
+        return None
+    return np.asarray(fr.images.observed, dtype=bool)
+
+
+def points_figure(pf: dict[str, Any]) -> dict[str, Any]:
+    """The 3D figure of :func:`points_frame`: its points over its truth, ghosts and misses
+    marked (:func:`point_traces`)."""
+    marks = mark_points(pf["points"], pf["truth"], pf["reconstructable"], pf["radius"])
+    traces = point_traces(pf["points"], pf["truth"], marks, pf["labels"])
+    layout = fig_layout(f"reconstructed points over the truth — frame {pf['frame']} "
+                        "(the frame with the most points)", 620)
+    layout.update({"margin": {"l": 0, "r": 0, "t": FIG_TOP_PX, "b": 0},
+                   "scene": {"aspectmode": "data", "xaxis": {"title": {"text": "x (m)"}},
+                             "yaxis": {"title": {"text": "y (m)"}},
+                             "zaxis": {"title": {"text": "z (m)"}}},
+                   "legend": {"itemsizing": "constant"}})
+    return {"data": traces, "layout": layout}
+
+
+def points_caption(pf: dict[str, Any], rays: int) -> str:
+    """What :func:`points_figure` shows, in words."""
+    r_mm = _num_text(1e3 * float(pf["radius"]))
+    owed = (f"missed: markers seen by >= {rays} cameras in this frame (the frame made again "
+            "from the run's seed) that no point took" if pf["seen"] else
+            "missed: true markers present in truth.c3d that no point took — the C3D files do "
+            "not say which markers enough cameras saw, so every present marker counts here, "
+            "and a marker seen by too few cameras shows as missed too")
+    return (f"Frame {pf['frame']} of markers.c3d (the frame with the most points) over "
+            f"truth.c3d. A point is a true positive when the one-to-one matching of points to "
+            f"true markers within the marker radius ({r_mm} mm) gives it a marker; a ghost when no "
+            f"true marker lies that near; a duplicate when one does but another point took it; "
+            f"{owed}. Hover a point for its distance.")
+
+
+RECON_PARTS = (("tree", "tree"), ("all_pairs", "all pairs"), ("oracle", "oracle"))
+RECON_COLUMNS = (("points", "points"), ("true_positives", "true positives"), ("ghosts", "ghosts"),
+                 ("duplicates", "duplicates"), ("missed", "missed"), ("rms_mm", "RMS"),
+                 ("p95_mm", "p95"), ("ray_tests", "ray tests"), ("ms", "time"))
+
+
+def reconstruction_table(rec: Any, rays: int, distributed: bool) -> dict[str, Any] | None:
+    """results.json's ``reconstruction`` (per-frame means) as a grid: the tree after each of its
+    levels, the tree, all pairs and the oracle; a part the run did not measure (a distributed
+    take's baselines) says so. None without a reconstruction."""
+    if not isinstance(rec, dict) or not isinstance(rec.get("tree"), dict):
+        return None
+    keys = {"rms_mm": "rms_mm", "p95_mm": "p95_mm", "ms": "frame_ms"}  # the unit of each cell
+    unmeasured = "not measured in a distributed take" if distributed else "not measured"
+    parts = [(f"tree, after level {lv.get('level')}", lv) for lv in rec["tree"].get("by_level") or []
+             if isinstance(lv, dict)]
+    parts += [(name, rec.get(k)) for k, name in RECON_PARTS]
+    rows = []
+    for name, part in parts:
+        vals = [(part or {}).get(k) if isinstance(part, dict) else None for k, _ in RECON_COLUMNS]
+        if all(v is None for v in vals):
+            rows.append([f"{name} — {unmeasured}"] + ["—"] * len(vals))
+        else:
+            rows.append([name] + [cell_text(v, keys.get(k, "")) for v, (k, _) in
+                                  zip(vals, RECON_COLUMNS, strict=True)])
+    frames = rec.get("frames")
+    skipped = rec.get("frames_without_points")
+    mode = str(rec.get("mode") or "").strip()
+    note = ("The take's reconstruction" + (f" ({mode} matching)" if mode else "") + ", per-frame means"
+            + (f" over {cell_text(frames)} frames" if isinstance(frames, (int, float)) else "")
+            + f". points: built from >= {rays} rays; true positives: within the marker radius of "
+              "a true marker, one to one; ghosts: no true marker that near; duplicates: a second "
+              f"point of one marker; missed: markers seen by >= {rays} cameras that no point "
+              "took; RMS, p95: the true positives' distances to their markers; ray tests: "
+              "ray–ray and ray–point tests made; time: back-projection, matching and "
+              "triangulation of a frame.")
+    if isinstance(skipped, int) and skipped:
+        note += f" {skipped} frames had a tree but no points (the coordinator had no time)."
+    return {"columns": [{"name": "", "num": False}] + [{"name": c, "num": True}
+                                                        for _, c in RECON_COLUMNS],
+            "rows": rows, "note": note.strip()}
+
+
 def level_figures(results: dict[str, Any], frame_eval: dict[str, Any] | None
                   ) -> list[dict[str, Any]]:
     """Reconstruction rate per level and unmatched markers after each level (as figures 8 and
@@ -729,14 +945,16 @@ def _headline(lat: dict[str, Any]) -> dict[str, Any] | None:
     return {"label": "system latency, frame sent → tree at the last camera", "parts": parts, "note": note}
 
 
-def _extra_sections(results: dict[str, Any], frame: int) -> list[dict[str, Any]]:
-    """Every other section of results.json (rebuild, deliveries, reconstruction, …; scalars
-    together), drawn generically, and the chosen frame's own scores."""
-    scalars = {k: v for k, v in results.items() if k not in OWN_SECTIONS
+def _extra_sections(results: dict[str, Any], frame: int, skip: tuple[str, ...] = ()
+                    ) -> list[dict[str, Any]]:
+    """Every other section of results.json (rebuild, deliveries, …; scalars together) but those
+    in ``skip`` (drawn elsewhere), drawn generically, and the chosen frame's own scores."""
+    own = OWN_SECTIONS + skip
+    scalars = {k: v for k, v in results.items() if k not in own
                and not isinstance(v, (dict, list))}
     out = [{"title": "scores", "note": "", "rows": rows_of(scalars, SCORE_NOTES)}] if scalars else []
     for k, v in results.items():
-        if k not in OWN_SECTIONS and isinstance(v, (dict, list)) and v:
+        if k not in own and isinstance(v, (dict, list)) and v:
             out.append({"title": label(k), "note": "", "rows": rows_of(v) if isinstance(v, dict)
                         else [{"key": k, "label": label(k), "value": v, "note": ""}]})
     ev = _frame_eval(results, frame)
@@ -772,15 +990,21 @@ def _run_sections(results: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def build_html(results: dict[str, Any], rig: dict[str, Any], view: dict[str, Any] | None = None,
-               note: str | None = None, js: str | None = None) -> str:
+               note: str | None = None, js: str | None = None,
+               points: dict[str, Any] | None = None) -> str:
     """The report page of a run (``results`` as results.json, ``rig`` as rig.json, ``view`` the
-    chosen frame from :func:`frame_view` or None); ``js`` the plotly bundle (default the vendored
-    one)."""
+    chosen frame from :func:`frame_view` or None, ``points`` a frame of the C3D files from
+    :func:`points_frame` or None); ``js`` the plotly bundle (default the vendored one)."""
     params = results.get("params") or {}
     trees = results.get("trees") or []
     frame = view["frame"] if view else 0
     tree = view["tree"] if view else (trees[0] if trees else None)
-    figs = {"scene": scene_figure(rig, tree, view, int(params.get("rays", 2)))}
+    rays = int(params.get("rays", 2))
+    figs = {"scene": scene_figure(rig, tree, view, rays)}
+    recon = reconstruction_table(results.get("reconstruction"), rays,
+                                 isinstance(results.get("run"), dict))
+    if points is not None:
+        figs["points"] = points_figure(points)
     lat = results.get("latency") or {}
     level_figs = {f"levels{i}": f for i, f in enumerate(level_figures(results, _frame_eval(results, frame)))}
     latency_figs = {f"latency{i}": f for i, f in enumerate(latency_figures(results))}
@@ -797,7 +1021,9 @@ def build_html(results: dict[str, Any], rig: dict[str, Any], view: dict[str, Any
         levels=_level_table(results), frame=frame,
         tree_source="" if view is None else f" ({view['tree_source']})",
         tree=Markup(tree_svg(tree, names)), level_figs=list(level_figs), latency_figs=list(latency_figs),
-        latency_wide=bool(lat.get("stages")), extra=_extra_sections(results, frame), figs=figs)
+        latency_wide=bool(lat.get("stages")), figs=figs, recon=recon,
+        points_caption=None if points is None else points_caption(points, rays),
+        extra=_extra_sections(results, frame, ("reconstruction",) if recon else ()))
 
 
 # ---- an experiment folder (camsel experiment: runs.csv) ----------------------------------------

@@ -9,7 +9,9 @@ the run's parameters, a 3D view of the volume, the cameras (optical axes, view p
 toggle, coloured by the tree's level-0 groups) and the markers of one frame (re-generated offline
 from the params: same seed, same world) coloured by status, the association tree of that frame,
 the per-level reconstruction rate and unmatched markers, the latency per stage and the end-to-end
-CDF, and the drops, skips and faults.
+CDF, and the drops, skips and faults. A run that reconstructed (markers.c3d and truth.c3d beside
+results.json) also shows its reconstruction scores (tree, all pairs, oracle) and the frame with the
+most reconstructed points over its true markers, ghosts and missed markers marked.
 
 An experiment's page holds the grid, a per-variant table (cumulative share after levels 0/1/2,
 area, zero-rate levels; a selector per variant column of runs.csv) and figures 8 and 9 (any level
@@ -70,7 +72,7 @@ def write_any_report(folder: str | Path, out: str | Path | None = None, frame: i
 
 def write_report(run_dir: str | Path, out: str | Path | None = None, frame: int = 0) -> Path:
     """Build the report of ``run_dir`` and write it to ``out`` (default RUN_DIR/report.html)."""
-    from camsel_cli.report import build_html, frame_view, load_run
+    from camsel_cli.report import build_html, frame_view, load_run, points_frame
 
     results, rig = load_run(run_dir)
     try:
@@ -84,8 +86,9 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, frame: int 
         view = frame_view(results, Path(run_dir) / "rig.json", frame)
     except (InputError, KeyError, TypeError, ValueError, IndexError) as exc:
         view, note = None, f"markers not shown: {exc}"
+    points = points_frame(run_dir, results, rig)
     try:
-        page = build_html(results, rig, view, note)
+        page = build_html(results, rig, view, note, points=points)
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
         raise InputError(f"{run_dir}: results.json or rig.json is not a camsel run's ({exc!r})") from None
     path = Path(out) if out is not None else Path(run_dir) / "report.html"

@@ -35,7 +35,9 @@ function draw(f) {
   $("frame-input").value = f.frame;
   $("frame-info").textContent = `${f.present} of ${f.markers} markers present` +
     (f.reconstructable === null ? "" : `, ${f.reconstructable} seen by enough cameras`) +
-    (f.rebuilt ? `, ${f.rebuilt} points in markers.c3d` : "");
+    (f.points ? `, ${f.rebuilt} points in markers.c3d: ${f.points.counts.true_positives} true ` +
+      `positives, ${f.points.counts.ghosts} ghosts, ${f.points.counts.duplicates} duplicates, ` +
+      `${f.points.counts.missed} markers missed` : "");
   const table = $("frame-table");
   while (table.rows.length) table.deleteRow(0);
   row(table, ["outcome", f.outcome.replace("_", " ")], true);
@@ -46,8 +48,9 @@ function draw(f) {
   while (lv.rows.length > 1) lv.deleteRow(1);
   for (const e of f.levels) row(lv, [String(e.level), String(e.new), e.share.toFixed(1)]);
   const gd = $("fig-scene");
-  const vis = new Map((gd.data || []).map((t) => [t.name, t.visible]));
-  const data = f.fig.data.map((t) => (vis.get(t.name) === undefined ? t : {...t, visible: vis.get(t.name)}));
+  const key = (t) => t.uid || t.name;  // a points trace's name carries its count: its uid stays
+  const vis = new Map((gd.data || []).map((t) => [key(t), t.visible]));
+  const data = f.fig.data.map((t) => (vis.get(key(t)) === undefined ? t : {...t, visible: vis.get(key(t))}));
   Plotly.react(gd, data, f.fig.layout, PLOT);
   $("tree-box").innerHTML = f.tree;  // the server's SVG (an autoescaped template)
   $("tree-info").textContent = `(${f.tree_source})`;
