@@ -140,14 +140,34 @@ def test_replay_of_a_simulate_run_shows_its_c3d_points(tmp_path: Path, procs: Pr
     url = _serve(procs, out, tmp_path / "view.log")
     xyz, labels, _ = read_points(out / "markers.c3d")
     truth = _truth(out)
+    results = json.loads((out / "results.json").read_text())
+    # markers.c3d's own slots (sim.c3d): one per true marker (its true positive or a gap), then
+    # GHOST_k and DUP_k: the page's split of each frame's points must be the same.
+    kind = np.array([lb.split("_")[0] if lb.startswith(("GHOST_", "DUP_")) else "marker" for lb in labels])
     for t in (7, 2):  # back in time too
         frame = json.loads(_get(f"{url}replay/frame/{t}")[2])
-        traces = {tr["name"]: tr for tr in frame["fig"]["data"]}
-        rebuilt = traces["reconstructed (markers.c3d)"]
+        traces = {tr["uid"]: tr for tr in frame["fig"]["data"] if "uid" in tr}
         have = ~np.isnan(xyz[t]).any(axis=1)
-        assert np.allclose(np.c_[rebuilt["x"], rebuilt["y"], rebuilt["z"]], xyz[t][have], atol=1e-4)
-        assert rebuilt["text"] == [lb for lb, h in zip(labels, have, strict=True) if h]
-        pts = [p for name, tr in traces.items() if name.startswith(("reconstructed at", "not rec", "seen by"))
+        pts = frame["points"]
+        assert np.allclose(pts["xyz"], xyz[t][have], atol=1e-4)
+        slot = kind[have]  # the kind of each point, in the order the page has them
+        assert pts["ghosts"] == np.flatnonzero(slot == "GHOST").tolist()
+        assert pts["duplicates"] == np.flatnonzero(slot == "DUP").tolist()
+        assert pts["counts"]["true_positives"] == int((slot == "marker").sum())
+        tp = traces["points-true-positives"]
+        assert np.allclose(np.c_[tp["x"], tp["y"], tp["z"]], xyz[t][have & (kind == "marker")], atol=1e-4)
+        assert tp["name"] == f"true positives ({pts['counts']['true_positives']})"
+        assert traces["points-ghosts"]["name"] == f"ghosts ({len(pts['ghosts'])})"
+        # missed: markers with a gap in markers.c3d, present, among those the run counted as
+        # reconstructable in that frame (its true positives need not all be).
+        owed = results["frames"][t]["reconstructable"]
+        assert owed - pts["counts"]["true_positives"] <= len(pts["missed"]) <= owed
+        assert not have[pts["missed"]].any() and not np.isnan(truth[t][pts["missed"]]).any()
+        miss = traces["points-missed"]
+        assert np.allclose(np.c_[miss["x"], miss["y"], miss["z"]].reshape(-1, 3),
+                           truth[t][pts["missed"]], atol=1e-4)
+        pts = [p for name, tr in ((tr["name"], tr) for tr in frame["fig"]["data"])
+               if name.startswith(("reconstructed at", "not rec", "seen by"))
                for p in zip(tr["x"], tr["y"], tr["z"], strict=True)]
         assert _same_points(pts, truth[t]) and frame["outcome"] == "offline"
     assert "an offline run" in _get(url)[2]

@@ -6,9 +6,9 @@ from the folder once; a frame's scene is made on request: its world regenerated 
 seed (one seed gives one world, as :mod:`camsel_cli.record` and the report's frame view rely on), its
 markers coloured by the level of the run's tree that reconstructs them, and the reconstructed
 points of markers.c3d where the run wrote them, scored against that truth as the run scores them
-(true positives, ghosts, duplicates, missed markers: :func:`camsel_cli.report.mark_points`). Frames drawn are kept in an LRU cache; the world
-is walked forward from the nearest checkpoint (every CHECKPOINT frames), so scrubbing back
-costs at most CHECKPOINT steps of the random walk.
+(true positives, ghosts, duplicates, missed markers: :func:`camsel_cli.report.mark_points`).
+Frames drawn are kept in an LRU cache; the world is walked forward from the nearest checkpoint
+(every CHECKPOINT frames), so scrubbing back costs at most CHECKPOINT steps of the random walk.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ SUFFIX_UNITS = (("_us", 1e-3, "ms"), ("_ns", 1e-6, "ms"), ("_ms", 1.0, "ms"), ("
                 ("_hz", 1.0, "Hz"), ("_mm", 1.0, "mm"), ("_px", 1.0, "px"), ("_mb", 1.0, "MiB"),
                 ("_bytes", 1.0, "bytes"))
 #: Keys whose unit their name does not carry (RunParams and the run's settings).
-KEY_UNITS = {"sigma": "m", "pixel_noise": "px", "voxel": "m"}
+KEY_UNITS = {"sigma": "m", "pixel_noise": "px", "voxel": "m", "ms": "ms"}
 #: Suffixes a label drops (the value shows the unit); "rx_bytes" stays apart from "rx".
 LABEL_DROPS = ("_us", "_ns", "_ms", "_s", "_hz", "_mm", "_px")
 
@@ -484,7 +484,7 @@ def points_frame(run_dir: str | Path, results: dict[str, Any], rig: dict[str, An
                  ) -> dict[str, Any] | None:
     """The frame of DIR/markers.c3d with the most points, against DIR/truth.c3d: {"frame",
     "points" (P, 3) m, "truth" (M, 3) m, "labels", "reconstructable" (M,) bool, "seen" (True when
-    reconstructable is the markers seen by >= rays cameras of the frame made again from the run's
+    reconstructable is the markers seen by ≥ rays cameras of the frame made again from the run's
     seed, False when it is every present marker), "radius" m}. None without both files; InputError
     if one cannot be read."""
     from sim.c3d import MARKERS_FILE, TRUTH_FILE, read_points
@@ -552,7 +552,7 @@ def points_figure(pf: dict[str, Any]) -> dict[str, Any]:
 def points_caption(pf: dict[str, Any], rays: int) -> str:
     """What :func:`points_figure` shows, in words."""
     r_mm = _num_text(1e3 * float(pf["radius"]))
-    owed = (f"missed: markers seen by >= {rays} cameras in this frame (the frame made again "
+    owed = (f"missed: markers seen by ≥ {rays} cameras in this frame (the frame made again "
             "from the run's seed) that no point took" if pf["seen"] else
             "missed: true markers present in truth.c3d that no point took — the C3D files do "
             "not say which markers enough cameras saw, so every present marker counts here, "
@@ -573,10 +573,10 @@ RECON_COLUMNS = (("points", "points"), ("true_positives", "true positives"), ("g
 def reconstruction_table(rec: Any, rays: int, distributed: bool) -> dict[str, Any] | None:
     """results.json's ``reconstruction`` (per-frame means) as a grid: the tree after each of its
     levels, the tree, all pairs and the oracle; a part the run did not measure (a distributed
-    take's baselines) says so. None without a reconstruction."""
+    take's baselines) says so. "rest": its other keys as key/value rows. None without a
+    reconstruction."""
     if not isinstance(rec, dict) or not isinstance(rec.get("tree"), dict):
         return None
-    keys = {"rms_mm": "rms_mm", "p95_mm": "p95_mm", "ms": "frame_ms"}  # the unit of each cell
     unmeasured = "not measured in a distributed take" if distributed else "not measured"
     parts = [(f"tree, after level {lv.get('level')}", lv) for lv in rec["tree"].get("by_level") or []
              if isinstance(lv, dict)]
@@ -587,24 +587,26 @@ def reconstruction_table(rec: Any, rays: int, distributed: bool) -> dict[str, An
         if all(v is None for v in vals):
             rows.append([f"{name} — {unmeasured}"] + ["—"] * len(vals))
         else:
-            rows.append([name] + [cell_text(v, keys.get(k, "")) for v, (k, _) in
+            rows.append([name] + [cell_text(v, k) for v, (k, _) in
                                   zip(vals, RECON_COLUMNS, strict=True)])
     frames = rec.get("frames")
     skipped = rec.get("frames_without_points")
     mode = str(rec.get("mode") or "").strip()
     note = ("The take's reconstruction" + (f" ({mode} matching)" if mode else "") + ", per-frame means"
             + (f" over {cell_text(frames)} frames" if isinstance(frames, (int, float)) else "")
-            + f". points: built from >= {rays} rays; true positives: within the marker radius of "
+            + f". points: built from ≥ {rays} rays; true positives: within the marker radius of "
               "a true marker, one to one; ghosts: no true marker that near; duplicates: a second "
-              f"point of one marker; missed: markers seen by >= {rays} cameras that no point "
+              f"point of one marker; missed: markers seen by ≥ {rays} cameras that no point "
               "took; RMS, p95: the true positives' distances to their markers; ray tests: "
               "ray–ray and ray–point tests made; time: back-projection, matching and "
               "triangulation of a frame.")
     if isinstance(skipped, int) and skipped:
         note += f" {skipped} frames had a tree but no points (the coordinator had no time)."
+    drawn = ("mode", "frames", "frames_without_points", *(k for k, _ in RECON_PARTS))
     return {"columns": [{"name": "", "num": False}] + [{"name": c, "num": True}
                                                         for _, c in RECON_COLUMNS],
-            "rows": rows, "note": note.strip()}
+            "rows": rows, "note": note.strip(),
+            "rest": rows_of({k: v for k, v in rec.items() if k not in drawn})}
 
 
 def level_figures(results: dict[str, Any], frame_eval: dict[str, Any] | None
