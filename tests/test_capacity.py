@@ -376,14 +376,16 @@ def test_launch_rate_auto_keeps_the_rate_it_found(tmp_path: Path) -> None:
     try:
         idle = _wait_until_idle()
         use = CpuUse()
-        r = _run([CAMSEL, "launch", *CONFIG, "--rate", "auto", "--capacity-s", "40", "--frames",
+        # A 20 s search: a shorter one ends on a lower or equal rate (the highest kept so far),
+        # which the take must keep all the same.
+        r = _run([CAMSEL, "launch", *CONFIG, "--rate", "auto", "--capacity-s", "20", "--frames",
                   "600", "--no-progress", "--out", str(out)], SEARCH_TIMEOUT_S)
         cpu = f"before: {idle}; during the search and the take: {use.measure()}"
         assert r.returncode == 0, f"{r.stderr.strip()} ({cpu})"
         res = json.loads((out / "results.json").read_text())
         doc = json.loads((out / "capacity" / "capacity.json").read_text())
         assert doc["rate_hz"] is not None and doc["rate_hz"] <= 120.0, cpu
-        _check_search(doc, 40.0)
+        _check_search(doc, 20.0)
         assert doc["search"]["max_hz"] == 120.0
         auto = res["run"]["rate_auto"]
         assert auto["rate_hz"] == doc["run_at_hz"] == res["latency"]["rate_hz"]
