@@ -137,3 +137,10 @@ def test_simulate_report_draws_the_points_over_the_truth(tmp_path: Path) -> None
     pf = points_frame(out, results, rig)
     assert pf["frame"] == t and not pf["seen"]
     assert pf["reconstructable"].tolist() == (~np.isnan(truth[t]).any(axis=1)).tolist()
+    # An unreadable markers.c3d leaves the rest of the report, and says why the points are not there.
+    from camsel_cli.commands.report import write_report
+
+    (out / "markers.c3d").write_bytes(b"not a c3d file")
+    page = write_report(out).read_text()
+    assert "reconstructed points not shown" in page and 'id="fig-points"' not in page
+    assert 'id="reconstruction-table"' in page

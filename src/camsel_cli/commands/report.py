@@ -86,7 +86,11 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, frame: int 
         view = frame_view(results, Path(run_dir) / "rig.json", frame)
     except (InputError, KeyError, TypeError, ValueError, IndexError) as exc:
         view, note = None, f"markers not shown: {exc}"
-    points = points_frame(run_dir, results, rig)
+    try:
+        points = points_frame(run_dir, results, rig)
+    except InputError as exc:  # a C3D file not readable: the rest of the report still is
+        points = None
+        note = "; ".join(filter(None, [note, f"reconstructed points not shown: {exc}"]))
     try:
         page = build_html(results, rig, view, note, points=points)
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
