@@ -9,16 +9,29 @@ instead of holding up the browser tests."""
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 LOCK = Path(tempfile.gettempdir()) / "camsel-chromium-install.lock"
+RUN_LOCK = Path(tempfile.gettempdir()) / "camsel-chromium-run.lock"
+
+
+@contextlib.contextmanager
+def turn() -> Iterator[None]:
+    """The machine's one browser turn: a machine-wide file lock held while a page loads and
+    renders, so that parallel test workers do not render WebGL pages side by side on a 2-core
+    machine until a page-load timeout."""
+    with open(RUN_LOCK, "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # released when the file closes, whatever happens
+        yield
 
 
 def ensure() -> str | None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import fcntl
 import os
 import shutil
 import tempfile
@@ -71,7 +70,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         module = item.nodeid.split("::", 1)[0]
         keys[item.nodeid] = [f"{module}:{name}" for name in _module_fixtures(item)]
-        if "chromium" in getattr(item, "fixturenames", ()):
+        if "chromium" in getattr(item, "fixturenames", ()) \
+                and item.get_closest_marker("browser_turns") is None:
             keys[item.nodeid].append("chromium")
         for key in keys[item.nodeid][1:]:
             parent[root(key)] = root(keys[item.nodeid][0])
@@ -108,13 +108,14 @@ def chromium() -> tuple[str, str]:
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_call(item: pytest.Item):
     """One headless browser at a time on this machine: a test that uses ``chromium`` runs its
-    body holding a machine-wide file lock, so parallel workers (pytest-xdist) do not render
-    WebGL pages side by side on a 2-core machine until a page-load timeout."""
-    if "chromium" not in getattr(item, "fixturenames", ()):
+    body in the browser's turn (tests/browsers.py), so parallel workers (pytest-xdist) do not
+    render WebGL pages side by side on a 2-core machine until a page-load timeout; a test
+    marked ``browser_turns`` takes the turn itself, only while it renders."""
+    if "chromium" not in getattr(item, "fixturenames", ()) \
+            or item.get_closest_marker("browser_turns") is not None:
         yield
         return
-    with open(Path(tempfile.gettempdir()) / "camsel-chromium-run.lock", "a") as held:
-        fcntl.flock(held, fcntl.LOCK_EX)
+    with browsers.turn():
         yield
 
 

@@ -15,6 +15,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import browsers
 import numpy as np
 import pytest
 from _procs import Procs, first_line
@@ -187,6 +188,7 @@ def test_view_of_a_folder_that_is_no_run_is_a_one_line_error(tmp_path: Path, pro
         assert len(err) == 1 and err[0].startswith("camsel view: error:") and words in err[0], err
 
 
+@pytest.mark.browser_turns  # the browser's turn only to load the page and to read the replay
 def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, procs: Procs,
                                                               chromium) -> None:
     out = tmp_path / "take"
@@ -211,15 +213,18 @@ def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, pro
         # waiting for the first tree first let the take end before the page was up).
         _wait(serving, 60, "the live view serving")
         driver.set_page_load_timeout(60)
-        driver.get(url)  # the live page, open while the take runs ...
-        assert driver.title == "camsel view"
+        with browsers.turn():
+            driver.get(url)  # the live page, open while the take runs ...
+            assert driver.title == "camsel view"
         assert "its replay stays at " not in log.read_text(), "the take ended before the page was up"
         _wait(lambda: "its replay stays at " + url in log.read_text(), 90, "the take ending")
         # ... turns into the take's replay by itself once the take is over
-        title = page_counts(driver, "return {t: document.title, f: document.getElementById('frame')"
-                            " && document.getElementById('frame').textContent}",
-                            lambda c: c["t"] == "camsel replay lingers" and c["f"] == "0", 30)
-        severe = finish_page(driver, tmp_path, "replay-after-live")
+        with browsers.turn():
+            title = page_counts(driver, "return {t: document.title, f: "
+                                "document.getElementById('frame') && "
+                                "document.getElementById('frame').textContent}",
+                                lambda c: c["t"] == "camsel replay lingers" and c["f"] == "0", 30)
+            severe = finish_page(driver, tmp_path, "replay-after-live")
     finally:
         driver.quit()
     assert title == {"t": "camsel replay lingers", "f": "0"} and not severe, (title, severe)
