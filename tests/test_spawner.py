@@ -17,12 +17,17 @@ pytestmark = pytest.mark.skipif(not available(), reason="fork spawning is Linux 
 
 
 WAITER = "import os, select\nprint('up', os.getpid(), flush=True)\nselect.select([], [], [])\n"
+# A module with an entry point, as the node modules have: its body says when it runs.
+ENTRY = ("import sys\nprint('body runs', flush=True)\n"
+         "def main():\n    print('main', sys.argv[1:], flush=True)\n    return 3\n"
+         "if __name__ == '__main__':\n    sys.exit(main())\n")
 
 
 def _env(tmp_path: Path) -> dict[str, str]:
     """The environment, with a module ``waiter`` (prints, then blocks forever) on the path."""
     (tmp_path / "mods").mkdir(exist_ok=True)
     (tmp_path / "mods" / "waiter.py").write_text(WAITER)
+    (tmp_path / "mods" / "entry.py").write_text(ENTRY)
     path = os.pathsep.join(filter(None, [str(tmp_path / "mods"), os.environ.get("PYTHONPATH")]))
     return {**os.environ, "PYTHONPATH": path}
 
@@ -105,3 +110,23 @@ def test_the_spawner_exits_when_closed_and_its_children_go_on(tmp_path):
     finally:
         os.killpg(child.pid, signal.SIGKILL)
         assert child.wait(timeout=30) == -signal.SIGKILL
+
+
+def test_a_preloaded_module_runs_its_entry_point_once_and_not_its_body_again(tmp_path):
+    # Preloaded, its body ran in the spawner (the spawner's log); the node runs main() only.
+    with open(tmp_path / "spawner.log", "w") as log, open(tmp_path / "node.log", "w") as nlog:
+        s = Spawner(["entry"], _env(tmp_path), log)
+        try:
+            assert s.spawn(["entry", "a", "b"], nlog).wait(timeout=30) == 3
+        finally:
+            s.close()
+    assert (tmp_path / "node.log").read_text() == "main ['a', 'b']\n"
+    assert (tmp_path / "spawner.log").read_text() == "body runs\n"
+    # Not preloaded: the module runs as `python -m entry a b` would, body and all.
+    with open(tmp_path / "spawner.log", "w") as log, open(tmp_path / "node2.log", "w") as nlog:
+        s = Spawner([], _env(tmp_path), log)
+        try:
+            assert s.spawn(["entry", "a", "b"], nlog).wait(timeout=30) == 3
+        finally:
+            s.close()
+    assert (tmp_path / "node2.log").read_text() == "body runs\nmain ['a', 'b']\n"

@@ -4,7 +4,8 @@ A node started as a new interpreter (``python -m camnode.node ...``) spends abou
 CPU importing numpy, zenoh and the node's modules before it does anything; a take of N cameras,
 one per process, pays that N + 2 times at start-up, and again for every restart. A
 :class:`Spawner` is one such interpreter that has done those imports once (``preload``); each
-:meth:`Spawner.spawn` forks it, and the fork runs the node module as ``python -m`` would, with the
+:meth:`Spawner.spawn` forks it, and the fork runs the node module's entry point (``main()``,
+what its ``__main__`` block calls; a module not preloaded runs as ``python -m`` would), with the
 same arguments, environment and working directory.
 
 What a spawned process is, to the caller, is what ``subprocess.Popen(argv, stdout=log,
@@ -191,7 +192,8 @@ def _serve(sock: socket.socket) -> list[str] | None:
 
 def main(argv: list[str]) -> None:
     """``python -m camsel.spawner FD MODULES``: preload MODULES (comma-separated), then serve
-    the socket on descriptor FD; in a forked node, run the requested module as ``__main__``."""
+    the socket on descriptor FD; in a forked node, run the requested module: a preloaded one's
+    ``main()`` (the node modules' entry point), any other as ``__main__``."""
     import runpy
 
     sock = socket.socket(fileno=int(argv[0]))
@@ -201,8 +203,15 @@ def main(argv: list[str]) -> None:
     node_argv = _serve(sock)
     if node_argv is None:
         return
-    sys.argv = [node_argv[0], *node_argv[1:]]
-    runpy.run_module(node_argv[0], run_name="__main__", alter_sys=True)
+    name, args = node_argv[0], node_argv[1:]
+    module = sys.modules.get(name)
+    if module is not None and callable(getattr(module, "main", None)):
+        # A preloaded module (a node) runs its entry point, as its ``__main__`` block does:
+        # running it again as ``__main__`` would make a second copy of it beside the preloaded one.
+        sys.argv = [getattr(module, "__file__", None) or name, *args]
+        sys.exit(module.main())
+    sys.argv = [name, *args]
+    runpy.run_module(name, run_name="__main__", alter_sys=True)
 
 
 if __name__ == "__main__":
