@@ -123,10 +123,15 @@ def closest_approach(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.ndar
 def normal_terms(origin: np.ndarray, direction: np.ndarray, weight: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Each ray's terms of the normal equations: (P, 3, 3) w (I − d dᵀ) and (P, 3) w (I − d dᵀ) o."""
-    d = direction
-    A = _EYE - d[:, :, None] * d[:, None, :]
+    A = projectors(direction)
     A *= np.asarray(weight, float)[:, None, None]
     return A, np.einsum("pij,pj->pi", A, origin)
+
+
+def projectors(direction: np.ndarray) -> np.ndarray:
+    """(P, 3, 3) I − d dᵀ of unit directions (P, 3): the projection across each ray."""
+    d = direction
+    return _EYE - d[:, :, None] * d[:, None, :]
 
 
 def inv_sym3(A: np.ndarray) -> np.ndarray:

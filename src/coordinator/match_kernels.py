@@ -8,8 +8,12 @@ every candidate at once; :mod:`coordinator.reconstruct` walks the tree with them
 
 from __future__ import annotations
 
+import weakref
+from dataclasses import dataclass
+
 import numpy as np
 
+from camsel.geometry import Rig
 from camsel.rays import GATE_1D, GATE_2D, MIN_SIN, Rays, closest_approach, dot3
 
 MARGIN = 0.1  # m: a matched point may lie this far outside the capture volume
@@ -20,6 +24,11 @@ WIDE_SIN = 0.2  # rays closer than this (sin) to a pair's baseline have wide epi
 def nz(mask: np.ndarray) -> np.ndarray:
     """Indices of the True entries of a 1-D mask."""
     return mask.nonzero()[0]
+
+
+def clip(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``np.clip(x, lo, hi)`` of a float array (the same values, NaN kept) without its wrapper."""
+    return np.minimum(np.maximum(x, lo), hi)
 
 
 def firsts(sorted_keys: np.ndarray) -> np.ndarray:
@@ -95,10 +104,42 @@ def greedy_one_to_one(ka: np.ndarray, kb: np.ndarray, cost: np.ndarray,
     return take
 
 
-def _baseline_frame(rays: Rays, ci: np.ndarray, cj: np.ndarray
+@dataclass(frozen=True, eq=False)
+class _RigTables:
+    """What the kernels gather per camera or camera pair, computed once per rig (a rig's arrays are
+    not changed in place): of every ordered camera pair (i, j), an orthonormal p, q (N, N, 3)
+    ⊥ the baseline i → j; each camera's fx, skew, cx, fy, cy (N, 5). ``K``, ``T_wc``: the
+    arrays they came from (a rig rebuilt with others gets new tables)."""
+
+    K: np.ndarray
+    T_wc: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    k5: np.ndarray
+
+
+_TABLES: weakref.WeakKeyDictionary[Rig, _RigTables] = weakref.WeakKeyDictionary()
+
+
+def rig_tables(rig: Rig) -> _RigTables:
+    """The rig's :class:`_RigTables` (built on first use)."""
+    tab = _TABLES.get(rig)
+    if tab is not None and tab.K is rig.K and tab.T_wc is rig.T_wc:
+        return tab
+    n = rig.T_wc.shape[0]
+    ci, cj = np.repeat(np.arange(n), n), np.tile(np.arange(n), n)
+    with np.errstate(divide="ignore", invalid="ignore"):  # i = j: no baseline (never used)
+        _, p, q = (x.reshape(n, n, 3) for x in _baseline_frame(rig.T_wc, ci, cj))
+    tab = _RigTables(rig.K, rig.T_wc, p, q,
+                     np.ascontiguousarray(rig.K.reshape(-1, 9)[:, [0, 1, 2, 4, 5]]))
+    _TABLES[rig] = tab
+    return tab
+
+
+def _baseline_frame(T_wc: np.ndarray, ci: np.ndarray, cj: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit baseline e (camera ci → cj) and an orthonormal p, q ⊥ e per camera pair (P, 3)."""
-    e = rays.rig.T_wc[cj] - rays.rig.T_wc[ci]
+    e = T_wc[cj] - T_wc[ci]
     e /= np.sqrt(dot3(e, e))[:, None]
     helper = np.where((np.abs(e[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
     p = _cross(e, helper)
@@ -148,7 +189,8 @@ def epipolar_candidates(rays: Rays, ci: np.ndarray, cj: np.ndarray, eligible: np
     idx = nz(eligible)
     cnt = np.bincount(rays.camera[idx], minlength=rays.n_cameras)
     start = cnt.cumsum() - cnt
-    e, p, q = _baseline_frame(rays, ci, cj)
+    tab = rig_tables(rays.rig)
+    p, q = tab.p[ci, cj], tab.q[ci, cj]
     sides = []
     for cams in (ci, cj):
         k, pos = ragged(start[cams], cnt[cams])
@@ -217,7 +259,7 @@ def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.nda
     R = rays.rig.R_wc[cam]
     pc = np.einsum("pji,pj->pi", R, d)
     z = pc[:, 2]
-    K = rays.rig.K.reshape(-1, 9)[:, [0, 1, 2, 4, 5]][cam]  # fx, skew, cx, fy, cy
+    K = rig_tables(rays.rig).k5[cam]  # fx, skew, cx, fy, cy
     with np.errstate(divide="ignore", invalid="ignore"):
         xn, yn = pc[:, 0] / z, pc[:, 1] / z
         uv = np.empty((cam.size, 2))
@@ -255,7 +297,7 @@ def ray_point_candidates(rays: Rays, free: np.ndarray, cam: np.ndarray, uv: np.n
         stride = 4.0 * float(np.abs(rays.rig.K[:, 0, 2]).max()) + 1e4
         fkey = rays.camera[fr] * stride + rays.uv[fr, 0]
         order = fkey.argsort(kind="stable")
-        qu = np.clip(uv[front, 0], -0.5e4, 0.5 * stride)
+        qu = clip(uv[front, 0], -0.5e4, 0.5 * stride)
         i, j = window_pairs(cam[front] * stride + qu, GATE_2D * np.sqrt(var[front]), fkey[order])
         i, ray = front[i], fr[order[j]]
         same = rays.camera[ray] == cam[i]
@@ -279,7 +321,7 @@ class BlobIndex:
 
     def near(self, cam: np.ndarray, uv: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """(P,) bool: camera cam[p] has a blob within radius[p] px of uv[p]."""
-        qu = np.clip(uv[:, 0], -0.5e4, 0.5 * self.stride)
+        qu = clip(uv[:, 0], -0.5e4, 0.5 * self.stride)
         i, j = window_pairs(cam * self.stride + qu, radius, self.key)
         ray = self.order[j]
         du = self.rays.uv[ray] - uv[i]

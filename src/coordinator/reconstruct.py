@@ -71,10 +71,12 @@ from camsel.rays import (
     inv_sym3,
     matvec3,
     normal_terms,
+    projectors,
 )
 from coordinator.match_kernels import (
     MARGIN,
     BlobIndex,
+    clip,
     epipolar_candidates,
     equal_pairs,
     firsts,
@@ -157,6 +159,9 @@ class _Tracks:
         self.count = 0
         self.ray_track = np.full(rays.n_rays, -1, dtype=np.int64)
         self.ray_w = np.zeros(rays.n_rays)  # the weight each ray entered its track with
+        self.proj = projectors(rays.direction)  # (B, 3, 3) I − d dᵀ of each ray
+        self.ray_A = np.zeros((rays.n_rays, 3, 3))  # each ray's normal terms with that weight
+        self.ray_b = np.zeros((rays.n_rays, 3))
         self.corrected = np.zeros(rays.n_rays, dtype=bool)  # entered with a corrected centroid
         self.grown = np.zeros(cap, dtype=bool)  # took rays or a track since the last outlier pass
         self.blobs = BlobIndex(rays)
@@ -182,6 +187,13 @@ class _Tracks:
         self.var[t] = C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2]
         self.X[t] = matvec3(C, self.b[t])
 
+    def _terms(self, ray: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`normal_terms` of the frame's rays ``ray`` with weights w (P,), kept per ray."""
+        A = self.proj[ray] * w[:, None, None]
+        b = np.einsum("pij,pj->pi", A, self.rays.origin[ray])
+        self.ray_w[ray], self.ray_A[ray], self.ray_b[ray] = w, A, b
+        return A, b
+
     def live(self) -> np.ndarray:
         return nz(self.alive[:self.count])
 
@@ -192,15 +204,19 @@ class _Tracks:
         rays with corrected centroids), ray i standing for the frame's ray blob[i]."""
         r = self.rays if via is None else via[0]
         wa, wb = 1.0 / (r.sigma[a] * s) ** 2, 1.0 / (r.sigma[b] * t) ** 2
-        Aa, ba = normal_terms(r.origin[a], r.direction[a], wa)
-        Ab, bb = normal_terms(r.origin[b], r.direction[b], wb)
-        if via is not None:
-            fixed = via[0].uv != self.rays.uv[via[1]]
+        if via is None:
+            Aa, ba = self._terms(a, wa)
+            Ab, bb = self._terms(b, wb)
+        else:
+            Aa, ba = normal_terms(r.origin[a], r.direction[a], wa)
+            Ab, bb = normal_terms(r.origin[b], r.direction[b], wb)
+            fixed = r.uv != self.rays.uv[via[1]]
             self.corrected[via[1][a]] = fixed[a].any(axis=1)
             self.corrected[via[1][b]] = fixed[b].any(axis=1)
             a, b = via[1][a], via[1][b]
-            r = self.rays
-        self.ray_w[a], self.ray_w[b] = wa, wb
+            self._terms(a, wa)  # the frame's own rays, as the outlier pass takes them out
+            self._terms(b, wb)
+        r = self.rays
         self._reserve(a.size)
         new = np.arange(self.count, self.count + a.size)
         self.count += a.size
@@ -221,12 +237,12 @@ class _Tracks:
 
     def add_rays(self, t: np.ndarray, ray: np.ndarray) -> None:
         """Rays joining tracks t (a track may take several rays of different cameras)."""
+        if ray.size == 0:
+            return
         r = self.rays
         g = self.X[t] - r.origin[ray]
         rho2 = dot3(g, g)
-        w = 1.0 / (r.sigma[ray] ** 2 * rho2)
-        self.ray_w[ray] = w
-        A, b = normal_terms(r.origin[ray], r.direction[ray], w)
+        A, b = self._terms(ray, 1.0 / (r.sigma[ray] ** 2 * rho2))
         np.add.at(self.A, t, A)
         np.add.at(self.b, t, b)
         np.add.at(self.n, t, 1)
@@ -237,6 +253,8 @@ class _Tracks:
 
     def merge(self, keep: np.ndarray, gone: np.ndarray) -> None:
         """Track gone[i] joins keep[i] (disjoint cameras, each track in one pair at most)."""
+        if gone.size == 0:
+            return
         self.A[keep] += self.A[gone]
         self.b[keep] += self.b[gone]
         self.n[keep] += self.n[gone]
@@ -264,7 +282,7 @@ class _Tracks:
         ray = nz((self.ray_track >= 0) & mine[np.maximum(self.ray_track, 0)])
         tt = self.ray_track[ray]
         # Leave one out: each ray against the point of the track's other rays.
-        Ai, bi = normal_terms(r.origin[ray], r.direction[ray], self.ray_w[ray])
+        Ai, bi = self.ray_A[ray], self.ray_b[ray]
         C = inv_sym3(self.A[tt] - Ai)
         X = matvec3(C, self.b[tt] - bi)
         v = X - r.origin[ray]
@@ -279,7 +297,7 @@ class _Tracks:
         if out.size == 0:
             return
         ray, tt = ray[out], tt[out]
-        A, b = normal_terms(r.origin[ray], r.direction[ray], self.ray_w[ray])
+        A, b = self.ray_A[ray], self.ray_b[ray]
         self.A[tt] -= A
         self.b[tt] -= b
         self.n[tt] -= 1
@@ -413,14 +431,13 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
     (else guaranteed: A and B have no camera in common)."""
     if ta.size == 0 or tb.size == 0:
         return
-    ca, cb = tr.C[ta], tr.C[tb]
     # Proposals by position (also in identity mode: two tracks closer than a marker diameter are
     # one marker whatever their labels; only label-equal ones may merge, below).
     sa, sb = np.sqrt(tr.var[ta]), np.sqrt(tr.var[tb])
     lo, hi = tr.rays.rig.bounds
     span = float((hi - lo)[0]) + 8.0 * MARGIN + 2.0
-    xa = np.clip(tr.X[ta, 0] - lo[0], -MARGIN, span - MARGIN)
-    xb = np.clip(tr.X[tb, 0] - lo[0], -MARGIN, span - MARGIN)
+    xa = clip(tr.X[ta, 0] - lo[0], -MARGIN, span - MARGIN)
+    xb = clip(tr.X[tb, 0] - lo[0], -MARGIN, span - MARGIN)
     sbmax = np.zeros(int(max(ka.max(), kb.max())) + 1)
     np.maximum.at(sbmax, kb, sb)
     key = kb * span + xb
@@ -439,7 +456,7 @@ def _merge_pairs(tr: _Tracks, ta: np.ndarray, ka: np.ndarray, tb: np.ndarray, kb
         return
     a, b = ta[i], tb[j]
     dX = tr.X[a] - tr.X[b]
-    Si = inv_sym3(ca[i] + cb[j])
+    Si = inv_sym3(tr.C[a] + tr.C[b])
     m2 = dot3(dX, matvec3(Si, dX))
     ok = m2 <= GATE_3D2
     if ident:
@@ -517,7 +534,8 @@ def _join_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork,
         return
     v = _views(tr, t, lay)
     _prune(tr, lay, t, v)
-    v = _Views(*(getattr(v, f)[tr.alive[v.t]] for f in ("t", "cam", "uv", "reach", "var", "bare")))
+    k = nz(tr.alive[v.t])
+    v = _Views(v.t[k], v.cam[k], v.uv[k], v.reach[k], v.var[k], v.bare[k])
     rt = tr.ray_track
     in_merge = lay.merge[rays.camera] >= 0
     # A ray of a 2-ray track may move to another track: a wrong pair made below (two rays of
@@ -645,7 +663,7 @@ def _drop_merged_pairs(tr: _Tracks, seen: tuple[np.ndarray, ...], work: LevelWor
     key = c2 * stride + rays.uv[r2, 0]
     order = key.argsort(kind="stable")
     gate = GATE_2D * np.sqrt(var)
-    i, j = window_pairs(cam * stride + np.clip(uv[:, 0], -0.5e4, 0.5 * stride),
+    i, j = window_pairs(cam * stride + clip(uv[:, 0], -0.5e4, 0.5 * stride),
                         0.5 * (rho_t + rho2.max()) + gate, key[order])
     k = order[j]
     du = rays.uv[r2[k]] - uv[i]
@@ -679,7 +697,7 @@ def _merged_blobs(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork,
     stride = tr.blobs.stride
     key = rays.camera[fr] * stride + rays.uv[fr, 0]
     order = key.argsort(kind="stable")
-    i, j = window_pairs(cam * stride + np.clip(uv[:, 0], -0.5e4, 0.5 * stride), radius,
+    i, j = window_pairs(cam * stride + clip(uv[:, 0], -0.5e4, 0.5 * stride), radius,
                         key[order])
     ray = fr[order[j]]
     du = rays.uv[ray] - uv[i]
