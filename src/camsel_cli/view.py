@@ -1,5 +1,6 @@
 """The live view of a running take: a Zenoh client that keeps the latest tree of a run and asks
-the sim for its latest scored frame (the ``scene`` queryable) at the view's own rate, a child
+the sim for its latest scored frame (the ``scene`` queryable) at the view's own rate, and (a take
+that reconstructs) the coordinator's points of the last few frames drawn over that scene, a child
 `camsel launch` started from the page, and the starlette app that serves both to a browser
 (server-sent events at a fixed rate, the latest state winning whatever the frame rate). When a
 take whose run folder the view knows ends, the view serves its replay (:mod:`camsel_cli.replay`)."""
@@ -36,14 +37,22 @@ from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.runtime import Presence, parent_death_signal
 from camsel.zconf import client_config, open_error
-from camsel_cli.replay import Replay
-from camsel_cli.report import camera_pairs, level_figures, scene_figure, templates
+from camsel_cli.replay import Replay, points_json
+from camsel_cli.report import (
+    camera_pairs,
+    level_figures,
+    mark_points,
+    point_traces,
+    scene_figure,
+    templates,
+)
 from camsel_cli.signals import StopSignals
 
 HOST = "127.0.0.1"  # never another address: the page can start processes
 PLOTLY = Path(__file__).parent / "static" / "plotly.min.js"
 WINDOW = 200  # trees kept for the per-stage medians
 TREES_KEPT = 64  # recent trees by frame: the scene's cameras are coloured by its own frame's tree
+POINTS_KEPT = 16  # recent frames' reconstructed points: the scene shown lags the coordinator
 SCENE_TIMEOUT_S = 2.0  # one scene query's wait for the sim's reply
 LIVE_NOTE = ("Markers are drawn as circles: whether a camera identified one with p < 1 is in the "
             "camnodes' tables, which the sim does not keep (the take's report shows it).")
@@ -126,15 +135,45 @@ def scene_view(msg: dict[str, Any], rig: dict[str, Any], tree: dict[str, Any] | 
             "markers": int(truth.shape[0]), "present": int(present.sum()),
             "reconstructable": msg["reconstructable"], "levels": msg["levels"],
             "level0_groups": len({g for g in pairs if g is not None}),
-            "fig": fig, "base": base, "rates": rates}
+            "fig": fig, "base": base, "rates": rates, "points": None}
+
+
+def with_points(shown: dict[str, Any], truth: np.ndarray, able: np.ndarray, points: np.ndarray,
+                radius: float) -> dict[str, Any]:
+    """``shown`` (a :func:`scene_view`) with its frame's reconstructed points (P, 3) m over its
+    ``truth`` (M, 3) m, marked as the replay marks them (:func:`camsel_cli.report.mark_points`
+    within ``radius`` m, ``able`` (M,) the markers owed a point): their traces appended to its
+    figure, and "points" as the replay's frame JSON carries them. A new dict: ``shown`` may be
+    being sent."""
+    from sim.c3d import marker_labels
+
+    marks = mark_points(points, truth, able, radius)
+    traces = point_traces(points, truth, marks, marker_labels(truth.shape[0]), with_truth=False)
+    return {**shown, "fig": {**shown["fig"], "data": shown["fig"]["data"] + traces},
+            "points": {**points_json(points, marks), "radius_mm": round(1e3 * radius, 3)}}
+
+
+def marker_radius(run_dir: str | Path | None) -> float:
+    """The take's marker radius (m): its run folder's run.json params, else the RunParams
+    default (no folder known, or no readable spec in it)."""
+    from camsel.runspec import FILE_NAME, RunParams, RunSpec
+
+    if run_dir is not None:
+        try:
+            return float(RunSpec.load(Path(run_dir) / FILE_NAME).params.marker_radius)
+        except InputError:
+            pass
+    return float(RunParams.marker_radius)
 
 
 class LiveState:
-    """The latest tree of one run and what has been counted about the trees; written on Zenoh's
-    threads, read by the event streams."""
+    """The latest tree of one run, its latest scene (with that frame's reconstructed points once
+    they are in) and what has been counted; written on Zenoh's threads and the scene poller's,
+    read by the event streams."""
 
-    def __init__(self, run: str) -> None:
+    def __init__(self, run: str, radius: float | None = None) -> None:
         self.run = run
+        self.radius = marker_radius(None) if radius is None else radius  # m: points' tolerance
         self.drops = wire.DropCounter("camsel.view")
         self._lock = threading.Lock()
         self._latest: dict[str, Any] | None = None
@@ -150,6 +189,9 @@ class LiveState:
         self._scenes = 0
         self._rigs = 0  # rigs received: the base traces' revision
         self._base: dict[str, Any] | None = None
+        self._owed: tuple[np.ndarray, np.ndarray] | None = None  # the scene's (truth, owed a point)
+        self._points: OrderedDict[int, np.ndarray] = OrderedDict()  # frame → its points (P, 3) m
+        self._points_in = 0  # points messages kept
 
     def base(self) -> dict[str, Any] | None:
         """The rig's own traces of the scene drawn, with their revision (``base_rev``)."""
@@ -189,9 +231,43 @@ class LiveState:
         with self._lock:
             if self._scene is None or shown["frame"] > self._scene["frame"]:
                 self._scene = shown
+                self._owed = (msg["truth"], msg["seen_by"] >= msg["rays"])
                 self._scenes += 1
                 if self._base is None or self._base["rev"] != rev:
                     self._base = {"rev": rev, "data": base}
+        self.attach_points()
+
+    def on_points(self, sample: zenoh.Sample) -> None:
+        """One frame's reconstructed points from the coordinator, kept (the last POINTS_KEPT
+        frames) for :meth:`attach_points`; a bad payload is a counted drop. Nothing is computed
+        here: a Zenoh callback that takes long holds up the session's other deliveries."""
+        with self._lock:
+            n = None if self._latest is None else self._latest["n_cameras"]
+        msg = wire.decode_or_drop(sample.payload.to_bytes(), "points", self.drops, run=self.run,
+                                  n_cameras=n)
+        if msg is None:
+            return
+        with self._lock:
+            self._points[msg["frame"]] = msg["points"]
+            self._points.move_to_end(msg["frame"])
+            while len(self._points) > POINTS_KEPT:
+                self._points.popitem(last=False)
+            self._points_in += 1
+
+    def attach_points(self) -> None:
+        """Draw its frame's points on the scene shown, marked, once both are in (the scene
+        poller's thread calls it after each scene and each period)."""
+        with self._lock:
+            shown, owed = self._scene, self._owed
+            if shown is None or owed is None or shown["points"] is not None:
+                return
+            points = self._points.get(shown["frame"])
+        if points is None:
+            return
+        marked = with_points(shown, *owed, points, self.radius)  # outside the lock
+        with self._lock:
+            if self._scene is shown:
+                self._scene = marked
 
     def on_tree(self, sample: zenoh.Sample) -> None:
         rx_ns = wire.now_ns()
@@ -236,26 +312,30 @@ class LiveState:
             return {"run": self.run, "tree": self._latest, "trees": self._trees,
                     "trees_with_missing": self._with_missing, "trees_per_s": self._rate(),
                     "stages": stages, "nodes": self._nodes_up(), "drops": self.drops.as_dict(),
-                    "scene": self._scene, "scenes": self._scenes}
+                    "scene": self._scene, "scenes": self._scenes, "points_in": self._points_in}
 
 
 class Feed:
-    """A client session on one router watching one run: the tree and the ready tokens, and the
-    sim's scene asked for every ``period_s`` (one query at a time: the latest frame wins).
+    """A client session on one router watching one run: the tree, the points (a take that
+    reconstructs) and the ready tokens, and the sim's scene asked for every ``period_s`` (one
+    query at a time: the latest frame wins). ``radius``: the points' marker radius (m).
     ``auth_file``: credentials for a secured router (the operator's, which may read the run)."""
 
     def __init__(self, endpoint: str, run: str, period_s: float = 0.25,
-                 auth_file: str | Path | None = None) -> None:
+                 auth_file: str | Path | None = None, radius: float | None = None) -> None:
         self.endpoint = endpoint
         self.run = run
         self.period_s = period_s
-        self.state = LiveState(wire.check_run(run))
+        self.state = LiveState(wire.check_run(run), radius)
         try:
             self.session = zenoh.open(client_config([endpoint], timeout_ms=5_000,
                                                     auth_file=auth_file))
         except zenoh.ZError as exc:  # nothing there, or credentials refused: which one
             raise open_error(endpoint, exc, auth_file is not None) from None
         self._sub = self.session.declare_subscriber(wire.tree_key(run), self.state.on_tree)
+        # Only a take that reconstructs publishes points: otherwise this one stays quiet.
+        self._points_sub = self.session.declare_subscriber(wire.route_key(run, "points"),
+                                                           self.state.on_points)
         self._presence = Presence(self.session, wire.ready_wildcard(run), self.state.on_node)
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll, name="camsel-view-scene", daemon=True)
@@ -273,11 +353,13 @@ class Feed:
                         self.state.on_scene(reply.ok.payload.to_bytes())
             except zenoh.ZError:  # the session is closing
                 return
+            self.state.attach_points()  # points that came after their scene
 
     def close(self) -> None:
         self._stop.set()
         self._poller.join(timeout=SCENE_TIMEOUT_S + 5)
         self._sub.undeclare()
+        self._points_sub.undeclare()
         self._presence.undeclare()
         self.session.close()
 
@@ -440,9 +522,11 @@ class Hub:
         self._last: dict[str, Any] | None = None  # the live state when the feed closed
         self._follow = 0  # the run folder followed: a newer follow() ends the older
 
-    def watch(self, endpoint: str, run: str, auth_file: str | Path | None = None) -> None:
-        """Follow ``run`` on ``endpoint`` from now on (closing the previous feed)."""
-        feed = Feed(endpoint, run, self.period_s, auth_file)
+    def watch(self, endpoint: str, run: str, auth_file: str | Path | None = None,
+              run_dir: str | Path | None = None) -> None:
+        """Follow ``run`` on ``endpoint`` from now on (closing the previous feed); ``run_dir``, its
+        folder if known, gives the points' marker radius."""
+        feed = Feed(endpoint, run, self.period_s, auth_file, marker_radius(run_dir))
         self._follow += 1  # an older take's folder no longer decides what the page shows
         old, self.feed = self.feed, feed
         self.replay, self.ended, self._last = None, None, None
@@ -473,9 +557,13 @@ class Hub:
 
     def follow(self, run_dir: Path, run: str | None) -> threading.Thread:
         """From now on, look for ``run``'s results.json in ``run_dir`` and switch to its replay
-        when it comes (a thread, ended by a later follow() or the view closing)."""
+        when it comes (a thread, ended by a later follow() or the view closing); the feed of that
+        run takes its points' marker radius from the folder."""
         self._follow += 1
         mine = self._follow
+        feed = self.feed
+        if feed is not None and run in (None, feed.run):
+            feed.state.radius = marker_radius(run_dir)
 
         def look() -> None:
             deadline = time.monotonic() + RESULTS_WAIT_S
@@ -504,7 +592,7 @@ class Hub:
         run = f"v{os.urandom(5).hex()}"
         self.take = Take(opts, run, self.takes_dir / run)
         endpoint = await self.take.endpoint()
-        await to_thread.run_sync(self.watch, endpoint, run, self.take.auth)
+        await to_thread.run_sync(self.watch, endpoint, run, self.take.auth, self.take.out)
         self.follow(self.take.out, run)
         return {**self.take.status(), "endpoint": endpoint}
 
@@ -648,7 +736,7 @@ class InProcess:
         self.hub = Hub(takes_dir, hz)
         self.sock = bind_local(port)
         try:
-            self.hub.watch(endpoint, run, auth_file)
+            self.hub.watch(endpoint, run, auth_file, self.run_dir)
         except InputError:
             self.sock.close()
             raise

@@ -87,20 +87,22 @@ function drawLatency(stages) {
 }
 
 // Plotly.react redraws in place (the 3D camera is kept by layout.uirevision); the visibility a
-// user gave a trace (legend click, the pyramids button) is carried over by trace name.
+// user gave a trace (legend click, the pyramids button) is carried over by its uid, else its name
+// (a points trace's name carries its count, as on the replay page).
 function react(id, fig) {
   const gd = $(id);
-  const shown = new Map((gd.data || []).map((t) => [t.name, t.visible]));
-  const data = fig.data.map((t) => (shown.get(t.name) === undefined ? t : {...t, visible: shown.get(t.name)}));
+  const key = (t) => t.uid || t.name;
+  const shown = new Map((gd.data || []).map((t) => [key(t), t.visible]));
+  const data = fig.data.map((t) => (shown.get(key(t)) === undefined ? t : {...t, visible: shown.get(key(t))}));
   Plotly.react(gd, data, fig.layout, {displaylogo: false, responsive: true});
 }
 
 // The rig's traces (volume, axes, pyramids) come once per rig from /scene/base; each scene
 // brings the cameras (coloured by the tree) and the markers, in the report's trace order.
 let sceneShown = null, base = null, baseAsked = null, lastScene = null;
-function drawScene(run, sc) {
+function drawScene(run, sc, pointsIn) {
   if (!sc) return;
-  lastScene = [run, sc];
+  lastScene = [run, sc, pointsIn];
   if (!base || base.rev !== sc.base_rev) {
     if (baseAsked !== sc.base_rev) {
       baseAsked = sc.base_rev;
@@ -111,13 +113,18 @@ function drawScene(run, sc) {
     }
     return;
   }
-  if (`${run}/${sc.frame}` === sceneShown) return;
-  sceneShown = `${run}/${sc.frame}`;
+  const drawn = `${run}/${sc.frame}/${sc.points ? "points" : ""}/${pointsIn ? "reconstructs" : ""}`;
+  if (drawn === sceneShown) return;
+  sceneShown = drawn;
+  const p = sc.points;
   $("scene-frame").textContent = sc.frame;
   $("scene-info").textContent = `${sc.present} of ${sc.markers} markers present, ` +
     `${sc.reconstructable} seen by enough cameras; cameras coloured by the level-0 pairs of ` +
     (sc.tree_frame === sc.frame ? "this frame's tree" : `the tree of frame ${sc.tree_frame}`) +
-    ` (${sc.level0_groups} groups)`;
+    ` (${sc.level0_groups} groups)` +
+    (p ? `; ${p.xyz.length} reconstructed points: ${p.counts.true_positives} true positives, ` +
+      `${p.counts.ghosts} ghosts, ${p.counts.duplicates} duplicates, ${p.counts.missed} markers ` +
+      `missed (within ${p.radius_mm} mm)` : pointsIn ? "; this frame's points are not in" : "");
   const [cams, ...markers] = sc.fig.data;
   react("fig-scene", {data: [base.data[0], cams, base.data[1], base.data[2], ...markers],
                       layout: sc.fig.layout});
@@ -165,7 +172,7 @@ function render(s) {
   drawTree(t);
   drawLevels(t);
   drawLatency(live.stages);
-  drawScene(live.run, live.scene);
+  drawScene(live.run, live.scene, live.points_in > 0);
 }
 
 function setUpForm() {
