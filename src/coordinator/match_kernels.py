@@ -31,15 +31,6 @@ def clip(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return np.minimum(np.maximum(x, lo), hi)
 
 
-def firsts(sorted_keys: np.ndarray) -> np.ndarray:
-    """(K,) bool: the first element of each run of equal values in ``sorted_keys``."""
-    out = np.empty(sorted_keys.size, dtype=bool)
-    if sorted_keys.size:
-        out[0] = True
-        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=out[1:])
-    return out
-
-
 def ragged(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Concatenated ranges ``starts[i] : starts[i] + counts[i]`` → (owner i, index) per element."""
     counts = np.asarray(counts, dtype=np.int64)
@@ -231,12 +222,11 @@ def pair_test(rays: Rays, a: np.ndarray, b: np.ndarray
 
     Returns ok (C,) bool, cost (C,) = distance / gate, s, t (C,) m along each ray.
     """
-    s, t, dist, sin2 = closest_approach(rays.origin[a], rays.direction[a], rays.origin[b],
-                                        rays.direction[b])
+    oa, da, ob, db = rays.origin[a], rays.direction[a], rays.origin[b], rays.direction[b]
+    s, t, dist, sin2 = closest_approach(oa, da, ob, db)
     with np.errstate(invalid="ignore"):
         gate = GATE_1D * np.sqrt((rays.sigma[a] * s) ** 2 + (rays.sigma[b] * t) ** 2)
-        mid = 0.5 * (rays.origin[a] + s[:, None] * rays.direction[a]
-                     + rays.origin[b] + t[:, None] * rays.direction[b])
+        mid = 0.5 * (oa + s[:, None] * da + ob + t[:, None] * db)
         lo, hi = rays.rig.bounds
         inside = ((mid >= lo - MARGIN) & (mid <= hi + MARGIN)).all(axis=1)
         rig = rays.rig
@@ -267,24 +257,23 @@ def project_points(rays: Rays, X: np.ndarray, cov_trace: np.ndarray, cam: np.nda
         uv[:, 1] = K[:, 3] * yn + K[:, 4]
         var = rays.sigma_px ** 2 + K[:, 0] ** 2 * cov_trace / (z * z)
         dist = np.sqrt(dot3(pc, pc))
+        near, far = rays.rig.near[cam], rays.rig.far[cam]
         inside = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < rays.rig.width[cam]) & (uv[:, 1] >= 0)
-                  & (uv[:, 1] < rays.rig.height[cam]) & (dist >= rays.rig.near[cam])
-                  & (dist <= rays.rig.far[cam]))
-        reach = ((z > 0) & (dist >= rays.rig.near[cam] - DEPTH_MARGIN)
-                 & (dist <= rays.rig.far[cam] + DEPTH_MARGIN))
+                  & (uv[:, 1] < rays.rig.height[cam]) & (dist >= near) & (dist <= far))
+        reach = (z > 0) & (dist >= near - DEPTH_MARGIN) & (dist <= far + DEPTH_MARGIN)
     return uv, z, var, inside, reach
 
 
 def ray_point_candidates(rays: Rays, free: np.ndarray, cam: np.ndarray, uv: np.ndarray,
                          reach: np.ndarray, var: np.ndarray, labels: np.ndarray | None = None,
-                         point_label: np.ndarray | None = None
+                         point_label: np.ndarray | None = None, index: BlobIndex | None = None
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Blobs of the ``free`` rays that may be a point projected at ``uv`` in camera ``cam``
     (entries from :func:`project_points`, those within reach). Proposals: the blobs of camera
     ``cam`` whose u lies within the gate (geometry), or whose label equals ``point_label``
-    (identity, ``labels`` given).
-    Confirmed when ‖blob − uv‖² ≤ ``GATE_2D``² · var. Returns (entry, ray, cost = that ratio)
-    of the confirmed and the number of proposals tested."""
+    (identity, ``labels`` given). ``index``: the frame's :class:`BlobIndex`, if there is one (it
+    spares the sort). Confirmed when ‖blob − uv‖² ≤ ``GATE_2D``² · var. Returns (entry, ray,
+    cost = that ratio) of the confirmed and the number of proposals tested."""
     front = nz(reach)
     if labels is not None:
         fr = nz(free & (labels >= 0))
@@ -293,13 +282,17 @@ def ray_point_candidates(rays: Rays, free: np.ndarray, cam: np.ndarray, uv: np.n
         i, j = equal_pairs(cam[front] * (1 << 32) + point_label[front], fkey[order])
         i, ray = front[i], fr[order[j]]
     else:
-        fr = nz(free)
         stride = 4.0 * float(np.abs(rays.rig.K[:, 0, 2]).max()) + 1e4
-        fkey = rays.camera[fr] * stride + rays.uv[fr, 0]
-        order = fkey.argsort(kind="stable")
+        if index is not None and index.stride == stride:
+            fr, fkey = index.subset(free)
+        else:
+            fr = nz(free)
+            fkey = rays.camera[fr] * stride + rays.uv[fr, 0]
+            order = fkey.argsort(kind="stable")
+            fr, fkey = fr[order], fkey[order]
         qu = clip(uv[front, 0], -0.5e4, 0.5 * stride)
-        i, j = window_pairs(cam[front] * stride + qu, GATE_2D * np.sqrt(var[front]), fkey[order])
-        i, ray = front[i], fr[order[j]]
+        i, j = window_pairs(cam[front] * stride + qu, GATE_2D * np.sqrt(var[front]), fkey)
+        i, ray = front[i], fr[j]
         same = rays.camera[ray] == cam[i]
         i, ray = i[same], ray[same]
     tests = int(ray.size)
@@ -319,6 +312,11 @@ class BlobIndex:
         self.key = key[self.order]
         self.rays = rays
 
+    def subset(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rays of ``mask`` (B,) bool in (camera, u) order (ties: by ray), and their keys."""
+        keep = mask[self.order]
+        return self.order[keep], self.key[keep]
+
     def near(self, cam: np.ndarray, uv: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """(P,) bool: camera cam[p] has a blob within radius[p] px of uv[p]."""
         qu = clip(uv[:, 0], -0.5e4, 0.5 * self.stride)
@@ -336,7 +334,7 @@ class BlobIndex:
         out = np.zeros(cam.size, dtype=bool)
         v = nz(in_view)
         if v.size:
-            f = self.rays.rig.K[cam[v], 0, 0]
+            f = rig_tables(self.rays.rig).k5[cam[v], 0]
             radius = np.maximum(2.0 * f * self.rays.marker_radius / z[v],
                                 GATE_2D * np.sqrt(var[v]))
             out[v] = self.near(cam[v], uv[v], radius)

@@ -79,7 +79,6 @@ from coordinator.match_kernels import (
     clip,
     epipolar_candidates,
     equal_pairs,
-    firsts,
     greedy_one_to_one,
     nz,
     pair_test,
@@ -291,11 +290,15 @@ class _Tracks:
         perp2 = np.maximum(dot3(v, v) - along * along, 0.0)
         across = 0.5 * (C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2] - dot3(matvec3(C, d), d))
         res = perp2 / ((r.sigma[ray] * np.maximum(along, 1e-9)) ** 2 + across)
-        order = np.lexsort((-res, tt))
-        first = order[firsts(tt[order])]
-        out = first[res[first] > GATE_2D ** 2]
-        if out.size == 0:
+        # A track's worst ray leaves when it misses by more than the gate: only those can (ties:
+        # the first ray).
+        hi = nz(res > GATE_2D ** 2)
+        if hi.size == 0:
             return
+        worst = np.zeros(self.count)
+        np.maximum.at(worst, tt[hi], res[hi])
+        top = hi[res[hi] == worst[tt[hi]]]
+        out = top[np.unique(tt[top], return_index=True)[1]]
         ray, tt = ray[out], tt[out]
         A, b = self.ray_A[ray], self.ray_b[ray]
         self.A[tt] -= A
@@ -543,7 +546,7 @@ def _join_rays(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork,
     weak = (rt >= 0) & (tr.n[np.maximum(rt, 0)] == 2)
     i, ray, cost, tests = ray_point_candidates(
         rays, in_merge & ((rt < 0) | weak), v.cam, v.uv, v.reach, v.var,
-        tr.labels if ident else None, tr.label[v.t] if ident else None)
+        tr.labels if ident else None, tr.label[v.t] if ident else None, tr.blobs)
     work.ray_point_tests += tests
     src = rt[ray]
     ok = (src < 0) | (src != v.t[i])
@@ -694,12 +697,10 @@ def _merged_blobs(tr: _Tracks, lay: _Layout, ident: bool, work: LevelWork,
         return none
     radius = 2.0 * rays.rig.K[cam, 0, 0] * rays.marker_radius / z
     fr = nz(free)
+    near, key = tr.blobs.subset(free)  # the free blobs by (camera, u)
     stride = tr.blobs.stride
-    key = rays.camera[fr] * stride + rays.uv[fr, 0]
-    order = key.argsort(kind="stable")
-    i, j = window_pairs(cam * stride + clip(uv[:, 0], -0.5e4, 0.5 * stride), radius,
-                        key[order])
-    ray = fr[order[j]]
+    i, j = window_pairs(cam * stride + clip(uv[:, 0], -0.5e4, 0.5 * stride), radius, key)
+    ray = near[j]
     du = rays.uv[ray] - uv[i]
     d2 = du[:, 0] ** 2 + du[:, 1] ** 2
     work.ray_point_tests += int(i.size)
