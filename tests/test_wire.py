@@ -965,6 +965,7 @@ def test_configs_have_scouting_off_and_explicit_endpoints() -> None:
         assert conf.get_json("mode") == f'"{mode}"'
         assert conf.get_json("scouting/multicast/enabled") == "false"
         assert conf.get_json("scouting/gossip/enabled") == "false"
+        assert conf.get_json("transport/shared_memory/enabled") == "false"
     assert c.get_json("listen/endpoints") == "[]"
     assert c.get_json("connect/endpoints") == '["tcp/127.0.0.1:7447"]'
     with pytest.raises(InputError):

@@ -117,6 +117,12 @@ def _no_scouting(conf: zenoh.Config) -> zenoh.Config:
 def _base(mode: str) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
+    # Zenoh's shared-memory transport (on by default, for messages over 3 kB between processes
+    # of one host) creates its 16 MB pool lazily: the first such messages of a session stalled
+    # 9-14 ms in put, and the first frames of a take at N = 20 ran 37-61 ms against 8-20 ms
+    # without it. A camsel receiver copies every payload into bytes anyway, and the steady CPU
+    # per frame measured the same with it off (bench/README.md).
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     return _no_scouting(conf)
 
 
