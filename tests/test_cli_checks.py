@@ -343,3 +343,26 @@ def test_memory_refusal_names_a_per_process_that_fits(monkeypatch: pytest.Monkey
 
     assert total(k) <= avail < total(k - 1)
     assert _checks._check_launch_memory(p, n, n_vox, list(range(n)), k, 1000) == total(k)
+
+
+@pytest.mark.parametrize("per_process,processes,want", [(4, 2, "mesh"), (2, 4, "mesh"),
+                                                        (1, 8, "forward"), (8, 1, "mesh")])
+def test_exchange_auto_is_mesh_for_few_camnode_processes(tmp_path, per_process: int,
+                                                         processes: int, want: str) -> None:
+    """launch's default --exchange auto is resolved once the processes are known: mesh up to
+    topology.MESH_MAX_PROCESSES camnode processes (here 1, 2 and 4 of 8 cameras), forward for
+    more (8); the run spec, which every process reads, holds the resolved one. A given
+    exchange is kept whatever the processes."""
+    from camsel_cli.cli import build_parser
+    from camsel_cli.commands._checks import check_launch
+
+    args = build_parser("launch").parse_args(
+        ["launch", "--cameras", "8", "--markers", "20", "--per-process", str(per_process),
+         "--out", str(tmp_path / "take")])
+    plan = check_launch(args)
+    assert len(plan.groups) == processes
+    assert args.exchange == plan.spec.exchange == want
+    given = build_parser("launch").parse_args(
+        ["launch", "--cameras", "8", "--markers", "20", "--per-process", str(per_process),
+         "--exchange", "forward", "--out", str(tmp_path / "take2")])
+    assert check_launch(given).spec.exchange == "forward"

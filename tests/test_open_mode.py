@@ -174,15 +174,17 @@ class Attacker:
         self.session.close()
 
 
-async def attacked_take(tmp_path: Path, run: str, on) -> tuple[dict, dict[str, int], int]:
-    """A lock-step open take under ``on``'s attack that must equal the offline run, every frame
-    kept; its drops summed by reason over every process, and how many forgeries were sent."""
+async def attacked_take(tmp_path: Path, run: str, on, *extra: str
+                        ) -> tuple[dict, dict[str, int], int]:
+    """A lock-step open take (plus launch options ``extra``) under ``on``'s attack that must
+    equal the offline run, every frame kept; its drops summed by reason over every process, and
+    how many forgeries were sent."""
     with EmbeddedRouter() as router:
         attacker = Attacker(router.endpoint, run, on)
         try:
             code, out, err = await run_launch(
                 tmp_path, *ARGS, "--pace", "lockstep", "--run-id", run, "--router", router.endpoint,
-                "--insecure", "--restart", "never", "--save-trees", "--json", timeout=90)
+                "--insecure", "--restart", "never", "--save-trees", "--json", *extra, timeout=90)
         finally:
             attacker.close()
     assert code == 0, err[-3000:]
@@ -306,7 +308,8 @@ async def test_bundles_from_another_session_are_dropped_by_the_cameras(tmp_path:
                 a.run, msg["frame"], h, others, [empty] * len(others), [0] * len(others),
                 [0] * len(others), [0] * len(others), msg["due_ns"], msg["budget_ns"]))
 
-    full, reasons, sent = await attacked_take(tmp_path, "open-bundles", on)
+    # The relay's bundles: forward exchange (auto is mesh for these 4 processes).
+    full, reasons, sent = await attacked_take(tmp_path, "open-bundles", on, "--exchange", "forward")
     assert sent == FRAMES * N  # one per frame and camnode process (one camera each)
     by_process = full["drops"]["by_process"]
     for j in range(N):

@@ -41,6 +41,16 @@ __all__ = [
 PREFIX = "camsel"
 ROLES = ("camnode", "coordinator", "sim")
 EXCHANGES = ("mesh", "forward")
+#: ``auto``: mesh up to this many camnode processes, forward above. In real time at N = 20,
+#: 120 Hz, with 2-4 processes the coordinator's relay was the frames' weak link (rows waiting for
+#: its bundle were partial): mesh kept more frames; with one process per camera forward costs
+#: half mesh's CPU (bench/README.md).
+MESH_MAX_PROCESSES = 4
+
+
+def auto_exchange(processes: int) -> str:
+    """The exchange ``auto`` chooses for a take of ``processes`` camnode processes."""
+    return "mesh" if processes <= MESH_MAX_PROCESSES else "forward"
 #: Kinds with one key per camnode process, named by its host id (the lowest camera id it hosts; a
 #: process with one camera is named by that camera's id), and kinds with one key per camera.
 PER_HOST_KINDS = ("input", "tables", "bundle", "rows", "host")

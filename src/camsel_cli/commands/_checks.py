@@ -27,7 +27,7 @@ import uuid
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
-from camsel import profiling, security, wire
+from camsel import profiling, security, topology, wire
 from camsel.errors import InputError
 from camsel.geometry import Rig, grid_shape
 from camsel.rigio import GIB, available_memory
@@ -259,6 +259,8 @@ def check_launch(args: argparse.Namespace) -> LaunchPlan:
     k = args.per_process
     groups = [present[i:i + k] for i in range(0, len(present), k)]
     _check_processes(len(groups), len(present), k, args.router is not None)
+    if args.exchange == "auto":  # from here on every part of the take reads the one it is
+        args.exchange = topology.auto_exchange(len(groups))
     n_vox = math.prod(grid_shape(rig.volume, rig.voxel))
     history = getattr(args, "history", profiling.DEFAULT_HISTORY)
     need = _check_launch_memory(params, n, n_vox, present, k, history)

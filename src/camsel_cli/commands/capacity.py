@@ -354,8 +354,10 @@ def find_capacity(args: argparse.Namespace, out: Path, min_hz: float, max_hz: fl
     (:func:`bisect_rates` over :func:`ladder`, probes from :func:`run_probe` into ``out``), in at
     most ``budget_s`` seconds. Checks the configuration first (InputError, nothing started).
     Returns the --json object of `camsel capacity` (also written to out/capacity.json)."""
-    plan = check_launch(_probe_args(args, min_hz, probe_frames(min_hz, probe_s, min_frames),
-                                    out / "probe-00", 0, args.startup_timeout))
+    checked = _probe_args(args, min_hz, probe_frames(min_hz, probe_s, min_frames),
+                          out / "probe-00", 0, args.startup_timeout)
+    plan = check_launch(checked)
+    args.exchange = checked.exchange  # "auto" resolved: every probe and the answer say which
     clock = _Budget(budget_s, len(plan.groups), show)
     index = [0]
 

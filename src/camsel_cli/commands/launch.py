@@ -194,12 +194,13 @@ def _add_timing_arguments(g: Any) -> None:
     g.add_argument("--budget-ms", type=float, default=None,
                    help="latency budget: a frame's tree is kept if whole within this long of the "
                         "frame's due time, > 0 (default 3 frame periods; lockstep: the tree timeout)")
-    g.add_argument("--exchange", choices=("mesh", "forward"), default="forward",
+    g.add_argument("--exchange", choices=("auto", "mesh", "forward"), default="auto",
                    help="how neighbour tables reach a camera: mesh (from each neighbour process "
                         "directly) or forward (the coordinator relays one bundle per frame to each "
-                        "process that needs other processes' tables; the default: fewer wake-ups "
-                        "per frame, see bench/README.md); both "
-                        "give the same trees")
+                        "process that needs other processes' tables: fewer wake-ups per frame "
+                        "with many processes); auto (the default): mesh up to "
+                        f"{topology.MESH_MAX_PROCESSES} camnode processes, forward above, as "
+                        "measured in bench/README.md; both give the same trees")
     g.add_argument("--deadline-ms", type=float, default=None,
                    help="coordinator builds the tree this long after the frame's due time with "
                         "the rows in by then, > 0 and at most the budget (default 0.85 × the budget)")
