@@ -554,6 +554,15 @@ class Hostile:
         self.session.close()
 
 
+def drop_reasons(full: dict) -> dict[str, int]:
+    """A take's results.json drops summed by reason over every process."""
+    reasons: dict[str, int] = {}
+    for by_reason in full["drops"]["by_process"].values():
+        for r, c in by_reason.items():
+            reasons[r] = reasons.get(r, 0) + c
+    return reasons
+
+
 @pytest.mark.integration
 @pytest.mark.parametrize("exchange", ["mesh", "forward"])
 async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> None:
@@ -580,11 +589,7 @@ async def test_hostile_client_during_a_take(tmp_path: Path, exchange: str) -> No
     assert full["latency"]["take"]["kept"] == frames, full["latency"]["take"]
     assert full["reconstruction"]["frames"] == frames  # every frame's points, forged ones refused
     # every attacked kind shows up as counted drops in results.json, by reason
-    drops = full["drops"]["by_process"]
-    reasons: dict[str, int] = {}
-    for by_reason in drops.values():
-        for r, c in by_reason.items():
-            reasons[r] = reasons.get(r, 0) + c
+    reasons = drop_reasons(full)
     attacked = {kind for kind, _ in hostile.keys}
     unread = {"tree", "bundle", "points"}  # taken only from the coordinator's session: unread
     for kind in attacked - unread:

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import zenoh
 from test_faults import Take
-from test_fuzz import canon, offline_trees, run_launch, simulate_json
+from test_fuzz import canon, drop_reasons, offline_trees, run_launch, simulate_json
 from test_node_state import camnode, input_of, world  # noqa: F401 — world is a fixture
 
 from camsel import wire
@@ -193,11 +193,7 @@ async def attacked_take(tmp_path: Path, run: str, on, *extra: str
     assert full["latency"]["take"]["kept"] == FRAMES, full["latency"]["take"]
     assert canon(json.loads(out)["levels"]) == canon(simulate_json(ARGS)["levels"])
     assert [canon(t) for t in full["trees"]] == [canon(t) for t in offline_trees(tmp_path)]
-    reasons: dict[str, int] = {}
-    for by_reason in full["drops"]["by_process"].values():
-        for r, c in by_reason.items():
-            reasons[r] = reasons.get(r, 0) + c
-    return full, reasons, attacker.sent
+    return full, drop_reasons(full), attacker.sent
 
 
 @pytest.mark.integration
@@ -334,11 +330,7 @@ async def realtime_take(tmp_path: Path, run: str, on) -> tuple[dict, dict[str, i
     take = full["latency"]["take"]
     assert full["status"] == "complete" and take["total"] == FRAMES, (full["status"], take)
     assert take["skipped_by_reason"]["stopped"] == 0, take
-    reasons: dict[str, int] = {}
-    for by_reason in full["drops"]["by_process"].values():
-        for r, c in by_reason.items():
-            reasons[r] = reasons.get(r, 0) + c
-    return full, reasons, attacker.sent
+    return full, drop_reasons(full), attacker.sent
 
 
 @pytest.mark.integration
