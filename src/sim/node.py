@@ -190,7 +190,7 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.in_flight.discard(t)
         tree = msg["tree"]
         observed, present, truth = self.observed.pop(t)
-        self._await_points(t, observed, truth, msg["tree"])
+        self._await_points(t, observed, truth, tree)
         if msg["missing"]:
             self.trees_with_missing += 1
             self.missing_cameras.update(msg["missing"])
