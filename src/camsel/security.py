@@ -44,6 +44,7 @@ from typing import Any
 
 from camsel import topology, wire
 from camsel.errors import InputError
+from camsel.files import write_atomic
 
 __all__ = ["OPERATOR", "ROUTER_FILE", "DICTIONARY_FILE", "camnode_user", "group_cameras",
            "users_for", "access_control", "generate", "load_credentials", "load_root_ca", "load_tls",
@@ -217,11 +218,7 @@ def access_control(run: str, processes: Iterable[Sequence[int]],
 
 def _write_private(path: Path, text: str) -> None:
     # Created 0600 from the start (never world-readable for an instant); replaced if it exists.
-    tmp = path.with_name(f".{path.name}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    write_atomic(path, text, 0o600)
 
 
 def credentials_file(auth_dir: str | Path, user: str) -> Path:

@@ -57,6 +57,7 @@ from camsel.denials import Capture
 from camsel.denials import ask as denials_ask
 from camsel.denials import summary as refusals
 from camsel.errors import InputError
+from camsel.files import write_atomic
 from camsel.geometry import Rig, listed
 from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
 from camsel.runspec import DEFAULT_BASELINE_FRAMES, FILE_NAME, RECONSTRUCT
@@ -262,7 +263,7 @@ class Processes:
     def _write_pids(self) -> None:
         # pids.json: so a user (or a test) can see exactly which processes this launch owns.
         own = {} if self.spawner is None else {"spawner": self.spawner.proc.pid}
-        (self.log_dir.parent / "pids.json").write_text(json.dumps(
+        write_atomic(self.log_dir.parent / "pids.json", json.dumps(
             {**own, **{c.name: c.proc.pid for c in self.children}}, indent=1) + "\n")
 
     def start(self, name: str, argv: list[str]) -> Child:
@@ -497,7 +498,7 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     restarts = {c.name: c.restarts for c in procs.children if c.restarts}
     if status == "failed" or not sim_out.is_file():
         # No take to report: say so in results.json, so nothing older looks current.
-        (out / "results.json").write_text(json.dumps(
+        write_atomic(out / "results.json", json.dumps(
             {"status": status if status != "complete" else "failed", "reason": reason,
              "params": p, "run": run_info, "faults": {"exits": exits, "restarts": restarts},
              **({} if refused_counts is None else {"drops": {"router": refused_counts}})}) + "\n")
@@ -559,7 +560,7 @@ def _run_info(args: argparse.Namespace, plan: LaunchPlan, endpoint: str, secured
 def _write_results(out: Path, result: dict[str, Any], report: bool) -> None:
     """results.json, levels.csv, latency.csv and (``report``) report.html, whose failure is a
     warning: the report is a view of the take, not the take."""
-    (out / "results.json").write_text(json.dumps(result) + "\n")
+    write_atomic(out / "results.json", json.dumps(result) + "\n")
     _write_csvs(out, result)
     try:
         if report:
@@ -588,13 +589,13 @@ def _announce(endpoint: str, args: argparse.Namespace, plan: LaunchPlan, echo: b
     sends and who receives them: camsel.topology), and one line on stderr."""
     out, run = plan.out, plan.run
     operator = None if auth is None else str(auth[security.OPERATOR].resolve())
-    (out / "router.json").write_text(json.dumps(
+    write_atomic(out / "router.json", json.dumps(
         {"endpoint": endpoint, "run": run, "embedded": args.router is None,
          "secured": auth is not None, "auth": operator}) + "\n")
     routes = topology.as_dicts(args.exchange)
     for r in routes:
         r["key"] = f"{wire.PREFIX}/{run}/{r['key']}"
-    (out / "topology.json").write_text(json.dumps(routes, indent=1) + "\n")
+    write_atomic(out / "topology.json", json.dumps(routes, indent=1) + "\n")
     if echo:
         print(f"camsel launch: run {run} on zenoh router {endpoint} "
               f"({'embedded' if args.router is None else 'external'}, "
