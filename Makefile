@@ -7,11 +7,13 @@ BIN := $(VENV)/bin
 
 setup: $(VENV)/.installed
 
-# --no-compile: pip would compile every module of every dependency (half of the install's 46 s
-# here); a module is compiled when first imported instead, once (bytecode is written).
+# uv (from PyPI, into the venv) installs the same releases pip resolves, with the downloads in
+# parallel: 8 s against pip's 32 s here, caches empty. Like pip --no-compile it leaves bytecode
+# to first import (pip compiling every module of every dependency was half of its time).
 $(VENV)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --no-compile -e '.[test]'
+	$(BIN)/pip install -q uv
+	$(BIN)/uv pip install -q --python $(BIN)/python -e '.[test]'
 	touch $@
 
 # The main job: a real-time take, 20 camera processes (one per camera), a coordinator and a sim on

@@ -37,6 +37,7 @@ LONG_FIRST = (
     "tests/test_security.py::test_secured_multihost_take_via_run_host",
     "tests/test_report.py::",
     "tests/test_progress.py::test_simulate_quiet_off_a_terminal_and_with_json",
+    "tests/test_replay.py::test_launch_view_serves_the_replay_once_the_take_is_over",
 )
 
 
