@@ -273,18 +273,20 @@ async def test_frames_from_the_future_are_dropped_not_the_newest(tmp_path: Path)
 @pytest.mark.integration
 async def test_trees_from_another_session_do_not_end_a_cameras_frame(tmp_path: Path) -> None:
     """A tree forged the moment a camera's rows go out (so it comes after them, where a tree
-    ends the camera's frame) is refused by every camnode as not from the coordinator's session."""
+    ends the camera's frame) is refused by every camnode as not from the coordinator's session.
+    Every frame but the last is attacked: the last frame's forgery races the real tree, and the
+    take's stop behind it, to the cameras (a camera that has stopped counts nothing)."""
     forged = association_tree(np.ones((N, N)) - np.eye(N), "max")
     seen: set[int] = set()
 
     def on(a: Attacker, kind: str, key: str, msg: dict) -> None:
-        if kind == "rows" and msg["frame"] >= 0 and msg["frame"] not in seen:
+        if kind == "rows" and 0 <= msg["frame"] < FRAMES - 1 and msg["frame"] not in seen:
             seen.add(msg["frame"])
             a.put(wire.tree_key(a.run), wire.make_tree(a.run, msg["frame"], forged, [], 0,
                                                        msg["due_ns"], msg["budget_ns"]))
 
     full, reasons, sent = await attacked_take(tmp_path, "open-cam-trees", on)
-    assert sent >= FRAMES
+    assert sent == FRAMES - 1
     by_process = full["drops"]["by_process"]
     for proc in (f"camnode/{j}" for j in range(N)):  # every forgery reached every camera
         assert by_process.get(proc, {}).get("tree/wrong_sender", 0) == sent, (proc, by_process)
