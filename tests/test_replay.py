@@ -217,7 +217,13 @@ def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, pro
             driver.get(url)  # the live page, open while the take runs ...
             assert driver.title == "camsel view"
         assert "its replay stays at " not in log.read_text(), "the take ended before the page was up"
+        # ... in a background tab (where it draws no scene: the take's minute costs the browser
+        # little) ...
+        page = driver.current_window_handle
+        driver.switch_to.new_window("tab")
         _wait(lambda: "its replay stays at " + url in log.read_text(), 90, "the take ending")
+        driver.close()
+        driver.switch_to.window(page)
         # ... turns into the take's replay by itself once the take is over
         with browsers.turn():
             title = page_counts(driver, "return {t: document.title, f: "

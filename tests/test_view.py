@@ -397,10 +397,27 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
             " leaves: document.querySelectorAll('#tree rect[data-cam]').length,"
             " groups: document.querySelectorAll('#tree circle').length,"
             " bars: document.querySelectorAll('#latency rect').length}")
+        # Put behind another tab, the page draws no scene (its WebGL redraws are most of a
+        # browser's CPU without a GPU); shown again, it draws the newest one at once.
+        driver.execute_script(
+            "window.hiddenScenes = new Set(); setInterval(() => document.hidden &&"
+            " hiddenScenes.add(document.getElementById('scene-frame').textContent), 20)")
+        page = driver.current_window_handle
+        driver.switch_to.new_window("tab")
+        behind = _state(url)["live"]["tree"]["frame"]
+        _wait(lambda: _state(url)["live"]["tree"]["frame"] >= behind + 3, 20, "frames while hidden")
+        newest = _state(url)["live"]["tree"]["frame"]
+        driver.close()
+        driver.switch_to.window(page)
+        hidden_scenes = driver.execute_script("return Array.from(window.hiddenScenes)")
+        back = _wait(lambda: (lambda f: f.isdigit() and int(f) >= newest and int(f))(
+            driver.execute_script("return document.getElementById('scene-frame').textContent")),
+            10, "the newest scene once shown")
         severe = finish_page(driver, tmp_path, "view")
     finally:
         driver.quit()
     assert not severe, severe
+    assert len(hidden_scenes) == 1 and int(hidden_scenes[0]) < newest <= back, (hidden_scenes, newest)
     text = shown_text["text"]
     assert '{"' not in text and not re.search(r"\[\d", text), text  # no JSON, no list reprs
     assert not re.search(r"\b(None|True|False|null|undefined|NaN)\b", text), text

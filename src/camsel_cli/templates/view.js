@@ -103,6 +103,9 @@ let sceneShown = null, base = null, baseAsked = null, lastScene = null;
 function drawScene(run, sc, pointsIn) {
   if (!sc) return;
   lastScene = [run, sc, pointsIn];
+  // A page nobody sees (a background tab) draws nothing: a WebGL redraw per update costs a
+  // core's worth of CPU where there is no GPU. The latest scene is drawn when it is shown again.
+  if (document.hidden) return;
   if (!base || base.rev !== sc.base_rev) {
     if (baseAsked !== sc.base_rev) {
       baseAsked = sc.base_rev;
@@ -203,6 +206,9 @@ function setUpForm() {
   });
 }
 
+document.addEventListener("visibilitychange", () => {
+  if (!document.hidden && lastScene) drawScene(...lastScene);
+});
 $("live-note").textContent = CONFIG.note;
 setUpForm();
 const source = new EventSource("/events");
