@@ -966,6 +966,7 @@ def test_configs_have_scouting_off_and_explicit_endpoints() -> None:
         assert conf.get_json("scouting/multicast/enabled") == "false"
         assert conf.get_json("scouting/gossip/enabled") == "false"
         assert conf.get_json("transport/shared_memory/enabled") == "false"
+        assert conf.get_json("scouting/delay") == "0"
     assert c.get_json("listen/endpoints") == "[]"
     assert c.get_json("connect/endpoints") == '["tcp/127.0.0.1:7447"]'
     with pytest.raises(InputError):
@@ -980,6 +981,7 @@ def test_deploy_configs_load_with_scouting_off(name: str) -> None:
     conf = zconf.load_config(REPO / "deploy" / name)
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert conf.get_json("scouting/gossip/enabled") == "false"
+    assert conf.get_json("scouting/delay") == "0"
 
 
 def test_load_config_errors(tmp_path: Path) -> None:

@@ -111,6 +111,8 @@ def _no_scouting(conf: zenoh.Config) -> zenoh.Config:
     # from explicit endpoints (no surprise connections to non-loopback addresses).
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    # A router or peer otherwise waits this long in open for scouting there is none of (500 ms).
+    conf.insert_json5("scouting/delay", "0")
     return conf
 
 
