@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from jinja2 import Environment, PackageLoader, StrictUndefined
+from jinja2 import Environment, FileSystemBytecodeCache, PackageLoader, StrictUndefined
 from markupsafe import Markup
 
 from camsel.errors import InputError
@@ -107,12 +107,22 @@ def asset(name: str) -> Markup:
     return Markup(resources.files("camsel_cli").joinpath(f"templates/{name}").read_text(encoding="utf-8"))
 
 
+def _bytecode_cache() -> FileSystemBytecodeCache | None:
+    try:
+        return FileSystemBytecodeCache()
+    except (OSError, RuntimeError):  # no private temporary directory here: compile each time
+        return None
+
+
 @functools.lru_cache(maxsize=1)
 def templates() -> Environment:
     """The pages' Jinja2 environment: autoescaped, strict about undefined names, JSON for the
-    embedded figure data kept in order and without NaN."""
+    embedded figure data kept in order and without NaN. Compiled templates are cached on disk
+    (Jinja2's per-user cache directory, checked against each template's source): compiling them
+    cost every process that writes a page about 0.1 s of CPU."""
     env = Environment(loader=PackageLoader("camsel_cli", "templates"), autoescape=True,
-                      undefined=StrictUndefined, trim_blocks=True, lstrip_blocks=True)
+                      undefined=StrictUndefined, trim_blocks=True, lstrip_blocks=True,
+                      bytecode_cache=_bytecode_cache())
     env.filters.update(cell=cell_text, label=label, columns=_columns, unit_key=unit_key)
     env.globals["asset"] = asset
     env.policies["json.dumps_kwargs"] = {"sort_keys": False, "allow_nan": False}
