@@ -475,6 +475,51 @@ def test_a_subscription_from_a_role_takes_only_its_tracked_session() -> None:
 
 
 @pytest.mark.integration
+def test_messages_that_come_while_the_session_is_learnt_wait_for_it() -> None:
+    """A (re)started coordinator's first messages can come before the answer that names its
+    session (a restarted coordinator's first bundle was refused so, and a camera's rows of that
+    frame were partial): they are held until the session is known, then taken if they came from
+    it and refused if not."""
+    run = "trusted-hold"
+    report = wire.encode(wire.make_report(run, "coordinator", 0, {}, 0.0, 1.0, ["frame_rx"], [],
+                                          np.zeros((0, 1), dtype=np.int64)))
+    tree = wire.encode(wire.make_tree(run, 0, association_tree(np.ones((3, 3)) - np.eye(3)), [],
+                                      0, 0, 1))
+    got: list[int] = []
+    queries: list[zenoh.Query] = []
+    with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as coord, \
+            zenoh.open(client_config([router.endpoint])) as other:
+        node = SimSide("sim", run)
+        try:
+            node.session = zenoh.open(client_config([router.endpoint]))
+            pings: list[str] = []  # declared before the node's get: in place once it is asked
+            node.session.declare_subscriber(wire.tree_key(run) + "/ping/*",
+                                            lambda s: pings.append(str(s.key_expr)))
+            node.subscribe("tree", wire.tree_key(run), lambda k, p, rx: got.append(len(p)),
+                           from_role="coordinator")
+            coord.declare_queryable(wire.stats_key(run, "coordinator", 0), queries.append)
+            coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
+            assert _await(lambda: queries)  # the session is being learnt: the answer waits
+            pub = coord.declare_publisher(wire.tree_key(run))
+            pub.put(tree, source_info=zenoh.SourceInfo(pub.id, 0))
+            forged = other.declare_publisher(wire.tree_key(run))
+            forged.put(tree, source_info=zenoh.SourceInfo(forged.id, 0))
+            # Both reached the node (a ping from each sender after them, on the same paths) and
+            # neither is decided yet.
+            coord.put(wire.tree_key(run) + "/ping/coord", b"")
+            other.put(wire.tree_key(run) + "/ping/other", b"")
+            assert _await(lambda: len(pings) == 2)
+            assert got == [] and node.drops.count("tree/wrong_sender") == 0
+            queries[0].reply(queries[0].key_expr, report)
+            queries.clear()  # the query dropped: its get ends
+            assert node.senders.wait_learnt("coordinator", 1, 10)
+            assert _await(lambda: got and node.drops.count("tree/wrong_sender") == 1)
+            assert got == [len(tree)]
+        finally:
+            node.close()
+
+
+@pytest.mark.integration
 def test_a_tracked_node_that_does_not_answer_at_once_is_asked_again() -> None:
     """The coordinator's first answer missing (its queryable lets the first get go unanswered):
     the session is still learnt, by a second get, not left unknown until its token's next

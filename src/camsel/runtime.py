@@ -417,7 +417,8 @@ class Node:
         (``indirect=False``: no hop to a Python thread of zenoh-python's own), under the lock.
         A payload above :func:`camsel.wire.max_payload` is a drop ``<kind>/oversize``, unread;
         with ``from_role``, one from any session but that role's tracked node's
-        (:class:`camsel.trust.Senders`) is a drop ``<kind>/wrong_sender``, unread."""
+        (:class:`camsel.trust.Senders`, which holds it while that session is being learnt) is a
+        drop ``<kind>/wrong_sender``."""
         self._route("receive", kind, "put")
         if from_role is not None and not self.senders.tracked(from_role):
             self._route("receive", "stats", "query")
@@ -425,32 +426,43 @@ class Node:
         lock, now, drops = self.lock, self.clock.now_ns, self.drops
         tally = self.counter("rx", kind)
         limit = wire.max_payload(kind, self.n)
-        accepts = self.senders.accepts
+        accepts, hold = self.senders.accepts, self.senders.hold
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            rx = now()
-            size = len(sample.payload)
-            if from_role is not None and not accepts(from_role, sample):
-                with lock:
-                    tally(size)
-                    drops.drop(f"{kind}/wrong_sender", f"{str(sample.key_expr)[:80]}: not from "
-                               f"the {from_role} session tracked")
-                return
-            if size > limit:  # dropped unread: no copy, no decode of a flood of huge payloads
-                with lock:
-                    tally(size)
-                    drops.drop(f"{kind}/oversize", f"{str(sample.key_expr)[:80]}: {size} bytes, "
-                               f"limit {limit}")
-                return
-            payload = sample.payload.to_bytes()
+        def refuse(key: str, size: int) -> None:
+            with lock:
+                tally(size)
+                drops.drop(f"{kind}/wrong_sender", f"{key[:80]}: not from the {from_role} "
+                           "session tracked")
+
+        def take(key: str, payload: bytes, rx: int) -> None:
             with lock:
                 if self._closing:  # publishers may be undeclared already: nothing more is done
                     return
                 tally(len(payload))
                 try:
-                    handler(str(sample.key_expr), payload, rx)
+                    handler(key, payload, rx)
                 except Exception as exc:  # noqa: BLE001 — one bad event must not take the node down
                     self.error(kind, exc)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            rx = now()
+            size = len(sample.payload)
+            key = str(sample.key_expr)
+            if from_role is not None and not accepts(from_role, sample):
+                if size <= limit:
+                    payload = sample.payload.to_bytes()
+                    if hold(from_role, sample, lambda: take(key, payload, rx),
+                            lambda: refuse(key, size)):
+                        return
+                if not accepts(from_role, sample):  # (learnt between the two looks: taken)
+                    refuse(key, size)
+                    return
+            if size > limit:  # dropped unread: no copy, no decode of a flood of huge payloads
+                with lock:
+                    tally(size)
+                    drops.drop(f"{kind}/oversize", f"{key[:80]}: {size} bytes, limit {limit}")
+                return
+            take(key, sample.payload.to_bytes(), rx)
 
         self._decls.append(self.session.declare_subscriber(
             key, zenoh.handlers.Callback(on_sample, indirect=False)))

@@ -14,7 +14,8 @@ role sends that come from another session.
   replier of a valid answer on the node's ``stats/<role>/<id>`` queryable each time its ready
   (or alive) token comes up, forgotten when it goes. A subscription ``from_role`` takes only
   samples whose ``source_info`` names that session (:class:`camsel.runtime.Publisher` puts it
-  on every message). Without access control a sender states its own ``source_info``: this stops a client
+  on every message); a sample that comes while the session is being learnt is held until it is
+  known. Without access control a sender states its own ``source_info``: this stops a client
   that sends on another node's key from its own session, and a forger that copies the session
   id is seen as a second replier (the tracked session is then unknown, every sample dropped and
   counted); only ``--secure``'s access rules stop a sender for good.
@@ -40,6 +41,9 @@ log = logging.getLogger("camsel.trust")
 AHEAD_SLACK = 8
 #: Gets of a tracked node's report, at most, each time its token comes up, until one is answered.
 LEARN_TRIES = 3
+#: Samples of a role held while its session is being learnt (its first messages can come before
+#: the answer that names its session: a restarted coordinator's first bundle did); more are refused.
+HOLD_MAX = 64
 
 
 class FrameGate:
@@ -90,6 +94,9 @@ class Senders:
         self._tracked: set[str] = set()
         self._learnt = threading.Condition()
         self._tries: dict[str, int] = {}  # learning rounds finished, per role
+        self._hold_lock = threading.Lock()
+        self._learning: set[str] = set()  # roles whose session a get is learning now
+        self._held: dict[str, list[tuple[str | None, Callable[[], None], Callable[[], None]]]] = {}
 
     def tracked(self, role: str) -> bool:
         return role in self._tracked
@@ -109,6 +116,8 @@ class Senders:
                 return
             self._zid[role] = None
             if up:  # asked from a thread of its own: a get must not wait on Zenoh's thread
+                with self._hold_lock:
+                    self._learning.add(role)
                 threading.Thread(target=self._learn, args=(role, session()), daemon=True,
                                  name=f"camsel-sender-{role}").start()
 
@@ -116,6 +125,17 @@ class Senders:
         presence(token, wildcard, on_change)
 
     def _learn(self, role: str, session: zenoh.Session | None) -> None:
+        try:
+            self._learn_zid(role, session)
+        finally:
+            with self._hold_lock:
+                self._learning.discard(role)
+                held = self._held.pop(role, [])
+            want = self._zid.get(role)
+            for zid, deliver, refuse in held:
+                (deliver if want is not None and zid == want else refuse)()
+
+    def _learn_zid(self, role: str, session: zenoh.Session | None) -> None:
         if session is None:
             return
         key = wire.stats_key(self.run, role, 0)
@@ -159,6 +179,23 @@ class Senders:
         """Block until ``rounds`` learning rounds of ``role`` have finished (or ``timeout``)."""
         with self._learnt:
             return self._learnt.wait_for(lambda: self._tries.get(role, 0) >= rounds, timeout)
+
+    def hold(self, role: str, sample: zenoh.Sample, deliver: Callable[[], None],
+             refuse: Callable[[], None]) -> bool:
+        """While ``role``'s session is being learnt, keep a sample that :meth:`accepts` refused
+        (up to :data:`HOLD_MAX`): once learnt, ``deliver()`` is called if it came from that
+        session, else ``refuse()`` (on the learning thread). False: nothing is being learnt, or
+        too much is held; the caller decides now."""
+        si = sample.source_info
+        zid = None if si is None else str(si.source_id.zid)
+        with self._hold_lock:
+            if role not in self._learning:
+                return False
+            held = self._held.setdefault(role, [])
+            if len(held) >= HOLD_MAX:
+                return False
+            held.append((zid, deliver, refuse))
+            return True
 
     def accepts(self, role: str, sample: zenoh.Sample) -> bool:
         """Whether ``sample`` comes from ``role``'s tracked session."""
