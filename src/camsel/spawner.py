@@ -26,6 +26,7 @@ The protocol on the socket pair between caller and spawner: a request is one JSO
 from __future__ import annotations
 
 import ctypes
+import gc
 import importlib
 import json
 import os
@@ -200,6 +201,10 @@ def main(argv: list[str]) -> None:
     parent_death_signal()  # the spawner never outlives the process that started it
     for name in filter(None, argv[1].split(",") if len(argv) > 1 else []):
         importlib.import_module(name)
+    # What was preloaded lives as long as any node: out of the collector's reach, a node's
+    # collections neither walk it nor write to its pages (each write copied a page the fork
+    # shared: a 6-camera, 12-frame lock-step take took 0.84x the CPU frozen).
+    gc.freeze()
     node_argv = _serve(sock)
     if node_argv is None:
         return
