@@ -393,10 +393,12 @@ async def run_launch(out: Path, *args: str, timeout: float = 120.0, on_ready=Non
 
 
 def simulate_json(args: list[str]) -> dict:
+    """`camsel simulate --json` in-process, without the rays' matching (its levels and trees
+    are what a take is compared with)."""
     from camsel_cli.cli import main
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert main(["simulate", "--json", *args]) == 0
+        assert main(["simulate", "--json", "--match", "off", *args]) == 0
     return json.loads(buf.getvalue())
 
 

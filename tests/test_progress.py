@@ -73,7 +73,8 @@ def _last_bar(err: str) -> str:
     return [s for s in states if "|" in s][-1]
 
 
-SIM = ["simulate", "--cameras", "6", "--markers", "30", "--frames", "200"]
+# The rays' matching is off: the bar counts frames whatever each frame computes.
+SIM = ["simulate", "--cameras", "6", "--markers", "30", "--match", "off", "--frames", "200"]
 
 
 def test_simulate_bar_on_a_terminal_reaches_the_frame_count(tmp_path):
