@@ -105,6 +105,7 @@ def test_query_covering_stops_waiting_for_an_id_that_left(pair) -> None:
 
 
 NODE_SCRIPT = """
+import signal
 import sys
 from camsel.runtime import Node
 
@@ -116,14 +117,16 @@ node.start([sys.argv[1]])
 print("up", flush=True)
 node.run_until_stopped()
 node.close()
-print("stopped", flush=True)
+ignored = all(signal.getsignal(s) is signal.SIG_IGN for s in (signal.SIGTERM, signal.SIGINT))
+print("stopped", "ignoring" if ignored else "handling", flush=True)
 """
 
 
 def test_a_burst_of_terms_stops_a_node_cleanly(tmp_path) -> None:
     """Many TERMs in a row (the launcher's and the kernel's parent-death signal can both come):
-    the node stops cleanly and exits 0. (The deadlock this guards against, a handler that
-    interrupts its own Event.set() and then waits on that Event's lock, needs a signal to land
+    the node stops cleanly and exits 0, and ignores more once closed. (The deadlock this guards
+    against, a handler that interrupts its own Event.set() and then waits on that Event's lock,
+    needs a signal to land
     inside that window; Python coalesces pending signals, so a burst does not force it. It was
     seen once in the full suite, and is excluded by construction: the handler takes no lock.)"""
     procs = Procs()
@@ -139,6 +142,8 @@ def test_a_burst_of_terms_stops_a_node_cleanly(tmp_path) -> None:
                     break
             out, _ = proc.communicate(timeout=30)
         assert proc.returncode == 0, (proc.returncode, (tmp_path / "node.log").read_text()[-800:])
-        assert out.strip() == "stopped"
+        # Closed, it ignores TERM and INT: at exit Python would put their default action back,
+        # and a TERM of the burst landing then killed the node (exit -15) in a parallel run.
+        assert out.strip() == "stopped ignoring"
     finally:
         assert procs.stop_all() == []

@@ -184,6 +184,7 @@ class Node:
         #: Which frame ids can be the sim's (the take's, set with the token; else any).
         self.gate = FrameGate()
         self._closing = False
+        self._handles_signals = False  # start() installed the TERM / INT handlers
         self.stall = StallWatch()
         self.link = RouterLink()
         #: Why the presence change being handled happened: ``"node"`` (that node's session came
@@ -337,6 +338,7 @@ class Node:
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
+        self._handles_signals = True
         die_with_parent()
         self.stall.start()
         self.session = open_client(endpoints)
@@ -580,7 +582,14 @@ class Node:
 
     def close(self) -> None:
         """Undeclare everything (newest first) and close the session; a sample that arrives
-        meanwhile is not handled (its handler could use a publisher already undeclared)."""
+        meanwhile is not handled (its handler could use a publisher already undeclared). A node
+        that handles TERM and INT (:meth:`start`) ignores them from here on: nothing is left for
+        them to stop, and at exit Python puts their default action back, so that one more TERM
+        landing then (the launcher's and the parent-death signal can both come) killed a node
+        that was exiting cleanly (exit -15, not 0)."""
+        if self._handles_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, signal.SIG_IGN)
         with self.lock:
             self._closing = True
         for d in reversed(self._decls):
