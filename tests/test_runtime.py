@@ -126,9 +126,9 @@ def test_a_burst_of_terms_stops_a_node_cleanly(tmp_path) -> None:
     """Many TERMs in a row (the launcher's and the kernel's parent-death signal can both come):
     the node stops cleanly and exits 0, and ignores more once closed. (The deadlock this guards
     against, a handler that interrupts its own Event.set() and then waits on that Event's lock,
-    needs a signal to land
-    inside that window; Python coalesces pending signals, so a burst does not force it. It was
-    seen once in the full suite, and is excluded by construction: the handler takes no lock.)"""
+    needs a signal to land inside that window; Python coalesces pending signals, so a burst does
+    not force it. It was seen once in the full suite, and is excluded by construction: the
+    handler takes no lock.)"""
     procs = Procs()
     try:
         with EmbeddedRouter() as r:
