@@ -462,6 +462,12 @@ def test_a_subscription_from_a_role_takes_only_its_tracked_session() -> None:
             # A second session answering as the coordinator: the tracked one is unknown now
             other.declare_queryable(wire.stats_key(run, "coordinator", 0),
                                     lambda q: q.reply(q.key_expr, report))
+            # Both answer a get before the token comes again (the second queryable's declaration
+            # reaches the router on another link than the node's get).
+            stats = wire.stats_key(run, "coordinator", 0)
+            none = zenoh.ConsolidationMode.NONE
+            assert _await(lambda: len([r for r in coord.get(stats, timeout=2.0, consolidation=none)
+                                       if r.ok]) == 2)
             token.undeclare()
             token = coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
             assert node.senders.wait_learnt("coordinator", 2, 10)
@@ -498,7 +504,8 @@ def test_messages_that_come_while_the_session_is_learnt_wait_for_it() -> None:
             node.subscribe("tree", wire.tree_key(run), lambda k, p, rx: got.append(len(p)),
                            from_role="coordinator")
             coord.declare_queryable(wire.stats_key(run, "coordinator", 0), queries.append)
-            coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
+            # kept: a liveliness token is undeclared when its object goes
+            token = coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
             assert _await(lambda: queries)  # the session is being learnt: the answer waits
             pub = coord.declare_publisher(wire.tree_key(run))
             pub.put(tree, source_info=zenoh.SourceInfo(pub.id, 0))
@@ -515,6 +522,7 @@ def test_messages_that_come_while_the_session_is_learnt_wait_for_it() -> None:
             assert node.senders.wait_learnt("coordinator", 1, 10)
             assert _await(lambda: got and node.drops.count("tree/wrong_sender") == 1)
             assert got == [len(tree)]
+            token.undeclare()
         finally:
             node.close()
 
@@ -540,10 +548,13 @@ def test_a_tracked_node_that_does_not_answer_at_once_is_asked_again() -> None:
             node.session = zenoh.open(client_config([router.endpoint]))
             node.subscribe("tree", wire.tree_key(run), lambda k, p, rx: None, from_role="coordinator")
             coord.declare_queryable(wire.stats_key(run, "coordinator", 0), answer)
-            coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
+            # kept: a liveliness token is undeclared when its object goes (it was not, and the
+            # token came and went at once: the node could miss it under load)
+            token = coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
             assert node.senders.wait_learnt("coordinator", 1, 20)
             assert node.senders.session_of("coordinator") == str(coord.zid())
             assert len(asked) == 2
+            token.undeclare()
         finally:
             node.close()
 
