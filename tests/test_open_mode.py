@@ -432,13 +432,23 @@ def _await(cond, timeout: float = 10.0) -> bool:
     return True
 
 
+def _coordinator_report(run: str) -> bytes:
+    """A valid ``stats`` answer of coordinator 0 (what a tracking node learns its session from)."""
+    return wire.encode(wire.make_report(run, "coordinator", 0, {}, 0.0, 1.0, ["frame_rx"], [],
+                                        np.zeros((0, 1), dtype=np.int64)))
+
+
+def _a_tree(run: str) -> bytes:
+    """A valid tree message of frame 0 (3 cameras)."""
+    return wire.encode(wire.make_tree(run, 0, association_tree(np.ones((3, 3)) - np.eye(3)), [],
+                                      0, 0, 1))
+
+
 @pytest.mark.integration
 def test_a_subscription_from_a_role_takes_only_its_tracked_session() -> None:
     run = "trusted"
-    report = wire.encode(wire.make_report(run, "coordinator", 0, {}, 0.0, 1.0, ["frame_rx"], [],
-                                          np.zeros((0, 1), dtype=np.int64)))
-    tree = wire.encode(wire.make_tree(run, 0, association_tree(np.ones((3, 3)) - np.eye(3)), [],
-                                      0, 0, 1))
+    report = _coordinator_report(run)
+    tree = _a_tree(run)
     got: list[int] = []
     with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as coord, \
             zenoh.open(client_config([router.endpoint])) as other:
@@ -487,10 +497,8 @@ def test_messages_that_come_while_the_session_is_learnt_wait_for_it() -> None:
     frame were partial): they are held until the session is known, then taken if they came from
     it and refused if not."""
     run = "trusted-hold"
-    report = wire.encode(wire.make_report(run, "coordinator", 0, {}, 0.0, 1.0, ["frame_rx"], [],
-                                          np.zeros((0, 1), dtype=np.int64)))
-    tree = wire.encode(wire.make_tree(run, 0, association_tree(np.ones((3, 3)) - np.eye(3)), [],
-                                      0, 0, 1))
+    report = _coordinator_report(run)
+    tree = _a_tree(run)
     got: list[int] = []
     queries: list[zenoh.Query] = []
     with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as coord, \
@@ -533,8 +541,7 @@ def test_a_tracked_node_that_does_not_answer_at_once_is_asked_again() -> None:
     the session is still learnt, by a second get, not left unknown until its token's next
     coming (which would refuse every tree of the take)."""
     run = "trusted-retry"
-    report = wire.encode(wire.make_report(run, "coordinator", 0, {}, 0.0, 1.0, ["frame_rx"], [],
-                                          np.zeros((0, 1), dtype=np.int64)))
+    report = _coordinator_report(run)
     asked: list[int] = []
 
     def answer(q: zenoh.Query) -> None:
