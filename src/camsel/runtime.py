@@ -420,7 +420,7 @@ class Node:
         A payload above :func:`camsel.wire.max_payload` is a drop ``<kind>/oversize``, unread;
         with ``from_role``, one from any session but that role's tracked node's
         (:class:`camsel.trust.Senders`, which holds it while that session is being learnt) is a
-        drop ``<kind>/wrong_sender``."""
+        drop ``<kind>/wrong_sender``, unread."""
         self._route("receive", kind, "put")
         if from_role is not None and not self.senders.tracked(from_role):
             self._route("receive", "stats", "query")
@@ -451,11 +451,9 @@ class Node:
             size = len(sample.payload)
             key = str(sample.key_expr)
             if from_role is not None and not accepts(from_role, sample):
-                if size <= limit:
-                    payload = sample.payload.to_bytes()
-                    if hold(from_role, sample, lambda: take(key, payload, rx),
-                            lambda: refuse(key, size)):
-                        return
+                if size <= limit and hold(from_role, sample, lambda p: take(key, p, rx),
+                                          lambda: refuse(key, size)):
+                    return
                 if not accepts(from_role, sample):  # (learnt between the two looks: taken)
                     refuse(key, size)
                     return

@@ -96,7 +96,8 @@ class Senders:
         self._tries: dict[str, int] = {}  # learning rounds finished, per role
         self._hold_lock = threading.Lock()
         self._learning: set[str] = set()  # roles whose session a get is learning now
-        self._held: dict[str, list[tuple[str | None, Callable[[], None], Callable[[], None]]]] = {}
+        self._held: dict[str, list[tuple[str | None, bytes, Callable[[bytes], None],
+                                         Callable[[], None]]]] = {}
 
     def tracked(self, role: str) -> bool:
         return role in self._tracked
@@ -132,8 +133,11 @@ class Senders:
                 self._learning.discard(role)
                 held = self._held.pop(role, [])
             want = self._zid.get(role)
-            for zid, deliver, refuse in held:
-                (deliver if want is not None and zid == want else refuse)()
+            for zid, payload, deliver, refuse in held:
+                if want is not None and zid == want:
+                    deliver(payload)
+                else:
+                    refuse()
 
     def _learn_zid(self, role: str, session: zenoh.Session | None) -> None:
         if session is None:
@@ -180,12 +184,13 @@ class Senders:
         with self._learnt:
             return self._learnt.wait_for(lambda: self._tries.get(role, 0) >= rounds, timeout)
 
-    def hold(self, role: str, sample: zenoh.Sample, deliver: Callable[[], None],
+    def hold(self, role: str, sample: zenoh.Sample, deliver: Callable[[bytes], None],
              refuse: Callable[[], None]) -> bool:
         """While ``role``'s session is being learnt, keep a sample that :meth:`accepts` refused
-        (up to :data:`HOLD_MAX`): once learnt, ``deliver()`` is called if it came from that
-        session, else ``refuse()`` (on the learning thread). False: nothing is being learnt, or
-        too much is held; the caller decides now."""
+        (up to :data:`HOLD_MAX`; its payload is copied only then): once learnt,
+        ``deliver(payload)`` is called if it came from that session, else ``refuse()`` (on the
+        learning thread). False: nothing is being learnt, or too much is held; the caller
+        decides now, the payload unread."""
         si = sample.source_info
         zid = None if si is None else str(si.source_id.zid)
         with self._hold_lock:
@@ -194,7 +199,7 @@ class Senders:
             held = self._held.setdefault(role, [])
             if len(held) >= HOLD_MAX:
                 return False
-            held.append((zid, deliver, refuse))
+            held.append((zid, sample.payload.to_bytes(), deliver, refuse))
             return True
 
     def accepts(self, role: str, sample: zenoh.Sample) -> bool:
