@@ -251,10 +251,9 @@ class Replay:
         rebuilt = self._rebuilt(t)
         points = None
         if rebuilt is not None:
-            marks = mark_points(rebuilt, fr.truth, observed.sum(axis=0) >= rays,
-                                float(self.params.marker_radius))
-            fig["data"] += point_traces(rebuilt, fr.truth, marks, self.labels, with_truth=False)
-            points = points_json(rebuilt, marks)
+            traces, points = point_overlay(rebuilt, fr.truth, observed.sum(axis=0) >= rays,
+                                           float(self.params.marker_radius), self.labels)
+            fig["data"] += traces
         line = self.lines.get(t, {})
         lat = self.latency[t]
         present = int((~np.isnan(fr.truth).any(axis=1)).sum())
@@ -276,6 +275,18 @@ class Replay:
             return None
         xyz = self.points[0][t]
         return xyz[~np.isnan(xyz).any(axis=1)]
+
+
+def point_overlay(points: np.ndarray, truth: np.ndarray, able: np.ndarray, radius: float,
+                  labels: list[str]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """A frame's reconstructed points (P, 3) m over its ``truth`` (M, 3) m, marked by the run's
+    scoring (:func:`camsel_cli.report.mark_points` within ``radius`` m; ``able`` (M,) the
+    markers owed a point; ``labels`` their names): the scatter traces to add to the scene (the
+    truth itself is already drawn) and the points as the frame JSON carries them
+    (:func:`points_json`)."""
+    marks = mark_points(points, truth, able, radius)
+    return (point_traces(points, truth, marks, labels, with_truth=False),
+            points_json(points, marks))
 
 
 def points_json(points: np.ndarray, marks: dict[str, np.ndarray]) -> dict[str, Any]:

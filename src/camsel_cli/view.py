@@ -37,15 +37,8 @@ from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.runtime import Presence, parent_death_signal
 from camsel.zconf import client_config, open_error
-from camsel_cli.replay import Replay, points_json
-from camsel_cli.report import (
-    camera_pairs,
-    level_figures,
-    mark_points,
-    point_traces,
-    scene_figure,
-    templates,
-)
+from camsel_cli.replay import Replay, point_overlay
+from camsel_cli.report import camera_pairs, level_figures, scene_figure, templates
 from camsel_cli.signals import StopSignals
 
 HOST = "127.0.0.1"  # never another address: the page can start processes
@@ -147,10 +140,10 @@ def with_points(shown: dict[str, Any], truth: np.ndarray, able: np.ndarray, poin
     being sent."""
     from sim.c3d import marker_labels
 
-    marks = mark_points(points, truth, able, radius)
-    traces = point_traces(points, truth, marks, marker_labels(truth.shape[0]), with_truth=False)
+    traces, shown_points = point_overlay(points, truth, able, radius,
+                                         marker_labels(truth.shape[0]))
     return {**shown, "fig": {**shown["fig"], "data": shown["fig"]["data"] + traces},
-            "points": {**points_json(points, marks), "radius_mm": round(1e3 * radius, 3)}}
+            "points": {**shown_points, "radius_mm": round(1e3 * radius, 3)}}
 
 
 def marker_radius(run_dir: str | Path | None) -> float:
