@@ -399,9 +399,14 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
             " bars: document.querySelectorAll('#latency rect').length}")
         # Put behind another tab, the page draws no scene (its WebGL redraws are most of a
         # browser's CPU without a GPU); shown again, it draws the newest one at once.
+        # Each change of the frame counter and of the scene's frame is noted with whether the page
+        # was hidden then (an observer runs with the change itself; a background tab's timers are
+        # throttled to a second or more, and could miss the hidden spell altogether).
         driver.execute_script(
-            "window.hiddenScenes = new Set(); setInterval(() => document.hidden &&"
-            " hiddenScenes.add(document.getElementById('scene-frame').textContent), 20)")
+            "window.changes = [];"
+            "for (const id of ['frame', 'scene-frame']) new MutationObserver(() => changes.push("
+            "[id, document.getElementById(id).textContent, document.hidden])).observe("
+            "document.getElementById(id), {childList: true, characterData: true, subtree: true})")
         page = driver.current_window_handle
         driver.switch_to.new_window("tab")
         behind = _state(url)["live"]["tree"]["frame"]
@@ -409,7 +414,7 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
         newest = _state(url)["live"]["tree"]["frame"]
         driver.close()
         driver.switch_to.window(page)
-        hidden_scenes = driver.execute_script("return Array.from(window.hiddenScenes)")
+        changes = driver.execute_script("return window.changes")
         back = _wait(lambda: (lambda f: f.isdigit() and int(f) >= newest and int(f))(
             driver.execute_script("return document.getElementById('scene-frame').textContent")),
             10, "the newest scene once shown")
@@ -417,7 +422,10 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
     finally:
         driver.quit()
     assert not severe, severe
-    assert len(hidden_scenes) == 1 and int(hidden_scenes[0]) < newest <= back, (hidden_scenes, newest)
+    hidden = [(what, int(f)) for what, f, was_hidden in changes if was_hidden]
+    assert any(what == "frame" for what, _ in hidden), changes  # updates did come in behind
+    assert not any(what == "scene-frame" for what, _ in hidden), changes  # yet no scene was drawn
+    assert newest <= back, (changes, newest)
     text = shown_text["text"]
     assert '{"' not in text and not re.search(r"\[\d", text), text  # no JSON, no list reprs
     assert not re.search(r"\b(None|True|False|null|undefined|NaN)\b", text), text
