@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from contextlib import ExitStack
 
 import pytest
@@ -14,6 +15,7 @@ import zenoh
 from _procs import Procs, first_line
 
 from camsel import wire
+from camsel.process import RouterLink
 from camsel.runtime import Node, Presence
 from camsel.zconf import EmbeddedRouter, client_config
 
@@ -91,17 +93,89 @@ def test_query_covering_asks_again_until_every_awaited_id_has_answered(pair) -> 
 
 
 def test_query_covering_stops_waiting_for_an_id_that_left(pair) -> None:
-    """An id no longer wanted (its node went away) ends the asking at once, well before the
-    timeout, with the replies there are."""
+    """An id no longer wanted (its node went away) ends the asking well before the timeout, with
+    the replies there are, once the router link's own event would have come
+    (``RouterLink.before_s``) and has not."""
     host, asker = pair
-    wanted = [{0, 1, 2}, {0}]  # cameras 1 and 2 are gone after the first get
+    asker.link = RouterLink(before_s=0.2)
+    looks: list[float] = []
+
+    def wanted() -> set[int]:  # cameras 1 and 2 are gone after the first get
+        looks.append(time.monotonic())
+        return {0, 1, 2} if len(looks) == 1 else {0}
+
     _await_token(host, asker)
     got = asker.query_covering("host", wire.kind_wildcard(RUN, "host"), 600.0,
-                               lambda m: m["cams"],
-                               lambda: wanted.pop(0) if len(wanted) > 1 else wanted[0],
-                               n_cameras=3)
+                               lambda m: m["cams"], wanted, n_cameras=3)
     assert [m["cams"] for m in got] == [[0]]
-    assert asker.counts["retry:host"] == 1
+    assert looks[-1] - looks[1] >= 0.2  # asked again for before_s after they left, then ended
+
+
+def test_query_covering_does_not_take_the_tokens_a_link_loss_took_for_nodes_gone(pair) -> None:
+    """While this session's link to the router is down every token seems gone, and a get then
+    comes back short: the asking goes on until the link is back and every awaited id answered.
+    (A camnode whose host get ended so took one host for all, subscribed to no bundle and made
+    partial rows for the whole take.)"""
+    host, asker = pair
+    asker.link = RouterLink(after_s=0.2, before_s=0.2)
+    calls: list[int] = []
+
+    def second() -> bytes | None:  # cameras 1 and 2: not reached while the link is down
+        calls.append(1)
+        return None if len(calls) == 1 else wire.encode(wire.make_host(RUN, [1, 2], [0]))
+
+    host.queryable("host", wire.host_key(RUN, 1), second)
+    _await_token(host, asker)
+    looks: list[int] = []
+
+    def wanted() -> set[int]:
+        looks.append(1)
+        if len(looks) == 1:  # the link went during the first get: every token with it
+            asker.link.lost()
+            return set()
+        asker.link.back()
+        return {0, 1, 2}
+
+    got = asker.query_covering("host", wire.kind_wildcard(RUN, "host"), 600.0,
+                               lambda m: m["cams"], wanted, n_cameras=3)
+    assert sorted(m["cams"] for m in got) == [[0], [1, 2]]
+
+
+def test_subscribers_and_queryables_are_declared_again_once_the_link_is_back() -> None:
+    """The router goes and comes back on the same endpoint: once the node's link is back, each
+    of its subscribers and queryables is declared again, and each message and query is then
+    answered once, not twice."""
+    got: list[bytes] = []
+    with EmbeddedRouter() as r, zenoh.open(client_config([r.endpoint])) as session:
+        node = _Host("camnode[0..2]", RUN, "forward")
+        node.session, node.n = session, 3
+        node._decls.append(session.info.declare_transport_events_listener(node._on_transport))
+        try:
+            node.subscribe("control", wire.control_key(RUN), lambda k, p, rx: got.append(p))
+            node.queryable("host", wire.host_key(RUN, 0),
+                           lambda: wire.encode(wire.make_host(RUN, [0], [1, 2])))
+            port = r.port
+            r.close()
+            _wait(lambda: node.link.recent(), "the link's loss")
+            with EmbeddedRouter(port=port) as again, \
+                    zenoh.open(client_config([again.endpoint])) as other:
+                _wait(lambda: node.counts.get("redeclared") == 2, "the declarations again")
+                for payload in (b"a", b"b", b"c"):
+                    other.put(wire.control_key(RUN), payload)
+                _wait(lambda: b"c" in got, "the messages")
+                replies = list(other.get(wire.host_key(RUN, 0), timeout=5.0,
+                                         consolidation=zenoh.ConsolidationMode.NONE))
+        finally:
+            node.close()
+    assert got == [b"a", b"b", b"c"]
+    assert len([rep for rep in replies if rep.ok is not None]) == 1
+
+
+def _wait(cond, what: str, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, f"no {what} after {timeout_s} s"
+        time.sleep(0.01)
 
 
 NODE_SCRIPT = """

@@ -70,9 +70,12 @@ class RouterLink:
         self._down = True
         self.losses += 1
 
-    def back(self) -> None:
-        if self._down:
-            self._down, self._back_at = False, time.monotonic()
+    def back(self) -> bool:
+        """The link is up; True if it had been lost (not the first link's coming)."""
+        if not self._down:
+            return False
+        self._down, self._back_at = False, time.monotonic()
+        return True
 
     def recent(self) -> bool:
         """The link is down now, or came back less than ``after_s`` ago."""

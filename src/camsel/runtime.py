@@ -153,6 +153,24 @@ class Publisher:
         self._pub.undeclare()
 
 
+class Redeclarable:
+    """A subscriber or queryable that can be declared again on the same session
+    (:meth:`Node._declare_again`): ``declare()`` makes the Zenoh object, first here and again on
+    each :meth:`again`."""
+
+    def __init__(self, declare: Callable[[], Any]) -> None:
+        self._declare = declare
+        self._obj = declare()
+
+    def again(self) -> None:
+        """Undeclare the object, then declare it anew (no sample is delivered twice)."""
+        self._obj.undeclare()
+        self._obj = self._declare()
+
+    def undeclare(self) -> None:
+        self._obj.undeclare()
+
+
 class Node:
     """One camsel process on the bus; roles subclass it and implement their handlers.
 
@@ -198,6 +216,7 @@ class Node:
         self.counts: dict[str, int] = {}
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
+        self._redeclare_lock = threading.Lock()
         self._wake_ns: int | None = None
         self.cpu_ready_s = 0.0
         self.rss_ready_mb = 0.0
@@ -350,7 +369,9 @@ class Node:
             return
         with self.lock:
             if event.kind == zenoh.SampleKind.PUT:
-                self.link.back()
+                if self.link.back():  # from a thread of its own: not on Zenoh's
+                    threading.Thread(target=self._declare_again, name="camsel-redeclare",
+                                     daemon=True).start()
                 return
             self.link.lost()
             for t, change in self._changes:  # the tokens the loss took, noted just before it
@@ -464,8 +485,8 @@ class Node:
                 return
             take(key, sample.payload.to_bytes(), rx)
 
-        self._decls.append(self.session.declare_subscriber(
-            key, zenoh.handlers.Callback(on_sample, indirect=False)))
+        self._decls.append(Redeclarable(lambda: self.session.declare_subscriber(
+            key, zenoh.handlers.Callback(on_sample, indirect=False))))
 
     def publisher(self, kind: str, key: str) -> Publisher:
         self._route("send", kind, "put")
@@ -493,7 +514,7 @@ class Node:
             if payload is not None:
                 query.reply(key, payload, encoding=_ENCODING)
 
-        self._decls.append(self.session.declare_queryable(key, on_query))
+        self._decls.append(Redeclarable(lambda: self.session.declare_queryable(key, on_query)))
 
     def query(self, kind: str, key: str, timeout_s: float, **limits: Any) -> list[dict[str, Any]]:
         """Every valid reply of kind ``kind`` to a get on ``key`` (bad ones are counted drops)."""
@@ -525,22 +546,42 @@ class Node:
         ``host`` reply): asking once would leave those ids out of the result for the whole take.
         Each repeat is counted (``retry:<kind>``) and logged; a short back-off between tries
         keeps a get that returns at once from spinning.
+
+        When this session's link to the router goes, or this process stalls past its lease,
+        every token seems to go at once, and the link's own event comes up to
+        ``RouterLink.before_s`` after them: ``wanted()`` is not believed when it says nothing is
+        lacking while the link is down or just back, while this process just stalled, or for
+        that long after ids left it, and the get is asked again (a camnode that took the replies
+        it had at such a moment for every host's subscribed to no bundle and made partial rows
+        for the whole take).
         """
         deadline = time.monotonic() + timeout_s
         got: dict[int, dict[str, Any]] = {}
         tries = 0
+        seen: set[int] = set()
+        left_at = -1e9  # when ids last left wanted()
         while True:
             tries += 1
             for msg in self.query(kind, key, max(0.1, deadline - time.monotonic()), **limits):
                 for i in covers(msg):
                     got[int(i)] = msg
             with self.lock:
-                lacking = wanted() - got.keys()
-            if not lacking or time.monotonic() >= deadline or self.stop.is_set():
+                want = set(wanted())
+                unsure = self.link.recent() or self.stall.recent()
+            if seen - want:
+                left_at = time.monotonic()
+            seen = want
+            lacking = want - got.keys()
+            unsure = unsure or time.monotonic() - left_at < self.link.before_s
+            if (not lacking and not unsure) or time.monotonic() >= deadline or self.stop.is_set():
                 break
             self.counts[f"retry:{kind}"] = self.counts.get(f"retry:{kind}", 0) + 1
-            self.log.info("%s: no reply yet for %d of the ids awaited (%s), asking again",
-                          key, len(lacking), sorted(lacking)[:8])
+            if lacking:
+                self.log.info("%s: no reply yet for %d of the ids awaited (%s), asking again",
+                              key, len(lacking), sorted(lacking)[:8])
+            else:
+                self.log.info("%s: the nodes' tokens went or came back with the router link "
+                              "meanwhile, asking again", key)
             self.stop.wait(min(0.05 * 2 ** tries, 1.0))
         if lacking:
             self.log.warning("%s: no reply for %s after %d tries", key, sorted(lacking)[:8], tries)
@@ -578,6 +619,27 @@ class Node:
         if self.drops.count(f"{where}/error") <= self.drops.log_first:
             self.log.error("%s handler failed: %s", where, what, exc_info=exc)
 
+    def _declare_again(self) -> None:
+        """Once the link to the router is back, declare every subscriber and queryable again.
+        Zenoh re-declares a session's state on the new link by itself, but one declared while the
+        old link was being torn down can be left out: the router then never routes to it (seen
+        at start-up on a starved 2-core machine, where the router's lease on a dozen nodes ran out
+        at once: a camnode that subscribed to its bundle at that moment made partial rows for
+        the whole take, a sim that subscribed to its trees got none)."""
+        with self._redeclare_lock:
+            if self._closing:
+                return
+            again = [d for d in list(self._decls) if isinstance(d, Redeclarable)]
+            for d in again:
+                try:
+                    d.again()
+                except zenoh.ZError as exc:  # the session closing meanwhile
+                    self.log.info("declaring again after the link's return: %s", exc)
+                    return
+            with self.lock:
+                self.counts["redeclared"] = self.counts.get("redeclared", 0) + len(again)
+        self.log.info("link back: %d subscriptions and queryables declared again", len(again))
+
     def close(self) -> None:
         """Undeclare everything (newest first) and close the session; a sample that arrives
         meanwhile is not handled (its handler could use a publisher already undeclared). A node
@@ -590,6 +652,8 @@ class Node:
                 signal.signal(sig, signal.SIG_IGN)
         with self.lock:
             self._closing = True
+        with self._redeclare_lock:  # a declaration going on ends first; none starts after
+            pass
         for d in reversed(self._decls):
             try:
                 d.undeclare()
