@@ -93,22 +93,22 @@ def test_query_covering_asks_again_until_every_awaited_id_has_answered(pair) -> 
 
 
 def test_query_covering_stops_waiting_for_an_id_that_left(pair) -> None:
-    """An id no longer wanted (its node went away) ends the asking well before the timeout, with
-    the replies there are, once the router link's own event would have come
-    (``RouterLink.before_s``) and has not."""
+    """An id no longer wanted (its node went away: its token went) ends the asking well before
+    the timeout, with the replies there are, once the router link's own event would have come
+    (``RouterLink.before_s`` after the token went) and has not."""
     host, asker = pair
-    asker.link = RouterLink(before_s=0.2)
-    looks: list[float] = []
-
-    def wanted() -> set[int]:  # cameras 1 and 2 are gone after the first get
-        looks.append(time.monotonic())
-        return {0, 1, 2} if len(looks) == 1 else {0}
-
+    asker.link = RouterLink(before_s=0.3)
+    other = host.session.liveliness().declare_token(wire.alive_key(RUN, "camnode", 1))
+    watch = asker.presence("alive", wire.alive_wildcard(RUN, "camnode"))
     _await_token(host, asker)
+    assert not watch.wait_for([wire.alive_key(RUN, "camnode", 1)], 10.0, threading.Event())
+    other.undeclare()  # the node hosting camera 1 goes
+    _wait(lambda: wire.alive_key(RUN, "camnode", 1) not in watch.alive(), "the token's going")
     got = asker.query_covering("host", wire.kind_wildcard(RUN, "host"), 600.0,
-                               lambda m: m["cams"], wanted, n_cameras=3)
+                               lambda m: m["cams"], lambda: {0}, n_cameras=3)
+    ended = time.monotonic()
     assert [m["cams"] for m in got] == [[0]]
-    assert looks[-1] - looks[1] >= 0.2  # asked again for before_s after they left, then ended
+    assert ended - asker.token_went_at >= 0.3 and asker.counts["retry:host"] >= 1
 
 
 def test_query_covering_does_not_take_the_tokens_a_link_loss_took_for_nodes_gone(pair) -> None:

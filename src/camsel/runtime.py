@@ -217,6 +217,8 @@ class Node:
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
         self._redeclare_lock = threading.Lock()
+        #: When a token watched by :meth:`presence` last went (monotonic s).
+        self.token_went_at = -1e9
         self._wake_ns: int | None = None
         self.cpu_ready_s = 0.0
         self.rss_ready_mb = 0.0
@@ -551,28 +553,22 @@ class Node:
         every token seems to go at once, and the link's own event comes up to
         ``RouterLink.before_s`` after them: ``wanted()`` is not believed when it says nothing is
         lacking while the link is down or just back, while this process just stalled, or for
-        that long after ids left it, and the get is asked again (a camnode that took the replies
-        it had at such a moment for every host's subscribed to no bundle and made partial rows
-        for the whole take).
+        that long after a token watched by :meth:`presence` went, and the get is asked again (a
+        camnode that took the replies it had at such a moment for every host's subscribed to no
+        bundle and made partial rows for the whole take).
         """
         deadline = time.monotonic() + timeout_s
         got: dict[int, dict[str, Any]] = {}
         tries = 0
-        seen: set[int] = set()
-        left_at = -1e9  # when ids last left wanted()
         while True:
             tries += 1
             for msg in self.query(kind, key, max(0.1, deadline - time.monotonic()), **limits):
                 for i in covers(msg):
                     got[int(i)] = msg
             with self.lock:
-                want = set(wanted())
-                unsure = self.link.recent() or self.stall.recent()
-            if seen - want:
-                left_at = time.monotonic()
-            seen = want
-            lacking = want - got.keys()
-            unsure = unsure or time.monotonic() - left_at < self.link.before_s
+                lacking = wanted() - got.keys()
+                unsure = self.link.recent() or self.stall.recent() or \
+                    time.monotonic() - self.token_went_at < self.link.before_s
             if (not lacking and not unsure) or time.monotonic() >= deadline or self.stop.is_set():
                 break
             self.counts[f"retry:{kind}"] = self.counts.get(f"retry:{kind}", 0) + 1
@@ -599,6 +595,10 @@ class Node:
 
         def locked(key: str, alive: bool) -> None:
             with self.lock:
+                if not alive:
+                    self.token_went_at = time.monotonic()
+                if on_change is None:
+                    return
                 self.presence_cause = "own_session" if self.stall.recent() else \
                     "router" if self.link.recent() else "node"
                 try:
@@ -606,7 +606,7 @@ class Node:
                 except Exception as exc:  # noqa: BLE001
                     self.error("presence", exc)
 
-        p = Presence(self.session, wildcard, locked if on_change is not None else None)
+        p = Presence(self.session, wildcard, locked)
         self._decls.append(p)
         return p
 
