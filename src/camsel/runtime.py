@@ -621,11 +621,10 @@ class Node:
 
     def _declare_again(self) -> None:
         """Once the link to the router is back, declare every subscriber and queryable again.
-        Zenoh re-declares a session's state on the new link by itself, but one declared while the
-        old link was being torn down can be left out: the router then never routes to it (seen
-        at start-up on a starved 2-core machine, where the router's lease on a dozen nodes ran out
-        at once: a camnode that subscribed to its bundle at that moment made partial rows for
-        the whole take, a sim that subscribed to its trees got none)."""
+        Zenoh re-declares a session's state on the new link by itself; this is a defence for a
+        declaration made while the old link was being torn down (a sim that started at the
+        moment a dozen leases ran out at once got no tree in the whole take, while the camnodes
+        got every one; not reproduced since)."""
         with self._redeclare_lock:
             if self._closing:
                 return
@@ -633,8 +632,8 @@ class Node:
             for d in again:
                 try:
                     d.again()
-                except zenoh.ZError as exc:  # the session closing meanwhile
-                    self.log.info("declaring again after the link's return: %s", exc)
+                except Exception as exc:  # noqa: BLE001 — the session closing meanwhile
+                    self.log.warning("declaring again after the link's return: %s", exc)
                     return
             with self.lock:
                 self.counts["redeclared"] = self.counts.get("redeclared", 0) + len(again)
