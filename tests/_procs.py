@@ -13,6 +13,18 @@ from pathlib import Path
 import pytest
 
 
+def wait_until(cond, timeout: float, what: str):
+    """Poll ``cond()`` until it returns something true (returned) or ``timeout`` s pass (the test
+    fails: ``what`` not within the timeout): a wait for a state, with a deadline."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = cond()
+        if got:
+            return got
+        time.sleep(0.1)
+    pytest.fail(f"{what} not within {timeout} s")
+
+
 def alive(pid: int) -> bool:
     """Whether ``pid`` runs (a zombie, exited but not yet reaped, counts as gone)."""
     try:

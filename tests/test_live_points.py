@@ -14,8 +14,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from _procs import Procs
-from test_view import RUN, _scene_payloads, _state, _wait
+from _procs import Procs, wait_until
+from test_view import RUN, _scene_payloads, _state
 
 from camsel import wire
 from camsel_cli.view import POINTS_KEPT, LiveState
@@ -90,7 +90,7 @@ def test_launch_view_shows_the_points_of_markers_c3d(tmp_path: Path) -> None:
         launch = procs.start([*CAMSEL, "launch", "--cameras", "4", "--markers", "20", "--frames",
                               "40", "--rate", "10", "--reconstruct", "geometry", "--run-id",
                               "livepoints", "--view", "--view-port", "0", "--out", str(out)], log=log)
-        _wait(lambda: "camsel launch: live view http" in log.read_text(), 120, "the view's address")
+        wait_until(lambda: "camsel launch: live view http" in log.read_text(), 120, "the view's address")
         url = re.search(r"live view (http://127\.0\.0\.1:\d+/)", log.read_text()).group(1)
         seen: dict[int, dict] = {}
 
@@ -104,14 +104,14 @@ def test_launch_view_shows_the_points_of_markers_c3d(tmp_path: Path) -> None:
                 seen[sc["frame"]] = sc["points"]
             return (out / "results.json").is_file() and bool(seen)
 
-        _wait(poll, 120, "a frame's points in the view and the take's end")
+        wait_until(poll, 120, "a frame's points in the view and the take's end")
         live = _state(url)["live"]
         assert live["drops"] == {} and live["points_in"] > 0, live["drops"]
         # The points follow the scene as it moves on (at 4 scenes a second of a 4 s take).
         assert len(seen) >= 2, sorted(seen)
         # Stopped once the take is over and its view lingers on the replay (a signal before that
         # would cut the take short).
-        _wait(lambda: "its replay stays at " + url in log.read_text(), 60, "the take ending")
+        wait_until(lambda: "its replay stays at " + url in log.read_text(), 60, "the take ending")
         launch.send_signal(signal.SIGTERM)
         assert launch.wait(timeout=30) == 0
     finally:

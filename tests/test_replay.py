@@ -18,9 +18,9 @@ from pathlib import Path
 import browsers
 import numpy as np
 import pytest
-from _procs import Procs, first_line
+from _procs import Procs, first_line, wait_until
 from conftest import finish_page, headless_chrome, page_counts
-from test_view import _get, _state, _wait
+from test_view import _get, _state
 
 from camsel.errors import InputError
 from camsel.zconf import free_port
@@ -200,7 +200,7 @@ def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, pro
                           "--frames", "600", "--run-id", "lingers", "--view", "--view-port", "0",
                           "--out", str(out)], log=tmp_path / "launch.log")
     log = tmp_path / "launch.log"
-    _wait(lambda: "camsel launch: live view http" in log.read_text(), 120, "the view's address")
+    wait_until(lambda: "camsel launch: live view http" in log.read_text(), 120, "the view's address")
     url = re.search(r"live view (http://127\.0\.0\.1:\d+/)", log.read_text()).group(1)
     driver = headless_chrome(chromium, "1200,900")
     try:
@@ -211,7 +211,7 @@ def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, pro
                 return False  # not serving yet
         # Opened as soon as the view serves (a loaded machine takes seconds to load the page:
         # waiting for the first tree first let the take end before the page was up).
-        _wait(serving, 60, "the live view serving")
+        wait_until(serving, 60, "the live view serving")
         driver.set_page_load_timeout(60)
         with browsers.turn():
             driver.get(url)  # the live page, open while the take runs ...
@@ -221,7 +221,7 @@ def test_launch_view_serves_the_replay_once_the_take_is_over(tmp_path: Path, pro
         # little) ...
         page = driver.current_window_handle
         driver.switch_to.new_window("tab")
-        _wait(lambda: "its replay stays at " + url in log.read_text(), 90, "the take ending")
+        wait_until(lambda: "its replay stays at " + url in log.read_text(), 90, "the take ending")
         driver.close()
         driver.switch_to.window(page)
         # ... turns into the take's replay by itself once the take is over
@@ -293,13 +293,13 @@ def test_view_of_a_running_take_folder_replays_it_when_it_ends(tmp_path: Path, p
     launch = procs.start([*CAMSEL, "launch", "--cameras", "2", "--markers", "10", "--rate", "10",
                           "--frames", "120", "--run-id", "watched", "--out", str(out)],
                          log=tmp_path / "launch.log")
-    _wait(lambda: (out / "router.json").is_file() and not (out / "results.json").is_file(), 60,
+    wait_until(lambda: (out / "router.json").is_file() and not (out / "results.json").is_file(), 60,
           "the take's router.json")
     url = _serve(procs, out, tmp_path / "view.log")
-    live = _wait(lambda: (_state(url)["live"] or {}).get("tree"), 30, "a live tree")
+    live = wait_until(lambda: (_state(url)["live"] or {}).get("tree"), 30, "a live tree")
     assert _state(url)["replay"] is None and live["n_cameras"] == 2
     assert launch.wait(timeout=120) == 0
-    _wait(lambda: _state(url)["replay"] == "watched", 30, "the replay of the ended take")
+    wait_until(lambda: _state(url)["replay"] == "watched", 30, "the replay of the ended take")
     assert "<title>camsel replay watched</title>" in _get(url)[2]
     assert json.loads(_get(url + "replay/frame/119")[2])["frame"] == 119
 
@@ -323,7 +323,7 @@ def test_take_from_the_form_on_a_rig_and_a_c3d_take_is_replayed(tmp_path: Path, 
         {"rig": str(rig), "markers_from": str(data / "vicon-nexus-51markers-100hz.c3d"),
          "rate": 10, "frames": 20}).encode())
     assert status == 200, take
-    _wait(lambda: _state(url)["replay"] == take["run"], 120, "the form's take replayed")
+    wait_until(lambda: _state(url)["replay"] == take["run"], 120, "the form's take replayed")
     results = json.loads((Path(take["out"]) / "results.json").read_text())
     assert results["params"]["cameras"] == 12 and results["params"]["markers"] == 51
     assert results["params"]["markers_from"].endswith("vicon-nexus-51markers-100hz.c3d")

@@ -12,7 +12,7 @@ from contextlib import ExitStack
 
 import pytest
 import zenoh
-from _procs import Procs, first_line
+from _procs import Procs, first_line, wait_until
 
 from camsel import wire
 from camsel.process import RouterLink
@@ -103,7 +103,8 @@ def test_query_covering_stops_waiting_for_an_id_that_left(pair) -> None:
     _await_token(host, asker)
     assert not watch.wait_for([wire.alive_key(RUN, "camnode", 1)], 10.0, threading.Event())
     other.undeclare()  # the node hosting camera 1 goes
-    _wait(lambda: wire.alive_key(RUN, "camnode", 1) not in watch.alive(), "the token's going")
+    wait_until(lambda: wire.alive_key(RUN, "camnode", 1) not in watch.alive(), 20.0,
+               "the token's going")
     got = asker.query_covering("host", wire.kind_wildcard(RUN, "host"), 600.0,
                                lambda m: m["cams"], lambda: {0}, n_cameras=3)
     ended = time.monotonic()
@@ -156,26 +157,20 @@ def test_subscribers_and_queryables_are_declared_again_once_the_link_is_back() -
                            lambda: wire.encode(wire.make_host(RUN, [0], [1, 2])))
             port = r.port
             r.close()
-            _wait(lambda: node.link.recent(), "the link's loss")
+            wait_until(lambda: node.link.recent(), 20.0, "the link's loss")
             with EmbeddedRouter(port=port) as again, \
                     zenoh.open(client_config([again.endpoint])) as other:
-                _wait(lambda: node.counts.get("redeclared") == 2, "the declarations again")
+                wait_until(lambda: node.counts.get("redeclared") == 2, 20.0,
+                           "the declarations again")
                 for payload in (b"a", b"b", b"c"):
                     other.put(wire.control_key(RUN), payload)
-                _wait(lambda: b"c" in got, "the messages")
+                wait_until(lambda: b"c" in got, 20.0, "the messages")
                 replies = list(other.get(wire.host_key(RUN, 0), timeout=5.0,
                                          consolidation=zenoh.ConsolidationMode.NONE))
         finally:
             node.close()
     assert got == [b"a", b"b", b"c"]
     assert len([rep for rep in replies if rep.ok is not None]) == 1
-
-
-def _wait(cond, what: str, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < deadline, f"no {what} after {timeout_s} s"
-        time.sleep(0.01)
 
 
 NODE_SCRIPT = """

@@ -19,7 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from _procs import Procs, alive, first_line, group_alive
+from _procs import Procs, alive, first_line, group_alive, wait_until
 from conftest import finish_page, headless_chrome
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -55,16 +55,6 @@ def _state(url: str) -> dict:
     return json.loads(_get(url + "state")[2])
 
 
-def _wait(cond, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = cond()
-        if got:
-            return got
-        time.sleep(0.1)
-    pytest.fail(f"{what} not within {timeout} s")
-
-
 @pytest.fixture(scope="module")
 def view(tmp_path_factory: pytest.TempPathFactory):
     """A running take and a view of it: yields (url, view process, take dir); stops both."""
@@ -76,13 +66,13 @@ def view(tmp_path_factory: pytest.TempPathFactory):
                           "--insecure"],
                          log=tmp / "launch.log")
     try:
-        router = _wait(lambda: (take / "router.json").is_file()
+        router = wait_until(lambda: (take / "router.json").is_file()
                        and json.loads((take / "router.json").read_text()), 30, "router.json")
         proc = procs.start([*CAMSEL, "view", "--json", "--connect", router["endpoint"], "--run", RUN,
                             "--port", str(free_port()), "--hz", str(HZ), "--out", str(tmp / "takes")],
                            log=tmp / "view.log", pipe=True)
         url = json.loads(first_line(proc, 30))["url"]
-        _wait(lambda: (_state(url)["live"] or {}).get("tree"), 60, "a first tree in the view")
+        wait_until(lambda: (_state(url)["live"] or {}).get("tree"), 60, "a first tree in the view")
         yield url, proc, tmp
         # The view stops on SIGTERM by itself, stopping any take it started.
         proc.send_signal(signal.SIGTERM)
@@ -137,12 +127,12 @@ def _frame_scores(take: Path, frame: int, timeout: float = 30.0) -> dict:
             if ln.endswith("\n") and f'"frame": {frame},' in ln:
                 return json.loads(ln)
         return None
-    return _wait(line, timeout, f"frame {frame} in frames.jsonl")
+    return wait_until(line, timeout, f"frame {frame} in frames.jsonl")
 
 
 def test_scene_comes_from_the_sim_and_matches_its_scores(view) -> None:
     url, _, tmp = view
-    scene = _wait(lambda: _state(url)["live"]["scene"], 30, "a scene in the view")
+    scene = wait_until(lambda: _state(url)["live"]["scene"], 30, "a scene in the view")
     # What the sim wrote of that frame, independently of the reply: the same per-level numbers.
     scores = _frame_scores(tmp / "take", scene["frame"])
     keys = ("level", "new", "rate", "unmatched", "cumulative_share")
@@ -179,7 +169,7 @@ def test_bad_tree_payload_is_counted_not_shown(view) -> None:
     with zenoh.open(client_config([endpoint])) as session:
         session.put(wire.tree_key(RUN), b"\xc1 not msgpack")
         session.put(wire.tree_key(RUN), wire.encode({"v": 2, "kind": "tree", "run": RUN}))
-        live = _wait(lambda: (lambda lv: sum(lv["drops"].values()) >= 2 and lv)(_state(url)["live"]),
+        live = wait_until(lambda: (lambda lv: sum(lv["drops"].values()) >= 2 and lv)(_state(url)["live"]),
                      10, "the two drops counted")
     assert live["drops"] == {"tree/decode": 1, "tree/field": 1}, live["drops"]
     assert live["tree"]["n_cameras"] == N_CAMERAS  # still the take's last good tree
@@ -201,14 +191,14 @@ def test_bad_scene_reply_is_counted_not_shown(view) -> None:
 
     with zenoh.open(client_config([endpoint])) as session:
         q = session.declare_queryable(wire.scene_key(RUN), answer)
-        live = _wait(lambda: (lambda lv: sum(v for k, v in lv["drops"].items()
+        live = wait_until(lambda: (lambda lv: sum(v for k, v in lv["drops"].items()
                                               if k.startswith("scene/")) >= 6 and lv)(
             _state(url)["live"]), 20, "bad scene replies counted")
         q.undeclare()
     assert {"scene/decode", "scene/field"} <= set(live["drops"]), live["drops"]
     assert not {k for k in live["drops"] if not k.startswith(("scene/", "tree/"))}, live["drops"]
     # The sim's scenes kept coming: newer frames than before, none of the garbage's frame 10**9.
-    after = _wait(lambda: (lambda lv: lv["scenes"] > live["scenes"] and lv)(_state(url)["live"]),
+    after = wait_until(lambda: (lambda lv: lv["scenes"] > live["scenes"] and lv)(_state(url)["live"]),
                   20, "a new scene after the garbage")
     assert before["scene"]["frame"] < after["scene"]["frame"] < 10**9
 
@@ -329,15 +319,15 @@ def test_view_exit_stops_the_take_it_started(sig: int, tmp_path: Path) -> None:
         assert _state(url)["live"] is None  # nothing watched until a take is started
         status, take = _post(url + "take", b'{"cameras": 2, "markers": 10, "rate": 5}')
         assert status == 200, take
-        _wait(lambda: (_state(url)["live"] or {}).get("tree"), 60, "a tree of the take")
+        wait_until(lambda: (_state(url)["live"] or {}).get("tree"), 60, "a tree of the take")
         pids = json.loads((Path(take["out"]) / "pids.json").read_text())
         # 2 camnodes, the coordinator, the sim (and the spawner that forked them): all up once
         # trees come
         assert set(pids) - {"spawner"} == {"camnode-0", "camnode-1", "coordinator", "sim"}
         proc.send_signal(sig)
         proc.wait(timeout=40)
-        _wait(lambda: not alive(take["pid"]), 30, "the take's launch exiting")
-        _wait(lambda: not any(alive(p) for p in pids.values()), 10, "the take's nodes exiting")
+        wait_until(lambda: not alive(take["pid"]), 30, "the take's launch exiting")
+        wait_until(lambda: not any(alive(p) for p in pids.values()), 10, "the take's nodes exiting")
     finally:
         assert not procs.stop_all()
 
@@ -366,8 +356,8 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
             text = driver.execute_script("return document.getElementById('frame').textContent")
             return int(text) if text.isdigit() else None
 
-        first = _wait(frame, 20, "a frame number on the page")
-        _wait(lambda: (frame() or 0) > first, 20, "the page's frame counter advancing")
+        first = wait_until(frame, 20, "a frame number on the page")
+        wait_until(lambda: (frame() or 0) > first, 20, "the page's frame counter advancing")
 
         def scene() -> dict | None:  # the scene drawn and its plots, read in one go
             got = driver.execute_script(
@@ -381,10 +371,10 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
                 " traces: s.data ? s.data.map((t) => [t.name, (t.x || []).length]) : null}")
             return got if got["frame"].isdigit() and got["gl"] and got["rate"] else None
 
-        first_scene = _wait(scene, 30, "the 3D scene and the rate plots drawn")
+        first_scene = wait_until(scene, 30, "the 3D scene and the rate plots drawn")
         # A user shows the view pyramids (the page's button): the next frames keep them shown.
         driver.execute_script("Plotly.restyle('fig-scene', {visible: true}, [3])")
-        shown = _wait(lambda: (lambda s: s and int(s["frame"]) > int(first_scene["frame"]) and s)(
+        shown = wait_until(lambda: (lambda s: s and int(s["frame"]) > int(first_scene["frame"]) and s)(
             scene()), 20, "the scene updating")
         pyramids = driver.execute_script(
             "const d = document.getElementById('fig-scene').data[3]; return [d.name, d.visible]")
@@ -410,12 +400,12 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
         page = driver.current_window_handle
         driver.switch_to.new_window("tab")
         behind = _state(url)["live"]["tree"]["frame"]
-        _wait(lambda: _state(url)["live"]["tree"]["frame"] >= behind + 3, 20, "frames while hidden")
+        wait_until(lambda: _state(url)["live"]["tree"]["frame"] >= behind + 3, 20, "frames while hidden")
         newest = _state(url)["live"]["tree"]["frame"]
         driver.close()
         driver.switch_to.window(page)
         changes = driver.execute_script("return window.changes")
-        back = _wait(lambda: (lambda f: f.isdigit() and int(f) >= newest and int(f))(
+        back = wait_until(lambda: (lambda f: f.isdigit() and int(f) >= newest and int(f))(
             driver.execute_script("return document.getElementById('scene-frame').textContent")),
             10, "the newest scene once shown")
         severe = finish_page(driver, tmp_path, "view")
@@ -462,14 +452,14 @@ def test_take_started_from_the_form(view) -> None:
         t = live["tree"] if live["run"] == take["run"] else None
         return t and (t["n_cameras"], t["cost"], t["first_level"], t["frame"])
 
-    first = _wait(frames_of_new_take, 60, "a tree of the new take")
+    first = wait_until(frames_of_new_take, 60, "a tree of the new take")
     assert first[:3] == (3, "quality", "max")
-    _wait(lambda: (frames_of_new_take() or first)[3] > first[3], 20, "the new take's frames advancing")
+    wait_until(lambda: (frames_of_new_take() or first)[3] > first[3], 20, "the new take's frames advancing")
     pids = json.loads((Path(take["out"]) / "pids.json").read_text())
     status, reply = _post(url + "take/stop", b"")
     assert status == 200 and not reply["take"]["running"], reply
     assert not alive(take["pid"]) and not group_alive(take["pid"])
-    _wait(lambda: not any(alive(p) for p in pids.values()), 10, "the take's nodes exiting")
+    wait_until(lambda: not any(alive(p) for p in pids.values()), 10, "the take's nodes exiting")
     assert json.loads((Path(take["out"]) / "results.json").read_text())["status"] == "cut_short"
 
 
@@ -493,10 +483,10 @@ def test_launch_serves_its_own_view(secure: bool, tmp_path: Path) -> None:
                 return None  # not serving yet
             return tree and tree["frame"] + 1
 
-        first = _wait(frame, 60, "a tree in launch's own view")
-        _wait(lambda: (frame() or 0) > first, 20, "its frames advancing")
+        first = wait_until(frame, 60, "a tree in launch's own view")
+        wait_until(lambda: (frame() or 0) > first, 20, "its frames advancing")
         assert _state(url)["live"]["run"] == "withview"
-        _wait(lambda: (_state(url)["live"] or {}).get("scene"), 20, "a scene from the sim")
+        wait_until(lambda: (_state(url)["live"] or {}).get("scene"), 20, "a scene from the sim")
         assert "camsel launch: live view " + url in (tmp_path / "launch.log").read_text()
         launch.send_signal(signal.SIGTERM)  # a clean stop: the view closes with the take
         assert launch.wait(timeout=40) == 128 + signal.SIGTERM
