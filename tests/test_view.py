@@ -180,7 +180,9 @@ def test_bad_scene_reply_is_counted_not_shown(view) -> None:
     dropped, the sim's still come through."""
     url, _, tmp = view
     endpoint = json.loads((tmp / "take" / "router.json").read_text())["endpoint"]
-    before = _state(url)["live"]
+    # The sim's scenes before the garbage: at least one in (run alone, the view has just started).
+    before = wait_until(lambda: (lambda lv: (lv or {}).get("scene") and lv)(_state(url)["live"]), 30,
+                        "a scene in the view")
     bad = [b"\xc1 not msgpack", wire.encode({"v": 2, "kind": "scene", "run": RUN}),
            msgpack.packb({"v": 2, "kind": "scene", "run": RUN, "frame": 10**9, "cam": -1,
                           "stamps": {}, "truth": [[0, 0, 0]]})]
