@@ -628,7 +628,7 @@ class Node:
         with self._redeclare_lock:
             if self._closing:
                 return
-            again = [d for d in list(self._decls) if isinstance(d, Redeclarable)]
+            again = [d for d in self._decls if isinstance(d, Redeclarable)]
             for d in again:
                 try:
                     d.again()
