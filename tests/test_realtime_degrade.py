@@ -163,6 +163,7 @@ class _Server:
         # Per frame sent: (frames already waiting or being served, had a tree come back yet).
         self.queued_at_send: list[tuple[int, bool]] = []
         self._busy = 0
+        self.answer_until: int | None = None  # frames after it get no tree
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
 
@@ -178,6 +179,10 @@ class _Server:
         while (payload := self.queue.get()) is not None:
             msg = wire.decode(payload)
             self.budgets[msg["frame"]] = msg["budget_ns"]
+            if self.answer_until is not None and msg["frame"] > self.answer_until:
+                with self.sim.lock:
+                    self._busy -= 1
+                continue  # a coordinator that stopped building trees, its token still up
             # The pipeline's compute, one frame at a time.
             time.sleep(self.first_s if msg["frame"] == 0 else self.service_s)
             reply = wire.encode(wire.make_tree(self.sim.run, msg["frame"], self.tree, [], 0,
@@ -191,12 +196,15 @@ class _Server:
         self.thread.join(10)
 
 
-def _play_served(sim, service_s: float, first_s: float | None = None) -> _Server:
-    """Play ``sim``'s take against a :class:`_Server` (4 cameras' trees) and tally every frame."""
+def _play_served(sim, service_s: float, first_s: float | None = None,
+                 answer_until: int | None = None) -> _Server:
+    """Play ``sim``'s take against a :class:`_Server` (4 cameras' trees; none after frame
+    ``answer_until``) and tally every frame."""
     from coordinator.tree import association_tree
 
     server = _Server(sim, association_tree(np.zeros((4, 4)), "greedy", "quantity"), service_s,
                      first_s)
+    server.answer_until = answer_until
     sim.frame_pub, sim.input_pubs, sim.coordinator_up = server, [], True
     try:
         sim.play()
@@ -294,6 +302,56 @@ def test_frame_zero_goes_alone_and_the_clock_starts_when_its_tree_is_in(tmp_path
     # The admission saw every tree but frame 0's (F − 1 ≤ its 9 samples: all of them kept).
     want = sorted(int(sim.tree_rx[t]) - int(sim.pub[t]) for t in sent if sim.tree_rx[t])
     assert sorted(sim.admission._rt) == want, why
+
+
+def test_lockstep_ends_when_trees_stop_coming_with_the_coordinator_up(tmp_path) -> None:
+    """Lock-step whose coordinator answers frames 0..4 and then nothing, its token still up
+    (tree timeout 0.2 s, 40 frames): frames 5, 6 and 7 wait out a timeout each with no tree at
+    all coming back, and the take ends there, the 32 frames left counted as ``no_trees`` instead
+    of 32 more timeouts; the faults say so. A tree that comes back late, after its timeout,
+    counts as a sign of life: the same take whose trees all come back late plays to its end."""
+    import json
+    from dataclasses import replace
+
+    from camsel.rigio import save_rig
+    from camsel_cli.commands.launch import format_faults
+    from sim import node as sim_node
+    from sim.pacing import SILENT_WAITS
+    from sim.simulate import RunParams, make_rig
+
+    F = 40
+    params = RunParams(cameras=4, markers=20, seed=4, frames=F)
+    save_rig(make_rig(params), tmp_path / "rig.json")
+
+    def sim(name: str, frames: int = F) -> sim_node.Sim:
+        return sim_node.Sim(replace(params, frames=frames), str(tmp_path / "rig.json"), name,
+                            10.0, "lockstep", 200.0,
+                            [0, 1, 2, 3], 1.0, 0.2, False,
+                            frames_out=str(tmp_path / f"{name}.jsonl"))
+
+    quiet = sim("quiet")
+    server = _play_served(quiet, 0.001, answer_until=4)
+    assert SILENT_WAITS == 3
+    sent = [t for t in range(F) if quiet.pub[t]]
+    assert sent == list(range(8)), (sent, quiet.skipped)  # 5, 6, 7 each waited out
+    assert quiet.skipped["no_trees"] == F - 8 and quiet.trees_stopped, quiet.skipped
+    assert set(server.budgets) == set(range(8))
+    result = quiet.result({}, 1.0)
+    faults = result["faults"]
+    assert faults["trees_stopped"] and faults["frames_after_trees_stopped"] == F - 8
+    take = result["latency"]["take"]
+    assert take["total"] == F and take["kept"] == 5 and take["no_tree"] == 3, take
+    assert take["skipped_by_reason"]["no_trees"] == F - 8, take
+    assert "32 frame(s) not played" in format_faults({"exits": [], **faults})
+    lines = [json.loads(x) for x in (tmp_path / "quiet.jsonl").read_text().splitlines()]
+    assert [e["outcome"] for e in lines] == ["kept"] * 5 + ["no_tree"] * 3
+
+    # Every tree after its 0.2 s timeout (0.3 s each, first in first out): each 0.2 s wait is
+    # for a tree still queued, but any three in a row hear one of the trees before it.
+    late = sim("late", 10)
+    _play_served(late, 0.3, answer_until=None)
+    assert not late.trees_stopped and late.skipped["no_trees"] == 0, late.skipped
+    assert all(late.pub[t] for t in range(10)), late.skipped
 
 
 # --- the take's summary ---------------------------------------------------------------------

@@ -821,6 +821,9 @@ FAULT_NOTES = {
     "events": "restarts and losses in the order they happened",
     "coordinator_lost": "the coordinator went down and never came back",
     "frames_without_coordinator": "frames not played while the coordinator was down",
+    "trees_stopped": "lock-step ended early: no tree came back for several tree timeouts in a row, "
+                     "the coordinator up",
+    "frames_after_trees_stopped": "frames not played after the trees stopped coming",
     "exits": "processes that exited during the take",
     "restarts": "restarts per process",
 }

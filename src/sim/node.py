@@ -31,7 +31,8 @@ deliveries, drops and faults as one JSON file.
 Faults: the sim watches the coordinator's ready token for the whole take. While it is down no
 frame is sent (real time: skipped as ``no_coordinator``; lock-step: the take waits for it, up to
 the start-up timeout, then up to 5 s for the cameras to be ready again, as after a router
-restart), and the frames in flight when it went are given up (no tree). Cameras
+restart), and the frames in flight when it went are given up (no tree). In lock-step, three tree
+timeouts in a row with no tree at all, the coordinator up, end the take (``no_trees``). Cameras
 missing from trees are reported per camera as frame ranges, ``absent`` (its ready token was down)
 or ``late`` (its rows missed the coordinator's deadline), with every token change on a timeline.
 """
@@ -124,6 +125,8 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.coordinator_up = False
         self.ready_cams: set[int] = set()  # camnodes whose ready token is up
         self.coordinator_lost = False  # it went and did not come back within the start-up timeout
+        self.trees_heard = 0  # tree messages of this run decoded, expected or not
+        self.trees_stopped = False  # lock-step ended early: no tree came back for several timeouts
         self.playing = False
         self.next_frame = 0
         self.hosts: list[np.ndarray] = []
@@ -182,6 +185,7 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         msg = wire.decode_or_drop(payload, "tree", self.drops, run=self.run, n_cameras=self.n)
         if msg is None:
             return
+        self.trees_heard += 1
         t = msg["frame"]
         if not 0 <= t < self.params.frames or self.tree_rx[t] or t not in self.observed:
             self.drops.drop("tree/unexpected", f"frame {t}")

@@ -20,7 +20,10 @@ from sim.evaluate import evaluate_tree, present_markers
 from sim.frames import Frame
 
 REJOIN_S = 5.0  # lock-step, coordinator back: how long to wait for the cameras to be ready again
-SKIP_REASONS = ("in_flight", "predicted_late", "behind", "no_coordinator", "stopped")
+# Lock-step: this many tree timeouts in a row with no tree at all coming back (the coordinator's
+# token up) end the take, instead of waiting out the timeout on every frame left.
+SILENT_WAITS = 3
+SKIP_REASONS = ("in_flight", "predicted_late", "behind", "no_coordinator", "no_trees", "stopped")
 # Frames awaiting a tree whose ground truth the sim keeps; a tree of an older one is not scored.
 OBSERVED_MAX = 1024
 
@@ -140,14 +143,23 @@ class Pacing:
 
     def _play_lockstep(self, source: Any, first: Frame) -> None:
         """Every frame goes, when the tree of the one before is in; frame t is rendered while the
-        tree of t − 1 is out (the bus floor sends frame 0 again and again, nothing rendered)."""
+        tree of t − 1 is out (the bus floor sends frame 0 again and again, nothing rendered).
+        :data:`SILENT_WAITS` tree timeouts in a row during which no tree came back at all, the
+        coordinator up, end the take (the rest skipped as ``no_trees``)."""
+        silent = 0
         for t in range(self.params.frames):
             if self._stopped(t):
                 break
             frame = first if t == 0 or self.floor else self._render(source, *source.advance())
             with self.lock:
                 if t > 0:
+                    heard = self.trees_heard
                     self._wait(self.clock.now_ns() + int(self.tree_timeout_s * 1e9), want=t - 1)
+                    timed_out = not self.tree_rx[t - 1] and self.coordinator_up
+                    silent = silent + 1 if timed_out and self.trees_heard == heard else 0
+                    if silent >= SILENT_WAITS and not self.stop.is_set():
+                        self._trees_stopped(t)
+                        break
                 if not self.coordinator_up and not self._await_coordinator(t):
                     self._skip(t, "no_coordinator", self.params.frames - t)
                     break
@@ -155,6 +167,15 @@ class Pacing:
                     self._skip(t, "stopped", self.params.frames - t)
                     break
                 self._send(t, frame, self.clock.now_ns())
+
+    def _trees_stopped(self, t: int) -> None:
+        """Lock-step, under the lock: no tree came back for :data:`SILENT_WAITS` tree timeouts in
+        a row while the coordinator's token was up; frames t on are not played."""
+        self.log.error("no tree came back for %d frames in a row (%g s each, the tree timeout) with "
+                       "the coordinator up: the take ends at frame %d", SILENT_WAITS,
+                       self.tree_timeout_s, t)
+        self.trees_stopped = True
+        self._skip(t, "no_trees", self.params.frames - t)
 
     def _play_realtime(self, source: Any, first: Frame) -> None:
         """Frame 0 alone (:meth:`_first_alone`), then frame t is due at t0 + t × period whatever
@@ -234,7 +255,7 @@ class Pacing:
         period = self.period_ns
         with self.lock:
             self.playing = False  # token changes from here on are the take's own end
-            if self.in_flight:
+            if self.in_flight and not self.trees_stopped:  # (trees stopped: waited out already)
                 last = max(self.in_flight)
                 limit = self.due[last] + self.budget_ns + 2 * period
                 if self.pace == "lockstep":

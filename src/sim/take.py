@@ -233,7 +233,9 @@ class TakeReport:
         out["rebuild"] = dict(self.rebuild)
         out["faults"] = {"cameras_missing": self.gaps.as_list(), "events": self.events,
                          "coordinator_lost": self.coordinator_lost,
-                         "frames_without_coordinator": self.skipped["no_coordinator"]}
+                         "frames_without_coordinator": self.skipped["no_coordinator"],
+                         "trees_stopped": self.trees_stopped,
+                         "frames_after_trees_stopped": self.skipped["no_trees"]}
         out["processes"] = processes
         # Per frame of the window (latency.window): frame ids from its "first".
         out["raw"] = {"samples_ns": {k: v.tolist() for k, v in samples.items()},

@@ -79,6 +79,7 @@ from camsel_cli.commands._params import add_run_arguments, check_rig
 from camsel_cli.fault_events import event_lines
 from camsel_cli.progress import TakeProgress
 from camsel_cli.progress import enabled as progress_enabled
+from sim.pacing import SILENT_WAITS
 from sim.simulate import format_levels_table
 
 HELP = "run the distributed system: embedded Zenoh router, camera nodes, coordinator, sim"
@@ -945,6 +946,10 @@ def format_faults(faults: dict[str, Any], rig: Rig | None = None) -> str | None:
         lines.append(f"fault: {faults['frames_without_coordinator']} frame(s) not played while "
                      "the coordinator was down" + (" (it never came back)"
                                                    if faults.get("coordinator_lost") else ""))
+    if faults.get("trees_stopped"):
+        lines.append(f"fault: no tree came back for {SILENT_WAITS} frames in a row with the "
+                     "coordinator up (a tree timeout each): the take ended there, "
+                     f"{faults['frames_after_trees_stopped']} frame(s) not played")
     if len(lines) > 12:
         lines = [*lines[:12], f"fault: ... {len(lines) - 12} more in results.json (faults)"]
     return "\n".join(lines) or None
