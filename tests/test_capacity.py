@@ -394,7 +394,30 @@ def test_launch_rate_auto_keeps_the_rate_it_found(tmp_path: Path) -> None:
             in chose[0], r.stderr
         assert ("--rate auto plays at most 120 Hz" in chose[0]) == (doc["stopped"] == "top")
         take = res["latency"]["take"]
-        assert take["kept"] >= 0.99 * take["total"], (
-            take, cpu, [capacity.format_probe(p) for p in doc["probes"]])
+        assert take["kept"] >= 0.99 * take["total"], _take_missed(out, res, cpu, doc)
     finally:
         _no_strays(tmp_path)
+
+
+def _take_missed(out: Path, res: dict, cpu: str, doc: dict) -> str:
+    """Why a take kept too few of its frames, short enough for pytest's summary line: the misses by
+    cause and where in the take they fell (a burst is a stall, misses spread out a rate too high),
+    the take's CPU per frame by role, the machine's CPU use, and the search's probes."""
+    from camsel.profiling import format_misses
+
+    lat = res["latency"]
+    lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    missed = [e["frame"] for e in lines if e["outcome"] != "kept"]
+    runs: list[list[int]] = []
+    for t in missed:
+        if runs and t == runs[-1][1] + 1:
+            runs[-1][1] = t
+        else:
+            runs.append([t, t])
+    where = ", ".join(f"{a}" if a == b else f"{a}–{b}" for a, b in runs[:12])
+    played = max(1, lat["take"]["total"] - lat["take"]["skipped"])
+    per_frame = {k: round(1e3 * v / played, 2) for k, v in lat["cpu_run_s"].items()}
+    return (f"kept {lat['take']['kept']} of {lat['take']['total']} at {lat['rate_hz']:g} Hz: "
+            f"{format_misses(lat['take'])}; missed frames {where}"
+            f"{' …' if len(runs) > 12 else ''}; CPU ms per frame played {per_frame}; {cpu}; "
+            f"probes: {'; '.join(capacity.format_probe(p) for p in doc['probes'])}")
