@@ -216,3 +216,61 @@ def test_a_burst_of_terms_stops_a_node_cleanly(tmp_path) -> None:
         assert out.strip() == "stopped ignoring"
     finally:
         assert procs.stop_all() == []
+
+
+EXIT_SCRIPT = """
+import sys
+import threading
+import time
+
+import zenoh
+
+from camsel.process import run_and_exit
+from camsel.zconf import client_config
+
+inside = threading.Event()
+
+
+def on_sample(sample):
+    inside.set()
+    time.sleep(30)  # one of Zenoh's threads inside Python when the process ends
+
+
+def main():
+    global session, sub
+    session = zenoh.open(client_config([sys.argv[1]]))
+    sub = session.declare_subscriber("camsel/exit/**", on_sample)
+    session.put("camsel/exit/a", b"x")
+    assert inside.wait(20)
+    print("written without a newline", end="")
+    return int(sys.argv[2])
+
+
+run_and_exit(main)
+"""
+
+
+@pytest.mark.parametrize("code", [0, 7])
+def test_a_node_process_exits_with_its_code_whatever_zenohs_threads_do(tmp_path, code) -> None:
+    """A node process ends through ``run_and_exit``: its exit code and everything it wrote come
+    out, and its end does not wait on Zenoh's threads. Here one of them is inside a Python
+    callback, on a session left open, when ``main`` returns: the interpreter's own exit waits on
+    it for good (seen here with zenoh 1.10), and a thread entering Python while the interpreter
+    finalises aborts the process (SIGABRT; seen once, a sim after a router restart)."""
+    with EmbeddedRouter() as r:
+        proc = subprocess.run([sys.executable, "-c", EXIT_SCRIPT, r.endpoint, str(code)],
+                              capture_output=True, text=True, timeout=60)
+    assert (proc.returncode, proc.stdout) == (code, "written without a newline"), proc.stderr[-800:]
+
+
+def test_run_and_exit_gives_the_code_of_an_error_or_a_system_exit() -> None:
+    """An exception: its traceback on stderr and exit 1; ``sys.exit(2)`` (argparse's errors):
+    2; ``sys.exit("words")``: the words on stderr and exit 1; ``None``: 0."""
+    cases = {"raise ValueError('bad input')": (1, "ValueError: bad input"),
+             "sys.exit(2)": (2, ""), "sys.exit('words')": (1, "words"), "return None": (0, "")}
+    for body, (want, err) in cases.items():
+        script = ("import sys\nfrom camsel.process import run_and_exit\n"
+                  f"def main():\n    {body}\nrun_and_exit(main)\n")
+        proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                              timeout=60)
+        assert proc.returncode == want and err in proc.stderr, (body, proc.returncode, proc.stderr)

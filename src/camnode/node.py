@@ -20,7 +20,6 @@ Per frame (dynamic), a handler per message, run on Zenoh's thread:
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -35,6 +34,7 @@ from camsel.clock import Clock
 from camsel.costs import is_static
 from camsel.errors import InputError
 from camsel.geometry import Rig
+from camsel.process import run_and_exit
 from camsel.runspec import TABLE_WAIT_FRACTION
 from camsel.runtime import Node, NodeInputs, parse_ids, token_of
 
@@ -347,4 +347,4 @@ class CamNode(StartUp, Node):
 main = CamNode.main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_and_exit(main)

@@ -12,6 +12,9 @@ import signal
 import sys
 import threading
 import time
+import traceback
+from collections.abc import Callable
+from typing import NoReturn
 
 from camsel import profiling
 from camsel.errors import InputError
@@ -163,3 +166,41 @@ def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format=f"%(asctime)s {name}[{os.getpid()}] %(levelname)s %(message)s")
     return logging.getLogger(name)
+
+
+def exit_process(code: int) -> NoReturn:
+    """End this node process with ``code`` once its session is closed: logging's handlers and
+    stdout / stderr flushed, then ``os._exit``, without the interpreter's finalisation.
+
+    Zenoh's threads outlive a closed session, and a thread that enters Python while the
+    interpreter finalises is made to exit there (``pthread_exit``), which unwinds through Zenoh's
+    Rust frames: glibc aborts the process ("FATAL: exception not rethrown", SIGABRT). A sim that
+    had written its result died so, in a take under load after a router restart, and launch then
+    reported the take as failed. Files a node writes are closed by the node itself.
+    """
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed, or its reader gone: nothing more can be said
+            pass
+    os._exit(code)
+
+
+def run_and_exit(main: Callable[[], int | None]) -> NoReturn:
+    """``main()`` as a node process's entry point, its result the exit code
+    (:func:`exit_process`): ``SystemExit`` (argparse's errors) gives its code; any other
+    exception its traceback on stderr, as the interpreter prints it, and exit 1."""
+    try:
+        code = main()
+    except SystemExit as exc:
+        code = exc.code
+    except BaseException:  # noqa: BLE001 — what the interpreter would have printed and done
+        traceback.print_exc()
+        code = 1
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message"): printed, exit 1
+        print(code, file=sys.stderr)
+        code = 1
+    exit_process(code)

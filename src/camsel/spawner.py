@@ -37,7 +37,7 @@ import sys
 import time
 from typing import IO, Any
 
-from camsel.process import parent_death_signal
+from camsel.process import parent_death_signal, run_and_exit
 
 _PR_SET_CHILD_SUBREAPER = 36
 _MAX_REQUEST = 1 << 20
@@ -214,7 +214,7 @@ def main(argv: list[str]) -> None:
         # A preloaded module (a node) runs its entry point, as its ``__main__`` block does:
         # running it again as ``__main__`` would make a second copy of it beside the preloaded one.
         sys.argv = [getattr(module, "__file__", None) or name, *args]
-        sys.exit(module.main())
+        run_and_exit(module.main)
     sys.argv = [name, *args]
     runpy.run_module(name, run_name="__main__", alter_sys=True)
 

@@ -27,7 +27,6 @@ sent with each frame id.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 import numpy as np
@@ -36,6 +35,7 @@ from camsel import profiling, wire
 from camsel.clock import Clock
 from camsel.costs import is_static
 from camsel.errors import InputError
+from camsel.process import run_and_exit
 from camsel.runspec import DEADLINE_FRACTION
 from camsel.runtime import Node, NodeInputs, token_of
 from coordinator.assemble import assemble_cost_matrix
@@ -334,4 +334,4 @@ class Coordinator(Points, Tables, Reuse, Node):
 main = Coordinator.main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_and_exit(main)

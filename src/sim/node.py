@@ -53,6 +53,7 @@ from camsel import profiling, wire
 from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel.geometry import Rig
+from camsel.process import run_and_exit
 from camsel.rigio import load_rig
 from camsel.runspec import Outputs
 from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser
@@ -179,6 +180,14 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.frames_file = open_out(frames_out, "frames")
         self.trees_file = open_out(trees_out, "trees")
         self.save_trees = trees_out is not None
+
+    def close(self) -> None:
+        """The session, then the frames and trees files if a take that ended in an error left
+        them open (the process exits without the interpreter's finalisation)."""
+        super().close()  # no handler writes to them after this
+        for f in (self.frames_file, self.trees_file):
+            if f is not None:
+                f.close()
 
     def _on_tree(self, key: str, payload: bytes, rx: int) -> None:
         """Score a tree of a frame still awaited (runs on Zenoh's thread, under the lock)."""
@@ -329,4 +338,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_and_exit(main)
