@@ -29,7 +29,7 @@ import numpy as np
 from camsel import wire
 from sim.c3d import RunC3D, marker_labels
 from sim.pacing import OBSERVED_MAX
-from sim.reconstruct import ReconstructionMean, _summary, score_points
+from sim.reconstruct import ReconstructionMean, score_points, score_summary
 
 POINTS_IDLE_S = 0.5  # real time, the take's end: no points for this long, none is coming
 
@@ -94,7 +94,7 @@ class TakePoints:
         self.points_rx = time.monotonic()
         sc = score_points(msg["points"], truth, able, self.params.marker_radius)
         assigned = sc["assigned"]
-        tree = _summary(sc, msg["ray_tests"], int(msg["reconstruct_ms"] * 1e6))
+        tree = score_summary(sc, msg["ray_tests"], int(msg["reconstruct_ms"] * 1e6))
         tree["by_level"] = []  # the points message carries the last level's points only
         self.points_mean.add({"mode": msg["mode"], "tree": tree, "all_pairs": {}, "oracle": {}})
         if self.outputs.result is not None:

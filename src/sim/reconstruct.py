@@ -242,7 +242,10 @@ def score_points(points: np.ndarray, truth: np.ndarray, reconstructable: np.ndar
             "assigned": assigned}
 
 
-def _summary(sc: dict[str, Any], ray_tests: int, ns: int) -> dict[str, Any]:
+def score_summary(sc: dict[str, Any], ray_tests: int, ns: int) -> dict[str, Any]:
+    """One path's scores as they are reported: :func:`score_points`' counts ``sc`` (changed in
+    place: its per-point ``assigned`` and ``errors`` give way to ``rms_mm`` and ``p95_mm``, None
+    without a true positive), the ray tests made and ``ms`` (from ``ns``)."""
     sc.pop("assigned")
     e = sc.pop("errors") * 1e3
     sc["rms_mm"] = float(np.sqrt(np.mean(e * e))) if e.size else None
@@ -276,28 +279,28 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
     t_tree = time.perf_counter_ns() - t0
     by_level = []
     for lv in rec.levels:
-        s = _summary(score_points(lv.points, truth, recon_able, marker_radius), lv.ray_tests, lv.ns)
+        s = score_summary(score_points(lv.points, truth, recon_able, marker_radius), lv.ray_tests, lv.ns)
         s.update(level=lv.level, ray_ray_tests=lv.ray_ray_tests,
                  ray_point_tests=lv.ray_point_tests, point_point_tests=lv.point_point_tests,
                  ray_pairs_considered=lv.considered)
         by_level.append(s)
     sc = score_points(rec.points, truth, recon_able, marker_radius)
     assigned = sc["assigned"]
-    tree_out = _summary(sc, sum(lv.ray_tests for lv in rec.levels), t_tree)
+    tree_out = score_summary(sc, sum(lv.ray_tests for lv in rec.levels), t_tree)
     for k in ("ray_ray_tests", "ray_point_tests", "point_point_tests"):
         tree_out[k] = sum(getattr(lv, k) for lv in rec.levels)
     tree_out["by_level"] = by_level
     t1 = time.perf_counter_ns()
     ap, _, ap_rr, ap_rp = all_pairs(rays, r, mode, labels)
     ap_ns = time.perf_counter_ns() - t1 + t_rays
-    ap_out = _summary(score_points(ap, truth, recon_able, marker_radius), ap_rr + ap_rp, ap_ns)
+    ap_out = score_summary(score_points(ap, truth, recon_able, marker_radius), ap_rr + ap_rp, ap_ns)
     ap_out.update(ray_ray_tests=ap_rr, ray_point_tests=ap_rp)
     t2 = time.perf_counter_ns()
     orc, _ = oracle(rays, images.truth, r)
     or_ns = time.perf_counter_ns() - t2 + t_rays
     out = {"mode": mode, "tree": tree_out,
            "all_pairs": ap_out,
-           "oracle": _summary(score_points(orc, truth, recon_able, marker_radius), 0, or_ns)}
+           "oracle": score_summary(score_points(orc, truth, recon_able, marker_radius), 0, or_ns)}
     if keep_points:
         # A corrected (merged) blob's own ray misses its point by the merge: left out.
         own = np.where(rec.corrected, -1, rec.ray_point)
