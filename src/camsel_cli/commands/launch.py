@@ -224,7 +224,8 @@ def _add_timing_arguments(g: Any) -> None:
                         "default elsewhere)")
     g.add_argument("--tree-timeout", type=float, default=25.0,
                    help="lockstep: seconds the sim waits for a tree before it sends the next "
-                        "frame; it is the lockstep budget; > 0 (default 25)")
+                        "frame; it is the lockstep budget; 3 such waits in a row with no tree at "
+                        "all end the take (the rest skipped as no_trees); > 0 (default 25)")
 
 
 @dataclass
