@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import time
 from dataclasses import dataclass, field
+from typing import NoReturn
 
 import numpy as np
 
@@ -346,5 +347,11 @@ class CamNode(StartUp, Node):
 
 main = CamNode.main
 
-if __name__ == "__main__":
+def entry() -> NoReturn:
+    """The ``camnode`` command (and ``python -m``): :func:`main` as a process, ended by
+    :func:`camsel.process.run_and_exit`."""
     run_and_exit(main)
+
+
+if __name__ == "__main__":
+    entry()

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import NoReturn
 
 import numpy as np
 
@@ -333,5 +334,11 @@ class Coordinator(Points, Tables, Reuse, Node):
 
 main = Coordinator.main
 
-if __name__ == "__main__":
+def entry() -> NoReturn:
+    """The ``coordinator`` command (and ``python -m``): :func:`main` as a process, ended by
+    :func:`camsel.process.run_and_exit`."""
     run_and_exit(main)
+
+
+if __name__ == "__main__":
+    entry()

@@ -45,7 +45,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -337,5 +337,11 @@ def main(argv: list[str] | None = None) -> int:
     return node_main(build_parser(), argv, _build)
 
 
-if __name__ == "__main__":
+def entry() -> NoReturn:
+    """The ``sim`` command (and ``python -m``): :func:`main` as a process, ended by
+    :func:`camsel.process.run_and_exit`."""
     run_and_exit(main)
+
+
+if __name__ == "__main__":
+    entry()
