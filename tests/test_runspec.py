@@ -59,6 +59,11 @@ def test_a_minimal_file_takes_the_defaults() -> None:
     assert lock.budget_ms == 2500.0
     assert default_budget_ms(50.0, "realtime", 9.0) == 60.0
     assert default_budget_ms(50.0, "lockstep", 9.0) == 9000.0
+    # A file that leaves out the timeouts waits as long as `camsel launch` does by default.
+    from camsel_cli.cli import build_parser
+    launch = build_parser().parse_args(["launch"])
+    assert (spec.startup_timeout_s, spec.tree_timeout_s) == \
+        (launch.startup_timeout, launch.tree_timeout) == (180.0, 25.0)
 
 
 def test_relative_paths_are_taken_from_the_files_folder(tmp_path: Path) -> None:

@@ -49,6 +49,10 @@ RELAY_FRACTION = 0.4  # forward exchange: the relay's default bundle time, due +
 MAX_MS, MAX_S, MAX_RATE_HZ = 1e9, 1e6, 1e6  # upper bounds of every duration and rate
 RECONSTRUCT = ("off", *RECONSTRUCT_MODES)  # the take's real reconstruction (RunSpec.reconstruct)
 DEFAULT_BASELINE_FRAMES = 20  # frames the baselines are also run on after the take
+# A spec that leaves them out waits as long as `camsel launch` does by default: a large run's
+# start-up (hundreds of processes on a few cores) and a large lock-step frame both take seconds.
+DEFAULT_STARTUP_TIMEOUT_S = 180.0
+DEFAULT_TREE_TIMEOUT_S = 25.0
 MAX_BASELINE_FRAMES = 1000  # their frames (images, truth) stay in RAM until the take ends
 _W = WorldConfig()
 
@@ -157,8 +161,8 @@ class RunSpec:
     history: int = DEFAULT_HISTORY
     floor: bool = False
     clock: str = "monotonic"
-    startup_timeout_s: float = 60.0
-    tree_timeout_s: float = 5.0
+    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
+    tree_timeout_s: float = DEFAULT_TREE_TIMEOUT_S
     reconstruct: str = "off"
     baseline_frames: int = DEFAULT_BASELINE_FRAMES
     outputs: Outputs = field(default_factory=Outputs)

@@ -60,7 +60,13 @@ from camsel.errors import InputError
 from camsel.files import write_atomic
 from camsel.geometry import Rig, listed
 from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
-from camsel.runspec import DEFAULT_BASELINE_FRAMES, FILE_NAME, RECONSTRUCT
+from camsel.runspec import (
+    DEFAULT_BASELINE_FRAMES,
+    DEFAULT_STARTUP_TIMEOUT_S,
+    DEFAULT_TREE_TIMEOUT_S,
+    FILE_NAME,
+    RECONSTRUCT,
+)
 from camsel.runtime import PARENT_ENV, Presence
 from camsel.spawner import Forked, Spawner
 from camsel.spawner import available as spawner_available
@@ -215,17 +221,19 @@ def _add_timing_arguments(g: Any) -> None:
                         "of neighbour tables this long after the frame's due time with the tables "
                         "it has (at once when all are in), >= 0 and below the table wait (default "
                         "0.4 × the budget)")
-    g.add_argument("--startup-timeout", type=float, default=180.0,
-                   help="seconds to wait for every node to be ready, > 0 (default 180)")
+    g.add_argument("--startup-timeout", type=float, default=DEFAULT_STARTUP_TIMEOUT_S,
+                   help="seconds to wait for every node to be ready, > 0 (default "
+                        f"{DEFAULT_STARTUP_TIMEOUT_S:g})")
     g.add_argument("--spawn", choices=("fork", "exec"), default="fork",
                    help="how node processes start: fork (the default, Linux: as forks of one "
                         "process that imported numpy, zenoh and the node modules once, about 0.3 s "
                         "of CPU less per process) or exec (a new Python interpreter each; the "
                         "default elsewhere)")
-    g.add_argument("--tree-timeout", type=float, default=25.0,
+    g.add_argument("--tree-timeout", type=float, default=DEFAULT_TREE_TIMEOUT_S,
                    help="lockstep: seconds the sim waits for a tree before it sends the next "
                         "frame; it is the lockstep budget; 3 such waits in a row with no tree at "
-                        "all end the take (the rest skipped as no_trees); > 0 (default 25)")
+                        "all end the take (the rest skipped as no_trees); > 0 (default "
+                        f"{DEFAULT_TREE_TIMEOUT_S:g})")
 
 
 @dataclass
