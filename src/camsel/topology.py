@@ -306,6 +306,9 @@ ROUTES: tuple[Route, ...] = (
     Route("stats", "stats/<role>/<id>", "query", "camnode", ("sim",), None, "camera's report"),
     Route("stats", "stats/<role>/<id>", "query", "coordinator", ("sim", "camnode"), None,
           "its report (a camnode's and the sim's learn the coordinator's session by it)"),
+    Route("stats", "stats/<role>/<id>", "query", "sim", (), None,
+          "the take so far: messages, drops, frames sent and skipped by reason, the last frames' "
+          "stamps (for an operator's tools)"),
     Route("stats", "stats/<role>/<id>", "put", "camnode", (), None, "final report, on stop"),
     Route("stats", "stats/<role>/<id>", "put", "coordinator", (), None, "final report, on stop"),
     Route("scene", "scene", "query", "sim", (), None,

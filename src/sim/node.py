@@ -72,6 +72,9 @@ PACES = wire.PACES
 # The coordinator's own start-up wait may run to the full start-up timeout (a camera absent): the
 # sim waits this much longer for it.
 COORDINATOR_MARGIN_S = 60.0
+# The columns of the sim's stamp ring, as its report names them: stamps in ns (0: not reached)
+# and each frame's partial flags.
+SIM_STAGES = ("due", "frame_pub", "tree_rx", "partial")
 
 
 class Sim(TakePoints, Pacing, TakeReport, Node):
@@ -240,6 +243,7 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.subscribe("control", wire.control_key(run), self._on_control)
         for rig in (False, True):  # a view's live scene: built only when asked, from self.scene
             self.queryable("scene", wire.scene_key(run, rig), lambda rig=rig: self._scene_reply(rig))
+        self.declare_reports()
         self.token("alive", wire.alive_key(run, "sim", 0))
         presence = self.presence("ready", wire.ready_wildcard(run), self._on_ready)
         t0 = time.monotonic()
@@ -265,6 +269,16 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.rss_ready_mb = profiling.vmrss_mb()
         self.log.info("ready: %d camnode processes host %d cameras", len(self.hosts),
                       sum(c.size for c in self.hosts))
+
+    def report(self, ident: int = 0) -> bytes:
+        """The take so far (``stats/sim/0``, for an operator's tools): the counters (messages by
+        kind, drops by reason, ``skipped:<reason>``), CPU and memory, and for the last
+        ``history`` frames sent their due, send and tree-in stamps and partial flags
+        (:data:`camsel.profiling.PARTIAL_MISSING`, ``PARTIAL_ROWS``)."""
+        with self.lock:
+            frames, table = self.ring.window(self.ring.table[:, 1] > 0)
+            counters = {**self.counters(), **{f"skipped:{k}": v for k, v in self.skipped.items()}}
+            return self.stamps_report(ident, SIM_STAGES, frames, table, counters)
 
     def _scene_reply(self, with_rig: bool) -> bytes | None:
         if self.scene is None:

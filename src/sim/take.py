@@ -135,7 +135,9 @@ class TakeReport:
         """Every node's report (queryables ``stats/<role>/<id>``), keyed by ``role/id``: asked
         again, for at most 10 s, until every ready camera and the coordinator (if up) have
         answered, so a reply missing from one get is not a report lost."""
-        def covers(msg: dict[str, Any]) -> list[int]:  # camera j, or −1 for the coordinator
+        # Camera j, or −1 for the coordinator; the sim's own reply (its queryable answers this get
+        # too) covers nothing and is left out.
+        def covers(msg: dict[str, Any]) -> list[int]:
             role = msg.get("role")
             return [int(msg["ident"])] if role == "camnode" else [-1] if role == "coordinator" else []
 
