@@ -172,11 +172,11 @@ def exit_process(code: int) -> NoReturn:
     """End this node process with ``code`` once its session is closed: logging's handlers and
     stdout / stderr flushed, then ``os._exit``, without the interpreter's finalisation.
 
-    Zenoh's threads outlive a closed session, and a thread that enters Python while the
-    interpreter finalises is made to exit there (``pthread_exit``), which unwinds through Zenoh's
-    Rust frames: glibc aborts the process ("FATAL: exception not rethrown", SIGABRT). A sim that
-    had written its result died so, in a take under load after a router restart, and launch then
-    reported the take as failed. Files a node writes are closed by the node itself.
+    Zenoh's threads outlive a closed session. One that enters Python while the interpreter
+    finalises is made to exit there (``pthread_exit``), which unwinds through Zenoh's Rust frames,
+    and glibc aborts the process ("FATAL: exception not rethrown", SIGABRT) after its work is
+    done; one still inside Python when ``main`` returns keeps the interpreter's exit waiting.
+    Files a node writes are closed by the node itself.
     """
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
