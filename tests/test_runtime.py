@@ -254,9 +254,9 @@ run_and_exit(main)
 def test_a_node_process_exits_with_its_code_whatever_zenohs_threads_do(tmp_path, code) -> None:
     """A node process ends through ``run_and_exit``: its exit code and everything it wrote come
     out, and its end does not wait on Zenoh's threads. Here one of them is inside a Python
-    callback, on a session left open, when ``main`` returns: the interpreter's own exit waits on
-    it for good (seen here with zenoh 1.10), and a thread entering Python while the interpreter
-    finalises aborts the process (SIGABRT; seen once, a sim after a router restart)."""
+    callback, on a session left open, when ``main`` returns: the interpreter's own exit would
+    wait on it for good (zenoh 1.10), and a thread entering Python while the interpreter
+    finalises would abort the process (SIGABRT)."""
     with EmbeddedRouter() as r:
         proc = subprocess.run([sys.executable, "-c", EXIT_SCRIPT, r.endpoint, str(code)],
                               capture_output=True, text=True, timeout=60)
