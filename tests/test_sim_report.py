@@ -4,6 +4,7 @@ tool asks for it."""
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,13 +36,14 @@ def _ask(session: zenoh.Session, run: str) -> list[dict]:
 
 @pytest.mark.integration
 def test_a_running_takes_sim_answers_with_the_take_so_far(tmp_path: Path) -> None:
-    """Mid-take (4 cameras, 20 Hz, 120 frames, secured), a get on ``stats/sim/0`` with the
+    """Mid-take (4 cameras, 20 Hz, 200 frames, secured), a get on ``stats/sim/0`` with the
     operator's credentials has one reply: the sim's report, valid as any node's. Its counters
     (frames sent, skips by reason) agree with its own stamps of the frames sent (each sent, at or after
     its due time; a tree in after its frame went out), and a later answer has sent more. At the
     end, results.json counts the sim once (its own reply to the end-of-take get is not taken
-    for another node's report)."""
-    run, frames = "simstats", 120
+    for another node's report). `camsel status` of the run folder says the same mid-take, with
+    every node answering, and says the take is over once it is."""
+    run, frames = "simstats", 200
     out = tmp_path / "take"
     procs = Procs()
     try:
@@ -82,10 +84,75 @@ def test_a_running_takes_sim_answers_with_the_take_so_far(tmp_path: Path) -> Non
                 # Every frame up to the newest sent was sent or skipped (and perhaps a few after).
                 assert c["tx:frame"] + sum(v for k, v in c.items() if k.startswith("skipped:")) \
                     >= f[-1] + 1
+            # `camsel status` asks the same, and the nodes: all 5 answer, mid-take.
+            status = subprocess.run([sys.executable, "-m", "camsel_cli.cli", "status", str(out),
+                                     "--json"], capture_output=True, text=True, timeout=60,
+                                    cwd=REPO)
+            assert status.returncode == 0, status.stderr
+            doc = json.loads(status.stdout)  # (a 10 s take: still running, ~1 s in)
+            assert doc["running"] and doc["run"] == run, doc
+            assert doc["sim"]["frames_sent"] >= later["counters"]["tx:frame"]
+            assert sorted(doc["nodes"]) == [*(f"camnode/{j}" for j in range(4)), "coordinator/0"]
             assert launch.wait(timeout=90) == 0, (tmp_path / "launch.txt").read_text()[-2000:]
     finally:
         assert procs.stop_all() == []
+    over = subprocess.run([sys.executable, "-m", "camsel_cli.cli", "status", str(out)],
+                          capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert over.returncode == 0 and over.stdout.strip() == \
+        f"take {run} is over: {out / 'results.json'}", over
     result = json.loads((out / "results.json").read_text())
     assert result["status"] == "complete"
     assert [k for k in result["processes"]["cpu_s"] if k.startswith("sim")] == ["sim"]
     assert result["drops"]["reports_received"] == 5  # 4 cameras and the coordinator
+
+
+def test_status_reads_the_sims_report_in_a_takes_words() -> None:
+    """`camsel status`'s reading of a sim report, worked by hand: 5 frames sent, 1 skipped
+    (behind); of the frames held, frames 0 and 1 whole (round trips 2 and 4 ms), 2 with a
+    camera missing (6 ms), 3 with partial rows (8 ms), 4 without a tree yet."""
+    from camsel.profiling import PARTIAL_MISSING, PARTIAL_ROWS
+    from camsel_cli.commands.status import _lines, _sim_state
+
+    ms = 1_000_000
+    pub = np.array([10, 20, 30, 40, 50]) * ms
+    rx = pub + np.array([2, 4, 6, 8, 0]) * ms
+    rx[4] = 0
+    flags = [0, 0, PARTIAL_MISSING, PARTIAL_ROWS, 0]
+    table = np.stack([pub, pub, rx, flags], axis=1)
+    rep = {"stages": ["due", "frame_pub", "tree_rx", "partial"], "frames": np.array([0, 1, 2, 3, 5]),
+           "table": table, "cpu_s": 1.5,
+           "counters": {"tx:frame": 5, "rx:tree": 4, "skipped:behind": 1, "skipped:stopped": 0,
+                        "drop:tree/unexpected": 2}}
+    got = _sim_state(rep)
+    assert (got["frames_sent"], got["trees_in"], got["newest_frame"]) == (5, 4, 5)
+    assert got["skipped"] == {"behind": 1} and got["drops"] == {"tree/unexpected": 2}
+    w = got["window"]
+    assert (w["frames"], w["whole"], w["cameras_missing"], w["partial_rows"], w["no_tree_yet"]) \
+        == (5, 2, 1, 1, 1)
+    assert w["round_trip_p50_ms"] == 5.0  # the median of 2, 4, 6, 8
+    text = "\n".join(_lines("r1", "tcp/127.0.0.1:7447", got,
+                            {"camnode/0": {"counters": {}}, "coordinator/0": {"counters": {}}}))
+    assert "sim: 5 frames sent, 1 skipped (behind 1), 4 trees in" in text
+    assert "2 whole trees, 1 with cameras missing, 1 with partial rows, 1 without a tree yet" in text
+    assert "nodes answering: 1 camera(s) (0) and the coordinator" in text
+
+
+def test_status_bad_arguments_are_one_line_errors(tmp_path: Path, capsys) -> None:
+    """Each bad way to name a take: exit 2 and one line saying what is wrong."""
+    from camsel_cli.cli import main
+
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "router.json").write_text("{not json")
+    cases = [(["status"], "give a run folder, or --connect and --run"),
+             (["status", str(tmp_path), "--run", "r1"], "not both"),
+             (["status", "--connect", "tcp/127.0.0.1:7447"], "give a run folder, or --connect"),
+             (["status", str(tmp_path / "none")], "is not a directory"),
+             (["status", str(tmp_path / "empty")], "is not the folder of a take"),
+             (["status", str(tmp_path / "broken")], "is not the folder of a take"),
+             (["status", "--connect", "tcp/127.0.0.1:7447", "--run", "bad/id"], "run")]
+    for argv, words in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("camsel status: error: ") and words in err and "\n" not in err, \
+            (argv, err)

@@ -19,7 +19,7 @@ from camsel_cli import project
 from camsel_cli.commands.record import add_record_argument
 
 COMMANDS = ("rig", "costs", "tree", "simulate", "experiment", "launch", "capacity", "router",
-            "profile", "topology", "secure", "report", "view", "record", "init")
+            "profile", "topology", "secure", "report", "view", "status", "record", "init")
 
 RECORDS = ("launch", "simulate")  # --record FILE.rrd: the take as a Rerun recording at its end
 
