@@ -92,6 +92,7 @@ def test_a_running_takes_sim_answers_with_the_take_so_far(tmp_path: Path) -> Non
             doc = json.loads(status.stdout)  # (a 10 s take: still running, ~1 s in)
             assert doc["running"] and doc["run"] == run, doc
             assert doc["sim"]["frames_sent"] >= later["counters"]["tx:frame"]
+            assert doc["sim"]["take_frames"] == later["take_frames"] == frames
             assert sorted(doc["nodes"]) == [*(f"camnode/{j}" for j in range(4)), "coordinator/0"]
             assert launch.wait(timeout=90) == 0, (tmp_path / "launch.txt").read_text()[-2000:]
     finally:
@@ -107,7 +108,7 @@ def test_a_running_takes_sim_answers_with_the_take_so_far(tmp_path: Path) -> Non
 
 
 def test_status_reads_the_sims_report_in_a_takes_words() -> None:
-    """`camsel status`'s reading of a sim report, worked by hand: 5 frames sent, 1 skipped
+    """`camsel status`'s reading of a sim report, worked by hand: 5 of 40 frames sent, 1 skipped
     (behind); of the frames held, frames 0 and 1 whole (round trips 2 and 4 ms), 2 with a
     camera missing (6 ms), 3 with partial rows (8 ms), 4 without a tree yet."""
     from camsel.profiling import PARTIAL_MISSING, PARTIAL_ROWS
@@ -120,7 +121,7 @@ def test_status_reads_the_sims_report_in_a_takes_words() -> None:
     flags = [0, 0, PARTIAL_MISSING, PARTIAL_ROWS, 0]
     table = np.stack([pub, pub, rx, flags], axis=1)
     rep = {"stages": ["due", "frame_pub", "tree_rx", "partial"], "frames": np.array([0, 1, 2, 3, 5]),
-           "table": table, "cpu_s": 1.5,
+           "table": table, "cpu_s": 1.5, "take_frames": 40,
            "counters": {"tx:frame": 5, "rx:tree": 4, "skipped:behind": 1, "skipped:stopped": 0,
                         "drop:tree/unexpected": 2}}
     got = _sim_state(rep)
@@ -132,7 +133,7 @@ def test_status_reads_the_sims_report_in_a_takes_words() -> None:
     assert w["round_trip_p50_ms"] == 5.0  # the median of 2, 4, 6, 8
     text = "\n".join(_lines("r1", "tcp/127.0.0.1:7447", got,
                             {"camnode/0": {"counters": {}}, "coordinator/0": {"counters": {}}}))
-    assert "sim: 5 frames sent, 1 skipped (behind 1), 4 trees in" in text
+    assert "sim: 5 of 40 frames sent, 1 skipped (behind 1), 4 trees in" in text
     assert "2 whole trees, 1 with cameras missing, 1 with partial rows, 1 without a tree yet" in text
     assert "nodes answering: 1 camera(s) (0) and the coordinator" in text
 

@@ -271,17 +271,18 @@ class Node:
         self.rss_ready_mb = profiling.vmrss_mb()
 
     def stamps_report(self, ident: int, stages: tuple[str, ...], frames: Any, table: Any,
-                      counters: dict[str, int], process: bool = True) -> bytes:
+                      counters: dict[str, int], process: bool = True,
+                      more: dict[str, Any] | None = None) -> bytes:
         """Node ``ident``'s report (docs/protocol.md §9): ``table`` (F, len(stages)) int64 values
         of its last ``frames`` (F,); with ``process``, the process's CPU and memory too (peak;
         VmRSS at ready, now and every few hundred frames) — true for one node of a process only,
-        so sums over reports count each process once."""
-        extra: dict[str, Any] = {}
+        so sums over reports count each process once; ``more``: the role's own fields."""
+        extra: dict[str, Any] = dict(more or {})
         cpu = rss = ready = 0.0
         if process:
             cpu, rss, ready = cpu_seconds(), rss_mb(), self.cpu_ready_s
-            extra = {"rss_ready_mb": self.rss_ready_mb, "rss_end_mb": profiling.vmrss_mb(),
-                     "rss_trace": self.rss_trace.points()}
+            extra.update(rss_ready_mb=self.rss_ready_mb, rss_end_mb=profiling.vmrss_mb(),
+                         rss_trace=self.rss_trace.points())
         msg = wire.make_report(self.run, self.role, ident, counters, cpu, rss, stages, frames,
                                table, cpu_ready_s=ready)
         if self.records is not None:

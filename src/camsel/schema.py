@@ -321,6 +321,8 @@ _REPORT = Group((
         "128 points), `[frame, MiB]` (not checked)", kind="list of [int, number], optional"),
     Doc("history", "the most frames of stamps the node keeps (`--history`; not checked)",
         kind="int ≥ 1, optional"),
+    Doc("take_frames", "the sim's report only: frames in the take (not checked)",
+        kind="int ≥ 1, optional"),
     StrList("stages", "column names of `table`", bind="S", what="report field"),
     Array("frames", "ascending frame ids this node has a record of: its last `history` frames "
           "at most", dtype="<i8", shape=("F",)),

@@ -272,13 +272,14 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
 
     def report(self, ident: int = 0) -> bytes:
         """The take so far (``stats/sim/0``, for an operator's tools): the counters (messages by
-        kind, drops by reason, ``skipped:<reason>``), CPU and memory, and for the last
-        ``history`` frames sent their due, send and tree-in stamps and partial flags
-        (:data:`camsel.profiling.PARTIAL_MISSING`, ``PARTIAL_ROWS``)."""
+        kind, drops by reason, ``skipped:<reason>``), CPU and memory, the take's length
+        (``take_frames``), and for the last ``history`` frames sent their due, send and tree-in
+        stamps and partial flags (:data:`camsel.profiling.PARTIAL_MISSING`, ``PARTIAL_ROWS``)."""
         with self.lock:
             frames, table = self.ring.window(self.ring.table[:, 1] > 0)
             counters = {**self.counters(), **{f"skipped:{k}": v for k, v in self.skipped.items()}}
-            return self.stamps_report(ident, SIM_STAGES, frames, table, counters)
+            return self.stamps_report(ident, SIM_STAGES, frames, table, counters,
+                                      more={"take_frames": self.params.frames})
 
     def _scene_reply(self, with_rig: bool) -> bytes | None:
         if self.scene is None:

@@ -93,7 +93,9 @@ def _sim_state(rep: dict[str, Any]) -> dict[str, Any]:
     rx, pub, flags = col["tree_rx"], col["frame_pub"], col["partial"]
     trip = (rx - pub)[rx > 0] / 1e6
     frames = np.asarray(rep["frames"], dtype=np.int64)
+    total = rep.get("take_frames")
     return {
+        "take_frames": int(total) if isinstance(total, int) and total > 0 else None,
         "frames_sent": int(c.get("tx:frame", 0)), "trees_in": int(c.get("rx:tree", 0)),
         "newest_frame": int(frames[-1]) if frames.size else None,
         "skipped": {k.split(":", 1)[1]: int(v) for k, v in c.items()
@@ -122,7 +124,8 @@ def _lines(run: str, endpoint: str, sim: dict[str, Any] | None,
         skipped = sum(sim["skipped"].values())
         by = sorted(sim["skipped"].items(), key=lambda kv: -kv[1])
         why = f" ({', '.join(f'{k} {v}' for k, v in by)})" if skipped else ""
-        out.append(f"sim: {sim['frames_sent']} frames sent, {skipped} skipped{why}, "
+        of = "" if sim["take_frames"] is None else f" of {sim['take_frames']}"
+        out.append(f"sim: {sim['frames_sent']}{of} frames sent, {skipped} skipped{why}, "
                    f"{sim['trees_in']} trees in; newest frame sent {sim['newest_frame']}; "
                    f"{sim['cpu_s']:g} s of CPU")
         w = sim["window"]
