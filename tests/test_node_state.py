@@ -299,13 +299,23 @@ def test_a_camera_down_is_not_awaited_until_its_ready_token_is_back(world) -> No
     np.testing.assert_array_equal(rows["rows"][0], want)
 
 
-def test_an_input_before_the_camera_is_ready_is_skipped(world) -> None:
+def test_inputs_before_the_camera_is_ready_wait_the_newest_only(world) -> None:
+    """A camera restarting mid-take gets inputs before it is ready: nothing is sent then; the
+    newest is handled once it is ready (its table goes out: whoever saw the ready token before
+    that frame awaits it), and the older ones are counted as skipped (``skip:starting``)."""
     _, _, frame = world
     node = camnode(world, [1])
     node.is_ready = False
     now = wire.now_ns()
-    node._on_input(wire.input_key(RUN, 1), input_of(frame, 0, [1], now, 10 * MS), now)
+    for t in (3, 4):
+        node._on_input(wire.input_key(RUN, 1), input_of(frame, t, [1], now, 10**12), now)
     assert node.stats["skip:starting"] == 1 and node.tables_pub.sent == []
+    node.is_ready = True
+    node.take_held_input()
+    (sent,) = node.tables_pub.sent
+    assert sent["frame"] == 4 and node.stats["frames"] == 1
+    node.take_held_input()  # held once: nothing more
+    assert len(node.tables_pub.sent) == 1
 
 
 def test_old_frames_are_pruned_and_their_tables_refused(world) -> None:

@@ -104,6 +104,9 @@ class CamNode(StartUp, Node):
         self.stats = {"frames": 0, "tables": 0, "rows": 0, "rows_partial": 0, "trees": 0,
                       "skip:expired": 0, "skip:stale": 0, "skip:starting": 0}
         self.is_ready = False
+        # The newest input that came while starting (a restart mid-take): handled once ready,
+        # since a process that saw this camera's ready token before that frame may await it.
+        self.held_input: tuple[str, bytes, int] | None = None
 
     @classmethod
     def from_inputs(cls, inputs: NodeInputs, args: argparse.Namespace) -> CamNode:
@@ -200,8 +203,10 @@ class CamNode(StartUp, Node):
         if not self.gate.admit(t, rx, due):  # not a frame the sim can have sent: not the newest
             self.drops.drop("input/future", f"frame {t}, newest {self.gate.newest}")
             return
-        if not self.is_ready:  # still starting: nobody awaits this camera's table yet
-            self.stats["skip:starting"] += 1
+        if not self.is_ready:  # still starting: kept, the newest only, for once it is ready
+            if self.held_input is not None:
+                self.stats["skip:starting"] += 1
+            self.held_input = (key, payload, rx)
             return
         slot = self._slot(t, due, budget)
         if slot is None or slot.own_done:
@@ -242,6 +247,17 @@ class CamNode(StartUp, Node):
         slot.rec["input_cpu_ns"] = time.thread_time_ns() - cpu0
         if not self._try_rows(t, slot):
             self.wake_at(slot.wait_until)
+
+    def take_held_input(self) -> None:
+        """Once ready: the newest input that came while starting, handled as if it came now
+        (too late for its frame's table wait: ``skip:expired``; a frame long gone: ``skip:stale``).
+        The coordinator, the relay or a neighbour may have seen this camera's ready token before
+        that frame and await its table and rows: without them the frame waited out its deadline
+        (in lock-step, seconds) and listed the camera late, not absent."""
+        with self.lock:
+            held, self.held_input = self.held_input, None
+            if held is not None:
+                self._on_input(*held)
 
     def _take_tables(self, slot: Slot, msg: dict, rx: int) -> None:
         for k, table in wire.split_tables(msg).items():

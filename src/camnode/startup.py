@@ -107,6 +107,7 @@ class StartUp:
             self.is_ready = True
         for j in self.ids:
             self.token("ready", wire.ready_key(run, "camnode", j))
+        self.take_held_input()
         degrees = [len(self.nbrs[j]) for j in self.ids]
         self.log.info("ready: cameras %s, neighbours %d..%d, needs %d other cameras' tables, "
                       "cost %s, exchange %s", self.ids[:8], min(degrees), max(degrees),
