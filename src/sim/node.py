@@ -103,9 +103,9 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.save_trees = save_trees
         # Full per-frame detail of the last `history` frames, indexed by frame id; every frame
         # is tallied (take, windows) as it leaves them: fixed memory however long the take.
-        self.ring = profiling.StampRing(min(params.frames, history), 4)
+        self.ring = profiling.StampRing(min(params.frames, history), len(SIM_STAGES))
         self.due, self.pub, self.tree_rx, self.partial = (
-            profiling.RingColumn(self.ring.table[:, k]) for k in range(4))
+            profiling.RingColumn(self.ring.table[:, k]) for k in range(len(SIM_STAGES)))
         self.period_ns = int(1e9 / rate)
         self.tally = profiling.TakeTally(self.budget_ns, self.period_ns)
         self.admission = Admission(self.budget_ns, self.period_ns)
@@ -130,7 +130,6 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.ready_cams: set[int] = set()  # camnodes whose ready token is up
         self.coordinator_lost = False  # it went and did not come back within the start-up timeout
         self.trees_heard = 0  # tree messages of this run decoded, expected or not
-        self.trees_stopped = False  # lock-step ended early: no tree came back for several timeouts
         self.playing = False
         self.next_frame = 0
         self.hosts: list[np.ndarray] = []
@@ -276,7 +275,7 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         (``take_frames``), and for the last ``history`` frames sent their due, send and tree-in
         stamps and partial flags (:data:`camsel.profiling.PARTIAL_MISSING`, ``PARTIAL_ROWS``)."""
         with self.lock:
-            frames, table = self.ring.window(self.ring.table[:, 1] > 0)
+            frames, table = self.ring.window(self.pub.data > 0)  # the frames sent
             counters = {**self.counters(), **{f"skipped:{k}": v for k, v in self.skipped.items()}}
             return self.stamps_report(ident, SIM_STAGES, frames, table, counters,
                                       more={"take_frames": self.params.frames})

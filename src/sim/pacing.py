@@ -174,8 +174,12 @@ class Pacing:
         self.log.error("no tree came back for %d frames in a row (%g s each, the tree timeout) with "
                        "the coordinator up: the take ends at frame %d", SILENT_WAITS,
                        self.tree_timeout_s, t)
-        self.trees_stopped = True
         self._skip(t, "no_trees", self.params.frames - t)
+
+    @property
+    def trees_stopped(self) -> bool:
+        """Lock-step ended early (:meth:`_trees_stopped`): frames were skipped as ``no_trees``."""
+        return self.skipped["no_trees"] > 0
 
     def _play_realtime(self, source: Any, first: Frame) -> None:
         """Frame 0 alone (:meth:`_first_alone`), then frame t is due at t0 + t × period whatever
