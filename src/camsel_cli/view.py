@@ -39,6 +39,7 @@ from camsel.runtime import Presence, parent_death_signal
 from camsel.zconf import client_config, open_error
 from camsel_cli.replay import Replay, point_overlay
 from camsel_cli.report import camera_pairs, level_figures, scene_figure, templates
+from camsel_cli.runfolder import take_router
 from camsel_cli.signals import StopSignals
 
 HOST = "127.0.0.1"  # never another address: the page can start processes
@@ -444,17 +445,13 @@ class Take:
         """The router endpoint once launch has written DIR/router.json; InputError if the child
         exits or the file does not come in time."""
         deadline = time.monotonic() + timeout_s
-        path = self.out / "router.json"
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise InputError(f"camsel launch exited ({self.proc.returncode}): {self.last_line()}")
-            try:
-                info = json.loads(path.read_text())
-                if info.get("run") == self.run:
-                    self.auth = info.get("auth")  # a secured take: its operator's credentials
-                    return str(info["endpoint"])
-            except (OSError, ValueError, KeyError):
-                pass
+            got = take_router(self.out)
+            if got is not None and got[1] == self.run:
+                self.auth = got[2]  # a secured take: its operator's credentials
+                return got[0]
             await asyncio.sleep(0.1)
         raise InputError(f"camsel launch wrote no router.json in {timeout_s:.0f} s")
 

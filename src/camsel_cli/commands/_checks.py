@@ -45,6 +45,7 @@ from camsel.runspec import (
 from camsel.runtime import parse_ids
 from camsel.zconf import check_endpoint
 from camsel_cli.commands._params import params_from_args, resolve_rate
+from camsel_cli.runfolder import ROUTER_JSON
 from sim.limits import check_memory, launch_needs
 from sim.simulate import RunParams, make_rig
 
@@ -60,7 +61,7 @@ SIM_RESULT, FRAMES_FILE, TREES_FILE = "sim-result.json", "frames.jsonl", "trees.
 RIG_FILE = "rig.json"
 # What a launch writes into its output directory; a reused directory has these moved aside.
 RUN_OUTPUTS = ("results.json", "levels.csv", "latency.csv", SIM_RESULT, FRAMES_FILE, TREES_FILE,
-               "router.json", "topology.json", "pids.json", RIG_FILE, FILE_NAME, "logs", "auth",
+               ROUTER_JSON, "topology.json", "pids.json", RIG_FILE, FILE_NAME, "logs", "auth",
                "report.html", "markers.c3d", "truth.c3d")  # the C3D files: sim.c3d.C3D_FILES
 # RunSpec settings whose launch option has another name (every other one: the option of its name).
 SPEC_OPTIONS = {"startup_timeout_s": "startup_timeout", "tree_timeout_s": "tree_timeout"}

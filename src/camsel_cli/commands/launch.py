@@ -85,6 +85,7 @@ from camsel_cli.commands._params import add_run_arguments, check_rig
 from camsel_cli.fault_events import event_lines
 from camsel_cli.progress import TakeProgress
 from camsel_cli.progress import enabled as progress_enabled
+from camsel_cli.runfolder import ROUTER_JSON
 from sim.pacing import SILENT_WAITS
 from sim.simulate import format_levels_table
 
@@ -599,7 +600,7 @@ def _announce(endpoint: str, args: argparse.Namespace, plan: LaunchPlan, echo: b
     sends and who receives them: camsel.topology), and one line on stderr."""
     out, run = plan.out, plan.run
     operator = None if auth is None else str(auth[security.OPERATOR].resolve())
-    write_atomic(out / "router.json", json.dumps(
+    write_atomic(out / ROUTER_JSON, json.dumps(
         {"endpoint": endpoint, "run": run, "embedded": args.router is None,
          "secured": auth is not None, "auth": operator}) + "\n")
     routes = topology.as_dicts(args.exchange)

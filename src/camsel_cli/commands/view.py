@@ -32,6 +32,7 @@ import uvicorn
 
 from camsel import wire
 from camsel.errors import InputError
+from camsel_cli.runfolder import take_router
 from camsel_cli.view import HOST, Hub, bind_local, finished_run, server_config
 
 HELP = "web page of a take (127.0.0.1): live, or replayed from its run folder; a form starts one"
@@ -82,13 +83,12 @@ def _open_run_dir(hub: Hub, run_dir: Path) -> str:
         if not hub.load_replay(run_dir, None) or hub.replay is None:
             raise InputError(f"{run_dir}: {hub.ended or 'no take to replay'}")
         return f"replay of {run_dir} ({hub.replay.frames} frames)"
-    try:
-        info = json.loads((run_dir / "router.json").read_text())
-        endpoint, run_id = str(info["endpoint"]), wire.check_run(str(info["run"]))
-    except (OSError, ValueError, KeyError, TypeError):
+    got = take_router(run_dir)
+    if got is None:
         raise InputError(f"{run_dir} is not a run folder: no results.json, and no router.json of "
-                         "a running take") from None
-    hub.watch(endpoint, run_id, info.get("auth"))  # a secured take: its operator's credentials
+                         "a running take")
+    endpoint, run_id, auth = got
+    hub.watch(endpoint, run_id, auth)  # a secured take: its operator's credentials
     hub.follow(run_dir, run_id)
     return f"run {run_id} on {endpoint}, live; its replay when it ends"
 
