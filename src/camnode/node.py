@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import time
 from dataclasses import dataclass, field
-from typing import NoReturn
 
 import numpy as np
 
@@ -35,7 +34,6 @@ from camsel.clock import Clock
 from camsel.costs import is_static
 from camsel.errors import InputError
 from camsel.geometry import Rig
-from camsel.process import run_and_exit
 from camsel.runspec import TABLE_WAIT_FRACTION
 from camsel.runtime import Node, NodeInputs, parse_ids, token_of
 
@@ -362,11 +360,7 @@ class CamNode(StartUp, Node):
 
 
 main = CamNode.main
-
-def entry() -> NoReturn:
-    """The ``camnode`` command (and ``python -m``): :func:`main` as a process, ended by
-    :func:`camsel.process.run_and_exit`."""
-    run_and_exit(main)
+entry = CamNode.entry
 
 
 if __name__ == "__main__":

@@ -8,13 +8,16 @@ validation, with any failure counted under ``<kind>/<reason>``.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from typing import Any
 
 from camsel.codec import WireError, decode
 from camsel.schema import max_payload, validate
 from camsel.topology import PER_CAMERA_KINDS, PER_HOST_KINDS, parse_id
 
-__all__ = ["DropCounter", "decode_validated", "decode_or_drop"]
+__all__ = ["COUNTER_PREFIX", "DropCounter", "decode_validated", "decode_or_drop", "report_drops"]
+
+COUNTER_PREFIX = "drop:"  # a node report's counter of drops: ``drop:<kind>/<reason>``
 
 
 class DropCounter:
@@ -47,6 +50,12 @@ class DropCounter:
     def as_dict(self) -> dict[str, int]:
         """Reason → count (a copy, sorted by reason)."""
         return dict(sorted(self._counts.items()))
+
+
+def report_drops(counters: Mapping[str, int]) -> dict[str, int]:
+    """The drops among a node report's ``counters``, by reason (:data:`COUNTER_PREFIX` off)."""
+    n = len(COUNTER_PREFIX)
+    return {k[n:]: v for k, v in counters.items() if k.startswith(COUNTER_PREFIX)}
 
 
 def decode_validated(payload: bytes | bytearray | memoryview, kind: str,

@@ -21,13 +21,14 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
 import zenoh
 
 from camsel import profiling, topology, wire
 from camsel.argparsing import Parser
 from camsel.clock import Clock
+from camsel.drops import COUNTER_PREFIX
 from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.process import (  # noqa: F401 — the runtime's names, where they always were
@@ -41,6 +42,7 @@ from camsel.process import (  # noqa: F401 — the runtime's names, where they a
     parent_death_signal,
     parse_ids,
     rss_mb,
+    run_and_exit,
     setup_logging,
 )
 from camsel.runspec import RunSpec
@@ -247,6 +249,12 @@ class Node:
     def main(cls, argv: list[str] | None = None) -> int:
         """The role's process from its command line to its exit code (:func:`node_main`)."""
         return node_main(cls.parser(), argv, cls.from_inputs)
+
+    @classmethod
+    def entry(cls) -> NoReturn:
+        """The role's command (and ``python -m``): :meth:`main` as a process, ended by
+        :func:`camsel.process.run_and_exit`."""
+        run_and_exit(cls.main)
 
     # ---- life cycle (node_main) ------------------------------------------------------------
     def idents(self) -> list[int]:
@@ -623,9 +631,8 @@ class Node:
     def _declare_again(self) -> None:
         """Once the link to the router is back, declare every subscriber and queryable again.
         Zenoh re-declares a session's state on the new link by itself; this is a defence for a
-        declaration made while the old link was being torn down (a sim that started at the
-        moment a dozen leases ran out at once got no tree in the whole take, while the camnodes
-        got every one; not reproduced since)."""
+        declaration made while the old link was being torn down, which the router may never
+        have taken."""
         with self._redeclare_lock:
             if self._closing:
                 return
@@ -709,7 +716,8 @@ class Node:
 
     def counters(self) -> dict[str, int]:
         """Message counts by direction and kind, and drops by reason (``drop:<reason>``)."""
-        return {**self.counts, **{f"drop:{k}": v for k, v in self.drops.as_dict().items()}}
+        return {**self.counts,
+                **{f"{COUNTER_PREFIX}{k}": v for k, v in self.drops.as_dict().items()}}
 
 
 def token_of(key: str) -> tuple[str, int] | None:

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import NoReturn
 
 import numpy as np
 
@@ -36,7 +35,6 @@ from camsel import profiling, wire
 from camsel.clock import Clock
 from camsel.costs import is_static
 from camsel.errors import InputError
-from camsel.process import run_and_exit
 from camsel.runspec import DEADLINE_FRACTION
 from camsel.runtime import Node, NodeInputs, token_of
 from coordinator.assemble import assemble_cost_matrix
@@ -333,11 +331,7 @@ class Coordinator(Points, Tables, Reuse, Node):
 
 
 main = Coordinator.main
-
-def entry() -> NoReturn:
-    """The ``coordinator`` command (and ``python -m``): :func:`main` as a process, ended by
-    :func:`camsel.process.run_and_exit`."""
-    run_and_exit(main)
+entry = Coordinator.entry
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from camsel import profiling, wire
+from camsel.drops import COUNTER_PREFIX, report_drops
 from camsel.errors import InputError
 from camsel.runtime import cpu_seconds, rss_mb
 from sim.simulate import summarise_run
@@ -159,7 +160,7 @@ class TakeReport:
         traces = {"sim": self.rss_trace.points()}
         counters = {"sim/0": dict(self.counts)}
         for k, r in sorted(reports.items()):
-            drops[k] = {c[5:]: v for c, v in r["counters"].items() if c.startswith("drop:")}
+            drops[k] = report_drops(r["counters"])
             cpu[k] = r["cpu_s"]
             cpu_run[k] = max(0.0, r["cpu_s"] - r.get("cpu_ready_s", 0.0))
             rss[k] = r.get("rss_mb", 0.0)
@@ -170,7 +171,8 @@ class TakeReport:
             trace = _trace(r.get("rss_trace"))
             if trace:
                 traces[k] = trace
-            counters[k] = {c: v for c, v in r["counters"].items() if not c.startswith("drop:")}
+            counters[k] = {c: v for c, v in r["counters"].items()
+                           if not c.startswith(COUNTER_PREFIX)}
         warmup = max(profiling.RSS_WARMUP_FRAMES, self.params.frames // 10)
         growth = {k: g for k, tr in traces.items()
                   if (g := profiling.rss_growth(tr, warmup)) is not None}

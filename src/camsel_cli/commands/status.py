@@ -24,11 +24,12 @@ import numpy as np
 import zenoh
 
 from camsel import wire
-from camsel.drops import DropCounter
+from camsel.drops import DropCounter, report_drops
 from camsel.errors import InputError
 from camsel.geometry import listed
 from camsel.profiling import PARTIAL_MISSING, PARTIAL_ROWS
 from camsel.zconf import client_config, open_error
+from camsel_cli.runfolder import take_router
 
 HELP = "how a running take goes: the sim's frames, skips, trees and drops, and the nodes answering"
 ASK_S = 5.0  # how long the get waits for the nodes' replies
@@ -55,12 +56,11 @@ def _target(args: argparse.Namespace) -> tuple[str, str, str | None, Path | None
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         raise InputError(f"{run_dir} is not a directory")
-    try:
-        info = json.loads((run_dir / "router.json").read_text())
-        return (str(info["endpoint"]), wire.check_run(str(info["run"])),
-                args.auth or info.get("auth"), run_dir)
-    except (OSError, ValueError, KeyError, TypeError):
-        raise InputError(f"{run_dir} is not the folder of a take (no router.json)") from None
+    got = take_router(run_dir)
+    if got is None:
+        raise InputError(f"{run_dir} is not the folder of a take (no router.json)")
+    endpoint, run, auth = got
+    return endpoint, run, args.auth or auth, run_dir
 
 
 def _ask(endpoint: str, run: str, auth: str | None) -> dict[str, dict[str, Any]]:
@@ -112,7 +112,7 @@ def _sim_state(rep: dict[str, Any]) -> dict[str, Any]:
 
 
 def _drops(rep: dict[str, Any]) -> dict[str, int]:
-    return {k[5:]: int(v) for k, v in rep["counters"].items() if k.startswith("drop:") and v}
+    return {k: int(v) for k, v in report_drops(rep["counters"]).items() if v}
 
 
 def _lines(run: str, endpoint: str, sim: dict[str, Any] | None,
