@@ -314,7 +314,7 @@ def test_lockstep_ends_when_trees_stop_coming_with_the_coordinator_up(tmp_path) 
     from dataclasses import replace
 
     from camsel.rigio import save_rig
-    from camsel_cli.commands.launch import format_faults
+    from camsel_cli.commands.launch import _ended_early, format_faults
     from sim import node as sim_node
     from sim.pacing import SILENT_WAITS
     from sim.simulate import RunParams, make_rig
@@ -345,6 +345,9 @@ def test_lockstep_ends_when_trees_stop_coming_with_the_coordinator_up(tmp_path) 
     assert "32 frame(s) not played" in format_faults({"exits": [], **faults})
     lines = [json.loads(x) for x in (tmp_path / "quiet.jsonl").read_text().splitlines()]
     assert [e["outcome"] for e in lines] == ["kept"] * 5 + ["no_tree"] * 3
+    # launch reports it as cut short (exit 1), not as a whole take.
+    status, reason = _ended_early(result, F, "complete", None)
+    assert status == "cut_short" and "ended at frame 8 (32 frames not played)" in reason, reason
 
     # Every tree after its 0.2 s timeout (0.3 s each, first in first out): each 0.2 s wait is
     # for a tree still queued, but any three in a row hear one of the trees before it.
@@ -352,6 +355,26 @@ def test_lockstep_ends_when_trees_stop_coming_with_the_coordinator_up(tmp_path) 
     _play_served(late, 0.3, answer_until=None)
     assert not late.trees_stopped and late.skipped["no_trees"] == 0, late.skipped
     assert all(late.pub[t] for t in range(10)), late.skipped
+    assert _ended_early(late.result({}, 1.0), 10, "complete", None) == ("complete", None)
+
+
+def test_a_lockstep_take_whose_coordinator_never_came_back_is_cut_short() -> None:
+    """The sim's result when lock-step's coordinator went at frame 30 of 50 and its start-up
+    timeout ran out: frames 30..49 skipped as ``no_coordinator``. launch calls the take cut short
+    (exit 1) and says why; a signal's own status and reason are kept as they are."""
+    from camsel_cli.commands.launch import _ended_early
+
+    result = {"latency": {"take": {"skipped_by_reason": {"no_coordinator": 20}}},
+              "faults": {"coordinator_lost": True, "frames_without_coordinator": 20}}
+    status, reason = _ended_early(result, 50, "complete", None)
+    assert status == "cut_short" and "did not come back" in reason and "20 frames not played" \
+        in reason, reason
+    assert _ended_early(result, 50, "cut_short", "interrupted by SIGTERM") == \
+        ("cut_short", "interrupted by SIGTERM")
+    # Back within the timeout: frames skipped while it was away, the take played to its end.
+    back = {"latency": {"take": {"skipped_by_reason": {"no_coordinator": 3}}},
+            "faults": {"coordinator_lost": False, "frames_without_coordinator": 3}}
+    assert _ended_early(back, 50, "complete", None) == ("complete", None)
 
 
 # --- the take's summary ---------------------------------------------------------------------

@@ -16,7 +16,9 @@ It supervises the take: a camnode or the coordinator that fails is restarted (``
 ``--max-restarts``) while the take goes on without it, and results.json says which frames had
 which cameras missing and why (``faults``). Its children die with it, even on SIGKILL. A first
 Ctrl-C or SIGTERM stops the take cleanly: the sim reports what was played, and results.json says
-the take was cut short (``status``; exit 128 + the signal). For the same seed and parameters the
+the take was cut short (``status``; exit 128 + the signal). A take the sim ended early (a ``stop``
+with the take's token; in lock-step, a coordinator that never came back or trees that stopped
+coming) is cut short too, exit 1. For the same seed and parameters the
 trees and scores equal those of `camsel simulate` whenever every frame is kept (always with
 --pace lockstep, where the budget is the tree timeout).
 
@@ -233,7 +235,8 @@ def _add_timing_arguments(g: Any) -> None:
     g.add_argument("--tree-timeout", type=float, default=DEFAULT_TREE_TIMEOUT_S,
                    help="lockstep: seconds the sim waits for a tree before it sends the next "
                         "frame; it is the lockstep budget; 3 such waits in a row with no tree at "
-                        "all end the take (the rest skipped as no_trees); > 0 (default "
+                        "all end the take (the rest skipped as no_trees; the take is cut short, exit "
+                        "1); > 0 (default "
                         f"{DEFAULT_TREE_TIMEOUT_S:g})")
 
 
@@ -518,7 +521,7 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
         raise InputError(f"{reason}; see {out / 'logs'}")
     result = json.loads(sim_out.read_text())
     _inline_streams(out, result, params.frames)
-    status, reason = _stopped_over_the_bus(result, params.frames, status, reason)
+    status, reason = _ended_early(result, params.frames, status, reason)
     result["status"], result["reason"] = status, reason
     result["faults"] = {**result.get("faults", {}), "exits": exits, "restarts": restarts}
     result["params"] = p
@@ -535,14 +538,30 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     return result
 
 
-def _stopped_over_the_bus(result: dict[str, Any], frames: int, status: str, reason: str | None
-                          ) -> tuple[str, str | None]:
-    """A take the sim ended early on a stop with the take's token (its frames skipped as
-    ``stopped``, no signal here) is cut short, and the reason says where."""
-    stopped = result["latency"]["take"].get("skipped_by_reason", {}).get("stopped", 0)
-    if status == "complete" and stopped:
-        return "cut_short", (f"stopped by a control message at frame {frames - stopped} "
-                             f"({stopped} frames not played)")
+def _ended_early(result: dict[str, Any], frames: int, status: str, reason: str | None
+                 ) -> tuple[str, str | None]:
+    """A take the sim ended before its last frame, with no signal here, is cut short (exit 1), and
+    the reason says where and why: a stop with the take's token (its frames skipped as
+    ``stopped``), lock-step's trees that stopped coming (``no_trees``) or a coordinator that never
+    came back (``coordinator_lost``). Its frames played are scored as any take's; a script tells
+    it from a whole take by the exit code."""
+    if status != "complete":
+        return status, reason
+    skipped = result["latency"]["take"].get("skipped_by_reason", {})
+    faults = result.get("faults", {})
+    if skipped.get("stopped"):
+        n = skipped["stopped"]
+        return "cut_short", (f"stopped by a control message at frame {frames - n} "
+                             f"({n} frames not played)")
+    if skipped.get("no_trees"):
+        n = skipped["no_trees"]
+        return "cut_short", (f"no tree came back for {SILENT_WAITS} tree timeouts in a row with "
+                             f"the coordinator up: the take ended at frame {frames - n} "
+                             f"({n} frames not played)")
+    if faults.get("coordinator_lost"):
+        n = faults.get("frames_without_coordinator", 0)
+        return "cut_short", ("the coordinator went down and did not come back within the start-up "
+                             f"timeout ({n} frames not played)")
     return status, reason
 
 
@@ -855,7 +874,7 @@ def _take(args: argparse.Namespace) -> int:
         result = launch(args, echo=not args.json)
     except CutShort as cut:
         print(f"camsel launch: take cut short ({cut.reason}); results: {args.out}", file=sys.stderr)
-        code = 128 + cut.signum if cut.signum else 1  # 1: stopped over the bus, not by a signal
+        code = 128 + cut.signum if cut.signum else 1  # 1: the take ended early, not by a signal
         if cut.result is None:
             return code
         result = cut.result
