@@ -33,12 +33,19 @@ def test_no_list_is_cut_silently() -> None:
 def test_drops_say_what_each_count_means() -> None:
     quiet = {"total": 0, "trees_with_missing_cameras": 0, "missing_cameras": [],
              "row_disagreements": 0}
-    assert format_drops(quiet) == "drops: no payload refused"  # no "0 trees with missing cameras []"
-    busy = {"total": 4284, "trees_with_missing_cameras": 113, "missing_cameras": list(range(20)),
-            "row_disagreements": 8985}
+    assert format_drops(quiet) == "drops: no payload dropped"  # no "0 trees with missing cameras []"
+    # 4284 drops: 4000 + 200 + 80 that came too late or twice, 3 + 1 invalid.
+    by = {"coordinator/0": {"rows/late": 4000, "frame/duplicate": 80, "rows/cost": 3},
+          "camnode/1": {"tables/late": 200, "input/future": 1}}
+    busy = {"total": 4284, "by_process": by, "trees_with_missing_cameras": 113,
+            "missing_cameras": list(range(20)), "row_disagreements": 8985}
     line = format_drops(busy)
     assert "[" not in line and "{" not in line
-    assert "4284 payload(s) refused by their receiver" in line
+    assert "drops: 4280 payload(s) that came too late or twice for their frame" in line
+    assert "; 4 payload(s) refused as invalid (" in line
+    assert "by process and reason in results.json drops" in line
+    late_only = format_drops({**busy, "total": 4000, "by_process": {"c": {"rows/late": 4000}}})
+    assert "4000 payload(s) that came too late" in late_only and "invalid" not in late_only
     assert "113 tree(s) built without some cameras' rows (cameras 0, 1, 2, 3, 4, 5, 6, 7, 8, 9 and " \
            "10 more" in line
     assert "8985 camera pair(s) whose two cost rows differed" in line
@@ -82,7 +89,7 @@ def test_profile_says_what_the_take_lost_with_camera_names() -> None:
     real["faults"] = {"exits": [], "cameras_missing": [
         {"camera": 3, "frames": 2, "first": 4, "last": 5, "absent": 2}]}
     lines = profile.format_profile(real, None, 1, _named_rig(6)).splitlines()
-    assert "drops: no payload refused; 2 tree(s) built without some cameras' rows (cameras " \
+    assert "drops: no payload dropped; 2 tree(s) built without some cameras' rows (cameras " \
            "3 (cam821); see faults)" in lines
     assert "fault: camera 3 (cam821) missing from 2 tree(s) of frames 4..5 (absent)" in lines
 

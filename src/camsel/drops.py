@@ -15,9 +15,14 @@ from camsel.codec import WireError, decode
 from camsel.schema import max_payload, validate
 from camsel.topology import PER_CAMERA_KINDS, PER_HOST_KINDS, parse_id
 
-__all__ = ["COUNTER_PREFIX", "DropCounter", "decode_validated", "decode_or_drop", "report_drops"]
+__all__ = ["COUNTER_PREFIX", "TIMING_REASONS", "DropCounter", "decode_validated", "decode_or_drop",
+           "drops_by_cause", "report_drops"]
 
 COUNTER_PREFIX = "drop:"  # a node report's counter of drops: ``drop:<kind>/<reason>``
+# Reasons of a valid payload that came when its frame no longer (or not yet) wanted it: after a
+# restart, a stall or a deadline, not a fault of its sender's. Every other reason is a payload
+# refused as invalid (malformed, oversize, out of range, wrong sender or token).
+TIMING_REASONS = frozenset({"late", "stale", "duplicate", "unexpected", "unknown-frame", "missing"})
 
 
 class DropCounter:
@@ -56,6 +61,19 @@ def report_drops(counters: Mapping[str, int]) -> dict[str, int]:
     """The drops among a node report's ``counters``, by reason (:data:`COUNTER_PREFIX` off)."""
     n = len(COUNTER_PREFIX)
     return {k[n:]: v for k, v in counters.items() if k.startswith(COUNTER_PREFIX)}
+
+
+def drops_by_cause(by_process: Mapping[str, Mapping[str, int]]) -> tuple[int, int]:
+    """(timing, refused): the drops of results.json's ``drops.by_process`` (process → reason
+    ``<kind>/<reason>`` → count) whose reason is in :data:`TIMING_REASONS`, and the others."""
+    timing = refused = 0
+    for reasons in by_process.values():
+        for reason, n in reasons.items():
+            if reason.rpartition("/")[2] in TIMING_REASONS:
+                timing += int(n)
+            else:
+                refused += int(n)
+    return timing, refused
 
 
 def decode_validated(payload: bytes | bytearray | memoryview, kind: str,

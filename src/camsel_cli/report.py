@@ -807,8 +807,9 @@ TAKE_NOTES = {
     "late_by_cause": "what the late trees lacked",
 }
 DROP_NOTES = {
-    "total": "payloads refused as undecodable or failing their checks (0 is right); who refused what is "
-             "listed below when any",
+    "total": "payloads dropped by their receiver: invalid ones (undecodable or failing their "
+             "checks: 0 is right) and valid ones that came too late or twice for their frame "
+             "(after a restart, a stall or a deadline); who dropped what is listed below when any",
     "trees_with_missing_cameras": "trees built without some camera's row (absent or late)",
     "trees_with_partial_rows": "trees whose rows lacked some neighbour's table",
     "missing_cameras": "cameras missing from at least one tree",

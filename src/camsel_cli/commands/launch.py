@@ -58,6 +58,7 @@ from camsel.clock import CLOCKS
 from camsel.denials import Capture
 from camsel.denials import ask as denials_ask
 from camsel.denials import summary as refusals
+from camsel.drops import drops_by_cause
 from camsel.errors import InputError
 from camsel.files import write_atomic
 from camsel.geometry import Rig, listed
@@ -942,9 +943,17 @@ def _cameras(ids: list[int], rig: Rig | None) -> str:
 def format_drops(d: dict[str, Any], rig: Rig | None = None) -> str:
     """What the take lost or had to reconcile, each count with what it means; cameras named as
     ``rig`` names them."""
-    parts = [f"{d['total']} payload(s) refused by their receiver (malformed, stale, unexpected or "
-             "oversize; by process and reason in results.json drops)" if d.get("total") else
-             "no payload refused"]
+    timing, refused = drops_by_cause(d.get("by_process") or {})
+    refused += d.get("total", 0) - timing - refused  # counted with no reason at hand: refused
+    parts = []
+    if timing:
+        parts.append(f"{timing} payload(s) that came too late or twice for their frame (late, "
+                     "stale, duplicate or unexpected: after a restart, a stall or a deadline)")
+    if refused:
+        parts.append(f"{refused} payload(s) refused as invalid (malformed, oversize, out of range, "
+                     "wrong sender or token)")
+    parts = [*parts, "by process and reason in results.json drops"] if parts else \
+        ["no payload dropped"]
     if d.get("trees_with_missing_cameras"):
         parts.append(f"{d['trees_with_missing_cameras']} tree(s) built without some cameras' rows "
                      f"(cameras {_cameras(d['missing_cameras'], rig)}; see faults)")
