@@ -10,11 +10,14 @@ become their defaults: the command line is parsed again over them, so a flag giv
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import sys
+from typing import NoReturn
 
 from camsel.argparsing import Parser
 from camsel.errors import InputError
+from camsel.process import run_and_exit
 from camsel_cli import project
 from camsel_cli.commands.record import add_record_argument
 
@@ -92,5 +95,19 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> NoReturn:
+    """The `camsel` command as a process: :func:`main`, then what it left for the process's exit
+    (atexit: the live view serving a take's replay), and exit with main's code without the
+    interpreter's finalisation (:func:`camsel.process.run_and_exit`), as the nodes do: launch, view
+    and status hold Zenoh sessions, whose threads outlive them."""
+    def main_then_exit_hooks() -> int:
+        try:
+            return main()
+        finally:
+            atexit._run_exitfuncs()
+
+    run_and_exit(main_then_exit_hooks)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
