@@ -40,3 +40,27 @@ def test_no_import_goes_back_up(package: str) -> None:
 def test_only_the_design_s_packages_are_installed() -> None:
     tops = {p.name for p in SRC.iterdir() if (p / "__init__.py").is_file()}
     assert tops == set(ALLOWED)  # no generic top-level name such as "app"
+
+
+# Each role's node file holds its logic only (start-up, reports, argument plumbing live in the
+# shared runtime and their own modules), and no function of src runs longer than a screen.
+NODE_FILES = ("camnode/node.py", "coordinator/node.py", "sim/node.py")
+NODE_FILE_MAX_LINES = 350
+FUNCTION_MAX_LINES = 80
+
+
+@pytest.mark.parametrize("name", NODE_FILES)
+def test_each_node_file_holds_its_role_s_logic_only(name: str) -> None:
+    lines = (SRC / name).read_text().count("\n")
+    assert lines <= NODE_FILE_MAX_LINES, f"{name}: {lines} lines"
+
+
+def test_no_function_in_src_is_over_80_lines() -> None:
+    long = {}
+    for path in sorted(SRC.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > FUNCTION_MAX_LINES:
+                    long[f"{path.relative_to(SRC)}:{node.lineno} {node.name}"] = n
+    assert long == {}

@@ -21,12 +21,11 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from camnode.blobs import overlaps_riding
 from camnode.cost import cost_rows
+from camnode.frame import CAM_STAGES, Slot, input_tables, stamp_row
 from camnode.partition import voxel_set
 from camnode.startup import StartUp
 from camsel import profiling, wire
@@ -37,31 +36,9 @@ from camsel.geometry import Rig
 from camsel.runspec import TABLE_WAIT_FRACTION
 from camsel.runtime import Node, NodeInputs, parse_ids, token_of
 
-# Per-frame stamps a camnode reports for each camera (SPEC §11), then the CPU time (ns) of its
-# handlers' thread for the frame, and the slowest neighbour table's time on the wire.
-CAM_STAGES = ("frame_rx", "overlap_done", "table_pub", "tables_in", "row_pub", "tree_rx",
-              "input_cpu_ns", "row_cpu_ns", "table_wire_ns")
 KEEP_FRAMES = 16  # frames of state kept behind the newest; tables for older ones are dropped
 AHEAD_FRAMES = 64  # a neighbour's table this far past the newest frame is bogus: it would
 # move the newest frame and prune every real one (the sim's inputs set the frame clock)
-
-
-@dataclass
-class Slot:
-    """What this process has of one frame."""
-
-    due: int
-    budget: int
-    tables: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
-    waiting: set[int] = field(default_factory=set)  # needed, alive cameras whose table is not in
-    own_done: bool = False
-    rows_sent: bool = False
-    bundle_in: bool = False
-    wait_until: int = 0
-    frame_pub: int = 0
-    rec: dict[str, int] = field(default_factory=dict)
-    overlap_done: dict[int, int] = field(default_factory=dict)
-    blobs: tuple | None = None  # what rides on the rows with --reconstruct (camnode.blobs)
 
 
 class CamNode(StartUp, Node):
@@ -218,20 +195,11 @@ class CamNode(StartUp, Node):
             self.stats["skip:expired"] += 1
             slot.own_done = slot.rows_sent = True
             return
-        pred, offsets, xy = msg["predictions"], msg["offsets"], msg["centroids"]
-        self.n_markers = pred.shape[0]
+        self.n_markers = msg["predictions"].shape[0]
         slot.frame_pub = msg["stamps"].get("frame_pub", 0)
         slot.rec["frame_rx"] = rx
-        if self.floor:  # bus floor: tables of the size the real ones have, no compute
-            tables = [(np.arange(n, dtype=np.int64), np.ones(n)) for n in
-                      (min(offsets[i + 1] - offsets[i], len(pred)) for i in range(len(self.ids)))]
-            n_certain = n_probable = [0] * len(self.ids)
-        else:  # every hosted camera in one pass (SPEC §6 per camera)
-            res, slot.blobs = overlaps_riding(self.rig, self.ids, pred, self.sigma, xy, offsets,
-                                              self.assign, self.reconstruct)
-            tables = [(r.ids, r.p) for r in res]
-            n_certain = [r.certainly_occluded.size for r in res]
-            n_probable = [r.probably_occluded.size for r in res]
+        tables, n_certain, n_probable, slot.blobs = input_tables(
+            self.rig, self.ids, msg, self.sigma, self.assign, self.reconstruct, self.floor)
         done = self.clock.now_ns()
         for j, table in zip(self.ids, tables, strict=True):
             slot.tables[j] = table
@@ -325,12 +293,7 @@ class CamNode(StartUp, Node):
         row = self.records.row(t)
         if row is None:  # older than the frames kept
             return
-        rec = slot.rec
-        row[:len(CAM_STAGES)] = [rec.get("frame_rx", 0), 0, rec.get("table_pub", 0),
-                                 rec.get("tables_in", 0), rec.get("row_pub", 0), tree_rx,
-                                 rec.get("input_cpu_ns", 0), rec.get("row_cpu_ns", 0),
-                                 rec.get("table_wire_ns", 0)]
-        row[len(CAM_STAGES):] = [slot.overlap_done.get(j, 0) for j in self.ids]
+        row[:] = stamp_row(slot, self.ids, tree_rx)
         self.rss_trace.tick(t)
 
     def _on_tree(self, key: str, payload: bytes, rx: int) -> None:

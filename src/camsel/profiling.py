@@ -79,7 +79,7 @@ def stage_samples(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[Repo
     """Per-stage interval samples (ns) and ``end_to_end`` for the published ``frames``.
 
     frames (F,) frame ids, frame_pub (F,) sim publish stamps; ``cams`` one report per camnode
-    (stages of ``camnode.node.CAM_STAGES``); ``coordinator`` the coordinator's report.
+    (stages of ``camnode.frame.CAM_STAGES``); ``coordinator`` the coordinator's report.
     """
     frames = np.asarray(frames, dtype=np.int64)
     frame_pub = np.asarray(frame_pub, dtype=np.int64)

@@ -45,7 +45,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 
@@ -53,10 +53,9 @@ from camsel import profiling, wire
 from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel.geometry import Rig
-from camsel.process import run_and_exit
 from camsel.rigio import load_rig
 from camsel.runspec import Outputs
-from camsel.runtime import Node, NodeInputs, cpu_seconds, node_main, node_parser
+from camsel.runtime import Node, NodeInputs, cpu_seconds
 from sim.admission import Admission
 from sim.evaluate import evaluate_tree
 from sim.limits import check_sim_params
@@ -64,7 +63,7 @@ from sim.motion import check_take
 from sim.pacing import OBSERVED_MAX, SKIP_REASONS, Pacing
 from sim.points import TakePoints
 from sim.simulate import EvaluationMean, RunParams, frame_source
-from sim.take import CameraGaps, TakeReport, open_out, scene_message
+from sim.take import CameraGaps, TakeReport, scene_message
 
 __all__ = ["OBSERVED_MAX", "SKIP_REASONS", "Admission", "CameraGaps", "Sim", "main", "scene_message"]
 
@@ -142,6 +141,19 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         # The latest scored frame, for the scene queryable: references kept, nothing computed.
         self.scene: tuple[int, dict[str, Any], np.ndarray, np.ndarray, dict[str, Any]] | None = None
 
+    @classmethod
+    def from_inputs(cls, inputs: NodeInputs, _args: argparse.Namespace) -> Sim:
+        spec, rig = inputs.spec, inputs.rig
+        # The rig file decides N; a take's file must be the launcher's (same M, long enough).
+        params = dataclasses.replace(spec.params, cameras=rig.n_cameras, rig=None)
+        if params.markers_from is not None:
+            check_take(params)
+        check_sim_params(params)
+        return cls(params, rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
+                   spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s,
+                   False, spec.floor, spec.history, outputs=spec.outputs, clock=inputs.clock,
+                   reconstruct=spec.reconstruct, baseline_frames=spec.baseline_frames)
+
     def admitted(self) -> None:
         """The spec's output files, opened only now: a second sim of a running take, refused, must
         not truncate the first one's."""
@@ -174,22 +186,6 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.log.info("done: %d/%d trees, e2e p50 %s µs, take %s", self.scores.n, self.params.frames,
                       result["latency"]["end_to_end"].get("p50_us"), result["latency"]["take"])
         return 0
-
-    def open_outputs(self, frames_out: str | None, trees_out: str | None) -> None:
-        """Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM;
-        InputError if one cannot be written. A second sim of a running take opens them only after
-        it was let in (:meth:`refuse_if_running`): it must not truncate the first one's files."""
-        self.frames_file = open_out(frames_out, "frames")
-        self.trees_file = open_out(trees_out, "trees")
-        self.save_trees = trees_out is not None
-
-    def close(self) -> None:
-        """The session, then the frames and trees files if a take that ended in an error left
-        them open (the process exits without the interpreter's finalisation)."""
-        super().close()  # no handler writes to them after this
-        for f in (self.frames_file, self.trees_file):
-            if f is not None:
-                f.close()
 
     def _on_tree(self, key: str, payload: bytes, rx: int) -> None:
         """Score a tree of a frame still awaited (runs on Zenoh's thread, under the lock)."""
@@ -329,32 +325,8 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.send_stop()  # with the take's token: a stop without it is refused
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """``--spec FILE`` (the run: world, pace, budget, outputs), router and credentials."""
-    return node_parser("sim", __doc__)
-
-
-def _build(inputs: NodeInputs, _args: argparse.Namespace) -> Sim:
-    spec, rig = inputs.spec, inputs.rig
-    # The rig file decides N; a take's file must be the launcher's (same M, long enough).
-    params = dataclasses.replace(spec.params, cameras=rig.n_cameras, rig=None)
-    if params.markers_from is not None:
-        check_take(params)
-    check_sim_params(params)
-    return Sim(params, rig, spec.run, spec.rate, spec.pace, spec.budget_ms,
-               spec.expected(rig.n_cameras), spec.startup_timeout_s, spec.tree_timeout_s, False,
-               spec.floor, spec.history, outputs=spec.outputs, clock=inputs.clock,
-               reconstruct=spec.reconstruct, baseline_frames=spec.baseline_frames)
-
-
-def main(argv: list[str] | None = None) -> int:
-    return node_main(build_parser(), argv, _build)
-
-
-def entry() -> NoReturn:
-    """The ``sim`` command (and ``python -m``): :func:`main` as a process, ended by
-    :func:`camsel.process.run_and_exit`."""
-    run_and_exit(main)
+main = Sim.main
+entry = Sim.entry
 
 
 if __name__ == "__main__":

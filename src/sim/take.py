@@ -96,8 +96,24 @@ def scene_message(run: str, scene: tuple[int, dict[str, Any], np.ndarray, np.nda
 
 
 class TakeReport:
-    """The sim's tally and result (a mixin of :class:`sim.node.Sim`, whose state it reads: the
-    ring of stamps, the tally, the scores, the counters and the node reports)."""
+    """The sim's tally, output files and result (a mixin of :class:`sim.node.Sim`, whose state it
+    reads: the ring of stamps, the tally, the scores, the counters and the node reports)."""
+
+    def open_outputs(self, frames_out: str | None, trees_out: str | None) -> None:
+        """Per-frame evaluations and trees stream to JSONL files (one line a frame), not to RAM;
+        InputError if one cannot be written. A second sim of a running take opens them only after
+        it was let in (:meth:`refuse_if_running`): it must not truncate the first one's files."""
+        self.frames_file = open_out(frames_out, "frames")
+        self.trees_file = open_out(trees_out, "trees")
+        self.save_trees = trees_out is not None
+
+    def close(self) -> None:
+        """The session, then the frames and trees files if a take that ended in an error left
+        them open (the process exits without the interpreter's finalisation)."""
+        super().close()  # no handler writes to them after this
+        for f in (self.frames_file, self.trees_file):
+            if f is not None:
+                f.close()
 
     def _scored(self, t: int, evaluation: dict[str, Any], outcome: dict[str, Any]) -> None:
         self.scores.add(evaluation)
