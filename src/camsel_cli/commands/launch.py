@@ -234,11 +234,10 @@ def _add_timing_arguments(g: Any) -> None:
                         "of CPU less per process) or exec (a new Python interpreter each; the "
                         "default elsewhere)")
     g.add_argument("--tree-timeout", type=float, default=DEFAULT_TREE_TIMEOUT_S,
-                   help="lockstep: seconds the sim waits for a tree before it sends the next "
-                        "frame; it is the lockstep budget; 3 such waits in a row with no tree at "
-                        "all end the take (the rest skipped as no_trees; the take is cut short, exit "
-                        "1); > 0 (default "
-                        f"{DEFAULT_TREE_TIMEOUT_S:g})")
+                   help=f"lockstep: seconds the sim waits for a tree before it sends the next "
+                        f"frame, the lockstep budget, > 0 (default {DEFAULT_TREE_TIMEOUT_S:g}); 3 "
+                        "such waits in a row with no tree at all end the take, cut short (exit 1, "
+                        "the rest skipped as no_trees)")
 
 
 @dataclass
