@@ -180,6 +180,8 @@ def exit_process(code: int) -> NoReturn:
     """
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
+        if stream is None:  # started without that descriptor (Python sets it to None)
+            continue
         try:
             stream.flush()
         except (OSError, ValueError):  # closed, or its reader gone: nothing more can be said
