@@ -278,11 +278,14 @@ def test_run_and_exit_gives_the_code_of_an_error_or_a_system_exit() -> None:
 
 def test_run_and_exit_without_a_standard_output_or_error() -> None:
     """A process started with fd 1 or 2 closed (Python then sets sys.stdout / sys.stderr to None)
-    still exits with main's code: nothing to flush is not an error."""
+    still exits with main's code, an error's 1 included: nothing to flush or print to is not an
+    error of its own."""
     import os
 
-    script = "from camsel.process import run_and_exit\nrun_and_exit(lambda: 5)\n"
-    for fd in (1, 2):
-        proc = subprocess.run([sys.executable, "-c", script], capture_output=fd == 1, timeout=60,
-                              preexec_fn=lambda fd=fd: os.close(fd))
-        assert proc.returncode == 5, (fd, proc.returncode, proc.stderr)
+    for body, want in (("return 5", 5), ("raise ValueError('bad')", 1), ("sys.exit('why')", 1)):
+        script = ("import sys\nfrom camsel.process import run_and_exit\n"
+                  f"def main():\n    {body}\nrun_and_exit(main)\n")
+        for fd in (1, 2):
+            proc = subprocess.run([sys.executable, "-c", script], capture_output=fd == 1,
+                                  timeout=60, preexec_fn=lambda fd=fd: os.close(fd))
+            assert proc.returncode == want, (body, fd, proc.returncode, proc.stderr)

@@ -198,11 +198,13 @@ def run_and_exit(main: Callable[[], int | None]) -> NoReturn:
     except SystemExit as exc:
         code = exc.code
     except BaseException:  # noqa: BLE001 — what the interpreter would have printed and done
-        traceback.print_exc()
+        if sys.stderr is not None:
+            traceback.print_exc()
         code = 1
     if code is None:
         code = 0
     elif not isinstance(code, int):  # sys.exit("message"): printed, exit 1
-        print(code, file=sys.stderr)
+        if sys.stderr is not None:
+            print(code, file=sys.stderr)
         code = 1
     exit_process(code)
