@@ -66,7 +66,8 @@ Sections (all run by default; --only SECTION runs one):
    (trees in ÷ (last tree in − first frame sent), from the raw stamps; in brackets whole trees
    only: no camera missing, no partial row; frame 0, played alone in both paces before the
    real-time clock starts, counts in both); tree age p99 ms = p99 of (tree in at the sim − frame
-   due) over the trees produced;
+   due) over the trees produced; lock-step p99 ms = the lock-step run's round trip at the sim
+   (each frame alone, sent = due: what one frame takes with nothing beside it);
    floor p99 ms = the floor run's round trip at the sim (`latency.sim_round_trip`, lockstep: sent
    = due); bound ms = budget + floor p99; within = tree age p99 ≤ bound; growth: p99 of the round
    trips (tree in − frame sent, from results.json raw frame_pub_ns / tree_rx_ns) over the first
@@ -472,7 +473,7 @@ def tree_rates(results_json: Path) -> dict[str, Any]:
 
 OVER_COLUMNS = ("N", "M", "K", "Hz", "budget ms", "frames", "kept", "skipped (by reason)", "partial",
                 "late", "no_tree", "trees/s realtime (whole)", "trees/s lock-step (whole)",
-                "realtime / lock-step (whole)", "tree age p99 ms", "floor p99 ms",
+                "realtime / lock-step (whole)", "tree age p99 ms", "lock-step p99 ms", "floor p99 ms",
                 "bound ms", "within", "window", "round-trip p99 first / last ms", "growth ×",
                 "camnode peak RSS MB (max)", "camnode RSS first / last tenth MB (sampled)", "RSS")
 
@@ -489,7 +490,9 @@ def section_overload(ctx: Ctx) -> None:
             "in at the sim ÷ (last tree in − first frame sent), from the raw stamps, the same for both "
             "paces (frame 0, sent alone before the real-time clock starts, in both); (whole): trees "
             "with no camera missing and no partial row. tree age: tree in at the "
-            "sim − frame due, over the trees produced; bound: budget + the floor's round-trip p99. "
+            "sim − frame due, over the trees produced; lock-step p99: the lock-step run's (a frame "
+            "played alone, nothing beside it: sent = due); bound: budget + the floor's round-trip "
+            "p99. "
             "Growth from the raw stamps in results.json. Peak RSS is all a result "
             "holds; the sampled columns are VmRSS read from /proc during the take (~50 samples), "
             "mean over camnodes; \"flat\": grew ≤ max(2 MB, 2 %).")
@@ -501,7 +504,8 @@ def section_overload(ctx: Ctx) -> None:
             fl = stats(run_launch(base / f"N{n}-floor", n, m, k, floor_frames, "lockstep", a.seed,
                                   floor=True), n)
             progress(ctx.t0, f"overload N{n}: lock-step, {lock_frames} frames")
-            run_launch(base / f"N{n}-lockstep", n, m, k, lock_frames, "lockstep", a.seed)
+            ls = stats(run_launch(base / f"N{n}-lockstep", n, m, k, lock_frames, "lockstep",
+                                  a.seed), n)
             lock = tree_rates(base / f"N{n}-lockstep" / "results.json")
             tag = f"N{n}-K{k}-{hz:g}Hz"
             progress(ctx.t0, f"overload {tag}: {frames} frames realtime")
@@ -535,7 +539,8 @@ def section_overload(ctx: Ctx) -> None:
                 f"{_f(lock['per_s'])} ({_f(lock['whole_per_s'])})",
                 f"{_ratio(real['per_s'], lock['per_s'])} "
                 f"({_ratio(real['whole_per_s'], lock['whole_per_s'])})",
-                _f(g["age_p99"]), _f(fl["sim_rt_p99"]), _f(bound), within, str(g["window"]),
+                _f(g["age_p99"]), _f(ls["sim_rt_p99"]), _f(fl["sim_rt_p99"]), _f(bound), within,
+                str(g["window"]),
                 f"{_f(g['first'])} / {_f(g['last'])}", _f(g["ratio"]),
                 _f(max(peaks) if peaks else None, ".0f"), f"{_f(r0, '.1f')} / {_f(r1, '.1f')}", flat])
         print("| " + " | ".join(rows[-1]) + " |", file=sys.stderr, flush=True)
