@@ -144,3 +144,17 @@ def test_simulate_report_draws_the_points_over_the_truth(tmp_path: Path) -> None
     page = write_report(out).read_text()
     assert "reconstructed points not shown" in page and 'id="fig-points"' not in page
     assert 'id="reconstruction-table"' in page
+
+
+def test_scores_table_says_all_pairs_was_not_run_and_why() -> None:
+    tree = {"points": 999.0, "true_positives": 988.0, "ghosts": 6.5, "duplicates": 4.4,
+            "missed": 3.7, "rms_mm": 1.06, "p95_mm": 1.38, "ray_tests": 916591.0, "ms": 1950.0,
+            "by_level": []}
+    skipped = {**dict.fromkeys(tree, None), "skipped_frames": 10, "estimated_s": 640.0}
+    del skipped["by_level"]
+    rec = {"mode": "geometry", "frames": 10, "tree": tree, "all_pairs": skipped,
+           "oracle": {**tree, "ray_tests": 0.0}}
+    t = reconstruction_table(rec, 2, distributed=False)
+    assert t["rows"][1] == ["all pairs — not run: expected to take ~640 s a frame"] + ["—"] * 9
+    assert "All pairs was not run on 10 of the frames" in t["note"]
+    assert not any("skipped_frames" in str(r) for r in t["rest"]), t["rest"]

@@ -398,3 +398,55 @@ def test_small_and_degenerate_frames_do_not_crash(kw):
     out = reconstruct_frame(rig, frame.images, frame.truth, tree, p.rays, p.pixel_noise,
                             "identity", ov)
     assert out["tree"]["points"] >= 0
+
+
+# --------------------------------------------------------------------------- all pairs' cost
+
+def test_all_pairs_estimate_counts_each_shared_marker_in_every_other_camera():
+    """4 cameras; marker 0 seen by all (6 camera pairs), marker 1 by two (1 pair), marker 2 by
+    one (none): 7 hypotheses, each checked in the 4 − 2 other cameras: 14 entries."""
+    from sim.reconstruct import ALL_PAIRS_BASE_S, ALL_PAIRS_ENTRY_S, all_pairs_estimate_s
+
+    observed = np.array([[1, 1, 0], [1, 1, 1], [1, 0, 0], [1, 0, 0]], dtype=bool)
+    assert all_pairs_estimate_s(observed) == pytest.approx(ALL_PAIRS_BASE_S + 14 * ALL_PAIRS_ENTRY_S)
+    assert all_pairs_estimate_s(np.zeros((2, 5), dtype=bool)) == ALL_PAIRS_BASE_S
+
+
+def test_all_pairs_checks_its_hypotheses_in_chunks_with_the_same_result(noisy, monkeypatch):
+    """Step 2 in chunks of a few hypotheses (bounded memory at any N) gives what it gives in one."""
+    import sim.reconstruct as rec
+
+    p, rig, frame, _, ov = noisy
+    rays = back_project(rig, frame.images.centroids, frame.images.offsets, p.pixel_noise)
+    labels = frame_labels(ov, frame.images.offsets)
+    whole = [all_pairs(rays, r, mode, labels) for r in (2, 3) for mode in ("geometry", "identity")]
+    monkeypatch.setattr(rec, "SUPPORT_ENTRIES", 7 * rig.n_cameras)  # 7 hypotheses a chunk
+    chunked = [all_pairs(rays, r, mode, labels) for r in (2, 3) for mode in ("geometry", "identity")]
+    for w, c in zip(whole, chunked, strict=True):
+        assert np.array_equal(w[0], c[0]) and np.array_equal(w[1], c[1]) and w[2:] == c[2:]
+
+
+def test_all_pairs_is_not_run_where_it_would_take_too_long(noisy):
+    """A frame whose all-pairs estimate is over the bound has no all-pairs scores, says so with
+    the estimate, and the tree and the oracle are scored as ever; the mean over a run and its
+    table count the frames all pairs was not run on."""
+    p, rig, frame, tree, ov = noisy
+    ran = reconstruct_frame(rig, frame.images, frame.truth, tree, p.rays, p.pixel_noise)
+    cut = reconstruct_frame(rig, frame.images, frame.truth, tree, p.rays, p.pixel_noise,
+                            all_pairs_max_s=0.0)
+    assert not ran["all_pairs"]["skipped"] and ran["all_pairs"]["true_positives"] > 0
+    assert cut["all_pairs"]["skipped"] and cut["all_pairs"]["true_positives"] is None
+    assert cut["all_pairs"]["estimated_s"] == ran["all_pairs"]["estimated_s"] > 0
+    for part in ("tree", "oracle"):
+        assert cut[part]["true_positives"] == ran[part]["true_positives"]
+    acc = ReconstructionMean()
+    acc.add(ran)
+    acc.add(cut)
+    m = acc.mean()
+    assert m["frames"] == 2 and m["all_pairs"]["skipped_frames"] == 1
+    assert m["all_pairs"]["true_positives"] == ran["all_pairs"]["true_positives"]  # its one frame
+    assert "all pairs: run on 1 of 2 frame(s)" in format_reconstruction(m, p.rays)
+    none = ReconstructionMean()
+    none.add(cut)
+    text = format_reconstruction(none.mean(), p.rays)
+    assert "all pairs: not run" in text and "tree vs all pairs" not in text

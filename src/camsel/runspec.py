@@ -143,7 +143,8 @@ class RunSpec:
     reconstruct, on how many of the take's frames (evenly spaced) the sim also runs, after the
     take and on the same images, all camera pairs and the oracle, and the tree's offline
     reconstruction level by level (0: none; all pairs costs about 0.2 s a frame at N = 20,
-    M = 300).
+    M = 300, and is not run on a frame where it would take over
+    :data:`sim.reconstruct.ALL_PAIRS_MAX_S`).
     """
 
     run: str

@@ -595,7 +595,10 @@ def reconstruction_table(rec: Any, rays: int, distributed: bool) -> dict[str, An
     for name, part in parts:
         vals = [(part or {}).get(k) if isinstance(part, dict) else None for k, _ in RECON_COLUMNS]
         if all(v is None for v in vals):
-            rows.append([f"{name} — {unmeasured}"] + ["—"] * len(vals))
+            why = unmeasured
+            if isinstance(part, dict) and part.get("skipped_frames"):  # all pairs, too long
+                why = f"not run: expected to take ~{cell_text(part.get('estimated_s'))} s a frame"
+            rows.append([f"{name} — {why}"] + ["—"] * len(vals))
         else:
             rows.append([name] + [cell_text(v, k) for v, (k, _) in
                                   zip(vals, RECON_COLUMNS, strict=True)])
@@ -612,6 +615,11 @@ def reconstruction_table(rec: Any, rays: int, distributed: bool) -> dict[str, An
               "triangulation of a frame.")
     if isinstance(skipped, int) and skipped:
         note += f" {skipped} frames had a tree but no points (the coordinator had no time)."
+    ap = rec.get("all_pairs") if isinstance(rec.get("all_pairs"), dict) else {}
+    if isinstance(ap.get("skipped_frames"), int) and ap["skipped_frames"]:
+        note += (f" All pairs was not run on {ap['skipped_frames']} of the frames: it was "
+                 f"expected to take ~{cell_text(ap.get('estimated_s'))} s a frame here (it grows "
+                 "as cameras³ × markers).")
     drawn = ("mode", "frames", "frames_without_points", *(k for k, _ in RECON_PARTS))
     return {"columns": [{"name": "", "num": False}] + [{"name": c, "num": True}
                                                         for _, c in RECON_COLUMNS],

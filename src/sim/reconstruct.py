@@ -9,6 +9,12 @@ Per frame, on the same blobs:
 - **oracle**: each marker triangulated from every ray whose blob truly is that marker
   (:func:`oracle`), the best the images allow.
 
+All pairs grows as the hypotheses times the cameras (each pair's matches checked in every other
+camera): 0.15 s a frame at N = 20, M = 300 here, 75 s at N = 100, M = 1,000, ~10 min at N = 200.
+It runs on a frame only when :func:`all_pairs_estimate_s` expects it within ``all_pairs_max_s``
+(default :data:`ALL_PAIRS_MAX_S`); otherwise its scores are None and the frame is counted as
+skipped, with the estimate.
+
 Scores (:func:`score_points`): a point is a *true positive* when the one-to-one assignment of
 points to true markers within ``TP_TOLERANCE`` (the marker radius, 20 mm: the point lies inside
 the marker) gives it a marker; a *ghost* when no true marker lies within that tolerance; a
@@ -45,6 +51,12 @@ from coordinator.match_kernels import (
 from coordinator.reconstruct import MODES, PRUNE_MISSING, Reconstruction, reconstruct_tree
 
 TP_TOLERANCE = MARKER_RADIUS  # m: a point within the marker's radius of it is that marker
+# All pairs' cost on the 2-core AMD EPYC VM this was measured on (2026-12-25): about
+# ALL_PAIRS_ENTRY_S per (hypothesis, other camera) entry of its step 2 (1.11–1.32 µs at N = 50 and
+# 100, M = 300 and 1,000) above a fixed ALL_PAIRS_BASE_S; machines of the same size run 1.2–2.2×
+# slower, so this is a guard against minutes a frame, not a prediction to the second.
+ALL_PAIRS_ENTRY_S, ALL_PAIRS_BASE_S = 1.25e-6, 0.2
+ALL_PAIRS_MAX_S = 30.0  # s a frame: beyond it all pairs is not run (N = 100, M = 300: ~25 s)
 GHOST, DUPLICATE = -1, -2  # score_points' "assigned" of a point that is no true positive
 PARTS = ("tree", "all_pairs", "oracle")
 SCORE_KEYS = ("points", "true_positives", "ghosts", "duplicates", "missed", "rms_mm", "p95_mm",
@@ -60,6 +72,18 @@ def frame_labels(overlaps: list[Any], offsets: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- baselines
+
+def all_pairs_estimate_s(observed: np.ndarray) -> float:
+    """Expected seconds of :func:`all_pairs` on a frame whose cameras truly see ``observed``
+    (N, M) bool: its hypotheses are about the markers each camera pair shares (H = Σ_{i<j}
+    |observed_i ∩ observed_j|), each checked in the N − 2 other cameras
+    (:data:`ALL_PAIRS_ENTRY_S` each, above :data:`ALL_PAIRS_BASE_S`)."""
+    ob = np.asarray(observed, dtype=np.float32)
+    n = ob.shape[0]
+    per_camera = ob.sum(axis=0)  # cameras seeing each marker: it gives c(c − 1)/2 pairs
+    hypotheses = float((per_camera * (per_camera - 1) / 2).sum())
+    return ALL_PAIRS_BASE_S + ALL_PAIRS_ENTRY_S * hypotheses * max(n - 2, 0)
+
 
 def all_pairs(rays: Rays, r: int, mode: str = "geometry", labels: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -119,30 +143,50 @@ def _hypotheses(rays: Rays, labels: np.ndarray | None
     return a, b, cost, X, cov_tr, tests
 
 
+# (hypothesis, other camera) entries of _support handled at once: each entry's arrays take ~0.1 kB,
+# and H hypotheses make H · (N − 2) of them (at N = 200, M = 1,000 about 5 · 10⁸: 50 GB at once).
+SUPPORT_ENTRIES = 1 << 21
+
+
 def _support(rays: Rays, r: int, a: np.ndarray, b: np.ndarray, X: np.ndarray,
              cov_tr: np.ndarray, labels: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
-    """Step 2 of :func:`all_pairs`: every (hypothesis hh[k], other camera) entry k; of the
-    entries with a supporting blob, ``e`` and that blob ``ray``; each hypothesis' rays (H,),
-    whether it stands (H,) bool, and the ray + point tests made."""
+    """Step 2 of :func:`all_pairs`: every (hypothesis, other camera) entry; of the entries with a
+    supporting blob, their hypothesis and that blob ``ray``; each hypothesis' rays (H,), whether
+    it stands (H,) bool, and the ray + point tests made. The hypotheses are taken in chunks of
+    at most :data:`SUPPORT_ENTRIES` entries (each hypothesis' support is its own: the same
+    result as all at once, in bounded memory)."""
+    n, H = rays.n_cameras, a.size
+    index = BlobIndex(rays)
+    step = max(1, SUPPORT_ENTRIES // max(n, 1))
+    parts = [_support_of(rays, a, b, X, cov_tr, labels, index, h, min(h + step, H))
+             for h in range(0, H, step)]
+    he = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, dtype=np.int64)
+    ray = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, dtype=np.int64)
+    n_rays = 2 + np.bincount(he, minlength=H)
+    missing = np.bincount(np.concatenate([p[2] for p in parts]) if parts else he[:0], minlength=H)
+    stands = (n_rays >= max(r, 2)) & (missing < np.maximum(PRUNE_MISSING, n_rays))
+    return he, ray, n_rays, stands, sum(p[3] for p in parts)
+
+
+def _support_of(rays: Rays, a: np.ndarray, b: np.ndarray, X: np.ndarray, cov_tr: np.ndarray,
+                labels: np.ndarray | None, index: BlobIndex, h0: int, h1: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Hypotheses h0..h1−1 of :func:`_support`: the hypothesis of each supporting blob, that
+    blob, the hypothesis of each view in which no blob lies near, and the tests made."""
     n, B = rays.n_cameras, rays.n_rays
-    H = a.size
-    hh = np.repeat(np.arange(H), n)
-    cc = np.tile(np.arange(n), H)
+    hh = np.repeat(np.arange(h0, h1), n)
+    cc = np.tile(np.arange(n), h1 - h0)
     other = (cc != rays.camera[a][hh]) & (cc != rays.camera[b][hh])
     hh, cc = hh[other], cc[other]
     uv, z, var, seen, reach = project_points(rays, X[hh], cov_tr[hh], cc)
-    bare = seen & ~BlobIndex(rays).covered(cc, uv, z, var, seen)
+    bare = seen & ~index.covered(cc, uv, z, var, seen)
     e, ray, ecost, n_tests = ray_point_candidates(
         rays, np.ones(B, dtype=bool), cc, uv, reach, var, labels,
-        None if labels is None else labels[a][hh])
+        None if labels is None else labels[a][hh], index)
     order = np.lexsort((ecost, e))
     best = order[np.r_[True, e[order][1:] != e[order][:-1]]] if e.size else order
-    e, ray = e[best], ray[best]
-    n_rays = 2 + np.bincount(hh[e], minlength=H)
-    missing = np.bincount(hh[bare], minlength=H)
-    stands = (n_rays >= max(r, 2)) & (missing < np.maximum(PRUNE_MISSING, n_rays))
-    return hh[e], ray, n_rays, stands, n_tests
+    return hh[e[best]], ray[best], hh[bare], n_tests
 
 
 def _resolve(rays: Rays, r: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray,
@@ -258,15 +302,17 @@ def score_summary(sc: dict[str, Any], ray_tests: int, ns: int) -> dict[str, Any]
 def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, Any], r: int,
                       pixel_noise: float, mode: str = "geometry",
                       overlaps: list[Any] | None = None,
-                      marker_radius: float = MARKER_RADIUS, keep_points: bool = False
-                      ) -> dict[str, Any]:
+                      marker_radius: float = MARKER_RADIUS, keep_points: bool = False,
+                      all_pairs_max_s: float = ALL_PAIRS_MAX_S) -> dict[str, Any]:
     """One frame's {"tree", "all_pairs", "oracle"} scores (see :data:`SCORE_KEYS`); the tree's
     also has "by_level" (the points after each level, its tests and time) and the counts of
     each test kind. ``overlaps``: the cameras' im_overlap tables (identity mode's labels);
     ``marker_radius`` (m): the markers' (the matcher's spacing rule, and the true-positive
     tolerance). ``keep_points``: also "frame_points" = {"points" (P, 3) m, the tree's points;
     "assigned" (P,) :func:`score_points`' marker of each (GHOST, DUPLICATE); "residual_mm" (P,)
-    :func:`point_residuals` in mm}.
+    :func:`point_residuals` in mm}. All pairs runs only when :func:`all_pairs_estimate_s` is
+    within ``all_pairs_max_s``; else its scores are None, with "skipped" True and the estimate
+    ("estimated_s").
     ``ms`` is the wall time of back-projection plus matching and triangulation."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -290,11 +336,17 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
     for k in ("ray_ray_tests", "ray_point_tests", "point_point_tests"):
         tree_out[k] = sum(getattr(lv, k) for lv in rec.levels)
     tree_out["by_level"] = by_level
-    t1 = time.perf_counter_ns()
-    ap, _, ap_rr, ap_rp = all_pairs(rays, r, mode, labels)
-    ap_ns = time.perf_counter_ns() - t1 + t_rays
-    ap_out = score_summary(score_points(ap, truth, recon_able, marker_radius), ap_rr + ap_rp, ap_ns)
-    ap_out.update(ray_ray_tests=ap_rr, ray_point_tests=ap_rp)
+    estimate = all_pairs_estimate_s(images.observed)
+    if estimate <= all_pairs_max_s:
+        t1 = time.perf_counter_ns()
+        ap, _, ap_rr, ap_rp = all_pairs(rays, r, mode, labels)
+        ap_ns = time.perf_counter_ns() - t1 + t_rays
+        ap_out = score_summary(score_points(ap, truth, recon_able, marker_radius), ap_rr + ap_rp,
+                               ap_ns)
+        ap_out.update(ray_ray_tests=ap_rr, ray_point_tests=ap_rp, skipped=False)
+    else:
+        ap_out = {**dict.fromkeys(SCORE_KEYS), "skipped": True}
+    ap_out["estimated_s"] = round(estimate, 3)
     t2 = time.perf_counter_ns()
     orc, _ = oracle(rays, images.truth, r)
     or_ns = time.perf_counter_ns() - t2 + t_rays
@@ -348,6 +400,9 @@ class ReconstructionMean:
         for part in PARTS:
             for k in SCORE_KEYS:
                 out.setdefault(part, {}).setdefault(k, None)
+        ap = out["all_pairs"]  # the frames it was not run on (all_pairs_max_s), not a mean
+        ap["skipped_frames"] = int(self._sums.pop(("all_pairs", -1, "skipped"), [0.0, 0])[0])
+        ap.pop("skipped", None)
         out["tree"]["by_level"] = [{"level": ell, **{k: levels[ell].get(k) for k in SCORE_KEYS},
                                     **{k: v for k, v in levels[ell].items() if k not in SCORE_KEYS}}
                                    for ell in sorted(levels)]
@@ -382,15 +437,21 @@ def format_reconstruction(rec: dict[str, Any], rays: int) -> str:
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     t, ap = rec["tree"], rec["all_pairs"]
-    share = t["ray_tests"] / ap["ray_tests"] if ap["ray_tests"] else 0.0
-    tp = t["true_positives"] / ap["true_positives"] if ap["true_positives"] else 1.0
     lines += ["",
               f"points: built from >= {rays} rays; true pos.: within {TP_TOLERANCE * 1e3:.0f} mm "
               f"of a true marker, one to one; ghosts: no true marker that near;",
               "dupl.: a second point of one marker; missed: markers seen by >= "
               f"{rays} cameras that no point found;",
               "ray tests: ray+ray and ray+point tests made; ms: back-projection, matching and "
-              "triangulation per frame.",
-              f"tree vs all pairs: {100 * tp:.1f}% of the true positives for {100 * share:.1f}% "
-              "of the ray tests"]
+              "triangulation per frame."]
+    skipped, frames = ap.get("skipped_frames", 0), rec["frames"]
+    if skipped:
+        ran = f"run on {frames - skipped} of {frames} frame(s)" if skipped < frames else "not run"
+        lines.append(f"all pairs: {ran}: expected to take ~{ap['estimated_s']:.0f} s a frame here "
+                     f"(over {ALL_PAIRS_MAX_S:g} s; it grows as cameras³ × markers)")
+    if ap["ray_tests"]:
+        share = t["ray_tests"] / ap["ray_tests"]
+        tp = t["true_positives"] / ap["true_positives"] if ap["true_positives"] else 1.0
+        lines.append(f"tree vs all pairs: {100 * tp:.1f}% of the true positives for "
+                     f"{100 * share:.1f}% of the ray tests")
     return "\n".join(lines)
