@@ -566,6 +566,45 @@ def test_a_tracked_node_that_does_not_answer_at_once_is_asked_again() -> None:
             node.close()
 
 
+@pytest.mark.integration
+def test_a_tracked_node_that_answers_no_get_of_a_round_is_asked_until_it_does() -> None:
+    """A coordinator that answers none of the first round's gets (a machine so loaded that its
+    replies came too late: 200 camera processes on 2 cores) is still learnt while its token
+    stays up, by the gets after the round; a tree it sends meanwhile is held, not refused, and
+    taken once its session is known."""
+    from camsel.trust import LEARN_TRIES
+
+    run = "trusted-late"
+    report = _coordinator_report(run)
+    tree = _a_tree(run)
+    asked: list[int] = []
+    got: list[int] = []
+
+    def answer(q: zenoh.Query) -> None:
+        asked.append(1)
+        if len(asked) > LEARN_TRIES + 1:  # the round's gets and the first one after it: none
+            q.reply(q.key_expr, report)
+
+    with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as coord:
+        node = SimSide("sim", run)
+        try:
+            node.session = zenoh.open(client_config([router.endpoint]))
+            node.subscribe("tree", wire.tree_key(run), lambda k, p, rx: got.append(len(p)),
+                           from_role="coordinator")
+            coord.declare_queryable(wire.stats_key(run, "coordinator", 0), answer)
+            token = coord.liveliness().declare_token(wire.ready_key(run, "coordinator", 0))
+            assert node.senders.wait_learnt("coordinator", 1, 20)  # the round: nobody answered
+            assert node.senders.session_of("coordinator") is None and len(asked) == LEARN_TRIES
+            pub = coord.declare_publisher(wire.tree_key(run))
+            pub.put(tree, source_info=zenoh.SourceInfo(pub.id, 0))
+            assert _await(lambda: node.senders.session_of("coordinator") == str(coord.zid()), 20)
+            assert len(asked) == LEARN_TRIES + 2
+            assert _await(lambda: got == [len(tree)]) and node.drops.total == 0, node.drops.as_dict()
+            token.undeclare()
+        finally:
+            node.close()
+
+
 def test_a_camnode_waiting_for_the_coordinators_session_stops_on_a_stop(world) -> None:  # noqa: F811
     node = camnode(world, [0])
     node.senders.track("coordinator", lambda *a: None, lambda: None, "alive")  # never learnt

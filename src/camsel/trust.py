@@ -12,7 +12,8 @@ role sends that come from another session.
   it look stale.
 * :class:`Senders` — the Zenoh session (its id, ``zid``) of a tracked node: learnt from the
   replier of a valid answer on the node's ``stats/<role>/<id>`` queryable each time its ready
-  (or alive) token comes up, forgotten when it goes. A subscription ``from_role`` takes only
+  (or alive) token comes up (asked again, while the token stays up, until it answers),
+  forgotten when it goes. A subscription ``from_role`` takes only
   samples whose ``source_info`` names that session (:class:`camsel.runtime.Publisher` puts it
   on every message); a sample that comes while the session is being learnt is held until it is
   known. Without access control a sender states its own ``source_info``: this stops a client
@@ -39,8 +40,10 @@ log = logging.getLogger("camsel.trust")
 #: Frames past the newest one (beyond what the rate allows) that still pass :class:`FrameGate`:
 #: below the camnodes' 16 frames of state, so an id let through never prunes a real frame.
 AHEAD_SLACK = 8
-#: Gets of a tracked node's report, at most, each time its token comes up, until one is answered.
+#: Gets of a tracked node's report in the first round each time its token comes up; a node that
+#: answers none of them is then asked again, every RETRY_MAX_S at the most, while its token stays up.
 LEARN_TRIES = 3
+RETRY_MAX_S = 2.0
 #: Samples of a role held while its session is being learnt (its first messages can come before
 #: the answer that names its session: a restarted coordinator's first bundle did); more are refused.
 HOLD_MAX = 64
@@ -91,6 +94,7 @@ class Senders:
     def __init__(self, run: str, drops: DropCounter, lock: threading.RLock) -> None:
         self.run, self.drops, self.lock = run, drops, lock
         self._zid: dict[str, str | None] = {}
+        self._gen: dict[str, int] = {}  # token changes seen, per role: a learning round's own
         self._tracked: set[str] = set()
         self._learnt = threading.Condition()
         self._tries: dict[str, int] = {}  # learning rounds finished, per role
@@ -115,19 +119,21 @@ class Senders:
         def on_change(key: str, up: bool) -> None:
             if key != want:
                 return
-            self._zid[role] = None
+            with self.lock:
+                self._zid[role] = None
+                gen = self._gen[role] = self._gen.get(role, 0) + 1
             if up:  # asked from a thread of its own: a get must not wait on Zenoh's thread
                 with self._hold_lock:
                     self._learning.add(role)
-                threading.Thread(target=self._learn, args=(role, session()), daemon=True,
+                threading.Thread(target=self._learn, args=(role, session(), gen), daemon=True,
                                  name=f"camsel-sender-{role}").start()
 
         wildcard = (wire.alive_wildcard if token == "alive" else wire.ready_wildcard)(self.run, role)
         presence(token, wildcard, on_change)
 
-    def _learn(self, role: str, session: zenoh.Session | None) -> None:
+    def _learn(self, role: str, session: zenoh.Session | None, gen: int) -> None:
         try:
-            self._learn_zid(role, session)
+            self._learn_zid(role, session, gen)
         finally:
             with self._hold_lock:
                 self._learning.discard(role)
@@ -139,32 +145,49 @@ class Senders:
                 else:
                     refuse()
 
-    def _learn_zid(self, role: str, session: zenoh.Session | None) -> None:
+    def _learn_zid(self, role: str, session: zenoh.Session | None, gen: int) -> None:
+        """A learning round (:data:`LEARN_TRIES` gets), then, if nobody answered, more gets less
+        and less often while the token that started it is the last change seen (``gen``)."""
         if session is None:
             return
         key = wire.stats_key(self.run, role, 0)
         zids: set[str] = set()
         try:
-            # Asked again if nobody answered (a get made while routes settle can come back empty):
-            # a session not learnt would refuse every message of the role until its token's next
-            # coming.
+            # Asked again if nobody answered (a get made while routes settle can come back empty).
             for attempt in range(LEARN_TRIES):
                 zids = self._answering(session, key, role)
                 if zids or attempt == LEARN_TRIES - 1:
                     break
                 time.sleep(0.2 * (attempt + 1))
+            self._found(role, zids, gen)
+            with self._learnt:
+                self._tries[role] = self._tries.get(role, 0) + 1
+                self._learnt.notify_all()
+            # Still nobody (200 processes starting on 2 cores left gets unanswered for tens of
+            # seconds): a session not learnt refuses every message of the role, so it is asked
+            # until it answers; what comes meanwhile is held (:meth:`hold`).
+            delay = 0.5
+            while not zids and self._gen.get(role) == gen:
+                time.sleep(delay)
+                delay = min(2 * delay, RETRY_MAX_S)
+                if self._gen.get(role) != gen:
+                    return
+                zids = self._answering(session, key, role)
+                if zids:
+                    self._found(role, zids, gen)
         except zenoh.ZError as exc:  # the session closed under the get: nothing to learn
             log.info("%s: no session learnt (%s)", key, exc)
-            return
+
+    def _found(self, role: str, zids: set[str], gen: int) -> None:
+        """The sessions that answered as ``role`` 0: one is tracked; none or several, none is."""
         with self.lock:
+            if self._gen.get(role) != gen:  # its token changed meanwhile: a newer round decides
+                return
             self._zid[role] = next(iter(zids)) if len(zids) == 1 else None
             if len(zids) > 1:
                 self.drops.drop(f"stats/{role}_sessions", f"{len(zids)} sessions answer as "
                                 f"{role} 0: its messages are refused until one is left")
         log.info("%s 0 is session %s", role, self._zid[role] or f"unknown ({len(zids)} answered)")
-        with self._learnt:
-            self._tries[role] = self._tries.get(role, 0) + 1
-            self._learnt.notify_all()
 
     def _answering(self, session: zenoh.Session, key: str, role: str) -> set[str]:
         """The session ids of every valid reply of ``role`` on ``key``."""
