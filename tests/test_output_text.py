@@ -185,3 +185,23 @@ def test_launch_names_every_file_and_folder_it_wrote(tmp_path) -> None:  # noqa:
                                       "rig.json, run.json")
     (tmp_path / "previous").mkdir()
     assert written_line(tmp_path).endswith(f"; an earlier take's outputs are in {tmp_path / 'previous'}")
+
+
+def test_a_start_up_that_did_not_finish_says_how_often_the_links_went(tmp_path) -> None:  # noqa: ANN001
+    from types import SimpleNamespace
+
+    from camsel.runtime import LINK_LOST
+    from camsel_cli.commands.launch import _links_lost
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "camnode-0.log").write_text(f"x WARNING {LINK_LOST}\ny INFO link back\nz WARNING {LINK_LOST}\n")
+    (logs / "coordinator.log").write_text(f"w WARNING {LINK_LOST}\n")
+    (logs / "sim.log").write_text("nothing of the kind\n")
+    procs = SimpleNamespace(log_dir=logs, hosted={f"camnode-{j}": ([j], str(j)) for j in range(4)})
+    text = _links_lost(procs)
+    assert text.startswith("; the nodes' links to the router went 3 time(s) meanwhile (6 processes on ")
+    assert "--per-process K" in text
+    (logs / "camnode-0.log").write_text("quiet\n")
+    (logs / "coordinator.log").write_text("quiet\n")
+    assert _links_lost(procs) == ""

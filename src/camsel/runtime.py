@@ -155,6 +155,11 @@ class Publisher:
         self._pub.undeclare()
 
 
+#: What a node logs each time its link to the router goes (launch counts these lines in the
+#: nodes' logs to say why a start-up did not finish).
+LINK_LOST = "the link to the router went: reconnecting"
+
+
 class Redeclarable:
     """A subscriber or queryable that can be declared again on the same session
     (:meth:`Node._declare_again`): ``declare()`` makes the Zenoh object, first here and again on
@@ -388,7 +393,7 @@ class Node:
             for t, change in self._changes:  # the tokens the loss took, noted just before it
                 if change.get("cause") == "node" and self.link.covers(t):
                     change["cause"] = "router"
-        self.log.warning("the link to the router went: reconnecting")
+        self.log.warning(LINK_LOST)
 
     def presence_event(self, change: dict[str, Any]) -> dict[str, Any]:
         """``change`` (a role's record of a presence change, made in an ``on_change``) with its

@@ -70,10 +70,10 @@ from camsel.runspec import (
     FILE_NAME,
     RECONSTRUCT,
 )
-from camsel.runtime import PARENT_ENV, Presence
+from camsel.runtime import LINK_LOST, PARENT_ENV, Presence
 from camsel.spawner import Forked, Spawner
 from camsel.spawner import available as spawner_available
-from camsel.zconf import EmbeddedRouter, check_endpoint, client_config, open_error
+from camsel.zconf import LEASE_MS, EmbeddedRouter, check_endpoint, client_config, open_error
 from camsel_cli.commands._checks import (
     FRAMES_FILE,
     RIG_FILE,
@@ -811,7 +811,8 @@ def _await_ready(router: Any, run: str, cams: list[int], procs: Processes, timeo
                                  f"see its log in {procs.log_dir}")
             if time.monotonic() - t0 > timeout:
                 raise InputError(f"{len(missing)} node(s) not ready after {timeout:.0f} s: "
-                                 f"{_not_ready(set(missing), run, procs)}")
+                                 f"{_not_ready(set(missing), run, procs)}"
+                                 f"{_links_lost(procs)}")
     finally:
         presence.undeclare()
     elapsed = time.monotonic() - t_spawn
@@ -828,6 +829,25 @@ def _not_ready(missing: set[str], run: str, procs: Processes) -> str:
     if wire.ready_key(run, "coordinator", 0) in missing:
         names.append("coordinator")
     return listed(names)
+
+
+def _links_lost(procs: Processes) -> str:
+    """What the nodes' logs say of their links to the router during the start-up: "" if none
+    went, else how many times and what to do (each loss takes the node's tokens with it, and
+    under load they go again before every one is back)."""
+    lost = 0
+    for log in procs.log_dir.glob("*.log"):
+        try:
+            lost += log.read_text(errors="replace").count(LINK_LOST)
+        except OSError:
+            continue
+    if not lost:
+        return ""
+    n, cores = len(procs.hosted) + 2, os.cpu_count() or 1
+    return (f"; the nodes' links to the router went {lost} time(s) meanwhile ({n} processes on "
+            f"{cores} cores: keep-alives missed the {LEASE_MS / 1e3:g} s lease under the load): "
+            "--per-process K "
+            "hosts K cameras a process, fewer processes")
 
 
 def _cpu_by_role(cpu: dict[str, float]) -> dict[str, float]:
