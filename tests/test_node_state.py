@@ -366,3 +366,31 @@ def test_camera_gaps_are_runs_of_frames() -> None:
         {"camera": 2, "first": 20, "last": 20, "frames": 1, "absent": 0},
         {"camera": 4, "first": 6, "last": 6, "frames": 1, "absent": 1},
     ]
+
+
+def test_a_dense_camera_subscribes_to_the_shared_bundle_whatever_hosts_it_heard(world) -> None:
+    """Forward exchange: a process that needs every other camera's table takes the relay's
+    shared bundle. It subscribes to it from the host replies it heard, and also when it heard
+    only its own (its link to the router flapping at start-up): that camera made partial rows for
+    the whole take. A process alone in the take, or one that does not need some other host's
+    cameras, does not."""
+    rig, _, _ = world
+    n = rig.n_cameras
+
+    def keys(ids: list[int], heard: dict[int, list[int]], needs: set[int] | None = None) -> set[str]:
+        node = camnode(world, ids)
+        if needs is not None:
+            node.needs = frozenset(needs)
+        got: list[str] = []
+        node.subscribe = lambda kind, key, *a, **k: got.append(key)
+        node._hosts = lambda: heard
+        node._subscribe_tables()
+        return set(got)
+
+    everyone = set(range(n))
+    mine, rest = [0, 1], sorted(everyone - {0, 1})
+    shared = wire.bundle_all_key(RUN)
+    assert keys(mine, {0: mine, 2: rest}, everyone - {0, 1}) == {wire.bundle_key(RUN, 0), shared}
+    assert keys(mine, {0: mine}, everyone - {0, 1}) == {wire.bundle_key(RUN, 0), shared}
+    assert keys(mine, {0: mine, 2: rest}, {2}) == {wire.bundle_key(RUN, 0)}  # not dense
+    assert keys(sorted(everyone), {0: sorted(everyone)}) == {wire.bundle_key(RUN, 0)}  # alone

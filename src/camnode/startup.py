@@ -133,10 +133,14 @@ class StartUp:
         if self.exchange == "forward":
             # The relay sends a process that needs every other camera's table the shared bundle
             # (coordinator.relay.dense_hosts, from the same host replies), any other its own.
+            # With other cameras expected, a view of the hosts that lacks them all (the link to
+            # the router flapping as 100 processes started on 2 cores: only its own reply came)
+            # still subscribes: the shared bundle holds every table, so it is never wrong to
+            # take, and a dense process left without it made partial rows for the whole take.
             self.subscribe("bundle", wire.bundle_key(run, self.host), self._on_bundle,
                            from_role="coordinator")
             others = {c for cams in self._hosts().values() for c in cams} - set(self.ids)
-            if others and others <= self.needs:
+            if set(self.expect) - set(self.ids) and others <= self.needs:
                 self.subscribe("bundle", wire.bundle_all_key(run), self._on_bundle,
                                from_role="coordinator")
             return
