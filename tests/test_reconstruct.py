@@ -450,3 +450,32 @@ def test_all_pairs_is_not_run_where_it_would_take_too_long(noisy):
     none.add(cut)
     text = format_reconstruction(none.mean(), p.rays)
     assert "all pairs: not run" in text and "tree vs all pairs" not in text
+
+
+def test_a_takes_baselines_run_all_pairs_within_their_time_in_all(monkeypatch):
+    """After a take the sim runs all pairs on its baseline frames until their time in all
+    (BASELINES_ALL_PAIRS_S) is spent: with none left, no frame's all pairs runs, and the tree's
+    levels and the oracle are scored on every frame all the same."""
+    from types import SimpleNamespace
+
+    import sim.reconstruct as rec
+    from sim.points import TakePoints
+
+    p = RunParams(cameras=8, markers=60, frames=3)
+    rig = make_rig(p)
+    key = (p.cost, p.first_level)
+    kept, trees = {}, {}
+    for t, (frame, out) in enumerate(combo_frames(p, make_world(rig, None), [key], None, {})):
+        kept[t], trees[t] = frame, out[key][1]
+    sim = SimpleNamespace(params=p, rig=rig, points_mode="geometry")
+    every = TakePoints._baselines(sim, kept, trees)
+    assert every["frames"] == 3 and every["all_pairs"]["skipped_frames"] == 0
+    monkeypatch.setattr(rec, "BASELINES_ALL_PAIRS_S", 0.0)
+    none = TakePoints._baselines(sim, kept, trees)
+    assert none["frames"] == 3 and none["all_pairs"]["skipped_frames"] == 3
+    assert none["all_pairs"]["true_positives"] is None
+    def timeless(d):
+        return {k: v for k, v in d.items() if k != "ms"}
+    assert timeless(none["oracle"]) == timeless(every["oracle"])
+    assert [lv["true_positives"] for lv in none["tree"]["by_level"]] == \
+        [lv["true_positives"] for lv in every["tree"]["by_level"]]

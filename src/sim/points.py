@@ -159,15 +159,21 @@ class TakePoints:
                    ) -> dict[str, Any]:
         """After the take: the tree level by level, all pairs and the oracle on the kept frames
         that got a tree (module docstring); their :class:`ReconstructionMean` mean."""
-        from sim.reconstruct import reconstruct_frame
+        from sim.reconstruct import ALL_PAIRS_MAX_S, BASELINES_ALL_PAIRS_S, reconstruct_frame
         from sim.simulate import frame_overlaps
 
         p, mean = self.params, ReconstructionMean()
         radius = p.world_config().marker_radius
+        spent = 0.0  # s of all pairs so far: at most BASELINES_ALL_PAIRS_S after the take
         for t in sorted(trees):
             frame = kept[t]
             overlaps = (frame_overlaps(self.rig, frame, p.sigma, p.assign)
                         if self.points_mode == "identity" else None)
-            mean.add(reconstruct_frame(self.rig, frame.images, frame.truth, trees[t], p.rays,
-                                       p.pixel_noise, self.points_mode, overlaps, radius))
+            bound = min(ALL_PAIRS_MAX_S, BASELINES_ALL_PAIRS_S - spent)
+            rec = reconstruct_frame(self.rig, frame.images, frame.truth, trees[t], p.rays,
+                                    p.pixel_noise, self.points_mode, overlaps, radius,
+                                    all_pairs_max_s=bound)
+            if not rec["all_pairs"]["skipped"]:
+                spent += rec["all_pairs"]["ms"] / 1e3
+            mean.add(rec)
         return mean.mean()

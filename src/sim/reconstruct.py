@@ -57,6 +57,10 @@ TP_TOLERANCE = MARKER_RADIUS  # m: a point within the marker's radius of it is t
 # slower, so this is a guard against minutes a frame, not a prediction to the second.
 ALL_PAIRS_ENTRY_S, ALL_PAIRS_BASE_S = 1.25e-6, 0.2
 ALL_PAIRS_MAX_S = 30.0  # s a frame: beyond it all pairs is not run (N = 100, M = 300: ~25 s)
+# s of all pairs a launch's baselines may take after the take, in all: a frame expected to take
+# longer than what is left is not run (at N = 100, M = 300, 20 frames would have kept the take's
+# result waiting 8 min).
+BASELINES_ALL_PAIRS_S = 120.0
 GHOST, DUPLICATE = -1, -2  # score_points' "assigned" of a point that is no true positive
 PARTS = ("tree", "all_pairs", "oracle")
 SCORE_KEYS = ("points", "true_positives", "ghosts", "duplicates", "missed", "rms_mm", "p95_mm",
@@ -448,7 +452,9 @@ def format_reconstruction(rec: dict[str, Any], rays: int) -> str:
     if skipped:
         ran = f"run on {frames - skipped} of {frames} frame(s)" if skipped < frames else "not run"
         lines.append(f"all pairs: {ran}: expected to take ~{ap['estimated_s']:.0f} s a frame here "
-                     f"(over {ALL_PAIRS_MAX_S:g} s; it grows as cameras³ × markers)")
+                     f"(it runs where expected within {ALL_PAIRS_MAX_S:g} s a frame, and within "
+                     f"what is left of a take's baselines' {BASELINES_ALL_PAIRS_S:g} s; it grows "
+                     "as cameras³ × markers)")
     if ap["ray_tests"]:
         share = t["ray_tests"] / ap["ray_tests"]
         tp = t["true_positives"] / ap["true_positives"] if ap["true_positives"] else 1.0
