@@ -167,8 +167,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"(reconstruction's all_pairs, oracle and tree.by_level; default "
                         f"{DEFAULT_BASELINE_FRAMES}; 0: none; all pairs costs about 0.2 s a frame "
                         "at N = 20, M = 300 and grows as cameras³ × markers: it is not run on a "
-                        "frame where it would take over 30 s, ~N = 100, M = 300, nor past 120 s "
-                        "of it in all)")
+                        "frame where it would take over 30 s (N = 100, M = 300: ~25 s), nor past "
+                        "120 s of it in all)")
     g.add_argument("--clock", choices=CLOCKS, default="monotonic",
                    help="stamp clock of every node: monotonic (one host, the default) or wall "
                         "(across hosts, clocks synchronised by NTP/PTP)")
