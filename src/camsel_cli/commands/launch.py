@@ -161,14 +161,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "points; real time skips a frame's points while the last ones are not "
                         "done (counted)")
     g.add_argument("--baseline-frames", type=int, default=DEFAULT_BASELINE_FRAMES, metavar="K",
-                   help="with --reconstruct: on K of the take's frames, evenly spaced, the sim "
-                        "also runs all camera pairs and the oracle after the take, on the same "
-                        "images, and the tree level by level, as `camsel simulate` does "
-                        f"(reconstruction's all_pairs, oracle and tree.by_level; default "
-                        f"{DEFAULT_BASELINE_FRAMES}; 0: none; all pairs costs about 0.2 s a frame "
-                        "at N = 20, M = 300 and grows as cameras³ × markers: it is not run on a "
-                        "frame where it would take over 30 s (N = 100, M = 300: ~25 s), nor past "
-                        "120 s of it in all)")
+                   help="with --reconstruct: on K frames (evenly spaced; default "
+                        f"{DEFAULT_BASELINE_FRAMES}; 0: none), after the take and on the same "
+                        "images, the sim runs all camera pairs, the oracle and the tree level by "
+                        "level as `camsel simulate` does; all pairs takes ~0.2 s a frame at N = 20, "
+                        "M = 300, growing as cameras³ × markers: not run where over 30 s a frame "
+                        "(N = 100, M = 300: ~25 s) nor past 120 s in all")
     g.add_argument("--clock", choices=CLOCKS, default="monotonic",
                    help="stamp clock of every node: monotonic (one host, the default) or wall "
                         "(across hosts, clocks synchronised by NTP/PTP)")
