@@ -25,6 +25,7 @@ import json
 import os
 import sys
 from contextlib import nullcontext
+from pathlib import Path
 
 import zenoh
 
@@ -46,10 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help="tcp/HOST:PORT to listen on, e.g. tcp/192.168.10.1:7447 (repeatable; "
                              "overrides the config file's listen endpoints)")
-    parser.add_argument("--config", default=None, metavar="FILE",
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE",
                         help="zenoh json5 config (e.g. deploy/zenohd-multihost.json5); mode is "
                              "forced to router and scouting off")
-    parser.add_argument("--auth-dir", default=None, metavar="DIR",
+    parser.add_argument("--auth-dir", type=Path, default=None, metavar="DIR",
                         help="require user/password authentication and enforce the access-control "
                              "rules of DIR/router.json5 and DIR/passwords.txt (camsel secure)")
 
