@@ -200,6 +200,51 @@ def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.Monke
         capacity.choose_rate(args, echo=True)
 
 
+def test_rate_auto_searches_only_rates_at_which_the_take_lasts_its_frames(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from sim.motion import played_length, read_take
+
+    take_file = str(Path(__file__).parent / "data" / "vicon-nexus-51markers-100hz.c3d")
+    take = read_take(take_file)  # 580 frames at 100 Hz: 300 of them last from 51.6 Hz
+    seen = {}
+
+    def fake(args, out, lo, hi, budget, **_kw):  # noqa: ANN001, ANN202
+        seen["lo"] = lo
+        return _doc(lo, "converged", hi)  # the lowest rate searched is the one kept
+
+    monkeypatch.setattr(capacity, "find_capacity", fake)
+    args = capacity.argparse.Namespace(pace="realtime", floor=False, capacity_s=60.0,
+                                       out=str(tmp_path / "take"), rate="auto", json=False,
+                                       no_progress=True, markers_from=take_file,
+                                       markers_loop=False, frames=300)
+    capacity.choose_rate(args, echo=False)
+    # Played at the rate chosen, one pass lasts the frames asked; 0.2 Hz lower it would not.
+    assert played_length(take, args.rate) >= 300 > played_length(take, args.rate - 0.2)
+    assert capacity.run_at(seen["lo"]) == args.rate
+
+    monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: _doc(None, "none"))
+    args.rate = "auto"
+    with pytest.raises(capacity.InputError, match=r"only from 51\.6 Hz"):
+        capacity.choose_rate(args, echo=False)
+
+    args.rate, args.markers_loop = "auto", True  # a looped take lasts any length
+    monkeypatch.setattr(capacity, "find_capacity", fake)
+    capacity.choose_rate(args, echo=False)
+    assert seen["lo"] == 1.0
+
+
+def test_rate_auto_refuses_a_take_too_short_at_any_rate_before_any_probe(tmp_path: Path) -> None:
+    take_file = Path(__file__).parent / "data" / "vicon-nexus-51markers-100hz.c3d"
+    r = _camsel("launch", "--rate", "auto", "--cameras", "3", "--markers-from", str(take_file),
+                "--frames", "1000", "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.splitlines()
+    # 580 frames at 100 Hz played at 102 Hz, --rate auto's highest: floor(579 × 1.02) + 1 = 591.
+    assert len(lines) == 1 and "--frames 1000 is longer than the take" in lines[0], r.stderr
+    assert "591 frames at 102 Hz" in lines[0] and "--markers-loop" in lines[0]
+    assert list(tmp_path.iterdir()) == []  # no probe started or written
+
+
 def test_help_texts() -> None:
     from camsel_cli.cli import build_parser
 

@@ -526,6 +526,32 @@ def format_capacity(doc: dict[str, Any]) -> str:
 
 
 # ---- launch --rate auto ------------------------------------------------------------------------------
+def _lowest_auto_rate(args: argparse.Namespace) -> tuple[float, str]:
+    """The lowest rate --rate auto may search, and why it is above MIN_RATE_HZ (or ""). A take of
+    --markers-from played without --markers-loop lasts fewer frames the lower the rate
+    (sim.motion.played_length): the search starts where one pass, played HEADROOM below the rate
+    kept, still lasts --frames. InputError (before any probe) when no rate up to AUTO_MAX_HZ does."""
+    path = getattr(args, "markers_from", None)
+    if not path or getattr(args, "markers_loop", False):
+        return MIN_RATE_HZ, ""
+    from sim.motion import played_length, read_take
+
+    take = read_take(path)
+    longest = played_length(take, run_at(AUTO_MAX_HZ))
+    if args.frames > longest:
+        raise InputError(f"--frames {args.frames} is longer than the take at any rate --rate auto "
+                         f"plays ({longest} frames at {run_at(AUTO_MAX_HZ):g} Hz, its highest, "
+                         f"{path}): use --frames {longest} or fewer, or --markers-loop")
+    if take.rate is None or take.n_frames < 2:
+        return MIN_RATE_HZ, ""
+    need = (args.frames - 1) * take.rate / (take.n_frames - 1)   # played_length(take, need) = frames
+    lo = min(AUTO_MAX_HZ, math.ceil((need + 0.05) / HEADROOM * 10) / 10)  # run_at rounds to 0.1 Hz
+    if lo <= MIN_RATE_HZ:
+        return MIN_RATE_HZ, ""
+    return lo, (f" (the take lasts --frames {args.frames} only from {need:.1f} Hz, so the search "
+                f"began at {lo:g}: use fewer --frames or --markers-loop for a lower rate)")
+
+
 def choose_rate(args: argparse.Namespace, echo: bool) -> dict[str, Any]:
     """`launch --rate auto`: search the capacity of ``args``'s configuration (at most
     AUTO_MAX_HZ, --capacity-s seconds), set ``args.rate`` to it, print why on stderr (``echo``)
@@ -534,12 +560,13 @@ def choose_rate(args: argparse.Namespace, echo: bool) -> dict[str, Any]:
     if args.floor:
         raise InputError("--rate auto measures the real system, not the bus floor (--floor); "
                          "camsel capacity --floor finds the floor's rate")
+    lo, why_lo = _lowest_auto_rate(args)
     out = Path(args.out) / "capacity" if args.out else Path("results") / f"capacity-{uuid.uuid4().hex[:8]}"
-    doc = find_capacity(args, out, MIN_RATE_HZ, AUTO_MAX_HZ, args.capacity_s,
+    doc = find_capacity(args, out, lo, AUTO_MAX_HZ, args.capacity_s,
                         show=progress_enabled(args))
     if doc["rate_hz"] is None:
-        raise InputError(f"--rate auto: this machine kept no rate of {MIN_RATE_HZ:g} to "
-                         f"{AUTO_MAX_HZ:g} Hz at >= {100 * KEPT_SHARE:g} % of frames "
+        raise InputError(f"--rate auto: this machine kept no rate of {lo:g} to "
+                         f"{AUTO_MAX_HZ:g} Hz at >= {100 * KEPT_SHARE:g} % of frames{why_lo} "
                          f"({len(doc['probes'])} probes in {doc['search']['elapsed_s']:.0f} s, {out}); "
                          "--pace lockstep plays it as fast as it can")
     args.rate = doc["run_at_hz"]

@@ -121,8 +121,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             action.type = _rate_or_auto
             action.help = ("frame rate in Hz, > 0, or auto: first find the highest rate this "
                            "machine keeps for this configuration (camsel capacity, at most 120 Hz, "
-                           "--capacity-s) and play at it (default: the take's own with "
-                           "--markers-from, else 120)")
+                           "--capacity-s) and play at it; a --markers-from take without "
+                           "--markers-loop only at rates where it lasts --frames (default: the "
+                           "take's own with --markers-from, else 120)")
     g = p.add_argument_group("distributed run")
     _add_timing_arguments(g)
     g.add_argument("--absent", default=None, metavar="IDS",
