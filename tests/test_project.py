@@ -227,3 +227,11 @@ def test_a_bad_absent_array_is_one_line_and_exit_2(tmp_path: Path, capsys: pytes
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith("camsel launch: error: ") and message in err[0], err
     assert not (tmp_path / "o").exists()
+
+
+def test_simulate_and_launch_take_each_others_name_for_the_reconstruction() -> None:
+    # simulate calls it --match, launch --reconstruct: either name reaches the same setting.
+    for command, dest in (("simulate", "match"), ("launch", "reconstruct")):
+        for flag in ("--match", "--reconstruct"):
+            assert getattr(parse([command, flag, "identity"]), dest) == "identity"
+    assert parse(["simulate"]).match == "geometry" and parse(["launch"]).reconstruct == "off"

@@ -149,8 +149,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     profiling.add_history_argument(g)
     g.add_argument("--floor", action="store_true",
                    help="bus floor: same processes, keys and message sizes, all compute removed")
-    g.add_argument("--reconstruct", choices=RECONSTRUCT, default="off",
-                   help="rebuild the markers in 3D during the take (SPEC 9b): the cameras' blobs "
+    g.add_argument("--reconstruct", "--match", choices=RECONSTRUCT, default="off",
+                   help="(--match: simulate's name for it) "
+                        "rebuild the markers in 3D during the take (SPEC 9b): the cameras' blobs "
                         "ride on their rows, the coordinator matches their rays along each tree "
                         "(geometry, or identity: im_overlap's labels propose, geometry confirms) "
                         "and publishes each frame's points on camsel/<run>/points; results.json "

@@ -56,8 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(an earlier run's outputs there move to DIR/previous/)")
     parser.add_argument("--save-trees", action="store_true",
                         help="keep every frame's tree in the results (for the report's tree)")
-    parser.add_argument("--match", choices=(*MODES, "off"), default="geometry",
-                        help="real reconstruction: match rays by geometry only, or let "
+    parser.add_argument("--match", "--reconstruct", choices=(*MODES, "off"), default="geometry",
+                        help="(--reconstruct: launch's name for it) "
+                             "real reconstruction: match rays by geometry only, or let "
                              "im_overlap's labels propose pairs that geometry confirms "
                              "(identity), or skip it (off) (default geometry)")
 
