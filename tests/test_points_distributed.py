@@ -108,8 +108,10 @@ def test_run_spec_checks_reconstruct() -> None:
     spec = RunSpec(run="r1", rig="rig.json", params=RunParams(), reconstruct="geometry")
     spec.check()
     for bad, text in ((replace(spec, reconstruct="yes"), "reconstruct must be one of"),
-                      (replace(spec, params=RunParams(cost="static")), "static cost"),
-                      (replace(spec, params=RunParams(rebuild_every=2)), "rebuild_every"),
+                      (replace(spec, params=RunParams(cost="static")),
+                       "with --cost static the cameras send none"),
+                      (replace(spec, params=RunParams(rebuild_every=2)),
+                       "with --rebuild-every 2 they send none between two builds"),
                       (replace(spec, floor=True), "bus floor"),
                       (replace(spec, baseline_frames=-1), "baseline_frames must be an integer"),
                       (replace(spec, baseline_frames=2.5), "baseline_frames must be an integer"),

@@ -347,11 +347,14 @@ def _check_reconstruct(s: RunSpec, fail: Any) -> None:
         fail(f"reconstruct must be one of {', '.join(RECONSTRUCT)}, got {s.reconstruct!r}")
     if s.reconstruct == "off":
         return
-    why = ("static cost sends no per-frame rows" if s.params.cost == "static" else
-           "rebuild_every > 1 sends no rows between builds" if s.params.rebuild_every != 1 else
-           "the bus floor computes nothing" if s.floor is True else None)
+    why = ("with --cost static the cameras send none" if s.params.cost == "static" else
+           f"with --rebuild-every {s.params.rebuild_every} they send none between "
+           "two builds" if s.params.rebuild_every != 1 else
+           "the bus floor (--floor) computes none" if s.floor is True else None)
     if why is not None:
-        fail(f"reconstruct {s.reconstruct} needs the blobs of every frame, and {why}")
+        fail(f"--reconstruct {s.reconstruct} needs every frame's blobs, which ride on the cameras' "
+             f"rows, and {why} (a take reconstructs only with a per-frame cost and a tree every "
+             "frame; `camsel simulate --match` along any tree)")
 
 
 def _check_values(s: RunSpec, source: str) -> None:
