@@ -136,6 +136,12 @@ def test_status_reads_the_sims_report_in_a_takes_words() -> None:
     assert "sim: 5 of 40 frames sent, 1 skipped (behind 1), 4 trees in" in text
     assert "2 whole trees, 1 with cameras missing, 1 with partial rows, 1 without a tree yet" in text
     assert "nodes answering: 1 camera(s) (0) and the coordinator" in text
+    assert "take is ending" not in text  # 5 sent + 1 skipped of 40
+    # The last frame played (34 more sent, 0 more skipped: 39 + 1 = 40), the nodes gone.
+    rep["counters"]["tx:frame"] = 39
+    text = "\n".join(_lines("r1", "tcp/127.0.0.1:7447", _sim_state(rep), {}))
+    assert "nodes answering: no camera and no coordinator\n  every frame is played: the take is " \
+        "ending" in text
 
 
 def test_status_bad_arguments_are_one_line_errors(tmp_path: Path, capsys) -> None:

@@ -139,8 +139,12 @@ def _lines(run: str, endpoint: str, sim: dict[str, Any] | None,
                                   or "none"))
     cams = sorted(int(k.split("/")[1]) for k in nodes if k.startswith("camnode/"))
     coord = "the coordinator" if "coordinator/0" in nodes else "no coordinator"
-    out.append(f"nodes answering: {len(cams)} camera(s) ({listed([str(j) for j in cams])}) and "
-               f"{coord}")
+    answering = f"{len(cams)} camera(s) ({listed([str(j) for j in cams])})" if cams else "no camera"
+    out.append(f"nodes answering: {answering} and {coord}")
+    if sim is not None and sim["take_frames"] is not None and \
+            sim["frames_sent"] + sum(sim["skipped"].values()) >= sim["take_frames"]:
+        out.append("  every frame is played: the take is ending (the sim takes the last trees "
+                   "and the nodes' reports, then tells every node to stop)")
     dropped = {k: d for k, rep in nodes.items() if (d := _drops(rep))}
     out.append("  their drops: " + ("; ".join(
         f"{k}: " + ", ".join(f"{r} {v}" for r, v in d.items()) for k, d in sorted(dropped.items()))
