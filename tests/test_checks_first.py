@@ -159,13 +159,9 @@ def test_zenoh_error_text_loses_its_source_paths() -> None:
     assert error_text(RuntimeError("")) == "RuntimeError"
 
 
-@pytest.mark.parametrize("extra,want", [
-    (["--rebuild-every", "3"], "with --rebuild-every 3 they send none between two builds"),
-    (["--cost", "static"], "with --cost static the cameras send none"),
-    (["--floor"], "the bus floor (--floor) computes none"),
-])
-def test_a_take_that_cannot_reconstruct_is_refused_before_it_starts(
-        tmp_path: Path, used_out: Path, extra: list[str], want: str) -> None:
-    msg = _refused(["launch", *SMALL, "--reconstruct", "geometry", *extra, "--out", str(used_out)],
-                   tmp_path, used_out)
-    assert msg.startswith("launch: --reconstruct geometry needs every frame's blobs") and want in msg, msg
+def test_a_take_that_cannot_reconstruct_is_refused_before_it_starts(tmp_path: Path,
+                                                                   used_out: Path) -> None:
+    msg = _refused(["launch", *SMALL, "--reconstruct", "geometry", "--floor", "--out",
+                    str(used_out)], tmp_path, used_out)
+    assert msg == ("launch: --reconstruct geometry needs every frame's blobs, and the bus floor "
+                   "(--floor) computes none"), msg

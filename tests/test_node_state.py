@@ -394,3 +394,33 @@ def test_a_dense_camera_subscribes_to_the_shared_bundle_whatever_hosts_it_heard(
     assert keys(mine, {0: mine}, everyone - {0, 1}) == {wire.bundle_key(RUN, 0), shared}
     assert keys(mine, {0: mine, 2: rest}, {2}) == {wire.bundle_key(RUN, 0)}  # not dense
     assert keys(sorted(everyone), {0: sorted(everyone)}) == {wire.bundle_key(RUN, 0)}  # alone
+
+
+@pytest.mark.parametrize("cost,rebuild_every,mode", [("static", 1, "geometry"),
+                                                     ("quantity", 4, "identity")])
+def test_where_the_tree_is_not_made_from_rows_a_reconstructing_camera_sends_its_blobs_only(
+        world, cost: str, rebuild_every: int, mode: str) -> None:
+    """Frame 5 (static; or between the builds of frames 4 and 8): no table, at once one rows
+    message of zeros carrying the input's blobs as received, and for identity im_overlap's label
+    of each blob (the same as a build frame's rows carry: frame 8)."""
+    rig, adj, frame = world
+    node = camnode(world, [1, 2])
+    node.cost, node.rebuild_every, node.reconstruct = cost, rebuild_every, mode
+    due = wire.now_ns()
+    node._on_input(wire.input_key(RUN, 1), input_of(frame, 5, [1, 2], due, 50 * MS), due)
+    assert node.tables_pub.sent == [] and len(node.rows_pub.sent) == 1
+    msg = wire.validate(node.rows_pub.sent[0], "rows", n_cameras=rig.n_cameras)
+    im = frame.images
+    assert msg["frame"] == 5 and msg["cams"] == [1, 2] and msg["cost"] == cost
+    assert not msg["rows"].any() and msg["rows"].shape == (2, rig.n_cameras)
+    assert np.array_equal(msg["blobs"], np.concatenate([im.blobs(1), im.blobs(2)]))
+    assert list(msg["blob_offsets"]) == [0, len(im.blobs(1)), len(im.blobs(1)) + len(im.blobs(2))]
+    if cost == "static":
+        assert "blob_labels" not in msg
+        return
+    node._on_input(wire.input_key(RUN, 1), input_of(frame, 8, [1, 2], due, 50 * MS), due)
+    assert len(node.tables_pub.sent) == 1  # a build frame: tables, then rows once they are in
+    node.on_deadline(due + 50 * MS)
+    built = wire.validate(node.rows_pub.sent[-1], "rows", n_cameras=rig.n_cameras)
+    assert built["frame"] == 8 and built["rows"].any()
+    assert np.array_equal(msg["blob_labels"], built["blob_labels"])

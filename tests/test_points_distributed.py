@@ -107,11 +107,9 @@ def test_camnode_labels_are_the_offline_labels() -> None:
 def test_run_spec_checks_reconstruct() -> None:
     spec = RunSpec(run="r1", rig="rig.json", params=RunParams(), reconstruct="geometry")
     spec.check()
+    for ok in (RunParams(cost="static"), RunParams(rebuild_every=2)):  # the rows carry the blobs
+        replace(spec, params=ok).check()
     for bad, text in ((replace(spec, reconstruct="yes"), "reconstruct must be one of"),
-                      (replace(spec, params=RunParams(cost="static")),
-                       "with --cost static the cameras send none"),
-                      (replace(spec, params=RunParams(rebuild_every=2)),
-                       "with --rebuild-every 2 they send none between two builds"),
                       (replace(spec, floor=True), "bus floor"),
                       (replace(spec, baseline_frames=-1), "baseline_frames must be an integer"),
                       (replace(spec, baseline_frames=2.5), "baseline_frames must be an integer"),
@@ -133,12 +131,17 @@ def _offline(full: dict, rig_path: Path, mode: str):
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("mode,hosting,baselines", [("geometry", "2", None), ("identity", "3", 4)])
+@pytest.mark.parametrize("mode,hosting,baselines,tree", [
+    ("geometry", "2", None, []), ("identity", "3", 4, []),
+    # Trees not made from the frame's rows: the rows carry the blobs only.
+    ("geometry", "3", 0, ["--cost", "static", "--save-trees"]),
+    ("identity", "2", 0, ["--rebuild-every", "5", "--save-trees"])],
+    ids=["geometry", "identity", "static-tree", "tree-reused"])
 async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: str,
-                                          baselines: int | None) -> None:
+                                          baselines: int | None, tree: list[str]) -> None:
     """``baselines``: --baseline-frames (None: the default, 20, so every one of the 12 frames;
     4: every third frame, 0, 3, 6 and 9)."""
-    run = f"points-{mode}"
+    run = f"points-{mode}-{len(tree)}"
     got: dict[int, dict] = {}
     lock = threading.Lock()
     with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as s:
@@ -151,7 +154,7 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
         sub = s.declare_subscriber(wire.route_key(run, "points"), on_points)
         code, out, err = await launch(tmp_path, *RUN_ARGS, "--pace", "lockstep", "--run-id", run,
                                       "--router", router.endpoint, "--insecure", "--per-process",
-                                      hosting, "--reconstruct", mode, "--json",
+                                      hosting, "--reconstruct", mode, "--json", *tree,
                                       *([] if baselines is None else
                                         ["--baseline-frames", str(baselines)]))
         await asyncio.sleep(0)
@@ -168,7 +171,11 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
         assert np.array_equal(msg["residual_mm"], want["residual_mm"]), f.frame
         assert msg["ray_tests"] == f.reconstruction["tree"]["ray_tests"]
         assert (msg["n_rays"] >= 2).all() and msg["n_rays"].shape == (want["points"].shape[0],)
-    _check_scores(full, frames, 1 if baselines is None else 3)
+    if tree:  # the take's trees were the static or reused ones, as offline
+        assert (params.cost, params.rebuild_every) != ("quantity", 1)
+        assert [t["levels"] for t in full["trees"]] == [f.tree["levels"] for f in frames]
+    if baselines != 0:
+        _check_scores(full, frames, 1 if baselines is None else 3)
     _check_c3d(tmp_path, frames, params, full["c3d"]["rate_hz"])
 
 
@@ -240,3 +247,68 @@ def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> Non
     assert ls.stats["points_skipped"] == 0
     assert [ls.points_jobs.get_nowait()[0] for _ in range(LOCKSTEP_BACKLOG)] == list(
         range(LOCKSTEP_BACKLOG))
+
+
+def test_a_static_or_reused_trees_points_wait_for_the_ready_cameras_blobs_or_the_deadline() -> None:
+    """A frame whose tree is not made from rows: its points go once the tree is out and every
+    camera ready at its first rows has sent its blobs, or once a camera's token goes, or at the
+    deadline (due + 0.85 × budget) without the rest; rows after that are late, twice duplicates."""
+    from coordinator.points import Points, PointsConfig
+    from coordinator.tree import association_tree
+    from sim.simulate import make_rig
+    rig = make_rig(RunParams(cameras=N, markers=M, seed=SEED))
+    tree = association_tree(np.ones((N, N)) - np.eye(N))
+
+    class Clock:
+        now = 0
+
+        def now_ns(self) -> int:
+            return self.now
+
+    class Shell(Points):
+        run, deadline_ns = "pt1", None
+
+        def __init__(self) -> None:
+            self._init_points(PointsConfig(rig, "geometry", 2, 0.3, 0.02, "lockstep"))
+            self.stats = {"rows": 0}
+            self.ready, self.clock, self.woken = {0, 1, 2}, Clock(), []
+            self.drops = wire.DropCounter("test", log_first=0)
+            self.published: list[tuple[int, list[int]]] = []
+
+        def wake_at(self, at: int) -> None:
+            self.woken.append(at)
+
+        def _publish_points(self, t: int, tree: dict) -> None:
+            self.published.append((t, sorted(self.frame_blobs.pop(t, {}))))
+
+    def rows(t: int, cams: list[int]) -> dict:
+        xy = np.zeros((len(cams), 2))
+        return wire.make_rows("pt1", t, cams, np.zeros((len(cams), N)), "static", 1000, 100,
+                              blobs=(list(range(len(cams) + 1)), xy, None))
+
+    c = Shell()
+    c._blob_rows(4, rows(4, [0]))
+    c._tree_for_points(4, tree, 1000, 100)
+    assert c.published == [] and c.woken == [1085]  # cameras 1 and 2 not in yet
+    c._blob_rows(4, rows(4, [1, 2]))
+    assert c.published == [(4, [0, 1, 2])] and c.stats["rows"] == 3
+    c._blob_rows(4, rows(4, [2]))  # its points went out
+    # Blobs before the tree: nothing until the tree is out.
+    c._blob_rows(5, rows(5, [0, 1, 2]))
+    assert c.published[-1][0] == 4
+    c._tree_for_points(5, tree, 1000, 100)
+    assert c.published[-1] == (5, [0, 1, 2])
+    # Camera 2's token goes: not awaited any more.
+    c._tree_for_points(6, tree, 1000, 100)
+    c._blob_rows(6, rows(6, [0, 1]))
+    c._blob_rows(6, rows(6, [1]))
+    c._blobs_not_awaited(2)
+    assert c.published[-1] == (6, [0, 1])
+    # The deadline: the points without camera 1's blobs, not before.
+    c.ready = {0, 1}
+    c._tree_for_points(7, tree, 2000, 100)
+    c._blob_rows(7, rows(7, [0]))
+    assert c._blob_deadlines(2084) == 2085 and c.published[-1][0] == 6
+    c.clock.now = 2085
+    assert c._blob_deadlines(2085) is None and c.published[-1] == (7, [0])
+    assert c.drops.as_dict() == {"rows/late": 1, "rows/duplicate": 1}

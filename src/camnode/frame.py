@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from camnode.blobs import Riding, overlaps_riding
+from camnode.blobs import Riding, blob_labels, overlaps_riding
+from camnode.im_overlap import hosted_overlaps
 from camsel.geometry import Rig
 
 # Per-frame stamps a camnode reports for each camera (SPEC §11), then the CPU time (ns) of its
@@ -56,6 +57,19 @@ def input_tables(rig: Rig, ids: list[int], msg: dict[str, Any], sigma: float, as
                                  reconstruct)
     return ([(r.ids, r.p) for r in res], [r.certainly_occluded.size for r in res],
             [r.probably_occluded.size for r in res], blobs)
+
+
+def blobs_riding(rig: Rig, ids: list[int], msg: dict[str, Any], sigma: float, assign: str,
+                 reconstruct: str) -> Riding:
+    """What rides on the rows of a frame whose tree is not made from rows (a static cost, a
+    frame between two builds): the hosted cameras' blobs of a validated ``input`` as received,
+    and for ``identity`` their im_overlap labels (:func:`camnode.blobs.blob_labels`; im_overlap
+    runs only then). No table, no row."""
+    offsets, centroids = msg["offsets"], msg["centroids"]
+    if reconstruct != "identity":
+        return offsets, centroids, None
+    res = hosted_overlaps(rig, ids, msg["predictions"], sigma, centroids, offsets, assign=assign)
+    return offsets, centroids, blob_labels(res, offsets)
 
 
 def stamp_row(slot: Slot, ids: list[int], tree_rx: int) -> list[int]:

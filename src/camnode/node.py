@@ -15,6 +15,10 @@ Per frame (dynamic), a handler per message, run on Zenoh's thread:
   t+1's input is handled while t waits for tables. An input that arrives past its table deadline
   is skipped, not queued (counted as ``skip:expired``). Every received payload is validated; a bad
   one is counted and logged, never fatal.
+
+Where the tree is not made from the frame's rows (a static cost, a frame between two builds) a
+reconstructing take's input is answered at once by a ``rows`` message of zeros that carries only
+the hosted cameras' blobs (``camsel.costs.tree_from_rows``).
 """
 
 from __future__ import annotations
@@ -25,12 +29,12 @@ import time
 import numpy as np
 
 from camnode.cost import cost_rows
-from camnode.frame import CAM_STAGES, Slot, input_tables, stamp_row
+from camnode.frame import CAM_STAGES, Slot, blobs_riding, input_tables, stamp_row
 from camnode.partition import voxel_set
 from camnode.startup import StartUp
 from camsel import profiling, wire
 from camsel.clock import Clock
-from camsel.costs import is_static
+from camsel.costs import is_static, tree_from_rows
 from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.runspec import TABLE_WAIT_FRACTION
@@ -51,9 +55,10 @@ class CamNode(StartUp, Node):
                  cap: int | None, exchange: str, table_wait_ms: float | None,
                  startup_timeout_s: float, expect: list[int] | None = None,
                  floor: bool = False, history: int = profiling.DEFAULT_HISTORY, *,
-                 assign: str = "greedy", clock: Clock | None = None, reconstruct: str = "off") -> None:
+                 assign: str = "greedy", clock: Clock | None = None, reconstruct: str = "off",
+                 rebuild_every: int = 1) -> None:
         super().__init__(f"camnode[{ids[0]}..{ids[-1]}]", run, exchange, clock)
-        self.assign, self.reconstruct = assign, reconstruct
+        self.assign, self.reconstruct, self.rebuild_every = assign, reconstruct, rebuild_every
         self.rig, self.cost, self.sigma, self.cap, self.exchange = rig, cost, sigma, cap, exchange
         self.ids = list(ids)
         self.host = self.ids[0]
@@ -91,7 +96,8 @@ class CamNode(StartUp, Node):
             raise InputError(f"camera id {ids[-1]} is not in the rig (ids 0..{rig.n_cameras - 1})")
         return cls(rig, ids, spec.run, p.cost, p.sigma, p.cap, spec.exchange, spec.table_wait_ms,
                    spec.startup_timeout_s, spec.expected(rig.n_cameras), spec.floor, spec.history,
-                   assign=p.assign, clock=inputs.clock, reconstruct=spec.reconstruct)
+                   assign=p.assign, clock=inputs.clock, reconstruct=spec.reconstruct,
+                   rebuild_every=p.rebuild_every)
 
     @classmethod
     def add_arguments(cls, p: argparse.ArgumentParser) -> None:
@@ -182,6 +188,11 @@ class CamNode(StartUp, Node):
             if self.held_input is not None:
                 self.stats["skip:starting"] += 1
             self.held_input = (key, payload, rx)
+            return
+        if not tree_from_rows(self.cost, self.rebuild_every, t):  # the blobs only: no table
+            blobs = blobs_riding(self.rig, self.ids, msg, self.sigma, self.assign, self.reconstruct)
+            self._send_rows(t, np.zeros((len(self.ids), self.n)), due, budget, msg["stamps"], blobs)
+            self.stats["frames"] += 1
             return
         slot = self._slot(t, due, budget)
         if slot is None or slot.own_done:
@@ -278,16 +289,25 @@ class CamNode(StartUp, Node):
             rows = np.zeros((len(self.ids), self.n))
         else:  # every hosted camera's row in one pass (SPEC §7 per camera)
             rows = cost_rows(self.cost, self.ids, slot.tables, *self._rows_inputs())
-        msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, slot.due, slot.budget,
-                             stamps={"frame_pub": slot.frame_pub}, partial=partial, blobs=slot.blobs,
-                             without=sorted(self.needs - slot.tables.keys()))
-        slot.rec["row_pub"] = self.clock.stamp(msg, "row_pub")
-        self.rows_pub.put(wire.encode(msg))
-        self.stats["rows"] += len(self.ids)
+        slot.rec["row_pub"] = self._send_rows(t, rows, slot.due, slot.budget,
+                                              {"frame_pub": slot.frame_pub}, slot.blobs, partial,
+                                              sorted(self.needs - slot.tables.keys()))
         if partial:
             self.stats["rows_partial"] += len(self.ids)
         slot.rec["row_cpu_ns"] = time.thread_time_ns() - cpu0
         return True
+
+    def _send_rows(self, t: int, rows: np.ndarray, due: int, budget: int, stamps: dict[str, int],
+                   blobs: tuple | None, partial: bool = False, without: list[int] = ()) -> int:
+        """Publish the hosted cameras' rows of frame ``t`` (and the blobs riding on them);
+        return the ``row_pub`` stamp."""
+        msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, due, budget,
+                             stamps={"frame_pub": stamps.get("frame_pub", 0)}, partial=partial,
+                             blobs=blobs, without=list(without))
+        pub = self.clock.stamp(msg, "row_pub")
+        self.rows_pub.put(wire.encode(msg))
+        self.stats["rows"] += len(self.ids)
+        return pub
 
     def _record(self, t: int, slot: Slot, tree_rx: int = 0) -> None:
         row = self.records.row(t)

@@ -65,10 +65,11 @@ class StartUp:
         self.queryable("host", wire.host_key(run, self.host), self._host_reply)
         self.subscribe("control", wire.control_key(run), self._on_control)
         self.subscribe("tree", wire.tree_key(run), self._on_tree, from_role="coordinator")
-        if not is_static(self.cost):
+        if not is_static(self.cost) or self.reconstruct != "off":  # static: the blobs only
             self.subscribe("input", wire.input_key(run, self.host), self._on_input)
-            self.tables_pub = self.publisher("tables", wire.tables_key(run, self.host))
             self.rows_pub = self.publisher("rows", wire.rows_key(run, self.host))
+        if not is_static(self.cost):
+            self.tables_pub = self.publisher("tables", wire.tables_key(run, self.host))
         self._everyone = self.presence("alive", wire.alive_wildcard(run, "camnode"),
                                        self._on_presence)
         self.presence("ready", wire.ready_wildcard(run, "camnode"), self._on_presence)

@@ -24,12 +24,19 @@ COSTS = (QUANTITY, QUALITY, STATIC)
 DYNAMIC_COSTS = (QUANTITY, QUALITY)
 
 __all__ = ["QUANTITY", "QUALITY", "STATIC", "COSTS", "DYNAMIC_COSTS", "is_static", "averaged",
-           "check_dynamic", "dynamic_cost"]
+           "check_dynamic", "dynamic_cost", "tree_from_rows"]
 
 
 def is_static(cost: str) -> bool:
     """Whether ``cost`` is computed once at start-up (static) rather than per frame."""
     return cost == STATIC
+
+
+def tree_from_rows(cost: str, rebuild_every: int, t: int) -> bool:
+    """Whether frame ``t``'s tree is built from its rows (SPEC §10): a per-frame cost, on a
+    build frame (t % rebuild_every == 0). Else it is the static tree or a reused one, and a
+    reconstructing take's rows of frame t carry the cameras' blobs only."""
+    return not is_static(cost) and t % rebuild_every == 0
 
 
 def averaged(cost: str) -> bool:

@@ -341,20 +341,14 @@ def _outputs(value: Any, where: str) -> Outputs:
 
 
 def _check_reconstruct(s: RunSpec, fail: Any) -> None:
-    """A reconstructing take needs every frame's blobs on the rows: per-frame rows (a dynamic
-    cost, a tree built every frame) and real ones (not the bus floor)."""
+    """A reconstructing take needs every frame's blobs, which ride on the rows: real ones (not
+    the bus floor). Where the tree is not made from the frame's rows (a static cost, the frames
+    between two builds) the rows carry the blobs only."""
     if s.reconstruct not in RECONSTRUCT:
         fail(f"reconstruct must be one of {', '.join(RECONSTRUCT)}, got {s.reconstruct!r}")
-    if s.reconstruct == "off":
-        return
-    why = ("with --cost static the cameras send none" if s.params.cost == "static" else
-           f"with --rebuild-every {s.params.rebuild_every} they send none between "
-           "two builds" if s.params.rebuild_every != 1 else
-           "the bus floor (--floor) computes none" if s.floor is True else None)
-    if why is not None:
-        fail(f"--reconstruct {s.reconstruct} needs every frame's blobs, which ride on the cameras' "
-             f"rows, and {why} (a take reconstructs only with a per-frame cost and a tree every "
-             "frame; `camsel simulate --match` along any tree)")
+    if s.reconstruct != "off" and s.floor is True:
+        fail(f"--reconstruct {s.reconstruct} needs every frame's blobs, and the bus floor "
+             "(--floor) computes none")
 
 
 def _check_values(s: RunSpec, source: str) -> None:

@@ -278,7 +278,8 @@ ROUTES: tuple[Route, ...] = (
     Route("frame", "frame", "put", "sim", ("coordinator",), None,
           "frame t is out: id, due time, budget, M"),
     Route("input", "input/<host>", "put", "sim", ("camnode",), None,
-          "predictions and the process's cameras' blobs (dynamic cost only)"),
+          "predictions and the process's cameras' blobs (each frame; a static cost: only "
+          "with --reconstruct)"),
     Route("tables", "tables/<host>", "put", "camnode", ("camnode",), "mesh",
           "the process's cameras' im_overlap tables, to the processes that need them"),
     Route("tables", "tables/<host>", "put", "camnode", ("coordinator",), "mesh",
@@ -290,7 +291,8 @@ ROUTES: tuple[Route, ...] = (
     Route("bundle", "bundle/all", "put", "coordinator", ("camnode",), "forward",
           "every camera's table, one message a frame shared by the processes that need them all"),
     Route("rows", "rows/<host>", "put", "camnode", ("coordinator",), None,
-          "the process's cameras' cost rows"),
+          "the process's cameras' cost rows (with --reconstruct their blobs too, or only them "
+          "where the tree is static or reused)"),
     Route("rows", "rows/<host>", "query", "camnode", ("coordinator",), None,
           "static cost: the static rows, asked once at start-up (frame -1)"),
     Route("tree", "tree", "put", "coordinator", ("camnode", "sim"), None,

@@ -21,7 +21,8 @@ forward; a subscription of its own to ``tables/*`` with mesh); a table that neve
 empty (drop ``tables/missing``).
 
 Static cost: the static rows are fetched once at start-up, one tree is built and kept, and it is
-sent with each frame id.
+sent with each frame id. With ``--reconstruct`` the rows of such frames (and of the frames between
+two builds) carry only the blobs, for the points (:mod:`coordinator.points`).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import numpy as np
 
 from camsel import profiling, wire
 from camsel.clock import Clock
-from camsel.costs import is_static
+from camsel.costs import is_static, tree_from_rows
 from camsel.errors import InputError
 from camsel.runspec import DEADLINE_FRACTION
 from camsel.runtime import Node, NodeInputs, token_of
@@ -103,6 +104,7 @@ class Coordinator(Points, Tables, Reuse, Node):
             self.ready.add(j)
             return
         self.ready.discard(j)
+        self._blobs_not_awaited(j)
         for t, slot in list(self.slots.items()):  # its rows are no longer awaited
             slot.awaiting.discard(j)
             if not slot.awaiting:
@@ -140,7 +142,7 @@ class Coordinator(Points, Tables, Reuse, Node):
         self.declare_reports()
         self.subscribe("control", wire.control_key(run), self._on_control)
         self.subscribe("frame", wire.frame_key(run), self._on_frame)
-        if not is_static(self.cost):
+        if not is_static(self.cost) or self.points_cfg is not None:  # static: the blobs only
             self.subscribe("rows", wire.kind_wildcard(run, "rows"), self._on_rows)
         presence = self.presence("ready", wire.ready_wildcard(run, "camnode"), self._on_presence)
         self.token("alive", wire.alive_key(run, "coordinator", 0))
@@ -257,6 +259,7 @@ class Coordinator(Points, Tables, Reuse, Node):
             rec = {"frame_pub": msg["stamps"].get("frame_pub", 0), "frame_rx": rx, "rows_in": rx}
             self._publish(t, self.static_tree, self.static_missing, 0, rec, due, budget, 0, 0,
                           time.thread_time_ns())
+            self._tree_for_points(t, self.static_tree, due, budget)
             return
         if self.rebuild_every > 1 and t % self.rebuild_every:
             self._reuse(t, msg["stamps"].get("frame_pub", 0), rx, due, budget)
@@ -282,6 +285,9 @@ class Coordinator(Points, Tables, Reuse, Node):
         if t > self.newest + AHEAD and self.newest >= 0:
             self.drops.drop("rows/unknown-frame", f"host {msg['cam']} frame {t}, newest {self.newest}")
             return
+        if not tree_from_rows(self.cost, self.rebuild_every, t):  # the static or a reused tree
+            self._blob_rows(t, msg)
+            return
         slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
         if slot is None:
             self.drops.drop("rows/late", f"host {msg['cam']} frame {t} (tree already built)")
@@ -302,8 +308,9 @@ class Coordinator(Points, Tables, Reuse, Node):
             self._build(t)
 
     def on_deadline(self, now: int) -> int | None:
-        """Build every tree whose deadline passed, release overdue bundles; the next deadline."""
-        nxt = None
+        """Build every tree whose deadline passed, release overdue bundles and the points of
+        overdue blobs-only frames; the next deadline."""
+        nxt = self._blob_deadlines(now)
         for t, (due, budget) in list(self.relay_due.items()):
             at = self._relay_at(due, budget)
             if at <= now:

@@ -10,6 +10,10 @@ blobs; the points go out in one ``points`` message per frame (docs/protocol.md Â
 rows are missing from the tree has no blobs either: the points are made without it, and the
 message says so (``missing``). The work runs on the coordinator's handler thread after the tree is
 published: it delays no tree of its own frame, only what queues behind it.
+
+Where the tree is not made from the frame's rows (the static tree, a reused one) the rows carry
+the blobs only (:class:`BlobFrame`): the points go once the tree is out and every camera ready at
+the frame's first rows has sent its blobs, or at the frame's row deadline without the rest.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -25,12 +29,25 @@ import numpy as np
 from camsel import wire
 from camsel.geometry import Rig
 from camsel.rays import back_project, point_residuals
+from camsel.runspec import DEADLINE_FRACTION
 from coordinator.reconstruct import Reconstruction, reconstruct_tree
 from coordinator.tree import association_tree
 
 #: Frames the points thread may have queued: lock-step waits beyond it (every frame gets its
 #: points, in bounded memory); real time skips a frame's points while one is still queued.
 LOCKSTEP_BACKLOG, REALTIME_BACKLOG = 8, 1
+KEEP_BLOB_FRAMES = 64  # frames of blobs kept behind the newest one whose rows came
+
+
+@dataclass
+class BlobFrame:
+    """A frame whose tree is not made from its rows (the static tree, a reused one): what the
+    coordinator has of it until its points go out."""
+
+    deadline: int  # the frame's row deadline: the points go without the blobs not in by then
+    awaiting: set[int]  # the cameras ready when the frame was first seen, whose blobs are not in
+    seen: set[int] = field(default_factory=set)
+    tree: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -87,6 +104,8 @@ class Points:
         """The settings (None: off) and no blobs yet."""
         self.points_cfg = cfg
         self.frame_blobs: dict[int, dict[int, tuple[np.ndarray, np.ndarray | None]]] = {}
+        self.blob_frames: dict[int, BlobFrame] = {}
+        self.points_out: set[int] = set()  # blobs-only frames whose points went out
         self.points_jobs: queue.Queue = queue.Queue(
             LOCKSTEP_BACKLOG if cfg is not None and cfg.pace == "lockstep" else REALTIME_BACKLOG)
 
@@ -115,6 +134,74 @@ class Points:
         got = self.frame_blobs.setdefault(t, {})
         for i, j in enumerate(msg["cams"]):
             got[j] = (xy[o[i]:o[i + 1]], None if lab is None else lab[o[i]:o[i + 1]])
+
+    # ---- frames whose tree is not made from rows: the rows carry the blobs only ----------
+    def _blob_frame(self, t: int, due: int, budget: int) -> BlobFrame | None:
+        """Frame ``t``'s :class:`BlobFrame`, made at its first rows or tree (None: its points
+        went out, or it is long gone)."""
+        w = self.blob_frames.get(t)
+        if w is not None or t in self.points_out or \
+                (self.points_out and t < max(self.points_out) - KEEP_BLOB_FRAMES):
+            return w
+        wait = self.deadline_ns if self.deadline_ns is not None else int(DEADLINE_FRACTION * budget)
+        w = self.blob_frames[t] = BlobFrame(due + wait, set(self.ready))
+        self.wake_at(w.deadline)
+        for old in [f for f in self.blob_frames if f < t - KEEP_BLOB_FRAMES]:  # never had a tree
+            del self.blob_frames[old]
+            self.frame_blobs.pop(old, None)
+        return w
+
+    def _blob_rows(self, t: int, msg: dict[str, Any]) -> None:
+        """A validated rows message of a frame whose tree is not made from rows: its blobs."""
+        w = self._blob_frame(t, msg["due_ns"], msg["budget_ns"])
+        cams = set(msg["cams"])
+        if w is None:
+            self.drops.drop("rows/late", f"host {msg['cam']} frame {t} (its points went out)")
+            return
+        if w.seen & cams:
+            self.drops.drop("rows/duplicate", f"host {msg['cam']} frame {t}")
+            return
+        w.seen |= cams
+        w.awaiting -= cams
+        self._take_blobs(t, msg)
+        self.stats["rows"] += len(cams)
+        self._points_if_complete(t)
+
+    def _tree_for_points(self, t: int, tree: dict[str, Any], due: int, budget: int) -> None:
+        """The static or a reused tree went out for frame ``t``: its points once its blobs are
+        in (every camera ready when the frame was first seen), or at its deadline."""
+        if self.points_cfg is None or (w := self._blob_frame(t, due, budget)) is None:
+            return
+        w.tree = tree
+        self._points_if_complete(t)
+
+    def _points_if_complete(self, t: int) -> None:
+        w = self.blob_frames[t]
+        if w.tree is None or (w.awaiting and self.clock.now_ns() < w.deadline):
+            return
+        del self.blob_frames[t]
+        self.points_out.add(t)
+        if len(self.points_out) > 2 * KEEP_BLOB_FRAMES:
+            self.points_out = {f for f in self.points_out if f >= t - KEEP_BLOB_FRAMES}
+        self._publish_points(t, w.tree)
+
+    def _blob_deadlines(self, now: int) -> int | None:
+        """The points of every blobs-only frame whose deadline passed and whose tree is out;
+        the next deadline."""
+        nxt = None
+        for t in sorted(self.blob_frames):
+            w = self.blob_frames[t]
+            if w.deadline <= now:
+                self._points_if_complete(t)
+            elif nxt is None or w.deadline < nxt:
+                nxt = w.deadline
+        return nxt
+
+    def _blobs_not_awaited(self, j: int) -> None:
+        """Camera ``j``'s ready token went: its blobs are no longer awaited."""
+        for t in list(self.blob_frames):
+            self.blob_frames[t].awaiting.discard(j)
+            self._points_if_complete(t)
 
     def _publish_points(self, t: int, tree: dict[str, Any]) -> None:
         """Hand frame ``t``'s blobs and ``tree`` to the points thread (after the tree went out).

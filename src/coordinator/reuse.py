@@ -40,11 +40,13 @@ class Reuse:
             else:
                 tree = association_tree(np.zeros((self.n, self.n)), self.first_level, self.cost)
                 self._publish(t, tree, list(range(self.n)), 0, rec, due, budget, 0, 0, cpu0)
+                self._tree_for_points(t, tree, due, budget)
                 return
         tree, missing, partial_rows = self.base_trees[base]
         self._publish(t, tree, missing, 0, rec, due, budget, 0, 0, cpu0,
                       partial_rows=partial_rows, reused_from=base)
         self.stats["trees_reused"] += 1
+        self._tree_for_points(t, tree, due, budget)
 
     def _base_built(self, t: int, tree: dict, missing: list[int], partial_rows: list[int]) -> None:
         """Keep a base frame's tree and send it for the frames that waited on it."""

@@ -1,7 +1,8 @@
 """`sim`: plays the world over Zenoh and scores the trees it gets back (SPEC §10).
 
 It waits until the coordinator and the expected camera nodes are ready (liveliness tokens), asks
-every camnode process which cameras it hosts (``host/<h>``; dynamic cost only), then per frame t
+every camnode process which cameras it hosts (``host/<h>``; a static cost: only with
+--reconstruct), then per frame t
 sends each process one ``input/<h>`` message (the predictions and its cameras' blobs, in shuffled
 order) and the coordinator one small ``frame`` message, keeps the ground truth, and scores each
 tree that comes back on ``tree`` (SPEC §9).
@@ -51,6 +52,7 @@ import numpy as np
 
 from camsel import profiling, wire
 from camsel.clock import Clock
+from camsel.costs import is_static
 from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel.rigio import load_rig
@@ -252,7 +254,7 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         self.startup_s = time.monotonic() - t0
         if missing:
             self.log.warning("starting without %d expected camera(s)", len(missing))
-        if self.params.cost != "static":
+        if not is_static(self.params.cost) or self.points_mode != "off":  # who gets inputs
             for msg in self.query_covering("host", wire.kind_wildcard(run, "host"),
                                            self.startup_timeout_s, lambda m: m["cams"],
                                            lambda: self.ready_cams, n_cameras=self.n):

@@ -69,8 +69,9 @@ class Pacing:
         budget = self.budget_ns if budget is None else budget
         self.in_flight.add(t)
         # Between two builds (--rebuild-every) the camnodes get nothing: the coordinator sends
-        # the base frame's tree again on the frame message alone.
-        rebuild = t % self.params.rebuild_every == 0
+        # the base frame's tree again on the frame message alone. A reconstructing take's
+        # camnodes get every frame: its points need the blobs.
+        rebuild = t % self.params.rebuild_every == 0 or self.points_mode != "off"
         for cams, pub in zip(self.hosts, self.input_pubs, strict=True) if rebuild else ():
             pub.put(self._input_payload(t, frame, cams, due, budget, stamps))
         self.frame_pub.put(wire.encode(wire.make_frame(self.run, t, pred.shape[0], due,

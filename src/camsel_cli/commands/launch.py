@@ -114,9 +114,9 @@ def _rate_or_auto(text: str) -> float | str:
         raise argparse.ArgumentTypeError(f"expected a number of Hz or 'auto', got {text!r}") from None
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_run_arguments(p)
-    for action in p._actions:  # launch's --rate also takes auto
+def _rate_takes_auto(p: argparse.ArgumentParser) -> None:
+    """launch's --rate also takes ``auto``."""
+    for action in p._actions:
         if action.dest == "rate":
             action.type = _rate_or_auto
             action.help = ("frame rate in Hz, > 0, or auto: first find the highest rate this "
@@ -124,6 +124,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                            "--capacity-s) and play at it; a --markers-from take without "
                            "--markers-loop only at rates where it lasts --frames (default: the "
                            "take's own with --markers-from, else 120)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_run_arguments(p)
+    _rate_takes_auto(p)
     g = p.add_argument_group("distributed run")
     _add_timing_arguments(g)
     g.add_argument("--absent", default=None, metavar="IDS",
@@ -150,10 +155,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--floor", action="store_true",
                    help="bus floor: same processes, keys and message sizes, all compute removed")
     g.add_argument("--reconstruct", "--match", choices=RECONSTRUCT, default="off",
-                   help="(--match: simulate's name for it) "
-                        "rebuild the markers in 3D during the take (SPEC 9b): the cameras' blobs "
-                        "ride on their rows, the coordinator matches their rays along each tree "
-                        "(geometry, or identity: im_overlap's labels propose, geometry confirms) "
+                   help="(or --match, simulate's name) rebuild the markers in 3D during the take "
+                        "(SPEC 9b): the cameras' blobs ride on their rows (rows that carry only "
+                        "them where the tree is static or reused), the coordinator matches their "
+                        "rays along each tree (geometry, or identity: im_overlap's labels "
+                        "propose, geometry confirms) "
                         "and publishes each frame's points on camsel/<run>/points; results.json "
                         "gets reconstruction (the tree's points scored), DIR gets truth.c3d and "
                         "markers.c3d. Default off: the matching is CPU in the coordinator every "
