@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,3 +40,15 @@ class FrameRows:
         for cams, lacked in self.without:
             if self.reported[lacked].any():
                 self.partial_rows.extend(c for c in cams if c not in self.partial_rows)
+
+
+def run_due(deadlines: Mapping[int, int], now: int, act: Callable[[int], None]) -> int | None:
+    """Call ``act(t)`` for every frame t, in frame order, whose deadline (``deadlines``: frame →
+    ns) is at or before ``now``; return the earliest deadline still ahead (None: none)."""
+    nxt = None
+    for t in sorted(deadlines):
+        if deadlines[t] <= now:
+            act(t)
+        elif nxt is None or deadlines[t] < nxt:
+            nxt = deadlines[t]
+    return nxt

@@ -40,7 +40,7 @@ from camsel.runspec import DEADLINE_FRACTION
 from camsel.runtime import Node, NodeInputs, token_of
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.forward import Tables
-from coordinator.frames import _RELAY_CPU, _TREE_PUB, AHEAD, COORD_STAGES, KEEP_BUILT, FrameRows
+from coordinator.frames import _RELAY_CPU, _TREE_PUB, AHEAD, COORD_STAGES, KEEP_BUILT, FrameRows, run_due
 from coordinator.memory import MatchMemory
 from coordinator.points import Points, PointsConfig, points_config
 from coordinator.relay import TableRelay
@@ -318,13 +318,8 @@ class Coordinator(Points, Tables, Reuse, Node):
                 self.relay_due.pop(t, None)
             elif nxt is None or at < nxt:
                 nxt = at
-        for t in sorted(self.slots):
-            slot = self.slots[t]
-            if slot.deadline <= now:
-                self._build(t)
-            elif nxt is None or slot.deadline < nxt:
-                nxt = slot.deadline
-        return nxt
+        later = run_due({t: slot.deadline for t, slot in self.slots.items()}, now, self._build)
+        return min((d for d in (nxt, later) if d is not None), default=None)
 
     @classmethod
     def from_inputs(cls, inputs: NodeInputs, _args: argparse.Namespace) -> Coordinator:

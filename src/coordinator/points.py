@@ -30,6 +30,7 @@ from camsel import wire
 from camsel.geometry import Rig
 from camsel.rays import back_project, point_residuals
 from camsel.runspec import DEADLINE_FRACTION
+from coordinator.frames import run_due
 from coordinator.reconstruct import Reconstruction, reconstruct_tree
 from coordinator.tree import association_tree
 
@@ -188,14 +189,8 @@ class Points:
     def _blob_deadlines(self, now: int) -> int | None:
         """The points of every blobs-only frame whose deadline passed and whose tree is out;
         the next deadline."""
-        nxt = None
-        for t in sorted(self.blob_frames):
-            w = self.blob_frames[t]
-            if w.deadline <= now:
-                self._points_if_complete(t)
-            elif nxt is None or w.deadline < nxt:
-                nxt = w.deadline
-        return nxt
+        return run_due({t: w.deadline for t, w in self.blob_frames.items()}, now,
+                       self._points_if_complete)
 
     def _blobs_not_awaited(self, j: int) -> None:
         """Camera ``j``'s ready token went: its blobs are no longer awaited."""
