@@ -373,6 +373,10 @@ def test_experiment_plays_the_take_in_every_world(tmp_path: Path):
     rows = (tmp_path / "runs.csv").read_text().splitlines()
     col = rows[0].split(",").index("markers")
     assert {r.split(",")[col] for r in rows[1:]} == {"51"}
+    # What ran is what the summary says: the take's 51 markers, not the grid's 40 and 80.
+    assert summary["cells"] == {"markers": [51], "cameras": [6, 10]}
+    header = (tmp_path / "summary.md").read_text().splitlines()[2]
+    assert header.startswith(f"Grid `small` (markers 51 (the take {C3D}) × cameras 6, 10 × "), header
     code, out, err = _cli("experiment", "--markers-loop", "--out", str(tmp_path / "x"))
     assert code == 2 and "need --markers-from" in err
 

@@ -35,9 +35,20 @@ GRIDS: dict[str, dict[str, tuple[int, ...]]] = {
 }
 
 
-def describe_grid(grid: str) -> str:
-    """``markers 40, 80 × cameras 6, 10 × rays 2, 3 × every cost and first level``, for people."""
-    axes = [f"{k} {', '.join(map(str, v))}" for k, v in GRIDS[grid].items()]
+def grid_cells(grid: str, motion: dict[str, Any] | None = None) -> dict[str, list[int]]:
+    """The axes ``grid`` runs: its own, but for a take's (``motion``) marker count."""
+    cells = {k: list(v) for k, v in GRIDS[grid].items()}
+    if motion:
+        cells["markers"] = [int(motion["markers"])]
+    return cells
+
+
+def describe_grid(grid: str, motion: dict[str, Any] | None = None) -> str:
+    """``markers 40, 80 × cameras 6, 10 × rays 2, 3 × every cost and first level``, for people;
+    with a take (``motion``) its markers, and the file they come from."""
+    axes = [f"{k} {', '.join(map(str, v))}" for k, v in grid_cells(grid, motion).items()]
+    if motion:
+        axes[0] += f" (the take {motion['markers_from']})"
     return " × ".join([*axes, "rays " + ", ".join(map(str, RAYS)),
                        "every cost and first level of the report"])
 
@@ -502,11 +513,11 @@ def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
     runs = run_grid(tasks, jobs, on_task or bar.step)  # type: ignore[union-attr]
     wall = bar.close() if bar else time.perf_counter() - t0
     rows = write_csv(runs, outp / "runs.csv")
-    header = (f"Grid `{grid}` ({describe_grid(grid)}), repeats {repeats} (seeds {base_seed}.."
+    header = (f"Grid `{grid}` ({describe_grid(grid, motion)}), repeats {repeats} (seeds {base_seed}.."
               f"{base_seed + repeats - 1}), frames {frames}, jobs {jobs}, wall {wall:.1f} s.")
     write_summary(runs, outp / "summary.md", header)
     plots = write_plots(runs, outp)
-    return {"grid": grid, "cells": GRIDS[grid], "repeats": repeats, "frames": frames,
+    return {"grid": grid, "cells": grid_cells(grid, motion), "repeats": repeats, "frames": frames,
             **({"motion": motion} if motion else {}), "base_seed": base_seed, "jobs": jobs,
             "worlds": len(tasks), "runs": len(runs),
             "csv_rows": rows, "wall_seconds": round(wall, 3),
