@@ -89,7 +89,8 @@ def test_flags_win_and_a_command_table_wins_over_the_top(tmp_path: Path) -> None
                            '"quantty" (did you mean quantity?)'),
     ("rate = 'auto'\n", 'c.toml: rate must be a number, got "auto"'),  # simulate has no auto
     ("[capacity]\nprobes = 2\n", "c.toml [capacity]: unknown key probes (did you mean probe_s?)"),
-    ("[launch]\nmatch = 'off'\n", "c.toml [launch]: unknown key match"),
+    ("[launch]\nmin_rate = 5\n", "c.toml [launch]: unknown key min_rate"),  # capacity's
+    ("match = 'off'\nreconstruct = 'off'\n", "c.toml: match and reconstruct set one option: keep one"),
     ("run = 'a'\nrun_id = 'b'\n", "c.toml: run and run_id set one option: keep one"),
     ("cameras = \n", "not TOML (Invalid value (at line 1, column 11))"),
     ("cameras = 3\ncameras = 4\n", "not TOML"),
@@ -235,3 +236,14 @@ def test_simulate_and_launch_take_each_others_name_for_the_reconstruction() -> N
         for flag in ("--match", "--reconstruct"):
             assert getattr(parse([command, flag, "identity"]), dest) == "identity"
     assert parse(["simulate"]).match == "geometry" and parse(["launch"]).reconstruct == "off"
+
+
+def test_a_project_file_takes_either_name_for_the_reconstruction(tmp_path: Path) -> None:
+    # As on the command line: a top-level key reaches both commands, a table's its own.
+    for key in ("match", "reconstruct"):
+        cfg = write(tmp_path / f"{key}.toml", f'{key} = "identity"\n')
+        assert parse(["simulate", "--config", str(cfg)]).match == "identity"
+        assert parse(["launch", "--config", str(cfg)]).reconstruct == "identity"
+    cfg = write(tmp_path / "t.toml", '[launch]\nmatch = "geometry"\n[simulate]\nreconstruct = "off"\n')
+    assert parse(["launch", "--config", str(cfg)]).reconstruct == "geometry"
+    assert parse(["simulate", "--config", str(cfg)]).match == "off"

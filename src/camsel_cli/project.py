@@ -1,8 +1,10 @@
 """The project file: one TOML file (``camsel.toml``) with the rig, the take and every run option of
 `camsel launch`, `simulate`, `profile` and `capacity` (``--config FILE``), like anipose's config.toml.
 
-Its keys are the options' Python names (``--first-level`` → ``first_level``; the RunSpec names
-``startup_timeout_s``, ``tree_timeout_s`` and ``run`` name their options too). Each value goes
+Its keys are the options' Python names (``--first-level`` → ``first_level``; an option with two
+names takes either, as launch's ``--reconstruct``/``--match`` and simulate's ``--match``/
+``--reconstruct`` do; the RunSpec names ``startup_timeout_s``, ``tree_timeout_s`` and ``run`` name
+their options too). Each value goes
 through its option's own argparse type and choices and becomes that option's default, so a flag
 given on the command line wins and every later check (RunParams, RunSpec, launch's checks) is the
 one a flag meets: the file is another way to write the command line, not a second description.
@@ -165,12 +167,24 @@ def read_file(path: str | Path) -> dict[str, Any]:
         raise InputError(f"--config {path}: not TOML (not UTF-8 text)") from None
 
 
-def _key(key: str, known: set[str], where: str) -> str:
-    """``key`` with an alias resolved; InputError with the closest known key if it is none."""
-    dest = ALIASES.get(key, key)
-    if dest not in known:
-        raise InputError(f"{where}: unknown key {key}{suggest(key, known | set(ALIASES))}")
-    return dest
+def names_of(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """The keys a project file may give ``parser``'s settings, each to its dest: the dest, and
+    the Python name of each long option (launch's ``--match`` is its ``reconstruct`` too)."""
+    out: dict[str, str] = {}
+    for dest, action in settings_of(parser).items():
+        out[dest] = dest
+        for flag in action.option_strings:
+            if flag.startswith("--"):
+                out.setdefault(flag[2:].replace("-", "_"), dest)
+    return out
+
+
+def _key(key: str, known: dict[str, str], where: str) -> str:
+    """``key``'s dest (an alias resolved); InputError with the closest known key if it is none."""
+    name = ALIASES.get(key, key)
+    if name not in known:
+        raise InputError(f"{where}: unknown key {key}{suggest(key, set(known) | set(ALIASES))}")
+    return known[name]
 
 
 def config_defaults(parsers: dict[str, argparse.ArgumentParser], command: str,
@@ -180,27 +194,30 @@ def config_defaults(parsers: dict[str, argparse.ArgumentParser], command: str,
     Every key of the file is checked to be an option of some command (of its table's command in
     a table); the values ``command`` takes are converted by its own options' types."""
     doc, base = read_file(path), Path(path).resolve().parent
-    mine = settings_of(parsers[command])
-    every = set().union(*(settings_of(parsers[c]) for c in COMMANDS if c in parsers))
+    mine, names = settings_of(parsers[command]), names_of(parsers[command])
+    every = {k: k for c in COMMANDS if c in parsers for k in names_of(parsers[c])}
     top: dict[str, tuple[str, Any]] = {}  # dest → (where, value)
     own: dict[str, tuple[str, Any]] = {}
-    named: dict[str, str] = {}  # dest → the top-level key that set it
+    named: dict[str, str] = {}  # name or dest → the top-level key that set it
     for key, value in doc.items():
         if isinstance(value, dict) and key in COMMANDS:
             if key not in parsers:
                 continue  # a parser built without that command (tests build a few)
             where = f"{path} [{key}]"
-            known = set(settings_of(parsers[key]))
+            known = names_of(parsers[key])
             for k, v in value.items():
                 dest = _key(k, known, where)
                 if key == command:
                     own[dest] = (f"{where} {k}", v)
             continue
-        dest = _key(key, every, str(path))
-        if dest in named:
-            raise InputError(f"{path}: {named[dest]} and {key} set one option: keep one")
-        named[dest] = key
-        top[dest] = (f"{path}: {key}", value)
+        name = _key(key, every, str(path))  # some command's setting (an alias resolved)
+        dest = names.get(name)
+        for one in {name, dest} - {None}:
+            if one in named:
+                raise InputError(f"{path}: {named[one]} and {key} set one option: keep one")
+            named[one] = key
+        if dest is not None:  # else another command's option
+            top[dest] = (f"{path}: {key}", value)
     out: dict[str, Any] = {}
     for dest, (where, value) in {**top, **own}.items():
         if dest not in mine:
