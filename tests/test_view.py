@@ -496,3 +496,21 @@ def test_launch_serves_its_own_view(secure: bool, tmp_path: Path) -> None:
             _get(url, timeout=2)
     finally:
         assert not procs.stop_all()
+
+
+def test_the_view_times_a_tree_by_the_takes_clock() -> None:
+    """A take stamped with the wall clock (launch --clock wall, across hosts): the delay to the
+    view is read on the same clock, not this process's monotonic one, decades apart."""
+    import time as _time
+    from types import SimpleNamespace
+
+    from camsel.clock import Clock
+    from coordinator.tree import association_tree
+    tree = association_tree(np.ones((3, 3)) - np.eye(3))
+    for clock, now in ((Clock("wall"), _time.time_ns), (Clock("monotonic"), _time.monotonic_ns)):
+        built = now() - 5_000_000  # 5 ms ago on the take's clock
+        msg = wire.make_tree(RUN, 1, tree, [], 0, built, 10**9, stamps={"tree_built": built})
+        state = LiveState(RUN, clock=clock)
+        state.on_tree(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda m=msg: wire.encode(m))))
+        stage = {s["stage"]: s for s in state.snapshot()["stages"]}["tree built → this view"]
+        assert 5.0 <= stage["now_ms"] < 1_000.0, (clock.name, stage)

@@ -789,24 +789,14 @@ def test_parse_role_id() -> None:
 
 # ------------------------------------------------------------------ stamps, drops
 
-def test_stamp_uses_the_chosen_clock() -> None:
+def test_stamp_uses_the_monotonic_clock() -> None:
     msg = valid("tables")
-    try:
-        wire.set_clock("wall")
-        assert wire.get_clock() == "wall"
-        t = wire.stamp(msg, "tables_in")
-        assert msg["stamps"]["tables_in"] == t and abs(t - time.time_ns()) < 10**9
-        wire.set_clock("monotonic")
-        assert wire.get_clock() == "monotonic"
-        t = wire.stamp(msg, "tables_in")
-        assert abs(t - time.monotonic_ns()) < 10**9 and abs(wire.now_ns() - time.monotonic_ns()) < 10**9
-    finally:
-        wire.set_clock("monotonic")
+    t = wire.stamp(msg, "tables_in")
+    assert msg["stamps"]["tables_in"] == t and abs(t - time.monotonic_ns()) < 10**9
+    assert abs(wire.now_ns() - time.monotonic_ns()) < 10**9
     assert msg["stamps"]["table_pub"] == 9  # the builder's stamp is kept
     with pytest.raises(ValueError):
         wire.stamp(msg, "nope")
-    with pytest.raises(InputError):
-        wire.set_clock("gps")
     check(msg, "tables")
     fresh = wire.make_host(RUN, [0], [])
     wire.stamp(fresh, "frame_rx")  # creates the stamps map when the builder left none
@@ -828,8 +818,9 @@ def test_a_clock_is_a_value_its_owner_passes_on() -> None:
     for bad in ("gps", "", None, 1):
         with pytest.raises(InputError):
             Clock(bad)
-    assert Node("n", RUN, clock=wall).clock is wall  # injected: the process default is untouched
-    assert wire.get_clock() == "monotonic" and Node("n", RUN).clock is wire.default_clock()
+    assert Node("n", RUN, clock=wall).clock is wall  # injected
+    assert Node("n", RUN).clock.name == "monotonic"  # one host's, unless a spec says otherwise
+    assert not any(hasattr(wire, n) for n in ("set_clock", "get_clock", "default_clock"))
 
 
 def test_wire_re_exports_each_job_modules_own_objects() -> None:
@@ -839,8 +830,7 @@ def test_wire_re_exports_each_job_modules_own_objects() -> None:
         assert all(getattr(wire, n) is getattr(mod, n) for n in shared), mod.__name__
     covered = set().union(*(m.__all__ for m in (clock, codec, drops, messages, schema, topology,
                                                 treecheck)))
-    assert set(wire.__all__) - covered == {"ENCODING", "default_clock", "set_clock", "get_clock",
-                                           "now_ns", "stamp"}
+    assert set(wire.__all__) - covered == {"ENCODING", "now_ns", "stamp"}
 
 
 def test_the_job_modules_do_not_import_the_facade() -> None:

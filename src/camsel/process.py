@@ -159,10 +159,6 @@ def rss_mb() -> float:
 
 
 def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
-    # Zenoh delivers samples on its own threads, which must take the GIL to enqueue them. With
-    # CPython's default 5 ms switch interval a busy node thread delays every arrival by up to
-    # 5 ms; 0.2 ms keeps hand-offs well under the 8.33 ms frame period.
-    sys.setswitchinterval(float(os.environ.get("CAMSEL_SWITCH_INTERVAL", "0.0002")))
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format=f"%(asctime)s {name}[{os.getpid()}] %(levelname)s %(message)s")
     return logging.getLogger(name)

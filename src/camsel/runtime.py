@@ -77,24 +77,20 @@ class NodeInputs:
     spec: RunSpec
     rig: Rig
     clock: Clock
+    auth: str | None = None  # the credentials file its session authenticates with (--auth)
 
 
 def check_node_arguments(args: argparse.Namespace) -> NodeInputs:
     """Check the :func:`add_node_arguments` options and read the spec and its rig (InputError,
-    one line); the spec's stamp clock, also made the process default (:func:`camsel.wire.now_ns`,
-    which the sim still reads), and the credentials :func:`open_client` uses."""
-    global _AUTH_FILE
+    one line): the node's inputs, with the spec's stamp clock and the credentials file."""
     endpoints = [check_endpoint(e) for e in args.connect]
     spec = RunSpec.load(args.spec)
     rig = spec.load_rig()
     spec.expected(rig.n_cameras)  # an expected camera not in the rig: refused here
-    clock = Clock(spec.clock)
-    wire.set_clock(spec.clock)
     auth = getattr(args, "auth", None)
     if auth is not None:
         client_config(endpoints, auth_file=auth)  # a bad file is a one-line error now, not later
-    _AUTH_FILE = auth
-    return NodeInputs(endpoints, spec, rig, clock)
+    return NodeInputs(endpoints, spec, rig, Clock(spec.clock), auth)
 
 
 def node_parser(prog: str, description: str | None) -> Parser:
@@ -118,7 +114,7 @@ def node_main(parser: argparse.ArgumentParser, argv: list[str] | None,
         inputs = check_node_arguments(args)
         node = build(inputs, args)
         node.take_token, node.gate = inputs.spec.token, Node.frame_gate(inputs.spec)
-        node.start(inputs.endpoints)
+        node.start(inputs.endpoints, inputs.auth)
         node.refuse_if_running(node.idents())
         node.admitted()
     except InputError as exc:
@@ -196,9 +192,9 @@ class Node:
     def __init__(self, name: str, run: str, exchange: str | None = None,
                  clock: Clock | None = None) -> None:
         self.name, self.run, self.exchange = name, run, exchange
-        #: The stamp clock of this node's receive stamps and deadlines; by default the process's
-        #: (:func:`camsel.wire.default_clock`, which :func:`check_node_arguments` sets from the spec).
-        self.clock = clock if clock is not None else wire.default_clock()
+        #: The stamp clock of this node's receive stamps and deadlines (the run spec's, from
+        #: :class:`NodeInputs`; by default monotonic, one host's).
+        self.clock = clock if clock is not None else Clock("monotonic")
         self.lock = threading.RLock()
         self._cond = threading.Condition(self.lock)
         self.stop = threading.Event()
@@ -348,8 +344,14 @@ class Node:
         return FrameGate(spec.params.frames, spec.rate, AHEAD_SLACK)
 
     # ---- session and declarations --------------------------------------------------------
-    def start(self, endpoints: list[str]) -> None:
-        """Open the client session (InputError if no router answers) and handle TERM / INT."""
+    def start(self, endpoints: list[str], auth_file: str | None = None) -> None:
+        """Open the client session (with the credentials ``auth_file``; InputError if no router
+        answers) and handle TERM / INT. It sets this process's switch interval and Zenoh's
+        receive threads: a node is the process's one job."""
+        # Zenoh delivers samples on its own threads, which must take the GIL to enqueue them. With
+        # CPython's default 5 ms switch interval a busy node thread delays every arrival by up to
+        # 5 ms; 0.2 ms keeps hand-offs well under the 8.33 ms frame period.
+        sys.setswitchinterval(float(os.environ.get("CAMSEL_SWITCH_INTERVAL", "0.0002")))
         # One Zenoh receive thread: every handler takes the node's lock anyway, and a second
         # thread only adds GIL and lock hand-offs (measured at N = 20, lock-step: 2–16 % less
         # CPU per frame, 7 pairs side by side). Set before the session opens Zenoh's runtime;
@@ -376,7 +378,7 @@ class Node:
         self._handles_signals = True
         die_with_parent()
         self.stall.start()
-        self.session = open_client(endpoints)
+        self.session = open_client(endpoints, auth_file)
         self._decls.append(self.session.info.declare_transport_events_listener(self._on_transport))
 
     def _on_transport(self, event: Any) -> None:
@@ -778,15 +780,11 @@ class Presence:
         self._sub.undeclare()
 
 
-# Credentials file set by check_node_arguments (--auth): one node per process.
-_AUTH_FILE: str | None = None
-
-
 def open_client(endpoints: list[str], auth_file: str | None = None) -> zenoh.Session:
     """A client session on the router(s) ``endpoints``, retried for ``CONNECT_TIMEOUT_MS``
     (on a multi-host start the router may come up after this node); a one-line InputError if
-    none answers. Authenticates with ``auth_file`` (default: the node's ``--auth``)."""
-    auth = auth_file if auth_file is not None else _AUTH_FILE
+    none answers. Authenticates with ``auth_file`` (None: none)."""
+    auth = auth_file
     try:
         return zenoh.open(client_config(endpoints, timeout_ms=CONNECT_TIMEOUT_MS, auth_file=auth))
     except zenoh.ZError as exc:

@@ -16,9 +16,8 @@ object as there:
   stamps (``Node.clock``).
 * **Drops** — :mod:`camsel.drops`: :class:`DropCounter`, :func:`decode_or_drop`.
 
-:func:`set_clock`, :func:`get_clock`, :func:`now_ns` and :func:`stamp` keep working for callers not
-yet handed a clock: they use this process's default :class:`Clock` (monotonic until
-:func:`set_clock`).
+:func:`now_ns` and :func:`stamp` read a monotonic :class:`Clock` (one host's), for tools and tests;
+no process-wide clock is set anywhere.
 """
 
 from __future__ import annotations
@@ -104,8 +103,7 @@ __all__ = [
     "rows_key", "host_key", "voxels_key", "scene_key",
     "tree_key", "alive_key", "ready_key", "control_key", "stats_key", "route_key", "run_wildcard",
     "kind_wildcard", "alive_wildcard", "ready_wildcard", "stats_wildcard", "parse_id",
-    "parse_role_id", "encode", "decode", "Clock", "default_clock", "set_clock", "get_clock",
-    "now_ns", "stamp",
+    "parse_role_id", "encode", "decode", "Clock", "now_ns", "stamp",
     "make", "make_frame", "make_input", "make_tables", "split_tables", "make_bundle", "make_rows",
     "make_host", "make_voxels", "unpack_voxels", "make_tree", "make_control", "make_stats",
     "make_report", "make_scene", "SCENE_ABSENT", "SCENE_FEW_RAYS",
@@ -115,31 +113,14 @@ __all__ = [
 #: Zenoh encoding declared on every put, so generic Zenoh tools can tell the payload format.
 ENCODING = "application/msgpack"
 
-_default = Clock("monotonic")
-
-
-def default_clock() -> Clock:
-    """This process's default stamp clock (what :func:`now_ns` reads; set by :func:`set_clock`)."""
-    return _default
-
-
-def set_clock(name: str) -> None:
-    """Make ``Clock(name)`` this process's default: ``"monotonic"`` (one host) or ``"wall"``
-    (hosts); InputError for another name. Prefer passing a :class:`Clock` to what stamps."""
-    global _default
-    _default = Clock(name)
-
-
-def get_clock() -> str:
-    """The default stamp clock's name."""
-    return _default.name
+_monotonic = Clock("monotonic")  # one host's stamps, for tools and tests; a node has its own clock
 
 
 def now_ns() -> int:
-    """One read of the default stamp clock, in ns."""
-    return _default.now_ns()
+    """One read of the monotonic stamp clock, in ns (a node reads its own :class:`Clock`)."""
+    return _monotonic.now_ns()
 
 
 def stamp(msg: dict[str, Any], stage: str) -> int:
-    """Write ``msg["stamps"][stage]`` with one read of the default clock and return it (ns)."""
-    return _default.stamp(msg, stage)
+    """Write ``msg["stamps"][stage]`` with one read of the monotonic clock and return it (ns)."""
+    return _monotonic.stamp(msg, stage)

@@ -33,6 +33,7 @@ from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Respon
 from starlette.routing import Route
 
 from camsel import wire
+from camsel.clock import Clock
 from camsel.config import COSTS, FIRST_LEVELS, RAYS
 from camsel.errors import InputError
 from camsel.runtime import Presence, parent_death_signal
@@ -165,8 +166,9 @@ class LiveState:
     they are in) and what has been counted; written on Zenoh's threads and the scene poller's,
     read by the event streams."""
 
-    def __init__(self, run: str, radius: float | None = None) -> None:
+    def __init__(self, run: str, radius: float | None = None, clock: Clock | None = None) -> None:
         self.run = run
+        self.clock = clock if clock is not None else Clock("monotonic")  # the take's stamp clock
         self.radius = marker_radius(None) if radius is None else radius  # m: points' tolerance
         self.drops = wire.DropCounter("camsel.view")
         self._lock = threading.Lock()
@@ -264,7 +266,7 @@ class LiveState:
                 self._scene = marked
 
     def on_tree(self, sample: zenoh.Sample) -> None:
-        rx_ns = wire.now_ns()
+        rx_ns = self.clock.now_ns()
         msg = wire.decode_or_drop(sample.payload.to_bytes(), "tree", self.drops, run=self.run)
         if msg is None:
             return
@@ -313,14 +315,16 @@ class Feed:
     """A client session on one router watching one run: the tree, the points (a take that
     reconstructs) and the ready tokens, and the sim's scene asked for every ``period_s`` (one
     query at a time: the latest frame wins). ``radius``: the points' marker radius (m).
-    ``auth_file``: credentials for a secured router (the operator's, which may read the run)."""
+    ``auth_file``: credentials for a secured router (the operator's, which may read the run).
+    ``clock``: the take's stamp clock, for the trees' delay to this view."""
 
     def __init__(self, endpoint: str, run: str, period_s: float = 0.25,
-                 auth_file: str | Path | None = None, radius: float | None = None) -> None:
+                 auth_file: str | Path | None = None, radius: float | None = None,
+                 clock: Clock | None = None) -> None:
         self.endpoint = endpoint
         self.run = run
         self.period_s = period_s
-        self.state = LiveState(wire.check_run(run), radius)
+        self.state = LiveState(wire.check_run(run), radius, clock)
         try:
             self.session = zenoh.open(client_config([endpoint], timeout_ms=5_000,
                                                     auth_file=auth_file))
@@ -500,8 +504,9 @@ class Hub:
     """What the page shows: the current feed (or the last state of a take that ended), the
     child take, the replay of a finished take, and whether the view is closing."""
 
-    def __init__(self, takes_dir: Path, hz: float) -> None:
+    def __init__(self, takes_dir: Path, hz: float, clock: Clock | None = None) -> None:
         self.takes_dir = takes_dir
+        self.clock = clock  # the stamp clock of the takes it watches (None: monotonic)
         self.period_s = 1.0 / hz
         self.feed: Feed | None = None
         self.take: Take | None = None
@@ -516,7 +521,7 @@ class Hub:
               run_dir: str | Path | None = None) -> None:
         """Follow ``run`` on ``endpoint`` from now on (closing the previous feed); ``run_dir``, its
         folder if known, gives the points' marker radius."""
-        feed = Feed(endpoint, run, self.period_s, auth_file, marker_radius(run_dir))
+        feed = Feed(endpoint, run, self.period_s, auth_file, marker_radius(run_dir), self.clock)
         self._follow += 1  # an older take's folder no longer decides what the page shows
         old, self.feed = self.feed, feed
         self.replay, self.ended, self._last = None, None, None
@@ -720,10 +725,11 @@ class InProcess:
     SIGTERM; a take stopped early (cut short, failed) stops the view with the process."""
 
     def __init__(self, endpoint: str, run: str, port: int, takes_dir: Path, hz: float = 4.0,
-                 auth_file: str | Path | None = None, run_dir: Path | None = None) -> None:
+                 auth_file: str | Path | None = None, run_dir: Path | None = None,
+                 clock: Clock | None = None) -> None:
         self.run = run
         self.run_dir = Path(run_dir) if run_dir is not None else Path(takes_dir).parent
-        self.hub = Hub(takes_dir, hz)
+        self.hub = Hub(takes_dir, hz, clock)
         self.sock = bind_local(port)
         try:
             self.hub.watch(endpoint, run, auth_file, self.run_dir)

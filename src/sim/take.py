@@ -238,7 +238,7 @@ class TakeReport:
             "budget_ms": round(self.budget_ns / 1e6, 3),
             "sustained_rate_hz": round((published - 1) / span, 2) if span > 0 else None,
             "startup_s": round(self.startup_s, 3), "wall_s": round(wall_s, 3),
-            "clock": wire.get_clock(),
+            "clock": self.clock.name,
         }
         out["deliveries"] = profiling.deliveries(counters, published)
         out["drops"] = {

@@ -54,7 +54,7 @@ from typing import Any
 import zenoh
 
 from camsel import profiling, security, topology, wire
-from camsel.clock import CLOCKS
+from camsel.clock import CLOCKS, Clock
 from camsel.denials import Capture
 from camsel.denials import ask as denials_ask
 from camsel.denials import summary as refusals
@@ -664,7 +664,8 @@ def _start_view(args: argparse.Namespace, endpoint: str, run: str, out: Path,
         return None
     from camsel_cli.view import InProcess  # starlette and uvicorn only when asked for
 
-    view = InProcess(endpoint, run, args.view_port, out / "takes", auth_file=auth_file)
+    view = InProcess(endpoint, run, args.view_port, out / "takes", auth_file=auth_file,
+                     clock=Clock(args.clock))
     print(f"camsel launch: live view {view.url}", file=sys.stderr, flush=True)
     return view
 

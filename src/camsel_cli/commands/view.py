@@ -31,6 +31,7 @@ from pathlib import Path
 import uvicorn
 
 from camsel import wire
+from camsel.clock import Clock
 from camsel.errors import InputError
 from camsel_cli.runfolder import take_router
 from camsel_cli.view import HOST, Hub, bind_local, finished_run, server_config
@@ -105,8 +106,7 @@ def run(args: argparse.Namespace) -> int:
     if args.auth is not None and args.connect is None:
         raise InputError("--auth needs --connect and --run (a run folder's take and one "
                          "started from the page are read with their own operator's credentials)")
-    wire.set_clock(args.clock)
-    hub = Hub(Path(args.out), args.hz)
+    hub = Hub(Path(args.out), args.hz, Clock(args.clock))
     sock = bind_local(args.port)
     try:
         shows = None
