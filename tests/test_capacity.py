@@ -384,7 +384,8 @@ def _check_search(got: dict, budget_s: float) -> None:
     assert set(got["cpu_ms_per_frame"]) == {"sim", "camnode", "coordinator", "router"}
     assert all(v > 0 for v in got["cpu_ms_per_frame"].values())
     assert all(p["warmup"] == 10 for p in probes)
-    assert got["run_at_hz"] == pytest.approx(0.85 * got["rate_hz"], abs=0.05)
+    # 15 % below, to the 0.1 Hz (half a step at most: 33 Hz → 28.05 → 28.1, 0.05 off in floats)
+    assert abs(got["run_at_hz"] - 0.85 * got["rate_hz"]) <= 0.05 + 1e-9
 
 
 @pytest.mark.integration
