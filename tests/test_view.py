@@ -402,7 +402,10 @@ def test_live_page_in_headless_chromium(view, chromium: tuple[str, str], tmp_pat
         page = driver.current_window_handle
         driver.switch_to.new_window("tab")
         behind = _state(url)["live"]["tree"]["frame"]
-        wait_until(lambda: _state(url)["live"]["tree"]["frame"] >= behind + 3, 20, "frames while hidden")
+        # 2 s of the 10 Hz take behind: a background tab's renderer, deprioritised on a loaded
+        # machine (four test workers on two cores), handled none of 3 frames' events once.
+        wait_until(lambda: _state(url)["live"]["tree"]["frame"] >= behind + 20, 40,
+                   "frames while hidden")
         newest = _state(url)["live"]["tree"]["frame"]
         driver.close()
         driver.switch_to.window(page)
