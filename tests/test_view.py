@@ -517,3 +517,11 @@ def test_the_view_times_a_tree_by_the_takes_clock() -> None:
         state.on_tree(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda m=msg: wire.encode(m))))
         stage = {s["stage"]: s for s in state.snapshot()["stages"]}["tree built → this view"]
         assert 5.0 <= stage["now_ms"] < 1_000.0, (clock.name, stage)
+
+
+def test_a_run_folder_watched_gives_the_view_its_takes_clock(tmp_path: Path) -> None:
+    from camsel.runspec import FILE_NAME, RunParams, RunSpec
+    from camsel_cli.view import take_clock
+    RunSpec(run="r1", rig="rig.json", params=RunParams(), clock="wall").save(tmp_path / FILE_NAME)
+    assert take_clock(tmp_path).name == "wall"
+    assert take_clock(tmp_path / "none") is None and take_clock(None) is None

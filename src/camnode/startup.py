@@ -152,8 +152,10 @@ class StartUp:
 
     def _warm_up(self) -> None:
         """Run the frame path once on a made-up frame, so the first real frame does not pay for
-        first calls (lazy imports, numpy's first use of each routine) inside its budget."""
-        if is_static(self.cost) or self.floor:
+        first calls (lazy imports, numpy's first use of each routine) inside its budget. A
+        static cost runs im_overlap only for a reconstructing take's identity labels."""
+        labels_only = is_static(self.cost) and self.reconstruct == "identity"
+        if (is_static(self.cost) and not labels_only) or self.floor:
             return
         if self.assign == "global":
             load_solver()
@@ -163,6 +165,8 @@ class StartUp:
         k = len(self.ids)
         res = hosted_overlaps(self.rig, self.ids, pred, self.sigma, np.full((3 * k, 2), 512.0),
                               np.arange(0, 3 * k + 1, 3), assign=self.assign)
+        if labels_only:
+            return
         table = (res[0].ids, res[0].p)
         cost_rows(self.cost, self.ids, {c: (r.ids, r.p) for c, r in zip(self.ids, res, strict=True)},
                   *self._rows_inputs())

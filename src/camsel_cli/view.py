@@ -161,6 +161,19 @@ def marker_radius(run_dir: str | Path | None) -> float:
     return float(RunParams.marker_radius)
 
 
+def take_clock(run_dir: str | Path | None) -> Clock | None:
+    """The stamp clock of the take in ``run_dir`` (its run.json), None if there is no readable
+    spec there."""
+    from camsel.runspec import FILE_NAME, RunSpec
+
+    if run_dir is not None:
+        try:
+            return Clock(RunSpec.load(Path(run_dir) / FILE_NAME).clock)
+        except InputError:
+            pass
+    return None
+
+
 class LiveState:
     """The latest tree of one run, its latest scene (with that frame's reconstructed points once
     they are in) and what has been counted; written on Zenoh's threads and the scene poller's,
@@ -520,8 +533,9 @@ class Hub:
     def watch(self, endpoint: str, run: str, auth_file: str | Path | None = None,
               run_dir: str | Path | None = None) -> None:
         """Follow ``run`` on ``endpoint`` from now on (closing the previous feed); ``run_dir``, its
-        folder if known, gives the points' marker radius."""
-        feed = Feed(endpoint, run, self.period_s, auth_file, marker_radius(run_dir), self.clock)
+        folder if known, gives the points' marker radius and the take's stamp clock."""
+        feed = Feed(endpoint, run, self.period_s, auth_file, marker_radius(run_dir),
+                    take_clock(run_dir) or self.clock)
         self._follow += 1  # an older take's folder no longer decides what the page shows
         old, self.feed = self.feed, feed
         self.replay, self.ended, self._last = None, None, None

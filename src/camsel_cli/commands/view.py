@@ -89,7 +89,7 @@ def _open_run_dir(hub: Hub, run_dir: Path) -> str:
         raise InputError(f"{run_dir} is not a run folder: no results.json, and no router.json of "
                          "a running take")
     endpoint, run_id, auth = got
-    hub.watch(endpoint, run_id, auth)  # a secured take: its operator's credentials
+    hub.watch(endpoint, run_id, auth, run_dir)  # its operator's credentials, its clock
     hub.follow(run_dir, run_id)
     return f"run {run_id} on {endpoint}, live; its replay when it ends"
 
