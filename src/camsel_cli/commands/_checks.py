@@ -100,7 +100,9 @@ def _number(name: str, value: float, lo: float, hi: float, unit: str, lo_open: b
 
 def _check_options(args: argparse.Namespace) -> None:
     if isinstance(args.rate, str):  # launch resolves --rate auto before its checks
-        raise InputError(f"--rate {args.rate}: a number of Hz here")
+        raise InputError(f"--rate {args.rate} searches the rate this machine keeps, but --prepare "
+                         "writes a take for other hosts: give --rate in Hz (camsel capacity "
+                         "finds it where the take runs)")
     _number("rate", args.rate, 0, MAX_RATE_HZ, "Hz")
     if args.per_process < 1:
         raise InputError(f"--per-process must be >= 1, got {args.per_process}")

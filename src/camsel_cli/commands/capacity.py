@@ -622,6 +622,9 @@ def run(args: argparse.Namespace) -> int:
     if args.view:
         raise InputError("--view does not follow the capacity's short probes; watch a take with "
                          "camsel launch --view")
+    if args.prepare:
+        raise InputError("--prepare writes a multi-host take's files and starts nothing: camsel "
+                         "launch --prepare (the capacity's probes run here)")
     lo, hi = args.min_rate, args.max_rate
     first = _first_rate(args, lo, hi)
     out = Path(args.out or f"results/capacity-{uuid.uuid4().hex[:8]}")

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from camsel import profiling
+from camsel.errors import InputError
 from camsel.geometry import Rig
 from camsel_cli.commands import launch as launch_cmd
 
@@ -398,6 +399,9 @@ _interrupt = launch_cmd._interrupt  # a TERM unwinds launch()'s finally: every c
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.prepare:
+        raise InputError("--prepare writes a multi-host take's files and starts nothing: camsel "
+                         "launch --prepare (a profile runs its takes here)")
     signal.signal(signal.SIGTERM, _interrupt)
     done = run_profile(args, echo=not args.json)
     if args.json:
