@@ -285,8 +285,8 @@ class Coordinator(Points, Tables, Reuse, Node):
         if t > self.newest + AHEAD and self.newest >= 0:
             self.drops.drop("rows/unknown-frame", f"host {msg['cam']} frame {t}, newest {self.newest}")
             return
-        if not tree_from_rows(self.cost, self.rebuild_every, t):  # the static or a reused tree
-            self._blob_rows(t, msg)
+        if self.points_cfg is not None and not tree_from_rows(self.cost, self.rebuild_every, t):
+            self._blob_rows(t, msg)  # the static or a reused tree: the rows carry the blobs only
             return
         slot = self._slot(t, msg["due_ns"], msg["budget_ns"])
         if slot is None:
