@@ -149,6 +149,15 @@ def test_suggestions_by_hand() -> None:
     assert got[1].startswith("--cap 4: a camera has 12.0 neighbours")
     # Half the cameras: 16 − 10 × 10/20 = 11 ms per frame; 30 Hz × 16 / 11 ≈ 44 Hz.
     assert "10 cameras would need about 11.0 ms per frame, about 44 Hz" in got[2]
+    assert not any("--reconstruct" in g for g in got)
+    # A reconstructing take whose coordinator has a quarter of the CPU or more (12 of 26 ms).
+    doc["config"]["reconstruct"] = "geometry"
+    doc["cpu_ms_per_frame"]["coordinator"] = 12.0
+    got = capacity.suggestions(doc, degree=12.0)
+    assert got[2].startswith("--reconstruct off: the coordinator uses 12.0 of 26.0 ms CPU per "
+                             "frame, and with --reconstruct geometry it matches"), got
+    doc["cpu_ms_per_frame"]["coordinator"] = 2.0  # 2 of 16: not where the time goes
+    assert not any("--reconstruct" in g for g in capacity.suggestions(doc, degree=12.0))
 
 
 def _doc(rate: float | None, stopped: str, above: float | None = None) -> dict:

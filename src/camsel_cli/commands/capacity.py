@@ -428,7 +428,8 @@ def summary(found: Found, plan: Any, args: argparse.Namespace, budget_s: float, 
                    "elapsed_s": round(used_s, 1), "kept_share": KEPT_SHARE},
         "config": {"cameras": n, "markers": plan.params.markers, "per_process": args.per_process,
                    "processes": len(plan.groups), "exchange": args.exchange, "cap": plan.params.cap,
-                   "cost": plan.params.cost, "budget_ms": args.budget_ms},
+                   "cost": plan.params.cost, "budget_ms": args.budget_ms,
+                   "reconstruct": plan.spec.reconstruct},
         "machine": {"cores": cores(), "cpu": cpu_model(), "date": time.strftime("%Y-%m-%d %H:%M")},
     }
     doc["suggestions"] = suggestions(doc, _degree(plan) if n > 1 else None)
@@ -461,6 +462,12 @@ def suggestions(doc: dict[str, Any], degree: float | None) -> list[str]:
         out.append(f"--cap 4: a camera has {degree:.1f} neighbours on average, each a table it "
                    "takes and scores every frame; --cap 4 keeps its 4 strongest overlaps (other "
                    "trees: another configuration)")
+    coord, mode = cpu.get("coordinator", 0.0), cfg.get("reconstruct", "off")
+    if mode != "off" and total > 0 and coord >= total / 4:
+        out.append(f"--reconstruct off: the coordinator uses {coord:.1f} of {total:.1f} ms CPU per "
+                   f"frame, and with --reconstruct {mode} it matches every frame's rays in 3D "
+                   "after the tree; --pace lockstep gives every frame's points at the rate it "
+                   "sustains")
     if total > 0 and n > 1 and cam > 0 and rate:
         n2 = max(1, n // 2)
         rest = total - cam * (n - n2) / n
