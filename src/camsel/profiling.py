@@ -375,7 +375,8 @@ def split_and_project(frames: np.ndarray, frame_pub: np.ndarray, cams: Sequence[
 def format_split(sp: Mapping[str, Any]) -> str:
     """The :func:`split_and_project` table, in ms."""
     if not sp.get("stages"):
-        return "what the box adds: no frame with every stamp"
+        return ("what the box adds: not split, no frame has the stamps of every stage (a static "
+                "or reused tree has no camera stages; else every frame lacked a camera or a row)")
     lines = ["what the box adds (p50 ms; wire = the fastest that hop was in the take):",
              f"{'stage':<16} {'measured':>9} {'wire':>8} {'computing':>10} {'waiting':>9}"]
     for name, s in sp["stages"].items():
