@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from camsel.runspec import DEADLINE_FRACTION
+
 # Per-frame stamps the coordinator reports (SPEC §11), then its compute split (ns) and the CPU
 # time of its thread for the frame's rows/tree (build_cpu_ns) and relaying (relay_cpu_ns).
 COORD_STAGES = ("frame_rx", "rows_in", "tree_built", "tree_pub", "assemble_ns", "tree_ns",
@@ -40,6 +42,12 @@ class FrameRows:
         for cams, lacked in self.without:
             if self.reported[lacked].any():
                 self.partial_rows.extend(c for c in cams if c not in self.partial_rows)
+
+
+def row_deadline(due: int, budget: int, deadline_ns: int | None) -> int:
+    """When a frame's rows are no longer awaited (ns): its due time plus ``deadline_ns``
+    (the run spec's ``deadline_ms``), by default :data:`DEADLINE_FRACTION` × its budget."""
+    return due + (deadline_ns if deadline_ns is not None else int(DEADLINE_FRACTION * budget))
 
 
 def run_due(deadlines: Mapping[int, int], now: int, act: Callable[[int], None]) -> int | None:

@@ -36,11 +36,19 @@ from camsel import profiling, wire
 from camsel.clock import Clock
 from camsel.costs import is_static, tree_from_rows
 from camsel.errors import InputError
-from camsel.runspec import DEADLINE_FRACTION
 from camsel.runtime import Node, NodeInputs, token_of
 from coordinator.assemble import assemble_cost_matrix
 from coordinator.forward import Tables
-from coordinator.frames import _RELAY_CPU, _TREE_PUB, AHEAD, COORD_STAGES, KEEP_BUILT, FrameRows, run_due
+from coordinator.frames import (
+    _RELAY_CPU,
+    _TREE_PUB,
+    AHEAD,
+    COORD_STAGES,
+    KEEP_BUILT,
+    FrameRows,
+    row_deadline,
+    run_due,
+)
 from coordinator.memory import MatchMemory
 from coordinator.points import Points, PointsConfig, points_config
 from coordinator.relay import TableRelay
@@ -177,11 +185,9 @@ class Coordinator(Points, Tables, Reuse, Node):
         if slot is None:
             if t in self.built or t < self.oldest_kept:
                 return None
-            wait = self.deadline_ns if self.deadline_ns is not None \
-                else int(DEADLINE_FRACTION * budget)
             slot = self.slots[t] = FrameRows(np.zeros((self.n, self.n)), np.zeros(self.n, bool),
-                                             due, budget, due + wait, set(self.ready),
-                                             frozenset(self.ready))
+                                             due, budget, row_deadline(due, budget, self.deadline_ns),
+                                             set(self.ready), frozenset(self.ready))
             self.newest = max(self.newest, t)
             self.wake_at(slot.deadline)
         return slot

@@ -29,8 +29,7 @@ import numpy as np
 from camsel import wire
 from camsel.geometry import Rig
 from camsel.rays import back_project, point_residuals
-from camsel.runspec import DEADLINE_FRACTION
-from coordinator.frames import run_due
+from coordinator.frames import row_deadline, run_due
 from coordinator.reconstruct import Reconstruction, reconstruct_tree
 from coordinator.tree import association_tree
 
@@ -144,8 +143,8 @@ class Points:
         if w is not None or t in self.points_out or \
                 (self.points_out and t < max(self.points_out) - KEEP_BLOB_FRAMES):
             return w
-        wait = self.deadline_ns if self.deadline_ns is not None else int(DEADLINE_FRACTION * budget)
-        w = self.blob_frames[t] = BlobFrame(due + wait, set(self.ready))
+        w = self.blob_frames[t] = BlobFrame(row_deadline(due, budget, self.deadline_ns),
+                                            set(self.ready))
         self.wake_at(w.deadline)
         for old in [f for f in self.blob_frames if f < t - KEEP_BLOB_FRAMES]:  # never had a tree
             del self.blob_frames[old]
