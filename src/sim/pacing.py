@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from camsel import wire
+from camsel.costs import tree_from_rows
 from coordinator.tree import association_tree
 from sim.evaluate import evaluate_tree, present_markers
 from sim.frames import Frame
@@ -68,10 +69,12 @@ class Pacing:
             self.admission.sent(t, stamps["frame_pub"], self.in_flight)
         budget = self.budget_ns if budget is None else budget
         self.in_flight.add(t)
-        # Between two builds (--rebuild-every) the camnodes get nothing: the coordinator sends
-        # the base frame's tree again on the frame message alone. A reconstructing take's
-        # camnodes get every frame: its points need the blobs.
-        rebuild = t % self.params.rebuild_every == 0 or self.points_mode != "off"
+        # Where the tree is not made from the frame's rows (a static cost, between two builds of
+        # --rebuild-every) the camnodes get nothing: the coordinator sends the static or base
+        # frame's tree on the frame message alone. A reconstructing take's camnodes get every
+        # frame: its points need the blobs.
+        rebuild = tree_from_rows(self.params.cost, self.params.rebuild_every, t) or \
+            self.points_mode != "off"
         for cams, pub in zip(self.hosts, self.input_pubs, strict=True) if rebuild else ():
             pub.put(self._input_payload(t, frame, cams, due, budget, stamps))
         self.frame_pub.put(wire.encode(wire.make_frame(self.run, t, pred.shape[0], due,
