@@ -154,8 +154,7 @@ class StartUp:
         """Run the frame path once on a made-up frame, so the first real frame does not pay for
         first calls (lazy imports, numpy's first use of each routine) inside its budget. A
         static cost runs im_overlap only for a reconstructing take's identity labels."""
-        labels_only = is_static(self.cost) and self.reconstruct == "identity"
-        if (is_static(self.cost) and not labels_only) or self.floor:
+        if self.floor or (is_static(self.cost) and self.reconstruct != "identity"):
             return
         if self.assign == "global":
             load_solver()
@@ -165,7 +164,7 @@ class StartUp:
         k = len(self.ids)
         res = hosted_overlaps(self.rig, self.ids, pred, self.sigma, np.full((3 * k, 2), 512.0),
                               np.arange(0, 3 * k + 1, 3), assign=self.assign)
-        if labels_only:
+        if is_static(self.cost):  # the identity labels' im_overlap only
             return
         table = (res[0].ids, res[0].p)
         cost_rows(self.cost, self.ids, {c: (r.ids, r.p) for c, r in zip(self.ids, res, strict=True)},
