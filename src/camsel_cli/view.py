@@ -148,30 +148,33 @@ def with_points(shown: dict[str, Any], truth: np.ndarray, able: np.ndarray, poin
             "points": {**shown_points, "radius_mm": round(1e3 * radius, 3)}}
 
 
-def marker_radius(run_dir: str | Path | None) -> float:
-    """The take's marker radius (m): its run folder's run.json params, else the RunParams
-    default (no folder known, or no readable spec in it)."""
-    from camsel.runspec import FILE_NAME, RunParams, RunSpec
+def _run_spec(run_dir: str | Path | None) -> Any:
+    """The run spec of the take in ``run_dir`` (its run.json); None: no folder known, or no
+    readable spec in it."""
+    from camsel.runspec import FILE_NAME, RunSpec
 
     if run_dir is not None:
         try:
-            return float(RunSpec.load(Path(run_dir) / FILE_NAME).params.marker_radius)
+            return RunSpec.load(Path(run_dir) / FILE_NAME)
         except InputError:
             pass
-    return float(RunParams.marker_radius)
+    return None
+
+
+def marker_radius(run_dir: str | Path | None) -> float:
+    """The take's marker radius (m): its run folder's run.json params, else the RunParams
+    default (no folder known, or no readable spec in it)."""
+    from camsel.runspec import RunParams
+
+    spec = _run_spec(run_dir)
+    return float((RunParams if spec is None else spec.params).marker_radius)
 
 
 def take_clock(run_dir: str | Path | None) -> Clock | None:
     """The stamp clock of the take in ``run_dir`` (its run.json), None if there is no readable
     spec there."""
-    from camsel.runspec import FILE_NAME, RunSpec
-
-    if run_dir is not None:
-        try:
-            return Clock(RunSpec.load(Path(run_dir) / FILE_NAME).clock)
-        except InputError:
-            pass
-    return None
+    spec = _run_spec(run_dir)
+    return None if spec is None else Clock(spec.clock)
 
 
 class LiveState:
