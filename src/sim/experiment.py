@@ -84,13 +84,13 @@ def grid_tasks(grid: str, repeats: int, frames: int, base_seed: int,
     """The worlds of ``grid`` in output order (markers, cameras, repeat). ``motion``: the
     RunParams fields of a take (``markers`` and ``sigma`` included), replacing the grid's marker
     counts by the take's M."""
-    g = GRIDS[grid]
+    cells = grid_cells(grid, motion)
     motion = dict(motion or {})
-    markers = (motion.pop("markers"),) if motion else g["markers"]
+    motion.pop("markers", None)  # the take's M: cells["markers"]
     sigma = motion.pop("sigma", sigma)
     tasks = []
-    for m in markers:
-        for n in g["cameras"]:
+    for m in cells["markers"]:
+        for n in cells["cameras"]:
             for r in range(repeats):
                 tasks.append(WorldTask(len(tasks), m, n, r, base_seed + r, frames, sigma, **motion,
                                        marker_radius=marker_radius))
