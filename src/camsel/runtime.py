@@ -784,10 +784,10 @@ def open_client(endpoints: list[str], auth_file: str | None = None) -> zenoh.Ses
     """A client session on the router(s) ``endpoints``, retried for ``CONNECT_TIMEOUT_MS``
     (on a multi-host start the router may come up after this node); a one-line InputError if
     none answers. Authenticates with ``auth_file`` (None: none)."""
-    auth = auth_file
     try:
-        return zenoh.open(client_config(endpoints, timeout_ms=CONNECT_TIMEOUT_MS, auth_file=auth))
+        return zenoh.open(client_config(endpoints, timeout_ms=CONNECT_TIMEOUT_MS,
+                                        auth_file=auth_file))
     except zenoh.ZError as exc:
-        why = " (or it refused the credentials of --auth)" if auth is not None else ""
+        why = " (or it refused the credentials of --auth)" if auth_file is not None else ""
         raise InputError(f"cannot reach zenoh router {', '.join(endpoints)}{why}: "
                          f"{error_text(exc)}") from None
