@@ -137,6 +137,13 @@ def test_counted_take_leaves_the_warm_up_out() -> None:
     assert {k: got[k] for k in ("total", "kept", "partial", "late", "no_tree", "skipped")} == \
         {"total": 4, "kept": 1, "partial": 1, "late": 1, "no_tree": 0, "skipped": 1}
     assert capacity.counted_take({"latency": res["latency"]}, 10) == {"total": 14}  # no raw stamps
+    # --reconstruct: the points of frame 10 (kept) and 12 (late) came, 11's did not: 1 frame is
+    # kept with its points; a probe is judged by that count (profiling.kept_count).
+    res["raw"]["points_rx_ns"] = [1] * 10 + [due[10] + 30 * ms, 0, due[12] + 40 * ms, 0]
+    got = capacity.counted_take(res, 10)
+    assert (got["kept"], got["points"], got["kept_with_points"]) == (1, 2, 1)
+    res["raw"]["points_rx_ns"][10] = 0
+    assert capacity.profiling.kept_count(capacity.counted_take(res, 10)) == 0
 
 
 def test_suggestions_by_hand() -> None:
@@ -164,7 +171,7 @@ def _doc(rate: float | None, stopped: str, above: float | None = None) -> dict:
     return {"rate_hz": rate, "run_at_hz": capacity.run_at(rate),
             "kept": None if rate is None else 0.995, "kept_frames": 300,
             "confirmed": rate is not None, "first_not_kept_hz": above, "stopped": stopped,
-            "probes": [{}] * 5, "search": {"elapsed_s": 71.4}}
+            "probes": [{}] * 5, "search": {"elapsed_s": 71.4}, "config": {"reconstruct": "off"}}
 
 
 def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.MonkeyPatch,
@@ -197,6 +204,13 @@ def test_rate_auto_chooses_the_rate_found_and_says_why(monkeypatch: pytest.Monke
     capacity.choose_rate(args, echo=True)
     line = capsys.readouterr().err
     assert "(99.5 % of 300; 50 Hz kept 96.0 %); kept by one probe only" in line
+
+    points = {**_doc(12.0, "converged", 20.0), "config": {"reconstruct": "geometry"}}
+    monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: points)
+    args.rate = "auto"
+    capacity.choose_rate(args, echo=True)
+    assert ("kept >= 99 % of frames with their 3D points (99.5 % of 300; 20 Hz not kept)"
+            in capsys.readouterr().err)
 
     monkeypatch.setattr(capacity, "find_capacity", lambda *_a, **_k: _doc(120.0, "top"))
     args.rate = "auto"

@@ -163,6 +163,9 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
     full = json.loads((tmp_path / "results.json").read_text())
     params, frames = _offline(full, tmp_path / "rig.json", mode)
     assert sorted(got) == list(range(FRAMES))
+    take = full["latency"]["take"]  # the sim counts the points it got as the client did
+    assert take["points"] == take["kept_with_points"] == take["kept"] == FRAMES, take
+    assert full["reconstruction"]["frames_without_points"] == 0
     assert sum(m["points"].shape[0] for m in got.values()) > 5 * FRAMES  # points to compare
     for f in frames:
         msg, want = got[f.frame], f.points
@@ -177,6 +180,26 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
     if baselines != 0:
         _check_scores(full, frames, 1 if baselines is None else 3)
     _check_c3d(tmp_path, frames, params, full["c3d"]["rate_hz"])
+
+
+@pytest.mark.integration
+@pytest.mark.realtime
+async def test_a_real_time_take_counts_each_frames_points_from_its_first_frame(tmp_path: Path) -> None:
+    """Paced by the clock, at a rate the matching keeps up with (5 Hz, 12 frames of 5 cameras):
+    every frame is kept with its points, counted per frame (raw points_rx_ns: after its tree),
+    and none of the first frames is skipped: frame 0's points, whose first scoring imports
+    about 0.7 s of scipy in the sim, are paid before the clock starts, as its tree is."""
+    code, out, err = await launch(tmp_path, *RUN_ARGS, "--pace", "realtime", "--rate", "5",
+                                  "--budget-ms", "1000", "--reconstruct", "geometry", "--json")
+    assert code == 0, err
+    full = json.loads((tmp_path / "results.json").read_text())
+    take = full["latency"]["take"]
+    assert take["skipped"] == 0 and take["kept"] == FRAMES, take
+    assert take["points"] == take["kept_with_points"] == FRAMES, take
+    raw = full["raw"]
+    assert all(p > t > 0 for p, t in zip(raw["points_rx_ns"], raw["tree_rx_ns"], strict=True))
+    assert full["reconstruction"]["frames"] == FRAMES
+    assert full["reconstruction"]["frames_without_points"] == 0
 
 
 def _check_scores(full: dict, frames: list, every: int) -> None:

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from camsel import profiling
+from camsel_cli.commands import launch as launch_cmd
 from camsel_cli.commands import profile
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -104,6 +105,37 @@ def test_take_outcomes_by_hand() -> None:
     partial = np.array([False, False, True, False, False, True])
     assert profiling.take_outcomes(pub, due, rx, partial, 100) == {
         "total": 6, "kept": 1, "partial": 2, "late": 1, "no_tree": 1, "skipped": 1}
+    # A reconstructing take: points came for frames 1 (kept), 3 (late) and 4 (no tree: not a
+    # frame with points, whatever came), not for 2 and 5.
+    points = np.array([0, 170, 0, 420, 430, 0])
+    out = profiling.take_outcomes(pub, due, rx, partial, 100, points)
+    assert (out["points"], out["kept_with_points"]) == (2, 1)
+    assert profiling.kept_count(out) == 1
+    out = profiling.take_outcomes(pub, due, rx, partial, 100, np.zeros(6))
+    assert (out["points"], out["kept_with_points"], profiling.kept_count(out)) == (0, 0, 0)
+    assert profiling.kept_count({"kept": 4}) == 4  # a take without --reconstruct
+
+
+def test_format_take_and_the_warning_name_the_frames_without_points() -> None:
+    take = {"total": 600, "kept": 566, "partial": 0, "late": 0, "no_tree": 0, "skipped": 34,
+            "points": 230, "kept_with_points": 222, "skipped_by_reason": {"behind": 34}}
+    line = profiling.format_take(take, 50)
+    assert line.startswith("take: 600 frames, 566 kept (94.3 %: whole tree")
+    assert line.endswith("; with their 3D points: 222 of the kept frames (37.0 % of the take), "
+                         "230 frames in all")
+    lat = {"take": take, "pace": "realtime", "rate_hz": 60, "budget_ms": 50}
+    w = launch_cmd.overload_warning(lat, 41.8)
+    assert "222 of 600 frames kept with their 3D points (37.0 %)" in w
+    assert "34 skipped (5.7 %: behind 34)" in w
+    # 566 kept − 222 with points = 344 shed: 57.3 % of 600; 16.7 ms = the period at 60 Hz
+    assert "344 kept frames without their 3D points (57.3 %" in w and "41.8 ms a frame" in w
+    assert "16.7 ms period" in w
+    # Every frame kept with its points: no warning; the trees alone do not decide it.
+    whole = {**take, "kept": 600, "skipped": 0, "points": 600, "kept_with_points": 600}
+    assert launch_cmd.overload_warning({**lat, "take": whole}) is None
+    no_points = {k: v for k, v in whole.items() if k not in profiling.POINTS_KEYS}
+    assert launch_cmd.overload_warning({**lat, "take": no_points}) is None
+    assert launch_cmd.overload_warning({**lat, "take": {**whole, "kept_with_points": 500}})
 
 
 def test_growth_compares_the_first_and_last_tenth() -> None:

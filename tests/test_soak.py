@@ -62,10 +62,14 @@ def test_take_tally_equals_the_whole_take_functions() -> None:
     pub = np.where(rng.random(F) < 0.1, 0, due + 1000)  # 10 % never sent
     rx = np.where((pub > 0) & (rng.random(F) < 0.97), due + rng.integers(1, 3 * budget, F), 0)
     partial = rng.random(F) < 0.05
+    points = np.where(rng.random(F) < 0.6, rx + 5, 0)  # a reconstructing take's points
     tally = profiling.TakeTally(budget, period, window=10_000)
+    with_points = profiling.TakeTally(budget, period, window=10_000, points=True)
     for t in range(F):
         tally.add(t, int(pub[t]), int(due[t]), int(rx[t]), bool(partial[t]))
+        with_points.add(t, int(pub[t]), int(due[t]), int(rx[t]), bool(partial[t]), int(points[t]))
     assert tally.take == profiling.take_outcomes(pub, due, rx, partial, budget)
+    assert with_points.take == profiling.take_outcomes(pub, due, rx, partial, budget, points)
     assert tally.frames == profiling.frame_outcomes(due, rx, period)
     wins = tally.windows()
     assert [(w["first"], w["last"]) for w in wins] == [(0, 9999), (10000, 19999), (20000, 24999)]

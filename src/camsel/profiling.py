@@ -158,22 +158,41 @@ def ms_text(us: float | None) -> str:
 
 
 def take_outcomes(pub_ns: np.ndarray, due_ns: np.ndarray, tree_rx_ns: np.ndarray,
-                  partial: np.ndarray, budget_ns: int) -> dict[str, int]:
+                  partial: np.ndarray, budget_ns: int,
+                  points_rx_ns: np.ndarray | None = None) -> dict[str, int]:
     """What became of each frame of a take, against its latency budget (mutually exclusive).
 
     pub_ns (F,) when the sim sent the frame (0: skipped, never sent); due_ns (F,) when it was due;
     tree_rx_ns (F,) when its tree reached the sim (0: never); partial (F,) the tree listed missing
     cameras. ``kept``: a whole tree by due + budget; ``partial``: a tree by then with cameras
     missing; ``late``: a tree after it; ``no_tree``: sent, no tree came; ``skipped``: never sent.
+    With ``points_rx_ns`` (F,) (a reconstructing take: when the frame's 3D points reached the
+    sim, 0: never) also ``points``: frames whose points came, and ``kept_with_points``: kept
+    frames whose points came (:data:`POINTS_KEYS`).
     """
     pub = np.asarray(pub_ns, dtype=np.int64)
     rx = np.asarray(tree_rx_ns, dtype=np.int64)
     sent, got = pub > 0, rx > 0
     within = got & (rx <= np.asarray(due_ns, dtype=np.int64) + int(budget_ns))
     part = np.asarray(partial, dtype=bool)
-    return {"total": int(pub.size), "kept": int((within & ~part).sum()),
-            "partial": int((within & part).sum()), "late": int((got & ~within).sum()),
-            "no_tree": int((sent & ~got).sum()), "skipped": int((~sent).sum())}
+    out = {"total": int(pub.size), "kept": int((within & ~part).sum()),
+           "partial": int((within & part).sum()), "late": int((got & ~within).sum()),
+           "no_tree": int((sent & ~got).sum()), "skipped": int((~sent).sum())}
+    if points_rx_ns is not None:
+        pts = got & (np.asarray(points_rx_ns, dtype=np.int64) > 0)
+        out.update(points=int(pts.sum()), kept_with_points=int((pts & within & ~part).sum()))
+    return out
+
+
+#: The counts a reconstructing take adds to its outcomes: frames whose 3D points came, and of
+#: those the kept ones (a whole tree within the budget).
+POINTS_KEYS = ("points", "kept_with_points")
+
+
+def kept_count(take: Mapping[str, Any]) -> int:
+    """The frames a take kept: a whole tree within the budget, and with ``--reconstruct`` its 3D
+    points too (``kept_with_points`` where the take counts it)."""
+    return int(take["kept_with_points"] if "kept_with_points" in take else take["kept"])
 
 
 def growth(pub_ns: np.ndarray, tree_rx_ns: np.ndarray, share: float = 0.1,
@@ -256,7 +275,12 @@ def format_take(take: Mapping[str, Any], budget_ms: float) -> str:
             f"{take['partial']} partial, {take['late']} late, {take['no_tree']} without a tree, "
             f"{take['skipped']} skipped")
     reasons = _by_count(take.get("skipped_by_reason") or {})
-    return line + (f" ({reasons})" if reasons else "")
+    line += f" ({reasons})" if reasons else ""
+    if "kept_with_points" in take:  # --reconstruct: the frames that also got their 3D points
+        line += (f"; with their 3D points: {take['kept_with_points']} of the kept frames "
+                 f"({_share(take['kept_with_points'], take['total'])} of the take), "
+                 f"{take['points']} frames in all")
+    return line
 
 
 def format_misses(take: Mapping[str, Any]) -> str:
@@ -492,17 +516,20 @@ class TakeTally:
     :func:`take_outcomes` and :func:`frame_outcomes` do; ``partial_by_cause`` splits the partial
     frames into ``cameras_missing`` (missing cameras, with or without partial rows) and
     ``rows_partial`` (every camera's row in, some computed without a neighbour's table), and
-    ``late_by_cause`` the late frames whose tree was not whole either, the same way. Per
+    ``late_by_cause`` the late frames whose tree was not whole either, the same way. With
+    ``points`` (a reconstructing take) ``add`` also takes when the frame's 3D points came
+    (0: never) and ``take`` counts :data:`POINTS_KEYS` as :func:`take_outcomes` does. Per
     window of ``window`` frames it keeps the counts and the sim's round trips (tree in − frame
     sent), summarised when the window closes (:meth:`windows`).
     """
 
     KINDS = ("kept", "partial", "late", "no_tree", "skipped")
 
-    def __init__(self, budget_ns: int, period_ns: int, window: int = WINDOW_FRAMES) -> None:
+    def __init__(self, budget_ns: int, period_ns: int, window: int = WINDOW_FRAMES,
+                 points: bool = False) -> None:
         self.budget_ns, self.period_ns, self.window = int(budget_ns), int(period_ns), int(window)
         self.next = 0  # the next frame to add
-        self.take = dict.fromkeys(("total", *self.KINDS), 0)
+        self.take = dict.fromkeys(("total", *self.KINDS, *(POINTS_KEYS if points else ())), 0)
         self.frames = {"total": 0, "on_time": 0, "late": 0, "dropped": 0}
         self.partial_by_cause = {"cameras_missing": 0, "rows_partial": 0}
         self.late_by_cause = {"cameras_missing": 0, "rows_partial": 0}
@@ -518,11 +545,15 @@ class TakeTally:
     def _close(self) -> None:
         self._closed.append(self._current())
 
-    def add(self, t: int, pub: int, due: int, rx: int, partial: int | bool) -> None:
+    def add(self, t: int, pub: int, due: int, rx: int, partial: int | bool,
+            points_rx: int = 0) -> None:
         if t != self.next:
             raise ValueError(f"frame {t} added out of order (expected {self.next})")
         if pub > 0 and rx > 0:
             kind = ("partial" if partial else "kept") if rx <= due + self.budget_ns else "late"
+            if points_rx > 0 and "points" in self.take:
+                self.take["points"] += 1
+                self.take["kept_with_points"] += kind == "kept"
             if partial:
                 causes = self.partial_by_cause if kind == "partial" else self.late_by_cause
                 causes["rows_partial" if int(partial) == PARTIAL_ROWS else "cameras_missing"] += 1

@@ -10,7 +10,8 @@ tree that comes back on ``tree`` (SPEC §9).
 Pacing: ``realtime`` — frame 0 goes first and alone, before the clock starts, with the lock-step
 budget on the wire (the tree timeout), and its tree is awaited (at most the tree timeout): every
 process's first messages are paid outside the schedule; it is judged as any frame, from its send.
-Frame t ≥ 1 is due at t0 + t/rate, t0 = when tree 0 came in, by the clock, whatever the trees do;
+Frame t ≥ 1 is due at t0 + t/rate, t0 = when tree 0 came in (with --reconstruct: once its points
+are scored), by the clock, whatever the trees do;
 frames overlap (t+1 goes out before tree t is in). Every frame carries its latency budget
 (the run spec's ``budget_ms``): a tree within it is *kept* if whole, *partial* if it lists missing cameras or
 partial rows, and *late* past it. Work is skipped, never queued, and decided before the frame is
@@ -73,9 +74,9 @@ PACES = wire.PACES
 # The coordinator's own start-up wait may run to the full start-up timeout (a camera absent): the
 # sim waits this much longer for it.
 COORDINATOR_MARGIN_S = 60.0
-# The columns of the sim's stamp ring, as its report names them: stamps in ns (0: not reached)
-# and each frame's partial flags.
-SIM_STAGES = ("due", "frame_pub", "tree_rx", "partial")
+# The columns of the sim's stamp ring, as its report names them: stamps in ns (0: not reached,
+# points_rx: when the frame's 3D points came, --reconstruct) and each frame's partial flags.
+SIM_STAGES = ("due", "frame_pub", "tree_rx", "partial", "points_rx")
 
 
 class Sim(TakePoints, Pacing, TakeReport, Node):
@@ -105,10 +106,11 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
         # Full per-frame detail of the last `history` frames, indexed by frame id; every frame
         # is tallied (take, windows) as it leaves them: fixed memory however long the take.
         self.ring = profiling.StampRing(min(params.frames, history), len(SIM_STAGES))
-        self.due, self.pub, self.tree_rx, self.partial = (
+        self.due, self.pub, self.tree_rx, self.partial, self.points_rx = (
             profiling.RingColumn(self.ring.table[:, k]) for k in range(len(SIM_STAGES)))
         self.period_ns = int(1e9 / rate)
-        self.tally = profiling.TakeTally(self.budget_ns, self.period_ns)
+        self.tally = profiling.TakeTally(self.budget_ns, self.period_ns,
+                                         points=reconstruct != "off")
         self.admission = Admission(self.budget_ns, self.period_ns)
         self.render_ns = 0  # the recent render's time (exponential mean)
         self.lone_frames = 0  # frames sent alone under overload with a longer wire budget

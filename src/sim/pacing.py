@@ -32,13 +32,15 @@ OBSERVED_MAX = 1024
 class Pacing:
     """The play loops of :class:`sim.node.Sim` (a mixin: it reads and writes the sim's state)."""
 
-    def _wait(self, until_ns: int, want: int | None = None) -> None:
+    def _wait(self, until_ns: int, want: int | None = None, points: bool = False) -> None:
         """Sleep (trees keep arriving) until the clock reaches ``until_ns`` or, with ``want``, the
-        tree of that frame is in. Call under the lock."""
+        tree of that frame is in (``points``: and its 3D points). Call under the lock."""
         self._want_tree = want is not None
         try:
             while not self.stop.is_set():
-                if want is not None and (self.tree_rx[want] or not self.coordinator_up):
+                if want is not None and not self.coordinator_up:
+                    return
+                if want is not None and self.tree_rx[want] and (not points or self.points_rx[want]):
                     return
                 left = until_ns - self.clock.now_ns()
                 if left <= 0:
@@ -205,11 +207,13 @@ class Pacing:
     def _first_alone(self, first: Frame) -> int:
         """Real time, before the clock starts: frame 0 is sent alone, as in lock-step, and its tree
         awaited (at most the tree timeout; a stop or the coordinator going ends the wait). Every
-        process's first messages and first real frame are paid here, outside the schedule. It
+        process's first messages and first real frame are paid here, outside the schedule (with
+        --reconstruct its points too: the first matching and scoring). It
         carries the lock-step budget (the tree timeout) on the wire so that the cameras' waits
         and the coordinator's deadline let it come back whole; it is judged, as any frame,
         against the take's budget from its send time, and its round trip is not fed to the
-        admission (one-off costs). Returns t0: when tree 0 came in (or the wait ended)."""
+        admission (one-off costs). Returns t0: when tree 0 came in (with points: when they were
+        scored), or the wait ended."""
         wait_ns = int(self.tree_timeout_s * 1e9)
         with self.lock:
             if not self.coordinator_up:
@@ -217,11 +221,15 @@ class Pacing:
                 return self.clock.now_ns()
             now = self.clock.now_ns()
             self._send(0, first, now, budget=wait_ns)
-            self._wait(now + wait_ns, want=0)
+            points = self.points_mode != "off"
+            self._wait(now + wait_ns, want=0, points=points)
             # Past its wait the coordinator's deadline for it is long gone: frame 0 no longer
             # holds a place in flight (a tree that still comes is scored, late).
             self.in_flight.discard(0)
-            return int(self.tree_rx[0]) or self.clock.now_ns()
+            # With points: once they are scored (the first scoring's imports, outside the clock).
+            if not self.tree_rx[0] or points:
+                return self.clock.now_ns()
+            return int(self.tree_rx[0])
 
     def _realtime_frame(self, source: Any, t: int, due: int, frame: Frame | None,
                         world: tuple[int, np.ndarray, np.ndarray] | None) -> None:

@@ -49,7 +49,7 @@ class TakePoints:
         self.points_wanted: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # t → (truth, able)
         self.points_done: set[int] = set()
         self.points_frames: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}  # for the C3D
-        self.points_rx = time.monotonic()  # when the last points came (the end's wait)
+        self.points_last = time.monotonic()  # when the last points came (the end's wait)
 
     def _subscribe_points(self) -> None:
         if self.points_mode != "off":
@@ -88,10 +88,12 @@ class TakePoints:
             self.drops.drop("points/unexpected", f"frame {t}")
             return
         truth, able = held
+        if self.ring.has(t):
+            self.points_rx[t] = rx
         self.points_done.add(t)
         if len(self.points_done) > 2 * OBSERVED_MAX:  # a frame this old is unexpected anyway
             self.points_done = {f for f in self.points_done if f > t - OBSERVED_MAX}
-        self.points_rx = time.monotonic()
+        self.points_last = time.monotonic()
         sc = score_points(msg["points"], truth, able, self.params.marker_radius)
         assigned = sc["assigned"]
         tree = score_summary(sc, msg["ray_tests"], int(msg["reconstruct_ms"] * 1e6))
@@ -100,7 +102,7 @@ class TakePoints:
         if self.outputs.result is not None:
             self.points_frames[t] = (truth, {"points": msg["points"], "assigned": assigned,
                                              "residual_mm": msg["residual_mm"]})
-        if not self.points_wanted:
+        if not self.points_wanted or self._want_tree:  # the end's wait, or frame 0's
             self._cond.notify_all()
 
     def _last_points(self) -> None:
@@ -114,7 +116,7 @@ class TakePoints:
         with self.lock:
             while self.points_wanted and not self.stop.is_set():
                 now = time.monotonic()
-                quiet = now - self.points_rx > idle if self.pace == "realtime" else False
+                quiet = now - self.points_last > idle if self.pace == "realtime" else False
                 if now >= end or quiet:
                     return
                 self._cond.wait(min(end - now, idle))
@@ -130,7 +132,9 @@ class TakePoints:
             if self.points_mean.n:
                 result["reconstruction"] = self.points_mean.mean()
                 # Trees in without points: skipped by a coordinator short of time (real time).
-                result["reconstruction"]["frames_without_points"] = len(self.points_wanted)
+                take = result["latency"]["take"]
+                result["reconstruction"]["frames_without_points"] = (
+                    take["total"] - take["skipped"] - take["no_tree"] - take["points"])
             kept, trees = self.baseline_kept, self.baseline_trees
             self.baseline_kept, self.baseline_trees = {}, {}
         if "reconstruction" in result and trees:

@@ -128,7 +128,8 @@ class TakeReport:
                 self.observed.pop(f, None)
                 self.in_flight.discard(f)
                 rx = int(self.tree_rx[f])
-                self.tally.add(f, int(self.pub[f]), int(self.due[f]), rx, int(self.partial[f]))
+                self.tally.add(f, int(self.pub[f]), int(self.due[f]), rx, int(self.partial[f]),
+                               int(self.points_rx[f]))
                 if rx == 0 and self.frames_file is not None and not self.floor:
                     self.frames_file.write(json.dumps({"frame": f, "outcome": "no_tree"}) + "\n")
             else:  # never sent (its line was written when it was skipped)
@@ -136,14 +137,14 @@ class TakeReport:
 
     def _window(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The frames of full detail (the last ``history`` of the frames played: a take stopped
-        early ends where it stopped) and their due, pub, tree_rx and partial (0 for a frame not
-        sent)."""
+        early ends where it stopped) and their due, pub, tree_rx, partial and points_rx (0 for a
+        frame not sent)."""
         F = self.play_end if self.play_end is not None else self.params.frames
         frames = np.arange(max(0, F - self.ring.capacity), F, dtype=np.int64)
         i = frames % self.ring.capacity
         held = self.ring.frames[i] == frames
         cols = {}
-        for k, name in enumerate(("due", "pub", "tree_rx", "partial")):
+        for k, name in enumerate(("due", "pub", "tree_rx", "partial", "points_rx")):
             cols[name] = np.where(held, self.ring.table[i, k], 0)
         cols["partial"] = cols["partial"].astype(bool)
         return frames, cols
@@ -262,4 +263,6 @@ class TakeReport:
                       "first_frame": int(frames[0]) if frames.size else 0,
                       "frame_pub_ns": w["pub"].tolist(), "tree_rx_ns": w["tree_rx"].tolist(),
                       "due_ns": w["due"].tolist(), "partial": w["partial"].tolist()}
+        if "points" in take:  # --reconstruct: when each frame's 3D points came (0: never)
+            out["raw"]["points_rx_ns"] = w["points_rx"].tolist()
         return out

@@ -1,9 +1,12 @@
 """Find the highest real-time rate this machine keeps for one configuration of `camsel launch`.
 
 A rate is kept when at least 99 % of a take's frames get a whole tree within the latency budget
-(`latency.take`: kept / total). The search plays short real-time takes, the probes, each one `camsel
-launch` of the same configuration (every launch option works: --cameras, --markers, --per-process,
---exchange, --cap, --cost, --budget-ms, …) at one rate of a ladder of rates about 10 % apart, and
+(`latency.take`: kept / total) and, with --reconstruct, their 3D points too (kept_with_points /
+total: in real time the coordinator sheds the points of frames that come while it still matches
+one, so a rate whose trees keep up may give points for a third of its frames). The search plays
+short real-time takes, the probes, each one `camsel launch` of the same configuration (every
+launch option works: --cameras, --markers, --per-process, --exchange, --cap, --cost, --budget-ms,
+--reconstruct, …) at one rate of a ladder of rates about 10 % apart, and
 bisects the ladder: up after a kept probe, down after one not kept; after a first probe not kept
 that kept at least half its frames it goes to the rate of the frames it did keep (its rate × the
 share kept), where a bisection step would waste a slow probe far below. The rate it reports is kept
@@ -234,9 +237,11 @@ def counted_take(res: dict[str, Any], warmup: int) -> dict[str, int]:
     if not all(k in raw for k in ("frame_pub_ns", "due_ns", "tree_rx_ns", "partial")):
         return dict(res["latency"]["take"])
     w = max(0, warmup - int(raw.get("first_frame", 0)))
+    points = raw.get("points_rx_ns")
     return profiling.take_outcomes(*(np.asarray(raw[k])[w:] for k in
                                      ("frame_pub_ns", "due_ns", "tree_rx_ns", "partial")),
-                                   int(res["latency"]["budget_ms"] * 1e6))
+                                   int(res["latency"]["budget_ms"] * 1e6),
+                                   None if points is None else np.asarray(points)[w:])
 
 
 def run_probe(args: argparse.Namespace, rate: float, kind: str, frames: int, out: Path,
@@ -257,7 +262,7 @@ def run_probe(args: argparse.Namespace, rate: float, kind: str, frames: int, out
     lat = res["latency"]
     p.take_all = dict(lat["take"])
     take = p.take = counted_take(res, warmup)
-    p.kept = take["kept"] / take["total"] if take["total"] else 0.0
+    p.kept = profiling.kept_count(take) / take["total"] if take["total"] else 0.0
     p.ok = res.get("status") == "complete" and p.kept >= KEPT_SHARE
     p.cpu_ms_per_frame = profile.summarise(res, None)["cpu_ms_per_frame"]
     e2e = lat["end_to_end"]
@@ -410,7 +415,8 @@ def summary(found: Found, plan: Any, args: argparse.Namespace, budget_s: float, 
     frame there by role, every probe, what to change for more, and the machine."""
     at = [p for p in found.probes if found.rate_hz is not None and p.rate_hz == found.rate_hz
           and p.ok]
-    kept = (sum(p.take["kept"] for p in at) / sum(p.take["total"] for p in at)) if at else None
+    kept = (sum(profiling.kept_count(p.take) for p in at) / sum(p.take["total"] for p in at)
+            if at else None)
     frames = sum(p.take["total"] for p in at)
     cpu: dict[str, float] = {}
     for p in at:  # CPU per frame at the rate: the mean over its probes
@@ -494,9 +500,12 @@ def format_probe(p: dict[str, Any]) -> str:
 def format_capacity(doc: dict[str, Any]) -> str:
     """The readable report of :func:`find_capacity`'s result."""
     cfg, s, m = doc["config"], doc["search"], doc["machine"]
+    points = cfg.get("reconstruct", "off") != "off"
     lines = [f"camsel capacity: {cfg['cameras']} cameras, {cfg['markers']} markers, cost "
              f"{cfg['cost']}, {cfg['processes']} camnode process(es) of up to {cfg['per_process']} "
              f"camera(s), exchange {cfg['exchange']}" + (f", cap {cfg['cap']}" if cfg["cap"] else "")
+             + (f", --reconstruct {cfg['reconstruct']} (a frame is kept with its 3D points only)"
+                if points else "")
              + f"; {m['cores']} cores, {m['cpu']}, {m['date']}"]
     if doc["rate_hz"] is None:
         why = ("the time budget allowed no probe" if not doc["probes"] else
@@ -585,7 +594,8 @@ def choose_rate(args: argparse.Namespace, echo: bool) -> dict[str, Any]:
            + (f"this machine kept {_pct(doc['kept'])} of {doc['kept_frames']} frames there, and "
               f"--rate auto plays at most {AUTO_MAX_HZ:g} Hz" if top else
               f"the highest rate at which this machine kept >= {100 * KEPT_SHARE:g} % of frames "
-              f"({_pct(doc['kept'])} of {doc['kept_frames']}"
+              + ("with their 3D points " if doc["config"].get("reconstruct", "off") != "off" else "")
+              + f"({_pct(doc['kept'])} of {doc['kept_frames']}"
               + (f"; {above:g} Hz kept {_pct(missed[-1]['kept'])}" if missed else
                  f"; {above:g} Hz not kept" if above is not None else "") + ")")
            + ("" if doc["confirmed"] else "; kept by one probe only, the search's time ran out")

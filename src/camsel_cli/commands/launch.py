@@ -940,7 +940,8 @@ def _take(args: argparse.Namespace) -> int:
     faults = format_faults(result["faults"], rig)
     if faults:
         print(faults)
-    warning = overload_warning(lat)
+    rec = result.get("reconstruction") or {}
+    warning = overload_warning(lat, (rec.get("tree") or {}).get("ms"))
     if warning:
         print(warning)
     print(written_line(Path(args.out)))
@@ -1021,16 +1022,28 @@ def format_faults(faults: dict[str, Any], rig: Rig | None = None) -> str | None:
     return "\n".join(lines) or None
 
 
-def overload_warning(lat: dict[str, Any]) -> str | None:
+def overload_warning(lat: dict[str, Any], matching_ms: float | None = None) -> str | None:
     """One line when a real-time take did not keep its frames (more than 1 % of them without a
-    whole tree within the budget): the causes of the misses with their shares of the take
-    (profiling.format_misses), and what to do about it; None otherwise."""
+    whole tree within the budget or, with --reconstruct, without their 3D points): the causes of
+    the misses with their shares of the take (profiling.format_misses), and what to do about it;
+    None otherwise. ``matching_ms``: the coordinator's mean matching time per frame of points."""
     take = lat["take"]
-    missed = take["total"] - take["kept"]
-    if lat.get("pace") != "realtime" or take["total"] == 0 or missed <= 0.01 * take["total"]:
+    total, kept = take["total"], profiling.kept_count(take)
+    if lat.get("pace") != "realtime" or total == 0 or total - kept <= 0.01 * total:
         return None
+    points = "kept_with_points" in take
+    causes = [profiling.format_misses(take)] if take["kept"] < total else []
+    if points and take["kept"] > kept:
+        shed = take["kept"] - kept
+        took = (f", {matching_ms:.1f} ms a frame here against a {1e3 / lat['rate_hz']:.1f} ms "
+                "period" if matching_ms else "")
+        causes.append(f"{shed} kept frames without their 3D points ({100.0 * shed / total:.1f} %: "
+                      f"the coordinator matches one frame at a time{took}, and sheds the points of "
+                      "the frames that come meanwhile)")
     return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz within {lat['budget_ms']:g} ms: "
-            f"{take['kept']} of {take['total']} frames kept ({100.0 * take['kept'] / take['total']:.1f} %); "
-            f"missed: {profiling.format_misses(take)}. "
-            "A lower --rate, --per-process K (fewer processes), --cap K (fewer tables) or a larger "
+            f"{kept} of {total} frames kept"
+            + (" with their 3D points" if points else "")
+            + f" ({100.0 * kept / total:.1f} %); missed: {', '.join(c for c in causes if c)}. "
+            + ("--rate auto finds the rate whose frames all get their points here. " if points else "")
+            + "A lower --rate, --per-process K (fewer processes), --cap K (fewer tables) or a larger "
             "--budget-ms lower the load; --pace lockstep gives whole trees at the rate it can sustain.")
