@@ -72,7 +72,7 @@ def test_a_running_takes_sim_answers_with_the_take_so_far(tmp_path: Path) -> Non
             assert later["counters"]["tx:frame"] > first["counters"]["tx:frame"]
             for rep in seen:
                 assert (rep["role"], rep["ident"]) == ("sim", "0")
-                assert rep["stages"] == ["due", "frame_pub", "tree_rx", "partial"]
+                assert rep["stages"] == ["due", "frame_pub", "tree_rx", "partial", "points_rx"]
                 c = rep["counters"]
                 assert {f"skipped:{r}" for r in ("in_flight", "behind", "no_trees", "stopped")} \
                     <= set(c)
@@ -137,6 +137,15 @@ def test_status_reads_the_sims_report_in_a_takes_words() -> None:
     assert "2 whole trees, 1 with cameras missing, 1 with partial rows, 1 without a tree yet" in text
     assert "nodes answering: 1 camera(s) (0) and the coordinator" in text
     assert "take is ending" not in text  # 5 sent + 1 skipped of 40
+    assert "3D points" not in text  # no --reconstruct: no points came
+    # A reconstructing take's report: the points of frames 0 and 2 are in (and of 5, whose tree
+    # is not: not a frame with its points).
+    rep_points = {**rep, "stages": [*rep["stages"], "points_rx"],
+                  "table": np.column_stack([table, [9 * ms, 0, 9 * ms, 0, 9 * ms]]),
+                  "counters": {**rep["counters"], "rx:points": 3}}
+    text = "\n".join(_lines("r1", "tcp/127.0.0.1:7447", _sim_state(rep_points), {}))
+    assert "3D points: 3 frames' points in; of its last 5 frames sent, 2 with a tree and its " \
+        "points" in text
     # The last frame played (34 more sent, 0 more skipped: 39 + 1 = 40), the nodes gone.
     rep["counters"]["tx:frame"] = 39
     text = "\n".join(_lines("r1", "tcp/127.0.0.1:7447", _sim_state(rep), {}))

@@ -91,12 +91,14 @@ def _sim_state(rep: dict[str, Any]) -> dict[str, Any]:
     table = np.asarray(rep["table"], dtype=np.int64).reshape(-1, len(rep["stages"]))
     col = {name: table[:, i] for i, name in enumerate(rep["stages"])}
     rx, pub, flags = col["tree_rx"], col["frame_pub"], col["partial"]
+    points = col.get("points_rx", np.zeros_like(rx))
     trip = (rx - pub)[rx > 0] / 1e6
     frames = np.asarray(rep["frames"], dtype=np.int64)
     total = rep.get("take_frames")
     return {
         "take_frames": int(total) if isinstance(total, int) and total > 0 else None,
         "frames_sent": int(c.get("tx:frame", 0)), "trees_in": int(c.get("rx:tree", 0)),
+        "points_in": int(c.get("rx:points", 0)),
         "newest_frame": int(frames[-1]) if frames.size else None,
         "skipped": {k.split(":", 1)[1]: int(v) for k, v in c.items()
                     if k.startswith("skipped:") and v},
@@ -104,6 +106,7 @@ def _sim_state(rep: dict[str, Any]) -> dict[str, Any]:
                    "cameras_missing": int(((rx > 0) & (flags & PARTIAL_MISSING > 0)).sum()),
                    "partial_rows": int(((rx > 0) & (flags & PARTIAL_ROWS > 0)).sum()),
                    "no_tree_yet": int((rx == 0).sum()),
+                   "with_points": int(((rx > 0) & (points > 0)).sum()),
                    "round_trip_p50_ms": round(float(np.median(trip)), 2) if trip.size else None,
                    "round_trip_p99_ms": round(float(np.percentile(trip, 99)), 2)
                    if trip.size else None},
@@ -135,6 +138,9 @@ def _lines(run: str, endpoint: str, sim: dict[str, Any] | None,
             out.append(f"  of its last {w['frames']} frames sent: {w['whole']} whole trees, "
                        f"{w['cameras_missing']} with cameras missing, {w['partial_rows']} with "
                        f"partial rows, {w['no_tree_yet']} without a tree yet{trip}")
+        if sim["points_in"]:  # --reconstruct
+            out.append(f"  3D points: {sim['points_in']} frames' points in; of its last "
+                       f"{w['frames']} frames sent, {w['with_points']} with a tree and its points")
         out.append("  drops: " + (", ".join(f"{k} {v}" for k, v in sim["drops"].items())
                                   or "none"))
     cams = sorted(int(k.split("/")[1]) for k in nodes if k.startswith("camnode/"))
