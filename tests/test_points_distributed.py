@@ -23,6 +23,7 @@ from test_distributed import launch
 
 from camsel import wire
 from camsel.errors import InputError
+from camsel.profiling import ms_text
 from camsel.rigio import load_rig
 from camsel.runspec import RunParams, RunSpec
 from camsel.zconf import EmbeddedRouter, client_config
@@ -190,7 +191,7 @@ async def test_a_real_time_take_counts_each_frames_points_from_its_first_frame(t
     and none of the first frames is skipped: frame 0's points, whose first scoring imports
     about 0.7 s of scipy in the sim, are paid before the clock starts, as its tree is."""
     code, out, err = await launch(tmp_path, *RUN_ARGS, "--pace", "realtime", "--rate", "5",
-                                  "--budget-ms", "1000", "--reconstruct", "geometry", "--json")
+                                  "--budget-ms", "1000", "--reconstruct", "geometry")
     assert code == 0, err
     full = json.loads((tmp_path / "results.json").read_text())
     take = full["latency"]["take"]
@@ -198,6 +199,14 @@ async def test_a_real_time_take_counts_each_frames_points_from_its_first_frame(t
     assert take["points"] == take["kept_with_points"] == FRAMES, take
     raw = full["raw"]
     assert all(p > t > 0 for p, t in zip(raw["points_rx_ns"], raw["tree_rx_ns"], strict=True))
+    # Each frame's points come after its tree: every percentile of their latency is above the
+    # trees' (order statistics of element-wise larger samples).
+    lat = full["latency"]
+    pts, trees = lat["points_round_trip"], lat["sim_round_trip"]
+    assert pts["n"] == trees["n"] == FRAMES
+    assert all(pts[k] > trees[k] for k in ("p50_us", "p95_us", "p99_us", "max_us")), (pts, trees)
+    assert f"3D points: in at the sim p50 {ms_text(pts['p50_us'])} ms, p99 " in out
+    assert f"with their 3D points: {FRAMES} of the kept frames (100.0 % of the take)" in out
     assert full["reconstruction"]["frames"] == FRAMES
     assert full["reconstruction"]["frames_without_points"] == 0
 
@@ -246,7 +255,7 @@ def _check_c3d(out: Path, frames: list, params: RunParams, rate: float) -> None:
 
 def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> None:
     """The points thread's queue (not started here): lock-step takes every frame up to its
-    backlog; real time takes one and counts the frames it skips while that one waits."""
+    backlog; real time holds the newest frame, and counts the older ones it gave up."""
     from coordinator.points import LOCKSTEP_BACKLOG, Points, PointsConfig
     from coordinator.tree import association_tree
     from sim.simulate import make_rig
@@ -263,7 +272,9 @@ def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> Non
     rt = Shell("realtime")
     for t in range(3):
         rt._publish_points(t, tree)
-    assert rt.stats["points_skipped"] == 2 and rt.points_jobs.get_nowait()[0] == 0
+    assert rt.stats["points_skipped"] == 2 and rt.points_jobs.get_nowait()[0] == 2
+    rt._publish_points(3, tree)  # the queue empty (the thread took frame 2): nothing given up
+    assert rt.stats["points_skipped"] == 2 and rt.points_jobs.get_nowait()[0] == 3
     ls = Shell("lockstep")
     for t in range(LOCKSTEP_BACKLOG):
         ls._publish_points(t, tree)

@@ -34,7 +34,7 @@ from coordinator.reconstruct import Reconstruction, reconstruct_tree
 from coordinator.tree import association_tree
 
 #: Frames the points thread may have queued: lock-step waits beyond it (every frame gets its
-#: points, in bounded memory); real time skips a frame's points while one is still queued.
+#: points, in bounded memory); real time gives up a queued frame's points for a newer frame's.
 LOCKSTEP_BACKLOG, REALTIME_BACKLOG = 8, 1
 KEEP_BLOB_FRAMES = 64  # frames of blobs kept behind the newest one whose rows came
 
@@ -200,7 +200,8 @@ class Points:
     def _publish_points(self, t: int, tree: dict[str, Any]) -> None:
         """Hand frame ``t``'s blobs and ``tree`` to the points thread (after the tree went out).
         Lock-step: every frame, waiting while :data:`LOCKSTEP_BACKLOG` frames are queued; real
-        time: skipped (counted ``points_skipped``) while the thread still has one queued."""
+        time: the frame still queued, if any, is given up (counted ``points_skipped``) for this
+        newer one, so that the points the thread makes next are the freshest."""
         if self.points_cfg is None:
             return
         blobs = self.frame_blobs.pop(t, {})
@@ -210,10 +211,15 @@ class Points:
         if self.points_cfg.pace == "lockstep":
             self.points_jobs.put(job)
             return
-        try:
+        try:  # the newest frame waits, an older one still waiting is given up: fresher points
             self.points_jobs.put_nowait(job)
         except queue.Full:
-            self.stats["points_skipped"] += 1
+            try:
+                self.points_jobs.get_nowait()
+                self.stats["points_skipped"] += 1
+            except queue.Empty:  # the thread took it meanwhile
+                pass
+            self.points_jobs.put_nowait(job)  # room: this thread is the only one that puts
 
     def _points_worker(self) -> None:
         """The points thread: each queued frame's points, on ``points``, in frame order. Off the

@@ -224,6 +224,9 @@ class TakeReport:
         sim_e2e = (w["tree_rx"] - w["pub"])[(w["tree_rx"] > 0) & (w["pub"] > 0)]
         latency = profiling.summarise(samples)
         latency["sim_round_trip"] = profiling.percentiles_us(sim_e2e)
+        if "points" in take:  # --reconstruct: frame sent → its 3D points in at the sim
+            got = (w["points_rx"] > 0) & (w["pub"] > 0)
+            latency["points_round_trip"] = profiling.percentiles_us((w["points_rx"] - w["pub"])[got])
         latency["growth"] = profiling.growth(w["pub"], w["tree_rx"])
         latency["box"] = profiling.split_and_project(frames, w["pub"], cams, coord_rep)
         latency["window"] = {"first": int(frames[0]) if frames.size else 0,

@@ -923,6 +923,10 @@ def _take(args: argparse.Namespace) -> int:
           f"{lat['sustained_rate_hz']} Hz, clock {lat['clock']}):")
     print(profiling.format_latency(lat))
     print(profiling.format_take(lat["take"], lat["budget_ms"]))  # the take's one summary
+    if lat.get("points_round_trip", {}).get("n"):
+        pr = lat["points_round_trip"]
+        print(f"3D points: in at the sim p50 {profiling.ms_text(pr['p50_us'])} ms, p99 "
+              f"{profiling.ms_text(pr['p99_us'])} ms after their frame went out ({pr['n']} frames)")
     if lat["pace"] == "realtime":
         print(profiling.format_period(lat["frames"], 1e3 / lat["rate_hz"]))
     print(profiling.format_split(lat["box"]))
@@ -1038,8 +1042,8 @@ def overload_warning(lat: dict[str, Any], matching_ms: float | None = None) -> s
         took = (f", {matching_ms:.1f} ms a frame here against a {1e3 / lat['rate_hz']:.1f} ms "
                 "period" if matching_ms else "")
         causes.append(f"{shed} kept frames without their 3D points ({100.0 * shed / total:.1f} %: "
-                      f"the coordinator matches one frame at a time{took}, and sheds the points of "
-                      "the frames that come meanwhile)")
+                      f"the coordinator matches one frame at a time{took}, and of the frames that "
+                      "come meanwhile matches only the newest)")
     return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz within {lat['budget_ms']:g} ms: "
             f"{kept} of {total} frames kept"
             + (" with their 3D points" if points else "")
