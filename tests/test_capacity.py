@@ -163,6 +163,16 @@ def test_suggestions_by_hand() -> None:
     got = capacity.suggestions(doc, degree=12.0)
     assert got[2].startswith("--reconstruct off: the coordinator uses 12.0 of 26.0 ms CPU per "
                              "frame, and with --reconstruct geometry it matches"), got
+    assert not any("--points-workers" in g for g in got)  # 12 ms × 30 Hz: 0.36 of a core
+    # The matching thread near a core of its own: 41.5 ms × 22 Hz = 0.91 of a core.
+    one_core = {**doc, "rate_hz": 22.0, "machine": {"cores": 2},
+                "cpu_ms_per_frame": {**doc["cpu_ms_per_frame"], "coordinator": 41.5}}
+    got = capacity.suggestions(one_core, degree=12.0)
+    assert any(g.startswith("--points-workers 2: the coordinator matches one frame at a time in "
+                            "one thread, and used 0.91 of a core at 22 Hz (41.5 ms CPU a frame)")
+               for g in got), got
+    one_core["config"] = {**doc["config"], "points_workers": 2}  # already in processes
+    assert not any("--points-workers" in g for g in capacity.suggestions(one_core, degree=12.0))
     doc["cpu_ms_per_frame"]["coordinator"] = 2.0  # 2 of 16: not where the time goes
     assert not any("--reconstruct" in g for g in capacity.suggestions(doc, degree=12.0))
 

@@ -114,11 +114,15 @@ def test_run_spec_checks_reconstruct() -> None:
                       (replace(spec, floor=True), "bus floor"),
                       (replace(spec, baseline_frames=-1), "baseline_frames must be an integer"),
                       (replace(spec, baseline_frames=2.5), "baseline_frames must be an integer"),
-                      (replace(spec, baseline_frames=1001), "from 0 to 1000")):
+                      (replace(spec, baseline_frames=1001), "from 0 to 1000"),
+                      (replace(spec, points_workers=-1), "points_workers must be an integer"),
+                      (replace(spec, points_workers=65), "points_workers .* from 0 to 64"),
+                      (replace(spec, points_workers=True), "points_workers must be an integer")):
         with pytest.raises(InputError, match=text):
             bad.check()
     assert RunSpec.from_dict(spec.to_dict()).reconstruct == "geometry"
     assert RunSpec.from_dict(replace(spec, baseline_frames=0).to_dict()).baseline_frames == 0
+    assert RunSpec.from_dict(replace(spec, points_workers=3).to_dict()).points_workers == 3
 
 
 # -------------------------------------------------------------------------------- integration
@@ -136,13 +140,15 @@ def _offline(full: dict, rig_path: Path, mode: str):
     ("geometry", "2", None, []), ("identity", "3", 4, []),
     # Trees not made from the frame's rows: the rows carry the blobs only.
     ("geometry", "3", 0, ["--cost", "static", "--save-trees"]),
-    ("identity", "2", 0, ["--rebuild-every", "5", "--save-trees"])],
-    ids=["geometry", "identity", "static-tree", "tree-reused"])
+    ("identity", "2", 0, ["--rebuild-every", "5", "--save-trees"]),
+    # Matched in two processes of the coordinator's own, up to two frames at a time.
+    ("geometry", "2", 0, ["--points-workers", "2"])],
+    ids=["geometry", "identity", "static-tree", "tree-reused", "two-matching-processes"])
 async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: str,
                                           baselines: int | None, tree: list[str]) -> None:
     """``baselines``: --baseline-frames (None: the default, 20, so every one of the 12 frames;
     4: every third frame, 0, 3, 6 and 9)."""
-    run = f"points-{mode}-{len(tree)}"
+    run = f"points-{mode}-{len(tree)}-{tree[0][2:6] if tree else ''}"
     got: dict[int, dict] = {}
     lock = threading.Lock()
     with EmbeddedRouter() as router, zenoh.open(client_config([router.endpoint])) as s:
@@ -175,12 +181,29 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
         assert np.array_equal(msg["residual_mm"], want["residual_mm"]), f.frame
         assert msg["ray_tests"] == f.reconstruction["tree"]["ray_tests"]
         assert (msg["n_rays"] >= 2).all() and msg["n_rays"].shape == (want["points"].shape[0],)
-    if tree:  # the take's trees were the static or reused ones, as offline
+    if tree and "--save-trees" in tree:  # the take's trees were the static or reused ones
         assert (params.cost, params.rebuild_every) != ("quantity", 1)
         assert [t["levels"] for t in full["trees"]] == [f.tree["levels"] for f in frames]
     if baselines != 0:
         _check_scores(full, frames, 1 if baselines is None else 3)
     _check_c3d(tmp_path, frames, params, full["c3d"]["rate_hz"])
+    if "--points-workers" in tree:  # the matching processes went with the coordinator
+        coordinator = json.loads((tmp_path / "pids.json").read_text())["coordinator"]
+        assert _in_session(coordinator) == []
+
+
+def _in_session(sid: int) -> list[int]:
+    """The live processes of session ``sid`` (a node is a session leader: its children are in
+    its session unless they left it)."""
+    left = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # gone meanwhile
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            left.append(int(stat.parent.name))
+    return left
 
 
 @pytest.mark.integration
@@ -251,6 +274,62 @@ def _check_c3d(out: Path, frames: list, params: RunParams, rate: float) -> None:
         xyz_want, labels_want, hz_want = read_points(ref / name)
         assert labels == labels_want and hz == hz_want == rate, name
         assert np.array_equal(xyz, xyz_want, equal_nan=True), name
+
+
+def test_the_matching_hands_frames_on_in_the_order_taken_failures_included() -> None:
+    """:class:`coordinator.points_pool.PointsPool`: frames finished out of order (as P processes
+    finish them) are handed on in the order they were taken; a frame whose matching raised is
+    handed on as None (logged), and the matching goes on. Then the points thread itself, on
+    three queued frames: each handed on once, in order, with points_fields' fields."""
+    import logging
+    import queue
+    from concurrent.futures import Future
+
+    from coordinator.points import PointsConfig
+    from coordinator.points_pool import PointsPool, points_fields
+    from coordinator.tree import association_tree
+    from sim.simulate import make_rig
+    rig = make_rig(RunParams(cameras=N, markers=M, seed=SEED))
+    cfg = PointsConfig(rig, "geometry", 2, 0.3, 0.02, "realtime")
+    out: list[tuple[int, dict | None]] = []
+    three = threading.Event()
+
+    def publish(t: int, fields: dict | None) -> None:
+        out.append((t, fields))
+        if len(out) == 3:
+            three.set()
+
+    pool = PointsPool(cfg, publish, logging.getLogger("test"))
+    try:
+        done = {}
+        for t in range(3):
+            done[t] = Future()
+            pool.order.append(t)
+        done[1].set_result({"frame": 1})
+        done[0].set_exception(RuntimeError("a bad frame"))
+        done[2].set_result({"frame": 2})
+        pool._finished(1, done[1])
+        assert out == []  # frame 0 still being matched
+        pool._finished(0, done[0])
+        assert out == [(0, None), (1, {"frame": 1})]
+        pool._finished(2, done[2])
+        assert out[2:] == [(2, {"frame": 2})] and not pool.order and not pool.done
+        out.clear()
+        three.clear()
+        tree = association_tree(np.ones((N, N)) - np.eye(N))
+        xy = rig.K[:, :2, 2][:, None, :] + np.zeros((N, 3, 2))  # 3 blobs a camera, at the centre
+        jobs: queue.Queue = queue.Queue()
+        for t in (5, 6, 7):
+            jobs.put((t, tree, {j: (xy[j] + t, None) for j in range(N) if j != t - 5}))
+        threading.Thread(target=pool.run, args=(jobs,), daemon=True).start()
+        assert three.wait(60), out
+        assert [t for t, _ in out] == [5, 6, 7]
+        for t, fields in out:
+            want = points_fields(cfg, tree, {j: (xy[j] + t, None) for j in range(N) if j != t - 5})
+            assert fields["missing"] == [t - 5] == want["missing"]
+            assert np.array_equal(fields["points"], want["points"])
+    finally:
+        pool.close()
 
 
 def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> None:

@@ -54,6 +54,7 @@ DEFAULT_BASELINE_FRAMES = 20  # frames the baselines are also run on after the t
 DEFAULT_STARTUP_TIMEOUT_S = 180.0
 DEFAULT_TREE_TIMEOUT_S = 25.0
 MAX_BASELINE_FRAMES = 1000  # their frames (images, truth) stay in RAM until the take ends
+MAX_POINTS_WORKERS = 64  # matching processes of the coordinator (--reconstruct)
 _W = WorldConfig()
 
 
@@ -144,7 +145,9 @@ class RunSpec:
     take and on the same images, all camera pairs and the oracle, and the tree's offline
     reconstruction level by level (0: none; all pairs costs about 0.2 s a frame at N = 20,
     M = 300, and is not run on a frame where it would take over
-    :data:`sim.reconstruct.ALL_PAIRS_MAX_S`).
+    :data:`sim.reconstruct.ALL_PAIRS_MAX_S`). points_workers : with reconstruct, where the
+    coordinator matches: 0, one thread of its own process (one frame at a time, one core at
+    most); P ≥ 1, P processes of its own, up to P frames at a time (the same points).
     """
 
     run: str
@@ -166,6 +169,7 @@ class RunSpec:
     tree_timeout_s: float = DEFAULT_TREE_TIMEOUT_S
     reconstruct: str = "off"
     baseline_frames: int = DEFAULT_BASELINE_FRAMES
+    points_workers: int = 0
     outputs: Outputs = field(default_factory=Outputs)
     token: str | None = field(default_factory=lambda: secrets.token_hex(16), compare=False)
 
@@ -381,6 +385,9 @@ def _check_values(s: RunSpec, source: str) -> None:
     if not (_is_int(s.baseline_frames) and 0 <= s.baseline_frames <= MAX_BASELINE_FRAMES):
         fail(f"baseline_frames must be an integer from 0 to {MAX_BASELINE_FRAMES}, "
              f"got {s.baseline_frames!r}")
+    if not (_is_int(s.points_workers) and 0 <= s.points_workers <= MAX_POINTS_WORKERS):
+        fail(f"points_workers must be an integer from 0 to {MAX_POINTS_WORKERS}, "
+             f"got {s.points_workers!r}")
     for name, v, hi in (("per_process", s.per_process, None), ("history", s.history, 10_000_000)):
         if not (_is_int(v) and v >= 1 and (hi is None or v <= hi)):
             fail(f"{name} must be an integer >= 1{'' if hi is None else f' and <= {hi}'}, got {v!r}")

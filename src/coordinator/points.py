@@ -31,7 +31,6 @@ from camsel.geometry import Rig
 from camsel.rays import back_project, point_residuals
 from coordinator.frames import row_deadline, run_due
 from coordinator.reconstruct import Reconstruction, reconstruct_tree
-from coordinator.tree import association_tree
 
 #: Frames the points thread may have queued: lock-step waits beyond it (every frame gets its
 #: points, in bounded memory); real time gives up a queued frame's points for a newer frame's.
@@ -62,6 +61,7 @@ class PointsConfig:
     pixel_noise: float
     marker_radius: float
     pace: str = "lockstep"
+    workers: int = 0  # where it matches: 0, a thread of the coordinator; P, P processes
 
 
 def points_config(spec: Any, rig: Rig) -> PointsConfig | None:
@@ -69,7 +69,8 @@ def points_config(spec: Any, rig: Rig) -> PointsConfig | None:
     if spec.reconstruct == "off":
         return None
     p = spec.params
-    return PointsConfig(rig, spec.reconstruct, p.rays, p.pixel_noise, p.marker_radius, spec.pace)
+    return PointsConfig(rig, spec.reconstruct, p.rays, p.pixel_noise, p.marker_radius, spec.pace,
+                        spec.points_workers)
 
 
 def frame_points(cfg: PointsConfig, blobs: dict[int, tuple[np.ndarray, np.ndarray | None]],
@@ -110,8 +111,11 @@ class Points:
             LOCKSTEP_BACKLOG if cfg is not None and cfg.pace == "lockstep" else REALTIME_BACKLOG)
 
     def _setup_points(self) -> None:
-        """Declare the ``points`` publisher and warm the matching up (its first numpy calls)
-        outside any frame's budget; nothing when off."""
+        """Declare the ``points`` publisher, start the matching (:mod:`coordinator.points_pool`:
+        a thread, or the run's ``points_workers`` processes) and warm it up outside any frame's
+        budget; nothing when off."""
+        from coordinator.points_pool import PointsPool  # it builds on this module
+
         cfg = self.points_cfg
         if cfg is None:
             return
@@ -119,9 +123,16 @@ class Points:
         self.stats.update({"points_frames": 0, "points_skipped": 0, "rows_without_blobs": 0})
         for k in ("tx:points", "txb:points"):  # the thread's counters exist before it runs
             self.counts.setdefault(k, 0)
-        n = cfg.rig.n_cameras
-        frame_points(cfg, {}, association_tree(np.zeros((n, n))))
-        threading.Thread(target=self._points_worker, name="points", daemon=True).start()
+        self.points_pool = PointsPool(cfg, self._send_points, self.log)
+        threading.Thread(target=self.points_pool.run, args=(self.points_jobs,), name="points",
+                         daemon=True).start()
+
+    def close(self) -> None:
+        """Stop the matching processes, if any, then the node's session."""
+        pool = getattr(self, "points_pool", None)
+        if pool is not None:
+            pool.close()
+        super().close()
 
     def _take_blobs(self, t: int, msg: dict[str, Any]) -> None:
         """Keep the blobs of a validated rows message of frame ``t``, per camera."""
@@ -221,23 +232,15 @@ class Points:
                 pass
             self.points_jobs.put_nowait(job)  # room: this thread is the only one that puts
 
-    def _points_worker(self) -> None:
-        """The points thread: each queued frame's points, on ``points``, in frame order. Off the
-        handlers' lock: the trees never wait for the matching (only for the interpreter, a
+    def _send_points(self, t: int, fields: dict[str, Any] | None) -> None:
+        """Frame ``t``'s points on ``points`` (the matching's thread; None: none, logged). Off
+        the handlers' lock: the trees never wait for the matching (only for the interpreter, a
         fraction of a millisecond), and a lock-step take's handler waiting on a full queue
         cannot block it."""
+        if fields is None:
+            return
         cfg = self.points_cfg
-        n = cfg.rig.n_cameras
-        while True:
-            t, tree, blobs = self.points_jobs.get()
-            try:
-                rec, residual_mm, ns = frame_points(cfg, blobs, tree)
-                msg = wire.make("points", self.run, t, n_cameras=n, mode=cfg.mode,
-                                points=rec.points, n_rays=rec.n_rays, residual_mm=residual_mm,
-                                ray_tests=sum(lv.ray_tests for lv in rec.levels),
-                                reconstruct_ms=ns / 1e6,
-                                missing=[j for j in range(n) if j not in blobs])
-                self.points_pub.put(wire.encode(msg))
-                self.stats["points_frames"] += 1  # only this thread writes it
-            except Exception:  # noqa: BLE001 — a frame's failure must not end the thread
-                self.log.exception("frame %d: no points", t)
+        msg = wire.make("points", self.run, t, n_cameras=cfg.rig.n_cameras, mode=cfg.mode,
+                        **fields)
+        self.points_pub.put(wire.encode(msg))
+        self.stats["points_frames"] += 1  # only the matching's thread writes it

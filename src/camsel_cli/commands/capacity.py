@@ -435,7 +435,8 @@ def summary(found: Found, plan: Any, args: argparse.Namespace, budget_s: float, 
         "config": {"cameras": n, "markers": plan.params.markers, "per_process": args.per_process,
                    "processes": len(plan.groups), "exchange": args.exchange, "cap": plan.params.cap,
                    "cost": plan.params.cost, "budget_ms": args.budget_ms,
-                   "reconstruct": plan.spec.reconstruct},
+                   "reconstruct": plan.spec.reconstruct,
+                   "points_workers": plan.spec.points_workers},
         "machine": {"cores": cores(), "cpu": cpu_model(), "date": time.strftime("%Y-%m-%d %H:%M")},
     }
     doc["suggestions"] = suggestions(doc, _degree(plan) if n > 1 else None)
@@ -469,6 +470,12 @@ def suggestions(doc: dict[str, Any], degree: float | None) -> list[str]:
                    "takes and scores every frame; --cap 4 keeps its 4 strongest overlaps (other "
                    "trees: another configuration)")
     coord, mode = cpu.get("coordinator", 0.0), cfg.get("reconstruct", "off")
+    busy = coord * (rate or 0.0) / 1e3  # cores the coordinator used at the rate
+    if mode != "off" and cfg.get("points_workers", 0) == 0 and busy >= 0.6:
+        out.append(f"--points-workers 2: the coordinator matches one frame at a time in one "
+                   f"thread, and used {busy:.2f} of a core at {rate:g} Hz ({coord:.1f} ms CPU a "
+                   "frame); P processes of its own match up to P frames at a time, on other "
+                   f"cores ({doc['machine']['cores']} here)")
     if mode != "off" and total > 0 and coord >= total / 4:
         out.append(f"--reconstruct off: the coordinator uses {coord:.1f} of {total:.1f} ms CPU per "
                    f"frame, and with --reconstruct {mode} it matches every frame's rays in 3D "

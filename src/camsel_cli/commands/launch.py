@@ -154,27 +154,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     profiling.add_history_argument(g)
     g.add_argument("--floor", action="store_true",
                    help="bus floor: same processes, keys and message sizes, all compute removed")
-    g.add_argument("--reconstruct", "--match", choices=RECONSTRUCT, default="off",
-                   help="(or --match, simulate's name) rebuild the markers in 3D during the take "
-                        "(SPEC 9b): the cameras' blobs ride on their rows (rows that carry only "
-                        "them where the tree is static or reused), the coordinator matches their "
-                        "rays along each tree (geometry, or identity: im_overlap's labels "
-                        "propose, geometry confirms) "
-                        "and publishes each frame's points on camsel/<run>/points; results.json "
-                        "gets reconstruction (the tree's points scored), DIR gets truth.c3d and "
-                        "markers.c3d. Default off: the matching is CPU in the coordinator every "
-                        "frame (its own thread, after each tree; N=20, M=300 on a shared 2-core box: "
-                        "coordinator 3 -> 22 ms CPU a frame, lock-step 63 -> 28 Hz, at 30 Hz "
-                        "142-145 -> 98-132 of 150 frames kept). Lock-step gives every frame's "
-                        "points; real time skips a frame's points while the last ones are not "
-                        "done (counted)")
-    g.add_argument("--baseline-frames", type=int, default=DEFAULT_BASELINE_FRAMES, metavar="K",
-                   help="with --reconstruct: on K frames (evenly spaced; default "
-                        f"{DEFAULT_BASELINE_FRAMES}; 0: none), after the take and on the same "
-                        "images, the sim runs all camera pairs, the oracle and the tree level by "
-                        "level as `camsel simulate` does; all pairs takes ~0.2 s a frame at N = 20, "
-                        "M = 300, growing as cameras³ × markers: not run where over 30 s a frame "
-                        "(N = 100, M = 300: ~25 s) nor past 120 s in all")
+    _add_reconstruct_arguments(g)
     g.add_argument("--clock", choices=CLOCKS, default="monotonic",
                    help="stamp clock of every node: monotonic (one host, the default) or wall "
                         "(across hosts, clocks synchronised by NTP/PTP)")
@@ -201,6 +181,37 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "127.0.0.1, its address on stderr (it reads the take as the operator)")
     g.add_argument("--view-port", type=int, default=0, metavar="P",
                    help="port of --view (default: a free one)")
+
+
+def _add_reconstruct_arguments(g: Any) -> None:
+    """--reconstruct, its baselines and where the coordinator matches."""
+    g.add_argument("--reconstruct", "--match", choices=RECONSTRUCT, default="off",
+                   help="(or --match, simulate's name) rebuild the markers in 3D during the take "
+                        "(SPEC 9b): the cameras' blobs ride on their rows (rows that carry only "
+                        "them where the tree is static or reused), the coordinator matches their "
+                        "rays along each tree (geometry, or identity: im_overlap's labels "
+                        "propose, geometry confirms) "
+                        "and publishes each frame's points on camsel/<run>/points; results.json "
+                        "gets reconstruction (the tree's points scored), DIR gets truth.c3d and "
+                        "markers.c3d. Default off: the matching is CPU in the coordinator every "
+                        "frame (its own thread, after each tree; N=20, M=300 on a shared 2-core box: "
+                        "coordinator 3 -> 22 ms CPU a frame, lock-step 63 -> 28 Hz, at 30 Hz "
+                        "142-145 -> 98-132 of 150 frames kept). Lock-step gives every frame's "
+                        "points; real time matches one frame at a time and, of the frames that "
+                        "come meanwhile, only the newest (the others' points are shed, counted); "
+                        "--rate auto keeps a rate only if its frames get their points")
+    g.add_argument("--baseline-frames", type=int, default=DEFAULT_BASELINE_FRAMES, metavar="K",
+                   help="with --reconstruct: on K frames (evenly spaced; default "
+                        f"{DEFAULT_BASELINE_FRAMES}; 0: none), after the take and on the same "
+                        "images, the sim runs all camera pairs, the oracle and the tree level by "
+                        "level as `camsel simulate` does; all pairs takes ~0.2 s a frame at N = 20, "
+                        "M = 300, growing as cameras³ × markers: not run where over 30 s a frame "
+                        "(N = 100, M = 300: ~25 s) nor past 120 s in all")
+    g.add_argument("--points-workers", type=int, default=0, metavar="P",
+                   help="with --reconstruct: the coordinator matches in P processes of its own, up "
+                        "to P frames at a time (the same points; each process imports numpy at "
+                        "start-up, ~0.5 s); default 0: one thread of the coordinator, one frame at "
+                        "a time, so one core caps the rate whose frames all get their points")
 
 
 def _add_timing_arguments(g: Any) -> None:
