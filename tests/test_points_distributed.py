@@ -332,6 +332,44 @@ def test_the_matching_hands_frames_on_in_the_order_taken_failures_included() -> 
         pool.close()
 
 
+def test_a_matching_process_gives_the_same_fields_and_counts_its_cpu() -> None:
+    """``points_workers`` 1: the process is started and warmed up by the pool (its import and
+    warm-up are CPU the pool counts, > 0.05 s for a Python importing numpy; none without one);
+    it matches a frame to the same fields, bit for bit, as this process; close() ends it."""
+    import logging
+    import queue
+    from dataclasses import replace as with_
+
+    from coordinator.points import PointsConfig
+    from coordinator.points_pool import PointsPool, points_fields
+    from coordinator.tree import association_tree
+    from sim.simulate import make_rig
+    rig = make_rig(RunParams(cameras=N, markers=M, seed=SEED))
+    cfg = PointsConfig(rig, "geometry", 2, 0.3, 0.02, "lockstep", workers=1)
+    got: dict = {}
+    one = threading.Event()
+    log = logging.getLogger("test")
+    assert PointsPool(with_(cfg, workers=0), lambda t, f: None, log).cpu_s() == 0.0
+    pool = PointsPool(cfg, lambda t, f: (got.update({t: f}), one.set()), log)
+    try:
+        procs = list(pool.pool._processes.values())
+        assert len(procs) == 1 and pool.cpu_s() > 0.05
+        tree = association_tree(np.ones((N, N)) - np.eye(N))
+        blobs = {j: (rig.K[j, :2, 2] + np.arange(6.0).reshape(3, 2), None) for j in range(N)}
+        jobs: queue.Queue = queue.Queue()
+        jobs.put((4, tree, blobs))
+        threading.Thread(target=pool.run, args=(jobs,), daemon=True).start()
+        assert one.wait(60)
+        want = points_fields(cfg, tree, blobs)
+        assert got[4].keys() == want.keys()
+        for k, v in want.items():
+            if k != "reconstruct_ms":  # a wall time
+                assert np.array_equal(got[4][k], v), k
+    finally:
+        pool.close()
+    assert not any(Path(f"/proc/{proc.pid}").exists() for proc in procs)  # ended and reaped
+
+
 def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> None:
     """The points thread's queue (not started here): lock-step takes every frame up to its
     backlog; real time holds the newest frame, and counts the older ones it gave up."""

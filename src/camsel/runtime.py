@@ -274,9 +274,14 @@ class Node:
         memory and stamps); None: the role reports nothing."""
         return None
 
+    def process_cpu_s(self) -> float:
+        """CPU seconds of this process so far, and of the processes it runs for its role (a
+        role that starts some adds theirs)."""
+        return cpu_seconds()
+
     def mark_ready(self) -> None:
         """Note the CPU and memory start-up took (reported beside the take's)."""
-        self.cpu_ready_s = cpu_seconds()
+        self.cpu_ready_s = self.process_cpu_s()
         self.rss_ready_mb = profiling.vmrss_mb()
 
     def stamps_report(self, ident: int, stages: tuple[str, ...], frames: Any, table: Any,
@@ -289,7 +294,7 @@ class Node:
         extra: dict[str, Any] = dict(more or {})
         cpu = rss = ready = 0.0
         if process:
-            cpu, rss, ready = cpu_seconds(), rss_mb(), self.cpu_ready_s
+            cpu, rss, ready = self.process_cpu_s(), rss_mb(), self.cpu_ready_s
             extra.update(rss_ready_mb=self.rss_ready_mb, rss_end_mb=profiling.vmrss_mb(),
                          rss_trace=self.rss_trace.points())
         msg = wire.make_report(self.run, self.role, ident, counters, cpu, rss, stages, frames,

@@ -127,6 +127,11 @@ class Points:
         threading.Thread(target=self.points_pool.run, args=(self.points_jobs,), name="points",
                          daemon=True).start()
 
+    def process_cpu_s(self) -> float:
+        """This process's CPU seconds and its matching processes' (``points_workers``)."""
+        pool = getattr(self, "points_pool", None)
+        return super().process_cpu_s() + (0.0 if pool is None else pool.cpu_s())
+
     def close(self) -> None:
         """Stop the matching processes, if any, then the node's session."""
         pool = getattr(self, "points_pool", None)

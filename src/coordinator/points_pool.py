@@ -4,21 +4,25 @@
 matching shares the interpreter with the coordinator's handlers and runs on one core at most, so
 one core caps the rate at which every frame gets its points (at N = 20, M = 300, ~40 ms a
 frame: ~24 Hz). ``P ≥ 1``: P processes of the coordinator's own, started (``spawn``: the
-coordinator has Zenoh's threads, which a fork would not carry) and warmed up before any frame,
-up to P frames at a time. Either way the points of a frame are :func:`points_fields`' on the
-same inputs, bit for bit, and they are handed on in the order the frames were taken.
+coordinator has Zenoh's threads, which a fork would not carry; each re-imports the coordinator's
+main module, which every camsel entry point guards) and warmed up before any frame, up to P
+frames at a time; their CPU is counted as the coordinator's. Either way the points of a frame
+are :func:`points_fields`' on the same inputs, bit for bit, and they are handed on in the order
+the frames were taken.
 """
 
 from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import queue
 import threading
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +32,7 @@ from coordinator.points import PointsConfig, frame_points
 from coordinator.tree import association_tree
 
 Blobs = dict[int, tuple[np.ndarray, np.ndarray | None]]
+_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100  # /proc's CPU unit, per s
 
 
 def points_fields(cfg: PointsConfig, tree: dict[str, Any], blobs: Blobs) -> dict[str, Any]:
@@ -120,8 +125,22 @@ class PointsPool:
                 self.publish(first, self.done.pop(first))
         self.slots.release()
 
+    def cpu_s(self) -> float:
+        """User + system CPU seconds of the matching processes so far (0 with none): the
+        kernel's count in /proc/<pid>/stat, as the role's CPU includes them."""
+        procs = getattr(self.pool, "_processes", None) or {}
+        total = 0.0
+        for pid in list(procs):
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:  # gone (or not Linux): its CPU is not counted
+                continue
+            total += (int(fields[11]) + int(fields[12])) / _TICKS
+        return total
+
     def close(self) -> None:
-        """Stop the matching processes (a frame being matched is given up)."""
+        """Stop the matching processes, once the frame each is matching is done (the frames
+        queued are given up), and reap them."""
         if self.pool is not None:
-            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool.shutdown(wait=True, cancel_futures=True)
         self.thread.shutdown(wait=False, cancel_futures=True)
