@@ -123,6 +123,18 @@ def test_a_failed_probe_is_a_probe_not_kept(monkeypatch: pytest.MonkeyPatch, tmp
     assert p.error == "coordinator exited (code 1) during start-up"
 
 
+def test_a_probe_is_the_take_at_its_rate_without_the_offline_baselines(tmp_path: Path) -> None:
+    args = capacity.argparse.Namespace(run_id="r1", markers_from=None, rate="auto", frames=600,
+                                       pace="lockstep", out="x", baseline_frames=20, view=True,
+                                       reconstruct="geometry", points_workers=2)
+    a = capacity._probe_args(args, 33.0, 160, tmp_path / "p", 4, 20.0)
+    assert (a.rate, a.frames, a.pace, a.out, a.run_id) == (33.0, 160, "realtime",
+                                                           str(tmp_path / "p"), "r1-p4")
+    assert a.baseline_frames == 0 and not a.view and a.startup_timeout == 20.0
+    assert (a.reconstruct, a.points_workers) == ("geometry", 2)  # the configuration probed
+    assert args.baseline_frames == 20 and args.rate == "auto"  # the take's own: unchanged
+
+
 def test_counted_take_leaves_the_warm_up_out() -> None:
     # 14 frames, budget 10 ms: warm-up 10, then frame 10 kept, 11 partial, 12 late, 13 skipped.
     ms = 1_000_000

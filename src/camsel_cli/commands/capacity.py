@@ -15,7 +15,8 @@ below it.
 
 A probe counts --probe-s seconds of frames, at least --frames frames (150; at most 4 × --probe-s
 seconds of them, at low rates), after 10 warm-up frames it plays and does not count (a take's first
-frames pay for first calls in every process), plus the take's start-up and end. The whole search
+frames pay for first calls in every process), plus the take's start-up and end (with
+--reconstruct, without the offline baselines a take runs after its last frame). The whole search
 keeps to --capacity-s seconds (90): a probe whose predicted length (its frames plus the start-up and
 end the probes so far took) no longer fits is not started, and the best rate proven so far is
 reported, said to be unconfirmed if it was kept only once. A probe that fails (a process that exits,
@@ -224,6 +225,9 @@ def _probe_args(args: argparse.Namespace, rate: float, frames: int, out: Path, i
     a.run_id = f"{args.run_id}-p{index}" if args.run_id else None
     a.no_progress, a.json, a.view = True, True, False
     a.startup_timeout = startup_s
+    # The offline baselines a reconstructing take runs after its last frame (seconds of all
+    # pairs) are not what the machine carries in real time: a probe would only wait for them.
+    a.baseline_frames = 0
     if getattr(a, "markers_from", None) is not None:
         a.markers_loop = True  # a probe may be longer than the take: it only measures
     return a
