@@ -345,6 +345,51 @@ def test_memory_refusal_names_a_per_process_that_fits(monkeypatch: pytest.Monkey
     assert _checks._check_launch_memory(p, n, n_vox, list(range(n)), k, 1000) == total(k)
 
 
+def test_a_take_whose_c3d_files_would_not_fit_is_refused_before_it_starts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """--reconstruct writes truth.c3d and markers.c3d whole at the end: a long take whose files
+    would not fit is refused up front (not after an hour of take), the C3D files named as the
+    largest part, with what to change; without --reconstruct the same take fits."""
+    from camsel_cli.commands import _checks
+    from sim.limits import c3d_bytes, launch_needs
+    from sim.simulate import RunParams
+
+    p, n = RunParams(cameras=4, markers=300, frames=200_000), 4
+    without = sum(launch_needs(p, n, 1000, [4], 1000).values())
+    assert c3d_bytes(p) > 10 * without  # the files dominate such a take
+    avail = int(2 * without)
+    monkeypatch.setattr(_checks, "available_memory", lambda: avail)
+    assert _checks._check_launch_memory(p, n, 1000, list(range(n)), 4, 1000) == without
+    with pytest.raises(InputError, match=r"needs ~.* GiB of memory \(C3D files ~.* GiB.*fewer --frames"):
+        _checks._check_launch_memory(p, n, 1000, list(range(n)), 4, 1000, c3d=True)
+
+
+def test_the_c3d_estimate_covers_writing_the_files(tmp_path: Path) -> None:
+    """:data:`sim.limits.C3D_BYTES` per frame × marker is at least what keeping a run's frames
+    and writing its larger file takes, measured in a fresh process (its peak RSS growth)."""
+    from sim.limits import C3D_BYTES
+    code = """
+import resource, sys, tempfile
+from pathlib import Path
+import numpy as np
+from sim.c3d import RunC3D, marker_labels
+F, M = 4000, 300
+rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+base = rss()
+c = RunC3D(F, M, marker_labels(M))
+truth = np.random.default_rng(0).uniform(-1, 1, (M, 3))
+fp = {"points": truth[:250], "residual_mm": np.ones(250), "assigned": np.r_[np.arange(248), -1, -2]}
+for t in range(F):
+    c.add(truth, fp)
+c.write(Path(sys.argv[1]), 100.0)
+print((rss() - base) / F / M)
+"""
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert 56 <= float(r.stdout) <= C3D_BYTES, r.stdout  # ≥ the float32 frames + one float64 copy
+
+
 @pytest.mark.parametrize("per_process,processes,want", [(4, 2, "mesh"), (2, 4, "mesh"),
                                                         (1, 8, "forward"), (8, 1, "mesh")])
 def test_exchange_auto_is_mesh_for_few_camnode_processes(tmp_path, per_process: int,

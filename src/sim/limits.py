@@ -27,7 +27,11 @@ MERGE_BYTES = 0.35         # per camera × marker²: candidate blob pairs of the
 BLOB_BYTES = 64            # per blob (visible or spurious) rendered, sent and matched
 MARKER_BYTES = 256         # per marker in each camnode process: predictions on the wire, decoded
 STAMP_BYTES = 8 * 3        # per stamp of a --history ring: the ring, its report, the sim's copy
-CAM_STAMPS, COORD_STAMPS, SIM_STAMPS = 9, 10, 4  # columns of the per-frame rings
+CAM_STAMPS, COORD_STAMPS, SIM_STAMPS = 9, 10, 5  # columns of the per-frame rings
+# Per frame × marker of the C3D files a run writes at its end (sim.c3d.RunC3D): the float32
+# frames it keeps (measured 30 B), and the peak of writing one file whole with ezc3d (measured
+# 372 B at F = 20,000, M = 300: float64 copies and ezc3d's own objects per point).
+C3D_BYTES = 32 + 400
 
 
 def _finite(name: str, value: float) -> float:
@@ -87,10 +91,17 @@ def _take_bytes(p: RunParams) -> float:
     return motion_bytes(p.markers_from, p.markers_rate, p.markers)
 
 
+def c3d_bytes(p: RunParams) -> float:
+    """Peak bytes of a run's C3D files (truth.c3d, markers.c3d): kept frame by frame, written
+    whole at the end, one after the other (:data:`C3D_BYTES`)."""
+    return C3D_BYTES * p.frames * p.markers
+
+
 def launch_needs(p: RunParams, n: int, n_voxels: int, groups: list[int],
-                 history: int) -> dict[str, float]:
+                 history: int, c3d: bool = False) -> dict[str, float]:
     """Estimated peak bytes of a launch, by part: ``groups`` are the cameras hosted by each
-    camnode process, ``history`` the per-frame rings' length."""
+    camnode process, ``history`` the per-frame rings' length; ``c3d``: the sim writes the C3D
+    files (--reconstruct)."""
     h = min(history, p.frames)
     cam = [PROCESS_BYTES + grid_bytes(n, n_voxels) + k * n_voxels + MARKER_BYTES * p.markers
            + BLOB_BYTES * k * (p.spurious + p.markers) + STAMP_BYTES * h * (CAM_STAMPS + k)
@@ -100,21 +111,26 @@ def launch_needs(p: RunParams, n: int, n_voxels: int, groups: list[int],
             "coordinator": PROCESS_BYTES + 128 * n * n + STAMP_BYTES * h * COORD_STAMPS,
             "sim": PROCESS_BYTES + _render_bytes(p, n) + _take_bytes(p) + STAMP_BYTES * h * SIM_STAMPS
             + reports,
-            "launch": PROCESS_BYTES}
+            "launch": PROCESS_BYTES,
+            **({"C3D files": c3d_bytes(p)} if c3d else {})}
 
 
-def simulate_needs(p: RunParams, n: int, n_voxels: int) -> dict[str, float]:
-    """Estimated peak bytes of `camsel simulate` (one process), by part."""
+def simulate_needs(p: RunParams, n: int, n_voxels: int, c3d: bool = False) -> dict[str, float]:
+    """Estimated peak bytes of `camsel simulate` (one process), by part; ``c3d``: it writes the
+    C3D files (--out)."""
     return {"space partition": grid_bytes(n, n_voxels),
             "rendering": _render_bytes(p, n) + MARKER_BYTES * p.markers + _take_bytes(p),
-            "process": PROCESS_BYTES + 1024 * p.frames}
+            "process": PROCESS_BYTES + 1024 * p.frames,
+            **({"C3D files": c3d_bytes(p)} if c3d else {})}
 
 
 HINTS = {"camnode processes": "a larger rig voxel or a larger --per-process K (fewer processes, "
                               "each holding the partition once)",
          "space partition": "a larger rig voxel",
          "sim": "fewer --markers or --spurious", "rendering": "fewer --markers or --spurious",
-         "coordinator": "fewer cameras", "launch": "fewer processes", "process": "fewer --frames"}
+         "coordinator": "fewer cameras", "launch": "fewer processes", "process": "fewer --frames",
+         "C3D files": "fewer --frames or --markers (the C3D files are written whole at the end: "
+                      "a long take in several shorter ones)"}
 
 
 def check_memory(needs: dict[str, float], what: str, hint: str | None = None,
@@ -133,11 +149,12 @@ def check_memory(needs: dict[str, float], what: str, hint: str | None = None,
     return total
 
 
-def check_simulate(p: RunParams) -> float:
-    """Refuse (InputError) an offline run that cannot fit in memory; its estimated bytes."""
+def check_simulate(p: RunParams, c3d: bool = False) -> float:
+    """Refuse (InputError) an offline run that cannot fit in memory (``c3d``: with the C3D
+    files of --out); its estimated bytes."""
     rig = make_rig(p)
     n_vox = math.prod(grid_shape(rig.volume, rig.voxel))
-    return check_memory(simulate_needs(p, rig.n_cameras, n_vox), "this run")
+    return check_memory(simulate_needs(p, rig.n_cameras, n_vox, c3d), "this run")
 
 
 def check_sim_params(p: RunParams) -> None:

@@ -266,7 +266,8 @@ def check_launch(args: argparse.Namespace) -> LaunchPlan:
         args.exchange = topology.auto_exchange(len(groups))
     n_vox = math.prod(grid_shape(rig.volume, rig.voxel))
     history = getattr(args, "history", profiling.DEFAULT_HISTORY)
-    need = _check_launch_memory(params, n, n_vox, present, k, history)
+    need = _check_launch_memory(params, n, n_vox, present, k, history,
+                                getattr(args, "reconstruct", "off") != "off")
     _check_take_length(params.frames, n, args.rate, args.pace, out, getattr(args, "save_trees", False))
     spec = run_spec(args, run, replace(params, cameras=n), present, budget)
     auth_dir = getattr(args, "auth_dir", None)
@@ -324,15 +325,16 @@ def _sizes(n_present: int, k: int) -> list[int]:
 
 
 def _check_launch_memory(params: RunParams, n: int, n_vox: int, present: list[int], k: int,
-                         history: int) -> float:
-    """The launch's estimated bytes; InputError with the estimate if it does not fit, naming
-    the --per-process K that would (every camnode process holds the whole partition once)."""
+                         history: int, c3d: bool = False) -> float:
+    """The launch's estimated bytes (``c3d``: with the C3D files of --reconstruct); InputError
+    with the estimate if it does not fit, naming the --per-process K that would (every camnode
+    process holds the whole partition once)."""
     avail = available_memory()
-    needs = launch_needs(params, n, n_vox, _sizes(len(present), k), history)
+    needs = launch_needs(params, n, n_vox, _sizes(len(present), k), history, c3d)
     hint = None
     if avail is not None and sum(needs.values()) > avail:
         fits = [kk for kk in range(k + 1, len(present) + 1) if sum(launch_needs(
-            params, n, n_vox, _sizes(len(present), kk), history).values()) <= avail]
+            params, n, n_vox, _sizes(len(present), kk), history, c3d).values()) <= avail]
         if fits and max(needs, key=needs.__getitem__) == "camnode processes":
             hint = f"--per-process {fits[0]} (fewer processes, each holding the partition once)"
     return check_memory(needs, "this launch", hint, avail)

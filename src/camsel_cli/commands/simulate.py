@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     rate = resolve_rate(args)
     if not (math.isfinite(rate) and rate > 0):
         raise InputError(f"--rate must be a finite number of Hz > 0, got {rate}")
-    check_simulate(params)
+    check_simulate(params, c3d=args.out is not None)
     rig = make_rig(params)
     check_rig(rig, params.rig or "the generated rig", args.strict)
     if args.out is not None:
