@@ -171,6 +171,41 @@ def test_slots_of_a_hand_made_run(tmp_path: Path) -> None:
     assert np.allclose(t["xyz"][1], truth * 1e3, equal_nan=True)
 
 
+def test_frames_put_in_any_order_write_the_same_files(tmp_path: Path) -> None:
+    """A take's frames come out of order (a frame's points after a later frame's tree): put in
+    reverse order, the truth of one put before its points, they write the files that adding
+    them in order writes; a frame never put is a gap, and ``frames`` cuts the files there."""
+    rng = np.random.default_rng(4)
+    frames = []
+    for _ in range(4):
+        truth = rng.uniform(-1, 1, (3, 3))
+        pts = truth[[0, 2]] + 1e-4
+        frames.append((truth, {"points": np.r_[pts, [[5.0, 5, 5]]],
+                               "assigned": np.array([0, 2, GHOST]),
+                               "residual_mm": np.array([0.1, 0.2, 3.0])}))
+    ordered, shuffled = RunC3D(5, 3, marker_labels(3)), RunC3D(5, 3, marker_labels(3))
+    for truth, fp in frames:
+        ordered.add(truth, fp)
+    for t in (3, 1, 2, 0):
+        if t == 1:  # its tree's truth first, its points after
+            shuffled.put(t, frames[t][0], None)
+        shuffled.put(t, *frames[t])
+        shuffled.put(t, frames[t][0], None)  # a truth put again keeps the points
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    ordered.write(tmp_path / "a", 100.0, frames=5)
+    assert shuffled.n == 4  # the files' default length: up to the highest frame put
+    shuffled.write(tmp_path / "b", 100.0, frames=5)
+    for name in ("truth.c3d", "markers.c3d"):
+        a, b = read(tmp_path / "a" / name), read(tmp_path / "b" / name)
+        assert a["labels"] == b["labels"] and a["xyz"].shape == b["xyz"].shape == (
+            5, len(a["labels"]), 3), name
+        assert np.array_equal(a["xyz"], b["xyz"], equal_nan=True), name
+        assert np.isnan(a["xyz"][4]).all()  # never put: a gap
+    ordered.write(tmp_path, 100.0, frames=2)
+    assert read(tmp_path / "truth.c3d")["xyz"].shape[0] == 2
+
+
 def test_labels_past_255_are_read_from_the_continuation_groups() -> None:
     """C3D keeps at most 255 labels in POINT:LABELS and continues in LABELS2, LABELS3, …; a point
     left without one is named by its index."""

@@ -71,34 +71,38 @@ class RunC3D:
         self.truth = np.full((frames, n_markers, 3), np.nan, dtype=np.float32)   # mm
         self.tp = np.full((frames, n_markers, 3), np.nan, dtype=np.float32)      # mm
         self.tp_res = np.zeros((frames, n_markers), dtype=np.float32)            # mm
-        self.extra: dict[int, list[np.ndarray]] = {GHOST: [], DUPLICATE: []}    # (k, 4) mm
+        none = np.zeros((0, 4), np.float32)
+        self.extra = {GHOST: [none] * frames, DUPLICATE: [none] * frames}        # (k, 4) mm
         self.reconstructed = False
 
     def add(self, truth: np.ndarray, frame_points: dict[str, Any] | None) -> None:
-        """The next frame: ``truth`` (M, 3) m (NaN rows absent) and the tree's
-        ``frame_points`` of :func:`sim.reconstruct.reconstruct_frame` (None: not reconstructed)."""
-        t = self.n
+        """The next frame (after the highest one put so far): :meth:`put`."""
+        self.put(self.n, truth, frame_points)
+
+    def put(self, t: int, truth: np.ndarray, frame_points: dict[str, Any] | None) -> None:
+        """Frame ``t`` (any order): ``truth`` (M, 3) m (NaN rows absent) and the tree's
+        ``frame_points`` of :func:`sim.reconstruct.reconstruct_frame` (None: the truth only;
+        points put before stay)."""
         self.truth[t] = 1e3 * np.asarray(truth, float)
-        self.n += 1
+        self.n = max(self.n, t + 1)
         if frame_points is None:
-            for k in self.extra:
-                self.extra[k].append(np.zeros((0, 4), np.float32))
             return
         self.reconstructed = True
         xyz = 1e3 * np.asarray(frame_points["points"], float).reshape(-1, 3)
         res = np.asarray(frame_points["residual_mm"], float)
         who = np.asarray(frame_points["assigned"], np.int64)
         tp = who >= 0
+        self.tp[t] = np.nan
         self.tp[t, who[tp]] = xyz[tp]
         self.tp_res[t, who[tp]] = res[tp]
         for k in self.extra:
             sel = who == k
-            self.extra[k].append(np.c_[xyz[sel], res[sel]].astype(np.float32))
+            self.extra[k][t] = np.c_[xyz[sel], res[sel]].astype(np.float32)
 
-    def write(self, out: Path, rate: float) -> list[Path]:
-        """truth.c3d, and markers.c3d if any frame was reconstructed, in ``out``; returns the
-        paths written."""
-        F = self.n
+    def write(self, out: Path, rate: float, frames: int | None = None) -> list[Path]:
+        """truth.c3d, and markers.c3d if any frame was reconstructed, in ``out``, of the first
+        ``frames`` frames (default: up to the highest put); returns the paths written."""
+        F = self.n if frames is None else frames
         written = [out / TRUTH_FILE]
         write_points(written[0], self.truth[:F], np.zeros(self.truth.shape[:2])[:F], self.labels,
                      rate)

@@ -7,7 +7,8 @@ one within the marker radius), and at the end adds the per-frame means to the re
 ``reconstruction`` (its ``tree`` entry; the baselines below fill ``all_pairs`` and ``oracle``,
 else null) and writes ``truth.c3d`` and ``markers.c3d`` (:mod:`sim.c3d`)
 beside its result file, at the take's rate, in millimetres. A frame whose points never came is a
-gap in markers.c3d (and its truth, if it was not sent, a gap in truth.c3d).
+gap in markers.c3d (and its truth, if no tree came for it, a gap in truth.c3d). The files'
+frames are kept as they come, in float32 (:class:`sim.c3d.RunC3D`).
 
 The baselines (``baseline_frames`` of the run spec): the sim keeps the frames of every
 ``stride``-th frame it sends (at most that many, evenly spaced over the take) and, once the take
@@ -48,10 +49,17 @@ class TakePoints:
         self.points_mean = ReconstructionMean()
         self.points_wanted: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # t → (truth, able)
         self.points_done: set[int] = set()
-        self.points_frames: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}  # for the C3D
+        self.c3d: RunC3D | None = None  # the C3D files' frames, kept as they come (--out)
         self.points_last = time.monotonic()  # when the last points came (the end's wait)
 
     def _subscribe_points(self) -> None:
+        if self.points_mode != "off" and self.outputs.result is not None:
+            p = self.params
+            labels = None
+            if p.markers_from is not None:
+                from sim.motion import read_take
+                labels = read_take(p.markers_from).labels
+            self.c3d = RunC3D(p.frames, p.markers, marker_labels(p.markers, labels))
         if self.points_mode != "off":
             self.subscribe("points", wire.route_key(self.run, "points"), self._on_points,
                            from_role="coordinator")
@@ -69,6 +77,8 @@ class TakePoints:
         """Frame ``t``'s tree is in: keep what scoring its points needs until they come."""
         if t in self.baseline_kept and tree is not None:
             self.baseline_trees[t] = tree
+        if self.c3d is not None:  # its truth, whether its points come or not
+            self.c3d.put(t, truth, None)
         if self.points_mode != "off" and t not in self.points_done:
             self.points_wanted[t] = (truth, observed.sum(axis=0) >= self.params.rays)
             if len(self.points_wanted) > OBSERVED_MAX:  # fixed memory: the oldest is given up
@@ -99,9 +109,9 @@ class TakePoints:
         tree = score_summary(sc, msg["ray_tests"], int(msg["reconstruct_ms"] * 1e6))
         tree["by_level"] = []  # the points message carries the last level's points only
         self.points_mean.add({"mode": msg["mode"], "tree": tree, "all_pairs": {}, "oracle": {}})
-        if self.outputs.result is not None:
-            self.points_frames[t] = (truth, {"points": msg["points"], "assigned": assigned,
-                                             "residual_mm": msg["residual_mm"]})
+        if self.c3d is not None:
+            self.c3d.put(t, truth, {"points": msg["points"], "assigned": assigned,
+                                    "residual_mm": msg["residual_mm"]})
         if not self.points_wanted or self._want_tree:  # the end's wait, or frame 0's
             self._cond.notify_all()
 
@@ -126,9 +136,6 @@ class TakePoints:
         if self.points_mode == "off":
             return
         with self.lock:
-            frames, self.points_frames = self.points_frames, {}
-            for t, (truth, _) in self.points_wanted.items():  # a tree in, its points not
-                frames.setdefault(t, (truth, None))
             if self.points_mean.n:
                 result["reconstruction"] = self.points_mean.mean()
                 # Trees in without points: skipped by a coordinator short of time (real time).
@@ -143,20 +150,12 @@ class TakePoints:
             rec["tree"]["by_level"] = m["tree"].pop("by_level")
             rec["baselines"] = {"frames": m["frames"], "every": self._baseline_stride(),
                                 "without_tree": len(kept) - m["frames"], "tree": m["tree"]}
-        if self.outputs.result is None:
+        if self.c3d is None:
             return
-        p = self.params
-        labels = None
-        if p.markers_from is not None:
-            from sim.motion import read_take
-            labels = read_take(p.markers_from).labels
-        end = self.play_end if self.play_end is not None else p.frames
-        c3d = RunC3D(end, p.markers, marker_labels(p.markers, labels))
-        gap = np.full((p.markers, 3), np.nan)
-        for t in range(end):  # frame order; a frame without points is a gap
-            truth, points = frames.get(t, (gap, None))
-            c3d.add(truth, points)
-        written = c3d.write(Path(self.outputs.result).parent, self.rate)
+        end = self.play_end if self.play_end is not None else self.params.frames
+        with self.lock:  # a frame without points is a gap in markers.c3d
+            c3d, self.c3d = self.c3d, None
+        written = c3d.write(Path(self.outputs.result).parent, self.rate, end)
         result["c3d"] = {"rate_hz": self.rate, "units": "mm", "files": [f.name for f in written]}
 
     def _baselines(self, kept: dict[int, Any], trees: dict[int, dict[str, Any]]
