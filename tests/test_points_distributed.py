@@ -370,6 +370,50 @@ def test_a_matching_process_gives_the_same_fields_and_counts_its_cpu() -> None:
     assert not any(Path(f"/proc/{proc.pid}").exists() for proc in procs)  # ended and reaped
 
 
+def test_matching_processes_that_do_not_start_leave_the_matching_in_process(
+        monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    """A pool whose processes die at start (here a stand-in whose jobs fail as a dead pool's
+    do): one error logged, no pool, and frames are still matched, in this process."""
+    import logging
+    import queue
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+
+    from coordinator import points_pool
+    from coordinator.points import PointsConfig
+    from coordinator.tree import association_tree
+    from sim.simulate import make_rig
+
+    class Dead:
+        def __init__(self, *_a: object, **_k: object) -> None:
+            self.shut = False
+
+        def submit(self, *_a: object) -> Future:
+            f: Future = Future()
+            f.set_exception(BrokenProcessPool("a child process terminated abruptly"))
+            return f
+
+        def shutdown(self, **_k: object) -> None:
+            self.shut = True
+
+    monkeypatch.setattr(points_pool, "ProcessPoolExecutor", Dead)
+    rig = make_rig(RunParams(cameras=N, markers=M, seed=SEED))
+    cfg = PointsConfig(rig, "geometry", 2, 0.3, 0.02, "realtime", workers=2)
+    got = threading.Event()
+    with caplog.at_level(logging.ERROR):
+        pool = points_pool.PointsPool(cfg, lambda t, f: got.set() if f is not None else None,
+                                      logging.getLogger("test"))
+    assert pool.pool is None
+    assert [r.getMessage() for r in caplog.records] == [
+        "the 2 matching processes did not start (a child process terminated abruptly): the "
+        "coordinator matches in its own process, one frame at a time"]
+    jobs: queue.Queue = queue.Queue()
+    jobs.put((0, association_tree(np.ones((N, N)) - np.eye(N)), {}))
+    threading.Thread(target=pool.run, args=(jobs,), daemon=True).start()
+    assert got.wait(60)
+    pool.close()
+
+
 def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> None:
     """The points thread's queue (not started here): lock-step takes every frame up to its
     backlog; real time holds the newest frame, and counts the older ones it gave up."""

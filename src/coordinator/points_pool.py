@@ -73,7 +73,6 @@ class PointsPool:
     def __init__(self, cfg: PointsConfig, publish: Callable[[int, dict[str, Any] | None], None],
                  log: logging.Logger) -> None:
         self.cfg, self.publish, self.log = cfg, publish, log
-        self.workers = cfg.workers
         self.slots = threading.Semaphore(max(1, cfg.workers))
         self.lock = threading.Lock()
         self.order: deque[int] = deque()  # frames taken, not yet handed on
@@ -84,10 +83,15 @@ class PointsPool:
         if cfg.workers:
             self.pool = ProcessPoolExecutor(cfg.workers, multiprocessing.get_context("spawn"),
                                             initializer=_worker_start, initargs=(cfg,))
-            # One job each, submitted together: every process is started, and warmed up by its
-            # initializer, before the take's first frame.
-            for f in [self.pool.submit(int, 0) for _ in range(cfg.workers)]:
-                f.result()
+            try:  # one job each, submitted together: every process started and warmed up
+                for f in [self.pool.submit(int, 0) for _ in range(cfg.workers)]:
+                    f.result()
+            except Exception as exc:  # noqa: BLE001 — the take goes on, matched in-process
+                self.log.error("the %d matching processes did not start (%s): the coordinator "
+                               "matches in its own process, one frame at a time",
+                               cfg.workers, exc)
+                self.pool.shutdown(wait=True, cancel_futures=True)
+                self.pool = None
 
     def _submit(self, tree: dict[str, Any], blobs: Blobs) -> Future:
         if self.pool is not None:
