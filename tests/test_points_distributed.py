@@ -414,6 +414,60 @@ def test_matching_processes_that_do_not_start_leave_the_matching_in_process(
     pool.close()
 
 
+def test_a_views_scene_is_the_newest_frame_that_has_its_points(tmp_path: Path) -> None:
+    """With --reconstruct the sim's scene (what `camsel view` draws, with that frame's own
+    points) is the newest frame whose tree and points are both in: a frame whose points the
+    coordinator shed never becomes it, and points that come before their tree count too.
+    Without --reconstruct it is the newest tree's, as before."""
+    from camsel.rigio import save_rig
+    from coordinator.tree import association_tree
+    from sim import node as sim_node
+    from sim.evaluate import present_markers
+    from sim.simulate import make_rig
+    params = RunParams(cameras=N, markers=M, seed=SEED, frames=20)
+    save_rig(make_rig(params), tmp_path / "rig.json")
+    tree = association_tree(np.ones((N, N)) - np.eye(N))
+    truth = np.random.default_rng(0).uniform(-1, 1, (M, 3))
+
+    def sim(mode: str) -> sim_node.Sim:
+        s = sim_node.Sim(params, str(tmp_path / "rig.json"), f"sc{mode[:3]}", 30.0, "realtime",
+                         100.0, list(range(N)), 1.0, 5.0, False, reconstruct=mode)
+        for t in range(8):
+            s.ring.row(t)
+            s.observed[t] = (np.ones((N, M), dtype=bool), present_markers(truth), truth)
+        return s
+
+    def tree_in(s: sim_node.Sim, t: int) -> None:
+        with s.lock:  # as the node's handlers run
+            s._on_tree("k", wire.encode(wire.make_tree(s.run, t, tree)), 10 + t)
+
+    def points_in(s: sim_node.Sim, t: int) -> None:
+        with s.lock:
+            s._on_points("k", wire.encode(wire.make(
+                "points", s.run, t, n_cameras=N, mode="geometry", points=truth[:3],
+                n_rays=[2, 2, 2], residual_mm=[0.1, 0.1, 0.1], ray_tests=3, reconstruct_ms=1.0,
+                missing=[])), 20 + t)
+
+    s = sim("geometry")
+    tree_in(s, 1)
+    assert s.scene is None  # its points not in yet
+    points_in(s, 1)
+    assert s.scene[0] == 1
+    tree_in(s, 2)  # shed: its points never come
+    tree_in(s, 3)
+    assert s.scene[0] == 1
+    points_in(s, 3)
+    assert s.scene[0] == 3
+    points_in(s, 5)  # before its tree
+    assert s.scene[0] == 3
+    tree_in(s, 5)
+    assert s.scene[0] == 5 and s.drops.total == 0
+    off = sim("off")
+    tree_in(off, 1)
+    tree_in(off, 2)
+    assert off.scene[0] == 2
+
+
 def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> None:
     """The points thread's queue (not started here): lock-step takes every frame up to its
     backlog; real time holds the newest frame, and counts the older ones it gave up."""

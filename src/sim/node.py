@@ -224,8 +224,7 @@ class Sim(TakePoints, Pacing, TakeReport, Node):
                 if rx <= self.due[t] + self.budget_ns else "late"
             self._scored(t, evaluation, {"outcome": outcome, "missing": msg["missing"],
                                          "partial": msg["partial_rows"]})
-            if self.scene is None or t > self.scene[0]:
-                self.scene = (t, tree, observed, truth, evaluation)
+            self._offer_scene((t, tree, observed, truth, evaluation))
         self.disagreements += msg["disagreements"]
         base = msg.get("reused_from", t)
         self.rebuild["built" if base == t else "reused"] += 1

@@ -22,6 +22,7 @@ same frames beside them, so that the three compare like with like.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,7 @@ from sim.pacing import OBSERVED_MAX
 from sim.reconstruct import ReconstructionMean, score_points, score_summary
 
 POINTS_IDLE_S = 0.5  # real time, the take's end: no points for this long, none is coming
+SCENES_AWAITING = 16  # frames whose scene waits for their points (a view's scene, --reconstruct)
 
 
 class TakePoints:
@@ -51,6 +53,20 @@ class TakePoints:
         self.points_done: set[int] = set()
         self.c3d: RunC3D | None = None  # the C3D files' frames, kept as they come (--out)
         self.points_last = time.monotonic()  # when the last points came (the end's wait)
+        self.scenes_awaiting: OrderedDict[int, tuple[Any, ...]] = OrderedDict()
+
+    def _offer_scene(self, scene: tuple[Any, ...]) -> None:
+        """Frame ``scene[0]``'s scene (tree in) for a view (``self.scene``, the newest): at once,
+        or with --reconstruct once its points are in too. A view draws a scene's own points, and
+        the frames whose points the coordinator shed would show none."""
+        t = scene[0]
+        if self.points_mode != "off" and t not in self.points_done:
+            self.scenes_awaiting[t] = scene
+            while len(self.scenes_awaiting) > SCENES_AWAITING:
+                self.scenes_awaiting.popitem(last=False)
+            return
+        if self.scene is None or t > self.scene[0]:
+            self.scene = scene
 
     def _subscribe_points(self) -> None:
         if self.points_mode != "off" and self.outputs.result is not None:
@@ -112,6 +128,9 @@ class TakePoints:
         if self.c3d is not None:
             self.c3d.put(t, truth, {"points": msg["points"], "assigned": assigned,
                                     "residual_mm": msg["residual_mm"]})
+        scene = self.scenes_awaiting.pop(t, None)
+        if scene is not None:
+            self._offer_scene(scene)
         if not self.points_wanted or self._want_tree:  # the end's wait, or frame 0's
             self._cond.notify_all()
 
