@@ -129,7 +129,8 @@ def test_format_take_and_the_warning_name_the_frames_without_points() -> None:
     assert "34 skipped (5.7 %: behind 34)" in w
     # 566 kept − 222 with points = 344 shed: 57.3 % of 600; 16.7 ms = the period at 60 Hz
     assert "344 kept frames without their 3D points (57.3 %" in w and "41.8 ms a frame" in w
-    assert "16.7 ms period" in w
+    assert "16.7 ms period" in w and "matches one frame at a time" in w
+    assert "matches up to 2 frames at a time" in launch_cmd.overload_warning(lat, 41.8, 2)
     # Every frame kept with its points: no warning; the trees alone do not decide it.
     whole = {**take, "kept": 600, "skipped": 0, "points": 600, "kept_with_points": 600}
     assert launch_cmd.overload_warning({**lat, "take": whole}) is None

@@ -956,7 +956,8 @@ def _take(args: argparse.Namespace) -> int:
     if faults:
         print(faults)
     rec = result.get("reconstruction") or {}
-    warning = overload_warning(lat, (rec.get("tree") or {}).get("ms"))
+    warning = overload_warning(lat, (rec.get("tree") or {}).get("ms"),
+                               getattr(args, "points_workers", 0))
     if warning:
         print(warning)
     print(written_line(Path(args.out)))
@@ -1037,11 +1038,13 @@ def format_faults(faults: dict[str, Any], rig: Rig | None = None) -> str | None:
     return "\n".join(lines) or None
 
 
-def overload_warning(lat: dict[str, Any], matching_ms: float | None = None) -> str | None:
+def overload_warning(lat: dict[str, Any], matching_ms: float | None = None,
+                     workers: int = 0) -> str | None:
     """One line when a real-time take did not keep its frames (more than 1 % of them without a
     whole tree within the budget or, with --reconstruct, without their 3D points): the causes of
     the misses with their shares of the take (profiling.format_misses), and what to do about it;
-    None otherwise. ``matching_ms``: the coordinator's mean matching time per frame of points."""
+    None otherwise. ``matching_ms``: the coordinator's mean matching time per frame of points;
+    ``workers``: its matching processes (--points-workers; 0: one thread)."""
     take = lat["take"]
     total, kept = take["total"], profiling.kept_count(take)
     if lat.get("pace") != "realtime" or total == 0 or total - kept <= 0.01 * total:
@@ -1052,9 +1055,10 @@ def overload_warning(lat: dict[str, Any], matching_ms: float | None = None) -> s
         shed = take["kept"] - kept
         took = (f", {matching_ms:.1f} ms a frame here against a {1e3 / lat['rate_hz']:.1f} ms "
                 "period" if matching_ms else "")
+        at_a_time = f"up to {workers} frames" if workers else "one frame"
         causes.append(f"{shed} kept frames without their 3D points ({100.0 * shed / total:.1f} %: "
-                      f"the coordinator matches one frame at a time{took}, and of the frames that "
-                      "come meanwhile matches only the newest)")
+                      f"the coordinator matches {at_a_time} at a time{took}, and of the frames "
+                      "that come meanwhile matches only the newest)")
     return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz within {lat['budget_ms']:g} ms: "
             f"{kept} of {total} frames kept"
             + (" with their 3D points" if points else "")
