@@ -316,16 +316,16 @@ class Coordinator(Points, Tables, Reuse, Node):
     def on_deadline(self, now: int) -> int | None:
         """Build every tree whose deadline passed, release overdue bundles and the points of
         overdue blobs-only frames; the next deadline."""
-        nxt = self._blob_deadlines(now)
-        for t, (due, budget) in list(self.relay_due.items()):
-            at = self._relay_at(due, budget)
-            if at <= now:
-                self._send_bundles(t, self.relay.expire(t), partial=True)
-                self.relay_due.pop(t, None)
-            elif nxt is None or at < nxt:
-                nxt = at
-        later = run_due({t: slot.deadline for t, slot in self.slots.items()}, now, self._build)
-        return min((d for d in (nxt, later) if d is not None), default=None)
+        nxt = (self._blob_deadlines(now),
+               run_due({t: self._relay_at(*w) for t, w in self.relay_due.items()}, now,
+                       self._expire_relay),
+               run_due({t: slot.deadline for t, slot in self.slots.items()}, now, self._build))
+        return min((d for d in nxt if d is not None), default=None)
+
+    def _expire_relay(self, t: int) -> None:
+        """Frame ``t``'s relay deadline passed: its bundles go with the tables they have."""
+        self._send_bundles(t, self.relay.expire(t), partial=True)
+        self.relay_due.pop(t, None)
 
     @classmethod
     def from_inputs(cls, inputs: NodeInputs, _args: argparse.Namespace) -> Coordinator:

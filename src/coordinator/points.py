@@ -107,6 +107,7 @@ class Points:
         self.frame_blobs: dict[int, dict[int, tuple[np.ndarray, np.ndarray | None]]] = {}
         self.blob_frames: dict[int, BlobFrame] = {}
         self.points_out: set[int] = set()  # blobs-only frames whose points went out
+        self.points_pool: Any = None  # coordinator.points_pool.PointsPool once set up
         self.points_jobs: queue.Queue = queue.Queue(
             LOCKSTEP_BACKLOG if cfg is not None and cfg.pace == "lockstep" else REALTIME_BACKLOG)
 
@@ -129,14 +130,13 @@ class Points:
 
     def process_cpu_s(self) -> float:
         """This process's CPU seconds and its matching processes' (``points_workers``)."""
-        pool = getattr(self, "points_pool", None)
+        pool = self.points_pool
         return super().process_cpu_s() + (0.0 if pool is None else pool.cpu_s())
 
     def close(self) -> None:
         """Stop the matching processes, if any, then the node's session."""
-        pool = getattr(self, "points_pool", None)
-        if pool is not None:
-            pool.close()
+        if self.points_pool is not None:
+            self.points_pool.close()
         super().close()
 
     def _take_blobs(self, t: int, msg: dict[str, Any]) -> None:
