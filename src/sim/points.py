@@ -69,16 +69,17 @@ class TakePoints:
             self.scene = scene
 
     def _subscribe_points(self) -> None:
-        if self.points_mode != "off" and self.outputs.result is not None:
+        if self.points_mode == "off":
+            return
+        if self.outputs.result is not None:
             p = self.params
             labels = None
             if p.markers_from is not None:
                 from sim.motion import read_take
                 labels = read_take(p.markers_from).labels
             self.c3d = RunC3D(p.frames, p.markers, marker_labels(p.markers, labels))
-        if self.points_mode != "off":
-            self.subscribe("points", wire.route_key(self.run, "points"), self._on_points,
-                           from_role="coordinator")
+        self.subscribe("points", wire.route_key(self.run, "points"), self._on_points,
+                       from_role="coordinator")
 
     def _baseline_stride(self) -> int:
         return -(-self.params.frames // self.baseline_frames)  # ceil: at most K frames
