@@ -191,7 +191,8 @@ class CamNode(StartUp, Node):
             return
         if not tree_from_rows(self.cost, self.rebuild_every, t):  # the blobs only: no table
             blobs = blobs_riding(self.rig, self.ids, msg, self.sigma, self.assign, self.reconstruct)
-            self._send_rows(t, np.zeros((len(self.ids), self.n)), due, budget, msg["stamps"], blobs)
+            self._send_rows(t, np.zeros((len(self.ids), self.n)), due, budget,
+                            msg["stamps"].get("frame_pub", 0), blobs)
             self.stats["frames"] += 1
             return
         slot = self._slot(t, due, budget)
@@ -289,20 +290,19 @@ class CamNode(StartUp, Node):
             rows = np.zeros((len(self.ids), self.n))
         else:  # every hosted camera's row in one pass (SPEC §7 per camera)
             rows = cost_rows(self.cost, self.ids, slot.tables, *self._rows_inputs())
-        slot.rec["row_pub"] = self._send_rows(t, rows, slot.due, slot.budget,
-                                              {"frame_pub": slot.frame_pub}, slot.blobs, partial,
-                                              sorted(self.needs - slot.tables.keys()))
+        slot.rec["row_pub"] = self._send_rows(t, rows, slot.due, slot.budget, slot.frame_pub,
+                                              slot.blobs, partial, sorted(self.needs - slot.tables.keys()))
         if partial:
             self.stats["rows_partial"] += len(self.ids)
         slot.rec["row_cpu_ns"] = time.thread_time_ns() - cpu0
         return True
 
-    def _send_rows(self, t: int, rows: np.ndarray, due: int, budget: int, stamps: dict[str, int],
+    def _send_rows(self, t: int, rows: np.ndarray, due: int, budget: int, frame_pub: int,
                    blobs: tuple | None, partial: bool = False, without: list[int] = ()) -> int:
-        """Publish the hosted cameras' rows of frame ``t`` (and the blobs riding on them);
-        return the ``row_pub`` stamp."""
+        """Publish the hosted cameras' rows of frame ``t`` (and the blobs riding on them; its
+        ``frame_pub`` stamp passed on); return the ``row_pub`` stamp."""
         msg = wire.make_rows(self.run, t, self.ids, rows, self.cost, due, budget,
-                             stamps={"frame_pub": stamps.get("frame_pub", 0)}, partial=partial,
+                             stamps={"frame_pub": frame_pub}, partial=partial,
                              blobs=blobs, without=list(without))
         pub = self.clock.stamp(msg, "row_pub")
         self.rows_pub.put(wire.encode(msg))
