@@ -174,13 +174,24 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
     assert take["points"] == take["kept_with_points"] == take["kept"] == FRAMES, take
     assert full["reconstruction"]["frames_without_points"] == 0
     assert sum(m["points"].shape[0] for m in got.values()) > 5 * FRAMES  # points to compare
+    from camsel_cli.commands._checks import take_file_bytes
+    from sim.reconstruct import SCORE_KEYS
+    # The disk check's estimate covers the lines with their points' scores.
+    assert (tmp_path / "frames.jsonl").stat().st_size <= take_file_bytes(FRAMES, N, False, True)
     for f in frames:
         msg, want = got[f.frame], f.points
+        # Each frame's line scores its points as simulate scores that frame's.
+        line = full["frames"][f.frame]["reconstruction"]
+        assert line["all_pairs"] is None and line["oracle"] is None
+        assert {k: line["tree"][k] for k in SCORE_KEYS if k != "ms"} == \
+            {k: f.reconstruction["tree"][k] for k in SCORE_KEYS if k != "ms"}, f.frame
         assert msg["missing"] == [] and msg["mode"] == mode
         assert np.array_equal(msg["points"], want["points"]), f.frame  # bit for bit
         assert np.array_equal(msg["residual_mm"], want["residual_mm"]), f.frame
         assert msg["ray_tests"] == f.reconstruction["tree"]["ray_tests"]
         assert (msg["n_rays"] >= 2).all() and msg["n_rays"].shape == (want["points"].shape[0],)
+    if mode == "geometry" and not tree:
+        _check_replay_points(tmp_path, frames)
     if tree and "--save-trees" in tree:  # the take's trees were the static or reused ones
         assert (params.cost, params.rebuild_every) != ("quantity", 1)
         assert [t["levels"] for t in full["trees"]] == [f.tree["levels"] for f in frames]
@@ -190,6 +201,26 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
     if "--points-workers" in tree:  # the matching processes went with the coordinator
         coordinator = json.loads((tmp_path / "pids.json").read_text())["coordinator"]
         assert _in_session(coordinator) == []
+
+
+def _check_replay_points(out: Path, frames: list) -> None:
+    """The replay's figure of each frame's points is simulate's scores of that frame; a take
+    longer than the figure draws point by point is drawn as the mean of each bin of frames."""
+    from camsel_cli.replay import MAX_POINTS, Replay
+    rp = Replay(out)
+    series = rp.points_series()
+    for key in ("true_positives", "ghosts", "missed"):
+        assert series[key].tolist() == [f.reconstruction["tree"][key] for f in frames], key
+    fig = rp.page_config()["figures"]["points"]
+    assert fig["data"][0]["y"] == [f.reconstruction["tree"]["true_positives"] for f in frames]
+    # 3 bins' worth of frames a point: frames 0, 1, 2 → one point, a frame without points left out.
+    rp.frames = 3 * MAX_POINTS
+    rp.lines = {t: {"reconstruction": None if t % 3 == 2 else
+                    {"tree": {"true_positives": t % 3, "ghosts": 0, "missed": 1}}}
+                for t in range(rp.frames)}
+    long = rp.points_figure({})["data"]
+    assert len(long[0]["x"]) == MAX_POINTS and long[0]["x"][:2] == [1.0, 4.0]
+    assert set(long[0]["y"]) == {0.5} and set(long[2]["y"]) == {1.0}
 
 
 def _in_session(sid: int) -> list[int]:
@@ -232,6 +263,9 @@ async def test_a_real_time_take_counts_each_frames_points_from_its_first_frame(t
     assert f"with their 3D points: {FRAMES} of the kept frames (100.0 % of the take)" in out
     assert full["reconstruction"]["frames"] == FRAMES
     assert full["reconstruction"]["frames_without_points"] == 0
+    # Each frame's line has its points' scores (its own count of points is on the points' key).
+    assert [e["frame"] for e in full["frames"] if e["reconstruction"] is not None] == \
+        list(range(FRAMES))
 
 
 def _check_scores(full: dict, frames: list, every: int) -> None:
@@ -414,58 +448,114 @@ def test_matching_processes_that_do_not_start_leave_the_matching_in_process(
     pool.close()
 
 
+class _HandSim:
+    """A sim driven by hand, without a bus (its handlers called under its lock, as the node's
+    run): every frame of ``frames`` sent, each seen by every camera, all markers present at
+    random positions; ``tree`` the one tree every frame gets."""
+
+    def __init__(self, tmp_path: Path, mode: str, pace: str, frames: int, **kw: object) -> None:
+        from camsel.rigio import save_rig
+        from coordinator.tree import association_tree
+        from sim import node as sim_node
+        from sim.evaluate import present_markers
+        from sim.simulate import make_rig
+        params = RunParams(cameras=N, markers=M, seed=SEED, frames=frames)
+        save_rig(make_rig(params), tmp_path / "rig.json")
+        self.tree = association_tree(np.ones((N, N)) - np.eye(N))
+        self.truth = truth = np.random.default_rng(0).uniform(-1, 1, (M, 3))
+        self.s = s = sim_node.Sim(params, str(tmp_path / "rig.json"), f"{pace[:2]}{mode[:3]}",
+                                  30.0, pace, 100.0, list(range(N)), 1.0, 5.0, False,
+                                  reconstruct=mode, **kw)
+        for t in range(frames):
+            s.ring.row(t)
+            s.pub[t] = s.due[t] = 1 + t
+            s.observed[t] = (np.ones((N, M), dtype=bool), present_markers(truth), truth)
+
+    def tree_in(self, t: int) -> None:
+        with self.s.lock:
+            self.s._on_tree("k", wire.encode(wire.make_tree(self.s.run, t, self.tree)), 10 + t)
+
+    def points_in(self, t: int, points: np.ndarray | None = None) -> None:
+        points = self.truth[:3] if points is None else points
+        k = points.shape[0]
+        with self.s.lock:
+            self.s._on_points("k", wire.encode(wire.make(
+                "points", self.s.run, t, n_cameras=N, mode="geometry", points=points,
+                n_rays=[2] * k, residual_mm=[0.1] * k, ray_tests=7, reconstruct_ms=1.0,
+                missing=[])), 20 + t)
+
+    def tally(self, last: int) -> None:
+        with self.s.lock:
+            self.s._tally_until(last)
+
+
 def test_a_views_scene_is_the_newest_frame_that_has_its_points(tmp_path: Path) -> None:
     """With --reconstruct the sim's scene (what `camsel view` draws, with that frame's own
     points) is the newest frame whose tree and points are both in: a frame whose points the
     coordinator shed never becomes it, and points that come before their tree count too.
     Without --reconstruct it is the newest tree's, as before."""
-    from camsel.rigio import save_rig
-    from coordinator.tree import association_tree
-    from sim import node as sim_node
-    from sim.evaluate import present_markers
-    from sim.simulate import make_rig
-    params = RunParams(cameras=N, markers=M, seed=SEED, frames=20)
-    save_rig(make_rig(params), tmp_path / "rig.json")
-    tree = association_tree(np.ones((N, N)) - np.eye(N))
-    truth = np.random.default_rng(0).uniform(-1, 1, (M, 3))
-
-    def sim(mode: str) -> sim_node.Sim:
-        s = sim_node.Sim(params, str(tmp_path / "rig.json"), f"sc{mode[:3]}", 30.0, "realtime",
-                         100.0, list(range(N)), 1.0, 5.0, False, reconstruct=mode)
-        for t in range(8):
-            s.ring.row(t)
-            s.observed[t] = (np.ones((N, M), dtype=bool), present_markers(truth), truth)
-        return s
-
-    def tree_in(s: sim_node.Sim, t: int) -> None:
-        with s.lock:  # as the node's handlers run
-            s._on_tree("k", wire.encode(wire.make_tree(s.run, t, tree)), 10 + t)
-
-    def points_in(s: sim_node.Sim, t: int) -> None:
-        with s.lock:
-            s._on_points("k", wire.encode(wire.make(
-                "points", s.run, t, n_cameras=N, mode="geometry", points=truth[:3],
-                n_rays=[2, 2, 2], residual_mm=[0.1, 0.1, 0.1], ray_tests=3, reconstruct_ms=1.0,
-                missing=[])), 20 + t)
-
-    s = sim("geometry")
-    tree_in(s, 1)
+    h = _HandSim(tmp_path, "geometry", "realtime", 8)
+    s = h.s
+    h.tree_in(1)
     assert s.scene is None  # its points not in yet
-    points_in(s, 1)
+    h.points_in(1)
     assert s.scene[0] == 1
-    tree_in(s, 2)  # shed: its points never come
-    tree_in(s, 3)
+    h.tree_in(2)  # shed: its points never come
+    h.tree_in(3)
     assert s.scene[0] == 1
-    points_in(s, 3)
+    h.points_in(3)
     assert s.scene[0] == 3
-    points_in(s, 5)  # before its tree
+    h.points_in(5)  # before its tree
     assert s.scene[0] == 3
-    tree_in(s, 5)
+    h.tree_in(5)
     assert s.scene[0] == 5 and s.drops.total == 0
-    off = sim("off")
-    tree_in(off, 1)
-    tree_in(off, 2)
-    assert off.scene[0] == 2
+    off = _HandSim(tmp_path, "off", "realtime", 8)
+    off.tree_in(1)
+    off.tree_in(2)
+    assert off.s.scene[0] == 2
+
+
+def test_each_frames_line_says_what_its_points_scored(tmp_path: Path) -> None:
+    """With --reconstruct a frame's frames.jsonl line waits for its points and carries their
+    scores against the truth (hand-worked: points on three true markers, a point 10 m off), or
+    null when they never came; points before their tree count, points after their frame was
+    tallied are a counted drop, and every frame has one line. Without, the line has none."""
+    F = 6
+
+    def lines(h: _HandSim, path: Path) -> dict[int, dict]:
+        h.s.frames_file.close()
+        got = [json.loads(x) for x in path.read_text().splitlines()]
+        assert sorted(e["frame"] for e in got) == list(range(F))  # one line each
+        return {e["frame"]: e for e in got}
+
+    h = _HandSim(tmp_path, "geometry", "lockstep", F, frames_out=str(tmp_path / "on.jsonl"))
+    truth = h.truth
+    h.tree_in(1)
+    h.points_in(1, truth[:3])
+    h.tree_in(2)  # its points never come
+    h.points_in(3, np.array([truth[3], truth[3] + [10.0, 0.0, 0.0]]))  # before its tree
+    h.tree_in(3)
+    h.tree_in(4)
+    h.tally(4)
+    h.points_in(4, truth[:1])  # after its frame was tallied
+    assert h.s.drops.count("points/unexpected") == 1
+    h.tally(F - 1)
+    got = lines(h, tmp_path / "on.jsonl")
+    one, three = got[1]["reconstruction"], got[3]["reconstruction"]
+    assert one["all_pairs"] is None and one["oracle"] is None
+    assert {k: one["tree"][k] for k in ("points", "true_positives", "ghosts", "missed",
+                                        "ray_tests")} == \
+        {"points": 3, "true_positives": 3, "ghosts": 0, "missed": M - 3, "ray_tests": 7}
+    assert one["tree"]["rms_mm"] < 1e-3  # on the markers (float32 on the wire)
+    assert {k: three["tree"][k] for k in ("points", "true_positives", "ghosts", "missed")} == \
+        {"points": 2, "true_positives": 1, "ghosts": 1, "missed": M - 1}
+    assert got[2]["reconstruction"] is None and got[4]["reconstruction"] is None
+    assert got[2]["outcome"] == "kept" and got[0]["outcome"] == got[5]["outcome"] == "no_tree"
+    assert "reconstruction" not in got[0]
+    off = _HandSim(tmp_path, "off", "lockstep", F, frames_out=str(tmp_path / "off.jsonl"))
+    off.tree_in(1)
+    off.tally(F - 1)
+    assert "reconstruction" not in lines(off, tmp_path / "off.jsonl")[1]
 
 
 def test_coordinator_queues_every_lockstep_frame_and_skips_in_real_time() -> None:

@@ -374,6 +374,26 @@ def test_simulate_results_carry_the_reconstruction_means():
     assert "tree, after level 0" in format_reconstruction(rec, 2)
 
 
+def test_simulate_frames_carry_their_own_reconstruction():
+    """Each entry of ``frames`` has its frame's scores: the tree's count its points and their
+    one-to-one assignment to true markers (the points a C3D writer is handed, frame by frame),
+    all pairs and the oracle beside them."""
+    p = RunParams(cameras=8, markers=60, frames=3)
+    points = []
+    out = run_simulation(p, reconstruct="geometry", on_points=points.append)
+    assert len(out["frames"]) == len(points) == 3
+    for entry, fp in zip(out["frames"], points, strict=True):
+        rec = entry["reconstruction"]
+        json.dumps(rec)
+        assert set(rec) == {"tree", "all_pairs", "oracle"}
+        got = fp["assigned"]
+        assert rec["tree"]["points"] == got.size > 0
+        assert rec["tree"]["true_positives"] == int((got >= 0).sum())
+        assert len(rec["tree"]["by_level"]) == len(entry["levels"])
+        assert rec["all_pairs"]["ray_tests"] > rec["tree"]["ray_tests"] > 0
+        assert rec["oracle"]["true_positives"] >= rec["tree"]["true_positives"]
+
+
 def test_the_mean_of_frames_skips_frames_without_an_error():
     def f(tp, rms):
         row = {"points": tp, "true_positives": tp, "ghosts": 0, "duplicates": 0, "missed": 0,

@@ -40,6 +40,8 @@ CHECKPOINT = 256  # frames between two saved world states
 CACHED_FRAMES = 128  # frames' drawings kept (LRU)
 MAX_BARS = 300  # the outcome figure groups frames into at most this many bars
 MAX_POINTS = 5000  # the latency figure: one point a frame up to this, else mean and max per bin
+POINTS_SERIES = {"true_positives": ("true positives", "#2ca02c"), "ghosts": ("ghosts", "#d62728"),
+                 "missed": ("missed (seen by enough cameras, no point)", "#7f7f7f")}
 OUTCOMES = (("kept", "#2ca02c"), ("partial", "#ff7f0e"), ("late", "#d62728"),
             ("no_tree", "#7f7f7f"), ("skipped", "#bbbbbb"))
 SCENE_ROUND = 4  # decimals of a metre sent to the page: 0.1 mm
@@ -140,9 +142,53 @@ class Replay:
         return [{"key": name, "label": name.replace("_", " "), "value": got.get(name, 0),
                  "note": TAKE_NOTES[name]} for name, _ in OUTCOMES]
 
+    def points_series(self) -> dict[str, np.ndarray] | None:
+        """Each frame's 3D points as its line scored them (frames.jsonl, or an offline run's
+        ``frames``): (F,) true positives, ghosts and missed markers of the tree's points, NaN
+        where a frame has no points' scores (they never came, or it has no line); None for a run
+        without reconstruction."""
+        recs = [self.lines.get(t, {}).get("reconstruction") for t in range(self.frames)]
+        trees = [r.get("tree") if isinstance(r, dict) else None for r in recs]
+        if not any(isinstance(tr, dict) for tr in trees):
+            return None
+
+        def value(tr: Any, key: str) -> float:
+            v = tr.get(key) if isinstance(tr, dict) else None
+            return float(v) if isinstance(v, int | float) else np.nan
+
+        return {key: np.array([value(tr, key) for tr in trees], dtype=float)
+                for key in POINTS_SERIES}
+
+    def points_figure(self, xaxis: dict[str, Any]) -> dict[str, Any] | None:
+        """The tree's 3D points of every frame (:meth:`points_series`), a gap where a frame got
+        none; a longer take as the mean of each bin of frames."""
+        series = self.points_series()
+        if series is None:
+            return None
+        width = max(1, -(-self.frames // MAX_POINTS))
+        starts = np.arange(0, self.frames, width)
+        data = []
+        for key, (name, colour) in POINTS_SERIES.items():
+            ys = series[key]
+            if width > 1:
+                has = ~np.isnan(ys)
+                n = np.add.reduceat(has.astype(np.int64), starts)
+                total = np.add.reduceat(np.where(has, ys, 0.0), starts)
+                ys = np.where(n > 0, total / np.maximum(n, 1), np.nan)
+            label = name if width == 1 else f"{name}, mean of {width} frames"
+            data.append({"type": "scatter", "mode": "lines", "name": label,
+                         "x": (starts + (width - 1) / 2).tolist(),
+                         "y": [None if np.isnan(y) else int(y) if width == 1 else round(float(y), 2)
+                               for y in ys],
+                         "line": {"color": colour}, "connectgaps": False,
+                         "hovertemplate": f"frame %{{x}}: %{{y}} {name}<extra></extra>"})
+        return {"data": data, "layout": fig_layout(
+            "3D points of each frame: the tree's, scored against the truth (a gap: no points "
+            "came)", 260, xaxis=xaxis, yaxis={"title": {"text": "markers"}, "rangemode": "tozero"})}
+
     def summary_figures(self) -> dict[str, dict[str, Any]]:
-        """The outcome of the frames (stacked bars, ``MAX_BARS`` at most) and each frame's latency
-        with the budget, on the frame axis."""
+        """The outcome of the frames (stacked bars, ``MAX_BARS`` at most), each frame's 3D points
+        (with reconstruction) and each frame's latency with the budget, on the frame axis."""
         figs: dict[str, dict[str, Any]] = {}
         xaxis = {"title": {"text": "frame"}, "range": [-0.5, self.frames - 0.5]}
         if self.timed:
@@ -162,6 +208,9 @@ class Replay:
                 "frames kept / partial / late over the take" + (f" ({width} frames a bar)" if width > 1
                                                                  else ""), 260, barmode="stack",
                 xaxis=xaxis, yaxis={"title": {"text": "frames"}}, bargap=0)}
+        points = self.points_figure(xaxis)
+        if points is not None:
+            figs["points"] = points
         ok = ~np.isnan(self.latency)
         if ok.any():
             data = self._latency_traces(ok)

@@ -5,10 +5,12 @@ the sim takes them from the tracked coordinator's session only, scores each fram
 truth as `camsel simulate` scores its tree's points (:func:`sim.reconstruct.score_points`, one to
 one within the marker radius), and at the end adds the per-frame means to the result as
 ``reconstruction`` (its ``tree`` entry; the baselines below fill ``all_pairs`` and ``oracle``,
-else null) and writes ``truth.c3d`` and ``markers.c3d`` (:mod:`sim.c3d`)
-beside its result file, at the take's rate, in millimetres. A frame whose points never came is a
-gap in markers.c3d (and its truth, if no tree came for it, a gap in truth.c3d). The files'
-frames are kept as they come, in float32 (:class:`sim.c3d.RunC3D`).
+else null). Each frame's line of frames.jsonl waits for its points and carries their scores as
+``reconstruction`` = {"tree": ..., "all_pairs": null, "oracle": null}, or null when they never
+came (shed by a coordinator short of time). At the end the sim writes ``truth.c3d`` and
+``markers.c3d`` (:mod:`sim.c3d`) beside its result file, at the take's rate, in millimetres. A
+frame whose points never came is a gap in markers.c3d (and its truth, if no tree came for it, a
+gap in truth.c3d). The files' frames are kept as they come, in float32 (:class:`sim.c3d.RunC3D`).
 
 The baselines (``baseline_frames`` of the run spec): the sim keeps the frames of every
 ``stride``-th frame it sends (at most that many, evenly spaced over the take) and, once the take
@@ -21,6 +23,7 @@ same frames beside them, so that the three compare like with like.
 
 from __future__ import annotations
 
+import json
 import time
 from collections import OrderedDict
 from pathlib import Path
@@ -54,6 +57,50 @@ class TakePoints:
         self.c3d: RunC3D | None = None  # the C3D files' frames, kept as they come (--out)
         self.points_last = time.monotonic()  # when the last points came (the end's wait)
         self.scenes_awaiting: OrderedDict[int, tuple[Any, ...]] = OrderedDict()
+        # frames.jsonl: a frame's line (tree in) waits for its points' scores, and scores that
+        # came before their tree wait for its line; at most OBSERVED_MAX of each
+        self.lines_awaiting: OrderedDict[int, dict[str, Any]] = OrderedDict()
+        self.points_scores: OrderedDict[int, dict[str, Any]] = OrderedDict()
+
+    def _frame_line(self, t: int, line: dict[str, Any]) -> None:
+        """Frame ``t``'s frames.jsonl line (its tree scored): written at once, or with
+        --reconstruct once its points' scores are in (:meth:`_line_done`), so that each frame
+        has one line that says what it got."""
+        if self.points_mode == "off":
+            self._write_line(line)
+            return
+        scores = self.points_scores.pop(t, None)
+        if scores is not None or t in self.points_done:
+            self._write_line({**line, "reconstruction": scores})
+            return
+        self.lines_awaiting[t] = line
+        while len(self.lines_awaiting) > OBSERVED_MAX:  # fixed memory: written without points
+            self._write_line({**self.lines_awaiting.popitem(last=False)[1],
+                              "reconstruction": None})
+
+    def _forget_points(self, t: int) -> None:
+        """Frame ``t`` is tallied (it left the sim's ring, or the take ended): its points are
+        not awaited any more (they would be unexpected, as a tree is), and its line, if it still
+        waits for them, is written without."""
+        self.points_wanted.pop(t, None)
+        self._line_done(t, None)
+
+    def _line_done(self, t: int, scores: dict[str, Any] | None) -> None:
+        """Frame ``t``'s points scored (``scores``: the tree's :func:`score_summary`), or given
+        up (None): its line is written, or the scores wait for it."""
+        line = self.lines_awaiting.pop(t, None)
+        if line is not None:
+            self._write_line({**line, "reconstruction": scores})
+        elif scores is not None:
+            self.points_scores[t] = scores
+            while len(self.points_scores) > OBSERVED_MAX:
+                self.points_scores.popitem(last=False)
+        else:
+            self.points_scores.pop(t, None)
+
+    def _write_line(self, line: dict[str, Any]) -> None:
+        if self.frames_file is not None:
+            self.frames_file.write(json.dumps(line) + "\n")
 
     def _offer_scene(self, scene: tuple[Any, ...]) -> None:
         """Frame ``scene[0]``'s scene (tree in) for a view (``self.scene``, the newest): at once,
@@ -124,6 +171,7 @@ class TakePoints:
         sc = score_points(msg["points"], truth, able, self.params.marker_radius)
         assigned = sc["assigned"]
         tree = score_summary(sc, msg["ray_tests"], int(msg["reconstruct_ms"] * 1e6))
+        self._line_done(t, {"tree": dict(tree), "all_pairs": None, "oracle": None})
         tree["by_level"] = []  # the points message carries the last level's points only
         self.points_mean.add({"mode": msg["mode"], "tree": tree, "all_pairs": {}, "oracle": {}})
         if self.c3d is not None:

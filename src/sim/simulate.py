@@ -340,6 +340,13 @@ def summarise_run(params: RunParams, n_cameras: int,
     return out
 
 
+def frame_reconstruction(rec: dict[str, Any]) -> dict[str, Any]:
+    """One frame's ``reconstruction`` in a run's ``frames``: :func:`sim.reconstruct.reconstruct_frame`'s
+    {"tree" (with "by_level"), "all_pairs", "oracle"} scores, without its points."""
+    from sim.reconstruct import PARTS
+    return {part: rec[part] for part in PARTS}
+
+
 def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = None,
                    save_trees: bool = False, compute_ns: dict[str, int] | None = None,
                    reconstruct: str | None = None,
@@ -350,7 +357,8 @@ def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = N
     :func:`combo_frames`. Adds ``identification``: blob → marker precision and recall against the
     truth, overall and per camera (:func:`sim.evaluate.identification_summary`). With
     ``reconstruct`` (a mode of :func:`simulate_frames`) adds ``reconstruction``: the per-frame
-    means of :class:`sim.reconstruct.ReconstructionMean`. ``on_points(points)``, given, gets
+    means of :class:`sim.reconstruct.ReconstructionMean`, and each entry of ``frames`` its own
+    (:func:`frame_reconstruction`). ``on_points(points)``, given, gets
     each frame's :attr:`FrameResult.points` in frame order (a C3D writer); they are not kept."""
     rig = make_rig(params)
     results = []
@@ -374,6 +382,8 @@ def run_simulation(params: RunParams, on_frame: Callable[[int], None] | None = N
             for r in results:
                 acc.add(r.reconstruction)
             out["reconstruction"] = acc.mean()
+            for entry, r in zip(out.get("frames", ()), results, strict=False):
+                entry["reconstruction"] = frame_reconstruction(r.reconstruction)
     if save_trees:
         out["trees"] = [r.tree for r in results]
     return out

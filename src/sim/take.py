@@ -117,17 +117,17 @@ class TakeReport:
 
     def _scored(self, t: int, evaluation: dict[str, Any], outcome: dict[str, Any]) -> None:
         self.scores.add(evaluation)
-        if self.frames_file is not None:
-            self.frames_file.write(json.dumps({"frame": t, **outcome, **evaluation}) + "\n")
+        self._frame_line(t, {"frame": t, **outcome, **evaluation})
 
     def _tally_until(self, last: int) -> None:
         """Tally every frame up to ``last`` (in order) and forget what the sim held of it: a
-        tree that comes after this is not awaited any more."""
+        tree, or points, that come after this are not awaited any more."""
         for f in range(self.tally.next, min(last, self.params.frames - 1) + 1):
             if self.ring.has(f):
                 self.observed.pop(f, None)
                 self.in_flight.discard(f)
                 rx = int(self.tree_rx[f])
+                self._forget_points(f)
                 self.tally.add(f, int(self.pub[f]), int(self.due[f]), rx, int(self.partial[f]),
                                int(self.points_rx[f]))
                 if rx == 0 and self.frames_file is not None and not self.floor:

@@ -268,7 +268,8 @@ def check_launch(args: argparse.Namespace) -> LaunchPlan:
     history = getattr(args, "history", profiling.DEFAULT_HISTORY)
     need = _check_launch_memory(params, n, n_vox, present, k, history,
                                 getattr(args, "reconstruct", "off") != "off")
-    _check_take_length(params.frames, n, args.rate, args.pace, out, getattr(args, "save_trees", False))
+    _check_take_length(params.frames, n, args.rate, args.pace, out, getattr(args, "save_trees", False),
+                       getattr(args, "reconstruct", "off") != "off")
     spec = run_spec(args, run, replace(params, cameras=n), present, budget)
     auth_dir = getattr(args, "auth_dir", None)
     auth = None if auth_dir is None else check_auth_dir(auth_dir, run, groups)
@@ -297,23 +298,26 @@ def run_spec(args: argparse.Namespace, run: str, params: RunParams, present: lis
 MAX_TAKE_S = 7 * 24 * 3600.0  # a real-time take longer than a week is a typo, not a take
 
 
-def take_file_bytes(frames: int, n_cameras: int, save_trees: bool) -> int:
+def take_file_bytes(frames: int, n_cameras: int, save_trees: bool,
+                    reconstruct: bool = False) -> int:
     """Bytes the sim's per-frame files take (one frames.jsonl line a frame, about 1 kB at N = 20:
-    the per-level scores and the missing cameras; trees.jsonl about 80 B per camera a frame)."""
+    the per-level scores and the missing cameras, and with ``reconstruct`` its points' scores,
+    about 200 B; trees.jsonl about 80 B per camera a frame)."""
     levels = math.ceil(math.log2(max(2, n_cameras))) + 1
-    line = 256 + 160 * levels + 8 * n_cameras + (80 * n_cameras if save_trees else 0)
+    line = 256 + 160 * levels + 8 * n_cameras + (80 * n_cameras if save_trees else 0) \
+        + (256 if reconstruct else 0)
     return int(frames) * line
 
 
 def _check_take_length(frames: int, n: int, rate: float | str, pace: str, out: Path,
-                       save_trees: bool) -> None:
+                       save_trees: bool, reconstruct: bool = False) -> None:
     """Refuse a take whose real-time length or per-frame files could not be what was meant."""
     if pace == "realtime" and isinstance(rate, int | float) and frames / rate > MAX_TAKE_S:
         raise InputError(f"--frames {frames} at {rate:g} Hz is a take of {frames / rate / 86400:.3g} "
                          f"days (at most {MAX_TAKE_S / 86400:g}): use fewer --frames")
     where = next((p for p in (out, *out.resolve().parents) if p.exists()), Path("."))
     disk = shutil.disk_usage(where)
-    need = take_file_bytes(frames, n, save_trees)
+    need = take_file_bytes(frames, n, save_trees, reconstruct)
     free = disk.free
     if disk.total and need > free:  # (no size at all: no real file system; creating --out tells)
         raise InputError(f"--frames {frames}: the take's per-frame files need ~{need / GIB:.3g} GiB, "
