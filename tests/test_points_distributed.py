@@ -242,8 +242,8 @@ def _in_session(sid: int) -> list[int]:
 async def test_a_real_time_take_counts_each_frames_points_from_its_first_frame(tmp_path: Path) -> None:
     """Paced by the clock, at a rate the matching keeps up with (5 Hz, 12 frames of 5 cameras):
     every frame is kept with its points, counted per frame (raw points_rx_ns: after its tree),
-    and none of the first frames is skipped: frame 0's points, whose first scoring imports
-    about 0.7 s of scipy in the sim, are paid before the clock starts, as its tree is."""
+    and none of the first frames is skipped: frame 0's points (a first matching's and scoring's
+    one-off costs) are paid before the clock starts, as its tree is."""
     code, out, err = await launch(tmp_path, *RUN_ARGS, "--pace", "realtime", "--rate", "5",
                                   "--budget-ms", "1000", "--reconstruct", "geometry")
     assert code == 0, err

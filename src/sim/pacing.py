@@ -226,7 +226,8 @@ class Pacing:
             # Past its wait the coordinator's deadline for it is long gone: frame 0 no longer
             # holds a place in flight (a tree that still comes is scored, late).
             self.in_flight.discard(0)
-            # With points: once they are scored (the first scoring's imports, outside the clock).
+            # With points: once they are in and scored (a first matching's one-off costs, outside
+            # the clock).
             if not self.tree_rx[0] or points:
                 return self.clock.now_ns()
             return int(self.tree_rx[0])

@@ -34,7 +34,7 @@ import numpy as np
 from camsel import wire
 from sim.c3d import RunC3D, marker_labels
 from sim.pacing import OBSERVED_MAX
-from sim.reconstruct import ReconstructionMean, score_points, score_summary
+from sim.reconstruct import ReconstructionMean, load_scoring, score_points, score_summary
 
 POINTS_IDLE_S = 0.5  # real time, the take's end: no points for this long, none is coming
 SCENES_AWAITING = 16  # frames whose scene waits for their points (a view's scene, --reconstruct)
@@ -118,6 +118,7 @@ class TakePoints:
     def _subscribe_points(self) -> None:
         if self.points_mode == "off":
             return
+        load_scoring()  # before the take's frames, not under the first one's points
         if self.outputs.result is not None:
             p = self.params
             labels = None

@@ -246,6 +246,13 @@ def oracle(rays: Rays, truth: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarra
 
 # ---------------------------------------------------------------------------------- scores
 
+def load_scoring() -> None:
+    """Import what :func:`score_points` needs (scipy: ~0.7 s), for a process that scores points
+    every frame to pay it while it starts rather than under its first frame."""
+    import scipy.optimize  # noqa: F401
+    import scipy.spatial  # noqa: F401
+
+
 def score_points(points: np.ndarray, truth: np.ndarray, reconstructable: np.ndarray,
                  tol: float = TP_TOLERANCE) -> dict[str, Any]:
     """Scores of points (P, 3) against true markers ``truth`` (M, 3; NaN rows absent) (module
