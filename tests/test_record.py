@@ -72,8 +72,16 @@ def test_the_recording_holds_the_run(sim_run: Path, capsys: pytest.CaptureFixtur
         rebuilt = data["/world/markers/reconstructed"][t][0]
         assert np.allclose(np.reshape(rebuilt["Points3D:positions"], (-1, 3)), xyz[have],
                            atol=1e-6)
-        assert rebuilt["Points3D:labels"] == [lb for lb, h in zip(
-            c3d["parameters"]["POINT"]["LABELS"]["value"], have, strict=True) if h]
+        labels = c3d["parameters"]["POINT"]["LABELS"]["value"]
+        assert rebuilt["Points3D:labels"] == [lb for lb, h in zip(labels, have, strict=True) if h]
+        # The frame's scores, per frame: its true positives fill the true markers' slots of
+        # markers.c3d (the first 30), its ghosts the GHOST_ slots.
+        def score(key: str, t: int = t) -> float:
+            return np.ravel(data[f"/metrics/points/{key}"][t][0]["Scalars:scalars"])[0]
+        assert score("true_positives") == have[:30].sum() > 0
+        assert score("ghosts") == sum(h for lb, h in zip(labels, have, strict=True)
+                                      if lb.startswith("GHOST_"))
+        assert score("missed") == results["frames"][t]["reconstruction"]["tree"]["missed"]
     # One line per merge of two groups: level 0's pairs join camera centres.
     tree0 = results["trees"][0]["levels"][0]
     pairs = [g["cameras"] for g in tree0 if len(g["children"]) == 2]

@@ -34,6 +34,7 @@ from camsel.errors import InputError
 from camsel.geometry import Rig
 
 APP_ID = "camsel"
+POINT_SCORES = ("true_positives", "ghosts", "missed", "rms_mm")  # logged per frame, as scored
 KEPT = ("kept", None)  # outcomes that count as kept (None: an offline frame, which always is)
 
 
@@ -224,3 +225,8 @@ def _log_frame(rec: Any, rr: Any, rig: Rig, names: list[str], frame: Any,
     for lv in line.get("levels", []):
         rec.log(f"metrics/reconstructed/level_{lv['level']}",
                 rr.Scalars(float(lv.get("cumulative_share", 0.0))))
+    scored = (line.get("reconstruction") or {}).get("tree")  # this frame's 3D points, scored
+    if isinstance(scored, dict):
+        for key in POINT_SCORES:
+            if isinstance(scored.get(key), int | float):
+                rec.log(f"metrics/points/{key}", rr.Scalars(float(scored[key])))
