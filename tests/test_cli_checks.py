@@ -95,6 +95,8 @@ BAD_LAUNCH = [
     (["--deadline-ms", "6000"], "--deadline-ms"),
     (["--table-wait-ms", "4500"], "--table-wait-ms"),  # default deadline 0.85 × 5000 ms
     (["--markers", "1e9"], "--markers"),
+    (["--points-workers", "x"], "--points-workers"),
+    (["--points-workers", "70"], "points_workers must be auto or an integer from 0 to 64"),
     # A take's length: a week of real time at most, and per-frame files that fit on the disk.
     (["--pace", "realtime", "--rate", "120", "--frames", "1e12"], "--frames"),
     (["--frames", "1e15"], "--frames"),

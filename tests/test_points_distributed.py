@@ -115,14 +115,29 @@ def test_run_spec_checks_reconstruct() -> None:
                       (replace(spec, baseline_frames=-1), "baseline_frames must be an integer"),
                       (replace(spec, baseline_frames=2.5), "baseline_frames must be an integer"),
                       (replace(spec, baseline_frames=1001), "from 0 to 1000"),
-                      (replace(spec, points_workers=-1), "points_workers must be an integer"),
+                      (replace(spec, points_workers=-1), "points_workers must be auto or an"),
                       (replace(spec, points_workers=65), "points_workers .* from 0 to 64"),
-                      (replace(spec, points_workers=True), "points_workers must be an integer")):
+                      (replace(spec, points_workers=True), "points_workers must be auto or an"),
+                      (replace(spec, points_workers="all"), "points_workers must be auto or an")):
         with pytest.raises(InputError, match=text):
             bad.check()
     assert RunSpec.from_dict(spec.to_dict()).reconstruct == "geometry"
     assert RunSpec.from_dict(replace(spec, baseline_frames=0).to_dict()).baseline_frames == 0
     assert RunSpec.from_dict(replace(spec, points_workers=3).to_dict()).points_workers == 3
+    assert RunSpec.from_dict(spec.to_dict()).points_workers == "auto"  # the default
+
+
+def test_auto_points_workers_is_a_process_per_core_in_real_time_only() -> None:
+    """``auto``: one thread where one frame is in flight (lock-step) or one core is all there is;
+    in real time a process per core, at most AUTO_POINTS_WORKERS; a number is itself."""
+    from camsel.runspec import AUTO_POINTS_WORKERS, points_workers_for
+    assert AUTO_POINTS_WORKERS == 4
+    got = {(pace, c): points_workers_for("auto", pace, c)
+           for pace in ("realtime", "lockstep") for c in (1, 2, 3, 16)}
+    assert got == {("realtime", 1): 0, ("realtime", 2): 2, ("realtime", 3): 3,
+                   ("realtime", 16): 4, ("lockstep", 1): 0, ("lockstep", 2): 0,
+                   ("lockstep", 3): 0, ("lockstep", 16): 0}
+    assert points_workers_for(0, "realtime", 16) == 0 and points_workers_for(3, "lockstep", 1) == 3
 
 
 # -------------------------------------------------------------------------------- integration
@@ -260,6 +275,13 @@ async def test_a_real_time_take_counts_each_frames_points_from_its_first_frame(t
     assert pts["n"] == trees["n"] == FRAMES
     assert all(pts[k] > trees[k] for k in ("p50_us", "p95_us", "p99_us", "max_us")), (pts, trees)
     assert f"3D points: in at the sim p50 {ms_text(pts['p50_us'])} ms, p99 " in out
+    # --points-workers auto, in real time: a matching process per core (at most 4) on 2 or more.
+    from camsel.process import cores
+    where = (f"{min(cores(), 4)} matching processes of the coordinator" if cores() >= 2 else
+             "the coordinator's matching thread")
+    assert f"; {where}, --points-workers auto)" in out, out
+    log = (tmp_path / "logs" / "coordinator.log").read_text()
+    assert (f"matching in {min(cores(), 4)} processes of its own" in log) == (cores() >= 2), log
     assert f"with their 3D points: {FRAMES} of the kept frames (100.0 % of the take)" in out
     assert full["reconstruction"]["frames"] == FRAMES
     assert full["reconstruction"]["frames_without_points"] == 0

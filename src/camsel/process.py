@@ -142,6 +142,14 @@ def parse_ids(text: str, n_cameras: int | None = None) -> list[int]:
     return sorted(ids)
 
 
+def cores() -> int:
+    """CPU cores this process may run on (its affinity: a container's or taskset's share)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
 def cpu_seconds() -> float:
     """User + system CPU seconds of this process so far."""
     r = resource.getrusage(resource.RUSAGE_SELF)

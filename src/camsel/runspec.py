@@ -55,6 +55,10 @@ DEFAULT_STARTUP_TIMEOUT_S = 180.0
 DEFAULT_TREE_TIMEOUT_S = 25.0
 MAX_BASELINE_FRAMES = 1000  # their frames (images, truth) stay in RAM until the take ends
 MAX_POINTS_WORKERS = 64  # matching processes of the coordinator (--reconstruct)
+# points_workers "auto" in real time: a process per core, at most this many. Measured on 2 cores
+# (N = 20, M = 300, bench/README.md): every frame got its points up to 36 Hz with the thread or
+# one process, 50 Hz with two.
+AUTO_POINTS_WORKERS = 4
 _W = WorldConfig()
 
 
@@ -147,7 +151,8 @@ class RunSpec:
     M = 300, and is not run on a frame where it would take over
     :data:`sim.reconstruct.ALL_PAIRS_MAX_S`). points_workers : with reconstruct, where the
     coordinator matches: 0, one thread of its own process (one frame at a time, one core at
-    most); P ≥ 1, P processes of its own, up to P frames at a time (the same points).
+    most); P ≥ 1, P processes of its own, up to P frames at a time (the same points); ``"auto"``
+    (the default), what :func:`points_workers_for` gives on the coordinator's host.
     """
 
     run: str
@@ -169,7 +174,7 @@ class RunSpec:
     tree_timeout_s: float = DEFAULT_TREE_TIMEOUT_S
     reconstruct: str = "off"
     baseline_frames: int = DEFAULT_BASELINE_FRAMES
-    points_workers: int = 0
+    points_workers: int | str = "auto"
     outputs: Outputs = field(default_factory=Outputs)
     token: str | None = field(default_factory=lambda: secrets.token_hex(16), compare=False)
 
@@ -385,8 +390,9 @@ def _check_values(s: RunSpec, source: str) -> None:
     if not (_is_int(s.baseline_frames) and 0 <= s.baseline_frames <= MAX_BASELINE_FRAMES):
         fail(f"baseline_frames must be an integer from 0 to {MAX_BASELINE_FRAMES}, "
              f"got {s.baseline_frames!r}")
-    if not (_is_int(s.points_workers) and 0 <= s.points_workers <= MAX_POINTS_WORKERS):
-        fail(f"points_workers must be an integer from 0 to {MAX_POINTS_WORKERS}, "
+    if s.points_workers != "auto" and not (_is_int(s.points_workers)
+                                           and 0 <= s.points_workers <= MAX_POINTS_WORKERS):
+        fail(f"points_workers must be auto or an integer from 0 to {MAX_POINTS_WORKERS}, "
              f"got {s.points_workers!r}")
     for name, v, hi in (("per_process", s.per_process, None), ("history", s.history, 10_000_000)):
         if not (_is_int(v) and v >= 1 and (hi is None or v <= hi)):
@@ -405,3 +411,16 @@ def _check_values(s: RunSpec, source: str) -> None:
     if s.exchange == "forward" and s.relay_wait_ms is not None and s.relay_wait_ms >= wait:
         fail(f"relay_wait_ms ({s.relay_wait_ms:g}) must be below the cameras' table wait "
              f"({wait:g} ms): a bundle sent after it is never used")
+
+
+def points_workers_for(value: int | str, pace: str, cores: int) -> int:
+    """The coordinator's matching processes for the run spec's ``points_workers`` on a host of
+    ``cores`` cores: a number is itself; ``"auto"`` is 0 (one thread) in lock-step, where one
+    frame is in flight at a time, or on one core, and else one process per core, at most
+    :data:`AUTO_POINTS_WORKERS`: in real time one thread caps the frames that get their points
+    at what one core matches."""
+    if value != "auto":
+        return int(value)
+    if pace != "realtime" or cores < 2:
+        return 0
+    return min(int(cores), AUTO_POINTS_WORKERS)

@@ -28,7 +28,9 @@ import numpy as np
 
 from camsel import wire
 from camsel.geometry import Rig
+from camsel.process import cores
 from camsel.rays import back_project, point_residuals
+from camsel.runspec import points_workers_for
 from coordinator.frames import row_deadline, run_due
 from coordinator.reconstruct import Reconstruction, reconstruct_tree
 
@@ -69,8 +71,9 @@ def points_config(spec: Any, rig: Rig) -> PointsConfig | None:
     if spec.reconstruct == "off":
         return None
     p = spec.params
+    workers = points_workers_for(spec.points_workers, spec.pace, cores())
     return PointsConfig(rig, spec.reconstruct, p.rays, p.pixel_noise, p.marker_radius, spec.pace,
-                        spec.points_workers)
+                        workers)
 
 
 def frame_points(cfg: PointsConfig, blobs: dict[int, tuple[np.ndarray, np.ndarray | None]],

@@ -1,12 +1,14 @@
 """Where the coordinator matches each frame's rays (``points_workers`` of the run spec; SPEC §9b).
 
-``0`` (the default): one thread of the coordinator's own process, one frame at a time. Its
+``0``: one thread of the coordinator's own process, one frame at a time. Its
 matching shares the interpreter with the coordinator's handlers and runs on one core at most, so
 one core caps the rate at which every frame gets its points (at N = 20, M = 300, ~40 ms a
 frame: ~24 Hz). ``P ≥ 1``: P processes of the coordinator's own, started (``spawn``: the
 coordinator has Zenoh's threads, which a fork would not carry; each re-imports the coordinator's
 main module, which every camsel entry point guards) and warmed up before any frame, up to P
-frames at a time; their CPU is counted as the coordinator's. Either way the points of a frame
+frames at a time; their CPU is counted as the coordinator's. The run spec's default, ``auto``,
+is one process per core of the coordinator's host in real time and the thread in lock-step
+(:func:`camsel.runspec.points_workers_for`). Either way the points of a frame
 are :func:`points_fields`' on the same inputs, bit for bit, and they are handed on in the order
 the frames were taken.
 """
@@ -92,6 +94,8 @@ class PointsPool:
                                cfg.workers, exc)
                 self.pool.shutdown(wait=True, cancel_futures=True)
                 self.pool = None
+            else:
+                self.log.info("matching in %d processes of its own", cfg.workers)
 
     def _submit(self, tree: dict[str, Any], blobs: Blobs) -> Future:
         if self.pool is not None:

@@ -41,7 +41,6 @@ import argparse
 import copy
 import json
 import math
-import os
 import platform
 import signal
 import sys
@@ -57,6 +56,8 @@ import numpy as np
 
 from camsel import profiling
 from camsel.errors import InputError
+from camsel.process import cores
+from camsel.runspec import points_workers_for
 from camsel_cli.commands import launch as launch_cmd
 from camsel_cli.commands import profile
 from camsel_cli.commands._checks import check_launch
@@ -203,14 +204,6 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown CPU"
-
-
-def cores() -> int:
-    """CPU cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
 
 
 def _why(exc: BaseException) -> str:
@@ -440,7 +433,8 @@ def summary(found: Found, plan: Any, args: argparse.Namespace, budget_s: float, 
                    "processes": len(plan.groups), "exchange": args.exchange, "cap": plan.params.cap,
                    "cost": plan.params.cost, "budget_ms": args.budget_ms,
                    "reconstruct": plan.spec.reconstruct,
-                   "points_workers": plan.spec.points_workers},
+                   "points_workers": points_workers_for(plan.spec.points_workers, "realtime",
+                                                        cores())},
         "machine": {"cores": cores(), "cpu": cpu_model(), "date": time.strftime("%Y-%m-%d %H:%M")},
     }
     doc["suggestions"] = suggestions(doc, _degree(plan) if n > 1 else None)
@@ -475,7 +469,8 @@ def suggestions(doc: dict[str, Any], degree: float | None) -> list[str]:
                    "trees: another configuration)")
     coord, mode = cpu.get("coordinator", 0.0), cfg.get("reconstruct", "off")
     busy = coord * (rate or 0.0) / 1e3  # cores the coordinator used at the rate
-    if mode != "off" and cfg.get("points_workers", 0) == 0 and busy >= 0.6:
+    if mode != "off" and cfg.get("points_workers", 0) == 0 and busy >= 0.6 \
+            and doc.get("machine", {}).get("cores", 2) >= 2:
         out.append(f"--points-workers 2: the coordinator matches one frame at a time in one "
                    f"thread, and used {busy:.2f} of a core at {rate:g} Hz ({coord:.1f} ms CPU a "
                    "frame); P processes of its own match up to P frames at a time, on other "

@@ -62,13 +62,16 @@ from camsel.drops import drops_by_cause
 from camsel.errors import InputError
 from camsel.files import write_atomic
 from camsel.geometry import Rig, listed
+from camsel.process import cores
 from camsel.rigio import rig_from_dict, rig_to_dict, save_rig
 from camsel.runspec import (
+    AUTO_POINTS_WORKERS,
     DEFAULT_BASELINE_FRAMES,
     DEFAULT_STARTUP_TIMEOUT_S,
     DEFAULT_TREE_TIMEOUT_S,
     FILE_NAME,
     RECONSTRUCT,
+    points_workers_for,
 )
 from camsel.runtime import LINK_LOST, PARENT_ENV, Presence
 from camsel.spawner import Forked, Spawner
@@ -104,14 +107,21 @@ SIMULATE_KEYS = ("params", "reconstructable", "levels", "all_pairs_ray_compariso
 AUTO = "auto"  # --rate auto: the capacity search's rate (camsel_cli.commands.capacity.choose_rate)
 
 
-def _rate_or_auto(text: str) -> float | str:
-    """argparse type of launch's --rate: a number of Hz, or ``auto``."""
-    if text.strip().lower() == AUTO:
-        return AUTO
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of Hz or 'auto', got {text!r}") from None
+def _or_auto(convert: Any, what: str) -> Any:
+    """An argparse type: ``auto``, or ``convert(text)`` (``what``: what a number stands for)."""
+    def parse(text: str) -> Any:
+        if text.strip().lower() == AUTO:
+            return AUTO
+        try:
+            return convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number of {what} or 'auto', got "
+                                             f"{text!r}") from None
+    return parse
+
+
+_rate_or_auto = _or_auto(float, "Hz")  # --rate
+_workers_or_auto = _or_auto(int, "processes")  # --points-workers
 
 
 def _rate_takes_auto(p: argparse.ArgumentParser) -> None:
@@ -207,11 +217,14 @@ def _add_reconstruct_arguments(g: Any) -> None:
                         "level as `camsel simulate` does; all pairs takes ~0.2 s a frame at N = 20, "
                         "M = 300, growing as cameras³ × markers: not run where over 30 s a frame "
                         "(N = 100, M = 300: ~25 s) nor past 120 s in all")
-    g.add_argument("--points-workers", type=int, default=0, metavar="P",
+    g.add_argument("--points-workers", type=_workers_or_auto, default=AUTO, metavar="P",
                    help="with --reconstruct: the coordinator matches in P processes of its own, up "
                         "to P frames at a time (the same points; each process imports numpy at "
-                        "start-up, ~0.5 s); default 0: one thread of the coordinator, one frame at "
-                        "a time, so one core caps the rate whose frames all get their points")
+                        "start-up, ~0.5 s); 0: one thread of the coordinator, one frame at a time, "
+                        "so one core caps the rate whose frames all get their points; default "
+                        f"auto: in real time one process per core of the coordinator's host, at "
+                        f"most {AUTO_POINTS_WORKERS} (2 cores here: every frame got its points up to "
+                        "50 Hz at N = 20, M = 300, against 36 Hz with the thread), in lock-step 0")
 
 
 def _add_timing_arguments(g: Any) -> None:
@@ -934,10 +947,14 @@ def _take(args: argparse.Namespace) -> int:
           f"{lat['sustained_rate_hz']} Hz, clock {lat['clock']}):")
     print(profiling.format_latency(lat))
     print(profiling.format_take(lat["take"], lat["budget_ms"]))  # the take's one summary
+    workers = points_workers_for(getattr(args, "points_workers", 0), args.pace, cores())
     if lat.get("points_round_trip", {}).get("n"):
         pr = lat["points_round_trip"]
+        where = (f"{workers} matching processes of the coordinator" if workers else
+                 "the coordinator's matching thread")
         print(f"3D points: in at the sim p50 {profiling.ms_text(pr['p50_us'])} ms, p99 "
-              f"{profiling.ms_text(pr['p99_us'])} ms after their frame went out ({pr['n']} frames)")
+              f"{profiling.ms_text(pr['p99_us'])} ms after their frame went out ({pr['n']} frames; "
+              f"{where}, --points-workers {getattr(args, 'points_workers', 0)})")
     if lat["pace"] == "realtime":
         print(profiling.format_period(lat["frames"], 1e3 / lat["rate_hz"]))
     print(profiling.format_split(lat["box"]))
@@ -956,8 +973,7 @@ def _take(args: argparse.Namespace) -> int:
     if faults:
         print(faults)
     rec = result.get("reconstruction") or {}
-    warning = overload_warning(lat, (rec.get("tree") or {}).get("ms"),
-                               getattr(args, "points_workers", 0))
+    warning = overload_warning(lat, (rec.get("tree") or {}).get("ms"), workers)
     if warning:
         print(warning)
     print(written_line(Path(args.out)))
