@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import html
 import json
 import re
 from pathlib import Path
@@ -131,6 +132,17 @@ def test_simulate_report_draws_the_points_over_the_truth(tmp_path: Path) -> None
     assert not [c for c in cells if c in ("None", "True", "False", "null", "nan")
                 or c.startswith(("{", "["))], cells
     assert "by_level" not in re.sub(r"<script\b[^>]*>.*?</script>", "", page, flags=re.S)
+    # The chosen frame's own scores, in the same grid: its entry of results.json's frames.
+    shown = int(re.search(r"<h3>frame (\d+)</h3>", page).group(1))
+    table = re.search(r'<table id="frame-reconstruction-table">(.*?)</table>', page, re.S).group(1)
+    cells = [re.sub(r"<[^>]+>", "", c).strip() for c in re.findall(r"<t[dh][^>]*>(.*?)</t[dh]>",
+                                                                   table, re.S)]
+    own = results["frames"][shown]["reconstruction"]
+    for part, name in (("tree", "tree"), ("all_pairs", "all pairs"), ("oracle", "oracle")):
+        row = cells[cells.index(name) + 1:cells.index(name) + 10]
+        assert [int(row[i]) for i in range(5)] == [own[part][k] for k in (
+            "points", "true_positives", "ghosts", "duplicates", "missed")], (part, row)
+    assert f"Frame {shown}'s own reconstruction" in html.unescape(page)
     # A run whose frame cannot be made again (another seed) counts every present marker as owed.
     results["params"]["seed"] = 12345
     rig = json.loads((out / "rig.json").read_text())

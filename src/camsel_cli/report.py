@@ -580,14 +580,17 @@ RECON_COLUMNS = (("points", "points"), ("true_positives", "true positives"), ("g
                  ("p95_mm", "p95"), ("ray_tests", "ray tests"), ("ms", "time"))
 
 
-def reconstruction_table(rec: Any, rays: int, distributed: bool) -> dict[str, Any] | None:
+def reconstruction_table(rec: Any, rays: int, distributed: bool,
+                         frame: int | None = None) -> dict[str, Any] | None:
     """results.json's ``reconstruction`` (per-frame means) as a grid: the tree after each of its
     levels, the tree, all pairs and the oracle; a part the run did not measure (a distributed
     take's baselines) says so. "rest": its other keys as key/value rows. None without a
-    reconstruction."""
+    reconstruction. ``frame``: ``rec`` is that frame's own (its entry of ``frames``)."""
     if not isinstance(rec, dict) or not isinstance(rec.get("tree"), dict):
         return None
     unmeasured = "not measured in a distributed take" if distributed else "not measured"
+    if frame is not None and distributed:
+        unmeasured = "run after the take on sampled frames: in the means only"
     parts = [(f"tree, after level {lv.get('level')}", lv) for lv in rec["tree"].get("by_level") or []
              if isinstance(lv, dict)]
     parts += [(name, rec.get(k)) for k, name in RECON_PARTS]
@@ -605,8 +608,9 @@ def reconstruction_table(rec: Any, rays: int, distributed: bool) -> dict[str, An
     frames = rec.get("frames")
     skipped = rec.get("frames_without_points")
     mode = str(rec.get("mode") or "").strip()
-    note = ("The take's reconstruction" + (f" ({mode} matching)" if mode else "") + ", per-frame means"
-            + (f" over {cell_text(frames)} frames" if isinstance(frames, (int, float)) else "")
+    whose = (f"Frame {frame}'s own reconstruction" if frame is not None else
+             "The take's reconstruction" + (f" ({mode} matching)" if mode else "") + ", per-frame means")
+    note = (whose + (f" over {cell_text(frames)} frames" if isinstance(frames, (int, float)) else "")
             + f". points: built from ≥ {rays} rays; true positives: within the marker radius of "
               "a true marker, one to one; ghosts: no true marker that near; duplicates: a second "
               f"point of one marker; missed: markers seen by ≥ {rays} cameras that no point "
@@ -984,7 +988,8 @@ def _extra_sections(results: dict[str, Any], frame: int, skip: tuple[str, ...] =
     ev = _frame_eval(results, frame)
     if ev:
         out.append({"title": f"frame {frame}", "note": "this frame's own scores (its levels in the "
-                                                       "plots above)", "rows": rows_of(ev, skip=("levels",))})
+                                                       "plots above, its 3D points' under theirs)",
+                    "rows": rows_of(ev, skip=("levels", "reconstruction"))})
     return out
 
 
@@ -1025,8 +1030,10 @@ def build_html(results: dict[str, Any], rig: dict[str, Any], view: dict[str, Any
     tree = view["tree"] if view else (trees[0] if trees else None)
     rays = int(params.get("rays", 2))
     figs = {"scene": scene_figure(rig, tree, view, rays)}
-    recon = reconstruction_table(results.get("reconstruction"), rays,
-                                 isinstance(results.get("run"), dict))
+    distributed = isinstance(results.get("run"), dict)
+    recon = reconstruction_table(results.get("reconstruction"), rays, distributed)
+    frame_recon = reconstruction_table((_frame_eval(results, frame) or {}).get("reconstruction"),
+                                       rays, distributed, frame=frame)
     if points is not None:
         figs["points"] = points_figure(points)
     lat = results.get("latency") or {}
@@ -1045,7 +1052,7 @@ def build_html(results: dict[str, Any], rig: dict[str, Any], view: dict[str, Any
         levels=_level_table(results), frame=frame,
         tree_source="" if view is None else f" ({view['tree_source']})",
         tree=Markup(tree_svg(tree, names)), level_figs=list(level_figs), latency_figs=list(latency_figs),
-        latency_wide=bool(lat.get("stages")), figs=figs, recon=recon,
+        latency_wide=bool(lat.get("stages")), figs=figs, recon=recon, frame_recon=frame_recon,
         points_caption=None if points is None else points_caption(points, rays),
         extra=_extra_sections(results, frame, ("reconstruction",) if recon else ()))
 
