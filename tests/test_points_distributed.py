@@ -537,6 +537,25 @@ def test_a_views_scene_is_the_newest_frame_that_has_its_points(tmp_path: Path) -
     assert off.s.scene[0] == 2
 
 
+def test_lines_awaiting_their_points_are_bounded(tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """Past the bound of frames awaiting their points, the oldest frame's line is written
+    without them and its points, if they still come, are a counted drop (as after its tally)."""
+    from sim import points as sim_points
+    monkeypatch.setattr(sim_points, "OBSERVED_MAX", 2)
+    h = _HandSim(tmp_path, "geometry", "lockstep", 5, frames_out=str(tmp_path / "b.jsonl"))
+    for t in (1, 2, 3):
+        h.tree_in(t)
+    assert list(h.s.lines_awaiting) == [2, 3]
+    h.points_in(1)
+    assert h.s.drops.count("points/unexpected") == 1
+    h.points_in(2)
+    h.s.frames_file.flush()
+    got = {e["frame"]: e for e in map(json.loads, (tmp_path / "b.jsonl").read_text().splitlines())}
+    assert got[1]["reconstruction"] is None and got[2]["reconstruction"]["tree"]["points"] == 3
+    assert 3 not in got  # still awaiting
+
+
 def test_each_frames_line_says_what_its_points_scored(tmp_path: Path) -> None:
     """With --reconstruct a frame's frames.jsonl line waits for its points and carries their
     scores against the truth (hand-worked: points on three true markers, a point 10 m off), or

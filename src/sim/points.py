@@ -74,9 +74,8 @@ class TakePoints:
             self._write_line({**line, "reconstruction": scores})
             return
         self.lines_awaiting[t] = line
-        while len(self.lines_awaiting) > OBSERVED_MAX:  # fixed memory: written without points
-            self._write_line({**self.lines_awaiting.popitem(last=False)[1],
-                              "reconstruction": None})
+        while len(self.lines_awaiting) > OBSERVED_MAX:  # fixed memory: given up, as at the tally
+            self._forget_points(next(iter(self.lines_awaiting)))
 
     def _forget_points(self, t: int) -> None:
         """Frame ``t`` is tallied (it left the sim's ring, or the take ended): its points are
