@@ -307,6 +307,35 @@ def test_cli_simulate_bad_args_exit_2(argv, capsys):
 
 # --- experiment ------------------------------------------------------------------------------
 
+def test_experiment_match_adds_the_real_reconstruction(tmp_path, capsys):
+    """`camsel experiment --match geometry`: each run's row carries its reconstruction columns
+    (the same on each of its level rows), summary.md its table; --grid variants refuses it."""
+    from camsel_cli.cli import main
+    from sim.experiment import RECON_FIELDS
+
+    out = tmp_path / "exp"
+    assert main(["experiment", "--grid", "small", "--repeats", "1", "--out", str(out),
+                 "--jobs", "1", "--match", "geometry", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["match"] == "geometry"
+    with open(out / "runs.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert set(RECON_FIELDS) <= set(rows[0])
+    runs: dict[tuple, set] = {}
+    for r in rows:
+        key = (r["markers"], r["cameras"], r["rays"], r["cost"], r["first_level"])
+        runs.setdefault(key, set()).add(tuple(r[k] for k in RECON_FIELDS))
+    assert len(runs) == 4 * 12 and all(len(v) == 1 for v in runs.values())
+    for (vals,) in runs.values():
+        row = dict(zip(RECON_FIELDS, vals, strict=True))
+        assert 0 < float(row["tree_true_positives"]) <= float(row["oracle_true_positives"]) + 1e-9
+        assert float(row["tree_ray_tests"]) < float(row["all_pairs_ray_tests"])
+    text = (out / "summary.md").read_text()
+    assert "## Real reconstruction (SPEC §9b)" in text and "real reconstruction (geometry" in text
+    assert main(["experiment", "--grid", "variants", "--small", "--match", "geometry",
+                 "--out", str(tmp_path / "v")]) == 2
+    assert "--match is an option of the grids paper and small" in capsys.readouterr().err
+
+
 def test_experiment_small_end_to_end(tmp_path, capsys):
     from camsel_cli.cli import main
     from sim.experiment import GRIDS

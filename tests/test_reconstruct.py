@@ -394,6 +394,29 @@ def test_simulate_frames_carry_their_own_reconstruction():
         assert rec["oracle"]["true_positives"] >= rec["tree"]["true_positives"]
 
 
+@pytest.mark.parametrize("mode", ["geometry", "identity"])
+def test_an_experiment_cell_reconstructs_as_simulate_does(mode: str):
+    """`camsel experiment --match`: each variant of a world scores its real reconstruction as
+    `camsel simulate --match` scores that run (same world, cost, first level and rays): the
+    tree's points, all pairs and the oracle, every score but the times."""
+    from sim.experiment import WorldTask, run_world
+    task = WorldTask(0, markers=40, cameras=6, repeat=0, seed=4, frames=2,
+                     sigma=RunParams.sigma, match=mode)
+    runs = {(r["rays"], r["cost"], r["first_level"]): r for r in run_world(task)}
+    assert len(runs) == 12
+    for rays, cost, first in ((2, "quantity", "greedy"), (3, "static", "max")):
+        want = run_simulation(RunParams(cameras=6, markers=40, frames=2, seed=4, cost=cost,
+                                        first_level=first, rays=rays),
+                              reconstruct=mode)["reconstruction"]
+        got = runs[(rays, cost, first)]["reconstruction"]
+        assert got["mode"] == mode and got["frames"] == 2
+        for part in ("tree", "all_pairs", "oracle"):
+            keys = [k for k in ("points", "true_positives", "ghosts", "duplicates", "missed",
+                                "rms_mm", "p95_mm", "ray_tests") if k in want[part]]
+            assert {k: got[part][k] for k in keys} == {k: want[part][k] for k in keys}, part
+        assert got["tree"]["true_positives"] > 0
+
+
 def test_the_mean_of_frames_skips_frames_without_an_error():
     def f(tp, rms):
         row = {"points": tp, "true_positives": tp, "ghosts": 0, "duplicates": 0, "missed": 0,

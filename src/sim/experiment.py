@@ -26,7 +26,16 @@ from typing import Any
 import numpy as np
 
 from camsel.config import COSTS, RAYS, REPORT_FIRST_LEVELS
+from camsel.rays import back_project
+from coordinator.reconstruct import reconstruct_tree
 from sim.evaluate import evaluate_tree, present_markers
+from sim.reconstruct import (
+    ReconstructionMean,
+    baselines,
+    frame_labels,
+    score_points,
+    score_summary,
+)
 from sim.simulate import RunParams, average_evaluations, combo_frames, make_rig, make_world
 
 GRIDS: dict[str, dict[str, tuple[int, ...]]] = {
@@ -58,6 +67,10 @@ COMBOS: tuple[tuple[str, str], ...] = tuple((c, f) for c in COSTS
 CSV_FIELDS = ("markers", "cameras", "rays", "cost", "first_level", "repeat", "seed", "level",
               "groups", "merges", "new", "rate", "unmatched", "cumulative_share",
               "ray_comparisons", "reconstructable", "all_pairs_ray_comparisons")
+# With --match: the run's real reconstruction (per-frame means of `reconstruction`), as columns
+# part_score: the tree's points after its last level, all pairs', the oracle's.
+RECON_SCORES = ("points", "true_positives", "ghosts", "missed", "rms_mm", "ray_tests", "ms")
+RECON_FIELDS = tuple(f"{part}_{k}" for part in ("tree", "all_pairs", "oracle") for k in RECON_SCORES)
 
 
 @dataclass(frozen=True)
@@ -76,11 +89,13 @@ class WorldTask:
     markers_loop: bool = False
     markers_rate: float | None = None
     marker_radius: float = RunParams.marker_radius  # m
+    match: str = "off"  # real reconstruction of every variant's tree (geometry | identity)
 
 
 def grid_tasks(grid: str, repeats: int, frames: int, base_seed: int,
                sigma: float = RunParams.sigma, motion: dict[str, Any] | None = None,
-               marker_radius: float = RunParams.marker_radius) -> list[WorldTask]:
+               marker_radius: float = RunParams.marker_radius,
+               match: str = "off") -> list[WorldTask]:
     """The worlds of ``grid`` in output order (markers, cameras, repeat). ``motion``: the
     RunParams fields of a take (``markers`` and ``sigma`` included), replacing the grid's marker
     counts by the take's M."""
@@ -93,7 +108,7 @@ def grid_tasks(grid: str, repeats: int, frames: int, base_seed: int,
         for n in cells["cameras"]:
             for r in range(repeats):
                 tasks.append(WorldTask(len(tasks), m, n, r, base_seed + r, frames, sigma, **motion,
-                                       marker_radius=marker_radius))
+                                       marker_radius=marker_radius, match=match))
     return tasks
 
 
@@ -106,19 +121,50 @@ def run_world(task: WorldTask) -> list[dict[str, Any]]:
     world = make_world(make_rig(params), params.cap)
     evals: dict[tuple[int, str, str], list[dict]] = {(r, c, f): [] for r in RAYS
                                                      for c, f in COMBOS}
-    for frame, out in combo_frames(params, world, COMBOS):
+    recon = {key: ReconstructionMean() for key in evals} if task.match != "off" else None
+    scratch: dict[str, Any] = {}
+    for frame, out in combo_frames(params, world, COMBOS, None, scratch):
         present = present_markers(frame.truth)
         for (c, f), (_, tree) in out.items():
             for r in RAYS:
                 evals[(r, c, f)].append(evaluate_tree(tree, frame.images.observed, r, present))
+        if recon is not None:
+            _reconstruct_variants(params, world.rig, frame, out, scratch.get("overlaps"),
+                                  task.match, recon)
     runs = []
     for (r, c, f), ev in evals.items():
         zero, chances = zero_rate_levels(ev)
-        runs.append({"markers": task.markers, "cameras": task.cameras, "rays": r, "cost": c,
-                     "first_level": f, "repeat": task.repeat, "seed": task.seed,
-                     **average_evaluations(ev),
-                     "zero_rate_levels": zero, "zero_rate_chances": chances})
+        run = {"markers": task.markers, "cameras": task.cameras, "rays": r, "cost": c,
+               "first_level": f, "repeat": task.repeat, "seed": task.seed,
+               **average_evaluations(ev), "zero_rate_levels": zero, "zero_rate_chances": chances}
+        if recon is not None:
+            run["reconstruction"] = recon[(r, c, f)].mean()
+        runs.append(run)
     return runs
+
+
+def _reconstruct_variants(params: RunParams, rig: Any, frame: Any,
+                          out: dict[tuple[str, str], tuple[np.ndarray, dict]], overlaps: Any,
+                          mode: str, recon: dict[tuple[int, str, str], ReconstructionMean]) -> None:
+    """One frame's real reconstruction (SPEC §9b) along every variant's tree, scored as `camsel
+    simulate --match` scores its run's, with all pairs and the oracle of the frame beside each
+    (run once per rays, on the same rays): added to ``recon`` by (rays, cost, first level)."""
+    im = frame.images
+    labels = frame_labels(overlaps, im.offsets) if mode == "identity" else None
+    t0 = time.perf_counter_ns()
+    rays = back_project(rig, im.centroids, im.offsets, params.pixel_noise, params.marker_radius)
+    t_rays = time.perf_counter_ns() - t0
+    for r in RAYS:
+        able = im.observed.sum(axis=0) >= r
+        base = baselines(rays, im, frame.truth, r, mode, labels, params.marker_radius, t_rays)
+        for (c, f), (_, tree) in out.items():
+            t1 = time.perf_counter_ns()
+            rec = reconstruct_tree(rays, tree, r, mode, labels)
+            ns = time.perf_counter_ns() - t1 + t_rays
+            tree_scores = score_summary(score_points(rec.points, frame.truth, able,
+                                                     params.marker_radius),
+                                        sum(lv.ray_tests for lv in rec.levels), ns)
+            recon[(r, c, f)].add({"mode": mode, "tree": {**tree_scores, "by_level": []}, **base})
 
 
 def zero_rate_levels(evaluations: Sequence[dict[str, Any]]) -> tuple[int, int]:
@@ -216,15 +262,25 @@ def write_csv(runs: Sequence[dict[str, Any]], path: Path,
     """DIR/runs.csv: one row per run per level (the run's ``fields`` repeated, None as an empty
     cell); returns the number of rows."""
     n = 0
+    if any("reconstruction" in run for run in runs):
+        fields = (*fields, *RECON_FIELDS)
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(fields)
         for run in runs:
             for lv in run["levels"]:
-                row = {**run, **lv}
+                row = {**run, **lv, **recon_columns(run.get("reconstruction"))}
                 w.writerow(["" if row[k] is None else row[k] for k in fields])
                 n += 1
     return n
+
+
+def recon_columns(rec: dict[str, Any] | None) -> dict[str, Any]:
+    """A run's ``reconstruction`` as its :data:`RECON_FIELDS` columns ({} without)."""
+    if rec is None:
+        return {}
+    return {f"{part}_{k}": (rec.get(part) or {}).get(k) for part in ("tree", "all_pairs", "oracle")
+            for k in RECON_SCORES}
 
 
 def _cell_key(run: dict[str, Any]) -> tuple:
@@ -339,6 +395,17 @@ def findings(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "per_cameras_M": mmid, "per_cameras": per_n}
 
 
+def _rays_tables(cs: dict[tuple, list[dict[str, Any]]], heading: str, head: str, align: str,
+                 row: Callable[..., str]) -> list[str]:
+    """One Markdown table per rays: ``row(markers, cameras, cost, first level, runs)`` of
+    each cell of ``cs`` with those rays."""
+    lines: list[str] = []
+    for r in RAYS:
+        lines += [f"\n{heading} {r} rays\n", head, align]
+        lines += [row(m, n, c, f, rs) for (m, n, rays, c, f), rs in cs.items() if rays == r]
+    return lines
+
+
 def write_summary(runs: Sequence[dict[str, Any]], path: Path, header: str) -> None:
     """DIR/summary.md: mean ± sd over repeats per cell, plus the findings numbers."""
     cs = cells(runs)
@@ -346,27 +413,63 @@ def write_summary(runs: Sequence[dict[str, Any]], path: Path, header: str) -> No
              "Per cell, mean ± sd over repeats. *unmatched per level*: means, level 0 first. "
              "*share L1/L2*: cumulative share of the reconstructable markers after level 1 / 2. "
              "*tree rays*: Σ ray-pair comparisons of the tree; *all-pairs*: Σ_{j<k}|O_j||O_k|.\n"]
-    for r in RAYS:
-        lines += [f"\n## {r} rays\n",
-                  "| markers | cameras | cost | first | reconstr. | unmatched per level | "
-                  "share L1 | share L2 | tree rays | all-pairs | tree/all |",
-                  "|---:|---:|---|---|---:|---|---|---|---|---:|---:|"]
-        for key, rs in cs.items():
-            if key[2] != r:
-                continue
-            m, n, _, c, f = key
-            unm = _level_values(rs, "unmatched").mean(axis=0)
-            tot = _total_rays(rs)
-            allp = np.array([x["all_pairs_ray_comparisons"] for x in rs], dtype=float)
-            rec = np.array([x["reconstructable"] for x in rs], dtype=float)
-            lines.append(
-                f"| {m} | {n} | {c} | {f} | {_msd(rec, '.1f')} | "
+    def row(m: int, n: int, c: str, f: str, rs: list[dict[str, Any]]) -> str:
+        unm = _level_values(rs, "unmatched").mean(axis=0)
+        tot = _total_rays(rs)
+        allp = np.array([x["all_pairs_ray_comparisons"] for x in rs], dtype=float)
+        rec = np.array([x["reconstructable"] for x in rs], dtype=float)
+        return (f"| {m} | {n} | {c} | {f} | {_msd(rec, '.1f')} | "
                 f"{' / '.join(f'{u:.1f}' for u in unm)} | {_msd(_share_at(rs, 1))} | "
                 f"{_msd(_share_at(rs, 2))} | {_msd(tot, '.0f')} | {allp.mean():.0f} | "
                 f"{(tot / np.maximum(allp, 1)).mean():.3f} |")
+
+    lines += _rays_tables(cs, "##", "| markers | cameras | cost | first | reconstr. | unmatched "
+                          "per level | share L1 | share L2 | tree rays | all-pairs | tree/all |",
+                          "|---:|---:|---|---|---:|---|---|---|---|---:|---:|", row)
+    if any("reconstruction" in run for run in runs):
+        lines += _reconstruction_summary(cs)
     lines += ["\n## Findings (numbers behind SPEC §9's last paragraph)\n",
               *findings_markdown(findings(runs)), ""]
     path.write_text("\n".join(lines))
+
+
+def _reconstruction_summary(cs: dict[tuple, list[dict[str, Any]]]) -> list[str]:
+    """summary.md's real-reconstruction tables (--match): per cell and rays, the tree's points
+    after its last level against all pairs and the oracle on the same rays, means over repeats
+    of the per-frame means."""
+    def mean(rs: list[dict[str, Any]], part: str, key: str) -> float | None:
+        vals = [x["reconstruction"][part].get(key) for x in rs]
+        vals = [v for v in vals if v is not None]
+        return float(np.mean(vals)) if vals else None
+
+    def cell(x: float | None, fmt: str) -> str:
+        return "—" if x is None else format(x, fmt)
+
+    lines = ["\n## Real reconstruction (SPEC §9b)\n",
+             "Per cell, means over repeats of the per-frame means. *recall*: the tree's true "
+             "positives over the oracle's (each marker triangulated from every camera that truly "
+             "sees it); *ghosts*: points with no true marker within the marker radius, per frame; "
+             "*RMS*: the true positives' error; *tests*: the tree's ray tests over all pairs' on the "
+             "same rays (all pairs: — where it was not run, too long a frame); *ms*: the tree's "
+             "back-projection, matching and triangulation per frame.\n"]
+    def row(m: int, n: int, c: str, f: str, rs: list[dict[str, Any]]) -> str:
+        oracle = mean(rs, "oracle", "true_positives")
+        tp, ap_tp = mean(rs, "tree", "true_positives"), mean(rs, "all_pairs", "true_positives")
+        tests, ap_tests = mean(rs, "tree", "ray_tests"), mean(rs, "all_pairs", "ray_tests")
+        return (f"| {m} | {n} | {c} | {f} | {cell(tp / oracle if oracle else None, '.3f')} | "
+                f"{cell(mean(rs, 'tree', 'ghosts'), '.2f')} | "
+                f"{cell(mean(rs, 'tree', 'rms_mm'), '.2f')} | "
+                f"{cell(ap_tp / oracle if oracle and ap_tp is not None else None, '.3f')} | "
+                f"{cell(mean(rs, 'all_pairs', 'ghosts'), '.2f')} | "
+                f"{cell(mean(rs, 'all_pairs', 'rms_mm'), '.2f')} | "
+                f"{cell(tests / ap_tests if ap_tests else None, '.3f')} | "
+                f"{cell(mean(rs, 'tree', 'ms'), '.1f')} |")
+
+    lines += _rays_tables(cs, "###", "| markers | cameras | cost | first | recall | ghosts | "
+                          "RMS mm | all pairs recall | all pairs ghosts | all pairs RMS mm | "
+                          "tests / all pairs | ms |",
+                          "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|", row)
+    return lines
 
 
 def _table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
@@ -494,8 +597,13 @@ def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
                    jobs: int | None = None, base_seed: int = 0,
                    progress_stream: Any = None, motion: dict[str, Any] | None = None,
                    on_task: Callable[[], None] | None = None,
-                   marker_radius: float = RunParams.marker_radius) -> dict[str, Any]:
+                   marker_radius: float = RunParams.marker_radius,
+                   match: str = "off") -> dict[str, Any]:
     """Run ``grid`` and write DIR/runs.csv, DIR/summary.md and the two figures.
+
+    ``match`` (``geometry`` | ``identity``): every variant's tree also reconstructs each frame's
+    markers in 3D (SPEC §9b), beside all pairs and the oracle: each run's ``reconstruction``,
+    :data:`RECON_FIELDS` in runs.csv and a table in summary.md.
 
     ``on_task()`` is called as each world finishes (in any order with jobs > 1); given, it
     replaces the built-in :class:`Progress` line on ``progress_stream``.
@@ -507,17 +615,20 @@ def run_experiment(grid: str, repeats: int, out: str | Path, frames: int = 1,
     jobs = jobs or os.cpu_count() or 1
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
-    tasks = grid_tasks(grid, repeats, frames, base_seed, motion=motion, marker_radius=marker_radius)
+    tasks = grid_tasks(grid, repeats, frames, base_seed, motion=motion, marker_radius=marker_radius,
+                       match=match)
     t0 = time.perf_counter()
     bar = None if on_task else Progress(len(tasks), f"camsel experiment {grid}", progress_stream)
     runs = run_grid(tasks, jobs, on_task or bar.step)  # type: ignore[union-attr]
     wall = bar.close() if bar else time.perf_counter() - t0
     rows = write_csv(runs, outp / "runs.csv")
     header = (f"Grid `{grid}` ({describe_grid(grid, motion)}), repeats {repeats} (seeds {base_seed}.."
-              f"{base_seed + repeats - 1}), frames {frames}, jobs {jobs}, wall {wall:.1f} s.")
+              f"{base_seed + repeats - 1}), frames {frames}, jobs {jobs}, wall {wall:.1f} s"
+              + (f", real reconstruction ({match} matching)." if match != "off" else "."))
     write_summary(runs, outp / "summary.md", header)
     plots = write_plots(runs, outp)
     return {"grid": grid, "cells": grid_cells(grid, motion), "repeats": repeats, "frames": frames,
+            "match": match,
             **({"motion": motion} if motion else {}), "base_seed": base_seed, "jobs": jobs,
             "worlds": len(tasks), "runs": len(runs),
             "csv_rows": rows, "wall_seconds": round(wall, 3),

@@ -347,6 +347,25 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
     for k in ("ray_ray_tests", "ray_point_tests", "point_point_tests"):
         tree_out[k] = sum(getattr(lv, k) for lv in rec.levels)
     tree_out["by_level"] = by_level
+    out = {"mode": mode, "tree": tree_out,
+           **baselines(rays, images, truth, r, mode, labels, marker_radius, t_rays,
+                       all_pairs_max_s)}
+    if keep_points:
+        # A corrected (merged) blob's own ray misses its point by the merge: left out.
+        own = np.where(rec.corrected, -1, rec.ray_point)
+        out["frame_points"] = {"points": rec.points, "assigned": assigned,
+                               "residual_mm": 1e3 * point_residuals(rays, own, rec.points)}
+    return out
+
+
+def baselines(rays: Any, images: Any, truth: np.ndarray, r: int, mode: str,
+              labels: np.ndarray | None, marker_radius: float, t_rays: int = 0,
+              all_pairs_max_s: float = ALL_PAIRS_MAX_S) -> dict[str, Any]:
+    """All pairs and the oracle on one frame's ``rays`` (of ``images``), scored as
+    :func:`reconstruct_frame` scores them: {"all_pairs", "oracle"}; all pairs only where
+    :func:`all_pairs_estimate_s` is within ``all_pairs_max_s`` (else None scores, "skipped"
+    True). ``t_rays``: ns of the back-projection, added to each one's ``ms``."""
+    recon_able = images.observed.sum(axis=0) >= r
     estimate = all_pairs_estimate_s(images.observed)
     if estimate <= all_pairs_max_s:
         t1 = time.perf_counter_ns()
@@ -361,15 +380,8 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
     t2 = time.perf_counter_ns()
     orc, _ = oracle(rays, images.truth, r)
     or_ns = time.perf_counter_ns() - t2 + t_rays
-    out = {"mode": mode, "tree": tree_out,
-           "all_pairs": ap_out,
-           "oracle": score_summary(score_points(orc, truth, recon_able, marker_radius), 0, or_ns)}
-    if keep_points:
-        # A corrected (merged) blob's own ray misses its point by the merge: left out.
-        own = np.where(rec.corrected, -1, rec.ray_point)
-        out["frame_points"] = {"points": rec.points, "assigned": assigned,
-                               "residual_mm": 1e3 * point_residuals(rays, own, rec.points)}
-    return out
+    return {"all_pairs": ap_out,
+            "oracle": score_summary(score_points(orc, truth, recon_able, marker_radius), 0, or_ns)}
 
 
 class ReconstructionMean:

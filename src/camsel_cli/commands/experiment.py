@@ -42,6 +42,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{RunParams.marker_radius}; as for camsel simulate)")
     parser.add_argument("--rate", type=float, default=None,
                         help="with --markers-from: Hz the take is resampled to (default its own)")
+    parser.add_argument("--match", "--reconstruct", choices=("off", "geometry", "identity"),
+                        default="off",
+                        help="grids paper and small: also rebuild every frame's markers in 3D "
+                             "along each variant's tree, as `camsel simulate --match` does, beside "
+                             "all camera pairs and the oracle on the same rays: recall, ghosts, RMS "
+                             "mm, ray tests and ms per variant in runs.csv and summary.md (default "
+                             "off; all pairs grows as cameras³ × markers: ~0.15 s a frame at N = 20, "
+                             "M = 300, not run where over 30 s a frame)")
     v = parser.add_argument_group("--grid variants")
     v.add_argument("--variants", default=None, metavar="LIST",
                    help="comma-separated variants (default all: "
@@ -70,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.marker_radius > 0:  # (NaN too)
         raise InputError(f"--marker-radius must be > 0, got {args.marker_radius}")
     if args.grid == "variants":
+        if args.match != "off":
+            raise InputError("--match is an option of the grids paper and small")
         return _run_variants(args)
     if args.rig is not None or args.variants is not None:
         raise InputError("--rig and --variants are options of --grid variants")
@@ -91,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
         with progress(worlds, f"camsel experiment {args.grid}", enabled(args), "world") as bar:
             summary = run_experiment(args.grid, args.repeats, args.out, frames=args.frames,
                                      jobs=args.jobs, base_seed=args.seed, motion=motion,
-                                     on_task=bar.update, marker_radius=args.marker_radius)
+                                     on_task=bar.update, marker_radius=args.marker_radius,
+                                     match=args.match)
     except OSError as exc:
         raise InputError(f"cannot write to {args.out}: {exc.strerror}") from None
     return _finish(args, summary)
