@@ -554,6 +554,9 @@ def test_lines_awaiting_their_points_are_bounded(tmp_path: Path,
     got = {e["frame"]: e for e in map(json.loads, (tmp_path / "b.jsonl").read_text().splitlines())}
     assert got[1]["reconstruction"] is None and got[2]["reconstruction"]["tree"]["points"] == 3
     assert 3 not in got  # still awaiting
+    h.s.close()  # as a take that ended in an error: the line is written, without its points
+    last = json.loads((tmp_path / "b.jsonl").read_text().splitlines()[-1])
+    assert last["frame"] == 3 and last["reconstruction"] is None
 
 
 def test_each_frames_line_says_what_its_points_scored(tmp_path: Path) -> None:

@@ -109,8 +109,11 @@ class TakeReport:
 
     def close(self) -> None:
         """The session, then the frames and trees files if a take that ended in an error left
-        them open (the process exits without the interpreter's finalisation)."""
+        them open (the process exits without the interpreter's finalisation), the lines still
+        waiting for their points written first."""
         super().close()  # no handler writes to them after this
+        for t in list(self.lines_awaiting):  # written, without the points that did not come
+            self._line_done(t, None)
         for f in (self.frames_file, self.trees_file):
             if f is not None:
                 f.close()
