@@ -223,8 +223,8 @@ def _add_reconstruct_arguments(g: Any) -> None:
                         "start-up, ~0.5 s); 0: one thread of the coordinator, one frame at a time, "
                         "so one core caps the rate whose frames all get their points; default "
                         f"auto: in real time one process per core of the coordinator's host, at "
-                        f"most {AUTO_POINTS_WORKERS} (2 cores here: every frame got its points up to "
-                        "50 Hz at N = 20, M = 300, against 36 Hz with the thread), in lock-step 0")
+                        f"most {AUTO_POINTS_WORKERS} (on a 2-core VM, N = 20, M = 300: every frame "
+                        "got its points up to 50 Hz, against 36 Hz with the thread), in lock-step 0")
 
 
 def _add_timing_arguments(g: Any) -> None:
