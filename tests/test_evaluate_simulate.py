@@ -331,6 +331,10 @@ def test_experiment_match_adds_the_real_reconstruction(tmp_path, capsys):
         assert float(row["tree_ray_tests"]) < float(row["all_pairs_ray_tests"])
     text = (out / "summary.md").read_text()
     assert "## Real reconstruction (SPEC §9b)" in text and "real reconstruction (geometry" in text
+    # The same whatever --jobs (no times in it).
+    assert main(["experiment", "--grid", "small", "--repeats", "1", "--out", str(tmp_path / "j2"),
+                 "--jobs", "2", "--match", "geometry"]) == 0
+    assert (tmp_path / "j2" / "runs.csv").read_bytes() == (out / "runs.csv").read_bytes()
     assert main(["experiment", "--grid", "variants", "--small", "--match", "geometry",
                  "--out", str(tmp_path / "v")]) == 2
     assert "--match is an option of the grids paper and small" in capsys.readouterr().err

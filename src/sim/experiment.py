@@ -68,8 +68,9 @@ CSV_FIELDS = ("markers", "cameras", "rays", "cost", "first_level", "repeat", "se
               "groups", "merges", "new", "rate", "unmatched", "cumulative_share",
               "ray_comparisons", "reconstructable", "all_pairs_ray_comparisons")
 # With --match: the run's real reconstruction (per-frame means of `reconstruction`), as columns
-# part_score: the tree's points after its last level, all pairs', the oracle's.
-RECON_SCORES = ("points", "true_positives", "ghosts", "missed", "rms_mm", "ray_tests", "ms")
+# part_score: the tree's points after its last level, all pairs', the oracle's. No times: runs.csv
+# is the same whatever the machine and --jobs (summary.md gives the tree's ms).
+RECON_SCORES = ("points", "true_positives", "ghosts", "missed", "rms_mm", "ray_tests")
 RECON_FIELDS = tuple(f"{part}_{k}" for part in ("tree", "all_pairs", "oracle") for k in RECON_SCORES)
 
 

@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="grids paper and small: also rebuild every frame's markers in 3D "
                              "along each variant's tree, as `camsel simulate --match` does, beside "
                              "all camera pairs and the oracle on the same rays: recall, ghosts, RMS "
-                             "mm, ray tests and ms per variant in runs.csv and summary.md (default "
+                             "mm and ray tests per variant in runs.csv and summary.md (its ms in "
+                             "summary.md only: runs.csv stays the same on any machine; default "
                              "off; all pairs grows as cameras³ × markers: ~0.15 s a frame at N = 20, "
                              "M = 300, not run where over 30 s a frame)")
     v = parser.add_argument_group("--grid variants")
