@@ -307,47 +307,17 @@ def test_cli_simulate_bad_args_exit_2(argv, capsys):
 
 # --- experiment ------------------------------------------------------------------------------
 
-def test_experiment_match_adds_the_real_reconstruction(tmp_path, capsys):
-    """`camsel experiment --match geometry`: each run's row carries its reconstruction columns
-    (the same on each of its level rows), summary.md its table; --grid variants refuses it."""
-    from camsel_cli.cli import main
-    from sim.experiment import RECON_FIELDS
-
-    out = tmp_path / "exp"
-    assert main(["experiment", "--grid", "small", "--repeats", "1", "--out", str(out),
-                 "--jobs", "1", "--match", "geometry", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["match"] == "geometry"
-    with open(out / "runs.csv") as fh:
-        rows = list(csv.DictReader(fh))
-    assert set(RECON_FIELDS) <= set(rows[0])
-    runs: dict[tuple, set] = {}
-    for r in rows:
-        key = (r["markers"], r["cameras"], r["rays"], r["cost"], r["first_level"])
-        runs.setdefault(key, set()).add(tuple(r[k] for k in RECON_FIELDS))
-    assert len(runs) == 4 * 12 and all(len(v) == 1 for v in runs.values())
-    for (vals,) in runs.values():
-        row = dict(zip(RECON_FIELDS, vals, strict=True))
-        assert 0 < float(row["tree_true_positives"]) <= float(row["oracle_true_positives"]) + 1e-9
-        assert float(row["tree_ray_tests"]) < float(row["all_pairs_ray_tests"])
-    text = (out / "summary.md").read_text()
-    assert "## Real reconstruction (SPEC §9b)" in text and "real reconstruction (geometry" in text
-    # The same whatever --jobs (no times in it).
-    assert main(["experiment", "--grid", "small", "--repeats", "1", "--out", str(tmp_path / "j2"),
-                 "--jobs", "2", "--match", "geometry"]) == 0
-    assert (tmp_path / "j2" / "runs.csv").read_bytes() == (out / "runs.csv").read_bytes()
-    assert main(["experiment", "--grid", "variants", "--small", "--match", "geometry",
-                 "--out", str(tmp_path / "v")]) == 2
-    assert "--match is an option of the grids paper and small" in capsys.readouterr().err
-
-
 def test_experiment_small_end_to_end(tmp_path, capsys):
+    """The small grid with real reconstruction (--match geometry): its counts, CSV, summary and
+    figures, and the same runs.csv whatever --jobs."""
     from camsel_cli.cli import main
-    from sim.experiment import GRIDS
+    from sim.experiment import GRIDS, RECON_FIELDS
 
     out = tmp_path / "exp"
     assert main(["experiment", "--grid", "small", "--repeats", "2", "--out", str(out),
-                 "--jobs", "1", "--json"]) == 0
+                 "--jobs", "1", "--match", "geometry", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
+    assert summary["match"] == "geometry"
     g = GRIDS["small"]
     worlds = len(g["markers"]) * len(g["cameras"]) * 2
     assert summary["worlds"] == worlds and summary["runs"] == worlds * 12
@@ -359,7 +329,19 @@ def test_experiment_small_end_to_end(tmp_path, capsys):
         levels[n] * 12 * 2 * len(g["markers"]) for n in g["cameras"])
     assert {r["cost"] for r in rows} == {"quantity", "quality", "static"}
     assert {r["seed"] for r in rows} == {"0", "1"}
+    # Each run's reconstruction columns, the same on each of its level rows (no times in them).
+    assert set(RECON_FIELDS) <= set(rows[0])
+    per_run: dict[tuple, set] = {}
+    for r in rows:
+        key = (r["markers"], r["cameras"], r["rays"], r["cost"], r["first_level"], r["seed"])
+        per_run.setdefault(key, set()).add(tuple(r[k] for k in RECON_FIELDS))
+    assert len(per_run) == worlds * 12 and all(len(v) == 1 for v in per_run.values())
+    for (vals,) in per_run.values():
+        row = dict(zip(RECON_FIELDS, vals, strict=True))
+        assert 0 < float(row["tree_true_positives"]) <= float(row["oracle_true_positives"]) + 1e-9
+        assert float(row["tree_ray_tests"]) < float(row["all_pairs_ray_tests"])
     summary = (out / "summary.md").read_text()
+    assert "## Real reconstruction (SPEC §9b)" in summary and "real reconstruction (geometry" in summary
     assert "mean ± sd" in summary
     # The grid in words, not a Python dict
     assert "markers 40, 80 × cameras 6, 10 × rays 2, 3" in summary and "{'" not in summary
@@ -369,8 +351,12 @@ def test_experiment_small_end_to_end(tmp_path, capsys):
 
     out2 = tmp_path / "exp2"
     assert main(["experiment", "--grid", "small", "--repeats", "2", "--out", str(out2),
-                 "--jobs", "2"]) == 0
+                 "--jobs", "2", "--match", "geometry"]) == 0
     assert (out2 / "runs.csv").read_bytes() == (out / "runs.csv").read_bytes()
+    capsys.readouterr()
+    assert main(["experiment", "--grid", "variants", "--small", "--match", "geometry",
+                 "--out", str(tmp_path / "v")]) == 2
+    assert "--match is an option of the grids paper and small" in capsys.readouterr().err
 
 
 def test_experiment_bad_args(capsys):
