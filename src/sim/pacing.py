@@ -8,7 +8,6 @@ own thread and takes the node's lock around what the tree handler shares with it
 
 from __future__ import annotations
 
-import json
 import time
 from typing import Any
 
@@ -126,9 +125,8 @@ class Pacing:
             self.play_end = t
         if self.rendered_ahead == t:  # rendered while waiting, then not sent after all
             self.counts["render:unsent"] = self.counts.get("render:unsent", 0) + 1
-        if frames == 1 and self.frames_file is not None and not self.floor:
-            self.frames_file.write(json.dumps({"frame": t, "outcome": "skipped", "reason": reason})
-                                   + "\n")
+        if frames == 1 and not self.floor:
+            self._write_line({"frame": t, "outcome": "skipped", "reason": reason})
 
     def _skip_reason(self, due: int, at: int, now: int, render_ns: int) -> str | None:
         """Why a real-time frame due at ``due`` is not sent at ``at`` (None: it is). Under the

@@ -23,7 +23,6 @@ same frames beside them, so that the three compare like with like.
 
 from __future__ import annotations
 
-import json
 import time
 from collections import OrderedDict
 from pathlib import Path
@@ -96,10 +95,6 @@ class TakePoints:
                 self.points_scores.popitem(last=False)
         else:
             self.points_scores.pop(t, None)
-
-    def _write_line(self, line: dict[str, Any]) -> None:
-        if self.frames_file is not None:
-            self.frames_file.write(json.dumps(line) + "\n")
 
     def _offer_scene(self, scene: tuple[Any, ...]) -> None:
         """Frame ``scene[0]``'s scene (tree in) for a view (``self.scene``, the newest): at once,

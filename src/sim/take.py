@@ -118,6 +118,11 @@ class TakeReport:
             if f is not None:
                 f.close()
 
+    def _write_line(self, line: dict[str, Any]) -> None:
+        """One frame's line of frames.jsonl (none without the file)."""
+        if self.frames_file is not None:
+            self.frames_file.write(json.dumps(line) + "\n")
+
     def _scored(self, t: int, evaluation: dict[str, Any], outcome: dict[str, Any]) -> None:
         self.scores.add(evaluation)
         self._frame_line(t, {"frame": t, **outcome, **evaluation})
@@ -133,8 +138,8 @@ class TakeReport:
                 self._forget_points(f)
                 self.tally.add(f, int(self.pub[f]), int(self.due[f]), rx, int(self.partial[f]),
                                int(self.points_rx[f]))
-                if rx == 0 and self.frames_file is not None and not self.floor:
-                    self.frames_file.write(json.dumps({"frame": f, "outcome": "no_tree"}) + "\n")
+                if rx == 0 and not self.floor:
+                    self._write_line({"frame": f, "outcome": "no_tree"})
             else:  # never sent (its line was written when it was skipped)
                 self.tally.add(f, 0, 0, 0, False)
 
