@@ -30,6 +30,7 @@ from camsel.rays import back_project
 from coordinator.reconstruct import reconstruct_tree
 from sim.evaluate import evaluate_tree, present_markers
 from sim.reconstruct import (
+    PARTS,
     ReconstructionMean,
     baselines,
     frame_labels,
@@ -71,7 +72,7 @@ CSV_FIELDS = ("markers", "cameras", "rays", "cost", "first_level", "repeat", "se
 # part_score: the tree's points after its last level, all pairs', the oracle's. No times: runs.csv
 # is the same whatever the machine and --jobs (summary.md gives the tree's ms).
 RECON_SCORES = ("points", "true_positives", "ghosts", "missed", "rms_mm", "ray_tests")
-RECON_FIELDS = tuple(f"{part}_{k}" for part in ("tree", "all_pairs", "oracle") for k in RECON_SCORES)
+RECON_FIELDS = tuple(f"{part}_{k}" for part in PARTS for k in RECON_SCORES)
 
 
 @dataclass(frozen=True)
@@ -157,7 +158,7 @@ def _reconstruct_variants(params: RunParams, rig: Any, frame: Any,
     t_rays = time.perf_counter_ns() - t0
     for r in RAYS:
         able = im.observed.sum(axis=0) >= r
-        base = baselines(rays, im, frame.truth, r, mode, labels, params.marker_radius, t_rays)
+        base = baselines(rays, im, frame.truth, able, r, mode, labels, params.marker_radius, t_rays)
         for (c, f), (_, tree) in out.items():
             t1 = time.perf_counter_ns()
             rec = reconstruct_tree(rays, tree, r, mode, labels)
@@ -280,8 +281,7 @@ def recon_columns(rec: dict[str, Any] | None) -> dict[str, Any]:
     """A run's ``reconstruction`` as its :data:`RECON_FIELDS` columns ({} without)."""
     if rec is None:
         return {}
-    return {f"{part}_{k}": (rec.get(part) or {}).get(k) for part in ("tree", "all_pairs", "oracle")
-            for k in RECON_SCORES}
+    return {f"{part}_{k}": (rec.get(part) or {}).get(k) for part in PARTS for k in RECON_SCORES}
 
 
 def _cell_key(run: dict[str, Any]) -> tuple:

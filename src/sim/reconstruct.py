@@ -348,7 +348,7 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
         tree_out[k] = sum(getattr(lv, k) for lv in rec.levels)
     tree_out["by_level"] = by_level
     out = {"mode": mode, "tree": tree_out,
-           **baselines(rays, images, truth, r, mode, labels, marker_radius, t_rays,
+           **baselines(rays, images, truth, recon_able, r, mode, labels, marker_radius, t_rays,
                        all_pairs_max_s)}
     if keep_points:
         # A corrected (merged) blob's own ray misses its point by the merge: left out.
@@ -358,14 +358,14 @@ def reconstruct_frame(rig: Any, images: Any, truth: np.ndarray, tree: dict[str, 
     return out
 
 
-def baselines(rays: Any, images: Any, truth: np.ndarray, r: int, mode: str,
-              labels: np.ndarray | None, marker_radius: float, t_rays: int = 0,
+def baselines(rays: Any, images: Any, truth: np.ndarray, recon_able: np.ndarray, r: int,
+              mode: str, labels: np.ndarray | None, marker_radius: float, t_rays: int = 0,
               all_pairs_max_s: float = ALL_PAIRS_MAX_S) -> dict[str, Any]:
     """All pairs and the oracle on one frame's ``rays`` (of ``images``), scored as
-    :func:`reconstruct_frame` scores them: {"all_pairs", "oracle"}; all pairs only where
+    :func:`reconstruct_frame` scores them against ``truth`` (``recon_able`` (M,): the markers
+    seen by ≥ r cameras): {"all_pairs", "oracle"}; all pairs only where
     :func:`all_pairs_estimate_s` is within ``all_pairs_max_s`` (else None scores, "skipped"
     True). ``t_rays``: ns of the back-projection, added to each one's ``ms``."""
-    recon_able = images.observed.sum(axis=0) >= r
     estimate = all_pairs_estimate_s(images.observed)
     if estimate <= all_pairs_max_s:
         t1 = time.perf_counter_ns()
