@@ -80,6 +80,16 @@ class World:
                 return Frame(frame=k, predictions=pred, images=self._source.render(k, truth), truth=truth)
 
 
+def _bin_means(ys: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """A per-frame series ``ys`` (F,) in bins of ``width`` frames: each bin's centre (frame) and
+    the mean of its values, NaN ones left out (NaN for a bin with none)."""
+    starts = np.arange(0, ys.size, width)
+    has = ~np.isnan(ys)
+    n = np.add.reduceat(has.astype(np.int64), starts)
+    total = np.add.reduceat(np.where(has, ys, 0.0), starts)
+    return starts + (width - 1) / 2, np.where(n > 0, total / np.maximum(n, 1), np.nan)
+
+
 class Replay:
     """One run folder, read once; ``frame(t)`` what the page draws of frame t (cached)."""
 
@@ -166,18 +176,11 @@ class Replay:
         if series is None:
             return None
         width = max(1, -(-self.frames // MAX_POINTS))
-        starts = np.arange(0, self.frames, width)
         data = []
         for key, (name, colour) in POINTS_SERIES.items():
-            ys = series[key]
-            if width > 1:
-                has = ~np.isnan(ys)
-                n = np.add.reduceat(has.astype(np.int64), starts)
-                total = np.add.reduceat(np.where(has, ys, 0.0), starts)
-                ys = np.where(n > 0, total / np.maximum(n, 1), np.nan)
+            xs, ys = _bin_means(series[key], width)
             label = name if width == 1 else f"{name}, mean of {width} frames"
-            data.append({"type": "scatter", "mode": "lines", "name": label,
-                         "x": (starts + (width - 1) / 2).tolist(),
+            data.append({"type": "scatter", "mode": "lines", "name": label, "x": xs.tolist(),
                          "y": [None if np.isnan(y) else int(y) if width == 1 else round(float(y), 2)
                                for y in ys],
                          "line": {"color": colour}, "connectgaps": False,
@@ -233,16 +236,14 @@ class Replay:
                      "y": np.round(self.latency[ok], 3).tolist(), "marker": {"size": 4, "color": "#1f77b4"},
                      "hovertemplate": "frame %{x}: %{y:.2f} ms<extra></extra>"}]
         width = -(-self.frames // MAX_POINTS)
-        starts = np.arange(0, self.frames, width)
-        n = np.add.reduceat(ok.astype(np.int64), starts)
-        total = np.add.reduceat(np.where(ok, self.latency, 0.0), starts)
-        top = np.fmax.reduceat(self.latency, starts)  # fmax: NaN (no tree) left out
-        has = n > 0
-        xs = (starts + (width - 1) / 2)[has].tolist()
+        centres, mean = _bin_means(self.latency, width)
+        top = np.fmax.reduceat(self.latency, np.arange(0, self.frames, width))  # fmax: NaN left out
+        has = ~np.isnan(mean)
+        xs = centres[has].tolist()
         return [{"type": "scattergl", "mode": "lines", "name": f"{name}, max of {width} frames",
                  "x": xs, "y": np.round(top[has], 3).tolist(), "line": {"color": "#d62728", "width": 1}},
                 {"type": "scattergl", "mode": "lines", "name": f"{name}, mean of {width} frames",
-                 "x": xs, "y": np.round(total[has] / n[has], 3).tolist(), "line": {"color": "#1f77b4"}}]
+                 "x": xs, "y": np.round(mean[has], 3).tolist(), "line": {"color": "#1f77b4"}}]
 
     def page_config(self) -> dict[str, Any]:
         """What the replay page embeds: the take's length and rate, its figures and counts."""
