@@ -579,6 +579,12 @@ JUNK = [-1, 0, 1, 2, 7, 10**6, True, 1.0, 0.5, float("nan"), float("inf"), "x", 
         [0], [0, 1], [1, 0], [0, 1, 2], [0.0, 1]]
 
 
+def junk(draw):
+    """A JUNK value, copied: a list put into a tree may be mutated by a later step, and JUNK's own
+    lists must stay as they are for the next example (hypothesis replays the same draws)."""
+    return copy.deepcopy(draw(st.sampled_from(JUNK)))
+
+
 @st.composite
 def mutated_trees(draw):
     C = draw(cost_matrices())
@@ -593,10 +599,9 @@ def mutated_trees(draw):
         gi = draw(st.integers(0, len(lvl) - 1)) if lvl else 0
         g = lvl[gi] if lvl and type(lvl[gi]) is dict else None
         if what == "top":
-            t[draw(st.sampled_from(["n_cameras", "first_level", "cost", "levels"]))] = \
-                draw(st.sampled_from(JUNK))
+            t[draw(st.sampled_from(["n_cameras", "first_level", "cost", "levels"]))] = junk(draw)
         elif what == "group" and g is not None:
-            g[draw(st.sampled_from(["children", "cameras", "score"]))] = draw(st.sampled_from(JUNK))
+            g[draw(st.sampled_from(["children", "cameras", "score"]))] = junk(draw)
         elif what == "drop_key" and g is not None:
             g.pop(draw(st.sampled_from(["children", "cameras", "score"])), None)
         elif what == "add_key" and g is not None:
@@ -612,7 +617,7 @@ def mutated_trees(draw):
         elif what == "drop_level" and type(levels) is list and levels:
             levels.pop(li)
         elif what == "level_junk" and type(levels) is list and levels:
-            levels[li] = draw(st.sampled_from(JUNK))
+            levels[li] = junk(draw)
         if type(t.get("levels")) is not list:
             break
     return t
