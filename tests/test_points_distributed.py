@@ -191,8 +191,13 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
     assert sum(m["points"].shape[0] for m in got.values()) > 5 * FRAMES  # points to compare
     from camsel_cli.commands._checks import take_file_bytes
     from sim.reconstruct import SCORE_KEYS
-    # The disk check's estimate covers the lines with their points' scores.
+    # The disk check's estimate covers the lines with their points' scores, and what it adds a
+    # line for them covers the bytes each line's scores take.
     assert (tmp_path / "frames.jsonl").stat().st_size <= take_file_bytes(FRAMES, N, False, True)
+    added = take_file_bytes(1, N, False, True) - take_file_bytes(1, N, False, False)
+    scores = [len(json.dumps(json.loads(x)["reconstruction"]))
+              for x in (tmp_path / "frames.jsonl").read_text().splitlines()]
+    assert len(scores) == FRAMES and 0 < max(scores) <= added, (max(scores), added)
     for f in frames:
         msg, want = got[f.frame], f.points
         # Each frame's line scores its points as simulate scores that frame's.
