@@ -198,13 +198,23 @@ async def test_take_points_equal_simulate(tmp_path: Path, mode: str, hosting: st
     scores = [len(json.dumps(json.loads(x)["reconstruction"]))
               for x in (tmp_path / "frames.jsonl").read_text().splitlines()]
     assert len(scores) == FRAMES and 0 < max(scores) <= added, (max(scores), added)
+    every = {None: 1, 4: 3, 0: 0}[baselines]
+    lines = [json.loads(x) for x in (tmp_path / "frames.jsonl").read_text().splitlines()]
     for f in frames:
         msg, want = got[f.frame], f.points
-        # Each frame's line scores its points as simulate scores that frame's.
-        line = full["frames"][f.frame]["reconstruction"]
+        # Each frame's line scores its points as simulate scores that frame's; the baselines,
+        # run after the take, are in results.json's entry of the frames they ran on, as
+        # simulate's are (the line was written before them).
+        line = lines[f.frame]["reconstruction"]
         assert line["all_pairs"] is None and line["oracle"] is None
-        assert {k: line["tree"][k] for k in SCORE_KEYS if k != "ms"} == \
+        entry = full["frames"][f.frame]["reconstruction"]
+        assert {k: entry["tree"][k] for k in SCORE_KEYS if k != "ms"} == \
             {k: f.reconstruction["tree"][k] for k in SCORE_KEYS if k != "ms"}, f.frame
+        for part in ("all_pairs", "oracle"):
+            if every and f.frame % every == 0:
+                assert _but_ms(entry[part]) == _but_ms(f.reconstruction[part]), (f.frame, part)
+            else:
+                assert entry[part] is None, (f.frame, part)
         assert msg["missing"] == [] and msg["mode"] == mode
         assert np.array_equal(msg["points"], want["points"]), f.frame  # bit for bit
         assert np.array_equal(msg["residual_mm"], want["residual_mm"]), f.frame
@@ -319,6 +329,21 @@ def _check_scores(full: dict, frames: list, every: int) -> None:
         assert {k: v for k, v in got.items() if k != "ms"} == \
             {k: v for k, v in ref.items() if k not in ("ms", "by_level")}
     assert rec["all_pairs"]["ray_tests"] > rec["baselines"]["tree"]["ray_tests"] > 0
+    # ... and each of those frames' own, as simulate scores that frame.
+    by_frame = rec["baselines"]["by_frame"]
+    assert [b["frame"] for b in by_frame] == list(range(0, FRAMES, every))
+    for b in by_frame:
+        want = frames[b["frame"]].reconstruction
+        for part in ("all_pairs", "oracle"):
+            assert _but_ms(b[part]) == _but_ms(want[part]), (b["frame"], part)
+        assert _but_ms(b["tree"]) == _but_ms(want["tree"]), b["frame"]
+        assert [_but_ms(lv) for lv in b["tree"]["by_level"]] == \
+            [_but_ms(lv) for lv in want["tree"]["by_level"]], b["frame"]
+
+
+def _but_ms(scores: dict) -> dict:
+    """Scores without their wall times (and the per-level list, compared on its own)."""
+    return {k: v for k, v in scores.items() if k not in ("ms", "by_level")}
 
 
 def _check_c3d(out: Path, frames: list, params: RunParams, rate: float) -> None:

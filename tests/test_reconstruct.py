@@ -511,12 +511,16 @@ def test_a_takes_baselines_run_all_pairs_within_their_time_in_all(monkeypatch):
     for t, (frame, out) in enumerate(combo_frames(p, make_world(rig, None), [key], None, {})):
         kept[t], trees[t] = frame, out[key][1]
     sim = SimpleNamespace(params=p, rig=rig, points_mode="geometry")
-    every = TakePoints._baselines(sim, kept, trees)
+    every, each = TakePoints._baselines(sim, kept, trees)
     assert every["frames"] == 3 and every["all_pairs"]["skipped_frames"] == 0
+    assert [b["all_pairs"]["skipped"] for b in each] == [False] * 3
     monkeypatch.setattr(rec, "BASELINES_ALL_PAIRS_S", 0.0)
-    none = TakePoints._baselines(sim, kept, trees)
+    none, each = TakePoints._baselines(sim, kept, trees)
     assert none["frames"] == 3 and none["all_pairs"]["skipped_frames"] == 3
     assert none["all_pairs"]["true_positives"] is None
+    assert [b["frame"] for b in each] == [0, 1, 2]  # each frame says its all pairs was not run
+    assert [(b["all_pairs"]["skipped"], b["all_pairs"]["true_positives"]) for b in each] == \
+        [(True, None)] * 3
     def timeless(d):
         return {k: v for k, v in d.items() if k != "ms"}
     assert timeless(none["oracle"]) == timeless(every["oracle"])

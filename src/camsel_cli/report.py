@@ -590,7 +590,7 @@ def reconstruction_table(rec: Any, rays: int, distributed: bool,
         return None
     unmeasured = "not measured in a distributed take" if distributed else "not measured"
     if frame is not None and distributed:
-        unmeasured = "run after the take on sampled frames: in the means only"
+        unmeasured = "not run on this frame (after the take, on sampled frames only)"
     parts = [(f"tree, after level {lv.get('level')}", lv) for lv in rec["tree"].get("by_level") or []
              if isinstance(lv, dict)]
     parts += [(name, rec.get(k)) for k, name in RECON_PARTS]

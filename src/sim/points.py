@@ -18,7 +18,8 @@ is over, runs on each, with the tree that came for it, what `camsel simulate` ru
 (:func:`sim.reconstruct.reconstruct_frame`): the tree level by level, all camera pairs and the
 oracle, on the same images. Their means are the result's ``all_pairs``, ``oracle`` and
 ``tree.by_level``; ``baselines`` says on which frames, with the tree's offline scores on those
-same frames beside them, so that the three compare like with like.
+same frames beside them, so that the three compare like with like, and gives each of those
+frames' own scores (``by_frame``: the three parts, as simulate's ``frames`` entries have them).
 """
 
 from __future__ import annotations
@@ -208,11 +209,12 @@ class TakePoints:
             kept, trees = self.baseline_kept, self.baseline_trees
             self.baseline_kept, self.baseline_trees = {}, {}
         if "reconstruction" in result and trees:
-            rec, m = result["reconstruction"], self._baselines(kept, trees)
+            rec, (m, by_frame) = result["reconstruction"], self._baselines(kept, trees)
             rec["all_pairs"], rec["oracle"] = m["all_pairs"], m["oracle"]
             rec["tree"]["by_level"] = m["tree"].pop("by_level")
             rec["baselines"] = {"frames": m["frames"], "every": self._baseline_stride(),
-                                "without_tree": len(kept) - m["frames"], "tree": m["tree"]}
+                                "without_tree": len(kept) - m["frames"], "tree": m["tree"],
+                                "by_frame": by_frame}
         if self.c3d is None:
             return
         end = self.play_end if self.play_end is not None else self.params.frames
@@ -222,13 +224,15 @@ class TakePoints:
         result["c3d"] = {"rate_hz": self.rate, "units": "mm", "files": [f.name for f in written]}
 
     def _baselines(self, kept: dict[int, Any], trees: dict[int, dict[str, Any]]
-                   ) -> dict[str, Any]:
+                   ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         """After the take: the tree level by level, all pairs and the oracle on the kept frames
-        that got a tree (module docstring); their :class:`ReconstructionMean` mean."""
+        that got a tree (module docstring): their :class:`ReconstructionMean` mean, and each
+        frame's own, ``{"frame", "tree", "all_pairs", "oracle"}`` in frame order (as an entry of
+        simulate's ``frames`` has them, :func:`sim.simulate.frame_reconstruction`)."""
         from sim.reconstruct import ALL_PAIRS_MAX_S, BASELINES_ALL_PAIRS_S, reconstruct_frame
-        from sim.simulate import frame_overlaps
+        from sim.simulate import frame_overlaps, frame_reconstruction
 
-        p, mean = self.params, ReconstructionMean()
+        p, mean, by_frame = self.params, ReconstructionMean(), []
         radius = p.world_config().marker_radius
         spent = 0.0  # s of all pairs so far: at most BASELINES_ALL_PAIRS_S after the take
         for t in sorted(trees):
@@ -242,4 +246,5 @@ class TakePoints:
             if not rec["all_pairs"]["skipped"]:
                 spent += rec["all_pairs"]["ms"] / 1e3
             mean.add(rec)
-        return mean.mean()
+            by_frame.append({"frame": t, **frame_reconstruction(rec)})
+        return mean.mean(), by_frame

@@ -403,11 +403,28 @@ def _inline_streams(out: Path, result: dict[str, Any], frames: int) -> None:
         if key == "frames":
             if frames > 1:  # simulate's rule: per-frame scores of takes of several frames
                 result["frames"] = sorted(lines, key=lambda e: e["frame"])
+                _frames_baselines(result)
         else:
             trees: list[Any] = [None] * frames
             for e in lines:
                 trees[e["frame"]] = e["tree"]
             result["trees"] = trees
+
+
+def _frames_baselines(result: dict[str, Any]) -> None:
+    """The baselines run after the take (``reconstruction.baselines.by_frame``) into the
+    ``reconstruction`` of their frames' entries, whose lines were written with them null: a frame
+    they ran on then has all three parts, as simulate's frames do. A frame whose points never
+    came keeps null (its baselines stay in ``by_frame``)."""
+    rec = result.get("reconstruction")
+    by_frame = (rec.get("baselines") or {}).get("by_frame") if isinstance(rec, dict) else None
+    if not by_frame:
+        return
+    entries = {e["frame"]: e for e in result["frames"]}
+    for b in by_frame:
+        own = entries.get(b["frame"], {}).get("reconstruction")
+        if isinstance(own, dict):
+            own["all_pairs"], own["oracle"] = b["all_pairs"], b["oracle"]
 
 
 def _write_csvs(out: Path, result: dict[str, Any]) -> None:
