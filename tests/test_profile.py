@@ -457,3 +457,12 @@ def test_overload_warning_only_when_realtime_misses() -> None:
     assert w is not None and "did not keep 120 Hz within 25 ms" in w and "600 of 1000" in w
     assert "300 skipped" in w and "20 without a tree" in w
     assert "--pace lockstep" in w and "\n" not in w
+    # A take stopped by its user: the frames it did not play are not the machine's misses.
+    stopped = lat("realtime", 224, 776, 0, 0)
+    stopped["take"]["skipped_by_reason"] = {"stopped": 775, "in_flight": 1}
+    assert overload_warning(stopped) is None  # 224 of the 225 played: 0.4 % missed
+    stopped["take"].update(kept=200, partial=24)  # 200 of 225 played, 11.1 % missed
+    w = overload_warning(stopped)
+    assert "200 of 225 frames played kept (88.9 %)" in w, w
+    assert "24 partial (10.7 %" in w and "1 skipped (0.4 %: in_flight 1)" in w, w
+    assert "stopped" not in w

@@ -1071,14 +1071,26 @@ def format_faults(faults: dict[str, Any], rig: Rig | None = None) -> str | None:
     return "\n".join(lines) or None
 
 
+def _played(take: dict[str, Any]) -> dict[str, Any]:
+    """``latency.take`` without the frames a stop (TERM, INT, a control stop) left unplayed."""
+    reasons = take.get("skipped_by_reason") or {}
+    stopped = int(reasons.get("stopped") or 0)
+    if not stopped:
+        return take
+    return {**take, "total": take["total"] - stopped, "skipped": take["skipped"] - stopped,
+            "skipped_by_reason": {k: v for k, v in reasons.items() if k != "stopped"}}
+
+
 def overload_warning(lat: dict[str, Any], matching_ms: float | None = None,
                      workers: int = 0) -> str | None:
     """One line when a real-time take did not keep its frames (more than 1 % of them without a
     whole tree within the budget or, with --reconstruct, without their 3D points): the causes of
     the misses with their shares of the take (profiling.format_misses), and what to do about it;
     None otherwise. ``matching_ms``: the coordinator's mean matching time per frame of points;
-    ``workers``: its matching processes (--points-workers; 0: one thread)."""
-    take = lat["take"]
+    ``workers``: its matching processes (--points-workers; 0: one thread). The frames a stop
+    left unplayed (skipped, ``stopped``) are not the machine's misses: the shares are of the
+    frames played."""
+    take = _played(lat["take"])
     total, kept = take["total"], profiling.kept_count(take)
     if lat.get("pace") != "realtime" or total == 0 or total - kept <= 0.01 * total:
         return None
@@ -1092,8 +1104,9 @@ def overload_warning(lat: dict[str, Any], matching_ms: float | None = None,
         causes.append(f"{shed} kept frames without their 3D points ({100.0 * shed / total:.1f} %: "
                       f"the coordinator matches {at_a_time} at a time{took}, and of the frames "
                       "that come meanwhile matches only the newest)")
+    played = " played" if take is not lat["take"] else ""
     return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz within {lat['budget_ms']:g} ms: "
-            f"{kept} of {total} frames kept"
+            f"{kept} of {total} frames{played} kept"
             + (" with their 3D points" if points else "")
             + f" ({100.0 * kept / total:.1f} %); missed: {', '.join(c for c in causes if c)}. "
             + ("--rate auto finds the rate whose frames all get their points here. " if points else "")
