@@ -33,9 +33,11 @@ SMALL = ["--cameras", "3", "--markers", "5", "--frames", "3", "--pace", "lockste
 GIB = float(1 << 30)
 
 
-def _camsel(*argv: str, cwd: Path, timeout: float = 60.0) -> subprocess.CompletedProcess:
+def _camsel(*argv: str, cwd: Path, timeout: float = 60.0,
+            env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([CAMSEL, *argv], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, stdin=subprocess.DEVNULL)
+                          timeout=timeout, stdin=subprocess.DEVNULL,
+                          env=None if env is None else {**os.environ, **env})
 
 
 def _one_error_line(r: subprocess.CompletedProcess, option: str) -> str:
@@ -245,6 +247,35 @@ def test_node_cli_refuses_bad_value(tmp_path: Path, node_rig: Path, argv: list[s
                        stdin=subprocess.DEVNULL, cwd=tmp_path)
     line = _one_error_line(r, option)
     assert "cannot reach" not in line
+
+
+@pytest.mark.parametrize("value", ["", "(rx: 1)", "(tx: (worker_threads: two))"])
+def test_a_zenoh_runtime_zenoh_cannot_read_is_one_line(tmp_path: Path, node_rig: Path,
+                                                       value: str) -> None:
+    """A ZENOH_RUNTIME that zenoh cannot parse (it would panic, with a Rust backtrace, in every
+    process at its first session): launch and a node started by hand say so in one line, exit 2,
+    before anything starts."""
+    from _procs import write_spec
+    env = {"ZENOH_RUNTIME": value, "RUST_BACKTRACE": "1"}
+    r = _camsel("launch", *SMALL, "--out", str(tmp_path / "o"), cwd=tmp_path, env=env)
+    line = _one_error_line(r, f"ZENOH_RUNTIME={value!r}: zenoh cannot start with it (")
+    assert "panicked" not in r.stderr and not (tmp_path / "o").exists(), line
+    spec = write_spec(tmp_path / "run.json", node_rig, params={"markers": 5})
+    r = subprocess.run([sys.executable, "-m", "camnode.node", "--id", "0", "--spec", str(spec),
+                        "--connect", "tcp/127.0.0.1:9"], capture_output=True, text=True,
+                       timeout=60, stdin=subprocess.DEVNULL, cwd=tmp_path,
+                       env={**os.environ, **env})
+    _one_error_line(r, f"ZENOH_RUNTIME={value!r}")
+
+
+def test_a_zenoh_runtime_zenoh_reads_is_not_refused(tmp_path: Path) -> None:
+    """The check refuses only what zenoh cannot read: with a readable ZENOH_RUNTIME (a user's
+    wins over the nodes' own default) the take runs."""
+    out = tmp_path / "o"
+    r = _camsel("launch", *SMALL, "--out", str(out), cwd=tmp_path,
+                env={"ZENOH_RUNTIME": "(rx: (worker_threads: 3))"})
+    assert r.returncode == 0 and "panicked" not in r.stderr, r.stderr[-2000:]
+    assert json.loads((out / "results.json").read_text())["status"] == "complete"
 
 
 @pytest.mark.parametrize("flag", ["--rig", "--rate", "--cost", "--run", "--startup-timeout"])

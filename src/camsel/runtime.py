@@ -47,7 +47,7 @@ from camsel.process import (  # noqa: F401 — the runtime's names, where they a
 )
 from camsel.runspec import RunSpec
 from camsel.trust import AHEAD_SLACK, FrameGate, Senders
-from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, client_config, error_text
+from camsel.zconf import CONNECT_TIMEOUT_MS, check_endpoint, check_zenoh_runtime, client_config, error_text
 
 log = logging.getLogger("camsel.runtime")
 
@@ -111,6 +111,7 @@ def node_main(parser: argparse.ArgumentParser, argv: list[str] | None,
     args = parser.parse_args(argv)
     node = None
     try:
+        check_zenoh_runtime()
         inputs = check_node_arguments(args)
         node = build(inputs, args)
         node.take_token, node.gate = inputs.spec.token, Node.frame_gate(inputs.spec)

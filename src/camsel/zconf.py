@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import os
 import re
 import socket
+import subprocess
+import sys
 from pathlib import Path
 from types import TracebackType
 
@@ -21,7 +24,8 @@ from camsel.errors import InputError
 from camsel.security import load_credentials, load_root_ca, load_router_settings, load_tls
 
 __all__ = ["DEFAULT_ENDPOINT", "check_endpoint", "free_port", "router_config", "client_config",
-           "secure_router", "load_config", "EmbeddedRouter", "error_text", "open_error"]
+           "secure_router", "load_config", "EmbeddedRouter", "error_text", "open_error",
+           "check_zenoh_runtime"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -70,6 +74,43 @@ def error_text(exc: BaseException) -> str:
     text = str(exc).strip()
     first = _SOURCE.sub("", text.splitlines()[0]).strip() if text else ""
     return first[:160] or type(exc).__name__
+
+
+# A session with nothing to listen on or connect to: opening it starts zenoh's runtime, which
+# reads ZENOH_RUNTIME, and sends nothing anywhere.
+_RUNTIME_PROBE = """import zenoh
+c = zenoh.Config()
+for key, value in (("mode", '"peer"'), ("listen/endpoints", "[]"), ("connect/endpoints", "[]"),
+                   ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
+    c.insert_json5(key, value)
+zenoh.open(c).close()
+"""
+_RUNTIME_CHECKED = "CAMSEL_ZENOH_RUNTIME_CHECKED"  # the value a parent already checked
+_SPANNED = re.compile(r"SpannedError \{ code: (?P<code>.*?), span: Span \{ start: Position \{ "
+                      r"line: \d+, col: (?P<col>\d+)")
+
+
+def check_zenoh_runtime() -> None:
+    """InputError (one line) when ``ZENOH_RUNTIME`` is set and zenoh cannot read it: zenoh reads
+    it at a process's first session and panics on a bad one, with a Rust backtrace, in every
+    process. Checked once, in a child process (a fraction of a second, only when it is set); the
+    children of a process that checked it inherit the answer."""
+    value = os.environ.get("ZENOH_RUNTIME")
+    if value is None or os.environ.get(_RUNTIME_CHECKED) == value:
+        return
+    try:
+        r = subprocess.run([sys.executable, "-c", _RUNTIME_PROBE], capture_output=True, text=True,
+                           timeout=60, stdin=subprocess.DEVNULL,
+                           env={**os.environ, "RUST_BACKTRACE": "0"})
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise InputError(f"ZENOH_RUNTIME={value!r}: could not check it ({exc})") from None
+    if r.returncode != 0:
+        m = _SPANNED.search(r.stderr)
+        why = (f"{m['code']} at character {m['col']}" if m else
+               (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-1][:160])
+        raise InputError(f"ZENOH_RUNTIME={value!r}: zenoh cannot start with it ({why}); fix it "
+                         "or unset it, e.g. ZENOH_RUNTIME='(rx: (worker_threads: 4))'")
+    os.environ[_RUNTIME_CHECKED] = value
 
 
 def _listening(endpoint: str, timeout_s: float = 0.5) -> bool:

@@ -18,6 +18,7 @@ from typing import NoReturn
 from camsel.argparsing import Parser
 from camsel.errors import InputError
 from camsel.process import run_and_exit
+from camsel.zconf import check_zenoh_runtime
 from camsel_cli import project
 from camsel_cli.commands.record import add_record_argument
 
@@ -86,6 +87,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse(_glue_negative_axes(list(sys.argv[1:] if argv is None else argv)))
     try:
+        check_zenoh_runtime()  # what every command's sessions (and its children's) start with
         return int(args._run(args) or 0)
     except InputError as exc:
         print(f"camsel {args.command}: error: {exc}", file=sys.stderr)
