@@ -97,6 +97,9 @@ def test_the_documented_client_reads_a_secured_take(tmp_path: Path) -> None:
         launch.send_signal(signal.SIGTERM)  # the take stops, cut short, and writes markers.c3d
         assert launch.wait(timeout=120) == 128 + signal.SIGTERM, \
             (tmp_path / "launch.txt").read_text()[-1500:]
+        # Its summary says which frames the stop left unplayed.
+        said = (tmp_path / "launch.txt").read_text()
+        assert re.search(r"\d+ no tree \(\d+ of them not played: the take was stopped\)", said), said
     finally:
         assert procs.stop_all() == []
     # What the outside client got is what the rig recorded: each frame's points in markers.c3d

@@ -973,7 +973,9 @@ def _take(args: argparse.Namespace) -> int:
               f"{profiling.ms_text(pr['p99_us'])} ms after their frame went out ({pr['n']} frames; "
               f"{where}, --points-workers {getattr(args, 'points_workers', 0)})")
     if lat["pace"] == "realtime":
-        print(profiling.format_period(lat["frames"], 1e3 / lat["rate_hz"]))
+        stopped = int((lat["take"].get("skipped_by_reason") or {}).get("stopped") or 0)
+        print(profiling.format_period(lat["frames"], 1e3 / lat["rate_hz"])
+              + (f" ({stopped} of them not played: the take was stopped)" if stopped else ""))
     print(profiling.format_split(lat["box"]))
     dv = result["deliveries"]
     print("deliveries per frame: " + ", ".join(
