@@ -123,6 +123,14 @@ def test_format_take_and_the_warning_name_the_frames_without_points() -> None:
     assert line.startswith("take: 600 frames, 566 kept (94.3 %: whole tree")
     assert line.endswith("; with their 3D points: 222 of the kept frames (37.0 % of the take), "
                          "230 frames in all")
+    # A take stopped after 14 of its 100,000 frames: its shares are of the frames it played.
+    cut = {"total": 100_000, "kept": 13, "partial": 0, "late": 0, "no_tree": 1,
+           "skipped": 99_986, "points": 12, "kept_with_points": 12,
+           "skipped_by_reason": {"stopped": 99_986}}
+    assert profiling.format_take(cut, 100) == (
+        "take: 100000 frames, 13 kept (92.9 % of the 14 played: whole tree within the 100 ms "
+        "budget), 0 partial, 0 late, 1 without a tree, 99986 skipped (stopped 99986); with their "
+        "3D points: 12 of the kept frames (85.7 % of the 14 played), 12 frames in all")
     lat = {"take": take, "pace": "realtime", "rate_hz": 60, "budget_ms": 50}
     w = launch_cmd.overload_warning(lat, 41.8)
     assert "222 of 600 frames kept with their 3D points (37.0 %)" in w

@@ -269,16 +269,23 @@ PARTIAL_CAUSES = {"cameras_missing": "with cameras missing", "rows_partial": "wi
 
 def format_take(take: Mapping[str, Any], budget_ms: float) -> str:
     """One line: what became of the take's frames against the budget (:func:`take_outcomes`),
-    with the skip reasons (``skipped_by_reason``)."""
+    with the skip reasons (``skipped_by_reason``). A take stopped before its end (skipped:
+    ``stopped``) gives its shares of the frames it played."""
+    stopped = int((take.get("skipped_by_reason") or {}).get("stopped") or 0)
+    played = take["total"] - stopped
+
+    def share(n: int) -> str:
+        return _share(n, played) + (f" of the {played} played" if stopped else "")
+
     line = (f"take: {take['total']} frames, {take['kept']} kept "
-            f"({_share(take['kept'], take['total'])}: whole tree within the {budget_ms:g} ms budget), "
+            f"({share(take['kept'])}: whole tree within the {budget_ms:g} ms budget), "
             f"{take['partial']} partial, {take['late']} late, {take['no_tree']} without a tree, "
             f"{take['skipped']} skipped")
     reasons = _by_count(take.get("skipped_by_reason") or {})
     line += f" ({reasons})" if reasons else ""
     if "kept_with_points" in take:  # --reconstruct: the frames that also got their 3D points
         line += (f"; with their 3D points: {take['kept_with_points']} of the kept frames "
-                 f"({_share(take['kept_with_points'], take['total'])} of the take), "
+                 f"({share(take['kept_with_points'])}{'' if stopped else ' of the take'}), "
                  f"{take['points']} frames in all")
     return line
 
