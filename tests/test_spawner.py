@@ -130,3 +130,54 @@ def test_a_preloaded_module_runs_its_entry_point_once_and_not_its_body_again(tmp
         finally:
             s.close()
     assert (tmp_path / "node2.log").read_text() == "body runs\nmain ['a', 'b']\n"
+
+
+DRIVER = """
+import atexit, json, os, signal, sys, time
+from pathlib import Path
+from camsel.spawner import Forked, Spawner
+
+here = Path(sys.argv[1])
+atexit.register(lambda: open(here / "exits", "a").write(f"{os.getpid()}\\n"))
+signal.signal(signal.SIGTERM, lambda *_: None)  # the caller's handler: not the spawner's
+out = {"pid": os.getpid()}
+with open(here / "spawner.log", "w") as log:
+    s = Spawner(["entry"], dict(os.environ), log)
+    out["forked"] = isinstance(s.proc, Forked)
+    with open(here / "entry.log", "w") as nlog:
+        out["entry"] = s.spawn(["entry", "a", "b"], nlog).wait(30)
+    (here / "bad.json").write_text("{not json")
+    with open(here / "bad.log", "w") as nlog:
+        out["bad"] = s.spawn(["json.tool", str(here / "bad.json")], nlog).wait(30)
+    with open(here / "waiter.log", "w") as nlog:
+        w = s.spawn(["waiter"], nlog)
+    while "up" not in (here / "waiter.log").read_text():
+        time.sleep(0.01)
+    stat = Path(f"/proc/{w.pid}/stat").read_text().rsplit(")", 1)[1].split()
+    out["waiter"] = {"ours": int(stat[1]) == os.getpid(), "session": os.getsid(w.pid) == w.pid}
+    os.killpg(w.pid, signal.SIGTERM)
+    out["waiter"]["exit"] = w.wait(30)
+    s.close()
+    out["spawner"] = s.proc.returncode
+print(json.dumps(out))
+"""
+
+
+def test_a_single_threaded_caller_forks_itself_as_the_spawner(tmp_path):
+    """A caller with one thread and the spawner's environment (as `camsel launch` before its
+    router) forks itself instead of starting an interpreter; what it spawns is what a new
+    spawner gives: a preloaded module's entry point only, a module's exit code and error, a
+    child of ours in its own session that dies by the signal sent (TERM's default, not the
+    caller's handler), and neither the spawner nor its nodes run the caller's exit handlers."""
+    env = _env(tmp_path)  # the driver's own: the spawner's is the same
+    r = subprocess.run([sys.executable, "-c", DRIVER, str(tmp_path)], env=env, capture_output=True,
+                       text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    pid = out.pop("pid")
+    assert out == {"forked": True, "entry": 3, "bad": 1, "spawner": 0,
+                   "waiter": {"ours": True, "session": True, "exit": -signal.SIGTERM}}, out
+    assert (tmp_path / "entry.log").read_text() == "main ['a', 'b']\n"
+    assert (tmp_path / "spawner.log").read_text() == "body runs\n"
+    assert "Expecting property name" in (tmp_path / "bad.log").read_text()
+    assert (tmp_path / "exits").read_text().split() == [str(pid)]  # the driver's only

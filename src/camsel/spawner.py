@@ -3,10 +3,13 @@
 A node started as a new interpreter (``python -m camnode.node ...``) spends about 0.3-0.4 s of
 CPU importing numpy, zenoh and the node's modules before it does anything; a take of N cameras,
 one per process, pays that N + 2 times at start-up, and again for every restart. A
-:class:`Spawner` is one such interpreter that has done those imports once (``preload``); each
-:meth:`Spawner.spawn` forks it, and the fork runs the node module's entry point (``main()``,
-what its ``__main__`` block calls; a module not preloaded runs as ``python -m`` would), with the
-same arguments, environment and working directory.
+:class:`Spawner` is one such interpreter that has done those imports once (``preload``), or,
+while the caller runs one thread and the spawner's environment is the caller's, a fork of the
+caller, which has made most of those imports already (`camsel launch` creates it before its
+router starts zenoh's threads); each :meth:`Spawner.spawn` forks it, and the fork runs the
+node module's entry point (``main()``, what its ``__main__`` block calls; a module not
+preloaded runs as ``python -m`` would), with the same arguments, environment and working
+directory.
 
 What a spawned process is, to the caller, is what ``subprocess.Popen(argv, stdout=log,
 stderr=STDOUT, stdin=DEVNULL, start_new_session=True)`` gives: its own session and process group,
@@ -25,12 +28,14 @@ The protocol on the socket pair between caller and spawner: a request is one JSO
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import importlib
 import json
 import os
 import select
+import signal
 import socket
 import subprocess
 import sys
@@ -68,6 +73,12 @@ class Forked:
                 os.close(self._pidfd)
         return self.returncode
 
+    def kill(self) -> None:
+        """SIGKILL it, unless it has exited."""
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+
     def wait(self, timeout: float | None = None) -> int:
         """Its exit code (negative: killed by that signal); ``subprocess.TimeoutExpired`` if it
         has not exited within ``timeout`` seconds. Waits on the process's pidfd, no polling."""
@@ -82,7 +93,9 @@ class Forked:
 
 
 class Spawner:
-    """One preloaded interpreter that forks the processes this one asks for (module docstring).
+    """One preloaded interpreter that forks the processes this one asks for (module docstring):
+    a fork of this process when that is what a new interpreter would be (:meth:`_fork`), else a
+    new one.
 
     ``preload``: modules it imports before its first fork. ``env``: the environment of the spawner
     and so of every process it starts. ``log``: where the spawner's own messages go."""
@@ -93,11 +106,56 @@ class Spawner:
             raise OSError(ctypes.get_errno(), "prctl(PR_SET_CHILD_SUBREAPER) failed")
         self._sock, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         with theirs:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "camsel.spawner", str(theirs.fileno()), ",".join(preload)],
-                pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, stdout=log,
-                stderr=subprocess.STDOUT, env=env)
+            if single_threaded() and _same_environment(env):
+                self.proc: subprocess.Popen | Forked = self._fork(theirs, preload, env, log)
+            else:
+                self.proc = subprocess.Popen(
+                    [sys.executable, "-m", "camsel.spawner", str(theirs.fileno()),
+                     ",".join(preload)], pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL,
+                    stdout=log, stderr=subprocess.STDOUT, env=env)
         self._reader = self._sock.makefile("rb")
+
+    def _fork(self, theirs: socket.socket, preload: list[str], env: dict[str, str],
+              log: IO[Any]) -> Forked:
+        """The spawner as a fork of this process, which has imported most of what the nodes
+        import (numpy, zenoh, camsel): ~0.3 s of CPU less than a new interpreter's imports. Only
+        while this process has one thread (:func:`single_threaded`): no zenoh runtime, no other
+        thread whose locks the fork could inherit held. The fork starts as a new interpreter
+        would: stdin /dev/null, stdout and stderr ``log``, ``env``, the default handlers of TERM
+        and INT, and it ends with ``os._exit``, never running this process's exit handlers."""
+        for stream in (sys.stdout, sys.stderr):  # nothing buffered here is written twice
+            stream.flush()
+        pid = os.fork()
+        if pid == 0:
+            code = 1
+            try:
+                self._sock.close()
+                devnull = os.open(os.devnull, os.O_RDONLY)
+                os.dup2(devnull, 0)
+                os.close(devnull)
+                os.dup2(log.fileno(), 1)
+                os.dup2(log.fileno(), 2)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                os.environ.clear()
+                os.environ.update(env)
+                serve(theirs, preload)
+                code = 0
+            except SystemExit as exc:  # a module run as __main__ that exits: its code
+                code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+                if not isinstance(exc.code, int | None):
+                    print(exc.code, file=sys.stderr)
+            except BaseException as exc:  # what a new interpreter would print, then exit
+                import traceback
+
+                traceback.print_exc()
+                code = 130 if isinstance(exc, KeyboardInterrupt) else 1
+            finally:
+                for stream in (sys.stdout, sys.stderr):
+                    with contextlib.suppress(Exception):
+                        stream.flush()
+                os._exit(code)
+        return Forked(pid, [sys.executable, "-m", "camsel.spawner"])
 
     def spawn(self, argv: list[str], log: IO[Any]) -> Forked:
         """Run ``argv`` = ``[module, arg, ...]`` as ``python -m module arg ...`` would, its
@@ -191,15 +249,38 @@ def _serve(sock: socket.socket) -> list[str] | None:
             return None
 
 
+def _same_environment(env: dict[str, str]) -> bool:
+    """Whether ``env`` is this process's environment but for camsel's own variables: what a new
+    interpreter reads at start-up or at its first imports (PYTHONPATH, OPENBLAS_NUM_THREADS,
+    ...) is then what this process read, and a fork of it is what that interpreter would be."""
+    keys = (set(env) | set(os.environ)) - {k for k in env if k.startswith("CAMSEL_")}
+    return all(env.get(k) == os.environ.get(k) for k in keys)
+
+
+def single_threaded() -> bool:
+    """Whether this process runs one thread only (Linux: /proc/self/task), so that a fork of it
+    holds no lock another thread held (Python's, zenoh's runtime, OpenBLAS's pool)."""
+    try:
+        return len(os.listdir("/proc/self/task")) == 1
+    except OSError:
+        return False
+
+
 def main(argv: list[str]) -> None:
-    """``python -m camsel.spawner FD MODULES``: preload MODULES (comma-separated), then serve
-    the socket on descriptor FD; in a forked node, run the requested module: a preloaded one's
-    ``main()`` (the node modules' entry point), any other as ``__main__``."""
+    """``python -m camsel.spawner FD MODULES``: :func:`serve` the socket on descriptor FD with
+    MODULES (comma-separated) preloaded."""
+    serve(socket.socket(fileno=int(argv[0])),
+          list(filter(None, argv[1].split(",") if len(argv) > 1 else [])))
+
+
+def serve(sock: socket.socket, preload: list[str]) -> None:
+    """The spawner: preload the modules ``preload``, then answer spawn requests on ``sock``; in
+    a forked node, run the requested module: a preloaded one's ``main()`` (the node modules'
+    entry point), any other as ``__main__``."""
     import runpy
 
-    sock = socket.socket(fileno=int(argv[0]))
     parent_death_signal()  # the spawner never outlives the process that started it
-    for name in filter(None, argv[1].split(",") if len(argv) > 1 else []):
+    for name in preload:
         importlib.import_module(name)
     # What was preloaded lives as long as any node: out of the collector's reach, a node's
     # collections neither walk it nor write to its pages (each write copied a page the fork

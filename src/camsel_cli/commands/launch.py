@@ -300,6 +300,17 @@ class Processes:
             self._spawner_log = open(log_dir / "spawner.log", "w")  # noqa: SIM115 — stop_all
             self.spawner = Spawner(NODE_MODULES, self.env, self._spawner_log)
 
+    def __enter__(self) -> Processes:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._close_spawner()  # (stop_all has, unless what came after this failed to start)
+
+    def _close_spawner(self) -> None:
+        if self.spawner is not None and not self._spawner_log.closed:
+            self.spawner.close()
+            self._spawner_log.close()
+
     def _spawn(self, argv: list[str], log: Any) -> subprocess.Popen | Forked:
         if self.spawner is not None and argv[1:2] == ["-m"]:
             return self.spawner.spawn(argv[2:], log)
@@ -356,9 +367,7 @@ class Processes:
             deadline = time.monotonic() + 2.0
         for c in self.children:
             c.log.close()
-        if self.spawner is not None:
-            self.spawner.close()
-            self._spawner_log.close()
+        self._close_spawner()
 
 
 def _reconstruction_text(rec: dict[str, Any], rays: int) -> str:
@@ -528,13 +537,14 @@ def launch(args: argparse.Namespace, echo: bool = True, report: bool = True) -> 
     interrupt = Interrupt()
 
     refused = Capture() if auth is not None and external is None else nullcontext(None)
-    with refused as denials, external or EmbeddedRouter(auth_dir=out / "auth" if auth else None,
-                                                        tls=args.tls) as router:
+    # The processes before the router: their spawner is then a fork of this process, which has
+    # one thread until zenoh's runtime starts (camsel.spawner.Spawner).
+    hosted = {f"camnode-{ids[0]}": (ids, rig.camera_labels(ids)) for ids in plan.groups}
+    with Processes(out / "logs", hosted, getattr(args, "spawn", "fork")) as procs, refused as denials, \
+            external or EmbeddedRouter(auth_dir=out / "auth" if auth else None, tls=args.tls) as router:
         _announce(router.endpoint, args, plan, echo, auth)
         view = _start_view(args, router.endpoint, run, out,
                            None if auth is None else auth[security.OPERATOR])
-        procs = Processes(out / "logs", {f"camnode-{ids[0]}": (ids, rig.camera_labels(ids))
-                                         for ids in plan.groups}, getattr(args, "spawn", "fork"))
         t_spawn = time.monotonic()  # start-up runs from the first process spawned to all ready
         sim_out = out / SIM_RESULT  # a reused --out's older one is in DIR/previous/ (prepare_out)
         try:
