@@ -124,7 +124,8 @@ class Spawner:
         would: stdin /dev/null, stdout and stderr ``log``, ``env``, the default handlers of TERM
         and INT, and it ends with ``os._exit``, never running this process's exit handlers."""
         for stream in (sys.stdout, sys.stderr):  # nothing buffered here is written twice
-            stream.flush()
+            if stream is not None:  # (None: started without that stream)
+                stream.flush()
         pid = os.fork()
         if pid == 0:
             code = 1

@@ -263,8 +263,9 @@ def _add_timing_arguments(g: Any) -> None:
     g.add_argument("--spawn", choices=("fork", "exec"), default="fork",
                    help="how node processes start: fork (the default, Linux: as forks of one "
                         "process that imported numpy, zenoh and the node modules once, about 0.3 s "
-                        "of CPU less per process) or exec (a new Python interpreter each; the "
-                        "default elsewhere)")
+                        "of CPU less per process; that process is itself a fork of launch, made "
+                        "before the router starts, when launch runs one thread) or exec (a new "
+                        "Python interpreter each; the default elsewhere)")
     g.add_argument("--tree-timeout", type=float, default=DEFAULT_TREE_TIMEOUT_S,
                    help=f"lockstep: seconds the sim waits for a tree before it sends the next "
                         f"frame, the lockstep budget, > 0 (default {DEFAULT_TREE_TIMEOUT_S:g}); 3 "
