@@ -141,6 +141,8 @@ here = Path(sys.argv[1])
 atexit.register(lambda: open(here / "exits", "a").write(f"{os.getpid()}\\n"))
 signal.signal(signal.SIGTERM, lambda *_: None)  # the caller's handler: not the spawner's
 out = {"pid": os.getpid()}
+held_r, held_w = os.pipe()  # the caller's own: not the nodes'
+held = f"pipe:[{os.fstat(held_w).st_ino}]"
 with open(here / "spawner.log", "w") as log:
     s = Spawner(["entry"], dict(os.environ), log)
     out["forked"] = isinstance(s.proc, Forked)
@@ -154,7 +156,10 @@ with open(here / "spawner.log", "w") as log:
     while "up" not in (here / "waiter.log").read_text():
         time.sleep(0.01)
     stat = Path(f"/proc/{w.pid}/stat").read_text().rsplit(")", 1)[1].split()
-    out["waiter"] = {"ours": int(stat[1]) == os.getpid(), "session": os.getsid(w.pid) == w.pid}
+    links = [os.readlink(f"/proc/{w.pid}/fd/{fd}") for fd in os.listdir(f"/proc/{w.pid}/fd")]
+    out["waiter"] = {"ours": int(stat[1]) == os.getpid(), "session": os.getsid(w.pid) == w.pid,
+                     "held": held in links,
+                     "fds": sorted(set(links) - {os.devnull, str(here / "waiter.log")})}
     os.killpg(w.pid, signal.SIGTERM)
     out["waiter"]["exit"] = w.wait(30)
     s.close()
@@ -168,7 +173,8 @@ def test_a_single_threaded_caller_forks_itself_as_the_spawner(tmp_path):
     router) forks itself instead of starting an interpreter; what it spawns is what a new
     spawner gives: a preloaded module's entry point only, a module's exit code and error, a
     child of ours in its own session that dies by the signal sent (TERM's default, not the
-    caller's handler), and neither the spawner nor its nodes run the caller's exit handlers."""
+    caller's handler) and holds none of the caller's files or pipes, and neither the spawner
+    nor its nodes run the caller's exit handlers."""
     env = _env(tmp_path)  # the driver's own: the spawner's is the same
     r = subprocess.run([sys.executable, "-c", DRIVER, str(tmp_path)], env=env, capture_output=True,
                        text=True, timeout=120, cwd=tmp_path)
@@ -176,7 +182,8 @@ def test_a_single_threaded_caller_forks_itself_as_the_spawner(tmp_path):
     out = json.loads(r.stdout)
     pid = out.pop("pid")
     assert out == {"forked": True, "entry": 3, "bad": 1, "spawner": 0,
-                   "waiter": {"ours": True, "session": True, "exit": -signal.SIGTERM}}, out
+                   "waiter": {"ours": True, "session": True, "held": False, "fds": [],
+                              "exit": -signal.SIGTERM}}, out
     assert (tmp_path / "entry.log").read_text() == "main ['a', 'b']\n"
     assert (tmp_path / "spawner.log").read_text() == "body runs\n"
     assert "Expecting property name" in (tmp_path / "bad.log").read_text()

@@ -131,11 +131,16 @@ class Spawner:
             code = 1
             try:
                 self._sock.close()
-                devnull = os.open(os.devnull, os.O_RDONLY)
-                os.dup2(devnull, 0)
-                os.close(devnull)
                 os.dup2(log.fileno(), 1)
                 os.dup2(log.fileno(), 2)
+                # Every other descriptor of this process (a new interpreter has none: Popen's
+                # close_fds) now reads /dev/null: the files and pipes stay out of the nodes, and
+                # the numbers stay taken, so that an object of this process that closes one
+                # later does not close another file that got its number.
+                devnull = os.open(os.devnull, os.O_RDONLY)
+                for fd in {int(x) for x in os.listdir("/proc/self/fd")} - {1, 2, theirs.fileno()}:
+                    with contextlib.suppress(OSError):
+                        os.dup2(devnull, fd)
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 signal.signal(signal.SIGINT, signal.default_int_handler)
                 os.environ.clear()
