@@ -195,6 +195,23 @@ def kept_count(take: Mapping[str, Any]) -> int:
     return int(take["kept_with_points"] if "kept_with_points" in take else take["kept"])
 
 
+def stopped_count(take: Mapping[str, Any]) -> int:
+    """The frames of a take that a stop (TERM, INT, a control stop) left unplayed: skipped as
+    ``stopped``."""
+    return int((take.get("skipped_by_reason") or {}).get("stopped") or 0)
+
+
+def played(take: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``take`` (:func:`take_outcomes`) without the frames a stop left unplayed (itself when
+    none)."""
+    stopped = stopped_count(take)
+    if not stopped:
+        return take
+    reasons = take["skipped_by_reason"]
+    return {**take, "total": take["total"] - stopped, "skipped": take["skipped"] - stopped,
+            "skipped_by_reason": {k: v for k, v in reasons.items() if k != "stopped"}}
+
+
 def growth(pub_ns: np.ndarray, tree_rx_ns: np.ndarray, share: float = 0.1,
            warmup: int = 20) -> dict[str, Any]:
     """Does latency grow over the take? p50/p99 (µs) of the sim's round trip (frame sent → tree
@@ -271,11 +288,10 @@ def format_take(take: Mapping[str, Any], budget_ms: float) -> str:
     """One line: what became of the take's frames against the budget (:func:`take_outcomes`),
     with the skip reasons (``skipped_by_reason``). A take stopped before its end (skipped:
     ``stopped``) gives its shares of the frames it played."""
-    stopped = int((take.get("skipped_by_reason") or {}).get("stopped") or 0)
-    played = take["total"] - stopped
+    stopped, frames = stopped_count(take), played(take)["total"]
 
     def share(n: int) -> str:
-        return _share(n, played) + (f" of the {played} played" if stopped else "")
+        return _share(n, frames) + (f" of the {frames} played" if stopped else "")
 
     line = (f"take: {take['total']} frames, {take['kept']} kept "
             f"({share(take['kept'])}: whole tree within the {budget_ms:g} ms budget), "

@@ -984,7 +984,7 @@ def _take(args: argparse.Namespace) -> int:
               f"{profiling.ms_text(pr['p99_us'])} ms after their frame went out ({pr['n']} frames; "
               f"{where}, --points-workers {getattr(args, 'points_workers', 0)})")
     if lat["pace"] == "realtime":
-        stopped = int((lat["take"].get("skipped_by_reason") or {}).get("stopped") or 0)
+        stopped = profiling.stopped_count(lat["take"])
         print(profiling.format_period(lat["frames"], 1e3 / lat["rate_hz"])
               + (f" ({stopped} of them not played: the take was stopped)" if stopped else ""))
     print(profiling.format_split(lat["box"]))
@@ -1084,16 +1084,6 @@ def format_faults(faults: dict[str, Any], rig: Rig | None = None) -> str | None:
     return "\n".join(lines) or None
 
 
-def _played(take: dict[str, Any]) -> dict[str, Any]:
-    """``latency.take`` without the frames a stop (TERM, INT, a control stop) left unplayed."""
-    reasons = take.get("skipped_by_reason") or {}
-    stopped = int(reasons.get("stopped") or 0)
-    if not stopped:
-        return take
-    return {**take, "total": take["total"] - stopped, "skipped": take["skipped"] - stopped,
-            "skipped_by_reason": {k: v for k, v in reasons.items() if k != "stopped"}}
-
-
 def overload_warning(lat: dict[str, Any], matching_ms: float | None = None,
                      workers: int = 0) -> str | None:
     """One line when a real-time take did not keep its frames (more than 1 % of them without a
@@ -1103,7 +1093,7 @@ def overload_warning(lat: dict[str, Any], matching_ms: float | None = None,
     ``workers``: its matching processes (--points-workers; 0: one thread). The frames a stop
     left unplayed (skipped, ``stopped``) are not the machine's misses: the shares are of the
     frames played."""
-    take = _played(lat["take"])
+    take = profiling.played(lat["take"])
     total, kept = take["total"], profiling.kept_count(take)
     if lat.get("pace") != "realtime" or total == 0 or total - kept <= 0.01 * total:
         return None
@@ -1117,7 +1107,7 @@ def overload_warning(lat: dict[str, Any], matching_ms: float | None = None,
         causes.append(f"{shed} kept frames without their 3D points ({100.0 * shed / total:.1f} %: "
                       f"the coordinator matches {at_a_time} at a time{took}, and of the frames "
                       "that come meanwhile matches only the newest)")
-    played = " played" if take is not lat["take"] else ""
+    played = " played" if profiling.stopped_count(lat["take"]) else ""
     return (f"warning: this machine did not keep {lat['rate_hz']:g} Hz within {lat['budget_ms']:g} ms: "
             f"{kept} of {total} frames{played} kept"
             + (" with their 3D points" if points else "")
